@@ -1,0 +1,202 @@
+//! Audio front end: WAV of any rate, depth and channel count → mono f32 at 16 kHz.
+
+use std::io::{Read, Seek};
+use std::path::Path;
+
+use rubato::audioadapter_buffers::direct::SequentialSliceOfVecs;
+use rubato::{Fft, FixedSync, Resampler};
+
+use crate::error::{ModelError, Result};
+
+/// Sample rate every extractor works at.
+pub const MODEL_SAMPLE_RATE: u32 = 16_000;
+
+/// Mono speech at [`MODEL_SAMPLE_RATE`], checked finite.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Waveform {
+    samples: Vec<f32>,
+}
+
+impl Waveform {
+    /// Wraps 16 kHz mono samples after checking that each is finite and that there is any.
+    pub fn from_samples_16k(samples: Vec<f32>) -> Result<Self> {
+        check_samples(&samples)?;
+        Ok(Self { samples })
+    }
+
+    /// Downmixes and resamples interleaved samples of any rate and channel count.
+    pub fn from_interleaved(interleaved: &[f32], channels: usize, sample_rate: u32) -> Result<Self> {
+        if channels == 0 || sample_rate == 0 {
+            return Err(ModelError::UnsupportedAudio(format!(
+                "{channels} channels at {sample_rate} Hz"
+            )));
+        }
+        let mono = downmix(interleaved, channels);
+        check_samples(&mono)?;
+        let samples = resample(&mono, sample_rate, MODEL_SAMPLE_RATE)?;
+        Ok(Self { samples })
+    }
+
+    /// The samples, 16 kHz mono.
+    pub fn samples(&self) -> &[f32] {
+        &self.samples
+    }
+
+    /// Takes the samples out.
+    pub fn into_samples(self) -> Vec<f32> {
+        self.samples
+    }
+
+    /// Duration in seconds.
+    pub fn seconds(&self) -> f64 {
+        self.samples.len() as f64 / f64::from(MODEL_SAMPLE_RATE)
+    }
+
+    /// Errors unless the clip lasts at least `min_seconds`.
+    pub fn require_at_least(&self, min_seconds: f64) -> Result<()> {
+        if self.seconds() + 1e-9 < min_seconds {
+            return Err(ModelError::AudioTooShort { got_seconds: self.seconds(), min_seconds });
+        }
+        Ok(())
+    }
+}
+
+/// Reads a WAV file (integer PCM of 8–32 bits or IEEE float) into a 16 kHz mono waveform.
+pub fn load_wav(path: impl AsRef<Path>) -> Result<Waveform> {
+    let path = path.as_ref();
+    let file = std::fs::File::open(path)
+        .map_err(|source| ModelError::Io { path: path.to_owned(), source })?;
+    decode_wav(std::io::BufReader::new(file))
+}
+
+/// Decodes WAV bytes from any reader; see [`load_wav`].
+pub fn decode_wav<R: Read + Seek>(reader: R) -> Result<Waveform> {
+    let mut wav = hound::WavReader::new(reader).map_err(map_hound)?;
+    let spec = wav.spec();
+    let interleaved: Vec<f32> = match (spec.sample_format, spec.bits_per_sample) {
+        (hound::SampleFormat::Float, 32) => wav.samples::<f32>().collect::<Result<_, _>>(),
+        (hound::SampleFormat::Int, bits @ 1..=32) => {
+            let scale = 1.0 / (1u64 << (bits - 1)) as f32;
+            wav.samples::<i32>().map(|s| s.map(|v| v as f32 * scale)).collect::<Result<_, _>>()
+        }
+        (format, bits) => {
+            return Err(ModelError::UnsupportedAudio(format!("{format:?} samples of {bits} bits")));
+        }
+    }
+    .map_err(map_hound)?;
+    if interleaved.is_empty() {
+        return Err(ModelError::EmptyAudio);
+    }
+    Waveform::from_interleaved(&interleaved, usize::from(spec.channels), spec.sample_rate)
+}
+
+fn map_hound(e: hound::Error) -> ModelError {
+    match e {
+        hound::Error::Unsupported => ModelError::UnsupportedAudio("WAV variant".into()),
+        hound::Error::IoError(io) => ModelError::CorruptAudio(io.to_string()),
+        other => ModelError::CorruptAudio(other.to_string()),
+    }
+}
+
+fn downmix(interleaved: &[f32], channels: usize) -> Vec<f32> {
+    if channels == 1 {
+        return interleaved.to_vec();
+    }
+    let inv = 1.0 / channels as f32;
+    interleaved.chunks_exact(channels).map(|frame| frame.iter().sum::<f32>() * inv).collect()
+}
+
+fn check_samples(samples: &[f32]) -> Result<()> {
+    if samples.is_empty() {
+        return Err(ModelError::EmptyAudio);
+    }
+    if let Some((index, &value)) = samples.iter().enumerate().find(|(_, v)| !v.is_finite()) {
+        return Err(ModelError::NonFiniteSample { index, value });
+    }
+    Ok(())
+}
+
+/// Band-limited FFT resampling (rubato), with the resampler's delay trimmed so that sample 0
+/// stays at time 0 and the output holds `ceil(len · out/in)` samples.
+pub fn resample(mono: &[f32], from_hz: u32, to_hz: u32) -> Result<Vec<f32>> {
+    if from_hz == to_hz {
+        return Ok(mono.to_vec());
+    }
+    let mut resampler = Fft::<f32>::new(from_hz as usize, to_hz as usize, 1024, 1, FixedSync::Input)
+        .map_err(|e| ModelError::Resample(e.to_string()))?;
+    let input = [mono.to_vec()];
+    let adapter = SequentialSliceOfVecs::new(&input, 1, mono.len())
+        .map_err(|e| ModelError::Resample(e.to_string()))?;
+    let out = resampler
+        .process_all(&adapter, mono.len(), None)
+        .map_err(|e| ModelError::Resample(e.to_string()))?;
+    Ok(out.take_data())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn wav_bytes(spec: hound::WavSpec, write: impl FnOnce(&mut hound::WavWriter<&mut std::io::Cursor<Vec<u8>>>)) -> Vec<u8> {
+        let mut cur = std::io::Cursor::new(Vec::new());
+        {
+            let mut w = hound::WavWriter::new(&mut cur, spec).unwrap();
+            write(&mut w);
+            w.finalize().unwrap();
+        }
+        cur.into_inner()
+    }
+
+    #[test]
+    fn stereo_int16_44k_becomes_16k_mono_sine() {
+        let spec = hound::WavSpec { channels: 2, sample_rate: 44_100, bits_per_sample: 16, sample_format: hound::SampleFormat::Int };
+        let n = 44_100;
+        let bytes = wav_bytes(spec, |w| {
+            for i in 0..n {
+                let v = (0.5 * (2.0 * std::f64::consts::PI * 440.0 * i as f64 / 44_100.0).sin() * 32767.0) as i16;
+                w.write_sample(v).unwrap();
+                w.write_sample(v).unwrap();
+            }
+        });
+        let wave = decode_wav(std::io::Cursor::new(bytes)).unwrap();
+        assert_eq!(wave.samples().len(), 16_000);
+        // Away from the edges the resampled signal is the same sine at 16 kHz.
+        let err = (1000..15_000)
+            .map(|i| (wave.samples()[i] - 0.5 * (2.0 * std::f32::consts::PI * 440.0 * i as f32 / 16_000.0).sin()).abs())
+            .fold(0.0f32, f32::max);
+        assert!(err < 2e-3, "max error {err}");
+    }
+
+    #[test]
+    fn float_and_24_bit_decode() {
+        let spec = hound::WavSpec { channels: 1, sample_rate: 16_000, bits_per_sample: 32, sample_format: hound::SampleFormat::Float };
+        let bytes = wav_bytes(spec, |w| (0..800).for_each(|i| w.write_sample(i as f32 / 1000.0).unwrap()));
+        let wave = decode_wav(std::io::Cursor::new(bytes)).unwrap();
+        assert_eq!(wave.samples()[799], 0.799);
+        let spec = hound::WavSpec { channels: 1, sample_rate: 16_000, bits_per_sample: 24, sample_format: hound::SampleFormat::Int };
+        let bytes = wav_bytes(spec, |w| (0..800).for_each(|_| w.write_sample(-(1i32 << 22)).unwrap()));
+        let wave = decode_wav(std::io::Cursor::new(bytes)).unwrap();
+        assert_eq!(wave.samples()[0], -0.5);
+    }
+
+    #[test]
+    fn bad_audio_gives_typed_errors() {
+        let spec = hound::WavSpec { channels: 1, sample_rate: 16_000, bits_per_sample: 32, sample_format: hound::SampleFormat::Float };
+        let empty = wav_bytes(spec, |_| {});
+        assert!(matches!(decode_wav(std::io::Cursor::new(empty)), Err(ModelError::EmptyAudio)));
+        let nan = wav_bytes(spec, |w| {
+            w.write_sample(0.0f32).unwrap();
+            w.write_sample(f32::NAN).unwrap();
+        });
+        assert!(matches!(decode_wav(std::io::Cursor::new(nan)), Err(ModelError::NonFiniteSample { index: 1, .. })));
+        let garbage = b"RIFF\x10\x00\x00\x00WAVEjunkjunkjunk".to_vec();
+        assert!(matches!(decode_wav(std::io::Cursor::new(garbage)), Err(ModelError::CorruptAudio(_))));
+        let mut truncated = wav_bytes(spec, |w| (0..100).for_each(|_| w.write_sample(0.1f32).unwrap()));
+        truncated.truncate(30);
+        assert!(decode_wav(std::io::Cursor::new(truncated)).is_err());
+        let short = Waveform::from_samples_16k(vec![0.0; 800]).unwrap();
+        assert!(matches!(short.require_at_least(0.1), Err(ModelError::AudioTooShort { .. })));
+        // Silence is valid input.
+        assert!(Waveform::from_samples_16k(vec![0.0; 16_000]).unwrap().require_at_least(0.1).is_ok());
+    }
+}

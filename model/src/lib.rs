@@ -1,0 +1,16 @@
+#![doc = "Persona-Gestor model: audio front end, WavLM and log-mel extractors, the fuzzy feature\nextractor and AdaLN transformer, diffusion schedules and samplers."]
+
+pub mod audio;
+pub mod error;
+pub mod extractor;
+pub mod mel;
+pub mod net;
+pub mod noise;
+pub mod pipeline;
+pub mod sampler;
+pub mod schedule;
+pub mod wavlm;
+pub mod weights;
+
+pub use error::{ModelError, Result};
+pub use pipeline::{CancelToken, GestureFeatures, GestureModel, SamplerOptions};

@@ -1,0 +1,162 @@
+//! Light log-mel local extractor for small models trained from scratch.
+//!
+//! Frames use WavLM's geometry (400-sample window, 320-sample hop, no centre padding) so that
+//! token k covers samples [320k, 320k + 400) with either extractor and the downsampler sees
+//! the same token grid.
+
+use std::sync::Arc;
+
+use realfft::{RealFftPlanner, RealToComplex};
+use serde::{Deserialize, Serialize};
+
+/// Log-mel settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LogMelConfig {
+    /// Number of mel bands (the token width).
+    pub n_mels: usize,
+    /// FFT size (≥ window).
+    #[serde(default = "default_fft")]
+    pub n_fft: usize,
+    /// Lowest band edge in Hz.
+    #[serde(default)]
+    pub f_min: f64,
+    /// Highest band edge in Hz.
+    #[serde(default = "default_fmax")]
+    pub f_max: f64,
+}
+
+fn default_fft() -> usize {
+    512
+}
+fn default_fmax() -> f64 {
+    8000.0
+}
+
+/// Window length in samples (25 ms).
+pub const WINDOW: usize = 400;
+/// Hop in samples (20 ms).
+pub const HOP: usize = 320;
+
+impl LogMelConfig {
+    /// `n_mels` bands over 0–8 kHz with a 512-point FFT.
+    pub fn new(n_mels: usize) -> Self {
+        Self { n_mels, n_fft: default_fft(), f_min: 0.0, f_max: default_fmax() }
+    }
+}
+
+/// A planned log-mel transform.
+#[derive(Clone)]
+pub struct LogMel {
+    config: LogMelConfig,
+    fft: Arc<dyn RealToComplex<f32>>,
+    window: Vec<f32>,
+    /// [n_mels][n_fft/2 + 1] triangular filters.
+    filters: Vec<Vec<f32>>,
+}
+
+impl std::fmt::Debug for LogMel {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("LogMel").field("config", &self.config).finish_non_exhaustive()
+    }
+}
+
+fn hz_to_mel(hz: f64) -> f64 {
+    2595.0 * (1.0 + hz / 700.0).log10()
+}
+fn mel_to_hz(mel: f64) -> f64 {
+    700.0 * (10f64.powf(mel / 2595.0) - 1.0)
+}
+
+impl LogMel {
+    /// Plans the FFT and builds the filterbank (HTK mel scale, area-normalised triangles).
+    pub fn new(config: LogMelConfig) -> Self {
+        let n_fft = config.n_fft.max(WINDOW);
+        let fft = RealFftPlanner::<f32>::new().plan_fft_forward(n_fft);
+        let window = (0..WINDOW)
+            .map(|i| (0.5 - 0.5 * (2.0 * std::f64::consts::PI * i as f64 / WINDOW as f64).cos()) as f32)
+            .collect();
+        let bins = n_fft / 2 + 1;
+        let sr = f64::from(crate::audio::MODEL_SAMPLE_RATE);
+        let (m0, m1) = (hz_to_mel(config.f_min), hz_to_mel(config.f_max.min(sr / 2.0)));
+        let edges: Vec<f64> = (0..config.n_mels + 2)
+            .map(|i| mel_to_hz(m0 + (m1 - m0) * i as f64 / (config.n_mels + 1) as f64))
+            .collect();
+        let filters = (0..config.n_mels)
+            .map(|m| {
+                let (lo, c, hi) = (edges[m], edges[m + 1], edges[m + 2]);
+                let norm = 2.0 / (hi - lo);
+                (0..bins)
+                    .map(|b| {
+                        let f = b as f64 * sr / n_fft as f64;
+                        let w = if f <= lo || f >= hi { 0.0 } else if f <= c { (f - lo) / (c - lo) } else { (hi - f) / (hi - c) };
+                        (w * norm) as f32
+                    })
+                    .collect()
+            })
+            .collect();
+        Self { config: LogMelConfig { n_fft, ..config }, fft, window, filters }
+    }
+
+    /// The settings.
+    pub fn config(&self) -> &LogMelConfig {
+        &self.config
+    }
+
+    /// Tokens for `samples` samples: ⌊(L − 400)/320⌋ + 1, or 0 when shorter than a window.
+    pub fn num_tokens(samples: usize) -> usize {
+        if samples < WINDOW { 0 } else { (samples - WINDOW) / HOP + 1 }
+    }
+
+    /// Log-mel tokens, row-major [T', n_mels], scaled to roughly [−1, 1]
+    /// (log10 power, floored 8 decades below the clip's peak, then (x + 4)/4).
+    pub fn compute(&self, samples: &[f32]) -> Vec<f32> {
+        let t = Self::num_tokens(samples.len());
+        let n_fft = self.config.n_fft;
+        let mut input = self.fft.make_input_vec();
+        let mut spectrum = self.fft.make_output_vec();
+        let mut scratch = self.fft.make_scratch_vec();
+        let mut out = Vec::with_capacity(t * self.config.n_mels);
+        let mut power = vec![0.0f32; n_fft / 2 + 1];
+        for k in 0..t {
+            let frame = &samples[k * HOP..k * HOP + WINDOW];
+            input.iter_mut().for_each(|v| *v = 0.0);
+            for ((dst, s), w) in input.iter_mut().zip(frame).zip(&self.window) {
+                *dst = s * w;
+            }
+            // Buffers are sized by the planner itself, so this cannot fail.
+            let _ = self.fft.process_with_scratch(&mut input, &mut spectrum, &mut scratch);
+            for (p, c) in power.iter_mut().zip(&spectrum) {
+                *p = c.norm_sqr();
+            }
+            for filt in &self.filters {
+                let e: f32 = filt.iter().zip(&power).map(|(a, b)| a * b).sum();
+                out.push(e.max(1e-10).log10());
+            }
+        }
+        let peak = out.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+        for v in &mut out {
+            *v = (v.max(peak - 8.0) + 4.0) / 4.0;
+        }
+        out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn token_count_and_tone_band() {
+        let mel = LogMel::new(LogMelConfig::new(40));
+        let tone: Vec<f32> = (0..16_000).map(|i| (2.0 * std::f32::consts::PI * 1000.0 * i as f32 / 16_000.0).sin()).collect();
+        let tokens = mel.compute(&tone);
+        assert_eq!(LogMel::num_tokens(16_000), 49);
+        assert_eq!(tokens.len(), 49 * 40);
+        // The band holding 1 kHz is the loudest in every frame.
+        let frame = &tokens[20 * 40..21 * 40];
+        let argmax = frame.iter().enumerate().fold((0, f32::MIN), |a, (i, &v)| if v > a.1 { (i, v) } else { a }).0;
+        let centre = |m: usize| mel_to_hz(hz_to_mel(0.0) + (hz_to_mel(8000.0) - hz_to_mel(0.0)) * (m + 1) as f64 / 41.0);
+        assert!((centre(argmax) - 1000.0).abs() < 150.0, "band {argmax} at {} Hz", centre(argmax));
+        assert!(mel.compute(&[0.0; 399]).is_empty());
+    }
+}

@@ -1,0 +1,170 @@
+//! Configuration of the paper variant, with presets.
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{ModelError, Result};
+use crate::mel::LogMelConfig;
+use crate::schedule::BetaSchedule;
+use crate::wavlm::WavLmConfig;
+
+/// Which local extractor produces the audio tokens (50 tokens/s either way).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum LocalExtractorConfig {
+    /// A frozen WavLM; tokens are its hidden state `layer`.
+    Wavlm {
+        /// The WavLM geometry (weights come from an HF folder).
+        wavlm: WavLmConfig,
+        /// HF `hidden_states` index (12 in the paper).
+        layer: usize,
+        /// Whole-clip zero-mean/unit-variance normalisation of the waveform first
+        /// (WavLM-Large checkpoints have `normalize = True`).
+        normalize_waveform: bool,
+    },
+    /// Log-mel bands, for small models trained from scratch.
+    LogMel(LogMelConfig),
+}
+
+impl LocalExtractorConfig {
+    /// Width of one token.
+    pub fn token_dim(&self) -> usize {
+        match self {
+            Self::Wavlm { wavlm, .. } => wavlm.hidden_size,
+            Self::LogMel(m) => m.n_mels,
+        }
+    }
+}
+
+/// Hyper-parameters of the paper-variant ε-network and its diffusion process.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PersonaGestorConfig {
+    /// Local extractor.
+    pub local: LocalExtractorConfig,
+    /// Width D' of the fused audio features. When it differs from the extractor's token width a
+    /// learned Linear projects the tokens first.
+    pub audio_dim: usize,
+    /// Depthwise kernel of the global style extractor, in tokens (odd).
+    pub style_kernel: usize,
+    /// Kernel of the downsampler on the 2×fps token grid (201 in the paper).
+    pub downsample_kernel: usize,
+    /// Model width H.
+    pub hidden: usize,
+    /// Number of AdaLN blocks M.
+    pub blocks: usize,
+    /// Attention heads.
+    pub heads: usize,
+    /// MLP width as a multiple of H.
+    pub mlp_ratio: f64,
+    /// Radial-basis kernels per head in TISA.
+    pub tisa_kernels: usize,
+    /// Width of the sinusoidal step table.
+    pub step_embed_dim: usize,
+    /// Gesture channels D.
+    pub motion_channels: usize,
+    /// Gesture frame rate.
+    pub fps: f64,
+    /// Diffusion steps N.
+    pub diffusion_steps: usize,
+    /// β schedule.
+    pub beta_schedule: BetaSchedule,
+    /// Dropout on the audio condition (training only).
+    pub cond_dropout: f64,
+    /// adaLN-Zero: modulation and output layers start at zero, so every block starts as the
+    /// identity. Turn off only to exercise an untrained network in tests.
+    pub zero_init: bool,
+}
+
+impl PersonaGestorConfig {
+    /// The paper: WavLM-Large layer 12, 12 blocks, 16 heads, width 1280.
+    pub fn paper(motion_channels: usize) -> Self {
+        Self {
+            local: LocalExtractorConfig::Wavlm { wavlm: WavLmConfig::large(), layer: 12, normalize_waveform: true },
+            audio_dim: 1024,
+            style_kernel: 31,
+            downsample_kernel: 201,
+            hidden: 1280,
+            blocks: 12,
+            heads: 16,
+            mlp_ratio: 4.0,
+            tisa_kernels: 5,
+            step_embed_dim: 256,
+            motion_channels,
+            fps: 20.0,
+            diffusion_steps: 1000,
+            beta_schedule: BetaSchedule::LDM,
+            cond_dropout: 0.1,
+            zero_init: true,
+        }
+    }
+
+    /// Sized for real time on a CPU: 80-band log-mel, width 256, 4 blocks of 4 heads.
+    pub fn small(motion_channels: usize) -> Self {
+        Self {
+            local: LocalExtractorConfig::LogMel(LogMelConfig::new(80)),
+            audio_dim: 128,
+            hidden: 256,
+            blocks: 4,
+            heads: 4,
+            ..Self::paper(motion_channels)
+        }
+    }
+
+    /// A very small network for tests and smoke runs.
+    pub fn tiny(motion_channels: usize) -> Self {
+        Self {
+            local: LocalExtractorConfig::LogMel(LogMelConfig::new(16)),
+            audio_dim: 16,
+            style_kernel: 9,
+            hidden: 32,
+            blocks: 2,
+            heads: 2,
+            tisa_kernels: 3,
+            step_embed_dim: 32,
+            ..Self::paper(motion_channels)
+        }
+    }
+
+    /// Preset by name: `paper`, `small` or `tiny`.
+    pub fn preset(name: &str, motion_channels: usize) -> Result<Self> {
+        match name {
+            "paper" => Ok(Self::paper(motion_channels)),
+            "small" => Ok(Self::small(motion_channels)),
+            "tiny" => Ok(Self::tiny(motion_channels)),
+            other => Err(ModelError::InvalidConfig(format!("unknown preset `{other}` (paper, small, tiny)"))),
+        }
+    }
+
+    /// Checks the numbers the network relies on.
+    pub fn validate(&self) -> Result<()> {
+        let bad = |m: &str| Err(ModelError::InvalidConfig(m.to_owned()));
+        if self.heads == 0 || self.hidden % self.heads != 0 {
+            return bad("hidden must be divisible by heads");
+        }
+        if self.downsample_kernel % 2 == 0 || self.style_kernel % 2 == 0 {
+            return bad("downsample_kernel and style_kernel must be odd");
+        }
+        if self.motion_channels == 0 || self.audio_dim == 0 || self.blocks == 0 || self.step_embed_dim % 2 != 0 {
+            return bad("motion_channels, audio_dim and blocks must be positive, step_embed_dim even");
+        }
+        if !(self.fps > 0.0) || self.diffusion_steps < 2 {
+            return bad("fps must be positive and diffusion_steps at least 2");
+        }
+        if let LocalExtractorConfig::Wavlm { wavlm, layer, .. } = &self.local {
+            wavlm.validate()?;
+            if *layer > wavlm.num_hidden_layers {
+                return bad("WavLM layer index exceeds its layer count");
+            }
+        }
+        Ok(())
+    }
+
+    /// Gesture frames for `seconds` of audio: round(seconds × fps).
+    pub fn frames_for_seconds(&self, seconds: f64) -> usize {
+        (seconds * self.fps).round() as usize
+    }
+
+    /// Shortest audio the network takes: one token window and at least one frame.
+    pub fn min_seconds(&self) -> f64 {
+        (crate::mel::WINDOW as f64 / f64::from(crate::audio::MODEL_SAMPLE_RATE)).max(0.5 / self.fps + 1e-6)
+    }
+}

@@ -1,0 +1,69 @@
+//! Downsampler: aligns 50 Hz audio tokens to gesture frames with one kernel-201 conv.
+//!
+//! Tokens are first resampled (linear interpolation) onto a grid of 2·fps positions per second,
+//! position m at m / (2·fps) s, so that any clip of s seconds yields exactly round(s·fps)
+//! frames. The conv then runs with stride 2 and padding k/2: output frame t is centred on grid
+//! position 2t, the frame's own time t / fps.
+
+use burn::module::Module;
+use burn::nn::conv::{Conv1d, Conv1dConfig};
+use burn::nn::{Dropout, DropoutConfig, LayerNorm, LayerNormConfig, PaddingConfig1d};
+use burn::tensor::activation::leaky_relu;
+use burn::tensor::{Device, Int, Tensor, TensorData};
+
+/// Start of token 0's window centre, in seconds (a 400-sample window at 16 kHz).
+pub const TOKEN_CENTRE_OFFSET: f64 = 0.0125;
+/// Token hop in seconds.
+pub const TOKEN_HOP: f64 = 0.02;
+
+/// Conv1d(D' → H, k, stride 2) → LayerNorm → LeakyReLU(0.2) → Dropout.
+#[derive(Module, Debug)]
+pub struct Downsampler {
+    conv: Conv1d,
+    norm: LayerNorm,
+    dropout: Dropout,
+}
+
+impl Downsampler {
+    /// `audio_dim` → `hidden` with an odd `kernel`.
+    pub fn new(audio_dim: usize, hidden: usize, kernel: usize, dropout: f64, device: &Device) -> Self {
+        Self {
+            conv: Conv1dConfig::new(audio_dim, hidden, kernel)
+                .with_stride(2)
+                .with_padding(PaddingConfig1d::Explicit(kernel / 2, kernel / 2))
+                .init(device),
+            norm: LayerNormConfig::new(hidden).init(device),
+            dropout: DropoutConfig::new(dropout).init(),
+        }
+    }
+
+    /// `tokens`: [B, T', D'] (all of one length) → z_l: [B, frames, H].
+    pub fn forward(&self, tokens: Tensor<3>, frames: usize, fps: f64) -> Tensor<3> {
+        let grid = resample_tokens(tokens, 2 * frames, 2.0 * fps);
+        let y = self.conv.forward(grid.swap_dims(1, 2)).swap_dims(1, 2);
+        self.dropout.forward(leaky_relu(self.norm.forward(y), 0.2))
+    }
+}
+
+/// Linear interpolation of `tokens` [B, T', C] at positions m / rate s, m < `positions`
+/// (clamped at the ends): [B, positions, C].
+pub fn resample_tokens(tokens: Tensor<3>, positions: usize, rate: f64) -> Tensor<3> {
+    let [_, t_in, _] = tokens.dims();
+    let device = tokens.device();
+    let mut i0 = Vec::with_capacity(positions);
+    let mut i1 = Vec::with_capacity(positions);
+    let mut w1 = Vec::with_capacity(positions);
+    let last = t_in.saturating_sub(1) as f64;
+    for m in 0..positions {
+        let u = ((m as f64 / rate - TOKEN_CENTRE_OFFSET) / TOKEN_HOP).clamp(0.0, last);
+        let lo = u.floor();
+        i0.push(lo as i64);
+        i1.push((lo as usize + 1).min(t_in.saturating_sub(1)) as i64);
+        w1.push((u - lo) as f32);
+    }
+    let idx = |v: Vec<i64>| Tensor::<1, Int>::from_data(TensorData::new(v, [positions]), &device);
+    let w1 = Tensor::<1>::from_data(TensorData::new(w1, [positions]), &device).reshape([1, positions, 1]);
+    let a = tokens.clone().select(1, idx(i0));
+    let b = tokens.select(1, idx(i1));
+    a.clone() + (b - a) * w1
+}

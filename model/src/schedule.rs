@@ -1,0 +1,149 @@
+//! Diffusion noise schedules (computed in f64, indexed by 0-based step t).
+
+use serde::{Deserialize, Serialize};
+
+/// How β grows over the N steps.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum BetaSchedule {
+    /// LDM "linear": linear in √β, β_t = (√β₀ + t/(N−1)·(√β_end − √β₀))². The released
+    /// default is 1e-4 → 0.08.
+    ScaledLinear {
+        /// β at t = 0.
+        beta_start: f64,
+        /// β at t = N − 1.
+        beta_end: f64,
+    },
+    /// Plain linear β (the DDPM paper: 1e-4 → 0.02).
+    Linear {
+        /// β at t = 0.
+        beta_start: f64,
+        /// β at t = N − 1.
+        beta_end: f64,
+    },
+}
+
+impl BetaSchedule {
+    /// The Persona-Gestor default: scaled-linear 1e-4 → 0.08.
+    pub const LDM: Self = Self::ScaledLinear { beta_start: 1e-4, beta_end: 0.08 };
+    /// The DDPM paper's linear 1e-4 → 0.02.
+    pub const DDPM_LINEAR: Self = Self::Linear { beta_start: 1e-4, beta_end: 0.02 };
+}
+
+/// Precomputed schedule arrays for `steps` diffusion steps.
+#[derive(Debug, Clone, PartialEq)]
+pub struct NoiseSchedule {
+    /// β_t.
+    pub betas: Vec<f64>,
+    /// ᾱ_t = Π_{s≤t} (1 − β_s).
+    pub alphas_cumprod: Vec<f64>,
+}
+
+impl NoiseSchedule {
+    /// Builds the arrays for `n` steps.
+    pub fn new(kind: BetaSchedule, n: usize) -> Self {
+        let denom = (n.max(2) - 1) as f64;
+        let betas: Vec<f64> = (0..n)
+            .map(|t| {
+                let frac = t as f64 / denom;
+                match kind {
+                    BetaSchedule::ScaledLinear { beta_start, beta_end } => {
+                        let (a, b) = (beta_start.sqrt(), beta_end.sqrt());
+                        (a + frac * (b - a)).powi(2)
+                    }
+                    BetaSchedule::Linear { beta_start, beta_end } => {
+                        beta_start + frac * (beta_end - beta_start)
+                    }
+                }
+            })
+            .collect();
+        let mut prod = 1.0;
+        let alphas_cumprod = betas
+            .iter()
+            .map(|b| {
+                prod *= 1.0 - b;
+                prod
+            })
+            .collect();
+        Self { betas, alphas_cumprod }
+    }
+
+    /// Number of steps N.
+    pub fn len(&self) -> usize {
+        self.betas.len()
+    }
+
+    /// Whether the schedule has no steps.
+    pub fn is_empty(&self) -> bool {
+        self.betas.is_empty()
+    }
+
+    /// ᾱ_{t−1}, with ᾱ_{−1} = 1.
+    pub fn alpha_cumprod_prev(&self, t: usize) -> f64 {
+        if t == 0 { 1.0 } else { self.alphas_cumprod[t - 1] }
+    }
+
+    /// Posterior variance β̃_t = β_t (1 − ᾱ_{t−1}) / (1 − ᾱ_t); exactly 0 at t = 0.
+    pub fn posterior_variance(&self, t: usize) -> f64 {
+        self.betas[t] * (1.0 - self.alpha_cumprod_prev(t)) / (1.0 - self.alphas_cumprod[t])
+    }
+
+    /// Training-time forward process coefficients (√ᾱ_t, √(1−ᾱ_t)).
+    pub fn q_sample_coefs(&self, t: usize) -> (f64, f64) {
+        let a = self.alphas_cumprod[t];
+        (a.sqrt(), (1.0 - a).sqrt())
+    }
+}
+
+/// Which steps a strided DDIM run visits.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum TimestepGrid {
+    /// τ = round_half_even(linspace(0, N−1, S)): always includes t = N−1 and t = 0.
+    #[default]
+    Trailing,
+    /// τ = {0, c, 2c, …}, c = ⌊N/S⌋ (misses the noisiest steps on the LDM schedule).
+    Uniform,
+}
+
+impl TimestepGrid {
+    /// The S steps in execution order (descending). `S` is clamped to 1..=N.
+    pub fn timesteps(self, n: usize, s: usize) -> Vec<usize> {
+        let s = s.clamp(1, n);
+        let mut ts: Vec<usize> = match self {
+            TimestepGrid::Trailing if s == 1 => vec![n - 1],
+            TimestepGrid::Trailing => (0..s)
+                .map(|i| ((i as f64) * (n - 1) as f64 / (s - 1) as f64).round_ties_even() as usize)
+                .collect(),
+            TimestepGrid::Uniform => {
+                let c = n / s;
+                (0..s).map(|i| i * c).collect()
+            }
+        };
+        ts.dedup();
+        ts.reverse();
+        ts
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn ldm_schedule_endpoints() {
+        let s = NoiseSchedule::new(BetaSchedule::LDM, 1000);
+        assert!((s.betas[0] - 1e-4).abs() < 1e-15);
+        assert!((s.betas[999] - 0.08).abs() < 1e-15);
+        assert!((s.alphas_cumprod[999] - 4.891e-13).abs() / 4.891e-13 < 1e-3);
+        assert_eq!(s.posterior_variance(0), 0.0);
+    }
+
+    #[test]
+    fn trailing_grid_rounds_half_to_even() {
+        assert_eq!(TimestepGrid::Trailing.timesteps(1000, 10), vec![999, 888, 777, 666, 555, 444, 333, 222, 111, 0]);
+        let g = TimestepGrid::Trailing.timesteps(1000, 13);
+        assert!(g.contains(&166) && g.contains(&832), "{g:?}");
+        assert_eq!(TimestepGrid::Uniform.timesteps(1000, 10)[0], 900);
+    }
+}

@@ -1,0 +1,230 @@
+//! Reading named f32 tensors from safetensors files into burn modules, with every missing,
+//! unexpected or mis-shaped tensor collected into one [`ModelError::WeightMismatch`].
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::Path;
+
+use burn::module::Param;
+use burn::nn::conv::{Conv1d, Conv1dConfig};
+use burn::nn::{LayerNorm, LayerNormConfig, Linear, LinearConfig, PaddingConfig1d};
+use burn::tensor::{Device, Tensor, TensorData};
+use safetensors::{Dtype, SafeTensors};
+
+use crate::error::{ModelError, Result};
+
+/// One named tensor held on the CPU.
+#[derive(Debug, Clone, PartialEq)]
+pub struct HostTensor {
+    /// Dimensions.
+    pub shape: Vec<usize>,
+    /// Row-major values.
+    pub data: Vec<f32>,
+}
+
+/// Reads every tensor of a safetensors file as f32 (F16, BF16 and F64 are converted).
+pub fn read_safetensors(path: &Path) -> Result<(BTreeMap<String, HostTensor>, BTreeMap<String, String>)> {
+    let bytes = std::fs::read(path).map_err(|source| ModelError::Io { path: path.to_owned(), source })?;
+    parse_safetensors(&bytes).map_err(|reason| ModelError::BadFile { path: path.to_owned(), reason })
+}
+
+/// Parses safetensors bytes into tensors and the header's metadata.
+pub fn parse_safetensors(bytes: &[u8]) -> Result<(BTreeMap<String, HostTensor>, BTreeMap<String, String>), String> {
+    let (_, meta) = SafeTensors::read_metadata(bytes).map_err(|e| e.to_string())?;
+    let metadata = meta.metadata().clone().unwrap_or_default().into_iter().collect();
+    let st = SafeTensors::deserialize(bytes).map_err(|e| e.to_string())?;
+    let mut out = BTreeMap::new();
+    for (name, view) in st.tensors() {
+        let raw = view.data();
+        let data: Vec<f32> = match view.dtype() {
+            Dtype::F32 => raw.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect(),
+            Dtype::F64 => raw
+                .chunks_exact(8)
+                .map(|b| f64::from_le_bytes(b.try_into().unwrap_or([0; 8])) as f32)
+                .collect(),
+            Dtype::F16 => raw.chunks_exact(2).map(|b| f16_to_f32(u16::from_le_bytes([b[0], b[1]]))).collect(),
+            Dtype::BF16 => raw.chunks_exact(2).map(|b| f32::from_bits(u32::from(u16::from_le_bytes([b[0], b[1]])) << 16)).collect(),
+            Dtype::I64 => raw
+                .chunks_exact(8)
+                .map(|b| i64::from_le_bytes(b.try_into().unwrap_or([0; 8])) as f32)
+                .collect(),
+            other => return Err(format!("tensor {name} has unsupported dtype {other:?}")),
+        };
+        out.insert(name, HostTensor { shape: view.shape().to_vec(), data });
+    }
+    Ok((out, metadata))
+}
+
+/// Reads one tensor of a safetensors file as f64 (for double-precision fixtures).
+pub fn read_f64(bytes: &[u8], name: &str) -> Result<(Vec<usize>, Vec<f64>), String> {
+    let st = SafeTensors::deserialize(bytes).map_err(|e| e.to_string())?;
+    let view = st.tensor(name).map_err(|e| format!("{name}: {e}"))?;
+    let raw = view.data();
+    let data = match view.dtype() {
+        Dtype::F64 => raw.chunks_exact(8).map(|b| f64::from_le_bytes(b.try_into().unwrap_or([0; 8]))).collect(),
+        Dtype::F32 => raw.chunks_exact(4).map(|b| f64::from(f32::from_le_bytes([b[0], b[1], b[2], b[3]]))).collect(),
+        Dtype::I64 => raw.chunks_exact(8).map(|b| i64::from_le_bytes(b.try_into().unwrap_or([0; 8])) as f64).collect(),
+        other => return Err(format!("{name}: unsupported dtype {other:?}")),
+    };
+    Ok((view.shape().to_vec(), data))
+}
+
+fn f16_to_f32(h: u16) -> f32 {
+    let sign = u32::from(h >> 15) << 31;
+    let exp = (h >> 10) & 0x1f;
+    let frac = u32::from(h & 0x3ff);
+    let bits = match exp {
+        0 if frac == 0 => sign,
+        0 => {
+            // Subnormal: normalise the fraction.
+            let mut e = 127 - 15 + 1;
+            let mut f = frac;
+            while f & 0x400 == 0 {
+                f <<= 1;
+                e -= 1;
+            }
+            sign | ((e as u32) << 23) | ((f & 0x3ff) << 13)
+        }
+        0x1f => sign | 0x7f80_0000 | (frac << 13),
+        _ => sign | ((u32::from(exp) + 127 - 15) << 23) | (frac << 13),
+    };
+    f32::from_bits(bits)
+}
+
+/// Hands out tensors by name and remembers what went wrong, so one load reports every problem.
+#[derive(Debug)]
+pub struct WeightLoader {
+    source: String,
+    tensors: BTreeMap<String, HostTensor>,
+    used: BTreeSet<String>,
+    ignored: Vec<String>,
+    problems: Vec<String>,
+    device: Device,
+}
+
+impl WeightLoader {
+    /// Loader over an in-memory tensor map.
+    pub fn new(source: impl Into<String>, tensors: BTreeMap<String, HostTensor>, device: &Device) -> Self {
+        Self { source: source.into(), tensors, used: BTreeSet::new(), ignored: Vec::new(), problems: Vec::new(), device: device.clone() }
+    }
+
+    /// Loader over a safetensors file.
+    pub fn open(path: &Path, device: &Device) -> Result<Self> {
+        let (tensors, _) = read_safetensors(path)?;
+        Ok(Self::new(path.display().to_string(), tensors, device))
+    }
+
+    /// The device tensors are created on.
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+
+    /// Strips `prefix` from every key that has it (e.g. `wavlm.` from a task-head checkpoint).
+    pub fn strip_prefix(&mut self, prefix: &str) {
+        let tensors = std::mem::take(&mut self.tensors);
+        self.tensors = tensors
+            .into_iter()
+            .map(|(k, v)| (k.strip_prefix(prefix).map(str::to_owned).unwrap_or(k), v))
+            .collect();
+    }
+
+    /// Keys that may be present but are not used (e.g. training-only tensors).
+    pub fn ignore(&mut self, name_suffix: &str) {
+        self.ignored.push(name_suffix.to_owned());
+    }
+
+    /// Whether a tensor of that name exists.
+    pub fn contains(&self, name: &str) -> bool {
+        self.tensors.contains_key(name)
+    }
+
+    /// Takes the raw values of `name`, checking its shape. Records a problem and returns zeros
+    /// if it is missing or mis-shaped.
+    pub fn take_raw(&mut self, name: &str, shape: &[usize]) -> Vec<f32> {
+        let n = shape.iter().product();
+        match self.tensors.get(name) {
+            None => {
+                self.problems.push(format!("missing tensor `{name}` (expected shape {shape:?})"));
+                vec![0.0; n]
+            }
+            Some(t) if t.shape != shape => {
+                self.problems.push(format!("tensor `{name}` has shape {:?}, expected {shape:?}", t.shape));
+                self.used.insert(name.to_owned());
+                vec![0.0; n]
+            }
+            Some(t) => {
+                self.used.insert(name.to_owned());
+                t.data.clone()
+            }
+        }
+    }
+
+    /// Takes `name` as a tensor of the given shape.
+    pub fn tensor<const D: usize>(&mut self, name: &str, shape: [usize; D]) -> Tensor<D> {
+        let data = self.take_raw(name, &shape);
+        Tensor::from_data(TensorData::new(data, shape), &self.device)
+    }
+
+    /// A PyTorch `nn.Linear` (`weight` [out, in], optional `bias`).
+    pub fn linear(&mut self, prefix: &str, d_in: usize, d_out: usize, bias: bool) -> Linear {
+        let mut layer = LinearConfig::new(d_in, d_out).with_bias(bias).init(&self.device);
+        let w = self.tensor(&format!("{prefix}.weight"), [d_out, d_in]);
+        layer.weight = Param::from_tensor(w.transpose());
+        if bias {
+            layer.bias = Some(Param::from_tensor(self.tensor(&format!("{prefix}.bias"), [d_out])));
+        }
+        layer
+    }
+
+    /// A PyTorch `nn.LayerNorm` (`weight`, `bias`).
+    pub fn layer_norm(&mut self, prefix: &str, dim: usize, eps: f64) -> LayerNorm {
+        let mut ln = LayerNormConfig::new(dim).with_epsilon(eps).init(&self.device);
+        ln.gamma = Param::from_tensor(self.tensor(&format!("{prefix}.weight"), [dim]));
+        ln.beta = Some(Param::from_tensor(self.tensor(&format!("{prefix}.bias"), [dim])));
+        ln
+    }
+
+    /// A PyTorch `nn.Conv1d` with weight [out, in/groups, k].
+    #[allow(clippy::too_many_arguments)]
+    pub fn conv1d(&mut self, prefix: &str, c_in: usize, c_out: usize, kernel: usize, stride: usize, groups: usize, padding: usize, bias: bool) -> Conv1d {
+        let mut conv = Conv1dConfig::new(c_in, c_out, kernel)
+            .with_stride(stride)
+            .with_groups(groups)
+            .with_bias(bias)
+            .with_padding(PaddingConfig1d::Explicit(padding, padding))
+            .init(&self.device);
+        conv.weight = Param::from_tensor(self.tensor(&format!("{prefix}.weight"), [c_out, c_in / groups, kernel]));
+        if bias {
+            conv.bias = Some(Param::from_tensor(self.tensor(&format!("{prefix}.bias"), [c_out])));
+        }
+        conv
+    }
+
+    /// Records a problem found by the caller (e.g. two spellings both absent).
+    pub fn problem(&mut self, msg: String) {
+        self.problems.push(msg);
+    }
+
+    /// Ends the load: errors with every missing, mis-shaped and unexpected tensor.
+    pub fn finish(mut self) -> Result<()> {
+        for name in self.tensors.keys() {
+            if !self.used.contains(name) && !self.ignored.iter().any(|s| name.ends_with(s.as_str())) {
+                self.problems.push(format!("unexpected tensor `{name}` {:?}", self.tensors[name].shape));
+            }
+        }
+        if self.problems.is_empty() {
+            Ok(())
+        } else {
+            Err(ModelError::WeightMismatch { source_name: self.source, problems: self.problems })
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn f16_decodes() {
+        assert_eq!(super::f16_to_f32(0x3c00), 1.0);
+        assert_eq!(super::f16_to_f32(0xc000), -2.0);
+        assert_eq!(super::f16_to_f32(0x0001), 2f32.powi(-24));
+    }
+}

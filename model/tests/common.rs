@@ -1,0 +1,30 @@
+//! Helpers shared by the fixture tests.
+#![allow(dead_code)]
+
+use std::path::PathBuf;
+
+use burn::tensor::{Device, Tensor};
+
+/// Folder named by `var`, else `<repo>/../shared/fixtures/<sub>`.
+pub fn fixture_dir(var: &str, sub: &str) -> PathBuf {
+    match std::env::var_os(var) {
+        Some(p) => PathBuf::from(p),
+        None => PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/fixtures").join(sub),
+    }
+}
+
+/// The CPU device every test uses.
+pub fn device() -> Device {
+    Device::flex()
+}
+
+/// Max |a − b| over two equally long slices.
+pub fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
+    assert_eq!(a.len(), b.len(), "length mismatch");
+    a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max)
+}
+
+/// A tensor's values as f32.
+pub fn values<const D: usize>(t: &Tensor<D>) -> Vec<f32> {
+    t.to_data().convert::<f32>().try_to_vec::<f32>().expect("f32 data")
+}

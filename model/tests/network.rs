@@ -1,0 +1,192 @@
+//! Behaviour of the paper-variant network: causality, TISA, frame counts, determinism,
+//! batching and checkpoints.
+
+mod common;
+
+use burn::tensor::{Tensor, TensorData};
+use persona_gestor_model::audio::Waveform;
+use persona_gestor_model::extractor::LocalExtractor;
+use persona_gestor_model::net::{LocalExtractorConfig, PersonaGestorConfig, PersonaGestorNet};
+use persona_gestor_model::noise::Xoshiro;
+use persona_gestor_model::sampler::SamplerKind;
+use persona_gestor_model::schedule::TimestepGrid;
+use persona_gestor_model::{CancelToken, GestureModel, ModelError, SamplerOptions};
+
+const D: usize = 6;
+
+fn untrained() -> PersonaGestorConfig {
+    // Non-zero modulations so every path of the block is active.
+    PersonaGestorConfig { zero_init: false, ..PersonaGestorConfig::tiny(D) }
+}
+
+fn model(config: PersonaGestorConfig) -> GestureModel {
+    let device = common::device();
+    let LocalExtractorConfig::LogMel(mel) = config.local.clone() else { panic!("tiny uses log-mel") };
+    let net = PersonaGestorNet::new(config, &device).expect("net");
+    GestureModel::new(net, LocalExtractor::log_mel(mel), device)
+}
+
+/// A voiced-ish test signal: harmonics with a slow amplitude envelope.
+fn speech_like(seconds: f64, pitch: f32) -> Waveform {
+    let n = (seconds * 16_000.0).round() as usize;
+    let mut rng = Xoshiro::new(9);
+    let samples = (0..n)
+        .map(|i| {
+            let t = i as f32 / 16_000.0;
+            let env = 0.5 + 0.5 * (2.0 * std::f32::consts::PI * 3.0 * t).sin();
+            let tone: f32 = (1..5).map(|h| (2.0 * std::f32::consts::PI * pitch * h as f32 * t).sin() / h as f32).sum();
+            0.2 * env * tone + 0.01 * rng.normal() as f32
+        })
+        .collect();
+    Waveform::from_samples_16k(samples).expect("finite")
+}
+
+fn random(shape: [usize; 3], seed: u64) -> Vec<f32> {
+    let mut r = Xoshiro::new(seed);
+    (0..shape.iter().product::<usize>()).map(|_| r.normal() as f32).collect()
+}
+
+#[test]
+fn attention_is_causal_up_to_the_encoder_reach() {
+    let m = model(untrained());
+    let device = m.device().clone();
+    let wave = speech_like(2.0, 140.0);
+    let tokens = LocalExtractor::log_mel(persona_gestor_model::mel::LogMelConfig::new(16)).tokens(&wave, &device).expect("tokens");
+    let cond = m.net().condition(vec![(tokens, 40)]).expect("cond");
+    let base = random([1, 40, D], 1);
+    let j = 25;
+    let mut perturbed = base.clone();
+    perturbed[j * D..].iter_mut().for_each(|v| *v += 1.5);
+    let eps = |x: Vec<f32>| common::values(&m.net().predict_eps(Tensor::from_data(TensorData::new(x, [1, 40, D]), &device), &cond, &[500]).expect("eps"));
+    let (a, b) = (eps(base), eps(perturbed));
+    // The k=3 encoder lets frame j reach frame j−1; nothing earlier may move.
+    let before = common::max_abs_diff(&a[..(j - 1) * D], &b[..(j - 1) * D]);
+    assert!(before < 1e-5, "frames before {} changed by {before}", j - 1);
+    let after = common::max_abs_diff(&a[(j - 1) * D..], &b[(j - 1) * D..]);
+    assert!(after > 1e-3, "later frames should change, max change {after}");
+}
+
+#[test]
+fn tisa_scores_depend_only_on_offset() {
+    let net = PersonaGestorNet::new(untrained(), &common::device()).expect("net");
+    let tisa = net.blocks()[0].tisa();
+    let t = 12;
+    let scores = common::values(&tisa.scores(t));
+    let heads = scores.len() / (t * t);
+    let amp = common::values(&tisa.amplitude.val());
+    let sharp = common::values(&tisa.sharpness.val());
+    let off = common::values(&tisa.offset.val());
+    let kernels = amp.len() / heads;
+    for h in 0..heads {
+        for i in 0..t {
+            for j in 0..t {
+                let k = j as f32 - i as f32;
+                let want: f32 = (0..kernels)
+                    .map(|s| amp[s * heads + h] * (-sharp[s * heads + h].abs() * (k - off[s * heads + h]).powi(2)).exp())
+                    .sum();
+                let got = scores[(h * t + i) * t + j];
+                assert!((got - want).abs() < 1e-5, "h{h} i{i} j{j}: {got} vs {want}");
+                if i + 1 < t && j + 1 < t {
+                    assert_eq!(got, scores[(h * t + i + 1) * t + j + 1], "Toeplitz");
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn frame_count_is_round_seconds_times_fps() {
+    let m = model(untrained());
+    let device = m.device().clone();
+    let ex = LocalExtractor::log_mel(persona_gestor_model::mel::LogMelConfig::new(16));
+    for (seconds, frames) in [(0.5, 10), (3.7, 74), (20.0, 400), (61.0, 1220)] {
+        let wave = Waveform::from_samples_16k(vec![0.0; (seconds * 16_000.0) as usize]).expect("silence");
+        assert_eq!(m.frames_for(&wave), frames, "{seconds} s");
+        let cond = m.net().condition(vec![(ex.tokens(&wave, &device).expect("tokens"), frames)]).expect("cond");
+        assert_eq!(cond.features.dims(), [1, frames, 32], "{seconds} s");
+    }
+}
+
+fn fast() -> SamplerOptions {
+    SamplerOptions { kind: SamplerKind::Ddim { steps: 4, eta: 0.5, grid: TimestepGrid::Trailing } }
+}
+
+#[test]
+fn same_seed_same_clip_other_seed_other_clip() {
+    let m = model(untrained());
+    let wave = speech_like(0.5, 180.0);
+    let none = CancelToken::new();
+    let a = m.generate(&wave, fast(), 7, &none).expect("a");
+    let b = m.generate(&wave, fast(), 7, &none).expect("b");
+    let c = m.generate(&wave, fast(), 8, &none).expect("c");
+    assert_eq!((a.frames, a.channels), (10, D));
+    assert_eq!(a.data, b.data);
+    assert!(common::max_abs_diff(&a.data, &c.data) > 1e-2);
+    assert!(a.data.iter().all(|v| v.is_finite()));
+}
+
+#[test]
+fn batch_items_match_their_solo_runs() {
+    let m = model(untrained());
+    let (w1, w2) = (speech_like(1.3, 120.0), speech_like(0.6, 220.0));
+    let batch = m.generate_batch(&[(&w1, 3), (&w2, 4)], fast(), &mut |_| std::ops::ControlFlow::Continue(())).expect("batch");
+    let none = CancelToken::new();
+    let solo1 = m.generate(&w1, fast(), 3, &none).expect("solo 1");
+    let solo2 = m.generate(&w2, fast(), 4, &none).expect("solo 2");
+    assert_eq!((batch[0].frames, batch[1].frames), (26, 12));
+    // Untrained outputs are large (x̂₀ at t = 999 is x/√ᾱ ≈ 1e6·x), so compare relatively.
+    for (got, want) in [(&batch[0].data, &solo1.data), (&batch[1].data, &solo2.data)] {
+        let scale = want.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+        let rel = common::max_abs_diff(got, want) / scale;
+        assert!(rel < 1e-5, "relative difference {rel} (scale {scale})");
+    }
+}
+
+#[test]
+fn cancelled_generation_stops() {
+    let m = model(untrained());
+    let token = CancelToken::new();
+    token.cancel();
+    assert!(matches!(m.generate(&speech_like(0.5, 150.0), fast(), 1, &token), Err(ModelError::Cancelled)));
+}
+
+#[test]
+fn too_short_audio_is_a_typed_error() {
+    let m = model(untrained());
+    let wave = Waveform::from_samples_16k(vec![0.0; 300]).expect("finite");
+    assert!(matches!(m.generate(&wave, fast(), 1, &CancelToken::new()), Err(ModelError::AudioTooShort { .. })));
+}
+
+#[test]
+fn checkpoint_round_trip_and_mismatch_errors() {
+    let dir = std::env::temp_dir().join(format!("pg-ckpt-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("tmp");
+    let path = dir.join("net.safetensors");
+    let device = common::device();
+    let m = model(untrained());
+    m.net().save(&path).expect("save");
+    let loaded = GestureModel::load(&path, None, device.clone()).expect("load");
+    let wave = speech_like(0.5, 150.0);
+    let none = CancelToken::new();
+    assert_eq!(m.generate(&wave, fast(), 5, &none).expect("a").data, loaded.generate(&wave, fast(), 5, &none).expect("b").data);
+    // A checkpoint of another width must be refused, naming tensors.
+    let other = PersonaGestorNet::new(PersonaGestorConfig { hidden: 16, ..untrained() }, &device).expect("net");
+    let other_path = dir.join("other.safetensors");
+    other.save(&other_path).expect("save");
+    std::fs::copy(path.with_extension("json"), other_path.with_extension("json")).expect("swap config");
+    let err = PersonaGestorNet::load(&other_path, &device).expect_err("mismatch");
+    assert!(err.to_string().contains("encoder"), "{err}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn presets_have_the_documented_sizes() {
+    let paper = PersonaGestorConfig::paper(75);
+    assert_eq!((paper.hidden, paper.blocks, paper.heads, paper.audio_dim), (1280, 12, 16, 1024));
+    let LocalExtractorConfig::Wavlm { layer, wavlm, .. } = &paper.local else { panic!("paper uses WavLM") };
+    assert_eq!((*layer, wavlm.hidden_size, wavlm.num_hidden_layers), (12, 1024, 24));
+    let small = PersonaGestorNet::new(PersonaGestorConfig::small(75), &common::device()).expect("small");
+    let n = small.parameter_count();
+    assert!((5_000_000..15_000_000).contains(&n), "small preset has {n} parameters");
+}
+

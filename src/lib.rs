@@ -1,0 +1,4 @@
+#![doc = include_str!("../README.md")]
+
+pub use persona_gestor_model as model;
+pub use persona_gestor_motion as motion;
