@@ -160,11 +160,16 @@ mod tests {
         });
         let wave = decode_wav(std::io::Cursor::new(bytes)).unwrap();
         assert_eq!(wave.samples().len(), 16_000);
-        // Away from the edges the resampled signal is the same sine at 16 kHz.
-        let err = (1000..15_000)
-            .map(|i| (wave.samples()[i] - 0.5 * (2.0 * std::f32::consts::PI * 440.0 * i as f32 / 16_000.0).sin()).abs())
-            .fold(0.0f32, f32::max);
-        assert!(err < 2e-3, "max error {err}");
+        // Away from the edges the resampled signal is the same sine at 16 kHz, up to a delay
+        // well under a sample (rubato trims its integer delay only).
+        let err_at = |shift: f32| {
+            (1000..15_000)
+                .map(|i| (wave.samples()[i] - 0.5 * (2.0 * std::f32::consts::PI * 440.0 * (i as f32 + shift) / 16_000.0).sin()).abs())
+                .fold(0.0f32, f32::max)
+        };
+        let (best_shift, best_err) = (-100..=100).map(|k| (k as f32 / 100.0, err_at(k as f32 / 100.0))).fold((0.0, f32::MAX), |a, b| if b.1 < a.1 { b } else { a });
+        assert!(best_shift.abs() < 0.3, "delay of {best_shift} samples");
+        assert!(best_err < 1e-3, "max error {best_err} after aligning by {best_shift} samples");
     }
 
     #[test]

@@ -163,6 +163,28 @@ impl PersonaGestorConfig {
         (seconds * self.fps).round() as usize
     }
 
+    /// Multiply-add FLOPs (2 per MAC) of one ε-network evaluation on `frames` frames, batch 1
+    /// (the audio condition excluded: it runs once per clip).
+    pub fn flops_per_step(&self, frames: usize) -> f64 {
+        let (t, h, d) = (frames as f64, self.hidden as f64, self.motion_channels as f64);
+        let mlp = (self.hidden as f64 * self.mlp_ratio).round();
+        let encoder = 2.0 * t * 3.0 * d * h;
+        let block = 2.0 * t * h * (6.0 * h + 3.0 * h + h + 2.0 * mlp) + 4.0 * t * t * h;
+        let last = 2.0 * t * h * (2.0 * h + d);
+        let step = 2.0 * (self.step_embed_dim as f64 * h + h * h);
+        encoder + self.blocks as f64 * block + last + step
+    }
+
+    /// FLOPs of the audio condition for `frames` frames (style extractor and downsampler,
+    /// excluding the local extractor).
+    pub fn flops_condition(&self, frames: usize, tokens: usize) -> f64 {
+        let (a, h) = (self.audio_dim as f64, self.hidden as f64);
+        let proj = 2.0 * tokens as f64 * self.local.token_dim() as f64 * a;
+        let style = 2.0 * tokens as f64 * a * (2.0 * a + self.style_kernel as f64 + a);
+        let down = 2.0 * frames as f64 * self.downsample_kernel as f64 * a * h;
+        proj + style + down
+    }
+
     /// Shortest audio the network takes: one token window and at least one frame.
     pub fn min_seconds(&self) -> f64 {
         (crate::mel::WINDOW as f64 / f64::from(crate::audio::MODEL_SAMPLE_RATE)).max(0.5 / self.fps + 1e-6)

@@ -1,0 +1,150 @@
+//! `persona-gestor`: command-line access to the model (generate, info).
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+
+use burn::tensor::Device;
+use clap::{Parser, Subcommand};
+use persona_gestor::model::audio::load_wav;
+use persona_gestor::model::extractor::LocalExtractor;
+use persona_gestor::model::net::{PersonaGestorConfig, PersonaGestorNet};
+use persona_gestor::model::sampler::SamplerKind;
+use persona_gestor::model::schedule::TimestepGrid;
+use persona_gestor::model::{CancelToken, GestureFeatures, GestureModel, ModelError, SamplerOptions};
+
+#[derive(Parser)]
+#[command(name = "persona-gestor", version, about = "Speech-driven personalised gesture synthesis")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Generate gesture features for a speech file.
+    Generate {
+        /// Input WAV (any rate, depth, channel count).
+        wav: PathBuf,
+        /// Network weights written by training (`<name>.safetensors` with `<name>.json`).
+        #[arg(long)]
+        checkpoint: Option<PathBuf>,
+        /// Run an untrained network of this preset (tiny, small, paper) instead of a checkpoint:
+        /// for smoke tests and timing only, the motion is meaningless.
+        #[arg(long, conflicts_with = "checkpoint")]
+        untrained: Option<String>,
+        /// Gesture channels of an untrained network.
+        #[arg(long, default_value_t = 75)]
+        channels: usize,
+        /// HF WavLM folder, for models that use WavLM.
+        #[arg(long)]
+        wavlm: Option<PathBuf>,
+        /// DDIM steps.
+        #[arg(long, default_value_t = 20)]
+        steps: usize,
+        /// DDIM eta.
+        #[arg(long, default_value_t = 0.0)]
+        eta: f64,
+        /// Use 1000-step DDPM instead of DDIM.
+        #[arg(long)]
+        ddpm: bool,
+        /// Noise seed.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Output CSV (one frame per line); stdout when absent.
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+    /// Print a preset's or checkpoint's configuration, size and cost per step.
+    Info {
+        /// Preset name.
+        #[arg(long, default_value = "small")]
+        preset: String,
+        /// Or a checkpoint.
+        #[arg(long)]
+        checkpoint: Option<PathBuf>,
+        /// Gesture channels for a preset.
+        #[arg(long, default_value_t = 75)]
+        channels: usize,
+        /// Seconds of audio to cost.
+        #[arg(long, default_value_t = 10.0)]
+        seconds: f64,
+    },
+}
+
+fn main() -> ExitCode {
+    env_logger::Builder::from_env(env_logger::Env::default().default_filter_or("info")).init();
+    match run(Cli::parse()) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            log::error!("{e}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn run(cli: Cli) -> Result<(), ModelError> {
+    let device = Device::flex();
+    match cli.command {
+        Command::Generate { wav, checkpoint, untrained, channels, wavlm, steps, eta, ddpm, seed, out } => {
+            let model = match (checkpoint, untrained) {
+                (Some(ckpt), _) => GestureModel::load(&ckpt, wavlm.as_deref(), device)?,
+                (None, Some(preset)) => {
+                    log::warn!("untrained `{preset}` network: the output is noise-shaped, for smoke tests and timing only");
+                    let cfg = PersonaGestorConfig::preset(&preset, channels)?;
+                    let extractor = LocalExtractor::from_config(&cfg.local, wavlm.as_deref(), &device)?;
+                    GestureModel::new(PersonaGestorNet::new(cfg, &device)?, extractor, device)
+                }
+                (None, None) => {
+                    return Err(ModelError::InvalidConfig(
+                        "no checkpoint given and none is bundled yet: pass --checkpoint, or --untrained small for a smoke run".into(),
+                    ));
+                }
+            };
+            let kind = if ddpm { SamplerKind::Ddpm } else { SamplerKind::Ddim { steps, eta, grid: TimestepGrid::Trailing } };
+            let wave = load_wav(&wav)?;
+            let start = std::time::Instant::now();
+            let clip = model.generate(&wave, SamplerOptions { kind }, seed, &CancelToken::new())?;
+            log::info!(
+                "{}: {:.2} s of audio → {} frames × {} channels in {:.2} s",
+                wav.display(),
+                wave.seconds(),
+                clip.frames,
+                clip.channels,
+                start.elapsed().as_secs_f64()
+            );
+            write_csv(&clip, out.as_deref())
+        }
+        Command::Info { preset, checkpoint, channels, seconds } => {
+            let net = match checkpoint {
+                Some(p) => PersonaGestorNet::load(&p, &device)?,
+                None => PersonaGestorNet::new(PersonaGestorConfig::preset(&preset, channels)?, &device)?,
+            };
+            let cfg = net.config();
+            let frames = cfg.frames_for_seconds(seconds);
+            let tokens = persona_gestor::model::mel::LogMel::num_tokens((seconds * 16_000.0) as usize);
+            let json = serde_json::to_string_pretty(cfg).map_err(|e| ModelError::InvalidConfig(e.to_string()))?;
+            let mut so = std::io::stdout().lock();
+            let text = format!(
+                "{json}\nparameters: {}\nGFLOP per denoising step at {seconds} s ({frames} frames): {:.3}\nGFLOP of the audio condition (once per clip): {:.3}\n",
+                net.parameter_count(),
+                cfg.flops_per_step(frames) / 1e9,
+                cfg.flops_condition(frames, tokens) / 1e9
+            );
+            so.write_all(text.as_bytes()).map_err(|source| ModelError::Io { path: "stdout".into(), source })
+        }
+    }
+}
+
+fn write_csv(clip: &GestureFeatures, out: Option<&Path>) -> Result<(), ModelError> {
+    let mut text = String::with_capacity(clip.data.len() * 10);
+    for f in 0..clip.frames {
+        let row: Vec<String> = clip.frame(f).iter().map(|v| format!("{v:.6}")).collect();
+        text.push_str(&row.join(","));
+        text.push('\n');
+    }
+    match out {
+        Some(p) => std::fs::write(p, text).map_err(|source| ModelError::Io { path: p.to_owned(), source }),
+        None => std::io::stdout().lock().write_all(text.as_bytes()).map_err(|source| ModelError::Io { path: "stdout".into(), source }),
+    }
+}
