@@ -1,6 +1,7 @@
 #![doc = "Persona-Gestor model: audio front end, WavLM and log-mel extractors, the fuzzy feature\nextractor and AdaLN transformer, diffusion schedules and samplers."]
 
 pub mod audio;
+pub mod backend;
 pub mod error;
 pub mod extractor;
 pub mod mel;

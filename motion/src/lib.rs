@@ -1,1 +1,9 @@
-//! Motion.
+#![doc = "Skeletons, BVH, rotations, the motion feature pipeline and its inverse, root motion,\nfoot contact and the evaluation metrics of Persona-Gestor. No burn, no Bevy."]
+
+pub mod bvh;
+pub mod rotation;
+pub mod skeleton;
+
+pub use bvh::{Bvh, BvhError, BvhErrorKind};
+pub use rotation::{EulerOrder, Quat, Vec3};
+pub use skeleton::{Channel, Joint, Pose, Skeleton, WorldPose};

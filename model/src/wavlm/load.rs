@@ -23,6 +23,13 @@ impl WavLm {
         Self::load(config, &mut loader).and_then(|m| loader.finish().map(|()| m))
     }
 
+    /// A model of the given geometry with every weight zero: for benchmarks and shape checks,
+    /// where only the cost of the forward pass matters.
+    pub fn zeros(config: WavLmConfig, device: &Device) -> Result<Self> {
+        let mut empty = WeightLoader::new("zeros", Default::default(), device);
+        Self::load(config, &mut empty)
+    }
+
     /// Builds the model from HF-named tensors; problems accumulate in `w` (call `finish`).
     pub fn load(config: WavLmConfig, w: &mut WeightLoader) -> Result<Self> {
         config.validate()?;

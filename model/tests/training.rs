@@ -1,0 +1,70 @@
+//! The ε-MSE loss of paper Algorithm 1: its value, and that AdamW on it learns.
+
+mod common;
+
+use burn::optim::{AdamWConfig, GradientsParams};
+use burn::tensor::{Tensor, TensorData};
+use persona_gestor_model::extractor::LocalExtractor;
+use persona_gestor_model::mel::LogMelConfig;
+use persona_gestor_model::net::{PersonaGestorConfig, PersonaGestorNet};
+use persona_gestor_model::noise::Xoshiro;
+use persona_gestor_model::audio::Waveform;
+
+const D: usize = 4;
+
+fn randn(n: usize, seed: u64) -> Vec<f32> {
+    let mut r = Xoshiro::new(seed);
+    (0..n).map(|_| r.normal() as f32).collect()
+}
+
+fn setup(device: &burn::tensor::Device) -> (PersonaGestorNet, persona_gestor_model::net::Condition, Tensor<3>, Tensor<3>) {
+    let cfg = PersonaGestorConfig { zero_init: false, cond_dropout: 0.0, ..PersonaGestorConfig::tiny(D) };
+    let net = PersonaGestorNet::new(cfg, device).expect("net");
+    let wave = Waveform::from_samples_16k(randn(16_000, 3).into_iter().map(|v| 0.1 * v).collect()).expect("wave");
+    let tokens = LocalExtractor::log_mel(LogMelConfig::new(16)).tokens(&wave, device).expect("tokens");
+    let cond = net.condition(vec![(tokens, 20)]).expect("cond");
+    // A smooth target motion and fixed noise.
+    let x0: Vec<f32> = (0..20 * D).map(|i| ((i / D) as f32 * 0.3 + (i % D) as f32).sin()).collect();
+    let x0 = Tensor::from_data(TensorData::new(x0, [1, 20, D]), device);
+    let noise = Tensor::from_data(TensorData::new(randn(20 * D, 4), [1, 20, D]), device);
+    (net, cond, x0, noise)
+}
+
+#[test]
+fn loss_is_the_mse_of_predicted_noise() {
+    let device = common::device();
+    let (net, cond, x0, noise) = setup(&device);
+    let schedule = net.schedule();
+    let t = 321;
+    let loss = net.loss(x0.clone(), &cond, &[t], noise.clone(), &schedule).expect("loss").into_scalar::<f32>();
+    let (a, b) = schedule.q_sample_coefs(t);
+    let x_t = x0 * (a as f32) + noise.clone() * (b as f32);
+    let eps = common::values(&net.predict_eps(x_t, &cond, &[t]).expect("eps"));
+    let want = eps.iter().zip(common::values(&noise)).map(|(e, n)| (e - n).powi(2)).sum::<f32>() / eps.len() as f32;
+    assert!((loss - want).abs() < 1e-5 * want.max(1.0), "{loss} vs {want}");
+}
+
+#[test]
+fn adamw_reduces_the_loss() {
+    let device = common::device().autodiff();
+    let (mut net, cond, x0, noise) = setup(&device);
+    let schedule = net.schedule();
+    let steps = [100usize];
+    let mut optim = AdamWConfig::new().init();
+    let first = net.loss(x0.clone(), &cond, &steps, noise.clone(), &schedule).expect("loss").into_scalar::<f32>();
+    for _ in 0..40 {
+        let cond = net.condition(vec![(cond_tokens(&device), 20)]).expect("cond");
+        let loss = net.loss(x0.clone(), &cond, &steps, noise.clone(), &schedule).expect("loss");
+        let grads = GradientsParams::from_grads(loss.backward(), &net);
+        net = optim.step(2e-3, net, grads);
+    }
+    let cond = net.condition(vec![(cond_tokens(&device), 20)]).expect("cond");
+    let last = net.loss(x0, &cond, &steps, noise, &schedule).expect("loss").into_scalar::<f32>();
+    assert!(last < 0.5 * first, "loss {first} → {last}");
+}
+
+fn cond_tokens(device: &burn::tensor::Device) -> Tensor<3> {
+    let wave = Waveform::from_samples_16k(randn(16_000, 3).into_iter().map(|v| 0.1 * v).collect()).expect("wave");
+    LocalExtractor::log_mel(LogMelConfig::new(16)).tokens(&wave, device).expect("tokens")
+}
+

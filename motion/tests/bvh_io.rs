@@ -1,0 +1,99 @@
+//! BVH parsing of real files, exact write → read, and typed errors on malformed input.
+
+mod common;
+
+use persona_gestor_motion::{Bvh, BvhError, BvhErrorKind, Skeleton};
+
+fn real_files() -> Vec<std::path::PathBuf> {
+    let mut files = common::bvh_files_in(&common::shared_motion_dir());
+    // Debian's assimp-testmodels ships more CMU takes; use them when installed.
+    files.extend(common::bvh_files_in(std::path::Path::new("/usr/share/assimp/models/BVH")));
+    files
+}
+
+#[test]
+fn real_files_parse_and_round_trip_exactly() {
+    let files = real_files();
+    assert!(!files.is_empty(), "no BVH file found");
+    for f in &files {
+        let bvh = Bvh::load(f).unwrap_or_else(|e| panic!("{}: {e}", f.display()));
+        assert!(!bvh.frames.is_empty() && bvh.skeleton.len() > 1, "{}", f.display());
+        let back = Bvh::parse(&bvh.to_text()).unwrap_or_else(|e| panic!("{} re-read: {e}", f.display()));
+        assert_eq!(back.skeleton.joints.len(), bvh.skeleton.joints.len());
+        for (a, b) in bvh.skeleton.joints.iter().zip(&back.skeleton.joints) {
+            assert_eq!((&a.name, a.parent, &a.channels), (&b.name, b.parent, &b.channels));
+            for k in 0..3 {
+                assert!((a.offset[k] - b.offset[k]).abs() < 1e-9);
+            }
+        }
+        assert_eq!(back.frames.len(), bvh.frames.len());
+        let tol = 0.5 * 10f64.powi(-(bvh.decimals as i32));
+        for (ra, rb) in bvh.frames.iter().zip(&back.frames) {
+            for (a, b) in ra.iter().zip(rb) {
+                assert!((a - b).abs() <= tol * 1e-6 + 1e-12, "{}: {a} vs {b}", f.display());
+            }
+        }
+        assert!((back.frame_time - bvh.frame_time).abs() < 1e-9);
+    }
+}
+
+#[test]
+fn poses_round_trip_through_euler_channels() {
+    let f = common::shared_motion_dir().join("cmu_01_01.bvh");
+    let bvh = Bvh::load(&f).expect("cmu take");
+    let poses: Vec<_> = bvh.poses().into_iter().step_by(97).collect();
+    let rebuilt = Bvh::from_poses(bvh.skeleton.clone(), &poses, bvh.frame_time);
+    for (i, p) in rebuilt.poses().iter().enumerate() {
+        let w0 = bvh.skeleton.forward_kinematics(&poses[i]);
+        let w1 = bvh.skeleton.forward_kinematics(p);
+        for (a, b) in w0.positions.iter().zip(&w1.positions) {
+            for k in 0..3 {
+                assert!((a[k] - b[k]).abs() < 1e-9, "frame {i}");
+            }
+        }
+    }
+}
+
+#[test]
+fn canonical_skeleton_writes_valid_bvh() {
+    let s = Skeleton::canonical_humanoid(true);
+    let rest = vec![s.rest_pose(); 3];
+    let bvh = Bvh::from_poses(s.clone(), &rest, 0.05);
+    let back = Bvh::parse(&bvh.to_text()).expect("parse");
+    assert_eq!(back.skeleton.len(), s.len());
+    assert_eq!(back.frames.len(), 3);
+}
+
+fn line_of(e: &BvhError) -> usize {
+    match e {
+        BvhError::Parse { line, .. } => *line,
+        BvhError::Io { .. } => 0,
+    }
+}
+
+const GOOD: &str = "HIERARCHY\nROOT Hips\n{\n OFFSET 0 0 0\n CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation\n JOINT Spine\n {\n  OFFSET 0 1 0\n  CHANNELS 3 Zrotation Xrotation Yrotation\n  End Site\n  {\n   OFFSET 0 1 0\n  }\n }\n}\nMOTION\nFrames: 2\nFrame Time: 0.05\n0 1 2 3 4 5 6 7 8\n0 1 2 3 4 5 6 7 8\n";
+
+#[test]
+fn malformed_input_is_a_typed_error_with_a_line() {
+    assert!(Bvh::parse(GOOD).is_ok());
+    let cases: Vec<(String, usize, fn(&BvhErrorKind) -> bool)> = vec![
+        (GOOD.replace("OFFSET 0 1 0\n  CHANNELS", "OFFSET 0 x 0\n  CHANNELS"), 8, |k| matches!(k, BvhErrorKind::BadNumber(t) if t == "x")),
+        (GOOD.replace("0 1 2 3 4 5 6 7 8\n0 1", "0 1 2 3 4 5 6 7\n0 1"), 19, |k| matches!(k, BvhErrorKind::ChannelCount { expected: 9, got: 8 })),
+        (GOOD.replace(" JOINT Spine", " JIONT Spine"), 6, |k| matches!(k, BvhErrorKind::UnknownKeyword(_))),
+        (GOOD.replace("Zrotation Xrotation Yrotation\n  End", "Zrotation Xrotation Wrotation\n  End"), 9, |k| matches!(k, BvhErrorKind::UnknownChannel(_))),
+        (GOOD.replace("Frames: 2", "Frames: 3"), 20, |k| matches!(k, BvhErrorKind::FrameCount { declared: 3, got: 2 })),
+        (GOOD[..GOOD.find("MOTION").unwrap_or(0) - 3].to_owned(), 14, |k| matches!(k, BvhErrorKind::UnexpectedEof(_))),
+        (GOOD.replace("6 7 8\n0 1 2", "6 7 nan\n0 1 2"), 19, |k| matches!(k, BvhErrorKind::BadNumber(_))),
+        (GOOD.replace("Frame Time: 0.05", "Frame Time: -1"), 18, |k| matches!(k, BvhErrorKind::Structure(_))),
+    ];
+    for (i, (text, line, kind)) in cases.iter().enumerate() {
+        let err = Bvh::parse(text).expect_err(&format!("case {i} must fail"));
+        let BvhError::Parse { kind: k, .. } = &err else { panic!("case {i}: {err}") };
+        assert!(kind(k), "case {i}: {err}");
+        assert_eq!(line_of(&err), *line, "case {i}: {err}");
+    }
+    // Truncation anywhere never panics.
+    for cut in (0..GOOD.len()).step_by(7) {
+        let _ = Bvh::parse(&GOOD[..cut]);
+    }
+}

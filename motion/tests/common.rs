@@ -1,0 +1,18 @@
+//! Helpers shared by the motion tests.
+#![allow(dead_code)]
+
+use std::path::PathBuf;
+
+/// `<repo>/../shared/assets/motion`.
+pub fn shared_motion_dir() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/assets/motion")
+}
+
+/// BVH files in a folder, sorted.
+pub fn bvh_files_in(dir: &std::path::Path) -> Vec<PathBuf> {
+    let mut v: Vec<PathBuf> = std::fs::read_dir(dir)
+        .map(|rd| rd.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.extension().is_some_and(|e| e.eq_ignore_ascii_case("bvh"))).collect())
+        .unwrap_or_default();
+    v.sort();
+    v
+}
