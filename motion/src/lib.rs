@@ -1,9 +1,15 @@
 #![doc = "Skeletons, BVH, rotations, the motion feature pipeline and its inverse, root motion,\nfoot contact and the evaluation metrics of Persona-Gestor. No burn, no Bevy."]
 
 pub mod bvh;
+pub mod error;
+pub mod features;
+pub mod resample;
+pub mod root;
 pub mod rotation;
 pub mod skeleton;
 
 pub use bvh::{Bvh, BvhError, BvhErrorKind};
+pub use error::MotionError;
+pub use features::{FeatureClip, MotionPipeline, PipelineConfig};
 pub use rotation::{EulerOrder, Quat, Vec3};
 pub use skeleton::{Channel, Joint, Pose, Skeleton, WorldPose};

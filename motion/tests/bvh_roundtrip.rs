@@ -1,0 +1,81 @@
+//! Features → inverse → FK reproduces the downsampled take: joint world positions within
+//! 1e-4 m and local rotations within 1e-4 rad, on every file of `PERSONA_GESTOR_BVH_FILES`
+//! (colon-separated; default: the BVH files in ../shared/assets/motion that parse).
+
+mod common;
+
+use persona_gestor_motion::{Bvh, MotionPipeline, PipelineConfig};
+
+fn files() -> Vec<std::path::PathBuf> {
+    match std::env::var("PERSONA_GESTOR_BVH_FILES") {
+        Ok(list) => list.split(':').filter(|s| !s.is_empty()).map(Into::into).collect(),
+        Err(_) => common::bvh_files_in(&common::shared_motion_dir()).into_iter().filter(|p| Bvh::load(p).is_ok()).collect(),
+    }
+}
+
+/// File units per metre, from the rest-pose height (head above the lowest joint) taken as 1.7 m.
+fn units_per_metre(bvh: &Bvh) -> f64 {
+    let w = bvh.skeleton.forward_kinematics(&bvh.skeleton.rest_pose());
+    let (lo, hi) = w.positions.iter().fold((f64::MAX, f64::MIN), |(lo, hi), p| (lo.min(p[1]), hi.max(p[1])));
+    (hi - lo) / 1.7
+}
+
+#[test]
+fn features_invert_exactly() {
+    let files = files();
+    assert!(!files.is_empty(), "no BVH file to test");
+    for f in &files {
+        let bvh = Bvh::load(f).unwrap_or_else(|e| panic!("{}: {e}", f.display()));
+        let pipe = MotionPipeline::fit(PipelineConfig::default(), &[&bvh]).expect("fit");
+        let clips = pipe.transform(&bvh).expect("transform");
+        assert_eq!(clips.len(), 1);
+        let clip = &clips[0];
+        let target = pipe.target_poses(&bvh);
+        assert_eq!(clip.frames, target.len());
+        assert!((clip.frames as f64 - bvh.frames.len() as f64 / bvh.fps() * 20.0).abs() <= 1.5, "{} frames at 20 fps", clip.frames);
+        let back = pipe.inverse(&clip.data, clip.start).expect("inverse");
+        let tol_units = 1e-4 * units_per_metre(&bvh);
+        let (mut worst_pos, mut worst_rot) = (0.0f64, 0.0f64);
+        for (a, b) in target.iter().zip(&back) {
+            let wa = bvh.skeleton.forward_kinematics(a);
+            let wb = bvh.skeleton.forward_kinematics(b);
+            for (pa, pb) in wa.positions.iter().zip(&wb.positions) {
+                worst_pos = worst_pos.max((0..3).map(|k| (pa[k] - pb[k]).abs()).fold(0.0, f64::max));
+            }
+            for (qa, qb) in a.rotations.iter().zip(&b.rotations) {
+                worst_rot = worst_rot.max(qa.angle_to(*qb));
+            }
+        }
+        println!("{}: {} frames, worst position error {:.3e} m, worst rotation error {:.3e} rad", f.display(), clip.frames, worst_pos / units_per_metre(&bvh), worst_rot);
+        assert!(worst_pos <= tol_units, "{}: position error {worst_pos} units (tolerance {tol_units})", f.display());
+        assert!(worst_rot <= 1e-4, "{}: rotation error {worst_rot} rad", f.display());
+        // The fitted pipeline survives a save/load.
+        let path = std::env::temp_dir().join(format!("pg-pipe-{}.json", std::process::id()));
+        pipe.save(&path).expect("save");
+        assert_eq!(MotionPipeline::load(&path).expect("load"), pipe);
+        std::fs::remove_file(&path).ok();
+    }
+}
+
+#[test]
+fn mirrored_copy_is_the_mirror_image() {
+    let f = common::shared_motion_dir().join("cmu_01_01.bvh");
+    let bvh = Bvh::load(&f).expect("cmu");
+    let pipe = MotionPipeline::fit(PipelineConfig { mirror: true, ..PipelineConfig::default() }, &[&bvh]).expect("fit");
+    let clips = pipe.transform(&bvh).expect("transform");
+    assert_eq!(clips.len(), 2);
+    assert!(clips[1].mirrored);
+    let start = persona_gestor_motion::root::RootStart { xz: [-clips[0].start.xz[0], clips[0].start.xz[1]], yaw: -clips[0].start.yaw };
+    let orig = pipe.inverse(&clips[0].data, clips[0].start).expect("orig");
+    let mirr = pipe.inverse(&clips[1].data, start).expect("mirror");
+    let l = bvh.skeleton.index("LeftHand").expect("LeftHand");
+    let r = bvh.skeleton.index("RightHand").expect("RightHand");
+    for t in (0..orig.len()).step_by(50) {
+        let a = bvh.skeleton.forward_kinematics(&orig[t]);
+        let b = bvh.skeleton.forward_kinematics(&mirr[t]);
+        // The mirrored right hand is where the original left hand is, reflected in x.
+        let (pl, pr) = (a.positions[l], b.positions[r]);
+        let err = ((pl[0] + pr[0]).abs()).max((pl[1] - pr[1]).abs()).max((pl[2] - pr[2]).abs());
+        assert!(err < 0.05 * units_per_metre(&bvh), "frame {t}: {pl:?} vs {pr:?}");
+    }
+}
