@@ -1,8 +1,11 @@
 #![doc = "Skeletons, BVH, rotations, the motion feature pipeline and its inverse, root motion,\nfoot contact and the evaluation metrics of Persona-Gestor. No burn, no Bevy."]
 
 pub mod bvh;
+pub mod contact;
 pub mod error;
 pub mod features;
+pub mod metrics;
+pub mod onset;
 pub mod resample;
 pub mod root;
 pub mod rotation;

@@ -3,7 +3,7 @@
 use burn::module::{Module, Param};
 use burn::nn::{Initializer, LayerNorm, LayerNormConfig, Linear, LinearConfig};
 use burn::tensor::activation::{gelu_approximate, silu, softmax};
-use burn::tensor::{Bool, Device, Tensor, TensorData};
+use burn::tensor::{Device, Tensor, TensorData};
 
 use super::tisa::Tisa;
 
@@ -44,9 +44,9 @@ fn split_last<const N: usize>(x: &Tensor<3>) -> [Tensor<3>; N] {
     std::array::from_fn(|i| x.clone().narrow(2, i * w, w))
 }
 
-/// Frames i may attend to frames j ≤ i only.
-pub fn causal_mask(t: usize, device: &Device) -> Tensor<2, Bool> {
-    let data: Vec<bool> = (0..t).flat_map(|i| (0..t).map(move |j| j > i)).collect();
+/// Additive causal mask: 0 where frame i may attend to frame j (j ≤ i), −1e9 elsewhere.
+pub fn causal_bias(t: usize, device: &Device) -> Tensor<2> {
+    let data: Vec<f32> = (0..t).flat_map(|i| (0..t).map(move |j| if j > i { -1e9 } else { 0.0 })).collect();
     Tensor::from_data(TensorData::new(data, [t, t]), device)
 }
 
@@ -85,18 +85,25 @@ impl AdaLnBlock {
         &self.tisa
     }
 
-    /// `x`, `c`: [B, T, H]; `mask`: [T, T] true where attention is forbidden.
-    pub fn forward(&self, x: Tensor<3>, c: Tensor<3>, mask: Tensor<2, Bool>) -> Tensor<3> {
+    /// TISA scores plus the causal mask, [h, T, T]. Constant while sampling a clip, so it is
+    /// computed once per condition rather than once per step.
+    pub fn attention_bias(&self, causal: Tensor<2>) -> Tensor<3> {
+        let t = causal.dims()[0];
+        self.tisa.scores(t) + causal.unsqueeze_dim::<3>(0)
+    }
+
+    /// `x`, `c`: [B, T, H]; `bias`: [h, T, T] from [`attention_bias`](Self::attention_bias).
+    pub fn forward(&self, x: Tensor<3>, c: Tensor<3>, bias: Tensor<3>) -> Tensor<3> {
         let m = self.modulation.forward(silu(c));
         let [shift1, scale1, gate1, shift2, scale2, gate2] = split_last::<6>(&m);
-        let h = self.attention(modulate(self.norm.forward(x.clone()), shift1, scale1), mask);
+        let h = self.attention(modulate(self.norm.forward(x.clone()), shift1, scale1), bias);
         let x = x + gate1 * h;
         let h = self.fc2.forward(gelu_approximate(self.fc1.forward(modulate(self.norm.forward(x.clone()), shift2, scale2))));
         x + gate2 * h
     }
 
     /// Causal multi-head attention with TISA scores; [B, T, H] → [B, T, H].
-    pub fn attention(&self, x: Tensor<3>, mask: Tensor<2, Bool>) -> Tensor<3> {
+    pub fn attention(&self, x: Tensor<3>, bias: Tensor<3>) -> Tensor<3> {
         let [b, t, d] = x.dims();
         let h = self.heads;
         let dh = d / h;
@@ -104,8 +111,7 @@ impl AdaLnBlock {
         let q = qkv.clone().narrow(0, 0, 1).squeeze_dim::<4>(0);
         let k = qkv.clone().narrow(0, 1, 1).squeeze_dim::<4>(0);
         let v = qkv.narrow(0, 2, 1).squeeze_dim::<4>(0);
-        let logits = q.matmul(k.swap_dims(2, 3)) * (1.0 / (dh as f64).sqrt()) + self.tisa.scores(t).unsqueeze_dim::<4>(0);
-        let logits = logits.mask_fill(mask.unsqueeze_dims::<4>(&[0, 1]).expand([b, h, t, t]), -1e9);
+        let logits = q.matmul(k.swap_dims(2, 3)) * (1.0 / (dh as f64).sqrt()) + bias.unsqueeze_dim::<4>(0);
         let y = softmax(logits, 3).matmul(v);
         self.out.forward(y.swap_dims(1, 2).reshape([b, t, d]))
     }

@@ -12,7 +12,7 @@ mod step;
 mod style;
 mod tisa;
 
-pub use block::{AdaLnBlock, FinalLayer, causal_mask, modulate};
+pub use block::{AdaLnBlock, FinalLayer, causal_bias, modulate};
 pub use config::{LocalExtractorConfig, PersonaGestorConfig};
 pub use downsample::{Downsampler, TOKEN_CENTRE_OFFSET, TOKEN_HOP, resample_tokens};
 pub use step::StepEmbedding;
@@ -37,6 +37,8 @@ pub struct Condition {
     pub features: Tensor<3>,
     /// Valid frames per item.
     pub lengths: Vec<usize>,
+    /// Per block: TISA scores plus the causal mask, [h, T_max, T_max].
+    pub attention_bias: Vec<Tensor<3>>,
 }
 
 impl Condition {
@@ -126,7 +128,10 @@ impl PersonaGestorNet {
                 if frames < max { z.pad((0, 0, 0, max - frames), 0.0) } else { z }
             })
             .collect();
-        Ok(Condition { features: Tensor::cat(feats, 0), lengths })
+        let features = Tensor::cat(feats, 0);
+        let causal = causal_bias(max, &features.device());
+        let attention_bias = self.blocks.iter().map(|b| b.attention_bias(causal.clone())).collect();
+        Ok(Condition { features, lengths, attention_bias })
     }
 
     /// ε̂(x_t, condition, t): `x` [B, T, D] with per-item steps `t` → [B, T, D].
@@ -148,8 +153,7 @@ impl PersonaGestorNet {
         let device = x.device();
         let c = cond.features.clone() + self.step.forward(t, &device).unsqueeze_dim::<3>(1);
         let h = self.encode(x, &cond.lengths);
-        let mask = causal_mask(frames, &device);
-        let h = self.blocks.iter().fold(h, |h, blk| blk.forward(h, c.clone(), mask.clone()));
+        let h = self.blocks.iter().zip(&cond.attention_bias).fold(h, |h, (blk, bias)| blk.forward(h, c.clone(), bias.clone()));
         Ok(self.final_layer.forward(h, c))
     }
 
