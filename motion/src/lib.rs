@@ -2,6 +2,7 @@
 
 pub mod bvh;
 pub mod contact;
+pub mod dataset;
 pub mod error;
 pub mod features;
 pub mod metrics;

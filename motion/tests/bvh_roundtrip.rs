@@ -46,6 +46,13 @@ fn features_invert_exactly() {
                 worst_rot = worst_rot.max(qa.angle_to(*qb));
             }
         }
+        // Root trajectory integrated from f32 velocity and yaw rate against the recorded path.
+        let rec: Vec<_> = target.iter().map(|p| p.root_position()).collect();
+        let integ: Vec<_> = back.iter().map(|p| p.root_position()).collect();
+        let path_m = persona_gestor_motion::root::ground_path_length(&rec) / units_per_metre(&bvh);
+        let end_err = rec.iter().zip(&integ).map(|(a, b)| ((a[0] - b[0]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()).fold(0.0, f64::max) / units_per_metre(&bvh);
+        println!("{}: root path {path_m:.2} m, worst root drift {end_err:.2e} m = {:.2e} m per metre travelled", f.display(), end_err / path_m.max(1e-9));
+        assert!(end_err <= 1e-4 * path_m.max(1.0), "root drift {end_err} m over {path_m} m");
         println!("{}: {} frames, worst position error {:.3e} m, worst rotation error {:.3e} rad", f.display(), clip.frames, worst_pos / units_per_metre(&bvh), worst_rot);
         assert!(worst_pos <= tol_units, "{}: position error {worst_pos} units (tolerance {tol_units})", f.display());
         assert!(worst_rot <= 1e-4, "{}: rotation error {worst_rot} rad", f.display());
