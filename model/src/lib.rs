@@ -4,6 +4,7 @@ pub mod audio;
 pub mod backend;
 pub mod error;
 pub mod extractor;
+pub mod fgd;
 pub mod mel;
 pub mod net;
 pub mod noise;
