@@ -1,6 +1,7 @@
 #![doc = "Skeletons, BVH, rotations, the motion feature pipeline and its inverse, root motion,\nfoot contact and the evaluation metrics of Persona-Gestor. No burn, no Bevy."]
 
 pub mod bvh;
+pub mod clip;
 pub mod contact;
 pub mod dataset;
 pub mod error;
@@ -13,6 +14,7 @@ pub mod rotation;
 pub mod skeleton;
 
 pub use bvh::{Bvh, BvhError, BvhErrorKind};
+pub use clip::{ClipFrame, MotionClip, SampledPose};
 pub use error::MotionError;
 pub use features::{FeatureClip, MotionPipeline, PipelineConfig};
 pub use rotation::{EulerOrder, Quat, Vec3};

@@ -86,3 +86,26 @@ fn mirrored_copy_is_the_mirror_image() {
         assert!(err < 0.05 * units_per_metre(&bvh), "frame {t}: {pl:?} vs {pr:?}");
     }
 }
+
+#[test]
+fn any_generated_clip_exports_as_bvh() {
+    let f = common::shared_motion_dir().join("cmu_01_01.bvh");
+    let bvh = Bvh::load(&f).expect("cmu");
+    let pipe = MotionPipeline::fit(PipelineConfig::default(), &[&bvh]).expect("fit");
+    // Arbitrary "generated" features: a smooth wander in the scaled space.
+    let frames = 60;
+    let data: Vec<f32> = (0..frames * pipe.dim()).map(|i| (((i % pipe.dim()) as f32 * 0.7 + (i / pipe.dim()) as f32 * 0.05).sin()) * 0.8).collect();
+    let poses = pipe.inverse(&data, Default::default()).expect("inverse");
+    let out = pipe.to_bvh(&poses);
+    let text = out.to_text();
+    let back = Bvh::parse(&text).expect("exported BVH parses");
+    assert_eq!(back.frames.len(), frames);
+    assert!((back.fps() - 20.0).abs() < 1e-6);
+    // Its poses are the generated ones (to the 6 printed decimals of degrees).
+    for (a, b) in poses.iter().zip(back.poses()) {
+        for (qa, qb) in a.rotations.iter().zip(&b.rotations) {
+            assert!(qa.angle_to(*qb) < 1e-6);
+        }
+    }
+    assert!(pipe.inverse(&data[..data.len() - 1], Default::default()).is_err(), "ragged features are refused");
+}

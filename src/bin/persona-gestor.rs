@@ -12,6 +12,7 @@ use persona_gestor::model::net::{PersonaGestorConfig, PersonaGestorNet};
 use persona_gestor::model::sampler::SamplerKind;
 use persona_gestor::model::schedule::TimestepGrid;
 use persona_gestor::model::{CancelToken, GestureFeatures, GestureModel, ModelError, SamplerOptions};
+use persona_gestor::motion::MotionPipeline;
 
 #[derive(Parser)]
 #[command(name = "persona-gestor", version, about = "Speech-driven personalised gesture synthesis")]
@@ -51,9 +52,13 @@ enum Command {
         /// Noise seed.
         #[arg(long, default_value_t = 0)]
         seed: u64,
-        /// Output CSV (one frame per line); stdout when absent.
+        /// Output: `.bvh` (decoded through the motion pipeline) or CSV of the normalised
+        /// features (one frame per line); CSV on stdout when absent.
         #[arg(long)]
         out: Option<PathBuf>,
+        /// Fitted motion pipeline (JSON) for BVH output; defaults to `<checkpoint>.pipeline.json`.
+        #[arg(long)]
+        pipeline: Option<PathBuf>,
     },
     /// Print a preset's or checkpoint's configuration, size and cost per step.
     Info {
@@ -86,7 +91,8 @@ fn main() -> ExitCode {
 fn run(cli: Cli) -> Result<(), ModelError> {
     let device = Device::flex();
     match cli.command {
-        Command::Generate { wav, checkpoint, untrained, channels, wavlm, steps, eta, ddpm, seed, out } => {
+        Command::Generate { wav, checkpoint, untrained, channels, wavlm, steps, eta, ddpm, seed, out, pipeline } => {
+            let pipeline = pipeline.or_else(|| checkpoint.as_ref().map(|c| c.with_extension("pipeline.json")));
             let model = match (checkpoint, untrained) {
                 (Some(ckpt), _) => GestureModel::load(&ckpt, wavlm.as_deref(), device)?,
                 (None, Some(preset)) => {
@@ -113,7 +119,10 @@ fn run(cli: Cli) -> Result<(), ModelError> {
                 clip.channels,
                 start.elapsed().as_secs_f64()
             );
-            write_csv(&clip, out.as_deref())
+            match out {
+                Some(p) if p.extension().is_some_and(|e| e.eq_ignore_ascii_case("bvh")) => write_bvh(&clip, pipeline.as_deref(), &p),
+                other => write_csv(&clip, other.as_deref()),
+            }
         }
         Command::Info { preset, checkpoint, channels, seconds } => {
             let net = match checkpoint {
@@ -134,6 +143,18 @@ fn run(cli: Cli) -> Result<(), ModelError> {
             so.write_all(text.as_bytes()).map_err(|source| ModelError::Io { path: "stdout".into(), source })
         }
     }
+}
+
+fn write_bvh(clip: &GestureFeatures, pipeline: Option<&Path>, out: &Path) -> Result<(), ModelError> {
+    let pipe_path = pipeline.ok_or_else(|| ModelError::InvalidConfig("BVH output needs the motion pipeline: pass --pipeline".into()))?;
+    let pipe = MotionPipeline::load(pipe_path).map_err(|e| ModelError::InvalidConfig(e.to_string()))?;
+    if pipe.dim() != clip.channels {
+        return Err(ModelError::InvalidConfig(format!("pipeline has {} features, the model {}", pipe.dim(), clip.channels)));
+    }
+    let poses = pipe.inverse(&clip.data, Default::default()).map_err(|e| ModelError::InvalidInput(e.to_string()))?;
+    pipe.to_bvh(&poses).save(out).map_err(|source| ModelError::Io { path: out.to_owned(), source })?;
+    log::info!("wrote {} ({} frames at {} fps)", out.display(), poses.len(), pipe.config.fps);
+    Ok(())
 }
 
 fn write_csv(clip: &GestureFeatures, out: Option<&Path>) -> Result<(), ModelError> {

@@ -1,0 +1,104 @@
+//! Runtime tunables (a reflected resource) and per-character overrides (a component).
+
+use bevy::prelude::*;
+
+/// How each line's noise seed is chosen.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Reflect)]
+pub enum SeedPolicy {
+    /// Every line uses this seed: the same line always gestures the same way.
+    Fixed(u64),
+    /// A seed derived from the speaker entity and a per-speaker line counter: reproducible
+    /// per session, different from line to line.
+    PerLine,
+}
+
+/// Runtime settings of the gesture system (edit at any time; new jobs pick them up).
+#[derive(Resource, Debug, Clone, PartialEq, Reflect)]
+#[reflect(Resource)]
+pub struct GestureSettings {
+    /// DDIM steps per line.
+    pub ddim_steps: usize,
+    /// DDIM stochasticity η (0 = deterministic given the seed).
+    pub eta: f64,
+    /// Seed choice.
+    pub seed_policy: SeedPolicy,
+    /// Seconds to blend from the idle pose into the gesture.
+    pub blend_in: f32,
+    /// Seconds to blend back to idle after the line.
+    pub blend_out: f32,
+    /// Generation jobs running at once; the rest queue.
+    pub max_concurrent_jobs: usize,
+    /// Pin planted feet with two-bone IK (baked into the clip in the worker task).
+    pub foot_lock: bool,
+    /// Move the character's `Transform` with the clip's root velocity and yaw rate.
+    pub root_motion: bool,
+    /// Height above the estimated floor under which a foot counts as planted, metres.
+    pub contact_height: f32,
+    /// Horizontal speed of a planted foot above which it skates, m/s.
+    pub skate_speed: f32,
+}
+
+impl Default for GestureSettings {
+    fn default() -> Self {
+        Self {
+            ddim_steps: 20,
+            eta: 0.0,
+            seed_policy: SeedPolicy::PerLine,
+            blend_in: 0.3,
+            blend_out: 0.5,
+            max_concurrent_jobs: 2,
+            foot_lock: false,
+            root_motion: true,
+            contact_height: 0.05,
+            skate_speed: 0.5,
+        }
+    }
+}
+
+/// Per-character overrides of [`GestureSettings`]; `None` keeps the global value.
+#[derive(Component, Debug, Clone, Default, PartialEq, Reflect)]
+#[reflect(Component)]
+pub struct GestureOverrides {
+    /// DDIM steps.
+    pub ddim_steps: Option<usize>,
+    /// η.
+    pub eta: Option<f64>,
+    /// Fixed seed for this character.
+    pub seed: Option<u64>,
+    /// Foot lock.
+    pub foot_lock: Option<bool>,
+    /// Root motion.
+    pub root_motion: Option<bool>,
+}
+
+/// Settings after applying a character's overrides.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EffectiveSettings {
+    /// DDIM steps.
+    pub ddim_steps: usize,
+    /// η.
+    pub eta: f64,
+    /// Fixed seed, if any.
+    pub seed: Option<u64>,
+    /// Foot lock.
+    pub foot_lock: bool,
+    /// Root motion.
+    pub root_motion: bool,
+}
+
+impl GestureSettings {
+    /// Applies `overrides`.
+    pub fn effective(&self, overrides: Option<&GestureOverrides>) -> EffectiveSettings {
+        let o = overrides.cloned().unwrap_or_default();
+        EffectiveSettings {
+            ddim_steps: o.ddim_steps.unwrap_or(self.ddim_steps).max(1),
+            eta: o.eta.unwrap_or(self.eta),
+            seed: o.seed.or(match self.seed_policy {
+                SeedPolicy::Fixed(s) => Some(s),
+                SeedPolicy::PerLine => None,
+            }),
+            foot_lock: o.foot_lock.unwrap_or(self.foot_lock),
+            root_motion: o.root_motion.unwrap_or(self.root_motion),
+        }
+    }
+}
