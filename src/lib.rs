@@ -2,3 +2,5 @@
 
 pub use persona_gestor_model as model;
 pub use persona_gestor_motion as motion;
+
+pub mod mannequin;

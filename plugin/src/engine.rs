@@ -250,6 +250,7 @@ impl GestureEngine for StubEngine {
         let frames = ((wave.seconds() * fps).round() as usize).max(1);
         let s = &self.skeleton;
         let arm = s.index("RightArm");
+        let left = s.index("LeftArm");
         let head = s.index("Head");
         let rest = s.rest_pose();
         let clip_frames = (0..frames)
@@ -257,7 +258,10 @@ impl GestureEngine for StubEngine {
                 let phase = 2.0 * std::f64::consts::PI * 2.0 * t as f64 / fps + request.seed as f64;
                 let mut rotations = rest.rotations.clone();
                 if let Some(a) = arm {
-                    rotations[a] = Quat::about(2, 1.2 + 0.3 * phase.sin());
+                    rotations[a] = Quat::about(2, 0.9 + 0.3 * phase.sin());
+                }
+                if let Some(l) = left {
+                    rotations[l] = Quat::about(2, -1.2);
                 }
                 if let Some(h) = head {
                     rotations[h] = Quat::about(0, 0.1 * phase.cos());

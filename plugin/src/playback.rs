@@ -3,6 +3,7 @@
 
 use bevy::diagnostic::{Diagnostics, DiagnosticPath};
 use bevy::prelude::*;
+use persona_gestor_motion::Quat as MQuat;
 
 use crate::audio::DialogueAudio;
 use crate::rig::{RigBinding, RigMap};
@@ -68,21 +69,52 @@ pub(crate) fn advance_playback(
     }
 }
 
-/// Writes bone transforms for every playing speaker (and rest poses for those that finished).
+/// A relaxed standing pose on the model skeleton: arms down, elbows soft, a slow breathing sway.
+pub fn idle_rotations(skeleton: &persona_gestor_motion::Skeleton, time: f32) -> Vec<MQuat> {
+    let mut r = vec![MQuat::IDENTITY; skeleton.len()];
+    let sway = f64::from(time * 0.8).sin();
+    for (i, j) in skeleton.joints.iter().enumerate() {
+        r[i] = match j.name.as_str() {
+            "LeftArm" => MQuat::about(2, -1.2),
+            "RightArm" => MQuat::about(2, 1.2),
+            "LeftForeArm" => MQuat::about(1, 0.25),
+            "RightForeArm" => MQuat::about(1, -0.25),
+            "Spine1" => MQuat::about(0, 0.015 * sway),
+            "Spine2" => MQuat::about(2, 0.01 * sway),
+            "Head" => MQuat::about(0, 0.02 * sway),
+            _ => MQuat::IDENTITY,
+        };
+    }
+    r
+}
+
+/// Writes bone transforms for every playing speaker, the idle pose for idle ones (when
+/// enabled), and rest poses for those that finished with the idle pose off.
 pub(crate) fn write_poses(
     mut commands: Commands,
+    time: Res<Time>,
     settings: Res<GestureSettings>,
+    skeleton: Option<Res<crate::jobs::ModelSkeleton>>,
     speakers: Query<(Entity, &SpeakerState, &RigMap, &RigBinding, Has<ResetPose>), With<Speaker>>,
     mut bones: Query<&mut Transform, Without<Speaker>>,
 ) {
+    let now = time.elapsed_secs();
     for (entity, state, map, binding, reset) in &speakers {
-        let locals = match state {
-            SpeakerState::Playing(p) => {
+        let locals = match (state, &skeleton) {
+            (SpeakerState::Playing(p), _) => {
                 let duration = p.clip.duration() as f32;
                 let Some(s) = p.clip.sample(f64::from(p.time.min(duration))) else { continue };
                 let w = blend_weight(p.time, duration, settings.blend_in, settings.blend_out);
-                binding.pose(&p.clip.skeleton, &s.rotations, s.root_height as f32, w, map)
+                if settings.idle_pose {
+                    let idle = idle_rotations(&p.clip.skeleton, now);
+                    let rot: Vec<MQuat> = idle.iter().zip(&s.rotations).map(|(a, b)| a.slerp(*b, f64::from(w))).collect();
+                    let height = binding.model_root_height + (s.root_height as f32 - binding.model_root_height) * w;
+                    binding.pose(&p.clip.skeleton, &rot, height, 1.0, map)
+                } else {
+                    binding.pose(&p.clip.skeleton, &s.rotations, s.root_height as f32, w, map)
+                }
             }
+            (_, Some(sk)) if settings.idle_pose => binding.pose(&sk.0, &idle_rotations(&sk.0, now), binding.model_root_height, 1.0, map),
             _ if reset => binding.bones.iter().map(|b| b.rest_local).collect(),
             _ => continue,
         };

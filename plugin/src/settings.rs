@@ -36,6 +36,9 @@ pub struct GestureSettings {
     pub contact_height: f32,
     /// Horizontal speed of a planted foot above which it skates, m/s.
     pub skate_speed: f32,
+    /// Hold idle speakers in a relaxed standing pose (arms down, slight breathing sway) and blend
+    /// lines from and to it. Turn off to leave idle rigs to your own animation.
+    pub idle_pose: bool,
 }
 
 impl Default for GestureSettings {
@@ -51,6 +54,7 @@ impl Default for GestureSettings {
             root_motion: true,
             contact_height: 0.05,
             skate_speed: 0.5,
+            idle_pose: true,
         }
     }
 }

@@ -60,6 +60,15 @@ enum Command {
         #[arg(long)]
         pipeline: Option<PathBuf>,
     },
+    /// Write the procedural mannequin (the default character) as a skinned `.glb`.
+    Mannequin {
+        /// Output file.
+        #[arg(long, default_value = "assets/characters/mannequin.glb")]
+        out: PathBuf,
+        /// Leave out the fingers.
+        #[arg(long)]
+        no_fingers: bool,
+    },
     /// Print a preset's or checkpoint's configuration, size and cost per step.
     Info {
         /// Preset name.
@@ -123,6 +132,15 @@ fn run(cli: Cli) -> Result<(), ModelError> {
                 Some(p) if p.extension().is_some_and(|e| e.eq_ignore_ascii_case("bvh")) => write_bvh(&clip, pipeline.as_deref(), &p),
                 other => write_csv(&clip, other.as_deref()),
             }
+        }
+        Command::Mannequin { out, no_fingers } => {
+            if let Some(dir) = out.parent() {
+                std::fs::create_dir_all(dir).map_err(|source| ModelError::Io { path: dir.to_owned(), source })?;
+            }
+            let glb = persona_gestor::mannequin::mannequin_glb(!no_fingers);
+            std::fs::write(&out, &glb).map_err(|source| ModelError::Io { path: out.clone(), source })?;
+            log::info!("wrote {} ({} bytes)", out.display(), glb.len());
+            Ok(())
         }
         Command::Info { preset, checkpoint, channels, seconds } => {
             let net = match checkpoint {
