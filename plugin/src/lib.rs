@@ -91,11 +91,23 @@ impl Default for PersonaGestorPlugin {
 }
 
 impl Plugin for PersonaGestorPlugin {
-    fn build(&self, app: &mut App) {
+    fn finish(&self, app: &mut App) {
         // Say what is missing instead of adding it behind the user's back.
-        if !app.world().contains_resource::<Time>() {
-            log::error!("PersonaGestorPlugin needs Time: add DefaultPlugins or MinimalPlugins before it");
+        if !app.is_plugin_added::<TaskPoolPlugin>() {
+            log::error!("PersonaGestorPlugin needs TaskPoolPlugin (in DefaultPlugins and MinimalPlugins): without it no line is generated");
         }
+        if !app.is_plugin_added::<bevy::time::TimePlugin>() {
+            log::error!("PersonaGestorPlugin needs TimePlugin (in DefaultPlugins and MinimalPlugins): lines cannot advance");
+        }
+        if !app.is_plugin_added::<TransformPlugin>() {
+            log::warn!("PersonaGestorPlugin: TransformPlugin is missing, so bone poses are written but never propagated to GlobalTransform");
+        }
+        if !app.is_plugin_added::<AssetPlugin>() {
+            log::info!("PersonaGestorPlugin: no AssetPlugin, so glTF characters cannot load; rigs built from entities still work");
+        }
+    }
+
+    fn build(&self, app: &mut App) {
         let engine: Option<Arc<dyn GestureEngine>> = match &self.engine {
             EngineSource::Custom(e) => Some(e.clone()),
             EngineSource::Checkpoint { weights, wavlm } => match persona_gestor_model::backend::device_by_name(&self.device)
