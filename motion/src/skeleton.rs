@@ -132,6 +132,14 @@ impl Skeleton {
         self.joints.is_empty()
     }
 
+    /// Vertical extent of the rest pose (lowest to highest joint), in skeleton units: a
+    /// standing character's height without the skull above the head joint.
+    pub fn rest_height(&self) -> f64 {
+        let w = self.forward_kinematics(&self.rest_pose());
+        let (lo, hi) = w.positions.iter().fold((f64::MAX, f64::MIN), |(lo, hi), p| (lo.min(p[1]), hi.max(p[1])));
+        if hi >= lo { hi - lo } else { 0.0 }
+    }
+
     /// Children of each joint.
     pub fn children(&self) -> Vec<Vec<usize>> {
         let mut c = vec![Vec::new(); self.joints.len()];

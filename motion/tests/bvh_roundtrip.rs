@@ -13,13 +13,6 @@ fn files() -> Vec<std::path::PathBuf> {
     }
 }
 
-/// File units per metre, from the rest-pose height (head above the lowest joint) taken as 1.7 m.
-fn units_per_metre(bvh: &Bvh) -> f64 {
-    let w = bvh.skeleton.forward_kinematics(&bvh.skeleton.rest_pose());
-    let (lo, hi) = w.positions.iter().fold((f64::MAX, f64::MIN), |(lo, hi), p| (lo.min(p[1]), hi.max(p[1])));
-    (hi - lo) / 1.7
-}
-
 #[test]
 fn features_invert_exactly() {
     let files = files();
@@ -34,7 +27,7 @@ fn features_invert_exactly() {
         assert_eq!(clip.frames, target.len());
         assert!((clip.frames as f64 - bvh.frames.len() as f64 / bvh.fps() * 20.0).abs() <= 1.5, "{} frames at 20 fps", clip.frames);
         let back = pipe.inverse(&clip.data, clip.start).expect("inverse");
-        let tol_units = 1e-4 * units_per_metre(&bvh);
+        let tol_units = 1e-4 * common::units_per_metre(&bvh);
         let (mut worst_pos, mut worst_rot) = (0.0f64, 0.0f64);
         for (a, b) in target.iter().zip(&back) {
             let wa = bvh.skeleton.forward_kinematics(a);
@@ -49,11 +42,11 @@ fn features_invert_exactly() {
         // Root trajectory integrated from f32 velocity and yaw rate against the recorded path.
         let rec: Vec<_> = target.iter().map(|p| p.root_position()).collect();
         let integ: Vec<_> = back.iter().map(|p| p.root_position()).collect();
-        let path_m = persona_gestor_motion::root::ground_path_length(&rec) / units_per_metre(&bvh);
-        let end_err = rec.iter().zip(&integ).map(|(a, b)| ((a[0] - b[0]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()).fold(0.0, f64::max) / units_per_metre(&bvh);
+        let path_m = persona_gestor_motion::root::ground_path_length(&rec) / common::units_per_metre(&bvh);
+        let end_err = rec.iter().zip(&integ).map(|(a, b)| ((a[0] - b[0]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()).fold(0.0, f64::max) / common::units_per_metre(&bvh);
         println!("{}: root path {path_m:.2} m, worst root drift {end_err:.2e} m = {:.2e} m per metre travelled", f.display(), end_err / path_m.max(1e-9));
         assert!(end_err <= 1e-4 * path_m.max(1.0), "root drift {end_err} m over {path_m} m");
-        println!("{}: {} frames, worst position error {:.3e} m, worst rotation error {:.3e} rad", f.display(), clip.frames, worst_pos / units_per_metre(&bvh), worst_rot);
+        println!("{}: {} frames, worst position error {:.3e} m, worst rotation error {:.3e} rad", f.display(), clip.frames, worst_pos / common::units_per_metre(&bvh), worst_rot);
         assert!(worst_pos <= tol_units, "{}: position error {worst_pos} units (tolerance {tol_units})", f.display());
         assert!(worst_rot <= 1e-4, "{}: rotation error {worst_rot} rad", f.display());
         // The fitted pipeline survives a save/load.
@@ -83,7 +76,7 @@ fn mirrored_copy_is_the_mirror_image() {
         // The mirrored right hand is where the original left hand is, reflected in x.
         let (pl, pr) = (a.positions[l], b.positions[r]);
         let err = ((pl[0] + pr[0]).abs()).max((pl[1] - pr[1]).abs()).max((pl[2] - pr[2]).abs());
-        assert!(err < 0.05 * units_per_metre(&bvh), "frame {t}: {pl:?} vs {pr:?}");
+        assert!(err < 0.05 * common::units_per_metre(&bvh), "frame {t}: {pl:?} vs {pr:?}");
     }
 }
 

@@ -6,19 +6,13 @@ mod common;
 use persona_gestor_motion::contact::{ContactConfig, find_legs, foot_lock, skate_report};
 use persona_gestor_motion::{Bvh, MotionPipeline, PipelineConfig, Pose};
 
-fn units_per_metre(bvh: &Bvh) -> f64 {
-    let w = bvh.skeleton.forward_kinematics(&bvh.skeleton.rest_pose());
-    let (lo, hi) = w.positions.iter().fold((f64::MAX, f64::MIN), |(lo, hi), p| (lo.min(p[1]), hi.max(p[1])));
-    (hi - lo) / 1.7
-}
-
 #[test]
 fn injected_sliding_is_measured_and_locked_away() {
     for name in ["assimp_boxing_toes.bvh", "cmu_01_01.bvh"] {
         let bvh = Bvh::load(&common::shared_motion_dir().join(name)).expect("take");
         let pipe = MotionPipeline::fit(PipelineConfig::default(), &[&bvh]).expect("fit");
         let poses = pipe.target_poses(&bvh);
-        let upm = units_per_metre(&bvh);
+        let upm = common::units_per_metre(&bvh);
         let cfg = ContactConfig { units_per_metre: upm, ..ContactConfig::default() };
         let legs = find_legs(&bvh.skeleton).expect("legs");
         let fps = 20.0;

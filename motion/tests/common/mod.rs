@@ -16,3 +16,8 @@ pub fn bvh_files_in(dir: &std::path::Path) -> Vec<PathBuf> {
     v.sort();
     v
 }
+
+/// File units per metre of a take, taking its rest-pose height as 1.7 m.
+pub fn units_per_metre(bvh: &persona_gestor_motion::Bvh) -> f64 {
+    bvh.skeleton.rest_height() / 1.7
+}
