@@ -9,6 +9,7 @@ pub mod mel;
 pub mod net;
 pub mod noise;
 pub mod pipeline;
+pub mod released;
 pub mod sampler;
 pub mod schedule;
 pub mod wavlm;

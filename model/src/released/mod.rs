@@ -1,0 +1,300 @@
+//! The released variant: the ε-network exactly as the authors' code computes it (spec §f,
+//! §c.3–c.10), so that their Trinity / ZEGGS / BEAT checkpoints load and reproduce.
+//!
+//! It differs from the paper variant in every place the spec lists: a dense style conv
+//! (k = 500, dilation 2) + LayerNorm; a down-sampler Conv1d(k = 201, stride 2, no padding) +
+//! LayerNorm + LeakyReLU(0.2); the DiffWave step table built from torch's own f32 frequency
+//! vector; blocks whose adaLN MLP has a LayerNorm, whose attention branch is Conformer
+//! relative-position attention (u/v biases, relative shift, √H divisor, strict causal mask with
+//! masked logits set to −1e9) followed by the Conformer convolution module, with the gate over
+//! the whole branch; and fixed 20 s windows (999 tokens → 400 frames).
+
+mod load;
+
+use std::collections::BTreeMap;
+
+use burn::module::Module;
+use burn::nn::conv::Conv1d;
+use burn::nn::{LayerNorm, LayerNormConfig, Linear};
+use burn::tensor::activation::{gelu_approximate, glu, leaky_relu, sigmoid, silu, softmax};
+use burn::tensor::{Device, Int, Tensor, TensorData};
+
+use crate::error::{ModelError, Result};
+use crate::schedule::NoiseSchedule;
+
+pub use load::ReleasedCheckpoint;
+
+/// Samples of one released window (20 s at 16 kHz).
+pub const WINDOW_SAMPLES: usize = 320_000;
+/// WavLM tokens of one window.
+pub const WINDOW_TOKENS: usize = 999;
+/// Gesture frames of one window.
+pub const WINDOW_FRAMES: usize = 400;
+
+/// Sizes read off a checkpoint's tensors.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ReleasedDims {
+    /// WavLM width D′.
+    pub audio: usize,
+    /// Model width H.
+    pub hidden: usize,
+    /// Gesture channels D.
+    pub motion: usize,
+    /// Heads.
+    pub heads: usize,
+    /// Blocks.
+    pub blocks: usize,
+}
+
+/// Conformer relative multi-head self-attention (the MHSA module, with its own LayerNorm).
+#[derive(Module, Debug)]
+pub struct RelativeAttention {
+    norm: LayerNorm,
+    query: Linear,
+    key: Linear,
+    value: Linear,
+    out: Linear,
+    pos: Linear,
+    /// u, [h, d_h].
+    u_bias: Tensor<2>,
+    /// v, [h, d_h].
+    v_bias: Tensor<2>,
+    /// The stored sinusoid table, [400, H].
+    pe: Tensor<2>,
+    heads: usize,
+}
+
+/// The Conformer convolution module: LN → pw conv → GLU → depthwise k3 (replicate) → BN →
+/// Swish → pw conv.
+#[derive(Module, Debug)]
+pub struct ConvModule {
+    norm: LayerNorm,
+    pw1: Conv1d,
+    dw: Conv1d,
+    /// BatchNorm folded to a per-channel scale and shift (running statistics).
+    bn_scale: Tensor<1>,
+    bn_shift: Tensor<1>,
+    pw2: Conv1d,
+}
+
+/// One released block.
+#[derive(Module, Debug)]
+pub struct ReleasedBlock {
+    ada_norm: LayerNorm,
+    ada_linear: Linear,
+    norm0: LayerNorm,
+    attention: RelativeAttention,
+    conv: ConvModule,
+    fc1: Linear,
+    fc2: Linear,
+}
+
+/// The released ε-network.
+#[derive(Module, Debug)]
+pub struct ReleasedNet {
+    style_conv: Conv1d,
+    style_norm: LayerNorm,
+    down_conv: Conv1d,
+    down_norm: LayerNorm,
+    /// torch's f32 `10 ** (arange(H) * 4 / H)`, [H] on the host.
+    step_freqs: Vec<f32>,
+    step1: Linear,
+    step2: Linear,
+    encoder: Conv1d,
+    blocks: Vec<ReleasedBlock>,
+    final_norm: LayerNorm,
+    final_linear: Linear,
+    decoder: Conv1d,
+    #[module(skip)]
+    dims: ReleasedDims,
+}
+
+/// The audio condition of a batch of windows (computed once per window).
+#[derive(Debug, Clone)]
+pub struct ReleasedCondition {
+    /// z_l, [B, 400, H].
+    pub z_l: Tensor<3>,
+}
+
+fn replicate_pad_time(x: Tensor<3>) -> Tensor<3> {
+    // x: [B, C, T] → [B, C, T + 2] with the edge frames repeated.
+    let t = x.dims()[2];
+    let first = x.clone().narrow(2, 0, 1);
+    let last = x.clone().narrow(2, t - 1, 1);
+    Tensor::cat(vec![first, x, last], 2)
+}
+
+fn modulate(x: Tensor<3>, shift: Tensor<3>, scale: Tensor<3>) -> Tensor<3> {
+    x.clone() * scale + x + shift
+}
+
+fn split_last<const N: usize>(x: &Tensor<3>) -> [Tensor<3>; N] {
+    let w = x.dims()[2] / N;
+    std::array::from_fn(|i| x.clone().narrow(2, i * w, w))
+}
+
+/// Records named intermediates when tracing.
+type Trace<'a> = Option<&'a mut BTreeMap<String, Tensor<3>>>;
+
+fn record(trace: &mut Trace<'_>, name: &str, t: &Tensor<3>) {
+    if let Some(m) = trace.as_deref_mut() {
+        m.insert(name.to_owned(), t.clone());
+    }
+}
+
+impl RelativeAttention {
+    /// y: [B, T, H] → out_proj(attention(LN(y))).
+    fn forward(&self, y: Tensor<3>) -> Tensor<3> {
+        let [b, t, d] = y.dims();
+        let h = self.heads;
+        let dh = d / h;
+        let x = self.norm.forward(y);
+        let split = |z: Tensor<3>| z.reshape([b, t, h, dh]).swap_dims(1, 2); // [B, h, T, dh]
+        let q = split(self.query.forward(x.clone()));
+        let k = split(self.key.forward(x.clone()));
+        let v = split(self.value.forward(x));
+        let pos = self.pos.forward(self.pe.clone().narrow(0, 0, t)).reshape([t, h, dh]).swap_dims(0, 1).unsqueeze_dim::<4>(0); // [1, h, T, dh]
+        let u = self.u_bias.clone().reshape([1, h, 1, dh]);
+        let vb = self.v_bias.clone().reshape([1, h, 1, dh]);
+        let content = (q.clone() + u).matmul(k.swap_dims(2, 3)); // [B, h, T, T]
+        let position = (q + vb).matmul(pos.swap_dims(2, 3)); // [B, h, T, P]
+        // Relative shift: S_ij = Q_{i, T−1−(i−j)} for j ≤ i (j > i is masked below).
+        let device = content.device();
+        let idx: Vec<i64> = (0..t).flat_map(|i| (0..t).map(move |j| (t - 1 + j).saturating_sub(i).min(t - 1) as i64)).collect();
+        let idx = Tensor::<2, Int>::from_data(TensorData::new(idx, [t, t]), &device).unsqueeze_dims::<4>(&[0, 1]).expand([b, h, t, t]);
+        let shifted = position.gather(3, idx);
+        let logits = (content + shifted) * (1.0 / (d as f64).sqrt());
+        // Strict causal mask, the diagonal included; masked logits are replaced by −1e9, so row 0
+        // attends uniformly to every frame.
+        let mask: Vec<bool> = (0..t).flat_map(|i| (0..t).map(move |j| j >= i)).collect();
+        let mask = Tensor::<2, burn::tensor::Bool>::from_data(TensorData::new(mask, [t, t]), &device).unsqueeze_dims::<4>(&[0, 1]).expand([b, h, t, t]);
+        let attn = softmax(logits.mask_fill(mask, -1e9), 3).matmul(v);
+        self.out.forward(attn.swap_dims(1, 2).reshape([b, t, d]))
+    }
+}
+
+impl ConvModule {
+    fn forward(&self, y: Tensor<3>) -> Tensor<3> {
+        let x = self.norm.forward(y).swap_dims(1, 2); // [B, H, T]
+        let x = glu(self.pw1.forward(x), 1);
+        let x = self.dw.forward(replicate_pad_time(x));
+        let c = x.dims()[1];
+        let x = x * self.bn_scale.clone().reshape([1, c, 1]) + self.bn_shift.clone().reshape([1, c, 1]);
+        let x = x.clone() * sigmoid(x);
+        self.pw2.forward(x).swap_dims(1, 2)
+    }
+}
+
+impl ReleasedBlock {
+    fn forward(&self, x: Tensor<3>, c: Tensor<3>, trace: &mut Trace<'_>, first: bool) -> Tensor<3> {
+        let m = self.ada_linear.forward(self.ada_norm.forward(silu(c)));
+        if first {
+            record(trace, "block0_adaLN", &m);
+        }
+        let [shift1, scale1, gate1, shift2, scale2, gate2] = split_last::<6>(&m);
+        let y = modulate(self.norm0.forward(x.clone()), shift1, scale1);
+        let mhsa = self.attention.forward(y.clone());
+        let y1 = y.clone() + mhsa.clone();
+        let y2 = y1.clone() + self.conv.forward(y1);
+        let x = x + gate1 * y2.clone();
+        let mlp = self.fc2.forward(gelu_approximate(self.fc1.forward(modulate(self.norm0.forward(x.clone()), shift2, scale2))));
+        if first {
+            record(trace, "block0_y", &y);
+            record(trace, "block0_mhsa_out", &mhsa);
+            record(trace, "block0_y2", &y2);
+            record(trace, "block0_mlp_out", &mlp);
+        }
+        x + gate2 * mlp
+    }
+}
+
+impl ReleasedNet {
+    /// Sizes.
+    pub fn dims(&self) -> ReleasedDims {
+        self.dims
+    }
+
+    /// Rows E[n] of the DiffWave step table, as torch builds them in f32: [B, 2H].
+    pub fn step_table(&self, steps: &[usize], device: &Device) -> Tensor<2> {
+        let h = self.step_freqs.len();
+        let mut data = Vec::with_capacity(steps.len() * 2 * h);
+        for &n in steps {
+            let args: Vec<f32> = self.step_freqs.iter().map(|f| n as f32 * f).collect();
+            data.extend(args.iter().map(|a| a.sin()));
+            data.extend(args.iter().map(|a| a.cos()));
+        }
+        Tensor::from_data(TensorData::new(data, [steps.len(), 2 * h]), device)
+    }
+
+    /// n′ = SiLU(W₂ SiLU(W₁ E[n] + b₁) + b₂): [B, 1, H].
+    pub fn step_embedding(&self, steps: &[usize], device: &Device) -> Tensor<3> {
+        silu(self.step2.forward(silu(self.step1.forward(self.step_table(steps, device))))).unsqueeze_dim::<3>(1)
+    }
+
+    /// The audio condition: WavLM layer-12 tokens `z_a` [B, 999, D′] → z_l [B, 400, H].
+    pub fn condition(&self, z_a: Tensor<3>) -> Result<ReleasedCondition> {
+        self.condition_traced(z_a, &mut None)
+    }
+
+    fn condition_traced(&self, z_a: Tensor<3>, trace: &mut Trace<'_>) -> Result<ReleasedCondition> {
+        let [_, t, d] = z_a.dims();
+        if t != WINDOW_TOKENS || d != self.dims.audio {
+            return Err(ModelError::InvalidInput(format!("released windows are [B, {WINDOW_TOKENS}, {}] tokens, got {:?}", self.dims.audio, z_a.dims())));
+        }
+        let z_s = self.style_norm.forward(self.style_conv.forward(z_a.clone().swap_dims(1, 2)).swap_dims(1, 2)); // [B, 1, D′]
+        record(trace, "z_s", &z_s);
+        let down = self.down_conv.forward((z_a + z_s).swap_dims(1, 2)).swap_dims(1, 2);
+        let z_l = leaky_relu(self.down_norm.forward(down), 0.2);
+        record(trace, "z_l", &z_l);
+        Ok(ReleasedCondition { z_l })
+    }
+
+    /// ε̂(x_t, z_l, n): `x` [B, 400, D], one step per item → [B, 400, D].
+    pub fn predict_eps(&self, x: Tensor<3>, cond: &ReleasedCondition, steps: &[usize]) -> Result<Tensor<3>> {
+        self.predict_eps_traced(x, cond, steps, &mut None)
+    }
+
+    fn predict_eps_traced(&self, x: Tensor<3>, cond: &ReleasedCondition, steps: &[usize], trace: &mut Trace<'_>) -> Result<Tensor<3>> {
+        let [b, t, d] = x.dims();
+        if d != self.dims.motion || t != cond.z_l.dims()[1] || b != cond.z_l.dims()[0] || steps.len() != b {
+            return Err(ModelError::InvalidInput(format!("x {:?} does not fit a condition {:?} and {} steps", x.dims(), cond.z_l.dims(), steps.len())));
+        }
+        let device = x.device();
+        let n_emb = self.step_embedding(steps, &device);
+        record(trace, "n_emb", &n_emb);
+        let c = cond.z_l.clone() + n_emb;
+        record(trace, "c", &c);
+        let mut h = self.encoder.forward(replicate_pad_time(x.swap_dims(1, 2))).swap_dims(1, 2);
+        record(trace, "motion_encoder_out", &h);
+        for (i, blk) in self.blocks.iter().enumerate() {
+            h = blk.forward(h, c.clone(), trace, i == 0);
+            record(trace, &format!("block{i}_out"), &h);
+        }
+        let [shift, scale] = split_last::<2>(&self.final_linear.forward(silu(c)));
+        record(trace, "final_adaLN", &Tensor::cat(vec![shift.clone(), scale.clone()], 2));
+        let m = modulate(self.final_norm.forward(h), shift, scale);
+        record(trace, "final_modulated", &m);
+        Ok(self.decoder.forward(m.swap_dims(1, 2)).swap_dims(1, 2))
+    }
+
+    /// One forward with every intermediate the parity fixtures hold (full frames).
+    pub fn forward_traced(&self, x: Tensor<3>, z_a: Tensor<3>, steps: &[usize]) -> Result<(Tensor<3>, BTreeMap<String, Tensor<3>>)> {
+        let mut map = BTreeMap::new();
+        let mut trace: Trace<'_> = Some(&mut map);
+        let cond = self.condition_traced(z_a, &mut trace)?;
+        let eps = self.predict_eps_traced(x, &cond, steps, &mut trace)?;
+        Ok((eps, map))
+    }
+}
+
+/// The schedule stored in a checkpoint, as an f64 schedule (from the f32 buffers).
+pub fn schedule_from_betas(betas: &[f32]) -> NoiseSchedule {
+    let betas: Vec<f64> = betas.iter().map(|&b| f64::from(b)).collect();
+    let mut prod = 1.0;
+    let alphas_cumprod = betas.iter().map(|b| { prod *= 1.0 - b; prod }).collect();
+    NoiseSchedule { betas, alphas_cumprod }
+}
+
+fn ln(dim: usize, eps: f64, device: &Device) -> LayerNorm {
+    LayerNormConfig::new(dim).with_epsilon(eps).init(device)
+}
