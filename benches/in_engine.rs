@@ -101,11 +101,17 @@ struct Row {
     rss: f64,
 }
 
-fn run(npcs: usize, engine: Arc<dyn GestureEngine>) -> Row {
+fn run(npcs: usize, engine: Arc<dyn GestureEngine>, threads: Option<usize>) -> Row {
     let mut app = App::new();
     app.add_plugins((MinimalPlugins, TransformPlugin))
         .insert_resource(TimeUpdateStrategy::ManualDuration(FRAME))
-        .add_plugins(PersonaGestorPlugins::default().with_engine(EngineSource::Custom(engine)).with_audio(AudioBackendChoice::Mock).with_settings(GestureSettings { max_concurrent_jobs: npcs, ..GestureSettings::default() }));
+        .add_plugins({
+            let p = PersonaGestorPlugins::default().with_engine(EngineSource::Custom(engine)).with_audio(AudioBackendChoice::Mock).with_settings(GestureSettings { max_concurrent_jobs: npcs, ..GestureSettings::default() });
+            match threads {
+                Some(n) => p.with_worker_threads(n),
+                None => p,
+            }
+        });
     let speakers: Vec<Entity> = (0..npcs).map(|i| spawn_npc(&mut app, i as f32)).collect();
     for _ in 0..30 {
         frame(&mut app);
@@ -163,9 +169,13 @@ fn svg(rows: &[Row]) -> String {
 
 fn main() {
     let quick = std::env::args().any(|a| a == "--quick");
+    // `-- --threads N`: a dedicated pool of N worker threads for the model (default: rayon's
+    // global pool, every core).
+    let threads = std::env::args().skip_while(|a| a != "--threads").nth(1).and_then(|v| v.parse().ok());
     let counts: &[usize] = if quick { &[1, 4] } else { &[1, 4, 8, 16] };
     let engine = engine();
-    let rows: Vec<Row> = counts.iter().map(|&n| run(n, engine.clone())).collect();
+    let rows: Vec<Row> = counts.iter().map(|&n| run(n, engine.clone(), threads)).collect();
+    println!("worker threads: {}", threads.map_or("rayon global pool".to_owned(), |n| n.to_string()));
     println!("| NPCs | first ready (s) | all ready (s) | motion s / s | idle p50 / p99 (ms) | generating p50 / p99 (ms) | p99 rise (ms) | peak RSS (MB) |");
     println!("| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |");
     for r in &rows {

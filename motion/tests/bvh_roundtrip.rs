@@ -102,3 +102,32 @@ fn any_generated_clip_exports_as_bvh() {
     }
     assert!(pipe.inverse(&data[..data.len() - 1], Default::default()).is_err(), "ragged features are refused");
 }
+
+#[test]
+fn non_integer_rates_resample_with_slerp() {
+    use persona_gestor_motion::resample::resample_poses;
+    use persona_gestor_motion::{Quat, Skeleton};
+    // 30 fps → 20 fps (ratio 1.5): a joint turning at a constant rate about a fixed axis is
+    // reproduced exactly by slerp, and the root translation by lerp.
+    let s = Skeleton::canonical_humanoid(false);
+    let arm = s.index("LeftArm").expect("arm");
+    let poses: Vec<_> = (0..31)
+        .map(|t| {
+            let mut p = s.rest_pose();
+            p.rotations[arm] = Quat::about(2, 0.05 * t as f64);
+            p.translations[0][0] = 0.01 * t as f64;
+            p
+        })
+        .collect();
+    let out = resample_poses(&poses, 30.0, 20.0);
+    assert_eq!(out.len(), 21);
+    for (k, p) in out.iter().enumerate() {
+        let src = k as f64 * 1.5;
+        assert!(p.rotations[arm].angle_to(Quat::about(2, 0.05 * src)) < 1e-9, "frame {k}");
+        assert!((p.translations[0][0] - 0.01 * src).abs() < 1e-12);
+    }
+    // Integer ratios decimate (120 → 20 keeps every 6th frame, never the last one).
+    let many: Vec<_> = (0..13).map(|t| { let mut p = s.rest_pose(); p.translations[0][0] = t as f64; p }).collect();
+    let dec = resample_poses(&many, 120.0, 20.0);
+    assert_eq!(dec.iter().map(|p| p.translations[0][0]).collect::<Vec<_>>(), vec![0.0, 6.0]);
+}

@@ -18,9 +18,10 @@ use crate::speaker::{DialogueRequest, GestureFailed, GestureReady, GestureStarte
 #[derive(Resource, Debug, Clone)]
 pub struct ModelSkeleton(pub Skeleton);
 
-/// The engine every job runs.
+/// The engine every job runs, and the thread pool its tensor maths runs on (the global rayon
+/// pool when `None`).
 #[derive(Resource, Clone)]
-pub struct EngineHandle(pub Arc<dyn GestureEngine>);
+pub struct EngineHandle(pub Arc<dyn GestureEngine>, pub Option<Arc<rayon::ThreadPool>>);
 
 impl std::fmt::Debug for EngineHandle {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
@@ -159,9 +160,14 @@ pub(crate) fn start_jobs(
         let Some(p) = jobs.queue.pop_front() else { break };
         let Ok(mut state) = states.get_mut(p.entity) else { continue };
         let progress = Arc::new(JobProgress::default());
-        let (engine, prog, request) = (engine.0.clone(), progress.clone(), p.request.clone());
+        let (engine, threads, prog, request) = (engine.0.clone(), engine.1.clone(), progress.clone(), p.request.clone());
         let task = pool.spawn(async move {
-            let line = engine.generate(&request, &prog)?;
+            let line = match threads {
+                // The CPU backend parallelises with rayon; inside `install` it uses only this
+                // pool's threads, leaving the rest of the machine to the game.
+                Some(tp) => tp.install(|| engine.generate(&request, &prog)),
+                None => engine.generate(&request, &prog),
+            }?;
             let feet = crate::engine::analyse_feet(&line.clip);
             Ok((line, feet))
         });

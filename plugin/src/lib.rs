@@ -82,11 +82,20 @@ pub struct PersonaGestorPlugin {
     pub audio: AudioBackendChoice,
     /// Initial settings.
     pub settings: GestureSettings,
+    /// Worker threads for the model's CPU maths (a dedicated pool); `None` shares rayon's
+    /// global pool (all cores). On small machines leave a core to the game.
+    pub worker_threads: Option<usize>,
 }
 
 impl Default for PersonaGestorPlugin {
     fn default() -> Self {
-        Self { engine: EngineSource::Custom(Arc::new(StubEngine::default())), device: "flex".into(), audio: AudioBackendChoice::Auto, settings: GestureSettings::default() }
+        Self {
+            engine: EngineSource::Custom(Arc::new(StubEngine::default())),
+            device: "flex".into(),
+            audio: AudioBackendChoice::Auto,
+            settings: GestureSettings::default(),
+            worker_threads: None,
+        }
     }
 }
 
@@ -121,8 +130,15 @@ impl Plugin for PersonaGestorPlugin {
                 }
             },
         };
+        let threads = self.worker_threads.and_then(|n| match rayon::ThreadPoolBuilder::new().num_threads(n.max(1)).thread_name(|i| format!("persona-gestor-{i}")).build() {
+            Ok(p) => Some(Arc::new(p)),
+            Err(e) => {
+                log::warn!("could not start {n} gesture worker threads ({e}); using the global pool");
+                None
+            }
+        });
         if let Some(engine) = engine {
-            app.insert_resource(jobs::ModelSkeleton(engine.skeleton().clone())).insert_resource(jobs::EngineHandle(engine));
+            app.insert_resource(jobs::ModelSkeleton(engine.skeleton().clone())).insert_resource(jobs::EngineHandle(engine, threads));
         }
         if let Some(audio) = audio::make_audio(self.audio) {
             app.insert_resource(audio);
@@ -168,6 +184,11 @@ impl PersonaGestorPlugins {
     /// With initial settings.
     pub fn with_settings(mut self, settings: GestureSettings) -> Self {
         self.core.settings = settings;
+        self
+    }
+    /// With a dedicated pool of `n` threads for the model's CPU maths.
+    pub fn with_worker_threads(mut self, n: usize) -> Self {
+        self.core.worker_threads = Some(n);
         self
     }
     /// With a backend device name.

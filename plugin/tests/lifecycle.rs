@@ -229,3 +229,34 @@ fn root_motion_matches_the_motion_crates_integration() {
     let yaw = tf.rotation.to_euler(EulerRot::YXZ).0 - start_tf.rotation.to_euler(EulerRot::YXZ).0;
     assert!((yaw - 0.4 * frames as f32 / 20.0).abs() < 1e-3, "yaw {yaw}");
 }
+
+/// Records the thread each generation ran on, then defers to the stub.
+struct ThreadSpy(StubEngine, std::sync::Mutex<Vec<String>>);
+
+impl GestureEngine for ThreadSpy {
+    fn generate(&self, request: &EngineRequest, progress: &JobProgress) -> Result<GeneratedLine, GestureError> {
+        if let Ok(mut v) = self.1.lock() {
+            v.push(std::thread::current().name().unwrap_or("").to_owned());
+        }
+        self.0.generate(request, progress)
+    }
+    fn skeleton(&self) -> &Skeleton {
+        self.0.skeleton()
+    }
+}
+
+#[test]
+fn worker_threads_run_the_model_maths() {
+    let spy = Arc::new(ThreadSpy(StubEngine::default(), std::sync::Mutex::new(Vec::new())));
+    let mut app = App::new();
+    app.add_plugins((MinimalPlugins, TransformPlugin))
+        .insert_resource(TimeUpdateStrategy::ManualDuration(DT))
+        .add_plugins(PersonaGestorPlugins::default().with_engine(EngineSource::Custom(spy.clone())).with_audio(AudioBackendChoice::None).with_worker_threads(1))
+        .init_resource::<Log>()
+        .add_systems(Last, record);
+    let (speaker, _) = spawn_speaker(&mut app);
+    request(&mut app, speaker, silence(0.5));
+    assert!(run_until(&mut app, 500, |l| l.iter().any(|e| e.starts_with("ready"))));
+    let names = spy.1.lock().map(|v| v.clone()).unwrap_or_default();
+    assert_eq!(names, ["persona-gestor-0"]);
+}
