@@ -4,3 +4,4 @@ pub use persona_gestor_model as model;
 pub use persona_gestor_motion as motion;
 
 pub mod mannequin;
+pub mod corpus;

@@ -272,9 +272,18 @@ impl Bvh {
         if !self.skeleton.is_empty() {
             write_joint(&mut out, &self.skeleton, &children, 0, 0);
         }
+        // The hierarchy is written depth-first, so the channel values must follow that order
+        // too, whatever order the skeleton keeps its joints in.
+        let mut starts = Vec::with_capacity(self.skeleton.len());
+        let mut at = 0;
+        for j in &self.skeleton.joints {
+            starts.push(at);
+            at += j.channels.len();
+        }
+        let order: Vec<(usize, usize)> = self.skeleton.depth_first().into_iter().map(|j| (starts[j], self.skeleton.joints[j].channels.len())).collect();
         let _ = writeln!(out, "MOTION\nFrames: {}\nFrame Time: {:.*}", self.frames.len(), self.decimals.max(7), self.frame_time);
         for row in &self.frames {
-            let line: Vec<String> = row.iter().map(|v| format!("{:.*}", self.decimals, v)).collect();
+            let line: Vec<String> = order.iter().flat_map(|&(s, n)| row[s..s + n].iter()).map(|v| format!("{:.*}", self.decimals, v)).collect();
             out.push_str(&line.join(" "));
             out.push('\n');
         }

@@ -82,10 +82,14 @@ pub fn gaussian_smooth(x: &[f64], sigma: f64) -> Vec<f64> {
     (0..n).map(|t| (-r..=r).zip(&k).map(|(o, w)| w * at(t + o)).sum::<f64>() / ks).collect()
 }
 
-/// Motion beats in seconds: local minima of the Gaussian-smoothed (σ = 5 frames) kinetic
-/// velocity.
+/// Smoothing of the kinetic velocity before its minima are taken, in seconds: the reference
+/// `gaussian_filter(v, 5)` ran on AIST++'s 60 fps, i.e. σ = 5/60 s. Keeping it in seconds makes
+/// the beats independent of the clip's frame rate (σ = 5 frames at 20 fps would blur 0.25 s).
+pub const MOTION_BEAT_SIGMA_SECONDS: f64 = 5.0 / 60.0;
+
+/// Motion beats in seconds: local minima of the Gaussian-smoothed kinetic velocity.
 pub fn motion_beats(pos: &[Vec<Vec3>], fps: f64) -> Vec<f64> {
-    let v = gaussian_smooth(&kinetic_velocity(pos), 5.0);
+    let v = gaussian_smooth(&kinetic_velocity(pos), MOTION_BEAT_SIGMA_SECONDS * fps);
     (1..v.len().saturating_sub(1)).filter(|&t| v[t] < v[t - 1] && v[t] < v[t + 1]).map(|t| t as f64 / fps).collect()
 }
 

@@ -140,6 +140,18 @@ impl Skeleton {
         if hi >= lo { hi - lo } else { 0.0 }
     }
 
+    /// Joint indices in depth-first order (a BVH file's order).
+    pub fn depth_first(&self) -> Vec<usize> {
+        let children = self.children();
+        let mut order = Vec::with_capacity(self.joints.len());
+        let mut stack: Vec<usize> = (0..self.joints.len()).filter(|&i| self.joints[i].parent.is_none()).rev().collect();
+        while let Some(i) = stack.pop() {
+            order.push(i);
+            stack.extend(children[i].iter().rev());
+        }
+        order
+    }
+
     /// Children of each joint.
     pub fn children(&self) -> Vec<Vec<usize>> {
         let mut c = vec![Vec::new(); self.joints.len()];
@@ -190,6 +202,8 @@ impl Skeleton {
         let neck = b.joint("Neck", s3, [0.0, 0.10, 0.01]);
         let head = b.joint("Head", neck, [0.0, 0.09, 0.02]);
         b.end(head, [0.0, 0.18, 0.0]);
+        // Joints are added depth-first (arms under Spine3, then legs under Hips), the order a
+        // BVH file lists them in, so a written and re-read skeleton keeps its joint indices.
         for (side, sx) in [("Left", 1.0), ("Right", -1.0)] {
             let sh = b.joint(&format!("{side}Shoulder"), s3, [sx * 0.04, 0.07, 0.0]);
             let arm = b.joint(&format!("{side}Arm"), sh, [sx * 0.14, 0.0, 0.0]);
@@ -209,6 +223,8 @@ impl Skeleton {
             } else {
                 b.end(hand, [sx * 0.18, 0.0, 0.0]);
             }
+        }
+        for (side, sx) in [("Left", 1.0), ("Right", -1.0)] {
             let up = b.joint(&format!("{side}UpLeg"), hips, [sx * 0.09, -0.05, 0.0]);
             let leg = b.joint(&format!("{side}Leg"), up, [0.0, -0.42, 0.0]);
             let foot = b.joint(&format!("{side}Foot"), leg, [0.0, -0.41, -0.02]);
@@ -252,6 +268,7 @@ mod tests {
     fn canonical_rest_pose_is_humanoid() {
         let s = Skeleton::canonical_humanoid(true);
         assert_eq!(s.len(), 23 + 2 * 15);
+        assert_eq!(s.depth_first(), (0..s.len()).collect::<Vec<_>>(), "canonical joints are depth-first");
         let w = s.forward_kinematics(&s.rest_pose());
         let head = w.positions[s.index("Head").unwrap()];
         let toe = w.positions[s.index("LeftToeBase").unwrap()];

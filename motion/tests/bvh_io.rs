@@ -97,3 +97,27 @@ fn malformed_input_is_a_typed_error_with_a_line() {
         let _ = Bvh::parse(&GOOD[..cut]);
     }
 }
+
+#[test]
+fn skeletons_in_any_joint_order_write_consistent_files() {
+    use persona_gestor_motion::Quat;
+    // Put the legs before the spine: parents still precede children, but not depth-first.
+    let c = Skeleton::canonical_humanoid(false);
+    let legs: Vec<usize> = (0..c.len()).filter(|&i| c.joints[i].name.contains("Leg") || c.joints[i].name.contains("Foot") || c.joints[i].name.contains("Toe")).collect();
+    let order: Vec<usize> = std::iter::once(0).chain(legs.iter().copied()).chain((1..c.len()).filter(|i| !legs.contains(i))).collect();
+    let new_index = |old: usize| order.iter().position(|&o| o == old).expect("in order");
+    let joints = order.iter().map(|&o| { let mut j = c.joints[o].clone(); j.parent = j.parent.map(new_index); j }).collect();
+    let s = Skeleton { joints };
+    let mut pose = s.rest_pose();
+    for (i, q) in pose.rotations.iter_mut().enumerate() {
+        *q = Quat::about(i % 3, 0.1 * i as f64);
+    }
+    let back = Bvh::parse(&Bvh::from_poses(s.clone(), &[pose.clone()], 0.05).to_text()).expect("parse");
+    let (w0, w1) = (s.forward_kinematics(&pose), back.skeleton.forward_kinematics(&back.pose(0)));
+    for (i, j) in s.joints.iter().enumerate() {
+        let k = back.skeleton.index(&j.name).expect("joint kept");
+        for a in 0..3 {
+            assert!((w0.positions[i][a] - w1.positions[k][a]).abs() < 1e-6, "{}", j.name);
+        }
+    }
+}

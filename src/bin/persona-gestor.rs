@@ -60,6 +60,21 @@ enum Command {
         #[arg(long)]
         pipeline: Option<PathBuf>,
     },
+    /// Generate the synthetic persona corpus (espeak-ng speech + procedural gestures, BEAT layout).
+    Corpus {
+        /// Output folder.
+        #[arg(long)]
+        out: PathBuf,
+        /// A text file of sentences, one per line (default: the built-in training bank).
+        #[arg(long)]
+        sentences: Option<PathBuf>,
+        /// Use only the first N sentences.
+        #[arg(long)]
+        limit: Option<usize>,
+        /// Base seed.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
     /// Write the procedural mannequin (the default character) as a skinned `.glb`.
     Mannequin {
         /// Output file.
@@ -132,6 +147,25 @@ fn run(cli: Cli) -> Result<(), ModelError> {
                 Some(p) if p.extension().is_some_and(|e| e.eq_ignore_ascii_case("bvh")) => write_bvh(&clip, pipeline.as_deref(), &p),
                 other => write_csv(&clip, other.as_deref()),
             }
+        }
+        Command::Corpus { out, sentences, limit, seed } => {
+            let mut lines: Vec<String> = match sentences {
+                Some(p) => std::fs::read_to_string(&p)
+                    .map_err(|source| ModelError::Io { path: p.clone(), source })?
+                    .lines()
+                    .map(str::trim)
+                    .filter(|l| !l.is_empty())
+                    .map(str::to_owned)
+                    .collect(),
+                None => persona_gestor::corpus::TEXT_BANK.iter().map(|s| (*s).to_owned()).collect(),
+            };
+            if let Some(n) = limit {
+                lines.truncate(n);
+            }
+            let start = std::time::Instant::now();
+            let takes = persona_gestor::corpus::write_corpus(&persona_gestor::corpus::CorpusSpec { out: out.clone(), sentences: lines, seed })?;
+            log::info!("wrote {} takes under {} in {:.1} s", takes.len(), out.display(), start.elapsed().as_secs_f64());
+            Ok(())
         }
         Command::Mannequin { out, no_fingers } => {
             if let Some(dir) = out.parent() {

@@ -1,0 +1,82 @@
+//! The synthetic persona corpus: espeak-ng speech for several personas, paired with motion
+//! from a procedural gesture teacher, written in BEAT's layout so one reader serves both.
+
+pub mod personas;
+pub mod teacher;
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use persona_gestor_model::ModelError;
+use persona_gestor_model::audio::load_wav;
+use persona_gestor_motion::Bvh;
+
+pub use personas::{PERSONAS, Persona, TEXT_BANK};
+
+/// What to generate.
+#[derive(Debug, Clone)]
+pub struct CorpusSpec {
+    /// Output folder.
+    pub out: PathBuf,
+    /// Sentences; each persona speaks each one.
+    pub sentences: Vec<String>,
+    /// Base seed.
+    pub seed: u64,
+}
+
+/// One written take.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CorpusTake {
+    /// The WAV file.
+    pub wav: PathBuf,
+    /// The BVH file.
+    pub bvh: PathBuf,
+    /// Persona name.
+    pub persona: String,
+}
+
+/// Speaks `text` with espeak-ng into `wav`.
+pub fn speak(persona: &Persona, text: &str, wav: &Path) -> Result<(), ModelError> {
+    let status = Command::new("espeak-ng")
+        .args(["-v", persona.voice, "-p", &persona.pitch.to_string(), "-s", &persona.rate.to_string(), "-w"])
+        .arg(wav)
+        .arg(text)
+        .status()
+        .map_err(|e| ModelError::InvalidConfig(format!("espeak-ng could not run ({e}); install it with `apt-get install espeak-ng`")))?;
+    if status.success() { Ok(()) } else { Err(ModelError::InvalidConfig(format!("espeak-ng failed on {text:?}"))) }
+}
+
+/// Writes the corpus: `<out>/<k>/<k>_<persona>_0_<i>_<i>.{wav,bvh}` and `<out>/metadata.csv`
+/// (`file,persona`). Deterministic for a given spec.
+pub fn write_corpus(spec: &CorpusSpec) -> Result<Vec<CorpusTake>, ModelError> {
+    let io = |path: &Path| {
+        let path = path.to_owned();
+        move |source| ModelError::Io { path: path.clone(), source }
+    };
+    std::fs::create_dir_all(&spec.out).map_err(io(&spec.out))?;
+    let mut takes = Vec::new();
+    for (k, persona) in PERSONAS.iter().enumerate() {
+        let dir = spec.out.join((k + 1).to_string());
+        std::fs::create_dir_all(&dir).map_err(io(&dir))?;
+        for (i, text) in spec.sentences.iter().enumerate() {
+            let stem = format!("{}_{}_0_{}_{}", k + 1, persona.name, i + 1, i + 1);
+            let wav = dir.join(format!("{stem}.wav"));
+            let bvh = dir.join(format!("{stem}.bvh"));
+            speak(persona, text, &wav)?;
+            let wave = load_wav(&wav)?;
+            let seed = spec.seed ^ ((k as u64) << 32) ^ (i as u64).wrapping_mul(0x9E37_79B9);
+            let (skeleton, poses) = teacher::teach(wave.samples(), persona, seed);
+            Bvh::from_poses(skeleton, &poses, 1.0 / teacher::TEACHER_FPS).save(&bvh).map_err(io(&bvh))?;
+            takes.push(CorpusTake { wav, bvh, persona: persona.name.to_owned() });
+        }
+    }
+    let meta = spec.out.join("metadata.csv");
+    let mut f = std::fs::File::create(&meta).map_err(io(&meta))?;
+    writeln!(f, "file,persona").map_err(io(&meta))?;
+    for t in &takes {
+        let rel = t.wav.strip_prefix(&spec.out).unwrap_or(&t.wav);
+        writeln!(f, "{},{}", rel.display(), t.persona).map_err(io(&meta))?;
+    }
+    Ok(takes)
+}
