@@ -5,3 +5,5 @@ pub use persona_gestor_motion as motion;
 
 pub mod mannequin;
 pub mod corpus;
+pub mod plot;
+pub mod train;

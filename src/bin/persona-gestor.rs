@@ -75,6 +75,58 @@ enum Command {
         #[arg(long, default_value_t = 0)]
         seed: u64,
     },
+    /// Train the paper variant on a paired WAV + BVH folder (the corpus, BEAT, ZEGGS, Trinity).
+    Train {
+        /// Dataset root.
+        #[arg(long)]
+        data: PathBuf,
+        /// Checkpoint to write (`<name>.safetensors`; config, pipeline, optimiser state, training
+        /// state and loss plot go beside it).
+        #[arg(long)]
+        out: PathBuf,
+        /// Network preset.
+        #[arg(long, default_value = "small")]
+        preset: String,
+        /// HF WavLM folder (for WavLM presets).
+        #[arg(long)]
+        wavlm: Option<PathBuf>,
+        /// Window length in seconds (≤ 20).
+        #[arg(long, default_value_t = 6.0)]
+        window: f64,
+        /// Windows per step.
+        #[arg(long, default_value_t = 8)]
+        batch: usize,
+        /// Peak learning rate (AdamW).
+        #[arg(long, default_value_t = 2e-4)]
+        lr: f64,
+        /// Linear warm-up steps.
+        #[arg(long, default_value_t = 200)]
+        warmup: usize,
+        /// Gradient-norm clip.
+        #[arg(long, default_value_t = 0.5)]
+        clip: f32,
+        /// Total optimiser steps.
+        #[arg(long, default_value_t = 10_000)]
+        steps: usize,
+        /// Stop this run after so many minutes (checkpoint saved; `--resume` continues).
+        #[arg(long)]
+        minutes: Option<f64>,
+        /// Save every N steps.
+        #[arg(long, default_value_t = 200)]
+        save_every: usize,
+        /// Append mirrored takes.
+        #[arg(long)]
+        mirror: bool,
+        /// Continue from `--out`.
+        #[arg(long)]
+        resume: bool,
+        /// Seed.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Backend (`flex`, or `wgpu` with that feature).
+        #[arg(long, default_value = "flex")]
+        device: String,
+    },
     /// Write the procedural mannequin (the default character) as a skinned `.glb`.
     Mannequin {
         /// Output file.
@@ -165,6 +217,19 @@ fn run(cli: Cli) -> Result<(), ModelError> {
             let start = std::time::Instant::now();
             let takes = persona_gestor::corpus::write_corpus(&persona_gestor::corpus::CorpusSpec { out: out.clone(), sentences: lines, seed })?;
             log::info!("wrote {} takes under {} in {:.1} s", takes.len(), out.display(), start.elapsed().as_secs_f64());
+            Ok(())
+        }
+        Command::Train { data, out, preset, wavlm, window, batch, lr, warmup, clip, steps, minutes, save_every, mirror, resume, seed, device: dev } => {
+            let device = persona_gestor::model::backend::device_by_name(&dev)?;
+            let opts = persona_gestor::train::TrainOptions { data, out: out.clone(), preset, wavlm, window, batch, lr, warmup, clip, steps, minutes, save_every: save_every.max(1), mirror, resume, seed };
+            let state = persona_gestor::train::train(&opts, &device)?;
+            log::info!(
+                "{}: {} steps, {:.1} min in all, last loss {:.4}",
+                out.display(),
+                state.step,
+                state.seconds / 60.0,
+                state.losses.last().map_or(f32::NAN, |l| l.1)
+            );
             Ok(())
         }
         Command::Mannequin { out, no_fingers } => {

@@ -109,6 +109,12 @@ impl PersonaGestorConfig {
         }
     }
 
+    /// The bundled demo checkpoint's size: small enough to ship (≈ 4 M parameters, ≈ 16 MB in
+    /// f32) and to run many NPCs on a CPU: 80-band log-mel, audio width 64, width 160, 4 blocks.
+    pub fn demo(motion_channels: usize) -> Self {
+        Self { audio_dim: 64, hidden: 160, blocks: 4, heads: 4, ..Self::small(motion_channels) }
+    }
+
     /// A very small network for tests and smoke runs.
     pub fn tiny(motion_channels: usize) -> Self {
         Self {
@@ -124,13 +130,14 @@ impl PersonaGestorConfig {
         }
     }
 
-    /// Preset by name: `paper`, `small` or `tiny`.
+    /// Preset by name: `paper`, `small`, `demo` or `tiny`.
     pub fn preset(name: &str, motion_channels: usize) -> Result<Self> {
         match name {
             "paper" => Ok(Self::paper(motion_channels)),
             "small" => Ok(Self::small(motion_channels)),
+            "demo" => Ok(Self::demo(motion_channels)),
             "tiny" => Ok(Self::tiny(motion_channels)),
-            other => Err(ModelError::InvalidConfig(format!("unknown preset `{other}` (paper, small, tiny)"))),
+            other => Err(ModelError::InvalidConfig(format!("unknown preset `{other}` (paper, small, demo, tiny)"))),
         }
     }
 

@@ -1,0 +1,248 @@
+//! Training the paper variant on a paired speech + motion folder (our corpus, or a BEAT,
+//! ZEGGS or Trinity folder): burn autodiff, random windows of at most 20 s, AdamW with linear
+//! warm-up and gradient clipping, checkpoints that carry config, motion pipeline and optimiser
+//! state, resume, a progress bar with loss and speed, and a loss-curve plot.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use burn::optim::{AdamWConfig, GradientsParams};
+use burn::optim::grad_clipping::GradientClippingConfig;
+use burn::tensor::{Device, Tensor, TensorData};
+use persona_gestor_model::audio::{MODEL_SAMPLE_RATE, Waveform, load_wav};
+use persona_gestor_model::extractor::LocalExtractor;
+use persona_gestor_model::net::{PersonaGestorConfig, PersonaGestorNet};
+use persona_gestor_model::noise::{NoiseSource, SeededNoise, Xoshiro};
+use persona_gestor_model::ModelError;
+use persona_gestor_motion::dataset::scan_dataset;
+use persona_gestor_motion::{Bvh, MotionPipeline, PipelineConfig};
+use serde::{Deserialize, Serialize};
+
+use crate::plot::{Series, line_chart};
+
+/// Training options.
+#[derive(Debug, Clone)]
+pub struct TrainOptions {
+    /// Dataset root.
+    pub data: PathBuf,
+    /// Checkpoint path (`<name>.safetensors`; `.json`, `.pipeline.json`, `.optim`, `.state.json`
+    /// and `.loss.svg` are written beside it).
+    pub out: PathBuf,
+    /// Network preset (`small`, `tiny`, `paper`).
+    pub preset: String,
+    /// HF WavLM folder, for presets that use WavLM.
+    pub wavlm: Option<PathBuf>,
+    /// Window length, seconds (at most 20).
+    pub window: f64,
+    /// Windows per step.
+    pub batch: usize,
+    /// Peak learning rate.
+    pub lr: f64,
+    /// Warm-up steps (from 8e-5 × lr).
+    pub warmup: usize,
+    /// Gradient-norm clip.
+    pub clip: f32,
+    /// Stop after this many optimiser steps in total.
+    pub steps: usize,
+    /// Or after this many minutes of this run.
+    pub minutes: Option<f64>,
+    /// Save every this many steps.
+    pub save_every: usize,
+    /// Append mirrored takes.
+    pub mirror: bool,
+    /// Continue from the checkpoint at `out`.
+    pub resume: bool,
+    /// Seed of windows, steps and noise.
+    pub seed: u64,
+}
+
+/// What survives between runs besides weights and optimiser.
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+pub struct TrainState {
+    /// Optimiser steps done.
+    pub step: usize,
+    /// (step, mean loss) every log interval.
+    pub losses: Vec<(usize, f32)>,
+    /// Wall seconds spent over all runs.
+    pub seconds: f64,
+}
+
+struct Take {
+    /// Scaled features [frames, dim].
+    features: Vec<f32>,
+    frames: usize,
+    /// 16 kHz audio.
+    audio: Vec<f32>,
+}
+
+fn with_ext(p: &Path, ext: &str) -> PathBuf {
+    p.with_extension(ext)
+}
+
+fn bad(msg: String) -> ModelError {
+    ModelError::InvalidInput(msg)
+}
+
+/// Loads every pair, fits (or reuses) the motion pipeline and returns features with audio.
+fn load_data(opts: &TrainOptions, pipeline: Option<MotionPipeline>) -> Result<(MotionPipeline, Vec<Take>), ModelError> {
+    let ds = scan_dataset(&opts.data).map_err(|e| bad(e.to_string()))?;
+    if !ds.unpaired.is_empty() {
+        log::warn!("{} files without a partner are skipped", ds.unpaired.len());
+    }
+    let mut bvhs = Vec::new();
+    let mut waves = Vec::new();
+    for t in &ds.takes {
+        match (Bvh::load(&t.bvh), load_wav(&t.wav)) {
+            (Ok(b), Ok(w)) => {
+                bvhs.push(b);
+                waves.push(w);
+            }
+            (Err(e), _) => log::warn!("skipping {}: {e}", t.bvh.display()),
+            (_, Err(e)) => log::warn!("skipping {}: {e}", t.wav.display()),
+        }
+    }
+    if bvhs.is_empty() {
+        return Err(bad(format!("no usable take under {}", opts.data.display())));
+    }
+    let pipeline = match pipeline {
+        Some(p) => p,
+        None => {
+            let refs: Vec<&Bvh> = bvhs.iter().collect();
+            MotionPipeline::fit(PipelineConfig { mirror: opts.mirror, ..PipelineConfig::default() }, &refs).map_err(|e| bad(e.to_string()))?
+        }
+    };
+    let mut takes = Vec::new();
+    for (b, w) in bvhs.iter().zip(&waves) {
+        for clip in pipeline.transform(b).map_err(|e| bad(e.to_string()))? {
+            // Align: as many frames as both the motion and the audio cover.
+            let audio_frames = (w.seconds() * pipeline.config.fps).floor() as usize;
+            let frames = clip.frames.min(audio_frames);
+            if frames < 4 {
+                continue;
+            }
+            takes.push(Take { features: clip.data[..frames * pipeline.dim()].to_vec(), frames, audio: w.samples().to_vec() });
+        }
+    }
+    Ok((pipeline, takes))
+}
+
+fn lr_at(step: usize, opts: &TrainOptions) -> f64 {
+    if opts.warmup == 0 || step >= opts.warmup {
+        return opts.lr;
+    }
+    let f = 8e-5 + (1.0 - 8e-5) * step as f64 / opts.warmup as f64;
+    opts.lr * f
+}
+
+/// Runs (or resumes) training. Returns the final state.
+pub fn train(opts: &TrainOptions, device: &Device) -> Result<TrainState, ModelError> {
+    let ad = device.clone().autodiff();
+    ad.seed(opts.seed);
+    let pipe_path = with_ext(&opts.out, "pipeline.json");
+    let state_path = with_ext(&opts.out, "state.json");
+    let optim_path = with_ext(&opts.out, "optim");
+    let (mut net, mut state, pipeline) = if opts.resume {
+        let net = PersonaGestorNet::load(&opts.out, &ad)?;
+        let text = std::fs::read_to_string(&state_path).map_err(|source| ModelError::Io { path: state_path.clone(), source })?;
+        let state: TrainState = serde_json::from_str(&text).map_err(|e| ModelError::BadFile { path: state_path.clone(), reason: e.to_string() })?;
+        let pipeline = MotionPipeline::load(&pipe_path).map_err(|e| bad(e.to_string()))?;
+        (Some(net), state, Some(pipeline))
+    } else {
+        (None, TrainState::default(), None)
+    };
+    let (pipeline, takes) = load_data(opts, pipeline)?;
+    log::info!("{} windows-worth of takes ({} s of motion), {} feature channels", takes.len(), takes.iter().map(|t| t.frames).sum::<usize>() as f64 / pipeline.config.fps, pipeline.dim());
+    let net_ref = match net.take() {
+        Some(n) => n,
+        None => PersonaGestorNet::new(PersonaGestorConfig::preset(&opts.preset, pipeline.dim())?, &ad)?,
+    };
+    let mut net = net_ref;
+    if net.config().motion_channels != pipeline.dim() {
+        return Err(bad(format!("checkpoint has {} channels, the data {}", net.config().motion_channels, pipeline.dim())));
+    }
+    if let Some(dir) = opts.out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).map_err(|source| ModelError::Io { path: dir.to_owned(), source })?;
+    }
+    pipeline.save(&pipe_path).map_err(|e| bad(e.to_string()))?;
+    let extractor = LocalExtractor::from_config(&net.config().local, opts.wavlm.as_deref(), device)?;
+    let schedule = net.schedule();
+    let mut optim = AdamWConfig::new().with_weight_decay(0.01).with_grad_clipping(Some(GradientClippingConfig::Norm(opts.clip))).init();
+    if opts.resume && optim_path.exists() {
+        optim = optim.load(&optim_path).map_err(|e| ModelError::BadFile { path: optim_path.clone(), reason: format!("{e:?}") })?;
+    }
+    let fps = pipeline.config.fps;
+    let window = ((opts.window.min(20.0) * fps).round() as usize).max(4);
+    let spf = (f64::from(MODEL_SAMPLE_RATE) / fps).round() as usize;
+    let d = pipeline.dim();
+    let mut rng = Xoshiro::new(opts.seed ^ (state.step as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15));
+    let started = Instant::now();
+    let bar = indicatif::ProgressBar::new(opts.steps as u64);
+    bar.set_position(state.step as u64);
+    bar.set_style(indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} steps {msg}").unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()));
+    let (mut acc, mut acc_n) = (0.0f32, 0usize);
+    let log_every = 10;
+    while state.step < opts.steps {
+        if opts.minutes.is_some_and(|m| started.elapsed().as_secs_f64() > m * 60.0) {
+            break;
+        }
+        // A batch of random windows (whole takes when shorter), each with its audio.
+        let mut items = Vec::with_capacity(opts.batch);
+        let mut x0 = vec![0.0f32; opts.batch * window * d];
+        let mut lengths = Vec::with_capacity(opts.batch);
+        for b in 0..opts.batch {
+            let take = &takes[rng.below(takes.len())];
+            let len = take.frames.min(window);
+            let start = rng.below(take.frames - len + 1);
+            x0[b * window * d..(b * window + len) * d].copy_from_slice(&take.features[start * d..(start + len) * d]);
+            let a0 = (start * spf).min(take.audio.len());
+            let a1 = ((start + len) * spf).min(take.audio.len());
+            let wave = Waveform::from_samples_16k(take.audio[a0..a1].to_vec())?;
+            let tokens = extractor.tokens(&wave, device)?;
+            items.push((Tensor::from_data(tokens.into_data(), &ad), len));
+            lengths.push(len);
+        }
+        let max = *lengths.iter().max().unwrap_or(&window);
+        let x0 = Tensor::<3>::from_data(TensorData::new(x0, [opts.batch, window, d]), &ad).narrow(1, 0, max);
+        let cond = net.condition(items)?;
+        let steps: Vec<usize> = (0..opts.batch).map(|_| rng.below(schedule.len())).collect();
+        let seeds: Vec<u64> = (0..opts.batch).map(|_| rng.next_u64()).collect();
+        let noise = SeededNoise::new(&seeds, &lengths).normal([opts.batch, max, d], &ad);
+        let loss = net.loss(x0, &cond, &steps, noise, &schedule)?;
+        let value = loss.clone().into_scalar::<f32>();
+        if !value.is_finite() {
+            return Err(bad(format!("loss became {value} at step {}", state.step)));
+        }
+        let grads = GradientsParams::from_grads(loss.backward(), &net);
+        net = optim.step(lr_at(state.step, opts), net, grads);
+        state.step += 1;
+        acc += value;
+        acc_n += 1;
+        if state.step % log_every == 0 {
+            state.losses.push((state.step, acc / acc_n as f32));
+            let rate = acc_n as f64 / started.elapsed().as_secs_f64().max(1e-9);
+            bar.set_message(format!("loss {:.4}, {:.2} steps/s", acc / acc_n as f32, rate.min(1e6)));
+            (acc, acc_n) = (0.0, 0);
+        }
+        bar.set_position(state.step as u64);
+        if state.step % opts.save_every == 0 {
+            save(&net, &optim, &mut state, started, opts)?;
+        }
+    }
+    bar.finish();
+    save(&net, &optim, &mut state, started, opts)?;
+    Ok(state)
+}
+
+fn save(net: &PersonaGestorNet, optim: &burn::optim::ModuleOptimizer, state: &mut TrainState, started: Instant, opts: &TrainOptions) -> Result<(), ModelError> {
+    net.save(&opts.out)?;
+    let optim_path = with_ext(&opts.out, "optim");
+    optim.save(&optim_path).map_err(|e| ModelError::BadFile { path: optim_path, reason: format!("{e:?}") })?;
+    let mut s = state.clone();
+    s.seconds += started.elapsed().as_secs_f64();
+    let state_path = with_ext(&opts.out, "state.json");
+    let json = serde_json::to_string(&s).map_err(|e| ModelError::InvalidConfig(e.to_string()))?;
+    std::fs::write(&state_path, json).map_err(|source| ModelError::Io { path: state_path, source })?;
+    let svg = line_chart("Training loss (epsilon MSE)", "step", "loss", &[Series { label: "train".into(), points: s.losses.iter().map(|&(x, y)| (x as f64, f64::from(y))).collect() }], true);
+    let svg_path = with_ext(&opts.out, "loss.svg");
+    std::fs::write(&svg_path, svg).map_err(|source| ModelError::Io { path: svg_path, source })
+}
