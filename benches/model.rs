@@ -99,7 +99,7 @@ fn main() {
         });
         rows.push((format!("small: audio condition (log-mel + style + downsampler), {seconds} s"), cond_t * 1e3,
             format!("{:.2} GFLOP", cfg.flops_condition(frames, LogMel::num_tokens(wave.samples().len())) / 1e9)));
-        let opts = SamplerOptions { kind: SamplerKind::Ddim { steps: 20, eta: 0.0, grid: Default::default() } };
+        let opts = SamplerOptions::new(SamplerKind::Ddim { steps: 20, eta: 0.0, grid: Default::default() });
         let full = time(reps.min(3), || {
             black_box(model.generate_batch(&[(&wave, 1)], opts, &mut |_| ControlFlow::Continue(())).expect("clip"));
         });

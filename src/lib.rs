@@ -5,5 +5,6 @@ pub use persona_gestor_motion as motion;
 
 pub mod mannequin;
 pub mod corpus;
+pub mod eval;
 pub mod plot;
 pub mod train;

@@ -13,14 +13,32 @@ use crate::error::{ModelError, Result};
 use crate::extractor::LocalExtractor;
 use crate::net::{Condition, PersonaGestorNet};
 use crate::noise::{NoiseSource, SeededNoise};
-use crate::sampler::{Denoiser, SamplerKind, StepEvent, sample};
+use crate::sampler::{Denoiser, SamplerKind, StepEvent, sample_clipped};
 use crate::schedule::NoiseSchedule;
 
 /// Sampler settings of one generation call.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct SamplerOptions {
     /// DDPM or strided DDIM.
     pub kind: SamplerKind,
+    /// Clamp x̂₀ to ±this at every step (standardised features); `None` samples unclipped.
+    pub clip_denoised: Option<f64>,
+}
+
+impl Default for SamplerOptions {
+    fn default() -> Self {
+        Self { kind: SamplerKind::default(), clip_denoised: Some(DEFAULT_CLIP) }
+    }
+}
+
+/// Default x̂₀ clamp: standardised features beyond ±6 σ do not occur in motion data.
+pub const DEFAULT_CLIP: f64 = 6.0;
+
+impl SamplerOptions {
+    /// These sampler settings with the default clamp.
+    pub fn new(kind: SamplerKind) -> Self {
+        Self { kind, ..Self::default() }
+    }
 }
 
 /// Normalised gesture features of one utterance, row-major [frames, channels].
@@ -149,7 +167,7 @@ impl GestureModel {
         let step_seeds: Vec<u64> = seeds.iter().map(|s| s ^ 0x5DEE_CE66_D1CE_5EED).collect();
         let mut noise = SeededNoise::new(&step_seeds, &cond.lengths);
         let denoiser = Conditioned { net: &self.net, cond: &cond };
-        let x0 = sample(&denoiser, &self.schedule, options.kind, x_t, &mut noise, on_step)?;
+        let x0 = sample_clipped(&denoiser, &self.schedule, options.kind, x_t, &mut noise, options.clip_denoised, on_step)?;
         let data = x0
             .into_data()
             .convert::<f32>()

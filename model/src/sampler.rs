@@ -63,7 +63,8 @@ pub struct StepEvent<'a> {
     pub state: &'a Tensor<3>,
 }
 
-/// Runs the sampler from `x_t` (the starting noise) down to a clean sample.
+/// Runs the sampler from `x_t` (the starting noise) down to a clean sample, without clipping
+/// (the released setting); see [`sample_clipped`].
 ///
 /// `on_step` is called after every update; returning `ControlFlow::Break(())` cancels between
 /// steps with [`ModelError::Cancelled`].
@@ -73,6 +74,24 @@ pub fn sample(
     kind: SamplerKind,
     x_t: Tensor<3>,
     noise: &mut dyn NoiseSource,
+    on_step: &mut dyn FnMut(&StepEvent<'_>) -> ControlFlow<()>,
+) -> Result<Tensor<3>> {
+    sample_clipped(denoiser, schedule, kind, x_t, noise, None, on_step)
+}
+
+/// [`sample`] with x̂₀ clamped to ±`clip` at every step (and ε̂ made consistent with it).
+///
+/// On the LDM schedule ᾱ₉₉₉ ≈ 4.9e-13, so x̂₀ at t = 999 is ε̂'s error magnified about 1.4e6
+/// times; a few-step DDIM carries that straight into the sample. Standardised gesture features
+/// never exceed a few units, so clamping x̂₀ keeps strided sampling stable.
+#[allow(clippy::too_many_arguments)]
+pub fn sample_clipped(
+    denoiser: &dyn Denoiser,
+    schedule: &NoiseSchedule,
+    kind: SamplerKind,
+    x_t: Tensor<3>,
+    noise: &mut dyn NoiseSource,
+    clip: Option<f64>,
     on_step: &mut dyn FnMut(&StepEvent<'_>) -> ControlFlow<()>,
 ) -> Result<Tensor<3>> {
     let n = schedule.len();
@@ -93,6 +112,15 @@ pub fn sample(
             )));
         }
         let abar_t = schedule.alphas_cumprod[t];
+        let eps = match clip {
+            // Clamp x̂₀ and re-derive ε̂ from it, then take the step below with the same formulas.
+            Some(c) => {
+                let (sa, sb) = (abar_t.sqrt(), (1.0 - abar_t).sqrt());
+                let x0 = ((x.clone() - eps * (sb as f32)) * ((1.0 / sa) as f32)).clamp(-c as f32, c as f32);
+                (x.clone() - x0 * (sa as f32)) * ((1.0 / sb) as f32)
+            }
+            None => eps,
+        };
         // Every update is written as c_x·x + c_e·ε̂ + σ·z with coefficients formed in f64, which
         // avoids the huge intermediate x̂₀ (≈1e6 at t = 999 on the LDM schedule) in f32.
         let (c_x, c_e, sigma) = match kind {

@@ -140,3 +140,25 @@ fn cancellation_stops_between_steps() {
     assert!(matches!(res, Err(persona_gestor_model::ModelError::Cancelled)));
     assert_eq!(seen, 3);
 }
+
+#[test]
+fn clipping_bounds_the_denoised_estimate() {
+    use persona_gestor_model::sampler::sample_clipped;
+    // A poor denoiser (ε̂ = 0) on the LDM schedule: unclipped, two DDIM steps land near
+    // x_T/√ᾱ₉₉₉ ≈ 1e6; clipped at ±6 the sample stays within ±6.
+    struct Zero;
+    impl Denoiser for Zero {
+        fn predict_eps(&self, x: Tensor<3>, _t: usize) -> Result<Tensor<3>> {
+            Ok(x.zeros_like())
+        }
+    }
+    let device = common::device();
+    let schedule = NoiseSchedule::new(BetaSchedule::LDM, 1000);
+    let x = Tensor::<3>::from_data(TensorData::new(vec![0.5f32; 12], [1, 4, 3]), &device);
+    let kind = SamplerKind::Ddim { steps: 2, eta: 0.0, grid: TimestepGrid::Trailing };
+    let raw = sample(&Zero, &schedule, kind, x.clone(), &mut ReplayNoise::new(vec![]), &mut |_| ControlFlow::Continue(())).expect("raw");
+    let clipped = sample_clipped(&Zero, &schedule, kind, x, &mut ReplayNoise::new(vec![]), Some(6.0), &mut |_| ControlFlow::Continue(())).expect("clipped");
+    let max = |t: &Tensor<3>| common::values(t).iter().fold(0.0f32, |m, v| m.max(v.abs()));
+    assert!(max(&raw) > 1e5, "{}", max(&raw));
+    assert!(max(&clipped) <= 6.0 + 1e-3, "{}", max(&clipped));
+}

@@ -108,7 +108,7 @@ fn frame_count_is_round_seconds_times_fps() {
 }
 
 fn fast() -> SamplerOptions {
-    SamplerOptions { kind: SamplerKind::Ddim { steps: 4, eta: 0.5, grid: TimestepGrid::Trailing } }
+    SamplerOptions::new(SamplerKind::Ddim { steps: 4, eta: 0.5, grid: TimestepGrid::Trailing })
 }
 
 #[test]

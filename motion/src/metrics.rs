@@ -39,14 +39,43 @@ fn sqrt_psd(m: &DMatrix<f64>) -> DMatrix<f64> {
     &eig.eigenvectors * DMatrix::from_diagonal(&vals) * eig.eigenvectors.transpose()
 }
 
+/// Centred samples as a matrix [n, d] scaled by 1/√(n − 1), so that Σ = XᵀX.
+fn centred(x: &[Vec<f64>]) -> Result<(DVector<f64>, DMatrix<f64>), MotionError> {
+    let n = x.len();
+    let d = x.first().map_or(0, Vec::len);
+    if n < 2 || d == 0 || x.iter().any(|r| r.len() != d) {
+        return Err(MotionError::Shape(format!("need ≥ 2 samples of one dimension, got {n}")));
+    }
+    let m = DMatrix::from_fn(n, d, |i, j| x[i][j]);
+    let mean = m.row_mean().transpose();
+    let s = 1.0 / (n as f64 - 1.0).sqrt();
+    Ok((mean.clone(), DMatrix::from_fn(n, d, |i, j| (m[(i, j)] - mean[j]) * s)))
+}
+
 /// Fréchet distance between two sample sets (rows of equal length), f64:
 /// ‖μ_a − μ_b‖² + Tr(Σ_a + Σ_b − 2 (Σ_a^{½} Σ_b Σ_a^{½})^{½}), covariances with n − 1.
+///
+/// When there are fewer samples than dimensions (raw-space FGD on long windows) the trace
+/// term is taken in sample space: with Σ_a = AᵀA and Σ_b = BᵀB, the non-zero eigenvalues of
+/// Σ_a Σ_b are those of the small symmetric (A Bᵀ)(A Bᵀ)ᵀ, so no d × d matrix is formed.
 pub fn frechet_distance(a: &[Vec<f64>], b: &[Vec<f64>]) -> Result<f64, MotionError> {
+    let d = a.first().map_or(0, Vec::len);
+    if b.first().map_or(0, Vec::len) != d {
+        return Err(MotionError::Shape(format!("dimensions {} and {}", d, b.first().map_or(0, Vec::len))));
+    }
+    if a.len().min(b.len()) < d {
+        let (ma, xa) = centred(a)?;
+        let (mb, xb) = centred(b)?;
+        let abt = &xa * xb.transpose();
+        let gram = &abt * abt.transpose();
+        let gram = (&gram + gram.transpose()) * 0.5;
+        let tr_sqrt: f64 = SymmetricEigen::new(gram).eigenvalues.iter().map(|v| v.max(0.0).sqrt()).sum();
+        let diff = &ma - &mb;
+        let tr = xa.norm_squared() + xb.norm_squared();
+        return Ok((diff.dot(&diff) + tr - 2.0 * tr_sqrt).max(0.0));
+    }
     let (ma, ca) = mean_cov(a)?;
     let (mb, cb) = mean_cov(b)?;
-    if ma.len() != mb.len() {
-        return Err(MotionError::Shape(format!("dimensions {} and {}", ma.len(), mb.len())));
-    }
     let s = sqrt_psd(&ca);
     let inner = &s * &cb * &s;
     let inner = (&inner + inner.transpose()) * 0.5;
@@ -183,6 +212,24 @@ mod tests {
         let c = gaussian(4000, 5, 3.0, 2);
         let fd = frechet_distance(&a, &c).expect("fd");
         assert!((fd - 9.0).abs() < 0.3, "{fd}");
+    }
+
+    #[test]
+    fn few_samples_in_many_dimensions_agree_with_the_full_formula() {
+        // 40 samples in 60 dimensions: the sample-space route must give the d × d answer.
+        let a = gaussian(40, 60, 0.0, 3);
+        let b = gaussian(45, 60, 0.7, 4);
+        let (ma, ca) = mean_cov(&a).expect("cov");
+        let (mb, cb) = mean_cov(&b).expect("cov");
+        let s = sqrt_psd(&ca);
+        let inner = &s * &cb * &s;
+        let inner = (&inner + inner.transpose()) * 0.5;
+        let tr: f64 = SymmetricEigen::new(inner).eigenvalues.iter().map(|v| v.max(0.0).sqrt()).sum();
+        let diff = &ma - &mb;
+        let full = diff.dot(&diff) + ca.trace() + cb.trace() - 2.0 * tr;
+        let fast = frechet_distance(&a, &b).expect("fd");
+        assert!((fast - full).abs() < 1e-6 * full.abs().max(1.0), "{fast} vs {full}");
+        assert!(frechet_distance(&a, &a).expect("fd") < 1e-6);
     }
 
     #[test]

@@ -183,7 +183,7 @@ impl GestureEngine for ModelEngine {
         let start = Instant::now();
         let wave = request.line.decode()?;
         let kind = SamplerKind::Ddim { steps: request.steps, eta: request.eta, grid: TimestepGrid::Trailing };
-        let mut feats = self.model.generate_batch(&[(&wave, request.seed)], SamplerOptions { kind }, &mut |e| {
+        let mut feats = self.model.generate_batch(&[(&wave, request.seed)], SamplerOptions::new(kind), &mut |e| {
             if progress.step(e.index + 1, e.total) { std::ops::ControlFlow::Continue(()) } else { std::ops::ControlFlow::Break(()) }
         })?;
         let feats = feats.pop().ok_or_else(|| GestureError::Model("no output".into()))?;

@@ -14,6 +14,9 @@ use persona_gestor::model::schedule::TimestepGrid;
 use persona_gestor::model::{CancelToken, GestureFeatures, GestureModel, ModelError, SamplerOptions};
 use persona_gestor::motion::MotionPipeline;
 
+/// The bundled demo checkpoint, relative to the repository.
+const DEMO_CHECKPOINT: &str = "assets/demo/persona_gestor_demo.safetensors";
+
 #[derive(Parser)]
 #[command(name = "persona-gestor", version, about = "Speech-driven personalised gesture synthesis")]
 struct Cli {
@@ -27,7 +30,8 @@ enum Command {
     Generate {
         /// Input WAV (any rate, depth, channel count).
         wav: PathBuf,
-        /// Network weights written by training (`<name>.safetensors` with `<name>.json`).
+        /// Network weights written by training (`<name>.safetensors` with `<name>.json`);
+        /// default: the bundled demo checkpoint.
         #[arg(long)]
         checkpoint: Option<PathBuf>,
         /// Run an untrained network of this preset (tiny, small, paper) instead of a checkpoint:
@@ -127,6 +131,31 @@ enum Command {
         #[arg(long, default_value = "flex")]
         device: String,
     },
+    /// Evaluate a checkpoint on held-out lines against the teacher (table and SVG plot).
+    Eval {
+        /// The checkpoint.
+        #[arg(long)]
+        checkpoint: PathBuf,
+        /// Corpus the persona classifier and FGD autoencoder learn from (teacher motion).
+        #[arg(long)]
+        reference: PathBuf,
+        /// Folder of held-out lines with `metadata.csv` (`file,persona`) and the teacher's BVH
+        /// beside each WAV.
+        #[arg(long)]
+        data: PathBuf,
+        /// DDIM step counts to compare.
+        #[arg(long, value_delimiter = ',', default_value = "5,10,20,50")]
+        steps: Vec<usize>,
+        /// Also run 1000-step DDPM.
+        #[arg(long)]
+        ddpm: bool,
+        /// Where to write the report (`.md`; the plot goes beside it as `.svg`).
+        #[arg(long)]
+        report: Option<PathBuf>,
+        /// Noise seed.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
     /// Write the procedural mannequin (the default character) as a skinned `.glb`.
     Mannequin {
         /// Output file.
@@ -168,7 +197,8 @@ fn run(cli: Cli) -> Result<(), ModelError> {
     let device = Device::flex();
     match cli.command {
         Command::Generate { wav, checkpoint, untrained, channels, wavlm, steps, eta, ddpm, seed, out, pipeline } => {
-            let pipeline = pipeline.or_else(|| checkpoint.as_ref().map(|c| c.with_extension("pipeline.json")));
+            let default_ckpt = (checkpoint.is_none() && untrained.is_none()).then(|| Path::new(env!("CARGO_MANIFEST_DIR")).join(DEMO_CHECKPOINT));
+            let pipeline = pipeline.or_else(|| checkpoint.as_ref().or(default_ckpt.as_ref()).map(|c| c.with_extension("pipeline.json")));
             let model = match (checkpoint, untrained) {
                 (Some(ckpt), _) => GestureModel::load(&ckpt, wavlm.as_deref(), device)?,
                 (None, Some(preset)) => {
@@ -178,15 +208,17 @@ fn run(cli: Cli) -> Result<(), ModelError> {
                     GestureModel::new(PersonaGestorNet::new(cfg, &device)?, extractor, device)
                 }
                 (None, None) => {
-                    return Err(ModelError::InvalidConfig(
-                        "no checkpoint given and none is bundled yet: pass --checkpoint, or --untrained small for a smoke run".into(),
-                    ));
+                    let demo = Path::new(env!("CARGO_MANIFEST_DIR")).join(DEMO_CHECKPOINT);
+                    if !demo.exists() {
+                        return Err(ModelError::InvalidConfig(format!("no checkpoint given and no demo checkpoint at {}: pass --checkpoint, or --untrained small for a smoke run", demo.display())));
+                    }
+                    GestureModel::load(&demo, None, device)?
                 }
             };
             let kind = if ddpm { SamplerKind::Ddpm } else { SamplerKind::Ddim { steps, eta, grid: TimestepGrid::Trailing } };
             let wave = load_wav(&wav)?;
             let start = std::time::Instant::now();
-            let clip = model.generate(&wave, SamplerOptions { kind }, seed, &CancelToken::new())?;
+            let clip = model.generate(&wave, SamplerOptions::new(kind), seed, &CancelToken::new())?;
             log::info!(
                 "{}: {:.2} s of audio → {} frames × {} channels in {:.2} s",
                 wav.display(),
@@ -230,6 +262,21 @@ fn run(cli: Cli) -> Result<(), ModelError> {
                 state.seconds / 60.0,
                 state.losses.last().map_or(f32::NAN, |l| l.1)
             );
+            Ok(())
+        }
+        Command::Eval { checkpoint, reference, data, steps, ddpm, report, seed } => {
+            let mut kinds: Vec<SamplerKind> = steps.iter().map(|&s| persona_gestor::eval::ddim(s)).collect();
+            if ddpm {
+                kinds.push(SamplerKind::Ddpm);
+            }
+            let rows = persona_gestor::eval::evaluate(&checkpoint, &reference, &data, &kinds, seed, &device)?;
+            let table = persona_gestor::eval::table(&rows);
+            std::io::stdout().lock().write_all(table.as_bytes()).map_err(|source| ModelError::Io { path: "stdout".into(), source })?;
+            if let Some(p) = report {
+                std::fs::write(&p, &table).map_err(|source| ModelError::Io { path: p.clone(), source })?;
+                let svg = p.with_extension("svg");
+                std::fs::write(&svg, persona_gestor::eval::plot(&rows)).map_err(|source| ModelError::Io { path: svg, source })?;
+            }
             Ok(())
         }
         Command::Mannequin { out, no_fingers } => {

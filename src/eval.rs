@@ -1,0 +1,236 @@
+//! Evaluation (`persona-gestor eval`): generate motion for a folder of speech and compare it
+//! with the teacher's motion for the same lines — FGD in the feature space of our autoencoder
+//! and in raw space, BeatAlign (generated and teacher), foot-skate ratio, jerk against the
+//! teacher, and the persona accuracy of a classifier trained on teacher motion — for several
+//! sampler settings.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use burn::tensor::Device;
+use persona_gestor_model::audio::{Waveform, load_wav};
+use persona_gestor_model::fgd::{FgdConfig, FgdEvaluator};
+use persona_gestor_model::sampler::SamplerKind;
+use persona_gestor_model::schedule::TimestepGrid;
+use persona_gestor_model::{CancelToken, GestureModel, ModelError, SamplerOptions};
+use persona_gestor_motion::contact::{ContactConfig, find_legs, skate_report};
+use persona_gestor_motion::metrics::{average_jerk, beat_align, frechet_distance, motion_beats, windows};
+use persona_gestor_motion::onset::{OnsetConfig, detect_onsets};
+use persona_gestor_motion::rotation::Vec3;
+use persona_gestor_motion::{Bvh, MotionClip, MotionPipeline};
+
+use crate::plot::{Series, line_chart};
+
+/// Frames per FGD window (3 s at 20 fps).
+pub const FGD_WINDOW: usize = 60;
+
+/// One evaluated line.
+struct Line {
+    wav: PathBuf,
+    persona: String,
+    audio: Waveform,
+    /// Teacher features at 20 fps (scaled).
+    teacher: Vec<f32>,
+}
+
+/// Metrics of one sampler setting.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EvalRow {
+    /// Label, e.g. `DDIM-20`.
+    pub sampler: String,
+    /// FGD in the autoencoder's feature space.
+    pub fgd_feature: f64,
+    /// FGD on raw feature windows.
+    pub fgd_raw: f64,
+    /// BeatAlign of the generated motion.
+    pub beat_align: f64,
+    /// BeatAlign of the teacher's motion.
+    pub beat_align_teacher: f64,
+    /// Foot-skate ratio.
+    pub skate: f64,
+    /// Average jerk, generated (m/s³).
+    pub jerk: f64,
+    /// Average jerk, teacher.
+    pub jerk_teacher: f64,
+    /// Persona accuracy of the classifier on generated motion.
+    pub persona_accuracy: f64,
+    /// Wall seconds to generate all lines.
+    pub seconds: f64,
+}
+
+fn read_csv(path: &Path) -> Result<Vec<(PathBuf, String)>, ModelError> {
+    let text = std::fs::read_to_string(path).map_err(|source| ModelError::Io { path: path.to_owned(), source })?;
+    let dir = path.parent().unwrap_or(Path::new("."));
+    Ok(text.lines().skip(1).filter_map(|l| l.split_once(',')).map(|(f, p)| (dir.join(f.trim()), p.trim().to_owned())).collect())
+}
+
+/// Per-clip style vector: mean and standard deviation of every feature channel.
+fn style_vector(data: &[f32], dim: usize) -> Vec<f64> {
+    let frames = (data.len() / dim).max(1);
+    let mut out = Vec::with_capacity(2 * dim);
+    for k in 0..dim {
+        let v: Vec<f64> = data.chunks(dim).map(|r| f64::from(r[k])).collect();
+        let m = v.iter().sum::<f64>() / frames as f64;
+        out.push(m);
+        out.push((v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / frames as f64).sqrt());
+    }
+    out
+}
+
+/// Nearest-centroid persona classifier on standardised style vectors.
+#[derive(Debug, Clone)]
+pub struct PersonaClassifier {
+    centroids: BTreeMap<String, Vec<f64>>,
+    mean: Vec<f64>,
+    std: Vec<f64>,
+}
+
+impl PersonaClassifier {
+    /// Fits on (style vector, persona) pairs.
+    pub fn fit(samples: &[(Vec<f64>, String)]) -> Self {
+        let d = samples.first().map_or(0, |s| s.0.len());
+        let n = samples.len().max(1) as f64;
+        let mean: Vec<f64> = (0..d).map(|k| samples.iter().map(|s| s.0[k]).sum::<f64>() / n).collect();
+        let std: Vec<f64> = (0..d).map(|k| (samples.iter().map(|s| (s.0[k] - mean[k]).powi(2)).sum::<f64>() / n).sqrt().max(1e-9)).collect();
+        let mut sums: BTreeMap<String, (Vec<f64>, usize)> = BTreeMap::new();
+        for (v, p) in samples {
+            let e = sums.entry(p.clone()).or_insert_with(|| (vec![0.0; d], 0));
+            for k in 0..d {
+                e.0[k] += (v[k] - mean[k]) / std[k];
+            }
+            e.1 += 1;
+        }
+        let centroids = sums.into_iter().map(|(p, (s, c))| (p, s.iter().map(|x| x / c as f64).collect())).collect();
+        Self { centroids, mean, std }
+    }
+
+    /// The nearest persona.
+    pub fn predict(&self, v: &[f64]) -> String {
+        let z: Vec<f64> = v.iter().zip(&self.mean).zip(&self.std).map(|((x, m), s)| (x - m) / s).collect();
+        self.centroids
+            .iter()
+            .map(|(p, c)| (p, c.iter().zip(&z).map(|(a, b)| (a - b).powi(2)).sum::<f64>()))
+            .min_by(|a, b| a.1.total_cmp(&b.1))
+            .map_or_else(String::new, |(p, _)| p.clone())
+    }
+}
+
+fn positions(pipe: &MotionPipeline, data: &[f32]) -> Result<Vec<Vec<Vec3>>, ModelError> {
+    let clip = MotionClip::from_features(pipe, data).map_err(|e| ModelError::InvalidInput(e.to_string()))?;
+    let poses = clip.to_poses(Default::default());
+    Ok(poses.iter().map(|p| pipe.skeleton.forward_kinematics(p).positions).collect())
+}
+
+fn load_lines(dir: &Path, pipe: &MotionPipeline) -> Result<Vec<Line>, ModelError> {
+    let mut lines = Vec::new();
+    for (wav, persona) in read_csv(&dir.join("metadata.csv"))? {
+        let audio = load_wav(&wav)?;
+        let bvh = Bvh::load(&wav.with_extension("bvh")).map_err(|e| ModelError::InvalidInput(e.to_string()))?;
+        let clip = pipe.transform(&bvh).map_err(|e| ModelError::InvalidInput(e.to_string()))?.remove(0);
+        lines.push(Line { wav, persona, audio, teacher: clip.data });
+    }
+    if lines.is_empty() {
+        return Err(ModelError::InvalidInput(format!("{} lists no line", dir.join("metadata.csv").display())));
+    }
+    Ok(lines)
+}
+
+/// Runs the evaluation. `reference` is a corpus (with metadata.csv) of teacher motion that the
+/// classifier and the FGD autoencoder are trained on; `heldout` holds the lines to generate.
+pub fn evaluate(checkpoint: &Path, reference: &Path, heldout: &Path, samplers: &[SamplerKind], seed: u64, device: &Device) -> Result<Vec<EvalRow>, ModelError> {
+    let model = GestureModel::load(checkpoint, None, device.clone())?;
+    let pipe = MotionPipeline::load(&checkpoint.with_extension("pipeline.json")).map_err(|e| ModelError::InvalidInput(e.to_string()))?;
+    let dim = pipe.dim();
+    let refs = load_lines(reference, &pipe)?;
+    let lines = load_lines(heldout, &pipe)?;
+    let classifier = PersonaClassifier::fit(&refs.iter().map(|l| (style_vector(&l.teacher, dim), l.persona.clone())).collect::<Vec<_>>());
+    let ref_windows: Vec<Vec<f32>> = refs.iter().flat_map(|l| windows(&l.teacher.iter().map(|&v| f64::from(v)).collect::<Vec<_>>(), dim, FGD_WINDOW, FGD_WINDOW / 2)).map(|w| w.iter().map(|&v| v as f32).collect()).collect();
+    let (fgd_net, _) = FgdEvaluator::train(FgdConfig { epochs: 20, ..FgdConfig::new(FGD_WINDOW, dim) }, &ref_windows, device)?;
+    let teacher_windows: Vec<Vec<f32>> = lines.iter().flat_map(|l| to_windows(&l.teacher, dim)).collect();
+    let onsets: Vec<Vec<f64>> = lines.iter().map(|l| detect_onsets(l.audio.samples(), 16_000, &OnsetConfig::default())).collect();
+    let teacher_pos: Vec<Vec<Vec<Vec3>>> = lines.iter().map(|l| positions(&pipe, &l.teacher)).collect::<Result<_, _>>()?;
+    let legs = find_legs(&pipe.skeleton);
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
+    let ba_teacher = mean(&teacher_pos.iter().zip(&onsets).map(|(p, o)| beat_align(o, &motion_beats(p, 20.0), 0.15)).collect::<Vec<_>>());
+    let jerk_teacher = mean(&teacher_pos.iter().map(|p| average_jerk(p, 20.0)).collect::<Vec<_>>());
+    let mut rows = Vec::new();
+    for kind in samplers {
+        let start = std::time::Instant::now();
+        let mut gen_windows = Vec::new();
+        let (mut ba, mut sk, mut jk, mut correct) = (Vec::new(), Vec::new(), Vec::new(), 0usize);
+        for (i, l) in lines.iter().enumerate() {
+            let g = model.generate(&l.audio, SamplerOptions::new(*kind), seed + i as u64, &CancelToken::new())?;
+            gen_windows.extend(to_windows(&g.data, dim));
+            let pos = positions(&pipe, &g.data)?;
+            ba.push(beat_align(&onsets[i], &motion_beats(&pos, 20.0), 0.15));
+            jk.push(average_jerk(&pos, 20.0));
+            if let Some(legs) = &legs {
+                let clip = MotionClip::from_features(&pipe, &g.data).map_err(|e| ModelError::InvalidInput(e.to_string()))?;
+                sk.push(skate_report(&pipe.skeleton, &clip.to_poses(Default::default()), legs, 20.0, &ContactConfig::default()).ratio);
+            }
+            correct += usize::from(classifier.predict(&style_vector(&g.data, dim)) == l.persona);
+            log::info!("{}: {} generated", sampler_label(kind), l.wav.display());
+        }
+        let seconds = start.elapsed().as_secs_f64();
+        let raw = |w: &[Vec<f32>]| w.iter().map(|x| x.iter().map(|&v| f64::from(v)).collect()).collect::<Vec<Vec<f64>>>();
+        rows.push(EvalRow {
+            sampler: sampler_label(kind),
+            fgd_feature: fgd_net.fgd(&teacher_windows, &gen_windows).unwrap_or(f64::NAN),
+            fgd_raw: frechet_distance(&raw(&teacher_windows), &raw(&gen_windows)).unwrap_or(f64::NAN),
+            beat_align: mean(&ba),
+            beat_align_teacher: ba_teacher,
+            skate: mean(&sk),
+            jerk: mean(&jk),
+            jerk_teacher,
+            persona_accuracy: correct as f64 / lines.len() as f64,
+            seconds,
+        });
+    }
+    Ok(rows)
+}
+
+fn to_windows(data: &[f32], dim: usize) -> Vec<Vec<f32>> {
+    let w = FGD_WINDOW * dim;
+    data.chunks(w).filter(|c| c.len() == w).map(<[f32]>::to_vec).collect()
+}
+
+/// `DDIM-20`, `DDPM-1000`.
+pub fn sampler_label(k: &SamplerKind) -> String {
+    match k {
+        SamplerKind::Ddpm => "DDPM-1000".into(),
+        SamplerKind::Ddim { steps, .. } => format!("DDIM-{steps}"),
+    }
+}
+
+/// DDIM at `steps` (η = 0, trailing grid).
+pub fn ddim(steps: usize) -> SamplerKind {
+    SamplerKind::Ddim { steps, eta: 0.0, grid: TimestepGrid::Trailing }
+}
+
+/// A markdown table of the rows.
+pub fn table(rows: &[EvalRow]) -> String {
+    let mut s = String::from("| sampler | FGD feature | FGD raw | BeatAlign (teacher) | skate ratio | jerk (teacher) m/s³ | persona accuracy | seconds |\n| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |\n");
+    for r in rows {
+        s += &format!(
+            "| {} | {:.3} | {:.1} | {:.3} ({:.3}) | {:.3} | {:.1} ({:.1}) | {:.0}% | {:.1} |\n",
+            r.sampler, r.fgd_feature, r.fgd_raw, r.beat_align, r.beat_align_teacher, r.skate, r.jerk, r.jerk_teacher, 100.0 * r.persona_accuracy, r.seconds
+        );
+    }
+    s
+}
+
+/// FGD and persona accuracy against sampler steps, as SVG.
+pub fn plot(rows: &[EvalRow]) -> String {
+    let steps = |r: &EvalRow| r.sampler.rsplit('-').next().and_then(|n| n.parse::<f64>().ok()).unwrap_or(f64::NAN);
+    line_chart(
+        "Quality against sampler steps",
+        "denoising steps",
+        "value",
+        &[
+            Series { label: "FGD (feature)".into(), points: rows.iter().map(|r| (steps(r), r.fgd_feature)).collect() },
+            Series { label: "persona accuracy".into(), points: rows.iter().map(|r| (steps(r), r.persona_accuracy)).collect() },
+            Series { label: "BeatAlign".into(), points: rows.iter().map(|r| (steps(r), r.beat_align)).collect() },
+        ],
+        false,
+    )
+}
