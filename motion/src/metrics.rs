@@ -21,16 +21,8 @@ pub fn windows(data: &[f64], dim: usize, n: usize, stride: usize) -> Vec<Vec<f64
 }
 
 fn mean_cov(x: &[Vec<f64>]) -> Result<(DVector<f64>, DMatrix<f64>), MotionError> {
-    let n = x.len();
-    let d = x.first().map_or(0, Vec::len);
-    if n < 2 || d == 0 || x.iter().any(|r| r.len() != d) {
-        return Err(MotionError::Shape(format!("need ≥ 2 samples of one dimension, got {n}")));
-    }
-    let m = DMatrix::from_fn(n, d, |i, j| x[i][j]);
-    let mean = m.row_mean().transpose();
-    let centred = DMatrix::from_fn(n, d, |i, j| m[(i, j)] - mean[j]);
-    let cov = centred.transpose() * &centred / (n as f64 - 1.0);
-    Ok((mean, cov))
+    let (mean, c) = centred(x)?;
+    Ok((mean, c.transpose() * c))
 }
 
 fn sqrt_psd(m: &DMatrix<f64>) -> DMatrix<f64> {

@@ -218,7 +218,7 @@ pub(crate) fn poll_jobs(
                     jobs.history.pop_front();
                 }
                 *skate = crate::speaker::FootSkate::default();
-                *state = SpeakerState::Playing(Playback { job: job.id, clip: Arc::new(line.clip), time: 0.0, audio: sound, root_motion: job.root_motion, feet });
+                *state = SpeakerState::Playing(Playback { job: job.id, clip: Arc::new(line.clip), time: 0.0, audio: sound, root_motion: job.root_motion, feet, pose: None });
                 let ev = GestureReady { entity: job.entity, job: job.id, latency, duration };
                 ready.write(ev.clone());
                 commands.trigger(ev);

@@ -44,8 +44,9 @@ pub(crate) fn advance_playback(
             }
         }
         let duration = p.clip.duration() as f32;
+        p.pose = p.clip.sample(f64::from(p.time.min(duration)));
         if p.root_motion && p.time <= duration {
-            if let Some(s) = p.clip.sample(f64::from(p.time)) {
+            if let Some(s) = &p.pose {
                 let w = blend_weight(p.time, duration, settings.blend_in, settings.blend_out);
                 let scale = binding.map_or(1.0 / map.model_units_per_metre, |b| b.scale);
                 // Yaw first, then move along the new heading (the motion crate's integration).
@@ -103,7 +104,7 @@ pub(crate) fn write_poses(
         let locals = match (state, &skeleton) {
             (SpeakerState::Playing(p), _) => {
                 let duration = p.clip.duration() as f32;
-                let Some(s) = p.clip.sample(f64::from(p.time.min(duration))) else { continue };
+                let Some(s) = &p.pose else { continue };
                 let w = blend_weight(p.time, duration, settings.blend_in, settings.blend_out);
                 if settings.idle_pose {
                     let idle = idle_rotations(&p.clip.skeleton, now);
@@ -141,9 +142,7 @@ pub(crate) fn check_feet(
     let mut fastest = 0.0f32;
     for (state, tf, map, binding, mut skate) in &mut speakers {
         let SpeakerState::Playing(p) = state else { continue };
-        let Some(feet) = &p.feet else { continue };
-        let duration = p.clip.duration();
-        let Some(s) = p.clip.sample(f64::from(p.time).min(duration)) else { continue };
+        let (Some(feet), Some(s)) = (&p.feet, &p.pose) else { continue };
         let mut pose = p.clip.skeleton.rest_pose();
         pose.rotations.clone_from(&s.rotations);
         pose.translations[0] = [0.0, s.root_height, 0.0];

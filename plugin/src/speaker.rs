@@ -54,6 +54,9 @@ pub struct Playback {
     pub root_motion: bool,
     /// Legs and floor of the clip, if its skeleton has legs.
     pub feet: Option<crate::engine::FeetInfo>,
+    /// The clip sampled at `time` (set once per frame by the playback systems, read by the pose
+    /// writer and the foot check).
+    pub pose: Option<persona_gestor_motion::SampledPose>,
 }
 
 impl SpeakerState {
