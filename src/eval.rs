@@ -137,7 +137,7 @@ fn load_lines(dir: &Path, pipe: &MotionPipeline) -> Result<Vec<Line>, ModelError
 
 /// Runs the evaluation. `reference` is a corpus (with metadata.csv) of teacher motion that the
 /// classifier and the FGD autoencoder are trained on; `heldout` holds the lines to generate.
-pub fn evaluate(checkpoint: &Path, reference: &Path, heldout: &Path, samplers: &[SamplerKind], seed: u64, device: &Device) -> Result<Vec<EvalRow>, ModelError> {
+pub fn evaluate(checkpoint: &Path, reference: &Path, heldout: &Path, samplers: &[SamplerKind], smooth: Option<(usize, usize)>, seed: u64, device: &Device) -> Result<Vec<EvalRow>, ModelError> {
     let model = GestureModel::load(checkpoint, None, device.clone())?;
     let pipe = MotionPipeline::load(&checkpoint.with_extension("pipeline.json")).map_err(|e| ModelError::InvalidInput(e.to_string()))?;
     let dim = pipe.dim();
@@ -159,7 +159,10 @@ pub fn evaluate(checkpoint: &Path, reference: &Path, heldout: &Path, samplers: &
         let mut gen_windows = Vec::new();
         let (mut ba, mut sk, mut jk, mut correct) = (Vec::new(), Vec::new(), Vec::new(), 0usize);
         for (i, l) in lines.iter().enumerate() {
-            let g = model.generate(&l.audio, SamplerOptions::new(*kind), seed + i as u64, &CancelToken::new())?;
+            let mut g = model.generate(&l.audio, SamplerOptions::new(*kind), seed + i as u64, &CancelToken::new())?;
+            if let Some((w, o)) = smooth {
+                persona_gestor_motion::filter::savgol_smooth(&mut g.data, dim, w, o);
+            }
             gen_windows.extend(to_windows(&g.data, dim));
             let pos = positions(&pipe, &g.data)?;
             ba.push(beat_align(&onsets[i], &motion_beats(&pos, 20.0), 0.15));

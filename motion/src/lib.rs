@@ -6,6 +6,7 @@ pub mod contact;
 pub mod dataset;
 pub mod error;
 pub mod features;
+pub mod filter;
 pub mod metrics;
 pub mod onset;
 pub mod resample;

@@ -148,10 +148,14 @@ pub trait GestureEngine: Send + Sync + 'static {
     fn skeleton(&self) -> &Skeleton;
 }
 
+/// Default Savitzky–Golay post-filter: window 21 frames, order 4 (spec §c.14).
+pub const DEFAULT_SMOOTHING: (usize, usize) = (21, 4);
+
 /// The Persona-Gestor model with its fitted motion pipeline.
 pub struct ModelEngine {
     model: GestureModel,
     pipeline: MotionPipeline,
+    smoothing: Option<(usize, usize)>,
 }
 
 impl std::fmt::Debug for ModelEngine {
@@ -167,7 +171,15 @@ impl ModelEngine {
         if d != pipeline.dim() {
             return Err(GestureError::Model(format!("model has {d} channels, pipeline {}", pipeline.dim())));
         }
-        Ok(Self { model, pipeline })
+        Ok(Self { model, pipeline, smoothing: Some(DEFAULT_SMOOTHING) })
+    }
+
+    /// Savitzky–Golay smoothing of generated features (`window`, `order`), `None` for raw
+    /// output. The default (21, 4) is the authors' post-filter; it removes the frame-to-frame
+    /// jitter of an imperfect denoiser without moving the beats.
+    pub fn with_smoothing(mut self, smoothing: Option<(usize, usize)>) -> Self {
+        self.smoothing = smoothing;
+        self
     }
 
     /// Loads `<weights>` (+ `.json`) and `<weights>.pipeline.json` beside it.
@@ -186,7 +198,10 @@ impl GestureEngine for ModelEngine {
         let mut feats = self.model.generate_batch(&[(&wave, request.seed)], SamplerOptions::new(kind), &mut |e| {
             if progress.step(e.index + 1, e.total) { std::ops::ControlFlow::Continue(()) } else { std::ops::ControlFlow::Break(()) }
         })?;
-        let feats = feats.pop().ok_or_else(|| GestureError::Model("no output".into()))?;
+        let mut feats = feats.pop().ok_or_else(|| GestureError::Model("no output".into()))?;
+        if let Some((w, o)) = self.smoothing {
+            persona_gestor_motion::filter::savgol_smooth(&mut feats.data, feats.channels, w, o);
+        }
         let mut clip = MotionClip::from_features(&self.pipeline, &feats.data).map_err(|e| GestureError::Motion(e.to_string()))?;
         if request.foot_lock {
             bake_foot_lock(&mut clip);

@@ -63,6 +63,9 @@ enum Command {
         /// Fitted motion pipeline (JSON) for BVH output; defaults to `<checkpoint>.pipeline.json`.
         #[arg(long)]
         pipeline: Option<PathBuf>,
+        /// Skip the Savitzky–Golay (21, 4) post-filter on the generated features.
+        #[arg(long)]
+        no_smooth: bool,
     },
     /// Generate the synthetic persona corpus (espeak-ng speech + procedural gestures, BEAT layout).
     Corpus {
@@ -152,6 +155,9 @@ enum Command {
         /// Where to write the report (`.md`; the plot goes beside it as `.svg`).
         #[arg(long)]
         report: Option<PathBuf>,
+        /// Savitzky–Golay smoothing of the generated features, `WINDOW,ORDER` (e.g. 21,4).
+        #[arg(long, value_delimiter = ',')]
+        smooth: Option<Vec<usize>>,
         /// Noise seed.
         #[arg(long, default_value_t = 0)]
         seed: u64,
@@ -196,7 +202,7 @@ fn main() -> ExitCode {
 fn run(cli: Cli) -> Result<(), ModelError> {
     let device = Device::flex();
     match cli.command {
-        Command::Generate { wav, checkpoint, untrained, channels, wavlm, steps, eta, ddpm, seed, out, pipeline } => {
+        Command::Generate { wav, checkpoint, untrained, channels, wavlm, steps, eta, ddpm, seed, out, pipeline, no_smooth } => {
             let default_ckpt = (checkpoint.is_none() && untrained.is_none()).then(|| Path::new(env!("CARGO_MANIFEST_DIR")).join(DEMO_CHECKPOINT));
             let pipeline = pipeline.or_else(|| checkpoint.as_ref().or(default_ckpt.as_ref()).map(|c| c.with_extension("pipeline.json")));
             let model = match (checkpoint, untrained) {
@@ -218,7 +224,10 @@ fn run(cli: Cli) -> Result<(), ModelError> {
             let kind = if ddpm { SamplerKind::Ddpm } else { SamplerKind::Ddim { steps, eta, grid: TimestepGrid::Trailing } };
             let wave = load_wav(&wav)?;
             let start = std::time::Instant::now();
-            let clip = model.generate(&wave, SamplerOptions::new(kind), seed, &CancelToken::new())?;
+            let mut clip = model.generate(&wave, SamplerOptions::new(kind), seed, &CancelToken::new())?;
+            if !no_smooth {
+                persona_gestor::motion::filter::savgol_smooth(&mut clip.data, clip.channels, 21, 4);
+            }
             log::info!(
                 "{}: {:.2} s of audio → {} frames × {} channels in {:.2} s",
                 wav.display(),
@@ -264,12 +273,13 @@ fn run(cli: Cli) -> Result<(), ModelError> {
             );
             Ok(())
         }
-        Command::Eval { checkpoint, reference, data, steps, ddpm, report, seed } => {
+        Command::Eval { checkpoint, reference, data, steps, ddpm, report, smooth, seed } => {
+            let smooth = smooth.and_then(|v| match v.as_slice() { [w, o] => Some((*w, *o)), _ => None });
             let mut kinds: Vec<SamplerKind> = steps.iter().map(|&s| persona_gestor::eval::ddim(s)).collect();
             if ddpm {
                 kinds.push(SamplerKind::Ddpm);
             }
-            let rows = persona_gestor::eval::evaluate(&checkpoint, &reference, &data, &kinds, seed, &device)?;
+            let rows = persona_gestor::eval::evaluate(&checkpoint, &reference, &data, &kinds, smooth, seed, &device)?;
             let table = persona_gestor::eval::table(&rows);
             std::io::stdout().lock().write_all(table.as_bytes()).map_err(|source| ModelError::Io { path: "stdout".into(), source })?;
             if let Some(p) = report {
