@@ -230,6 +230,7 @@ pub fn train(opts: &TrainOptions, device: &Device) -> Result<TrainState, ModelEr
     }
     bar.finish();
     save(&net, &optim, &mut state, started, opts)?;
+    state.seconds += started.elapsed().as_secs_f64();
     Ok(state)
 }
 
