@@ -54,6 +54,8 @@ pub struct EvalRow {
     pub jerk_teacher: f64,
     /// Persona accuracy of the classifier on generated motion.
     pub persona_accuracy: f64,
+    /// The same classifier on the teacher's motion of the held-out lines (its ceiling).
+    pub persona_accuracy_teacher: f64,
     /// Wall seconds to generate all lines.
     pub seconds: f64,
 }
@@ -153,6 +155,7 @@ pub fn evaluate(checkpoint: &Path, reference: &Path, heldout: &Path, samplers: &
     let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
     let ba_teacher = mean(&teacher_pos.iter().zip(&onsets).map(|(p, o)| beat_align(o, &motion_beats(p, 20.0), 0.15)).collect::<Vec<_>>());
     let jerk_teacher = mean(&teacher_pos.iter().map(|p| average_jerk(p, 20.0)).collect::<Vec<_>>());
+    let acc_teacher = lines.iter().filter(|l| classifier.predict(&style_vector(&l.teacher, dim)) == l.persona).count() as f64 / lines.len() as f64;
     let mut rows = Vec::new();
     for kind in samplers {
         let start = std::time::Instant::now();
@@ -186,6 +189,7 @@ pub fn evaluate(checkpoint: &Path, reference: &Path, heldout: &Path, samplers: &
             jerk: mean(&jk),
             jerk_teacher,
             persona_accuracy: correct as f64 / lines.len() as f64,
+            persona_accuracy_teacher: acc_teacher,
             seconds,
         });
     }
@@ -212,11 +216,11 @@ pub fn ddim(steps: usize) -> SamplerKind {
 
 /// A markdown table of the rows.
 pub fn table(rows: &[EvalRow]) -> String {
-    let mut s = String::from("| sampler | FGD feature | FGD raw | BeatAlign (teacher) | skate ratio | jerk (teacher) m/s³ | persona accuracy | seconds |\n| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |\n");
+    let mut s = String::from("| sampler | FGD feature | FGD raw | BeatAlign (teacher) | skate ratio | jerk (teacher) m/s³ | persona accuracy (teacher) | seconds |\n| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |\n");
     for r in rows {
         s += &format!(
-            "| {} | {:.3} | {:.1} | {:.3} ({:.3}) | {:.3} | {:.1} ({:.1}) | {:.0}% | {:.1} |\n",
-            r.sampler, r.fgd_feature, r.fgd_raw, r.beat_align, r.beat_align_teacher, r.skate, r.jerk, r.jerk_teacher, 100.0 * r.persona_accuracy, r.seconds
+            "| {} | {:.3} | {:.1} | {:.3} ({:.3}) | {:.3} | {:.1} ({:.1}) | {:.0}% ({:.0}%) | {:.1} |\n",
+            r.sampler, r.fgd_feature, r.fgd_raw, r.beat_align, r.beat_align_teacher, r.skate, r.jerk, r.jerk_teacher, 100.0 * r.persona_accuracy, 100.0 * r.persona_accuracy_teacher, r.seconds
         );
     }
     s
