@@ -141,7 +141,7 @@ pub fn train(opts: &TrainOptions, device: &Device) -> Result<TrainState, ModelEr
     let pipe_path = with_ext(&opts.out, "pipeline.json");
     let state_path = with_ext(&opts.out, "state.json");
     let optim_path = with_ext(&opts.out, "optim");
-    let (mut net, mut state, pipeline) = if opts.resume {
+    let (resumed, mut state, pipeline) = if opts.resume {
         let net = PersonaGestorNet::load(&opts.out, &ad)?;
         let text = std::fs::read_to_string(&state_path).map_err(|source| ModelError::Io { path: state_path.clone(), source })?;
         let state: TrainState = serde_json::from_str(&text).map_err(|e| ModelError::BadFile { path: state_path.clone(), reason: e.to_string() })?;
@@ -152,11 +152,10 @@ pub fn train(opts: &TrainOptions, device: &Device) -> Result<TrainState, ModelEr
     };
     let (pipeline, takes) = load_data(opts, pipeline)?;
     log::info!("{} windows-worth of takes ({} s of motion), {} feature channels", takes.len(), takes.iter().map(|t| t.frames).sum::<usize>() as f64 / pipeline.config.fps, pipeline.dim());
-    let net_ref = match net.take() {
+    let mut net = match resumed {
         Some(n) => n,
         None => PersonaGestorNet::new(PersonaGestorConfig::preset(&opts.preset, pipeline.dim())?, &ad)?,
     };
-    let mut net = net_ref;
     if net.config().motion_channels != pipeline.dim() {
         return Err(bad(format!("checkpoint has {} channels, the data {}", net.config().motion_channels, pipeline.dim())));
     }

@@ -3,7 +3,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::rotation::{Quat, Vec3, add, cross, dot, norm, scale, sub};
+use crate::rotation::{Quat, Vec3, cross, dot, norm, scale, sub};
 use crate::skeleton::{Pose, Skeleton};
 
 /// Thresholds, in metres and metres per second (scaled by `units_per_metre` for files in
@@ -221,11 +221,6 @@ pub fn rotation_between(u: Vec3, v: Vec3) -> Quat {
     }
     let axis = cross(u, v);
     Quat { w: 1.0 + c, x: axis[0], y: axis[1], z: axis[2] }.normalized()
-}
-
-/// Adds `v` to every joint position (helper for tests and tools).
-pub fn offset_all(p: &[Vec3], v: Vec3) -> Vec<Vec3> {
-    p.iter().map(|x| add(*x, v)).collect()
 }
 
 #[cfg(test)]

@@ -63,7 +63,7 @@ impl ReleasedCheckpoint {
     /// Builds from named tensors (authors' names).
     pub fn from_tensors(source: String, mut tensors: BTreeMap<String, HostTensor>, freqs: Option<Vec<f32>>, device: &Device) -> Result<Self> {
         let dims = infer_dims(&tensors)?;
-        let (h, a, d) = (dims.hidden, dims.audio, dims.motion);
+        let (h, d) = (dims.hidden, dims.motion);
         let step_freqs = match (tensors.remove(FREQS_KEY), freqs) {
             (Some(t), _) if t.data.len() == h => t.data,
             (_, Some(f)) if f.len() == h => f,
@@ -95,7 +95,6 @@ impl ReleasedCheckpoint {
             let _ = w.take_raw("model.final_layer.output.net.1.weight", &[d, h, 1]);
             let _ = w.take_raw("model.final_layer.output.net.1.bias", &[d]);
         }
-        let _ = a;
         w.finish()?;
         Ok(Self { net, schedule: schedule_from_betas(&betas) })
     }
