@@ -226,6 +226,7 @@ pub fn rotation_between(u: Vec3, v: Vec3) -> Quat {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::rotation::add;
 
     #[test]
     fn two_bone_reaches_a_reachable_target() {
