@@ -12,7 +12,7 @@ use persona_gestor_model::audio::{Waveform, load_wav};
 use persona_gestor_model::fgd::{FgdConfig, FgdEvaluator};
 use persona_gestor_model::sampler::SamplerKind;
 use persona_gestor_model::schedule::TimestepGrid;
-use persona_gestor_model::{CancelToken, GestureModel, ModelError, SamplerOptions};
+use persona_gestor_model::{CancelToken, ModelError, SamplerOptions, open_generator};
 use persona_gestor_motion::contact::{ContactConfig, find_legs, skate_report};
 use persona_gestor_motion::metrics::{average_jerk, beat_align, frechet_distance, motion_beats, windows};
 use persona_gestor_motion::onset::{OnsetConfig, detect_onsets};
@@ -79,12 +79,29 @@ fn style_vector(data: &[f32], dim: usize) -> Vec<f64> {
     out
 }
 
-/// Nearest-centroid persona classifier on standardised style vectors.
+/// Style features the persona classifier keeps (the most discriminative ones on the teacher).
+pub const CLASSIFIER_FEATURES: usize = 16;
+
+/// Smallest within-persona standard deviation a style feature is credited with, in the
+/// feature's own units (each channel has unit variance over the training frames).
+const CLASSIFIER_FLOOR: f64 = 0.1;
+
+/// Nearest-centroid persona classifier on style vectors, restricted to the
+/// [`CLASSIFIER_FEATURES`] features with the highest Fisher ratio (between-persona over pooled
+/// within-persona variance) on its training motion, each scaled by its pooled within-persona
+/// standard deviation, floored at [`CLASSIFIER_FLOOR`].
+///
+/// Why the floor and the selection: the synthetic teacher holds some style features exactly
+/// constant (a persona's lean does not vary within a clip, so its spread is ~1e-5 σ). Without a
+/// floor such a feature dominates every distance and the clip lands on whichever centroid is
+/// largest there, whatever its style; most other features do not depend on the persona at all.
 #[derive(Debug, Clone)]
 pub struct PersonaClassifier {
     centroids: BTreeMap<String, Vec<f64>>,
-    mean: Vec<f64>,
-    std: Vec<f64>,
+    /// Kept feature indices.
+    features: Vec<usize>,
+    /// Scale of each kept feature.
+    scale: Vec<f64>,
 }
 
 impl PersonaClassifier {
@@ -92,26 +109,31 @@ impl PersonaClassifier {
     pub fn fit(samples: &[(Vec<f64>, String)]) -> Self {
         let d = samples.first().map_or(0, |s| s.0.len());
         let n = samples.len().max(1) as f64;
-        let mean: Vec<f64> = (0..d).map(|k| samples.iter().map(|s| s.0[k]).sum::<f64>() / n).collect();
-        let std: Vec<f64> = (0..d).map(|k| (samples.iter().map(|s| (s.0[k] - mean[k]).powi(2)).sum::<f64>() / n).sqrt().max(1e-9)).collect();
         let mut sums: BTreeMap<String, (Vec<f64>, usize)> = BTreeMap::new();
         for (v, p) in samples {
             let e = sums.entry(p.clone()).or_insert_with(|| (vec![0.0; d], 0));
-            for k in 0..d {
-                e.0[k] += (v[k] - mean[k]) / std[k];
-            }
+            e.0.iter_mut().zip(v).for_each(|(a, b)| *a += b);
             e.1 += 1;
         }
-        let centroids = sums.into_iter().map(|(p, (s, c))| (p, s.iter().map(|x| x / c as f64).collect())).collect();
-        Self { centroids, mean, std }
+        let means: BTreeMap<String, Vec<f64>> = sums.into_iter().map(|(p, (s, c))| (p, s.iter().map(|x| x / c as f64).collect())).collect();
+        let mean: Vec<f64> = (0..d).map(|k| samples.iter().map(|s| s.0[k]).sum::<f64>() / n).collect();
+        let within: Vec<f64> = (0..d).map(|k| samples.iter().map(|(v, p)| (v[k] - means[p][k]).powi(2)).sum::<f64>() / n).collect();
+        let total: Vec<f64> = (0..d).map(|k| samples.iter().map(|(v, _)| (v[k] - mean[k]).powi(2)).sum::<f64>() / n).collect();
+        let floor = CLASSIFIER_FLOOR * CLASSIFIER_FLOOR;
+        let fisher: Vec<f64> = (0..d).map(|k| (total[k] - within[k]).max(0.0) / within[k].max(floor)).collect();
+        let mut features: Vec<usize> = (0..d).collect();
+        features.sort_by(|&a, &b| fisher[b].total_cmp(&fisher[a]));
+        features.truncate(CLASSIFIER_FEATURES);
+        let scale = features.iter().map(|&k| within[k].max(floor).sqrt()).collect();
+        let centroids = means.into_iter().map(|(p, m)| (p, features.iter().map(|&k| m[k]).collect())).collect();
+        Self { centroids, features, scale }
     }
 
     /// The nearest persona.
     pub fn predict(&self, v: &[f64]) -> String {
-        let z: Vec<f64> = v.iter().zip(&self.mean).zip(&self.std).map(|((x, m), s)| (x - m) / s).collect();
         self.centroids
             .iter()
-            .map(|(p, c)| (p, c.iter().zip(&z).map(|(a, b)| (a - b).powi(2)).sum::<f64>()))
+            .map(|(p, c)| (p, self.features.iter().zip(c).zip(&self.scale).map(|((&k, m), s)| ((v[k] - m) / s).powi(2)).sum::<f64>()))
             .min_by(|a, b| a.1.total_cmp(&b.1))
             .map_or_else(String::new, |(p, _)| p.clone())
     }
@@ -140,7 +162,7 @@ fn load_lines(dir: &Path, pipe: &MotionPipeline) -> Result<Vec<Line>, ModelError
 /// Runs the evaluation. `reference` is a corpus (with metadata.csv) of teacher motion that the
 /// classifier and the FGD autoencoder are trained on; `heldout` holds the lines to generate.
 pub fn evaluate(checkpoint: &Path, reference: &Path, heldout: &Path, samplers: &[SamplerKind], smooth: Option<(usize, usize)>, seed: u64, device: &Device) -> Result<Vec<EvalRow>, ModelError> {
-    let model = GestureModel::load(checkpoint, None, device.clone())?;
+    let model = open_generator(checkpoint, None, device.clone())?;
     let pipe = MotionPipeline::load(&checkpoint.with_extension("pipeline.json")).map_err(|e| ModelError::InvalidInput(e.to_string()))?;
     let dim = pipe.dim();
     let refs = load_lines(reference, &pipe)?;
@@ -155,6 +177,11 @@ pub fn evaluate(checkpoint: &Path, reference: &Path, heldout: &Path, samplers: &
     let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
     let ba_teacher = mean(&teacher_pos.iter().zip(&onsets).map(|(p, o)| beat_align(o, &motion_beats(p, 20.0), 0.15)).collect::<Vec<_>>());
     let jerk_teacher = mean(&teacher_pos.iter().map(|p| average_jerk(p, 20.0)).collect::<Vec<_>>());
+    let names = pipe.feature_names();
+    log::debug!(
+        "persona classifier features: {}",
+        classifier.features.iter().map(|&k| format!("{}.{}", names[k / 2], if k % 2 == 0 { "mean" } else { "std" })).collect::<Vec<_>>().join(", ")
+    );
     let acc_teacher = lines.iter().filter(|l| classifier.predict(&style_vector(&l.teacher, dim)) == l.persona).count() as f64 / lines.len() as f64;
     let mut rows = Vec::new();
     for kind in samplers {
@@ -162,7 +189,7 @@ pub fn evaluate(checkpoint: &Path, reference: &Path, heldout: &Path, samplers: &
         let mut gen_windows = Vec::new();
         let (mut ba, mut sk, mut jk, mut correct) = (Vec::new(), Vec::new(), Vec::new(), 0usize);
         for (i, l) in lines.iter().enumerate() {
-            let mut g = model.generate(&l.audio, SamplerOptions::new(*kind), seed + i as u64, &CancelToken::new())?;
+            let mut g = model.generate_cancellable(&l.audio, SamplerOptions::new(*kind), seed + i as u64, &CancelToken::new())?;
             if let Some((w, o)) = smooth {
                 persona_gestor_motion::filter::savgol_smooth(&mut g.data, dim, w, o);
             }
@@ -174,8 +201,9 @@ pub fn evaluate(checkpoint: &Path, reference: &Path, heldout: &Path, samplers: &
                 let clip = MotionClip::from_features(&pipe, &g.data).map_err(|e| ModelError::InvalidInput(e.to_string()))?;
                 sk.push(skate_report(&pipe.skeleton, &clip.to_poses(Default::default()), legs, 20.0, &ContactConfig::default()).ratio);
             }
-            correct += usize::from(classifier.predict(&style_vector(&g.data, dim)) == l.persona);
-            log::info!("{}: {} generated", sampler_label(kind), l.wav.display());
+            let guess = classifier.predict(&style_vector(&g.data, dim));
+            correct += usize::from(guess == l.persona);
+            log::info!("{}: {} generated, classified as {guess}", sampler_label(kind), l.wav.display());
         }
         let seconds = start.elapsed().as_secs_f64();
         let raw = |w: &[Vec<f32>]| w.iter().map(|x| x.iter().map(|&v| f64::from(v)).collect()).collect::<Vec<Vec<f64>>>();
@@ -240,4 +268,35 @@ pub fn plot(rows: &[EvalRow]) -> String {
         ],
         false,
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::PersonaClassifier;
+
+    /// One informative feature among many that the teacher holds (almost) constant: a clip
+    /// that misses the constant ones by a hair must still be classified by its style.
+    #[test]
+    fn classifier_follows_the_discriminative_features() {
+        let mut rng = persona_gestor_model::noise::Xoshiro::new(5);
+        let personas = ["a", "b", "c"];
+        let mut samples = Vec::new();
+        for (p, name) in personas.iter().enumerate() {
+            for _ in 0..20 {
+                let mut v = vec![p as f64 + 0.1 * rng.normal()];
+                v.extend((0..40).map(|_| 1e-6 * rng.normal()));
+                samples.push((v, (*name).to_owned()));
+            }
+        }
+        let c = PersonaClassifier::fit(&samples);
+        for (p, name) in personas.iter().enumerate() {
+            let mut v = vec![p as f64 + 0.05];
+            v.extend((0..40).map(|i| if i % 2 == 0 { 0.01 } else { -0.01 }));
+            assert_eq!(c.predict(&v), *name);
+        }
+        // The classifier is not a constant: a clip between b and c goes to the nearer one.
+        let mut v = vec![1.8];
+        v.extend(std::iter::repeat_n(0.0, 40));
+        assert_eq!(c.predict(&v), "c");
+    }
 }

@@ -52,6 +52,15 @@ pub struct TrainOptions {
     pub mirror: bool,
     /// Continue from the checkpoint at `out`.
     pub resume: bool,
+    /// Cosine decay of the learning rate after warm-up, down to this at `steps` (`None`:
+    /// constant, as in the paper).
+    pub final_lr: Option<f64>,
+    /// Weight each item's ε-loss by min(SNR, γ) / SNR (`None`: unweighted, as in the paper).
+    pub min_snr_gamma: Option<f64>,
+    /// Share of steps drawn from the informative range (SNR ≥ [`INFORMATIVE_SNR`]) instead of
+    /// uniformly; 0 is the paper's uniform draw. On the LDM schedule almost half the steps
+    /// have SNR < 10⁻³, where ε ≈ x_t and the loss teaches next to nothing.
+    pub focus: f64,
     /// Seed of windows, steps and noise.
     pub seed: u64,
 }
@@ -126,12 +135,25 @@ fn load_data(opts: &TrainOptions, pipeline: Option<MotionPipeline>) -> Result<(M
     Ok((pipeline, takes))
 }
 
+/// Lowest SNR of the steps that [`TrainOptions::focus`] favours.
+pub const INFORMATIVE_SNR: f64 = 1e-3;
+
 fn lr_at(step: usize, opts: &TrainOptions) -> f64 {
-    if opts.warmup == 0 || step >= opts.warmup {
-        return opts.lr;
+    if opts.warmup > 0 && step < opts.warmup {
+        return opts.lr * (8e-5 + (1.0 - 8e-5) * step as f64 / opts.warmup as f64);
     }
-    let f = 8e-5 + (1.0 - 8e-5) * step as f64 / opts.warmup as f64;
-    opts.lr * f
+    match opts.final_lr {
+        Some(end) if opts.steps > opts.warmup => {
+            let p = ((step - opts.warmup) as f64 / (opts.steps - opts.warmup) as f64).min(1.0);
+            end + (opts.lr - end) * 0.5 * (1.0 + (std::f64::consts::PI * p).cos())
+        }
+        _ => opts.lr,
+    }
+}
+
+/// One training step index: from the informative range with probability `focus`, else uniform.
+fn draw_step(rng: &mut Xoshiro, n: usize, informative: usize, focus: f64) -> usize {
+    if focus > 0.0 && informative > 0 && rng.uniform() < focus { rng.below(informative) } else { rng.below(n) }
 }
 
 /// Runs (or resumes) training. Returns the final state.
@@ -165,6 +187,7 @@ pub fn train(opts: &TrainOptions, device: &Device) -> Result<TrainState, ModelEr
     pipeline.save(&pipe_path).map_err(|e| bad(e.to_string()))?;
     let extractor = LocalExtractor::from_config(&net.config().local, opts.wavlm.as_deref(), device)?;
     let schedule = net.schedule();
+    let informative = (0..schedule.len()).take_while(|&t| schedule.snr(t) >= INFORMATIVE_SNR).count();
     let mut optim = AdamWConfig::new().with_weight_decay(0.01).with_grad_clipping(Some(GradientClippingConfig::Norm(opts.clip))).init();
     if opts.resume && optim_path.exists() {
         optim = optim.load(&optim_path).map_err(|e| ModelError::BadFile { path: optim_path.clone(), reason: format!("{e:?}") })?;
@@ -203,10 +226,11 @@ pub fn train(opts: &TrainOptions, device: &Device) -> Result<TrainState, ModelEr
         let max = *lengths.iter().max().unwrap_or(&window);
         let x0 = Tensor::<3>::from_data(TensorData::new(x0, [opts.batch, window, d]), &ad).narrow(1, 0, max);
         let cond = net.condition(items)?;
-        let steps: Vec<usize> = (0..opts.batch).map(|_| rng.below(schedule.len())).collect();
+        let steps: Vec<usize> = (0..opts.batch).map(|_| draw_step(&mut rng, schedule.len(), informative, opts.focus)).collect();
+        let weights: Vec<f32> = steps.iter().map(|&t| opts.min_snr_gamma.map_or(1.0, |g| schedule.min_snr_weight(t, g) as f32)).collect();
         let seeds: Vec<u64> = (0..opts.batch).map(|_| rng.next_u64()).collect();
         let noise = SeededNoise::new(&seeds, &lengths).normal([opts.batch, max, d], &ad);
-        let loss = net.loss(x0, &cond, &steps, noise, &schedule)?;
+        let loss = net.loss_weighted(x0, &cond, &steps, noise, &schedule, &weights)?;
         let value = loss.clone().into_scalar::<f32>();
         if !value.is_finite() {
             return Err(bad(format!("loss became {value} at step {}", state.step)));

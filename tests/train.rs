@@ -29,6 +29,9 @@ fn tiny_training_learns_resumes_and_generates() {
         save_every: 30,
         mirror: false,
         resume: false,
+        final_lr: Some(5e-4),
+        min_snr_gamma: Some(5.0),
+        focus: 0.5,
         seed: 3,
     };
     let device = burn::tensor::Device::flex();

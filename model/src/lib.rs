@@ -5,6 +5,7 @@ pub mod backend;
 pub mod error;
 pub mod extractor;
 pub mod fgd;
+pub mod generator;
 pub mod mel;
 pub mod net;
 pub mod noise;
@@ -16,4 +17,5 @@ pub mod wavlm;
 pub mod weights;
 
 pub use error::{ModelError, Result};
+pub use generator::{DEFAULT_SMOOTHING, GestureGenerator, open_generator};
 pub use pipeline::{CancelToken, GestureFeatures, GestureModel, SamplerOptions};

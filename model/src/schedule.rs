@@ -93,6 +93,21 @@ impl NoiseSchedule {
         let a = self.alphas_cumprod[t];
         (a.sqrt(), (1.0 - a).sqrt())
     }
+
+    /// Signal-to-noise ratio ᾱ_t / (1 − ᾱ_t).
+    pub fn snr(&self, t: usize) -> f64 {
+        let a = self.alphas_cumprod[t];
+        a / (1.0 - a).max(f64::MIN_POSITIVE)
+    }
+
+    /// Min-SNR-γ weight of the ε-loss at step t (Hang et al. 2023): min(SNR, γ) / SNR. It
+    /// caps the weight of the near-clean steps, whose ε error says little about the clip's
+    /// global shape, so that the mid-noise steps where style and posture are decided get
+    /// their share of the gradient.
+    pub fn min_snr_weight(&self, t: usize, gamma: f64) -> f64 {
+        let snr = self.snr(t);
+        snr.min(gamma) / snr.max(f64::MIN_POSITIVE)
+    }
 }
 
 /// Which steps a strided DDIM run visits.

@@ -54,6 +54,46 @@ pub fn parse_safetensors(bytes: &[u8]) -> Result<(BTreeMap<String, HostTensor>, 
     Ok((out, metadata))
 }
 
+/// Reads every tensor of a PyTorch file (`torch.save` zip, legacy or TAR; a Lightning `.ckpt`
+/// is one) as f32, without PyTorch. A Lightning checkpoint's weights sit under `state_dict`;
+/// a plain state dict is read as it is.
+pub fn read_torch(path: &Path) -> Result<BTreeMap<String, HostTensor>> {
+    let bad = |reason: String| ModelError::BadFile { path: path.to_owned(), reason };
+    let reader = match pytorch_reader::PytorchReader::with_top_level_key(path, "state_dict") {
+        Ok(r) => r,
+        Err(_) => pytorch_reader::PytorchReader::new(path).map_err(|e| bad(e.to_string()))?,
+    };
+    let mut out = BTreeMap::new();
+    for (name, tensor) in reader.into_tensors() {
+        use pytorch_reader::DType as T;
+        let raw = tensor.read().map_err(|e| bad(format!("{name}: {e}")))?;
+        // `read` gives native-endian bytes.
+        let data: Vec<f32> = match tensor.dtype() {
+            T::F32 => raw.chunks_exact(4).map(|b| f32::from_ne_bytes([b[0], b[1], b[2], b[3]])).collect(),
+            T::F64 => raw.chunks_exact(8).map(|b| f64::from_ne_bytes(b.try_into().unwrap_or([0; 8])) as f32).collect(),
+            T::F16 => raw.chunks_exact(2).map(|b| f16_to_f32(u16::from_ne_bytes([b[0], b[1]]))).collect(),
+            T::BF16 => raw.chunks_exact(2).map(|b| f32::from_bits(u32::from(u16::from_ne_bytes([b[0], b[1]])) << 16)).collect(),
+            T::I64 => raw.chunks_exact(8).map(|b| i64::from_ne_bytes(b.try_into().unwrap_or([0; 8])) as f32).collect(),
+            T::I32 => raw.chunks_exact(4).map(|b| i32::from_ne_bytes([b[0], b[1], b[2], b[3]]) as f32).collect(),
+            other => return Err(bad(format!("tensor {name} has unsupported dtype {other:?}"))),
+        };
+        out.insert(name, HostTensor { shape: tensor.shape().to_vec(), data });
+    }
+    Ok(out)
+}
+
+/// Reads the tensors of a weight file of either kind: safetensors, or anything
+/// [`read_torch`] reads (`.ckpt`, `.pt`, `.pth`, `.bin`). The kind is told from the bytes.
+pub fn read_weights(path: &Path) -> Result<BTreeMap<String, HostTensor>> {
+    let mut head = [0u8; 9];
+    let n = std::fs::File::open(path)
+        .and_then(|mut f| std::io::Read::read(&mut f, &mut head))
+        .map_err(|source| ModelError::Io { path: path.to_owned(), source })?;
+    // safetensors opens with a little-endian u64 header length and the header's `{`.
+    let is_safetensors = n == 9 && head[8] == b'{' && u64::from_le_bytes(head[..8].try_into().unwrap_or([0; 8])) < 100_000_000;
+    if is_safetensors { read_safetensors(path).map(|(t, _)| t) } else { read_torch(path) }
+}
+
 /// Reads one tensor of a safetensors file as f64 (for double-precision fixtures).
 pub fn read_f64(bytes: &[u8], name: &str) -> Result<(Vec<usize>, Vec<f64>), String> {
     let st = SafeTensors::deserialize(bytes).map_err(|e| e.to_string())?;

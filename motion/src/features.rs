@@ -108,31 +108,7 @@ impl MotionPipeline {
     /// Fits the pipeline on takes that share one hierarchy.
     pub fn fit(config: PipelineConfig, takes: &[&Bvh]) -> Result<Self, MotionError> {
         let first = takes.first().ok_or_else(|| MotionError::Empty("no take to fit on".into()))?;
-        let skeleton = first.skeleton.clone();
-        if skeleton.is_empty() {
-            return Err(MotionError::Empty("skeleton without joints".into()));
-        }
-        let selected = select_joints(&skeleton, config.joints.as_deref())?;
-        let mirror_map: Vec<usize> = skeleton.joints.iter().enumerate().map(|(i, j)| skeleton.index(&mirror_name(&j.name)).unwrap_or(i)).collect();
-        let root_name = &skeleton.joints[0].name;
-        let mut columns = vec![format!("{root_name}_Yposition"), format!("{root_name}_dXposition"), format!("{root_name}_dZposition"), format!("{root_name}_dYrotation")];
-        for &j in &selected {
-            let n = &skeleton.joints[j].name;
-            columns.extend([format!("{n}_alpha"), format!("{n}_beta"), format!("{n}_gamma")]);
-        }
-        let mut pipe = Self {
-            config,
-            skeleton,
-            selected,
-            columns,
-            kept: Vec::new(),
-            constants: Vec::new(),
-            mean: Vec::new(),
-            std: Vec::new(),
-            fill_rotations: Vec::new(),
-            fill_translations: Vec::new(),
-            mirror_map,
-        };
+        let mut pipe = Self::layout(config, first.skeleton.clone())?;
         // Gather raw rows (and poses for the fill values) over every take and its mirror.
         let mut rows: Vec<Vec<f64>> = Vec::new();
         let mut rot_sum = vec![[0.0f64; 4]; pipe.skeleton.len()];
@@ -175,6 +151,36 @@ impl MotionPipeline {
         pipe.fill_rotations = rot_sum.iter().map(|s| Quat { w: s[0], x: s[1], y: s[2], z: s[3] }.normalized()).collect();
         pipe.fill_translations = trans_sum.iter().map(|s| [s[0] / pc, s[1] / pc, s[2] / pc]).collect();
         Ok(pipe)
+    }
+
+    /// The unfitted pipeline of a hierarchy: joint selection, the raw column layout (root
+    /// height, heading-frame velocity X/Z and yaw rate, then the exp-map alpha/beta/gamma of
+    /// each selected joint, root first) and the mirror map; no column kept yet.
+    pub(crate) fn layout(config: PipelineConfig, skeleton: Skeleton) -> Result<Self, MotionError> {
+        if skeleton.is_empty() {
+            return Err(MotionError::Empty("skeleton without joints".into()));
+        }
+        let selected = select_joints(&skeleton, config.joints.as_deref())?;
+        let mirror_map: Vec<usize> = skeleton.joints.iter().enumerate().map(|(i, j)| skeleton.index(&mirror_name(&j.name)).unwrap_or(i)).collect();
+        let root_name = &skeleton.joints[0].name;
+        let mut columns = vec![format!("{root_name}_Yposition"), format!("{root_name}_dXposition"), format!("{root_name}_dZposition"), format!("{root_name}_dYrotation")];
+        for &j in &selected {
+            let n = &skeleton.joints[j].name;
+            columns.extend([format!("{n}_alpha"), format!("{n}_beta"), format!("{n}_gamma")]);
+        }
+        Ok(Self {
+            config,
+            skeleton,
+            selected,
+            columns,
+            kept: Vec::new(),
+            constants: Vec::new(),
+            mean: Vec::new(),
+            std: Vec::new(),
+            fill_rotations: Vec::new(),
+            fill_translations: Vec::new(),
+            mirror_map,
+        })
     }
 
     /// Feature width D.
@@ -304,11 +310,17 @@ impl MotionPipeline {
         std::fs::write(path, json).map_err(|e| io(e.to_string()))
     }
 
-    /// Loads what [`save`](Self::save) wrote.
+    /// Loads what [`save`](Self::save) wrote, or an export of the authors' PyMO pipeline
+    /// ([`PymoExport`](crate::pymo::PymoExport), told apart by its `feature_columns`).
     pub fn load(path: &Path) -> Result<Self, MotionError> {
         let io = |reason: String| MotionError::Io { path: path.display().to_string(), reason };
         let text = std::fs::read_to_string(path).map_err(|e| io(e.to_string()))?;
-        let pipe: Self = serde_json::from_str(&text).map_err(|e| io(e.to_string()))?;
+        let value: serde_json::Value = serde_json::from_str(&text).map_err(|e| io(e.to_string()))?;
+        if value.get("feature_columns").is_some() {
+            let export: crate::pymo::PymoExport = serde_json::from_value(value).map_err(|e| io(e.to_string()))?;
+            return Self::from_pymo(&export);
+        }
+        let pipe: Self = serde_json::from_value(value).map_err(|e| io(e.to_string()))?;
         let n = pipe.skeleton.len();
         if pipe.kept.len() != pipe.mean.len() || pipe.mean.len() != pipe.std.len() || pipe.fill_rotations.len() != n || pipe.mirror_map.len() != n || pipe.columns.len() != ROOT_COLUMNS + 3 * pipe.selected.len() {
             return Err(io("inconsistent pipeline file".into()));

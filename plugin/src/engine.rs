@@ -9,7 +9,7 @@ use std::time::{Duration, Instant};
 use persona_gestor_model::audio::{Waveform, decode_wav, load_wav};
 use persona_gestor_model::sampler::SamplerKind;
 use persona_gestor_model::schedule::TimestepGrid;
-use persona_gestor_model::{CancelToken, GestureModel, ModelError, SamplerOptions};
+use persona_gestor_model::{CancelToken, GestureGenerator, ModelError, SamplerOptions, open_generator};
 use persona_gestor_motion::contact::{ContactConfig, find_legs, foot_lock};
 use persona_gestor_motion::{MotionClip, MotionPipeline, Quat, Skeleton};
 
@@ -148,45 +148,53 @@ pub trait GestureEngine: Send + Sync + 'static {
     fn skeleton(&self) -> &Skeleton;
 }
 
-/// Default Savitzky–Golay post-filter: window 21 frames, order 4 (spec §c.14).
-pub const DEFAULT_SMOOTHING: (usize, usize) = (21, 4);
+/// Default Savitzky–Golay post-filter of our models: window 21 frames, order 4 (spec §c.14).
+pub use persona_gestor_model::DEFAULT_SMOOTHING;
 
-/// The Persona-Gestor model with its fitted motion pipeline.
+/// A gesture model (ours or the authors' released one) with its fitted motion pipeline.
 pub struct ModelEngine {
-    model: GestureModel,
+    model: Box<dyn GestureGenerator>,
     pipeline: MotionPipeline,
     smoothing: Option<(usize, usize)>,
 }
 
 impl std::fmt::Debug for ModelEngine {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("ModelEngine").field("channels", &self.pipeline.dim()).finish_non_exhaustive()
+        f.debug_struct("ModelEngine").field("model", &self.model).field("channels", &self.pipeline.dim()).finish_non_exhaustive()
     }
 }
 
 impl ModelEngine {
-    /// Pairs a model with the pipeline its features were fitted with.
-    pub fn new(model: GestureModel, pipeline: MotionPipeline) -> Result<Self, GestureError> {
-        let d = model.net().config().motion_channels;
+    /// Pairs a model with the pipeline its features were fitted with; smoothing starts at the
+    /// model's own default.
+    pub fn new(model: impl GestureGenerator + 'static, pipeline: MotionPipeline) -> Result<Self, GestureError> {
+        Self::from_boxed(Box::new(model), pipeline)
+    }
+
+    /// [`new`](Self::new) for a model already boxed (what [`open_generator`] returns).
+    pub fn from_boxed(model: Box<dyn GestureGenerator>, pipeline: MotionPipeline) -> Result<Self, GestureError> {
+        let d = model.motion_channels();
         if d != pipeline.dim() {
             return Err(GestureError::Model(format!("model has {d} channels, pipeline {}", pipeline.dim())));
         }
-        Ok(Self { model, pipeline, smoothing: Some(DEFAULT_SMOOTHING) })
+        let smoothing = model.default_smoothing();
+        Ok(Self { model, pipeline, smoothing })
     }
 
     /// Savitzky–Golay smoothing of generated features (`window`, `order`), `None` for raw
-    /// output. The default (21, 4) is the authors' post-filter; it removes the frame-to-frame
-    /// jitter of an imperfect denoiser without moving the beats.
+    /// output.
     pub fn with_smoothing(mut self, smoothing: Option<(usize, usize)>) -> Self {
         self.smoothing = smoothing;
         self
     }
 
-    /// Loads `<weights>` (+ `.json`) and `<weights>.pipeline.json` beside it.
+    /// Loads a checkpoint of either family (ours: `<weights>` + `.json`; the authors': a
+    /// `.ckpt` or its safetensors export) and the motion pipeline `<weights>.pipeline.json`
+    /// beside it. `wavlm` is the HF WavLM folder for models that need one and lack it.
     pub fn load(weights: &Path, wavlm: Option<&Path>, device: burn::tensor::Device) -> Result<Self, GestureError> {
-        let model = GestureModel::load(weights, wavlm, device)?;
+        let model = open_generator(weights, wavlm, device)?;
         let pipeline = MotionPipeline::load(&weights.with_extension("pipeline.json")).map_err(|e| GestureError::Motion(e.to_string()))?;
-        Self::new(model, pipeline)
+        Self::from_boxed(model, pipeline)
     }
 }
 
@@ -195,10 +203,9 @@ impl GestureEngine for ModelEngine {
         let start = Instant::now();
         let wave = request.line.decode()?;
         let kind = SamplerKind::Ddim { steps: request.steps, eta: request.eta, grid: TimestepGrid::Trailing };
-        let mut feats = self.model.generate_batch(&[(&wave, request.seed)], SamplerOptions::new(kind), &mut |e| {
+        let mut feats = self.model.generate_with(&wave, SamplerOptions::new(kind), request.seed, &mut |e| {
             if progress.step(e.index + 1, e.total) { std::ops::ControlFlow::Continue(()) } else { std::ops::ControlFlow::Break(()) }
         })?;
-        let mut feats = feats.pop().ok_or_else(|| GestureError::Model("no output".into()))?;
         if let Some((w, o)) = self.smoothing {
             persona_gestor_motion::filter::savgol_smooth(&mut feats.data, feats.channels, w, o);
         }

@@ -51,7 +51,9 @@ pub enum GestureSystems {
 /// Where the engine comes from.
 #[derive(Clone)]
 pub enum EngineSource {
-    /// A checkpoint: `<weights>.safetensors` with its `.json` config and `.pipeline.json`.
+    /// A checkpoint with `<weights>.pipeline.json` beside it: one of ours (`<weights>` with its
+    /// `.json` config) or the authors' released model (their `.ckpt`, or the safetensors that
+    /// `tools/export_released.py` writes); the kind is told from the file.
     Checkpoint {
         /// The weights file.
         weights: std::path::PathBuf,

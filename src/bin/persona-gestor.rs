@@ -11,7 +11,7 @@ use persona_gestor::model::extractor::LocalExtractor;
 use persona_gestor::model::net::{PersonaGestorConfig, PersonaGestorNet};
 use persona_gestor::model::sampler::SamplerKind;
 use persona_gestor::model::schedule::TimestepGrid;
-use persona_gestor::model::{CancelToken, GestureFeatures, GestureModel, ModelError, SamplerOptions};
+use persona_gestor::model::{CancelToken, GestureFeatures, GestureGenerator, GestureModel, ModelError, SamplerOptions, open_generator};
 use persona_gestor::motion::MotionPipeline;
 
 /// The bundled demo checkpoint, relative to the repository.
@@ -30,8 +30,9 @@ enum Command {
     Generate {
         /// Input WAV (any rate, depth, channel count).
         wav: PathBuf,
-        /// Network weights written by training (`<name>.safetensors` with `<name>.json`);
-        /// default: the bundled demo checkpoint.
+        /// Network weights: one of ours (`<name>.safetensors` with `<name>.json`, written by
+        /// training) or the authors' released model (their Lightning `.ckpt`, or its
+        /// safetensors export; see README). Default: the bundled demo checkpoint.
         #[arg(long)]
         checkpoint: Option<PathBuf>,
         /// Run an untrained network of this preset (tiny, small, paper) instead of a checkpoint:
@@ -63,7 +64,7 @@ enum Command {
         /// Fitted motion pipeline (JSON) for BVH output; defaults to `<checkpoint>.pipeline.json`.
         #[arg(long)]
         pipeline: Option<PathBuf>,
-        /// Skip the Savitzky–Golay (21, 4) post-filter on the generated features.
+        /// Skip the Savitzky–Golay (21, 4) post-filter our models apply (the released ones never do).
         #[arg(long)]
         no_smooth: bool,
     },
@@ -127,6 +128,15 @@ enum Command {
         /// Continue from `--out`.
         #[arg(long)]
         resume: bool,
+        /// Cosine-decay the learning rate to this by `--steps` (constant when absent).
+        #[arg(long)]
+        final_lr: Option<f64>,
+        /// Min-SNR-γ loss weighting (unweighted ε-MSE when absent).
+        #[arg(long)]
+        min_snr_gamma: Option<f64>,
+        /// Share of steps drawn from the informative range (SNR ≥ 1e-3) rather than uniformly.
+        #[arg(long, default_value_t = 0.0)]
+        focus: f64,
         /// Seed.
         #[arg(long, default_value_t = 0)]
         seed: u64,
@@ -205,28 +215,28 @@ fn run(cli: Cli) -> Result<(), ModelError> {
         Command::Generate { wav, checkpoint, untrained, channels, wavlm, steps, eta, ddpm, seed, out, pipeline, no_smooth } => {
             let default_ckpt = (checkpoint.is_none() && untrained.is_none()).then(|| Path::new(env!("CARGO_MANIFEST_DIR")).join(DEMO_CHECKPOINT));
             let pipeline = pipeline.or_else(|| checkpoint.as_ref().or(default_ckpt.as_ref()).map(|c| c.with_extension("pipeline.json")));
-            let model = match (checkpoint, untrained) {
-                (Some(ckpt), _) => GestureModel::load(&ckpt, wavlm.as_deref(), device)?,
+            let model: Box<dyn GestureGenerator> = match (checkpoint, untrained) {
+                (Some(ckpt), _) => open_generator(&ckpt, wavlm.as_deref(), device)?,
                 (None, Some(preset)) => {
                     log::warn!("untrained `{preset}` network: the output is noise-shaped, for smoke tests and timing only");
                     let cfg = PersonaGestorConfig::preset(&preset, channels)?;
                     let extractor = LocalExtractor::from_config(&cfg.local, wavlm.as_deref(), &device)?;
-                    GestureModel::new(PersonaGestorNet::new(cfg, &device)?, extractor, device)
+                    Box::new(GestureModel::new(PersonaGestorNet::new(cfg, &device)?, extractor, device))
                 }
                 (None, None) => {
                     let demo = Path::new(env!("CARGO_MANIFEST_DIR")).join(DEMO_CHECKPOINT);
                     if !demo.exists() {
                         return Err(ModelError::InvalidConfig(format!("no checkpoint given and no demo checkpoint at {}: pass --checkpoint, or --untrained small for a smoke run", demo.display())));
                     }
-                    GestureModel::load(&demo, None, device)?
+                    Box::new(GestureModel::load(&demo, None, device)?)
                 }
             };
             let kind = if ddpm { SamplerKind::Ddpm } else { SamplerKind::Ddim { steps, eta, grid: TimestepGrid::Trailing } };
             let wave = load_wav(&wav)?;
             let start = std::time::Instant::now();
-            let mut clip = model.generate(&wave, SamplerOptions::new(kind), seed, &CancelToken::new())?;
-            if !no_smooth {
-                persona_gestor::motion::filter::savgol_smooth(&mut clip.data, clip.channels, 21, 4);
+            let mut clip = model.generate_cancellable(&wave, SamplerOptions::new(kind), seed, &CancelToken::new())?;
+            if let Some((w, o)) = model.default_smoothing().filter(|_| !no_smooth) {
+                persona_gestor::motion::filter::savgol_smooth(&mut clip.data, clip.channels, w, o);
             }
             log::info!(
                 "{}: {:.2} s of audio → {} frames × {} channels in {:.2} s",
@@ -260,9 +270,9 @@ fn run(cli: Cli) -> Result<(), ModelError> {
             log::info!("wrote {} takes under {} in {:.1} s", takes.len(), out.display(), start.elapsed().as_secs_f64());
             Ok(())
         }
-        Command::Train { data, out, preset, wavlm, window, batch, lr, warmup, clip, steps, minutes, save_every, mirror, resume, seed, device: dev } => {
+        Command::Train { data, out, preset, wavlm, window, batch, lr, warmup, clip, steps, minutes, save_every, mirror, resume, final_lr, min_snr_gamma, focus, seed, device: dev } => {
             let device = persona_gestor::model::backend::device_by_name(&dev)?;
-            let opts = persona_gestor::train::TrainOptions { data, out: out.clone(), preset, wavlm, window, batch, lr, warmup, clip, steps, minutes, save_every: save_every.max(1), mirror, resume, seed };
+            let opts = persona_gestor::train::TrainOptions { data, out: out.clone(), preset, wavlm, window, batch, lr, warmup, clip, steps, minutes, save_every: save_every.max(1), mirror, resume, final_lr, min_snr_gamma, focus: focus.clamp(0.0, 1.0), seed };
             let state = persona_gestor::train::train(&opts, &device)?;
             log::info!(
                 "{}: {} steps, {:.1} min in all, last loss {:.4}",

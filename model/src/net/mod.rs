@@ -175,16 +175,24 @@ impl PersonaGestorNet {
     /// Epsilon-MSE of paper Algorithm 1 over the valid frames: x_t = √ᾱ x₀ + √(1−ᾱ) ε.
     /// `x0`, `noise`: [B, T, D]; `t`: one step per item.
     pub fn loss(&self, x0: Tensor<3>, cond: &Condition, t: &[usize], noise: Tensor<3>, schedule: &NoiseSchedule) -> Result<Tensor<1>> {
+        self.loss_weighted(x0, cond, t, noise, schedule, &vec![1.0; t.len()])
+    }
+
+    /// [`loss`](Self::loss) with one weight per item (e.g. [`NoiseSchedule::min_snr_weight`]).
+    pub fn loss_weighted(&self, x0: Tensor<3>, cond: &Condition, t: &[usize], noise: Tensor<3>, schedule: &NoiseSchedule, weights: &[f32]) -> Result<Tensor<1>> {
         let [b, frames, d] = x0.dims();
         let device = x0.device();
         if t.iter().any(|&s| s >= schedule.len()) {
             return Err(ModelError::InvalidInput("training step outside the schedule".into()));
         }
+        if weights.len() != b || weights.iter().any(|w| !w.is_finite() || *w < 0.0) {
+            return Err(ModelError::InvalidInput(format!("need {b} finite, non-negative item weights, got {weights:?}")));
+        }
         let (sa, sb): (Vec<f32>, Vec<f32>) = t.iter().map(|&s| { let (a, b) = schedule.q_sample_coefs(s); (a as f32, b as f32) }).unzip();
         let col = |v: Vec<f32>| Tensor::<1>::from_data(TensorData::new(v, [b]), &device).reshape([b, 1, 1]);
         let x_t = x0 * col(sa) + noise.clone() * col(sb);
         let eps = self.predict_eps(x_t, cond, t)?;
-        let mask: Vec<f32> = cond.lengths.iter().flat_map(|&len| (0..frames).map(move |i| if i < len { 1.0 } else { 0.0 })).collect();
+        let mask: Vec<f32> = cond.lengths.iter().zip(weights).flat_map(|(&len, &w)| (0..frames).map(move |i| if i < len { w } else { 0.0 })).collect();
         let mask = Tensor::<1>::from_data(TensorData::new(mask, [b * frames]), &device).reshape([b, frames, 1]);
         let valid = (cond.lengths.iter().sum::<usize>() * d).max(1) as f64;
         Ok(((eps - noise).powi_scalar(2) * mask).sum() / valid)

@@ -12,18 +12,48 @@ use burn::tensor::{Device, Tensor, TensorData};
 use super::{ConvModule, ReleasedBlock, ReleasedDims, ReleasedNet, RelativeAttention, ln, schedule_from_betas};
 use crate::error::{ModelError, Result};
 use crate::schedule::NoiseSchedule;
-use crate::weights::{HostTensor, WeightLoader, read_safetensors};
+use crate::wavlm::WavLm;
+use crate::weights::{HostTensor, WeightLoader, read_safetensors, read_weights};
 
 /// Key under which an exported checkpoint stores torch's step-table frequencies.
 pub const FREQS_KEY: &str = "model.diffusion_embedding.freqs";
 
-/// A loaded released checkpoint: the ε-network and the schedule stored with it.
+/// Where the authors' Lightning module keeps the frozen WavLM (unilm names follow).
+pub const WAVLM_PREFIX: &str = "model.wavLMEncoder.model.";
+
+/// A key only the released ε-network has (Conformer attention's u bias).
+const MARKER_KEY: &str = "model.blocks.0.attn.0.module.attention.u_bias";
+
+/// A loaded released checkpoint: the ε-network, the schedule stored with it and, when the
+/// checkpoint carries it, the frozen WavLM.
 #[derive(Debug)]
 pub struct ReleasedCheckpoint {
     /// The network.
     pub net: ReleasedNet,
     /// β and ᾱ from the checkpoint's own buffers.
     pub schedule: NoiseSchedule,
+    /// The WavLM saved inside the checkpoint (`model.wavLMEncoder.model.*`), if any.
+    pub wavlm: Option<WavLm>,
+}
+
+/// Whether a weight file holds the authors' released network (rather than one of ours). Reads
+/// only what it must: a torch file (by its bytes) is always the authors'; a safetensors file is
+/// if it has their attention keys.
+pub fn is_released(path: &Path) -> bool {
+    use std::io::Read;
+    let Ok(mut file) = std::fs::File::open(path) else { return false };
+    let mut len = [0u8; 8];
+    if file.read_exact(&mut len).is_err() {
+        return false;
+    }
+    let n = u64::from_le_bytes(len);
+    let mut header = Vec::new();
+    let looks_safetensors = n < 100_000_000 && file.take(n).read_to_end(&mut header).is_ok() && header.first() == Some(&b'{');
+    if looks_safetensors {
+        String::from_utf8_lossy(&header).contains(&format!("\"{MARKER_KEY}\""))
+    } else {
+        pytorch_reader::PytorchReader::with_top_level_key(path, "state_dict").is_ok() || pytorch_reader::PytorchReader::new(path).is_ok()
+    }
 }
 
 fn shape_of(t: &BTreeMap<String, HostTensor>, key: &str) -> Result<Vec<usize>> {
@@ -60,8 +90,24 @@ impl ReleasedCheckpoint {
         Self::from_tensors(path.display().to_string(), tensors, freqs, device)
     }
 
-    /// Builds from named tensors (authors' names).
-    pub fn from_tensors(source: String, mut tensors: BTreeMap<String, HostTensor>, freqs: Option<Vec<f32>>, device: &Device) -> Result<Self> {
+    /// Opens the authors' checkpoint as they publish it (a Lightning `.ckpt`, read without
+    /// PyTorch) or as the export script writes it (safetensors). Torch's step-table
+    /// frequencies are taken from the file when present.
+    pub fn open(path: &Path, device: &Device) -> Result<Self> {
+        let tensors = read_weights(path)?;
+        Self::from_tensors(path.display().to_string(), tensors, None, device)
+    }
+
+    /// Builds from named tensors (authors' names). Tensors under [`WAVLM_PREFIX`] become the
+    /// WavLM; every other missing, unexpected or mis-shaped tensor is named in the error.
+    pub fn from_tensors(source: String, tensors: BTreeMap<String, HostTensor>, freqs: Option<Vec<f32>>, device: &Device) -> Result<Self> {
+        let (wavlm_tensors, mut tensors): (BTreeMap<_, _>, BTreeMap<_, _>) = tensors.into_iter().partition(|(k, _)| k.starts_with(WAVLM_PREFIX));
+        let wavlm = if wavlm_tensors.is_empty() {
+            None
+        } else {
+            let unilm = wavlm_tensors.into_iter().map(|(k, v)| (k[WAVLM_PREFIX.len()..].to_owned(), v)).collect();
+            Some(WavLm::from_unilm(&format!("{source} ({WAVLM_PREFIX}*)"), unilm, device)?)
+        };
         let dims = infer_dims(&tensors)?;
         let (h, d) = (dims.hidden, dims.motion);
         let step_freqs = match (tensors.remove(FREQS_KEY), freqs) {
@@ -75,7 +121,7 @@ impl ReleasedCheckpoint {
         let betas = tensors.get("betas").map(|t| t.data.clone());
         let mut w = WeightLoader::new(source, tensors, device);
         // Buffers we do not need: the other schedule arrays, the shared decoder copy, BN's
-        // counter, a WavLM saved inside the checkpoint (loaded separately).
+        // counter.
         for k in ["alphas_cumprod", "alphas_cumprod_prev", "sqrt_alphas_cumprod", "sqrt_one_minus_alphas_cumprod", "log_one_minus_alphas_cumprod", "sqrt_recip_alphas_cumprod", "sqrt_recipm1_alphas_cumprod", "posterior_variance", "posterior_log_variance_clipped", "posterior_mean_coef1", "posterior_mean_coef2", "num_batches_tracked"] {
             w.ignore(k);
         }
@@ -96,7 +142,7 @@ impl ReleasedCheckpoint {
             let _ = w.take_raw("model.final_layer.output.net.1.bias", &[d]);
         }
         w.finish()?;
-        Ok(Self { net, schedule: schedule_from_betas(&betas) })
+        Ok(Self { net, schedule: schedule_from_betas(&betas), wavlm })
     }
 }
 

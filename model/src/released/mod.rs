@@ -10,6 +10,7 @@
 //! the whole branch; and fixed 20 s windows (999 tokens → 400 frames).
 
 mod load;
+mod model;
 
 use std::collections::BTreeMap;
 
@@ -17,12 +18,13 @@ use burn::module::Module;
 use burn::nn::conv::Conv1d;
 use burn::nn::{LayerNorm, LayerNormConfig, Linear};
 use burn::tensor::activation::{gelu_approximate, glu, leaky_relu, sigmoid, silu, softmax};
-use burn::tensor::{Device, Int, Tensor, TensorData};
+use burn::tensor::{Bool, Device, Int, Tensor, TensorData};
 
 use crate::error::{ModelError, Result};
 use crate::schedule::NoiseSchedule;
 
-pub use load::ReleasedCheckpoint;
+pub use load::{FREQS_KEY, ReleasedCheckpoint, WAVLM_PREFIX, is_released};
+pub use model::{AudioScaler, ReleasedModel, WAVLM_LAYER};
 
 /// Samples of one released window (20 s at 16 kHz).
 pub const WINDOW_SAMPLES: usize = 320_000;
@@ -109,11 +111,32 @@ pub struct ReleasedNet {
     dims: ReleasedDims,
 }
 
-/// The audio condition of a batch of windows (computed once per window).
+/// The audio condition of a batch of windows (computed once per window), with the attention
+/// index tables that depend only on the window length, so that the 12 blocks × 1000 DDPM steps
+/// do not rebuild them.
 #[derive(Debug, Clone)]
 pub struct ReleasedCondition {
     /// z_l, [B, 400, H].
     pub z_l: Tensor<3>,
+    /// Relative-shift gather index, [T, T].
+    shift_index: Tensor<2, Int>,
+    /// Strict causal mask (true = masked, the diagonal included), [T, T].
+    causal_mask: Tensor<2, Bool>,
+}
+
+impl ReleasedCondition {
+    fn new(z_l: Tensor<3>) -> Self {
+        let t = z_l.dims()[1];
+        let device = z_l.device();
+        // Relative shift: S_ij = Q_{i, T−1−(i−j)} for j ≤ i (j > i is masked anyway).
+        let idx: Vec<i64> = (0..t).flat_map(|i| (0..t).map(move |j| (t - 1 + j).saturating_sub(i).min(t - 1) as i64)).collect();
+        let mask: Vec<bool> = (0..t).flat_map(|i| (0..t).map(move |j| j >= i)).collect();
+        Self {
+            z_l,
+            shift_index: Tensor::from_data(TensorData::new(idx, [t, t]), &device),
+            causal_mask: Tensor::from_data(TensorData::new(mask, [t, t]), &device),
+        }
+    }
 }
 
 fn replicate_pad_time(x: Tensor<3>) -> Tensor<3> {
@@ -144,7 +167,7 @@ fn record(trace: &mut Trace<'_>, name: &str, t: &Tensor<3>) {
 
 impl RelativeAttention {
     /// y: [B, T, H] → out_proj(attention(LN(y))).
-    fn forward(&self, y: Tensor<3>) -> Tensor<3> {
+    fn forward(&self, y: Tensor<3>, cond: &ReleasedCondition) -> Tensor<3> {
         let [b, t, d] = y.dims();
         let h = self.heads;
         let dh = d / h;
@@ -158,16 +181,11 @@ impl RelativeAttention {
         let vb = self.v_bias.clone().reshape([1, h, 1, dh]);
         let content = (q.clone() + u).matmul(k.swap_dims(2, 3)); // [B, h, T, T]
         let position = (q + vb).matmul(pos.swap_dims(2, 3)); // [B, h, T, P]
-        // Relative shift: S_ij = Q_{i, T−1−(i−j)} for j ≤ i (j > i is masked below).
-        let device = content.device();
-        let idx: Vec<i64> = (0..t).flat_map(|i| (0..t).map(move |j| (t - 1 + j).saturating_sub(i).min(t - 1) as i64)).collect();
-        let idx = Tensor::<2, Int>::from_data(TensorData::new(idx, [t, t]), &device).unsqueeze_dims::<4>(&[0, 1]).expand([b, h, t, t]);
+        let idx = cond.shift_index.clone().unsqueeze_dims::<4>(&[0, 1]).expand([b, h, t, t]);
         let shifted = position.gather(3, idx);
         let logits = (content + shifted) * (1.0 / (d as f64).sqrt());
-        // Strict causal mask, the diagonal included; masked logits are replaced by −1e9, so row 0
-        // attends uniformly to every frame.
-        let mask: Vec<bool> = (0..t).flat_map(|i| (0..t).map(move |j| j >= i)).collect();
-        let mask = Tensor::<2, burn::tensor::Bool>::from_data(TensorData::new(mask, [t, t]), &device).unsqueeze_dims::<4>(&[0, 1]).expand([b, h, t, t]);
+        // Masked logits are replaced by −1e9, so row 0 attends uniformly to every frame.
+        let mask = cond.causal_mask.clone().unsqueeze_dims::<4>(&[0, 1]).expand([b, h, t, t]);
         let attn = softmax(logits.mask_fill(mask, -1e9), 3).matmul(v);
         self.out.forward(attn.swap_dims(1, 2).reshape([b, t, d]))
     }
@@ -186,14 +204,14 @@ impl ConvModule {
 }
 
 impl ReleasedBlock {
-    fn forward(&self, x: Tensor<3>, c: Tensor<3>, trace: &mut Trace<'_>, first: bool) -> Tensor<3> {
+    fn forward(&self, x: Tensor<3>, c: Tensor<3>, cond: &ReleasedCondition, trace: &mut Trace<'_>, first: bool) -> Tensor<3> {
         let m = self.ada_linear.forward(self.ada_norm.forward(silu(c)));
         if first {
             record(trace, "block0_adaLN", &m);
         }
         let [shift1, scale1, gate1, shift2, scale2, gate2] = split_last::<6>(&m);
         let y = modulate(self.norm0.forward(x.clone()), shift1, scale1);
-        let mhsa = self.attention.forward(y.clone());
+        let mhsa = self.attention.forward(y.clone(), cond);
         let y1 = y.clone() + mhsa.clone();
         let y2 = y1.clone() + self.conv.forward(y1);
         let x = x + gate1 * y2.clone();
@@ -246,7 +264,7 @@ impl ReleasedNet {
         let down = self.down_conv.forward((z_a + z_s).swap_dims(1, 2)).swap_dims(1, 2);
         let z_l = leaky_relu(self.down_norm.forward(down), 0.2);
         record(trace, "z_l", &z_l);
-        Ok(ReleasedCondition { z_l })
+        Ok(ReleasedCondition::new(z_l))
     }
 
     /// ε̂(x_t, z_l, n): `x` [B, 400, D], one step per item → [B, 400, D].
@@ -267,7 +285,7 @@ impl ReleasedNet {
         let mut h = self.encoder.forward(replicate_pad_time(x.swap_dims(1, 2))).swap_dims(1, 2);
         record(trace, "motion_encoder_out", &h);
         for (i, blk) in self.blocks.iter().enumerate() {
-            h = blk.forward(h, c.clone(), trace, i == 0);
+            h = blk.forward(h, c.clone(), cond, trace, i == 0);
             record(trace, &format!("block{i}_out"), &h);
         }
         let [shift, scale] = split_last::<2>(&self.final_linear.forward(silu(c)));

@@ -5,8 +5,10 @@
 
 mod config;
 mod load;
+mod unilm;
 
 pub use config::{FeatExtractNorm, WavLmConfig, relative_bucket};
+pub use unilm::{config_from_unilm, hf_name};
 
 use burn::module::{Module, Param};
 use burn::nn::conv::Conv1d;
