@@ -162,3 +162,22 @@ mod tests {
         assert_eq!(TimestepGrid::Uniform.timesteps(1000, 10)[0], 900);
     }
 }
+
+#[cfg(test)]
+mod weight_tests {
+    use super::{BetaSchedule, NoiseSchedule};
+
+    #[test]
+    fn min_snr_weight_caps_only_the_clean_steps() {
+        let s = NoiseSchedule::new(BetaSchedule::LDM, 1000);
+        // t = 0: ᾱ = 1 − 1e-4, SNR = 9999, so the weight is γ / 9999.
+        assert!((s.snr(0) - 9999.0).abs() < 1e-6, "{}", s.snr(0));
+        assert!((s.min_snr_weight(0, 5.0) - 5.0 / 9999.0).abs() < 1e-12);
+        // Below SNR γ the loss is unweighted.
+        let t = (0..1000).find(|&t| s.snr(t) < 5.0).expect("a noisy step");
+        assert!(t > 100 && t < 200, "SNR crosses 5 at t = {t}");
+        assert_eq!(s.min_snr_weight(t, 5.0), 1.0);
+        assert_eq!(s.min_snr_weight(999, 5.0), 1.0);
+        assert!(s.min_snr_weight(t - 1, 5.0) < 1.0);
+    }
+}

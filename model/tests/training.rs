@@ -68,3 +68,15 @@ fn cond_tokens(device: &burn::tensor::Device) -> Tensor<3> {
     LocalExtractor::log_mel(LogMelConfig::new(16)).tokens(&wave, device).expect("tokens")
 }
 
+
+#[test]
+fn item_weights_scale_the_loss() {
+    let device = common::device();
+    let (net, cond, x0, noise) = setup(&device);
+    let schedule = net.schedule();
+    let plain = net.loss(x0.clone(), &cond, &[400], noise.clone(), &schedule).expect("loss").into_scalar::<f32>();
+    let weighted = net.loss_weighted(x0.clone(), &cond, &[400], noise.clone(), &schedule, &[0.25]).expect("loss").into_scalar::<f32>();
+    assert!((weighted - 0.25 * plain).abs() <= 1e-6 * plain.max(1.0), "{weighted} vs {plain}");
+    assert!(net.loss_weighted(x0.clone(), &cond, &[400], noise.clone(), &schedule, &[f32::NAN]).is_err());
+    assert!(net.loss_weighted(x0, &cond, &[400], noise, &schedule, &[1.0, 1.0]).is_err(), "one weight per item");
+}
