@@ -67,7 +67,7 @@ fn read_csv(path: &Path) -> Result<Vec<(PathBuf, String)>, ModelError> {
 }
 
 /// Per-clip style vector: mean and standard deviation of every feature channel.
-fn style_vector(data: &[f32], dim: usize) -> Vec<f64> {
+pub fn style_vector(data: &[f32], dim: usize) -> Vec<f64> {
     let frames = (data.len() / dim).max(1);
     let mut out = Vec::with_capacity(2 * dim);
     for k in 0..dim {

@@ -30,3 +30,35 @@ fn demo_checkpoint_generates_plausible_motion() {
     assert!(skate.ratio < 0.2, "feet skate: {}", skate.ratio);
     assert!(ba > 0.3, "BeatAlign {ba}");
 }
+
+/// The paper's claim on the demo model: the persona is inferred from the voice alone. A
+/// classifier fitted on the teacher's motion of three training sentences recognises the
+/// persona of motion generated for a held-out sentence. Needs espeak-ng.
+#[test]
+fn demo_checkpoint_infers_the_persona_from_the_voice() {
+    use persona_gestor::corpus::{CorpusSpec, TEXT_BANK, write_corpus};
+    use persona_gestor::eval::{PersonaClassifier, style_vector};
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+    let weights = root.join("assets/demo/persona_gestor_demo.safetensors");
+    let model = GestureModel::load(&weights, None, burn::tensor::Device::flex()).expect("demo checkpoint loads");
+    let pipe = MotionPipeline::load(&weights.with_extension("pipeline.json")).expect("its pipeline loads");
+    let dir = std::env::temp_dir().join(format!("pg-demo-persona-{}", std::process::id()));
+    let features = |bvh: &std::path::Path| pipe.transform(&persona_gestor::motion::Bvh::load(bvh).expect("bvh")).expect("features").remove(0).data;
+    let train = write_corpus(&CorpusSpec { out: dir.join("train"), sentences: TEXT_BANK[..3].iter().map(|s| (*s).to_owned()).collect(), seed: 0 }).expect("corpus");
+    let classifier = PersonaClassifier::fit(&train.iter().map(|t| (style_vector(&features(&t.bvh), pipe.dim()), t.persona.clone())).collect::<Vec<_>>());
+    let heldout = std::fs::read_to_string(root.join("assets/eval/heldout_sentences.txt")).expect("held-out sentences");
+    let sentence = heldout.lines().next().expect("a sentence").to_owned();
+    let lines = write_corpus(&CorpusSpec { out: dir.join("heldout"), sentences: vec![sentence], seed: 9 }).expect("held-out corpus");
+    let mut correct = Vec::new();
+    for take in &lines {
+        let wave = load_wav(&take.wav).expect("line");
+        let mut out = model.generate(&wave, SamplerOptions::default(), 1, &CancelToken::new()).expect("generate");
+        savgol_smooth(&mut out.data, out.channels, 21, 4);
+        let guess = classifier.predict(&style_vector(&out.data, out.channels));
+        correct.push(guess == take.persona);
+        println!("{} → {guess}", take.persona);
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+    assert_eq!(correct.len(), 6);
+    assert!(correct.iter().filter(|&&c| c).count() >= 5, "personas recognised: {correct:?}");
+}
