@@ -256,10 +256,11 @@ pub fn table(rows: &[EvalRow]) -> String {
 
 /// FGD and persona accuracy against sampler steps, as SVG.
 pub fn plot(rows: &[EvalRow]) -> String {
-    let steps = |r: &EvalRow| r.sampler.rsplit('-').next().and_then(|n| n.parse::<f64>().ok()).unwrap_or(f64::NAN);
+    // Steps span 5 to 1000: a log axis keeps the DDIM points apart.
+    let steps = |r: &EvalRow| r.sampler.rsplit('-').next().and_then(|n| n.parse::<f64>().ok()).map_or(f64::NAN, f64::log10);
     line_chart(
         "Quality against sampler steps",
-        "denoising steps",
+        "denoising steps (log10)",
         "value",
         &[
             Series { label: "FGD (feature)".into(), points: rows.iter().map(|r| (steps(r), r.fgd_feature)).collect() },
