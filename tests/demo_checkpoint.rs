@@ -9,12 +9,18 @@ use persona_gestor::motion::metrics::{beat_align, motion_beats};
 use persona_gestor::motion::onset::{OnsetConfig, detect_onsets};
 use persona_gestor::motion::{MotionClip, MotionPipeline};
 
-#[test]
-fn demo_checkpoint_generates_plausible_motion() {
+/// The repository root, the demo model and its motion pipeline.
+fn demo() -> (&'static std::path::Path, GestureModel, MotionPipeline) {
     let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
     let weights = root.join("assets/demo/persona_gestor_demo.safetensors");
     let model = GestureModel::load(&weights, None, burn::tensor::Device::flex()).expect("demo checkpoint loads");
     let pipe = MotionPipeline::load(&weights.with_extension("pipeline.json")).expect("its pipeline loads");
+    (root, model, pipe)
+}
+
+#[test]
+fn demo_checkpoint_generates_plausible_motion() {
+    let (root, model, pipe) = demo();
     let wave = load_wav(&root.join("assets/lines/bram_1.wav")).expect("line");
     let mut out = model.generate(&wave, SamplerOptions::default(), 0, &CancelToken::new()).expect("generate");
     assert_eq!(out.frames, (wave.seconds() * 20.0).round() as usize);
@@ -38,10 +44,7 @@ fn demo_checkpoint_generates_plausible_motion() {
 fn demo_checkpoint_infers_the_persona_from_the_voice() {
     use persona_gestor::corpus::{CorpusSpec, TEXT_BANK, write_corpus};
     use persona_gestor::eval::{PersonaClassifier, style_vector};
-    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
-    let weights = root.join("assets/demo/persona_gestor_demo.safetensors");
-    let model = GestureModel::load(&weights, None, burn::tensor::Device::flex()).expect("demo checkpoint loads");
-    let pipe = MotionPipeline::load(&weights.with_extension("pipeline.json")).expect("its pipeline loads");
+    let (root, model, pipe) = demo();
     let dir = std::env::temp_dir().join(format!("pg-demo-persona-{}", std::process::id()));
     let features = |bvh: &std::path::Path| pipe.transform(&persona_gestor::motion::Bvh::load(bvh).expect("bvh")).expect("features").remove(0).data;
     let train = write_corpus(&CorpusSpec { out: dir.join("train"), sentences: TEXT_BANK[..3].iter().map(|s| (*s).to_owned()).collect(), seed: 0 }).expect("corpus");

@@ -82,16 +82,29 @@ pub fn read_torch(path: &Path) -> Result<BTreeMap<String, HostTensor>> {
     Ok(out)
 }
 
+/// The JSON header of a safetensors file, `None` when the file is not one (it opens with a
+/// little-endian u64 header length and the header's `{`). Reads only the header.
+pub fn safetensors_header(path: &Path) -> Option<String> {
+    use std::io::Read;
+    let mut file = std::fs::File::open(path).ok()?;
+    let mut len = [0u8; 8];
+    file.read_exact(&mut len).ok()?;
+    let n = u64::from_le_bytes(len);
+    if n >= 100_000_000 {
+        return None;
+    }
+    let mut header = Vec::new();
+    file.take(n).read_to_end(&mut header).ok()?;
+    (header.first() == Some(&b'{')).then(|| String::from_utf8_lossy(&header).into_owned())
+}
+
 /// Reads the tensors of a weight file of either kind: safetensors, or anything
 /// [`read_torch`] reads (`.ckpt`, `.pt`, `.pth`, `.bin`). The kind is told from the bytes.
 pub fn read_weights(path: &Path) -> Result<BTreeMap<String, HostTensor>> {
-    let mut head = [0u8; 9];
-    let n = std::fs::File::open(path)
-        .and_then(|mut f| std::io::Read::read(&mut f, &mut head))
-        .map_err(|source| ModelError::Io { path: path.to_owned(), source })?;
-    // safetensors opens with a little-endian u64 header length and the header's `{`.
-    let is_safetensors = n == 9 && head[8] == b'{' && u64::from_le_bytes(head[..8].try_into().unwrap_or([0; 8])) < 100_000_000;
-    if is_safetensors { read_safetensors(path).map(|(t, _)| t) } else { read_torch(path) }
+    if !path.exists() {
+        return Err(ModelError::Io { path: path.to_owned(), source: std::io::Error::from(std::io::ErrorKind::NotFound) });
+    }
+    if safetensors_header(path).is_some() { read_safetensors(path).map(|(t, _)| t) } else { read_torch(path) }
 }
 
 /// Reads one tensor of a safetensors file as f64 (for double-precision fixtures).

@@ -13,7 +13,7 @@ use super::{ConvModule, ReleasedBlock, ReleasedDims, ReleasedNet, RelativeAttent
 use crate::error::{ModelError, Result};
 use crate::schedule::NoiseSchedule;
 use crate::wavlm::WavLm;
-use crate::weights::{HostTensor, WeightLoader, read_safetensors, read_weights};
+use crate::weights::{HostTensor, WeightLoader, read_safetensors, read_weights, safetensors_header};
 
 /// Key under which an exported checkpoint stores torch's step-table frequencies.
 pub const FREQS_KEY: &str = "model.diffusion_embedding.freqs";
@@ -40,19 +40,9 @@ pub struct ReleasedCheckpoint {
 /// only what it must: a torch file (by its bytes) is always the authors'; a safetensors file is
 /// if it has their attention keys.
 pub fn is_released(path: &Path) -> bool {
-    use std::io::Read;
-    let Ok(mut file) = std::fs::File::open(path) else { return false };
-    let mut len = [0u8; 8];
-    if file.read_exact(&mut len).is_err() {
-        return false;
-    }
-    let n = u64::from_le_bytes(len);
-    let mut header = Vec::new();
-    let looks_safetensors = n < 100_000_000 && file.take(n).read_to_end(&mut header).is_ok() && header.first() == Some(&b'{');
-    if looks_safetensors {
-        String::from_utf8_lossy(&header).contains(&format!("\"{MARKER_KEY}\""))
-    } else {
-        pytorch_reader::PytorchReader::with_top_level_key(path, "state_dict").is_ok() || pytorch_reader::PytorchReader::new(path).is_ok()
+    match safetensors_header(path) {
+        Some(header) => header.contains(&format!("\"{MARKER_KEY}\"")),
+        None => pytorch_reader::PytorchReader::with_top_level_key(path, "state_dict").is_ok() || pytorch_reader::PytorchReader::new(path).is_ok(),
     }
 }
 
