@@ -174,9 +174,12 @@ pub fn train(opts: &TrainOptions, device: &Device) -> Result<TrainState, ModelEr
     };
     let (pipeline, takes) = load_data(opts, pipeline)?;
     log::info!("{} windows-worth of takes ({} s of motion), {} feature channels", takes.len(), takes.iter().map(|t| t.frames).sum::<usize>() as f64 / pipeline.config.fps, pipeline.dim());
+    let fps = pipeline.config.fps;
+    let window = ((opts.window.min(20.0) * fps).round() as usize).max(4);
+    // A new network attends over at most its training window: it never sees a longer past.
     let mut net = match resumed {
         Some(n) => n,
-        None => PersonaGestorNet::new(PersonaGestorConfig::preset(&opts.preset, pipeline.dim())?, &ad)?,
+        None => PersonaGestorNet::new(PersonaGestorConfig { context_frames: window, ..PersonaGestorConfig::preset(&opts.preset, pipeline.dim())? }, &ad)?,
     };
     if net.config().motion_channels != pipeline.dim() {
         return Err(bad(format!("checkpoint has {} channels, the data {}", net.config().motion_channels, pipeline.dim())));
@@ -192,8 +195,6 @@ pub fn train(opts: &TrainOptions, device: &Device) -> Result<TrainState, ModelEr
     if opts.resume && optim_path.exists() {
         optim = optim.load(&optim_path).map_err(|e| ModelError::BadFile { path: optim_path.clone(), reason: format!("{e:?}") })?;
     }
-    let fps = pipeline.config.fps;
-    let window = ((opts.window.min(20.0) * fps).round() as usize).max(4);
     let spf = (f64::from(MODEL_SAMPLE_RATE) / fps).round() as usize;
     let d = pipeline.dim();
     let mut rng = Xoshiro::new(opts.seed ^ (state.step as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15));

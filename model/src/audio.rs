@@ -71,6 +71,35 @@ pub fn load_wav(path: impl AsRef<Path>) -> Result<Waveform> {
 
 /// Decodes WAV bytes from any reader; see [`load_wav`].
 pub fn decode_wav<R: Read + Seek>(reader: R) -> Result<Waveform> {
+    let pcm = decode_wav_pcm(reader)?;
+    Waveform::from_interleaved(&pcm.interleaved, pcm.channels, pcm.sample_rate)
+}
+
+/// A WAV file's samples as they are: interleaved f32 in [−1, 1] at the file's own rate.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Pcm {
+    /// Samples, frame after frame, `channels` per frame.
+    pub interleaved: Vec<f32>,
+    /// Channels per frame.
+    pub channels: usize,
+    /// Frames per second.
+    pub sample_rate: u32,
+}
+
+impl Pcm {
+    /// Duration in seconds.
+    pub fn seconds(&self) -> f64 {
+        (self.interleaved.len() / self.channels.max(1)) as f64 / f64::from(self.sample_rate.max(1))
+    }
+
+    /// The model's input: downmixed and resampled to 16 kHz mono.
+    pub fn to_waveform(&self) -> Result<Waveform> {
+        Waveform::from_interleaved(&self.interleaved, self.channels, self.sample_rate)
+    }
+}
+
+/// Decodes WAV bytes without downmixing or resampling (what a player plays).
+pub fn decode_wav_pcm<R: Read + Seek>(reader: R) -> Result<Pcm> {
     let mut wav = hound::WavReader::new(reader).map_err(map_hound)?;
     let spec = wav.spec();
     let interleaved: Vec<f32> = match (spec.sample_format, spec.bits_per_sample) {
@@ -87,7 +116,7 @@ pub fn decode_wav<R: Read + Seek>(reader: R) -> Result<Waveform> {
     if interleaved.is_empty() {
         return Err(ModelError::EmptyAudio);
     }
-    Waveform::from_interleaved(&interleaved, usize::from(spec.channels), spec.sample_rate)
+    Ok(Pcm { interleaved, channels: usize::from(spec.channels), sample_rate: spec.sample_rate })
 }
 
 fn map_hound(e: hound::Error) -> ModelError {

@@ -4,6 +4,7 @@ use std::path::PathBuf;
 
 /// Everything that can go wrong between a WAV file and a gesture clip.
 #[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
 pub enum ModelError {
     /// The audio holds no samples at all.
     #[error("audio is empty")]

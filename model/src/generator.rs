@@ -8,9 +8,10 @@ use burn::tensor::Device;
 
 use crate::audio::Waveform;
 use crate::error::{ModelError, Result};
-use crate::pipeline::{CancelToken, GestureFeatures, GestureModel, SamplerOptions};
+use crate::pipeline::{CancelToken, GestureFeatures, GestureModel, ModelStream, SamplerOptions};
 use crate::released::{ReleasedModel, is_released};
 use crate::sampler::StepEvent;
+use crate::stream::FeatureStream;
 
 /// The Savitzky–Golay post-filter of spec §c.14: window 21 frames, order 4.
 pub const DEFAULT_SMOOTHING: (usize, usize) = (21, 4);
@@ -27,9 +28,16 @@ pub trait GestureGenerator: Send + Sync + std::fmt::Debug {
     fn default_smoothing(&self) -> Option<(usize, usize)> {
         None
     }
+    /// Starts generating one utterance as a stream of chunks (see [`FeatureStream`]).
+    fn stream<'a>(&'a self, wave: &Waveform, options: SamplerOptions, seed: u64) -> Result<Box<dyn FeatureStream + 'a>>;
+
     /// Generates one utterance; `on_step` sees every denoising step and cancels by returning
-    /// `Break`. Deterministic for a given seed and backend.
-    fn generate_with(&self, wave: &Waveform, options: SamplerOptions, seed: u64, on_step: &mut dyn FnMut(&StepEvent<'_>) -> ControlFlow<()>) -> Result<GestureFeatures>;
+    /// `Break`. Deterministic for a given seed and backend: the stream in one chunk.
+    fn generate_with(&self, wave: &Waveform, options: SamplerOptions, seed: u64, on_step: &mut dyn FnMut(&StepEvent<'_>) -> ControlFlow<()>) -> Result<GestureFeatures> {
+        let mut stream = self.stream(wave, options, seed)?;
+        let frames = stream.total_frames();
+        stream.next_chunk(frames, on_step)
+    }
 
     /// [`generate_with`](Self::generate_with), cancelled through a token.
     fn generate_cancellable(&self, wave: &Waveform, options: SamplerOptions, seed: u64, cancel: &CancelToken) -> Result<GestureFeatures> {
@@ -57,8 +65,26 @@ impl GestureGenerator for GestureModel {
         Some(DEFAULT_SMOOTHING)
     }
 
-    fn generate_with(&self, wave: &Waveform, options: SamplerOptions, seed: u64, on_step: &mut dyn FnMut(&StepEvent<'_>) -> ControlFlow<()>) -> Result<GestureFeatures> {
-        self.generate_batch(&[(wave, seed)], options, on_step)?.pop().ok_or_else(|| ModelError::InvalidInput("empty result".into()))
+    fn stream<'a>(&'a self, wave: &Waveform, options: SamplerOptions, seed: u64) -> Result<Box<dyn FeatureStream + 'a>> {
+        Ok(Box::new(SingleLine(self.stream_batch(&[(wave, seed)], options)?)))
+    }
+}
+
+/// One line of a [`ModelStream`].
+struct SingleLine<'a>(ModelStream<'a>);
+
+impl FeatureStream for SingleLine<'_> {
+    fn total_frames(&self) -> usize {
+        self.0.frames()
+    }
+    fn emitted(&self) -> usize {
+        self.0.emitted()
+    }
+    fn next_chunk(&mut self, frames: usize, on_step: &mut dyn FnMut(&StepEvent<'_>) -> ControlFlow<()>) -> Result<GestureFeatures> {
+        if self.is_done() {
+            return Err(ModelError::InvalidInput("the line is complete".into()));
+        }
+        self.0.next_chunk(frames, on_step)?.pop().ok_or_else(|| ModelError::InvalidInput("empty result".into()))
     }
 }
 

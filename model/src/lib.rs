@@ -13,9 +13,11 @@ pub mod pipeline;
 pub mod released;
 pub mod sampler;
 pub mod schedule;
+pub mod stream;
 pub mod wavlm;
 pub mod weights;
 
 pub use error::{ModelError, Result};
 pub use generator::{DEFAULT_SMOOTHING, GestureGenerator, open_generator};
+pub use stream::{ChunkPlan, FeatureStream, SmoothedStream};
 pub use pipeline::{CancelToken, GestureFeatures, GestureModel, SamplerOptions};

@@ -1,15 +1,31 @@
-//! Seeded Gaussian noise that is identical on every backend and independent of batching.
+//! Seeded Gaussian noise that is identical on every backend and independent of batching and
+//! of how a line is cut into chunks.
 //!
-//! Noise is drawn on the CPU from one xoshiro256++ stream per utterance (seeded through
-//! SplitMix64) and uploaded, so a clip depends only on its own seed and length, never on the
-//! backend's RNG or on which other utterances share its batch.
+//! Noise is drawn on the CPU and uploaded, so a clip depends only on its own seed and length,
+//! never on the backend's RNG, on which other utterances share its batch, or on the chunk
+//! sizes of a streamed generation:
+//! - the starting noise x_T comes from one xoshiro256++ stream per utterance, read frame after
+//!   frame ([`SeededNoise`]);
+//! - the per-step noise of DDPM and η > 0 DDIM is drawn per (step, frame) from a generator
+//!   seeded by the utterance seed, the step and the frame ([`FrameNoise`]), so any frame range
+//!   of any step can be drawn in any order.
+
+use std::ops::Range;
 
 use burn::tensor::{Device, Tensor, TensorData};
 
-/// Source of standard-normal tensors shaped [B, T, D].
+/// Source of the per-step noise z_k of a sampler.
 pub trait NoiseSource {
-    /// Draws one tensor of standard normals.
-    fn normal(&mut self, shape: [usize; 3], device: &Device) -> Tensor<3>;
+    /// Standard normals for sampler step `step` (0-based, in execution order) at frames
+    /// `frames` of every item of a batch of `batch` items with `channels` channels:
+    /// [batch, frames.len(), channels].
+    fn step_noise(&mut self, step: usize, frames: Range<usize>, batch: usize, channels: usize, device: &Device) -> Tensor<3>;
+}
+
+impl<T: NoiseSource + ?Sized> NoiseSource for &mut T {
+    fn step_noise(&mut self, step: usize, frames: Range<usize>, batch: usize, channels: usize, device: &Device) -> Tensor<3> {
+        (**self).step_noise(step, frames, batch, channels, device)
+    }
 }
 
 /// A xoshiro256++ generator (public domain algorithm by Blackman and Vigna).
@@ -69,65 +85,132 @@ impl Xoshiro {
     }
 }
 
-/// One stream per utterance; item b fills only its first `lengths[b]` frames (the rest of a
-/// padded batch is zero), so its draws do not depend on the batch it is in.
+/// SplitMix64 finaliser: a well-mixed 64-bit hash of `x`.
+pub fn mix64(mut x: u64) -> u64 {
+    x = x.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    x = (x ^ (x >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    x = (x ^ (x >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    x ^ (x >> 31)
+}
+
+/// One sequential stream per utterance; item b fills only its first `lengths[b]` frames (the
+/// rest of a padded batch is zero), so its draws do not depend on the batch it is in. Frames
+/// are drawn in order, so reading a sequence in pieces gives what one read would.
 #[derive(Debug, Clone)]
 pub struct SeededNoise {
     streams: Vec<Xoshiro>,
     lengths: Vec<usize>,
+    /// Frames drawn so far (the same for every item).
+    drawn: usize,
 }
 
 impl SeededNoise {
     /// `seeds[b]` and `lengths[b]` (valid frames) per batch item.
     pub fn new(seeds: &[u64], lengths: &[usize]) -> Self {
-        Self { streams: seeds.iter().map(|&s| Xoshiro::new(s)).collect(), lengths: lengths.to_vec() }
+        Self { streams: seeds.iter().map(|&s| Xoshiro::new(s)).collect(), lengths: lengths.to_vec(), drawn: 0 }
     }
-}
 
-impl NoiseSource for SeededNoise {
-    fn normal(&mut self, shape: [usize; 3], device: &Device) -> Tensor<3> {
-        let [b, t, d] = shape;
-        let mut data = vec![0.0f32; b * t * d];
-        for (i, item) in data.chunks_mut(t * d).enumerate() {
-            let len = self.lengths.get(i).copied().unwrap_or(t).min(t);
+    /// The next `frames` frames of every stream: [B, frames, channels].
+    pub fn next_frames(&mut self, frames: usize, channels: usize, device: &Device) -> Tensor<3> {
+        let b = self.streams.len();
+        let mut data = vec![0.0f32; b * frames * channels];
+        let start = self.drawn;
+        for (i, item) in data.chunks_mut(frames * channels).enumerate() {
+            let valid = self.lengths.get(i).copied().unwrap_or(usize::MAX).saturating_sub(start).min(frames);
             if let Some(rng) = self.streams.get_mut(i) {
-                item[..len * d].iter_mut().for_each(|v| *v = rng.normal() as f32);
+                item[..valid * channels].iter_mut().for_each(|v| *v = rng.normal() as f32);
             }
         }
-        Tensor::from_data(TensorData::new(data, [b, t, d]), device)
+        self.drawn += frames;
+        Tensor::from_data(TensorData::new(data, [b, frames, channels]), device)
+    }
+
+    /// A whole [B, T, D] draw from the start of fresh streams (training noise).
+    pub fn normal(&mut self, shape: [usize; 3], device: &Device) -> Tensor<3> {
+        let [_, t, d] = shape;
+        self.next_frames(t, d, device)
     }
 }
 
-/// Replays recorded noise tensors in order (for fixture parity and debugging).
+/// Per-(step, frame) noise: frame f of step k of item b comes from a generator seeded by
+/// (seed_b, k, f). Frames past an item's length are zero.
+#[derive(Debug, Clone)]
+pub struct FrameNoise {
+    seeds: Vec<u64>,
+    lengths: Vec<usize>,
+}
+
+impl FrameNoise {
+    /// `seeds[b]` and `lengths[b]` (valid frames) per batch item.
+    pub fn new(seeds: &[u64], lengths: &[usize]) -> Self {
+        Self { seeds: seeds.to_vec(), lengths: lengths.to_vec() }
+    }
+
+    /// The seed of one (item seed, step, frame) generator.
+    pub fn frame_seed(seed: u64, step: usize, frame: usize) -> u64 {
+        mix64(mix64(seed ^ 0x5DEE_CE66_D1CE_5EED).wrapping_add(step as u64) ^ (frame as u64).wrapping_mul(0xD6E8_FEB8_6659_FD93))
+    }
+}
+
+impl NoiseSource for FrameNoise {
+    fn step_noise(&mut self, step: usize, frames: Range<usize>, batch: usize, channels: usize, device: &Device) -> Tensor<3> {
+        let n = frames.len();
+        let mut data = vec![0.0f32; batch * n * channels];
+        for (b, item) in data.chunks_mut(n * channels).enumerate() {
+            let (Some(&seed), Some(&len)) = (self.seeds.get(b), self.lengths.get(b)) else { continue };
+            for (row, f) in item.chunks_mut(channels).zip(frames.clone()) {
+                if f < len {
+                    let mut rng = Xoshiro::new(Self::frame_seed(seed, step, f));
+                    row.iter_mut().for_each(|v| *v = rng.normal() as f32);
+                }
+            }
+        }
+        Tensor::from_data(TensorData::new(data, [batch, n, channels]), device)
+    }
+}
+
+/// Replays recorded noise tensors, one whole [B, T, D] draw per sampler step (for fixture
+/// parity and debugging); a frame range of a step is sliced from that step's draw.
 #[derive(Debug, Clone)]
 pub struct ReplayNoise {
     draws: Vec<Vec<f32>>,
-    next: usize,
+    used: std::collections::BTreeSet<usize>,
+    frames: Option<usize>,
 }
 
 impl ReplayNoise {
-    /// Each entry is one draw, flattened [B, T, D].
+    /// Each entry is the draw of one step, flattened [B, T, D].
     pub fn new(draws: Vec<Vec<f32>>) -> Self {
-        Self { draws, next: 0 }
+        Self { draws, used: Default::default(), frames: None }
     }
 
-    /// How many draws were consumed.
+    /// For draws of `frames` frames per item (needed only when steps are drawn in pieces of
+    /// a longer sequence; otherwise the requested range is taken as the whole draw).
+    pub fn with_frames(mut self, frames: usize) -> Self {
+        self.frames = Some(frames);
+        self
+    }
+
+    /// How many distinct steps drew noise.
     pub fn consumed(&self) -> usize {
-        self.next
+        self.used.len()
     }
 }
 
 impl NoiseSource for ReplayNoise {
-    fn normal(&mut self, shape: [usize; 3], device: &Device) -> Tensor<3> {
-        let n: usize = shape.iter().product();
-        let data = match self.draws.get(self.next) {
-            Some(d) if d.len() == n => d.clone(),
+    fn step_noise(&mut self, step: usize, frames: Range<usize>, batch: usize, channels: usize, device: &Device) -> Tensor<3> {
+        self.used.insert(step);
+        let n = frames.len();
+        let total = self.frames.unwrap_or(frames.end);
+        let data = match self.draws.get(step) {
+            Some(d) if d.len() == batch * total * channels => {
+                d.chunks(total * channels).flat_map(|item| item[frames.start * channels..frames.end * channels].iter().copied()).collect()
+            }
             // A replay that ran out or has the wrong size yields zeros; the caller's parity
             // check then fails loudly instead of this panicking.
-            _ => vec![0.0; n],
+            _ => vec![0.0; batch * n * channels],
         };
-        self.next += 1;
-        Tensor::from_data(TensorData::new(data, shape), device)
+        Tensor::from_data(TensorData::new(data, [batch, n, channels]), device)
     }
 }
 

@@ -5,41 +5,17 @@ use std::path::Path;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 
-use burn::tensor::{Device, Tensor};
-use serde::{Deserialize, Serialize};
+use burn::tensor::Device;
 
 use crate::audio::Waveform;
 use crate::error::{ModelError, Result};
 use crate::extractor::LocalExtractor;
-use crate::net::{Condition, PersonaGestorNet};
-use crate::noise::{NoiseSource, SeededNoise};
-use crate::sampler::{Denoiser, SamplerKind, StepEvent, sample_clipped};
+use crate::net::{AudioCondition, NetStream, PersonaGestorNet};
+use crate::noise::FrameNoise;
+use crate::sampler::{Staircase, StepEvent, seeded_staircase};
 use crate::schedule::NoiseSchedule;
 
-/// Sampler settings of one generation call.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct SamplerOptions {
-    /// DDPM or strided DDIM.
-    pub kind: SamplerKind,
-    /// Clamp x̂₀ to ±this at every step (standardised features); `None` samples unclipped.
-    pub clip_denoised: Option<f64>,
-}
-
-impl Default for SamplerOptions {
-    fn default() -> Self {
-        Self { kind: SamplerKind::default(), clip_denoised: Some(DEFAULT_CLIP) }
-    }
-}
-
-/// Default x̂₀ clamp: standardised features beyond ±6 σ do not occur in motion data.
-pub const DEFAULT_CLIP: f64 = 6.0;
-
-impl SamplerOptions {
-    /// These sampler settings with the default clamp.
-    pub fn new(kind: SamplerKind) -> Self {
-        Self { kind, ..Self::default() }
-    }
-}
+pub use crate::sampler::{DEFAULT_CLIP, SamplerOptions};
 
 /// Normalised gesture features of one utterance, row-major [frames, channels].
 #[derive(Debug, Clone, PartialEq)]
@@ -80,18 +56,6 @@ impl CancelToken {
     }
 }
 
-/// The ε-network bound to one batch's condition.
-struct Conditioned<'a> {
-    net: &'a PersonaGestorNet,
-    cond: &'a Condition,
-}
-
-impl Denoiser for Conditioned<'_> {
-    fn predict_eps(&self, x: Tensor<3>, t: usize) -> Result<Tensor<3>> {
-        self.net.predict_eps(x, self.cond, &vec![t; self.cond.lengths.len()])
-    }
-}
-
 /// A network with its local extractor on one device.
 #[derive(Debug)]
 pub struct GestureModel {
@@ -113,6 +77,14 @@ impl GestureModel {
     pub fn load(weights: &Path, wavlm_dir: Option<&Path>, device: Device) -> Result<Self> {
         let net = PersonaGestorNet::load(weights, &device)?;
         let extractor = LocalExtractor::from_config(&net.config().local, wavlm_dir, &device)?;
+        Ok(Self::new(net, extractor, device))
+    }
+
+    /// A log-mel model from its weight and config files' contents (e.g. the bundled demo
+    /// checkpoint embedded in a binary).
+    pub fn from_bytes(weights: Vec<u8>, config_json: &str, name: &str, device: Device) -> Result<Self> {
+        let net = PersonaGestorNet::from_bytes(weights, config_json, name, &device)?;
+        let extractor = LocalExtractor::from_config(&net.config().local, None, &device)?;
         Ok(Self::new(net, extractor, device))
     }
 
@@ -139,6 +111,36 @@ impl GestureModel {
         out.pop().ok_or_else(|| ModelError::InvalidInput("empty result".into()))
     }
 
+    /// The conditions of a batch of lines: tokens and fused features per line, z_l left for
+    /// the sampler to compute as it goes.
+    fn conditions(&self, waves: &[&Waveform]) -> Result<Vec<AudioCondition>> {
+        let cfg = self.net.config();
+        waves
+            .iter()
+            .map(|wave| {
+                wave.require_at_least(cfg.min_seconds())?;
+                let tokens = self.extractor.tokens(wave, &self.device)?;
+                self.net.audio_condition(tokens, self.frames_for(wave))
+            })
+            .collect()
+    }
+
+    /// Starts generating a batch of utterances, each with its own seed, as a stream:
+    /// [`ModelStream::next_chunk`] hands out frames in order, each chunk exactly what the
+    /// whole generation holds at those frames.
+    pub fn stream_batch(&self, items: &[(&Waveform, u64)], options: SamplerOptions) -> Result<ModelStream<'_>> {
+        if items.is_empty() {
+            return Err(ModelError::InvalidInput("no utterance to generate".into()));
+        }
+        let waves: Vec<&Waveform> = items.iter().map(|(w, _)| *w).collect();
+        let seeds: Vec<u64> = items.iter().map(|(_, s)| *s).collect();
+        let denoiser = self.net.stream(self.conditions(&waves)?)?;
+        let lengths = denoiser.lengths().to_vec();
+        let cfg = self.net.config();
+        let stairs = seeded_staircase(denoiser, &self.schedule, options, &seeds, &lengths, cfg.motion_channels, &self.device)?;
+        Ok(ModelStream { stairs, lengths, channels: cfg.motion_channels, fps: cfg.fps })
+    }
+
     /// Generates several utterances in one batch, each with its own seed. Every item gets
     /// what it would get alone: the audio branch runs per item, noise comes from per-item
     /// streams, and padding never reaches a valid frame. `on_step` sees every denoising step
@@ -149,40 +151,57 @@ impl GestureModel {
         options: SamplerOptions,
         on_step: &mut dyn FnMut(&StepEvent<'_>) -> ControlFlow<()>,
     ) -> Result<Vec<GestureFeatures>> {
-        if items.is_empty() {
-            return Err(ModelError::InvalidInput("no utterance to generate".into()));
-        }
-        let cfg = self.net.config();
-        let mut cond_items = Vec::with_capacity(items.len());
-        for (wave, _) in items {
-            wave.require_at_least(cfg.min_seconds())?;
-            let tokens = self.extractor.tokens(wave, &self.device)?;
-            cond_items.push((tokens, self.frames_for(wave)));
-        }
-        let cond = self.net.condition(cond_items)?;
-        let seeds: Vec<u64> = items.iter().map(|(_, s)| *s).collect();
-        let shape = [items.len(), cond.frames(), cfg.motion_channels];
-        // x_T and the per-step noise come from separate streams of the same seed.
-        let x_t = SeededNoise::new(&seeds, &cond.lengths).normal(shape, &self.device);
-        let step_seeds: Vec<u64> = seeds.iter().map(|s| s ^ 0x5DEE_CE66_D1CE_5EED).collect();
-        let mut noise = SeededNoise::new(&step_seeds, &cond.lengths);
-        let denoiser = Conditioned { net: &self.net, cond: &cond };
-        let x0 = sample_clipped(&denoiser, &self.schedule, options.kind, x_t, &mut noise, options.clip_denoised, on_step)?;
-        let data = x0
+        let mut stream = self.stream_batch(items, options)?;
+        let frames = stream.frames();
+        stream.next_chunk(frames, on_step)
+    }
+}
+
+/// A batch of lines being generated chunk by chunk through the one sampling core.
+#[derive(Debug)]
+pub struct ModelStream<'a> {
+    stairs: Staircase<NetStream<'a>, FrameNoise>,
+    lengths: Vec<usize>,
+    channels: usize,
+    fps: f64,
+}
+
+impl ModelStream<'_> {
+    /// Frames of the longest line.
+    pub fn frames(&self) -> usize {
+        self.stairs.frames()
+    }
+
+    /// Frames handed out so far.
+    pub fn emitted(&self) -> usize {
+        self.stairs.emitted()
+    }
+
+    /// Denoising steps per frame.
+    pub fn steps(&self) -> usize {
+        self.stairs.steps()
+    }
+
+    /// Generates the next `frames` frames (at least one, at most what is left) of every
+    /// line; a line that has ended gets an empty chunk.
+    pub fn next_chunk(&mut self, frames: usize, on_step: &mut dyn FnMut(&StepEvent<'_>) -> ControlFlow<()>) -> Result<Vec<GestureFeatures>> {
+        let start = self.stairs.emitted();
+        let until = (start + frames.max(1)).min(self.stairs.frames());
+        let x = self.stairs.advance(until, on_step)?;
+        let n = until - start;
+        let data = x
             .into_data()
             .convert::<f32>()
             .try_into_vec::<f32>()
             .map_err(|e| ModelError::InvalidInput(format!("reading the result: {e:?}")))?;
-        let per_item = cond.frames() * cfg.motion_channels;
-        Ok(cond
+        let per_item = n * self.channels;
+        Ok(self
             .lengths
             .iter()
             .enumerate()
-            .map(|(b, &len)| GestureFeatures {
-                frames: len,
-                channels: cfg.motion_channels,
-                fps: cfg.fps,
-                data: data[b * per_item..b * per_item + len * cfg.motion_channels].to_vec(),
+            .map(|(b, &len)| {
+                let valid = len.min(until).saturating_sub(start);
+                GestureFeatures { frames: valid, channels: self.channels, fps: self.fps, data: data[b * per_item..b * per_item + valid * self.channels].to_vec() }
             })
             .collect())
     }

@@ -1,19 +1,50 @@
-//! DDPM ancestral and strided DDIM samplers over any ε-predictor.
+//! DDPM ancestral and strided DDIM samplers: one sampling core for offline, batched and
+//! streamed generation.
+//!
+//! The core ([`Staircase`]) runs the S denoising steps over a sequence of T frames in chunks.
+//! A denoiser whose ε̂ at frame f reads x_k only up to frame f + L (L = its per-step
+//! look-ahead) lets frames [0, C) become final before the rest of the line exists: step k
+//! (k = 0..S−1) computes x_{k+1} up to C + (S − 1 − k)·L, a staircase over the steps, and the
+//! next chunk continues each step where it stopped. Every update is pointwise in time and the
+//! per-step noise is drawn per frame ([`crate::noise::FrameNoise`]), so the result does not
+//! depend on how the line is cut: offline generation is the same core with one chunk.
 
-use std::ops::ControlFlow;
+use std::ops::{ControlFlow, Range};
 
-use burn::tensor::Tensor;
+use burn::tensor::{Device, Tensor};
 use serde::{Deserialize, Serialize};
 
 use crate::error::{ModelError, Result};
-use crate::noise::NoiseSource;
+use crate::noise::{FrameNoise, NoiseSource, SeededNoise};
 use crate::schedule::{NoiseSchedule, TimestepGrid};
 
-/// Something that predicts the noise in x_t. Implementors hold their audio condition, which is
-/// computed once per clip before sampling starts.
+/// Something that predicts the noise in a whole x_t. Implementors hold their audio condition,
+/// which is computed once per clip before sampling starts.
 pub trait Denoiser {
     /// ε̂ for `x`: [B, T, D] at step `t` (0-based), same shape as `x`.
     fn predict_eps(&self, x: Tensor<3>, t: usize) -> Result<Tensor<3>>;
+}
+
+impl<T: Denoiser + ?Sized> Denoiser for &T {
+    fn predict_eps(&self, x: Tensor<3>, t: usize) -> Result<Tensor<3>> {
+        (**self).predict_eps(x, t)
+    }
+}
+
+/// A denoiser that can compute ε̂ for a range of frames, given the frames of x_k around it
+/// and whatever it cached from earlier ranges of the same step.
+pub trait ChunkDenoiser {
+    /// Frames of x_k after frame f that ε̂(f) reads (the per-step look-ahead L). A denoiser
+    /// that reads the whole sequence returns at least its length.
+    fn lookahead(&self) -> usize;
+    /// Frames of x_k before the first frame of a range that ε̂ reads directly (earlier frames
+    /// reach it only through the denoiser's own cache).
+    fn lookback(&self) -> usize;
+    /// ε̂ at sampler step `step` (diffusion step `t`) for `frames` of x_k: [B, frames.len(), D].
+    /// `x` holds x_k's frames `window`, which is `frames` widened by the look-back and the
+    /// look-ahead and clamped to the sequence. For one step, ranges come in order and
+    /// contiguous, starting at frame 0.
+    fn eps_frames(&mut self, step: usize, t: usize, x: &Tensor<3>, window: Range<usize>, frames: Range<usize>) -> Result<Tensor<3>>;
 }
 
 /// Which sampler to run.
@@ -50,6 +81,31 @@ impl SamplerKind {
     }
 }
 
+/// Sampler settings of one generation call.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct SamplerOptions {
+    /// DDPM or strided DDIM.
+    pub kind: SamplerKind,
+    /// Clamp x̂₀ to ±this at every step (standardised features); `None` samples unclipped.
+    pub clip_denoised: Option<f64>,
+}
+
+impl Default for SamplerOptions {
+    fn default() -> Self {
+        Self { kind: SamplerKind::default(), clip_denoised: Some(DEFAULT_CLIP) }
+    }
+}
+
+/// Default x̂₀ clamp: standardised features beyond ±6 σ do not occur in motion data.
+pub const DEFAULT_CLIP: f64 = 6.0;
+
+impl SamplerOptions {
+    /// These sampler settings with the default clamp.
+    pub fn new(kind: SamplerKind) -> Self {
+        Self { kind, ..Self::default() }
+    }
+}
+
 /// What the sampler reports after each update.
 #[derive(Debug)]
 pub struct StepEvent<'a> {
@@ -59,8 +115,302 @@ pub struct StepEvent<'a> {
     pub total: usize,
     /// The diffusion step t that was denoised.
     pub t: usize,
-    /// The state after the update.
+    /// Frames of the state this update computed.
+    pub frames: Range<usize>,
+    /// The state after the update at those frames: [B, frames.len(), D].
     pub state: &'a Tensor<3>,
+}
+
+/// The update x_{k+1} = c_x·x_k + c_e·ε̂ + σ·z of one step, with coefficients formed in f64,
+/// which avoids the huge intermediate x̂₀ (≈1e6 at t = 999 on the LDM schedule) in f32.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct StepCoefs {
+    t: usize,
+    abar: f64,
+    c_x: f64,
+    c_e: f64,
+    sigma: f64,
+}
+
+fn step_coefs(schedule: &NoiseSchedule, kind: SamplerKind, timesteps: &[usize]) -> Vec<StepCoefs> {
+    timesteps
+        .iter()
+        .enumerate()
+        .map(|(index, &t)| {
+            let abar = schedule.alphas_cumprod[t];
+            let (c_x, c_e, sigma) = match kind {
+                SamplerKind::Ddpm => {
+                    let beta = schedule.betas[t];
+                    let alpha = 1.0 - beta;
+                    let sigma = if t > 0 { schedule.posterior_variance(t).sqrt() } else { 0.0 };
+                    (1.0 / alpha.sqrt(), -beta / (alpha.sqrt() * (1.0 - abar).sqrt()), sigma)
+                }
+                SamplerKind::Ddim { eta, .. } => {
+                    let abar_prev = timesteps.get(index + 1).map_or(1.0, |&tp| schedule.alphas_cumprod[tp]);
+                    let sigma = eta * ((1.0 - abar_prev) / (1.0 - abar)).sqrt() * (1.0 - abar / abar_prev).sqrt();
+                    let dir = (1.0 - abar_prev - sigma * sigma).max(0.0).sqrt();
+                    let c_x = (abar_prev / abar).sqrt();
+                    let c_e = dir - (abar_prev * (1.0 - abar) / abar).sqrt();
+                    (c_x, c_e, sigma)
+                }
+            };
+            StepCoefs { t, abar, c_x, c_e, sigma }
+        })
+        .collect()
+}
+
+/// Where the starting noise x_T comes from.
+#[derive(Debug)]
+pub enum StartNoise {
+    /// A given [B, T, D] tensor.
+    Tensor(Tensor<3>),
+    /// Per-item sequential streams, read frame after frame as the staircase needs them.
+    Seeded(SeededNoise),
+}
+
+/// Frames [start, start + len) of one level x_k of the staircase.
+#[derive(Debug)]
+struct Level {
+    start: usize,
+    data: Option<Tensor<3>>,
+}
+
+impl Level {
+    fn end(&self) -> usize {
+        self.start + self.data.as_ref().map_or(0, |d| d.dims()[1])
+    }
+
+    fn slice(&self, frames: Range<usize>) -> Option<Tensor<3>> {
+        let d = self.data.as_ref()?;
+        (frames.start >= self.start && frames.end <= self.end()).then(|| d.clone().narrow(1, frames.start - self.start, frames.len()))
+    }
+
+    fn append(&mut self, x: Tensor<3>) {
+        self.data = Some(match self.data.take() {
+            Some(d) => Tensor::cat(vec![d, x], 1),
+            None => x,
+        });
+    }
+
+    /// Drops frames before `keep_from`.
+    fn trim(&mut self, keep_from: usize) {
+        if keep_from <= self.start {
+            return;
+        }
+        let end = self.end();
+        let keep_from = keep_from.min(end);
+        self.data = self.data.take().and_then(|d| (end > keep_from).then(|| d.narrow(1, keep_from - self.start, end - keep_from)));
+        self.start = keep_from;
+    }
+}
+
+/// The sampling core: S steps over [B, T, D], run as a staircase so that any prefix of the
+/// clean sample can be taken before the rest is computed.
+pub struct Staircase<D, N> {
+    denoiser: D,
+    coefs: Vec<StepCoefs>,
+    clip: Option<f64>,
+    shape: [usize; 3],
+    /// levels[k] holds x_k (levels[0] = x_T, levels[S] = the clean sample).
+    levels: Vec<Level>,
+    start: Option<StartNoise>,
+    noise: N,
+    emitted: usize,
+    device: Device,
+}
+
+impl<D, N> std::fmt::Debug for Staircase<D, N> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Staircase").field("steps", &self.coefs.len()).field("shape", &self.shape).field("emitted", &self.emitted).finish_non_exhaustive()
+    }
+}
+
+impl<D: ChunkDenoiser, N: NoiseSource> Staircase<D, N> {
+    /// A sampler over a [B, T, D] sequence. `clip` clamps x̂₀ to ±clip at every step (see
+    /// [`sample_clipped`]).
+    pub fn new(
+        denoiser: D,
+        schedule: &NoiseSchedule,
+        kind: SamplerKind,
+        shape: [usize; 3],
+        start: StartNoise,
+        noise: N,
+        clip: Option<f64>,
+        device: Device,
+    ) -> Result<Self> {
+        if schedule.is_empty() {
+            return Err(ModelError::InvalidConfig("empty noise schedule".into()));
+        }
+        if shape.iter().any(|&s| s == 0) {
+            return Err(ModelError::InvalidInput(format!("cannot sample an empty sequence {shape:?}")));
+        }
+        if let StartNoise::Tensor(x) = &start {
+            if x.dims() != shape {
+                return Err(ModelError::InvalidInput(format!("x_T is {:?}, the sequence {shape:?}", x.dims())));
+            }
+        }
+        let coefs = step_coefs(schedule, kind, &kind.timesteps(schedule.len()));
+        let levels = (0..=coefs.len()).map(|_| Level { start: 0, data: None }).collect();
+        Ok(Self { denoiser, coefs, clip, shape, levels, start: Some(start), noise, emitted: 0, device })
+    }
+
+    /// Frames in the sequence.
+    pub fn frames(&self) -> usize {
+        self.shape[1]
+    }
+
+    /// Frames of the clean sample handed out so far.
+    pub fn emitted(&self) -> usize {
+        self.emitted
+    }
+
+    /// Denoising steps S.
+    pub fn steps(&self) -> usize {
+        self.coefs.len()
+    }
+
+    /// The denoiser.
+    pub fn denoiser(&self) -> &D {
+        &self.denoiser
+    }
+
+    /// Frames of x_k needed for the clean sample to reach `until`: t_S = until,
+    /// t_k = min(T, t_{k+1} + L).
+    fn targets(&self, until: usize) -> Vec<usize> {
+        let (s, t) = (self.coefs.len(), self.frames());
+        let l = self.denoiser.lookahead();
+        let mut out = vec![until; s + 1];
+        for k in (0..s).rev() {
+            out[k] = out[k + 1].saturating_add(l).min(t);
+        }
+        out
+    }
+
+    fn fill_start(&mut self, until: usize) {
+        let have = self.levels[0].end();
+        if until <= have {
+            return;
+        }
+        let [_, t, d] = self.shape;
+        let add = match self.start.as_mut() {
+            Some(StartNoise::Seeded(s)) => s.next_frames(until - have, d, &self.device),
+            // A given x_T is taken whole the first time.
+            Some(StartNoise::Tensor(_)) => match self.start.take() {
+                Some(StartNoise::Tensor(x)) => x.narrow(1, have, t - have),
+                _ => return,
+            },
+            None => return,
+        };
+        self.levels[0].append(add);
+    }
+
+    /// Runs the staircase until frames [emitted, until) of the clean sample are final and
+    /// returns them: [B, until − emitted, D]. `on_step` sees every update and cancels by
+    /// returning `Break` ([`ModelError::Cancelled`]).
+    pub fn advance(&mut self, until: usize, on_step: &mut dyn FnMut(&StepEvent<'_>) -> ControlFlow<()>) -> Result<Tensor<3>> {
+        let t_total = self.frames();
+        if until <= self.emitted || until > t_total {
+            return Err(ModelError::InvalidInput(format!("chunk end {until} outside ({}, {t_total}]", self.emitted)));
+        }
+        let targets = self.targets(until);
+        self.fill_start(targets[0]);
+        let [b, _, d] = self.shape;
+        let back = self.denoiser.lookback();
+        let ahead = self.denoiser.lookahead();
+        let total = self.coefs.len();
+        for k in 0..total {
+            let c = self.coefs[k];
+            let frames = self.levels[k + 1].end()..targets[k + 1];
+            if frames.is_empty() {
+                continue;
+            }
+            let window = frames.start.saturating_sub(back)..frames.end.saturating_add(ahead).min(t_total);
+            let x_win = self.levels[k].slice(window.clone()).ok_or_else(|| ModelError::InvalidInput(format!("step {k}: frames {window:?} of its input are not available")))?;
+            let eps = self.denoiser.eps_frames(k, c.t, &x_win, window.clone(), frames.clone())?;
+            let want = [b, frames.len(), d];
+            if eps.dims() != want {
+                return Err(ModelError::InvalidInput(format!("denoiser returned {:?} for frames of {want:?}", eps.dims())));
+            }
+            let x = x_win.narrow(1, frames.start - window.start, frames.len());
+            let eps = match self.clip {
+                // Clamp x̂₀ and re-derive ε̂ from it, then take the step with the same formulas.
+                Some(clip) => {
+                    let (sa, sb) = (c.abar.sqrt(), (1.0 - c.abar).sqrt());
+                    let x0 = ((x.clone() - eps * (sb as f32)) * ((1.0 / sa) as f32)).clamp(-clip as f32, clip as f32);
+                    (x.clone() - x0 * (sa as f32)) * ((1.0 / sb) as f32)
+                }
+                None => eps,
+            };
+            let mut next = x * (c.c_x as f32) + eps * (c.c_e as f32);
+            if c.sigma > 0.0 {
+                next = next + self.noise.step_noise(k, frames.clone(), b, d, &self.device) * (c.sigma as f32);
+            }
+            let event = StepEvent { index: k, total, t: c.t, frames: frames.clone(), state: &next };
+            let go = on_step(&event);
+            self.levels[k + 1].append(next);
+            // The next range of this step starts at frames.end and reads `back` frames before it.
+            self.levels[k].trim(frames.end.saturating_sub(back));
+            if go.is_break() {
+                return Err(ModelError::Cancelled);
+            }
+        }
+        let out = self.levels[total].slice(self.emitted..until).ok_or_else(|| ModelError::InvalidInput("the clean sample fell behind its chunk".into()))?;
+        self.levels[total].trim(until);
+        self.emitted = until;
+        Ok(out)
+    }
+}
+
+/// The sampling core for a batch of seeded items of `lengths[b]` frames (the batch is as long
+/// as the longest): x_T from each seed's sequential stream, per-(step, frame) noise from the
+/// same seed. Both families and every entry point start here, so a clip depends only on its
+/// own seed, settings and audio.
+pub fn seeded_staircase<D: ChunkDenoiser>(
+    denoiser: D,
+    schedule: &NoiseSchedule,
+    options: SamplerOptions,
+    seeds: &[u64],
+    lengths: &[usize],
+    channels: usize,
+    device: &Device,
+) -> Result<Staircase<D, FrameNoise>> {
+    if seeds.len() != lengths.len() || seeds.is_empty() {
+        return Err(ModelError::InvalidInput(format!("{} seeds for {} items", seeds.len(), lengths.len())));
+    }
+    let frames = lengths.iter().copied().max().unwrap_or(0);
+    let shape = [seeds.len(), frames, channels];
+    let start = StartNoise::Seeded(SeededNoise::new(seeds, lengths));
+    Staircase::new(denoiser, schedule, options.kind, shape, start, FrameNoise::new(seeds, lengths), options.clip_denoised, device.clone())
+}
+
+/// A whole-sequence [`Denoiser`] seen as a chunk denoiser whose look-ahead is the whole
+/// sequence, so the staircase computes every frame of every step in the first chunk.
+#[derive(Debug)]
+pub struct WholeSequence<D> {
+    inner: D,
+    frames: usize,
+}
+
+impl<D: Denoiser> WholeSequence<D> {
+    /// `inner` over sequences of `frames` frames.
+    pub fn new(inner: D, frames: usize) -> Self {
+        Self { inner, frames }
+    }
+}
+
+impl<D: Denoiser> ChunkDenoiser for WholeSequence<D> {
+    fn lookahead(&self) -> usize {
+        self.frames
+    }
+    fn lookback(&self) -> usize {
+        0
+    }
+    fn eps_frames(&mut self, _step: usize, t: usize, x: &Tensor<3>, window: Range<usize>, frames: Range<usize>) -> Result<Tensor<3>> {
+        if window != (0..self.frames) || frames != window {
+            return Err(ModelError::InvalidInput(format!("a whole-sequence denoiser got frames {frames:?}")));
+        }
+        self.inner.predict_eps(x.clone(), t)
+    }
 }
 
 /// Runs the sampler from `x_t` (the starting noise) down to a clean sample, without clipping
@@ -79,7 +429,8 @@ pub fn sample(
     sample_clipped(denoiser, schedule, kind, x_t, noise, None, on_step)
 }
 
-/// [`sample`] with x̂₀ clamped to ±`clip` at every step (and ε̂ made consistent with it).
+/// [`sample`] with x̂₀ clamped to ±`clip` at every step (and ε̂ made consistent with it): the
+/// [`Staircase`] core with one chunk.
 ///
 /// On the LDM schedule ᾱ₉₉₉ ≈ 4.9e-13, so x̂₀ at t = 999 is ε̂'s error magnified about 1.4e6
 /// times; a few-step DDIM carries that straight into the sample. Standardised gesture features
@@ -94,60 +445,9 @@ pub fn sample_clipped(
     clip: Option<f64>,
     on_step: &mut dyn FnMut(&StepEvent<'_>) -> ControlFlow<()>,
 ) -> Result<Tensor<3>> {
-    let n = schedule.len();
-    if n == 0 {
-        return Err(ModelError::InvalidConfig("empty noise schedule".into()));
-    }
-    let timesteps = kind.timesteps(n);
-    let device = x_t.device();
     let shape = x_t.dims();
-    let mut x = x_t;
-    for (index, &t) in timesteps.iter().enumerate() {
-        let eps = denoiser.predict_eps(x.clone(), t)?;
-        if eps.dims() != shape {
-            return Err(ModelError::InvalidInput(format!(
-                "denoiser returned {:?} for a state of {:?}",
-                eps.dims(),
-                shape
-            )));
-        }
-        let abar_t = schedule.alphas_cumprod[t];
-        let eps = match clip {
-            // Clamp x̂₀ and re-derive ε̂ from it, then take the step below with the same formulas.
-            Some(c) => {
-                let (sa, sb) = (abar_t.sqrt(), (1.0 - abar_t).sqrt());
-                let x0 = ((x.clone() - eps * (sb as f32)) * ((1.0 / sa) as f32)).clamp(-c as f32, c as f32);
-                (x.clone() - x0 * (sa as f32)) * ((1.0 / sb) as f32)
-            }
-            None => eps,
-        };
-        // Every update is written as c_x·x + c_e·ε̂ + σ·z with coefficients formed in f64, which
-        // avoids the huge intermediate x̂₀ (≈1e6 at t = 999 on the LDM schedule) in f32.
-        let (c_x, c_e, sigma) = match kind {
-            SamplerKind::Ddpm => {
-                let beta = schedule.betas[t];
-                let alpha = 1.0 - beta;
-                let sigma = if t > 0 { schedule.posterior_variance(t).sqrt() } else { 0.0 };
-                (1.0 / alpha.sqrt(), -beta / (alpha.sqrt() * (1.0 - abar_t).sqrt()), sigma)
-            }
-            SamplerKind::Ddim { eta, .. } => {
-                let abar_prev = timesteps.get(index + 1).map_or(1.0, |&tp| schedule.alphas_cumprod[tp]);
-                let sigma = eta * ((1.0 - abar_prev) / (1.0 - abar_t)).sqrt() * (1.0 - abar_t / abar_prev).sqrt();
-                let dir = (1.0 - abar_prev - sigma * sigma).max(0.0).sqrt();
-                let c_x = (abar_prev / abar_t).sqrt();
-                let c_e = dir - (abar_prev * (1.0 - abar_t) / abar_t).sqrt();
-                (c_x, c_e, sigma)
-            }
-        };
-        let mut next = x * (c_x as f32) + eps * (c_e as f32);
-        if sigma > 0.0 {
-            next = next + noise.normal(shape, &device) * (sigma as f32);
-        }
-        x = next;
-        let event = StepEvent { index, total: timesteps.len(), t, state: &x };
-        if on_step(&event).is_break() {
-            return Err(ModelError::Cancelled);
-        }
-    }
-    Ok(x)
+    let device = x_t.device();
+    let whole = WholeSequence::new(denoiser, shape[1]);
+    let mut stairs = Staircase::new(whole, schedule, kind, shape, StartNoise::Tensor(x_t), noise, clip, device)?;
+    stairs.advance(shape[1], on_step)
 }

@@ -3,7 +3,7 @@
 
 use crate::features::MotionPipeline;
 use crate::error::MotionError;
-use crate::root::{RootFrame, RootStart, decompose};
+use crate::root::{Decomposer, Integrator, RootFrame, RootStart, decompose};
 use crate::rotation::Quat;
 use crate::skeleton::{Pose, Skeleton};
 
@@ -64,8 +64,10 @@ impl MotionClip {
 
     /// Decodes model features [frames, dim] through a fitted pipeline.
     pub fn from_features(pipeline: &MotionPipeline, data: &[f32]) -> Result<Self, MotionError> {
-        let poses = pipeline.inverse(data, RootStart::default())?;
-        Ok(Self::from_poses(pipeline.skeleton.clone(), &poses, pipeline.config.fps))
+        let mut decoder = ClipDecoder::new(pipeline);
+        let mut frames = decoder.push(data)?;
+        frames.extend(decoder.finish());
+        Ok(Self { skeleton: pipeline.skeleton.clone(), fps: pipeline.config.fps, frames })
     }
 
     /// Duration in seconds (frame count over fps).
@@ -122,6 +124,63 @@ impl MotionClip {
                 p
             })
             .collect()
+    }
+}
+
+/// Decodes features into clip frames as they are generated: [`MotionClip::from_features`] in
+/// pieces, frame for frame the same (the pipeline's inverse, then the root split into heading
+/// channels, both carried across pieces).
+#[derive(Debug, Clone)]
+pub struct ClipDecoder<'p> {
+    pipeline: &'p MotionPipeline,
+    integrator: Integrator,
+    decomposer: Decomposer,
+    held: Option<Vec<Quat>>,
+}
+
+impl<'p> ClipDecoder<'p> {
+    /// A decoder whose clip starts at the origin facing +Z.
+    pub fn new(pipeline: &'p MotionPipeline) -> Self {
+        Self { pipeline, integrator: Integrator::new(RootStart::default()), decomposer: Decomposer::default(), held: None }
+    }
+
+    /// Decodes rows of features [n, dim]; returns the frames now final (frame 0 comes out
+    /// with frame 1).
+    pub fn push(&mut self, data: &[f32]) -> Result<Vec<ClipFrame>, MotionError> {
+        let d = self.pipeline.dim();
+        if d == 0 || data.len() % d != 0 {
+            return Err(MotionError::Shape(format!("{} values do not make rows of {d} features", data.len())));
+        }
+        let mut out = Vec::with_capacity(data.len() / d + 1);
+        for row in data.chunks_exact(d) {
+            let (frame, joints) = self.pipeline.decode_row(row);
+            let (position, rotation) = self.integrator.step(&frame);
+            let rotations = self.pipeline.pose(position, rotation, &joints).rotations;
+            let roots = self.decomposer.push(position, rotation);
+            // The decomposer holds frame 0 back for one row; hold its rotations with it.
+            let mut pending: Vec<Vec<Quat>> = self.held.take().into_iter().collect();
+            pending.push(rotations);
+            if roots.is_empty() {
+                self.held = pending.pop();
+            }
+            for (root, rotations) in roots.into_iter().zip(pending) {
+                out.push(Self::frame(root, rotations));
+            }
+        }
+        Ok(out)
+    }
+
+    /// The frame still held back when the clip has only one frame.
+    pub fn finish(&mut self) -> Option<ClipFrame> {
+        let root = self.decomposer.finish()?;
+        Some(Self::frame(root, self.held.take()?))
+    }
+
+    fn frame(root: RootFrame, mut rotations: Vec<Quat>) -> ClipFrame {
+        if let Some(r) = rotations.first_mut() {
+            *r = root.local_rotation;
+        }
+        ClipFrame { rotations, root_height: root.height, velocity: root.velocity, yaw_rate: root.yaw_rate }
     }
 }
 

@@ -10,7 +10,7 @@ use serde::{Deserialize, Serialize};
 use crate::bvh::Bvh;
 use crate::error::MotionError;
 use crate::resample::resample_poses;
-use crate::root::{RootFrame, RootStart, decompose, integrate};
+use crate::root::{Integrator, RootFrame, RootStart, decompose};
 use crate::rotation::{Quat, Vec3, unroll_expmaps};
 use crate::skeleton::{Pose, Skeleton};
 
@@ -266,36 +266,44 @@ impl MotionPipeline {
         if d == 0 || data.len() % d != 0 {
             return Err(MotionError::Shape(format!("{} values do not make rows of {d} features", data.len())));
         }
-        let frames = data.len() / d;
-        let mut raw = vec![0.0f64; self.columns.len()];
-        let mut root = Vec::with_capacity(frames);
-        let mut joints: Vec<Vec<Quat>> = Vec::with_capacity(frames);
-        for row in data.chunks_exact(d) {
-            for &(c, v) in &self.constants {
-                raw[c] = v;
-            }
-            for (i, &c) in self.kept.iter().enumerate() {
-                raw[c] = f64::from(row[i]) * self.std[i] + self.mean[i];
-            }
-            let exp = |k: usize| -> Quat {
-                let b = ROOT_COLUMNS + 3 * k;
-                Quat::from_expmap([raw[b], raw[b + 1], raw[b + 2]])
-            };
-            root.push(RootFrame { height: raw[0], velocity: [raw[1], raw[2]], yaw_rate: raw[3], local_rotation: exp(0) });
-            joints.push((1..self.selected.len()).map(exp).collect());
-        }
-        let (positions, rotations) = integrate(&root, start);
-        Ok((0..frames)
-            .map(|t| {
-                let mut pose = Pose { translations: self.fill_translations.clone(), rotations: self.fill_rotations.clone() };
-                pose.translations[0] = positions[t];
-                pose.rotations[0] = rotations[t];
-                for (k, &j) in self.selected.iter().enumerate().skip(1) {
-                    pose.rotations[j] = joints[t][k - 1];
-                }
-                pose
+        let mut root = Integrator::new(start);
+        Ok(data
+            .chunks_exact(d)
+            .map(|row| {
+                let (frame, joints) = self.decode_row(row);
+                let (position, rotation) = root.step(&frame);
+                self.pose(position, rotation, &joints)
             })
             .collect())
+    }
+
+    /// One row of scaled features → its root channels and the local rotations of the selected
+    /// joints after the root. `row` holds [`dim`](Self::dim) values.
+    pub fn decode_row(&self, row: &[f32]) -> (RootFrame, Vec<Quat>) {
+        let mut raw = vec![0.0f64; self.columns.len()];
+        for &(c, v) in &self.constants {
+            raw[c] = v;
+        }
+        for (i, &c) in self.kept.iter().enumerate() {
+            raw[c] = f64::from(row[i]) * self.std[i] + self.mean[i];
+        }
+        let exp = |k: usize| -> Quat {
+            let b = ROOT_COLUMNS + 3 * k;
+            Quat::from_expmap([raw[b], raw[b + 1], raw[b + 2]])
+        };
+        let frame = RootFrame { height: raw[0], velocity: [raw[1], raw[2]], yaw_rate: raw[3], local_rotation: exp(0) };
+        (frame, (1..self.selected.len()).map(exp).collect())
+    }
+
+    /// The full pose of a decoded row with its root placed in the world.
+    pub fn pose(&self, position: Vec3, rotation: Quat, joints: &[Quat]) -> Pose {
+        let mut pose = Pose { translations: self.fill_translations.clone(), rotations: self.fill_rotations.clone() };
+        pose.translations[0] = position;
+        pose.rotations[0] = rotation;
+        for (&j, q) in self.selected.iter().skip(1).zip(joints) {
+            pose.rotations[j] = *q;
+        }
+        pose
     }
 
     /// Poses as a BVH at the pipeline's rate on the source hierarchy.
@@ -315,17 +323,57 @@ impl MotionPipeline {
     pub fn load(path: &Path) -> Result<Self, MotionError> {
         let io = |reason: String| MotionError::Io { path: path.display().to_string(), reason };
         let text = std::fs::read_to_string(path).map_err(|e| io(e.to_string()))?;
-        let value: serde_json::Value = serde_json::from_str(&text).map_err(|e| io(e.to_string()))?;
+        Self::from_json(&text).map_err(|e| io(e.to_string()))
+    }
+
+    /// [`load`](Self::load) from the JSON text itself (e.g. bytes embedded in a binary).
+    /// Every index and size is checked, so a damaged file is an error, never a panic later.
+    pub fn from_json(text: &str) -> Result<Self, MotionError> {
+        let bad = |reason: String| MotionError::Shape(format!("pipeline file: {reason}"));
+        let value: serde_json::Value = serde_json::from_str(text).map_err(|e| bad(e.to_string()))?;
         if value.get("feature_columns").is_some() {
-            let export: crate::pymo::PymoExport = serde_json::from_value(value).map_err(|e| io(e.to_string()))?;
-            return Self::from_pymo(&export);
+            let export: crate::pymo::PymoExport = serde_json::from_value(value).map_err(|e| bad(e.to_string()))?;
+            let pipe = Self::from_pymo(&export)?;
+            pipe.validate().map_err(bad)?;
+            return Ok(pipe);
         }
-        let pipe: Self = serde_json::from_value(value).map_err(|e| io(e.to_string()))?;
-        let n = pipe.skeleton.len();
-        if pipe.kept.len() != pipe.mean.len() || pipe.mean.len() != pipe.std.len() || pipe.fill_rotations.len() != n || pipe.mirror_map.len() != n || pipe.columns.len() != ROOT_COLUMNS + 3 * pipe.selected.len() {
-            return Err(io("inconsistent pipeline file".into()));
-        }
+        let pipe: Self = serde_json::from_value(value).map_err(|e| bad(e.to_string()))?;
+        pipe.validate().map_err(bad)?;
         Ok(pipe)
+    }
+
+    /// Checks that every index points inside its array and every size agrees.
+    pub fn validate(&self) -> Result<(), String> {
+        let n = self.skeleton.len();
+        let cols = self.columns.len();
+        if n == 0 || self.skeleton.joints.first().is_some_and(|j| j.parent.is_some()) {
+            return Err("the skeleton needs a root joint first".into());
+        }
+        if let Some((i, _)) = self.skeleton.joints.iter().enumerate().find(|(i, j)| j.parent.is_some_and(|p| p >= *i)) {
+            return Err(format!("joint {i} has a parent after it"));
+        }
+        if self.selected.first() != Some(&0) || self.selected.iter().any(|&j| j >= n) {
+            return Err(format!("selected joints {:?} must start at the root and lie below {n}", self.selected));
+        }
+        if cols != ROOT_COLUMNS + 3 * self.selected.len() {
+            return Err(format!("{cols} columns for {} selected joints", self.selected.len()));
+        }
+        if self.kept.iter().any(|&c| c >= cols) || self.constants.iter().any(|&(c, _)| c >= cols) {
+            return Err(format!("a kept or constant column is not below {cols}"));
+        }
+        if self.kept.len() != self.mean.len() || self.mean.len() != self.std.len() {
+            return Err(format!("{} kept columns, {} means, {} scales", self.kept.len(), self.mean.len(), self.std.len()));
+        }
+        if self.std.iter().chain(&self.mean).any(|v| !v.is_finite()) || self.std.iter().any(|&s| s <= 0.0) {
+            return Err("means and scales must be finite, scales positive".into());
+        }
+        if self.fill_rotations.len() != n || self.fill_translations.len() != n || self.mirror_map.len() != n || self.mirror_map.iter().any(|&m| m >= n) {
+            return Err(format!("fill and mirror arrays must have one entry per joint ({n})"));
+        }
+        if !(self.config.fps > 0.0 && self.config.fps.is_finite()) {
+            return Err(format!("frame rate {}", self.config.fps));
+        }
+        Ok(())
     }
 }
 

@@ -48,26 +48,82 @@ pub fn savgol_smooth(data: &mut [f32], dim: usize, window: usize, order: usize) 
     if dim == 0 {
         return;
     }
-    let frames = data.len() / dim;
-    let window = window.min(if frames % 2 == 0 { frames.saturating_sub(1) } else { frames });
-    if window < 3 || order >= window || window % 2 == 0 {
-        return;
+    let mut stream = SavgolStream::new(dim, data.len() / dim, window, order);
+    let out = stream.push(data);
+    data[..out.len()].copy_from_slice(&out);
+}
+
+/// [`savgol_smooth`] over a clip that arrives in pieces: rows go in as they are generated and
+/// smoothed rows come out `window / 2` rows later (the rest once the last row is in), each
+/// exactly what smoothing the whole clip of `frames` rows gives.
+#[derive(Debug, Clone)]
+pub struct SavgolStream {
+    dim: usize,
+    frames: usize,
+    weights: Vec<f64>,
+    half: usize,
+    /// Rows [start, received) still needed.
+    buffer: Vec<f32>,
+    start: usize,
+    received: usize,
+    emitted: usize,
+}
+
+impl SavgolStream {
+    /// A filter for a clip of `frames` rows of `dim` channels.
+    pub fn new(dim: usize, frames: usize, window: usize, order: usize) -> Self {
+        let window = window.min(if frames % 2 == 0 { frames.saturating_sub(1) } else { frames });
+        let weights = if window < 3 || order >= window || window % 2 == 0 { Vec::new() } else { savgol_weights(window, order) };
+        let half = weights.len() / 2;
+        Self { dim, frames, weights, half, buffer: Vec::new(), start: 0, received: 0, emitted: 0 }
     }
-    let w = savgol_weights(window, order);
-    let half = (window / 2) as i64;
-    let src = data.to_vec();
-    for t in 0..frames as i64 {
-        for k in 0..dim {
-            let v: f64 = w
-                .iter()
-                .enumerate()
-                .map(|(i, wi)| {
-                    let s = (t + i as i64 - half).clamp(0, frames as i64 - 1) as usize;
-                    wi * f64::from(src[s * dim + k])
-                })
-                .sum();
-            data[t as usize * dim + k] = v as f32;
+
+    /// Rows a smoothed row waits for after it arrives.
+    pub fn delay(&self) -> usize {
+        self.half
+    }
+
+    /// Rows received so far.
+    pub fn received(&self) -> usize {
+        self.received
+    }
+
+    /// Takes the next rows ([n, dim], beyond the clip's length ignored) and returns the
+    /// smoothed rows now final, in order.
+    pub fn push(&mut self, rows: &[f32]) -> Vec<f32> {
+        let dim = self.dim.max(1);
+        let take = (rows.len() / dim).min(self.frames - self.received.min(self.frames));
+        self.buffer.extend_from_slice(&rows[..take * dim]);
+        self.received += take;
+        let ready = if self.received >= self.frames { self.frames } else { self.received.saturating_sub(self.half) };
+        let mut out = Vec::with_capacity(ready.saturating_sub(self.emitted) * dim);
+        let last = self.frames as i64 - 1;
+        for t in self.emitted..ready {
+            let t = t as i64;
+            if self.weights.is_empty() {
+                let s = (t as usize - self.start) * dim;
+                out.extend_from_slice(&self.buffer[s..s + dim]);
+                continue;
+            }
+            for k in 0..dim {
+                let v: f64 = self
+                    .weights
+                    .iter()
+                    .enumerate()
+                    .map(|(i, wi)| {
+                        let s = (t + i as i64 - self.half as i64).clamp(0, last) as usize - self.start;
+                        wi * f64::from(self.buffer[s * dim + k])
+                    })
+                    .sum();
+                out.push(v as f32);
+            }
         }
+        self.emitted = self.emitted.max(ready);
+        // Later rows read back to emitted − half.
+        let keep_from = self.emitted.saturating_sub(self.half).max(self.start);
+        self.buffer.drain(..(keep_from - self.start) * dim);
+        self.start = keep_from;
+        out
     }
 }
 
@@ -90,6 +146,16 @@ mod tests {
         for t in 10..50 {
             assert!((x[t] - orig[t]).abs() < 1e-3, "{t}");
         }
+        // Streamed in pieces it is the same, row for row.
+        let mut whole: Vec<f32> = (0..90).map(|t| ((t * 7919) % 13) as f32 - 6.0).collect();
+        let raw = whole.clone();
+        savgol_smooth(&mut whole, 3, 21, 4);
+        let mut stream = SavgolStream::new(3, 30, 21, 4);
+        let mut pieces = Vec::new();
+        for piece in [&raw[..3], &raw[3..33], &raw[33..36], &raw[36..]] {
+            pieces.extend(stream.push(piece));
+        }
+        assert_eq!(pieces, whole);
         // Alternating noise is strongly damped.
         let mut n: Vec<f32> = (0..60).map(|t| if t % 2 == 0 { 1.0 } else { -1.0 }).collect();
         savgol_smooth(&mut n, 1, 21, 4);

@@ -52,46 +52,91 @@ pub struct RootFrame {
 /// v_t = R_t⁻¹(r_t − r_{t−1}), ω_t = ψ_t − ψ_{t−1}, with frame 0 copying frame 1.
 pub fn decompose(positions: &[Vec3], rotations: &[Quat]) -> (Vec<RootFrame>, RootStart) {
     let n = positions.len().min(rotations.len());
-    let yaws: Vec<f64> = rotations[..n].iter().map(|q| heading_yaw(*q)).collect();
-    let mut frames: Vec<RootFrame> = (0..n)
-        .map(|t| {
-            let heading = Quat::about(1, yaws[t]);
-            let (vel, rate) = if t == 0 {
-                ([0.0; 2], 0.0)
-            } else {
-                let d = sub(positions[t], positions[t - 1]);
-                let local = heading.conj().rotate([d[0], 0.0, d[2]]);
-                ([local[0], local[2]], wrap_angle(yaws[t] - yaws[t - 1]))
-            };
-            RootFrame { height: positions[t][1], velocity: vel, yaw_rate: rate, local_rotation: heading.conj() * rotations[t] }
-        })
-        .collect();
-    if n > 1 {
-        frames[0].velocity = frames[1].velocity;
-        frames[0].yaw_rate = frames[1].yaw_rate;
-    }
-    let start = RootStart { xz: positions.first().map_or([0.0; 2], |p| [p[0], p[2]]), yaw: yaws.first().copied().unwrap_or(0.0) };
+    let mut d = Decomposer::default();
+    let mut frames: Vec<RootFrame> = positions[..n].iter().zip(&rotations[..n]).flat_map(|(p, r)| d.push(*p, *r)).collect();
+    frames.extend(d.finish());
+    let start = RootStart { xz: positions.first().map_or([0.0; 2], |p| [p[0], p[2]]), yaw: rotations.first().map_or(0.0, |q| heading_yaw(*q)) };
     (frames, start)
+}
+
+/// [`decompose`] one frame at a time: frames come out as soon as they are final (frame 0
+/// waits for frame 1, whose velocity it copies).
+#[derive(Debug, Clone, Default)]
+pub struct Decomposer {
+    previous: Option<(Vec3, f64)>,
+    first: Option<RootFrame>,
+    seen: usize,
+}
+
+impl Decomposer {
+    /// The next frame's world root position and rotation; returns the frames now final.
+    pub fn push(&mut self, position: Vec3, rotation: Quat) -> Vec<RootFrame> {
+        let yaw = heading_yaw(rotation);
+        let heading = Quat::about(1, yaw);
+        let (velocity, yaw_rate) = match self.previous {
+            None => ([0.0; 2], 0.0),
+            Some((p, y)) => {
+                let d = sub(position, p);
+                let local = heading.conj().rotate([d[0], 0.0, d[2]]);
+                ([local[0], local[2]], wrap_angle(yaw - y))
+            }
+        };
+        self.previous = Some((position, yaw));
+        let frame = RootFrame { height: position[1], velocity, yaw_rate, local_rotation: heading.conj() * rotation };
+        self.seen += 1;
+        match self.seen {
+            1 => {
+                self.first = Some(frame);
+                Vec::new()
+            }
+            2 => {
+                let mut out: Vec<RootFrame> = self.first.take().into_iter().map(|f| RootFrame { velocity, yaw_rate, ..f }).collect();
+                out.push(frame);
+                out
+            }
+            _ => vec![frame],
+        }
+    }
+
+    /// The frame still held back (frame 0 of a one-frame trajectory), if any.
+    pub fn finish(&mut self) -> Option<RootFrame> {
+        self.first.take()
+    }
 }
 
 /// Integrates heading-frame channels into world root positions and rotations: ψ_t = ψ_{t−1} +
 /// ω_t and r_t = r_{t−1} + R_t·v_t for t ≥ 1; frame 0 sits at `start`.
 pub fn integrate(frames: &[RootFrame], start: RootStart) -> (Vec<Vec3>, Vec<Quat>) {
-    let mut positions = Vec::with_capacity(frames.len());
-    let mut rotations = Vec::with_capacity(frames.len());
-    let (mut x, mut z, mut yaw) = (start.xz[0], start.xz[1], start.yaw);
-    for (t, f) in frames.iter().enumerate() {
-        if t > 0 {
-            yaw += f.yaw_rate;
-            let d = Quat::about(1, yaw).rotate([f.velocity[0], 0.0, f.velocity[1]]);
-            x += d[0];
-            z += d[2];
-        }
-        let heading = Quat::about(1, yaw);
-        positions.push([x, f.height, z]);
-        rotations.push(heading * f.local_rotation);
+    let mut root = Integrator::new(start);
+    frames.iter().map(|f| root.step(f)).unzip()
+}
+
+/// [`integrate`] one frame at a time.
+#[derive(Debug, Clone, Copy)]
+pub struct Integrator {
+    x: f64,
+    z: f64,
+    yaw: f64,
+    started: bool,
+}
+
+impl Integrator {
+    /// Frame 0 will sit at `start`.
+    pub fn new(start: RootStart) -> Self {
+        Self { x: start.xz[0], z: start.xz[1], yaw: start.yaw, started: false }
     }
-    (positions, rotations)
+
+    /// The world root position and rotation of the next frame.
+    pub fn step(&mut self, f: &RootFrame) -> (Vec3, Quat) {
+        if self.started {
+            self.yaw += f.yaw_rate;
+            let d = Quat::about(1, self.yaw).rotate([f.velocity[0], 0.0, f.velocity[1]]);
+            self.x += d[0];
+            self.z += d[2];
+        }
+        self.started = true;
+        ([self.x, f.height, self.z], Quat::about(1, self.yaw) * f.local_rotation)
+    }
 }
 
 /// Path length of a ground trajectory (x, z), for per-metre error figures.

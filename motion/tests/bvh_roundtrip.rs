@@ -131,3 +131,32 @@ fn non_integer_rates_resample_with_slerp() {
     let dec = resample_poses(&many, 120.0, 20.0);
     assert_eq!(dec.iter().map(|p| p.translations[0][0]).collect::<Vec<_>>(), vec![0.0, 6.0]);
 }
+
+#[test]
+fn features_decode_the_same_in_pieces() {
+    let f = files().into_iter().next().expect("a BVH file");
+    let bvh = Bvh::load(&f).expect("bvh");
+    let pipe = MotionPipeline::fit(PipelineConfig::default(), &[&bvh]).expect("fit");
+    let clip = pipe.transform(&bvh).expect("transform").remove(0);
+    let whole = persona_gestor_motion::MotionClip::from_features(&pipe, &clip.data).expect("decode");
+    let d = pipe.dim();
+    for cuts in [vec![1usize, 1, 5], vec![2, 40], vec![clip.frames - 1]] {
+        let mut decoder = persona_gestor_motion::clip::ClipDecoder::new(&pipe);
+        let (mut frames, mut at) = (Vec::new(), 0);
+        for &n in cuts.iter().chain(std::iter::repeat(&17)) {
+            if at >= clip.frames {
+                break;
+            }
+            let n = n.min(clip.frames - at);
+            frames.extend(decoder.push(&clip.data[at * d..(at + n) * d]).expect("piece"));
+            at += n;
+        }
+        frames.extend(decoder.finish());
+        assert_eq!(frames, whole.frames, "cuts {cuts:?}");
+    }
+    // One frame alone still decodes.
+    let mut one = persona_gestor_motion::clip::ClipDecoder::new(&pipe);
+    assert!(one.push(&clip.data[..d]).expect("row").is_empty());
+    assert_eq!(one.finish().map(|f| f.velocity), Some([0.0, 0.0]));
+    assert!(one.push(&clip.data[..d - 1]).is_err(), "a partial row is a shape error");
+}

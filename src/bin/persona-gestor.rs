@@ -11,7 +11,7 @@ use persona_gestor::model::extractor::LocalExtractor;
 use persona_gestor::model::net::{PersonaGestorConfig, PersonaGestorNet};
 use persona_gestor::model::sampler::SamplerKind;
 use persona_gestor::model::schedule::TimestepGrid;
-use persona_gestor::model::{CancelToken, GestureFeatures, GestureGenerator, GestureModel, ModelError, SamplerOptions, open_generator};
+use persona_gestor::model::{ChunkPlan, CancelToken, GestureFeatures, GestureGenerator, GestureModel, ModelError, SamplerOptions, SmoothedStream, open_generator};
 use persona_gestor::motion::MotionPipeline;
 
 /// The bundled demo checkpoint, relative to the repository.
@@ -67,6 +67,10 @@ enum Command {
         /// Skip the Savitzky–Golay (21, 4) post-filter our models apply (the released ones never do).
         #[arg(long)]
         no_smooth: bool,
+        /// Generate in chunks as a game would (0.5 s first, then doubling up to 4 s), logging
+        /// each chunk as it becomes final; the output is exactly the same as without it.
+        #[arg(long)]
+        stream: bool,
     },
     /// Generate the synthetic persona corpus (espeak-ng speech + procedural gestures, BEAT layout).
     Corpus {
@@ -212,7 +216,7 @@ fn main() -> ExitCode {
 fn run(cli: Cli) -> Result<(), ModelError> {
     let device = Device::flex();
     match cli.command {
-        Command::Generate { wav, checkpoint, untrained, channels, wavlm, steps, eta, ddpm, seed, out, pipeline, no_smooth } => {
+        Command::Generate { wav, checkpoint, untrained, channels, wavlm, steps, eta, ddpm, seed, out, pipeline, no_smooth, stream } => {
             let default_ckpt = (checkpoint.is_none() && untrained.is_none()).then(|| Path::new(env!("CARGO_MANIFEST_DIR")).join(DEMO_CHECKPOINT));
             let pipeline = pipeline.or_else(|| checkpoint.as_ref().or(default_ckpt.as_ref()).map(|c| c.with_extension("pipeline.json")));
             let model: Box<dyn GestureGenerator> = match (checkpoint, untrained) {
@@ -234,10 +238,16 @@ fn run(cli: Cli) -> Result<(), ModelError> {
             let kind = if ddpm { SamplerKind::Ddpm } else { SamplerKind::Ddim { steps, eta, grid: TimestepGrid::Trailing } };
             let wave = load_wav(&wav)?;
             let start = std::time::Instant::now();
-            let mut clip = model.generate_cancellable(&wave, SamplerOptions::new(kind), seed, &CancelToken::new())?;
-            if let Some((w, o)) = model.default_smoothing().filter(|_| !no_smooth) {
-                persona_gestor::motion::filter::savgol_smooth(&mut clip.data, clip.channels, w, o);
-            }
+            let smoothing = model.default_smoothing().filter(|_| !no_smooth);
+            let clip = if stream {
+                generate_streamed(model.as_ref(), &wave, SamplerOptions::new(kind), seed, smoothing, start)?
+            } else {
+                let mut clip = model.generate_cancellable(&wave, SamplerOptions::new(kind), seed, &CancelToken::new())?;
+                if let Some((w, o)) = smoothing {
+                    persona_gestor::motion::filter::savgol_smooth(&mut clip.data, clip.channels, w, o);
+                }
+                clip
+            };
             log::info!(
                 "{}: {:.2} s of audio → {} frames × {} channels in {:.2} s",
                 wav.display(),
@@ -327,6 +337,21 @@ fn run(cli: Cli) -> Result<(), ModelError> {
             so.write_all(text.as_bytes()).map_err(|source| ModelError::Io { path: "stdout".into(), source })
         }
     }
+}
+
+/// The line through the chunked sampler and the streaming post-filter, logging each chunk.
+fn generate_streamed(model: &dyn GestureGenerator, wave: &persona_gestor::model::audio::Waveform, options: SamplerOptions, seed: u64, smoothing: Option<(usize, usize)>, start: std::time::Instant) -> Result<GestureFeatures, ModelError> {
+    let channels = model.motion_channels();
+    let mut stream = SmoothedStream::new(model.stream(wave, options, seed)?, channels, smoothing, ChunkPlan::default());
+    let mut out = GestureFeatures { frames: 0, channels, fps: model.fps(), data: Vec::new() };
+    let mut index = 0;
+    while let Some(chunk) = stream.next_chunk(&mut |_| std::ops::ControlFlow::Continue(()))? {
+        log::info!("chunk {index}: frames {}..{} after {} ms", out.frames, out.frames + chunk.frames, start.elapsed().as_millis());
+        out.frames += chunk.frames;
+        out.data.extend(chunk.data);
+        index += 1;
+    }
+    Ok(out)
 }
 
 fn write_bvh(clip: &GestureFeatures, pipeline: Option<&Path>, out: &Path) -> Result<(), ModelError> {

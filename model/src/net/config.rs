@@ -72,6 +72,20 @@ pub struct PersonaGestorConfig {
     /// adaLN-Zero: modulation and output layers start at zero, so every block starts as the
     /// identity. Turn off only to exercise an untrained network in tests.
     pub zero_init: bool,
+    /// Attention context in frames: each frame attends to itself and the frames before it,
+    /// at most this many in all. Set to the training window (a network never saw a longer
+    /// past), it bounds attention memory and cost per frame, so any line length runs in
+    /// linear memory, streamed or not. Configs without it get [`DEFAULT_CONTEXT_FRAMES`].
+    #[serde(default = "default_context")]
+    pub context_frames: usize,
+}
+
+/// Attention context of configs that do not name one: the longest training window
+/// (20 s at 20 fps).
+pub const DEFAULT_CONTEXT_FRAMES: usize = 400;
+
+fn default_context() -> usize {
+    DEFAULT_CONTEXT_FRAMES
 }
 
 impl PersonaGestorConfig {
@@ -94,6 +108,7 @@ impl PersonaGestorConfig {
             beta_schedule: BetaSchedule::LDM,
             cond_dropout: 0.1,
             zero_init: true,
+            context_frames: DEFAULT_CONTEXT_FRAMES,
         }
     }
 
@@ -156,6 +171,9 @@ impl PersonaGestorConfig {
         if !(self.fps > 0.0) || self.diffusion_steps < 2 {
             return bad("fps must be positive and diffusion_steps at least 2");
         }
+        if self.context_frames == 0 {
+            return bad("context_frames must be at least 1");
+        }
         if let LocalExtractorConfig::Wavlm { wavlm, layer, .. } = &self.local {
             wavlm.validate()?;
             if *layer > wavlm.num_hidden_layers {
@@ -176,7 +194,8 @@ impl PersonaGestorConfig {
         let (t, h, d) = (frames as f64, self.hidden as f64, self.motion_channels as f64);
         let mlp = (self.hidden as f64 * self.mlp_ratio).round();
         let encoder = 2.0 * t * 3.0 * d * h;
-        let block = 2.0 * t * h * (6.0 * h + 3.0 * h + h + 2.0 * mlp) + 4.0 * t * t * h;
+        let ctx = t.min(self.context_frames as f64);
+        let block = 2.0 * t * h * (6.0 * h + 3.0 * h + h + 2.0 * mlp) + 4.0 * t * ctx * h;
         let last = 2.0 * t * h * (2.0 * h + d);
         let step = 2.0 * (self.step_embed_dim as f64 * h + h * h);
         encoder + self.blocks as f64 * block + last + step

@@ -5,10 +5,14 @@
 //! frames. The conv then runs with stride 2 and padding k/2: output frame t is centred on grid
 //! position 2t, the frame's own time t / fps.
 
+use std::ops::Range;
+
 use burn::module::Module;
 use burn::nn::conv::{Conv1d, Conv1dConfig};
 use burn::nn::{Dropout, DropoutConfig, LayerNorm, LayerNormConfig, PaddingConfig1d};
 use burn::tensor::activation::leaky_relu;
+use burn::tensor::module::conv1d;
+use burn::tensor::ops::ConvOptions;
 use burn::tensor::{Device, Int, Tensor, TensorData};
 
 /// Start of token 0's window centre, in seconds (a 400-sample window at 16 kHz).
@@ -39,8 +43,22 @@ impl Downsampler {
 
     /// `tokens`: [B, T', D'] (all of one length) → z_l: [B, frames, H].
     pub fn forward(&self, tokens: Tensor<3>, frames: usize, fps: f64) -> Tensor<3> {
-        let grid = resample_tokens(tokens, 2 * frames, 2.0 * fps);
-        let y = self.conv.forward(grid.swap_dims(1, 2)).swap_dims(1, 2);
+        self.forward_frames(tokens, frames, fps, 0..frames)
+    }
+
+    /// Frames `range` of [`forward`](Self::forward)'s output, computed from only the grid
+    /// positions they read (2t ± k/2): [B, range.len(), H]. A line's condition can so be
+    /// built in pieces, each exactly what the whole would hold.
+    pub fn forward_frames(&self, tokens: Tensor<3>, frames: usize, fps: f64, range: Range<usize>) -> Tensor<3> {
+        let half = (self.conv.kernel_size / 2) as i64;
+        let positions = 2 * frames as i64;
+        let lo = 2 * range.start as i64 - half;
+        let hi = (2 * range.end as i64 - 2 + half + 1).max(lo);
+        let (p0, p1) = (lo.clamp(0, positions), hi.clamp(0, positions));
+        let grid = resample_tokens_at(tokens, p0 as usize..p1.max(p0) as usize, 2.0 * fps);
+        let pad = ((p0 - lo) as usize, (hi - p1.max(p0)) as usize);
+        let options = ConvOptions::new_with_padding([self.conv.stride], [pad], [self.conv.dilation], self.conv.groups);
+        let y = conv1d(grid.swap_dims(1, 2), self.conv.weight.val(), self.conv.bias.as_ref().map(|b| b.val()), options).swap_dims(1, 2);
         self.dropout.forward(leaky_relu(self.norm.forward(y), 0.2))
     }
 }
@@ -48,13 +66,19 @@ impl Downsampler {
 /// Linear interpolation of `tokens` [B, T', C] at positions m / rate s, m < `positions`
 /// (clamped at the ends): [B, positions, C].
 pub fn resample_tokens(tokens: Tensor<3>, positions: usize, rate: f64) -> Tensor<3> {
+    resample_tokens_at(tokens, 0..positions, rate)
+}
+
+/// [`resample_tokens`] at positions `range` only: [B, range.len(), C].
+pub fn resample_tokens_at(tokens: Tensor<3>, range: Range<usize>, rate: f64) -> Tensor<3> {
     let [_, t_in, _] = tokens.dims();
     let device = tokens.device();
+    let positions = range.len();
     let mut i0 = Vec::with_capacity(positions);
     let mut i1 = Vec::with_capacity(positions);
     let mut w1 = Vec::with_capacity(positions);
     let last = t_in.saturating_sub(1) as f64;
-    for m in 0..positions {
+    for m in range {
         let u = ((m as f64 / rate - TOKEN_CENTRE_OFFSET) / TOKEN_HOP).clamp(0.0, last);
         let lo = u.floor();
         i0.push(lo as i64);

@@ -9,16 +9,19 @@ mod block;
 mod config;
 mod downsample;
 mod step;
+mod stream;
 mod style;
 mod tisa;
 
-pub use block::{AdaLnBlock, FinalLayer, causal_bias, modulate};
-pub use config::{LocalExtractorConfig, PersonaGestorConfig};
-pub use downsample::{Downsampler, TOKEN_CENTRE_OFFSET, TOKEN_HOP, resample_tokens};
+pub use block::{ATTENTION_TILE, AdaLnBlock, FinalLayer, KvCache, MASKED, modulate};
+pub use config::{DEFAULT_CONTEXT_FRAMES, LocalExtractorConfig, PersonaGestorConfig};
+pub use downsample::{Downsampler, TOKEN_CENTRE_OFFSET, TOKEN_HOP, resample_tokens, resample_tokens_at};
+pub use stream::{AudioCondition, NetStream};
 pub use step::StepEmbedding;
 pub use style::GlobalStyleExtractor;
 pub use tisa::Tisa;
 
+use std::ops::Range;
 use std::path::Path;
 
 use burn::module::Module;
@@ -30,15 +33,14 @@ use burn::tensor::{Device, Int, Tensor, TensorData};
 use crate::error::{ModelError, Result};
 use crate::schedule::NoiseSchedule;
 
-/// The audio condition of a batch, computed once per clip and reused at every step.
+/// The audio condition of a whole batch (training and whole-sequence evaluation), computed
+/// once per clip and reused at every step.
 #[derive(Debug, Clone)]
 pub struct Condition {
     /// z_l padded with zeros past each item's length: [B, T_max, H].
     pub features: Tensor<3>,
     /// Valid frames per item.
     pub lengths: Vec<usize>,
-    /// Per block: TISA scores plus the causal mask, [h, T_max, T_max].
-    pub attention_bias: Vec<Tensor<3>>,
 }
 
 impl Condition {
@@ -102,12 +104,28 @@ impl PersonaGestorNet {
 
     /// Fuzzy features of one clip: `tokens` [1, T', D_tok] → z_l [1, frames, H].
     pub fn fuzzy_features(&self, tokens: Tensor<3>, frames: usize) -> Tensor<3> {
+        self.downsampler.forward(self.fused_tokens(tokens), frames, self.config.fps)
+    }
+
+    /// z_a + z_s: the projected tokens with the clip's style token added, [1, T', D'].
+    /// The style token pools the whole clip; everything after it is local in time.
+    pub(crate) fn fused_tokens(&self, tokens: Tensor<3>) -> Tensor<3> {
         let z_a = match &self.token_proj {
             Some(p) => p.forward(tokens),
             None => tokens,
         };
         let z_s = self.style.forward(z_a.clone());
-        self.downsampler.forward(z_a + z_s, frames, self.config.fps)
+        z_a + z_s
+    }
+
+    /// Frames `range` of z_l from fused tokens (see [`Downsampler::forward_frames`]).
+    pub(crate) fn fuzzy_frames(&self, fused: Tensor<3>, frames: usize, range: Range<usize>) -> Tensor<3> {
+        self.downsampler.forward_frames(fused, frames, self.config.fps, range)
+    }
+
+    /// The per-step embedding n′(t) of each item: [B, H].
+    pub(crate) fn step_embedding(&self, t: &[usize], device: &Device) -> Tensor<2> {
+        self.step.forward(t, device)
     }
 
     /// The condition of a batch: each item's tokens [1, T'_b, D_tok] with its frame count.
@@ -129,9 +147,7 @@ impl PersonaGestorNet {
             })
             .collect();
         let features = Tensor::cat(feats, 0);
-        let causal = causal_bias(max, &features.device());
-        let attention_bias = self.blocks.iter().map(|b| b.attention_bias(causal.clone())).collect();
-        Ok(Condition { features, lengths, attention_bias })
+        Ok(Condition { features, lengths })
     }
 
     /// ε̂(x_t, condition, t): `x` [B, T, D] with per-item steps `t` → [B, T, D].
@@ -152,24 +168,54 @@ impl PersonaGestorNet {
         }
         let device = x.device();
         let c = cond.features.clone() + self.step.forward(t, &device).unsqueeze_dim::<3>(1);
-        let h = self.encode(x, &cond.lengths);
-        let h = self.blocks.iter().zip(&cond.attention_bias).fold(h, |h, (blk, bias)| blk.forward(h, c.clone(), bias.clone()));
+        let h = self.encode(x, &cond.lengths, 0..frames, 0..frames, frames);
+        let ctx = self.config.context_frames;
+        let h = self.blocks.iter().fold(h, |h, blk| {
+            blk.forward(h, c.clone(), 0..frames, ctx, &mut KvCache::default(), &mut |nq, nk, off| blk.tisa().band_bias(nq, nk, off, ctx))
+        });
         Ok(self.final_layer.forward(h, c))
     }
 
-    /// Gesture encoder Conv1d(k=3) with replicate padding at each item's own ends, so a padded
-    /// batch gives every item exactly what it would get alone.
-    fn encode(&self, x: Tensor<3>, lengths: &[usize]) -> Tensor<3> {
-        let [b, t, d] = x.dims();
+    /// Per-step look-ahead of ε̂ in frames: the gesture encoder's half kernel (attention is
+    /// causal and everything else acts per frame).
+    pub fn lookahead(&self) -> usize {
+        self.encoder.kernel_size / 2
+    }
+
+    /// Gesture encoder Conv1d(k=3) for `frames`, reading x's frames `window` ([B, window
+    /// length, D]), with replicate padding at each item's own ends, so a padded batch gives
+    /// every item exactly what it would get alone: [B, rows, H], where rows past the range
+    /// (`rows` ≥ `frames.len()`) are padding.
+    pub(crate) fn encode(&self, x: Tensor<3>, lengths: &[usize], window: Range<usize>, frames: Range<usize>, rows: usize) -> Tensor<3> {
+        let [b, w, d] = x.dims();
         let device = x.device();
-        // Index t' clamped to [0, len−1] on a grid extended by one frame on each side.
+        let k = self.encoder.kernel_size;
+        let reach = self.lookahead() as i64;
+        let n = rows.max(frames.len());
+        // For output row r and tap j: frame start + r + j − reach, clamped to the item's
+        // [0, len − 1], then located in the window.
         let idx: Vec<i64> = lengths
             .iter()
-            .flat_map(|&len| (0..t + 2).map(move |i| (i as i64 - 1).clamp(0, len.max(1) as i64 - 1)))
+            .flat_map(|&len| {
+                let (w0, last, a) = (window.start as i64, w as i64 - 1, frames.start as i64);
+                (0..n as i64).flat_map(move |r| (0..k as i64).map(move |j| ((a + r + j - reach).clamp(0, len.max(1) as i64 - 1) - w0).clamp(0, last)))
+            })
             .collect();
-        let idx = Tensor::<2, Int>::from_data(TensorData::new(idx, [b, t + 2]), &device);
-        let padded = x.gather(1, idx.unsqueeze_dim::<3>(2).expand([b, t + 2, d]));
-        self.encoder.forward(padded.swap_dims(1, 2)).swap_dims(1, 2)
+        let idx = Tensor::<2, Int>::from_data(TensorData::new(idx, [b, n * k]), &device);
+        // The conv as one product over the unfolded taps: every row gets the same rounding
+        // whatever the number of rows (a direct conv rounds its tail positions differently).
+        let taps = x.gather(1, idx.unsqueeze_dim::<3>(2).expand([b, n * k, d])).reshape([b, n, k * d]);
+        let weight = self.encoder.weight.val().permute([2, 1, 0]).reshape([k * d, self.config.hidden]); // [k·D, H]
+        let y = taps.matmul(weight.unsqueeze_dim::<3>(0));
+        match &self.encoder.bias {
+            Some(bias) => y + bias.val().reshape([1, 1, self.config.hidden]),
+            None => y,
+        }
+    }
+
+    /// The blocks and the final layer, for the streaming denoiser.
+    pub(crate) fn layers(&self) -> (&[AdaLnBlock], &FinalLayer) {
+        (&self.blocks, &self.final_layer)
     }
 
     /// Epsilon-MSE of paper Algorithm 1 over the valid frames: x_t = √ᾱ x₀ + √(1−ᾱ) ε.
@@ -213,16 +259,27 @@ impl PersonaGestorNet {
         let cfg_path = weights.with_extension("json");
         let text = std::fs::read_to_string(&cfg_path).map_err(|source| ModelError::Io { path: cfg_path.clone(), source })?;
         let config: PersonaGestorConfig = serde_json::from_str(&text).map_err(|e| ModelError::BadFile { path: cfg_path, reason: e.to_string() })?;
+        Self::load_store(config, SafetensorsStore::from_file(weights), &weights.display().to_string(), device)
+    }
+
+    /// [`load`](Self::load) from the two files' contents (e.g. embedded in a binary).
+    /// `name` labels errors.
+    pub fn from_bytes(weights: Vec<u8>, config_json: &str, name: &str, device: &Device) -> Result<Self> {
+        let config: PersonaGestorConfig = serde_json::from_str(config_json).map_err(|e| ModelError::BadFile { path: format!("{name} (config)").into(), reason: e.to_string() })?;
+        Self::load_store(config, SafetensorsStore::from_bytes(Some(weights)), name, device)
+    }
+
+    fn load_store(config: PersonaGestorConfig, store: SafetensorsStore, name: &str, device: &Device) -> Result<Self> {
         let mut net = Self::new(config, device)?;
-        let mut store = SafetensorsStore::from_file(weights).allow_partial(true);
-        let res = net.load_from(&mut store).map_err(|e| ModelError::BadFile { path: weights.to_owned(), reason: e.to_string() })?;
+        let mut store = store.allow_partial(true);
+        let res = net.load_from(&mut store).map_err(|e| ModelError::BadFile { path: name.into(), reason: e.to_string() })?;
         let mut problems: Vec<String> = res.missing.iter().map(|(p, _)| format!("missing tensor `{p}`")).collect();
         problems.extend(res.unused.iter().map(|p| format!("unexpected tensor `{p}`")));
         problems.extend(res.errors.iter().map(|e| format!("{e:?}")));
         if problems.is_empty() {
             Ok(net)
         } else {
-            Err(ModelError::WeightMismatch { source_name: weights.display().to_string(), problems })
+            Err(ModelError::WeightMismatch { source_name: name.to_owned(), problems })
         }
     }
 }

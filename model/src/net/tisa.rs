@@ -33,9 +33,14 @@ impl Tisa {
 
     /// f(k) for k = −(T−1)..=T−1: [h, 2T−1].
     pub fn profile(&self, t: usize) -> Tensor<2> {
+        self.evaluate((0..2 * t - 1).map(|i| i as f32 - (t as f32 - 1.0)).collect())
+    }
+
+    /// f(k) at the given offsets: [h, offsets].
+    fn evaluate(&self, ks: Vec<f32>) -> Tensor<2> {
         let device = self.amplitude.device();
-        let ks: Vec<f32> = (0..2 * t - 1).map(|i| i as f32 - (t as f32 - 1.0)).collect();
-        let k = Tensor::<1>::from_data(TensorData::new(ks, [2 * t - 1]), &device).reshape([1, 1, 2 * t - 1]);
+        let n = ks.len();
+        let k = Tensor::<1>::from_data(TensorData::new(ks, [n]), &device).reshape([1, 1, n]);
         let a = self.amplitude.val().unsqueeze_dim::<3>(2);
         let b = self.sharpness.val().abs().unsqueeze_dim::<3>(2);
         let c = self.offset.val().unsqueeze_dim::<3>(2);
@@ -50,5 +55,29 @@ impl Tisa {
         let idx: Vec<i64> = (0..t).flat_map(|i| (0..t).map(move |j| (j + t - 1 - i) as i64)).collect();
         let idx = Tensor::<1, Int>::from_data(TensorData::new(idx, [t * t]), &profile.device());
         profile.select(1, idx).reshape([heads, t, t])
+    }
+
+    /// Additive scores of an attention tile of `nq` queries against `nk` keys, the first key
+    /// `offset` frames before the first query: f(j − i) where the key lies within the last
+    /// `context` frames up to the query (itself included), [`MASKED`](super::block::MASKED)
+    /// elsewhere. [h, nq, nk]; differentiable in the TISA parameters.
+    pub fn band_bias(&self, nq: usize, nk: usize, offset: usize, context: usize) -> Tensor<3> {
+        let context = context.max(1);
+        let past = self.evaluate((0..context).map(|d| -(d as f32)).collect()); // f(−d), [h, context]
+        let heads = past.dims()[0];
+        let device = past.device();
+        let mut idx = Vec::with_capacity(nq * nk);
+        let mut mask = Vec::with_capacity(nq * nk);
+        for i in 0..nq {
+            for j in 0..nk {
+                let d = (offset + i) as i64 - j as i64;
+                let seen = d >= 0 && d < context as i64;
+                idx.push(if seen { d } else { 0 });
+                mask.push(if seen { 0.0 } else { super::block::MASKED });
+            }
+        }
+        let idx = Tensor::<1, Int>::from_data(TensorData::new(idx, [nq * nk]), &device);
+        let mask = Tensor::<1>::from_data(TensorData::new(mask, [nq * nk]), &device).reshape([1, nq, nk]);
+        past.select(1, idx).reshape([heads, nq, nk]) + mask
     }
 }

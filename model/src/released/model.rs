@@ -12,9 +12,9 @@ use super::{ReleasedCheckpoint, ReleasedCondition, ReleasedNet, WINDOW_FRAMES, W
 use crate::audio::Waveform;
 use crate::error::{ModelError, Result};
 use crate::generator::GestureGenerator;
-use crate::noise::SeededNoise;
+use crate::stream::FeatureStream;
 use crate::pipeline::{GestureFeatures, SamplerOptions};
-use crate::sampler::{Denoiser, StepEvent, sample_clipped};
+use crate::sampler::{Denoiser, StepEvent, WholeSequence, seeded_staircase};
 use crate::schedule::NoiseSchedule;
 use crate::wavlm::{FeatExtractNorm, WavLm};
 use crate::weights::read_safetensors;
@@ -157,24 +157,65 @@ impl GestureGenerator for ReleasedModel {
         0.025
     }
 
-    /// All windows of the line form one batch, as in the authors' script; window w draws its
-    /// noise from the seed's stream w.
-    fn generate_with(&self, wave: &Waveform, options: SamplerOptions, seed: u64, on_step: &mut dyn FnMut(&StepEvent<'_>) -> ControlFlow<()>) -> Result<GestureFeatures> {
+    fn stream<'a>(&'a self, wave: &Waveform, options: SamplerOptions, seed: u64) -> Result<Box<dyn FeatureStream + 'a>> {
         wave.require_at_least(self.min_seconds())?;
+        let frames = wave.samples().len().div_ceil(SAMPLES_PER_FRAME).max(1);
+        Ok(Box::new(ReleasedStream { model: self, wave: wave.clone(), options, seed, frames, whole: None, emitted: 0 }))
+    }
+}
+
+impl ReleasedModel {
+    /// All windows of the line form one batch, as in the authors' script; window w draws its
+    /// noise from the seed's stream w. The Conformer convolution in every block gives each
+    /// step a look-ahead of one frame per block, and the windows are independent, so the
+    /// line is sampled whole (the shared core with one chunk per window batch).
+    fn generate_whole(&self, wave: &Waveform, options: SamplerOptions, seed: u64, on_step: &mut dyn FnMut(&StepEvent<'_>) -> ControlFlow<()>) -> Result<GestureFeatures> {
         let (n, batch) = self.windows(wave);
         let tokens = self.wavlm.hidden_state(batch, WAVLM_LAYER)?;
         let cond = self.net.condition(tokens)?;
         let d = self.net.dims().motion;
         let seeds: Vec<u64> = (0..n as u64).map(|w| seed.wrapping_add(w.wrapping_mul(0x9E37_79B9_7F4A_7C15))).collect();
         let lengths = vec![WINDOW_FRAMES; n];
-        let x_t = crate::noise::NoiseSource::normal(&mut SeededNoise::new(&seeds, &lengths), [n, WINDOW_FRAMES, d], &self.device);
-        let step_seeds: Vec<u64> = seeds.iter().map(|s| s ^ 0x5DEE_CE66_D1CE_5EED).collect();
-        let mut noise = SeededNoise::new(&step_seeds, &lengths);
-        let denoiser = Conditioned { net: &self.net, cond: &cond, windows: n };
-        let x0 = sample_clipped(&denoiser, &self.schedule, options.kind, x_t, &mut noise, options.clip_denoised, on_step)?;
+        let denoiser = WholeSequence::new(Conditioned { net: &self.net, cond: &cond, windows: n }, WINDOW_FRAMES);
+        let mut stairs = seeded_staircase(denoiser, &self.schedule, options, &seeds, &lengths, d, &self.device)?;
+        let x0 = stairs.advance(WINDOW_FRAMES, on_step)?;
         let mut data = x0.into_data().convert::<f32>().try_into_vec::<f32>().map_err(|e| ModelError::InvalidInput(format!("reading the result: {e:?}")))?;
         let frames = wave.samples().len().div_ceil(SAMPLES_PER_FRAME).clamp(1, n * WINDOW_FRAMES);
         data.truncate(frames * d);
         Ok(GestureFeatures { frames, channels: d, fps: FPS, data })
+    }
+}
+
+/// A released-model line: generated whole on the first chunk, then handed out in pieces.
+struct ReleasedStream<'a> {
+    model: &'a ReleasedModel,
+    wave: Waveform,
+    options: SamplerOptions,
+    seed: u64,
+    frames: usize,
+    whole: Option<GestureFeatures>,
+    emitted: usize,
+}
+
+impl FeatureStream for ReleasedStream<'_> {
+    fn total_frames(&self) -> usize {
+        self.frames
+    }
+
+    fn emitted(&self) -> usize {
+        self.emitted
+    }
+
+    fn next_chunk(&mut self, frames: usize, on_step: &mut dyn FnMut(&StepEvent<'_>) -> ControlFlow<()>) -> Result<GestureFeatures> {
+        if self.emitted >= self.frames {
+            return Err(ModelError::InvalidInput("the line is complete".into()));
+        }
+        if self.whole.is_none() {
+            self.whole = Some(self.model.generate_whole(&self.wave, self.options, self.seed, on_step)?);
+        }
+        let whole = self.whole.as_ref().ok_or_else(|| ModelError::InvalidInput("no result".into()))?;
+        let (a, b) = (self.emitted, (self.emitted + frames.max(1)).min(whole.frames));
+        self.emitted = b;
+        Ok(GestureFeatures { frames: b - a, channels: whole.channels, fps: whole.fps, data: whole.data[a * whole.channels..b * whole.channels].to_vec() })
     }
 }

@@ -1,0 +1,184 @@
+//! The ε-network evaluated on ranges of frames: the audio condition built in pieces and
+//! per-(step, block) key/value caches, so that the sampler can stream a line in chunks and get
+//! exactly the clip it would get in one go.
+
+use std::collections::HashMap;
+use std::ops::Range;
+
+use burn::tensor::{Device, Tensor};
+
+use super::{KvCache, PersonaGestorNet};
+use crate::error::{ModelError, Result};
+use crate::sampler::ChunkDenoiser;
+
+/// z_l is computed in aligned pieces of this many frames, so that a staircase does not run the
+/// kernel-201 down-sampler on one frame at a time and every frame comes out of the same
+/// product shape however the line is streamed.
+const CONDITION_PIECE: usize = 32;
+
+/// Rows below which a product changes its rounding (a one-row matrix product takes another
+/// kernel): ranges shorter than this are padded.
+const MIN_ROWS: usize = 2;
+
+/// The audio condition of one line, computed in pieces: the fused tokens (z_a plus the style
+/// token, which pools the whole line) up front, z_l frame ranges on demand.
+#[derive(Debug, Clone)]
+pub struct AudioCondition {
+    fused: Tensor<3>,
+    frames: usize,
+    z_l: Option<Tensor<3>>,
+}
+
+impl AudioCondition {
+    /// Frames of the line.
+    pub fn frames(&self) -> usize {
+        self.frames
+    }
+
+    /// Frames of z_l computed so far.
+    pub fn ready(&self) -> usize {
+        self.z_l.as_ref().map_or(0, |z| z.dims()[1])
+    }
+}
+
+impl PersonaGestorNet {
+    /// The condition of one line from its tokens [1, T', D_tok]; nothing of z_l is computed
+    /// yet (see [`extend_condition`](Self::extend_condition)).
+    pub fn audio_condition(&self, tokens: Tensor<3>, frames: usize) -> Result<AudioCondition> {
+        if frames == 0 || tokens.dims()[0] != 1 || tokens.dims()[1] == 0 {
+            return Err(ModelError::InvalidInput(format!("a line needs one row of tokens and at least one frame, got tokens {:?} for {frames} frames", tokens.dims())));
+        }
+        Ok(AudioCondition { fused: self.fused_tokens(tokens), frames, z_l: None })
+    }
+
+    /// Computes z_l up to at least frame `until` (in whole pieces, at most the line).
+    pub fn extend_condition(&self, cond: &mut AudioCondition, until: usize) {
+        let until = until.min(cond.frames);
+        let mut ready = cond.ready();
+        if ready >= until {
+            return;
+        }
+        let mut pieces: Vec<Tensor<3>> = cond.z_l.take().into_iter().collect();
+        while ready < until {
+            let end = (ready + CONDITION_PIECE).min(cond.frames);
+            pieces.push(self.fuzzy_frames(cond.fused.clone(), cond.frames, ready..end));
+            ready = end;
+        }
+        cond.z_l = Some(Tensor::cat(pieces, 1));
+    }
+
+    /// A streaming denoiser over a batch of lines (one condition each).
+    pub fn stream(&self, conditions: Vec<AudioCondition>) -> Result<NetStream<'_>> {
+        if conditions.is_empty() {
+            return Err(ModelError::InvalidInput("empty batch".into()));
+        }
+        let lengths = conditions.iter().map(AudioCondition::frames).collect();
+        Ok(NetStream { net: self, conditions, lengths, caches: Vec::new(), steps: HashMap::new(), biases: HashMap::new() })
+    }
+}
+
+/// The ε-network bound to a batch of lines, computing ε̂ for ranges of frames. Attention keys
+/// and values of earlier frames are cached per (step, block) and trimmed to the context, the
+/// condition is extended as frames are asked for, and attention biases are reused per tile
+/// geometry.
+pub struct NetStream<'a> {
+    net: &'a PersonaGestorNet,
+    conditions: Vec<AudioCondition>,
+    lengths: Vec<usize>,
+    /// [step][block].
+    caches: Vec<Vec<KvCache>>,
+    /// n′(t) per diffusion step, [B, 1, H].
+    steps: HashMap<usize, Tensor<3>>,
+    /// (block, queries, keys, offset) → [h, nq, nk].
+    biases: HashMap<(usize, usize, usize, usize), Tensor<3>>,
+}
+
+impl std::fmt::Debug for NetStream<'_> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("NetStream").field("lengths", &self.lengths).finish_non_exhaustive()
+    }
+}
+
+/// Bias tiles kept per line before the cache starts over (a streamed line reuses a handful).
+const MAX_BIASES: usize = 256;
+
+impl NetStream<'_> {
+    /// Valid frames per item.
+    pub fn lengths(&self) -> &[usize] {
+        &self.lengths
+    }
+
+    /// Longest item, in frames.
+    pub fn frames(&self) -> usize {
+        self.lengths.iter().copied().max().unwrap_or(0)
+    }
+
+    /// z_l for `frames` of every item, zero past an item's end: [B, n, H].
+    fn features(&mut self, frames: Range<usize>, device: &Device) -> Tensor<3> {
+        let hidden = self.net.config().hidden;
+        let pieces = self
+            .conditions
+            .iter_mut()
+            .map(|c| {
+                let valid = frames.end.min(c.frames).saturating_sub(frames.start);
+                if valid == 0 {
+                    return Tensor::zeros([1, frames.len(), hidden], device);
+                }
+                self.net.extend_condition(c, frames.start + valid);
+                let z = c.z_l.clone().map_or_else(|| Tensor::zeros([1, valid, hidden], device), |z| z.narrow(1, frames.start, valid));
+                if valid < frames.len() { z.pad((0, 0, 0, frames.len() - valid), 0.0) } else { z }
+            })
+            .collect::<Vec<_>>();
+        if pieces.len() == 1 { pieces.into_iter().next().unwrap_or_else(|| Tensor::zeros([1, frames.len(), hidden], device)) } else { Tensor::cat(pieces, 0) }
+    }
+}
+
+impl ChunkDenoiser for NetStream<'_> {
+    fn lookahead(&self) -> usize {
+        self.net.lookahead()
+    }
+
+    fn lookback(&self) -> usize {
+        self.net.lookahead()
+    }
+
+    fn eps_frames(&mut self, step: usize, t: usize, x: &Tensor<3>, window: Range<usize>, frames: Range<usize>) -> Result<Tensor<3>> {
+        let cfg = self.net.config();
+        let [b, w, d] = x.dims();
+        if d != cfg.motion_channels || b != self.lengths.len() || w != window.len() || frames.start < window.start || frames.end > window.end {
+            return Err(ModelError::InvalidInput(format!(
+                "x {:?} for window {window:?} and frames {frames:?} does not fit {} items with {} channels",
+                x.dims(),
+                self.lengths.len(),
+                cfg.motion_channels
+            )));
+        }
+        if t >= cfg.diffusion_steps {
+            return Err(ModelError::InvalidInput(format!("step {t} ≥ N = {}", cfg.diffusion_steps)));
+        }
+        let device = x.device();
+        let embed = self.steps.entry(t).or_insert_with(|| self.net.step_embedding(&vec![t; b], &device).unsqueeze_dim::<3>(1)).clone();
+        let n = frames.len();
+        let rows = n.max(MIN_ROWS);
+        let c = self.features(frames.clone(), &device) + embed;
+        let c = if rows > n { c.pad((0, 0, 0, rows - n), 0.0) } else { c };
+        let mut h = self.net.encode(x.clone(), &self.lengths, window, frames.clone(), rows);
+        let (blocks, last) = self.net.layers();
+        if self.caches.len() <= step {
+            self.caches.resize_with(step + 1, Vec::new);
+        }
+        let caches = &mut self.caches[step];
+        caches.resize_with(blocks.len(), KvCache::default);
+        let ctx = cfg.context_frames;
+        if self.biases.len() > MAX_BIASES {
+            self.biases.clear();
+        }
+        for (j, (blk, cache)) in blocks.iter().zip(caches.iter_mut()).enumerate() {
+            let biases = &mut self.biases;
+            let mut bias = |nq: usize, nk: usize, off: usize| biases.entry((j, nq, nk, off)).or_insert_with(|| blk.tisa().band_bias(nq, nk, off, ctx)).clone();
+            h = blk.forward(h, c.clone(), frames.clone(), ctx, cache, &mut bias);
+        }
+        let eps = last.forward(h, c);
+        Ok(if rows > n { eps.narrow(1, 0, n) } else { eps })
+    }
+}

@@ -1,0 +1,125 @@
+//! Streamed generation: the [`FeatureStream`] every model family hands out, how a line is
+//! cut into chunks ([`ChunkPlan`]), and the post-filter applied as chunks arrive
+//! ([`SmoothedStream`]), so that a streamed line is exactly the offline one.
+
+use std::ops::ControlFlow;
+
+use persona_gestor_motion::filter::SavgolStream;
+
+use crate::error::Result;
+use crate::pipeline::GestureFeatures;
+use crate::sampler::StepEvent;
+
+/// A line being generated chunk by chunk. Chunks come in order and together hold exactly what
+/// one whole generation would, whatever their sizes.
+pub trait FeatureStream {
+    /// Frames of the whole line.
+    fn total_frames(&self) -> usize;
+    /// Frames handed out so far.
+    fn emitted(&self) -> usize;
+    /// The next `frames` frames (at least one, at most what is left); `on_step` sees every
+    /// denoising update and cancels by returning `Break`.
+    fn next_chunk(&mut self, frames: usize, on_step: &mut dyn FnMut(&StepEvent<'_>) -> ControlFlow<()>) -> Result<GestureFeatures>;
+    /// Whether every frame has been handed out.
+    fn is_done(&self) -> bool {
+        self.emitted() >= self.total_frames()
+    }
+}
+
+/// How a streamed line is cut: a short first chunk for latency, then chunks that grow (each
+/// costs about the same per frame, and fewer, larger ones waste less per-step overhead).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct ChunkPlan {
+    /// Frames of the first chunk.
+    pub first: usize,
+    /// Largest chunk, in frames.
+    pub max: usize,
+}
+
+impl Default for ChunkPlan {
+    /// 0.5 s first (at 20 fps), doubling up to 4 s.
+    fn default() -> Self {
+        Self { first: 10, max: 80 }
+    }
+}
+
+impl ChunkPlan {
+    /// Frames of chunk `index` (0-based).
+    pub fn chunk(&self, index: usize) -> usize {
+        let first = self.first.max(1);
+        first.saturating_mul(1usize << index.min(20)).min(self.max.max(first))
+    }
+
+    /// The whole line as one chunk (offline).
+    pub fn whole() -> Self {
+        Self { first: usize::MAX, max: usize::MAX }
+    }
+}
+
+/// A streamed line through the post-filter its model wants: each call generates the next
+/// chunk of the plan and returns the smoothed frames that are now final (the filter waits for
+/// `window / 2` frames beyond each one, so generation runs that far ahead).
+pub struct SmoothedStream<'a> {
+    inner: Box<dyn FeatureStream + 'a>,
+    filter: Option<SavgolStream>,
+    plan: ChunkPlan,
+    chunks: usize,
+    planned: usize,
+    emitted: usize,
+}
+
+impl std::fmt::Debug for SmoothedStream<'_> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("SmoothedStream").field("chunks", &self.chunks).field("emitted", &self.emitted).finish_non_exhaustive()
+    }
+}
+
+impl<'a> SmoothedStream<'a> {
+    /// `smoothing` is the Savitzky–Golay (window, order) to apply, `None` for raw output.
+    pub fn new(inner: Box<dyn FeatureStream + 'a>, channels: usize, smoothing: Option<(usize, usize)>, plan: ChunkPlan) -> Self {
+        let frames = inner.total_frames();
+        let filter = smoothing.map(|(w, o)| SavgolStream::new(channels, frames, w, o));
+        Self { inner, filter, plan, chunks: 0, planned: 0, emitted: 0 }
+    }
+
+    /// Frames of the whole line.
+    pub fn total_frames(&self) -> usize {
+        self.inner.total_frames()
+    }
+
+    /// Final frames handed out so far.
+    pub fn emitted(&self) -> usize {
+        self.emitted
+    }
+
+    /// Whether the whole line has been handed out.
+    pub fn is_done(&self) -> bool {
+        self.emitted >= self.inner.total_frames()
+    }
+
+    /// Generates the next chunk and returns the frames that became final: at least one
+    /// (unless the line is done), exactly the offline result at those frames.
+    pub fn next_chunk(&mut self, on_step: &mut dyn FnMut(&StepEvent<'_>) -> ControlFlow<()>) -> Result<Option<GestureFeatures>> {
+        let total = self.inner.total_frames();
+        if self.is_done() {
+            return Ok(None);
+        }
+        self.planned = self.planned.saturating_add(self.plan.chunk(self.chunks)).min(total);
+        self.chunks += 1;
+        let delay = self.filter.as_ref().map_or(0, SavgolStream::delay);
+        let need = self.planned.saturating_add(delay).min(total);
+        let mut rows = Vec::new();
+        let (mut channels, mut fps) = (0, 0.0);
+        while self.inner.emitted() < need {
+            let chunk = self.inner.next_chunk(need - self.inner.emitted(), on_step)?;
+            (channels, fps) = (chunk.channels, chunk.fps);
+            match &mut self.filter {
+                Some(f) => rows.extend(f.push(&chunk.data)),
+                None => rows.extend(chunk.data),
+            }
+        }
+        let frames = if channels == 0 { 0 } else { rows.len() / channels };
+        self.emitted += frames;
+        Ok(Some(GestureFeatures { frames, channels, fps, data: rows }))
+    }
+}
