@@ -6,6 +6,7 @@ pub mod error;
 pub mod extractor;
 pub mod fgd;
 pub mod generator;
+pub mod kernels;
 pub mod mel;
 pub mod net;
 pub mod noise;

@@ -50,8 +50,9 @@ pub struct LogMel {
     config: LogMelConfig,
     fft: Arc<dyn RealToComplex<f32>>,
     window: Vec<f32>,
-    /// [n_mels][n_fft/2 + 1] triangular filters.
-    filters: Vec<Vec<f32>>,
+    /// Triangular filters as (first bin, weights over their non-zero bins): each covers a few
+    /// bins of the n_fft/2 + 1, so a frame costs a few hundred products, not 80 × 257.
+    filters: Vec<(usize, Vec<f32>)>,
 }
 
 impl std::fmt::Debug for LogMel {
@@ -85,13 +86,16 @@ impl LogMel {
             .map(|m| {
                 let (lo, c, hi) = (edges[m], edges[m + 1], edges[m + 2]);
                 let norm = 2.0 / (hi - lo);
-                (0..bins)
+                let dense: Vec<f32> = (0..bins)
                     .map(|b| {
                         let f = b as f64 * sr / n_fft as f64;
                         let w = if f <= lo || f >= hi { 0.0 } else if f <= c { (f - lo) / (c - lo) } else { (hi - f) / (hi - c) };
                         (w * norm) as f32
                     })
-                    .collect()
+                    .collect();
+                let first = dense.iter().position(|&w| w != 0.0).unwrap_or(0);
+                let last = dense.iter().rposition(|&w| w != 0.0).map_or(first, |l| l + 1);
+                (first, dense[first..last].to_vec())
             })
             .collect();
         Self { config: LogMelConfig { n_fft, ..config }, fft, window, filters }
@@ -128,8 +132,8 @@ impl LogMel {
             for (p, c) in power.iter_mut().zip(&spectrum) {
                 *p = c.norm_sqr();
             }
-            for filt in &self.filters {
-                let e: f32 = filt.iter().zip(&power).map(|(a, b)| a * b).sum();
+            for (first, filt) in &self.filters {
+                let e: f32 = filt.iter().zip(&power[*first..]).map(|(a, b)| a * b).sum();
                 out.push(e.max(1e-10).log10());
             }
         }

@@ -63,13 +63,16 @@ pub struct GestureModel {
     extractor: LocalExtractor,
     schedule: NoiseSchedule,
     device: Device,
+    /// The down-sampler weight in its streaming layout, made once.
+    downsample_weight: burn::tensor::Tensor<2>,
 }
 
 impl GestureModel {
     /// Pairs a network with an extractor whose token width it accepts.
     pub fn new(net: PersonaGestorNet, extractor: LocalExtractor, device: Device) -> Self {
         let schedule = net.schedule();
-        Self { net, extractor, schedule, device }
+        let downsample_weight = net.downsample_weight();
+        Self { net, extractor, schedule, device, downsample_weight }
     }
 
     /// Loads a network saved with [`PersonaGestorNet::save`]; `wavlm_dir` is needed only when
@@ -120,7 +123,7 @@ impl GestureModel {
             .map(|wave| {
                 wave.require_at_least(cfg.min_seconds())?;
                 let tokens = self.extractor.tokens(wave, &self.device)?;
-                self.net.audio_condition(tokens, self.frames_for(wave))
+                self.net.audio_condition_with(tokens, self.frames_for(wave), self.downsample_weight.clone())
             })
             .collect()
     }

@@ -2,7 +2,9 @@
 
 use burn::module::{Module, Param};
 use burn::nn::{Initializer, LayerNorm, LayerNormConfig, Linear, LinearConfig};
-use burn::tensor::activation::{gelu_approximate, silu, softmax};
+use burn::tensor::activation::softmax;
+
+use crate::kernels::{gelu_tanh, silu};
 use std::ops::Range;
 
 use burn::tensor::{Device, Int, Tensor, TensorData};
@@ -163,7 +165,7 @@ impl AdaLnBlock {
         let [shift1, scale1, gate1, shift2, scale2, gate2] = split_last::<6>(&m);
         let h = self.attention(modulate(self.norm.forward(x.clone()), shift1, scale1), frames, context, cache, bias);
         let x = x + gate1 * h;
-        let h = self.fc2.forward(gelu_approximate(self.fc1.forward(modulate(self.norm.forward(x.clone()), shift2, scale2))));
+        let h = self.fc2.forward(gelu_tanh(self.fc1.forward(modulate(self.norm.forward(x.clone()), shift2, scale2))));
         x + gate2 * h
     }
 

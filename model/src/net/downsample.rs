@@ -47,8 +47,7 @@ impl Downsampler {
     }
 
     /// Frames `range` of [`forward`](Self::forward)'s output, computed from only the grid
-    /// positions they read (2t ± k/2): [B, range.len(), H]. A line's condition can so be
-    /// built in pieces, each exactly what the whole would hold.
+    /// positions they read (2t ± k/2): [B, range.len(), H].
     pub fn forward_frames(&self, tokens: Tensor<3>, frames: usize, fps: f64, range: Range<usize>) -> Tensor<3> {
         let half = (self.conv.kernel_size / 2) as i64;
         let positions = 2 * frames as i64;
@@ -59,6 +58,50 @@ impl Downsampler {
         let pad = ((p0 - lo) as usize, (hi - p1.max(p0)) as usize);
         let options = ConvOptions::new_with_padding([self.conv.stride], [pad], [self.conv.dilation], self.conv.groups);
         let y = conv1d(grid.swap_dims(1, 2), self.conv.weight.val(), self.conv.bias.as_ref().map(|b| b.val()), options).swap_dims(1, 2);
+        self.dropout.forward(leaky_relu(self.norm.forward(y), 0.2))
+    }
+
+    /// The conv's weight laid out for [`forward_unfolded`](Self::forward_unfolded):
+    /// [k·D', H], row j·D' + c holding tap j of input channel c.
+    pub fn unfolded_weight(&self) -> Tensor<2> {
+        let [hidden, c, k] = self.conv.weight.dims();
+        self.conv.weight.val().permute([2, 1, 0]).reshape([k * c, hidden])
+    }
+
+    /// [`forward_frames`](Self::forward_frames) as one product over the unfolded windows:
+    /// about three times faster than the backend's direct conv on a CPU (which was most of a
+    /// short line's first chunk). `weight` is [`unfolded_weight`](Self::unfolded_weight),
+    /// made once per model. Inference only (dense-conv groups of 1).
+    pub fn forward_unfolded(&self, tokens: Tensor<3>, frames: usize, fps: f64, range: Range<usize>, weight: &Tensor<2>) -> Tensor<3> {
+        let k = self.conv.kernel_size;
+        let half = (k / 2) as i64;
+        let positions = 2 * frames as i64;
+        let [b, _, c] = tokens.dims();
+        let n = range.len();
+        let device = tokens.device();
+        let lo = 2 * range.start as i64 - half;
+        let hi = (2 * range.end as i64 - 2 + half + 1).max(lo);
+        let (p0, p1) = (lo.clamp(0, positions), hi.clamp(0, positions).max(lo.clamp(0, positions)));
+        let valid = (p1 - p0) as usize;
+        // The grid positions read, then one zero row that every padding tap points at.
+        let grid = resample_tokens_at(tokens, p0 as usize..p1 as usize, 2.0 * fps).pad((0, 0, 0, 1), 0.0);
+        let (stride, dilation) = (self.conv.stride as i64, self.conv.dilation as i64);
+        let idx: Vec<i64> = (0..n as i64)
+            .flat_map(|t| {
+                (0..k as i64).map(move |j| {
+                    let p = lo + stride * t + j * dilation;
+                    if p < p0 || p >= p1 { valid as i64 } else { p - p0 }
+                })
+            })
+            .collect();
+        let idx = Tensor::<1, Int>::from_data(TensorData::new(idx, [n * k]), &device);
+        let windows = grid.select(1, idx).reshape([b, n, k * c]);
+        let hidden = weight.dims()[1];
+        let y = windows.matmul(weight.clone().unsqueeze_dim::<3>(0));
+        let y = match &self.conv.bias {
+            Some(bias) => y + bias.val().reshape([1, 1, hidden]),
+            None => y,
+        };
         self.dropout.forward(leaky_relu(self.norm.forward(y), 0.2))
     }
 }
@@ -90,4 +133,36 @@ pub fn resample_tokens_at(tokens: Tensor<3>, range: Range<usize>, rate: f64) -> 
     let a = tokens.clone().select(1, idx(i0));
     let b = tokens.select(1, idx(i1));
     a.clone() + (b - a) * w1
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn pieces_with_explicit_padding_are_the_modules_conv() {
+        let device = Device::flex();
+        let ds = Downsampler::new(6, 5, 201, 0.0, &device);
+        let mut r = crate::noise::Xoshiro::new(4);
+        let t_in = 150;
+        let tokens = Tensor::<3>::from_data(TensorData::new((0..t_in * 6).map(|_| r.normal() as f32).collect::<Vec<_>>(), [1, t_in, 6]), &device);
+        let frames = 61;
+        // The reference: the module's own conv (padding k/2 each side) over the whole grid.
+        let grid = resample_tokens(tokens.clone(), 2 * frames, 40.0);
+        let conv = ds.conv.forward(grid.swap_dims(1, 2)).swap_dims(1, 2);
+        let want = leaky_relu(ds.norm.forward(conv), 0.2).into_data().convert::<f32>().try_into_vec::<f32>().expect("f32");
+        let got = ds.forward(tokens.clone(), frames, 20.0).into_data().convert::<f32>().try_into_vec::<f32>().expect("f32");
+        let worst = want.iter().zip(&got).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+        assert_eq!(got.len(), frames * 5);
+        assert!(worst < 1e-5, "the piecewise conv differs from the module's by {worst}");
+        // A piece in the middle is the same frames of the whole, by the conv and unfolded.
+        let piece = ds.forward_frames(tokens.clone(), frames, 20.0, 20..33).into_data().convert::<f32>().try_into_vec::<f32>().expect("f32");
+        assert!(piece.iter().zip(&got[20 * 5..33 * 5]).all(|(a, b)| (a - b).abs() < 1e-5));
+        let w = ds.unfolded_weight();
+        for range in [0..61, 0..7, 20..33, 55..61] {
+            let u = ds.forward_unfolded(tokens.clone(), frames, 20.0, range.clone(), &w).into_data().convert::<f32>().try_into_vec::<f32>().expect("f32");
+            let worst = u.iter().zip(&got[range.start * 5..range.end * 5]).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+            assert!(worst < 1e-5, "unfolded {range:?} differs by {worst}");
+        }
+    }
 }

@@ -118,9 +118,15 @@ impl PersonaGestorNet {
         z_a + z_s
     }
 
-    /// Frames `range` of z_l from fused tokens (see [`Downsampler::forward_frames`]).
-    pub(crate) fn fuzzy_frames(&self, fused: Tensor<3>, frames: usize, range: Range<usize>) -> Tensor<3> {
-        self.downsampler.forward_frames(fused, frames, self.config.fps, range)
+    /// Frames `range` of z_l from fused tokens (see [`Downsampler::forward_unfolded`]).
+    pub(crate) fn fuzzy_frames(&self, fused: Tensor<3>, frames: usize, range: Range<usize>, weight: &Tensor<2>) -> Tensor<3> {
+        self.downsampler.forward_unfolded(fused, frames, self.config.fps, range, weight)
+    }
+
+    /// The down-sampler's weight in the layout streamed conditions use (8 MB for the paper's
+    /// sizes: make it once per model, not per line).
+    pub fn downsample_weight(&self) -> Tensor<2> {
+        self.downsampler.unfolded_weight()
     }
 
     /// The per-step embedding n′(t) of each item: [B, H].

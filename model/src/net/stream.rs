@@ -14,7 +14,7 @@ use crate::sampler::ChunkDenoiser;
 /// z_l is computed in aligned pieces of this many frames, so that a staircase does not run the
 /// kernel-201 down-sampler on one frame at a time and every frame comes out of the same
 /// product shape however the line is streamed.
-const CONDITION_PIECE: usize = 32;
+const CONDITION_PIECE: usize = 16;
 
 /// Rows below which a product changes its rounding (a one-row matrix product takes another
 /// kernel): ranges shorter than this are padded.
@@ -27,6 +27,8 @@ pub struct AudioCondition {
     fused: Tensor<3>,
     frames: usize,
     z_l: Option<Tensor<3>>,
+    /// The down-sampler's weight unfolded for its product form (shared by a model's lines).
+    weight: Tensor<2>,
 }
 
 impl AudioCondition {
@@ -45,10 +47,16 @@ impl PersonaGestorNet {
     /// The condition of one line from its tokens [1, T', D_tok]; nothing of z_l is computed
     /// yet (see [`extend_condition`](Self::extend_condition)).
     pub fn audio_condition(&self, tokens: Tensor<3>, frames: usize) -> Result<AudioCondition> {
+        self.audio_condition_with(tokens, frames, self.downsample_weight())
+    }
+
+    /// [`audio_condition`](Self::audio_condition) with the down-sampler weight from
+    /// [`downsample_weight`](Self::downsample_weight), made once for many lines.
+    pub fn audio_condition_with(&self, tokens: Tensor<3>, frames: usize, weight: Tensor<2>) -> Result<AudioCondition> {
         if frames == 0 || tokens.dims()[0] != 1 || tokens.dims()[1] == 0 {
             return Err(ModelError::InvalidInput(format!("a line needs one row of tokens and at least one frame, got tokens {:?} for {frames} frames", tokens.dims())));
         }
-        Ok(AudioCondition { fused: self.fused_tokens(tokens), frames, z_l: None })
+        Ok(AudioCondition { fused: self.fused_tokens(tokens), frames, z_l: None, weight })
     }
 
     /// Computes z_l up to at least frame `until` (in whole pieces, at most the line).
@@ -61,7 +69,7 @@ impl PersonaGestorNet {
         let mut pieces: Vec<Tensor<3>> = cond.z_l.take().into_iter().collect();
         while ready < until {
             let end = (ready + CONDITION_PIECE).min(cond.frames);
-            pieces.push(self.fuzzy_frames(cond.fused.clone(), cond.frames, ready..end));
+            pieces.push(self.fuzzy_frames(cond.fused.clone(), cond.frames, ready..end, &cond.weight));
             ready = end;
         }
         cond.z_l = Some(Tensor::cat(pieces, 1));

@@ -1,0 +1,96 @@
+//! CPU kernels where the backend's generic element-wise ops cost more than the products
+//! around them. burn's CPU backend evaluates `tanh` and `powf` with one scalar libm call per
+//! element; in the MLP's tanh-GELU that was a quarter of a denoising step. On the CPU device
+//! the GELU here runs one vectorisable pass instead; other devices (and autodiff, which needs
+//! the graph) keep burn's op.
+
+use burn::tensor::activation::gelu_approximate;
+use burn::tensor::{Device, Tensor, TensorData};
+
+/// √(2/π).
+const SQRT_2_OVER_PI: f32 = 0.797_884_6;
+
+/// e^a for a ∈ [−88, 88]: 2^k·e^r with |r| ≤ ln2/2 and a degree-6 polynomial (Cephes' expf
+/// coefficients, relative error ≈ 1e-7). Branch-free, so loops over it vectorise.
+#[inline(always)]
+fn exp_fast(a: f32) -> f32 {
+    let a = a.clamp(-87.0, 87.0);
+    // Round to nearest with the 1.5·2²³ trick: plain adds, where `round` would be a libm call
+    // that stops the loop from vectorising.
+    const SHIFT: f32 = 12_582_912.0;
+    let k = (a * std::f32::consts::LOG2_E + SHIFT) - SHIFT;
+    // ln 2 split in two so that r keeps full precision.
+    let r = a - k * 0.693_359_4 - k * -2.121_944_4e-4;
+    let z = r * r;
+    let p = (((((1.987_569_2e-4 * r + 1.398_2e-3) * r + 8.333_452e-3) * r + 4.166_579_6e-2) * r + 0.166_666_65) * r + 0.5) * z + r + 1.0;
+    p * f32::from_bits(((k as i32 + 127) as u32) << 23)
+}
+
+/// The tanh-approximated GELU of one value: 0.5·x·(1 + tanh(√(2/π)(x + 0.044715x³))),
+/// with tanh(z) = 1 − 2/(1 + e^{2z}) (its absolute error, ≈ 1e-7, is what the GELU sees).
+#[inline(always)]
+pub fn gelu_tanh_scalar(x: f32) -> f32 {
+    let z = (SQRT_2_OVER_PI * (x + 0.044_715 * x * x * x)).clamp(-9.0, 9.0);
+    let t = 1.0 - 2.0 / (1.0 + exp_fast(2.0 * z));
+    0.5 * x * (1.0 + t)
+}
+
+/// SiLU of one value: x / (1 + e^{−x}).
+#[inline(always)]
+pub fn silu_scalar(x: f32) -> f32 {
+    x / (1.0 + exp_fast(-x))
+}
+
+/// Applies `f` to every element in one pass on the CPU device; elsewhere (and under autodiff,
+/// which needs the graph) `fallback` does it with burn's ops.
+fn map_cpu<const D: usize>(x: Tensor<D>, f: impl Fn(f32) -> f32, fallback: fn(Tensor<D>) -> Tensor<D>) -> Tensor<D> {
+    let device = x.device();
+    if device.is_autodiff() || device != Device::flex() {
+        return fallback(x);
+    }
+    let shape = x.shape();
+    match x.clone().into_data().convert::<f32>().try_into_vec::<f32>() {
+        Ok(mut v) => {
+            // Monomorphised per kernel, so the loop inlines it and vectorises.
+            v.iter_mut().for_each(|e| *e = f(*e));
+            Tensor::from_data(TensorData::new(v, shape), &device)
+        }
+        Err(_) => fallback(x),
+    }
+}
+
+/// [`gelu_approximate`] (the tanh form), in one pass on the CPU device.
+pub fn gelu_tanh<const D: usize>(x: Tensor<D>) -> Tensor<D> {
+    map_cpu(x, gelu_tanh_scalar, gelu_approximate)
+}
+
+/// [`silu`](burn::tensor::activation::silu), in one pass on the CPU device.
+pub fn silu<const D: usize>(x: Tensor<D>) -> Tensor<D> {
+    map_cpu(x, silu_scalar, burn::tensor::activation::silu)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn fast_gelu_matches_the_tanh_gelu() {
+        let xs: Vec<f32> = (-2000..=2000).map(|i| i as f32 * 0.006).chain([-60.0, -9.5, 1e-7, 30.0, 88.5]).collect();
+        for &x in &xs {
+            let z = SQRT_2_OVER_PI * (x + 0.044_715 * x * x * x);
+            let want = (0.5 * f64::from(x) * (1.0 + f64::from(z).tanh())) as f32;
+            let got = gelu_tanh_scalar(x);
+            assert!((got - want).abs() <= 2e-6 * want.abs().max(1.0), "x = {x}: {got} vs {want}");
+        }
+        let device = Device::flex();
+        let t = Tensor::<2>::from_data(TensorData::new(xs[..4000].to_vec(), [40, 100]), &device);
+        let a = gelu_tanh(t.clone()).into_data().convert::<f32>().try_into_vec::<f32>().expect("f32");
+        let b = gelu_approximate(t.clone()).into_data().convert::<f32>().try_into_vec::<f32>().expect("f32");
+        let worst = a.iter().zip(&b).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+        assert!(worst < 2e-6, "differs from burn's op by {worst}");
+        let a = silu(t.clone()).into_data().convert::<f32>().try_into_vec::<f32>().expect("f32");
+        let b = burn::tensor::activation::silu(t).into_data().convert::<f32>().try_into_vec::<f32>().expect("f32");
+        let worst = a.iter().zip(&b).zip(&xs).map(|((x, y), v)| (x - y).abs() / v.abs().max(1.0)).fold(0.0f32, f32::max);
+        assert!(worst < 2e-6, "SiLU differs from burn's op by {worst}");
+    }
+}
