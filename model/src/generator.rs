@@ -16,6 +16,11 @@ use crate::stream::FeatureStream;
 /// The Savitzky–Golay post-filter of spec §c.14: window 21 frames, order 4.
 pub const DEFAULT_SMOOTHING: (usize, usize) = (21, 4);
 
+/// Frames an offline generation computes at once (20 s at 20 fps): large enough that per-step
+/// overhead does not matter, small enough that a 5-minute line needs no more memory than a
+/// 20-second one.
+pub const OFFLINE_CHUNK: usize = 400;
+
 /// Speech in, standardised gesture features out.
 pub trait GestureGenerator: Send + Sync + std::fmt::Debug {
     /// Feature channels per frame.
@@ -32,11 +37,17 @@ pub trait GestureGenerator: Send + Sync + std::fmt::Debug {
     fn stream<'a>(&'a self, wave: &Waveform, options: SamplerOptions, seed: u64) -> Result<Box<dyn FeatureStream + 'a>>;
 
     /// Generates one utterance; `on_step` sees every denoising step and cancels by returning
-    /// `Break`. Deterministic for a given seed and backend: the stream in one chunk.
+    /// `Break`. Deterministic for a given seed and backend. The stream, read in chunks of
+    /// [`OFFLINE_CHUNK`] frames: the same clip as one chunk (streaming is exact), with memory
+    /// bounded by the chunk instead of growing with the line.
     fn generate_with(&self, wave: &Waveform, options: SamplerOptions, seed: u64, on_step: &mut dyn FnMut(&StepEvent<'_>) -> ControlFlow<()>) -> Result<GestureFeatures> {
         let mut stream = self.stream(wave, options, seed)?;
-        let frames = stream.total_frames();
-        stream.next_chunk(frames, on_step)
+        let mut out = stream.next_chunk(OFFLINE_CHUNK, on_step)?;
+        while !stream.is_done() {
+            out.data.extend(stream.next_chunk(OFFLINE_CHUNK, on_step)?.data);
+        }
+        out.frames = out.data.len() / out.channels.max(1);
+        Ok(out)
     }
 
     /// [`generate_with`](Self::generate_with), cancelled through a token.

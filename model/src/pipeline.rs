@@ -12,6 +12,7 @@ use crate::error::{ModelError, Result};
 use crate::extractor::LocalExtractor;
 use crate::net::{AudioCondition, NetStream, PersonaGestorNet};
 use crate::noise::FrameNoise;
+use crate::generator::OFFLINE_CHUNK;
 use crate::sampler::{Staircase, StepEvent, seeded_staircase};
 use crate::schedule::NoiseSchedule;
 
@@ -147,7 +148,8 @@ impl GestureModel {
     /// Generates several utterances in one batch, each with its own seed. Every item gets
     /// what it would get alone: the audio branch runs per item, noise comes from per-item
     /// streams, and padding never reaches a valid frame. `on_step` sees every denoising step
-    /// and cancels by returning `Break`.
+    /// and cancels by returning `Break`. Runs in chunks of [`OFFLINE_CHUNK`] frames (the same
+    /// result as one chunk, in bounded memory).
     pub fn generate_batch(
         &self,
         items: &[(&Waveform, u64)],
@@ -155,8 +157,14 @@ impl GestureModel {
         on_step: &mut dyn FnMut(&StepEvent<'_>) -> ControlFlow<()>,
     ) -> Result<Vec<GestureFeatures>> {
         let mut stream = self.stream_batch(items, options)?;
-        let frames = stream.frames();
-        stream.next_chunk(frames, on_step)
+        let mut out = stream.next_chunk(OFFLINE_CHUNK, on_step)?;
+        while stream.emitted() < stream.frames() {
+            for (o, more) in out.iter_mut().zip(stream.next_chunk(OFFLINE_CHUNK, on_step)?) {
+                o.frames += more.frames;
+                o.data.extend(more.data);
+            }
+        }
+        Ok(out)
     }
 }
 
