@@ -1,62 +1,33 @@
-//! In-engine benchmark: a headless Bevy app with 1, 4, 8 and 16 NPCs that request lines at
-//! once. Reports request → first-motion latency, seconds of motion generated per second,
-//! frame time p50 / p99 against an idle baseline with the same NPCs, and peak memory; prints a
-//! table and writes `target/bench-in-engine.svg`.
+//! In-engine benchmark: a headless Bevy app with 1, 4, 8 and 16 NPCs that ask for a line at
+//! the same moment, with the default plugin (the bundled demo model, streamed generation on
+//! the worker pool). For DDIM-20 and DDIM-10 it reports request → first motion latency
+//! (p50 / p95 / max over the NPCs), late chunks (a line caught up with its generation and
+//! held), seconds of motion generated per second of wall time, frame time p50 / p99 against
+//! an idle baseline with the same NPCs, and peak memory; prints a table and writes
+//! `target/bench-in-engine.svg` (copied to `assets/eval/in_engine.svg` for the README).
 //!
-//! `cargo bench --bench in_engine` (add `-- --quick` for 1 and 4 NPCs only). The engine is the
-//! small preset's network (untrained weights cost the same as trained ones) with a motion
-//! pipeline on the canonical skeleton; frames are paced at 60 Hz like a game with vsync.
+//! `cargo bench --bench in_engine` (add `-- --quick` for 1 and 4 NPCs only, `-- --threads N`
+//! for N worker threads instead of the default: cores less one). Frames are paced at 60 Hz
+//! like a game with vsync; the line is the bundled 7.45 s `greeting.wav`.
 
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use bevy::prelude::*;
 use bevy::time::TimeUpdateStrategy;
-use bevy_persona_gestor::engine::DialogueLine;
-use bevy_persona_gestor::*;
-use burn::tensor::Device;
-use persona_gestor::model::extractor::LocalExtractor;
-use persona_gestor::model::net::{LocalExtractorConfig, PersonaGestorConfig, PersonaGestorNet};
-use persona_gestor::model::GestureModel;
-use persona_gestor::motion::{Bvh, MotionPipeline, PipelineConfig, Quat, Skeleton};
+use bevy_persona_gestor::prelude::*;
+use bevy_persona_gestor::{GestureJobs, default_worker_threads};
+use persona_gestor::motion::Skeleton;
 
 const FRAME: Duration = Duration::from_micros(16_667);
 
-fn pipeline() -> MotionPipeline {
-    // A short take on the canonical skeleton so every joint channel varies.
-    let s = Skeleton::canonical_humanoid(false);
-    let poses: Vec<_> = (0..200)
-        .map(|t| {
-            let mut p = s.rest_pose();
-            for (j, q) in p.rotations.iter_mut().enumerate() {
-                let a = (t as f64 * 0.07 + j as f64).sin() * 0.3;
-                *q = Quat::about(j % 3, a);
-            }
-            p.translations[0] = [0.01 * t as f64, 0.95, 0.0];
-            p
-        })
-        .collect();
-    let take = Bvh::from_poses(s, &poses, 0.05);
-    MotionPipeline::fit(PipelineConfig::default(), &[&take]).expect("pipeline")
-}
-
-fn engine() -> Arc<dyn GestureEngine> {
-    let pipe = pipeline();
-    let device = Device::flex();
-    let cfg = PersonaGestorConfig::small(pipe.dim());
-    let LocalExtractorConfig::LogMel(mel) = cfg.local.clone() else { panic!("small uses log-mel") };
-    let net = PersonaGestorNet::new(cfg, &device).expect("net");
-    let model = GestureModel::new(net, LocalExtractor::log_mel(mel), device);
-    Arc::new(ModelEngine::new(model, pipe).expect("engine"))
-}
-
-fn line() -> DialogueLine {
+fn line() -> Arc<DialogueClip> {
     let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/lines/greeting.wav");
-    DialogueLine::File(path)
+    Arc::new(DialogueClip::from_wav_bytes(&std::fs::read(path).expect("line")).expect("decodes"))
 }
 
 fn spawn_npc(app: &mut App, x: f32) -> Entity {
-    let s = Skeleton::canonical_humanoid(false);
+    let s = Skeleton::canonical_humanoid(true);
     let speaker = app.world_mut().spawn((Speaker::default(), Transform::from_xyz(x, 0.0, 0.0))).id();
     let mut bones: Vec<Entity> = Vec::new();
     for j in &s.joints {
@@ -68,9 +39,9 @@ fn spawn_npc(app: &mut App, x: f32) -> Entity {
 }
 
 fn percentile(xs: &[f64], p: f64) -> f64 {
-    let mut v = xs.to_vec();
+    let mut v: Vec<f64> = xs.iter().copied().filter(|x| x.is_finite()).collect();
     v.sort_by(f64::total_cmp);
-    v.get(((v.len() as f64 - 1.0) * p).round() as usize).copied().unwrap_or(0.0)
+    v.get(((v.len() as f64 - 1.0) * p).round() as usize).copied().unwrap_or(f64::NAN)
 }
 
 fn peak_rss_mb() -> f64 {
@@ -93,55 +64,70 @@ fn frame(app: &mut App) -> f64 {
 
 struct Row {
     npcs: usize,
-    latency_first: f64,
-    latency_last: f64,
+    steps: usize,
+    latency: (f64, f64, f64),
+    late: u32,
+    late_npcs: usize,
     motion_per_s: f64,
     idle: (f64, f64),
     busy: (f64, f64),
     rss: f64,
 }
 
-fn run(npcs: usize, engine: Arc<dyn GestureEngine>, threads: Option<usize>) -> Row {
+fn run(npcs: usize, steps: usize, threads: usize) -> Row {
     let mut app = App::new();
-    app.add_plugins((MinimalPlugins, TransformPlugin))
-        .insert_resource(TimeUpdateStrategy::ManualDuration(FRAME))
-        .add_plugins({
-            let p = PersonaGestorPlugins::default().with_engine(EngineSource::Custom(engine)).with_audio(AudioBackendChoice::Mock).with_settings(GestureSettings { max_concurrent_jobs: npcs, ..GestureSettings::default() });
-            match threads {
-                Some(n) => p.with_worker_threads(n),
-                None => p,
-            }
-        });
+    app.add_plugins((MinimalPlugins, TransformPlugin)).insert_resource(TimeUpdateStrategy::ManualDuration(FRAME)).add_plugins(
+        PersonaGestorPlugins::default()
+            .with_audio(AudioBackendChoice::Mock)
+            .with_worker_threads(threads)
+            .with_settings(GestureSettings { ddim_steps: steps, max_concurrent_jobs: npcs, ..GestureSettings::default() }),
+    );
     let speakers: Vec<Entity> = (0..npcs).map(|i| spawn_npc(&mut app, i as f32)).collect();
+    let started = Instant::now();
+    while *app.world().resource::<EngineStatus>() == EngineStatus::Loading && started.elapsed() < Duration::from_secs(60) {
+        frame(&mut app);
+    }
     for _ in 0..30 {
         frame(&mut app);
     }
     let idle: Vec<f64> = (0..240).map(|_| frame(&mut app)).collect();
+    let clip = line();
     let t0 = Instant::now();
     for &s in &speakers {
-        app.world_mut().write_message(DialogueRequest { speaker: s, line: line() });
+        app.world_mut().write_message(DialogueRequest::new(s, DialogueLine::Ready(clip.clone())));
     }
     let mut busy = Vec::new();
     let mut ready_at: Vec<Option<f64>> = vec![None; npcs];
-    let mut motion = 0.0;
-    while ready_at.iter().any(Option::is_none) && t0.elapsed() < Duration::from_secs(600) {
+    let mut late = vec![0u32; npcs];
+    let mut generated_by: Option<f64> = None;
+    // Until every line has played to its end (or ten minutes passed).
+    while t0.elapsed() < Duration::from_secs(600) {
         busy.push(frame(&mut app));
+        let mut any_busy = false;
         for (i, &s) in speakers.iter().enumerate() {
-            if ready_at[i].is_none() {
-                if let Some(SpeakerState::Playing(p)) = app.world().get::<SpeakerState>(s) {
-                    ready_at[i] = Some(t0.elapsed().as_secs_f64());
-                    motion += p.clip.duration();
-                }
+            let state = app.world().get::<SpeakerState>(s).expect("speaker");
+            any_busy |= state.is_busy();
+            if let SpeakerState::Playing(p) = state {
+                ready_at[i].get_or_insert(t0.elapsed().as_secs_f64());
+                late[i] = late[i].max(p.late_chunks());
             }
+        }
+        if generated_by.is_none() && ready_at.iter().all(Option::is_some) && app.world().resource::<GestureJobs>().running() == 0 {
+            generated_by = Some(t0.elapsed().as_secs_f64());
+        }
+        if !any_busy && ready_at.iter().all(Option::is_some) {
+            break;
         }
     }
     let lat: Vec<f64> = ready_at.iter().map(|r| r.unwrap_or(f64::NAN)).collect();
-    let last = lat.iter().copied().fold(0.0, f64::max);
+    let motion = npcs as f64 * clip.seconds();
     Row {
         npcs,
-        latency_first: lat.iter().copied().fold(f64::MAX, f64::min),
-        latency_last: last,
-        motion_per_s: motion / last.max(1e-9),
+        steps,
+        latency: (percentile(&lat, 0.5), percentile(&lat, 0.95), lat.iter().copied().fold(0.0, f64::max)),
+        late: late.iter().sum(),
+        late_npcs: late.iter().filter(|&&l| l > 0).count(),
+        motion_per_s: motion / generated_by.unwrap_or(f64::NAN),
         idle: (percentile(&idle, 0.5), percentile(&idle, 0.99)),
         busy: (percentile(&busy, 0.5), percentile(&busy, 0.99)),
         rss: peak_rss_mb(),
@@ -149,39 +135,66 @@ fn run(npcs: usize, engine: Arc<dyn GestureEngine>, threads: Option<usize>) -> R
 }
 
 fn svg(rows: &[Row]) -> String {
-    let (w, h, pad) = (640.0, 360.0, 50.0);
-    let max = rows.iter().map(|r| r.busy.1.max(r.idle.1)).fold(1.0, f64::max) * 1.1;
-    let x = |i: usize| pad + (w - 2.0 * pad) * (i as f64 + 0.5) / rows.len() as f64;
+    let (w, h, pad) = (720.0, 380.0, 56.0);
+    let max = rows.iter().map(|r| r.latency.2).fold(0.2, f64::max) * 1.15;
+    let counts: Vec<usize> = {
+        let mut c: Vec<usize> = rows.iter().map(|r| r.npcs).collect();
+        c.dedup();
+        c
+    };
+    let x = |i: usize| pad + (w - 2.0 * pad) * (i as f64 + 0.5) / counts.len() as f64;
     let y = |v: f64| h - pad - (h - 2.0 * pad) * v / max;
     let mut s = format!("<svg xmlns='http://www.w3.org/2000/svg' width='{w}' height='{h}' font-family='sans-serif' font-size='12'>\n<rect width='100%' height='100%' fill='white'/>\n");
-    s += &format!("<text x='{}' y='20' text-anchor='middle'>Frame time p99 (ms): idle vs generating</text>\n", w / 2.0);
+    s += &format!("<text x='{}' y='20' text-anchor='middle'>Request to first motion (s), p95 over the NPCs, demo model</text>\n", w / 2.0);
     s += &format!("<line x1='{pad}' y1='{}' x2='{}' y2='{}' stroke='black'/>\n", h - pad, w - pad, h - pad);
-    for (i, r) in rows.iter().enumerate() {
-        let bw = 24.0;
-        s += &format!("<rect x='{}' y='{}' width='{bw}' height='{}' fill='#8aa'/>\n", x(i) - bw, y(r.idle.1), h - pad - y(r.idle.1));
-        s += &format!("<rect x='{}' y='{}' width='{bw}' height='{}' fill='#c55'/>\n", x(i), y(r.busy.1), h - pad - y(r.busy.1));
-        s += &format!("<text x='{}' y='{}' text-anchor='middle'>{} NPCs</text>\n", x(i), h - pad + 16.0, r.npcs);
-        s += &format!("<text x='{}' y='{}' text-anchor='middle'>{:.1}</text>\n", x(i) + bw / 2.0, y(r.busy.1) - 4.0, r.busy.1);
+    for (k, tick) in [0.0, max / 2.0, max].iter().enumerate() {
+        s += &format!("<text x='{}' y='{}' text-anchor='end'>{tick:.2}</text>\n", pad - 6.0, y(*tick) + 4.0 - 0.0 * k as f64);
     }
-    s += &format!("<text x='{}' y='{}'>grey: idle, red: generating</text>\n</svg>\n", pad, h - 12.0);
+    s += &format!("<line x1='{pad}' y1='{}' x2='{}' y2='{}' stroke='#999' stroke-dasharray='4'/><text x='{}' y='{}' fill='#666'>150 ms</text>\n", y(0.15), w - pad, y(0.15), w - pad - 50.0, y(0.15) - 4.0);
+    for (i, n) in counts.iter().enumerate() {
+        for (k, (steps, color)) in [(20usize, "#c55"), (10, "#58a")].iter().enumerate() {
+            let Some(r) = rows.iter().find(|r| r.npcs == *n && r.steps == *steps) else { continue };
+            let bw = 22.0;
+            let x0 = x(i) - bw + k as f64 * bw;
+            s += &format!("<rect x='{x0}' y='{}' width='{bw}' height='{}' fill='{color}'/>\n", y(r.latency.1), h - pad - y(r.latency.1));
+            s += &format!("<text x='{}' y='{}' text-anchor='middle' font-size='10'>{:.0}</text>\n", x0 + bw / 2.0, y(r.latency.1) - 4.0, 1e3 * r.latency.1);
+        }
+        s += &format!("<text x='{}' y='{}' text-anchor='middle'>{n} NPCs</text>\n", x(i), h - pad + 16.0);
+    }
+    s += &format!("<text x='{pad}' y='{}'>red: DDIM-20, blue: DDIM-10 (labels in ms)</text>\n</svg>\n", h - 14.0);
     s
 }
 
 fn main() {
     let quick = std::env::args().any(|a| a == "--quick");
-    // `-- --threads N`: a dedicated pool of N worker threads for the model (default: rayon's
-    // global pool, every core).
-    let threads = std::env::args().skip_while(|a| a != "--threads").nth(1).and_then(|v| v.parse().ok());
+    let threads = std::env::args().skip_while(|a| a != "--threads").nth(1).and_then(|v| v.parse().ok()).unwrap_or_else(default_worker_threads);
     let counts: &[usize] = if quick { &[1, 4] } else { &[1, 4, 8, 16] };
-    let engine = engine();
-    let rows: Vec<Row> = counts.iter().map(|&n| run(n, engine.clone(), threads)).collect();
-    println!("worker threads: {}", threads.map_or("rayon global pool".to_owned(), |n| n.to_string()));
-    println!("| NPCs | first ready (s) | all ready (s) | motion s / s | idle p50 / p99 (ms) | generating p50 / p99 (ms) | p99 rise (ms) | peak RSS (MB) |");
-    println!("| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |");
+    let mut rows = Vec::new();
+    for &n in counts {
+        for steps in [20, 10] {
+            rows.push(run(n, steps, threads));
+        }
+    }
+    println!("worker threads: {threads}; line: greeting.wav (7.45 s); frames paced at 60 Hz");
+    println!("| NPCs | DDIM | first motion p50 / p95 / max (ms) | late chunks (NPCs) | motion s / s | idle p50 / p99 (ms) | generating p50 / p99 (ms) | p99 rise (ms) | peak RSS (MB) |");
+    println!("| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |");
     for r in &rows {
         println!(
-            "| {} | {:.2} | {:.2} | {:.2} | {:.2} / {:.2} | {:.2} / {:.2} | {:.2} | {:.0} |",
-            r.npcs, r.latency_first, r.latency_last, r.motion_per_s, r.idle.0, r.idle.1, r.busy.0, r.busy.1, r.busy.1 - r.idle.1, r.rss
+            "| {} | {} | {:.0} / {:.0} / {:.0} | {} ({}) | {:.1} | {:.2} / {:.2} | {:.2} / {:.2} | {:.2} | {:.0} |",
+            r.npcs,
+            r.steps,
+            1e3 * r.latency.0,
+            1e3 * r.latency.1,
+            1e3 * r.latency.2,
+            r.late,
+            r.late_npcs,
+            r.motion_per_s,
+            r.idle.0,
+            r.idle.1,
+            r.busy.0,
+            r.busy.1,
+            r.busy.1 - r.idle.1,
+            r.rss
         );
     }
     let out = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("target/bench-in-engine.svg");

@@ -1,6 +1,8 @@
 //! The NPC dialogue scene: three mannequin NPCs with their own voices and a player you walk
-//! around with WASD / the arrow keys. Walk up to an NPC and it says its next line, gesturing
-//! with Persona-Gestor, then returns to idle. F9 toggles the debug panel.
+//! around with WASD / the arrow keys. Walk up to an NPC and it turns to you and says its next
+//! line, gesturing with Persona-Gestor as soon as the first chunk is ready. Odo walks on the
+//! spot (standing in for the game's own locomotion clip) and gestures with his upper body
+//! only. F9 toggles the debug panel.
 //!
 //! ```sh
 //! cargo run --release --example npc_dialogue
@@ -8,46 +10,43 @@
 //! xvfb-run -a cargo run --example npc_dialogue -- --frames 120 --screenshot shot.png
 //! ```
 //!
-//! The engine is the demo checkpoint under `assets/demo/` when present (or `--checkpoint
-//! PATH`); without one the plugin's stub engine animates, and a warning says so.
+//! The engine is the bundled demo checkpoint unless `--checkpoint PATH` names another.
 
 use std::path::PathBuf;
-use std::sync::Arc;
 
+use bevy::app::AnimationSystems;
 use bevy::prelude::*;
 use bevy::render::view::screenshot::{Screenshot, save_to_disk};
 use bevy::world_serialization::WorldAssetRoot;
 use bevy_egui::EguiPlugin;
-use bevy_persona_gestor::engine::DialogueLine;
-use bevy_persona_gestor::*;
+use bevy_persona_gestor::prelude::*;
+use clap::Parser;
 
-const DEMO_CHECKPOINT: &str = "assets/demo/persona_gestor_demo.safetensors";
-const TALK_DISTANCE: f32 = 1.8;
+const TALK_DISTANCE: f32 = 1.9;
 
-#[derive(Resource, Debug, Clone, Default)]
+/// Command-line options.
+#[derive(Parser, Resource, Debug, Clone)]
+#[command(about = "Persona-Gestor NPC dialogue scene")]
 struct Options {
+    /// Headless smoke run: every NPC speaks at once, exit after this many frames (at a fixed
+    /// 30 fps clock).
+    #[arg(long)]
     frames: Option<u32>,
+    /// Save a screenshot at the last frame of a smoke run.
+    #[arg(long)]
     screenshot: Option<PathBuf>,
+    /// Also save a screenshot every this many frames of a smoke run (`<screenshot>_<frame>.png`),
+    /// for a frame strip.
+    #[arg(long)]
+    strip_every: Option<u32>,
+    /// A gesture checkpoint instead of the bundled demo model (with `<name>.pipeline.json`).
+    #[arg(long)]
     checkpoint: Option<PathBuf>,
-}
-
-fn parse_args() -> Options {
-    let mut o = Options::default();
-    let mut args = std::env::args().skip(1);
-    while let Some(a) = args.next() {
-        match a.as_str() {
-            "--frames" => o.frames = args.next().and_then(|v| v.parse().ok()),
-            "--screenshot" => o.screenshot = args.next().map(PathBuf::from),
-            "--checkpoint" => o.checkpoint = args.next().map(PathBuf::from),
-            other => eprintln!("ignoring unknown argument {other}"),
-        }
-    }
-    o
 }
 
 #[derive(Component, Debug)]
 struct Npc {
-    lines: Vec<PathBuf>,
+    lines: Vec<Handle<DialogueClip>>,
     next: usize,
     cooldown: f32,
 }
@@ -55,69 +54,77 @@ struct Npc {
 #[derive(Component, Debug)]
 struct Player;
 
+/// Stands in for a game's walk cycle on one NPC: hips and legs step on the spot, written where
+/// an `AnimationPlayer` would write them (in `AnimationSystems`).
+#[derive(Component, Debug, Default)]
+struct StepInPlace {
+    legs: Option<[Entity; 4]>,
+}
+
 fn main() -> AppExit {
-    let options = parse_args();
-    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
-    let ckpt = options.checkpoint.clone().unwrap_or_else(|| root.join(DEMO_CHECKPOINT));
-    let engine = if ckpt.exists() {
-        EngineSource::Checkpoint { weights: ckpt, wavlm: None }
-    } else {
-        log::warn!("no gesture checkpoint at {}: NPCs use the stub engine's placeholder beats", ckpt.display());
-        EngineSource::Custom(Arc::new(StubEngine::default()))
+    let options = Options::parse();
+    let engine = match &options.checkpoint {
+        Some(weights) => EngineSource::Checkpoint { weights: weights.clone(), wavlm: None },
+        None => EngineSource::default(),
     };
     let smoke = options.frames.is_some();
+    // Headless runs have no sound card; a game run opens the real device.
     let audio = if smoke { AudioBackendChoice::Mock } else { AudioBackendChoice::Auto };
     let mut app = App::new();
     if smoke {
         // A fixed 30 fps clock: the screenshot shows the same moment however slow the renderer.
         app.insert_resource(bevy::time::TimeUpdateStrategy::ManualDuration(std::time::Duration::from_secs_f32(1.0 / 30.0)));
     }
-    app
-        .add_plugins(
-            DefaultPlugins
-                .set(WindowPlugin {
-                    primary_window: Some(Window { title: "Persona-Gestor: NPC dialogue".into(), resolution: (960, 540).into(), ..default() }),
-                    ..default()
-                })
-                // The repository's assets, wherever the binary is started from.
-                .set(AssetPlugin { file_path: root.join("assets").display().to_string(), ..default() }),
-        )
-        .add_plugins(EguiPlugin::default())
-        .add_plugins(PersonaGestorPlugins::default().with_engine(engine).with_audio(audio))
-        .insert_resource(options)
-        .add_systems(Startup, setup)
-        .add_systems(Update, (move_player, talk_on_approach, cool_down, smoke_run))
-        .run()
+    app.add_plugins(
+        DefaultPlugins
+            .set(WindowPlugin {
+                primary_window: Some(Window { title: "Persona-Gestor: NPC dialogue".into(), resolution: (1280, 720).into(), ..default() }),
+                ..default()
+            })
+            // The repository's assets, wherever the binary is started from.
+            .set(AssetPlugin { file_path: concat!(env!("CARGO_MANIFEST_DIR"), "/assets").into(), ..default() }),
+    )
+    .add_plugins(EguiPlugin::default())
+    .add_plugins(PersonaGestorPlugins::default().with_engine(engine).with_audio(audio))
+    .insert_resource(options)
+    .add_systems(Startup, setup)
+    .add_systems(Update, (move_player, talk_on_approach, face_the_player, cool_down, smoke_run))
+    .add_systems(PostUpdate, step_in_place.in_set(AnimationSystems))
+    .run()
 }
 
 fn setup(mut commands: Commands, assets: Res<AssetServer>, mut meshes: ResMut<Assets<Mesh>>, mut materials: ResMut<Assets<StandardMaterial>>, options: Res<Options>) {
-    commands.spawn((Camera3d::default(), Transform::from_xyz(0.0, 2.4, 6.5).looking_at(Vec3::new(0.0, 1.0, 0.0), Vec3::Y)));
+    // Framed so that all three NPCs and the player are in view, the panel docked top left.
+    commands.spawn((Camera3d::default(), DialogueListener, Transform::from_xyz(0.6, 2.6, 7.2).looking_at(Vec3::new(0.3, 0.95, 0.0), Vec3::Y)));
     commands.spawn((DirectionalLight { illuminance: 9_000.0, shadow_maps_enabled: true, ..default() }, Transform::from_xyz(3.0, 6.0, 4.0).looking_at(Vec3::ZERO, Vec3::Y)));
-    commands.insert_resource(GlobalAmbientLight { brightness: 400.0, ..default() });
-    commands.spawn((Mesh3d(meshes.add(Plane3d::default().mesh().size(14.0, 14.0))), MeshMaterial3d(materials.add(Color::srgb(0.35, 0.45, 0.32)))));
+    commands.insert_resource(GlobalAmbientLight { brightness: 450.0, ..default() });
+    commands.spawn((Mesh3d(meshes.add(Plane3d::default().mesh().size(16.0, 16.0))), MeshMaterial3d(materials.add(Color::srgb(0.35, 0.45, 0.32)))));
     commands.spawn((
         Player,
         Name::new("Player"),
         Mesh3d(meshes.add(Capsule3d::new(0.25, 1.1))),
         MeshMaterial3d(materials.add(Color::srgb(0.25, 0.35, 0.75))),
-        Transform::from_xyz(0.0, 0.8, 3.0),
+        Transform::from_xyz(2.6, 0.8, 2.6),
     ));
-    let lines = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("assets/lines");
     let mannequin = assets.load(GltfAssetLabel::Scene(0).from_asset("characters/mannequin.glb"));
     for (i, name) in ["mira", "bram", "odo"].into_iter().enumerate() {
-        let x = (i as f32 - 1.0) * 2.2;
-        let entity = commands
-            .spawn((
-                Name::new(name),
-                Speaker::default(),
-                WorldAssetRoot(mannequin.clone()),
-                Transform::from_xyz(x, 0.0, 0.0),
-                Npc { lines: (1..=2).map(|k| lines.join(format!("{name}_{k}.wav"))).collect(), next: 0, cooldown: 0.0 },
-            ))
-            .id();
+        let x = (i as f32 - 1.0) * 2.0;
+        let lines: Vec<Handle<DialogueClip>> = (1..=2).map(|k| assets.load(format!("lines/{name}_{k}.wav"))).collect();
+        let mut npc = commands.spawn((
+            Name::new(name),
+            Speaker::default(),
+            WorldAssetRoot(mannequin.clone()),
+            // Facing the camera a little, turned toward the middle.
+            Transform::from_xyz(x, 0.0, 0.0).with_rotation(Quat::from_rotation_y(-0.25 * (i as f32 - 1.0))),
+            Npc { lines: lines.clone(), next: 0, cooldown: 0.0 },
+        ));
+        if name == "odo" {
+            // The game's own walk cycle drives his legs; the line drives his upper body.
+            npc.insert((StepInPlace::default(), GestureLayer::upper_body()));
+        }
         if options.frames.is_some() {
             // Smoke run: everyone talks at once so the screenshot shows gestures.
-            commands.write_message(DialogueRequest { speaker: entity, line: DialogueLine::File(lines.join(format!("{name}_1.wav"))) });
+            npc.say(lines[0].clone());
         }
     }
 }
@@ -134,11 +141,7 @@ fn move_player(keys: Res<ButtonInput<KeyCode>>, time: Res<Time>, mut player: Que
     }
 }
 
-fn talk_on_approach(
-    player: Query<&Transform, With<Player>>,
-    mut npcs: Query<(Entity, &GlobalTransform, &SpeakerState, &mut Npc)>,
-    mut requests: MessageWriter<DialogueRequest>,
-) {
+fn talk_on_approach(mut commands: Commands, player: Query<&Transform, With<Player>>, mut npcs: Query<(Entity, &GlobalTransform, &SpeakerState, &mut Npc)>) {
     let Ok(p) = player.single() else { return };
     for (e, at, state, mut npc) in &mut npcs {
         let near = at.translation().with_y(0.0).distance(p.translation.with_y(0.0)) < TALK_DISTANCE;
@@ -146,8 +149,25 @@ fn talk_on_approach(
             let line = npc.lines[npc.next % npc.lines.len()].clone();
             npc.next += 1;
             npc.cooldown = 2.0;
-            requests.write(DialogueRequest { speaker: e, line: DialogueLine::File(line) });
+            commands.entity(e).say(line);
         }
+    }
+}
+
+/// A talking NPC turns to face the player (the line's own root motion adds to this).
+fn face_the_player(time: Res<Time>, player: Query<&Transform, (With<Player>, Without<Npc>)>, mut npcs: Query<(&mut Transform, &SpeakerState), With<Npc>>) {
+    let Ok(p) = player.single() else { return };
+    for (mut t, state) in &mut npcs {
+        if !state.is_busy() {
+            continue;
+        }
+        let to = (p.translation - t.translation).with_y(0.0);
+        if to.length() < 1e-3 {
+            continue;
+        }
+        // The mannequin faces +Z.
+        let want = Quat::from_rotation_y(to.x.atan2(to.z));
+        t.rotation = t.rotation.slerp(want, (3.0 * time.delta_secs()).min(1.0));
     }
 }
 
@@ -159,11 +179,39 @@ fn cool_down(time: Res<Time>, mut npcs: Query<(&SpeakerState, &mut Npc)>) {
     }
 }
 
+fn step_in_place(time: Res<Time>, mut walkers: Query<(Entity, &mut StepInPlace)>, children: Query<&Children>, names: Query<&Name>, mut bones: Query<&mut Transform>) {
+    let t = time.elapsed_secs();
+    for (root, mut walk) in &mut walkers {
+        if walk.legs.is_none() {
+            let find = |want: &str| children.iter_descendants(root).find(|&e| names.get(e).is_ok_and(|n| n.as_str() == want));
+            if let (Some(a), Some(b), Some(c), Some(d)) = (find("LeftUpLeg"), find("LeftLeg"), find("RightUpLeg"), find("RightLeg")) {
+                walk.legs = Some([a, b, c, d]);
+            }
+        }
+        let Some([lu, ll, ru, rl]) = walk.legs else { continue };
+        let phase = 2.0 * std::f32::consts::PI * 0.9 * t;
+        for (up, low, sign) in [(lu, ll, 1.0), (ru, rl, -1.0)] {
+            let lift = (sign * phase.sin()).max(0.0);
+            if let Ok(mut u) = bones.get_mut(up) {
+                u.rotation = Quat::from_rotation_x(-0.55 * lift);
+            }
+            if let Ok(mut l) = bones.get_mut(low) {
+                l.rotation = Quat::from_rotation_x(1.0 * lift);
+            }
+        }
+    }
+}
+
 fn smoke_run(mut commands: Commands, options: Res<Options>, mut frame: Local<u32>, mut exit: MessageWriter<AppExit>) {
     let Some(frames) = options.frames else { return };
     *frame += 1;
-    if *frame == frames {
-        if let Some(path) = &options.screenshot {
+    if let Some(path) = &options.screenshot {
+        let strip = options.strip_every.is_some_and(|k| k > 0 && *frame % k == 0 && *frame < frames);
+        if strip {
+            let stem = path.with_extension("");
+            commands.spawn(Screenshot::primary_window()).observe(save_to_disk(PathBuf::from(format!("{}_{:04}.png", stem.display(), *frame))));
+        }
+        if *frame == frames {
             commands.spawn(Screenshot::primary_window()).observe(save_to_disk(path.clone()));
         }
     }

@@ -12,7 +12,7 @@ use burn::tensor::{Device, Tensor, TensorData};
 use persona_gestor_model::audio::{MODEL_SAMPLE_RATE, Waveform, load_wav};
 use persona_gestor_model::extractor::LocalExtractor;
 use persona_gestor_model::net::{PersonaGestorConfig, PersonaGestorNet};
-use persona_gestor_model::noise::{NoiseSource, SeededNoise, Xoshiro};
+use persona_gestor_model::noise::{SeededNoise, Xoshiro};
 use persona_gestor_model::ModelError;
 use persona_gestor_motion::dataset::scan_dataset;
 use persona_gestor_motion::{Bvh, MotionPipeline, PipelineConfig};

@@ -1,65 +1,213 @@
-//! Dialogue audio behind a resource. kira plays it; tests and headless runs use kira's mock
-//! backend, driven from the frame clock, so no sound card is needed.
+//! Dialogue audio behind a resource. kira plays each line's original samples (its own rate and
+//! channels) at the speaker's position, heard from a [`DialogueListener`] (usually on the
+//! camera). Tests and headless runs use kira's mock backend, driven from the frame clock, which
+//! also records what was played so tests can check it.
 
 use std::sync::{Arc, Mutex};
 
 use bevy::prelude::*;
 use kira::backend::Backend;
 use kira::backend::mock::{MockBackend, MockBackendSettings};
+use kira::listener::ListenerHandle;
 use kira::sound::PlaybackState;
 use kira::sound::static_sound::{StaticSoundData, StaticSoundHandle, StaticSoundSettings};
-use kira::{AudioManager, AudioManagerSettings, Frame, Tween};
+use kira::track::{SpatialTrackBuilder, SpatialTrackHandle};
+use kira::{AudioManager, AudioManagerSettings, Decibels, Frame, Tween};
+use persona_gestor_model::audio::Pcm;
 
 /// Identifies a playing line.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub struct SoundId(pub u64);
 
-/// Something that can play mono samples and report their position.
+/// Something the audio output did (the mock backend records these for tests).
+#[derive(Debug, Clone, PartialEq)]
+#[non_exhaustive]
+pub enum AudioEvent {
+    /// A line started: its id, sample rate, channels and frames.
+    Played {
+        /// The sound.
+        id: SoundId,
+        /// Its sample rate.
+        sample_rate: u32,
+        /// Its channels.
+        channels: usize,
+        /// Its frames.
+        frames: usize,
+        /// Whether it plays at an emitter position.
+        spatial: bool,
+    },
+    /// Paused (a late chunk).
+    Paused(SoundId),
+    /// Resumed.
+    Resumed(SoundId),
+    /// Stopped.
+    Stopped(SoundId),
+}
+
+/// An audio output that plays dialogue clips and reports their position.
 pub trait AudioOut: Send + 'static {
-    /// Starts playing; returns an id or why it could not.
-    fn play(&mut self, samples: Arc<[f32]>, sample_rate: u32) -> Result<SoundId, String>;
+    /// Starts playing at `emitter` (world position; `None` or no listener: not spatial) with
+    /// an amplitude `volume`.
+    fn play(&mut self, pcm: &Pcm, emitter: Option<Vec3>, volume: f32) -> Result<SoundId, String>;
     /// Playback position in seconds, `None` once stopped or finished.
     fn position(&self, id: SoundId) -> Option<f64>;
-    /// Stops a sound.
-    fn stop(&mut self, id: SoundId);
+    /// Pauses a sound (it resumes where it was).
+    fn pause(&mut self, id: SoundId);
+    /// Resumes a paused sound.
+    fn resume(&mut self, id: SoundId);
+    /// Stops a sound, fading over `fade` seconds.
+    fn stop(&mut self, id: SoundId, fade: f32);
+    /// Moves a sound's emitter.
+    fn set_emitter(&mut self, id: SoundId, position: Vec3);
+    /// Moves the listener.
+    fn set_listener(&mut self, position: Vec3, rotation: Quat);
+    /// Sounds still held (playing, paused or fading out).
+    fn active(&self) -> usize;
     /// Called once per frame with the frame time (the mock backend renders here).
     fn advance(&mut self, _dt: f64) {}
 }
 
+fn mint3(v: Vec3) -> mint::Vector3<f32> {
+    mint::Vector3 { x: v.x, y: v.y, z: v.z }
+}
+
+fn mint_quat(q: Quat) -> mint::Quaternion<f32> {
+    mint::Quaternion { v: mint::Vector3 { x: q.x, y: q.y, z: q.z }, s: q.w }
+}
+
+/// kira frames from interleaved samples: mono as it is, stereo as it is, more channels mixed
+/// down to stereo (even channels left, odd right).
+pub fn kira_frames(pcm: &Pcm) -> Arc<[Frame]> {
+    let c = pcm.channels.max(1);
+    pcm.interleaved
+        .chunks_exact(c)
+        .map(|f| match c {
+            1 => Frame::from_mono(f[0]),
+            2 => Frame { left: f[0], right: f[1] },
+            _ => {
+                let (l, r) = f.iter().enumerate().fold((0.0, 0.0), |(l, r), (i, &v)| if i % 2 == 0 { (l + v, r) } else { (l, r + v) });
+                Frame { left: l / c.div_ceil(2) as f32, right: r / (c / 2) as f32 }
+            }
+        })
+        .collect()
+}
+
+struct Playing {
+    id: SoundId,
+    sound: StaticSoundHandle,
+    /// Owns the spatial track the sound plays on (dropping it removes the track).
+    track: Option<SpatialTrackHandle>,
+}
+
 struct KiraOut<B: Backend> {
     manager: AudioManager<B>,
-    sounds: Vec<(SoundId, StaticSoundHandle)>,
+    listener: Option<ListenerHandle>,
+    sounds: Vec<Playing>,
     next: u64,
+    events: Option<Arc<Mutex<Vec<AudioEvent>>>>,
 }
 
 impl<B: Backend> KiraOut<B> {
-    fn play_impl(&mut self, samples: &[f32], sample_rate: u32) -> Result<SoundId, String> {
-        let frames: Arc<[Frame]> = samples.iter().map(|&s| Frame::from_mono(s)).collect();
-        let data = StaticSoundData { sample_rate, frames, settings: StaticSoundSettings::default(), slice: None };
-        let handle = self.manager.play(data).map_err(|e| format!("{e:?}"))?;
-        self.next += 1;
-        let id = SoundId(self.next);
-        self.sounds.push((id, handle));
-        Ok(id)
+    fn new(manager: AudioManager<B>, record: bool) -> Self {
+        Self { manager, listener: None, sounds: Vec::new(), next: 0, events: record.then(Arc::default) }
     }
 
-    fn position_impl(&self, id: SoundId) -> Option<f64> {
-        let (_, h) = self.sounds.iter().find(|(s, _)| *s == id)?;
-        match h.state() {
-            PlaybackState::Stopped => None,
-            _ => Some(h.position()),
+    fn record(&self, e: AudioEvent) {
+        if let Some(log) = &self.events {
+            if let Ok(mut l) = log.lock() {
+                l.push(e);
+            }
         }
     }
 
-    fn stop_impl(&mut self, id: SoundId) {
-        if let Some(i) = self.sounds.iter().position(|(s, _)| *s == id) {
-            let (_, mut h) = self.sounds.swap_remove(i);
-            h.stop(Tween::default());
-        }
+    fn find(&mut self, id: SoundId) -> Option<&mut Playing> {
+        self.sounds.iter_mut().find(|p| p.id == id)
     }
 
     fn prune(&mut self) {
-        self.sounds.retain(|(_, h)| h.state() != PlaybackState::Stopped);
+        self.sounds.retain(|p| p.sound.state() != PlaybackState::Stopped);
+    }
+}
+
+impl<B: Backend + Send + 'static> AudioOut for KiraOut<B>
+where
+    B::Error: std::fmt::Debug,
+{
+    fn play(&mut self, pcm: &Pcm, emitter: Option<Vec3>, volume: f32) -> Result<SoundId, String> {
+        let frames = kira_frames(pcm);
+        let n = frames.len();
+        let db = if volume > 0.0 { 20.0 * volume.log10() } else { Decibels::SILENCE.0 };
+        let settings = StaticSoundSettings::default().volume(Decibels(db));
+        let data = StaticSoundData { sample_rate: pcm.sample_rate, frames, settings, slice: None };
+        let (sound, track) = match (emitter, self.listener.as_ref().map(ListenerHandle::id)) {
+            (Some(at), Some(listener)) => {
+                let mut track = self.manager.add_spatial_sub_track(listener, mint3(at), SpatialTrackBuilder::new()).map_err(|e| format!("{e:?}"))?;
+                (track.play(data).map_err(|e| format!("{e:?}"))?, Some(track))
+            }
+            _ => (self.manager.play(data).map_err(|e| format!("{e:?}"))?, None),
+        };
+        self.next += 1;
+        let id = SoundId(self.next);
+        self.record(AudioEvent::Played { id, sample_rate: pcm.sample_rate, channels: pcm.channels, frames: n, spatial: track.is_some() });
+        self.sounds.push(Playing { id, sound, track });
+        Ok(id)
+    }
+
+    fn position(&self, id: SoundId) -> Option<f64> {
+        let p = self.sounds.iter().find(|p| p.id == id)?;
+        match p.sound.state() {
+            PlaybackState::Stopped => None,
+            _ => Some(p.sound.position()),
+        }
+    }
+
+    fn pause(&mut self, id: SoundId) {
+        if let Some(p) = self.find(id) {
+            p.sound.pause(Tween::default());
+            self.record(AudioEvent::Paused(id));
+        }
+    }
+
+    fn resume(&mut self, id: SoundId) {
+        if let Some(p) = self.find(id) {
+            p.sound.resume(Tween::default());
+            self.record(AudioEvent::Resumed(id));
+        }
+    }
+
+    fn stop(&mut self, id: SoundId, fade: f32) {
+        if let Some(p) = self.find(id) {
+            let tween = Tween { duration: std::time::Duration::from_secs_f32(fade.clamp(0.0, 10.0)), ..Tween::default() };
+            p.sound.stop(tween);
+            self.record(AudioEvent::Stopped(id));
+        }
+    }
+
+    fn set_emitter(&mut self, id: SoundId, position: Vec3) {
+        if let Some(track) = self.find(id).and_then(|p| p.track.as_mut()) {
+            track.set_position(mint3(position), Tween::default());
+        }
+    }
+
+    fn set_listener(&mut self, position: Vec3, rotation: Quat) {
+        match &mut self.listener {
+            Some(l) => {
+                l.set_position(mint3(position), Tween::default());
+                l.set_orientation(mint_quat(rotation), Tween::default());
+            }
+            None => match self.manager.add_listener(mint3(position), mint_quat(rotation)) {
+                Ok(l) => self.listener = Some(l),
+                Err(e) => log::warn!("no audio listener ({e:?}): dialogue plays without position"),
+            },
+        }
+    }
+
+    fn active(&self) -> usize {
+        self.sounds.len()
+    }
+
+    fn advance(&mut self, _dt: f64) {
+        self.prune();
     }
 }
 
@@ -72,14 +220,29 @@ struct MockOut {
 }
 
 impl AudioOut for MockOut {
-    fn play(&mut self, samples: Arc<[f32]>, sample_rate: u32) -> Result<SoundId, String> {
-        self.inner.play_impl(&samples, sample_rate)
+    fn play(&mut self, pcm: &Pcm, emitter: Option<Vec3>, volume: f32) -> Result<SoundId, String> {
+        self.inner.play(pcm, emitter, volume)
     }
     fn position(&self, id: SoundId) -> Option<f64> {
-        self.inner.position_impl(id)
+        self.inner.position(id)
     }
-    fn stop(&mut self, id: SoundId) {
-        self.inner.stop_impl(id);
+    fn pause(&mut self, id: SoundId) {
+        self.inner.pause(id);
+    }
+    fn resume(&mut self, id: SoundId) {
+        self.inner.resume(id);
+    }
+    fn stop(&mut self, id: SoundId, fade: f32) {
+        self.inner.stop(id, fade);
+    }
+    fn set_emitter(&mut self, id: SoundId, position: Vec3) {
+        self.inner.set_emitter(id, position);
+    }
+    fn set_listener(&mut self, position: Vec3, rotation: Quat) {
+        self.inner.set_listener(position, rotation);
+    }
+    fn active(&self) -> usize {
+        self.inner.active()
     }
     fn advance(&mut self, dt: f64) {
         self.clock += dt.max(0.0);
@@ -96,33 +259,29 @@ impl AudioOut for MockOut {
     }
 }
 
-#[cfg(feature = "audio-device")]
-struct DeviceOut(KiraOut<kira::backend::cpal::CpalBackend>);
-
-#[cfg(feature = "audio-device")]
-impl AudioOut for DeviceOut {
-    fn play(&mut self, samples: Arc<[f32]>, sample_rate: u32) -> Result<SoundId, String> {
-        self.0.play_impl(&samples, sample_rate)
-    }
-    fn position(&self, id: SoundId) -> Option<f64> {
-        self.0.position_impl(id)
-    }
-    fn stop(&mut self, id: SoundId) {
-        self.0.stop_impl(id);
-    }
-    fn advance(&mut self, _dt: f64) {
-        self.0.prune();
-    }
-}
-
 /// The audio output in use.
 #[derive(Resource, Clone)]
-pub struct DialogueAudio(pub Arc<Mutex<dyn AudioOut>>);
+pub struct DialogueAudio {
+    out: Arc<Mutex<dyn AudioOut>>,
+    events: Option<Arc<Mutex<Vec<AudioEvent>>>>,
+    /// Which backend it is.
+    pub backend: AudioBackendKind,
+}
 
 impl std::fmt::Debug for DialogueAudio {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str("DialogueAudio")
+        f.debug_struct("DialogueAudio").field("backend", &self.backend).finish_non_exhaustive()
     }
+}
+
+/// Which backend a [`DialogueAudio`] runs on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[non_exhaustive]
+pub enum AudioBackendKind {
+    /// The sound card.
+    Device,
+    /// kira's mock backend (nothing is heard).
+    Mock,
 }
 
 /// Sample rate of the mock backend.
@@ -131,31 +290,41 @@ const MOCK_RATE: u32 = 48_000;
 const MOCK_BLOCK: usize = 128;
 
 impl DialogueAudio {
-    /// kira with the mock backend (no device; rendered from the frame clock).
+    /// kira with the mock backend (no device; rendered from the frame clock), recording what it
+    /// plays ([`events`](Self::events)).
     pub fn mock() -> Result<Self, String> {
         let settings = AudioManagerSettings { backend_settings: MockBackendSettings { sample_rate: MOCK_RATE }, internal_buffer_size: MOCK_BLOCK, ..Default::default() };
         let manager = AudioManager::<MockBackend>::new(settings).map_err(|e| format!("{e:?}"))?;
-        let out = MockOut { inner: KiraOut { manager, sounds: Vec::new(), next: 0 }, rendered: 0.0, clock: 0.0, block: MOCK_BLOCK as f64 / f64::from(MOCK_RATE) };
-        Ok(Self(Arc::new(Mutex::new(out))))
+        let inner = KiraOut::new(manager, true);
+        let events = inner.events.clone();
+        let out = MockOut { inner, rendered: 0.0, clock: 0.0, block: MOCK_BLOCK as f64 / f64::from(MOCK_RATE) };
+        Ok(Self { out: Arc::new(Mutex::new(out)), events, backend: AudioBackendKind::Mock })
     }
 
     /// kira on the default output device.
     #[cfg(feature = "audio-device")]
     pub fn device() -> Result<Self, String> {
         let manager = AudioManager::<kira::backend::cpal::CpalBackend>::new(AudioManagerSettings::default()).map_err(|e| format!("{e:?}"))?;
-        Ok(Self(Arc::new(Mutex::new(DeviceOut(KiraOut { manager, sounds: Vec::new(), next: 0 })))))
+        Ok(Self { out: Arc::new(Mutex::new(KiraOut::new(manager, false))), events: None, backend: AudioBackendKind::Device })
     }
 
     /// Runs `f` on the output (a poisoned lock yields `None`: audio is never worth a panic).
     pub fn with<R>(&self, f: impl FnOnce(&mut dyn AudioOut) -> R) -> Option<R> {
-        self.0.lock().ok().map(|mut g| f(&mut *g))
+        self.out.lock().ok().map(|mut g| f(&mut *g))
+    }
+
+    /// What the mock backend played, paused, resumed and stopped so far (empty on a device).
+    pub fn events(&self) -> Vec<AudioEvent> {
+        self.events.as_ref().and_then(|e| e.lock().ok().map(|l| l.clone())).unwrap_or_default()
     }
 }
 
 /// Which audio output the plugin sets up.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[non_exhaustive]
 pub enum AudioBackendChoice {
-    /// The sound card when the `audio-device` feature is on and a device opens; else mock.
+    /// The sound card (with the default `audio-device` feature); the mock backend only when no
+    /// device opens, which is logged once.
     #[default]
     Auto,
     /// Always the mock backend (tests, servers, benchmarks).
@@ -172,15 +341,29 @@ pub(crate) fn make_audio(choice: AudioBackendChoice) -> Option<DialogueAudio> {
             #[cfg(feature = "audio-device")]
             match DialogueAudio::device() {
                 Ok(a) => return Some(a),
-                Err(e) => log::warn!("no audio device ({e}); dialogue plays silently on the mock backend"),
+                Err(e) => log::warn!("no audio device opened ({e}): dialogue is silent (mock backend)"),
             }
+            #[cfg(not(feature = "audio-device"))]
+            log::warn!("the `audio-device` feature is off: dialogue is silent (mock backend)");
             DialogueAudio::mock().map_err(|e| log::warn!("mock audio unavailable: {e}")).ok()
         }
     }
 }
 
-pub(crate) fn advance_audio(time: Res<Time>, audio: Option<Res<DialogueAudio>>) {
-    if let Some(a) = audio {
-        a.with(|out| out.advance(time.delta_secs_f64()));
-    }
+/// Marks the entity whose position and facing the dialogue is heard from (the camera, or the
+/// player). Without one, lines play without position.
+#[derive(Component, Debug, Clone, Copy, Default, Reflect)]
+#[reflect(Component)]
+pub struct DialogueListener;
+
+/// Renders the mock backend and moves the listener (first in `PostUpdate`'s playback set).
+pub(crate) fn advance_audio(time: Res<Time>, audio: Option<Res<DialogueAudio>>, listener: Query<&GlobalTransform, With<DialogueListener>>) {
+    let Some(a) = audio else { return };
+    let l = listener.iter().next().map(|g| g.compute_transform());
+    a.with(|out| {
+        if let Some(t) = l {
+            out.set_listener(t.translation, t.rotation);
+        }
+        out.advance(time.delta_secs_f64());
+    });
 }

@@ -1,94 +1,40 @@
-//! What runs inside a generation task: the [`GestureEngine`] trait, the real engine around the
-//! model and the motion pipeline, and a stub engine for tests and tools.
+//! What runs inside a generation task: the [`GestureEngine`] trait, the real engine around
+//! the model and its motion pipeline, where the engine comes from, and its asynchronous
+//! loading behind [`EngineStatus`].
 
-use std::path::Path;
+use std::path::PathBuf;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicUsize, Ordering};
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
-use persona_gestor_model::audio::{Waveform, decode_wav, load_wav};
-use persona_gestor_model::sampler::SamplerKind;
+use bevy::prelude::*;
+use bevy::tasks::{AsyncComputeTaskPool, Task, block_on, poll_once};
+use persona_gestor_model::sampler::{SamplerKind, SamplerOptions};
 use persona_gestor_model::schedule::TimestepGrid;
-use persona_gestor_model::{CancelToken, GestureGenerator, ModelError, SamplerOptions, open_generator};
-use persona_gestor_motion::contact::{ContactConfig, find_legs, foot_lock};
-use persona_gestor_motion::{MotionClip, MotionPipeline, Quat, Skeleton};
+use persona_gestor_model::{CancelToken, ChunkPlan, GestureGenerator, GestureModel, SmoothedStream, open_generator};
+use persona_gestor_motion::clip::ClipDecoder;
+use persona_gestor_motion::contact::{ContactConfig, Leg, estimate_floor, find_legs, foot_lock, world_positions};
+use persona_gestor_motion::{ClipFrame, MotionClip, MotionPipeline, Skeleton};
 
-/// Why a line produced no motion.
-#[derive(Debug, Clone, PartialEq, thiserror::Error)]
-pub enum GestureError {
-    /// The audio could not be decoded or is unusable.
-    #[error("audio: {0}")]
-    Audio(String),
-    /// The model failed.
-    #[error("model: {0}")]
-    Model(String),
-    /// Features could not be decoded into motion.
-    #[error("motion: {0}")]
-    Motion(String),
-    /// Cancelled by a newer request or a despawn.
-    #[error("cancelled")]
-    Cancelled,
-    /// The request named an entity without a `Speaker`.
-    #[error("entity is not a speaker")]
-    NotASpeaker,
-}
-
-impl From<ModelError> for GestureError {
-    fn from(e: ModelError) -> Self {
-        match e {
-            ModelError::Cancelled => Self::Cancelled,
-            ModelError::EmptyAudio
-            | ModelError::AudioTooShort { .. }
-            | ModelError::NonFiniteSample { .. }
-            | ModelError::UnsupportedAudio(_)
-            | ModelError::CorruptAudio(_)
-            | ModelError::Resample(_) => Self::Audio(e.to_string()),
-            other => Self::Model(other.to_string()),
-        }
-    }
-}
-
-/// The audio of a dialogue line.
-#[derive(Debug, Clone)]
-pub enum DialogueLine {
-    /// A WAV file on disk.
-    File(std::path::PathBuf),
-    /// WAV file bytes (e.g. from an asset).
-    WavBytes(Arc<[u8]>),
-    /// Mono samples at a sample rate.
-    Samples {
-        /// The samples.
-        samples: Arc<[f32]>,
-        /// Their rate in Hz.
-        sample_rate: u32,
-    },
-}
-
-impl DialogueLine {
-    /// Decodes and resamples to 16 kHz mono (inside the task, never on the frame).
-    pub fn decode(&self) -> Result<Waveform, GestureError> {
-        let wave = match self {
-            Self::File(p) => load_wav(p),
-            Self::WavBytes(b) => decode_wav(std::io::Cursor::new(b.as_ref())),
-            Self::Samples { samples, sample_rate } => Waveform::from_interleaved(samples, 1, *sample_rate),
-        };
-        wave.map_err(GestureError::from)
-    }
-}
+use crate::dialogue::DialogueClip;
+use crate::error::GestureError;
 
 /// Everything a job needs, fixed when it starts.
 #[derive(Debug, Clone)]
 pub struct EngineRequest {
-    /// The line.
-    pub line: DialogueLine,
+    /// The line's audio.
+    pub audio: Arc<DialogueClip>,
     /// Noise seed.
     pub seed: u64,
     /// DDIM steps.
     pub steps: usize,
     /// DDIM η.
     pub eta: f64,
-    /// Bake a foot lock into the clip.
+    /// Bake a foot lock into the clip (needs the whole line, so such a line starts playing
+    /// only once it is complete).
     pub foot_lock: bool,
+    /// How the line is cut into chunks.
+    pub chunks: ChunkPlan,
 }
 
 /// Progress shared between a task and the ECS (read by the debug panel).
@@ -96,60 +42,59 @@ pub struct EngineRequest {
 pub struct JobProgress {
     /// Cancellation flag.
     pub cancel: CancelToken,
-    /// Denoising steps done.
+    /// Denoising updates done.
     pub steps_done: AtomicUsize,
-    /// Steps in total.
-    pub steps_total: AtomicUsize,
+    /// Frames of the line handed to playback.
+    pub frames_done: AtomicUsize,
+    /// Frames of the line.
+    pub frames_total: AtomicUsize,
 }
 
 impl JobProgress {
-    /// Records one finished step; returns whether to go on.
-    pub fn step(&self, done: usize, total: usize) -> bool {
-        self.steps_done.store(done, Ordering::Relaxed);
-        self.steps_total.store(total, Ordering::Relaxed);
+    /// Records one finished denoising update; returns whether to go on.
+    pub fn step(&self) -> bool {
+        self.steps_done.fetch_add(1, Ordering::Relaxed);
         !self.cancel.is_cancelled()
+    }
+
+    /// Whether the job should stop.
+    pub fn is_cancelled(&self) -> bool {
+        self.cancel.is_cancelled()
     }
 }
 
-/// The legs of a clip's skeleton and the floor its feet stand on (for the skate check).
+/// Frames of a line that became final, in order. The first chunk of a line starts its
+/// playback.
 #[derive(Debug, Clone, PartialEq)]
-pub struct FeetInfo {
-    /// Left and right leg chains.
-    pub legs: [persona_gestor_motion::contact::Leg; 2],
-    /// Floor height in skeleton units.
-    pub floor: f64,
+pub struct LineChunk {
+    /// Frames of the whole line.
+    pub total_frames: usize,
+    /// Frame rate of the clip.
+    pub fps: f64,
+    /// The next frames.
+    pub frames: Vec<ClipFrame>,
 }
 
-/// Finds the legs and estimates the floor of a clip (run in the worker task).
-pub fn analyse_feet(clip: &MotionClip) -> Option<FeetInfo> {
-    let legs = find_legs(&clip.skeleton)?;
-    let pos = persona_gestor_motion::contact::world_positions(&clip.skeleton, &clip.to_poses(Default::default()));
-    let floor = persona_gestor_motion::contact::estimate_floor(&pos, &legs);
-    Some(FeetInfo { legs, floor })
-}
-
-/// A generated line: its motion and the 16 kHz audio it was generated from.
-#[derive(Debug, Clone)]
-pub struct GeneratedLine {
-    /// The motion.
-    pub clip: MotionClip,
-    /// The audio to play with it (16 kHz mono).
-    pub audio: Arc<[f32]>,
-    /// Wall time the job took.
-    pub compute: Duration,
-}
-
-/// Turns a dialogue line into motion. Runs on a task-pool thread; must poll
-/// `progress.cancel` between expensive steps.
+/// Turns dialogue lines into motion, chunk by chunk. The plugin's worker threads call it: one
+/// [`LineStream`] per line, and they interleave the lines' chunks so that every line's next
+/// chunk is ready before its playback needs it.
 pub trait GestureEngine: Send + Sync + 'static {
-    /// Generates the line.
-    fn generate(&self, request: &EngineRequest, progress: &JobProgress) -> Result<GeneratedLine, GestureError>;
+    /// Starts a line (cheap work only: the chunks do the generating).
+    fn start<'a>(&'a self, request: &EngineRequest) -> Result<Box<dyn LineStream + 'a>, GestureError>;
     /// The skeleton its clips use.
     fn skeleton(&self) -> &Skeleton;
 }
 
-/// Default Savitzky–Golay post-filter of our models: window 21 frames, order 4 (spec §c.14).
-pub use persona_gestor_model::DEFAULT_SMOOTHING;
+/// One line being generated. Chunks come in order and hold `total_frames` frames in all.
+pub trait LineStream {
+    /// Frames of the whole line.
+    fn total_frames(&self) -> usize;
+    /// Frame rate of the clip.
+    fn fps(&self) -> f64;
+    /// Generates the next chunk, `None` once the line is complete. Must check `progress`
+    /// between expensive steps and return [`GestureError::Cancelled`] when asked.
+    fn next_chunk(&mut self, progress: &JobProgress) -> Result<Option<LineChunk>, GestureError>;
+}
 
 /// A gesture model (ours or the authors' released one) with its fitted motion pipeline.
 pub struct ModelEngine {
@@ -162,6 +107,14 @@ impl std::fmt::Debug for ModelEngine {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("ModelEngine").field("model", &self.model).field("channels", &self.pipeline.dim()).finish_non_exhaustive()
     }
+}
+
+/// The bundled demo checkpoint: weights, config and motion pipeline, embedded in the binary.
+#[cfg(feature = "bundled-model")]
+mod bundled {
+    pub const WEIGHTS: &[u8] = include_bytes!("../../assets/demo/persona_gestor_demo.safetensors");
+    pub const CONFIG: &str = include_str!("../../assets/demo/persona_gestor_demo.json");
+    pub const PIPELINE: &str = include_str!("../../assets/demo/persona_gestor_demo.pipeline.json");
 }
 
 impl ModelEngine {
@@ -177,6 +130,7 @@ impl ModelEngine {
         if d != pipeline.dim() {
             return Err(GestureError::Model(format!("model has {d} channels, pipeline {}", pipeline.dim())));
         }
+        pipeline.validate().map_err(GestureError::Motion)?;
         let smoothing = model.default_smoothing();
         Ok(Self { model, pipeline, smoothing })
     }
@@ -191,29 +145,33 @@ impl ModelEngine {
     /// Loads a checkpoint of either family (ours: `<weights>` + `.json`; the authors': a
     /// `.ckpt` or its safetensors export) and the motion pipeline `<weights>.pipeline.json`
     /// beside it. `wavlm` is the HF WavLM folder for models that need one and lack it.
-    pub fn load(weights: &Path, wavlm: Option<&Path>, device: burn::tensor::Device) -> Result<Self, GestureError> {
+    pub fn load(weights: &std::path::Path, wavlm: Option<&std::path::Path>, device: burn::tensor::Device) -> Result<Self, GestureError> {
         let model = open_generator(weights, wavlm, device)?;
-        let pipeline = MotionPipeline::load(&weights.with_extension("pipeline.json")).map_err(|e| GestureError::Motion(e.to_string()))?;
+        let pipeline = MotionPipeline::load(&weights.with_extension("pipeline.json"))?;
         Self::from_boxed(model, pipeline)
+    }
+
+    /// The bundled demo checkpoint (embedded with the `bundled-model` feature).
+    #[cfg(feature = "bundled-model")]
+    pub fn bundled(device: burn::tensor::Device) -> Result<Self, GestureError> {
+        let model = GestureModel::from_bytes(bundled::WEIGHTS.to_vec(), bundled::CONFIG, "bundled demo checkpoint", device)?;
+        Self::new(model, MotionPipeline::from_json(bundled::PIPELINE)?)
+    }
+
+    /// The motion pipeline.
+    pub fn pipeline(&self) -> &MotionPipeline {
+        &self.pipeline
     }
 }
 
 impl GestureEngine for ModelEngine {
-    fn generate(&self, request: &EngineRequest, progress: &JobProgress) -> Result<GeneratedLine, GestureError> {
-        let start = Instant::now();
-        let wave = request.line.decode()?;
-        let kind = SamplerKind::Ddim { steps: request.steps, eta: request.eta, grid: TimestepGrid::Trailing };
-        let mut feats = self.model.generate_with(&wave, SamplerOptions::new(kind), request.seed, &mut |e| {
-            if progress.step(e.index + 1, e.total) { std::ops::ControlFlow::Continue(()) } else { std::ops::ControlFlow::Break(()) }
-        })?;
-        if let Some((w, o)) = self.smoothing {
-            persona_gestor_motion::filter::savgol_smooth(&mut feats.data, feats.channels, w, o);
-        }
-        let mut clip = MotionClip::from_features(&self.pipeline, &feats.data).map_err(|e| GestureError::Motion(e.to_string()))?;
-        if request.foot_lock {
-            bake_foot_lock(&mut clip);
-        }
-        Ok(GeneratedLine { clip, audio: wave.into_samples().into(), compute: start.elapsed() })
+    fn start<'a>(&'a self, request: &EngineRequest) -> Result<Box<dyn LineStream + 'a>, GestureError> {
+        let kind = SamplerKind::Ddim { steps: request.steps.max(1), eta: request.eta, grid: TimestepGrid::Trailing };
+        let stream = self.model.stream(&request.audio.model_input, SamplerOptions::new(kind), request.seed)?;
+        // A foot-locked line needs all its frames before the lock: one chunk.
+        let plan = if request.foot_lock { ChunkPlan::whole() } else { request.chunks };
+        let smoothed = SmoothedStream::new(stream, self.model.motion_channels(), self.smoothing, plan);
+        Ok(Box::new(ModelLine { smoothed, decoder: ClipDecoder::new(&self.pipeline), pipeline: &self.pipeline, foot_lock: request.foot_lock, done: 0 }))
     }
 
     fn skeleton(&self) -> &Skeleton {
@@ -221,9 +179,53 @@ impl GestureEngine for ModelEngine {
     }
 }
 
+/// A line of a [`ModelEngine`]: the streamed sampler, its post-filter and the feature decoder.
+struct ModelLine<'a> {
+    smoothed: SmoothedStream<'a>,
+    decoder: ClipDecoder<'a>,
+    pipeline: &'a MotionPipeline,
+    foot_lock: bool,
+    done: usize,
+}
+
+impl LineStream for ModelLine<'_> {
+    fn total_frames(&self) -> usize {
+        self.smoothed.total_frames()
+    }
+
+    fn fps(&self) -> f64 {
+        self.pipeline.config.fps
+    }
+
+    fn next_chunk(&mut self, progress: &JobProgress) -> Result<Option<LineChunk>, GestureError> {
+        let mut on_step = |_: &persona_gestor_model::sampler::StepEvent<'_>| if progress.step() { std::ops::ControlFlow::Continue(()) } else { std::ops::ControlFlow::Break(()) };
+        let total = self.smoothed.total_frames();
+        let fps = self.fps();
+        loop {
+            let Some(chunk) = self.smoothed.next_chunk(&mut on_step)? else { return Ok(None) };
+            if let Some(i) = chunk.data.iter().position(|v| !v.is_finite()) {
+                return Err(GestureError::NonFinite { frame: self.done + i / chunk.channels.max(1) });
+            }
+            self.done += chunk.frames;
+            let mut frames = self.decoder.push(&chunk.data)?;
+            if self.smoothed.is_done() {
+                frames.extend(self.decoder.finish());
+            }
+            if self.foot_lock {
+                frames = bake_foot_lock(&self.pipeline.skeleton, fps, frames);
+            }
+            // The decoder holds frame 0 back for one row; a chunk can come out empty.
+            if !frames.is_empty() {
+                return Ok(Some(LineChunk { total_frames: total, fps, frames }));
+            }
+        }
+    }
+}
+
 /// Runs the motion crate's foot lock over a whole clip (only leg rotations change).
-pub fn bake_foot_lock(clip: &mut MotionClip) {
-    let Some(legs) = find_legs(&clip.skeleton) else { return };
+pub fn bake_foot_lock(skeleton: &Skeleton, fps: f64, frames: Vec<ClipFrame>) -> Vec<ClipFrame> {
+    let mut clip = MotionClip { skeleton: skeleton.clone(), fps, frames };
+    let Some(legs) = find_legs(&clip.skeleton) else { return clip.frames };
     let poses = clip.to_poses(Default::default());
     let locked = foot_lock(&clip.skeleton, &poses, &legs, clip.fps, &ContactConfig::default(), 2);
     for (frame, pose) in clip.frames.iter_mut().zip(locked) {
@@ -233,74 +235,196 @@ pub fn bake_foot_lock(clip: &mut MotionClip) {
             }
         }
     }
+    clip.frames
 }
 
-/// A model-free engine: arm and head beats at 2 Hz on the canonical skeleton, the length of
-/// the audio, after `steps` sleeps of `step_time` (so tests can make it slow). It checks
-/// cancellation between "steps" exactly like the real engine.
-#[derive(Debug, Clone)]
-pub struct StubEngine {
-    /// The skeleton its clips use (the canonical humanoid without fingers by default).
-    pub skeleton: Skeleton,
-    /// Simulated denoising steps.
-    pub steps: usize,
-    /// Time per simulated step.
-    pub step_time: Duration,
-    /// Forward velocity of the root, metres per second (for root-motion tests).
-    pub walk_speed: f64,
-    /// Yaw rate, radians per second.
-    pub turn_rate: f64,
+/// The legs of a clip's skeleton and the floor its feet stand on (for the skate check).
+#[derive(Debug, Clone, PartialEq)]
+pub struct FeetInfo {
+    /// Left and right leg chains.
+    pub legs: [Leg; 2],
+    /// Floor height in skeleton units.
+    pub floor: f64,
 }
 
-impl Default for StubEngine {
-    fn default() -> Self {
-        Self { skeleton: Skeleton::canonical_humanoid(false), steps: 4, step_time: Duration::from_millis(1), walk_speed: 0.0, turn_rate: 0.0 }
-    }
+/// Finds the legs and estimates the floor from the frames of a line's first chunk.
+pub fn analyse_feet(skeleton: &Skeleton, fps: f64, frames: &[ClipFrame]) -> Option<FeetInfo> {
+    let legs = find_legs(skeleton)?;
+    let clip = MotionClip { skeleton: skeleton.clone(), fps, frames: frames.to_vec() };
+    let pos = world_positions(skeleton, &clip.to_poses(Default::default()));
+    let floor = estimate_floor(&pos, &legs);
+    Some(FeetInfo { legs, floor })
 }
 
-impl GestureEngine for StubEngine {
-    fn generate(&self, request: &EngineRequest, progress: &JobProgress) -> Result<GeneratedLine, GestureError> {
-        let start = Instant::now();
-        let wave = request.line.decode()?;
-        for i in 0..self.steps {
-            std::thread::sleep(self.step_time);
-            if !progress.step(i + 1, self.steps) {
-                return Err(GestureError::Cancelled);
-            }
+/// The device a checkpoint runs on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Reflect)]
+#[non_exhaustive]
+pub enum ComputeDevice {
+    /// burn's CPU backend (flex), on the plugin's worker threads.
+    #[default]
+    Cpu,
+    /// The GPU through burn's wgpu backend (the `wgpu` feature).
+    #[cfg(feature = "wgpu")]
+    Wgpu,
+}
+
+impl ComputeDevice {
+    /// The burn device.
+    pub fn device(self) -> burn::tensor::Device {
+        match self {
+            Self::Cpu => burn::tensor::Device::flex(),
+            #[cfg(feature = "wgpu")]
+            Self::Wgpu => burn::tensor::Device::wgpu(Default::default()),
         }
-        let fps = 20.0;
-        let frames = ((wave.seconds() * fps).round() as usize).max(1);
-        let s = &self.skeleton;
-        let arm = s.index("RightArm");
-        let left = s.index("LeftArm");
-        let head = s.index("Head");
-        let rest = s.rest_pose();
-        let clip_frames = (0..frames)
-            .map(|t| {
-                let phase = 2.0 * std::f64::consts::PI * 2.0 * t as f64 / fps + request.seed as f64;
-                let mut rotations = rest.rotations.clone();
-                if let Some(a) = arm {
-                    rotations[a] = Quat::about(2, 0.9 + 0.3 * phase.sin());
-                }
-                if let Some(l) = left {
-                    rotations[l] = Quat::about(2, -1.2);
-                }
-                if let Some(h) = head {
-                    rotations[h] = Quat::about(0, 0.1 * phase.cos());
-                }
-                persona_gestor_motion::ClipFrame {
-                    rotations,
-                    root_height: rest.translations[0][1],
-                    velocity: [0.0, self.walk_speed / fps],
-                    yaw_rate: self.turn_rate / fps,
-                }
-            })
-            .collect();
-        let clip = MotionClip { skeleton: s.clone(), fps, frames: clip_frames };
-        Ok(GeneratedLine { clip, audio: wave.into_samples().into(), compute: start.elapsed() })
     }
+}
 
-    fn skeleton(&self) -> &Skeleton {
-        &self.skeleton
+/// Where the engine comes from.
+#[derive(Clone)]
+#[non_exhaustive]
+pub enum EngineSource {
+    /// The demo checkpoint embedded in the binary (the default, with the `bundled-model`
+    /// feature): the real model, working with no file to ship.
+    #[cfg(feature = "bundled-model")]
+    Bundled,
+    /// A checkpoint with `<weights>.pipeline.json` beside it: one of ours (`<weights>` with its
+    /// `.json` config) or the authors' released model (their `.ckpt`, or the safetensors that
+    /// `tools/export_released.py` writes); the kind is told from the file.
+    Checkpoint {
+        /// The weights file.
+        weights: PathBuf,
+        /// HF WavLM folder, for checkpoints that use WavLM.
+        wavlm: Option<PathBuf>,
+    },
+    /// Any engine (a test engine, a remote service, a custom model).
+    Custom(Arc<dyn GestureEngine>),
+}
+
+impl Default for EngineSource {
+    fn default() -> Self {
+        #[cfg(feature = "bundled-model")]
+        return Self::Bundled;
+        #[cfg(not(feature = "bundled-model"))]
+        Self::Checkpoint { weights: PathBuf::from("assets/demo/persona_gestor_demo.safetensors"), wavlm: None }
     }
+}
+
+impl std::fmt::Debug for EngineSource {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            #[cfg(feature = "bundled-model")]
+            Self::Bundled => f.write_str("Bundled"),
+            Self::Checkpoint { weights, .. } => write!(f, "Checkpoint({})", weights.display()),
+            Self::Custom(_) => f.write_str("Custom"),
+        }
+    }
+}
+
+impl EngineSource {
+    /// Builds the engine (slow for checkpoints: run it off the frame).
+    pub fn open(&self, device: ComputeDevice) -> Result<Arc<dyn GestureEngine>, GestureError> {
+        match self {
+            #[cfg(feature = "bundled-model")]
+            Self::Bundled => Ok(Arc::new(ModelEngine::bundled(device.device())?)),
+            Self::Checkpoint { weights, wavlm } => Ok(Arc::new(ModelEngine::load(weights, wavlm.as_deref(), device.device())?)),
+            Self::Custom(e) => Ok(e.clone()),
+        }
+    }
+}
+
+/// Whether the engine can take lines yet.
+#[derive(Resource, Debug, Clone, PartialEq, Eq, Default)]
+#[non_exhaustive]
+pub enum EngineStatus {
+    /// Loading on a task; requests wait.
+    #[default]
+    Loading,
+    /// Ready: lines are generated.
+    Ready,
+    /// Loading failed: every request fails with [`GestureError::EngineUnavailable`].
+    Failed(String),
+}
+
+/// The engine's status changed (sent once when loading ends, either way).
+#[derive(Message, Debug, Clone, PartialEq, Eq)]
+pub struct EngineStatusChanged(pub EngineStatus);
+
+/// The engine's skeleton (what clips and rigs are mapped against).
+#[derive(Resource, Debug, Clone)]
+pub struct ModelSkeleton(pub Skeleton);
+
+/// The engine every job runs, and the thread pool its tensor maths runs on (the global rayon
+/// pool when `None`).
+#[derive(Resource, Clone)]
+pub struct EngineHandle {
+    /// The engine.
+    pub engine: Arc<dyn GestureEngine>,
+    /// Dedicated worker threads for the model's maths.
+    pub threads: Option<Arc<rayon::ThreadPool>>,
+}
+
+impl std::fmt::Debug for EngineHandle {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("EngineHandle").field("threads", &self.threads.as_ref().map(|t| t.current_num_threads())).finish_non_exhaustive()
+    }
+}
+
+/// What the plugin needs to build its engine (kept until the load task starts).
+#[derive(Resource)]
+pub(crate) struct EngineConfig {
+    pub source: EngineSource,
+    pub device: ComputeDevice,
+    pub threads: Option<Arc<rayon::ThreadPool>>,
+}
+
+/// The load task in flight.
+#[derive(Resource)]
+pub(crate) struct EngineLoad {
+    task: Task<Result<Arc<dyn GestureEngine>, GestureError>>,
+    started: Instant,
+    threads: Option<Arc<rayon::ThreadPool>>,
+}
+
+/// Starts loading the engine on `AsyncComputeTaskPool` (a custom engine is ready at once).
+pub(crate) fn start_engine_load(mut commands: Commands, config: Option<Res<EngineConfig>>) {
+    let Some(config) = config else { return };
+    let (source, device, threads) = (config.source.clone(), config.device, config.threads.clone());
+    commands.remove_resource::<EngineConfig>();
+    let pool = threads.clone();
+    let task = AsyncComputeTaskPool::get().spawn(async move {
+        let open = || std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| source.open(device))).unwrap_or_else(|p| Err(GestureError::Panicked(crate::workers::panic_message(&*p))));
+        match pool {
+            Some(tp) => tp.install(open),
+            None => open(),
+        }
+    });
+    commands.insert_resource(EngineLoad { task, started: Instant::now(), threads });
+}
+
+/// Polls the load task (never blocks); when it ends, installs the engine or records why not.
+pub(crate) fn poll_engine_load(
+    mut commands: Commands,
+    load: Option<ResMut<EngineLoad>>,
+    mut status: ResMut<EngineStatus>,
+    mut changed: MessageWriter<EngineStatusChanged>,
+) {
+    let Some(mut load) = load else { return };
+    let Some(result) = block_on(poll_once(&mut load.task)) else { return };
+    commands.remove_resource::<EngineLoad>();
+    match result {
+        Ok(engine) => {
+            log::info!("gesture engine ready after {:.2} s", load.started.elapsed().as_secs_f32());
+            commands.insert_resource(ModelSkeleton(engine.skeleton().clone()));
+            let threads = load.threads.take();
+            let count = threads.as_ref().map_or(1, |t| t.current_num_threads());
+            commands.insert_resource(crate::workers::Workers::start(engine.clone(), threads.as_deref(), count));
+            commands.insert_resource(EngineHandle { engine, threads });
+            *status = EngineStatus::Ready;
+        }
+        Err(e) => {
+            log::error!("gesture engine failed to load: {e}; every dialogue request will fail");
+            *status = EngineStatus::Failed(e.to_string());
+        }
+    }
+    changed.write(EngineStatusChanged(status.clone()));
 }

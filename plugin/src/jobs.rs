@@ -1,38 +1,35 @@
-//! Generation jobs: a queue with a concurrency cap, tasks on `AsyncComputeTaskPool`, polled
-//! without blocking, cancelled between denoising steps by newer requests or despawns.
+//! Generation jobs: a queue (a line waits for the engine, its audio asset and a slot under
+//! the concurrency cap), handed to the worker threads, whose chunks are taken every frame
+//! without blocking; cancelled between denoising steps by newer requests, stops or despawns.
 
 use std::collections::VecDeque;
 use std::sync::Arc;
 use std::time::Instant;
 
 use bevy::prelude::*;
-use bevy::tasks::{AsyncComputeTaskPool, Task, block_on, poll_once};
-use persona_gestor_motion::Skeleton;
+use persona_gestor_motion::MotionClip;
 
 use crate::audio::DialogueAudio;
-use crate::engine::{EngineRequest, GeneratedLine, GestureEngine, GestureError, JobProgress};
+use crate::dialogue::{DialogueClip, DialogueLine};
+use crate::engine::{EngineStatus, JobProgress, ModelSkeleton, analyse_feet};
+use crate::error::GestureError;
+use crate::layer::{GestureLayer, JointMask};
 use crate::settings::{GestureOverrides, GestureSettings};
-use crate::speaker::{DialogueRequest, GestureFailed, GestureReady, GestureStarted, Playback, Speaker, SpeakerState};
-
-/// The engine's skeleton (what clips and rigs are mapped against).
-#[derive(Resource, Debug, Clone)]
-pub struct ModelSkeleton(pub Skeleton);
-
-/// The engine every job runs, and the thread pool its tensor maths runs on (the global rayon
-/// pool when `None`).
-#[derive(Resource, Clone)]
-pub struct EngineHandle(pub Arc<dyn GestureEngine>, pub Option<Arc<rayon::ThreadPool>>);
-
-impl std::fmt::Debug for EngineHandle {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str("EngineHandle")
-    }
-}
+use crate::speaker::{
+    DialogueRequest, FadingLine, FootSkate, GestureCancelled, GestureFailed, GestureReady, GestureStarted, Playback, PlaybackFinished, Speaker, SpeakerState, StopSpeaking,
+};
+use crate::workers::{LineAudio, LineEvent, LineJob, Mailbox, Workers};
 
 struct Pending {
     id: u64,
     entity: Entity,
-    request: EngineRequest,
+    line: DialogueLine,
+    /// Everything but the audio, which is resolved when the job starts.
+    seed: u64,
+    steps: usize,
+    eta: f64,
+    foot_lock: bool,
+    chunks: persona_gestor_model::ChunkPlan,
     requested: Instant,
     root_motion: bool,
 }
@@ -40,12 +37,19 @@ struct Pending {
 struct Running {
     id: u64,
     entity: Entity,
-    task: Task<Result<(GeneratedLine, Option<crate::engine::FeetInfo>), GestureError>>,
+    mailbox: Arc<Mailbox>,
     progress: Arc<JobProgress>,
     requested: Instant,
+    started: Instant,
     root_motion: bool,
-    /// Superseded or orphaned: its result is dropped, but it still holds a worker until it
-    /// notices the cancellation.
+    audio: Option<Arc<DialogueClip>>,
+    /// Chunk frames received, and their rate.
+    frames: usize,
+    fps: f64,
+    /// Request to first motion, seconds.
+    first_motion: Option<f32>,
+    /// Superseded, stopped or orphaned: its output is dropped, but it holds a slot until the
+    /// worker notices the cancellation.
     cancelled: bool,
 }
 
@@ -54,11 +58,11 @@ struct Running {
 pub struct JobRecord {
     /// Job id.
     pub id: u64,
-    /// Request to ready, seconds.
+    /// Request to first motion, seconds.
     pub latency: f32,
     /// Seconds of motion produced.
     pub motion_seconds: f32,
-    /// Worker time, seconds.
+    /// Worker time from start to the last chunk, seconds.
     pub compute: f32,
 }
 
@@ -79,7 +83,7 @@ impl std::fmt::Debug for GestureJobs {
 }
 
 impl GestureJobs {
-    /// Jobs waiting for a worker.
+    /// Jobs waiting for the engine, their audio or a worker.
     pub fn queued(&self) -> usize {
         self.queue.len()
     }
@@ -87,116 +91,299 @@ impl GestureJobs {
     pub fn running(&self) -> usize {
         self.running.len()
     }
-    /// Progress of each live running job: (id, entity, steps done, steps total).
+    /// Progress of each live running job: (id, entity, frames done, frames total).
     pub fn progress(&self) -> Vec<(u64, Entity, usize, usize)> {
         use std::sync::atomic::Ordering::Relaxed;
-        self.running.iter().filter(|r| !r.cancelled).map(|r| (r.id, r.entity, r.progress.steps_done.load(Relaxed), r.progress.steps_total.load(Relaxed))).collect()
+        self.running.iter().filter(|r| !r.cancelled).map(|r| (r.id, r.entity, r.progress.frames_done.load(Relaxed), r.progress.frames_total.load(Relaxed))).collect()
     }
 
-    fn cancel_for(&mut self, entity: Entity) {
+    /// Cancels whatever `entity` has queued or generating; returns the jobs that had not yet
+    /// reached playback.
+    pub(crate) fn cancel_for(&mut self, entity: Entity) -> Vec<u64> {
+        let mut unplayed: Vec<u64> = self.queue.iter().filter(|p| p.entity == entity).map(|p| p.id).collect();
         self.queue.retain(|p| p.entity != entity);
         for r in self.running.iter_mut().filter(|r| r.entity == entity && !r.cancelled) {
             r.cancelled = true;
             r.progress.cancel.cancel();
+            if r.frames == 0 {
+                unplayed.push(r.id);
+            }
         }
+        unplayed
     }
 }
 
 fn per_line_seed(entity: Entity, line: u64) -> u64 {
     // SplitMix64 of (entity bits, line): different per line, stable per session.
-    let mut z = entity.to_bits() ^ line.wrapping_mul(0x9E37_79B9_7F4A_7C15);
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    z ^ (z >> 31)
+    persona_gestor_model::noise::mix64(entity.to_bits() ^ line.wrapping_mul(0x9E37_79B9_7F4A_7C15))
 }
 
-/// Turns requests into queued jobs, cancelling what each speaker was doing.
+fn fail(commands: &mut Commands, failed: &mut MessageWriter<GestureFailed>, entity: Entity, job: u64, error: GestureError) {
+    log::warn!("gesture job {job} for {entity} failed: {error}");
+    let ev = GestureFailed { entity, job, error };
+    failed.write(ev.clone());
+    if commands.get_entity(entity).is_ok() {
+        commands.trigger(ev);
+    }
+}
+
+fn cancelled(commands: &mut Commands, out: &mut MessageWriter<GestureCancelled>, entity: Entity, job: u64) {
+    let ev = GestureCancelled { entity, job };
+    out.write(ev.clone());
+    if commands.get_entity(entity).is_ok() {
+        commands.trigger(ev);
+    }
+}
+
+/// Ends a playing line now: its audio fades and its motion blends out as a [`FadingLine`].
+fn interrupt(commands: &mut Commands, audio: Option<&DialogueAudio>, finished: &mut MessageWriter<PlaybackFinished>, entity: Entity, mut p: Playback, fade: f32) {
+    if let (Some(id), Some(a)) = (p.audio.take(), audio) {
+        a.with(|out| out.stop(id, fade));
+    }
+    p.stop_at = Some(p.time);
+    let ev = PlaybackFinished { entity, job: p.job, interrupted: true };
+    finished.write(ev.clone());
+    commands.trigger(ev);
+    commands.entity(entity).insert(FadingLine(p));
+}
+
+/// Turns requests into queued jobs and stops into blend-outs, cancelling what each speaker
+/// was doing.
+#[allow(clippy::too_many_arguments)]
 pub(crate) fn accept_requests(
     mut commands: Commands,
     mut requests: MessageReader<DialogueRequest>,
-    mut speakers: Query<(&mut Speaker, &mut SpeakerState, Option<&GestureOverrides>)>,
+    mut stops: MessageReader<StopSpeaking>,
+    mut speakers: Query<(&mut Speaker, &mut SpeakerState, Option<&GestureOverrides>, Option<&GestureLayer>)>,
     settings: Res<GestureSettings>,
     mut jobs: ResMut<GestureJobs>,
     audio: Option<Res<DialogueAudio>>,
     mut failed: MessageWriter<GestureFailed>,
+    mut cancels: MessageWriter<GestureCancelled>,
+    mut finished: MessageWriter<PlaybackFinished>,
 ) {
-    for req in requests.read() {
-        let Ok((mut speaker, mut state, overrides)) = speakers.get_mut(req.speaker) else {
-            let ev = GestureFailed { entity: req.speaker, job: 0, error: GestureError::NotASpeaker };
-            failed.write(ev.clone());
-            if commands.get_entity(req.speaker).is_ok() {
-                commands.trigger(ev);
+    for stop in stops.read() {
+        let Ok((_, mut state, _, _)) = speakers.get_mut(stop.speaker) else { continue };
+        for job in jobs.cancel_for(stop.speaker) {
+            cancelled(&mut commands, &mut cancels, stop.speaker, job);
+        }
+        match &mut *state {
+            SpeakerState::Playing(p) if p.stop_at.is_none() => {
+                p.stop_at = Some(p.time);
+                if let (Some(id), Some(a)) = (p.audio, &audio) {
+                    a.with(|out| out.stop(id, settings.blend_out));
+                }
+                p.audio = None;
             }
+            SpeakerState::Queued { .. } | SpeakerState::Generating { .. } => *state = SpeakerState::Idle,
+            _ => {}
+        }
+    }
+    for req in requests.read() {
+        let Ok((mut speaker, mut state, overrides, layer)) = speakers.get_mut(req.speaker) else {
+            fail(&mut commands, &mut failed, req.speaker, 0, GestureError::NotASpeaker);
             continue;
         };
-        jobs.cancel_for(req.speaker);
-        if let (SpeakerState::Playing(p), Some(a)) = (&*state, &audio) {
-            if let Some(id) = p.audio {
-                a.with(|out| out.stop(id));
-            }
+        for job in jobs.cancel_for(req.speaker) {
+            cancelled(&mut commands, &mut cancels, req.speaker, job);
+        }
+        if let SpeakerState::Playing(p) = std::mem::take(&mut *state) {
+            interrupt(&mut commands, audio.as_deref(), &mut finished, req.speaker, p, settings.blend_out);
         }
         let eff = settings.effective(overrides);
-        speaker.lines_requested += 1;
-        let seed = eff.seed.unwrap_or_else(|| per_line_seed(req.speaker, speaker.lines_requested));
+        let line_no = speaker.next_line();
+        let seed = eff.seed.unwrap_or_else(|| per_line_seed(req.speaker, line_no));
         jobs.next_id += 1;
         let id = jobs.next_id;
-        let request = EngineRequest { line: req.line.clone(), seed, steps: eff.ddim_steps, eta: eff.eta, foot_lock: eff.foot_lock };
-        jobs.queue.push_back(Pending { id, entity: req.speaker, request, requested: Instant::now(), root_motion: eff.root_motion });
+        // Root motion moves the whole character: only for lines that drive the whole body.
+        let full_body = layer.is_none_or(|l| l.mask == JointMask::FullBody);
+        jobs.queue.push_back(Pending {
+            id,
+            entity: req.speaker,
+            line: req.line.clone(),
+            seed,
+            steps: eff.ddim_steps,
+            eta: eff.eta,
+            foot_lock: eff.foot_lock,
+            chunks: settings.chunk_plan(),
+            requested: Instant::now(),
+            root_motion: eff.root_motion && full_body,
+        });
         *state = SpeakerState::Queued { job: id };
     }
 }
 
-/// Starts queued jobs while fewer than `max_concurrent_jobs` hold a worker.
+/// What a queued line's audio is now.
+enum Resolved {
+    Ready(LineAudio),
+    Waiting,
+    Failed(GestureError),
+}
+
+fn resolve(line: &DialogueLine, clips: Option<&Assets<DialogueClip>>, server: Option<&AssetServer>) -> Resolved {
+    match line {
+        DialogueLine::Ready(c) => Resolved::Ready(LineAudio::Clip(c.clone())),
+        DialogueLine::Samples { samples, channels, sample_rate } => Resolved::Ready(LineAudio::Raw { samples: samples.clone(), channels: *channels, sample_rate: *sample_rate }),
+        DialogueLine::Clip(h) => match clips.and_then(|c| c.get(h)) {
+            Some(c) => Resolved::Ready(LineAudio::Clip(Arc::new(c.clone()))),
+            None => match server.map(|s| s.load_state(h)) {
+                Some(bevy::asset::LoadState::Failed(e)) => Resolved::Failed(GestureError::AssetFailed(e.to_string())),
+                // No asset server: nothing will ever load it.
+                None => Resolved::Failed(GestureError::AssetFailed("no AssetServer: add AssetPlugin to load dialogue clips".into())),
+                _ => Resolved::Waiting,
+            },
+        },
+    }
+}
+
+/// Hands queued lines whose audio is ready to the workers while fewer than
+/// `max_concurrent_jobs` are generating; fails every waiting line when the engine could not
+/// load.
+#[allow(clippy::too_many_arguments)]
 pub(crate) fn start_jobs(
     mut commands: Commands,
-    engine: Res<EngineHandle>,
+    workers: Option<Res<Workers>>,
+    status: Res<EngineStatus>,
     settings: Res<GestureSettings>,
+    clips: Option<Res<Assets<DialogueClip>>>,
+    server: Option<Res<AssetServer>>,
     mut jobs: ResMut<GestureJobs>,
     mut states: Query<&mut SpeakerState>,
     mut started: MessageWriter<GestureStarted>,
+    mut failed: MessageWriter<GestureFailed>,
 ) {
-    let pool = AsyncComputeTaskPool::get();
-    while jobs.running.len() < settings.max_concurrent_jobs.max(1) {
-        let Some(p) = jobs.queue.pop_front() else { break };
+    if let EngineStatus::Failed(reason) = &*status {
+        for p in std::mem::take(&mut jobs.queue) {
+            if let Ok(mut s) = states.get_mut(p.entity) {
+                *s = SpeakerState::Idle;
+            }
+            fail(&mut commands, &mut failed, p.entity, p.id, GestureError::EngineUnavailable(reason.clone()));
+        }
+        return;
+    }
+    let Some(workers) = workers else { return };
+    let mut i = 0;
+    while i < jobs.queue.len() && jobs.running.len() < settings.max_concurrent_jobs.max(1) {
+        let audio = match resolve(&jobs.queue[i].line, clips.as_deref(), server.as_deref()) {
+            Resolved::Waiting => {
+                i += 1;
+                continue;
+            }
+            Resolved::Failed(e) => {
+                let Some(p) = jobs.queue.remove(i) else { break };
+                if let Ok(mut s) = states.get_mut(p.entity) {
+                    *s = SpeakerState::Idle;
+                }
+                fail(&mut commands, &mut failed, p.entity, p.id, e);
+                continue;
+            }
+            Resolved::Ready(a) => a,
+        };
+        let Some(p) = jobs.queue.remove(i) else { break };
         let Ok(mut state) = states.get_mut(p.entity) else { continue };
         let progress = Arc::new(JobProgress::default());
-        let (engine, threads, prog, request) = (engine.0.clone(), engine.1.clone(), progress.clone(), p.request.clone());
-        let task = pool.spawn(async move {
-            let line = match threads {
-                // The CPU backend parallelises with rayon; inside `install` it uses only this
-                // pool's threads, leaving the rest of the machine to the game.
-                Some(tp) => tp.install(|| engine.generate(&request, &prog)),
-                None => engine.generate(&request, &prog),
-            }?;
-            let feet = crate::engine::analyse_feet(&line.clip);
-            Ok((line, feet))
+        let mailbox = Arc::new(Mailbox::default());
+        workers.submit(LineJob {
+            audio,
+            seed: p.seed,
+            steps: p.steps,
+            eta: p.eta,
+            foot_lock: p.foot_lock,
+            chunks: p.chunks,
+            progress: progress.clone(),
+            mailbox: mailbox.clone(),
+            requested: p.requested,
         });
         *state = SpeakerState::Generating { job: p.id };
         let ev = GestureStarted { entity: p.entity, job: p.id };
         started.write(ev.clone());
         commands.trigger(ev);
-        jobs.running.push(Running { id: p.id, entity: p.entity, task, progress, requested: p.requested, root_motion: p.root_motion, cancelled: false });
+        jobs.running.push(Running {
+            id: p.id,
+            entity: p.entity,
+            mailbox,
+            progress,
+            requested: p.requested,
+            started: Instant::now(),
+            root_motion: p.root_motion,
+            audio: None,
+            frames: 0,
+            fps: 20.0,
+            first_motion: None,
+            cancelled: false,
+        });
     }
 }
 
-/// Polls running tasks once each (never blocks); finished lines start playing.
+/// Takes what the workers handed back (never blocks): a line's first chunk starts its
+/// playback and audio, later chunks extend it, its last event completes or fails it.
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn poll_jobs(
     mut commands: Commands,
     mut jobs: ResMut<GestureJobs>,
-    mut states: Query<(&mut SpeakerState, &mut crate::speaker::FootSkate)>,
+    settings: Res<GestureSettings>,
+    skeleton: Option<Res<ModelSkeleton>>,
+    mut speakers: Query<(&mut SpeakerState, &mut FootSkate, &GlobalTransform)>,
     audio: Option<Res<DialogueAudio>>,
     mut ready: MessageWriter<GestureReady>,
     mut failed: MessageWriter<GestureFailed>,
+    mut cancels: MessageWriter<GestureCancelled>,
 ) {
     let mut i = 0;
     while i < jobs.running.len() {
-        let orphaned = states.get(jobs.running[i].entity).is_err();
-        if orphaned && !jobs.running[i].cancelled {
-            jobs.running[i].cancelled = true;
-            jobs.running[i].progress.cancel.cancel();
+        let job = &mut jobs.running[i];
+        if !job.cancelled && speakers.get(job.entity).is_err() {
+            job.cancelled = true;
+            job.progress.cancel.cancel();
         }
-        let Some(result) = block_on(poll_once(&mut jobs.running[i].task)) else {
+        let mut end = None;
+        for event in job.mailbox.take() {
+            match event {
+                LineEvent::Done(result) => end = Some(result),
+                _ if job.cancelled => {}
+                LineEvent::Audio(a) => job.audio = Some(a),
+                LineEvent::Chunk(chunk) => {
+                    let Ok((mut state, mut skate, at)) = speakers.get_mut(job.entity) else { continue };
+                    job.frames += chunk.frames.len();
+                    job.fps = chunk.fps;
+                    match &mut *state {
+                        SpeakerState::Playing(p) if p.job == job.id => p.clip.frames.extend(chunk.frames),
+                        _ => {
+                            let sound = match (&audio, &job.audio) {
+                                (Some(a), Some(clip)) => a.with(|out| out.play(&clip.pcm, Some(at.translation()), settings.volume)).and_then(|r| r.map_err(|e| log::warn!("dialogue audio did not start: {e}")).ok()),
+                                _ => None,
+                            };
+                            let skel = skeleton.as_ref().map_or_else(|| persona_gestor_motion::Skeleton::canonical_humanoid(false), |s| s.0.clone());
+                            let feet = analyse_feet(&skel, chunk.fps, &chunk.frames);
+                            let clip = MotionClip { skeleton: skel, fps: chunk.fps, frames: chunk.frames };
+                            let latency = job.requested.elapsed().as_secs_f32();
+                            job.first_motion = Some(latency);
+                            let duration = (chunk.total_frames as f64 / chunk.fps) as f32;
+                            *skate = FootSkate::default();
+                            *state = SpeakerState::Playing(Playback {
+                                job: job.id,
+                                clip,
+                                total_frames: chunk.total_frames,
+                                complete: false,
+                                time: 0.0,
+                                audio: sound,
+                                root_motion: job.root_motion,
+                                feet,
+                                pose: None,
+                                stop_at: None,
+                                holding: false,
+                                late_chunks: 0,
+                                from_pose: None,
+                            });
+                            let ev = GestureReady { entity: job.entity, job: job.id, latency, duration };
+                            ready.write(ev.clone());
+                            commands.trigger(ev);
+                        }
+                    }
+                }
+            }
+        }
+        let Some(result) = end else {
             i += 1;
             continue;
         };
@@ -204,31 +391,41 @@ pub(crate) fn poll_jobs(
         if job.cancelled {
             continue;
         }
-        let Ok((mut state, mut skate)) = states.get_mut(job.entity) else { continue };
+        let Ok((mut state, _, _)) = speakers.get_mut(job.entity) else { continue };
+        let playing = matches!(&*state, SpeakerState::Playing(p) if p.job == job.id);
         match result {
-            Ok((line, feet)) => {
-                let sound = audio.as_ref().and_then(|a| {
-                    a.with(|out| out.play(line.audio.clone(), persona_gestor_model::audio::MODEL_SAMPLE_RATE))
-                        .and_then(|r| r.map_err(|e| log::warn!("dialogue audio did not start: {e}")).ok())
-                });
-                let latency = job.requested.elapsed().as_secs_f32();
-                let duration = line.clip.duration() as f32;
-                jobs.history.push_back(JobRecord { id: job.id, latency, motion_seconds: duration, compute: line.compute.as_secs_f32() });
+            Ok(()) if playing => {
+                if let SpeakerState::Playing(p) = &mut *state {
+                    p.complete = true;
+                    p.total_frames = p.clip.len();
+                }
+                let record = JobRecord { id: job.id, latency: job.first_motion.unwrap_or_default(), motion_seconds: (job.frames as f64 / job.fps) as f32, compute: job.started.elapsed().as_secs_f32() };
+                jobs.history.push_back(record);
                 while jobs.history.len() > 32 {
                     jobs.history.pop_front();
                 }
-                *skate = crate::speaker::FootSkate::default();
-                *state = SpeakerState::Playing(Playback { job: job.id, clip: Arc::new(line.clip), time: 0.0, audio: sound, root_motion: job.root_motion, feet, pose: None });
-                let ev = GestureReady { entity: job.entity, job: job.id, latency, duration };
-                ready.write(ev.clone());
-                commands.trigger(ev);
+            }
+            Ok(()) => {
+                *state = SpeakerState::Idle;
+                fail(&mut commands, &mut failed, job.entity, job.id, GestureError::Model("the engine produced no frame".into()));
+            }
+            Err(GestureError::Cancelled) if !playing => {
+                *state = SpeakerState::Idle;
+                cancelled(&mut commands, &mut cancels, job.entity, job.id);
             }
             Err(error) => {
-                log::warn!("gesture job {} for {} failed: {error}", job.id, job.entity);
-                *state = SpeakerState::Idle;
-                let ev = GestureFailed { entity: job.entity, job: job.id, error };
-                failed.write(ev.clone());
-                commands.trigger(ev);
+                if let SpeakerState::Playing(p) = &mut *state {
+                    // A failure mid-line: what played blends out.
+                    p.complete = true;
+                    p.total_frames = p.clip.len();
+                    p.stop_at.get_or_insert(p.time);
+                    if let (Some(id), Some(a)) = (p.audio.take(), &audio) {
+                        a.with(|out| out.stop(id, settings.blend_out));
+                    }
+                } else {
+                    *state = SpeakerState::Idle;
+                }
+                fail(&mut commands, &mut failed, job.entity, job.id, error);
             }
         }
     }

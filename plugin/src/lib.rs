@@ -1,14 +1,20 @@
 #![doc = include_str!("../README.md")]
 
 pub mod audio;
+pub mod dialogue;
 pub mod engine;
+pub mod error;
 pub mod jobs;
+pub mod layer;
 #[cfg(feature = "debug-panel")]
 pub mod panel;
 pub mod playback;
+pub mod prelude;
 pub mod rig;
 pub mod settings;
 pub mod speaker;
+pub mod stub;
+mod workers;
 
 use std::sync::Arc;
 
@@ -17,28 +23,36 @@ use bevy::diagnostic::{Diagnostic, RegisterDiagnostic};
 use bevy::prelude::*;
 use bevy::transform::TransformSystems;
 
-pub use audio::{AudioBackendChoice, DialogueAudio};
-pub use engine::{DialogueLine, EngineRequest, GeneratedLine, GestureEngine, GestureError, JobProgress, ModelEngine, StubEngine};
+pub use audio::{AudioBackendChoice, AudioEvent, DialogueAudio, DialogueListener};
+pub use dialogue::{DialogueClip, DialogueClipLoader, DialogueLine};
+pub use engine::{ComputeDevice, EngineRequest, EngineSource, EngineStatus, EngineStatusChanged, GestureEngine, JobProgress, LineChunk, LineStream, ModelEngine};
+pub use error::GestureError;
 pub use jobs::{GestureJobs, JobRecord};
+pub use layer::{GestureLayer, JointMask};
 pub use rig::{BonePreset, RigBinding, RigMap};
 pub use settings::{GestureOverrides, GestureSettings, SeedPolicy};
-pub use speaker::{DialogueRequest, FootSkate, GestureFailed, GestureReady, GestureStarted, PlaybackFinished, Speaker, SpeakerState};
+pub use speaker::{
+    DialogueRequest, FootSkate, GestureCancelled, GestureFailed, GestureReady, GestureStarted, Playback, PlaybackFinished, Speaker, SpeakerCommands, SpeakerState, StopSpeaking,
+};
+pub use stub::StubEngine;
 
 /// The plugin's systems, in the order they run. Order your own systems against these.
 ///
-/// - [`Jobs`](Self::Jobs), in `Update`: dialogue requests become jobs, jobs start on
-///   `AsyncComputeTaskPool` up to the concurrency cap, finished tasks are polled (never
-///   awaited) and their lines start playing; rigs that appeared are bound. Send
+/// - [`Jobs`](Self::Jobs), in `Update`: the engine's load is polled, dialogue requests and
+///   stops are taken, jobs start on `AsyncComputeTaskPool` up to the concurrency cap once
+///   their audio asset is loaded, running tasks are polled (never awaited) and a line starts
+///   playing the frame its first chunk arrives; rigs that appeared are bound. Send
 ///   [`DialogueRequest`]s before this set to have them picked up the same frame.
 /// - [`Playback`](Self::Playback), in `PostUpdate` after Bevy's `AnimationSystems`: line
-///   clocks advance (following the audio), root motion moves the speaker's `Transform`, lines
-///   that ended go back to idle.
-/// - [`Pose`](Self::Pose): bone `Transform`s are written, overriding whatever animation ran
-///   before, and before `TransformSystems::Propagate` so the frame renders the new pose.
+///   clocks advance (following the audio; held when a chunk is late), root motion moves the
+///   speaker's `Transform`, lines that ended go back to idle.
+/// - [`Pose`](Self::Pose): bone `Transform`s are written over whatever the game's animation
+///   wrote this frame (layered by [`GestureLayer`]), before `TransformSystems::Propagate` so
+///   the frame renders the new pose.
 /// - [`FootCheck`](Self::FootCheck): foot contact and skating are measured.
 #[derive(SystemSet, Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum GestureSystems {
-    /// Requests, job start, polling, rig binding (`Update`).
+    /// Engine load, requests, job start, polling, rig binding (`Update`).
     Jobs,
     /// Clocks, root motion, line ends (`PostUpdate`).
     Playback,
@@ -48,57 +62,32 @@ pub enum GestureSystems {
     FootCheck,
 }
 
-/// Where the engine comes from.
-#[derive(Clone)]
-pub enum EngineSource {
-    /// A checkpoint with `<weights>.pipeline.json` beside it: one of ours (`<weights>` with its
-    /// `.json` config) or the authors' released model (their `.ckpt`, or the safetensors that
-    /// `tools/export_released.py` writes); the kind is told from the file.
-    Checkpoint {
-        /// The weights file.
-        weights: std::path::PathBuf,
-        /// HF WavLM folder, for checkpoints that use WavLM.
-        wavlm: Option<std::path::PathBuf>,
-    },
-    /// Any engine (a stub, a remote service, a custom model).
-    Custom(Arc<dyn GestureEngine>),
-}
-
-impl std::fmt::Debug for EngineSource {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        match self {
-            Self::Checkpoint { weights, .. } => write!(f, "Checkpoint({})", weights.display()),
-            Self::Custom(_) => f.write_str("Custom"),
-        }
-    }
-}
-
-/// The core plugin: settings, jobs, playback, retargeting, root motion, foot check, audio.
+/// The core plugin: engine, settings, jobs, playback, retargeting, root motion, foot check,
+/// audio and the WAV asset loader.
 #[derive(Debug, Clone)]
 pub struct PersonaGestorPlugin {
-    /// The engine.
+    /// The engine (default: the bundled demo checkpoint).
     pub engine: EngineSource,
-    /// Backend device name for checkpoints (`flex`, or `wgpu` with that feature).
-    pub device: String,
+    /// Where checkpoints run.
+    pub device: ComputeDevice,
     /// Audio output.
     pub audio: AudioBackendChoice,
     /// Initial settings.
     pub settings: GestureSettings,
-    /// Worker threads for the model's CPU maths (a dedicated pool); `None` shares rayon's
-    /// global pool (all cores). On small machines leave a core to the game.
+    /// Threads of the dedicated pool the model's CPU maths runs on; `None`: the machine's
+    /// cores less one (at least one), so generation never takes the game's core.
     pub worker_threads: Option<usize>,
 }
 
 impl Default for PersonaGestorPlugin {
     fn default() -> Self {
-        Self {
-            engine: EngineSource::Custom(Arc::new(StubEngine::default())),
-            device: "flex".into(),
-            audio: AudioBackendChoice::Auto,
-            settings: GestureSettings::default(),
-            worker_threads: None,
-        }
+        Self { engine: EngineSource::default(), device: ComputeDevice::default(), audio: AudioBackendChoice::Auto, settings: GestureSettings::default(), worker_threads: None }
     }
+}
+
+/// Default size of the worker pool: the cores less one for the game, at least one.
+pub fn default_worker_threads() -> usize {
+    std::thread::available_parallelism().map_or(1, |n| n.get().saturating_sub(1)).max(1)
 }
 
 impl Plugin for PersonaGestorPlugin {
@@ -114,53 +103,48 @@ impl Plugin for PersonaGestorPlugin {
             log::warn!("PersonaGestorPlugin: TransformPlugin is missing, so bone poses are written but never propagated to GlobalTransform");
         }
         if !app.is_plugin_added::<AssetPlugin>() {
-            log::info!("PersonaGestorPlugin: no AssetPlugin, so glTF characters cannot load; rigs built from entities still work");
+            log::info!("PersonaGestorPlugin: no AssetPlugin, so dialogue clips and glTF characters cannot load; send DialogueLine::Ready or Samples");
         }
     }
 
     fn build(&self, app: &mut App) {
-        let engine: Option<Arc<dyn GestureEngine>> = match &self.engine {
-            EngineSource::Custom(e) => Some(e.clone()),
-            EngineSource::Checkpoint { weights, wavlm } => match persona_gestor_model::backend::device_by_name(&self.device)
-                .map_err(|e| e.to_string())
-                .and_then(|d| ModelEngine::load(weights, wavlm.as_deref(), d).map_err(|e| e.to_string()))
-            {
-                Ok(e) => Some(Arc::new(e)),
-                Err(e) => {
-                    log::error!("gesture checkpoint {} did not load: {e}; speakers will stay idle", weights.display());
-                    None
-                }
-            },
-        };
-        let threads = self.worker_threads.and_then(|n| match rayon::ThreadPoolBuilder::new().num_threads(n.max(1)).thread_name(|i| format!("persona-gestor-{i}")).build() {
+        let n = self.worker_threads.unwrap_or_else(default_worker_threads).max(1);
+        let threads = match rayon::ThreadPoolBuilder::new().num_threads(n).thread_name(|i| format!("persona-gestor-{i}")).build() {
             Ok(p) => Some(Arc::new(p)),
             Err(e) => {
                 log::warn!("could not start {n} gesture worker threads ({e}); using the global pool");
                 None
             }
-        });
-        if let Some(engine) = engine {
-            app.insert_resource(jobs::ModelSkeleton(engine.skeleton().clone())).insert_resource(jobs::EngineHandle(engine, threads));
-        }
+        };
         if let Some(audio) = audio::make_audio(self.audio) {
             app.insert_resource(audio);
         }
+        // Without AssetPlugin (tests, servers) lines come as DialogueLine::Ready or Samples.
+        if app.world().contains_resource::<AssetServer>() {
+            app.init_asset::<DialogueClip>().register_asset_loader(DialogueClipLoader);
+        }
         app.insert_resource(self.settings.clone())
+            .insert_resource(engine::EngineConfig { source: self.engine.clone(), device: self.device, threads })
+            .init_resource::<EngineStatus>()
             .init_resource::<GestureJobs>()
+            .register_type::<GestureSettings>()
+            .register_type::<GestureLayer>()
             .add_message::<DialogueRequest>()
+            .add_message::<StopSpeaking>()
             .add_message::<GestureStarted>()
             .add_message::<GestureReady>()
             .add_message::<GestureFailed>()
+            .add_message::<GestureCancelled>()
             .add_message::<PlaybackFinished>()
+            .add_message::<EngineStatusChanged>()
             .register_diagnostic(Diagnostic::new(playback::SKATE_SPEED))
             .configure_sets(PostUpdate, (GestureSystems::Playback, GestureSystems::Pose, GestureSystems::FootCheck).chain().after(AnimationSystems).before(TransformSystems::Propagate))
+            .add_systems(PreStartup, engine::start_engine_load)
+            .add_systems(Update, (engine::poll_engine_load, jobs::accept_requests, jobs::start_jobs, jobs::poll_jobs, rig::bind_rigs).chain().in_set(GestureSystems::Jobs))
             .add_systems(
-                Update,
-                (jobs::accept_requests, jobs::start_jobs.run_if(resource_exists::<jobs::EngineHandle>), jobs::poll_jobs, rig::bind_rigs)
-                    .chain()
-                    .in_set(GestureSystems::Jobs),
-            )
-            .add_systems(PostUpdate, ((audio::advance_audio, playback::advance_playback).chain().in_set(GestureSystems::Playback), playback::write_poses.in_set(GestureSystems::Pose), playback::check_feet.in_set(GestureSystems::FootCheck)));
+                PostUpdate,
+                ((audio::advance_audio, playback::advance_playback).chain().in_set(GestureSystems::Playback), playback::write_poses.in_set(GestureSystems::Pose), playback::check_feet.in_set(GestureSystems::FootCheck)),
+            );
     }
 }
 
@@ -193,9 +177,9 @@ impl PersonaGestorPlugins {
         self.core.worker_threads = Some(n);
         self
     }
-    /// With a backend device name.
-    pub fn with_device(mut self, device: impl Into<String>) -> Self {
-        self.core.device = device.into();
+    /// With a compute device.
+    pub fn with_device(mut self, device: ComputeDevice) -> Self {
+        self.core.device = device;
         self
     }
 }

@@ -4,6 +4,7 @@
 use bevy::prelude::*;
 use bevy_egui::{EguiContexts, EguiPlugin, EguiPrimaryContextPass, egui};
 
+use crate::engine::EngineStatus;
 use crate::jobs::GestureJobs;
 use crate::settings::{GestureSettings, SeedPolicy};
 use crate::speaker::{FootSkate, Speaker, SpeakerState};
@@ -47,16 +48,23 @@ fn toggle_panel(keys: Option<Res<ButtonInput<KeyCode>>>, mut panel: ResMut<Gestu
     }
 }
 
-fn draw_panel(mut contexts: EguiContexts, jobs: Res<GestureJobs>, mut settings: ResMut<GestureSettings>, speakers: Query<(Entity, Option<&Name>, &SpeakerState, &FootSkate), With<Speaker>>) -> Result {
+fn draw_panel(mut contexts: EguiContexts, status: Res<EngineStatus>, jobs: Res<GestureJobs>, mut settings: ResMut<GestureSettings>, speakers: Query<(Entity, Option<&Name>, &SpeakerState, &FootSkate), With<Speaker>>) -> Result {
     let ctx = contexts.ctx_mut()?;
-    egui::Window::new("Persona-Gestor").default_width(280.0).show(ctx, |ui| {
+    // Docked to the top-left corner, out of the way of the scene.
+    egui::Window::new("Persona-Gestor").anchor(egui::Align2::LEFT_TOP, [8.0, 8.0]).default_width(260.0).resizable(false).show(ctx, |ui| {
+        let engine = match &*status {
+            EngineStatus::Loading => "loading".to_owned(),
+            EngineStatus::Ready => "ready".to_owned(),
+            EngineStatus::Failed(e) => format!("failed: {e}"),
+        };
+        ui.label(format!("engine: {engine}"));
         ui.label(format!("jobs: {} queued, {} running", jobs.queued(), jobs.running()));
         for (id, entity, done, total) in jobs.progress() {
-            ui.label(format!("  job {id} ({entity}): step {done}/{total}"));
+            ui.label(format!("  job {id} ({entity}): {done}/{total} frames"));
         }
         if let Some(last) = jobs.history.back() {
             let mean = jobs.history.iter().map(|r| r.latency).sum::<f32>() / jobs.history.len() as f32;
-            ui.label(format!("latency: last {:.2} s, mean {:.2} s over {}", last.latency, mean, jobs.history.len()));
+            ui.label(format!("first motion: last {:.0} ms, mean {:.0} ms over {}", 1e3 * last.latency, 1e3 * mean, jobs.history.len()));
         }
         ui.add(egui::Slider::new(&mut settings.ddim_steps, 1..=100).text("DDIM steps"));
         ui.add(egui::Slider::new(&mut settings.eta, 0.0..=1.0).text("eta"));
@@ -71,10 +79,13 @@ fn draw_panel(mut contexts: EguiContexts, jobs: Res<GestureJobs>, mut settings: 
         for (e, name, state, skate) in &speakers {
             let label = name.map_or_else(|| format!("{e}"), |n| n.as_str().to_owned());
             let what = match state {
-                SpeakerState::Idle => "idle",
-                SpeakerState::Queued { .. } => "queued",
-                SpeakerState::Generating { .. } => "generating",
-                SpeakerState::Playing(_) => "speaking",
+                SpeakerState::Queued { .. } => "queued".to_owned(),
+                SpeakerState::Generating { .. } => "generating".to_owned(),
+                SpeakerState::Playing(p) => {
+                    let (have, total) = p.frames();
+                    format!("speaking ({have}/{total} frames, {} late)", p.late_chunks())
+                }
+                _ => "idle".to_owned(),
             };
             ui.label(format!("{label}: {what}"));
             let frac = (skate.mean_skate_speed / settings.skate_speed.max(1e-3)).clamp(0.0, 1.0);

@@ -5,15 +5,26 @@
 use bevy::prelude::*;
 use persona_gestor_motion::{Quat as MQuat, Skeleton};
 
-/// Naming schemes the bone map knows.
+/// Naming schemes the bone map knows. To add one of your own, give [`RigMap::overrides`]
+/// a `(model joint, rig bone)` pair per joint ([`RigMap::from_table`]): overrides are tried
+/// before the preset, so a table over [`BonePreset::Canonical`] is a complete custom preset.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Reflect)]
+#[non_exhaustive]
 pub enum BonePreset {
     /// The model's own names (BEAT/Trinity: `Hips`, `Spine1`, `LeftForeArm`, …), e.g. the
-    /// bundled mannequin or a Mixamo-style rig without prefix.
+    /// bundled mannequin.
     #[default]
     Canonical,
     /// Quaternius modular characters (`Abdomen`, `UpperArm.L`, `Index1.L` or `Index2.L`, …).
     Quaternius,
+    /// Mixamo rigs (`mixamorig:Hips`, `mixamorig:LeftForeArm`, …; also the `mixamorig_` and
+    /// `mixamorig1:` spellings some exporters write).
+    Mixamo,
+    /// The Unreal Engine mannequin (`pelvis`, `spine_01`, `upperarm_l`, `index_01_l`, …).
+    Unreal,
+    /// VRM humanoid bone names (`hips`, `chest`, `leftUpperArm`, `leftIndexProximal`, …; VRM
+    /// 0.x and 1.0 thumbs alike).
+    Vrm,
 }
 
 /// How a speaker's rig is driven. Required by [`crate::Speaker`].
@@ -37,23 +48,45 @@ impl Default for RigMap {
 }
 
 impl RigMap {
+    /// A map with this preset.
+    pub fn preset(preset: BonePreset) -> Self {
+        Self { preset, ..Self::default() }
+    }
+
     /// The Quaternius preset.
     pub fn quaternius() -> Self {
-        Self { preset: BonePreset::Quaternius, ..Self::default() }
+        Self::preset(BonePreset::Quaternius)
+    }
+
+    /// A custom naming: `(model joint, rig bone)` pairs.
+    pub fn from_table(table: &[(&str, &str)]) -> Self {
+        Self { overrides: table.iter().map(|(m, r)| ((*m).to_owned(), (*r).to_owned())).collect(), ..Self::default() }
     }
 }
 
-/// Candidate rig names for a model joint, best first. Fingers are numbered per rig later.
+/// Splits a canonical joint name into its side and base: `LeftForeArm` → ("Left", "ForeArm").
+fn side_of(joint: &str) -> (Option<&'static str>, &str) {
+    if let Some(b) = joint.strip_prefix("Left") {
+        (Some("Left"), b)
+    } else if let Some(b) = joint.strip_prefix("Right") {
+        (Some("Right"), b)
+    } else {
+        (None, joint)
+    }
+}
+
+/// Candidate rig names for a model joint, best first. Fingers of rigs that number them their
+/// own way are resolved later, from the bones the rig has.
 fn preset_names(preset: BonePreset, joint: &str) -> Vec<String> {
+    let (side, base) = side_of(joint);
     match preset {
-        BonePreset::Canonical => vec![joint.to_owned(), format!("mixamorig:{joint}")],
+        BonePreset::Canonical => vec![joint.to_owned()],
+        BonePreset::Mixamo => ["mixamorig:", "mixamorig_", "mixamorig1:", "mixamorig"].iter().map(|p| format!("{p}{joint}")).collect(),
         BonePreset::Quaternius => {
-            let (side, base) = if let Some(b) = joint.strip_prefix("Left") {
-                (".L", b)
-            } else if let Some(b) = joint.strip_prefix("Right") {
-                (".R", b)
-            } else {
-                ("", joint)
+            let suffix = match side {
+                Some("Left") => ".L",
+                Some(_) => ".R",
+                None => "",
             };
             let name = match base {
                 "Hips" => "Hips",
@@ -71,12 +104,66 @@ fn preset_names(preset: BonePreset, joint: &str) -> Vec<String> {
                 "Foot" => "Foot",
                 _ => return Vec::new(),
             };
-            vec![format!("{name}{side}")]
+            vec![format!("{name}{suffix}")]
+        }
+        BonePreset::Unreal => {
+            let s = match side {
+                Some("Left") => "_l",
+                Some(_) => "_r",
+                None => "",
+            };
+            let names: &[&str] = match base {
+                "Hips" => &["pelvis"],
+                "Spine" => &["spine_01"],
+                "Spine1" => &["spine_02"],
+                "Spine2" => &["spine_03"],
+                "Spine3" => &["spine_04"],
+                "Neck" => &["neck_01"],
+                "Head" => &["head"],
+                "Shoulder" => &["clavicle"],
+                "Arm" => &["upperarm"],
+                "ForeArm" => &["lowerarm"],
+                "Hand" => &["hand"],
+                "UpLeg" => &["thigh"],
+                "Leg" => &["calf"],
+                "Foot" => &["foot"],
+                "ToeBase" => &["ball"],
+                other => match finger_parts(joint) {
+                    Some((finger, k, _)) if !other.is_empty() => return vec![format!("{}_0{k}{s}", finger.to_ascii_lowercase())],
+                    _ => return Vec::new(),
+                },
+            };
+            names.iter().map(|n| format!("{n}{s}")).collect()
+        }
+        BonePreset::Vrm => {
+            let s = match side {
+                Some("Left") => "left",
+                Some(_) => "right",
+                None => "",
+            };
+            let name = match base {
+                "Hips" => "hips",
+                "Spine" => "spine",
+                "Spine1" => "chest",
+                "Spine2" => "upperChest",
+                "Neck" => "neck",
+                "Head" => "head",
+                "Shoulder" => "Shoulder",
+                "Arm" => "UpperArm",
+                "ForeArm" => "LowerArm",
+                "Hand" => "Hand",
+                "UpLeg" => "UpperLeg",
+                "Leg" => "LowerLeg",
+                "Foot" => "Foot",
+                "ToeBase" => "Toes",
+                _ => return Vec::new(),
+            };
+            vec![format!("{s}{name}")]
         }
     }
 }
 
-/// `LeftHandIndex2` → ("Index", 2, ".L").
+/// `LeftHandIndex2` → ("Index", 2, side suffix of the Quaternius naming).
 fn finger_parts(joint: &str) -> Option<(&str, usize, &'static str)> {
     let (side, rest) = if let Some(r) = joint.strip_prefix("LeftHand") {
         (".L", r)
@@ -86,6 +173,36 @@ fn finger_parts(joint: &str) -> Option<(&str, usize, &'static str)> {
     let digit = rest.find(|c: char| c.is_ascii_digit())?;
     let (name, num) = rest.split_at(digit);
     Some((name, num.parse().ok()?, side))
+}
+
+/// The bones a rig has for one finger, in order from the hand out (for rigs that number or
+/// name finger segments their own way), and which of them the k-th model joint takes.
+fn finger_bone(preset: BonePreset, joint: &str, bone_names: &[&str]) -> Option<usize> {
+    let (finger, k, quaternius_side) = finger_parts(joint)?;
+    let mut found: Vec<(usize, usize)> = match preset {
+        // Some packs number 1–3, others 2–4; thumbs may have only two.
+        BonePreset::Quaternius => bone_names
+            .iter()
+            .enumerate()
+            .filter_map(|(i, b)| b.strip_prefix(finger)?.strip_suffix(quaternius_side)?.parse::<usize>().ok().map(|n| (n, i)))
+            .collect(),
+        // VRM 1.0 thumbs are metacarpal–proximal–distal, VRM 0.x proximal–intermediate–distal.
+        BonePreset::Vrm => {
+            let side = if joint.starts_with("Left") { "left" } else { "right" };
+            let finger = if finger == "Pinky" { "Little" } else { finger };
+            ["Metacarpal", "Proximal", "Intermediate", "Distal"]
+                .iter()
+                .enumerate()
+                .filter_map(|(order, seg)| {
+                    let name = format!("{side}{finger}{seg}");
+                    bone_names.iter().position(|b| *b == name).map(|i| (order, i))
+                })
+                .collect()
+        }
+        _ => return None,
+    };
+    found.sort_unstable();
+    found.get(k.checked_sub(1)?).map(|(_, i)| *i)
 }
 
 /// The result of mapping a model skeleton onto a rig's bone names.
@@ -107,21 +224,9 @@ pub fn map_bones(skeleton: &Skeleton, bone_names: &[&str], map: &RigMap) -> Bone
         if found.is_none() {
             found = preset_names(map.preset, &j.name).iter().find_map(|n| find(n));
         }
-        if found.is_none() && map.preset == BonePreset::Quaternius {
-            // Fingers: the k-th model joint of a finger takes the k-th numbered bone the rig has
-            // for it (some packs number 1–3, others 2–4; thumbs may have only two).
-            if let Some((finger, k, side)) = finger_parts(&j.name) {
-                let mut nums: Vec<(usize, usize)> = bone_names
-                    .iter()
-                    .enumerate()
-                    .filter_map(|(i, b)| {
-                        let n = b.strip_prefix(finger)?.strip_suffix(side)?;
-                        n.parse::<usize>().ok().map(|n| (n, i))
-                    })
-                    .collect();
-                nums.sort_unstable();
-                found = nums.get(k - 1).map(|(_, i)| *i);
-            }
+        if found.is_none() {
+            // Fingers: the k-th model joint of a finger takes the k-th bone the rig has for it.
+            found = finger_bone(map.preset, &j.name, bone_names);
         }
         if found.is_none() {
             missing.push(j.name.clone());
@@ -146,6 +251,9 @@ pub struct BoundBone {
     pub rest_char: Transform,
     /// Rest-pose correction: takes the rig bone's rest direction onto the model's.
     pub align: Quat,
+    /// What the pose writer wrote last (a transform that differs from it was animated by
+    /// something else this frame).
+    pub last_written: Option<Transform>,
 }
 
 /// A speaker's rig, bound once its bones exist.
@@ -231,7 +339,7 @@ pub fn bind(skeleton: &Skeleton, bones: &[(Entity, String, Option<usize>, Transf
     let bound = bones
         .iter()
         .enumerate()
-        .map(|(i, (e, _, parent, local))| BoundBone { entity: *e, parent: *parent, joint: joint_of_bone[i], rest_local: *local, rest_char: rest_char[i], align: align[i] })
+        .map(|(i, (e, _, parent, local))| BoundBone { entity: *e, parent: *parent, joint: joint_of_bone[i], rest_local: *local, rest_char: rest_char[i], align: align[i], last_written: None })
         .collect();
     RigBinding { bones: bound, missing: mapping.missing, scale, root_bone, model_root_height }
 }
@@ -279,7 +387,7 @@ impl RigBinding {
 /// Finds the bones under each unbound speaker and binds them once any bone exists.
 pub(crate) fn bind_rigs(
     mut commands: Commands,
-    skeleton: Option<Res<crate::jobs::ModelSkeleton>>,
+    skeleton: Option<Res<crate::engine::ModelSkeleton>>,
     speakers: Query<(Entity, &RigMap, Option<&Children>), (With<crate::Speaker>, Without<RigBinding>)>,
     nodes: Query<(Option<&Name>, &Transform, Option<&Children>)>,
 ) {

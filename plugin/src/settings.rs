@@ -4,6 +4,7 @@ use bevy::prelude::*;
 
 /// How each line's noise seed is chosen.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Reflect)]
+#[non_exhaustive]
 pub enum SeedPolicy {
     /// Every line uses this seed: the same line always gestures the same way.
     Fixed(u64),
@@ -26,7 +27,8 @@ pub struct GestureSettings {
     pub blend_in: f32,
     /// Seconds to blend back to idle after the line.
     pub blend_out: f32,
-    /// Generation jobs running at once; the rest queue.
+    /// Lines generating at once (the workers interleave their chunks, most urgent first); the
+    /// rest queue.
     pub max_concurrent_jobs: usize,
     /// Pin planted feet with two-bone IK (baked into the clip in the worker task).
     pub foot_lock: bool,
@@ -37,8 +39,15 @@ pub struct GestureSettings {
     /// Horizontal speed of a planted foot above which it skates, m/s.
     pub skate_speed: f32,
     /// Hold idle speakers in a relaxed standing pose (arms down, slight breathing sway) and blend
-    /// lines from and to it. Turn off to leave idle rigs to your own animation.
+    /// lines from and to it. Bones your own animation drives are left to it either way.
     pub idle_pose: bool,
+    /// Dialogue volume, as an amplitude factor (1 = as recorded).
+    pub volume: f32,
+    /// Frames of a streamed line's first chunk: what a player waits for before the character
+    /// moves (20 fps: 10 frames = 0.5 s of motion).
+    pub first_chunk_frames: usize,
+    /// Largest chunk of a streamed line, frames (chunks double up to it).
+    pub max_chunk_frames: usize,
 }
 
 impl Default for GestureSettings {
@@ -49,12 +58,15 @@ impl Default for GestureSettings {
             seed_policy: SeedPolicy::PerLine,
             blend_in: 0.3,
             blend_out: 0.5,
-            max_concurrent_jobs: 2,
+            max_concurrent_jobs: 16,
             foot_lock: false,
             root_motion: true,
             contact_height: 0.05,
             skate_speed: 0.5,
             idle_pose: true,
+            volume: 1.0,
+            first_chunk_frames: 10,
+            max_chunk_frames: 80,
         }
     }
 }
@@ -104,5 +116,10 @@ impl GestureSettings {
             foot_lock: o.foot_lock.unwrap_or(self.foot_lock),
             root_motion: o.root_motion.unwrap_or(self.root_motion),
         }
+    }
+
+    /// How lines are cut into chunks.
+    pub fn chunk_plan(&self) -> persona_gestor_model::ChunkPlan {
+        persona_gestor_model::ChunkPlan { first: self.first_chunk_frames.max(1), max: self.max_chunk_frames.max(self.first_chunk_frames).max(1) }
     }
 }

@@ -1,62 +1,81 @@
-//! The speaker component, its playback state, and the messages and events of a line's life:
-//! request → started → ready (playing) → finished, or failed.
+//! The speaker component, its line state, and the messages and events of a line's life:
+//! request → started → ready (first motion playing) → finished, or failed, or cancelled.
 
 use std::sync::Arc;
 
+use bevy::ecs::lifecycle::HookContext;
+use bevy::ecs::world::DeferredWorld;
 use bevy::prelude::*;
-use persona_gestor_motion::MotionClip;
+use persona_gestor_motion::{MotionClip, SampledPose};
 
-use crate::engine::{DialogueLine, GestureError};
+use crate::audio::{DialogueAudio, SoundId};
+use crate::dialogue::DialogueLine;
+use crate::engine::FeetInfo;
+use crate::error::GestureError;
+use crate::jobs::GestureJobs;
 use crate::rig::RigMap;
 
-/// Marks a character root that speaks with gestures. Brings its playback state, rig map and
-/// foot-skate readout.
+/// Marks a character root that speaks with gestures. Brings its line state, rig map and
+/// foot-skate readout. Removing it (or despawning the entity) cancels its line and stops its
+/// audio.
 #[derive(Component, Debug, Clone, Default, Reflect)]
 #[reflect(Component)]
 #[require(SpeakerState, RigMap, FootSkate, Transform)]
+#[component(on_remove = speaker_removed)]
 pub struct Speaker {
+    lines_requested: u64,
+}
+
+impl Speaker {
     /// Lines requested so far (feeds the per-line seed).
-    pub lines_requested: u64,
+    pub fn lines_requested(&self) -> u64 {
+        self.lines_requested
+    }
+
+    pub(crate) fn next_line(&mut self) -> u64 {
+        self.lines_requested += 1;
+        self.lines_requested
+    }
+}
+
+/// Cancels the speaker's job and stops its audio when `Speaker` goes away.
+fn speaker_removed(mut world: DeferredWorld, ctx: HookContext) {
+    let entity = ctx.entity;
+    let mut sounds: Vec<SoundId> = Vec::new();
+    if let Some(SpeakerState::Playing(p)) = world.get::<SpeakerState>(entity) {
+        sounds.extend(p.audio);
+    }
+    if let Some(f) = world.get::<FadingLine>(entity) {
+        sounds.extend(f.0.audio);
+    }
+    if let Some(audio) = world.get_resource::<DialogueAudio>() {
+        audio.with(|out| sounds.iter().for_each(|&s| out.stop(s, 0.05)));
+    }
+    let cancelled = world.get_resource_mut::<GestureJobs>().map(|mut jobs| jobs.cancel_for(entity)).unwrap_or_default();
+    for job in cancelled {
+        world.write_message(GestureCancelled { entity, job });
+    }
 }
 
 /// Where a speaker is in a line.
 #[derive(Component, Debug, Clone, Default)]
+#[non_exhaustive]
 pub enum SpeakerState {
-    /// Not speaking; the rig holds its rest pose.
+    /// Not speaking.
     #[default]
     Idle,
-    /// Waiting for a worker.
+    /// Waiting for the engine, the line's asset or a worker.
     Queued {
         /// Job id.
         job: u64,
     },
-    /// A worker is generating.
+    /// A worker is generating; nothing plays yet.
     Generating {
         /// Job id.
         job: u64,
     },
-    /// Speaking.
+    /// Speaking: the first chunk plays (later chunks may still be generating).
     Playing(Playback),
-}
-
-/// A line being played.
-#[derive(Debug, Clone)]
-pub struct Playback {
-    /// Job id of the line.
-    pub job: u64,
-    /// The motion.
-    pub clip: Arc<MotionClip>,
-    /// Seconds since the line started.
-    pub time: f32,
-    /// Whether its audio is playing through the audio backend.
-    pub audio: Option<crate::audio::SoundId>,
-    /// Root motion on for this line.
-    pub root_motion: bool,
-    /// Legs and floor of the clip, if its skeleton has legs.
-    pub feet: Option<crate::engine::FeetInfo>,
-    /// The clip sampled at `time` (set once per frame by the playback systems, read by the pose
-    /// writer and the foot check).
-    pub pose: Option<persona_gestor_motion::SampledPose>,
 }
 
 impl SpeakerState {
@@ -64,7 +83,85 @@ impl SpeakerState {
     pub fn is_busy(&self) -> bool {
         !matches!(self, Self::Idle)
     }
+
+    /// The job of the current line, if any.
+    pub fn job(&self) -> Option<u64> {
+        match self {
+            Self::Idle => None,
+            Self::Queued { job } | Self::Generating { job } => Some(*job),
+            Self::Playing(p) => Some(p.job),
+        }
+    }
 }
+
+/// A line being played (and perhaps still being generated).
+#[derive(Debug, Clone)]
+pub struct Playback {
+    pub(crate) job: u64,
+    /// The frames received so far.
+    pub(crate) clip: MotionClip,
+    pub(crate) total_frames: usize,
+    pub(crate) complete: bool,
+    /// Seconds since the line started.
+    pub(crate) time: f32,
+    pub(crate) audio: Option<SoundId>,
+    pub(crate) root_motion: bool,
+    pub(crate) feet: Option<FeetInfo>,
+    /// The clip sampled at `time` (set once per frame by the playback systems, read by the pose
+    /// writer and the foot check).
+    pub(crate) pose: Option<SampledPose>,
+    /// Time at which a stop began the blend out.
+    pub(crate) stop_at: Option<f32>,
+    /// Waiting for a late chunk (audio paused, pose held).
+    pub(crate) holding: bool,
+    pub(crate) late_chunks: u32,
+    /// Bone transforms when the line began, blended from (taken by the pose writer).
+    pub(crate) from_pose: Option<Arc<Vec<Transform>>>,
+}
+
+impl Playback {
+    /// Job id of the line.
+    pub fn job(&self) -> u64 {
+        self.job
+    }
+    /// Seconds since the line started playing.
+    pub fn time(&self) -> f32 {
+        self.time
+    }
+    /// Seconds of motion in the whole line.
+    pub fn duration(&self) -> f32 {
+        (self.total_frames as f64 / self.clip.fps) as f32
+    }
+    /// Frames received so far and frames in the line.
+    pub fn frames(&self) -> (usize, usize) {
+        (self.clip.len(), self.total_frames)
+    }
+    /// Whether every frame has arrived.
+    pub fn is_complete(&self) -> bool {
+        self.complete
+    }
+    /// Times playback caught up with generation and held (audio paused) for the next chunk.
+    pub fn late_chunks(&self) -> u32 {
+        self.late_chunks
+    }
+    /// Whether it is holding for a late chunk right now.
+    pub fn is_holding(&self) -> bool {
+        self.holding
+    }
+    /// The frames received so far.
+    pub fn clip(&self) -> &MotionClip {
+        &self.clip
+    }
+    /// Seconds of motion received so far that can be played (interpolation needs the next
+    /// frame).
+    pub(crate) fn playable(&self) -> f32 {
+        if self.complete { self.duration() } else { (self.clip.len().saturating_sub(1) as f64 / self.clip.fps) as f32 }
+    }
+}
+
+/// A line that was interrupted or stopped before a new one started, fading out.
+#[derive(Component, Debug, Clone)]
+pub(crate) struct FadingLine(pub Playback);
 
 /// Per-frame foot contact and skating of a speaker (metres, m/s).
 #[derive(Component, Debug, Clone, Default, Reflect)]
@@ -91,13 +188,55 @@ impl FootSkate {
     }
 }
 
-/// Ask a speaker to say a line. A new request replaces (cancels) the speaker's current one.
+/// Ask a speaker to say a line. A new request replaces the speaker's current line: a line
+/// still being generated is cancelled, one playing cross-fades into the new one.
 #[derive(Message, Debug, Clone)]
 pub struct DialogueRequest {
     /// The speaker.
     pub speaker: Entity,
     /// The audio.
     pub line: DialogueLine,
+}
+
+impl DialogueRequest {
+    /// `speaker` says `line`.
+    pub fn new(speaker: Entity, line: impl Into<DialogueLine>) -> Self {
+        Self { speaker, line: line.into() }
+    }
+}
+
+/// Ask a speaker to stop: its audio fades and its motion blends out over `blend_out`; a line
+/// not yet playing is cancelled.
+#[derive(Message, Debug, Clone, Copy, PartialEq, Eq)]
+pub struct StopSpeaking {
+    /// The speaker.
+    pub speaker: Entity,
+}
+
+/// `commands.entity(npc).say(line)` and `.stop_speaking()`.
+pub trait SpeakerCommands {
+    /// Sends a [`DialogueRequest`] for this entity.
+    fn say(&mut self, line: impl Into<DialogueLine>) -> &mut Self;
+    /// Sends [`StopSpeaking`] for this entity.
+    fn stop_speaking(&mut self) -> &mut Self;
+}
+
+impl SpeakerCommands for EntityCommands<'_> {
+    fn say(&mut self, line: impl Into<DialogueLine>) -> &mut Self {
+        let request = DialogueRequest::new(self.id(), line);
+        self.commands().queue(move |world: &mut World| {
+            world.write_message(request);
+        });
+        self
+    }
+
+    fn stop_speaking(&mut self) -> &mut Self {
+        let stop = StopSpeaking { speaker: self.id() };
+        self.commands().queue(move |world: &mut World| {
+            world.write_message(stop);
+        });
+        self
+    }
 }
 
 /// A worker started generating a line.
@@ -109,20 +248,20 @@ pub struct GestureStarted {
     pub job: u64,
 }
 
-/// A line's motion is ready and starts playing this frame, together with its audio.
+/// A line's first motion is ready and starts playing this frame, together with its audio.
 #[derive(Message, EntityEvent, Debug, Clone)]
 pub struct GestureReady {
     /// The speaker.
     pub entity: Entity,
     /// Job id.
     pub job: u64,
-    /// Seconds from request to ready.
+    /// Seconds from request to first motion.
     pub latency: f32,
-    /// Seconds of motion generated.
+    /// Seconds of motion in the whole line.
     pub duration: f32,
 }
 
-/// A line failed; the speaker stays (or goes back to) idle.
+/// A line failed; the speaker goes back to idle (blending out if it was playing).
 #[derive(Message, EntityEvent, Debug, Clone)]
 pub struct GestureFailed {
     /// The speaker.
@@ -133,11 +272,22 @@ pub struct GestureFailed {
     pub error: GestureError,
 }
 
-/// A line finished playing and the speaker blended back to idle.
+/// A line was cancelled before it played (a newer request, a stop, a despawn).
+#[derive(Message, EntityEvent, Debug, Clone)]
+pub struct GestureCancelled {
+    /// The speaker.
+    pub entity: Entity,
+    /// Job id.
+    pub job: u64,
+}
+
+/// A line that played has ended: it finished, was stopped, or was interrupted by a new line.
 #[derive(Message, EntityEvent, Debug, Clone)]
 pub struct PlaybackFinished {
     /// The speaker.
     pub entity: Entity,
     /// Job id.
     pub job: u64,
+    /// Whether a new line or a stop cut it short.
+    pub interrupted: bool,
 }

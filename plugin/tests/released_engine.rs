@@ -5,7 +5,12 @@
 use std::path::PathBuf;
 use std::sync::atomic::Ordering;
 
-use bevy_persona_gestor::engine::{DialogueLine, EngineRequest, GestureEngine, JobProgress, ModelEngine};
+use std::sync::Arc;
+
+use bevy_persona_gestor::DialogueClip;
+use bevy_persona_gestor::engine::{EngineRequest, GestureEngine, JobProgress, LineChunk, ModelEngine};
+use persona_gestor_model::ChunkPlan;
+use persona_gestor_model::audio::Pcm;
 use persona_gestor_model::released::{ReleasedCheckpoint, ReleasedModel};
 use persona_gestor_model::wavlm::{WavLm, WavLmConfig};
 use persona_gestor_motion::{Bvh, MotionPipeline, PymoExport, Skeleton};
@@ -39,11 +44,18 @@ fn model_engine_runs_a_released_checkpoint() {
     let model = released_model(&device);
     let engine = ModelEngine::new(model, nine_channel_pipeline()).expect("engine");
     let samples: Vec<f32> = (0..48_000).map(|i| (i as f32 * 0.02).sin() * 0.2).collect();
-    let request = EngineRequest { line: DialogueLine::Samples { samples: samples.into(), sample_rate: 16_000 }, seed: 1, steps: 4, eta: 0.0, foot_lock: false };
+    let audio = Arc::new(DialogueClip::from_pcm(Pcm { interleaved: samples, channels: 1, sample_rate: 16_000 }).expect("clip"));
+    let request = EngineRequest { audio, seed: 1, steps: 4, eta: 0.0, foot_lock: false, chunks: ChunkPlan::default() };
     let progress = JobProgress::default();
-    let line = engine.generate(&request, &progress).expect("generates");
-    assert_eq!(line.clip.frames.len(), 60, "3 s at 20 fps");
-    assert_eq!((progress.steps_done.load(Ordering::Relaxed), progress.steps_total.load(Ordering::Relaxed)), (4, 4));
+    let mut chunks: Vec<LineChunk> = Vec::new();
+    let mut line = engine.start(&request).expect("starts");
+    while let Some(c) = line.next_chunk(&progress).expect("generates") {
+        chunks.push(c);
+    }
+    // The released family samples its 20 s window whole, then hands it out in the plan's chunks.
+    assert_eq!(chunks.iter().map(|c| c.frames.len()).sum::<usize>(), 60, "3 s at 20 fps");
+    assert!(chunks.len() > 1 && chunks.iter().all(|c| c.total_frames == 60));
+    assert_eq!(progress.steps_done.load(Ordering::Relaxed), 4);
     assert_eq!(engine.skeleton().len(), Skeleton::canonical_humanoid(false).len());
     // A pipeline of another width is refused up front.
     let model = released_model(&device);

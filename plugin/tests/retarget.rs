@@ -84,3 +84,117 @@ fn both_quaternius_rigs_map_every_joint_they_have() {
         assert!(checked > 20, "{file}: only {checked} bones checked");
     }
 }
+
+/// Maps the canonical skeleton (fingers included) onto a rig named by `name_of` (`None`: the
+/// rig has no such bone) and checks every joint lands on its own bone.
+fn check_preset(preset: bevy_persona_gestor::BonePreset, name_of: impl Fn(&str) -> Option<String>) {
+    let skeleton = Skeleton::canonical_humanoid(true);
+    // Rig bones in a shuffled order, with a couple of extra bones the model does not know.
+    let mut names: Vec<String> = skeleton.joints.iter().rev().filter_map(|j| name_of(&j.name)).collect();
+    names.push("Root".into());
+    names.push("Twist_helper".into());
+    let refs: Vec<&str> = names.iter().map(String::as_str).collect();
+    let mapping = bevy_persona_gestor::rig::map_bones(&skeleton, &refs, &RigMap::preset(preset));
+    for (j, joint) in skeleton.joints.iter().enumerate() {
+        let want = name_of(&joint.name);
+        let got = mapping.bone_of_joint[j].map(|b| names[b].clone());
+        assert_eq!(got, want, "{preset:?}: {}", joint.name);
+    }
+    let missing: Vec<String> = skeleton.joints.iter().filter(|j| name_of(&j.name).is_none()).map(|j| j.name.clone()).collect();
+    assert_eq!(mapping.missing, missing, "{preset:?}");
+}
+
+fn side(joint: &str) -> (&str, &str) {
+    joint.strip_prefix("Left").map(|b| ("l", b)).or_else(|| joint.strip_prefix("Right").map(|b| ("r", b))).unwrap_or(("", joint))
+}
+
+#[test]
+fn mixamo_rigs_map_with_any_prefix_spelling() {
+    for prefix in ["mixamorig:", "mixamorig_", "mixamorig1:"] {
+        // Mixamo has three spine bones: no Spine3.
+        check_preset(bevy_persona_gestor::BonePreset::Mixamo, |j| (j != "Spine3").then(|| format!("{prefix}{j}")));
+    }
+}
+
+#[test]
+fn the_unreal_mannequin_maps() {
+    check_preset(bevy_persona_gestor::BonePreset::Unreal, |j| {
+        let (s, base) = side(j);
+        let suffix = if s.is_empty() { String::new() } else { format!("_{s}") };
+        let name = match base {
+            "Hips" => "pelvis".to_owned(),
+            "Spine" => "spine_01".into(),
+            "Spine1" => "spine_02".into(),
+            "Spine2" => "spine_03".into(),
+            "Spine3" => "spine_04".into(),
+            "Neck" => "neck_01".into(),
+            "Head" => "head".into(),
+            "Shoulder" => "clavicle".into(),
+            "Arm" => "upperarm".into(),
+            "ForeArm" => "lowerarm".into(),
+            "Hand" => "hand".into(),
+            "UpLeg" => "thigh".into(),
+            "Leg" => "calf".into(),
+            "Foot" => "foot".into(),
+            "ToeBase" => "ball".into(),
+            finger => {
+                let f = finger.strip_prefix("Hand")?;
+                let (name, k) = f.split_at(f.len() - 1);
+                format!("{}_0{k}", name.to_ascii_lowercase())
+            }
+        };
+        Some(format!("{name}{suffix}"))
+    });
+}
+
+fn vrm(j: &str, thumb: [&str; 3]) -> Option<String> {
+    let (s, base) = side(j);
+    let s = match s {
+        "l" => "left",
+        "r" => "right",
+        _ => "",
+    };
+    let name = match base {
+        "Hips" => "hips".to_owned(),
+        "Spine" => "spine".into(),
+        "Spine1" => "chest".into(),
+        "Spine2" => "upperChest".into(),
+        "Spine3" => return None,
+        "Neck" => "neck".into(),
+        "Head" => "head".into(),
+        "Shoulder" => "Shoulder".into(),
+        "Arm" => "UpperArm".into(),
+        "ForeArm" => "LowerArm".into(),
+        "Hand" => "Hand".into(),
+        "UpLeg" => "UpperLeg".into(),
+        "Leg" => "LowerLeg".into(),
+        "Foot" => "Foot".into(),
+        "ToeBase" => "Toes".into(),
+        finger => {
+            let f = finger.strip_prefix("Hand")?;
+            let (name, k) = f.split_at(f.len() - 1);
+            let k: usize = k.parse().ok()?;
+            let segs = if name == "Thumb" { thumb } else { ["Proximal", "Intermediate", "Distal"] };
+            let name = if name == "Pinky" { "Little" } else { name };
+            format!("{name}{}", segs[k - 1])
+        }
+    };
+    Some(format!("{s}{name}"))
+}
+
+#[test]
+fn vrm_humanoid_bones_map_for_both_thumb_conventions() {
+    check_preset(bevy_persona_gestor::BonePreset::Vrm, |j| vrm(j, ["Metacarpal", "Proximal", "Distal"]));
+    check_preset(bevy_persona_gestor::BonePreset::Vrm, |j| vrm(j, ["Proximal", "Intermediate", "Distal"]));
+}
+
+#[test]
+fn a_table_is_a_custom_preset() {
+    let skeleton = Skeleton::canonical_humanoid(false);
+    let map = RigMap::from_table(&[("Hips", "pelvis_custom"), ("Head", "skull")]);
+    let mapping = bevy_persona_gestor::rig::map_bones(&skeleton, &["skull", "pelvis_custom", "Spine"], &map);
+    assert_eq!(mapping.bone_of_joint[0], Some(1));
+    assert_eq!(mapping.bone_of_joint[skeleton.index("Head").expect("head")], Some(0));
+    // The table is tried first, the preset's names after it.
+    assert_eq!(mapping.bone_of_joint[skeleton.index("Spine").expect("spine")], Some(2));
+}

@@ -1,0 +1,92 @@
+//! Dialogue audio as a Bevy asset: a WAV loads (through the `AssetServer`, on its task pool)
+//! into a [`DialogueClip`] that holds the original samples for playback and the 16 kHz mono
+//! model input, decoded and resampled once per asset.
+
+use std::sync::Arc;
+
+use bevy::asset::io::Reader;
+use bevy::asset::{AssetLoader, LoadContext};
+use bevy::prelude::*;
+use persona_gestor_model::audio::{Pcm, Waveform, decode_wav_pcm};
+
+use crate::error::GestureError;
+
+/// One line of dialogue audio: what the player hears and what the model hears.
+#[derive(Asset, TypePath, Debug, Clone)]
+pub struct DialogueClip {
+    /// The samples as recorded, interleaved, at their own rate and channel count.
+    pub pcm: Arc<Pcm>,
+    /// The model's input: mono at 16 kHz.
+    pub model_input: Arc<Waveform>,
+}
+
+impl DialogueClip {
+    /// A clip from interleaved samples (a procedural or synthesised voice). Decoding-free, but
+    /// the resampling to 16 kHz runs here: call it off the frame for long audio (or send
+    /// [`DialogueLine::Samples`], which converts inside the generation task).
+    pub fn from_pcm(pcm: Pcm) -> Result<Self, GestureError> {
+        let model_input = pcm.to_waveform()?;
+        Ok(Self { pcm: Arc::new(pcm), model_input: Arc::new(model_input) })
+    }
+
+    /// Decodes WAV bytes (any rate, channel count and format hound reads).
+    pub fn from_wav_bytes(bytes: &[u8]) -> Result<Self, GestureError> {
+        Self::from_pcm(decode_wav_pcm(std::io::Cursor::new(bytes))?)
+    }
+
+    /// Seconds of audio.
+    pub fn seconds(&self) -> f64 {
+        self.pcm.seconds()
+    }
+}
+
+/// Loads `.wav` files as [`DialogueClip`]s.
+#[derive(Debug, Default, TypePath)]
+pub struct DialogueClipLoader;
+
+impl AssetLoader for DialogueClipLoader {
+    type Asset = DialogueClip;
+    type Settings = ();
+    type Error = GestureError;
+
+    async fn load(&self, reader: &mut dyn Reader, _settings: &(), _load_context: &mut LoadContext<'_>) -> Result<DialogueClip, GestureError> {
+        let mut bytes = Vec::new();
+        reader.read_to_end(&mut bytes).await.map_err(|e| GestureError::Audio(e.to_string()))?;
+        DialogueClip::from_wav_bytes(&bytes)
+    }
+
+    fn extensions(&self) -> &[&str] {
+        &["wav"]
+    }
+}
+
+/// The audio of a dialogue request.
+#[derive(Debug, Clone)]
+pub enum DialogueLine {
+    /// A loaded (or loading) WAV asset: the request waits until it is ready.
+    Clip(Handle<DialogueClip>),
+    /// A clip already in memory.
+    Ready(Arc<DialogueClip>),
+    /// Raw interleaved samples (a procedural voice); converted inside the generation task.
+    Samples {
+        /// The samples.
+        samples: Arc<[f32]>,
+        /// Channels per frame.
+        channels: usize,
+        /// Frames per second.
+        sample_rate: u32,
+    },
+}
+
+impl DialogueLine {
+    /// Mono samples at `sample_rate`.
+    pub fn mono(samples: impl Into<Arc<[f32]>>, sample_rate: u32) -> Self {
+        Self::Samples { samples: samples.into(), channels: 1, sample_rate }
+    }
+}
+
+impl From<Handle<DialogueClip>> for DialogueLine {
+    fn from(h: Handle<DialogueClip>) -> Self {
+        Self::Clip(h)
+    }
+}

@@ -1,0 +1,128 @@
+//! The plugin as a game meets it: the default plugin runs the bundled model, WAV lines load
+//! through the `AssetServer` and play at their own rate, and a missing file fails its line.
+
+use std::sync::Arc;
+use std::time::Duration;
+
+use bevy::prelude::*;
+use bevy::time::TimeUpdateStrategy;
+use bevy_persona_gestor::audio::AudioEvent;
+use bevy_persona_gestor::prelude::*;
+use bevy_persona_gestor::{DialogueAudio, StubEngine};
+use persona_gestor_motion::Skeleton;
+
+fn spawn_rig(app: &mut App, skeleton: &Skeleton) -> (Entity, Vec<Entity>) {
+    let speaker = app.world_mut().spawn((Speaker::default(), Transform::default())).id();
+    let mut bones: Vec<Entity> = Vec::new();
+    for j in &skeleton.joints {
+        let parent = j.parent.map_or(speaker, |p| bones[p]);
+        let t = Vec3::new(j.offset[0] as f32, j.offset[1] as f32, j.offset[2] as f32);
+        bones.push(app.world_mut().spawn((Name::new(j.name.clone()), Transform::from_translation(t), ChildOf(parent))).id());
+    }
+    (speaker, bones)
+}
+
+fn repo() -> std::path::PathBuf {
+    std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+#[derive(Resource, Default)]
+struct Seen(Vec<String>);
+
+fn watch(mut seen: ResMut<Seen>, mut ready: MessageReader<GestureReady>, mut failed: MessageReader<GestureFailed>, mut done: MessageReader<PlaybackFinished>) {
+    seen.0.extend(ready.read().map(|e| format!("ready {}", e.job)));
+    seen.0.extend(failed.read().map(|e| format!("failed {}: {}", e.job, e.error)));
+    seen.0.extend(done.read().map(|e| format!("finished {}", e.job)));
+}
+
+fn update_until(app: &mut App, frames: usize, mut pred: impl FnMut(&App) -> bool) -> bool {
+    for _ in 0..frames {
+        app.update();
+        if pred(app) {
+            return true;
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    false
+}
+
+#[test]
+fn the_default_plugin_generates_real_motion_with_the_bundled_model() {
+    assert!(matches!(EngineSource::default(), EngineSource::Bundled), "the default engine is the bundled checkpoint");
+    let mut app = App::new();
+    app.add_plugins((MinimalPlugins, TransformPlugin))
+        .insert_resource(TimeUpdateStrategy::ManualDuration(Duration::from_millis(50)))
+        .add_plugins(PersonaGestorPlugins::default().with_audio(AudioBackendChoice::Mock))
+        .init_resource::<Seen>()
+        .add_systems(Last, watch);
+    assert_eq!(*app.world().resource::<EngineStatus>(), EngineStatus::Loading);
+    // The demo model's skeleton: the canonical humanoid with fingers.
+    let skeleton = Skeleton::canonical_humanoid(true);
+    let (speaker, bones) = spawn_rig(&mut app, &skeleton);
+    let clip = DialogueClip::from_wav_bytes(&std::fs::read(repo().join("assets/lines/greeting.wav")).expect("line")).expect("decodes");
+    let native_rate = clip.pcm.sample_rate;
+    app.world_mut().write_message(DialogueRequest::new(speaker, DialogueLine::Ready(Arc::new(clip))));
+    assert!(update_until(&mut app, 3000, |a| !a.world().resource::<Seen>().0.is_empty()), "no line became ready");
+    assert_eq!(app.world().resource::<Seen>().0, ["ready 1"]);
+    assert_eq!(*app.world().resource::<EngineStatus>(), EngineStatus::Ready);
+    // Real motion: over two seconds the arms and head move by more than the idle sway.
+    let watched: Vec<Entity> = ["RightArm", "LeftForeArm", "Head", "RightHand"].iter().map(|n| bones[skeleton.index(n).expect("joint")]).collect();
+    let start: Vec<Quat> = watched.iter().map(|&b| app.world().get::<Transform>(b).expect("bone").rotation).collect();
+    let mut travel = vec![0.0f32; watched.len()];
+    for _ in 0..40 {
+        app.update();
+        std::thread::sleep(Duration::from_millis(5));
+        for (k, &b) in watched.iter().enumerate() {
+            travel[k] = travel[k].max(app.world().get::<Transform>(b).expect("bone").rotation.angle_between(start[k]));
+        }
+    }
+    assert!(travel.iter().sum::<f32>() > 0.2, "joints barely moved: {travel:?}");
+    let SpeakerState::Playing(p) = app.world().get::<SpeakerState>(speaker).expect("state") else { panic!("not playing") };
+    assert_eq!(p.frames().1, 149, "7.45 s at 20 fps");
+    assert!(p.clip().frames.iter().all(|f| f.rotations.iter().all(|q| q.w.is_finite())));
+    // Its audio plays from the file's own samples (espeak's 22.05 kHz), not the 16 kHz model input.
+    let played = app.world().resource::<DialogueAudio>().events();
+    assert!(matches!(played.first(), Some(AudioEvent::Played { sample_rate, channels: 1, .. }) if *sample_rate == native_rate), "{played:?}");
+    assert_eq!(native_rate, 22_050);
+}
+
+fn write_wav(path: &std::path::Path, rate: u32, channels: u16, seconds: f32) {
+    let spec = hound::WavSpec { channels, sample_rate: rate, bits_per_sample: 16, sample_format: hound::SampleFormat::Int };
+    let mut w = hound::WavWriter::create(path, spec).expect("wav");
+    for i in 0..(seconds * rate as f32) as usize {
+        for c in 0..channels {
+            let v = (0.3 * (i as f32 * 0.05 * (c + 1) as f32).sin() * 32767.0) as i16;
+            w.write_sample(v).expect("sample");
+        }
+    }
+    w.finalize().expect("finalize");
+}
+
+#[test]
+fn wav_lines_load_through_the_asset_server_and_play_at_their_own_rate() {
+    let dir = std::env::temp_dir().join(format!("pg-assets-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("tmp");
+    write_wav(&dir.join("stereo.wav"), 44_100, 2, 1.5);
+    let mut app = App::new();
+    app.add_plugins((MinimalPlugins, TransformPlugin, AssetPlugin { file_path: dir.to_string_lossy().into_owned(), ..default() }))
+        .insert_resource(TimeUpdateStrategy::ManualDuration(Duration::from_millis(50)))
+        .add_plugins(PersonaGestorPlugins::default().with_engine(EngineSource::Custom(Arc::new(StubEngine::default()))).with_audio(AudioBackendChoice::Mock))
+        .init_resource::<Seen>()
+        .add_systems(Last, watch);
+    let (speaker, _) = spawn_rig(&mut app, &Skeleton::canonical_humanoid(false));
+    let handle: Handle<DialogueClip> = app.world().resource::<AssetServer>().load("stereo.wav");
+    app.world_mut().commands().entity(speaker).say(handle.clone());
+    assert!(update_until(&mut app, 2000, |a| !a.world().resource::<Seen>().0.is_empty()), "the asset line never played");
+    assert_eq!(app.world().resource::<Seen>().0, ["ready 1"]);
+    let clip = app.world().resource::<Assets<DialogueClip>>().get(&handle).expect("loaded");
+    assert_eq!((clip.pcm.sample_rate, clip.pcm.channels), (44_100, 2));
+    assert!((clip.model_input.seconds() - 1.5).abs() < 1e-3, "the model input is 16 kHz mono of the same length");
+    let played = app.world().resource::<DialogueAudio>().events();
+    assert!(matches!(played.first(), Some(AudioEvent::Played { sample_rate: 44_100, channels: 2, frames: 66_150, .. })), "{played:?}");
+    // A file that is not there fails its line with the asset's error.
+    let missing: Handle<DialogueClip> = app.world().resource::<AssetServer>().load("missing.wav");
+    app.world_mut().commands().entity(speaker).say(missing);
+    assert!(update_until(&mut app, 2000, |a| a.world().resource::<Seen>().0.iter().any(|e| e.starts_with("failed 2"))), "{:?}", app.world().resource::<Seen>().0);
+    assert!(app.world().resource::<Seen>().0.iter().any(|e| e.starts_with("failed 2: dialogue asset did not load")));
+    std::fs::remove_dir_all(&dir).ok();
+}
