@@ -95,7 +95,7 @@ fn main() -> AppExit {
 
 fn setup(mut commands: Commands, assets: Res<AssetServer>, mut meshes: ResMut<Assets<Mesh>>, mut materials: ResMut<Assets<StandardMaterial>>, options: Res<Options>) {
     // Framed so that all three NPCs and the player are in view, the panel docked top left.
-    commands.spawn((Camera3d::default(), DialogueListener, Transform::from_xyz(0.6, 2.6, 7.2).looking_at(Vec3::new(0.3, 0.95, 0.0), Vec3::Y)));
+    commands.spawn((Camera3d::default(), DialogueListener, Transform::from_xyz(0.9, 2.3, 6.6).looking_at(Vec3::new(0.5, 0.95, 0.0), Vec3::Y)));
     commands.spawn((DirectionalLight { illuminance: 9_000.0, shadow_maps_enabled: true, ..default() }, Transform::from_xyz(3.0, 6.0, 4.0).looking_at(Vec3::ZERO, Vec3::Y)));
     commands.insert_resource(GlobalAmbientLight { brightness: 450.0, ..default() });
     commands.spawn((Mesh3d(meshes.add(Plane3d::default().mesh().size(16.0, 16.0))), MeshMaterial3d(materials.add(Color::srgb(0.35, 0.45, 0.32)))));
@@ -104,7 +104,7 @@ fn setup(mut commands: Commands, assets: Res<AssetServer>, mut meshes: ResMut<As
         Name::new("Player"),
         Mesh3d(meshes.add(Capsule3d::new(0.25, 1.1))),
         MeshMaterial3d(materials.add(Color::srgb(0.25, 0.35, 0.75))),
-        Transform::from_xyz(2.6, 0.8, 2.6),
+        Transform::from_xyz(2.4, 0.8, 2.3),
     ));
     let mannequin = assets.load(GltfAssetLabel::Scene(0).from_asset("characters/mannequin.glb"));
     for (i, name) in ["mira", "bram", "odo"].into_iter().enumerate() {

@@ -1,8 +1,10 @@
 //! The default character: a procedural mannequin on the canonical skeleton, written as a
 //! skinned binary glTF (`.glb`) that Bevy's glTF loader reads like any user character.
 //!
-//! Every bone is a tapered box from its joint to its child, skinned rigidly to the joint;
-//! joint nodes carry the canonical names, so the plugin's canonical bone preset maps them.
+//! Every bone is a rounded, tapered capsule from its joint toward its child, skinned rigidly
+//! to the joint: an elliptical torso, a round head with a nose that shows where it faces, flat
+//! palms and three-segment fingers. Joint nodes carry the canonical names, so the plugin's
+//! canonical bone preset maps them.
 
 use persona_gestor_motion::rotation::{Vec3, add, cross, norm, scale, sub};
 use persona_gestor_motion::Skeleton;
@@ -19,9 +21,33 @@ fn f3(v: Vec3) -> [f32; 3] {
     [v[0] as f32, v[1] as f32, v[2] as f32]
 }
 
+fn unit(v: Vec3) -> Vec3 {
+    scale(v, 1.0 / norm(v).max(1e-12))
+}
+
+/// Vertices around a capsule ring, and rings per end cap.
+const SIDES: usize = 14;
+const CAP_RINGS: usize = 4;
+
+/// A capsule's shape: radii at its two ends and the squash of its cross-section along the two
+/// axes across it (`s` = axis × up, `t` = s × axis; 1 = round).
+#[derive(Clone, Copy)]
+struct Shape {
+    ra: f64,
+    rb: f64,
+    squash_s: f64,
+    squash_t: f64,
+}
+
+impl Shape {
+    fn round(ra: f64, rb: f64) -> Self {
+        Self { ra, rb, squash_s: 1.0, squash_t: 1.0 }
+    }
+}
+
 impl MeshBuf {
-    /// A box from `a` to `b` with half-widths `ra` at `a` and `rb` at `b`, on joint `j`.
-    fn limb(&mut self, a: Vec3, b: Vec3, ra: f64, rb: f64, j: u16) {
+    /// A tapered capsule from `a` to `b` (hemispherical ends), skinned to joint `j`.
+    fn capsule(&mut self, a: Vec3, b: Vec3, shape: Shape, j: u16) {
         let d = sub(b, a);
         let len = norm(d);
         if len < 1e-6 {
@@ -29,52 +55,91 @@ impl MeshBuf {
         }
         let u = scale(d, 1.0 / len);
         let helper = if u[1].abs() < 0.9 { [0.0, 1.0, 0.0] } else { [1.0, 0.0, 0.0] };
-        let s = cross(u, helper);
-        let s = scale(s, 1.0 / norm(s));
+        let s = unit(cross(u, helper));
         let t = cross(s, u);
-        let corner = |p: Vec3, r: f64, i: usize| {
-            let (cs, ct) = [(1.0, 1.0), (-1.0, 1.0), (-1.0, -1.0), (1.0, -1.0)][i];
-            add(p, add(scale(s, cs * r), scale(t, ct * r)))
-        };
-        let ca: Vec<Vec3> = (0..4).map(|i| corner(a, ra, i)).collect();
-        let cb: Vec<Vec3> = (0..4).map(|i| corner(b, rb, i)).collect();
-        let mut quad = |q: [Vec3; 4]| {
-            let n = cross(sub(q[1], q[0]), sub(q[2], q[0]));
-            let n = scale(n, 1.0 / norm(n).max(1e-12));
-            let base = self.pos.len() as u32;
-            for v in q {
-                self.pos.push(f3(v));
+        // Profile rings from the far side of a's cap to the far side of b's: (centre, radius,
+        // sin and cos of the latitude for the normal).
+        let mut rings: Vec<(Vec3, f64, f64, f64)> = Vec::new();
+        for k in 0..=CAP_RINGS {
+            let phi = -std::f64::consts::FRAC_PI_2 + std::f64::consts::FRAC_PI_2 * k as f64 / CAP_RINGS as f64;
+            rings.push((add(a, scale(u, shape.ra * phi.sin())), shape.ra * phi.cos(), phi.sin(), phi.cos()));
+        }
+        for k in 0..=CAP_RINGS {
+            let phi = std::f64::consts::FRAC_PI_2 * k as f64 / CAP_RINGS as f64;
+            rings.push((add(b, scale(u, shape.rb * phi.sin())), shape.rb * phi.cos(), phi.sin(), phi.cos()));
+        }
+        let base = self.pos.len() as u32;
+        for (c, r, sin, cos) in &rings {
+            for i in 0..SIDES {
+                let alpha = std::f64::consts::TAU * i as f64 / SIDES as f64;
+                let (ca, sa) = (alpha.cos(), alpha.sin());
+                let p = add(*c, add(scale(s, r * ca * shape.squash_s), scale(t, r * sa * shape.squash_t)));
+                let across = unit(add(scale(s, ca / shape.squash_s), scale(t, sa / shape.squash_t)));
+                let n = unit(add(scale(across, *cos), scale(u, *sin)));
+                self.pos.push(f3(p));
                 self.nrm.push(f3(n));
                 self.joint.push(j);
             }
-            self.idx.extend([base, base + 1, base + 2, base, base + 2, base + 3]);
-        };
-        for i in 0..4 {
-            let k = (i + 1) % 4;
-            quad([ca[i], ca[k], cb[k], cb[i]]);
         }
-        quad([ca[3], ca[2], ca[1], ca[0]]);
-        quad([cb[0], cb[1], cb[2], cb[3]]);
+        let w = SIDES as u32;
+        for k in 0..rings.len() as u32 - 1 {
+            for i in 0..w {
+                let (i0, i1) = (i, (i + 1) % w);
+                let (p, q) = (base + k * w, base + (k + 1) * w);
+                self.idx.extend([p + i0, p + i1, q + i1, p + i0, q + i1, q + i0]);
+            }
+        }
     }
 }
 
-/// Half-widths of a bone by the name of its joint (metres).
-fn girth(name: &str) -> (f64, f64) {
+/// The shape of a bone by the name of its joint (metres).
+fn shape_of(name: &str) -> Shape {
+    let finger = name.contains("Hand") && name.len() > "RightHand".len();
     match name {
-        n if n.contains("Hand") && n.len() > "RightHand".len() => (0.009, 0.007),
-        n if n.ends_with("Hand") => (0.035, 0.03),
-        n if n.ends_with("ForeArm") => (0.04, 0.033),
-        n if n.ends_with("Arm") => (0.05, 0.042),
-        n if n.ends_with("Shoulder") => (0.05, 0.05),
-        n if n.ends_with("UpLeg") => (0.08, 0.06),
-        n if n.ends_with("Leg") => (0.055, 0.045),
-        n if n.ends_with("Foot") => (0.045, 0.04),
-        n if n.ends_with("ToeBase") => (0.04, 0.035),
-        "Head" => (0.09, 0.08),
-        "Neck" => (0.045, 0.045),
-        n if n.starts_with("Spine") => (0.13, 0.14),
-        "Hips" => (0.14, 0.13),
-        _ => (0.04, 0.04),
+        n if finger && n.contains("Thumb") => Shape::round(0.0115, 0.0095),
+        _ if finger => Shape::round(0.0095, 0.008),
+        // Flat palms: wide across the fingers, thin through the hand.
+        n if n.ends_with("Hand") => Shape { ra: 0.038, rb: 0.036, squash_s: 1.0, squash_t: 0.42 },
+        n if n.ends_with("ForeArm") => Shape::round(0.038, 0.03),
+        n if n.ends_with("Arm") => Shape::round(0.047, 0.039),
+        n if n.ends_with("Shoulder") => Shape::round(0.05, 0.046),
+        n if n.ends_with("UpLeg") => Shape::round(0.075, 0.055),
+        n if n.ends_with("Leg") => Shape::round(0.053, 0.043),
+        n if n.ends_with("Foot") => Shape { ra: 0.045, rb: 0.042, squash_s: 1.0, squash_t: 0.65 },
+        n if n.ends_with("ToeBase") => Shape { ra: 0.04, rb: 0.036, squash_s: 1.0, squash_t: 0.6 },
+        "Neck" => Shape::round(0.045, 0.045),
+        // An elliptical torso: wide across the shoulders, shallow front to back.
+        n if n.starts_with("Spine") => Shape { ra: 0.125, rb: 0.135, squash_s: 0.62, squash_t: 1.0 },
+        "Hips" => Shape { ra: 0.14, rb: 0.12, squash_s: 0.68, squash_t: 1.0 },
+        _ => Shape::round(0.04, 0.04),
+    }
+}
+
+/// The segments of one joint's bone: (from, to, shape).
+fn segments(s: &Skeleton, world: &[Vec3], children: &[Vec<usize>], i: usize) -> Vec<(Vec3, Vec3, Shape)> {
+    let j = &s.joints[i];
+    let p = world[i];
+    match j.name.as_str() {
+        // The pelvis spans the hip joints.
+        "Hips" => vec![(p, add(p, [0.0, -0.08, 0.0]), shape_of("Hips"))],
+        // A round head above the neck and a nose that shows where it faces.
+        "Head" => vec![
+            (add(p, [0.0, 0.07, 0.0]), add(p, [0.0, 0.13, 0.0]), Shape::round(0.09, 0.088)),
+            (add(p, [0.0, 0.095, 0.075]), add(p, [0.0, 0.085, 0.1]), Shape::round(0.014, 0.011)),
+        ],
+        // A palm reaches for the middle finger's base.
+        n @ ("LeftHand" | "RightHand") => {
+            let to = children[i].iter().find(|&&c| s.joints[c].name.contains("Middle")).or(children[i].first()).map_or_else(|| add(p, j.end_site.unwrap_or([0.08, 0.0, 0.0])), |&c| world[c]);
+            vec![(p, to, shape_of(n))]
+        }
+        _ => {
+            let end = match j.end_site {
+                Some(e) => Some(add(p, e)),
+                // Spine bones feed several children: aim at the first in line.
+                None => children[i].first().map(|&c| world[c]),
+            };
+            end.map(|e| vec![(p, e, shape_of(&j.name))]).unwrap_or_default()
+        }
     }
 }
 
@@ -90,19 +155,9 @@ pub fn mannequin_glb(fingers: bool) -> Vec<u8> {
     let world = s.forward_kinematics(&s.rest_pose()).positions;
     let children = s.children();
     let mut m = MeshBuf { pos: Vec::new(), nrm: Vec::new(), joint: Vec::new(), idx: Vec::new() };
-    for (i, j) in s.joints.iter().enumerate() {
-        let (ra, rb) = girth(&j.name);
-        let ends: Vec<Vec3> = if j.name == "Hips" {
-            // The pelvis spans the hip joints.
-            vec![add(world[i], [0.0, -0.08, 0.0])]
-        } else if let Some(e) = j.end_site {
-            vec![add(world[i], e)]
-        } else {
-            // Spine and hand bones feed several children: aim at the first in line.
-            children[i].first().map(|&c| vec![world[c]]).unwrap_or_default()
-        };
-        for e in ends {
-            m.limb(world[i], e, ra, rb, i as u16);
+    for i in 0..s.len() {
+        for (a, b, shape) in segments(&s, &world, &children, i) {
+            m.capsule(a, b, shape, i as u16);
         }
     }
     let n = m.pos.len();

@@ -6,10 +6,12 @@ use std::collections::VecDeque;
 use std::sync::Arc;
 use std::time::Instant;
 
+use bevy::ecs::lifecycle::HookContext;
+use bevy::ecs::world::DeferredWorld;
 use bevy::prelude::*;
 use persona_gestor_motion::MotionClip;
 
-use crate::audio::DialogueAudio;
+use crate::audio::{DialogueAudio, SoundId};
 use crate::dialogue::{DialogueClip, DialogueLine};
 use crate::engine::{EngineStatus, JobProgress, ModelSkeleton, analyse_feet};
 use crate::error::GestureError;
@@ -145,6 +147,25 @@ fn interrupt(commands: &mut Commands, audio: Option<&DialogueAudio>, finished: &
     finished.write(ev.clone());
     commands.trigger(ev);
     commands.entity(entity).insert(FadingLine(p));
+}
+
+/// Cancels the speaker's job and stops its audio when `Speaker` goes away.
+pub(crate) fn speaker_removed(mut world: DeferredWorld, ctx: HookContext) {
+    let entity = ctx.entity;
+    let mut sounds: Vec<SoundId> = Vec::new();
+    if let Some(SpeakerState::Playing(p)) = world.get::<SpeakerState>(entity) {
+        sounds.extend(p.audio);
+    }
+    if let Some(f) = world.get::<FadingLine>(entity) {
+        sounds.extend(f.0.audio);
+    }
+    if let Some(audio) = world.get_resource::<DialogueAudio>() {
+        audio.with(|out| sounds.iter().for_each(|&s| out.stop(s, 0.05)));
+    }
+    let cancelled = world.get_resource_mut::<GestureJobs>().map(|mut jobs| jobs.cancel_for(entity)).unwrap_or_default();
+    for job in cancelled {
+        world.write_message(GestureCancelled { entity, job });
+    }
 }
 
 /// Turns requests into queued jobs and stops into blend-outs, cancelling what each speaker

@@ -1,11 +1,13 @@
 #![doc = include_str!("../README.md")]
 
 pub mod audio;
+mod binding;
 pub mod dialogue;
 pub mod engine;
 pub mod error;
 pub mod jobs;
 pub mod layer;
+mod loading;
 #[cfg(feature = "debug-panel")]
 pub mod panel;
 pub mod playback;
@@ -123,8 +125,10 @@ impl Plugin for PersonaGestorPlugin {
         if app.world().contains_resource::<AssetServer>() {
             app.init_asset::<DialogueClip>().register_asset_loader(DialogueClipLoader);
         }
+        // Removing `Speaker` (or despawning it) cancels its line and stops its audio.
+        app.world_mut().register_component_hooks::<Speaker>().on_remove(jobs::speaker_removed);
         app.insert_resource(self.settings.clone())
-            .insert_resource(engine::EngineConfig { source: self.engine.clone(), device: self.device, threads })
+            .insert_resource(loading::EngineConfig { source: self.engine.clone(), device: self.device, threads })
             .init_resource::<EngineStatus>()
             .init_resource::<GestureJobs>()
             .register_type::<GestureSettings>()
@@ -139,8 +143,8 @@ impl Plugin for PersonaGestorPlugin {
             .add_message::<EngineStatusChanged>()
             .register_diagnostic(Diagnostic::new(playback::SKATE_SPEED))
             .configure_sets(PostUpdate, (GestureSystems::Playback, GestureSystems::Pose, GestureSystems::FootCheck).chain().after(AnimationSystems).before(TransformSystems::Propagate))
-            .add_systems(PreStartup, engine::start_engine_load)
-            .add_systems(Update, (engine::poll_engine_load, jobs::accept_requests, jobs::start_jobs, jobs::poll_jobs, rig::bind_rigs).chain().in_set(GestureSystems::Jobs))
+            .add_systems(PreStartup, loading::start_engine_load)
+            .add_systems(Update, (loading::poll_engine_load, jobs::accept_requests, jobs::start_jobs, jobs::poll_jobs, binding::bind_rigs).chain().in_set(GestureSystems::Jobs))
             .add_systems(
                 PostUpdate,
                 ((audio::advance_audio, playback::advance_playback).chain().in_set(GestureSystems::Playback), playback::write_poses.in_set(GestureSystems::Pose), playback::check_feet.in_set(GestureSystems::FootCheck)),

@@ -384,38 +384,6 @@ impl RigBinding {
     }
 }
 
-/// Finds the bones under each unbound speaker and binds them once any bone exists.
-pub(crate) fn bind_rigs(
-    mut commands: Commands,
-    skeleton: Option<Res<crate::engine::ModelSkeleton>>,
-    speakers: Query<(Entity, &RigMap, Option<&Children>), (With<crate::Speaker>, Without<RigBinding>)>,
-    nodes: Query<(Option<&Name>, &Transform, Option<&Children>)>,
-) {
-    let Some(skeleton) = skeleton else { return };
-    for (speaker, map, children) in &speakers {
-        let Some(children) = children else { continue };
-        let mut bones: Vec<(Entity, String, Option<usize>, Transform)> = Vec::new();
-        let mut queue: std::collections::VecDeque<(Entity, Option<usize>)> = children.iter().map(|c| (c, None)).collect();
-        while let Some((e, parent)) = queue.pop_front() {
-            let Ok((name, tf, kids)) = nodes.get(e) else { continue };
-            let idx = bones.len();
-            bones.push((e, name.map(|n| n.as_str().to_owned()).unwrap_or_default(), parent, *tf));
-            if let Some(kids) = kids {
-                queue.extend(kids.iter().map(|k| (k, Some(idx))));
-            }
-        }
-        let binding = bind(&skeleton.0, &bones, map);
-        if binding.root_bone.is_none() && binding.bones.iter().all(|b| b.joint.is_none()) {
-            // The rig's scene has not spawned yet; try again next frame.
-            continue;
-        }
-        if !binding.missing.is_empty() {
-            log::info!("speaker {speaker}: rig lacks {} model joints ({}); they are skipped", binding.missing.len(), binding.missing.join(", "));
-        }
-        commands.entity(speaker).insert(binding);
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -3,16 +3,13 @@
 
 use std::sync::Arc;
 
-use bevy::ecs::lifecycle::HookContext;
-use bevy::ecs::world::DeferredWorld;
 use bevy::prelude::*;
 use persona_gestor_motion::{MotionClip, SampledPose};
 
-use crate::audio::{DialogueAudio, SoundId};
+use crate::audio::SoundId;
 use crate::dialogue::DialogueLine;
 use crate::engine::FeetInfo;
 use crate::error::GestureError;
-use crate::jobs::GestureJobs;
 use crate::rig::RigMap;
 
 /// Marks a character root that speaks with gestures. Brings its line state, rig map and
@@ -21,7 +18,6 @@ use crate::rig::RigMap;
 #[derive(Component, Debug, Clone, Default, Reflect)]
 #[reflect(Component)]
 #[require(SpeakerState, RigMap, FootSkate, Transform)]
-#[component(on_remove = speaker_removed)]
 pub struct Speaker {
     lines_requested: u64,
 }
@@ -35,25 +31,6 @@ impl Speaker {
     pub(crate) fn next_line(&mut self) -> u64 {
         self.lines_requested += 1;
         self.lines_requested
-    }
-}
-
-/// Cancels the speaker's job and stops its audio when `Speaker` goes away.
-fn speaker_removed(mut world: DeferredWorld, ctx: HookContext) {
-    let entity = ctx.entity;
-    let mut sounds: Vec<SoundId> = Vec::new();
-    if let Some(SpeakerState::Playing(p)) = world.get::<SpeakerState>(entity) {
-        sounds.extend(p.audio);
-    }
-    if let Some(f) = world.get::<FadingLine>(entity) {
-        sounds.extend(f.0.audio);
-    }
-    if let Some(audio) = world.get_resource::<DialogueAudio>() {
-        audio.with(|out| sounds.iter().for_each(|&s| out.stop(s, 0.05)));
-    }
-    let cancelled = world.get_resource_mut::<GestureJobs>().map(|mut jobs| jobs.cancel_for(entity)).unwrap_or_default();
-    for job in cancelled {
-        world.write_message(GestureCancelled { entity, job });
     }
 }
 

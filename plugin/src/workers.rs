@@ -16,7 +16,7 @@ use persona_gestor_model::audio::Pcm;
 
 use crate::dialogue::DialogueClip;
 use crate::engine::{EngineRequest, GestureEngine, JobProgress, LineChunk, LineStream};
-use crate::error::GestureError;
+use crate::error::{GestureError, panic_message};
 
 /// What a worker hands back about one line.
 #[derive(Debug)]
@@ -145,10 +145,6 @@ impl Active<'_> {
             Some(t) => t + Duration::from_secs_f64(self.emitted as f64 / self.fps.max(1e-3)),
         }
     }
-}
-
-pub(crate) fn panic_message(payload: &(dyn std::any::Any + Send)) -> String {
-    payload.downcast_ref::<&str>().map(|s| (*s).to_owned()).or_else(|| payload.downcast_ref::<String>().cloned()).unwrap_or_else(|| "unknown panic".into())
 }
 
 fn guarded<T>(f: impl FnOnce() -> Result<T, GestureError>) -> Result<T, GestureError> {

@@ -615,3 +615,31 @@ fn one_worker_gives_every_line_its_first_chunk_before_finishing_any() {
     assert_eq!(complete, 0, "a line was finished before every line had started");
     assert!(run_until(&mut app, 4000, |l| l.iter().filter(|e| e.starts_with("finished")).count() == 4));
 }
+
+#[test]
+fn stopping_mid_stream_frees_the_worker_and_the_audio() {
+    // 4 s in chunks of 10, 20, 40, 10 frames, 50 ms of work before each.
+    let slow = StubEngine { steps: 10, step_time: Duration::from_millis(5), ..StubEngine::default() };
+    let mut app = test_app(slow, GestureSettings { blend_out: 0.2, ..GestureSettings::default() });
+    let (speaker, _) = spawn_speaker(&mut app);
+    request(&mut app, speaker, silence(4.0));
+    assert!(run_until(&mut app, 500, has("ready")));
+    let p = playback(&app, speaker).expect("playing");
+    assert!(!p.is_complete(), "still generating: {:?}", p.frames());
+    app.world_mut().commands().entity(speaker).stop_speaking();
+    let mut freed = false;
+    for _ in 0..300 {
+        app.update();
+        let jobs = app.world().resource::<GestureJobs>();
+        let sounds = app.world().resource::<DialogueAudio>().with(|o| o.active());
+        if jobs.running() == 0 && jobs.queued() == 0 && sounds == Some(0) && !app.world().get::<SpeakerState>(speaker).is_some_and(SpeakerState::is_busy) {
+            freed = true;
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    assert!(freed, "a stopped line kept its worker slot, its audio or its state");
+    let log = &app.world().resource::<Log>().0;
+    assert!(log.iter().any(|e| e == "finished 1 interrupted"), "{log:?}");
+    assert!(!log.iter().any(|e| e.starts_with("failed")), "{log:?}");
+}

@@ -1,0 +1,41 @@
+//! Binding rigs: once a speaker's bones exist (a glTF scene spawns a few frames after its
+//! entity), they are mapped onto the engine's skeleton.
+
+use bevy::prelude::*;
+
+use crate::engine::ModelSkeleton;
+use crate::rig::{RigBinding, RigMap, bind};
+use crate::speaker::Speaker;
+
+/// Finds the bones under each unbound speaker and binds them once any bone exists.
+pub(crate) fn bind_rigs(
+    mut commands: Commands,
+    skeleton: Option<Res<ModelSkeleton>>,
+    speakers: Query<(Entity, &RigMap, Option<&Children>), (With<Speaker>, Without<RigBinding>)>,
+    nodes: Query<(Option<&Name>, &Transform, Option<&Children>)>,
+) {
+    let Some(skeleton) = skeleton else { return };
+    for (speaker, map, children) in &speakers {
+        let Some(children) = children else { continue };
+        let mut bones: Vec<(Entity, String, Option<usize>, Transform)> = Vec::new();
+        let mut queue: std::collections::VecDeque<(Entity, Option<usize>)> = children.iter().map(|c| (c, None)).collect();
+        while let Some((e, parent)) = queue.pop_front() {
+            let Ok((name, tf, kids)) = nodes.get(e) else { continue };
+            let idx = bones.len();
+            bones.push((e, name.map(|n| n.as_str().to_owned()).unwrap_or_default(), parent, *tf));
+            if let Some(kids) = kids {
+                queue.extend(kids.iter().map(|k| (k, Some(idx))));
+            }
+        }
+        let binding = bind(&skeleton.0, &bones, map);
+        if binding.root_bone.is_none() && binding.bones.iter().all(|b| b.joint.is_none()) {
+            // The rig's scene has not spawned yet; try again next frame.
+            continue;
+        }
+        if !binding.missing.is_empty() {
+            log::info!("speaker {speaker}: rig lacks {} model joints ({}); they are skipped", binding.missing.len(), binding.missing.join(", "));
+        }
+        commands.entity(speaker).insert(binding);
+    }
+}
+
