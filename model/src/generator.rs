@@ -11,7 +11,7 @@ use crate::error::{ModelError, Result};
 use crate::pipeline::{CancelToken, GestureFeatures, GestureModel, ModelStream, SamplerOptions};
 use crate::released::{ReleasedModel, is_released};
 use crate::sampler::StepEvent;
-use crate::stream::FeatureStream;
+use crate::stream::{BatchStream, FeatureStream};
 
 /// The Savitzky–Golay post-filter of spec §c.14: window 21 frames, order 4.
 pub const DEFAULT_SMOOTHING: (usize, usize) = (21, 4);
@@ -35,6 +35,12 @@ pub trait GestureGenerator: Send + Sync + std::fmt::Debug {
     }
     /// Starts generating one utterance as a stream of chunks (see [`FeatureStream`]).
     fn stream<'a>(&'a self, wave: &Waveform, options: SamplerOptions, seed: u64) -> Result<Box<dyn FeatureStream + 'a>>;
+
+    /// Starts several utterances as one batch stream ([`BatchStream`]), if this model can run
+    /// them through the network together; `None`: stream them one by one.
+    fn stream_batch<'a>(&'a self, _items: &[(&Waveform, u64)], _options: SamplerOptions) -> Option<Result<Box<dyn BatchStream + 'a>>> {
+        None
+    }
 
     /// Generates one utterance; `on_step` sees every denoising step and cancels by returning
     /// `Break`. Deterministic for a given seed and backend. The stream, read in chunks of
@@ -77,7 +83,11 @@ impl GestureGenerator for GestureModel {
     }
 
     fn stream<'a>(&'a self, wave: &Waveform, options: SamplerOptions, seed: u64) -> Result<Box<dyn FeatureStream + 'a>> {
-        Ok(Box::new(SingleLine(self.stream_batch(&[(wave, seed)], options)?)))
+        Ok(Box::new(SingleLine(GestureModel::stream_batch(self, &[(wave, seed)], options)?)))
+    }
+
+    fn stream_batch<'a>(&'a self, items: &[(&Waveform, u64)], options: SamplerOptions) -> Option<Result<Box<dyn BatchStream + 'a>>> {
+        Some(GestureModel::stream_batch(self, items, options).map(|s| Box::new(s) as Box<dyn BatchStream + 'a>))
     }
 }
 

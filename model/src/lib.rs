@@ -20,5 +20,5 @@ pub mod weights;
 
 pub use error::{ModelError, Result};
 pub use generator::{DEFAULT_SMOOTHING, GestureGenerator, open_generator};
-pub use stream::{ChunkPlan, FeatureStream, SmoothedStream};
+pub use stream::{BatchStream, ChunkPlan, FeatureStream, SmoothedBatch, SmoothedStream};
 pub use pipeline::{CancelToken, GestureFeatures, GestureModel, SamplerOptions};

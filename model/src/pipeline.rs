@@ -14,6 +14,7 @@ use crate::net::{AudioCondition, NetStream, PersonaGestorNet};
 use crate::noise::FrameNoise;
 use crate::generator::OFFLINE_CHUNK;
 use crate::sampler::{Staircase, StepEvent, seeded_staircase};
+use crate::stream::BatchStream;
 use crate::schedule::NoiseSchedule;
 
 pub use crate::sampler::{DEFAULT_CLIP, SamplerOptions};
@@ -165,6 +166,18 @@ impl GestureModel {
             }
         }
         Ok(out)
+    }
+}
+
+impl BatchStream for ModelStream<'_> {
+    fn lengths(&self) -> &[usize] {
+        &self.lengths
+    }
+    fn emitted(&self) -> usize {
+        self.stairs.emitted()
+    }
+    fn next_chunk(&mut self, frames: usize, on_step: &mut dyn FnMut(&StepEvent<'_>) -> ControlFlow<()>) -> Result<Vec<GestureFeatures>> {
+        ModelStream::next_chunk(self, frames, on_step)
     }
 }
 

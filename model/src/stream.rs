@@ -123,3 +123,88 @@ impl<'a> SmoothedStream<'a> {
         Ok(Some(GestureFeatures { frames, channels, fps, data: rows }))
     }
 }
+
+/// Several lines generated together: one pass of the network computes a chunk of every line
+/// (far cheaper than one pass per line when the chunks are short). Chunks are in lockstep over
+/// the longest line; each line gets the frames it has in the range.
+pub trait BatchStream {
+    /// Frames of each line.
+    fn lengths(&self) -> &[usize];
+    /// Frames handed out so far (the same for every line).
+    fn emitted(&self) -> usize;
+    /// The next `frames` frames of every line (empty for a line that has ended).
+    fn next_chunk(&mut self, frames: usize, on_step: &mut dyn FnMut(&StepEvent<'_>) -> ControlFlow<()>) -> Result<Vec<GestureFeatures>>;
+}
+
+/// A [`BatchStream`] through each line's post-filter, cut by a [`ChunkPlan`]: every call hands
+/// out, per line, the frames that became final (exactly what each line would get alone).
+pub struct SmoothedBatch<'a> {
+    inner: Box<dyn BatchStream + 'a>,
+    filters: Vec<Option<SavgolStream>>,
+    plan: ChunkPlan,
+    chunks: usize,
+    planned: usize,
+    emitted: Vec<usize>,
+    delay: usize,
+}
+
+impl std::fmt::Debug for SmoothedBatch<'_> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("SmoothedBatch").field("lines", &self.emitted.len()).field("chunks", &self.chunks).finish_non_exhaustive()
+    }
+}
+
+impl<'a> SmoothedBatch<'a> {
+    /// `smoothing` as in [`SmoothedStream::new`].
+    pub fn new(inner: Box<dyn BatchStream + 'a>, channels: usize, smoothing: Option<(usize, usize)>, plan: ChunkPlan) -> Self {
+        let filters: Vec<Option<SavgolStream>> = inner.lengths().iter().map(|&n| smoothing.map(|(w, o)| SavgolStream::new(channels, n, w, o))).collect();
+        let delay = filters.iter().flatten().map(SavgolStream::delay).max().unwrap_or(0);
+        let emitted = vec![0; filters.len()];
+        Self { inner, filters, plan, chunks: 0, planned: 0, emitted, delay }
+    }
+
+    /// Frames of each line.
+    pub fn lengths(&self) -> &[usize] {
+        self.inner.lengths()
+    }
+
+    /// Final frames handed out so far, per line.
+    pub fn emitted(&self) -> &[usize] {
+        &self.emitted
+    }
+
+    /// Whether every line has been handed out whole.
+    pub fn is_done(&self) -> bool {
+        self.emitted.iter().zip(self.inner.lengths()).all(|(e, n)| e >= n)
+    }
+
+    /// Generates the next chunk of the plan; per line, the frames that became final.
+    pub fn next_chunk(&mut self, on_step: &mut dyn FnMut(&StepEvent<'_>) -> ControlFlow<()>) -> Result<Vec<GestureFeatures>> {
+        let longest = self.inner.lengths().iter().copied().max().unwrap_or(0);
+        self.planned = self.planned.saturating_add(self.plan.chunk(self.chunks)).min(longest);
+        self.chunks += 1;
+        let need = self.planned.saturating_add(self.delay).min(longest);
+        let lines = self.emitted.len();
+        let mut rows: Vec<Vec<f32>> = vec![Vec::new(); lines];
+        let (mut channels, mut fps) = (0, 0.0);
+        while self.inner.emitted() < need {
+            let chunk = self.inner.next_chunk(need - self.inner.emitted(), on_step)?;
+            for (b, c) in chunk.into_iter().enumerate() {
+                (channels, fps) = (c.channels, c.fps);
+                match self.filters.get_mut(b).and_then(Option::as_mut) {
+                    Some(f) => rows[b].extend(f.push(&c.data)),
+                    None => rows[b].extend(c.data),
+                }
+            }
+        }
+        Ok(rows
+            .into_iter()
+            .enumerate()
+            .map(|(b, data)| {
+                let frames = if channels == 0 { 0 } else { data.len() / channels };
+                self.emitted[b] += frames;
+                GestureFeatures { frames, channels, fps, data }
+            })
+            .collect())
+    }
+}

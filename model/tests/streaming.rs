@@ -305,3 +305,31 @@ fn the_post_filter_streams_with_its_delay_and_changes_nothing() {
         assert!(common::max_abs_diff(&data, &whole.data) <= 1e-5, "{seconds} s");
     }
 }
+
+#[test]
+fn a_smoothed_batch_gives_every_line_what_it_gets_alone() {
+    use persona_gestor_model::stream::SmoothedBatch;
+    let m = model(config(16));
+    let options = SamplerOptions::new(SamplerKind::Ddim { steps: 4, eta: 0.6, grid: TimestepGrid::Trailing });
+    let waves = [speech_like(2.1, 130.0, 1), speech_like(0.7, 210.0, 2), speech_like(3.3, 170.0, 3)];
+    let seeds = [5u64, 6, 7];
+    let plan = ChunkPlan { first: 4, max: 16 };
+    let items: Vec<(&Waveform, u64)> = waves.iter().zip(seeds).collect();
+    let mut batch = SmoothedBatch::new(GestureGenerator::stream_batch(&m, &items, options).expect("batchable").expect("batch"), D, Some((21, 4)), plan);
+    assert_eq!(batch.lengths(), &[42, 14, 66]);
+    let mut got = vec![Vec::new(); 3];
+    let mut chunks = 0;
+    while !batch.is_done() {
+        for (b, c) in batch.next_chunk(&mut go).expect("chunk").into_iter().enumerate() {
+            got[b].extend(c.data);
+        }
+        chunks += 1;
+    }
+    assert!(chunks >= 4, "{chunks} chunks");
+    for (b, (wave, seed)) in waves.iter().zip(seeds).enumerate() {
+        let mut alone = m.generate_with(wave, options, seed, &mut go).expect("alone");
+        persona_gestor_motion::filter::savgol_smooth(&mut alone.data, D, 21, 4);
+        assert_eq!(got[b].len(), alone.data.len(), "line {b}");
+        assert!(common::max_abs_diff(&got[b], &alone.data) <= 1e-5, "line {b}");
+    }
+}

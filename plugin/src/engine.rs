@@ -9,7 +9,7 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use bevy::prelude::*;
 use persona_gestor_model::sampler::{SamplerKind, SamplerOptions};
 use persona_gestor_model::schedule::TimestepGrid;
-use persona_gestor_model::{CancelToken, ChunkPlan, GestureGenerator, GestureModel, SmoothedStream, open_generator};
+use persona_gestor_model::{CancelToken, ChunkPlan, GestureGenerator, GestureModel, SmoothedBatch, SmoothedStream, open_generator};
 use persona_gestor_motion::clip::ClipDecoder;
 use persona_gestor_motion::contact::{ContactConfig, Leg, estimate_floor, find_legs, foot_lock, world_positions};
 use persona_gestor_motion::{ClipFrame, MotionClip, MotionPipeline, Skeleton};
@@ -79,8 +79,27 @@ pub struct LineChunk {
 pub trait GestureEngine: Send + Sync + 'static {
     /// Starts a line (cheap work only: the chunks do the generating).
     fn start<'a>(&'a self, request: &EngineRequest) -> Result<Box<dyn LineStream + 'a>, GestureError>;
+    /// Starts lines that arrived together as one batch, if the engine can run them through
+    /// its network at once (the workers only batch requests with the same steps, η and chunk
+    /// plan). `None`: they are started one by one.
+    fn start_batch<'a>(&'a self, _requests: &[EngineRequest]) -> Option<Result<Box<dyn BatchLines + 'a>, GestureError>> {
+        None
+    }
     /// The skeleton its clips use.
     fn skeleton(&self) -> &Skeleton;
+}
+
+/// Several lines generated together, each getting exactly what it would get alone.
+pub trait BatchLines {
+    /// Frames of each line.
+    fn total_frames(&self) -> Vec<usize>;
+    /// Frame rate of the clips.
+    fn fps(&self) -> f64;
+    /// Generates the next chunk of every line (`None` for a line with no new frame). Stops
+    /// early with [`GestureError::Cancelled`] when every line's progress is cancelled.
+    fn next_chunks(&mut self, progress: &[&JobProgress]) -> Result<Vec<Option<LineChunk>>, GestureError>;
+    /// Whether every line is complete.
+    fn is_done(&self) -> bool;
 }
 
 /// One line being generated. Chunks come in order and hold `total_frames` frames in all.
@@ -172,8 +191,71 @@ impl GestureEngine for ModelEngine {
         Ok(Box::new(ModelLine { smoothed, decoder: ClipDecoder::new(&self.pipeline), pipeline: &self.pipeline, foot_lock: request.foot_lock, done: 0 }))
     }
 
+    fn start_batch<'a>(&'a self, requests: &[EngineRequest]) -> Option<Result<Box<dyn BatchLines + 'a>, GestureError>> {
+        let first = requests.first()?;
+        if requests.iter().any(|r| r.foot_lock || r.steps != first.steps || r.eta != first.eta || r.chunks != first.chunks) {
+            return None;
+        }
+        let kind = SamplerKind::Ddim { steps: first.steps.max(1), eta: first.eta, grid: TimestepGrid::Trailing };
+        let items: Vec<(&persona_gestor_model::audio::Waveform, u64)> = requests.iter().map(|r| (&*r.audio.model_input, r.seed)).collect();
+        let stream = match self.model.stream_batch(&items, SamplerOptions::new(kind))? {
+            Ok(s) => s,
+            Err(e) => return Some(Err(e.into())),
+        };
+        let smoothed = SmoothedBatch::new(stream, self.model.motion_channels(), self.smoothing, first.chunks);
+        let decoders = requests.iter().map(|_| ClipDecoder::new(&self.pipeline)).collect();
+        Some(Ok(Box::new(ModelBatch { smoothed, decoders, pipeline: &self.pipeline })))
+    }
+
     fn skeleton(&self) -> &Skeleton {
         &self.pipeline.skeleton
+    }
+}
+
+/// Lines of a [`ModelEngine`] run as one batch.
+struct ModelBatch<'a> {
+    smoothed: SmoothedBatch<'a>,
+    decoders: Vec<ClipDecoder<'a>>,
+    pipeline: &'a MotionPipeline,
+}
+
+impl BatchLines for ModelBatch<'_> {
+    fn total_frames(&self) -> Vec<usize> {
+        self.smoothed.lengths().to_vec()
+    }
+
+    fn fps(&self) -> f64 {
+        self.pipeline.config.fps
+    }
+
+    fn next_chunks(&mut self, progress: &[&JobProgress]) -> Result<Vec<Option<LineChunk>>, GestureError> {
+        let mut on_step = |_: &persona_gestor_model::sampler::StepEvent<'_>| {
+            let live = progress.iter().map(|p| p.step()).fold(false, |a, b| a | b);
+            if live { std::ops::ControlFlow::Continue(()) } else { std::ops::ControlFlow::Break(()) }
+        };
+        let totals = self.smoothed.lengths().to_vec();
+        let before = self.smoothed.emitted().to_vec();
+        let fps = self.fps();
+        let chunks = self.smoothed.next_chunk(&mut on_step)?;
+        chunks
+            .into_iter()
+            .enumerate()
+            .map(|(b, c)| {
+                if let Some(i) = c.data.iter().position(|v| !v.is_finite()) {
+                    return Err(GestureError::NonFinite { frame: before[b] + i / c.channels.max(1) });
+                }
+                let decoder = &mut self.decoders[b];
+                let mut frames = decoder.push(&c.data)?;
+                if before[b] + c.frames >= totals[b] {
+                    frames.extend(decoder.finish());
+                }
+                Ok((!frames.is_empty()).then(|| LineChunk { total_frames: totals[b], fps, frames }))
+            })
+            .collect()
+    }
+
+    fn is_done(&self) -> bool {
+        self.smoothed.is_done()
     }
 }
 

@@ -283,6 +283,7 @@ pub(crate) fn start_jobs(
         return;
     }
     let Some(workers) = workers else { return };
+    let mut batch = Vec::new();
     let mut i = 0;
     while i < jobs.queue.len() && jobs.running.len() < settings.max_concurrent_jobs.max(1) {
         let audio = match resolve(&jobs.queue[i].line, clips.as_deref(), server.as_deref()) {
@@ -304,7 +305,7 @@ pub(crate) fn start_jobs(
         let Ok(mut state) = states.get_mut(p.entity) else { continue };
         let progress = Arc::new(JobProgress::default());
         let mailbox = Arc::new(Mailbox::default());
-        workers.submit(LineJob {
+        batch.push(LineJob {
             audio,
             seed: p.seed,
             steps: p.steps,
@@ -334,6 +335,8 @@ pub(crate) fn start_jobs(
             cancelled: false,
         });
     }
+    // All lines of a frame go at once: the workers run those that came together as a batch.
+    workers.submit(batch);
 }
 
 /// Takes what the workers handed back (never blocks): a line's first chunk starts its

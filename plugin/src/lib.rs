@@ -27,7 +27,7 @@ use bevy::transform::TransformSystems;
 
 pub use audio::{AudioBackendChoice, AudioEvent, DialogueAudio, DialogueListener};
 pub use dialogue::{DialogueClip, DialogueClipLoader, DialogueLine};
-pub use engine::{ComputeDevice, EngineRequest, EngineSource, EngineStatus, EngineStatusChanged, GestureEngine, JobProgress, LineChunk, LineStream, ModelEngine};
+pub use engine::{BatchLines, ComputeDevice, EngineRequest, EngineSource, EngineStatus, EngineStatusChanged, GestureEngine, JobProgress, LineChunk, LineStream, ModelEngine};
 pub use error::GestureError;
 pub use jobs::{GestureJobs, JobRecord};
 pub use layer::{GestureLayer, JointMask};

@@ -15,7 +15,7 @@ use persona_gestor_model::ChunkPlan;
 use persona_gestor_model::audio::Pcm;
 
 use crate::dialogue::DialogueClip;
-use crate::engine::{EngineRequest, GestureEngine, JobProgress, LineChunk, LineStream};
+use crate::engine::{BatchLines, EngineRequest, GestureEngine, JobProgress, LineChunk, LineStream};
 use crate::error::{GestureError, panic_message};
 
 /// What a worker hands back about one line.
@@ -113,9 +113,13 @@ impl Workers {
         Self { shared }
     }
 
-    /// Hands a line to whichever worker is free first.
-    pub(crate) fn submit(&self, job: LineJob) {
-        lock(&self.shared.inbox).lines.push_back(job);
+    /// Hands lines to whichever worker is free first; lines handed over together (with the
+    /// same settings) are started as one batch.
+    pub(crate) fn submit(&self, jobs: Vec<LineJob>) {
+        if jobs.is_empty() {
+            return;
+        }
+        lock(&self.shared.inbox).lines.extend(jobs);
         self.shared.wake.notify_one();
     }
 }
@@ -127,22 +131,79 @@ impl Drop for Workers {
     }
 }
 
+/// What a worker holds: one line, or lines that arrived together run as one batch.
+enum Unit<'e> {
+    One(Active<'e>),
+    Batch(BatchActive<'e>),
+}
+
 /// A line a worker holds.
 struct Active<'e> {
     job: LineJob,
     stream: Box<dyn LineStream + 'e>,
-    skeleton_len: usize,
+    clock: Clock,
+}
+
+/// Lines a worker runs as one batch.
+struct BatchActive<'e> {
+    jobs: Vec<LineJob>,
+    lines: Box<dyn BatchLines + 'e>,
+    clocks: Vec<Clock>,
+    totals: Vec<usize>,
+    done: Vec<bool>,
+}
+
+/// Where a line's playback will be: it starts when the first chunk is out and runs in real
+/// time, so the next chunk is due when the frames out so far have played.
+#[derive(Debug, Clone, Copy)]
+struct Clock {
+    requested: Instant,
     first_at: Option<Instant>,
     emitted: usize,
     fps: f64,
 }
 
-impl Active<'_> {
-    /// When playback will need the next chunk.
+impl Clock {
+    fn new(requested: Instant, fps: f64) -> Self {
+        Self { requested, first_at: None, emitted: 0, fps }
+    }
+
+    /// When playback will need the next chunk (a new line: its request time).
     fn deadline(&self) -> Instant {
         match self.first_at {
-            None => self.job.requested,
+            None => self.requested,
             Some(t) => t + Duration::from_secs_f64(self.emitted as f64 / self.fps.max(1e-3)),
+        }
+    }
+}
+
+impl Unit<'_> {
+    fn deadline(&self) -> Instant {
+        match self {
+            Self::One(a) => a.clock.deadline(),
+            Self::Batch(b) => b.clocks.iter().zip(&b.done).filter(|(_, d)| !**d).map(|(c, _)| c.deadline()).min().unwrap_or_else(Instant::now),
+        }
+    }
+
+    /// Ends lines whose progress was cancelled; whether anything is left.
+    fn prune(&mut self) -> bool {
+        match self {
+            Self::One(a) => {
+                let live = !a.job.progress.is_cancelled();
+                if !live {
+                    a.job.mailbox.post(LineEvent::Done(Err(GestureError::Cancelled)));
+                }
+                live
+            }
+            Self::Batch(b) => {
+                for (job, done) in b.jobs.iter().zip(b.done.iter_mut()) {
+                    if !*done && job.progress.is_cancelled() {
+                        *done = true;
+                        job.mailbox.post(LineEvent::Done(Err(GestureError::Cancelled)));
+                    }
+                }
+                b.done.iter().any(|d| !d)
+            }
         }
     }
 }
@@ -151,21 +212,26 @@ fn guarded<T>(f: impl FnOnce() -> Result<T, GestureError>) -> Result<T, GestureE
     catch_unwind(AssertUnwindSafe(f)).unwrap_or_else(|p| Err(GestureError::Panicked(panic_message(&*p))))
 }
 
-/// Decodes the audio, then starts the engine's stream for it.
-fn begin<'e>(engine: &'e dyn GestureEngine, job: LineJob) -> Option<Active<'e>> {
-    let started = guarded(|| {
-        let audio = match &job.audio {
-            LineAudio::Clip(c) => c.clone(),
-            LineAudio::Raw { samples, channels, sample_rate } => Arc::new(DialogueClip::from_pcm(Pcm { interleaved: samples.to_vec(), channels: *channels, sample_rate: *sample_rate })?),
-        };
-        job.mailbox.post(LineEvent::Audio(audio.clone()));
-        let request = EngineRequest { audio, seed: job.seed, steps: job.steps, eta: job.eta, foot_lock: job.foot_lock, chunks: job.chunks };
-        engine.start(&request)
-    });
-    match started {
+/// The line's audio as a clip (converting raw samples here, off the frame), posted first.
+fn audio_of(job: &LineJob) -> Result<Arc<DialogueClip>, GestureError> {
+    let audio = match &job.audio {
+        LineAudio::Clip(c) => c.clone(),
+        LineAudio::Raw { samples, channels, sample_rate } => Arc::new(DialogueClip::from_pcm(Pcm { interleaved: samples.to_vec(), channels: *channels, sample_rate: *sample_rate })?),
+    };
+    job.mailbox.post(LineEvent::Audio(audio.clone()));
+    Ok(audio)
+}
+
+fn request_of(job: &LineJob, audio: Arc<DialogueClip>) -> EngineRequest {
+    EngineRequest { audio, seed: job.seed, steps: job.steps, eta: job.eta, foot_lock: job.foot_lock, chunks: job.chunks }
+}
+
+/// Starts one line.
+fn begin<'e>(engine: &'e dyn GestureEngine, job: LineJob) -> Option<Unit<'e>> {
+    match guarded(|| engine.start(&request_of(&job, audio_of(&job)?))) {
         Ok(stream) => {
-            let fps = stream.fps();
-            Some(Active { job, stream, skeleton_len: engine.skeleton().len(), first_at: None, emitted: 0, fps })
+            let clock = Clock::new(job.requested, stream.fps());
+            Some(Unit::One(Active { job, stream, clock }))
         }
         Err(e) => {
             job.mailbox.post(LineEvent::Done(Err(e)));
@@ -174,60 +240,174 @@ fn begin<'e>(engine: &'e dyn GestureEngine, job: LineJob) -> Option<Active<'e>> 
     }
 }
 
-/// One chunk of a line; `Some(result)` when the line has ended.
-fn step(a: &mut Active<'_>) -> Option<Result<(), GestureError>> {
-    let (stream, progress) = (&mut a.stream, &a.job.progress);
-    match guarded(|| stream.next_chunk(progress)) {
-        Ok(Some(chunk)) => {
-            // Frames that do not fit the skeleton would break every pose after them.
-            if !(chunk.fps > 0.0 && chunk.fps.is_finite()) || chunk.frames.iter().any(|f| f.rotations.len() != a.skeleton_len) {
-                return Some(Err(GestureError::Rig(format!("the engine made frames that do not fit its skeleton of {} joints at {} fps", a.skeleton_len, chunk.fps))));
+/// Starts lines that arrived together: as one batch when the engine can, else one by one.
+fn begin_all<'e>(engine: &'e dyn GestureEngine, jobs: Vec<LineJob>) -> Vec<Unit<'e>> {
+    if jobs.len() < 2 {
+        return jobs.into_iter().filter_map(|j| begin(engine, j)).collect();
+    }
+    let mut requests = Vec::with_capacity(jobs.len());
+    let mut ok = Vec::with_capacity(jobs.len());
+    for job in jobs {
+        match guarded(|| audio_of(&job)) {
+            Ok(a) => {
+                requests.push(request_of(&job, a));
+                ok.push(job);
             }
-            use std::sync::atomic::Ordering::Relaxed;
-            a.job.progress.frames_total.store(chunk.total_frames, Relaxed);
-            a.job.progress.frames_done.fetch_add(chunk.frames.len(), Relaxed);
-            a.emitted += chunk.frames.len();
-            a.fps = chunk.fps;
-            a.first_at.get_or_insert_with(Instant::now);
-            a.job.mailbox.post(LineEvent::Chunk(chunk));
-            None
+            Err(e) => job.mailbox.post(LineEvent::Done(Err(e))),
         }
-        Ok(None) => Some(Ok(())),
-        Err(e) => Some(Err(e)),
+    }
+    match guarded(|| engine.start_batch(&requests).transpose()) {
+        Ok(Some(lines)) => {
+            let totals = lines.total_frames();
+            let fps = lines.fps();
+            let clocks = ok.iter().map(|j| Clock::new(j.requested, fps)).collect();
+            let done = vec![false; ok.len()];
+            vec![Unit::Batch(BatchActive { jobs: ok, lines, clocks, totals, done })]
+        }
+        // No batching: one by one (their audio is already posted).
+        Ok(None) => ok
+            .into_iter()
+            .zip(requests)
+            .filter_map(|(job, request)| match guarded(|| engine.start(&request)) {
+                Ok(stream) => {
+                    let clock = Clock::new(job.requested, stream.fps());
+                    Some(Unit::One(Active { job, stream, clock }))
+                }
+                Err(e) => {
+                    job.mailbox.post(LineEvent::Done(Err(e)));
+                    None
+                }
+            })
+            .collect(),
+        Err(e) => {
+            for job in ok {
+                job.mailbox.post(LineEvent::Done(Err(e.clone())));
+            }
+            Vec::new()
+        }
     }
 }
 
-/// A worker: takes new lines as they come, always works on the most urgent chunk.
+/// Checks a chunk against the skeleton and hands it to its line's mailbox.
+fn deliver(job: &LineJob, clock: &mut Clock, skeleton_len: usize, chunk: LineChunk) -> Result<(), GestureError> {
+    // Frames that do not fit the skeleton would break every pose after them.
+    if !(chunk.fps > 0.0 && chunk.fps.is_finite()) || chunk.frames.iter().any(|f| f.rotations.len() != skeleton_len) {
+        return Err(GestureError::Rig(format!("the engine made frames that do not fit its skeleton of {skeleton_len} joints at {} fps", chunk.fps)));
+    }
+    use std::sync::atomic::Ordering::Relaxed;
+    job.progress.frames_total.store(chunk.total_frames, Relaxed);
+    job.progress.frames_done.fetch_add(chunk.frames.len(), Relaxed);
+    clock.emitted += chunk.frames.len();
+    clock.fps = chunk.fps;
+    clock.first_at.get_or_insert_with(Instant::now);
+    job.mailbox.post(LineEvent::Chunk(chunk));
+    Ok(())
+}
+
+/// One chunk of a unit; whether the unit has ended.
+fn step(unit: &mut Unit<'_>, skeleton_len: usize) -> bool {
+    match unit {
+        Unit::One(a) => {
+            let (stream, progress) = (&mut a.stream, &a.job.progress);
+            let end = match guarded(|| stream.next_chunk(progress)) {
+                Ok(Some(chunk)) => deliver(&a.job, &mut a.clock, skeleton_len, chunk).err().map(Err),
+                Ok(None) => Some(Ok(())),
+                Err(e) => Some(Err(e)),
+            };
+            match end {
+                Some(result) => {
+                    a.job.mailbox.post(LineEvent::Done(result));
+                    true
+                }
+                None => false,
+            }
+        }
+        Unit::Batch(b) => {
+            let progress: Vec<&JobProgress> = b.jobs.iter().map(|j| &*j.progress).collect();
+            let lines = &mut b.lines;
+            match guarded(|| lines.next_chunks(&progress)) {
+                Ok(chunks) => {
+                    for (k, chunk) in chunks.into_iter().enumerate() {
+                        if b.done.get(k).copied().unwrap_or(true) {
+                            continue;
+                        }
+                        let result = match chunk {
+                            Some(c) => deliver(&b.jobs[k], &mut b.clocks[k], skeleton_len, c),
+                            None => Ok(()),
+                        };
+                        let complete = b.clocks[k].emitted >= b.totals[k];
+                        if result.is_err() || complete {
+                            b.done[k] = true;
+                            b.jobs[k].mailbox.post(LineEvent::Done(result));
+                        }
+                    }
+                    if b.lines.is_done() {
+                        for (job, done) in b.jobs.iter().zip(b.done.iter_mut()).filter(|(_, d)| !**d) {
+                            *done = true;
+                            job.mailbox.post(LineEvent::Done(Ok(())));
+                        }
+                    }
+                }
+                Err(e) => {
+                    for (job, done) in b.jobs.iter().zip(b.done.iter_mut()).filter(|(_, d)| !**d) {
+                        *done = true;
+                        job.mailbox.post(LineEvent::Done(Err(e.clone())));
+                    }
+                }
+            }
+            b.done.iter().all(|d| *d)
+        }
+    }
+}
+
+/// Lines a worker batches at most.
+const MAX_BATCH: usize = 8;
+
+/// A worker: takes new lines as they come (those that arrived together as one batch), always
+/// works on the most urgent chunk.
 fn run(shared: &Shared, engine: &dyn GestureEngine) {
-    let mut active: Vec<Active<'_>> = Vec::new();
+    let skeleton_len = engine.skeleton().len();
+    let mut units: Vec<Unit<'_>> = Vec::new();
     loop {
-        let job = {
+        let jobs: Vec<LineJob> = {
             let mut inbox = lock(&shared.inbox);
-            while active.is_empty() && inbox.lines.is_empty() && !inbox.stop {
+            while units.is_empty() && inbox.lines.is_empty() && !inbox.stop {
                 inbox = shared.wake.wait_timeout(inbox, Duration::from_millis(200)).map_or_else(|e| e.into_inner().0, |(g, _)| g);
             }
             if inbox.stop {
-                for a in active.drain(..) {
-                    a.job.mailbox.post(LineEvent::Done(Err(GestureError::Cancelled)));
+                drop(inbox);
+                for u in units.drain(..) {
+                    let jobs = match u {
+                        Unit::One(a) => vec![a.job],
+                        Unit::Batch(b) => b.jobs.into_iter().zip(b.done).filter(|(_, d)| !d).map(|(j, _)| j).collect(),
+                    };
+                    jobs.iter().for_each(|j| j.mailbox.post(LineEvent::Done(Err(GestureError::Cancelled))));
                 }
                 return;
             }
-            inbox.lines.pop_front()
-        };
-        if let Some(job) = job {
-            active.extend(begin(engine, job));
-        }
-        active.retain(|a| {
-            let keep = !a.job.progress.is_cancelled();
-            if !keep {
-                a.job.mailbox.post(LineEvent::Done(Err(GestureError::Cancelled)));
+            // Lines waiting with the same settings start together.
+            let mut take = Vec::new();
+            if let Some(first) = inbox.lines.pop_front() {
+                let same = |j: &LineJob| j.steps == first.steps && j.eta == first.eta && j.chunks == first.chunks && !j.foot_lock && !first.foot_lock;
+                let mut i = 0;
+                while i < inbox.lines.len() && take.len() + 1 < MAX_BATCH {
+                    if same(&inbox.lines[i]) {
+                        take.extend(inbox.lines.remove(i));
+                    } else {
+                        i += 1;
+                    }
+                }
+                take.insert(0, first);
             }
-            keep
-        });
-        let Some(i) = (0..active.len()).min_by_key(|&i| active[i].deadline()) else { continue };
-        if let Some(end) = step(&mut active[i]) {
-            let a = active.swap_remove(i);
-            a.job.mailbox.post(LineEvent::Done(end));
+            take
+        };
+        if !jobs.is_empty() {
+            units.extend(begin_all(engine, jobs));
+        }
+        units.retain_mut(Unit::prune);
+        let Some(i) = (0..units.len()).min_by_key(|&i| units[i].deadline()) else { continue };
+        if step(&mut units[i], skeleton_len) {
+            units.swap_remove(i);
         }
     }
 }

@@ -126,3 +126,32 @@ fn wav_lines_load_through_the_asset_server_and_play_at_their_own_rate() {
     assert!(app.world().resource::<Seen>().0.iter().any(|e| e.starts_with("failed 2: dialogue asset did not load")));
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// The clip each speaker played, with the bundled model and a fixed seed.
+fn clips_of(lines: &[&str]) -> Vec<Vec<persona_gestor_motion::ClipFrame>> {
+    let mut app = App::new();
+    app.add_plugins((MinimalPlugins, TransformPlugin))
+        .insert_resource(TimeUpdateStrategy::ManualDuration(Duration::from_millis(50)))
+        .add_plugins(PersonaGestorPlugins::default().with_audio(AudioBackendChoice::None).with_settings(GestureSettings { seed_policy: SeedPolicy::Fixed(3), ddim_steps: 6, ..GestureSettings::default() }));
+    let skeleton = Skeleton::canonical_humanoid(true);
+    let speakers: Vec<Entity> = lines.iter().map(|_| spawn_rig(&mut app, &skeleton).0).collect();
+    for (&s, name) in speakers.iter().zip(lines) {
+        let clip = DialogueClip::from_wav_bytes(&std::fs::read(repo().join("assets/lines").join(name)).expect("line")).expect("decodes");
+        app.world_mut().write_message(DialogueRequest::new(s, DialogueLine::Ready(Arc::new(clip))));
+    }
+    let complete = |a: &App| speakers.iter().all(|&s| matches!(a.world().get::<SpeakerState>(s), Some(SpeakerState::Playing(p)) if p.is_complete()));
+    assert!(update_until(&mut app, 4000, complete), "lines did not complete");
+    speakers.iter().map(|&s| match app.world().get::<SpeakerState>(s) {
+        Some(SpeakerState::Playing(p)) => p.clip().frames.clone(),
+        _ => unreachable!("checked above"),
+    }).collect()
+}
+
+#[test]
+fn lines_generated_as_one_batch_are_the_lines_generated_alone() {
+    let together = clips_of(&["mira_1.wav", "bram_2.wav", "odo_1.wav"]);
+    let alone = clips_of(&["bram_2.wav"]);
+    assert_eq!(together[1].len(), alone[0].len());
+    let worst = together[1].iter().zip(&alone[0]).flat_map(|(a, b)| a.rotations.iter().zip(&b.rotations).map(|(p, q)| p.angle_to(*q))).fold(0.0f64, f64::max);
+    assert!(worst < 1e-4, "a batched line differs from its solo run by {worst} rad");
+}

@@ -643,3 +643,40 @@ fn stopping_mid_stream_frees_the_worker_and_the_audio() {
     assert!(log.iter().any(|e| e == "finished 1 interrupted"), "{log:?}");
     assert!(!log.iter().any(|e| e.starts_with("failed")), "{log:?}");
 }
+
+/// Records the size of every batch the workers ask for, then declines to batch.
+struct BatchSpy(StubEngine, std::sync::Mutex<Vec<usize>>);
+
+impl GestureEngine for BatchSpy {
+    fn start<'a>(&'a self, request: &EngineRequest) -> Result<Box<dyn LineStream + 'a>, GestureError> {
+        self.0.start(request)
+    }
+    fn start_batch<'a>(&'a self, requests: &[EngineRequest]) -> Option<Result<Box<dyn bevy_persona_gestor::BatchLines + 'a>, GestureError>> {
+        if let Ok(mut v) = self.1.lock() {
+            v.push(requests.len());
+        }
+        None
+    }
+    fn skeleton(&self) -> &Skeleton {
+        self.0.skeleton()
+    }
+}
+
+#[test]
+fn lines_requested_together_are_offered_as_one_batch() {
+    let spy = Arc::new(BatchSpy(StubEngine::default(), std::sync::Mutex::new(Vec::new())));
+    let mut app = App::new();
+    app.add_plugins((MinimalPlugins, TransformPlugin))
+        .insert_resource(TimeUpdateStrategy::ManualDuration(DT))
+        .add_plugins(PersonaGestorPlugins::default().with_engine(EngineSource::Custom(spy.clone())).with_audio(AudioBackendChoice::Mock).with_worker_threads(1))
+        .init_resource::<Log>()
+        .add_systems(Last, record);
+    let speakers: Vec<Entity> = (0..3).map(|_| spawn_speaker(&mut app).0).collect();
+    app.update();
+    for &s in &speakers {
+        request(&mut app, s, silence(1.0));
+    }
+    // Declined, they still run one by one.
+    assert!(run_until(&mut app, 1000, |l| l.iter().filter(|e| e.starts_with("finished")).count() == 3));
+    assert_eq!(spy.1.lock().map(|v| v.clone()).unwrap_or_default(), [3]);
+}
