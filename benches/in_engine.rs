@@ -74,8 +74,18 @@ struct Row {
     rss: f64,
 }
 
+/// Request-to-first-motion latencies as the plugin reports them ([`GestureReady`]): measured in
+/// the update that starts the line playing, so frame pacing is not counted.
+#[derive(Resource, Default)]
+struct Latencies(Vec<(Entity, f32)>);
+
+fn collect(mut ready: MessageReader<GestureReady>, mut out: ResMut<Latencies>) {
+    out.0.extend(ready.read().map(|r| (r.entity, r.latency)));
+}
+
 fn run(npcs: usize, steps: usize, threads: usize) -> Row {
     let mut app = App::new();
+    app.init_resource::<Latencies>().add_systems(Last, collect);
     app.add_plugins((MinimalPlugins, TransformPlugin)).insert_resource(TimeUpdateStrategy::ManualDuration(FRAME)).add_plugins(
         PersonaGestorPlugins::default()
             .with_audio(AudioBackendChoice::Mock)
@@ -119,7 +129,8 @@ fn run(npcs: usize, steps: usize, threads: usize) -> Row {
             break;
         }
     }
-    let lat: Vec<f64> = ready_at.iter().map(|r| r.unwrap_or(f64::NAN)).collect();
+    let reported = &app.world().resource::<Latencies>().0;
+    let lat: Vec<f64> = speakers.iter().map(|s| reported.iter().find(|(e, _)| e == s).map_or(f64::NAN, |(_, l)| f64::from(*l))).collect();
     let motion = npcs as f64 * clip.seconds();
     Row {
         npcs,

@@ -76,6 +76,8 @@ struct Inbox {
 struct Shared {
     inbox: Mutex<Inbox>,
     wake: Condvar,
+    /// Workers sharing the inbox (a burst of lines is split between them).
+    workers: usize,
 }
 
 fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
@@ -98,7 +100,7 @@ impl Workers {
     /// Starts `count` workers on `pool` (each holds one of its threads; the model's own
     /// parallel maths runs on the same pool) or, without a pool, on threads of their own.
     pub(crate) fn start(engine: Arc<dyn GestureEngine>, pool: Option<&rayon::ThreadPool>, count: usize) -> Self {
-        let shared = Arc::new(Shared { inbox: Mutex::new(Inbox::default()), wake: Condvar::new() });
+        let shared = Arc::new(Shared { inbox: Mutex::new(Inbox::default()), wake: Condvar::new(), workers: count.max(1) });
         for i in 0..count.max(1) {
             let (s, e) = (shared.clone(), engine.clone());
             match pool {
@@ -120,7 +122,7 @@ impl Workers {
             return;
         }
         lock(&self.shared.inbox).lines.extend(jobs);
-        self.shared.wake.notify_one();
+        self.shared.wake.notify_all();
     }
 }
 
@@ -385,12 +387,14 @@ fn run(shared: &Shared, engine: &dyn GestureEngine) {
                 }
                 return;
             }
-            // Lines waiting with the same settings start together.
+            // Lines waiting with the same settings start together, a burst split evenly
+            // between the workers.
             let mut take = Vec::new();
+            let share = inbox.lines.len().div_ceil(shared.workers).clamp(1, MAX_BATCH);
             if let Some(first) = inbox.lines.pop_front() {
                 let same = |j: &LineJob| j.steps == first.steps && j.eta == first.eta && j.chunks == first.chunks && !j.foot_lock && !first.foot_lock;
                 let mut i = 0;
-                while i < inbox.lines.len() && take.len() + 1 < MAX_BATCH {
+                while i < inbox.lines.len() && take.len() + 1 < share {
                     if same(&inbox.lines[i]) {
                         take.extend(inbox.lines.remove(i));
                     } else {
