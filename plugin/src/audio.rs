@@ -15,6 +15,8 @@ use kira::track::{SpatialTrackBuilder, SpatialTrackHandle};
 use kira::{AudioManager, AudioManagerSettings, Decibels, Frame, Tween};
 use persona_gestor_model::audio::Pcm;
 
+use crate::dialogue::DialogueClip;
+
 /// Identifies a playing line.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub struct SoundId(pub u64);
@@ -46,9 +48,9 @@ pub enum AudioEvent {
 
 /// An audio output that plays dialogue clips and reports their position.
 pub trait AudioOut: Send + 'static {
-    /// Starts playing at `emitter` (world position; `None` or no listener: not spatial) with
-    /// an amplitude `volume`.
-    fn play(&mut self, pcm: &Pcm, emitter: Option<Vec3>, volume: f32) -> Result<SoundId, String>;
+    /// Starts playing a clip at `emitter` (world position; `None` or no listener: not spatial)
+    /// with an amplitude `volume`.
+    fn play(&mut self, clip: &DialogueClip, emitter: Option<Vec3>, volume: f32) -> Result<SoundId, String>;
     /// Playback position in seconds, `None` once stopped or finished.
     fn position(&self, id: SoundId) -> Option<f64>;
     /// Pauses a sound (it resumes where it was).
@@ -133,8 +135,9 @@ impl<B: Backend + Send + 'static> AudioOut for KiraOut<B>
 where
     B::Error: std::fmt::Debug,
 {
-    fn play(&mut self, pcm: &Pcm, emitter: Option<Vec3>, volume: f32) -> Result<SoundId, String> {
-        let frames = kira_frames(pcm);
+    fn play(&mut self, clip: &DialogueClip, emitter: Option<Vec3>, volume: f32) -> Result<SoundId, String> {
+        let pcm = &clip.pcm;
+        let frames = clip.playable();
         let n = frames.len();
         let db = if volume > 0.0 { 20.0 * volume.log10() } else { Decibels::SILENCE.0 };
         let settings = StaticSoundSettings::default().volume(Decibels(db));
@@ -220,8 +223,8 @@ struct MockOut {
 }
 
 impl AudioOut for MockOut {
-    fn play(&mut self, pcm: &Pcm, emitter: Option<Vec3>, volume: f32) -> Result<SoundId, String> {
-        self.inner.play(pcm, emitter, volume)
+    fn play(&mut self, clip: &DialogueClip, emitter: Option<Vec3>, volume: f32) -> Result<SoundId, String> {
+        self.inner.play(clip, emitter, volume)
     }
     fn position(&self, id: SoundId) -> Option<f64> {
         self.inner.position(id)

@@ -2,7 +2,7 @@
 //! into a [`DialogueClip`] that holds the original samples for playback and the 16 kHz mono
 //! model input, decoded and resampled once per asset.
 
-use std::sync::Arc;
+use std::sync::{Arc, OnceLock};
 
 use bevy::asset::io::Reader;
 use bevy::asset::{AssetLoader, LoadContext};
@@ -18,6 +18,8 @@ pub struct DialogueClip {
     pub pcm: Arc<Pcm>,
     /// The model's input: mono at 16 kHz.
     pub model_input: Arc<Waveform>,
+    /// The samples as the audio engine's frames, made once (off the frame) and shared.
+    playable: Arc<OnceLock<Arc<[kira::Frame]>>>,
 }
 
 impl DialogueClip {
@@ -26,7 +28,7 @@ impl DialogueClip {
     /// [`DialogueLine::Samples`], which converts inside the generation task).
     pub fn from_pcm(pcm: Pcm) -> Result<Self, GestureError> {
         let model_input = pcm.to_waveform()?;
-        Ok(Self { pcm: Arc::new(pcm), model_input: Arc::new(model_input) })
+        Ok(Self { pcm: Arc::new(pcm), model_input: Arc::new(model_input), playable: Arc::default() })
     }
 
     /// Decodes WAV bytes (any rate, channel count and format hound reads).
@@ -37,6 +39,12 @@ impl DialogueClip {
     /// Seconds of audio.
     pub fn seconds(&self) -> f64 {
         self.pcm.seconds()
+    }
+
+    /// The samples as kira frames (converted on first use; the workers do it before a line
+    /// starts, so starting its sound on the frame costs nothing).
+    pub fn playable(&self) -> Arc<[kira::Frame]> {
+        self.playable.get_or_init(|| crate::audio::kira_frames(&self.pcm)).clone()
     }
 }
 

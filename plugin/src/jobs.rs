@@ -374,7 +374,7 @@ pub(crate) fn poll_jobs(
                         SpeakerState::Playing(p) if p.job == job.id => p.clip.frames.extend(chunk.frames),
                         _ => {
                             let sound = match (&audio, &job.audio) {
-                                (Some(a), Some(clip)) => a.with(|out| out.play(&clip.pcm, Some(at.translation()), settings.volume)).and_then(|r| r.map_err(|e| log::warn!("dialogue audio did not start: {e}")).ok()),
+                                (Some(a), Some(clip)) => a.with(|out| out.play(clip, Some(at.translation()), settings.volume)).and_then(|r| r.map_err(|e| log::warn!("dialogue audio did not start: {e}")).ok()),
                                 _ => None,
                             };
                             let skel = skeleton.as_ref().map_or_else(|| persona_gestor_motion::Skeleton::canonical_humanoid(false), |s| s.0.clone());

@@ -75,6 +75,15 @@ fn side_of(joint: &str) -> (Option<&'static str>, &str) {
     }
 }
 
+/// The word a naming uses for a joint's side: `(left, right)`, nothing for the midline.
+fn side_word(side: Option<&str>, words: (&'static str, &'static str)) -> &'static str {
+    match side {
+        Some("Left") => words.0,
+        Some(_) => words.1,
+        None => "",
+    }
+}
+
 /// Candidate rig names for a model joint, best first. Fingers of rigs that number them their
 /// own way are resolved later, from the bones the rig has.
 fn preset_names(preset: BonePreset, joint: &str) -> Vec<String> {
@@ -83,11 +92,7 @@ fn preset_names(preset: BonePreset, joint: &str) -> Vec<String> {
         BonePreset::Canonical => vec![joint.to_owned()],
         BonePreset::Mixamo => ["mixamorig:", "mixamorig_", "mixamorig1:", "mixamorig"].iter().map(|p| format!("{p}{joint}")).collect(),
         BonePreset::Quaternius => {
-            let suffix = match side {
-                Some("Left") => ".L",
-                Some(_) => ".R",
-                None => "",
-            };
+            let suffix = side_word(side, (".L", ".R"));
             let name = match base {
                 "Hips" => "Hips",
                 "Spine" => "Abdomen",
@@ -107,11 +112,7 @@ fn preset_names(preset: BonePreset, joint: &str) -> Vec<String> {
             vec![format!("{name}{suffix}")]
         }
         BonePreset::Unreal => {
-            let s = match side {
-                Some("Left") => "_l",
-                Some(_) => "_r",
-                None => "",
-            };
+            let s = side_word(side, ("_l", "_r"));
             let names: &[&str] = match base {
                 "Hips" => &["pelvis"],
                 "Spine" => &["spine_01"],
@@ -136,11 +137,7 @@ fn preset_names(preset: BonePreset, joint: &str) -> Vec<String> {
             names.iter().map(|n| format!("{n}{s}")).collect()
         }
         BonePreset::Vrm => {
-            let s = match side {
-                Some("Left") => "left",
-                Some(_) => "right",
-                None => "",
-            };
+            let s = side_word(side, ("left", "right"));
             let name = match base {
                 "Hips" => "hips",
                 "Spine" => "spine",

@@ -220,6 +220,8 @@ fn audio_of(job: &LineJob) -> Result<Arc<DialogueClip>, GestureError> {
         LineAudio::Clip(c) => c.clone(),
         LineAudio::Raw { samples, channels, sample_rate } => Arc::new(DialogueClip::from_pcm(Pcm { interleaved: samples.to_vec(), channels: *channels, sample_rate: *sample_rate })?),
     };
+    // The sound's frames are made here, not on the frame that starts it.
+    audio.playable();
     job.mailbox.post(LineEvent::Audio(audio.clone()));
     Ok(audio)
 }
@@ -228,9 +230,9 @@ fn request_of(job: &LineJob, audio: Arc<DialogueClip>) -> EngineRequest {
     EngineRequest { audio, seed: job.seed, steps: job.steps, eta: job.eta, foot_lock: job.foot_lock, chunks: job.chunks }
 }
 
-/// Starts one line.
-fn begin<'e>(engine: &'e dyn GestureEngine, job: LineJob) -> Option<Unit<'e>> {
-    match guarded(|| engine.start(&request_of(&job, audio_of(&job)?))) {
+/// Starts one line from its request (or ends it with the error).
+fn start_one<'e>(engine: &'e dyn GestureEngine, job: LineJob, request: Result<EngineRequest, GestureError>) -> Option<Unit<'e>> {
+    match request.and_then(|r| guarded(|| engine.start(&r))) {
         Ok(stream) => {
             let clock = Clock::new(job.requested, stream.fps());
             Some(Unit::One(Active { job, stream, clock }))
@@ -240,6 +242,12 @@ fn begin<'e>(engine: &'e dyn GestureEngine, job: LineJob) -> Option<Unit<'e>> {
             None
         }
     }
+}
+
+/// Starts one line.
+fn begin<'e>(engine: &'e dyn GestureEngine, job: LineJob) -> Option<Unit<'e>> {
+    let request = guarded(|| audio_of(&job)).map(|a| request_of(&job, a));
+    start_one(engine, job, request)
 }
 
 /// Starts lines that arrived together: as one batch when the engine can, else one by one.
@@ -267,20 +275,7 @@ fn begin_all<'e>(engine: &'e dyn GestureEngine, jobs: Vec<LineJob>) -> Vec<Unit<
             vec![Unit::Batch(BatchActive { jobs: ok, lines, clocks, totals, done })]
         }
         // No batching: one by one (their audio is already posted).
-        Ok(None) => ok
-            .into_iter()
-            .zip(requests)
-            .filter_map(|(job, request)| match guarded(|| engine.start(&request)) {
-                Ok(stream) => {
-                    let clock = Clock::new(job.requested, stream.fps());
-                    Some(Unit::One(Active { job, stream, clock }))
-                }
-                Err(e) => {
-                    job.mailbox.post(LineEvent::Done(Err(e)));
-                    None
-                }
-            })
-            .collect(),
+        Ok(None) => ok.into_iter().zip(requests).filter_map(|(job, request)| start_one(engine, job, Ok(request))).collect(),
         Err(e) => {
             for job in ok {
                 job.mailbox.post(LineEvent::Done(Err(e.clone())));
