@@ -680,3 +680,20 @@ fn lines_requested_together_are_offered_as_one_batch() {
     assert!(run_until(&mut app, 1000, |l| l.iter().filter(|e| e.starts_with("finished")).count() == 3));
     assert_eq!(spy.1.lock().map(|v| v.clone()).unwrap_or_default(), [3]);
 }
+
+#[test]
+fn with_a_listener_lines_play_at_the_speaker() {
+    let mut app = test_app(StubEngine::default(), GestureSettings { volume: 0.5, ..GestureSettings::default() });
+    app.world_mut().spawn((DialogueListener, Transform::from_xyz(0.0, 1.6, 4.0)));
+    let (speaker, _) = spawn_speaker(&mut app);
+    app.update();
+    request(&mut app, speaker, silence(1.0));
+    assert!(run_until(&mut app, 500, has("ready")));
+    assert!(matches!(audio_events(&app).first(), Some(AudioEvent::Played { spatial: true, .. })), "{:?}", audio_events(&app));
+    // Without a listener the same line plays without position.
+    let mut flat = test_app(StubEngine::default(), GestureSettings::default());
+    let (speaker, _) = spawn_speaker(&mut flat);
+    request(&mut flat, speaker, silence(1.0));
+    assert!(run_until(&mut flat, 500, has("ready")));
+    assert!(matches!(audio_events(&flat).first(), Some(AudioEvent::Played { spatial: false, .. })));
+}
