@@ -10,7 +10,9 @@
 //! xvfb-run -a cargo run --example npc_dialogue -- --frames 120 --screenshot shot.png
 //! ```
 //!
-//! The engine is the bundled demo checkpoint unless `--checkpoint PATH` names another.
+//! The engine is the bundled demo checkpoint unless `--checkpoint PATH` names another. Lines
+//! baked into `assets/bake/` (`persona-gestor bake assets/lines --out assets/bake --asset-root
+//! assets`) play from the bake; the rest, or all with `--live`, are generated as they are said.
 
 use std::path::PathBuf;
 
@@ -42,6 +44,9 @@ struct Options {
     /// A gesture checkpoint instead of the bundled demo model (with `<name>.pipeline.json`).
     #[arg(long)]
     checkpoint: Option<PathBuf>,
+    /// Generate every line live even when `assets/bake/manifest.json` has it baked.
+    #[arg(long)]
+    live: bool,
 }
 
 #[derive(Component, Debug)]
@@ -68,6 +73,15 @@ fn main() -> AppExit {
         None => EngineSource::default(),
     };
     let smoke = options.frames.is_some();
+    // Lines baked ahead of time (see the README: `persona-gestor bake assets/lines --out
+    // assets/bake --asset-root assets`) play without generating; without a bake they are
+    // generated live.
+    let bake = concat!(env!("CARGO_MANIFEST_DIR"), "/assets/bake/manifest.json");
+    let mut gestures = PersonaGestorPlugins::default().with_engine(engine);
+    if !options.live && std::path::Path::new(bake).exists() {
+        println!("playing baked lines from {bake}");
+        gestures = gestures.with_library("bake/manifest.json");
+    }
     // Headless runs have no sound card; a game run opens the real device.
     let audio = if smoke { AudioBackendChoice::Mock } else { AudioBackendChoice::Auto };
     let mut app = App::new();
@@ -85,7 +99,7 @@ fn main() -> AppExit {
             .set(AssetPlugin { file_path: concat!(env!("CARGO_MANIFEST_DIR"), "/assets").into(), ..default() }),
     )
     .add_plugins(EguiPlugin::default())
-    .add_plugins(PersonaGestorPlugins::default().with_engine(engine).with_audio(audio))
+    .add_plugins(gestures.with_audio(audio))
     .insert_resource(options)
     .add_systems(Startup, setup)
     .add_systems(Update, (move_player, talk_on_approach, face_the_player, cool_down, smoke_run))

@@ -3,6 +3,8 @@
 pub use persona_gestor_model as model;
 pub use persona_gestor_motion as motion;
 
+pub mod bake;
+pub mod gltf;
 pub mod mannequin;
 pub mod corpus;
 pub mod eval;

@@ -10,6 +10,8 @@ use persona_gestor_motion::rotation::{Vec3, add, cross, norm, scale, sub};
 use persona_gestor_motion::Skeleton;
 use serde_json::json;
 
+use crate::gltf::{ARRAY_BUFFER, ELEMENT_ARRAY_BUFFER, GlbBuffer, f32_bytes, inverse_binds, joint_nodes};
+
 struct MeshBuf {
     pos: Vec<[f32; 3]>,
     nrm: Vec<[f32; 3]>,
@@ -143,12 +145,6 @@ fn segments(s: &Skeleton, world: &[Vec3], children: &[Vec<usize>], i: usize) -> 
     }
 }
 
-fn pad4(v: &mut Vec<u8>, byte: u8) {
-    while v.len() % 4 != 0 {
-        v.push(byte);
-    }
-}
-
 /// The mannequin as GLB bytes.
 pub fn mannequin_glb(fingers: bool) -> Vec<u8> {
     let s = Skeleton::canonical_humanoid(fingers);
@@ -161,20 +157,6 @@ pub fn mannequin_glb(fingers: bool) -> Vec<u8> {
         }
     }
     let n = m.pos.len();
-    let mut bin: Vec<u8> = Vec::new();
-    let mut views = Vec::new();
-    let mut push = |bytes: Vec<u8>, target: Option<u32>| {
-        pad4(&mut bin, 0);
-        let offset = bin.len();
-        bin.extend_from_slice(&bytes);
-        let mut v = json!({"buffer": 0, "byteOffset": offset, "byteLength": bytes.len()});
-        if let Some(t) = target {
-            v["target"] = json!(t);
-        }
-        views.push(v);
-        views.len() - 1
-    };
-    let f32s = |v: &[[f32; 3]]| v.iter().flat_map(|p| p.iter().flat_map(|x| x.to_le_bytes())).collect::<Vec<u8>>();
     let (lo, hi) = m.pos.iter().fold(([f32::MAX; 3], [f32::MIN; 3]), |(mut lo, mut hi), p| {
         for k in 0..3 {
             lo[k] = lo[k].min(p[k]);
@@ -182,60 +164,24 @@ pub fn mannequin_glb(fingers: bool) -> Vec<u8> {
         }
         (lo, hi)
     });
-    let v_pos = push(f32s(&m.pos), Some(34962));
-    let v_nrm = push(f32s(&m.nrm), Some(34962));
-    let v_jnt = push(m.joint.iter().flat_map(|&j| [j, 0, 0, 0]).flat_map(u16::to_le_bytes).collect(), Some(34962));
-    let v_wgt = push(m.joint.iter().flat_map(|_| [1.0f32, 0.0, 0.0, 0.0]).flat_map(f32::to_le_bytes).collect(), Some(34962));
-    let v_idx = push(m.idx.iter().flat_map(|i| i.to_le_bytes()).collect(), Some(34963));
-    // Inverse bind matrices: rest rotations are the identity, so each is a translation by −p.
-    let ibm: Vec<u8> = world
-        .iter()
-        .flat_map(|p| [1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, -p[0] as f32, -p[1] as f32, -p[2] as f32, 1.0])
-        .flat_map(f32::to_le_bytes)
-        .collect();
-    let v_ibm = push(ibm, None);
-    let accessors = json!([
-        {"bufferView": v_pos, "componentType": 5126, "count": n, "type": "VEC3", "min": lo, "max": hi},
-        {"bufferView": v_nrm, "componentType": 5126, "count": n, "type": "VEC3"},
-        {"bufferView": v_jnt, "componentType": 5123, "count": n, "type": "VEC4"},
-        {"bufferView": v_wgt, "componentType": 5126, "count": n, "type": "VEC4"},
-        {"bufferView": v_idx, "componentType": 5125, "count": m.idx.len(), "type": "SCALAR"},
-        {"bufferView": v_ibm, "componentType": 5126, "count": s.len(), "type": "MAT4"},
-    ]);
+    let mut buf = GlbBuffer::default();
+    let pos = buf.accessor(&f32_bytes(m.pos.iter().flatten().copied()), Some(ARRAY_BUFFER), 5126, n, "VEC3", json!({"min": lo, "max": hi}));
+    let nrm = buf.accessor(&f32_bytes(m.nrm.iter().flatten().copied()), Some(ARRAY_BUFFER), 5126, n, "VEC3", json!({}));
+    let jnt = buf.accessor(&m.joint.iter().flat_map(|&j| [j, 0, 0, 0]).flat_map(u16::to_le_bytes).collect::<Vec<u8>>(), Some(ARRAY_BUFFER), 5123, n, "VEC4", json!({}));
+    let wgt = buf.accessor(&f32_bytes(m.joint.iter().flat_map(|_| [1.0f32, 0.0, 0.0, 0.0])), Some(ARRAY_BUFFER), 5126, n, "VEC4", json!({}));
+    let idx = buf.accessor(&m.idx.iter().flat_map(|i| i.to_le_bytes()).collect::<Vec<u8>>(), Some(ELEMENT_ARRAY_BUFFER), 5125, m.idx.len(), "SCALAR", json!({}));
+    let ibm = buf.accessor(&inverse_binds(&s), None, 5126, s.len(), "MAT4", json!({}));
     // Node 0: the character root; node 1: the skinned mesh; nodes 2.. : joints.
     let mut nodes = vec![json!({"name": "Mannequin", "children": [1, 2]}), json!({"name": "MannequinMesh", "mesh": 0, "skin": 0})];
-    for (i, j) in s.joints.iter().enumerate() {
-        let mut node = json!({"name": j.name, "translation": f3(j.offset)});
-        if !children[i].is_empty() {
-            node["children"] = json!(children[i].iter().map(|c| c + 2).collect::<Vec<_>>());
-        }
-        nodes.push(node);
-    }
+    nodes.extend(joint_nodes(&s, 2));
     let doc = json!({
         "asset": {"version": "2.0", "generator": "persona-gestor mannequin"},
         "scene": 0,
         "scenes": [{"nodes": [0]}],
         "nodes": nodes,
-        "meshes": [{"name": "Mannequin", "primitives": [{"attributes": {"POSITION": 0, "NORMAL": 1, "JOINTS_0": 2, "WEIGHTS_0": 3}, "indices": 4, "material": 0}]}],
+        "meshes": [{"name": "Mannequin", "primitives": [{"attributes": {"POSITION": pos, "NORMAL": nrm, "JOINTS_0": jnt, "WEIGHTS_0": wgt}, "indices": idx, "material": 0}]}],
         "materials": [{"name": "Clay", "pbrMetallicRoughness": {"baseColorFactor": [0.78, 0.72, 0.64, 1.0], "metallicFactor": 0.0, "roughnessFactor": 0.8}}],
-        "skins": [{"joints": (0..s.len()).map(|i| i + 2).collect::<Vec<_>>(), "inverseBindMatrices": 5, "skeleton": 2}],
-        "accessors": accessors,
-        "bufferViews": views,
-        "buffers": [{"byteLength": bin.len()}],
+        "skins": [{"joints": (0..s.len()).map(|i| i + 2).collect::<Vec<_>>(), "inverseBindMatrices": ibm, "skeleton": 2}],
     });
-    let mut json_bytes = serde_json::to_vec(&doc).unwrap_or_default();
-    pad4(&mut json_bytes, b' ');
-    pad4(&mut bin, 0);
-    let total = 12 + 8 + json_bytes.len() + 8 + bin.len();
-    let mut out = Vec::with_capacity(total);
-    out.extend_from_slice(b"glTF");
-    out.extend_from_slice(&2u32.to_le_bytes());
-    out.extend_from_slice(&(total as u32).to_le_bytes());
-    out.extend_from_slice(&(json_bytes.len() as u32).to_le_bytes());
-    out.extend_from_slice(b"JSON");
-    out.extend_from_slice(&json_bytes);
-    out.extend_from_slice(&(bin.len() as u32).to_le_bytes());
-    out.extend_from_slice(b"BIN\0");
-    out.extend_from_slice(&bin);
-    out
+    buf.finish(doc)
 }

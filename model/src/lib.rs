@@ -19,6 +19,6 @@ pub mod wavlm;
 pub mod weights;
 
 pub use error::{ModelError, Result};
-pub use generator::{DEFAULT_SMOOTHING, GestureGenerator, open_generator};
+pub use generator::{DEFAULT_SMOOTHING, GestureGenerator, OFFLINE_CHUNK, open_generator};
 pub use stream::{BatchStream, ChunkPlan, FeatureStream, SmoothedBatch, SmoothedStream};
 pub use pipeline::{CancelToken, GestureFeatures, GestureModel, SamplerOptions};

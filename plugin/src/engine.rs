@@ -171,8 +171,17 @@ impl ModelEngine {
     /// The bundled demo checkpoint (embedded with the `bundled-model` feature).
     #[cfg(feature = "bundled-model")]
     pub fn bundled(device: burn::tensor::Device) -> Result<Self, GestureError> {
-        let model = GestureModel::from_bytes(bundled::WEIGHTS.to_vec(), bundled::CONFIG, "bundled demo checkpoint", device)?;
-        Self::new(model, MotionPipeline::from_json(bundled::PIPELINE)?)
+        Self::from_parts(bundled::WEIGHTS.to_vec(), bundled::CONFIG, bundled::PIPELINE, "bundled demo checkpoint", device)
+    }
+
+    /// A checkpoint of ours loaded as an asset.
+    pub fn from_checkpoint(checkpoint: &crate::checkpoint::GestureCheckpoint, device: burn::tensor::Device) -> Result<Self, GestureError> {
+        Self::from_parts(checkpoint.weights.to_vec(), &checkpoint.config, &checkpoint.pipeline, &checkpoint.name, device)
+    }
+
+    fn from_parts(weights: Vec<u8>, config: &str, pipeline: &str, name: &str, device: burn::tensor::Device) -> Result<Self, GestureError> {
+        let model = GestureModel::from_bytes(weights, config, name, device)?;
+        Self::new(model, MotionPipeline::from_json(pipeline)?)
     }
 
     /// The motion pipeline.
@@ -376,6 +385,10 @@ pub enum EngineSource {
         /// HF WavLM folder, for checkpoints that use WavLM.
         wavlm: Option<PathBuf>,
     },
+    /// A checkpoint of ours in the game's asset folder, loaded through the `AssetServer`: the
+    /// asset path of its `.safetensors`, with `.json` and `.pipeline.json` beside it (see
+    /// [`GestureCheckpoint`](crate::checkpoint::GestureCheckpoint)). Needs `AssetPlugin`.
+    Asset(String),
     /// Any engine (a test engine, a remote service, a custom model).
     Custom(Arc<dyn GestureEngine>),
 }
@@ -395,6 +408,7 @@ impl std::fmt::Debug for EngineSource {
             #[cfg(feature = "bundled-model")]
             Self::Bundled => f.write_str("Bundled"),
             Self::Checkpoint { weights, .. } => write!(f, "Checkpoint({})", weights.display()),
+            Self::Asset(path) => write!(f, "Asset({path})"),
             Self::Custom(_) => f.write_str("Custom"),
         }
     }
@@ -407,6 +421,7 @@ impl EngineSource {
             #[cfg(feature = "bundled-model")]
             Self::Bundled => Ok(Arc::new(ModelEngine::bundled(device.device())?)),
             Self::Checkpoint { weights, wavlm } => Ok(Arc::new(ModelEngine::load(weights, wavlm.as_deref(), device.device())?)),
+            Self::Asset(path) => Err(GestureError::EngineUnavailable(format!("{path}: a checkpoint asset loads through the AssetServer (add AssetPlugin)"))),
             Self::Custom(e) => Ok(e.clone()),
         }
     }

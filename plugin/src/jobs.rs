@@ -20,6 +20,7 @@ use crate::settings::{GestureOverrides, GestureSettings};
 use crate::speaker::{
     DialogueRequest, FadingLine, FootSkate, GestureCancelled, GestureFailed, GestureReady, GestureStarted, Playback, PlaybackFinished, Speaker, SpeakerState, StopSpeaking,
 };
+use crate::library::{GestureLibraries, GestureLibrary};
 use crate::workers::{LineAudio, LineEvent, LineJob, Mailbox, Workers};
 
 struct Pending {
@@ -268,12 +269,17 @@ pub(crate) fn start_jobs(
     settings: Res<GestureSettings>,
     clips: Option<Res<Assets<DialogueClip>>>,
     server: Option<Res<AssetServer>>,
+    (libraries, baked, skeleton): (Res<GestureLibraries>, Option<Res<Assets<GestureLibrary>>>, Option<Res<ModelSkeleton>>),
     mut jobs: ResMut<GestureJobs>,
     mut states: Query<&mut SpeakerState>,
     mut started: MessageWriter<GestureStarted>,
     mut failed: MessageWriter<GestureFailed>,
 ) {
-    if let EngineStatus::Failed(reason) = &*status {
+    let engine_failed = match &*status {
+        EngineStatus::Failed(reason) => Some(reason.clone()),
+        _ => None,
+    };
+    if let (Some(reason), true) = (&engine_failed, libraries.0.is_empty()) {
         for p in std::mem::take(&mut jobs.queue) {
             if let Ok(mut s) = states.get_mut(p.entity) {
                 *s = SpeakerState::Idle;
@@ -282,10 +288,15 @@ pub(crate) fn start_jobs(
         }
         return;
     }
-    let Some(workers) = workers else { return };
+    // A clip's line may be baked: it waits while a library is still loading.
+    let libraries_loading = server.as_deref().is_some_and(|s| libraries.0.iter().any(|h| s.load_state(h).is_loading()));
     let mut batch = Vec::new();
     let mut i = 0;
     while i < jobs.queue.len() && jobs.running.len() < settings.max_concurrent_jobs.max(1) {
+        if libraries_loading && matches!(jobs.queue[i].line, DialogueLine::Clip(_)) {
+            i += 1;
+            continue;
+        }
         let audio = match resolve(&jobs.queue[i].line, clips.as_deref(), server.as_deref()) {
             Resolved::Waiting => {
                 i += 1;
@@ -301,11 +312,39 @@ pub(crate) fn start_jobs(
             }
             Resolved::Ready(a) => a,
         };
+        let baked_clip = baked_clip(&jobs.queue[i].line, &audio, &libraries, baked.as_deref(), skeleton.as_deref());
+        if baked_clip.is_none() {
+            if let Some(reason) = &engine_failed {
+                let Some(p) = jobs.queue.remove(i) else { break };
+                if let Ok(mut s) = states.get_mut(p.entity) {
+                    *s = SpeakerState::Idle;
+                }
+                fail(&mut commands, &mut failed, p.entity, p.id, GestureError::EngineUnavailable(reason.clone()));
+                continue;
+            }
+            if workers.is_none() {
+                // The engine is still loading.
+                i += 1;
+                continue;
+            }
+        }
         let Some(p) = jobs.queue.remove(i) else { break };
         let Ok(mut state) = states.get_mut(p.entity) else { continue };
         let progress = Arc::new(JobProgress::default());
         let mailbox = Arc::new(Mailbox::default());
-        batch.push(LineJob {
+        // A baked line skips the workers: its whole clip goes through the same mailbox, so it
+        // plays this frame through the same path as a generated one.
+        if let Some((c, clip)) = baked_clip {
+            // Before the engine has loaded, the bake's skeleton (the model's) drives the rigs.
+            if skeleton.is_none() {
+                commands.insert_resource(ModelSkeleton(c.skeleton.clone()));
+            }
+            log::debug!("job {}: a baked clip of {} frames, no generation", p.id, c.len());
+            mailbox.post(LineEvent::Audio(clip));
+            mailbox.post(LineEvent::Chunk(crate::engine::LineChunk { total_frames: c.len(), fps: c.fps, frames: c.frames.clone() }));
+            mailbox.post(LineEvent::Done(Ok(())));
+        } else {
+            batch.push(LineJob {
             audio,
             seed: p.seed,
             steps: p.steps,
@@ -316,6 +355,7 @@ pub(crate) fn start_jobs(
             mailbox: mailbox.clone(),
             requested: p.requested,
         });
+        }
         *state = SpeakerState::Generating { job: p.id };
         let ev = GestureStarted { entity: p.entity, job: p.id };
         started.write(ev.clone());
@@ -336,7 +376,28 @@ pub(crate) fn start_jobs(
         });
     }
     // All lines of a frame go at once: the workers run those that came together as a batch.
-    workers.submit(batch);
+    if let Some(workers) = workers {
+        workers.submit(batch);
+    }
+}
+
+/// The baked clip of a clip's line, with its audio, if a loaded library has one on the rig's
+/// skeleton.
+fn baked_clip(
+    line: &DialogueLine,
+    audio: &LineAudio,
+    libraries: &GestureLibraries,
+    baked: Option<&Assets<GestureLibrary>>,
+    skeleton: Option<&ModelSkeleton>,
+) -> Option<(Arc<persona_gestor_motion::MotionClip>, Arc<DialogueClip>)> {
+    let (DialogueLine::Clip(h), Some(baked), LineAudio::Clip(clip)) = (line, baked, audio) else { return None };
+    let path = h.path()?.path().to_string_lossy().replace('\\', "/");
+    let c = libraries.find(baked, &path)?;
+    let fits = skeleton.is_none_or(|s| s.0.len() == c.skeleton.len());
+    if !fits {
+        log::warn!("{path}: the baked clip's skeleton ({} joints) is not the engine's; generating it", c.skeleton.len());
+    }
+    (fits && !c.is_empty()).then(|| (c, clip.clone()))
 }
 
 /// Takes what the workers handed back (never blocks): a line's first chunk starts its

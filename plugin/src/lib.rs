@@ -1,12 +1,14 @@
 #![doc = include_str!("../README.md")]
 
 pub mod audio;
+pub mod checkpoint;
 mod binding;
 pub mod dialogue;
 pub mod engine;
 pub mod error;
 pub mod jobs;
 pub mod layer;
+pub mod library;
 mod loading;
 #[cfg(feature = "debug-panel")]
 pub mod panel;
@@ -31,6 +33,8 @@ pub use engine::{BatchLines, ComputeDevice, EngineRequest, EngineSource, EngineS
 pub use error::GestureError;
 pub use jobs::{GestureJobs, JobRecord};
 pub use layer::{GestureLayer, JointMask};
+pub use checkpoint::{GestureCheckpoint, GestureCheckpointLoader};
+pub use library::{GestureLibraries, GestureLibrary, GestureLibraryLoader};
 pub use rig::{BonePreset, RigBinding, RigMap};
 pub use settings::{GestureOverrides, GestureSettings, SeedPolicy};
 pub use speaker::{
@@ -79,11 +83,13 @@ pub struct PersonaGestorPlugin {
     /// Threads of the dedicated pool the model's CPU maths runs on; `None`: the machine's
     /// cores less one (at least one), so generation never takes the game's core.
     pub worker_threads: Option<usize>,
+    /// Bake manifests (asset paths) whose clips play instead of generating their lines.
+    pub libraries: Vec<String>,
 }
 
 impl Default for PersonaGestorPlugin {
     fn default() -> Self {
-        Self { engine: EngineSource::default(), device: ComputeDevice::default(), audio: AudioBackendChoice::Auto, settings: GestureSettings::default(), worker_threads: None }
+        Self { engine: EngineSource::default(), device: ComputeDevice::default(), audio: AudioBackendChoice::Auto, settings: GestureSettings::default(), worker_threads: None, libraries: Vec::new() }
     }
 }
 
@@ -123,13 +129,21 @@ impl Plugin for PersonaGestorPlugin {
         }
         // Without AssetPlugin (tests, servers) lines come as DialogueLine::Ready or Samples.
         if app.world().contains_resource::<AssetServer>() {
-            app.init_asset::<DialogueClip>().register_asset_loader(DialogueClipLoader);
+            app.init_asset::<DialogueClip>()
+                .register_asset_loader(DialogueClipLoader)
+                .init_asset::<checkpoint::GestureCheckpoint>()
+                .register_asset_loader(checkpoint::GestureCheckpointLoader)
+                .init_asset::<GestureLibrary>()
+                .register_asset_loader(GestureLibraryLoader)
+                .insert_resource(library::LibraryPaths(self.libraries.clone()))
+                .add_systems(Startup, library::load_libraries);
         }
         // Removing `Speaker` (or despawning it) cancels its line and stops its audio.
         app.world_mut().register_component_hooks::<Speaker>().on_remove(jobs::speaker_removed);
         app.insert_resource(self.settings.clone())
             .insert_resource(loading::EngineConfig { source: self.engine.clone(), device: self.device, threads })
             .init_resource::<EngineStatus>()
+            .init_resource::<GestureLibraries>()
             .init_resource::<GestureJobs>()
             .register_type::<GestureSettings>()
             .register_type::<GestureLayer>()
@@ -144,7 +158,7 @@ impl Plugin for PersonaGestorPlugin {
             .register_diagnostic(Diagnostic::new(playback::SKATE_SPEED))
             .configure_sets(PostUpdate, (GestureSystems::Playback, GestureSystems::Pose, GestureSystems::FootCheck).chain().after(AnimationSystems).before(TransformSystems::Propagate))
             .add_systems(PreStartup, loading::start_engine_load)
-            .add_systems(Update, (loading::poll_engine_load, jobs::accept_requests, jobs::start_jobs, jobs::poll_jobs, binding::bind_rigs).chain().in_set(GestureSystems::Jobs))
+            .add_systems(Update, (loading::await_engine_asset, loading::poll_engine_load, jobs::accept_requests, jobs::start_jobs, jobs::poll_jobs, binding::bind_rigs).chain().in_set(GestureSystems::Jobs))
             .add_systems(
                 PostUpdate,
                 ((audio::advance_audio, playback::advance_playback).chain().in_set(GestureSystems::Playback), playback::write_poses.in_set(GestureSystems::Pose), playback::check_feet.in_set(GestureSystems::FootCheck)),
@@ -184,6 +198,11 @@ impl PersonaGestorPlugins {
     /// With a compute device.
     pub fn with_device(mut self, device: ComputeDevice) -> Self {
         self.core.device = device;
+        self
+    }
+    /// With a bake manifest (an asset path) whose clips play instead of generating their lines.
+    pub fn with_library(mut self, manifest: impl Into<String>) -> Self {
+        self.core.libraries.push(manifest.into());
         self
     }
 }

@@ -8,7 +8,8 @@ use std::time::Instant;
 use bevy::prelude::*;
 use bevy::tasks::{AsyncComputeTaskPool, Task, block_on, poll_once};
 
-use crate::engine::{ComputeDevice, EngineHandle, EngineSource, EngineStatus, EngineStatusChanged, GestureEngine, ModelSkeleton};
+use crate::checkpoint::GestureCheckpoint;
+use crate::engine::{ComputeDevice, EngineHandle, EngineSource, EngineStatus, EngineStatusChanged, GestureEngine, ModelEngine, ModelSkeleton};
 use crate::error::GestureError;
 use crate::workers::Workers;
 
@@ -28,20 +29,62 @@ pub(crate) struct EngineLoad {
     threads: Option<Arc<rayon::ThreadPool>>,
 }
 
-/// Starts loading the engine on `AsyncComputeTaskPool` (a custom engine is ready at once).
-pub(crate) fn start_engine_load(mut commands: Commands, config: Option<Res<EngineConfig>>) {
-    let Some(config) = config else { return };
-    let (source, device, threads) = (config.source.clone(), config.device, config.threads.clone());
-    commands.remove_resource::<EngineConfig>();
+/// A checkpoint asset the engine waits for before its load task starts.
+#[derive(Resource)]
+pub(crate) struct EngineAsset {
+    handle: Handle<GestureCheckpoint>,
+    device: ComputeDevice,
+    threads: Option<Arc<rayon::ThreadPool>>,
+    started: Instant,
+}
+
+/// Builds the engine on `AsyncComputeTaskPool` (inside the worker pool, so its maths lands
+/// there), catching a panic as an error.
+fn spawn_load(open: impl FnOnce() -> Result<Arc<dyn GestureEngine>, GestureError> + Send + 'static, threads: Option<Arc<rayon::ThreadPool>>, started: Instant) -> EngineLoad {
     let pool = threads.clone();
     let task = AsyncComputeTaskPool::get().spawn(async move {
-        let open = || std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| source.open(device))).unwrap_or_else(|p| Err(GestureError::Panicked(crate::error::panic_message(&*p))));
+        let open = || std::panic::catch_unwind(std::panic::AssertUnwindSafe(open)).unwrap_or_else(|p| Err(GestureError::Panicked(crate::error::panic_message(&*p))));
         match pool {
             Some(tp) => tp.install(open),
             None => open(),
         }
     });
-    commands.insert_resource(EngineLoad { task, started: Instant::now(), threads });
+    EngineLoad { task, started, threads }
+}
+
+/// Starts loading the engine on `AsyncComputeTaskPool` (a custom engine is ready at once; a
+/// checkpoint asset is asked of the `AssetServer` first).
+pub(crate) fn start_engine_load(mut commands: Commands, config: Option<Res<EngineConfig>>, server: Option<Res<AssetServer>>) {
+    let Some(config) = config else { return };
+    let (source, device, threads) = (config.source.clone(), config.device, config.threads.clone());
+    commands.remove_resource::<EngineConfig>();
+    if let (EngineSource::Asset(path), Some(server)) = (&source, &server) {
+        commands.insert_resource(EngineAsset { handle: server.load(path.clone()), device, threads, started: Instant::now() });
+        return;
+    }
+    commands.insert_resource(spawn_load(move || source.open(device), threads, Instant::now()));
+}
+
+/// Starts the load task once the checkpoint asset is in, or fails the engine if it cannot load.
+pub(crate) fn await_engine_asset(
+    mut commands: Commands,
+    wait: Option<Res<EngineAsset>>,
+    checkpoints: Option<Res<Assets<GestureCheckpoint>>>,
+    server: Option<Res<AssetServer>>,
+    mut status: ResMut<EngineStatus>,
+    mut changed: MessageWriter<EngineStatusChanged>,
+) {
+    let (Some(wait), Some(server)) = (wait, server) else { return };
+    if let Some(checkpoint) = checkpoints.as_ref().and_then(|c| c.get(&wait.handle)) {
+        let (checkpoint, device) = (checkpoint.clone(), wait.device);
+        commands.insert_resource(spawn_load(move || Ok(Arc::new(ModelEngine::from_checkpoint(&checkpoint, device.device())?) as Arc<dyn GestureEngine>), wait.threads.clone(), wait.started));
+        commands.remove_resource::<EngineAsset>();
+    } else if let bevy::asset::LoadState::Failed(e) = server.load_state(&wait.handle) {
+        commands.remove_resource::<EngineAsset>();
+        log::error!("gesture checkpoint asset failed to load: {e}; every generated line will fail");
+        *status = EngineStatus::Failed(e.to_string());
+        changed.write(EngineStatusChanged(status.clone()));
+    }
 }
 
 /// Polls the load task (never blocks); when it ends, installs the engine or records why not.

@@ -34,7 +34,7 @@ pub(crate) enum LineEvent {
 pub(crate) struct Mailbox(Mutex<VecDeque<LineEvent>>);
 
 impl Mailbox {
-    fn post(&self, e: LineEvent) {
+    pub(crate) fn post(&self, e: LineEvent) {
         if let Ok(mut q) = self.0.lock() {
             q.push_back(e);
         }

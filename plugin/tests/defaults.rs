@@ -155,3 +155,179 @@ fn lines_generated_as_one_batch_are_the_lines_generated_alone() {
     let worst = together[1].iter().zip(&alone[0]).flat_map(|(a, b)| a.rotations.iter().zip(&b.rotations).map(|(p, q)| p.angle_to(*q))).fold(0.0f64, f64::max);
     assert!(worst < 1e-4, "a batched line differs from its solo run by {worst} rad");
 }
+
+/// An asset folder with two lines, and a bake (BVH + manifest, as `persona-gestor bake`
+/// writes them) of the first only: a 40-frame clip raising the right arm.
+fn baked_assets(name: &str) -> (std::path::PathBuf, Skeleton) {
+    use persona_gestor_motion::bake::{BakeInfo, BakeManifest, BakedLine, LineFiles, SCHEMA_VERSION};
+    let dir = std::env::temp_dir().join(format!("pg-library-{name}-{}", std::process::id()));
+    std::fs::create_dir_all(dir.join("lines")).expect("tmp");
+    std::fs::create_dir_all(dir.join("bake")).expect("tmp");
+    write_wav(&dir.join("lines/hello.wav"), 22_050, 1, 2.0);
+    write_wav(&dir.join("lines/live.wav"), 22_050, 1, 1.0);
+    let skeleton = Skeleton::canonical_humanoid(false);
+    let poses: Vec<_> = (0..40)
+        .map(|t| {
+            let mut p = skeleton.rest_pose();
+            p.rotations[skeleton.index("RightArm").expect("arm")] = persona_gestor_motion::Quat::about(2, 0.5 + 0.01 * t as f64);
+            p
+        })
+        .collect();
+    std::fs::write(dir.join("bake/hello.bvh"), persona_gestor_motion::Bvh::from_poses(skeleton.clone(), &poses, 0.05).to_text()).expect("bvh");
+    let info = BakeInfo { checkpoint: "test".into(), checkpoint_hash: "0".into(), pipeline_hash: "0".into(), eta: 0.0, smoothing: None };
+    let line = BakedLine {
+        id: "lines/hello".into(),
+        source: "lines/hello.wav".into(),
+        speaker: None,
+        persona: None,
+        seed: 0,
+        steps: 20,
+        frames: 40,
+        fps: 20.0,
+        duration: 2.0,
+        key: "k".into(),
+        files: LineFiles { glb: "hello.glb".into(), bvh: "hello.bvh".into(), csv: None },
+    };
+    let manifest = BakeManifest { schema: SCHEMA_VERSION, bake: info, shard: None, expected: vec![line.id.clone()], lines: vec![line] };
+    std::fs::write(dir.join("bake/manifest.json"), manifest.to_json()).expect("manifest");
+    (dir, skeleton)
+}
+
+fn library_app(dir: &std::path::Path, engine: EngineSource) -> App {
+    let mut app = App::new();
+    app.add_plugins((MinimalPlugins, TransformPlugin, AssetPlugin { file_path: dir.to_string_lossy().into_owned(), ..default() }))
+        .insert_resource(TimeUpdateStrategy::ManualDuration(Duration::from_millis(50)))
+        .add_plugins(PersonaGestorPlugins::default().with_engine(engine).with_audio(AudioBackendChoice::Mock).with_library("bake/manifest.json"))
+        .init_resource::<Seen>()
+        .add_systems(Last, watch);
+    app
+}
+
+#[test]
+fn a_baked_line_plays_at_once_without_calling_the_engine() {
+    let (dir, skeleton) = baked_assets("counting");
+    let stub = StubEngine::default();
+    let calls = stub.calls.clone();
+    let mut app = library_app(&dir, EngineSource::Custom(Arc::new(stub)));
+    let (speaker, bones) = spawn_rig(&mut app, &skeleton);
+    // Asked on the first frame, while the library is still loading: the line waits for it.
+    let hello: Handle<DialogueClip> = app.world().resource::<AssetServer>().load("lines/hello.wav");
+    app.world_mut().commands().entity(speaker).say(hello);
+    assert!(update_until(&mut app, 500, |a| !a.world().resource::<Seen>().0.is_empty()));
+    assert_eq!(app.world().resource::<Seen>().0, ["ready 1"]);
+    assert_eq!(calls.load(std::sync::atomic::Ordering::Relaxed), 0, "a baked line does not call the engine");
+    let SpeakerState::Playing(p) = app.world().get::<SpeakerState>(speaker).expect("state") else { panic!("not playing") };
+    assert_eq!(p.frames(), (40, 40));
+    assert!(p.is_complete());
+    // Its audio plays like any line's, and the rig takes the baked pose (the arm raised by
+    // about 0.5-0.9 rad about z; the idle sway alone stays far below).
+    assert!(matches!(app.world().resource::<DialogueAudio>().events().first(), Some(AudioEvent::Played { sample_rate: 22_050, .. })));
+    let arm = bones[skeleton.index("RightArm").expect("arm")];
+    let mut lift = 0.0f32;
+    for _ in 0..20 {
+        app.update();
+        lift = lift.max(app.world().get::<Transform>(arm).expect("bone").rotation.angle_between(Quat::IDENTITY));
+    }
+    assert!(lift > 0.4 && lift < 1.0, "the arm turned {lift} rad");
+    // A line the bake does not have is generated live.
+    let live: Handle<DialogueClip> = app.world().resource::<AssetServer>().load("lines/live.wav");
+    app.world_mut().commands().entity(speaker).say(live);
+    assert!(update_until(&mut app, 500, |a| a.world().resource::<Seen>().0.iter().any(|e| e == "ready 2")));
+    assert_eq!(calls.load(std::sync::atomic::Ordering::Relaxed), 1);
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn baked_lines_play_when_the_engine_cannot_load_and_live_lines_fail() {
+    let (dir, skeleton) = baked_assets("no-engine");
+    let missing = EngineSource::Checkpoint { weights: dir.join("no-such-model.safetensors"), wavlm: None };
+    let mut app = library_app(&dir, missing);
+    let (speaker, _) = spawn_rig(&mut app, &skeleton);
+    let server = app.world().resource::<AssetServer>().clone();
+    app.world_mut().commands().entity(speaker).say(server.load::<DialogueClip>("lines/hello.wav"));
+    assert!(update_until(&mut app, 500, |a| !a.world().resource::<Seen>().0.is_empty()));
+    assert_eq!(app.world().resource::<Seen>().0, ["ready 1"]);
+    assert!(matches!(app.world().resource::<EngineStatus>(), EngineStatus::Failed(_)));
+    app.world_mut().commands().entity(speaker).say(server.load::<DialogueClip>("lines/live.wav"));
+    assert!(update_until(&mut app, 500, |a| a.world().resource::<Seen>().0.iter().any(|e| e.starts_with("failed"))));
+    let seen = &app.world().resource::<Seen>().0;
+    assert!(seen.iter().any(|e| e.starts_with("failed 2") && e.contains("engine")), "{seen:?}");
+    assert!(!seen.iter().any(|e| e == "ready 2"), "{seen:?}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn a_checkpoint_asset_loads_through_the_asset_server_and_generates() {
+    let dir = std::env::temp_dir().join(format!("pg-ckpt-asset-{}", std::process::id()));
+    std::fs::create_dir_all(dir.join("models")).expect("tmp");
+    for ext in ["safetensors", "json", "pipeline.json"] {
+        std::fs::copy(repo().join(format!("assets/demo/persona_gestor_demo.{ext}")), dir.join(format!("models/demo.{ext}"))).expect("copy checkpoint");
+    }
+    std::fs::copy(repo().join("assets/demo/persona_gestor_demo.json"), dir.join("models/broken.json")).expect("config");
+    std::fs::copy(repo().join("assets/demo/persona_gestor_demo.pipeline.json"), dir.join("models/broken.pipeline.json")).expect("pipeline");
+    std::fs::write(dir.join("models/broken.safetensors"), b"\x08\x00\x00\x00\x00\x00\x00\x00{\"a\":1}").expect("broken weights");
+    let skeleton = Skeleton::canonical_humanoid(true);
+    let app_with = |path: &str| {
+        let mut app = App::new();
+        app.add_plugins((MinimalPlugins, TransformPlugin, AssetPlugin { file_path: dir.to_string_lossy().into_owned(), ..default() }))
+            .insert_resource(TimeUpdateStrategy::ManualDuration(Duration::from_millis(50)))
+            .add_plugins(PersonaGestorPlugins::default().with_engine(EngineSource::Asset(path.into())).with_audio(AudioBackendChoice::Mock))
+            .init_resource::<Seen>()
+            .add_systems(Last, watch);
+        app
+    };
+    let clip = || DialogueClip::from_wav_bytes(&std::fs::read(repo().join("assets/lines/greeting.wav")).expect("line")).expect("decodes");
+
+    let mut app = app_with("models/demo.safetensors");
+    let (speaker, _) = spawn_rig(&mut app, &skeleton);
+    app.world_mut().write_message(DialogueRequest::new(speaker, DialogueLine::Ready(Arc::new(clip()))));
+    assert!(update_until(&mut app, 3000, |a| !a.world().resource::<Seen>().0.is_empty()), "no line became ready");
+    assert_eq!(app.world().resource::<Seen>().0, ["ready 1"]);
+    assert_eq!(*app.world().resource::<EngineStatus>(), EngineStatus::Ready);
+
+    // Broken weights and a missing file fail the engine with a reason, and the line with it.
+    for (path, why) in [("models/broken.safetensors", "broken"), ("models/none.safetensors", "none")] {
+        let mut app = app_with(path);
+        let (speaker, _) = spawn_rig(&mut app, &skeleton);
+        app.world_mut().write_message(DialogueRequest::new(speaker, DialogueLine::Ready(Arc::new(clip()))));
+        assert!(update_until(&mut app, 1000, |a| !a.world().resource::<Seen>().0.is_empty()), "{path}: the line never ended");
+        let EngineStatus::Failed(reason) = app.world().resource::<EngineStatus>().clone() else { panic!("{path}: the engine did not fail") };
+        assert!(reason.contains(why), "{path}: {reason}");
+        let seen = &app.world().resource::<Seen>().0;
+        assert!(seen.len() == 1 && seen[0].starts_with("failed 1"), "{seen:?}");
+    }
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn a_reloaded_wav_is_what_the_next_request_says() {
+    let dir = std::env::temp_dir().join(format!("pg-reload-{}", std::process::id()));
+    std::fs::create_dir_all(dir.join("lines")).expect("tmp");
+    write_wav(&dir.join("lines/line.wav"), 22_050, 1, 1.0);
+    write_wav(&dir.join("longer.wav"), 44_100, 2, 3.0);
+    let stub = StubEngine::default();
+    let mut app = App::new();
+    app.add_plugins((MinimalPlugins, TransformPlugin, AssetPlugin { file_path: dir.to_string_lossy().into_owned(), ..default() }))
+        .insert_resource(TimeUpdateStrategy::ManualDuration(Duration::from_millis(50)))
+        .add_plugins(PersonaGestorPlugins::default().with_engine(EngineSource::Custom(Arc::new(stub))).with_audio(AudioBackendChoice::Mock))
+        .init_resource::<Seen>()
+        .add_systems(Last, watch);
+    let (speaker, _) = spawn_rig(&mut app, &Skeleton::canonical_humanoid(false));
+    let handle: Handle<DialogueClip> = app.world().resource::<AssetServer>().load("lines/line.wav");
+    app.world_mut().commands().entity(speaker).say(handle.clone());
+    assert!(update_until(&mut app, 500, |a| !a.world().resource::<Seen>().0.is_empty()));
+    let frames = |app: &App| match app.world().get::<SpeakerState>(speaker) {
+        Some(SpeakerState::Playing(p)) => p.frames().1,
+        _ => 0,
+    };
+    assert!(update_until(&mut app, 100, |a| frames(a) == 20), "1 s at 20 fps: {}", frames(&app));
+    // What a hot reload does: the asset behind the handle is replaced.
+    let longer = DialogueClip::from_wav_bytes(&std::fs::read(dir.join("longer.wav")).expect("wav")).expect("decodes");
+    app.world_mut().resource_mut::<Assets<DialogueClip>>().insert(&handle, longer).expect("replace");
+    app.world_mut().commands().entity(speaker).say(handle);
+    assert!(update_until(&mut app, 500, |a| a.world().resource::<Seen>().0.iter().any(|e| e == "ready 2")));
+    assert!(update_until(&mut app, 100, |a| frames(a) == 60), "the new 3 s audio: {} frames", frames(&app));
+    let played: Vec<u32> = app.world().resource::<DialogueAudio>().events().iter().filter_map(|e| if let AudioEvent::Played { sample_rate, .. } = e { Some(*sample_rate) } else { None }).collect();
+    assert_eq!(played, [22_050, 44_100], "the second line plays the new file");
+    std::fs::remove_dir_all(&dir).ok();
+}

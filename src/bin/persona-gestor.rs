@@ -72,6 +72,52 @@ enum Command {
         #[arg(long)]
         stream: bool,
     },
+    /// Bake a folder of WAVs (or a CSV / JSON list of lines) into animation clips (.glb, .bvh,
+    /// optionally .csv) with one manifest.json; cached, and split across machines with --shard.
+    Bake {
+        /// A folder (every .wav below it) or a .csv / .json list of lines (path, speaker, seed,
+        /// steps, persona). Not needed with --merge.
+        input: Option<PathBuf>,
+        /// Output folder.
+        #[arg(long)]
+        out: PathBuf,
+        /// Network weights (with `<name>.pipeline.json` beside them). Default: the bundled demo
+        /// checkpoint.
+        #[arg(long)]
+        checkpoint: Option<PathBuf>,
+        /// HF WavLM folder, for models that use WavLM.
+        #[arg(long)]
+        wavlm: Option<PathBuf>,
+        /// Record sources relative to this folder (the game's asset folder); default: the input.
+        #[arg(long)]
+        asset_root: Option<PathBuf>,
+        /// DDIM steps of lines that name none.
+        #[arg(long, default_value_t = 20)]
+        steps: usize,
+        /// DDIM eta.
+        #[arg(long, default_value_t = 0.0)]
+        eta: f64,
+        /// Mixed into every line's seed.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Also write the normalised features as CSV.
+        #[arg(long)]
+        csv: bool,
+        /// Bake only shard INDEX of COUNT (default: from JOB_COMPLETION_INDEX +
+        /// PERSONA_GESTOR_SHARDS, or SLURM_ARRAY_TASK_ID + SLURM_ARRAY_TASK_COUNT, else all).
+        #[arg(long)]
+        shard: Option<String>,
+        /// Lines generated together in one batch.
+        #[arg(long, default_value_t = 4)]
+        batch: usize,
+        /// Batches generated at once, one thread each (default: one per core).
+        #[arg(long)]
+        jobs: Option<usize>,
+        /// Join the shard manifests in --out into manifest.json and report missing or
+        /// duplicate lines.
+        #[arg(long)]
+        merge: bool,
+    },
     /// Generate the synthetic persona corpus (espeak-ng speech + procedural gestures, BEAT layout).
     Corpus {
         /// Output folder.
@@ -260,6 +306,40 @@ fn run(cli: Cli) -> Result<(), ModelError> {
                 Some(p) if p.extension().is_some_and(|e| e.eq_ignore_ascii_case("bvh")) => write_bvh(&clip, pipeline.as_deref(), &p),
                 other => write_csv(&clip, other.as_deref()),
             }
+        }
+        Command::Bake { input, out, checkpoint, wavlm, asset_root, steps, eta, seed, csv, shard, batch, jobs, merge } => {
+            if merge {
+                let report = persona_gestor::bake::merge(&out).map_err(|e| ModelError::InvalidInput(e.to_string()))?;
+                log::info!("merged {} shard manifests: {} lines into {}", report.shards, report.lines, out.join("manifest.json").display());
+                if !report.missing.is_empty() || !report.duplicates.is_empty() {
+                    return Err(ModelError::InvalidInput(format!("{} missing lines {:?}, {} duplicated {:?}", report.missing.len(), report.missing, report.duplicates.len(), report.duplicates)));
+                }
+                return Ok(());
+            }
+            let input = input.ok_or_else(|| ModelError::InvalidInput("bake needs an input folder or list (or --merge)".into()))?;
+            let shard = match shard {
+                Some(s) => persona_gestor::bake::shard::Shard::parse(&s),
+                None => persona_gestor::bake::shard::Shard::from_env(|k| std::env::var(k).ok()).map(|s| s.unwrap_or(persona_gestor::bake::shard::Shard::WHOLE)),
+            }
+            .map_err(ModelError::InvalidInput)?;
+            let checkpoint = checkpoint.unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join(DEMO_CHECKPOINT));
+            let opts = persona_gestor::bake::BakeOptions { input, out, checkpoint, wavlm, asset_root, steps, eta, seed, csv, shard, batch, jobs, progress: true };
+            let summary = persona_gestor::bake::run(&opts).map_err(|e| ModelError::InvalidInput(e.to_string()))?;
+            let rate = if summary.seconds > 0.0 { 60.0 * summary.done as f64 / summary.seconds } else { 0.0 };
+            log::info!(
+                "{} done, {} cached, {} failed{} ({:.1} lines/min, {:.1} s of motion per s); manifest {}",
+                summary.done,
+                summary.cached,
+                summary.failed.len(),
+                if shard.count > 1 { format!(", {} in other shards", summary.elsewhere) } else { String::new() },
+                rate,
+                summary.motion_seconds / summary.seconds.max(1e-9),
+                summary.manifest.display()
+            );
+            for (id, why) in &summary.failed {
+                log::error!("{id}: {why}");
+            }
+            if summary.failed.is_empty() { Ok(()) } else { Err(ModelError::InvalidInput(format!("{} lines failed", summary.failed.len()))) }
         }
         Command::Corpus { out, sentences, limit, seed } => {
             let mut lines: Vec<String> = match sentences {

@@ -1,0 +1,34 @@
+# Bake a dialogue script on Kubernetes: an Indexed Job runs one pod per shard; every pod bakes
+# its own balanced share of the lines into the shared volume and writes its shard manifest.
+# When the Job is complete, join the shards:
+#   kubectl run bake-merge --rm -it --image=$IMAGE -- persona-gestor bake --merge --out /bake/out
+# The image holds the persona-gestor binary (cargo build --release) and the checkpoint; the
+# volume holds the input lines and receives the output. Not run by CI.
+apiVersion: batch/v1
+kind: Job
+metadata:
+  name: persona-gestor-bake
+spec:
+  completionMode: Indexed
+  completions: 8          # shards
+  parallelism: 8
+  backoffLimit: 2
+  template:
+    spec:
+      restartPolicy: Never
+      containers:
+        - name: bake
+          image: registry.example.com/persona-gestor:latest
+          command: ["persona-gestor", "bake", "/bake/lines", "--out", "/bake/out",
+                    "--checkpoint", "/models/persona_gestor_demo.safetensors", "--asset-root", "/bake"]
+          env:
+            # JOB_COMPLETION_INDEX is set by Kubernetes; the shard count is the Job's completions.
+            - name: PERSONA_GESTOR_SHARDS
+              value: "8"
+          resources:
+            requests: { cpu: "2", memory: "2Gi" }
+          volumeMounts:
+            - { name: bake, mountPath: /bake }
+      volumes:
+        - name: bake
+          persistentVolumeClaim: { claimName: dialogue-bake }
