@@ -5,6 +5,12 @@ use persona_gestor_motion::rotation::Quat;
 use persona_gestor_motion::{MotionClip, Skeleton};
 use serde_json::{Value, json};
 
+/// The name of the node above a skeleton's root joint, in the mannequin and in every baked
+/// clip: Bevy names an animation's targets by the node names from the scene root down, so a
+/// baked clip drives the mannequin (or any rig under a node of this name with the model's
+/// joint names) through a plain `AnimationPlayer`.
+pub const ARMATURE: &str = "Armature";
+
 /// glTF buffer-view targets.
 pub const ARRAY_BUFFER: u32 = 34962;
 /// Index buffers.
@@ -128,7 +134,7 @@ pub fn clip_glb(clip: &MotionClip, name: &str) -> Vec<u8> {
     channels.push(json!({"sampler": samplers.len(), "target": {"node": 1, "path": "translation"}}));
     samplers.push(json!({"input": input, "output": out, "interpolation": "LINEAR"}));
     let ibm = buf.accessor(&inverse_binds(s), None, 5126, s.len(), "MAT4", json!({}));
-    let mut nodes = vec![json!({"name": "Armature", "children": [1]})];
+    let mut nodes = vec![json!({"name": ARMATURE, "children": [1]})];
     nodes.extend(joint_nodes(s, 1));
     let doc = json!({
         "asset": {"version": "2.0", "generator": "persona-gestor bake"},

@@ -172,7 +172,7 @@ pub fn mannequin_glb(fingers: bool) -> Vec<u8> {
     let idx = buf.accessor(&m.idx.iter().flat_map(|i| i.to_le_bytes()).collect::<Vec<u8>>(), Some(ELEMENT_ARRAY_BUFFER), 5125, m.idx.len(), "SCALAR", json!({}));
     let ibm = buf.accessor(&inverse_binds(&s), None, 5126, s.len(), "MAT4", json!({}));
     // Node 0: the character root; node 1: the skinned mesh; nodes 2.. : joints.
-    let mut nodes = vec![json!({"name": "Mannequin", "children": [1, 2]}), json!({"name": "MannequinMesh", "mesh": 0, "skin": 0})];
+    let mut nodes = vec![json!({"name": crate::gltf::ARMATURE, "children": [1, 2]}), json!({"name": "MannequinMesh", "mesh": 0, "skin": 0})];
     nodes.extend(joint_nodes(&s, 2));
     let doc = json!({
         "asset": {"version": "2.0", "generator": "persona-gestor mannequin"},
