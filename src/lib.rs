@@ -5,6 +5,7 @@ pub use persona_gestor_motion as motion;
 
 pub mod bake;
 pub mod gltf;
+pub mod inspect;
 pub mod mannequin;
 pub mod corpus;
 pub mod eval;

@@ -11,6 +11,48 @@ use crate::error::{ModelError, Result};
 /// Sample rate every extractor works at.
 pub const MODEL_SAMPLE_RATE: u32 = 16_000;
 
+/// What audio input is accepted: checked on every decode before (or while) samples are read,
+/// so a hostile header cannot make a reader allocate or run for long.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AudioLimits {
+    /// Longest accepted audio, seconds (default 10 min).
+    pub max_seconds: f64,
+    /// Lowest accepted sample rate, Hz (default 4 kHz).
+    pub min_rate: u32,
+    /// Highest accepted sample rate, Hz (default 384 kHz).
+    pub max_rate: u32,
+    /// Most accepted channels (default 32).
+    pub max_channels: usize,
+}
+
+impl Default for AudioLimits {
+    fn default() -> Self {
+        Self { max_seconds: 600.0, min_rate: 4_000, max_rate: 384_000, max_channels: 32 }
+    }
+}
+
+impl AudioLimits {
+    /// Errors unless `channels` and `sample_rate` are in range.
+    pub fn check_format(&self, channels: usize, sample_rate: u32) -> Result<()> {
+        if channels == 0 || channels > self.max_channels {
+            return Err(ModelError::ChannelCount { channels, max: self.max_channels });
+        }
+        if !(self.min_rate..=self.max_rate).contains(&sample_rate) {
+            return Err(ModelError::SampleRateOutOfRange { rate: sample_rate, min: self.min_rate, max: self.max_rate });
+        }
+        Ok(())
+    }
+
+    /// Errors if `frames` at `sample_rate` last longer than the cap.
+    pub fn check_length(&self, frames: usize, sample_rate: u32) -> Result<()> {
+        let seconds = frames as f64 / f64::from(sample_rate.max(1));
+        if seconds > self.max_seconds {
+            return Err(ModelError::AudioTooLong { got_seconds: seconds, max_seconds: self.max_seconds });
+        }
+        Ok(())
+    }
+}
+
 /// Mono speech at [`MODEL_SAMPLE_RATE`], checked finite.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Waveform {
@@ -24,13 +66,11 @@ impl Waveform {
         Ok(Self { samples })
     }
 
-    /// Downmixes and resamples interleaved samples of any rate and channel count.
+    /// Downmixes and resamples interleaved samples of any rate (within
+    /// [`AudioLimits::default`]'s range) and channel count. The length is the caller's to cap
+    /// ([`AudioLimits::check_length`]): decoding caps it, raw samples come from the game.
     pub fn from_interleaved(interleaved: &[f32], channels: usize, sample_rate: u32) -> Result<Self> {
-        if channels == 0 || sample_rate == 0 {
-            return Err(ModelError::UnsupportedAudio(format!(
-                "{channels} channels at {sample_rate} Hz"
-            )));
-        }
+        AudioLimits { max_channels: usize::MAX, ..AudioLimits::default() }.check_format(channels, sample_rate)?;
         let mono = downmix(interleaved, channels);
         check_samples(&mono)?;
         let samples = resample(&mono, sample_rate, MODEL_SAMPLE_RATE)?;
@@ -98,25 +138,67 @@ impl Pcm {
     }
 }
 
-/// Decodes WAV bytes without downmixing or resampling (what a player plays).
+/// Decodes WAV bytes without downmixing or resampling (what a player plays), within
+/// [`AudioLimits::default`].
 pub fn decode_wav_pcm<R: Read + Seek>(reader: R) -> Result<Pcm> {
+    decode_wav_pcm_limited(reader, &AudioLimits::default())
+}
+
+/// Data-chunk lengths at or above this are a streaming writer's placeholder (it could not seek
+/// back to write the real one): the samples run to the end of the file.
+const STREAMING_DATA_LEN: u64 = 0xFFFF_0000;
+
+/// [`decode_wav_pcm`] within `limits`. The format is checked from the header before any
+/// sample is read and the length while they are read, so neither a huge declared length nor a
+/// huge file allocates past the cap. A streaming header's placeholder length is read to the
+/// end of the file; any other shortfall is a truncated file.
+pub fn decode_wav_pcm_limited<R: Read + Seek>(reader: R, limits: &AudioLimits) -> Result<Pcm> {
     let mut wav = hound::WavReader::new(reader).map_err(map_hound)?;
     let spec = wav.spec();
-    let interleaved: Vec<f32> = match (spec.sample_format, spec.bits_per_sample) {
-        (hound::SampleFormat::Float, 32) => wav.samples::<f32>().collect::<Result<_, _>>(),
+    let channels = usize::from(spec.channels);
+    limits.check_format(channels, spec.sample_rate)?;
+    let streaming = u64::from(wav.len()) * u64::from(spec.bits_per_sample.div_ceil(8)) >= STREAMING_DATA_LEN;
+    let cap = (limits.max_seconds * f64::from(spec.sample_rate)).ceil() as usize * channels;
+    let mut interleaved: Vec<f32> = Vec::with_capacity((wav.len() as usize).min(cap).min(1 << 24));
+    let mut push = |v: std::result::Result<f32, hound::Error>| -> Result<bool> {
+        match v {
+            Ok(v) => {
+                if interleaved.len() >= cap {
+                    return Err(ModelError::AudioTooLong { got_seconds: (interleaved.len() / channels) as f64 / f64::from(spec.sample_rate), max_seconds: limits.max_seconds });
+                }
+                interleaved.push(v);
+                Ok(true)
+            }
+            // The placeholder length overstates the data: the file's end is the data's end.
+            Err(_) if streaming => Ok(false),
+            Err(e) => Err(map_hound(e)),
+        }
+    };
+    match (spec.sample_format, spec.bits_per_sample) {
+        (hound::SampleFormat::Float, 32) => {
+            for v in wav.samples::<f32>() {
+                if !push(v)? {
+                    break;
+                }
+            }
+        }
         (hound::SampleFormat::Int, bits @ 1..=32) => {
             let scale = 1.0 / (1u64 << (bits - 1)) as f32;
-            wav.samples::<i32>().map(|s| s.map(|v| v as f32 * scale)).collect::<Result<_, _>>()
+            for v in wav.samples::<i32>() {
+                if !push(v.map(|v| v as f32 * scale))? {
+                    break;
+                }
+            }
         }
         (format, bits) => {
             return Err(ModelError::UnsupportedAudio(format!("{format:?} samples of {bits} bits")));
         }
     }
-    .map_err(map_hound)?;
+    interleaved.truncate(interleaved.len() / channels * channels);
     if interleaved.is_empty() {
         return Err(ModelError::EmptyAudio);
     }
-    Ok(Pcm { interleaved, channels: usize::from(spec.channels), sample_rate: spec.sample_rate })
+    Ok(Pcm { interleaved, channels, sample_rate: spec.sample_rate })
 }
 
 fn map_hound(e: hound::Error) -> ModelError {
@@ -232,5 +314,51 @@ mod tests {
         assert!(matches!(short.require_at_least(0.1), Err(ModelError::AudioTooShort { .. })));
         // Silence is valid input.
         assert!(Waveform::from_samples_16k(vec![0.0; 16_000]).unwrap().require_at_least(0.1).is_ok());
+    }
+
+    /// Offset of the data chunk's length field in a hound-written WAV.
+    fn data_len_at(bytes: &[u8]) -> usize {
+        bytes.windows(4).position(|w| w == b"data").expect("data chunk") + 4
+    }
+
+    #[test]
+    fn limits_name_the_cap_and_the_value() {
+        let spec = |rate| hound::WavSpec { channels: 1, sample_rate: rate, bits_per_sample: 16, sample_format: hound::SampleFormat::Int };
+        // 16 samples declared at 1 Hz are not 16 s of speech.
+        let one_hz = wav_bytes(spec(1), |w| (0..16).for_each(|_| w.write_sample(100i16).unwrap()));
+        assert!(matches!(decode_wav(std::io::Cursor::new(one_hz)), Err(ModelError::SampleRateOutOfRange { rate: 1, min: 4_000, max: 384_000 })));
+        let fast = wav_bytes(spec(768_000), |w| (0..16).for_each(|_| w.write_sample(100i16).unwrap()));
+        assert!(matches!(decode_wav(std::io::Cursor::new(fast)), Err(ModelError::SampleRateOutOfRange { rate: 768_000, .. })));
+        let second = wav_bytes(spec(16_000), |w| (0..16_000).for_each(|_| w.write_sample(100i16).unwrap()));
+        let tight = AudioLimits { max_seconds: 0.5, ..AudioLimits::default() };
+        match decode_wav_pcm_limited(std::io::Cursor::new(second.clone()), &tight) {
+            Err(ModelError::AudioTooLong { got_seconds, max_seconds }) => assert!((got_seconds - 0.5).abs() < 1e-3 && max_seconds == 0.5, "{got_seconds} {max_seconds}"),
+            other => panic!("{other:?}"),
+        }
+        assert_eq!(decode_wav_pcm(std::io::Cursor::new(second)).expect("within the default cap").interleaved.len(), 16_000);
+        let stereo = hound::WavSpec { channels: 2, ..spec(16_000) };
+        let two = wav_bytes(stereo, |w| (0..20).for_each(|_| w.write_sample(1i16).unwrap()));
+        assert!(matches!(decode_wav_pcm_limited(std::io::Cursor::new(two), &AudioLimits { max_channels: 1, ..AudioLimits::default() }), Err(ModelError::ChannelCount { channels: 2, max: 1 })));
+        assert!(matches!(Waveform::from_interleaved(&[0.0; 4], 0, 16_000), Err(ModelError::ChannelCount { channels: 0, .. })));
+    }
+
+    #[test]
+    fn a_streaming_header_is_read_to_the_end_and_a_short_file_is_truncated() {
+        let spec = hound::WavSpec { channels: 2, sample_rate: 22_050, bits_per_sample: 16, sample_format: hound::SampleFormat::Int };
+        let good = wav_bytes(spec, |w| (0..2 * 300).for_each(|i| w.write_sample((i * 7) as i16).unwrap()));
+        let expected = decode_wav_pcm(std::io::Cursor::new(good.clone())).expect("good");
+        // A writer that could not seek back leaves placeholder lengths in the RIFF and data headers.
+        let mut streamed = good.clone();
+        streamed[4..8].copy_from_slice(&0xFFFF_FFFFu32.to_le_bytes());
+        let at = data_len_at(&streamed);
+        streamed[at..at + 4].copy_from_slice(&0xFFFF_FFF0u32.to_le_bytes());
+        assert_eq!(decode_wav_pcm(std::io::Cursor::new(streamed.clone())).expect("streaming header"), expected);
+        // ... also when the stream stopped mid-frame: the whole frames are kept.
+        streamed.truncate(streamed.len() - 3);
+        assert_eq!(decode_wav_pcm(std::io::Cursor::new(streamed)).expect("cut stream").interleaved.len(), 2 * 299);
+        // A real length that the data falls short of is a truncated file.
+        let mut cut = good;
+        cut.truncate(cut.len() - 100);
+        assert!(matches!(decode_wav_pcm(std::io::Cursor::new(cut)), Err(ModelError::CorruptAudio(_))));
     }
 }

@@ -25,6 +25,32 @@ pub enum ModelError {
         /// Its value.
         value: f32,
     },
+    /// The audio is longer than the cap ([`AudioLimits::max_seconds`](crate::audio::AudioLimits)).
+    #[error("audio is over {max_seconds:.0} s long (at least {got_seconds:.1} s); the cap is AudioLimits::max_seconds")]
+    AudioTooLong {
+        /// How much was found before reading stopped (at least this long).
+        got_seconds: f64,
+        /// The cap.
+        max_seconds: f64,
+    },
+    /// The sample rate is outside the range speech is recorded at.
+    #[error("sample rate {rate} Hz is outside {min}..={max} Hz")]
+    SampleRateOutOfRange {
+        /// The file's rate.
+        rate: u32,
+        /// Lowest accepted.
+        min: u32,
+        /// Highest accepted.
+        max: u32,
+    },
+    /// No channels, or more than the cap.
+    #[error("{channels} channels (1..={max} accepted)")]
+    ChannelCount {
+        /// The file's channel count.
+        channels: usize,
+        /// Most accepted.
+        max: usize,
+    },
     /// The WAV format is valid but not one we decode.
     #[error("unsupported audio format: {0}")]
     UnsupportedAudio(String),

@@ -6,8 +6,26 @@ use std::path::Path;
 use crate::rotation::{EulerOrder, Quat, euler_to_quat, quat_to_euler};
 use crate::skeleton::{Channel, Joint, Pose, Skeleton};
 
+/// What a BVH reader accepts: checked before anything is allocated for it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct BvhLimits {
+    /// Most frames (default 1 000 000: over 2 h at 120 fps).
+    pub max_frames: usize,
+    /// Most joints (default 1024).
+    pub max_joints: usize,
+    /// Deepest nesting of joints (default 256).
+    pub max_depth: usize,
+}
+
+impl Default for BvhLimits {
+    fn default() -> Self {
+        Self { max_frames: 1_000_000, max_joints: 1024, max_depth: 256 }
+    }
+}
+
 /// What went wrong while reading a BVH file.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[non_exhaustive]
 pub enum BvhError {
     /// A parse error at a 1-based line.
     #[error("line {line}: {kind}")]
@@ -29,7 +47,18 @@ pub enum BvhError {
 
 /// The kind of a [`BvhError::Parse`].
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[non_exhaustive]
 pub enum BvhErrorKind {
+    /// The file is over one of [`BvhLimits`].
+    #[error("{what}: {found} is over the limit of {limit} (BvhLimits)")]
+    Limit {
+        /// Which limit: "frames", "joints" or "nesting depth".
+        what: &'static str,
+        /// The limit.
+        limit: usize,
+        /// What the file has (or declares).
+        found: usize,
+    },
     /// The file ended early.
     #[error("unexpected end of file, expected {0}")]
     UnexpectedEof(&'static str),
@@ -151,19 +180,26 @@ impl Bvh {
         Self::parse(&text)
     }
 
-    /// Parses BVH text.
+    /// Parses BVH text within [`BvhLimits::default`].
     pub fn parse(text: &str) -> Result<Self, BvhError> {
+        Self::parse_limited(text, &BvhLimits::default())
+    }
+
+    /// Parses BVH text within `limits`.
+    pub fn parse_limited(text: &str, limits: &BvhLimits) -> Result<Self, BvhError> {
         let mut lx = Lexer::new(text);
         lx.expect("HIERARCHY")?;
-        let mut joints: Vec<Joint> = Vec::new();
         lx.expect("ROOT")?;
         let name = lx.next("root name")?.to_owned();
-        parse_joint(&mut lx, &mut joints, name, None)?;
+        let joints = parse_hierarchy(&mut lx, name, limits)?;
         lx.expect("MOTION")?;
         lx.expect("Frames:")?;
         let declared = lx.number("frame count")?;
         if declared < 0.0 || declared.fract() != 0.0 {
             return Err(lx.err(BvhErrorKind::Structure(format!("bad frame count {declared}"))));
+        }
+        if declared > limits.max_frames as f64 {
+            return Err(lx.err(BvhErrorKind::Limit { what: "frames", limit: limits.max_frames, found: declared.min(usize::MAX as f64) as usize }));
         }
         lx.expect("Frame")?;
         lx.expect("Time:")?;
@@ -180,7 +216,7 @@ impl Bvh {
             }
         }
         let expected: usize = joints.iter().map(|j| j.channels.len()).sum();
-        let mut frames = Vec::with_capacity(declared as usize);
+        let mut frames = Vec::with_capacity((declared as usize).min(lx.lines.len().saturating_sub(lx.pos)));
         let mut decimals = 0;
         while let Some((line, toks)) = lx.rest_of_line() {
             if frames.len() == declared as usize {
@@ -296,11 +332,25 @@ impl Bvh {
     }
 }
 
-fn parse_joint(lx: &mut Lexer<'_>, joints: &mut Vec<Joint>, name: String, parent: Option<usize>) -> Result<(), BvhError> {
-    lx.expect("{")?;
-    let index = joints.len();
-    joints.push(Joint { name, parent, offset: [0.0; 3], channels: Vec::new(), end_site: None });
-    loop {
+/// The hierarchy from just after `ROOT <name>` to its closing brace, without recursion: the
+/// open joints are a stack, so nesting depth costs heap within `limits`, never stack.
+fn parse_hierarchy(lx: &mut Lexer<'_>, root: String, limits: &BvhLimits) -> Result<Vec<Joint>, BvhError> {
+    let mut joints: Vec<Joint> = Vec::new();
+    let mut open: Vec<usize> = Vec::new();
+    let start = |lx: &mut Lexer<'_>, joints: &mut Vec<Joint>, open: &mut Vec<usize>, name: String| -> Result<(), BvhError> {
+        if joints.len() >= limits.max_joints {
+            return Err(lx.err(BvhErrorKind::Limit { what: "joints", limit: limits.max_joints, found: joints.len() + 1 }));
+        }
+        if open.len() >= limits.max_depth {
+            return Err(lx.err(BvhErrorKind::Limit { what: "nesting depth", limit: limits.max_depth, found: open.len() + 1 }));
+        }
+        lx.expect("{")?;
+        joints.push(Joint { name, parent: open.last().copied(), offset: [0.0; 3], channels: Vec::new(), end_site: None });
+        open.push(joints.len() - 1);
+        Ok(())
+    };
+    start(lx, &mut joints, &mut open, root)?;
+    while let Some(&index) = open.last() {
         let t = lx.next("`}`")?;
         match t.to_ascii_uppercase().as_str() {
             "OFFSET" => {
@@ -320,7 +370,7 @@ fn parse_joint(lx: &mut Lexer<'_>, joints: &mut Vec<Joint>, name: String, parent
             }
             "JOINT" => {
                 let name = lx.next("joint name")?.to_owned();
-                parse_joint(lx, joints, name, Some(index))?;
+                start(lx, &mut joints, &mut open, name)?;
             }
             "END" => {
                 lx.expect("Site")?;
@@ -329,10 +379,13 @@ fn parse_joint(lx: &mut Lexer<'_>, joints: &mut Vec<Joint>, name: String, parent
                 joints[index].end_site = Some([lx.number("end x")?, lx.number("end y")?, lx.number("end z")?]);
                 lx.expect("}")?;
             }
-            "}" => return Ok(()),
+            "}" => {
+                open.pop();
+            }
             _ => return Err(lx.err(BvhErrorKind::UnknownKeyword(t.to_owned()))),
         }
     }
+    Ok(joints)
 }
 
 fn write_joint(out: &mut String, s: &Skeleton, children: &[Vec<usize>], i: usize, depth: usize) {

@@ -2,6 +2,7 @@
 
 mod common;
 
+use persona_gestor_motion::bvh::BvhLimits;
 use persona_gestor_motion::{Bvh, BvhError, BvhErrorKind, Skeleton};
 
 fn real_files() -> Vec<std::path::PathBuf> {
@@ -67,7 +68,7 @@ fn canonical_skeleton_writes_valid_bvh() {
 fn line_of(e: &BvhError) -> usize {
     match e {
         BvhError::Parse { line, .. } => *line,
-        BvhError::Io { .. } => 0,
+        _ => 0,
     }
 }
 
@@ -120,4 +121,32 @@ fn skeletons_in_any_joint_order_write_consistent_files() {
             assert!((w0.positions[i][a] - w1.positions[k][a]).abs() < 1e-6, "{}", j.name);
         }
     }
+}
+
+/// A chain of `depth` joints, each inside the last, with one frame.
+fn chain(depth: usize) -> String {
+    let mut t = String::from("HIERARCHY\nROOT J0\n{\nOFFSET 0 0 0\nCHANNELS 3 Zrotation Xrotation Yrotation\n");
+    for i in 1..depth {
+        t.push_str(&format!("JOINT J{i}\n{{\nOFFSET 0 1 0\nCHANNELS 0\n"));
+    }
+    t.push_str(&"}\n".repeat(depth));
+    t.push_str("MOTION\nFrames: 1\nFrame Time: 0.05\n0 0 0\n");
+    t
+}
+
+#[test]
+fn limits_refuse_huge_and_deep_files_before_allocating() {
+    let limit = |text: &str, limits: &BvhLimits| match Bvh::parse_limited(text, limits) {
+        Err(BvhError::Parse { kind: BvhErrorKind::Limit { what, limit, found }, .. }) => (what, limit, found),
+        other => panic!("expected a limit error, got {other:?}"),
+    };
+    // A header declaring 10^15 frames is refused, not allocated.
+    assert_eq!(limit(&GOOD.replace("Frames: 2", "Frames: 1000000000000000"), &BvhLimits::default()), ("frames", 1_000_000, 1_000_000_000_000_000));
+    // Nesting 100 000 deep overflowed the stack of a recursive parser; it is a typed error.
+    assert_eq!(limit(&chain(100_000), &BvhLimits::default()), ("nesting depth", 256, 257));
+    assert_eq!(limit(&chain(40), &BvhLimits { max_joints: 30, ..BvhLimits::default() }), ("joints", 30, 31));
+    // Within the limits a deep chain parses, each joint the child of the one before.
+    let deep = Bvh::parse(&chain(256)).expect("256 deep is allowed");
+    assert_eq!(deep.skeleton.len(), 256);
+    assert!(deep.skeleton.joints.iter().enumerate().skip(1).all(|(i, j)| j.parent == Some(i - 1)));
 }

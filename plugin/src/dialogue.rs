@@ -7,7 +7,7 @@ use std::sync::{Arc, OnceLock};
 use bevy::asset::io::Reader;
 use bevy::asset::{AssetLoader, LoadContext};
 use bevy::prelude::*;
-use persona_gestor_model::audio::{Pcm, Waveform, decode_wav_pcm};
+use persona_gestor_model::audio::{AudioLimits, Pcm, Waveform, decode_wav_pcm_limited};
 
 use crate::error::GestureError;
 
@@ -26,14 +26,27 @@ impl DialogueClip {
     /// A clip from interleaved samples (a procedural or synthesised voice). Decoding-free, but
     /// the resampling to 16 kHz runs here: call it off the frame for long audio (or send
     /// [`DialogueLine::Samples`], which converts inside the generation task).
+    /// Audio over the default cap ([`AudioLimits`]: 10 min) is refused.
     pub fn from_pcm(pcm: Pcm) -> Result<Self, GestureError> {
+        Self::from_pcm_limited(pcm, &AudioLimits::default())
+    }
+
+    /// [`from_pcm`](Self::from_pcm) within `limits`.
+    pub fn from_pcm_limited(pcm: Pcm, limits: &AudioLimits) -> Result<Self, GestureError> {
+        limits.check_format(pcm.channels, pcm.sample_rate)?;
+        limits.check_length(pcm.interleaved.len() / pcm.channels.max(1), pcm.sample_rate)?;
         let model_input = pcm.to_waveform()?;
         Ok(Self { pcm: Arc::new(pcm), model_input: Arc::new(model_input), playable: Arc::default() })
     }
 
     /// Decodes WAV bytes (any rate, channel count and format hound reads).
     pub fn from_wav_bytes(bytes: &[u8]) -> Result<Self, GestureError> {
-        Self::from_pcm(decode_wav_pcm(std::io::Cursor::new(bytes))?)
+        Self::from_wav_bytes_limited(bytes, &AudioLimits::default())
+    }
+
+    /// [`from_wav_bytes`](Self::from_wav_bytes) within `limits`.
+    pub fn from_wav_bytes_limited(bytes: &[u8], limits: &AudioLimits) -> Result<Self, GestureError> {
+        Self::from_pcm_limited(decode_wav_pcm_limited(std::io::Cursor::new(bytes), limits)?, limits)
     }
 
     /// Seconds of audio.
@@ -48,19 +61,34 @@ impl DialogueClip {
     }
 }
 
+/// Per-asset settings of [`DialogueClipLoader`] (in a `.wav.meta` file, or
+/// `AssetServer::load_with_settings`).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct DialogueClipSettings {
+    /// Longest accepted line, seconds (default 600). Longer files fail to load with
+    /// `GestureError::Audio` naming the cap; the file is not read past it.
+    pub max_seconds: f64,
+}
+
+impl Default for DialogueClipSettings {
+    fn default() -> Self {
+        Self { max_seconds: AudioLimits::default().max_seconds }
+    }
+}
+
 /// Loads `.wav` files as [`DialogueClip`]s.
 #[derive(Debug, Default, TypePath)]
 pub struct DialogueClipLoader;
 
 impl AssetLoader for DialogueClipLoader {
     type Asset = DialogueClip;
-    type Settings = ();
+    type Settings = DialogueClipSettings;
     type Error = GestureError;
 
-    async fn load(&self, reader: &mut dyn Reader, _settings: &(), _load_context: &mut LoadContext<'_>) -> Result<DialogueClip, GestureError> {
+    async fn load(&self, reader: &mut dyn Reader, settings: &DialogueClipSettings, _load_context: &mut LoadContext<'_>) -> Result<DialogueClip, GestureError> {
         let mut bytes = Vec::new();
         reader.read_to_end(&mut bytes).await.map_err(|e| GestureError::Audio(e.to_string()))?;
-        DialogueClip::from_wav_bytes(&bytes)
+        DialogueClip::from_wav_bytes_limited(&bytes, &AudioLimits { max_seconds: settings.max_seconds, ..AudioLimits::default() })
     }
 
     fn extensions(&self) -> &[&str] {

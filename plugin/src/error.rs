@@ -51,6 +51,9 @@ impl From<ModelError> for GestureError {
             | ModelError::NonFiniteSample { .. }
             | ModelError::UnsupportedAudio(_)
             | ModelError::CorruptAudio(_)
+            | ModelError::AudioTooLong { .. }
+            | ModelError::SampleRateOutOfRange { .. }
+            | ModelError::ChannelCount { .. }
             | ModelError::Resample(_) => Self::Audio(e.to_string()),
             other => Self::Model(other.to_string()),
         }

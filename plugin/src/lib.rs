@@ -28,7 +28,7 @@ use bevy::prelude::*;
 use bevy::transform::TransformSystems;
 
 pub use audio::{AudioBackendChoice, AudioEvent, DialogueAudio, DialogueListener};
-pub use dialogue::{DialogueClip, DialogueClipLoader, DialogueLine};
+pub use dialogue::{DialogueClip, DialogueClipLoader, DialogueClipSettings, DialogueLine};
 pub use engine::{BatchLines, ComputeDevice, EngineRequest, EngineSource, EngineStatus, EngineStatusChanged, GestureEngine, JobProgress, LineChunk, LineStream, ModelEngine};
 pub use error::GestureError;
 pub use jobs::{GestureJobs, JobRecord};

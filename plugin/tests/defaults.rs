@@ -331,3 +331,23 @@ fn a_reloaded_wav_is_what_the_next_request_says() {
     assert_eq!(played, [22_050, 44_100], "the second line plays the new file");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn a_wav_over_its_length_cap_fails_its_line_with_the_cap_named() {
+    let dir = std::env::temp_dir().join(format!("pg-cap-{}", std::process::id()));
+    std::fs::create_dir_all(dir.join("lines")).expect("tmp");
+    write_wav(&dir.join("lines/long.wav"), 16_000, 1, 2.0);
+    let mut app = App::new();
+    app.add_plugins((MinimalPlugins, TransformPlugin, AssetPlugin { file_path: dir.to_string_lossy().into_owned(), ..default() }))
+        .insert_resource(TimeUpdateStrategy::ManualDuration(Duration::from_millis(50)))
+        .add_plugins(PersonaGestorPlugins::default().with_engine(EngineSource::Custom(Arc::new(StubEngine::default()))).with_audio(AudioBackendChoice::Mock))
+        .init_resource::<Seen>()
+        .add_systems(Last, watch);
+    let (speaker, _) = spawn_rig(&mut app, &Skeleton::canonical_humanoid(false));
+    let capped: Handle<DialogueClip> = app.world().resource::<AssetServer>().load_with_settings("lines/long.wav", |s: &mut bevy_persona_gestor::DialogueClipSettings| s.max_seconds = 1.0);
+    app.world_mut().commands().entity(speaker).say(capped);
+    assert!(update_until(&mut app, 500, |a| !a.world().resource::<Seen>().0.is_empty()));
+    let seen = &app.world().resource::<Seen>().0;
+    assert!(seen.len() == 1 && seen[0].starts_with("failed 1") && seen[0].contains("over 1 s"), "{seen:?}");
+    std::fs::remove_dir_all(&dir).ok();
+}

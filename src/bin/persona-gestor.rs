@@ -118,6 +118,14 @@ enum Command {
         #[arg(long)]
         merge: bool,
     },
+    /// Check asset files with the loaders the game uses: WAV, BVH, checkpoint (.safetensors,
+    /// .ckpt), motion pipeline, network config or bake manifest. Prints what each is, or the
+    /// error that loading it gives; exits non-zero if any file fails.
+    Inspect {
+        /// The files.
+        #[arg(required = true)]
+        files: Vec<PathBuf>,
+    },
     /// Generate the synthetic persona corpus (espeak-ng speech + procedural gestures, BEAT layout).
     Corpus {
         /// Output folder.
@@ -340,6 +348,21 @@ fn run(cli: Cli) -> Result<(), ModelError> {
                 log::error!("{id}: {why}");
             }
             if summary.failed.is_empty() { Ok(()) } else { Err(ModelError::InvalidInput(format!("{} lines failed", summary.failed.len()))) }
+        }
+        Command::Inspect { files } => {
+            let mut so = std::io::stdout().lock();
+            let mut failed = 0;
+            for f in &files {
+                let text = match persona_gestor::inspect::inspect(f) {
+                    Ok(rows) => format!("{}: ok\n{}", f.display(), rows.iter().map(|(k, v)| format!("  {k}: {v}\n")).collect::<String>()),
+                    Err(e) => {
+                        failed += 1;
+                        format!("{}: FAILED\n  {e}\n", f.display())
+                    }
+                };
+                so.write_all(text.as_bytes()).map_err(|source| ModelError::Io { path: "stdout".into(), source })?;
+            }
+            if failed == 0 { Ok(()) } else { Err(ModelError::InvalidInput(format!("{failed} of {} files failed", files.len()))) }
         }
         Command::Corpus { out, sentences, limit, seed } => {
             let mut lines: Vec<String> = match sentences {
