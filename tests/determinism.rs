@@ -43,3 +43,57 @@ fn a_line_is_the_same_clip_across_threads_streaming_and_the_bake() {
     assert!(read(&out.join("lines/mira_2.bvh")) == one, "the bake's BVH differs from generate's");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// The plugin's clip of a line at a fixed seed, with `threads` worker threads.
+fn plugin_clip(wav: &Path, threads: usize) -> persona_gestor::motion::MotionClip {
+    use bevy::prelude::*;
+    use bevy::time::TimeUpdateStrategy;
+    use bevy_persona_gestor::prelude::*;
+    let settings = GestureSettings { ddim_steps: 6, eta: 0.5, seed_policy: SeedPolicy::Fixed(11), ..GestureSettings::default() };
+    let mut app = App::new();
+    app.add_plugins((MinimalPlugins, TransformPlugin))
+        .insert_resource(TimeUpdateStrategy::ManualDuration(std::time::Duration::from_millis(1)))
+        .add_plugins(PersonaGestorPlugins::default().with_audio(AudioBackendChoice::Mock).with_settings(settings).with_worker_threads(threads));
+    let skeleton = persona_gestor::motion::Skeleton::canonical_humanoid(true);
+    let speaker = app.world_mut().spawn((Speaker::default(), Transform::default())).id();
+    let mut bones: Vec<Entity> = Vec::new();
+    for j in &skeleton.joints {
+        let parent = j.parent.map_or(speaker, |p| bones[p]);
+        bones.push(app.world_mut().spawn((Name::new(j.name.clone()), Transform::default(), ChildOf(parent))).id());
+    }
+    let clip = DialogueClip::from_wav_bytes(&std::fs::read(wav).expect("wav")).expect("clip");
+    app.world_mut().write_message(DialogueRequest::new(speaker, DialogueLine::Ready(std::sync::Arc::new(clip))));
+    for _ in 0..20_000 {
+        app.update();
+        if let Some(SpeakerState::Playing(p)) = app.world().get::<SpeakerState>(speaker) {
+            if p.is_complete() {
+                return p.clip().clone();
+            }
+        }
+        std::thread::sleep(std::time::Duration::from_millis(1));
+    }
+    panic!("the line never finished generating with {threads} threads");
+}
+
+#[test]
+fn the_plugin_plays_the_same_clip_with_any_worker_threads_and_as_the_cli_writes_it() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let wav = root.join("assets/lines/mira_2.wav");
+    let one = plugin_clip(&wav, 1);
+    for n in [2, 4] {
+        let other = plugin_clip(&wav, n);
+        assert_eq!(other.frames.len(), one.frames.len());
+        assert!(other.frames.iter().zip(&one.frames).all(|(a, b)| a.rotations == b.rotations && a.velocity == b.velocity), "{n} worker threads play another clip than 1");
+    }
+    // The CLI's BVH of the same line and settings: the same rotations, to the BVH's 6 decimals.
+    let dir = std::env::temp_dir().join(format!("pg-determinism-plugin-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("tmp");
+    let out = dir.join("cli.bvh");
+    cli(&["generate".as_ref(), wav.as_os_str(), "--steps".as_ref(), "6".as_ref(), "--eta".as_ref(), "0.5".as_ref(), "--seed".as_ref(), "11".as_ref(), "--out".as_ref(), out.as_os_str()], None);
+    let bvh = persona_gestor::motion::Bvh::parse(&std::fs::read_to_string(&out).expect("bvh")).expect("parses");
+    let poses = bvh.poses();
+    assert_eq!(poses.len(), one.frames.len());
+    let worst = poses.iter().zip(&one.frames).flat_map(|(p, f)| p.rotations.iter().zip(&f.rotations).map(|(a, b)| a.angle_to(*b))).fold(0.0f64, f64::max);
+    assert!(worst < 1e-5, "the plugin's clip is {worst} rad from the CLI's");
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -82,6 +82,12 @@ pub enum ModelError {
     /// Inputs of a call disagree with each other or with the model.
     #[error("invalid input: {0}")]
     InvalidInput(String),
+    /// The network produced NaN or infinity (bad weights, or a numerical blow-up).
+    #[error("the model produced a non-finite value at frame {frame}")]
+    NonFiniteOutput {
+        /// The first frame holding one.
+        frame: usize,
+    },
     /// Generation was cancelled between two denoising steps.
     #[error("generation cancelled")]
     Cancelled,

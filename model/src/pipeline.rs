@@ -33,6 +33,14 @@ pub struct GestureFeatures {
 }
 
 impl GestureFeatures {
+    /// Errors with the first frame holding NaN or infinity, if any.
+    pub fn check_finite(&self) -> crate::Result<()> {
+        match self.data.iter().position(|v| !v.is_finite()) {
+            Some(i) => Err(crate::ModelError::NonFiniteOutput { frame: i / self.channels.max(1) }),
+            None => Ok(()),
+        }
+    }
+
     /// One frame.
     pub fn frame(&self, i: usize) -> &[f32] {
         &self.data[i * self.channels..(i + 1) * self.channels]

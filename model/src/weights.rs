@@ -206,6 +206,10 @@ impl WeightLoader {
             }
             Some(t) => {
                 self.used.insert(name.to_owned());
+                // NaN or inf in a weight poisons every frame the network makes.
+                if let Some((i, v)) = t.data.iter().enumerate().find(|(_, v)| !v.is_finite()) {
+                    self.problems.push(format!("tensor `{name}` holds a non-finite value ({v} at flat index {i})"));
+                }
                 t.data.clone()
             }
         }
@@ -279,5 +283,20 @@ mod tests {
         assert_eq!(super::f16_to_f32(0x3c00), 1.0);
         assert_eq!(super::f16_to_f32(0xc000), -2.0);
         assert_eq!(super::f16_to_f32(0x0001), 2f32.powi(-24));
+    }
+
+    #[test]
+    fn a_non_finite_weight_is_named_when_the_load_ends() {
+        use super::{HostTensor, WeightLoader};
+        let tensors = [("a".to_owned(), HostTensor { shape: vec![3], data: vec![1.0, f32::NAN, 2.0] }), ("b".to_owned(), HostTensor { shape: vec![1], data: vec![f32::INFINITY] })].into_iter().collect();
+        let mut w = WeightLoader::new("test", tensors, &burn::tensor::Device::flex());
+        let _ = w.take_raw("a", &[3]);
+        let _ = w.take_raw("b", &[1]);
+        match w.finish() {
+            Err(crate::ModelError::WeightMismatch { problems, .. }) => {
+                assert_eq!(problems, ["tensor `a` holds a non-finite value (NaN at flat index 1)", "tensor `b` holds a non-finite value (inf at flat index 0)"]);
+            }
+            other => panic!("{other:?}"),
+        }
     }
 }

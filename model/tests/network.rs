@@ -190,3 +190,33 @@ fn presets_have_the_documented_sizes() {
     assert!((5_000_000..15_000_000).contains(&n), "small preset has {n} parameters");
 }
 
+
+#[test]
+fn nan_weights_and_impossible_configs_are_refused_before_use() {
+    let dir = std::env::temp_dir().join(format!("pg-nan-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("tmp");
+    let path = dir.join("net.safetensors");
+    let device = common::device();
+    model(untrained()).net().save(&path).expect("save");
+    let config = std::fs::read_to_string(path.with_extension("json")).expect("config");
+    let mut bytes = std::fs::read(&path).expect("weights");
+    // The last four bytes are the last value of the last tensor: make it NaN.
+    let n = bytes.len();
+    bytes[n - 4..].copy_from_slice(&f32::NAN.to_le_bytes());
+    match PersonaGestorNet::from_bytes(bytes.clone(), &config, "nan", &device) {
+        Err(ModelError::WeightMismatch { problems, .. }) => assert!(problems.len() == 1 && problems[0].contains("non-finite value (NaN"), "{problems:?}"),
+        other => panic!("{other:?}"),
+    }
+    // A config asking for a billion-wide network is refused, not allocated.
+    let mut huge: serde_json::Value = serde_json::from_str(&config).expect("json");
+    huge["hidden"] = serde_json::json!(1_000_000_000u64);
+    let err = PersonaGestorNet::from_bytes(bytes.clone(), &huge.to_string(), "huge", &device).expect_err("refused");
+    assert!(err.to_string().contains("hidden = 1000000000 is over the limit of 16384"), "{err}");
+    // One within the caps but far larger than the file cannot be this file's.
+    let mut wide = serde_json::from_str::<serde_json::Value>(&config).expect("json");
+    wide["hidden"] = serde_json::json!(4096);
+    wide["heads"] = serde_json::json!(4);
+    let err = PersonaGestorNet::from_bytes(bytes, &wide.to_string(), "wide", &device).expect_err("refused");
+    assert!(err.to_string().contains("the config describes at least"), "{err}");
+    std::fs::remove_dir_all(&dir).ok();
+}

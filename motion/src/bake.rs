@@ -129,6 +129,7 @@ pub struct BakeManifest {
 impl BakeManifest {
     /// Parses and checks a manifest.
     pub fn from_json(text: &str) -> Result<Self, String> {
+        crate::error::check_json_size("bake manifest", text).map_err(|e| e.to_string())?;
         let m: Self = serde_json::from_str(text).map_err(|e| e.to_string())?;
         if m.schema != SCHEMA_VERSION {
             return Err(format!("schema {} (this build reads {SCHEMA_VERSION})", m.schema));

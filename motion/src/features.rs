@@ -322,6 +322,10 @@ impl MotionPipeline {
     /// ([`PymoExport`](crate::pymo::PymoExport), told apart by its `feature_columns`).
     pub fn load(path: &Path) -> Result<Self, MotionError> {
         let io = |reason: String| MotionError::Io { path: path.display().to_string(), reason };
+        let size = std::fs::metadata(path).map_err(|e| io(e.to_string()))?.len();
+        if size > crate::error::MAX_JSON_BYTES as u64 {
+            return Err(MotionError::TooLarge { what: "pipeline file", limit: crate::error::MAX_JSON_BYTES, found: size as usize });
+        }
         let text = std::fs::read_to_string(path).map_err(|e| io(e.to_string()))?;
         Self::from_json(&text).map_err(|e| io(e.to_string()))
     }
@@ -330,6 +334,7 @@ impl MotionPipeline {
     /// Every index and size is checked, so a damaged file is an error, never a panic later.
     pub fn from_json(text: &str) -> Result<Self, MotionError> {
         let bad = |reason: String| MotionError::Shape(format!("pipeline file: {reason}"));
+        crate::error::check_json_size("pipeline file", text)?;
         let value: serde_json::Value = serde_json::from_str(text).map_err(|e| bad(e.to_string()))?;
         if value.get("feature_columns").is_some() {
             let export: crate::pymo::PymoExport = serde_json::from_value(value).map_err(|e| bad(e.to_string()))?;

@@ -291,6 +291,11 @@ fn deliver(job: &LineJob, clock: &mut Clock, skeleton_len: usize, chunk: LineChu
     if !(chunk.fps > 0.0 && chunk.fps.is_finite()) || chunk.frames.iter().any(|f| f.rotations.len() != skeleton_len) {
         return Err(GestureError::Rig(format!("the engine made frames that do not fit its skeleton of {skeleton_len} joints at {} fps", chunk.fps)));
     }
+    // A NaN pose would spread through the bones' transforms: the line fails instead.
+    let finite = |f: &persona_gestor_motion::ClipFrame| f.root_height.is_finite() && f.yaw_rate.is_finite() && f.velocity.iter().all(|v| v.is_finite()) && f.rotations.iter().all(|q| [q.w, q.x, q.y, q.z].iter().all(|v| v.is_finite()));
+    if let Some(i) = chunk.frames.iter().position(|f| !finite(f)) {
+        return Err(GestureError::NonFinite { frame: clock.emitted + i });
+    }
     use std::sync::atomic::Ordering::Relaxed;
     job.progress.frames_total.store(chunk.total_frames, Relaxed);
     job.progress.frames_done.fetch_add(chunk.frames.len(), Relaxed);

@@ -408,14 +408,14 @@ fn a_panicking_engine_fails_the_line_and_the_app_keeps_running() {
     assert_eq!(app.world().resource::<GestureJobs>().running(), 0);
 }
 
-/// Hands out frames with the wrong number of joints.
-struct Mismatched(StubEngine);
+/// Hands out frames with the wrong number of joints (or, with `true`, a NaN rotation).
+struct Mismatched(StubEngine, bool);
 
-struct OneBadFrame<'a>(&'a StubEngine, u64, bool);
+struct OneBadFrame<'a>(&'a StubEngine, u64, bool, bool);
 
 impl GestureEngine for Mismatched {
     fn start<'a>(&'a self, request: &EngineRequest) -> Result<Box<dyn LineStream + 'a>, GestureError> {
-        Ok(Box::new(OneBadFrame(&self.0, request.seed, false)))
+        Ok(Box::new(OneBadFrame(&self.0, request.seed, false, self.1)))
     }
     fn skeleton(&self) -> &Skeleton {
         &self.0.skeleton
@@ -434,14 +434,18 @@ impl LineStream for OneBadFrame<'_> {
             return Ok(None);
         }
         let mut f = self.0.frame(0, self.1, 20.0);
-        f.rotations.truncate(3);
+        if self.3 {
+            f.rotations[2].x = f64::NAN;
+        } else {
+            f.rotations.truncate(3);
+        }
         Ok(Some(LineChunk { total_frames: 1, fps: 20.0, frames: vec![f] }))
     }
 }
 
 #[test]
 fn frames_that_do_not_fit_the_skeleton_fail_instead_of_panicking() {
-    let mut app = app_with(EngineSource::Custom(Arc::new(Mismatched(StubEngine::default()))), GestureSettings::default());
+    let mut app = app_with(EngineSource::Custom(Arc::new(Mismatched(StubEngine::default(), false))), GestureSettings::default());
     let (speaker, _) = spawn_speaker(&mut app);
     request(&mut app, speaker, silence(1.0));
     assert!(run_until(&mut app, 500, has("failed 1")));
@@ -449,6 +453,20 @@ fn frames_that_do_not_fit_the_skeleton_fail_instead_of_panicking() {
     for _ in 0..5 {
         app.update();
     }
+}
+
+#[test]
+fn a_nan_pose_fails_the_line_and_never_reaches_the_bones() {
+    let mut app = app_with(EngineSource::Custom(Arc::new(Mismatched(StubEngine::default(), true))), GestureSettings::default());
+    let (speaker, bones) = spawn_speaker(&mut app);
+    request(&mut app, speaker, silence(1.0));
+    assert!(run_until(&mut app, 500, has("failed 1")));
+    assert!(app.world().resource::<Log>().0.iter().any(|e| e.contains("non-finite value at frame 0")), "{:?}", app.world().resource::<Log>());
+    assert!(!app.world().resource::<Log>().0.iter().any(|e| e.starts_with("ready")));
+    for _ in 0..5 {
+        app.update();
+    }
+    assert!(bones.iter().all(|&b| app.world().get::<Transform>(b).is_some_and(|t| t.rotation.is_finite() && t.translation.is_finite())));
 }
 
 #[derive(Resource)]

@@ -165,9 +165,7 @@ fn prepare(base: &Path, root: &Path, spec: LineSpec, opts: &BakeOptions, info: &
 
 /// Writes one line's files; returns its manifest entry.
 fn write_line(out: &Path, line: &Prepared, key: &str, feats: &GestureFeatures, pipeline: &MotionPipeline, csv: bool) -> Result<BakedLine, String> {
-    if let Some(i) = feats.data.iter().position(|v| !v.is_finite()) {
-        return Err(format!("the model produced a non-finite value at frame {}", i / feats.channels.max(1)));
-    }
+    feats.check_finite().map_err(|e| e.to_string())?;
     let clip = MotionClip::from_features(pipeline, &feats.data).map_err(|e| e.to_string())?;
     let poses = pipeline.inverse(&feats.data, Default::default()).map_err(|e| e.to_string())?;
     let files = LineFiles { glb: format!("{}.glb", line.id), bvh: format!("{}.bvh", line.id), csv: csv.then(|| format!("{}.csv", line.id)) };

@@ -310,6 +310,7 @@ fn run(cli: Cli) -> Result<(), ModelError> {
                 clip.channels,
                 start.elapsed().as_secs_f64()
             );
+            clip.check_finite()?;
             match out {
                 Some(p) if p.extension().is_some_and(|e| e.eq_ignore_ascii_case("bvh")) => write_bvh(&clip, pipeline.as_deref(), &p),
                 other => write_csv(&clip, other.as_deref()),

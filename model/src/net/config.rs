@@ -174,6 +174,24 @@ impl PersonaGestorConfig {
         if self.context_frames == 0 {
             return bad("context_frames must be at least 1");
         }
+        // Bounds far above any real model, checked before anything is allocated for it.
+        let caps: [(&str, usize, usize); 9] = [
+            ("hidden", self.hidden, 16_384),
+            ("blocks", self.blocks, 256),
+            ("heads", self.heads, 1024),
+            ("motion_channels", self.motion_channels, 8192),
+            ("audio_dim", self.audio_dim, 16_384),
+            ("step_embed_dim", self.step_embed_dim, 16_384),
+            ("downsample_kernel", self.downsample_kernel.max(self.style_kernel), 4095),
+            ("tisa_kernels", self.tisa_kernels, 1024),
+            ("diffusion_steps", self.diffusion_steps, 100_000),
+        ];
+        if let Some((name, v, cap)) = caps.iter().find(|(_, v, cap)| v > cap) {
+            return Err(ModelError::InvalidConfig(format!("{name} = {v} is over the limit of {cap}")));
+        }
+        if !(self.mlp_ratio > 0.0 && self.mlp_ratio <= 64.0) {
+            return Err(ModelError::InvalidConfig(format!("mlp_ratio = {} is outside (0, 64]", self.mlp_ratio)));
+        }
         if let LocalExtractorConfig::Wavlm { wavlm, layer, .. } = &self.local {
             wavlm.validate()?;
             if *layer > wavlm.num_hidden_layers {

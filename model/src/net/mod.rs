@@ -264,14 +264,34 @@ impl PersonaGestorNet {
     pub fn load(weights: &Path, device: &Device) -> Result<Self> {
         let cfg_path = weights.with_extension("json");
         let text = std::fs::read_to_string(&cfg_path).map_err(|source| ModelError::Io { path: cfg_path.clone(), source })?;
-        let config: PersonaGestorConfig = serde_json::from_str(&text).map_err(|e| ModelError::BadFile { path: cfg_path, reason: e.to_string() })?;
-        Self::load_store(config, SafetensorsStore::from_file(weights), &weights.display().to_string(), device)
+        let bytes = std::fs::read(weights).map_err(|source| ModelError::Io { path: weights.to_owned(), source })?;
+        Self::from_bytes(bytes, &text, &weights.display().to_string(), device)
     }
 
     /// [`load`](Self::load) from the two files' contents (e.g. embedded in a binary).
     /// `name` labels errors.
     pub fn from_bytes(weights: Vec<u8>, config_json: &str, name: &str, device: &Device) -> Result<Self> {
-        let config: PersonaGestorConfig = serde_json::from_str(config_json).map_err(|e| ModelError::BadFile { path: format!("{name} (config)").into(), reason: e.to_string() })?;
+        let bad_config = |reason: String| ModelError::BadFile { path: format!("{name} (config)").into(), reason };
+        persona_gestor_motion::error::check_json_size("network config", config_json).map_err(|e| bad_config(e.to_string()))?;
+        let config: PersonaGestorConfig = serde_json::from_str(config_json).map_err(|e| bad_config(e.to_string()))?;
+        config.validate()?;
+        // Before the network is allocated: a config that describes more parameters than the
+        // file could hold (4 bytes each) is not this file's. The per-frame weights alone are a
+        // lower bound on the parameter count.
+        let at_least = config.flops_per_step(1) / 2.0;
+        if at_least * 4.0 > weights.len() as f64 {
+            return Err(ModelError::WeightMismatch { source_name: name.to_owned(), problems: vec![format!("the config describes at least {at_least:.0} parameters; the file holds {} bytes", weights.len())] });
+        }
+        // NaN or inf in a weight would make every frame non-finite: refuse it here, by name.
+        let (tensors, _) = crate::weights::parse_safetensors(&weights).map_err(|reason| ModelError::BadFile { path: name.into(), reason })?;
+        let problems: Vec<String> = tensors
+            .iter()
+            .filter_map(|(k, t)| t.data.iter().position(|v| !v.is_finite()).map(|i| format!("tensor `{k}` holds a non-finite value ({} at flat index {i})", t.data[i])))
+            .collect();
+        if !problems.is_empty() {
+            return Err(ModelError::WeightMismatch { source_name: name.to_owned(), problems });
+        }
+        drop(tensors);
         Self::load_store(config, SafetensorsStore::from_bytes(Some(weights)), name, device)
     }
 
