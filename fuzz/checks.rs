@@ -21,6 +21,17 @@ pub fn wav(data: &[u8]) {
     }
 }
 
+/// WAV bytes → the plugin's `DialogueClip` (what its asset loader makes: the caps, the
+/// original samples, the model input) → the audio engine's frames.
+pub fn dialogue_clip(data: &[u8]) {
+    let limits = AudioLimits { max_seconds: 2.0, ..AudioLimits::default() };
+    let Ok(clip) = bevy_persona_gestor::DialogueClip::from_wav_bytes_limited(data, &limits) else { return };
+    assert!(clip.seconds() <= limits.max_seconds + 1e-9);
+    let frames = clip.playable();
+    assert_eq!(frames.len(), clip.pcm.interleaved.len() / clip.pcm.channels);
+    assert!(frames.iter().all(|f| f.left.is_finite() && f.right.is_finite()));
+}
+
 /// BVH text → hierarchy and frames → poses → a playable clip, and an exact re-read.
 pub fn bvh(data: &[u8]) {
     let Ok(text) = std::str::from_utf8(data) else { return };

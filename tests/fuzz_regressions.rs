@@ -7,10 +7,13 @@ mod checks;
 
 use std::path::Path;
 
-fn replay(target: &str, check: fn(&[u8])) -> usize {
+/// Replays `fuzz/seeds/<inputs>/` and `fuzz/regressions/<inputs>/` through `check`.
+fn replay(target: &str, inputs: &str, check: fn(&[u8])) -> usize {
     let fuzz = Path::new(env!("CARGO_MANIFEST_DIR")).join("fuzz");
     let mut n = 0;
-    for dir in [fuzz.join("seeds").join(target), fuzz.join("regressions").join(target)] {
+    let mut dirs = vec![fuzz.join("seeds").join(inputs), fuzz.join("regressions").join(inputs), fuzz.join("regressions").join(target)];
+    dirs.dedup();
+    for dir in dirs {
         let Ok(entries) = std::fs::read_dir(&dir) else { continue };
         let mut files: Vec<_> = entries.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.is_file()).collect();
         files.sort();
@@ -29,11 +32,13 @@ fn replay(target: &str, check: fn(&[u8])) -> usize {
 #[test]
 fn fuzz_seeds_and_regressions_replay_without_panics() {
     let counts = [
-        ("wav", replay("wav", checks::wav)),
-        ("bvh", replay("bvh", checks::bvh)),
-        ("safetensors", replay("safetensors", checks::safetensors)),
-        ("torch", replay("torch", checks::torch)),
-        ("json", replay("json", checks::json)),
+        ("wav", replay("wav", "wav", checks::wav)),
+        // The plugin's clip loader reads the same files as the wav target.
+        ("dialogue_clip", replay("dialogue_clip", "wav", checks::dialogue_clip)),
+        ("bvh", replay("bvh", "bvh", checks::bvh)),
+        ("safetensors", replay("safetensors", "safetensors", checks::safetensors)),
+        ("torch", replay("torch", "torch", checks::torch)),
+        ("json", replay("json", "json", checks::json)),
     ];
     for (target, n) in counts {
         assert!(n > 0, "no input replayed for {target}");

@@ -62,7 +62,7 @@ impl DialogueClip {
 }
 
 /// Per-asset settings of [`DialogueClipLoader`] (in a `.wav.meta` file, or
-/// `AssetServer::load_with_settings`).
+/// `AssetServer::load_builder().with_settings(..)`).
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct DialogueClipSettings {
     /// Longest accepted line, seconds (default 600). Longer files fail to load with

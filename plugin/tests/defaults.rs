@@ -103,12 +103,7 @@ fn wav_lines_load_through_the_asset_server_and_play_at_their_own_rate() {
     let dir = std::env::temp_dir().join(format!("pg-assets-{}", std::process::id()));
     std::fs::create_dir_all(&dir).expect("tmp");
     write_wav(&dir.join("stereo.wav"), 44_100, 2, 1.5);
-    let mut app = App::new();
-    app.add_plugins((MinimalPlugins, TransformPlugin, AssetPlugin { file_path: dir.to_string_lossy().into_owned(), ..default() }))
-        .insert_resource(TimeUpdateStrategy::ManualDuration(Duration::from_millis(50)))
-        .add_plugins(PersonaGestorPlugins::default().with_engine(EngineSource::Custom(Arc::new(StubEngine::default()))).with_audio(AudioBackendChoice::Mock))
-        .init_resource::<Seen>()
-        .add_systems(Last, watch);
+    let mut app = stub_app(&dir);
     let (speaker, _) = spawn_rig(&mut app, &Skeleton::canonical_humanoid(false));
     let handle: Handle<DialogueClip> = app.world().resource::<AssetServer>().load("stereo.wav");
     app.world_mut().commands().entity(speaker).say(handle.clone());
@@ -193,14 +188,23 @@ fn baked_assets(name: &str) -> (std::path::PathBuf, Skeleton) {
     (dir, skeleton)
 }
 
-fn library_app(dir: &std::path::Path, engine: EngineSource) -> App {
+/// A headless app whose assets are `dir`, with `plugins` on the mock audio backend.
+fn asset_app(dir: &std::path::Path, plugins: PersonaGestorPlugins) -> App {
     let mut app = App::new();
     app.add_plugins((MinimalPlugins, TransformPlugin, AssetPlugin { file_path: dir.to_string_lossy().into_owned(), ..default() }))
         .insert_resource(TimeUpdateStrategy::ManualDuration(Duration::from_millis(50)))
-        .add_plugins(PersonaGestorPlugins::default().with_engine(engine).with_audio(AudioBackendChoice::Mock).with_library("bake/manifest.json"))
+        .add_plugins(plugins.with_audio(AudioBackendChoice::Mock))
         .init_resource::<Seen>()
         .add_systems(Last, watch);
     app
+}
+
+fn library_app(dir: &std::path::Path, engine: EngineSource) -> App {
+    asset_app(dir, PersonaGestorPlugins::default().with_engine(engine).with_library("bake/manifest.json"))
+}
+
+fn stub_app(dir: &std::path::Path) -> App {
+    asset_app(dir, PersonaGestorPlugins::default().with_engine(EngineSource::Custom(Arc::new(StubEngine::default()))))
 }
 
 #[test]
@@ -267,15 +271,7 @@ fn a_checkpoint_asset_loads_through_the_asset_server_and_generates() {
     std::fs::copy(repo().join("assets/demo/persona_gestor_demo.pipeline.json"), dir.join("models/broken.pipeline.json")).expect("pipeline");
     std::fs::write(dir.join("models/broken.safetensors"), b"\x08\x00\x00\x00\x00\x00\x00\x00{\"a\":1}").expect("broken weights");
     let skeleton = Skeleton::canonical_humanoid(true);
-    let app_with = |path: &str| {
-        let mut app = App::new();
-        app.add_plugins((MinimalPlugins, TransformPlugin, AssetPlugin { file_path: dir.to_string_lossy().into_owned(), ..default() }))
-            .insert_resource(TimeUpdateStrategy::ManualDuration(Duration::from_millis(50)))
-            .add_plugins(PersonaGestorPlugins::default().with_engine(EngineSource::Asset(path.into())).with_audio(AudioBackendChoice::Mock))
-            .init_resource::<Seen>()
-            .add_systems(Last, watch);
-        app
-    };
+    let app_with = |path: &str| asset_app(&dir, PersonaGestorPlugins::default().with_engine(EngineSource::Asset(path.into())));
     let clip = || DialogueClip::from_wav_bytes(&std::fs::read(repo().join("assets/lines/greeting.wav")).expect("line")).expect("decodes");
 
     let mut app = app_with("models/demo.safetensors");
@@ -305,13 +301,7 @@ fn a_reloaded_wav_is_what_the_next_request_says() {
     std::fs::create_dir_all(dir.join("lines")).expect("tmp");
     write_wav(&dir.join("lines/line.wav"), 22_050, 1, 1.0);
     write_wav(&dir.join("longer.wav"), 44_100, 2, 3.0);
-    let stub = StubEngine::default();
-    let mut app = App::new();
-    app.add_plugins((MinimalPlugins, TransformPlugin, AssetPlugin { file_path: dir.to_string_lossy().into_owned(), ..default() }))
-        .insert_resource(TimeUpdateStrategy::ManualDuration(Duration::from_millis(50)))
-        .add_plugins(PersonaGestorPlugins::default().with_engine(EngineSource::Custom(Arc::new(stub))).with_audio(AudioBackendChoice::Mock))
-        .init_resource::<Seen>()
-        .add_systems(Last, watch);
+    let mut app = stub_app(&dir);
     let (speaker, _) = spawn_rig(&mut app, &Skeleton::canonical_humanoid(false));
     let handle: Handle<DialogueClip> = app.world().resource::<AssetServer>().load("lines/line.wav");
     app.world_mut().commands().entity(speaker).say(handle.clone());
@@ -337,14 +327,9 @@ fn a_wav_over_its_length_cap_fails_its_line_with_the_cap_named() {
     let dir = std::env::temp_dir().join(format!("pg-cap-{}", std::process::id()));
     std::fs::create_dir_all(dir.join("lines")).expect("tmp");
     write_wav(&dir.join("lines/long.wav"), 16_000, 1, 2.0);
-    let mut app = App::new();
-    app.add_plugins((MinimalPlugins, TransformPlugin, AssetPlugin { file_path: dir.to_string_lossy().into_owned(), ..default() }))
-        .insert_resource(TimeUpdateStrategy::ManualDuration(Duration::from_millis(50)))
-        .add_plugins(PersonaGestorPlugins::default().with_engine(EngineSource::Custom(Arc::new(StubEngine::default()))).with_audio(AudioBackendChoice::Mock))
-        .init_resource::<Seen>()
-        .add_systems(Last, watch);
+    let mut app = stub_app(&dir);
     let (speaker, _) = spawn_rig(&mut app, &Skeleton::canonical_humanoid(false));
-    let capped: Handle<DialogueClip> = app.world().resource::<AssetServer>().load_with_settings("lines/long.wav", |s: &mut bevy_persona_gestor::DialogueClipSettings| s.max_seconds = 1.0);
+    let capped: Handle<DialogueClip> = app.world().resource::<AssetServer>().load_builder().with_settings(|s: &mut bevy_persona_gestor::DialogueClipSettings| s.max_seconds = 1.0).load("lines/long.wav");
     app.world_mut().commands().entity(speaker).say(capped);
     assert!(update_until(&mut app, 500, |a| !a.world().resource::<Seen>().0.is_empty()));
     let seen = &app.world().resource::<Seen>().0;
