@@ -118,20 +118,29 @@ pub fn cache_key(info: &BakeInfo, pcm: &Pcm, seed: u64, steps: usize) -> String 
     hex(h.finalize())
 }
 
-/// A line as the bake sees it once its audio is read.
+/// A line as the bake sees it once its audio has been read once: its length and cache key, or
+/// why it cannot be read. The samples are not kept (a script of tens of thousands of lines
+/// would not fit in memory); a line's audio is read again when it is generated.
 struct Prepared {
     spec: LineSpec,
+    path: PathBuf,
     id: String,
     source: String,
     seed: u64,
     steps: usize,
-    audio: Result<(Pcm, String), String>,
+    /// (seconds, cache key).
+    audio: Result<(f64, String), String>,
 }
 
 impl Prepared {
     fn seconds(&self) -> f64 {
-        self.audio.as_ref().map_or(0.0, |(p, _)| p.seconds())
+        self.audio.as_ref().map_or(0.0, |(s, _)| *s)
     }
+}
+
+fn read_pcm(path: &Path) -> Result<Pcm, String> {
+    let bytes = std::fs::read(path).map_err(|e| format!("{}: {e}", path.display()))?;
+    decode_wav_pcm(std::io::Cursor::new(bytes)).map_err(|e| e.to_string())
 }
 
 fn slash(p: &Path) -> String {
@@ -153,14 +162,8 @@ fn prepare(base: &Path, root: &Path, spec: LineSpec, opts: &BakeOptions, info: &
     let id = slash(&rel.with_extension(""));
     let seed = spec.seed.unwrap_or_else(|| derived_seed(opts.seed, &id));
     let steps = spec.steps.unwrap_or(opts.steps).max(1);
-    let audio = std::fs::read(&path)
-        .map_err(|e| format!("{}: {e}", path.display()))
-        .and_then(|bytes| decode_wav_pcm(std::io::Cursor::new(bytes)).map_err(|e| e.to_string()))
-        .map(|pcm| {
-            let key = cache_key(info, &pcm, seed, steps);
-            (pcm, key)
-        });
-    Prepared { spec, id, source, seed, steps, audio }
+    let audio = read_pcm(&path).map(|pcm| (pcm.seconds(), cache_key(info, &pcm, seed, steps)));
+    Prepared { spec, path, id, source, seed, steps, audio }
 }
 
 /// Writes one line's files; returns its manifest entry.
@@ -203,7 +206,7 @@ fn generate(model: &dyn GestureGenerator, lines: &[&Prepared], eta: f64) -> Vec<
     let Some(steps) = lines.first().map(|l| l.steps) else { return Vec::new() };
     let options = SamplerOptions::new(SamplerKind::Ddim { steps, eta, grid: TimestepGrid::Trailing });
     let waves: Vec<Result<persona_gestor_model::audio::Waveform, String>> =
-        lines.iter().map(|l| l.audio.as_ref().map_err(Clone::clone).and_then(|(p, _)| p.to_waveform().map_err(|e| e.to_string()))).collect();
+        lines.iter().map(|l| l.audio.as_ref().map_err(Clone::clone).and_then(|_| read_pcm(&l.path)?.to_waveform().map_err(|e| e.to_string()))).collect();
     let mut go = |_: &persona_gestor_model::sampler::StepEvent<'_>| ControlFlow::Continue(());
     let smoothing = model.default_smoothing();
     if lines.len() > 1 && waves.iter().all(Result::is_ok) {
