@@ -68,6 +68,16 @@ pub enum ModelError {
         /// One line per missing, unexpected or mis-shaped tensor.
         problems: Vec<String>,
     },
+    /// A weight file declares more tensor data than its size allows (checked before reading).
+    #[error("{path} declares {declared} bytes of tensors (as f32); a file of its size may declare at most {limit} (weights::TORCH_DECLARED_PER_FILE_BYTE)")]
+    WeightsTooLarge {
+        /// The file.
+        path: PathBuf,
+        /// Bytes its tensors would take as f32.
+        declared: u64,
+        /// The cap for its size.
+        limit: u64,
+    },
     /// A weight or config file could not be parsed.
     #[error("cannot read {path}: {reason}")]
     BadFile {

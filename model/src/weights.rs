@@ -54,6 +54,17 @@ pub fn parse_safetensors(bytes: &[u8]) -> Result<(BTreeMap<String, HostTensor>, 
     Ok((out, metadata))
 }
 
+/// How many bytes of f32 tensor data a torch file may declare per byte of file.
+///
+/// `torch.save` stores storages uncompressed, so a real checkpoint declares about its own size
+/// (twice it for f16 / bf16 weights, read as f32). Only a deflated archive can declare more, and
+/// trained weights do not deflate to a quarter: beyond that the file is a decompression bomb,
+/// or views overlapping one storage many times over.
+pub const TORCH_DECLARED_PER_FILE_BYTE: u64 = 4;
+
+/// Allowance on top of [`TORCH_DECLARED_PER_FILE_BYTE`] for small files (1 MiB).
+pub const TORCH_DECLARED_SLACK: u64 = 1 << 20;
+
 /// Reads every tensor of a PyTorch file (`torch.save` zip, legacy or TAR; a Lightning `.ckpt`
 /// is one) as f32, without PyTorch. A Lightning checkpoint's weights sit under `state_dict`;
 /// a plain state dict is read as it is.
@@ -63,8 +74,18 @@ pub fn read_torch(path: &Path) -> Result<BTreeMap<String, HostTensor>> {
         Ok(r) => r,
         Err(_) => pytorch_reader::PytorchReader::new(path).map_err(|e| bad(e.to_string()))?,
     };
+    // Every shape is known before any storage is read: refuse a file that declares more
+    // than it can hold before allocating for it (see [`TORCH_DECLARED_PER_FILE_BYTE`]).
+    let file_len = std::fs::metadata(path).map_err(|source| ModelError::Io { path: path.to_owned(), source })?.len();
+    let tensors = reader.into_tensors();
+    let declared = tensors.values().fold(0u128, |sum, t| sum + t.shape().iter().fold(4u128, |n, &d| n.saturating_mul(d as u128)));
+    let limit = u128::from(file_len) * u128::from(TORCH_DECLARED_PER_FILE_BYTE) + u128::from(TORCH_DECLARED_SLACK);
+    if declared > limit {
+        let clamp = |v: u128| u64::try_from(v).unwrap_or(u64::MAX);
+        return Err(ModelError::WeightsTooLarge { path: path.to_owned(), declared: clamp(declared), limit: clamp(limit) });
+    }
     let mut out = BTreeMap::new();
-    for (name, tensor) in reader.into_tensors() {
+    for (name, tensor) in tensors {
         use pytorch_reader::DType as T;
         let raw = tensor.read().map_err(|e| bad(format!("{name}: {e}")))?;
         // `read` gives native-endian bytes.

@@ -49,6 +49,12 @@ fn ordered_dict(p: &mut Vec<u8>) {
 /// Writes `{"state_dict": OrderedDict(tensors), "epoch": 7}` as `torch.save` would; tensors
 /// named `*num_batches_tracked` are int64, the rest float32.
 fn write_ckpt(path: &Path, tensors: &BTreeMap<String, HostTensor>) {
+    write_ckpt_as(path, tensors, zip::CompressionMethod::Stored);
+}
+
+/// [`write_ckpt`] with the storages compressed by `method` (`torch.save` never does; a
+/// repacking tool might).
+fn write_ckpt_as(path: &Path, tensors: &BTreeMap<String, HostTensor>, method: zip::CompressionMethod) {
     let mut p = vec![0x80, 2, b'}', b'('];
     unicode(&mut p, "state_dict");
     ordered_dict(&mut p);
@@ -83,12 +89,13 @@ fn write_ckpt(path: &Path, tensors: &BTreeMap<String, HostTensor>) {
     p.extend(b"u.");
     let mut zip = zip::ZipWriter::new(std::fs::File::create(path).expect("create ckpt"));
     let opts = zip::write::SimpleFileOptions::default().compression_method(zip::CompressionMethod::Stored);
+    let data_opts = zip::write::SimpleFileOptions::default().compression_method(method);
     zip.start_file("archive/data.pkl", opts).expect("zip");
     zip.write_all(&p).expect("zip");
     zip.start_file("archive/byteorder", opts).expect("zip");
     zip.write_all(b"little").expect("zip");
     for (key, bytes) in storages {
-        zip.start_file(format!("archive/data/{key}"), opts).expect("zip");
+        zip.start_file(format!("archive/data/{key}"), data_opts).expect("zip");
         zip.write_all(&bytes).expect("zip");
     }
     zip.start_file("archive/version", opts).expect("zip");
@@ -214,6 +221,38 @@ fn lightning_ckpt_loads_network_and_wavlm() {
     let scale = want.iter().fold(0.0f32, |m, v| m.max(v.abs()));
     let d = common::max_abs_diff(&common::values(&eps), want) / scale;
     assert!(d <= 1e-4, "eps_hat from the .ckpt off by {d:e} relative");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn a_checkpoint_declaring_more_than_it_can_hold_is_refused_before_reading() {
+    let dir = std::env::temp_dir().join(format!("pg-ckpt-bomb-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("tmp");
+    // 2 M zeros (8 MiB as f32) deflate to a few KiB: what a decompression bomb looks like.
+    let bomb = BTreeMap::from([("w".to_owned(), HostTensor { shape: vec![2048, 1024], data: vec![0.0; 2048 * 1024] })]);
+    let path = dir.join("bomb.ckpt");
+    write_ckpt_as(&path, &bomb, zip::CompressionMethod::Deflated);
+    let file_len = std::fs::metadata(&path).expect("written").len();
+    assert!(file_len < 200_000, "the bomb is small ({file_len} bytes)");
+    match read_torch(&path) {
+        Err(ModelError::WeightsTooLarge { declared, limit, .. }) => {
+            assert_eq!(declared, 8 << 20);
+            assert_eq!(limit, 4 * file_len + (1 << 20));
+        }
+        other => panic!("expected WeightsTooLarge, got {other:?}"),
+    }
+    // Real-looking weights deflated (they barely compress) still read, bit for bit.
+    let mut state = 1u32;
+    let noise: Vec<f32> = (0..200_000)
+        .map(|_| {
+            state = state.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+            (state >> 8) as f32 / (1u32 << 24) as f32 - 0.5
+        })
+        .collect();
+    let real = BTreeMap::from([("w".to_owned(), HostTensor { shape: vec![400, 500], data: noise })]);
+    let path = dir.join("deflated.ckpt");
+    write_ckpt_as(&path, &real, zip::CompressionMethod::Deflated);
+    assert_eq!(read_torch(&path).expect("deflated real weights read"), real);
     let _ = std::fs::remove_dir_all(&dir);
 }
 
