@@ -22,6 +22,8 @@ fn every_request_ends_once_and_nothing_is_left_held() {
     assert!(report.doubled.is_empty() && report.unanswered.is_empty(), "{report:?}");
     assert_eq!((report.jobs_left, report.sounds_left), (0, 0), "{report:?}");
     // The mix really happened: lines played, bad audio failed, interrupts cancelled some.
-    assert!(report.ready > 100 && report.failed >= 5 && report.cancelled >= 1, "{report:?}");
+    // (How many play depends on the machine's speed against the 40 ms steps: 141 of 200 on an
+    // idle 2-core machine, 90 with a fuzzer on one core.)
+    assert!(report.ready >= 50 && report.failed >= 5 && report.cancelled >= 1, "{report:?}");
     assert!(report.simulated_seconds > 120.0, "{report:?}");
 }
