@@ -13,7 +13,7 @@ const SQRT_2_OVER_PI: f32 = 0.797_884_6;
 /// e^a for a ∈ [−88, 88]: 2^k·e^r with |r| ≤ ln2/2 and a degree-6 polynomial (Cephes' expf
 /// coefficients, relative error ≈ 1e-7). Branch-free, so loops over it vectorise.
 #[inline(always)]
-fn exp_fast(a: f32) -> f32 {
+pub(crate) fn exp_fast(a: f32) -> f32 {
     let a = a.clamp(-87.0, 87.0);
     // Round to nearest with the 1.5·2²³ trick: plain adds, where `round` would be a libm call
     // that stops the loop from vectorising.

@@ -5,6 +5,7 @@ pub mod backend;
 pub mod error;
 pub mod extractor;
 pub mod fgd;
+pub mod gemm;
 pub mod generator;
 pub mod kernels;
 pub mod mel;

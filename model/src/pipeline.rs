@@ -10,7 +10,7 @@ use burn::tensor::Device;
 use crate::audio::Waveform;
 use crate::error::{ModelError, Result};
 use crate::extractor::LocalExtractor;
-use crate::net::{AudioCondition, NetStream, PersonaGestorNet};
+use crate::net::{AudioCondition, CpuNet, NetStream, PersonaGestorNet};
 use crate::noise::FrameNoise;
 use crate::generator::OFFLINE_CHUNK;
 use crate::sampler::{Staircase, StepEvent, seeded_staircase};
@@ -75,6 +75,8 @@ pub struct GestureModel {
     device: Device,
     /// The down-sampler weight in its streaming layout, made once.
     downsample_weight: burn::tensor::Tensor<2>,
+    /// The blocks packed for the CPU path (on the CPU backend; see [`CpuNet`]).
+    cpu: Option<Arc<CpuNet>>,
 }
 
 impl GestureModel {
@@ -82,7 +84,8 @@ impl GestureModel {
     pub fn new(net: PersonaGestorNet, extractor: LocalExtractor, device: Device) -> Self {
         let schedule = net.schedule();
         let downsample_weight = net.downsample_weight();
-        Self { net, extractor, schedule, device, downsample_weight }
+        let cpu = CpuNet::new(&net).map(Arc::new);
+        Self { net, extractor, schedule, device, downsample_weight, cpu }
     }
 
     /// Loads a network saved with [`PersonaGestorNet::save`]; `wavlm_dir` is needed only when
@@ -104,6 +107,19 @@ impl GestureModel {
     /// The network.
     pub fn net(&self) -> &PersonaGestorNet {
         &self.net
+    }
+
+    /// The blocks packed for the CPU path, if the model runs on the CPU backend (its
+    /// streams use them).
+    pub fn cpu_net(&self) -> Option<&Arc<CpuNet>> {
+        self.cpu.as_ref()
+    }
+
+    /// Generates through the backend's tensor operations even on the CPU (for comparisons:
+    /// the CPU path is faster and differs by rounding only).
+    pub fn without_cpu_kernels(mut self) -> Self {
+        self.cpu = None;
+        self
     }
 
     /// The device it runs on.
@@ -147,7 +163,7 @@ impl GestureModel {
         }
         let waves: Vec<&Waveform> = items.iter().map(|(w, _)| *w).collect();
         let seeds: Vec<u64> = items.iter().map(|(_, s)| *s).collect();
-        let denoiser = self.net.stream(self.conditions(&waves)?)?;
+        let denoiser = self.net.stream(self.conditions(&waves)?)?.with_cpu(self.cpu.clone());
         let lengths = denoiser.lengths().to_vec();
         let cfg = self.net.config();
         let stairs = seeded_staircase(denoiser, &self.schedule, options, &seeds, &lengths, cfg.motion_channels, &self.device)?;

@@ -333,3 +333,56 @@ fn a_smoothed_batch_gives_every_line_what_it_gets_alone() {
         assert!(common::max_abs_diff(&got[b], &alone.data) <= 1e-5, "line {b}");
     }
 }
+
+#[test]
+fn the_cpu_path_computes_what_the_backend_computes() {
+    let m = model(config(8));
+    let cpu = m.cpu_net().cloned();
+    assert!(cpu.is_some(), "a model on the CPU backend packs its blocks");
+    let device = m.device().clone();
+    let wave = speech_like(2.5, 130.0, 6);
+    let tokens = LocalExtractor::log_mel(persona_gestor_model::mel::LogMelConfig::new(16)).tokens(&wave, &device).expect("tokens");
+    let frames = 50;
+    let x: Vec<f32> = { let mut r = Xoshiro::new(8); (0..frames * D).map(|_| r.normal() as f32).collect() };
+    let xt = Tensor::<3>::from_data(TensorData::new(x, [1, frames, D]), &device);
+    let net = m.net();
+    let run = |cpu: Option<std::sync::Arc<persona_gestor_model::net::CpuNet>>, ranges: &[(usize, usize)]| {
+        let mut stream = net.stream(vec![net.audio_condition(tokens.clone(), frames).expect("cond")]).expect("stream").with_cpu(cpu);
+        let mut got = Vec::new();
+        for &(a, e) in ranges {
+            let window = a.saturating_sub(1)..(e + 1).min(frames);
+            let xw = xt.clone().narrow(1, window.start, window.len());
+            got.extend(common::values(&stream.eps_frames(0, 420, &xw, window, a..e).expect("range")));
+        }
+        got
+    };
+    let backend = run(None, &[(0, frames)]);
+    let whole = run(cpu.clone(), &[(0, frames)]);
+    let scale = backend.iter().fold(0.0f32, |s, v| s.max(v.abs()));
+    let diff = common::max_abs_diff(&whole, &backend);
+    assert!(diff <= 1e-5 * scale.max(1.0), "CPU path off the backend by {diff} (scale {scale})");
+    // In pieces (one frame, past the 8-frame context, a long one) the CPU path is bit-exact.
+    assert_eq!(run(cpu, &[(0, 1), (1, 2), (2, 13), (13, 14), (14, 41), (41, 50)]), whole);
+}
+
+#[test]
+fn the_cpu_path_streams_bit_exactly_and_follows_the_backend_through_sampling() {
+    let device = common::device();
+    let cfg = config(12);
+    let LocalExtractorConfig::LogMel(mel) = cfg.local.clone() else { panic!("tiny uses log-mel") };
+    let net = PersonaGestorNet::new(cfg, &device).expect("net");
+    let slow = GestureModel::new(net.clone(), LocalExtractor::log_mel(mel.clone()), device.clone()).without_cpu_kernels();
+    let fast = GestureModel::new(net, LocalExtractor::log_mel(mel), device);
+    let wave = speech_like(3.0, 170.0, 9);
+    let options = SamplerOptions::new(SamplerKind::Ddim { steps: 6, eta: 0.5, grid: TimestepGrid::Trailing });
+    let whole = fast.generate_with(&wave, options.clone(), 5, &mut go).expect("whole");
+    let (data, _) = chunked(&fast, &wave, options.clone(), 5, &[1, 7, 3, 30]);
+    assert_eq!(data, whole.data, "chunks give the whole line's bits");
+    assert!(slow.cpu_net().is_none());
+    let reference = slow.generate_with(&wave, options, 5, &mut go).expect("backend");
+    // Rounding differences in ε̂ (≈ 1e-6) grow through the steps by √(1 − ᾱ)/√ᾱ at the noisy
+    // end: 1e-4 of the clip's scale; a wrong block would be off by the scale itself.
+    let scale = reference.data.iter().fold(0.0f32, |s, v| s.max(v.abs()));
+    let diff = common::max_abs_diff(&whole.data, &reference.data);
+    assert!(diff <= 1e-4 * scale, "six DDIM steps on the CPU path end {diff} from the backend's (scale {scale})");
+}

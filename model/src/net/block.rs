@@ -18,7 +18,7 @@ pub fn modulate(x: Tensor<3>, shift: Tensor<3>, scale: Tensor<3>) -> Tensor<3> {
 
 /// LayerNorm without affine parameters (eps 1e-6), as in DiT.
 pub fn plain_layer_norm(dim: usize, device: &Device) -> LayerNorm {
-    LayerNormConfig::new(dim).with_epsilon(1e-6).with_bias(false).init(device).no_grad_gamma()
+    LayerNormConfig::new(dim).with_epsilon(f64::from(super::cpu::LN_EPS)).with_bias(false).init(device).no_grad_gamma()
 }
 
 trait NoGradGamma {
@@ -117,13 +117,13 @@ impl KvCache {
 /// an MLP.
 #[derive(Module, Debug)]
 pub struct AdaLnBlock {
-    norm: LayerNorm,
-    modulation: Linear,
-    qkv: Linear,
-    out: Linear,
-    tisa: Tisa,
-    fc1: Linear,
-    fc2: Linear,
+    pub(super) norm: LayerNorm,
+    pub(super) modulation: Linear,
+    pub(super) qkv: Linear,
+    pub(super) out: Linear,
+    pub(super) tisa: Tisa,
+    pub(super) fc1: Linear,
+    pub(super) fc2: Linear,
     heads: usize,
 }
 
@@ -236,9 +236,9 @@ impl AdaLnBlock {
 /// Final AdaLN layer: per-token shift/scale from the condition, then the k=1 decoder.
 #[derive(Module, Debug)]
 pub struct FinalLayer {
-    norm: LayerNorm,
-    modulation: Linear,
-    decoder: Linear,
+    pub(super) norm: LayerNorm,
+    pub(super) modulation: Linear,
+    pub(super) decoder: Linear,
 }
 
 impl FinalLayer {

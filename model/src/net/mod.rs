@@ -7,6 +7,7 @@
 
 mod block;
 mod config;
+mod cpu;
 mod downsample;
 mod step;
 mod stream;
@@ -14,6 +15,7 @@ mod style;
 mod tisa;
 
 pub use block::{ATTENTION_TILE, AdaLnBlock, FinalLayer, KvCache, MASKED, modulate};
+pub use cpu::CpuNet;
 pub use config::{DEFAULT_CONTEXT_FRAMES, LocalExtractorConfig, PersonaGestorConfig};
 pub use downsample::{Downsampler, TOKEN_CENTRE_OFFSET, TOKEN_HOP, resample_tokens, resample_tokens_at};
 pub use stream::{AudioCondition, NetStream};

@@ -4,10 +4,12 @@
 
 use std::collections::HashMap;
 use std::ops::Range;
+use std::sync::Arc;
 
 use burn::tensor::{Device, Tensor};
 
-use super::{KvCache, PersonaGestorNet};
+use super::cpu::CpuKv;
+use super::{CpuNet, KvCache, PersonaGestorNet};
 use crate::error::{ModelError, Result};
 use crate::sampler::ChunkDenoiser;
 
@@ -81,7 +83,7 @@ impl PersonaGestorNet {
             return Err(ModelError::InvalidInput("empty batch".into()));
         }
         let lengths = conditions.iter().map(AudioCondition::frames).collect();
-        Ok(NetStream { net: self, conditions, lengths, caches: Vec::new(), steps: HashMap::new(), biases: HashMap::new() })
+        Ok(NetStream { net: self, conditions, lengths, caches: Vec::new(), steps: HashMap::new(), biases: HashMap::new(), cpu: None, cpu_caches: Vec::new(), z_host: Vec::new(), steps_host: HashMap::new() })
     }
 }
 
@@ -99,6 +101,14 @@ pub struct NetStream<'a> {
     steps: HashMap<usize, Tensor<3>>,
     /// (block, queries, keys, offset) → [h, nq, nk].
     biases: HashMap<(usize, usize, usize, usize), Tensor<3>>,
+    /// The blocks on plain buffers, when the network runs on the CPU backend.
+    cpu: Option<Arc<CpuNet>>,
+    /// [step][block], for `cpu`.
+    cpu_caches: Vec<Vec<CpuKv>>,
+    /// z_l of each item read back so far, [frames][H] (for `cpu`: once per piece, not per step).
+    z_host: Vec<Vec<f32>>,
+    /// n′(t) per diffusion step, [B][H] (for `cpu`).
+    steps_host: HashMap<usize, Vec<f32>>,
 }
 
 impl std::fmt::Debug for NetStream<'_> {
@@ -111,6 +121,13 @@ impl std::fmt::Debug for NetStream<'_> {
 const MAX_BIASES: usize = 256;
 
 impl NetStream<'_> {
+    /// Runs the blocks through `cpu` ([`CpuNet`], made once per model from the same network)
+    /// instead of the backend's operations; `None` keeps the backend.
+    pub fn with_cpu(mut self, cpu: Option<Arc<CpuNet>>) -> Self {
+        self.cpu = cpu;
+        self
+    }
+
     /// Valid frames per item.
     pub fn lengths(&self) -> &[usize] {
         &self.lengths
@@ -138,6 +155,34 @@ impl NetStream<'_> {
             })
             .collect::<Vec<_>>();
         if pieces.len() == 1 { pieces.into_iter().next().unwrap_or_else(|| Tensor::zeros([1, frames.len(), hidden], device)) } else { Tensor::cat(pieces, 0) }
+    }
+
+    /// z_l + n′(t) for `frames` of every item as values [B·n, H], z_l zero past an item's end
+    /// (what [`features`](Self::features) plus the embedding holds, for the CPU path).
+    fn host_condition(&mut self, frames: Range<usize>, embed: &[f32]) -> Option<Vec<f32>> {
+        let hidden = self.net.config().hidden;
+        let n = frames.len();
+        let b = self.conditions.len();
+        self.z_host.resize_with(b, Vec::new);
+        let mut c = vec![0.0; b * n * hidden];
+        for (item, cond) in self.conditions.iter_mut().enumerate() {
+            let valid = frames.end.min(cond.frames).saturating_sub(frames.start);
+            if valid > 0 {
+                self.net.extend_condition(cond, frames.start + valid);
+                let host = &mut self.z_host[item];
+                let have = host.len() / hidden;
+                if let Some(z) = cond.z_l.as_ref().filter(|_| cond.ready() > have) {
+                    host.extend(z.clone().narrow(1, have, cond.ready() - have).into_data().convert::<f32>().try_into_vec::<f32>().ok()?);
+                }
+                let rows = host.get(frames.start * hidden..(frames.start + valid) * hidden)?;
+                c[item * n * hidden..(item * n + valid) * hidden].copy_from_slice(rows);
+            }
+            let e = embed.get(item * hidden..(item + 1) * hidden)?;
+            for row in c[item * n * hidden..(item + 1) * n * hidden].chunks_exact_mut(hidden) {
+                row.iter_mut().zip(e).for_each(|(v, &ev)| *v += ev);
+            }
+        }
+        Some(c)
     }
 }
 
@@ -168,6 +213,22 @@ impl ChunkDenoiser for NetStream<'_> {
         let embed = self.steps.entry(t).or_insert_with(|| self.net.step_embedding(&vec![t; b], &device).unsqueeze_dim::<3>(1)).clone();
         let n = frames.len();
         let rows = n.max(MIN_ROWS);
+        if let Some(cpu) = self.cpu.clone() {
+            let misfit = || ModelError::InvalidInput(format!("the CPU network does not fit this stream's shapes ({} frames)", frames.len()));
+            let e = match self.steps_host.get(&t) {
+                Some(e) => e.clone(),
+                None => {
+                    let e = embed.into_data().convert::<f32>().try_into_vec::<f32>().map_err(|_| misfit())?;
+                    self.steps_host.insert(t, e.clone());
+                    e
+                }
+            };
+            let c = self.host_condition(frames.clone(), &e).ok_or_else(misfit)?;
+            if self.cpu_caches.len() <= step {
+                self.cpu_caches.resize_with(step + 1, Vec::new);
+            }
+            return cpu.forward(x, &self.lengths, window, frames.clone(), &c, &mut self.cpu_caches[step]).ok_or_else(misfit);
+        }
         let c = self.features(frames.clone(), &device) + embed;
         let c = if rows > n { c.pad((0, 0, 0, rows - n), 0.0) } else { c };
         let mut h = self.net.encode(x.clone(), &self.lengths, window, frames.clone(), rows);

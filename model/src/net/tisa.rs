@@ -48,6 +48,11 @@ impl Tisa {
         (a * (b.neg() * d.clone() * d).exp()).sum_dim(0).squeeze_dim::<2>(0)
     }
 
+    /// f(−d) for d = 0..context (a key d frames before its query): [h, context].
+    pub fn past(&self, context: usize) -> Tensor<2> {
+        self.evaluate((0..context).map(|d| -(d as f32)).collect())
+    }
+
     /// The Toeplitz score matrix F[h, i, j] = f(j − i): [h, T, T].
     pub fn scores(&self, t: usize) -> Tensor<3> {
         let profile = self.profile(t);
@@ -63,7 +68,7 @@ impl Tisa {
     /// elsewhere. [h, nq, nk]; differentiable in the TISA parameters.
     pub fn band_bias(&self, nq: usize, nk: usize, offset: usize, context: usize) -> Tensor<3> {
         let context = context.max(1);
-        let past = self.evaluate((0..context).map(|d| -(d as f32)).collect()); // f(−d), [h, context]
+        let past = self.past(context);
         let heads = past.dims()[0];
         let device = past.device();
         let mut idx = Vec::with_capacity(nq * nk);

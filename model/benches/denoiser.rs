@@ -1,0 +1,190 @@
+//! Denoiser kernels of the bundled demo model, in the model crate alone (no Bevy in the build,
+//! so a release build takes minutes): one streamed denoising step on 8 / 16 / 40 frames (the
+//! regime of real-time streaming, where fixed per-operation cost shows), the first chunk at
+//! DDIM-20 and DDIM-10, a 10 s line at DDIM-20, lines per second at batch 1 / 4 / 8, and the
+//! GEMM rate on the demo's layer shapes against a large square GEMM and the core's peak.
+//!
+//! A step's time excludes the audio condition (made once per line). `cargo bench -p
+//! persona_gestor_model --bench denoiser` (add `-- --quick` for fewer
+//! repetitions). `RAYON_NUM_THREADS` sets the threads burn uses.
+
+use std::hint::black_box;
+use std::ops::ControlFlow;
+use std::path::Path;
+use std::time::Instant;
+
+use burn::tensor::{Device, Tensor, TensorData};
+use persona_gestor_model::audio::{Waveform, load_wav};
+use persona_gestor_model::extractor::LocalExtractor;
+use persona_gestor_model::gemm::PackedLinear;
+use persona_gestor_model::noise::Xoshiro;
+use persona_gestor_model::sampler::{ChunkDenoiser, SamplerKind, StepEvent};
+use persona_gestor_model::schedule::TimestepGrid;
+use persona_gestor_model::{ChunkPlan, GestureGenerator, GestureModel, SamplerOptions, SmoothedStream};
+
+fn root() -> &'static Path {
+    Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/.."))
+}
+
+fn median(mut xs: Vec<f64>) -> f64 {
+    xs.sort_by(f64::total_cmp);
+    xs[xs.len() / 2]
+}
+
+fn ddim(steps: usize) -> SamplerOptions {
+    SamplerOptions::new(SamplerKind::Ddim { steps, eta: 0.0, grid: TimestepGrid::Trailing })
+}
+
+fn no_stop(_: &StepEvent<'_>) -> ControlFlow<()> {
+    ControlFlow::Continue(())
+}
+
+/// The bundled greeting repeated to `seconds`.
+fn line_of(seconds: f64) -> Waveform {
+    let base = load_wav(root().join("assets/lines/greeting.wav")).expect("line").into_samples();
+    let n = (seconds * 16_000.0) as usize;
+    Waveform::from_samples_16k(base.iter().copied().cycle().take(n).collect()).expect("finite")
+}
+
+fn randn(n: usize, seed: u64) -> Vec<f32> {
+    let mut r = Xoshiro::new(seed);
+    (0..n).map(|_| r.normal() as f32).collect()
+}
+
+/// GFLOP/s of [m, k] × [k, n] (median of `reps`).
+fn gemm_rate(m: usize, k: usize, n: usize, reps: usize, device: &Device) -> f64 {
+    let a = Tensor::<2>::from_data(TensorData::new(randn(m * k, 1), [m, k]), device);
+    let b = Tensor::<2>::from_data(TensorData::new(randn(k * n, 2), [k, n]), device);
+    black_box(a.clone().matmul(b.clone()).into_data());
+    let ms = median(
+        (0..reps)
+            .map(|_| {
+                let t = Instant::now();
+                black_box(a.clone().matmul(b.clone()).into_data());
+                t.elapsed().as_secs_f64()
+            })
+            .collect(),
+    );
+    2.0 * (m * k * n) as f64 / ms / 1e9
+}
+
+/// GFLOP/s of the packed product on [m, k] × [k, n] (bias included, median of `reps`).
+fn packed_rate(m: usize, k: usize, n: usize, reps: usize) -> f64 {
+    let w = PackedLinear::new(&randn(k * n, 2), k, n, None).expect("fits");
+    let a = randn(m * k, 1);
+    let mut out = vec![0.0; m * n];
+    w.forward(&a, &mut out);
+    let s = median(
+        (0..reps)
+            .map(|_| {
+                let t = Instant::now();
+                w.forward(black_box(&a), &mut out);
+                black_box(&out);
+                t.elapsed().as_secs_f64()
+            })
+            .collect(),
+    );
+    2.0 * (m * k * n) as f64 / s / 1e9
+}
+
+fn main() {
+    let args: Vec<String> = std::env::args().collect();
+    let quick = args.iter().any(|a| a == "--quick");
+    // `--only step|chunk|batch|gemm` runs one table.
+    let only = args.iter().position(|a| a == "--only").and_then(|i| args.get(i + 1)).cloned();
+    let run = |table: &str| only.as_deref().is_none_or(|o| o == table);
+    // `--frames N` times the step on N frames only, `--cpu-only` skips burn's path (profiling).
+    let only_frames: Option<usize> = args.iter().position(|a| a == "--frames").and_then(|i| args.get(i + 1)).and_then(|v| v.parse().ok());
+    let cpu_only = args.iter().any(|a| a == "--cpu-only");
+    let reps = if quick { 3 } else { 9 };
+    let device = Device::flex();
+    let model = GestureModel::load(&root().join("assets/demo/persona_gestor_demo.safetensors"), None, device.clone()).expect("demo checkpoint");
+    let net = model.net();
+    let cfg = net.config().clone();
+    let channels = cfg.motion_channels;
+    let threads = std::env::var("RAYON_NUM_THREADS").unwrap_or_else(|_| "all".into());
+    println!("demo model (H {}, {} blocks, {} heads, D {}), threads: {threads}\n", cfg.hidden, cfg.blocks, cfg.heads, channels);
+
+    // One streamed step on n frames with the attention context full: a 30 s line swept in
+    // n-frame ranges at one step, each range timed once the 120 frames before it are cached.
+    let wave = line_of(7.45);
+    let long = line_of(30.0);
+    let frames = model.frames_for(&long);
+    let tokens = LocalExtractor::from_config(&cfg.local, None, &device).expect("extractor").tokens(&long, &device).expect("tokens");
+    // z_l is made once per line, not per step: ready before anything is timed.
+    let mut cond = net.audio_condition(tokens, frames).expect("cond");
+    net.extend_condition(&mut cond, frames);
+    let x = Tensor::<3>::from_data(TensorData::new(randn(frames * channels, 3), [1, frames, channels]), &device);
+    println!("| denoising step on n frames (context full) | path | ms | ms per frame | GFLOP/s |\n| ---: | --- | ---: | ---: | ---: |");
+    let steps_on = [8usize, 16, 40, 200].into_iter().filter(|&n| run("step") && only_frames.is_none_or(|f| f == n));
+    for (n, cpu) in steps_on.flat_map(|n| [(n, None), (n, model.cpu_net().cloned())]).filter(|(_, c)| c.is_some() || !cpu_only) {
+        let path = if cpu.is_some() { "CPU kernels" } else { "burn ops" };
+        let mut times = Vec::new();
+        for _ in 0..if quick { 1 } else { 3 } {
+            let mut stream = net.stream(vec![cond.clone()]).expect("stream").with_cpu(cpu.clone());
+            for a in (0..frames - n).step_by(n) {
+                let window = a.saturating_sub(1)..(a + n + 1).min(frames);
+                let xw = x.clone().narrow(1, window.start, window.len());
+                let t = Instant::now();
+                black_box(stream.eps_frames(0, 500, &xw, window, a..a + n).expect("eps").into_data());
+                if a >= cfg.context_frames {
+                    times.push(t.elapsed().as_secs_f64() * 1e3);
+                }
+            }
+        }
+        let ms = median(times);
+        let gflop = cfg.flops_per_step(n) / 1e9;
+        println!("| {n} | {path} | {ms:.2} | {:.3} | {:.1} |", ms / n as f64, gflop / (ms / 1e3));
+    }
+
+    // What a player waits for, and a whole line.
+    println!("\n| sampler | path | first chunk (0.5 s), ms | 10 s line, ms |\n| --- | --- | ---: | ---: |");
+    let ten = line_of(10.0);
+    let backend = GestureModel::load(&root().join("assets/demo/persona_gestor_demo.safetensors"), None, device.clone()).expect("demo checkpoint").without_cpu_kernels();
+    for (steps, model, path) in [20, 10].into_iter().filter(|_| run("chunk")).flat_map(|s| [(s, &backend, "burn ops"), (s, &model, "CPU kernels")]) {
+        let first = median(
+            (0..reps)
+                .map(|_| {
+                    let t = Instant::now();
+                    let mut s = SmoothedStream::new(model.stream(&wave, ddim(steps), 1).expect("stream"), channels, model.default_smoothing(), ChunkPlan::default());
+                    black_box(s.next_chunk(&mut no_stop).expect("chunk"));
+                    t.elapsed().as_secs_f64() * 1e3
+                })
+                .collect(),
+        );
+        let whole = median(
+            (0..reps.min(5))
+                .map(|_| {
+                    let t = Instant::now();
+                    black_box(model.generate_with(&ten, ddim(steps), 1, &mut no_stop).expect("line"));
+                    t.elapsed().as_secs_f64() * 1e3
+                })
+                .collect(),
+        );
+        println!("| DDIM-{steps} | {path} | {first:.1} | {whole:.0} |");
+    }
+
+    // Lines per second when several NPCs' lines run as one batch.
+    println!("\n| batch (10 s lines, DDIM-20) | path | s per batch | lines/s | s of motion per s |\n| ---: | --- | ---: | ---: | ---: |");
+    for (b, model, path) in [1usize, 4, 8].into_iter().filter(|_| run("batch")).flat_map(|b| [(b, &backend, "burn ops"), (b, &model, "CPU kernels")]) {
+        let items: Vec<(&Waveform, u64)> = (0..b).map(|i| (&ten, i as u64)).collect();
+        let s = median(
+            (0..reps.min(3))
+                .map(|_| {
+                    let t = Instant::now();
+                    black_box(model.generate_batch(&items, ddim(20), &mut no_stop).expect("batch"));
+                    t.elapsed().as_secs_f64()
+                })
+                .collect(),
+        );
+        println!("| {b} | {path} | {s:.2} | {:.2} | {:.1} |", b as f64 / s, 10.0 * b as f64 / s);
+    }
+
+    // GEMM on the layer shapes of a 16-frame streamed step and of a whole 10 s line.
+    let h = cfg.hidden;
+    let mlp = (h as f64 * cfg.mlp_ratio).round() as usize;
+    println!("\n| GEMM [m, k] × [k, n] | burn matmul GFLOP/s | packed GFLOP/s |\n| --- | ---: | ---: |");
+    for (m, k, n) in [(16, h, 4 * 6 * h + 2 * h), (16, h, 3 * h), (16, h, mlp), (16, mlp, h), (200, h, 6 * h), (200, h, mlp), (200, mlp, h), (400, 512, 2048), (400, 1280, 5120), (1024, 1024, 1024), (2048, 2048, 2048)].into_iter().filter(|_| run("gemm")) {
+        println!("| [{m}, {k}] × [{k}, {n}] | {:.1} | {:.1} |", gemm_rate(m, k, n, reps, &device), packed_rate(m, k, n, reps));
+    }
+}

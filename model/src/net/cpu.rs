@@ -1,0 +1,362 @@
+//! The AdaLN blocks and the final layer for inference on the CPU, on plain buffers: weights
+//! packed once per model ([`PackedLinear`]), every block's and the final layer's modulation in
+//! one product per step (they all read silu(c)), LayerNorm, modulation, gates and residuals in
+//! single passes, attention one query at a time against per-(step, block) key/value caches.
+//!
+//! A streamed denoising step computes 8–40 frames, where the backend's per-operation cost
+//! (some 300 tensor operations per step, each allocating) was most of the time. Here a step is
+//! about a dozen products and a few passes over small buffers.
+//!
+//! Rounding: every value a frame gets depends on that frame's inputs and on the keys it
+//! attends to, never on how many frames are computed together, so a streamed line gets bit for
+//! bit what it gets in one go, with any thread count. The results differ from the backend path
+//! ([`AdaLnBlock::forward`]) by summation order only (≈ 1e-6 relative; tests).
+
+use std::ops::Range;
+
+use burn::tensor::{Device, Tensor, TensorData};
+
+use super::PersonaGestorNet;
+use crate::gemm::PackedLinear;
+use crate::kernels::{exp_fast, gelu_tanh_scalar, silu_scalar};
+
+/// Queries per attention tile (a tile's scores and outputs are one product each).
+const QUERY_TILE: usize = 16;
+
+/// LayerNorm epsilon of the blocks and the final layer ([`super::block::plain_layer_norm`]).
+pub(crate) const LN_EPS: f32 = 1e-6;
+
+/// One block's weights for the CPU path.
+struct CpuBlock {
+    gamma: Vec<f32>,
+    qkv: PackedLinear,
+    out: PackedLinear,
+    fc1: PackedLinear,
+    fc2: PackedLinear,
+    /// f(−d) for d = 0..context, per head: [heads][context].
+    past: Vec<f32>,
+}
+
+/// The blocks and final layer of a [`PersonaGestorNet`], packed for the CPU path.
+pub struct CpuNet {
+    /// The gesture encoder Conv1d as a product over its unfolded taps: [k·D, H].
+    encoder: PackedLinear,
+    kernel: usize,
+    hidden: usize,
+    heads: usize,
+    context: usize,
+    channels: usize,
+    blocks: Vec<CpuBlock>,
+    /// Every block's [shift1, scale1, gate1, shift2, scale2, gate2] and the final layer's
+    /// [shift, scale], side by side: [H, 6H·blocks + 2H].
+    modulation: PackedLinear,
+    final_gamma: Vec<f32>,
+    decoder: PackedLinear,
+}
+
+impl std::fmt::Debug for CpuNet {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("CpuNet").field("hidden", &self.hidden).field("blocks", &self.blocks.len()).finish_non_exhaustive()
+    }
+}
+
+fn values<const D: usize>(t: Tensor<D>) -> Option<Vec<f32>> {
+    t.into_data().convert::<f32>().try_into_vec::<f32>().ok()
+}
+
+fn packed(linear: &burn::nn::Linear) -> Option<PackedLinear> {
+    let [k, n] = linear.weight.dims();
+    let bias = match &linear.bias {
+        Some(b) => Some(values(b.val())?),
+        None => None,
+    };
+    PackedLinear::new(&values(linear.weight.val())?, k, n, bias.as_deref())
+}
+
+impl CpuNet {
+    /// Packs `net` for the CPU path; `None` off the CPU backend, under autodiff (training
+    /// needs the graph), or if a weight cannot be read back.
+    pub fn new(net: &PersonaGestorNet) -> Option<Self> {
+        let device = net.encoder.weight.val().device();
+        if device.is_autodiff() || device != Device::flex() {
+            return None;
+        }
+        let cfg = net.config();
+        let (hidden, context) = (cfg.hidden, cfg.context_frames.max(1));
+        let mut mod_weights: Vec<Vec<f32>> = Vec::new();
+        let mut mod_biases: Vec<f32> = Vec::new();
+        let mut take_modulation = |l: &burn::nn::Linear| -> Option<()> {
+            let [_, n] = l.weight.dims();
+            mod_weights.push(values(l.weight.val())?);
+            mod_biases.extend(match &l.bias {
+                Some(b) => values(b.val())?,
+                None => vec![0.0; n],
+            });
+            Some(())
+        };
+        let mut blocks = Vec::with_capacity(net.blocks.len());
+        for blk in &net.blocks {
+            take_modulation(&blk.modulation)?;
+            blocks.push(CpuBlock {
+                gamma: values(blk.norm.gamma.val())?,
+                qkv: packed(&blk.qkv)?,
+                out: packed(&blk.out)?,
+                fc1: packed(&blk.fc1)?,
+                fc2: packed(&blk.fc2)?,
+                past: values(blk.tisa.past(context))?,
+            });
+        }
+        take_modulation(&net.final_layer.modulation)?;
+        // Side by side: row kk of the joint weight is row kk of each part in turn.
+        let widths: Vec<usize> = mod_weights.iter().map(|w| w.len() / hidden).collect();
+        let total: usize = widths.iter().sum();
+        let mut joint = Vec::with_capacity(hidden * total);
+        for kk in 0..hidden {
+            for (w, &n) in mod_weights.iter().zip(&widths) {
+                joint.extend_from_slice(&w[kk * n..(kk + 1) * n]);
+            }
+        }
+        // Conv1d weight [H, D, k] → [k·D, H], tap-major like the unfolded input.
+        let (d, k) = (cfg.motion_channels, net.encoder.kernel_size);
+        let w = values(net.encoder.weight.val())?;
+        if w.len() != hidden * d * k {
+            return None;
+        }
+        let unfolded: Vec<f32> = (0..k * d).flat_map(|jd| (0..hidden).map(move |o| (jd / d, jd % d, o))).map(|(j, dd, o)| w[(o * d + dd) * k + j]).collect();
+        let bias = match &net.encoder.bias {
+            Some(b) => Some(values(b.val())?),
+            None => None,
+        };
+        Some(Self {
+            encoder: PackedLinear::new(&unfolded, k * d, hidden, bias.as_deref())?,
+            kernel: k,
+            hidden,
+            heads: cfg.heads,
+            context,
+            channels: cfg.motion_channels,
+            blocks,
+            modulation: PackedLinear::new(&joint, hidden, total, Some(&mod_biases))?,
+            final_gamma: values(net.final_layer.norm.gamma.val())?,
+            decoder: packed(&net.final_layer.decoder)?,
+        })
+    }
+
+    /// The gesture encoder for `frames`, reading x's frames `window` ([B, window length, D]),
+    /// with replicate padding at each item's own ends (as [`PersonaGestorNet::encode`]):
+    /// [B·n, H].
+    fn encode(&self, x: &[f32], b: usize, lengths: &[usize], window: Range<usize>, frames: Range<usize>) -> Vec<f32> {
+        let (d, k, n) = (self.channels, self.kernel, frames.len());
+        let w = window.len();
+        let reach = (k / 2) as i64;
+        let mut taps = vec![0.0; b * n * k * d];
+        for (item, &len) in lengths.iter().enumerate().take(b) {
+            for r in 0..n {
+                for j in 0..k {
+                    let f = (frames.start as i64 + r as i64 + j as i64 - reach).clamp(0, len.max(1) as i64 - 1);
+                    let at = (f - window.start as i64).clamp(0, w as i64 - 1) as usize;
+                    let dst = ((item * n + r) * k + j) * d;
+                    taps[dst..dst + d].copy_from_slice(&x[(item * w + at) * d..(item * w + at + 1) * d]);
+                }
+            }
+        }
+        let mut h = vec![0.0; b * n * self.hidden];
+        self.encoder.forward(&taps, &mut h);
+        h
+    }
+
+    /// ε̂ for `frames` of every item: `x` [B, window length, D] (frames `window` of x_t) and
+    /// `c` (condition plus step embedding) [B·n, H] → [B, n, D] with n = `frames.len()`.
+    /// `caches[block]` holds each block's keys and values of earlier frames at this step.
+    pub(crate) fn forward(&self, x: &Tensor<3>, lengths: &[usize], window: Range<usize>, frames: Range<usize>, c: &[f32], caches: &mut Vec<CpuKv>) -> Option<Tensor<3>> {
+        let device = x.device();
+        let [b, w, d] = x.dims();
+        let n = frames.len();
+        if d != self.channels || c.len() != b * n * self.hidden || w != window.len() || lengths.len() != b {
+            return None;
+        }
+        if n == 0 {
+            // Nothing to compute, and the caches stay as they are.
+            return Some(Tensor::zeros([b, 0, self.channels], &device));
+        }
+        let mut h = self.encode(&values(x.clone())?, b, lengths, window, frames.clone());
+        let hd = self.hidden;
+        let silu_c: Vec<f32> = wide(|| c.iter().map(|&v| silu_scalar(v)).collect());
+        let width = self.modulation.n();
+        let mut mods = vec![0.0; b * n * width];
+        self.modulation.forward(&silu_c, &mut mods);
+        caches.resize_with(self.blocks.len(), CpuKv::default);
+        let mut x = vec![0.0; b * n * hd];
+        let mut qkv = vec![0.0; b * n * 3 * hd];
+        let mut y = vec![0.0; b * n * hd];
+        let mut o = vec![0.0; b * n * hd];
+        let mlp = self.blocks.first().map_or(0, |blk| blk.fc1.n());
+        let mut f = vec![0.0; b * n * mlp];
+        for (j, (blk, cache)) in self.blocks.iter().zip(caches.iter_mut()).enumerate() {
+            let part = |r: usize, s: usize| &mods[r * width + (6 * j + s) * hd..r * width + (6 * j + s + 1) * hd];
+            // Attention.
+            wide(|| norm_modulate(&h, &blk.gamma, |r| (part(r, 0), part(r, 1)), &mut x, hd));
+            blk.qkv.forward(&x, &mut qkv);
+            cache.append(frames.start, &qkv, b, n, hd);
+            self.attention(blk, cache, &qkv, frames.clone(), b, &mut y);
+            cache.trim((frames.end + 1).saturating_sub(self.context));
+            blk.out.forward(&y, &mut o);
+            wide(|| gated_residual(&mut h, &o, |r| part(r, 2), hd));
+            // MLP.
+            wide(|| norm_modulate(&h, &blk.gamma, |r| (part(r, 3), part(r, 4)), &mut x, hd));
+            blk.fc1.forward(&x, &mut f);
+            wide(|| f.iter_mut().for_each(|v| *v = gelu_tanh_scalar(*v)));
+            blk.fc2.forward(&f, &mut o);
+            wide(|| gated_residual(&mut h, &o, |r| part(r, 5), hd));
+        }
+        let last = 6 * self.blocks.len();
+        wide(|| norm_modulate(&h, &self.final_gamma, |r| (&mods[r * width + last * hd..r * width + (last + 1) * hd], &mods[r * width + (last + 1) * hd..r * width + (last + 2) * hd]), &mut x, hd));
+        let mut eps = vec![0.0; b * n * self.channels];
+        self.decoder.forward(&x, &mut eps);
+        Some(Tensor::from_data(TensorData::new(eps, [b, n, self.channels]), &device))
+    }
+
+    /// Causal attention with TISA scores over the last `context` frames: `qkv` [B·n, 3H]
+    /// (q, k, v side by side, heads within each) → `y` [B·n, H]. Queries go in tiles of
+    /// [`QUERY_TILE`], each tile's scores and output as two products against the keys its
+    /// queries see. A query's scores are its own dot products; its softmax runs over its own
+    /// keys in frame order, and keys outside them get weight exactly 0: so its output does not
+    /// depend on the tile it falls in, nor on how the line is chunked.
+    fn attention<'a>(&self, blk: &CpuBlock, cache: &'a CpuKv, qkv: &[f32], frames: Range<usize>, b: usize, y: &mut [f32]) {
+        let (hd, heads, n) = (self.hidden, self.heads, frames.len());
+        let dh = hd / heads;
+        let scale = (1.0 / (dh as f64).sqrt()) as f32;
+        let mut q = Vec::new();
+        let mut scores = Vec::new();
+        let mut out = Vec::new();
+        for item in 0..b {
+            let (keys, vals) = (&cache.keys[item], &cache.values[item]);
+            for head in 0..heads {
+                let past = &blk.past[head * self.context..(head + 1) * self.context];
+                for tile in (0..n).step_by(QUERY_TILE) {
+                    let rows = QUERY_TILE.min(n - tile);
+                    let (i0, i1) = (frames.start + tile, frames.start + tile + rows);
+                    let span = (i0 + 1).saturating_sub(self.context).max(cache.start)..i1;
+                    let at = |t: &'a [f32], j: usize| &t[(span.start + j - cache.start) * hd + head * dh..];
+                    let (Some(kt), Some(v)) = (PackedLinear::from_columns(dh, span.len(), |j| at(keys, j)), PackedLinear::from_rows(span.len(), dh, |j| at(vals, j))) else {
+                        continue;
+                    };
+                    q.clear();
+                    for r in tile..tile + rows {
+                        let row = (item * n + r) * 3 * hd + head * dh;
+                        q.extend_from_slice(&qkv[row..row + dh]);
+                    }
+                    scores.resize(rows * span.len(), 0.0);
+                    kt.forward(&q, &mut scores);
+                    wide(|| softmax_rows(&mut scores, span.clone(), i0, scale, past, cache.start, self.context));
+                    out.resize(rows * dh, 0.0);
+                    v.forward(&scores, &mut out);
+                    for (r, o) in out.chunks_exact(dh).enumerate() {
+                        let row = (item * n + tile + r) * hd + head * dh;
+                        y[row..row + dh].copy_from_slice(o);
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Runs `f` inside pulp's dispatch, so that the element-wise loops inlined into it are
+/// compiled for the widest SIMD the CPU has (8 lanes on AVX2 rather than SSE2's 4). Rust
+/// never fuses a multiply and an add on its own, so the results are the plain loop's.
+#[inline(always)]
+fn wide<R>(f: impl FnOnce() -> R) -> R {
+    pulp::Arch::new().dispatch(f)
+}
+
+/// Scores of a query tile → attention weights, in place: `scores` [rows, span.len()] of
+/// queries i0.. against keys `span`. Query i sees keys [max(i + 1 − context, oldest), i]: its
+/// scores get ×`scale` and the TISA term f(−(i − key)) (`past`), a softmax over them in frame
+/// order, and every other key weight exactly 0.
+#[inline(always)]
+fn softmax_rows(scores: &mut [f32], span: Range<usize>, i0: usize, scale: f32, past: &[f32], oldest: usize, context: usize) {
+    for (r, s) in scores.chunks_exact_mut(span.len()).enumerate() {
+        let i = i0 + r;
+        let first = (i + 1).saturating_sub(context).max(oldest);
+        let seen = first - span.start..i + 1 - span.start;
+        let mut max = f32::NEG_INFINITY;
+        for (j, v) in s.iter_mut().enumerate().take(seen.end).skip(seen.start) {
+            *v = *v * scale + past[i - (span.start + j)];
+            max = max.max(*v);
+        }
+        s[seen.clone()].iter_mut().for_each(|v| *v = exp_fast(*v - max));
+        let inv = 1.0 / s[seen.clone()].iter().sum::<f32>();
+        s[seen.clone()].iter_mut().for_each(|v| *v *= inv);
+        s[..seen.start].fill(0.0);
+        s[seen.end..].fill(0.0);
+    }
+}
+
+/// `x[r] = LN(h[r])·γ·(1 + scale_r) + shift_r` for every row, (shift_r, scale_r) = `ss(r)`.
+#[inline(always)]
+fn norm_modulate<'a>(h: &[f32], gamma: &[f32], ss: impl Fn(usize) -> (&'a [f32], &'a [f32]), x: &mut [f32], hd: usize) {
+    for (r, (hr, xr)) in h.chunks_exact(hd).zip(x.chunks_exact_mut(hd)).enumerate() {
+        let mean = hr.iter().sum::<f32>() / hd as f32;
+        let var = hr.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / hd as f32;
+        let inv = 1.0 / (var + LN_EPS).sqrt();
+        let (shift, scale) = ss(r);
+        for ((((xo, &hv), &g), &sh), &sc) in xr.iter_mut().zip(hr).zip(gamma).zip(shift).zip(scale) {
+            let v = (hv - mean) * inv * g;
+            *xo = v * sc + v + sh;
+        }
+    }
+}
+
+/// `h[r] += gate_r ⊙ o[r]` for every row.
+#[inline(always)]
+fn gated_residual<'a>(h: &mut [f32], o: &[f32], gate: impl Fn(usize) -> &'a [f32], hd: usize) {
+    for (r, (hr, or)) in h.chunks_exact_mut(hd).zip(o.chunks_exact(hd)).enumerate() {
+        for ((hv, &ov), &g) in hr.iter_mut().zip(or).zip(gate(r)) {
+            *hv += g * ov;
+        }
+    }
+}
+
+/// Keys and values of one block at one denoising step for frames [start, start + len) of each
+/// item, [len][H] per item: what later frames attend to, trimmed to the context.
+#[derive(Debug, Default)]
+pub(crate) struct CpuKv {
+    start: usize,
+    len: usize,
+    keys: Vec<Vec<f32>>,
+    values: Vec<Vec<f32>>,
+}
+
+impl CpuKv {
+    /// Adds the keys and values of frames from `at` on (from `qkv` [B·n, 3H]); a gap or a
+    /// restart drops what was held.
+    fn append(&mut self, at: usize, qkv: &[f32], b: usize, n: usize, hd: usize) {
+        if self.keys.len() != b || self.start + self.len != at {
+            self.keys = vec![Vec::new(); b];
+            self.values = vec![Vec::new(); b];
+            self.start = at;
+            self.len = 0;
+        }
+        for item in 0..b {
+            for r in 0..n {
+                let row = &qkv[(item * n + r) * 3 * hd..(item * n + r + 1) * 3 * hd];
+                self.keys[item].extend_from_slice(&row[hd..2 * hd]);
+                self.values[item].extend_from_slice(&row[2 * hd..]);
+            }
+        }
+        self.len += n;
+    }
+
+    /// Drops frames before `keep_from`.
+    fn trim(&mut self, keep_from: usize) {
+        let drop = keep_from.saturating_sub(self.start).min(self.len);
+        if drop == 0 {
+            return;
+        }
+        let hd = self.keys.first().map_or(0, |k| k.len() / self.len.max(1));
+        for t in self.keys.iter_mut().chain(self.values.iter_mut()) {
+            t.drain(..drop * hd);
+        }
+        self.start += drop;
+        self.len -= drop;
+    }
+}
