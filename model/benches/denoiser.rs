@@ -1,12 +1,13 @@
 //! Denoiser kernels of the bundled demo model, in the model crate alone (no Bevy in the build,
 //! so a release build takes minutes): one streamed denoising step on 8 / 16 / 40 frames (the
 //! regime of real-time streaming, where fixed per-operation cost shows), the first chunk at
-//! DDIM-20 and DDIM-10, a 10 s line at DDIM-20, lines per second at batch 1 / 4 / 8, and the
-//! GEMM rate on the demo's layer shapes against a large square GEMM and the core's peak.
+//! DDIM-20 and DDIM-10, a 10 s line at DDIM-20, lines per second at batch 1 / 4 / 8, one step
+//! of larger networks (small, 512 × 6, the paper's 1280 × 12; random weights) on 400 frames,
+//! and the GEMM rate on the demo's layer shapes and on square ones.
 //!
 //! A step's time excludes the audio condition (made once per line). `cargo bench -p
-//! persona_gestor_model --bench denoiser` (add `-- --quick` for fewer
-//! repetitions). `RAYON_NUM_THREADS` sets the threads burn uses.
+//! persona_gestor_model --bench denoiser` (add `-- --quick` for fewer repetitions, `-- --only
+//! TABLE` for one table). `RAYON_NUM_THREADS` sets the threads both paths use.
 
 use std::hint::black_box;
 use std::ops::ControlFlow;
@@ -17,6 +18,7 @@ use burn::tensor::{Device, Tensor, TensorData};
 use persona_gestor_model::audio::{Waveform, load_wav};
 use persona_gestor_model::extractor::LocalExtractor;
 use persona_gestor_model::gemm::PackedLinear;
+use persona_gestor_model::net::{CpuNet, PersonaGestorConfig, PersonaGestorNet};
 use persona_gestor_model::noise::Xoshiro;
 use persona_gestor_model::sampler::{ChunkDenoiser, SamplerKind, StepEvent};
 use persona_gestor_model::schedule::TimestepGrid;
@@ -68,6 +70,47 @@ fn gemm_rate(m: usize, k: usize, n: usize, reps: usize, device: &Device) -> f64 
     2.0 * (m * k * n) as f64 / ms / 1e9
 }
 
+/// One core's multiply-add peak in GFLOP/s: 12 independent chains of vector multiply-adds
+/// held in registers (pulp's widest SIMD), no memory traffic.
+fn fma_peak() -> f64 {
+    struct Peak(usize);
+    impl pulp::WithSimd for Peak {
+        type Output = f32;
+        #[inline(always)]
+        fn with_simd<S: pulp::Simd>(self, simd: S) -> f32 {
+            let mut acc = [simd.splat_f32s(1.0); 12];
+            let (x, y) = (simd.splat_f32s(0.999_999), simd.splat_f32s(1e-7));
+            for _ in 0..self.0 {
+                for a in &mut acc {
+                    *a = simd.mul_add_f32s(*a, x, y);
+                }
+            }
+            let sum = acc.iter().fold(simd.splat_f32s(0.0), |s, &a| simd.add_f32s(s, a));
+            simd.reduce_sum_f32s(sum)
+        }
+    }
+    let iters = 20_000_000;
+    let secs = median(
+        (0..5)
+            .map(|_| {
+                let t = Instant::now();
+                black_box(pulp::Arch::new().dispatch(Peak(black_box(iters))));
+                t.elapsed().as_secs_f64()
+            })
+            .collect(),
+    );
+    struct Lanes;
+    impl pulp::WithSimd for Lanes {
+        type Output = usize;
+        #[inline(always)]
+        fn with_simd<S: pulp::Simd>(self, _: S) -> usize {
+            S::F32_LANES
+        }
+    }
+    let lanes = pulp::Arch::new().dispatch(Lanes);
+    (iters * 12 * lanes * 2) as f64 / secs / 1e9
+}
+
 /// GFLOP/s of the packed product on [m, k] × [k, n] (bias included, median of `reps`).
 fn packed_rate(m: usize, k: usize, n: usize, reps: usize) -> f64 {
     let w = PackedLinear::new(&randn(k * n, 2), k, n, None).expect("fits");
@@ -90,7 +133,7 @@ fn packed_rate(m: usize, k: usize, n: usize, reps: usize) -> f64 {
 fn main() {
     let args: Vec<String> = std::env::args().collect();
     let quick = args.iter().any(|a| a == "--quick");
-    // `--only step|chunk|batch|gemm` runs one table.
+    // `--only step|chunk|batch|presets|gemm` runs one table.
     let only = args.iter().position(|a| a == "--only").and_then(|i| args.get(i + 1)).cloned();
     let run = |table: &str| only.as_deref().is_none_or(|o| o == table);
     // `--frames N` times the step on N frames only, `--cpu-only` skips burn's path (profiling).
@@ -180,9 +223,45 @@ fn main() {
         println!("| {b} | {path} | {s:.2} | {:.2} | {:.1} |", b as f64 / s, 10.0 * b as f64 / s);
     }
 
+    // Larger networks of the paper variant (random weights): one step on 400 frames (20 s),
+    // batch 1, as the peer comparison of the kernels issue measured the released family.
+    if run("presets") {
+        println!("\n| config (H × blocks) | GFLOP per step | path | s per step | GFLOP/s |\n| --- | ---: | --- | ---: | ---: |");
+        let mid = |c: usize| PersonaGestorConfig { hidden: 512, blocks: 6, heads: 8, ..PersonaGestorConfig::small(c) };
+        for (name, cfg) in [("small", PersonaGestorConfig::small(channels)), ("mid", mid(channels)), ("paper", PersonaGestorConfig::paper(channels))] {
+            let cfg = PersonaGestorConfig { zero_init: false, ..cfg };
+            let frames = 400;
+            let net = PersonaGestorNet::new(cfg.clone(), &device).expect("net");
+            let cpu = CpuNet::new(&net).map(std::sync::Arc::new);
+            let t_tok = 1000;
+            let tokens = Tensor::<3>::from_data(TensorData::new(randn(t_tok * cfg.local.token_dim(), 5), [1, t_tok, cfg.local.token_dim()]), &device);
+            let mut cond = net.audio_condition(tokens, frames).expect("cond");
+            net.extend_condition(&mut cond, frames);
+            let x = Tensor::<3>::from_data(TensorData::new(randn(frames * channels, 6), [1, frames, channels]), &device);
+            let gflop = cfg.flops_per_step(frames) / 1e9;
+            for (path, cpu) in [("burn ops", None), ("CPU kernels", cpu)] {
+                let reps = if name == "paper" || quick { 1 } else { 3 };
+                let secs = median(
+                    (0..reps)
+                        .map(|_| {
+                            let mut stream = net.stream(vec![cond.clone()]).expect("stream").with_cpu(cpu.clone());
+                            let t = Instant::now();
+                            black_box(stream.eps_frames(0, 500, &x, 0..frames, 0..frames).expect("eps").into_data());
+                            t.elapsed().as_secs_f64()
+                        })
+                        .collect(),
+                );
+                println!("| {name} ({} × {}) | {gflop:.1} | {path} | {secs:.3} | {:.1} |", cfg.hidden, cfg.blocks, gflop / secs);
+            }
+        }
+    }
+
     // GEMM on the layer shapes of a 16-frame streamed step and of a whole 10 s line.
     let h = cfg.hidden;
     let mlp = (h as f64 * cfg.mlp_ratio).round() as usize;
+    if run("gemm") {
+        println!("\none core's multiply-add peak (12 register chains): {:.1} GFLOP/s", fma_peak());
+    }
     println!("\n| GEMM [m, k] × [k, n] | burn matmul GFLOP/s | packed GFLOP/s |\n| --- | ---: | ---: |");
     for (m, k, n) in [(16, h, 4 * 6 * h + 2 * h), (16, h, 3 * h), (16, h, mlp), (16, mlp, h), (200, h, 6 * h), (200, h, mlp), (200, mlp, h), (400, 512, 2048), (400, 1280, 5120), (1024, 1024, 1024), (2048, 2048, 2048)].into_iter().filter(|_| run("gemm")) {
         println!("| [{m}, {k}] × [{k}, {n}] | {:.1} | {:.1} |", gemm_rate(m, k, n, reps, &device), packed_rate(m, k, n, reps));

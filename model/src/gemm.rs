@@ -12,14 +12,19 @@
 //! bit for bit what the whole line gets. SIMD width is picked at run time (pulp: AVX2 + FMA,
 //! AVX-512, NEON or scalar), without `unsafe` here.
 
+use std::ops::Range;
+
 use pulp::{Arch, Simd, WithSimd};
 use rayon::prelude::*;
 
 /// Output columns per packed panel (two AVX2 vectors).
 const NR: usize = 16;
-/// Rows per micro-tile: 4 × 2 accumulators, 2 weight vectors and a broadcast fit the 16
-/// AVX2 registers.
-const MR: usize = 4;
+/// Rows per micro-tile: 6 × 2 accumulators, 2 weight vectors and a broadcast fit the 16
+/// AVX2 registers (a last tile of fewer rows has its own kernel, never a one-row loop, whose
+/// chain of dependent multiply-adds would run at a quarter of the rate).
+const MR: usize = 6;
+/// Terms of k per block: a panel's block (KC × 16 floats, 16 KiB) stays in L1.
+const KC: usize = 256;
 /// Multiply-adds above which a product is split across rayon's threads (by rows).
 const PARALLEL_MACS: usize = 1 << 22;
 
@@ -147,56 +152,91 @@ impl WithSimd for Rows<'_> {
     }
 }
 
-/// Each panel in micro-tiles of [`MR`] rows (then the remaining rows one by one, through the
-/// same per-element sequence of multiply-adds), `V` vectors across; the bias is added as a
-/// tile is stored.
+/// The product in blocks of [`KC`] terms of k (a panel's slice stays in L1), each through every
+/// panel in micro-tiles of [`MR`] rows (the last tile as many as are left), `V` vectors across.
+/// A block continues the multiply-add chain of the one before from the partial sums it stored,
+/// so every element gets one chain in k order; the bias is added as the last block stores.
 #[inline(always)]
 fn rows<S: Simd, const V: usize>(simd: S, job: Rows<'_>) {
     let Rows { w: lin, a, out } = job;
     let (k, n) = (lin.k, lin.n);
     let Ok(panels) = bytemuck::try_cast_slice::<f32, S::f32s>(&lin.panels) else { return rows_scalar(Rows { w: lin, a, out }) };
     let m = a.len() / k;
-    for p in 0..n.div_ceil(NR) {
-        let w = &panels[p * k * V..(p + 1) * k * V];
-        let (c0, width) = (p * NR, NR.min(n - p * NR));
-        let bias = &lin.bias[c0..c0 + width];
-        let mut i = 0;
-        while i + MR <= m {
-            let mut acc = [[simd.splat_f32s(0.0); V]; MR];
-            let rows: [&[f32]; MR] = std::array::from_fn(|r| &a[(i + r) * k..(i + r + 1) * k]);
-            for kk in 0..k {
-                let wv: [S::f32s; V] = std::array::from_fn(|v| w[kk * V + v]);
-                for (acc_r, row) in acc.iter_mut().zip(&rows) {
-                    let x = simd.splat_f32s(row[kk]);
-                    for v in 0..V {
-                        acc_r[v] = simd.mul_add_f32s(x, wv[v], acc_r[v]);
-                    }
+    let mut packed_a = vec![0.0f32; m * KC.min(k)];
+    for k0 in (0..k).step_by(KC) {
+        let kc = KC.min(k - k0);
+        let (first, last) = (k0 == 0, k0 + kc == k);
+        // A's micro-tiles for this block, each interleaved: [kk][rows of the tile].
+        for i0 in (0..m).step_by(MR) {
+            let r_n = MR.min(m - i0);
+            let dst = &mut packed_a[i0 * kc..(i0 + r_n) * kc];
+            for r in 0..r_n {
+                let row = &a[(i0 + r) * k + k0..(i0 + r) * k + k0 + kc];
+                for (d, &x) in dst.iter_mut().skip(r).step_by(r_n).zip(row) {
+                    *d = x;
                 }
             }
-            for (r, acc_r) in acc.iter().enumerate() {
-                store::<S, V>(acc_r, bias, &mut out[(i + r) * n + c0..(i + r) * n + c0 + width]);
-            }
-            i += MR;
         }
-        while i < m {
-            let mut acc = [simd.splat_f32s(0.0); V];
-            for (kk, &x) in a[i * k..(i + 1) * k].iter().enumerate() {
-                let x = simd.splat_f32s(x);
-                for v in 0..V {
-                    acc[v] = simd.mul_add_f32s(x, w[kk * V + v], acc[v]);
+        for p in 0..n.div_ceil(NR) {
+            let (w, _) = panels[(p * k + k0) * V..(p * k + k0 + kc) * V].as_chunks::<V>();
+            let cols = p * NR..p * NR + NR.min(n - p * NR);
+            let bias = last.then(|| &lin.bias[cols.clone()]);
+            for i0 in (0..m).step_by(MR) {
+                let xs = &packed_a[i0 * kc..(i0 + MR.min(m - i0)) * kc];
+                let c = cols.clone();
+                match MR.min(m - i0) {
+                    6 => tile::<S, V, 6>(simd, w, xs, first, bias, out, n, i0, c),
+                    5 => tile::<S, V, 5>(simd, w, xs, first, bias, out, n, i0, c),
+                    4 => tile::<S, V, 4>(simd, w, xs, first, bias, out, n, i0, c),
+                    3 => tile::<S, V, 3>(simd, w, xs, first, bias, out, n, i0, c),
+                    2 => tile::<S, V, 2>(simd, w, xs, first, bias, out, n, i0, c),
+                    _ => tile::<S, V, 1>(simd, w, xs, first, bias, out, n, i0, c),
                 }
             }
-            store::<S, V>(&acc, bias, &mut out[i * n + c0..i * n + c0 + width]);
-            i += 1;
         }
     }
 }
 
+/// One micro-tile of R rows: rows i0.. of `out` (row length n) at columns `cols`, from one k
+/// block of a panel, `w` ([kk] → V vectors), and the tile's packed rows `xs` ([kk][R]).
 #[inline(always)]
-fn store<S: Simd, const V: usize>(acc: &[S::f32s; V], bias: &[f32], out: &mut [f32]) {
+#[allow(clippy::too_many_arguments)]
+fn tile<S: Simd, const V: usize, const R: usize>(simd: S, w: &[[S::f32s; V]], xs: &[f32], first: bool, bias: Option<&[f32]>, out: &mut [f32], n: usize, i0: usize, cols: Range<usize>) {
+    let (xs, _) = xs.as_chunks::<R>();
+    let at = |r: usize| (i0 + r) * n + cols.start..(i0 + r) * n + cols.end;
+    let mut acc: [[S::f32s; V]; R] = std::array::from_fn(|r| load::<S, V>(simd, first, &out[at(r)]));
+    for (wk, xk) in w.iter().zip(xs) {
+        for (acc_r, &x) in acc.iter_mut().zip(xk) {
+            let x = simd.splat_f32s(x);
+            for v in 0..V {
+                acc_r[v] = simd.mul_add_f32s(x, wk[v], acc_r[v]);
+            }
+        }
+    }
+    for (r, acc_r) in acc.iter().enumerate() {
+        store::<S, V>(acc_r, bias, &mut out[at(r)]);
+    }
+}
+
+/// Zeros for a chain's start, else the partial sums an earlier k block stored in `out`.
+#[inline(always)]
+fn load<S: Simd, const V: usize>(simd: S, first: bool, out: &[f32]) -> [S::f32s; V] {
+    if first {
+        return [simd.splat_f32s(0.0); V];
+    }
+    let mut buf = [0.0f32; NR];
+    buf[..out.len()].copy_from_slice(out);
+    let vs: &[S::f32s] = bytemuck::cast_slice(&buf);
+    std::array::from_fn(|v| vs[v])
+}
+
+/// Stores a tile row's sums, with the bias added when the chain is complete.
+#[inline(always)]
+fn store<S: Simd, const V: usize>(acc: &[S::f32s; V], bias: Option<&[f32]>, out: &mut [f32]) {
     let flat: &[f32] = bytemuck::cast_slice(acc.as_slice());
-    for ((o, &s), &b) in out.iter_mut().zip(flat).zip(bias) {
-        *o = s + b;
+    match bias {
+        Some(bias) => out.iter_mut().zip(flat).zip(bias).for_each(|((o, &s), &b)| *o = s + b),
+        None => out.copy_from_slice(&flat[..out.len()]),
     }
 }
 
@@ -254,7 +294,8 @@ mod tests {
 
     #[test]
     fn a_row_gets_the_same_bits_whatever_rows_surround_it() {
-        let (k, n) = (160, 300);
+        // k over one block of KC, so partial sums are stored and resumed.
+        let (k, n) = (300, 300);
         let (a, w) = (data(37 * k, 4), data(k * n, 5));
         let packed = PackedLinear::new(&w, k, n, None).expect("fits");
         let mut whole = vec![0.0; 37 * n];
