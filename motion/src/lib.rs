@@ -5,6 +5,7 @@ pub mod bvh;
 pub mod clip;
 pub mod contact;
 pub mod dataset;
+pub mod energy;
 pub mod error;
 pub mod features;
 pub mod filter;

@@ -53,3 +53,34 @@ fn injected_sliding_is_measured_and_locked_away() {
         }
     }
 }
+
+/// What the evaluation's skate column must be able to show: the canonical figure standing in
+/// its rest pose scores 0, the same figure gliding over the floor at 1 m/s scores near 1, and
+/// gliding for half the clip about half. Below GMD's 0.5 m/s threshold the ratio stays 0 (a
+/// 0.3 m/s glide): the mean speed of planted feet is what shows slow sliding.
+#[test]
+fn a_gliding_figure_skates_and_a_standing_one_does_not() {
+    let s = persona_gestor_motion::Skeleton::canonical_humanoid(false);
+    let legs = find_legs(&s).expect("legs");
+    let (fps, frames) = (20.0, 100);
+    let cfg = ContactConfig::default();
+    let glide = |speed: f64, moving: usize| -> Vec<Pose> {
+        (0..frames)
+            .map(|t| {
+                let mut p = s.rest_pose();
+                p.translations[0][0] += speed * t.min(moving) as f64 / fps;
+                p
+            })
+            .collect()
+    };
+    let mean = |r: &persona_gestor_motion::contact::SkateReport| r.skate_speed.iter().sum::<f64>() / r.skate_speed.len() as f64;
+    let still = skate_report(&s, &glide(1.0, 0), &legs, fps, &cfg);
+    let gliding = skate_report(&s, &glide(1.0, frames), &legs, fps, &cfg);
+    let half = skate_report(&s, &glide(1.0, frames / 2), &legs, fps, &cfg);
+    let slow = skate_report(&s, &glide(0.3, frames), &legs, fps, &cfg);
+    assert_eq!((still.ratio, mean(&still)), (0.0, 0.0));
+    assert!(gliding.ratio > 0.9, "gliding ratio {}", gliding.ratio);
+    assert!((half.ratio - 0.5).abs() < 0.1, "half-gliding ratio {}", half.ratio);
+    assert_eq!(slow.ratio, 0.0, "under the threshold");
+    assert!((mean(&slow) - 0.3).abs() < 0.02, "planted feet glide at {} m/s", mean(&slow));
+}
