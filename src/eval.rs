@@ -1,8 +1,9 @@
 //! Evaluation (`persona-gestor eval`): generate motion for a folder of speech and compare it
 //! with the teacher's motion for the same lines — FGD in the feature space of our autoencoder
 //! and in raw space, BeatAlign (generated and teacher), foot-skate ratio, jerk against the
-//! teacher, and the persona accuracy of a classifier trained on teacher motion — for several
-//! sampler settings.
+//! teacher, the persona accuracy of a classifier trained on teacher motion, and motion energy
+//! against the teacher (per joint group, wrist speeds, static frames; smoothed and raw) — for
+//! several sampler settings.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -14,6 +15,7 @@ use persona_gestor_model::sampler::SamplerKind;
 use persona_gestor_model::schedule::TimestepGrid;
 use persona_gestor_model::{CancelToken, ModelError, SamplerOptions, open_generator};
 use persona_gestor_motion::contact::{ContactConfig, find_legs, skate_report};
+use persona_gestor_motion::energy::{Energy, JointGroup, energy, static_fraction, wasserstein1, wrist_speeds};
 use persona_gestor_motion::metrics::{average_jerk, beat_align, frechet_distance, motion_beats, windows};
 use persona_gestor_motion::onset::{OnsetConfig, detect_onsets};
 use persona_gestor_motion::rotation::Vec3;
@@ -56,8 +58,32 @@ pub struct EvalRow {
     pub persona_accuracy: f64,
     /// The same classifier on the teacher's motion of the held-out lines (its ceiling).
     pub persona_accuracy_teacher: f64,
+    /// Per [`JointGroup::ALL`]: generated over teacher, (spread about the clip mean, mean
+    /// speed), each the mean over lines.
+    pub energy_ratio: [(f64, f64); 4],
+    /// The same ratios before the post-filter (raw network output).
+    pub energy_ratio_raw: [(f64, f64); 4],
+    /// Wasserstein-1 between generated and teacher per-frame speeds of the faster wrist (m/s).
+    pub wrist_speed_w1: f64,
+    /// Frames whose faster wrist moves below 2 cm/s, generated.
+    pub static_fraction: f64,
+    /// The same share in the teacher's motion.
+    pub static_fraction_teacher: f64,
+    /// Average jerk before the post-filter (m/s³).
+    pub jerk_raw: f64,
     /// Wall seconds to generate all lines.
     pub seconds: f64,
+}
+
+/// Energy of each joint group of one clip, in [`JointGroup::ALL`] order.
+fn group_energy(pos: &[Vec<Vec3>], groups: &[Vec<usize>; 4]) -> [Energy; 4] {
+    std::array::from_fn(|g| energy(pos, &groups[g], 20.0))
+}
+
+/// Mean over lines of generated / mean over lines of teacher, per group and measure.
+fn energy_ratios(generated: &[[Energy; 4]], teacher: &[[Energy; 4]]) -> [(f64, f64); 4] {
+    let mean = |v: &[[Energy; 4]], g: usize, f: fn(&Energy) -> f64| v.iter().map(|e| f(&e[g])).sum::<f64>() / v.len().max(1) as f64;
+    std::array::from_fn(|g| (mean(generated, g, |e| e.spread) / mean(teacher, g, |e| e.spread), mean(generated, g, |e| e.speed) / mean(teacher, g, |e| e.speed)))
 }
 
 fn read_csv(path: &Path) -> Result<Vec<(PathBuf, String)>, ModelError> {
@@ -182,14 +208,22 @@ pub fn evaluate(checkpoint: &Path, reference: &Path, heldout: &Path, samplers: &
         "persona classifier features: {}",
         classifier.features.iter().map(|&k| format!("{}.{}", names[k / 2], if k % 2 == 0 { "mean" } else { "std" })).collect::<Vec<_>>().join(", ")
     );
+    let groups: [Vec<usize>; 4] = JointGroup::ALL.map(|g| g.joints(&pipe.skeleton));
+    let wrists: Vec<usize> = ["LeftHand", "RightHand"].iter().filter_map(|n| pipe.skeleton.index(n)).collect();
+    let teacher_energy: Vec<[Energy; 4]> = teacher_pos.iter().map(|p| group_energy(p, &groups)).collect();
+    let teacher_speeds: Vec<f64> = teacher_pos.iter().flat_map(|p| wrist_speeds(p, &wrists, 20.0)).collect();
     let acc_teacher = lines.iter().filter(|l| classifier.predict(&style_vector(&l.teacher, dim)) == l.persona).count() as f64 / lines.len() as f64;
     let mut rows = Vec::new();
     for kind in samplers {
         let start = std::time::Instant::now();
         let mut gen_windows = Vec::new();
         let (mut ba, mut sk, mut jk, mut correct) = (Vec::new(), Vec::new(), Vec::new(), 0usize);
+        let (mut gen_energy, mut raw_energy, mut speeds, mut jk_raw) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
         for (i, l) in lines.iter().enumerate() {
             let mut g = model.generate_cancellable(&l.audio, SamplerOptions::new(*kind), seed + i as u64, &CancelToken::new())?;
+            let raw_pos = positions(&pipe, &g.data)?;
+            raw_energy.push(group_energy(&raw_pos, &groups));
+            jk_raw.push(average_jerk(&raw_pos, 20.0));
             if let Some((w, o)) = smooth {
                 persona_gestor_motion::filter::savgol_smooth(&mut g.data, dim, w, o);
             }
@@ -197,6 +231,8 @@ pub fn evaluate(checkpoint: &Path, reference: &Path, heldout: &Path, samplers: &
             let pos = positions(&pipe, &g.data)?;
             ba.push(beat_align(&onsets[i], &motion_beats(&pos, 20.0), 0.15));
             jk.push(average_jerk(&pos, 20.0));
+            gen_energy.push(group_energy(&pos, &groups));
+            speeds.extend(wrist_speeds(&pos, &wrists, 20.0));
             if let Some(legs) = &legs {
                 let clip = MotionClip::from_features(&pipe, &g.data).map_err(|e| ModelError::InvalidInput(e.to_string()))?;
                 sk.push(skate_report(&pipe.skeleton, &clip.to_poses(Default::default()), legs, 20.0, &ContactConfig::default()).ratio);
@@ -218,6 +254,12 @@ pub fn evaluate(checkpoint: &Path, reference: &Path, heldout: &Path, samplers: &
             jerk_teacher,
             persona_accuracy: correct as f64 / lines.len() as f64,
             persona_accuracy_teacher: acc_teacher,
+            energy_ratio: energy_ratios(&gen_energy, &teacher_energy),
+            energy_ratio_raw: energy_ratios(&raw_energy, &teacher_energy),
+            wrist_speed_w1: wasserstein1(&speeds, &teacher_speeds),
+            static_fraction: static_fraction(&speeds),
+            static_fraction_teacher: static_fraction(&teacher_speeds),
+            jerk_raw: mean(&jk_raw),
             seconds,
         });
     }
@@ -242,8 +284,28 @@ pub fn ddim(steps: usize) -> SamplerKind {
     SamplerKind::Ddim { steps, eta: 0.0, grid: TimestepGrid::Trailing }
 }
 
-/// A markdown table of the rows.
+/// A markdown table of the rows, then a second one of motion energy against the teacher.
 pub fn table(rows: &[EvalRow]) -> String {
+    let mut s = quality_table(rows);
+    s += "\nMotion energy against the teacher (1.00 = the teacher's): spread of positions about the clip mean / mean speed, per joint group, after the post-filter and (raw) before it; wrist-speed distance is Wasserstein-1 between per-frame speeds of the faster wrist; static frames have that wrist below 2 cm/s.\n\n";
+    s += "| sampler |";
+    for g in JointGroup::ALL {
+        s += &format!(" {} energy, spread / speed (raw) |", g.label());
+    }
+    s += " wrist speed W1 m/s | static frames (teacher) | jerk raw m/s³ |\n| --- |";
+    s += &" ---: |".repeat(JointGroup::ALL.len() + 3);
+    s += "\n";
+    for r in rows {
+        s += &format!("| {} |", r.sampler);
+        for (e, raw) in r.energy_ratio.iter().zip(&r.energy_ratio_raw) {
+            s += &format!(" {:.2} / {:.2} ({:.2} / {:.2}) |", e.0, e.1, raw.0, raw.1);
+        }
+        s += &format!(" {:.3} | {:.0}% ({:.0}%) | {:.1} |\n", r.wrist_speed_w1, 100.0 * r.static_fraction, 100.0 * r.static_fraction_teacher, r.jerk_raw);
+    }
+    s
+}
+
+fn quality_table(rows: &[EvalRow]) -> String {
     let mut s = String::from("| sampler | FGD feature | FGD raw | BeatAlign (teacher) | skate ratio | jerk (teacher) m/s³ | persona accuracy (teacher) | seconds |\n| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |\n");
     for r in rows {
         s += &format!(
@@ -273,7 +335,37 @@ pub fn plot(rows: &[EvalRow]) -> String {
 
 #[cfg(test)]
 mod tests {
-    use super::PersonaClassifier;
+    use super::{Energy, EvalRow, PersonaClassifier, energy_ratios, table};
+
+    #[test]
+    fn energy_columns_hold_ratios_to_the_teacher() {
+        let e = |spread: f64, speed: f64| [Energy { spread, speed }; 4];
+        let ratios = energy_ratios(&[e(0.2, 1.0), e(0.4, 3.0)], &[e(0.1, 1.0), e(0.2, 1.0)]);
+        assert!(ratios.iter().all(|&(a, b)| (a - 2.0).abs() < 1e-12 && (b - 2.0).abs() < 1e-12), "{ratios:?}");
+        let row = EvalRow {
+            sampler: "DDIM-4".into(),
+            fgd_feature: 0.1,
+            fgd_raw: 1.0,
+            beat_align: 0.5,
+            beat_align_teacher: 0.6,
+            skate: 0.0,
+            jerk: 20.0,
+            jerk_teacher: 45.0,
+            persona_accuracy: 1.0,
+            persona_accuracy_teacher: 1.0,
+            energy_ratio: [(0.91, 0.87), (1.0, 1.0), (1.0, 1.0), (1.0, 1.0)],
+            energy_ratio_raw: [(0.95, 1.21), (1.0, 1.0), (1.0, 1.0), (1.0, 1.0)],
+            wrist_speed_w1: 0.012,
+            static_fraction: 0.25,
+            static_fraction_teacher: 0.2,
+            jerk_raw: 150.0,
+            seconds: 1.0,
+        };
+        let text = table(&[row]);
+        let header = text.lines().find(|l| l.contains("hands energy")).expect("energy header");
+        assert_eq!(header.matches("energy").count(), 4, "{header}");
+        assert!(text.contains("| DDIM-4 | 0.91 / 0.87 (0.95 / 1.21) |") && text.contains("| 0.012 | 25% (20%) | 150.0 |"), "{text}");
+    }
 
     /// One informative feature among many that the teacher holds (almost) constant: a clip
     /// that misses the constant ones by a hair must still be classified by its style.
