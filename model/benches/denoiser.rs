@@ -223,6 +223,25 @@ fn main() {
         println!("| {b} | {path} | {s:.2} | {:.2} | {:.1} |", b as f64 / s, 10.0 * b as f64 / s);
     }
 
+    // First chunk of a batch of lines that start together (NPCs answering at once).
+    if run("batchfirst") {
+        println!("\n| lines started together (7.45 s each, DDIM-20) | path | first 10 frames of all, ms |\n| ---: | --- | ---: |");
+        for (b, m, path) in [1usize, 4, 8, 16].into_iter().flat_map(|b| [(b, &backend, "burn ops"), (b, &model, "CPU kernels")]) {
+            let items: Vec<(&Waveform, u64)> = (0..b).map(|i| (&wave, i as u64)).collect();
+            let ms = median(
+                (0..reps.min(3))
+                    .map(|_| {
+                        let t = Instant::now();
+                        let mut s = m.stream_batch(&items, ddim(20)).expect("batch");
+                        black_box(s.next_chunk(10, &mut no_stop).expect("chunk"));
+                        t.elapsed().as_secs_f64() * 1e3
+                    })
+                    .collect(),
+            );
+            println!("| {b} | {path} | {ms:.0} |");
+        }
+    }
+
     // Larger networks of the paper variant (random weights): one step on 400 frames (20 s),
     // batch 1, as the peer comparison of the kernels issue measured the released family.
     if run("presets") {

@@ -84,7 +84,10 @@ impl GestureModel {
     pub fn new(net: PersonaGestorNet, extractor: LocalExtractor, device: Device) -> Self {
         let schedule = net.schedule();
         let downsample_weight = net.downsample_weight();
-        let cpu = CpuNet::new(&net).map(Arc::new);
+        // PERSONA_GESTOR_CPU_KERNELS=off keeps burn's operations (for comparisons, or to rule
+        // the CPU path out when chasing a problem).
+        let off = std::env::var("PERSONA_GESTOR_CPU_KERNELS").is_ok_and(|v| v.eq_ignore_ascii_case("off") || v == "0");
+        let cpu = if off { None } else { CpuNet::new(&net).map(Arc::new) };
         Self { net, extractor, schedule, device, downsample_weight, cpu }
     }
 
