@@ -101,7 +101,11 @@ fn main() {
         let mut times = Vec::new();
         let mut r = Xoshiro::new(2);
         for _ in 0..reps {
-            let mut stream = net.stream(vec![net.audio_condition(tokens.clone(), 149).expect("cond")]).expect("stream");
+            // The line's condition is made once, not per step; the stream runs the model's
+            // own path (the CPU kernels unless PERSONA_GESTOR_CPU_KERNELS=off).
+            let mut cond = net.audio_condition(tokens.clone(), 149).expect("cond");
+            net.extend_condition(&mut cond, 149);
+            let mut stream = net.stream(vec![cond]).expect("stream").with_cpu(model.cpu_net().cloned());
             let x = Tensor::<3>::from_data(TensorData::new((0..149 * channels).map(|_| r.normal() as f32).collect::<Vec<_>>(), [1, 149, channels]), &device);
             // Warm the condition and caches with the frames before, then time the range.
             let a = 149 - n;
