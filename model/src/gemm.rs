@@ -10,7 +10,7 @@
 //! multiply-add per term, whatever the row count, the row's position, the column's panel or
 //! the number of threads. So a row's result depends on that row alone: a streamed chunk gets
 //! bit for bit what the whole line gets. SIMD width is picked at run time (pulp: AVX2 + FMA,
-//! AVX-512, NEON or scalar), without `unsafe` here.
+//! SSE4, NEON or scalar; AVX-512 would need pulp's `x86-v4` feature), without `unsafe` here.
 
 use std::ops::Range;
 
