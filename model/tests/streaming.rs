@@ -375,8 +375,8 @@ fn the_cpu_path_streams_bit_exactly_and_follows_the_backend_through_sampling() {
     let fast = GestureModel::new(net, LocalExtractor::log_mel(mel), device);
     let wave = speech_like(3.0, 170.0, 9);
     let options = SamplerOptions::new(SamplerKind::Ddim { steps: 6, eta: 0.5, grid: TimestepGrid::Trailing });
-    let whole = fast.generate_with(&wave, options.clone(), 5, &mut go).expect("whole");
-    let (data, _) = chunked(&fast, &wave, options.clone(), 5, &[1, 7, 3, 30]);
+    let whole = fast.generate_with(&wave, options, 5, &mut go).expect("whole");
+    let (data, _) = chunked(&fast, &wave, options, 5, &[1, 7, 3, 30]);
     assert_eq!(data, whole.data, "chunks give the whole line's bits");
     assert!(slow.cpu_net().is_none());
     let reference = slow.generate_with(&wave, options, 5, &mut go).expect("backend");
