@@ -28,33 +28,25 @@ const KC: usize = 256;
 /// Multiply-adds above which a product is split across rayon's threads (by rows).
 const PARALLEL_MACS: usize = 1 << 22;
 
-/// A linear layer's weight [k, n] and bias [n], packed as ⌈n/16⌉ panels of [k][16] (zero past
+/// A linear layer's weight [k, n] and optional bias [n], packed as ⌈n/16⌉ panels of [k][16] (zero past
 /// column n).
 #[derive(Debug, Clone)]
 pub struct PackedLinear {
     k: usize,
     n: usize,
     panels: Vec<f32>,
-    bias: Vec<f32>,
+    bias: Option<Vec<f32>>,
 }
 
 impl PackedLinear {
     /// Packs `weight` ([k, n], row-major, as burn's `Linear` holds it) and an optional bias.
     /// `None` when the lengths do not fit.
     pub fn new(weight: &[f32], k: usize, n: usize, bias: Option<&[f32]>) -> Option<Self> {
-        if k == 0 || n == 0 || weight.len() != k.checked_mul(n)? || bias.is_some_and(|b| b.len() != n) {
+        if weight.len() != k.checked_mul(n)? || bias.is_some_and(|b| b.len() != n) {
             return None;
         }
-        let panels_n = n.div_ceil(NR);
-        let mut panels = vec![0.0; panels_n * k * NR];
-        for (p, panel) in panels.chunks_exact_mut(k * NR).enumerate() {
-            for (kk, dst) in panel.chunks_exact_mut(NR).enumerate() {
-                let row = &weight[kk * n..(kk + 1) * n];
-                let cols = (p * NR)..((p + 1) * NR).min(n);
-                dst[..cols.len()].copy_from_slice(&row[cols]);
-            }
-        }
-        Some(Self { k, n, panels, bias: bias.map_or_else(|| vec![0.0; n], <[f32]>::to_vec) })
+        let packed = Self::from_rows(k, n, |kk| &weight[kk * n..])?;
+        Some(Self { bias: bias.map(<[f32]>::to_vec), ..packed })
     }
 
     /// A [k, n] weight without a bias from its rows, `row(kk)` of length ≥ n (one head's
@@ -70,7 +62,7 @@ impl PackedLinear {
                 panels[(p * k + kk) * NR..(p * k + kk) * NR + cols.len()].copy_from_slice(cols);
             }
         }
-        Some(Self { k, n, panels, bias: vec![0.0; n] })
+        Some(Self { k, n, panels, bias: None })
     }
 
     /// A [k, n] weight without a bias from its columns, `column(j)` of length ≥ k (attention's
@@ -86,7 +78,7 @@ impl PackedLinear {
                 panels[(p * k + kk) * NR + c] = v;
             }
         }
-        Some(Self { k, n, panels, bias: vec![0.0; n] })
+        Some(Self { k, n, panels, bias: None })
     }
 
     /// Input width.
@@ -180,7 +172,7 @@ fn rows<S: Simd, const V: usize>(simd: S, job: Rows<'_>) {
         for p in 0..n.div_ceil(NR) {
             let (w, _) = panels[(p * k + k0) * V..(p * k + k0 + kc) * V].as_chunks::<V>();
             let cols = p * NR..p * NR + NR.min(n - p * NR);
-            let bias = last.then(|| &lin.bias[cols.clone()]);
+            let bias = lin.bias.as_deref().filter(|_| last).map(|b| &b[cols.clone()]);
             for i0 in (0..m).step_by(MR) {
                 let xs = &packed_a[i0 * kc..(i0 + MR.min(m - i0)) * kc];
                 let c = cols.clone();
@@ -230,7 +222,7 @@ fn load<S: Simd, const V: usize>(simd: S, first: bool, out: &[f32]) -> [S::f32s;
     std::array::from_fn(|v| vs[v])
 }
 
-/// Stores a tile row's sums, with the bias added when the chain is complete.
+/// Stores a tile row's sums, with the bias (if any) added when the chain is complete.
 #[inline(always)]
 fn store<S: Simd, const V: usize>(acc: &[S::f32s; V], bias: Option<&[f32]>, out: &mut [f32]) {
     let flat: &[f32] = bytemuck::cast_slice(acc.as_slice());
@@ -252,8 +244,8 @@ fn rows_scalar(job: Rows<'_>) {
                     *acc_c = x.mul_add(w[kk * NR + c], *acc_c);
                 }
             }
-            for ((o, s), b) in o[p * NR..].iter_mut().zip(acc).zip(&lin.bias[p * NR..]) {
-                *o = s + b;
+            for (c, (o, s)) in o[p * NR..].iter_mut().zip(acc).enumerate() {
+                *o = lin.bias.as_ref().map_or(s, |b| s + b[p * NR + c]);
             }
         }
     }
