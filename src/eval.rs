@@ -11,10 +11,10 @@ use std::path::{Path, PathBuf};
 use burn::tensor::Device;
 use persona_gestor_model::audio::{Waveform, load_wav};
 use persona_gestor_model::fgd::{FgdConfig, FgdEvaluator};
-use persona_gestor_model::sampler::SamplerKind;
+use persona_gestor_model::sampler::{Prediction, SamplerKind};
 use persona_gestor_model::schedule::TimestepGrid;
-use persona_gestor_model::{CancelToken, ModelError, SamplerOptions, open_generator};
-use persona_gestor_motion::contact::{ContactConfig, find_legs, skate_report};
+use persona_gestor_model::{CancelToken, GestureGenerator, GestureModel, ModelError, SamplerOptions, open_generator, student_path};
+use persona_gestor_motion::contact::{ContactConfig, SkateReport, find_legs, skate_report};
 use persona_gestor_motion::energy::{Energy, JointGroup, energy, static_fraction, wasserstein1, wrist_speeds};
 use persona_gestor_motion::metrics::{average_jerk, beat_align, frechet_distance, motion_beats, windows};
 use persona_gestor_motion::onset::{OnsetConfig, detect_onsets};
@@ -22,6 +22,7 @@ use persona_gestor_motion::rotation::Vec3;
 use persona_gestor_motion::{Bvh, MotionClip, MotionPipeline};
 
 use crate::plot::{Series, line_chart};
+use crate::sheet::{SheetRow, contact_sheet};
 
 /// Frames per FGD window (3 s at 20 fps).
 pub const FGD_WINDOW: usize = 60;
@@ -50,6 +51,8 @@ pub struct EvalRow {
     pub beat_align_teacher: f64,
     /// Foot-skate ratio.
     pub skate: f64,
+    /// Mean speed of the planted feet, m/s (see [`SkateReport::skate_speed`]).
+    pub skate_speed: f64,
     /// Average jerk, generated (m/s³).
     pub jerk: f64,
     /// Average jerk, teacher.
@@ -63,6 +66,11 @@ pub struct EvalRow {
     pub energy_ratio: [(f64, f64); 4],
     /// The same ratios before the post-filter (raw network output).
     pub energy_ratio_raw: [(f64, f64); 4],
+    /// Per group, the teacher's mean (spread m, speed m/s): where it is below
+    /// [`STILL_SPREAD`] (planted feet) a ratio says nothing and the table gives absolute values.
+    pub energy_teacher: [(f64, f64); 4],
+    /// The generated means behind [`energy_ratio`](Self::energy_ratio), same units.
+    pub energy_generated: [(f64, f64); 4],
     /// Wasserstein-1 between generated and teacher per-frame speeds of the faster wrist (m/s).
     pub wrist_speed_w1: f64,
     /// Frames whose faster wrist moves below 2 cm/s, generated.
@@ -78,6 +86,16 @@ pub struct EvalRow {
 /// Energy of each joint group of one clip, in [`JointGroup::ALL`] order.
 fn group_energy(pos: &[Vec<Vec3>], groups: &[Vec<usize>; 4]) -> [Energy; 4] {
     std::array::from_fn(|g| energy(pos, &groups[g], 20.0))
+}
+
+/// A group whose teacher spread is below this (m) is still in the teacher's motion (the
+/// corpus plants its feet): its energy is reported in millimetres, not as a ratio.
+pub const STILL_SPREAD: f64 = 0.002;
+
+/// Mean over lines of each group's (spread, speed).
+fn energy_means(v: &[[Energy; 4]]) -> [(f64, f64); 4] {
+    let mean = |g: usize, f: fn(&Energy) -> f64| v.iter().map(|e| f(&e[g])).sum::<f64>() / v.len().max(1) as f64;
+    std::array::from_fn(|g| (mean(g, |e| e.spread), mean(g, |e| e.speed)))
 }
 
 /// Mean over lines of generated / mean over lines of teacher, per group and measure.
@@ -185,10 +203,52 @@ fn load_lines(dir: &Path, pipe: &MotionPipeline) -> Result<Vec<Line>, ModelError
     Ok(lines)
 }
 
+/// What to evaluate: the checkpoint's own samplers, and its distilled student at some step
+/// counts.
+#[derive(Debug, Clone, Default)]
+pub struct EvalPlan {
+    /// The checkpoint's samplers (rows `DDIM-N`, `DDPM-1000`).
+    pub samplers: Vec<SamplerKind>,
+    /// Student step counts (rows `distilled-N`).
+    pub distilled: Vec<usize>,
+    /// The student (default: [`student_path`] of the checkpoint).
+    pub student: Option<PathBuf>,
+}
+
+/// Lines of the held-out set drawn as contact sheets (the first of each of this many personas).
+pub const SHEET_LINES: usize = 3;
+
+/// Stick figures per sheet row, spread evenly over the line.
+const SHEET_COLUMNS: usize = 10;
+
+/// A contact sheet of one held-out line.
+#[derive(Debug, Clone)]
+pub struct Sheet {
+    /// The line's file stem.
+    pub name: String,
+    /// The SVG.
+    pub svg: String,
+}
+
 /// Runs the evaluation. `reference` is a corpus (with metadata.csv) of teacher motion that the
 /// classifier and the FGD autoencoder are trained on; `heldout` holds the lines to generate.
-pub fn evaluate(checkpoint: &Path, reference: &Path, heldout: &Path, samplers: &[SamplerKind], smooth: Option<(usize, usize)>, seed: u64, device: &Device) -> Result<Vec<EvalRow>, ModelError> {
+/// Returns a row per run and [`SHEET_LINES`] contact sheets (teacher and every run).
+pub fn evaluate(checkpoint: &Path, reference: &Path, heldout: &Path, plan: &EvalPlan, smooth: Option<(usize, usize)>, seed: u64, device: &Device) -> Result<(Vec<EvalRow>, Vec<Sheet>), ModelError> {
     let model = open_generator(checkpoint, None, device.clone())?;
+    let student = if plan.distilled.is_empty() {
+        None
+    } else {
+        let path = plan.student.clone().unwrap_or_else(|| student_path(checkpoint));
+        let student = GestureModel::load(&path, None, device.clone())?;
+        if student.net().config().prediction != Prediction::V || student.net().config().motion_channels != model.motion_channels() {
+            return Err(ModelError::InvalidInput(format!("{} is not a distilled student of {}", path.display(), checkpoint.display())));
+        }
+        Some(student)
+    };
+    let mut runs: Vec<(String, &dyn GestureGenerator, SamplerKind)> = plan.samplers.iter().map(|k| (sampler_label(k), model.as_ref(), *k)).collect();
+    if let Some(s) = &student {
+        runs.extend(plan.distilled.iter().map(|&n| (format!("distilled-{n}"), s as &dyn GestureGenerator, ddim(n, persona_gestor_model::STUDENT_GRID))));
+    }
     let pipe = MotionPipeline::load(&checkpoint.with_extension("pipeline.json")).map_err(|e| ModelError::InvalidInput(e.to_string()))?;
     let dim = pipe.dim();
     let refs = load_lines(reference, &pipe)?;
@@ -213,11 +273,18 @@ pub fn evaluate(checkpoint: &Path, reference: &Path, heldout: &Path, samplers: &
     let teacher_energy: Vec<[Energy; 4]> = teacher_pos.iter().map(|p| group_energy(p, &groups)).collect();
     let teacher_speeds: Vec<f64> = teacher_pos.iter().flat_map(|p| wrist_speeds(p, &wrists, 20.0)).collect();
     let acc_teacher = lines.iter().filter(|l| classifier.predict(&style_vector(&l.teacher, dim)) == l.persona).count() as f64 / lines.len() as f64;
+    let mut sheet_lines: Vec<usize> = Vec::new();
+    for (i, l) in lines.iter().enumerate() {
+        if sheet_lines.len() < SHEET_LINES && !sheet_lines.iter().any(|&j| lines[j].persona == l.persona) {
+            sheet_lines.push(i);
+        }
+    }
+    let mut sheet_rows: Vec<Vec<SheetRow>> = sheet_lines.iter().map(|&i| vec![SheetRow { label: "teacher".into(), frames: teacher_pos[i].clone() }]).collect();
     let mut rows = Vec::new();
-    for kind in samplers {
+    for (label, model, kind) in &runs {
         let start = std::time::Instant::now();
         let mut gen_windows = Vec::new();
-        let (mut ba, mut sk, mut jk, mut correct) = (Vec::new(), Vec::new(), Vec::new(), 0usize);
+        let (mut ba, mut sk, mut sk_speed, mut jk, mut correct) = (Vec::new(), Vec::new(), Vec::new(), Vec::new(), 0usize);
         let (mut gen_energy, mut raw_energy, mut speeds, mut jk_raw) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
         for (i, l) in lines.iter().enumerate() {
             let mut g = model.generate_cancellable(&l.audio, SamplerOptions::new(*kind), seed + i as u64, &CancelToken::new())?;
@@ -229,33 +296,41 @@ pub fn evaluate(checkpoint: &Path, reference: &Path, heldout: &Path, samplers: &
             }
             gen_windows.extend(to_windows(&g.data, dim));
             let pos = positions(&pipe, &g.data)?;
+            if let Some(k) = sheet_lines.iter().position(|&j| j == i) {
+                sheet_rows[k].push(SheetRow { label: label.clone(), frames: pos.clone() });
+            }
             ba.push(beat_align(&onsets[i], &motion_beats(&pos, 20.0), 0.15));
             jk.push(average_jerk(&pos, 20.0));
             gen_energy.push(group_energy(&pos, &groups));
             speeds.extend(wrist_speeds(&pos, &wrists, 20.0));
             if let Some(legs) = &legs {
                 let clip = MotionClip::from_features(&pipe, &g.data).map_err(|e| ModelError::InvalidInput(e.to_string()))?;
-                sk.push(skate_report(&pipe.skeleton, &clip.to_poses(Default::default()), legs, 20.0, &ContactConfig::default()).ratio);
+                let report = skate_report(&pipe.skeleton, &clip.to_poses(Default::default()), legs, 20.0, &ContactConfig::default());
+                sk.push(report.ratio);
+                sk_speed.push(planted_speed(&report));
             }
             let guess = classifier.predict(&style_vector(&g.data, dim));
             correct += usize::from(guess == l.persona);
-            log::info!("{}: {} generated, classified as {guess}", sampler_label(kind), l.wav.display());
+            log::info!("{label}: {} generated, classified as {guess}", l.wav.display());
         }
         let seconds = start.elapsed().as_secs_f64();
         let raw = |w: &[Vec<f32>]| w.iter().map(|x| x.iter().map(|&v| f64::from(v)).collect()).collect::<Vec<Vec<f64>>>();
         rows.push(EvalRow {
-            sampler: sampler_label(kind),
+            sampler: label.clone(),
             fgd_feature: fgd_net.fgd(&teacher_windows, &gen_windows).unwrap_or(f64::NAN),
             fgd_raw: frechet_distance(&raw(&teacher_windows), &raw(&gen_windows)).unwrap_or(f64::NAN),
             beat_align: mean(&ba),
             beat_align_teacher: ba_teacher,
             skate: mean(&sk),
+            skate_speed: mean(&sk_speed),
             jerk: mean(&jk),
             jerk_teacher,
             persona_accuracy: correct as f64 / lines.len() as f64,
             persona_accuracy_teacher: acc_teacher,
             energy_ratio: energy_ratios(&gen_energy, &teacher_energy),
             energy_ratio_raw: energy_ratios(&raw_energy, &teacher_energy),
+            energy_teacher: energy_means(&teacher_energy),
+            energy_generated: energy_means(&gen_energy),
             wrist_speed_w1: wasserstein1(&speeds, &teacher_speeds),
             static_fraction: static_fraction(&speeds),
             static_fraction_teacher: static_fraction(&teacher_speeds),
@@ -263,7 +338,23 @@ pub fn evaluate(checkpoint: &Path, reference: &Path, heldout: &Path, samplers: &
             seconds,
         });
     }
-    Ok(rows)
+    let sheets = sheet_lines
+        .iter()
+        .zip(&sheet_rows)
+        .map(|(&i, r)| {
+            let name = lines[i].wav.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| format!("line-{i}"));
+            let title = format!("{name} ({}): stick figures from the front, wrist paths since the previous column", lines[i].persona);
+            Sheet { svg: contact_sheet(&title, &pipe.skeleton, r, 20.0, SHEET_COLUMNS), name }
+        })
+        .collect();
+    Ok((rows, sheets))
+}
+
+/// Mean horizontal speed of the planted feet over the frames with a foot down (m/s): the skate
+/// ratio only counts frames above GMD's 0.5 m/s, so slow sliding shows only here.
+fn planted_speed(report: &SkateReport) -> f64 {
+    let planted: Vec<f64> = report.contact.iter().zip(&report.skate_speed).filter(|(c, _)| c[0] || c[1]).map(|(_, &v)| v).collect();
+    planted.iter().sum::<f64>() / planted.len().max(1) as f64
 }
 
 fn to_windows(data: &[f32], dim: usize) -> Vec<Vec<f32>> {
@@ -271,23 +362,37 @@ fn to_windows(data: &[f32], dim: usize) -> Vec<Vec<f32>> {
     data.chunks(w).filter(|c| c.len() == w).map(<[f32]>::to_vec).collect()
 }
 
-/// `DDIM-20`, `DDPM-1000`.
+/// `DDIM-20` (the default grid), `DDIM-20 (linspace)`, `DDPM-1000`.
 pub fn sampler_label(k: &SamplerKind) -> String {
     match k {
         SamplerKind::Ddpm => "DDPM-1000".into(),
-        SamplerKind::Ddim { steps, .. } => format!("DDIM-{steps}"),
+        SamplerKind::Ddim { steps, grid, .. } => match grid {
+            TimestepGrid::Strided => format!("DDIM-{steps}"),
+            TimestepGrid::Trailing => format!("DDIM-{steps} (linspace)"),
+            TimestepGrid::Uniform => format!("DDIM-{steps} (uniform)"),
+        },
     }
 }
 
-/// DDIM at `steps` (η = 0, trailing grid).
-pub fn ddim(steps: usize) -> SamplerKind {
-    SamplerKind::Ddim { steps, eta: 0.0, grid: TimestepGrid::Trailing }
+/// DDIM at `steps` on `grid` (η = 0).
+pub fn ddim(steps: usize, grid: TimestepGrid) -> SamplerKind {
+    SamplerKind::Ddim { steps, eta: 0.0, grid }
+}
+
+/// Parses a grid name: `strided` (the default), `linspace` (alias `trailing`), `uniform`.
+pub fn parse_grid(name: &str) -> Result<TimestepGrid, String> {
+    match name {
+        "strided" => Ok(TimestepGrid::Strided),
+        "linspace" | "trailing" => Ok(TimestepGrid::Trailing),
+        "uniform" => Ok(TimestepGrid::Uniform),
+        other => Err(format!("unknown grid {other:?} (strided, linspace, uniform)")),
+    }
 }
 
 /// A markdown table of the rows, then a second one of motion energy against the teacher.
 pub fn table(rows: &[EvalRow]) -> String {
     let mut s = quality_table(rows);
-    s += "\nMotion energy against the teacher (1.00 = the teacher's): spread of positions about the clip mean / mean speed, per joint group, after the post-filter and (raw) before it; wrist-speed distance is Wasserstein-1 between per-frame speeds of the faster wrist; static frames have that wrist below 2 cm/s.\n\n";
+    s += "\nMotion energy against the teacher (1.00 = the teacher's): spread of positions about the clip mean / mean speed, per joint group, after the post-filter and (raw) before it; wrist-speed distance is Wasserstein-1 between per-frame speeds of the faster wrist; static frames have that wrist below 2 cm/s. A group the teacher holds still (spread under 2 mm: the planted feet) is given in millimetres instead.\n\n";
     s += "| sampler |";
     for g in JointGroup::ALL {
         s += &format!(" {} energy, spread / speed (raw) |", g.label());
@@ -297,8 +402,13 @@ pub fn table(rows: &[EvalRow]) -> String {
     s += "\n";
     for r in rows {
         s += &format!("| {} |", r.sampler);
-        for (e, raw) in r.energy_ratio.iter().zip(&r.energy_ratio_raw) {
-            s += &format!(" {:.2} / {:.2} ({:.2} / {:.2}) |", e.0, e.1, raw.0, raw.1);
+        for g in 0..JointGroup::ALL.len() {
+            let (e, raw, t, abs) = (r.energy_ratio[g], r.energy_ratio_raw[g], r.energy_teacher[g], r.energy_generated[g]);
+            if t.0 < STILL_SPREAD {
+                s += &format!(" {:.1} mm / {:.1} mm/s (teacher {:.1} / {:.1}) |", 1e3 * abs.0, 1e3 * abs.1, 1e3 * t.0, 1e3 * t.1);
+            } else {
+                s += &format!(" {:.2} / {:.2} ({:.2} / {:.2}) |", e.0, e.1, raw.0, raw.1);
+            }
         }
         s += &format!(" {:.3} | {:.0}% ({:.0}%) | {:.1} |\n", r.wrist_speed_w1, 100.0 * r.static_fraction, 100.0 * r.static_fraction_teacher, r.jerk_raw);
     }
@@ -306,11 +416,11 @@ pub fn table(rows: &[EvalRow]) -> String {
 }
 
 fn quality_table(rows: &[EvalRow]) -> String {
-    let mut s = String::from("| sampler | FGD feature | FGD raw | BeatAlign (teacher) | skate ratio | jerk (teacher) m/s³ | persona accuracy (teacher) | seconds |\n| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |\n");
+    let mut s = String::from("| sampler | FGD feature | FGD raw | BeatAlign (teacher) | skate ratio / planted-foot speed m/s | jerk (teacher) m/s³ | persona accuracy (teacher) | seconds |\n| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |\n");
     for r in rows {
         s += &format!(
-            "| {} | {:.3} | {:.1} | {:.3} ({:.3}) | {:.3} | {:.1} ({:.1}) | {:.0}% ({:.0}%) | {:.1} |\n",
-            r.sampler, r.fgd_feature, r.fgd_raw, r.beat_align, r.beat_align_teacher, r.skate, r.jerk, r.jerk_teacher, 100.0 * r.persona_accuracy, 100.0 * r.persona_accuracy_teacher, r.seconds
+            "| {} | {:.3} | {:.1} | {:.3} ({:.3}) | {:.3} / {:.3} | {:.1} ({:.1}) | {:.0}% ({:.0}%) | {:.1} |\n",
+            r.sampler, r.fgd_feature, r.fgd_raw, r.beat_align, r.beat_align_teacher, r.skate, r.skate_speed, r.jerk, r.jerk_teacher, 100.0 * r.persona_accuracy, 100.0 * r.persona_accuracy_teacher, r.seconds
         );
     }
     s
@@ -318,24 +428,34 @@ fn quality_table(rows: &[EvalRow]) -> String {
 
 /// FGD and persona accuracy against sampler steps, as SVG.
 pub fn plot(rows: &[EvalRow]) -> String {
-    // Steps span 5 to 1000: a log axis keeps the DDIM points apart.
-    let steps = |r: &EvalRow| r.sampler.rsplit('-').next().and_then(|n| n.parse::<f64>().ok()).map_or(f64::NAN, f64::log10);
-    line_chart(
-        "Quality against sampler steps",
-        "denoising steps (log10)",
-        "value",
-        &[
-            Series { label: "FGD (feature)".into(), points: rows.iter().map(|r| (steps(r), r.fgd_feature)).collect() },
-            Series { label: "persona accuracy".into(), points: rows.iter().map(|r| (steps(r), r.persona_accuracy)).collect() },
-            Series { label: "BeatAlign".into(), points: rows.iter().map(|r| (steps(r), r.beat_align)).collect() },
-        ],
-        false,
-    )
+    // Steps span 1 to 1000: a log axis keeps the points apart. The student's rows and each
+    // other grid's get their own series, so their curves can be read against each other.
+    let steps = |r: &EvalRow| {
+        let n = r.sampler.split_once('-').map_or("", |(_, rest)| rest.split(' ').next().unwrap_or(""));
+        n.parse::<f64>().map_or(f64::NAN, f64::log10)
+    };
+    let group = |r: &EvalRow| match r.sampler.as_str() {
+        s if s.starts_with("distilled") => ", distilled",
+        s if s.ends_with("(linspace)") => ", linspace grid",
+        s if s.ends_with("(uniform)") => ", uniform grid",
+        _ => "",
+    };
+    let mut series = Vec::new();
+    for who in ["", ", linspace grid", ", uniform grid", ", distilled"] {
+        let rows: Vec<&EvalRow> = rows.iter().filter(|r| group(r) == who).collect();
+        if rows.is_empty() {
+            continue;
+        }
+        series.push(Series { label: format!("FGD (feature){who}"), points: rows.iter().map(|r| (steps(r), r.fgd_feature)).collect() });
+        series.push(Series { label: format!("persona accuracy{who}"), points: rows.iter().map(|r| (steps(r), r.persona_accuracy)).collect() });
+        series.push(Series { label: format!("BeatAlign{who}"), points: rows.iter().map(|r| (steps(r), r.beat_align)).collect() });
+    }
+    line_chart("Quality against sampler steps", "denoising steps (log10)", "value", &series, false)
 }
 
 #[cfg(test)]
 mod tests {
-    use super::{Energy, EvalRow, PersonaClassifier, energy_ratios, table};
+    use super::{Energy, EvalRow, PersonaClassifier, energy_ratios, plot, table};
 
     #[test]
     fn energy_columns_hold_ratios_to_the_teacher() {
@@ -349,22 +469,37 @@ mod tests {
             beat_align: 0.5,
             beat_align_teacher: 0.6,
             skate: 0.0,
+            skate_speed: 0.04,
             jerk: 20.0,
             jerk_teacher: 45.0,
             persona_accuracy: 1.0,
             persona_accuracy_teacher: 1.0,
             energy_ratio: [(0.91, 0.87), (1.0, 1.0), (1.0, 1.0), (1.0, 1.0)],
             energy_ratio_raw: [(0.95, 1.21), (1.0, 1.0), (1.0, 1.0), (1.0, 1.0)],
+            energy_teacher: [(0.1, 0.2), (0.1, 0.2), (0.1, 0.2), (0.0005, 0.001)],
+            energy_generated: [(0.091, 0.174), (0.1, 0.2), (0.1, 0.2), (0.004, 0.012)],
             wrist_speed_w1: 0.012,
             static_fraction: 0.25,
             static_fraction_teacher: 0.2,
             jerk_raw: 150.0,
             seconds: 1.0,
         };
-        let text = table(&[row]);
+        let text = table(&[row.clone()]);
         let header = text.lines().find(|l| l.contains("hands energy")).expect("energy header");
         assert_eq!(header.matches("energy").count(), 4, "{header}");
+        assert!(text.contains("| 0.000 / 0.040 |"), "planted-foot speed beside the skate ratio: {text}");
+        // Still feet: millimetres, not a ratio over a near-zero teacher.
+        assert!(text.contains("| 4.0 mm / 12.0 mm/s (teacher 0.5 / 1.0) |"), "{text}");
         assert!(text.contains("| DDIM-4 | 0.91 / 0.87 (0.95 / 1.21) |") && text.contains("| 0.012 | 25% (20%) | 150.0 |"), "{text}");
+
+        // The plot: a series per grid and for the student, each point at its step count.
+        let at = |sampler: &str| EvalRow { sampler: sampler.into(), ..row.clone() };
+        let svg = plot(&[at("DDIM-4"), at("DDIM-10"), at("DDIM-4 (linspace)"), at("DDIM-10 (linspace)"), at("DDPM-1000"), at("distilled-1"), at("distilled-4")]);
+        for label in [">FGD (feature)<", ">FGD (feature), linspace grid<", ">FGD (feature), distilled<"] {
+            assert!(svg.contains(label), "{label}");
+        }
+        let points: Vec<usize> = svg.split("points='").skip(1).map(|p| p[..p.find('\'').expect("closed")].split(' ').filter(|s| !s.is_empty()).count()).collect();
+        assert_eq!(points, vec![3, 3, 3, 2, 2, 2, 2, 2, 2], "strided with DDPM, linspace, student: no point lost to parsing");
     }
 
     /// One informative feature among many that the teacher holds (almost) constant: a clip

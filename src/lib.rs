@@ -8,6 +8,8 @@ pub mod gltf;
 pub mod inspect;
 pub mod mannequin;
 pub mod corpus;
+pub mod distill;
 pub mod eval;
 pub mod plot;
+pub mod sheet;
 pub mod train;

@@ -34,7 +34,9 @@ pub fn line_chart(title: &str, x_label: &str, y_label: &str, series: &[Series], 
     for (i, ser) in series.iter().enumerate() {
         let c = COLOURS[i % COLOURS.len()];
         let path: Vec<String> = ser.points.iter().map(|&(x, y)| (x, tf(y))).filter(|p| p.1.is_finite()).map(|(x, y)| format!("{:.1},{:.1}", sx(x), sy(y))).collect();
-        s += &format!("<polyline fill='none' stroke='{c}' stroke-width='1.5' points='{}'/>\n", path.join(" "));
+        // Past the palette, series repeat its colours dashed.
+        let dash = if (i / COLOURS.len()) % 2 == 1 { " stroke-dasharray='6 3'" } else { "" };
+        s += &format!("<polyline fill='none' stroke='{c}' stroke-width='1.5'{dash} points='{}'/>\n", path.join(" "));
         s += &format!("<text x='{}' y='{}' fill='{c}'>{}</text>\n", w - pad - 120.0, pad + 16.0 * (i as f64 + 1.0), ser.label);
     }
     s + "</svg>\n"

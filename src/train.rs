@@ -76,12 +76,12 @@ pub struct TrainState {
     pub seconds: f64,
 }
 
-struct Take {
+pub(crate) struct Take {
     /// Scaled features [frames, dim].
-    features: Vec<f32>,
-    frames: usize,
+    pub(crate) features: Vec<f32>,
+    pub(crate) frames: usize,
     /// 16 kHz audio.
-    audio: Vec<f32>,
+    pub(crate) audio: Vec<f32>,
 }
 
 fn with_ext(p: &Path, ext: &str) -> PathBuf {
@@ -93,8 +93,8 @@ fn bad(msg: String) -> ModelError {
 }
 
 /// Loads every pair, fits (or reuses) the motion pipeline and returns features with audio.
-fn load_data(opts: &TrainOptions, pipeline: Option<MotionPipeline>) -> Result<(MotionPipeline, Vec<Take>), ModelError> {
-    let ds = scan_dataset(&opts.data).map_err(|e| bad(e.to_string()))?;
+pub(crate) fn load_data(data: &Path, mirror: bool, pipeline: Option<MotionPipeline>) -> Result<(MotionPipeline, Vec<Take>), ModelError> {
+    let ds = scan_dataset(data).map_err(|e| bad(e.to_string()))?;
     if !ds.unpaired.is_empty() {
         log::warn!("{} files without a partner are skipped", ds.unpaired.len());
     }
@@ -111,13 +111,13 @@ fn load_data(opts: &TrainOptions, pipeline: Option<MotionPipeline>) -> Result<(M
         }
     }
     if bvhs.is_empty() {
-        return Err(bad(format!("no usable take under {}", opts.data.display())));
+        return Err(bad(format!("no usable take under {}", data.display())));
     }
     let pipeline = match pipeline {
         Some(p) => p,
         None => {
             let refs: Vec<&Bvh> = bvhs.iter().collect();
-            MotionPipeline::fit(PipelineConfig { mirror: opts.mirror, ..PipelineConfig::default() }, &refs).map_err(|e| bad(e.to_string()))?
+            MotionPipeline::fit(PipelineConfig { mirror, ..PipelineConfig::default() }, &refs).map_err(|e| bad(e.to_string()))?
         }
     };
     let mut takes = Vec::new();
@@ -172,7 +172,7 @@ pub fn train(opts: &TrainOptions, device: &Device) -> Result<TrainState, ModelEr
     } else {
         (None, TrainState::default(), None)
     };
-    let (pipeline, takes) = load_data(opts, pipeline)?;
+    let (pipeline, takes) = load_data(&opts.data, opts.mirror, pipeline)?;
     log::info!("{} windows-worth of takes ({} s of motion), {} feature channels", takes.len(), takes.iter().map(|t| t.frames).sum::<usize>() as f64 / pipeline.config.fps, pipeline.dim());
     let fps = pipeline.config.fps;
     let window = ((opts.window.min(20.0) * fps).round() as usize).max(4);
@@ -249,25 +249,29 @@ pub fn train(opts: &TrainOptions, device: &Device) -> Result<TrainState, ModelEr
         }
         bar.set_position(state.step as u64);
         if state.step % opts.save_every == 0 {
-            save(&net, &optim, &mut state, started, opts)?;
+            save(&net, &optim, &state, started, &opts.out, TITLE)?;
         }
     }
     bar.finish();
-    save(&net, &optim, &mut state, started, opts)?;
+    save(&net, &optim, &state, started, &opts.out, TITLE)?;
     state.seconds += started.elapsed().as_secs_f64();
     Ok(state)
 }
 
-fn save(net: &PersonaGestorNet, optim: &burn::optim::ModuleOptimizer, state: &mut TrainState, started: Instant, opts: &TrainOptions) -> Result<(), ModelError> {
-    net.save(&opts.out)?;
-    let optim_path = with_ext(&opts.out, "optim");
+const TITLE: &str = "Training loss (epsilon MSE)";
+
+/// Writes the network (with its config), the optimiser state, the training state and the loss
+/// plot (titled `title`) beside `out`.
+pub(crate) fn save(net: &PersonaGestorNet, optim: &burn::optim::ModuleOptimizer, state: &TrainState, started: Instant, out: &Path, title: &str) -> Result<(), ModelError> {
+    net.save(out)?;
+    let optim_path = with_ext(out, "optim");
     optim.save(&optim_path).map_err(|e| ModelError::BadFile { path: optim_path, reason: format!("{e:?}") })?;
     let mut s = state.clone();
     s.seconds += started.elapsed().as_secs_f64();
-    let state_path = with_ext(&opts.out, "state.json");
+    let state_path = with_ext(out, "state.json");
     let json = serde_json::to_string(&s).map_err(|e| ModelError::InvalidConfig(e.to_string()))?;
     std::fs::write(&state_path, json).map_err(|source| ModelError::Io { path: state_path, source })?;
-    let svg = line_chart("Training loss (epsilon MSE)", "step", "loss", &[Series { label: "train".into(), points: s.losses.iter().map(|&(x, y)| (x as f64, f64::from(y))).collect() }], true);
-    let svg_path = with_ext(&opts.out, "loss.svg");
+    let svg = line_chart(title, "step", "loss", &[Series { label: "train".into(), points: s.losses.iter().map(|&(x, y)| (x as f64, f64::from(y))).collect() }], true);
+    let svg_path = with_ext(out, "loss.svg");
     std::fs::write(&svg_path, svg).map_err(|source| ModelError::Io { path: svg_path, source })
 }

@@ -1,11 +1,34 @@
 //! Training end to end on a tiny corpus: the loss falls, checkpoints carry config, pipeline
-//! and optimiser state, resume continues, and the result generates BVH. Needs espeak-ng.
+//! and optimiser state, resume continues, and the result generates BVH; then distillation of
+//! that network into a v-predicting student, with resume, that runs the steps asked for and
+//! takes the checkpoint's few-step requests; then progressive distillation. Needs espeak-ng.
 
 use persona_gestor::corpus::{CorpusSpec, write_corpus};
+use persona_gestor::distill::{DistillOptions, distill, distill_progressive, student_path};
+use persona_gestor::model::sampler::{Prediction, SamplerKind};
+use persona_gestor::model::schedule::TimestepGrid;
 use persona_gestor::train::{TrainOptions, train};
-use persona_gestor::model::{CancelToken, GestureModel, SamplerOptions};
+use persona_gestor::model::{CancelToken, GestureFeatures, GestureGenerator, GestureModel, STUDENT_GRID, SamplerOptions, open_generator_with_student};
 use persona_gestor::model::audio::load_wav;
 use persona_gestor::motion::{Bvh, MotionClip, MotionPipeline};
+
+/// DDIM-`steps` (η = 0, the default grid) with `model`, and how many denoising steps it took.
+fn counted(model: &dyn GestureGenerator, wave: &persona_gestor::model::audio::Waveform, steps: usize, seed: u64) -> (GestureFeatures, usize) {
+    counted_on(model, wave, steps, TimestepGrid::default(), seed)
+}
+
+/// [`counted`] on `grid`.
+fn counted_on(model: &dyn GestureGenerator, wave: &persona_gestor::model::audio::Waveform, steps: usize, grid: TimestepGrid, seed: u64) -> (GestureFeatures, usize) {
+    let mut seen = std::collections::BTreeSet::new();
+    let options = SamplerOptions::new(SamplerKind::Ddim { steps, eta: 0.0, grid });
+    let out = model
+        .generate_with(wave, options, seed, &mut |e| {
+            seen.insert(e.index);
+            std::ops::ControlFlow::Continue(())
+        })
+        .expect("generate");
+    (out, seen.len())
+}
 
 #[test]
 fn tiny_training_learns_resumes_and_generates() {
@@ -49,7 +72,7 @@ fn tiny_training_learns_resumes_and_generates() {
     assert_eq!(second.losses[..first.losses.len()], first.losses[..], "history kept");
     assert!(second.losses.last().expect("loss").1 < l0);
 
-    let model = GestureModel::load(&out, None, device).expect("load checkpoint");
+    let model = GestureModel::load(&out, None, device.clone()).expect("load checkpoint");
     let pipe = MotionPipeline::load(&out.with_extension("pipeline.json")).expect("pipeline");
     let wave = load_wav(&takes[0].wav).expect("wav");
     let clip = model.generate(&wave, SamplerOptions::default(), 0, &CancelToken::new()).expect("generate");
@@ -57,5 +80,77 @@ fn tiny_training_learns_resumes_and_generates() {
     let bvh = pipe.to_bvh(&motion.to_poses(Default::default()));
     let back = Bvh::parse(&bvh.to_text()).expect("BVH");
     assert_eq!(back.frames.len(), clip.frames);
+
+    // Distil the tiny network: its student predicts v, learns, resumes, and runs in 1 step.
+    let student = student_path(&out);
+    let mut d = DistillOptions {
+        teacher: out.clone(),
+        data: opts.data.clone(),
+        out: student.clone(),
+        teacher_steps: 10,
+        pairs: 12,
+        window: 3.0,
+        batch: 4,
+        lr: 1e-3,
+        warmup: 5,
+        clip: 1.0,
+        steps: 40,
+        minutes: None,
+        save_every: 20,
+        resume: false,
+        seed: 5,
+        progressive: Vec::new(),
+        init: None,
+    };
+    let first = distill(&d, &device).expect("distill");
+    assert_eq!(first.step, 40);
+    // The tiny teacher's samples are nearly noise, so its student's loss need not fall in 40
+    // steps (it stays near 20 here); the loss is logged every 10 steps and stays finite.
+    assert_eq!(first.losses.iter().map(|l| l.0).collect::<Vec<_>>(), vec![10, 20, 30, 40]);
+    assert!(first.losses.iter().all(|l| l.1.is_finite() && l.1 > 0.0), "{:?}", first.losses);
+    for ext in ["json", "optim", "state.json", "loss.svg", "pairs"] {
+        assert!(student.with_extension(ext).exists(), "{ext} written");
+    }
+    d.resume = true;
+    d.steps = 50;
+    let second = distill(&d, &device).expect("resume distillation");
+    assert_eq!(second.step, 50);
+    assert_eq!(second.losses[..first.losses.len()], first.losses[..], "history kept");
+    let s = GestureModel::load(&student, None, device.clone()).expect("student loads");
+    assert_eq!(s.net().config().prediction, Prediction::V);
+    let one = s.generate(&wave, SamplerOptions::new(SamplerKind::Ddim { steps: 1, eta: 0.0, grid: TimestepGrid::Trailing }), 0, &CancelToken::new()).expect("one step");
+    assert_eq!(one.frames, clip.frames);
+    assert!(one.data.iter().all(|v| v.is_finite()));
+    // The student takes the steps asked for, deterministically.
+    for n in [1, 2, 4] {
+        let (a, taken) = counted(&s, &wave, n, 7);
+        assert_eq!(taken, n, "DDIM-{n} steps");
+        assert_eq!(a.data, counted(&s, &wave, n, 7).0.data, "DDIM-{n} twice");
+    }
+    // The checkpoint with its student beside it hands ≤ 4 steps to the student (on the grid
+    // students are distilled on, whichever a request names), more to itself.
+    let both = open_generator_with_student(&out, None, device.clone()).expect("open with student");
+    assert_eq!(counted(both.as_ref(), &wave, 4, 3).0.data, counted_on(&s, &wave, 4, STUDENT_GRID, 3).0.data, "4 steps: the student");
+    assert_eq!(counted(both.as_ref(), &wave, 5, 3).0.data, counted(&model, &wave, 5, 3).0.data, "5 steps: the teacher");
+    assert_ne!(counted(&s, &wave, 5, 3).0.data, counted(&model, &wave, 5, 3).0.data, "student and teacher differ");
+    assert_ne!(counted(&s, &wave, 4, 3).0.data, counted_on(&s, &wave, 4, STUDENT_GRID, 3).0.data, "the grid matters");
+    // A student cannot be distilled again.
+    let again = DistillOptions { teacher: student.clone(), out: root.join("again.safetensors"), resume: false, ..d.clone() };
+    assert!(distill(&again, &device).is_err());
+
+    // Progressive distillation 9 → 5 → 3 steps from the pair student: each stage writes its
+    // student, the last one at `out`, and stage lists that do not halve the jumps are refused.
+    let prog_out = root.join("prog.safetensors");
+    let p = DistillOptions { out: prog_out.clone(), teacher_steps: 9, progressive: vec![5, 3], init: Some(student.clone()), steps: 6, resume: false, ..d };
+    let state = distill_progressive(&p, &device).expect("progressive");
+    assert_eq!(state.step, 12, "6 steps per stage");
+    assert!(state.losses.iter().all(|l| l.1.is_finite()));
+    assert!(root.join("prog.s5.safetensors").exists(), "the first stage's student");
+    let s3 = GestureModel::load(&prog_out, None, device.clone()).expect("last student loads");
+    assert_eq!(s3.net().config().prediction, Prediction::V);
+    let three = s3.generate(&wave, SamplerOptions::new(SamplerKind::Ddim { steps: 3, eta: 0.0, grid: TimestepGrid::Trailing }), 0, &CancelToken::new()).expect("three steps");
+    assert!(three.data.iter().all(|v| v.is_finite()));
+    let bad = DistillOptions { progressive: vec![4], ..p };
+    assert!(distill_progressive(&bad, &device).is_err(), "9 → 4 steps does not halve 8 jumps");
     std::fs::remove_dir_all(&root).ok();
 }

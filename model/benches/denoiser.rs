@@ -184,7 +184,11 @@ fn main() {
     println!("\n| sampler | path | first chunk (0.5 s), ms | 10 s line, ms |\n| --- | --- | ---: | ---: |");
     let ten = line_of(10.0);
     let backend = GestureModel::load(&root().join("assets/demo/persona_gestor_demo.safetensors"), None, device.clone()).expect("demo checkpoint").without_cpu_kernels();
-    for (steps, model, path) in [20, 10].into_iter().filter(|_| run("chunk")).flat_map(|s| [(s, &backend, "burn ops"), (s, &model, "CPU kernels")]) {
+    // The distilled few-step student beside the demo checkpoint (`persona-gestor distill`).
+    let student = GestureModel::load(&persona_gestor_model::student_path(&root().join("assets/demo/persona_gestor_demo.safetensors")), None, device.clone()).ok();
+    let teacher_runs = [20, 10].into_iter().flat_map(|s| [(format!("DDIM-{s}"), s, &backend, "burn ops"), (format!("DDIM-{s}"), s, &model, "CPU kernels")]);
+    let student_runs = student.iter().flat_map(|m| [4, 2, 1].map(|s| (format!("distilled-{s}"), s, m, "CPU kernels")));
+    for (label, steps, model, path) in teacher_runs.chain(student_runs).filter(|_| run("chunk")) {
         let first = median(
             (0..reps)
                 .map(|_| {
@@ -204,23 +208,25 @@ fn main() {
                 })
                 .collect(),
         );
-        println!("| DDIM-{steps} | {path} | {first:.1} | {whole:.0} |");
+        println!("| {label} | {path} | {first:.1} | {whole:.0} |");
     }
 
     // Lines per second when several NPCs' lines run as one batch.
-    println!("\n| batch (10 s lines, DDIM-20) | path | s per batch | lines/s | s of motion per s |\n| ---: | --- | ---: | ---: | ---: |");
-    for (b, model, path) in [1usize, 4, 8].into_iter().filter(|_| run("batch")).flat_map(|b| [(b, &backend, "burn ops"), (b, &model, "CPU kernels")]) {
+    println!("\n| batch (10 s lines) | sampler | path | s per batch | lines/s | s of motion per s |\n| ---: | --- | --- | ---: | ---: | ---: |");
+    let teacher_runs = [1usize, 4, 8].into_iter().flat_map(|b| [(b, "DDIM-20", 20, &backend, "burn ops"), (b, "DDIM-20", 20, &model, "CPU kernels")]);
+    let student_runs = student.iter().flat_map(|m| [1usize, 4, 8].map(|b| (b, "distilled-4", 4, m, "CPU kernels")));
+    for (b, label, steps, model, path) in teacher_runs.chain(student_runs).filter(|_| run("batch")) {
         let items: Vec<(&Waveform, u64)> = (0..b).map(|i| (&ten, i as u64)).collect();
         let s = median(
             (0..reps.min(3))
                 .map(|_| {
                     let t = Instant::now();
-                    black_box(model.generate_batch(&items, ddim(20), &mut no_stop).expect("batch"));
+                    black_box(model.generate_batch(&items, ddim(steps), &mut no_stop).expect("batch"));
                     t.elapsed().as_secs_f64()
                 })
                 .collect(),
         );
-        println!("| {b} | {path} | {s:.2} | {:.2} | {:.1} |", b as f64 / s, 10.0 * b as f64 / s);
+        println!("| {b} | {label} | {path} | {s:.2} | {:.2} | {:.1} |", b as f64 / s, 10.0 * b as f64 / s);
     }
 
     // First chunk of a batch of lines that start together (NPCs answering at once).
@@ -243,7 +249,8 @@ fn main() {
     }
 
     // Larger networks of the paper variant (random weights): one step on 400 frames (20 s),
-    // batch 1, as the peer comparison of the kernels issue measured the released family.
+    // batch 1, as the peer comparison of the kernels issue measured the released family
+    // (`benches/peer/paper_variant_torch.py` is PyTorch's side).
     if run("presets") {
         println!("\n| config (H × blocks) | GFLOP per step | path | s per step | GFLOP/s |\n| --- | ---: | --- | ---: | ---: |");
         let mid = |c: usize| PersonaGestorConfig { hidden: 512, blocks: 6, heads: 8, ..PersonaGestorConfig::small(c) };
@@ -263,9 +270,12 @@ fn main() {
                 let secs = median(
                     (0..reps)
                         .map(|_| {
+                            // Step 0 makes the stream's per-line state (the TISA scores);
+                            // step 1 is what every further step of a line costs.
                             let mut stream = net.stream(vec![cond.clone()]).expect("stream").with_cpu(cpu.clone());
-                            let t = Instant::now();
                             black_box(stream.eps_frames(0, 500, &x, 0..frames, 0..frames).expect("eps").into_data());
+                            let t = Instant::now();
+                            black_box(stream.eps_frames(1, 500, &x, 0..frames, 0..frames).expect("eps").into_data());
                             t.elapsed().as_secs_f64()
                         })
                         .collect(),

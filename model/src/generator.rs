@@ -2,7 +2,7 @@
 //! model and the authors' released checkpoints alike.
 
 use std::ops::ControlFlow;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use burn::tensor::Device;
 
@@ -10,7 +10,8 @@ use crate::audio::Waveform;
 use crate::error::{ModelError, Result};
 use crate::pipeline::{CancelToken, GestureFeatures, GestureModel, ModelStream, SamplerOptions};
 use crate::released::{ReleasedModel, is_released};
-use crate::sampler::StepEvent;
+use crate::sampler::{Prediction, SamplerKind, StepEvent};
+use crate::schedule::TimestepGrid;
 use crate::stream::{BatchStream, FeatureStream};
 
 /// The Savitzky–Golay post-filter of spec §c.14: window 21 frames, order 4.
@@ -121,4 +122,108 @@ pub fn open_generator(weights: &Path, wavlm_dir: Option<&Path>, device: Device) 
     } else {
         Ok(Box::new(GestureModel::load(weights, wavlm_dir, device)?))
     }
+}
+
+/// Longest DDIM run (in steps) that [`WithStudent`] hands to its student by default: the
+/// student is trained for 1, 2 and 4 steps; above that the teacher's own DDIM is as good.
+pub const STUDENT_MAX_STEPS: usize = 4;
+
+/// The grid students are distilled on and run on, whatever grid a request names: the
+/// progressive stages nest on it (S − 1 = 24, 12, 6, 3 jumps).
+pub const STUDENT_GRID: TimestepGrid = TimestepGrid::Trailing;
+
+/// The distilled student's file beside a checkpoint: `<stem>.distilled.safetensors` (config
+/// `<stem>.distilled.json`; it shares the checkpoint's motion pipeline).
+pub fn student_path(weights: &Path) -> PathBuf {
+    let stem = weights.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+    weights.with_file_name(format!("{stem}.distilled.safetensors"))
+}
+
+/// A checkpoint with its distilled few-step student (`persona-gestor distill`): deterministic
+/// DDIM runs (η = 0) of at most `max_steps` steps go to the student, on [`STUDENT_GRID`],
+/// everything else to the teacher. Both make the same features for the same pipeline, so callers see one model.
+#[derive(Debug)]
+pub struct WithStudent {
+    teacher: Box<dyn GestureGenerator>,
+    student: GestureModel,
+    max_steps: usize,
+}
+
+impl WithStudent {
+    /// Pairs a teacher with a v-predicting student of the same feature layout.
+    pub fn new(teacher: Box<dyn GestureGenerator>, student: GestureModel, max_steps: usize) -> Result<Self> {
+        let cfg = student.net().config();
+        if cfg.prediction != Prediction::V {
+            return Err(ModelError::InvalidConfig("a student predicts v (its config says `\"prediction\": \"v\"`)".into()));
+        }
+        if cfg.motion_channels != teacher.motion_channels() || (cfg.fps - teacher.fps()).abs() > 1e-9 {
+            return Err(ModelError::InvalidConfig(format!(
+                "student has {} channels at {} fps, the teacher {} at {}",
+                cfg.motion_channels,
+                cfg.fps,
+                teacher.motion_channels(),
+                teacher.fps()
+            )));
+        }
+        Ok(Self { teacher, student, max_steps })
+    }
+
+    /// The student.
+    pub fn student(&self) -> &GestureModel {
+        &self.student
+    }
+
+    /// Whether `options` run on the student.
+    pub fn uses_student(&self, options: &SamplerOptions) -> bool {
+        matches!(options.kind, SamplerKind::Ddim { steps, eta, .. } if steps <= self.max_steps && eta == 0.0)
+    }
+
+    /// The generator for `options` and the options it runs with.
+    fn pick(&self, options: SamplerOptions) -> (&dyn GestureGenerator, SamplerOptions) {
+        match options.kind {
+            SamplerKind::Ddim { steps, eta, .. } if self.uses_student(&options) => (&self.student, SamplerOptions { kind: SamplerKind::Ddim { steps, eta, grid: STUDENT_GRID }, ..options }),
+            _ => (self.teacher.as_ref(), options),
+        }
+    }
+}
+
+impl GestureGenerator for WithStudent {
+    fn motion_channels(&self) -> usize {
+        self.teacher.motion_channels()
+    }
+    fn fps(&self) -> f64 {
+        self.teacher.fps()
+    }
+    fn min_seconds(&self) -> f64 {
+        self.teacher.min_seconds().max(self.student.min_seconds())
+    }
+    fn default_smoothing(&self) -> Option<(usize, usize)> {
+        self.teacher.default_smoothing()
+    }
+    fn stream<'a>(&'a self, wave: &Waveform, options: SamplerOptions, seed: u64) -> Result<Box<dyn FeatureStream + 'a>> {
+        let (model, options) = self.pick(options);
+        model.stream(wave, options, seed)
+    }
+    fn stream_batch<'a>(&'a self, items: &[(&Waveform, u64)], options: SamplerOptions) -> Option<Result<Box<dyn BatchStream + 'a>>> {
+        let (model, options) = self.pick(options);
+        model.stream_batch(items, options)
+    }
+}
+
+/// False when `PERSONA_GESTOR_STUDENT=off` (or `0`): checkpoints then run without their
+/// students, for comparisons.
+pub fn students_enabled() -> bool {
+    !std::env::var("PERSONA_GESTOR_STUDENT").is_ok_and(|v| v.eq_ignore_ascii_case("off") || v == "0")
+}
+
+/// [`open_generator`], paired with the distilled student beside the checkpoint
+/// ([`student_path`]) when there is one, unless `PERSONA_GESTOR_STUDENT=off`.
+pub fn open_generator_with_student(weights: &Path, wavlm_dir: Option<&Path>, device: Device) -> Result<Box<dyn GestureGenerator>> {
+    let teacher = open_generator(weights, wavlm_dir, device.clone())?;
+    let path = student_path(weights);
+    if !students_enabled() || !path.exists() {
+        return Ok(teacher);
+    }
+    let student = GestureModel::load(&path, wavlm_dir, device)?;
+    Ok(Box::new(WithStudent::new(teacher, student, STUDENT_MAX_STEPS)?))
 }

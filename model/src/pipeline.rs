@@ -169,7 +169,7 @@ impl GestureModel {
         let denoiser = self.net.stream(self.conditions(&waves)?)?.with_cpu(self.cpu.clone());
         let lengths = denoiser.lengths().to_vec();
         let cfg = self.net.config();
-        let stairs = seeded_staircase(denoiser, &self.schedule, options, &seeds, &lengths, cfg.motion_channels, &self.device)?;
+        let stairs = seeded_staircase(denoiser, &self.schedule, cfg.prediction, options, &seeds, &lengths, cfg.motion_channels, &self.device)?;
         Ok(ModelStream { stairs, lengths, channels: cfg.motion_channels, fps: cfg.fps })
     }
 

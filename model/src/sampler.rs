@@ -67,7 +67,7 @@ pub enum SamplerKind {
 
 impl Default for SamplerKind {
     fn default() -> Self {
-        Self::Ddim { steps: 20, eta: 0.0, grid: TimestepGrid::Trailing }
+        Self::Ddim { steps: 20, eta: 0.0, grid: TimestepGrid::default() }
     }
 }
 
@@ -79,6 +79,20 @@ impl SamplerKind {
             SamplerKind::Ddim { steps, grid, .. } => grid.timesteps(n, steps),
         }
     }
+}
+
+/// What a network's output stands for. A network says which in its config; the sampler reads
+/// it from there, never from the caller.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Prediction {
+    /// The noise ε (the paper's networks).
+    #[default]
+    Eps,
+    /// v = √ᾱ·ε − √(1−ᾱ)·x₀ (distilled students). x̂₀ = √ᾱ·x − √(1−ᾱ)·v stays well conditioned
+    /// where ᾱ → 0, so one to four steps can start from t = N − 1 on the LDM schedule, where an
+    /// ε-network's x̂₀ is its error magnified about 10⁶ times.
+    V,
 }
 
 /// Sampler settings of one generation call.
@@ -130,6 +144,9 @@ struct StepCoefs {
     c_x: f64,
     c_e: f64,
     sigma: f64,
+    /// DDIM only: √ᾱ of the step it lands on, and the coefficient of ε̂ there, for the update
+    /// written through x̂₀ (x_{k+1} = √ᾱ′·x̂₀ + dir·ε̂ + σ·z) that a v-network takes.
+    ddim: Option<(f64, f64)>,
 }
 
 fn step_coefs(schedule: &NoiseSchedule, kind: SamplerKind, timesteps: &[usize]) -> Vec<StepCoefs> {
@@ -154,9 +171,34 @@ fn step_coefs(schedule: &NoiseSchedule, kind: SamplerKind, timesteps: &[usize]) 
                     (c_x, c_e, sigma)
                 }
             };
-            StepCoefs { t, abar, c_x, c_e, sigma }
+            let ddim = match kind {
+                SamplerKind::Ddpm => None,
+                SamplerKind::Ddim { eta, .. } => {
+                    let abar_prev = timesteps.get(index + 1).map_or(1.0, |&tp| schedule.alphas_cumprod[tp]);
+                    let sigma = eta * ((1.0 - abar_prev) / (1.0 - abar)).sqrt() * (1.0 - abar / abar_prev).sqrt();
+                    Some((abar_prev.sqrt(), (1.0 - abar_prev - sigma * sigma).max(0.0).sqrt()))
+                }
+            };
+            StepCoefs { t, abar, c_x, c_e, sigma, ddim }
         })
         .collect()
+}
+
+/// One update from a v-network's output `v` at `x`: x̂₀ = √ᾱ·x − √(1−ᾱ)·v (clamped to ±clip),
+/// ε̂ = (x − √ᾱ·x̂₀)/√(1−ᾱ), then DDIM through x̂₀, or DDPM's ε-form (whose coefficients are
+/// tame).
+fn v_update(c: &StepCoefs, x: Tensor<3>, v: Tensor<3>, clip: Option<f64>) -> Tensor<3> {
+    let (sa, sb) = (c.abar.sqrt(), (1.0 - c.abar).sqrt());
+    let x0 = x.clone() * (sa as f32) - v * (sb as f32);
+    let x0 = match clip {
+        Some(clip) => x0.clamp(-clip as f32, clip as f32),
+        None => x0,
+    };
+    let eps = (x.clone() - x0.clone() * (sa as f32)) * ((1.0 / sb) as f32);
+    match c.ddim {
+        Some((sa_prev, dir)) => x0 * (sa_prev as f32) + eps * (dir as f32),
+        None => x * (c.c_x as f32) + eps * (c.c_e as f32),
+    }
 }
 
 /// Where the starting noise x_T comes from.
@@ -210,6 +252,7 @@ pub struct Staircase<D, N> {
     denoiser: D,
     coefs: Vec<StepCoefs>,
     clip: Option<f64>,
+    prediction: Prediction,
     shape: [usize; 3],
     /// levels[k] holds x_k (levels[0] = x_T, levels[S] = the clean sample).
     levels: Vec<Level>,
@@ -251,7 +294,13 @@ impl<D: ChunkDenoiser, N: NoiseSource> Staircase<D, N> {
         }
         let coefs = step_coefs(schedule, kind, &kind.timesteps(schedule.len()));
         let levels = (0..=coefs.len()).map(|_| Level { start: 0, data: None }).collect();
-        Ok(Self { denoiser, coefs, clip, shape, levels, start: Some(start), noise, emitted: 0, device })
+        Ok(Self { denoiser, coefs, clip, prediction: Prediction::Eps, shape, levels, start: Some(start), noise, emitted: 0, device })
+    }
+
+    /// The same sampler for a denoiser whose output is `prediction` (ε unless told).
+    pub fn predicting(mut self, prediction: Prediction) -> Self {
+        self.prediction = prediction;
+        self
     }
 
     /// Frames in the sequence.
@@ -332,16 +381,21 @@ impl<D: ChunkDenoiser, N: NoiseSource> Staircase<D, N> {
                 return Err(ModelError::InvalidInput(format!("denoiser returned {:?} for frames of {want:?}", eps.dims())));
             }
             let x = x_win.narrow(1, frames.start - window.start, frames.len());
-            let eps = match self.clip {
-                // Clamp x̂₀ and re-derive ε̂ from it, then take the step with the same formulas.
-                Some(clip) => {
-                    let (sa, sb) = (c.abar.sqrt(), (1.0 - c.abar).sqrt());
-                    let x0 = ((x.clone() - eps * (sb as f32)) * ((1.0 / sa) as f32)).clamp(-clip as f32, clip as f32);
-                    (x.clone() - x0 * (sa as f32)) * ((1.0 / sb) as f32)
+            let mut next = match self.prediction {
+                Prediction::Eps => {
+                    let eps = match self.clip {
+                        // Clamp x̂₀ and re-derive ε̂ from it, then take the step with the same formulas.
+                        Some(clip) => {
+                            let (sa, sb) = (c.abar.sqrt(), (1.0 - c.abar).sqrt());
+                            let x0 = ((x.clone() - eps * (sb as f32)) * ((1.0 / sa) as f32)).clamp(-clip as f32, clip as f32);
+                            (x.clone() - x0 * (sa as f32)) * ((1.0 / sb) as f32)
+                        }
+                        None => eps,
+                    };
+                    x * (c.c_x as f32) + eps * (c.c_e as f32)
                 }
-                None => eps,
+                Prediction::V => v_update(&c, x, eps, self.clip),
             };
-            let mut next = x * (c.c_x as f32) + eps * (c.c_e as f32);
             if c.sigma > 0.0 {
                 next = next + self.noise.step_noise(k, frames.clone(), b, d, &self.device) * (c.sigma as f32);
             }
@@ -368,6 +422,7 @@ impl<D: ChunkDenoiser, N: NoiseSource> Staircase<D, N> {
 pub fn seeded_staircase<D: ChunkDenoiser>(
     denoiser: D,
     schedule: &NoiseSchedule,
+    prediction: Prediction,
     options: SamplerOptions,
     seeds: &[u64],
     lengths: &[usize],
@@ -380,7 +435,7 @@ pub fn seeded_staircase<D: ChunkDenoiser>(
     let frames = lengths.iter().copied().max().unwrap_or(0);
     let shape = [seeds.len(), frames, channels];
     let start = StartNoise::Seeded(SeededNoise::new(seeds, lengths));
-    Staircase::new(denoiser, schedule, options.kind, shape, start, FrameNoise::new(seeds, lengths), options.clip_denoised, device.clone())
+    Ok(Staircase::new(denoiser, schedule, options.kind, shape, start, FrameNoise::new(seeds, lengths), options.clip_denoised, device.clone())?.predicting(prediction))
 }
 
 /// A whole-sequence [`Denoiser`] seen as a chunk denoiser whose look-ahead is the whole

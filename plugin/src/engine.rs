@@ -9,7 +9,7 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use bevy::prelude::*;
 use persona_gestor_model::sampler::{SamplerKind, SamplerOptions};
 use persona_gestor_model::schedule::TimestepGrid;
-use persona_gestor_model::{CancelToken, ChunkPlan, GestureGenerator, GestureModel, SmoothedBatch, SmoothedStream, open_generator};
+use persona_gestor_model::{CancelToken, ChunkPlan, GestureGenerator, GestureModel, SmoothedBatch, SmoothedStream, open_generator_with_student};
 use persona_gestor_motion::clip::ClipDecoder;
 use persona_gestor_motion::contact::{ContactConfig, Leg, estimate_floor, find_legs, foot_lock, world_positions};
 use persona_gestor_motion::{ClipFrame, MotionClip, MotionPipeline, Skeleton};
@@ -141,7 +141,7 @@ impl ModelEngine {
         Self::from_boxed(Box::new(model), pipeline)
     }
 
-    /// [`new`](Self::new) for a model already boxed (what [`open_generator`] returns).
+    /// [`new`](Self::new) for a model already boxed (what [`persona_gestor_model::open_generator`] returns).
     pub fn from_boxed(model: Box<dyn GestureGenerator>, pipeline: MotionPipeline) -> Result<Self, GestureError> {
         let d = model.motion_channels();
         if d != pipeline.dim() {
@@ -161,9 +161,11 @@ impl ModelEngine {
 
     /// Loads a checkpoint of either family (ours: `<weights>` + `.json`; the authors': a
     /// `.ckpt` or its safetensors export) and the motion pipeline `<weights>.pipeline.json`
-    /// beside it. `wavlm` is the HF WavLM folder for models that need one and lack it.
+    /// beside it, with the distilled student beside it if there is one (see
+    /// [`open_generator_with_student`]). `wavlm` is the HF WavLM folder for models that need
+    /// one and lack it.
     pub fn load(weights: &std::path::Path, wavlm: Option<&std::path::Path>, device: burn::tensor::Device) -> Result<Self, GestureError> {
-        let model = open_generator(weights, wavlm, device)?;
+        let model = open_generator_with_student(weights, wavlm, device)?;
         let pipeline = MotionPipeline::load(&weights.with_extension("pipeline.json"))?;
         Self::from_boxed(model, pipeline)
     }
@@ -192,7 +194,7 @@ impl ModelEngine {
 
 impl GestureEngine for ModelEngine {
     fn start<'a>(&'a self, request: &EngineRequest) -> Result<Box<dyn LineStream + 'a>, GestureError> {
-        let kind = SamplerKind::Ddim { steps: request.steps.max(1), eta: request.eta, grid: TimestepGrid::Trailing };
+        let kind = SamplerKind::Ddim { steps: request.steps.max(1), eta: request.eta, grid: TimestepGrid::default() };
         let stream = self.model.stream(&request.audio.model_input, SamplerOptions::new(kind), request.seed)?;
         // A foot-locked line needs all its frames before the lock: one chunk.
         let plan = if request.foot_lock { ChunkPlan::whole() } else { request.chunks };
@@ -205,7 +207,7 @@ impl GestureEngine for ModelEngine {
         if requests.iter().any(|r| r.foot_lock || r.steps != first.steps || r.eta != first.eta || r.chunks != first.chunks) {
             return None;
         }
-        let kind = SamplerKind::Ddim { steps: first.steps.max(1), eta: first.eta, grid: TimestepGrid::Trailing };
+        let kind = SamplerKind::Ddim { steps: first.steps.max(1), eta: first.eta, grid: TimestepGrid::default() };
         let items: Vec<(&persona_gestor_model::audio::Waveform, u64)> = requests.iter().map(|r| (&*r.audio.model_input, r.seed)).collect();
         let stream = match self.model.stream_batch(&items, SamplerOptions::new(kind))? {
             Ok(s) => s,

@@ -17,7 +17,9 @@ pub enum SeedPolicy {
 #[derive(Resource, Debug, Clone, PartialEq, Reflect)]
 #[reflect(Resource)]
 pub struct GestureSettings {
-    /// DDIM steps per line.
+    /// DDIM steps per line (strided grid). With η = 0, at most
+    /// [`persona_gestor_model::STUDENT_MAX_STEPS`] run on a distilled student when the engine's
+    /// checkpoint has one beside it (the bundled demo model has none yet).
     pub ddim_steps: usize,
     /// DDIM stochasticity η (0 = deterministic given the seed).
     pub eta: f64,

@@ -17,7 +17,7 @@ use burn::tensor::Device;
 use persona_gestor_model::audio::{Pcm, decode_wav_pcm};
 use persona_gestor_model::sampler::{SamplerKind, SamplerOptions};
 use persona_gestor_model::schedule::TimestepGrid;
-use persona_gestor_model::{ChunkPlan, GestureFeatures, GestureGenerator, ModelError, OFFLINE_CHUNK, SmoothedBatch, open_generator};
+use persona_gestor_model::{ChunkPlan, GestureFeatures, GestureGenerator, ModelError, OFFLINE_CHUNK, SmoothedBatch, open_generator_with_student, student_path, students_enabled};
 use persona_gestor_motion::{MotionClip, MotionPipeline};
 
 use manifest::{BakeInfo, BakeManifest, BakedLine, LineFiles, LineSpec, SCHEMA_VERSION, read_input};
@@ -204,7 +204,7 @@ fn write_line(out: &Path, line: &Prepared, key: &str, feats: &GestureFeatures, p
 /// the offline path; returns each line's features or why not.
 fn generate(model: &dyn GestureGenerator, lines: &[&Prepared], eta: f64) -> Vec<Result<GestureFeatures, String>> {
     let Some(steps) = lines.first().map(|l| l.steps) else { return Vec::new() };
-    let options = SamplerOptions::new(SamplerKind::Ddim { steps, eta, grid: TimestepGrid::Trailing });
+    let options = SamplerOptions::new(SamplerKind::Ddim { steps, eta, grid: TimestepGrid::default() });
     let waves: Vec<Result<persona_gestor_model::audio::Waveform, String>> =
         lines.iter().map(|l| l.audio.as_ref().map_err(Clone::clone).and_then(|_| read_pcm(&l.path)?.to_waveform().map_err(|e| e.to_string()))).collect();
     let mut go = |_: &persona_gestor_model::sampler::StepEvent<'_>| ControlFlow::Continue(());
@@ -247,7 +247,7 @@ pub fn run(opts: &BakeOptions) -> Result<BakeSummary, BakeError> {
     let (base, specs) = read_input(&opts.input)?;
     let root = opts.asset_root.clone().unwrap_or_else(|| if opts.input.is_dir() { opts.input.clone() } else { base.clone() });
     let device = Device::flex();
-    let model = open_generator(&opts.checkpoint, opts.wavlm.as_deref(), device)?;
+    let model = open_generator_with_student(&opts.checkpoint, opts.wavlm.as_deref(), device)?;
     let pipe_path = opts.checkpoint.with_extension("pipeline.json");
     let pipeline = MotionPipeline::load(&pipe_path).map_err(|e| BakeError::Input(e.to_string()))?;
     if pipeline.dim() != model.motion_channels() {
@@ -258,6 +258,12 @@ pub fn run(opts: &BakeOptions) -> Result<BakeSummary, BakeError> {
     let config = opts.checkpoint.with_extension("json");
     if config.exists() {
         ckpt.update(hash_file(&config)?.as_bytes());
+    }
+    // A distilled student beside the checkpoint makes the ≤ 4-step lines: it is part of the model.
+    let student = student_path(&opts.checkpoint);
+    if student.exists() && students_enabled() {
+        ckpt.update(hash_file(&student)?.as_bytes());
+        ckpt.update(hash_file(&student.with_extension("json"))?.as_bytes());
     }
     let info = BakeInfo { checkpoint: opts.checkpoint.display().to_string(), checkpoint_hash: hex(ckpt.finalize()), pipeline_hash: hex(hash_file(&pipe_path)?), eta: opts.eta, smoothing: model.default_smoothing() };
     let lines: Vec<Prepared> = specs.into_iter().map(|s| prepare(&base, &root, s, opts, &info)).collect();

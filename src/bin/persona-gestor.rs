@@ -11,7 +11,7 @@ use persona_gestor::model::extractor::LocalExtractor;
 use persona_gestor::model::net::{PersonaGestorConfig, PersonaGestorNet};
 use persona_gestor::model::sampler::SamplerKind;
 use persona_gestor::model::schedule::TimestepGrid;
-use persona_gestor::model::{ChunkPlan, CancelToken, GestureFeatures, GestureGenerator, GestureModel, ModelError, SamplerOptions, SmoothedStream, open_generator};
+use persona_gestor::model::{ChunkPlan, CancelToken, GestureFeatures, GestureGenerator, GestureModel, ModelError, SamplerOptions, SmoothedStream, open_generator_with_student};
 use persona_gestor::motion::MotionPipeline;
 
 /// The bundled demo checkpoint, relative to the repository.
@@ -45,7 +45,8 @@ enum Command {
         /// HF WavLM folder, for models that use WavLM.
         #[arg(long)]
         wavlm: Option<PathBuf>,
-        /// DDIM steps.
+        /// DDIM steps (with η = 0, up to 4 run on the checkpoint's distilled student when one
+        /// lies beside it; `PERSONA_GESTOR_STUDENT=off` turns that off).
         #[arg(long, default_value_t = 20)]
         steps: usize,
         /// DDIM eta.
@@ -202,6 +203,63 @@ enum Command {
         #[arg(long, default_value = "flex")]
         device: String,
     },
+    /// Distil a checkpoint into a 1–4 step v-predicting student (written beside it as
+    /// `<stem>.distilled.safetensors` unless `--out` says otherwise).
+    Distill {
+        /// The teacher checkpoint.
+        #[arg(long)]
+        teacher: PathBuf,
+        /// The dataset the teacher was trained on.
+        #[arg(long)]
+        data: PathBuf,
+        /// Student checkpoint to write.
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Teacher DDIM steps.
+        #[arg(long, default_value_t = 25)]
+        teacher_steps: usize,
+        /// Teacher samples (windows) to distil from.
+        #[arg(long, default_value_t = 1600)]
+        pairs: usize,
+        /// Window length in seconds.
+        #[arg(long, default_value_t = 6.0)]
+        window: f64,
+        /// Windows per step.
+        #[arg(long, default_value_t = 8)]
+        batch: usize,
+        /// Peak learning rate (AdamW; cosine decay to a twentieth by `--steps`).
+        #[arg(long, default_value_t = 2e-4)]
+        lr: f64,
+        /// Linear warm-up steps.
+        #[arg(long, default_value_t = 100)]
+        warmup: usize,
+        /// Gradient-norm clip.
+        #[arg(long, default_value_t = 1.0)]
+        clip: f32,
+        /// Total optimiser steps.
+        #[arg(long, default_value_t = 5000)]
+        steps: usize,
+        /// Stop this run after so many minutes (`--resume` continues).
+        #[arg(long)]
+        minutes: Option<f64>,
+        /// Save every N steps.
+        #[arg(long, default_value_t = 200)]
+        save_every: usize,
+        /// Continue from `--out`.
+        #[arg(long)]
+        resume: bool,
+        /// Seed.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Progressive distillation: student step counts per stage (e.g. 13,7,4 from
+        /// `--teacher-steps 25`; each stage's student is written as `<stem>.sN.safetensors`, the
+        /// last at `--out`); `--steps` is per stage, `--minutes` in all. It does not `--resume`.
+        #[arg(long, value_delimiter = ',')]
+        progressive: Vec<usize>,
+        /// Initial weights of the first stage's student (a v-network; default the teacher's).
+        #[arg(long)]
+        init: Option<PathBuf>,
+    },
     /// Evaluate a checkpoint on held-out lines against the teacher (table and SVG plot).
     Eval {
         /// The checkpoint.
@@ -217,9 +275,20 @@ enum Command {
         /// DDIM step counts to compare.
         #[arg(long, value_delimiter = ',', default_value = "5,10,20,50")]
         steps: Vec<usize>,
+        /// DDIM timestep grids to compare: `strided` (the default, diffusers' trailing: from
+        /// t = 999 in strides of 1000/S) and `linspace` (round(linspace(0, 999, S)), the
+        /// spec's, whose last step is at t = 0); rows of other grids than `strided` say so.
+        #[arg(long, value_delimiter = ',', default_value = "strided", value_parser = persona_gestor::eval::parse_grid)]
+        grid: Vec<TimestepGrid>,
         /// Also run 1000-step DDPM.
         #[arg(long)]
         ddpm: bool,
+        /// Student step counts to add as `distilled-N` rows (e.g. 1,2,4).
+        #[arg(long, value_delimiter = ',')]
+        distilled: Vec<usize>,
+        /// The student (default: `<stem>.distilled.safetensors` beside the checkpoint).
+        #[arg(long)]
+        student: Option<PathBuf>,
         /// Where to write the report (`.md`; the plot goes beside it as `.svg`).
         #[arg(long)]
         report: Option<PathBuf>,
@@ -274,7 +343,7 @@ fn run(cli: Cli) -> Result<(), ModelError> {
             let default_ckpt = (checkpoint.is_none() && untrained.is_none()).then(|| Path::new(env!("CARGO_MANIFEST_DIR")).join(DEMO_CHECKPOINT));
             let pipeline = pipeline.or_else(|| checkpoint.as_ref().or(default_ckpt.as_ref()).map(|c| c.with_extension("pipeline.json")));
             let model: Box<dyn GestureGenerator> = match (checkpoint, untrained) {
-                (Some(ckpt), _) => open_generator(&ckpt, wavlm.as_deref(), device)?,
+                (Some(ckpt), _) => open_generator_with_student(&ckpt, wavlm.as_deref(), device)?,
                 (None, Some(preset)) => {
                     log::warn!("untrained `{preset}` network: the output is noise-shaped, for smoke tests and timing only");
                     let cfg = PersonaGestorConfig::preset(&preset, channels)?;
@@ -286,10 +355,10 @@ fn run(cli: Cli) -> Result<(), ModelError> {
                     if !demo.exists() {
                         return Err(ModelError::InvalidConfig(format!("no checkpoint given and no demo checkpoint at {}: pass --checkpoint, or --untrained small for a smoke run", demo.display())));
                     }
-                    Box::new(GestureModel::load(&demo, None, device)?)
+                    open_generator_with_student(&demo, None, device)?
                 }
             };
-            let kind = if ddpm { SamplerKind::Ddpm } else { SamplerKind::Ddim { steps, eta, grid: TimestepGrid::Trailing } };
+            let kind = if ddpm { SamplerKind::Ddpm } else { SamplerKind::Ddim { steps, eta, grid: TimestepGrid::default() } };
             let wave = load_wav(&wav)?;
             let start = std::time::Instant::now();
             let smoothing = model.default_smoothing().filter(|_| !no_smooth);
@@ -397,16 +466,35 @@ fn run(cli: Cli) -> Result<(), ModelError> {
             );
             Ok(())
         }
-        Command::Eval { checkpoint, reference, data, steps, ddpm, report, smooth, seed } => {
+        Command::Distill { teacher, data, out, teacher_steps, pairs, window, batch, lr, warmup, clip, steps, minutes, save_every, resume, seed, progressive, init } => {
+            let out = out.unwrap_or_else(|| persona_gestor::distill::student_path(&teacher));
+            let opts = persona_gestor::distill::DistillOptions { teacher, data, out: out.clone(), teacher_steps, pairs, window, batch, lr, warmup, clip, steps, minutes, save_every, resume, seed, progressive, init };
+            let state = if opts.progressive.is_empty() { persona_gestor::distill::distill(&opts, &device)? } else { persona_gestor::distill::distill_progressive(&opts, &device)? };
+            log::info!("{}: {} steps, {:.1} min in all, last loss {:.4}", out.display(), state.step, state.seconds / 60.0, state.losses.last().map_or(f32::NAN, |l| l.1));
+            Ok(())
+        }
+        Command::Eval { checkpoint, reference, data, steps, grid, ddpm, distilled, student, report, smooth, seed } => {
             let smooth = smooth.and_then(|v| match v.as_slice() { [w, o] => Some((*w, *o)), _ => None });
-            let mut kinds: Vec<SamplerKind> = steps.iter().map(|&s| persona_gestor::eval::ddim(s)).collect();
+            let mut kinds: Vec<SamplerKind> = grid.iter().flat_map(|&g| steps.iter().map(move |&s| persona_gestor::eval::ddim(s, g))).collect();
             if ddpm {
                 kinds.push(SamplerKind::Ddpm);
             }
-            let rows = persona_gestor::eval::evaluate(&checkpoint, &reference, &data, &kinds, smooth, seed, &device)?;
-            let table = persona_gestor::eval::table(&rows);
+            let plan = persona_gestor::eval::EvalPlan { samplers: kinds, distilled, student };
+            let (rows, sheets) = persona_gestor::eval::evaluate(&checkpoint, &reference, &data, &plan, smooth, seed, &device)?;
+            let mut table = persona_gestor::eval::table(&rows);
             std::io::stdout().lock().write_all(table.as_bytes()).map_err(|source| ModelError::Io { path: "stdout".into(), source })?;
             if let Some(p) = report {
+                // Contact sheets beside the report, linked from it.
+                let stem = p.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+                if !sheets.is_empty() {
+                    table += "\nContact sheets (teacher, then each run; ten figures spread over the line, wrist paths in orange):\n\n";
+                }
+                for sheet in &sheets {
+                    let file = format!("{stem}.sheet-{}.svg", sheet.name);
+                    let path = p.with_file_name(&file);
+                    std::fs::write(&path, &sheet.svg).map_err(|source| ModelError::Io { path: path.clone(), source })?;
+                    table += &format!("![{}]({file})\n", sheet.name);
+                }
                 std::fs::write(&p, &table).map_err(|source| ModelError::Io { path: p.clone(), source })?;
                 let svg = p.with_extension("svg");
                 std::fs::write(&svg, persona_gestor::eval::plot(&rows)).map_err(|source| ModelError::Io { path: svg, source })?;

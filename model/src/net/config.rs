@@ -4,6 +4,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{ModelError, Result};
 use crate::mel::LogMelConfig;
+use crate::sampler::Prediction;
 use crate::schedule::BetaSchedule;
 use crate::wavlm::WavLmConfig;
 
@@ -78,6 +79,10 @@ pub struct PersonaGestorConfig {
     /// linear memory, streamed or not. Configs without it get [`DEFAULT_CONTEXT_FRAMES`].
     #[serde(default = "default_context")]
     pub context_frames: usize,
+    /// What the network predicts: ε (the paper; configs without the field) or v (a distilled
+    /// few-step student).
+    #[serde(default)]
+    pub prediction: Prediction,
 }
 
 /// Attention context of configs that do not name one: the longest training window
@@ -109,6 +114,7 @@ impl PersonaGestorConfig {
             cond_dropout: 0.1,
             zero_init: true,
             context_frames: DEFAULT_CONTEXT_FRAMES,
+            prediction: Prediction::Eps,
         }
     }
 

@@ -14,7 +14,7 @@ use crate::error::{ModelError, Result};
 use crate::generator::GestureGenerator;
 use crate::stream::FeatureStream;
 use crate::pipeline::{GestureFeatures, SamplerOptions};
-use crate::sampler::{Denoiser, StepEvent, WholeSequence, seeded_staircase};
+use crate::sampler::{Denoiser, Prediction, StepEvent, WholeSequence, seeded_staircase};
 use crate::schedule::NoiseSchedule;
 use crate::wavlm::{FeatExtractNorm, WavLm};
 use crate::weights::read_safetensors;
@@ -177,7 +177,7 @@ impl ReleasedModel {
         let seeds: Vec<u64> = (0..n as u64).map(|w| seed.wrapping_add(w.wrapping_mul(0x9E37_79B9_7F4A_7C15))).collect();
         let lengths = vec![WINDOW_FRAMES; n];
         let denoiser = WholeSequence::new(Conditioned { net: &self.net, cond: &cond, windows: n }, WINDOW_FRAMES);
-        let mut stairs = seeded_staircase(denoiser, &self.schedule, options, &seeds, &lengths, d, &self.device)?;
+        let mut stairs = seeded_staircase(denoiser, &self.schedule, Prediction::Eps, options, &seeds, &lengths, d, &self.device)?;
         let x0 = stairs.advance(WINDOW_FRAMES, on_step)?;
         let mut data = x0.into_data().convert::<f32>().try_into_vec::<f32>().map_err(|e| ModelError::InvalidInput(format!("reading the result: {e:?}")))?;
         let frames = wave.samples().len().div_ceil(SAMPLES_PER_FRAME).clamp(1, n * WINDOW_FRAMES);

@@ -1,0 +1,568 @@
+//! Few-step distillation (`persona-gestor distill`): a v-predicting student that maps the
+//! teacher's starting noise to the teacher's DDIM sample in 1 to 4 steps.
+//!
+//! Method (pair distillation on the diffusion path, "reflow" in the VP parametrisation):
+//! 1. The teacher (DDIM-`teacher_steps`, η = 0, the shipped x̂₀ clamp) samples many training
+//!    windows, each from its own seeded noise z: pairs (z, x̂₀*) with the window's audio.
+//! 2. The student, initialised from the teacher, sees x_t = √ᾱ·x̂₀* + √(1−ᾱ)·z and learns
+//!    v* = √ᾱ·z − √(1−ᾱ)·x̂₀*, weighted max(ᾱ, 1−ᾱ) (x̂₀-error with truncated SNR weighting).
+//!
+//! Why this and not progressive distillation or consistency training: on that path a DDIM
+//! step from x_t whose x̂₀ and ε̂ are right lands on the same path, so one network serves 1, 2
+//! and 4 steps (progressive distillation needs a round and a network per halving, and its
+//! targets for 4 steps and for 1 step from the same x_T conflict); every training input is
+//! exactly a state the sampler visits (no exposure gap); and the teacher runs once, before
+//! training, instead of at every step, which is what a 2-core CPU can afford.
+//! Pair distillation regresses to the mean where the teacher's sample depends on noise the
+//! student cannot see (a k-step staircase reads k frames of x_T ahead; the teacher's 25 steps
+//! read 25): on the demo model it kept about half the motion energy. So `progressive` runs
+//! progressive distillation (Salimans & Ho 2022) instead: stage by stage the student learns to
+//! take in one DDIM step the teacher's two, from real data noised to each of its grid steps;
+//! every stage's student is the next stage's teacher, and trailing grids with S − 1 = 24, 12,
+//! 6, 3 jumps nest, so each student step spans exactly two teacher steps. The target is the v
+//! whose DDIM step lands on the teacher's point (finite even at ᾱ ≈ 0, where the x̂₀ target of
+//! the paper divides by √ᾱ), weighted by the landing point's error relative to its larger part
+//! (signal or noise); jumps are drawn in proportion to that weight, since half of a trailing
+//! grid lies where ᾱ < 10⁻³ and a step there barely moves the sample.
+//!
+//! Why v: on the LDM schedule ᾱ₉₉₉ ≈ 5e-13, so an ε-student's x̂₀ at the first step is its
+//! error magnified 10⁶ times; x̂₀ = √ᾱ·x − √(1−ᾱ)·v is not.
+
+use std::io::{Read, Write};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use burn::optim::grad_clipping::GradientClippingConfig;
+use burn::optim::{AdamWConfig, GradientsParams};
+use burn::tensor::{Device, Tensor, TensorData};
+use persona_gestor_model::audio::{MODEL_SAMPLE_RATE, Waveform};
+use persona_gestor_model::extractor::LocalExtractor;
+use persona_gestor_model::net::{PersonaGestorConfig, PersonaGestorNet};
+use persona_gestor_model::noise::{SeededNoise, Xoshiro};
+use persona_gestor_model::sampler::{Prediction, SamplerKind};
+pub use persona_gestor_model::student_path;
+use persona_gestor_model::{GestureModel, ModelError, STUDENT_GRID, SamplerOptions};
+use persona_gestor_motion::MotionPipeline;
+
+use crate::train::{Take, TrainState, load_data, save};
+
+/// Step counts the student is trained for: their (trailing-grid) timesteps are drawn half the
+/// time, the other half uniformly, so other counts still work.
+pub const STUDENT_STEPS: [usize; 3] = [1, 2, 4];
+
+/// Distillation options.
+#[derive(Debug, Clone)]
+pub struct DistillOptions {
+    /// Teacher checkpoint (safetensors + config + pipeline beside it).
+    pub teacher: PathBuf,
+    /// Dataset the teacher was trained on (windows and their audio come from it).
+    pub data: PathBuf,
+    /// Student checkpoint to write (the CLI's default: [`student_path`] of the teacher).
+    pub out: PathBuf,
+    /// Teacher sampler steps (DDIM on the linspace grid students use, η = 0).
+    pub teacher_steps: usize,
+    /// Teacher samples to make.
+    pub pairs: usize,
+    /// Window length, seconds.
+    pub window: f64,
+    /// Windows per optimiser step.
+    pub batch: usize,
+    /// Peak learning rate (AdamW, after a linear warm-up; cosine decay to a twentieth at
+    /// `steps`).
+    pub lr: f64,
+    /// Warm-up steps.
+    pub warmup: usize,
+    /// Gradient-norm clip.
+    pub clip: f32,
+    /// Stop after this many optimiser steps in all.
+    pub steps: usize,
+    /// Or after this many minutes of this run.
+    pub minutes: Option<f64>,
+    /// Save every this many steps.
+    pub save_every: usize,
+    /// Continue from the student at `out` (pairs are reused from `<out>.pairs`).
+    pub resume: bool,
+    /// Seed of windows, noise and steps.
+    pub seed: u64,
+    /// Progressive distillation instead of pairs: the student step counts of successive
+    /// stages (e.g. 13, 7, 4 from a 25-step teacher; each halves the jumps: S − 1 =
+    /// (S_before − 1) / 2). Empty: pair distillation.
+    pub progressive: Vec<usize>,
+    /// Initial student weights (a v-network); default: the teacher's.
+    pub init: Option<PathBuf>,
+}
+
+/// Teacher samples with what made them.
+struct Pairs {
+    frames: usize,
+    dim: usize,
+    /// Per pair: take index, first frame, noise seed.
+    items: Vec<(usize, usize, u64)>,
+    /// x̂₀* of every pair, [pairs × frames × dim].
+    x0: Vec<f32>,
+}
+
+const PAIRS_MAGIC: &[u8; 8] = b"PGPAIRS1";
+
+fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> ModelError + '_ {
+    move |source| ModelError::Io { path: path.to_owned(), source }
+}
+
+impl Pairs {
+    fn save(&self, path: &Path) -> Result<(), ModelError> {
+        let mut buf = Vec::with_capacity(32 + self.items.len() * 24 + self.x0.len() * 4);
+        buf.extend_from_slice(PAIRS_MAGIC);
+        for v in [self.frames, self.dim, self.items.len()] {
+            buf.extend_from_slice(&(v as u64).to_le_bytes());
+        }
+        for &(take, start, seed) in &self.items {
+            buf.extend_from_slice(&(take as u64).to_le_bytes());
+            buf.extend_from_slice(&(start as u64).to_le_bytes());
+            buf.extend_from_slice(&seed.to_le_bytes());
+        }
+        self.x0.iter().for_each(|v| buf.extend_from_slice(&v.to_le_bytes()));
+        let mut f = std::fs::File::create(path).map_err(io_err(path))?;
+        f.write_all(&buf).map_err(io_err(path))
+    }
+
+    fn load(path: &Path) -> Result<Self, ModelError> {
+        let mut bytes = Vec::new();
+        std::fs::File::open(path).and_then(|mut f| f.read_to_end(&mut bytes)).map_err(io_err(path))?;
+        let bad = |reason: &str| ModelError::BadFile { path: path.to_owned(), reason: reason.to_owned() };
+        if bytes.len() < 32 || &bytes[..8] != PAIRS_MAGIC {
+            return Err(bad("not a pairs file"));
+        }
+        let word = |i: usize| bytes.get(i..i + 8).map(|b| u64::from_le_bytes(b.try_into().unwrap_or([0; 8])));
+        let (Some(frames), Some(dim), Some(n)) = (word(8), word(16), word(24)) else { return Err(bad("truncated header")) };
+        let (frames, dim, n) = (frames as usize, dim as usize, n as usize);
+        let need = n.checked_mul(24).and_then(|h| n.checked_mul(frames)?.checked_mul(dim)?.checked_mul(4)?.checked_add(h)).and_then(|b| b.checked_add(32));
+        if need != Some(bytes.len()) {
+            return Err(bad("size does not match its header"));
+        }
+        let items = (0..n).map(|i| {
+            let o = 32 + i * 24;
+            (word(o).unwrap_or(0) as usize, word(o + 8).unwrap_or(0) as usize, word(o + 16).unwrap_or(0))
+        });
+        let items: Vec<_> = items.collect();
+        let x0 = bytes[32 + n * 24..].chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
+        Ok(Self { frames, dim, items, x0 })
+    }
+}
+
+fn window_audio(take: &Take, start: usize, frames: usize, spf: usize) -> Result<Waveform, ModelError> {
+    let a0 = (start * spf).min(take.audio.len());
+    let a1 = ((start + frames) * spf).min(take.audio.len());
+    Waveform::from_samples_16k(take.audio[a0..a1].to_vec())
+}
+
+/// Step 1: the teacher's samples of `opts.pairs` random windows (in batches of 8).
+fn make_pairs(opts: &DistillOptions, teacher: &GestureModel, takes: &[Take], frames: usize, spf: usize) -> Result<Pairs, ModelError> {
+    let dim = teacher.net().config().motion_channels;
+    let long: Vec<usize> = (0..takes.len()).filter(|&i| takes[i].frames >= frames && takes[i].audio.len() >= frames * spf).collect();
+    if long.is_empty() {
+        return Err(ModelError::InvalidInput(format!("no take is {frames} frames long with its audio")));
+    }
+    let mut rng = Xoshiro::new(opts.seed ^ 0xD157_111E);
+    let options = SamplerOptions::new(SamplerKind::Ddim { steps: opts.teacher_steps, eta: 0.0, grid: STUDENT_GRID });
+    let mut pairs = Pairs { frames, dim, items: Vec::with_capacity(opts.pairs), x0: Vec::with_capacity(opts.pairs * frames * dim) };
+    let bar = indicatif::ProgressBar::new(opts.pairs as u64);
+    bar.set_style(indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} teacher samples {per_sec} ETA {eta}").unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()));
+    while pairs.items.len() < opts.pairs {
+        let n = (opts.pairs - pairs.items.len()).min(8);
+        let picks: Vec<(usize, usize, u64)> = (0..n)
+            .map(|_| {
+                let take = long[rng.below(long.len())];
+                (take, rng.below(takes[take].frames - frames + 1), rng.next_u64())
+            })
+            .collect();
+        let waves = picks.iter().map(|&(take, start, _)| window_audio(&takes[take], start, frames, spf)).collect::<Result<Vec<_>, _>>()?;
+        let items: Vec<(&Waveform, u64)> = waves.iter().zip(&picks).map(|(w, p)| (w, p.2)).collect();
+        let out = teacher.generate_batch(&items, options, &mut |_| std::ops::ControlFlow::Continue(()))?;
+        for (o, p) in out.iter().zip(&picks) {
+            if o.frames != frames || o.data.len() != frames * dim {
+                return Err(ModelError::InvalidInput(format!("teacher gave {} frames for a window of {frames}", o.frames)));
+            }
+            o.check_finite()?;
+            pairs.x0.extend_from_slice(&o.data);
+            pairs.items.push(*p);
+        }
+        bar.set_position(pairs.items.len() as u64);
+    }
+    bar.finish();
+    Ok(pairs)
+}
+
+/// The student's diffusion step for one draw: a timestep of a [`STUDENT_STEPS`] grid half the
+/// time, else uniform over the schedule.
+fn draw_student_step(rng: &mut Xoshiro, n: usize) -> usize {
+    if rng.uniform() < 0.5 {
+        let grid = STUDENT_GRID.timesteps(n, STUDENT_STEPS[rng.below(STUDENT_STEPS.len())]);
+        grid[rng.below(grid.len())]
+    } else {
+        rng.below(n)
+    }
+}
+
+/// Linear warm-up, then a cosine from `lr` down to `lr / 20` at `steps`.
+fn lr_at(step: usize, opts: &DistillOptions) -> f64 {
+    if step < opts.warmup {
+        return opts.lr * (step + 1) as f64 / opts.warmup as f64;
+    }
+    let p = ((step - opts.warmup) as f64 / opts.steps.saturating_sub(opts.warmup).max(1) as f64).min(1.0);
+    let end = opts.lr / 20.0;
+    end + (opts.lr - end) * 0.5 * (1.0 + (std::f64::consts::PI * p).cos())
+}
+
+/// Runs (or resumes) distillation. Returns the final state.
+pub fn distill(opts: &DistillOptions, device: &Device) -> Result<TrainState, ModelError> {
+    let teacher = GestureModel::load(&opts.teacher, None, device.clone())?;
+    let tcfg = teacher.net().config().clone();
+    if tcfg.prediction != Prediction::Eps {
+        return Err(ModelError::InvalidInput(format!("{} is already a student", opts.teacher.display())));
+    }
+    let pipeline = MotionPipeline::load(&opts.teacher.with_extension("pipeline.json")).map_err(|e| ModelError::InvalidInput(e.to_string()))?;
+    let (_, takes) = load_data(&opts.data, pipeline.config.mirror, Some(pipeline))?;
+    let fps = tcfg.fps;
+    let frames = ((opts.window.min(20.0) * fps).round() as usize).clamp(4, tcfg.context_frames.max(4));
+    let spf = (f64::from(MODEL_SAMPLE_RATE) / fps).round() as usize;
+    let pairs_path = opts.out.with_extension("pairs");
+    let pairs = match Pairs::load(&pairs_path) {
+        Ok(p) if p.frames == frames && p.dim == tcfg.motion_channels && p.items.len() >= opts.pairs && p.items.iter().all(|i| i.0 < takes.len()) => p,
+        _ => {
+            let started = Instant::now();
+            let p = make_pairs(opts, &teacher, &takes, frames, spf)?;
+            log::info!("{} teacher samples (DDIM-{}) in {:.0} s", p.items.len(), opts.teacher_steps, started.elapsed().as_secs_f64());
+            if let Some(dir) = opts.out.parent().filter(|d| !d.as_os_str().is_empty()) {
+                std::fs::create_dir_all(dir).map_err(io_err(dir))?;
+            }
+            p.save(&pairs_path)?;
+            p
+        }
+    };
+    drop(teacher);
+
+    let ad = device.clone().autodiff();
+    ad.seed(opts.seed);
+    let state_path = opts.out.with_extension("state.json");
+    let optim_path = opts.out.with_extension("optim");
+    let (mut net, mut state) = if opts.resume {
+        let text = std::fs::read_to_string(&state_path).map_err(io_err(&state_path))?;
+        let state: TrainState = serde_json::from_str(&text).map_err(|e| ModelError::BadFile { path: state_path.clone(), reason: e.to_string() })?;
+        (PersonaGestorNet::load(&opts.out, &ad)?, state)
+    } else {
+        // The teacher's weights under a v-predicting config without condition dropout (the
+        // targets are the teacher's conditioned samples).
+        let cfg = PersonaGestorConfig { prediction: Prediction::V, cond_dropout: 0.0, ..tcfg.clone() };
+        let json = serde_json::to_string(&cfg).map_err(|e| ModelError::InvalidConfig(e.to_string()))?;
+        let bytes = std::fs::read(&opts.teacher).map_err(io_err(&opts.teacher))?;
+        (PersonaGestorNet::from_bytes(bytes, &json, &opts.teacher.display().to_string(), &ad)?, TrainState::default())
+    };
+    if net.config().prediction != Prediction::V || net.config().motion_channels != tcfg.motion_channels {
+        return Err(ModelError::InvalidInput(format!("{} is not a student of {}", opts.out.display(), opts.teacher.display())));
+    }
+    let extractor = LocalExtractor::from_config(&net.config().local, None, device)?;
+    let schedule = net.schedule();
+    let mut optim = AdamWConfig::new().with_weight_decay(0.0).with_grad_clipping(Some(GradientClippingConfig::Norm(opts.clip))).init();
+    if opts.resume && optim_path.exists() {
+        optim = optim.load(&optim_path).map_err(|e| ModelError::BadFile { path: optim_path.clone(), reason: format!("{e:?}") })?;
+    }
+    let (b, d) = (opts.batch.max(1), tcfg.motion_channels);
+    let mut rng = Xoshiro::new(opts.seed ^ (state.step as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ 0x5747);
+    let started = Instant::now();
+    let bar = indicatif::ProgressBar::new(opts.steps as u64);
+    bar.set_position(state.step as u64);
+    bar.set_style(indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} steps {msg}").unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()));
+    let (mut acc, mut acc_n, mut run_steps) = (0.0f32, 0usize, 0usize);
+    let title = "Distillation loss (weighted v MSE)";
+    let per = frames * d;
+    while state.step < opts.steps {
+        if opts.minutes.is_some_and(|m| started.elapsed().as_secs_f64() > m * 60.0) {
+            break;
+        }
+        let picks: Vec<usize> = (0..b).map(|_| rng.below(pairs.items.len())).collect();
+        let mut x0 = Vec::with_capacity(b * per);
+        let mut items = Vec::with_capacity(b);
+        for &i in &picks {
+            let (take, start, _) = pairs.items[i];
+            x0.extend_from_slice(&pairs.x0[i * per..(i + 1) * per]);
+            let tokens = extractor.tokens(&window_audio(&takes[take], start, frames, spf)?, device)?;
+            items.push((Tensor::from_data(tokens.into_data(), &ad), frames));
+        }
+        let seeds: Vec<u64> = picks.iter().map(|&i| pairs.items[i].2).collect();
+        // The very noise the teacher started from.
+        let z = SeededNoise::new(&seeds, &vec![frames; b]).normal([b, frames, d], &ad);
+        let x0 = Tensor::<3>::from_data(TensorData::new(x0, [b, frames, d]), &ad);
+        let steps: Vec<usize> = (0..b).map(|_| draw_student_step(&mut rng, schedule.len())).collect();
+        let coefs: Vec<(f64, f64)> = steps.iter().map(|&t| schedule.q_sample_coefs(t)).collect();
+        let col = |f: &dyn Fn(f64, f64) -> f64| Tensor::<1>::from_data(TensorData::new(coefs.iter().map(|&(a, s)| f(a, s) as f32).collect::<Vec<_>>(), [b]), &ad).reshape([b, 1, 1]);
+        let (sa, sb) = (col(&|a, _| a), col(&|_, s| s));
+        let x_t = x0.clone() * sa.clone() + z.clone() * sb.clone();
+        let v_target = z * sa - x0 * sb;
+        let weight = col(&|a, s| (a * a).max(s * s));
+        let cond = net.condition(items)?;
+        let v = net.predict_eps(x_t, &cond, &steps)?;
+        let loss = ((v - v_target).powi_scalar(2) * weight).mean();
+        let value = loss.clone().into_scalar::<f32>();
+        if !value.is_finite() {
+            return Err(ModelError::InvalidInput(format!("loss became {value} at step {}", state.step)));
+        }
+        let grads = GradientsParams::from_grads(loss.backward(), &net);
+        let lr = lr_at(state.step, opts);
+        net = optim.step(lr, net, grads);
+        state.step += 1;
+        run_steps += 1;
+        acc += value;
+        acc_n += 1;
+        if state.step % 10 == 0 {
+            state.losses.push((state.step, acc / acc_n as f32));
+            let rate = run_steps as f64 / started.elapsed().as_secs_f64().max(1e-9);
+            bar.set_message(format!("loss {:.4}, {:.2} steps/s", acc / acc_n as f32, rate.min(1e6)));
+            (acc, acc_n) = (0.0, 0);
+        }
+        bar.set_position(state.step as u64);
+        if state.step % opts.save_every.max(1) == 0 {
+            save(&net, &optim, &state, started, &opts.out, title)?;
+        }
+    }
+    bar.finish();
+    save(&net, &optim, &state, started, &opts.out, title)?;
+    state.seconds += started.elapsed().as_secs_f64();
+    Ok(state)
+}
+
+/// One deterministic DDIM jump of `net` from `t` to `to` (`None`: to the clean sample), with
+/// the sampler's x̂₀ clamp, on whole windows: [B, T, D] → [B, T, D].
+fn ddim_jump(net: &PersonaGestorNet, x: Tensor<3>, cond: &persona_gestor_model::net::Condition, t: usize, to: Option<usize>, clip: f32) -> Result<Tensor<3>, ModelError> {
+    let schedule = net.schedule();
+    let b = x.dims()[0];
+    let out = net.predict_eps(x.clone(), cond, &vec![t; b])?;
+    let (sa, sb) = schedule.q_sample_coefs(t);
+    let x0 = match net.config().prediction {
+        Prediction::V => x.clone() * (sa as f32) - out * (sb as f32),
+        Prediction::Eps => (x.clone() - out * (sb as f32)) * ((1.0 / sa) as f32),
+    }
+    .clamp(-clip, clip);
+    let Some(to) = to else { return Ok(x0) };
+    let eps = (x - x0.clone() * (sa as f32)) * ((1.0 / sb) as f32);
+    let (sa2, sb2) = schedule.q_sample_coefs(to);
+    Ok(x0 * (sa2 as f32) + eps * (sb2 as f32))
+}
+
+/// The grid a stage's student runs: `steps` trailing timesteps, each followed by the next (the
+/// last by the clean sample).
+fn jumps(n: usize, steps: usize) -> Vec<(usize, Option<usize>)> {
+    let g = STUDENT_GRID.timesteps(n, steps);
+    (0..g.len()).map(|k| (g[k], g.get(k + 1).copied())).collect()
+}
+
+/// The loss weight of a student jump `t → to`: c²/max(α'², σ'²) with c = σ'α − α'σ, the
+/// factor from an error in v to the landing point's error relative to its larger part
+/// (signal or noise). `to = None` is the clean sample (α' = 1, σ' = 0).
+fn landing_weight(schedule: &persona_gestor_model::schedule::NoiseSchedule, t: usize, to: Option<usize>) -> f64 {
+    let (sa, sb) = schedule.q_sample_coefs(t);
+    let (sa2, sb2) = to.map_or((1.0, 0.0), |s| schedule.q_sample_coefs(s));
+    (sb2 * sa - sa2 * sb).powi(2) / (sa2 * sa2).max(sb2 * sb2)
+}
+
+/// Sampling chances ∝ weight, with a floor of 1 % of the largest so that no jump goes untrained.
+fn jump_chances(weights: &[f64]) -> Vec<f64> {
+    let top = weights.iter().copied().fold(0.0, f64::max);
+    let floored: Vec<f64> = weights.iter().map(|&w| w.max(0.01 * top).max(f64::MIN_POSITIVE)).collect();
+    let sum: f64 = floored.iter().sum();
+    floored.iter().map(|w| w / sum).collect()
+}
+
+/// The index `u ∈ (0, 1]` falls on in the cumulative `chances`.
+fn pick(chances: &[f64], u: f64) -> usize {
+    let mut acc = 0.0;
+    for (i, c) in chances.iter().enumerate() {
+        acc += c;
+        if u <= acc {
+            return i;
+        }
+    }
+    chances.len().saturating_sub(1)
+}
+
+/// Runs progressive distillation: one stage per entry of `opts.progressive`, each from the
+/// previous stage's student (the first from `opts.teacher` at `opts.teacher_steps`), each
+/// stopping after `opts.steps` optimiser steps or `opts.minutes / stages` minutes. The last
+/// stage's student is written to `opts.out`, earlier ones beside it as `<stem>.sN.safetensors`.
+pub fn distill_progressive(opts: &DistillOptions, device: &Device) -> Result<TrainState, ModelError> {
+    if opts.resume {
+        return Err(ModelError::InvalidInput("progressive distillation does not resume: its stages are short, rerun it".into()));
+    }
+    let first = PersonaGestorNet::load(&opts.teacher, device)?;
+    let tcfg = first.config().clone();
+    let pipeline = MotionPipeline::load(&opts.teacher.with_extension("pipeline.json")).map_err(|e| ModelError::InvalidInput(e.to_string()))?;
+    let (_, takes) = load_data(&opts.data, pipeline.config.mirror, Some(pipeline))?;
+    let fps = tcfg.fps;
+    let frames = ((opts.window.min(20.0) * fps).round() as usize).clamp(4, tcfg.context_frames.max(4));
+    let spf = (f64::from(MODEL_SAMPLE_RATE) / fps).round() as usize;
+    let long: Vec<usize> = (0..takes.len()).filter(|&i| takes[i].frames >= frames && takes[i].audio.len() >= frames * spf).collect();
+    if long.is_empty() {
+        return Err(ModelError::InvalidInput(format!("no take is {frames} frames long with its audio")));
+    }
+    let mut before = opts.teacher_steps;
+    for &s in &opts.progressive {
+        if s < 1 || before < 2 || (before - 1) != 2 * (s.max(1) - 1) {
+            return Err(ModelError::InvalidInput(format!("a stage from {before} to {s} steps does not halve the jumps (need S − 1 = (S_before − 1) / 2)")));
+        }
+        before = s;
+    }
+    let extractor = LocalExtractor::from_config(&tcfg.local, None, device)?;
+    let (b, d) = (opts.batch.max(1), tcfg.motion_channels);
+    let clip = persona_gestor_model::sampler::DEFAULT_CLIP as f32;
+    let stem = opts.out.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+    let mut teacher_path = opts.teacher.clone();
+    let mut teacher_steps = opts.teacher_steps;
+    let mut state = TrainState::default();
+    let minutes = opts.minutes.map(|m| m / opts.progressive.len().max(1) as f64);
+    for (stage, &steps) in opts.progressive.iter().enumerate() {
+        let teacher = PersonaGestorNet::load(&teacher_path, device)?;
+        let ad = device.clone().autodiff();
+        ad.seed(opts.seed + stage as u64);
+        let init = if stage == 0 { opts.init.clone().unwrap_or_else(|| opts.teacher.clone()) } else { teacher_path.clone() };
+        let cfg = PersonaGestorConfig { prediction: Prediction::V, cond_dropout: 0.0, ..tcfg.clone() };
+        let json = serde_json::to_string(&cfg).map_err(|e| ModelError::InvalidConfig(e.to_string()))?;
+        let bytes = std::fs::read(&init).map_err(io_err(&init))?;
+        let mut net = PersonaGestorNet::from_bytes(bytes, &json, &init.display().to_string(), &ad)?;
+        let schedule = net.schedule();
+        let grid = jumps(schedule.len(), steps);
+        let teacher_grid = STUDENT_GRID.timesteps(schedule.len(), teacher_steps);
+        // Each jump's loss weight (the landing point's error relative to its larger part) and
+        // the chance of training on it: near-pure-noise jumps weigh ~0 and would waste steps.
+        let weights: Vec<f64> = grid.iter().map(|&(t, to)| landing_weight(&schedule, t, to)).collect();
+        let chances = jump_chances(&weights);
+        log::info!("stage {}: jumps {grid:?}, weights {:?}", stage + 1, weights.iter().map(|w| format!("{w:.2e}")).collect::<Vec<_>>());
+        let mut optim = AdamWConfig::new().with_weight_decay(0.0).with_grad_clipping(Some(GradientClippingConfig::Norm(opts.clip))).init();
+        let mut rng = Xoshiro::new(opts.seed ^ 0x9D15_7111 ^ ((stage as u64) << 32));
+        let out = if stage + 1 == opts.progressive.len() { opts.out.clone() } else { opts.out.with_file_name(format!("{stem}.s{steps}.safetensors")) };
+        let started = Instant::now();
+        let mut stage_state = TrainState::default();
+        let (mut acc, mut acc_n) = (0.0f32, 0usize);
+        log::info!("stage {}: {teacher_steps} → {steps} steps, teacher {}", stage + 1, teacher_path.display());
+        while stage_state.step < opts.steps {
+            if minutes.is_some_and(|m| started.elapsed().as_secs_f64() > m * 60.0) {
+                break;
+            }
+            let mut x0 = Vec::with_capacity(b * frames * d);
+            let (mut items, mut titems) = (Vec::with_capacity(b), Vec::with_capacity(b));
+            for _ in 0..b {
+                let take = &takes[long[rng.below(long.len())]];
+                let start = rng.below(take.frames - frames + 1);
+                x0.extend_from_slice(&take.features[start * d..(start + frames) * d]);
+                let tokens = extractor.tokens(&window_audio(take, start, frames, spf)?, device)?;
+                items.push((Tensor::from_data(tokens.clone().into_data(), &ad), frames));
+                titems.push((tokens, frames));
+            }
+            // One grid jump for the whole batch: the teacher's two steps are batched together.
+            let j = pick(&chances, rng.uniform());
+            let (t, to) = grid[j];
+            let k = teacher_grid.iter().position(|&g| g == t).ok_or_else(|| ModelError::InvalidInput(format!("t = {t} is not on the teacher's grid")))?;
+            let mid = teacher_grid.get(k + 1).copied();
+            let seeds: Vec<u64> = (0..b).map(|_| rng.next_u64()).collect();
+            let z = SeededNoise::new(&seeds, &vec![frames; b]).normal([b, frames, d], device);
+            let x0 = Tensor::<3>::from_data(TensorData::new(x0, [b, frames, d]), device);
+            let (sa, sb) = schedule.q_sample_coefs(t);
+            let x_t = x0 * (sa as f32) + z * (sb as f32);
+            let tcond = teacher.condition(titems)?;
+            // The teacher's two steps t → mid → to (its last step alone goes to the sample).
+            let target = match (mid, to) {
+                (Some(m), Some(_)) if Some(m) != to => ddim_jump(&teacher, ddim_jump(&teacher, x_t.clone(), &tcond, t, Some(m), clip)?, &tcond, m, to, clip)?,
+                _ => ddim_jump(&teacher, x_t.clone(), &tcond, t, to, clip)?,
+            };
+            // The v that lands one student DDIM step on the target. With x̂₀ = αx − σv and
+            // ε̂ = σx + αv, a step to (α', σ') gives x' = A·x + c·v with A = α'α + σ'σ and
+            // c = σ'α − α'σ, so v* = (x_target − A·x)/c. Solving for v (not x̂₀) keeps the
+            // target finite where the SNR is ~0 (x̂₀ would divide by α ≈ 1e-6 at t = 999).
+            let (sa2, sb2) = to.map_or((1.0, 0.0), |s| schedule.q_sample_coefs(s));
+            let (a_coef, c_coef) = (sa2 * sa + sb2 * sb, sb2 * sa - sa2 * sb);
+            let v_target = (target - x_t.clone() * (a_coef as f32)) * ((1.0 / c_coef) as f32);
+            let v_target = Tensor::<3>::from_data(v_target.into_data(), &ad);
+            let x_t = Tensor::<3>::from_data(x_t.into_data(), &ad);
+            let cond = net.condition(items)?;
+            let v = net.predict_eps(x_t, &cond, &vec![t; b])?;
+            // Weighted as the landing point's error relative to its larger part (signal or
+            // noise), c²/max(α'², σ'²), importance-sampled: weight / (chance · jumps) keeps the
+            // mean loss that of uniform sampling.
+            let scale = weights[j] / (chances[j] * grid.len() as f64);
+            let loss = (v - v_target).powi_scalar(2).mean() * (scale as f32);
+            let value = loss.clone().into_scalar::<f32>();
+            if !value.is_finite() {
+                return Err(ModelError::InvalidInput(format!("loss became {value} at stage {} step {}", stage + 1, stage_state.step)));
+            }
+            let grads = GradientsParams::from_grads(loss.backward(), &net);
+            net = optim.step(lr_at(stage_state.step, opts), net, grads);
+            stage_state.step += 1;
+            state.step += 1;
+            acc += value;
+            acc_n += 1;
+            if stage_state.step % 10 == 0 {
+                stage_state.losses.push((stage_state.step, acc / acc_n as f32));
+                state.losses.push((state.step, acc / acc_n as f32));
+                log::debug!("stage {} step {}: loss {:.4}", stage + 1, stage_state.step, acc / acc_n as f32);
+                (acc, acc_n) = (0.0, 0);
+            }
+            if stage_state.step % opts.save_every.max(1) == 0 {
+                save(&net, &optim, &stage_state, started, &out, "Progressive distillation loss (weighted v MSE)")?;
+            }
+        }
+        save(&net, &optim, &stage_state, started, &out, "Progressive distillation loss (weighted v MSE)")?;
+        state.seconds += started.elapsed().as_secs_f64();
+        log::info!("stage {}: {} steps in {:.1} min, last loss {:.4}", stage + 1, stage_state.step, started.elapsed().as_secs_f64() / 60.0, stage_state.losses.last().map_or(f32::NAN, |l| l.1));
+        teacher_path = out;
+        teacher_steps = steps;
+    }
+    Ok(state)
+}
+
+#[cfg(test)]
+mod tests {
+    use persona_gestor_model::schedule::{BetaSchedule, NoiseSchedule};
+
+    use super::{jump_chances, jumps, landing_weight, pick};
+
+    #[test]
+    fn student_grids_nest_in_their_teachers() {
+        // Every student jump t → to spans exactly two teacher jumps: t and to are on the
+        // teacher's grid with one teacher step between them.
+        for (teacher, student) in [(25, 13), (13, 7), (7, 4)] {
+            let t = jumps(1000, teacher);
+            for (from, to) in jumps(1000, student) {
+                let k = t.iter().position(|&(a, _)| a == from).expect("on the teacher's grid");
+                match to {
+                    Some(_) => assert_eq!(t.get(k + 1).and_then(|&(_, b)| b), to, "{teacher} → {student}: {from} → {to:?}"),
+                    // The last jump, from t = 0 to the clean sample, is the teacher's last too.
+                    None => assert_eq!(t[k].1, None, "{teacher} → {student}: {from} → clean"),
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn landing_weights_follow_the_signal_to_noise_ratio() {
+        let s = NoiseSchedule::new(BetaSchedule::LDM, 1000);
+        // Into the clean sample: c = −σ, max(α'², σ'²) = 1, so the weight is 1 − ᾱ.
+        let (_, sb) = s.q_sample_coefs(250);
+        assert!((landing_weight(&s, 250, None) - sb * sb).abs() < 1e-12);
+        // By hand at 500 → 250: α, σ from ᾱ₅₀₀, α', σ' from ᾱ₂₅₀.
+        let ((a, b), (a2, b2)) = (s.q_sample_coefs(500), s.q_sample_coefs(250));
+        let c = b2 * a - a2 * b;
+        assert!((landing_weight(&s, 500, Some(250)) - c * c / (a2 * a2).max(b2 * b2)).abs() < 1e-12);
+        // Pure noise moves the landing point by ~α' only: nearly weightless.
+        assert!(landing_weight(&s, 999, Some(916)) < 1e-8);
+        assert!(landing_weight(&s, 500, Some(250)) > 1e-2);
+    }
+
+    #[test]
+    fn chances_are_proportional_with_a_floor_and_pick_inverts_them() {
+        let c = jump_chances(&[0.0, 1.0, 3.0]);
+        assert!((c.iter().sum::<f64>() - 1.0).abs() < 1e-12);
+        assert!((c[2] / c[1] - 3.0).abs() < 1e-12);
+        assert!((c[0] / c[2] - 0.01).abs() < 1e-12, "the floor: 1 % of the largest");
+        assert_eq!(pick(&c, 1e-9), 0);
+        assert_eq!(pick(&c, c[0] + 0.5 * c[1]), 1);
+        assert_eq!(pick(&c, 1.0), 2);
+    }
+}
