@@ -7,7 +7,10 @@
 //!
 //! A step's time excludes the audio condition (made once per line). `cargo bench -p
 //! persona_gestor_model --bench denoiser` (add `-- --quick` for fewer repetitions, `-- --only
-//! TABLE` for one table). `RAYON_NUM_THREADS` sets the threads both paths use.
+//! TABLE` for one table of step, chunk, batch, batchfirst, presets, gemm; for profiles,
+//! `--cpu-only` skips burn's path in the step and preset tables, `--frames N` and `--sweeps N`
+//! time the step on N frames only, N sweeps of the line, and `--preset NAME` one network).
+//! `RAYON_NUM_THREADS` sets the threads both paths use.
 
 use std::hint::black_box;
 use std::ops::ControlFlow;
@@ -136,9 +139,14 @@ fn main() {
     // `--only step|chunk|batch|presets|gemm` runs one table.
     let only = args.iter().position(|a| a == "--only").and_then(|i| args.get(i + 1)).cloned();
     let run = |table: &str| only.as_deref().is_none_or(|o| o == table);
-    // `--frames N` times the step on N frames only, `--cpu-only` skips burn's path (profiling).
+    // `--frames N` times the step on N frames only, `--cpu-only` skips burn's path (profiling;
+    // steps and presets).
     let only_frames: Option<usize> = args.iter().position(|a| a == "--frames").and_then(|i| args.get(i + 1)).and_then(|v| v.parse().ok());
     let cpu_only = args.iter().any(|a| a == "--cpu-only");
+    // `--sweeps N` sweeps the line N times in the step table (a profile of the step alone).
+    let sweeps: Option<usize> = args.iter().position(|a| a == "--sweeps").and_then(|i| args.get(i + 1)).and_then(|v| v.parse().ok());
+    // `--preset small|mid|paper` times one of the larger networks only.
+    let only_preset = args.iter().position(|a| a == "--preset").and_then(|i| args.get(i + 1)).cloned();
     let reps = if quick { 3 } else { 9 };
     let device = Device::flex();
     let model = GestureModel::load(&root().join("assets/demo/persona_gestor_demo.safetensors"), None, device.clone()).expect("demo checkpoint");
@@ -163,7 +171,7 @@ fn main() {
     for (n, cpu) in steps_on.flat_map(|n| [(n, None), (n, model.cpu_net().cloned())]).filter(|(_, c)| c.is_some() || !cpu_only) {
         let path = if cpu.is_some() { "CPU kernels" } else { "burn ops" };
         let mut times = Vec::new();
-        for _ in 0..if quick { 1 } else { 3 } {
+        for _ in 0..sweeps.unwrap_or(if quick { 1 } else { 3 }) {
             let mut stream = net.stream(vec![cond.clone()]).expect("stream").with_cpu(cpu.clone());
             for a in (0..frames - n).step_by(n) {
                 let window = a.saturating_sub(1)..(a + n + 1).min(frames);
@@ -254,7 +262,7 @@ fn main() {
     if run("presets") {
         println!("\n| config (H × blocks) | GFLOP per step | path | s per step | GFLOP/s |\n| --- | ---: | --- | ---: | ---: |");
         let mid = |c: usize| PersonaGestorConfig { hidden: 512, blocks: 6, heads: 8, ..PersonaGestorConfig::small(c) };
-        for (name, cfg) in [("small", PersonaGestorConfig::small(channels)), ("mid", mid(channels)), ("paper", PersonaGestorConfig::paper(channels))] {
+        for (name, cfg) in [("small", PersonaGestorConfig::small(channels)), ("mid", mid(channels)), ("paper", PersonaGestorConfig::paper(channels))].into_iter().filter(|(name, _)| only_preset.as_deref().is_none_or(|p| p == *name)) {
             let cfg = PersonaGestorConfig { zero_init: false, ..cfg };
             let frames = 400;
             let net = PersonaGestorNet::new(cfg.clone(), &device).expect("net");
@@ -265,7 +273,7 @@ fn main() {
             net.extend_condition(&mut cond, frames);
             let x = Tensor::<3>::from_data(TensorData::new(randn(frames * channels, 6), [1, frames, channels]), &device);
             let gflop = cfg.flops_per_step(frames) / 1e9;
-            for (path, cpu) in [("burn ops", None), ("CPU kernels", cpu)] {
+            for (path, cpu) in [("burn ops", None), ("CPU kernels", cpu)].into_iter().filter(|(_, c)| c.is_some() || !cpu_only) {
                 let reps = if name == "paper" || quick { 1 } else { 3 };
                 let secs = median(
                     (0..reps)

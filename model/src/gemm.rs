@@ -9,20 +9,30 @@
 //! Every output element is `bias + Σ_k a[i][k]·W[k][j]`, accumulated in k order by one fused
 //! multiply-add per term, whatever the row count, the row's position, the column's panel or
 //! the number of threads. So a row's result depends on that row alone: a streamed chunk gets
-//! bit for bit what the whole line gets. SIMD width is picked at run time (pulp: AVX2 + FMA,
-//! SSE4, NEON or scalar; AVX-512 would need pulp's `x86-v4` feature), without `unsafe` here.
+//! bit for bit what the whole line gets. SIMD width is picked at run time (pulp: AVX-512,
+//! AVX2 + FMA, SSE4, NEON or scalar), without `unsafe` here; the width changes how many
+//! elements one instruction computes, never the order of an element's terms.
 
 use std::ops::Range;
 
 use pulp::{Arch, Simd, WithSimd};
 use rayon::prelude::*;
 
-/// Output columns per packed panel (two AVX2 vectors).
+/// Output columns per packed panel (one AVX-512 vector, two AVX2 ones).
 const NR: usize = 16;
-/// Rows per micro-tile: 6 × 2 accumulators, 2 weight vectors and a broadcast fit the 16
-/// AVX2 registers (a last tile of fewer rows has its own kernel, never a one-row loop, whose
-/// chain of dependent multiply-adds would run at a quarter of the rate).
-const MR: usize = 6;
+/// Accumulator vectors of a micro-tile: enough independent multiply-add chains to cover the
+/// FMA units' latency (2 units × 4 cycles), few enough to stay in registers beside the weight
+/// vectors and a broadcast (16 on AVX2 and SSE, 32 on AVX-512 and NEON).
+const ACCUMULATORS: usize = 12;
+/// Most rows of a micro-tile: 12 × 1 vector on AVX-512, 6 × 2 on AVX2, 3 × 4 on SSE / NEON
+/// (a last tile of fewer rows has its own kernel, never a one-row loop, whose chain of
+/// dependent multiply-adds would run at a fraction of the rate).
+const MR: usize = ACCUMULATORS;
+
+/// Rows of a micro-tile when a panel is `v` vectors across.
+const fn tile_rows(v: usize) -> usize {
+    ACCUMULATORS / v
+}
 /// Terms of k per block: a panel's block (KC × 16 floats, 16 KiB) stays in L1.
 const KC: usize = 256;
 /// Multiply-adds above which a product is split across rayon's threads (by rows).
@@ -94,43 +104,102 @@ impl PackedLinear {
     /// `out[i] = a[i] · W + bias` for the `a.len() / k` rows of `a` ([m, k] → [m, n]).
     /// `out` must hold m·n values (it is overwritten); extra values are left alone.
     pub fn forward(&self, a: &[f32], out: &mut [f32]) {
-        let m = (a.len() / self.k).min(out.len() / self.n);
-        let (a, out) = (&a[..m * self.k], &mut out[..m * self.n]);
+        let (k, n) = (self.k, self.n);
+        let m = (a.len() / k).min(out.len() / n);
+        let (a, out) = (&a[..m * k], &mut out[..m * n]);
         if m == 0 {
             return;
         }
-        // Blocks of whole rows, each through every panel (a panel stays in L1 while the
-        // block's rows, at most MAX_ROW_BLOCK, stay in L2); threads take whole blocks and
-        // write their own part of `out`.
+        // Threads take groups of panels (each reads its share of W once, and a streamed step's
+        // few rows still give every thread work), and for tall products blocks of rows too.
         // With one thread, stay on the caller's: handing the work to rayon's only worker and
         // waiting for it costs a wake-up, which on a loaded machine can outlast the product.
-        let parallel = m * self.n * self.k >= PARALLEL_MACS && rayon::current_num_threads() > 1;
-        let tasks = if parallel { 2 * rayon::current_num_threads() } else { 1 };
-        let block = m.div_ceil(tasks).next_multiple_of(MR).min(MAX_ROW_BLOCK);
-        let run = |(i, out): (usize, &mut [f32])| {
-            let rows = out.len() / self.n;
-            let a = &a[i * block * self.k..(i * block + rows) * self.k];
-            Arch::new().dispatch(Rows { w: self, a, out });
+        let threads = if m * n * k >= PARALLEL_MACS { rayon::current_num_threads() } else { 1 };
+        let panels = n.div_ceil(NR);
+        let groups = if threads > 1 { (2 * threads).min(panels) } else { 1 };
+        // Row blocks: at most MAX_ROW_BLOCK rows (a panel stays in L1 while the block's rows stay
+        // in L2), and enough of them for 2 tasks a thread when there are few panel groups.
+        let wanted = m.div_ceil(MAX_ROW_BLOCK).max(if threads > 1 { (2 * threads).div_ceil(groups) } else { 1 });
+        let block = m.div_ceil(wanted.min(m.div_ceil(MR))).next_multiple_of(MR).min(MAX_ROW_BLOCK);
+        let first_panel = |g: usize| g * panels / groups;
+        // A in micro-tiles, packed once for every group and thread.
+        let packed = pack_tiles(a, k, Arch::new().dispatch(TileRows));
+        // Each group's segment of every row of `out`, so that groups write side by side.
+        let mut segments: Vec<Vec<&mut [f32]>> = (0..groups).map(|_| Vec::with_capacity(m)).collect();
+        for row in out.chunks_exact_mut(n) {
+            let mut rest = row;
+            for (g, segs) in segments.iter_mut().enumerate() {
+                let width = (first_panel(g + 1) * NR).min(n) - first_panel(g) * NR;
+                let (head, tail) = std::mem::take(&mut rest).split_at_mut(width);
+                segs.push(head);
+                rest = tail;
+            }
+        }
+        let run = |g: usize, i: usize, out: &mut [&mut [f32]]| {
+            let rows = i * block * k..(i * block + out.len()) * k;
+            let packed = packed.get(rows.clone()).unwrap_or_default();
+            Arch::new().dispatch(Rows { w: self, a: &a[rows], packed, out, panels: first_panel(g)..first_panel(g + 1) });
         };
-        if parallel && m > block {
-            out.par_chunks_mut(block * self.n).enumerate().for_each(run);
+        if threads > 1 {
+            segments.par_iter_mut().enumerate().for_each(|(g, segs)| segs.par_chunks_mut(block).enumerate().for_each(|(i, out)| run(g, i, out)));
         } else {
-            out.chunks_mut(block * self.n).enumerate().for_each(run);
+            for (g, segs) in segments.iter_mut().enumerate() {
+                segs.chunks_mut(block).enumerate().for_each(|(i, out)| run(g, i, out));
+            }
         }
     }
 }
 
-/// Most rows one pass through the panels takes (256 rows of k = 640 are 640 KiB).
-const MAX_ROW_BLOCK: usize = 256;
+/// Most rows one pass through the panels takes (240 rows of k = 640 are 600 KiB), a multiple
+/// of every tile height so that only a block's last tile is short.
+const MAX_ROW_BLOCK: usize = 240;
 
-/// Rows of the product: `out` [rows, n] = a [rows, k] · W + bias, panel by panel.
-struct Rows<'a> {
-    w: &'a PackedLinear,
-    a: &'a [f32],
-    out: &'a mut [f32],
+/// A's rows in micro-tiles of `mr` rows (the last as many as are left), each tile [kk][row]
+/// over all of k, so a k block of a tile is one contiguous run; empty when `mr` is 0 (no SIMD).
+fn pack_tiles(a: &[f32], k: usize, mr: usize) -> Vec<f32> {
+    if mr == 0 {
+        return Vec::new();
+    }
+    let mut packed = vec![0.0; a.len()];
+    for (src, dst) in a.chunks(mr * k).zip(packed.chunks_mut(mr * k)) {
+        let r_n = src.len() / k;
+        for (kk, d) in dst.chunks_exact_mut(r_n).enumerate() {
+            for (r, v) in d.iter_mut().enumerate() {
+                *v = src[r * k + kk];
+            }
+        }
+    }
+    packed
 }
 
-impl WithSimd for Rows<'_> {
+/// Rows of a micro-tile on this CPU's SIMD width (0 without SIMD lanes that divide a panel).
+struct TileRows;
+
+impl WithSimd for TileRows {
+    type Output = usize;
+
+    #[inline(always)]
+    fn with_simd<S: Simd>(self, _: S) -> usize {
+        match S::F32_LANES {
+            16 => tile_rows(1),
+            8 => tile_rows(2),
+            4 => tile_rows(4),
+            _ => 0,
+        }
+    }
+}
+
+/// Rows of the product at some panels: `out[r]` (row r's columns of `panels`) = a[r] · W + bias,
+/// with `packed` the rows in micro-tiles ([`pack_tiles`]).
+struct Rows<'a, 'o> {
+    w: &'a PackedLinear,
+    a: &'a [f32],
+    packed: &'a [f32],
+    out: &'a mut [&'o mut [f32]],
+    panels: Range<usize>,
+}
+
+impl WithSimd for Rows<'_, '_> {
     type Output = ();
 
     #[inline(always)]
@@ -145,58 +214,60 @@ impl WithSimd for Rows<'_> {
 }
 
 /// The product in blocks of [`KC`] terms of k (a panel's slice stays in L1), each through every
-/// panel in micro-tiles of [`MR`] rows (the last tile as many as are left), `V` vectors across.
+/// panel in micro-tiles of [`tile_rows`]`(V)` rows (the last tile as many as are left), `V`
+/// vectors across.
 /// A block continues the multiply-add chain of the one before from the partial sums it stored,
 /// so every element gets one chain in k order; the bias is added as the last block stores.
 #[inline(always)]
-fn rows<S: Simd, const V: usize>(simd: S, job: Rows<'_>) {
-    let Rows { w: lin, a, out } = job;
+fn rows<S: Simd, const V: usize>(simd: S, job: Rows<'_, '_>) {
+    let Rows { w: lin, a, packed, out, panels: range } = job;
     let (k, n) = (lin.k, lin.n);
-    let Ok(panels) = bytemuck::try_cast_slice::<f32, S::f32s>(&lin.panels) else { return rows_scalar(Rows { w: lin, a, out }) };
     let m = a.len() / k;
-    let mut packed_a = vec![0.0f32; m * KC.min(k)];
+    let Ok(panels) = bytemuck::try_cast_slice::<f32, S::f32s>(&lin.panels) else { return rows_scalar(Rows { w: lin, a, packed, out, panels: range }) };
+    if packed.len() != a.len() {
+        return rows_scalar(Rows { w: lin, a, packed, out, panels: range });
+    }
+    let mr = tile_rows(V);
     for k0 in (0..k).step_by(KC) {
         let kc = KC.min(k - k0);
         let (first, last) = (k0 == 0, k0 + kc == k);
-        // A's micro-tiles for this block, each interleaved: [kk][rows of the tile].
-        for i0 in (0..m).step_by(MR) {
-            let r_n = MR.min(m - i0);
-            let dst = &mut packed_a[i0 * kc..(i0 + r_n) * kc];
-            for r in 0..r_n {
-                let row = &a[(i0 + r) * k + k0..(i0 + r) * k + k0 + kc];
-                for (d, &x) in dst.iter_mut().skip(r).step_by(r_n).zip(row) {
-                    *d = x;
-                }
-            }
-        }
-        for p in 0..n.div_ceil(NR) {
+        for p in range.clone() {
             let (w, _) = panels[(p * k + k0) * V..(p * k + k0 + kc) * V].as_chunks::<V>();
-            let cols = p * NR..p * NR + NR.min(n - p * NR);
-            let bias = lin.bias.as_deref().filter(|_| last).map(|b| &b[cols.clone()]);
-            for i0 in (0..m).step_by(MR) {
-                let xs = &packed_a[i0 * kc..(i0 + MR.min(m - i0)) * kc];
-                let c = cols.clone();
-                match MR.min(m - i0) {
-                    6 => tile::<S, V, 6>(simd, w, xs, first, bias, out, n, i0, c),
-                    5 => tile::<S, V, 5>(simd, w, xs, first, bias, out, n, i0, c),
-                    4 => tile::<S, V, 4>(simd, w, xs, first, bias, out, n, i0, c),
-                    3 => tile::<S, V, 3>(simd, w, xs, first, bias, out, n, i0, c),
-                    2 => tile::<S, V, 2>(simd, w, xs, first, bias, out, n, i0, c),
-                    _ => tile::<S, V, 1>(simd, w, xs, first, bias, out, n, i0, c),
+            let width = NR.min(n - p * NR);
+            let bias = lin.bias.as_deref().filter(|_| last).map(|b| &b[p * NR..p * NR + width]);
+            // The panel's columns within each row segment.
+            let c = (p - range.start) * NR..(p - range.start) * NR + width;
+            for i0 in (0..m).step_by(mr) {
+                // The tile's k block: tiles before it are full, so it starts at row i0's offset.
+                let r_n = mr.min(m - i0);
+                let xs = &packed[i0 * k + k0 * r_n..i0 * k + (k0 + kc) * r_n];
+                let out = &mut out[i0..];
+                let c = c.clone();
+                match r_n {
+                    12 => tile::<S, V, 12>(simd, w, xs, first, bias, out, c),
+                    11 => tile::<S, V, 11>(simd, w, xs, first, bias, out, c),
+                    10 => tile::<S, V, 10>(simd, w, xs, first, bias, out, c),
+                    9 => tile::<S, V, 9>(simd, w, xs, first, bias, out, c),
+                    8 => tile::<S, V, 8>(simd, w, xs, first, bias, out, c),
+                    7 => tile::<S, V, 7>(simd, w, xs, first, bias, out, c),
+                    6 => tile::<S, V, 6>(simd, w, xs, first, bias, out, c),
+                    5 => tile::<S, V, 5>(simd, w, xs, first, bias, out, c),
+                    4 => tile::<S, V, 4>(simd, w, xs, first, bias, out, c),
+                    3 => tile::<S, V, 3>(simd, w, xs, first, bias, out, c),
+                    2 => tile::<S, V, 2>(simd, w, xs, first, bias, out, c),
+                    _ => tile::<S, V, 1>(simd, w, xs, first, bias, out, c),
                 }
             }
         }
     }
 }
 
-/// One micro-tile of R rows: rows i0.. of `out` (row length n) at columns `cols`, from one k
+/// One micro-tile of R rows: the first R row segments of `out` at columns `cols`, from one k
 /// block of a panel, `w` ([kk] → V vectors), and the tile's packed rows `xs` ([kk][R]).
 #[inline(always)]
-#[allow(clippy::too_many_arguments)]
-fn tile<S: Simd, const V: usize, const R: usize>(simd: S, w: &[[S::f32s; V]], xs: &[f32], first: bool, bias: Option<&[f32]>, out: &mut [f32], n: usize, i0: usize, cols: Range<usize>) {
+fn tile<S: Simd, const V: usize, const R: usize>(simd: S, w: &[[S::f32s; V]], xs: &[f32], first: bool, bias: Option<&[f32]>, out: &mut [&mut [f32]], cols: Range<usize>) {
     let (xs, _) = xs.as_chunks::<R>();
-    let at = |r: usize| (i0 + r) * n + cols.start..(i0 + r) * n + cols.end;
-    let mut acc: [[S::f32s; V]; R] = std::array::from_fn(|r| load::<S, V>(simd, first, &out[at(r)]));
+    let mut acc: [[S::f32s; V]; R] = std::array::from_fn(|r| load::<S, V>(simd, first, &out[r][cols.clone()]));
     for (wk, xk) in w.iter().zip(xs) {
         for (acc_r, &x) in acc.iter_mut().zip(xk) {
             let x = simd.splat_f32s(x);
@@ -205,8 +276,8 @@ fn tile<S: Simd, const V: usize, const R: usize>(simd: S, w: &[[S::f32s; V]], xs
             }
         }
     }
-    for (r, acc_r) in acc.iter().enumerate() {
-        store::<S, V>(acc_r, bias, &mut out[at(r)]);
+    for (acc_r, row) in acc.iter().zip(out.iter_mut()) {
+        store::<S, V>(acc_r, bias, &mut row[cols.clone()]);
     }
 }
 
@@ -233,19 +304,21 @@ fn store<S: Simd, const V: usize>(acc: &[S::f32s; V], bias: Option<&[f32]>, out:
 }
 
 /// Without SIMD lanes that divide a panel: the same sums with `f32::mul_add`.
-fn rows_scalar(job: Rows<'_>) {
-    let Rows { w: lin, a, out } = job;
+fn rows_scalar(job: Rows<'_, '_>) {
+    let Rows { w: lin, a, out, panels, .. } = job;
     let (k, n) = (lin.k, lin.n);
-    for (row, o) in a.chunks_exact(k).zip(out.chunks_exact_mut(n)) {
-        for (p, w) in lin.panels.chunks_exact(k * NR).enumerate() {
+    for (row, o) in a.chunks_exact(k).zip(out.iter_mut()) {
+        for p in panels.clone() {
+            let w = &lin.panels[p * k * NR..(p + 1) * k * NR];
             let mut acc = [0.0f32; NR];
             for (kk, &x) in row.iter().enumerate() {
                 for (c, acc_c) in acc.iter_mut().enumerate() {
                     *acc_c = x.mul_add(w[kk * NR + c], *acc_c);
                 }
             }
-            for (c, (o, s)) in o[p * NR..].iter_mut().zip(acc).enumerate() {
-                *o = lin.bias.as_ref().map_or(s, |b| s + b[p * NR + c]);
+            let c0 = (p - panels.start) * NR;
+            for (c, s) in acc.iter().enumerate().take(NR.min(n - p * NR)) {
+                o[c0 + c] = lin.bias.as_ref().map_or(*s, |b| s + b[p * NR + c]);
             }
         }
     }
@@ -306,6 +379,18 @@ mod tests {
         let pool = rayon::ThreadPoolBuilder::new().num_threads(1).build().expect("pool");
         pool.install(|| packed.forward(&big, &mut serial));
         assert_eq!(threaded, serial);
+        // A few rows across many panels: threads split the columns.
+        let (k, n) = (300, 1100);
+        let wide = PackedLinear::new(&data(k * n, 9), k, n, Some(&data(n, 10))).expect("fits");
+        let a = data(13 * k, 11);
+        let mut threaded = vec![0.0; 13 * n];
+        wide.forward(&a, &mut threaded);
+        let mut serial = vec![0.0; 13 * n];
+        pool.install(|| wide.forward(&a, &mut serial));
+        assert_eq!(threaded, serial);
+        let mut row = vec![0.0; n];
+        wide.forward(&a[12 * k..], &mut row);
+        assert_eq!(row, threaded[12 * n..]);
     }
 
     #[test]

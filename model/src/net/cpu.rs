@@ -261,7 +261,7 @@ impl CpuNet {
 }
 
 /// Runs `f` inside pulp's dispatch, so that the element-wise loops inlined into it are
-/// compiled for the widest SIMD the CPU has (8 lanes on AVX2 rather than SSE2's 4). Rust
+/// compiled for the widest SIMD the CPU has (16 lanes on AVX-512, 8 on AVX2, not SSE2's 4). Rust
 /// never fuses a multiply and an add on its own, so the results are the plain loop's.
 #[inline(always)]
 fn wide<R>(f: impl FnOnce() -> R) -> R {
