@@ -167,7 +167,7 @@ impl CpuNet {
     /// ε̂ for `frames` of every item: `x` [B, window length, D] (frames `window` of x_t) and
     /// `c` (condition plus step embedding) [B·n, H] → [B, n, D] with n = `frames.len()`.
     /// `caches[block]` holds each block's keys and values of earlier frames at this step.
-    pub(crate) fn forward(&self, x: &Tensor<3>, lengths: &[usize], window: Range<usize>, frames: Range<usize>, c: &[f32], caches: &mut Vec<CpuKv>) -> Option<Tensor<3>> {
+    pub(crate) fn forward(&self, x: &Tensor<3>, lengths: &[usize], window: Range<usize>, frames: Range<usize>, c: &[f32], caches: &mut Vec<CpuKv>, scratch: &mut CpuScratch) -> Option<Tensor<3>> {
         let device = x.device();
         let [b, w, d] = x.dims();
         let n = frames.len();
@@ -182,36 +182,38 @@ impl CpuNet {
         let hd = self.hidden;
         let silu_c: Vec<f32> = wide(|| c.iter().map(|&v| silu_scalar(v)).collect());
         let width = self.modulation.n();
-        let mut mods = vec![0.0; b * n * width];
-        self.modulation.forward(&silu_c, &mut mods);
-        caches.resize_with(self.blocks.len(), CpuKv::default);
-        let mut x = vec![0.0; b * n * hd];
-        let mut qkv = vec![0.0; b * n * 3 * hd];
-        let mut y = vec![0.0; b * n * hd];
-        let mut o = vec![0.0; b * n * hd];
         let mlp = self.blocks.first().map_or(0, |blk| blk.fc1.n());
-        let mut f = vec![0.0; b * n * mlp];
+        let CpuScratch { mods, x, qkv, y, o, f } = scratch;
+        // Products and passes overwrite every value they own; attention's output starts at 0.
+        for (buf, len) in [(&mut *mods, b * n * width), (&mut *x, b * n * hd), (&mut *qkv, b * n * 3 * hd), (&mut *o, b * n * hd), (&mut *f, b * n * mlp)] {
+            buf.resize(len, 0.0);
+        }
+        y.clear();
+        y.resize(b * n * hd, 0.0);
+        let (mods, x, qkv, y, o, f) = (&mut mods[..], &mut x[..], &mut qkv[..], &mut y[..], &mut o[..], &mut f[..]);
+        self.modulation.forward(&silu_c, mods);
+        caches.resize_with(self.blocks.len(), CpuKv::default);
         for (j, (blk, cache)) in self.blocks.iter().zip(caches.iter_mut()).enumerate() {
             let part = |r: usize, s: usize| &mods[r * width + (6 * j + s) * hd..r * width + (6 * j + s + 1) * hd];
             // Attention.
-            wide(|| norm_modulate(&h, &blk.gamma, |r| (part(r, 0), part(r, 1)), &mut x, hd));
-            blk.qkv.forward(&x, &mut qkv);
-            cache.append(frames.start, &qkv, b, n, hd);
-            self.attention(blk, cache, &qkv, frames.clone(), b, &mut y);
+            wide(|| norm_modulate(&h, &blk.gamma, |r| (part(r, 0), part(r, 1)), x, hd));
+            blk.qkv.forward(x, qkv);
+            cache.append(frames.start, qkv, b, n, hd);
+            self.attention(blk, cache, qkv, frames.clone(), b, y);
             cache.trim((frames.end + 1).saturating_sub(self.context));
-            blk.out.forward(&y, &mut o);
-            wide(|| gated_residual(&mut h, &o, |r| part(r, 2), hd));
+            blk.out.forward(y, o);
+            wide(|| gated_residual(&mut h, o, |r| part(r, 2), hd));
             // MLP.
-            wide(|| norm_modulate(&h, &blk.gamma, |r| (part(r, 3), part(r, 4)), &mut x, hd));
-            blk.fc1.forward(&x, &mut f);
+            wide(|| norm_modulate(&h, &blk.gamma, |r| (part(r, 3), part(r, 4)), x, hd));
+            blk.fc1.forward(x, f);
             wide(|| f.iter_mut().for_each(|v| *v = gelu_tanh_scalar(*v)));
-            blk.fc2.forward(&f, &mut o);
-            wide(|| gated_residual(&mut h, &o, |r| part(r, 5), hd));
+            blk.fc2.forward(f, o);
+            wide(|| gated_residual(&mut h, o, |r| part(r, 5), hd));
         }
         let last = 6 * self.blocks.len();
-        wide(|| norm_modulate(&h, &self.final_gamma, |r| (&mods[r * width + last * hd..r * width + (last + 1) * hd], &mods[r * width + (last + 1) * hd..r * width + (last + 2) * hd]), &mut x, hd));
+        wide(|| norm_modulate(&h, &self.final_gamma, |r| (&mods[r * width + last * hd..r * width + (last + 1) * hd], &mods[r * width + (last + 1) * hd..r * width + (last + 2) * hd]), x, hd));
         let mut eps = vec![0.0; b * n * self.channels];
-        self.decoder.forward(&x, &mut eps);
+        self.decoder.forward(x, &mut eps);
         Some(Tensor::from_data(TensorData::new(eps, [b, n, self.channels]), &device))
     }
 
@@ -314,6 +316,19 @@ fn gated_residual<'a>(h: &mut [f32], o: &[f32], gate: impl Fn(usize) -> &'a [f32
             *hv += g * ov;
         }
     }
+}
+
+/// The buffers a step's products and passes write, kept by the stream between steps so that a
+/// step neither allocates them nor faults their pages in again (the modulation alone is 150 MB
+/// for 400 frames of the paper's network).
+#[derive(Debug, Default)]
+pub(crate) struct CpuScratch {
+    mods: Vec<f32>,
+    x: Vec<f32>,
+    qkv: Vec<f32>,
+    y: Vec<f32>,
+    o: Vec<f32>,
+    f: Vec<f32>,
 }
 
 /// Keys and values of one block at one denoising step for frames [start, start + len) of each

@@ -8,7 +8,7 @@ use std::sync::Arc;
 
 use burn::tensor::{Device, Tensor};
 
-use super::cpu::CpuKv;
+use super::cpu::{CpuKv, CpuScratch};
 use super::{CpuNet, KvCache, PersonaGestorNet};
 use crate::error::{ModelError, Result};
 use crate::sampler::ChunkDenoiser;
@@ -83,7 +83,7 @@ impl PersonaGestorNet {
             return Err(ModelError::InvalidInput("empty batch".into()));
         }
         let lengths = conditions.iter().map(AudioCondition::frames).collect();
-        Ok(NetStream { net: self, conditions, lengths, caches: Vec::new(), steps: HashMap::new(), biases: HashMap::new(), cpu: None, cpu_caches: Vec::new(), z_host: Vec::new(), steps_host: HashMap::new() })
+        Ok(NetStream { net: self, conditions, lengths, caches: Vec::new(), steps: HashMap::new(), biases: HashMap::new(), cpu: None, cpu_caches: Vec::new(), cpu_scratch: CpuScratch::default(), z_host: Vec::new(), steps_host: HashMap::new() })
     }
 }
 
@@ -105,6 +105,8 @@ pub struct NetStream<'a> {
     cpu: Option<Arc<CpuNet>>,
     /// [step][block], for `cpu`.
     cpu_caches: Vec<Vec<CpuKv>>,
+    /// The CPU path's step buffers, reused from step to step.
+    cpu_scratch: CpuScratch,
     /// z_l of each item read back so far, [frames][H] (for `cpu`: once per piece, not per step).
     z_host: Vec<Vec<f32>>,
     /// n′(t) per diffusion step, [B][H] (for `cpu`).
@@ -227,7 +229,7 @@ impl ChunkDenoiser for NetStream<'_> {
             if self.cpu_caches.len() <= step {
                 self.cpu_caches.resize_with(step + 1, Vec::new);
             }
-            return cpu.forward(x, &self.lengths, window, frames.clone(), &c, &mut self.cpu_caches[step]).ok_or_else(misfit);
+            return cpu.forward(x, &self.lengths, window, frames.clone(), &c, &mut self.cpu_caches[step], &mut self.cpu_scratch).ok_or_else(misfit);
         }
         let c = self.features(frames.clone(), &device) + embed;
         let c = if rows > n { c.pad((0, 0, 0, rows - n), 0.0) } else { c };
