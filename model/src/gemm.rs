@@ -122,8 +122,9 @@ impl PackedLinear {
         let wanted = m.div_ceil(MAX_ROW_BLOCK).max(if threads > 1 { (2 * threads).div_ceil(groups) } else { 1 });
         let block = m.div_ceil(wanted.min(m.div_ceil(MR))).next_multiple_of(MR).min(MAX_ROW_BLOCK);
         let first_panel = |g: usize| g * panels / groups;
-        // A in micro-tiles, packed once for every group and thread.
-        let packed = pack_tiles(a, k, Arch::new().dispatch(TileRows));
+        // A in micro-tiles, packed once for every group and thread, where enough panels read
+        // each tile to repay the copy; with fewer, the tiles broadcast from A's rows in place.
+        let packed = if panels / groups >= PACK_PANELS { pack_tiles(a, k, Arch::new().dispatch(TileRows)) } else { Vec::new() };
         // Each group's segment of every row of `out`, so that groups write side by side.
         let mut segments: Vec<Vec<&mut [f32]>> = (0..groups).map(|_| Vec::with_capacity(m)).collect();
         for row in out.chunks_exact_mut(n) {
@@ -137,7 +138,7 @@ impl PackedLinear {
         }
         let run = |g: usize, i: usize, out: &mut [&mut [f32]]| {
             let rows = i * block * k..(i * block + out.len()) * k;
-            let packed = packed.get(rows.clone()).unwrap_or_default();
+            let packed = packed.get(rows.clone());
             Arch::new().dispatch(Rows { w: self, a: &a[rows], packed, out, panels: first_panel(g)..first_panel(g + 1) });
         };
         if threads > 1 {
@@ -149,6 +150,11 @@ impl PackedLinear {
         }
     }
 }
+
+/// Panels a thread's group must have for A to be packed: packing costs about as much as
+/// one panel's multiply-adds over the same rows (measured: with 1–4 panels, broadcasting from
+/// A's rows in place is 1.2–2.5× faster; from 10 on, packing is).
+const PACK_PANELS: usize = 8;
 
 /// Most rows one pass through the panels takes (240 rows of k = 640 are 600 KiB), a multiple
 /// of every tile height so that only a block's last tile is short.
@@ -190,11 +196,11 @@ impl WithSimd for TileRows {
 }
 
 /// Rows of the product at some panels: `out[r]` (row r's columns of `panels`) = a[r] · W + bias,
-/// with `packed` the rows in micro-tiles ([`pack_tiles`]).
+/// with `packed` (if any) the rows in micro-tiles ([`pack_tiles`]).
 struct Rows<'a, 'o> {
     w: &'a PackedLinear,
     a: &'a [f32],
-    packed: &'a [f32],
+    packed: Option<&'a [f32]>,
     out: &'a mut [&'o mut [f32]],
     panels: Range<usize>,
 }
@@ -213,6 +219,26 @@ impl WithSimd for Rows<'_, '_> {
     }
 }
 
+/// Calls [`tile`] for the tile height `r_n` (1..=12), each height its own kernel.
+macro_rules! by_rows {
+    ($r_n:expr, $simd:expr, $($arg:expr),*) => {
+        match $r_n {
+            12 => tile::<S, V, 12, _>($simd, $($arg),*),
+            11 => tile::<S, V, 11, _>($simd, $($arg),*),
+            10 => tile::<S, V, 10, _>($simd, $($arg),*),
+            9 => tile::<S, V, 9, _>($simd, $($arg),*),
+            8 => tile::<S, V, 8, _>($simd, $($arg),*),
+            7 => tile::<S, V, 7, _>($simd, $($arg),*),
+            6 => tile::<S, V, 6, _>($simd, $($arg),*),
+            5 => tile::<S, V, 5, _>($simd, $($arg),*),
+            4 => tile::<S, V, 4, _>($simd, $($arg),*),
+            3 => tile::<S, V, 3, _>($simd, $($arg),*),
+            2 => tile::<S, V, 2, _>($simd, $($arg),*),
+            _ => tile::<S, V, 1, _>($simd, $($arg),*),
+        }
+    };
+}
+
 /// The product in blocks of [`KC`] terms of k (a panel's slice stays in L1), each through every
 /// panel in micro-tiles of [`tile_rows`]`(V)` rows (the last tile as many as are left), `V`
 /// vectors across.
@@ -224,7 +250,7 @@ fn rows<S: Simd, const V: usize>(simd: S, job: Rows<'_, '_>) {
     let (k, n) = (lin.k, lin.n);
     let m = a.len() / k;
     let Ok(panels) = bytemuck::try_cast_slice::<f32, S::f32s>(&lin.panels) else { return rows_scalar(Rows { w: lin, a, packed, out, panels: range }) };
-    if packed.len() != a.len() {
+    if packed.is_some_and(|p| p.len() != a.len()) {
         return rows_scalar(Rows { w: lin, a, packed, out, panels: range });
     }
     let mr = tile_rows(V);
@@ -238,44 +264,77 @@ fn rows<S: Simd, const V: usize>(simd: S, job: Rows<'_, '_>) {
             // The panel's columns within each row segment.
             let c = (p - range.start) * NR..(p - range.start) * NR + width;
             for i0 in (0..m).step_by(mr) {
-                // The tile's k block: tiles before it are full, so it starts at row i0's offset.
                 let r_n = mr.min(m - i0);
-                let xs = &packed[i0 * k + k0 * r_n..i0 * k + (k0 + kc) * r_n];
                 let out = &mut out[i0..];
                 let c = c.clone();
-                match r_n {
-                    12 => tile::<S, V, 12>(simd, w, xs, first, bias, out, c),
-                    11 => tile::<S, V, 11>(simd, w, xs, first, bias, out, c),
-                    10 => tile::<S, V, 10>(simd, w, xs, first, bias, out, c),
-                    9 => tile::<S, V, 9>(simd, w, xs, first, bias, out, c),
-                    8 => tile::<S, V, 8>(simd, w, xs, first, bias, out, c),
-                    7 => tile::<S, V, 7>(simd, w, xs, first, bias, out, c),
-                    6 => tile::<S, V, 6>(simd, w, xs, first, bias, out, c),
-                    5 => tile::<S, V, 5>(simd, w, xs, first, bias, out, c),
-                    4 => tile::<S, V, 4>(simd, w, xs, first, bias, out, c),
-                    3 => tile::<S, V, 3>(simd, w, xs, first, bias, out, c),
-                    2 => tile::<S, V, 2>(simd, w, xs, first, bias, out, c),
-                    _ => tile::<S, V, 1>(simd, w, xs, first, bias, out, c),
+                match packed {
+                    // The tile's k block: tiles before it are full, so it starts at row i0's offset.
+                    Some(packed) => {
+                        let xs = Packed(&packed[i0 * k + k0 * r_n..i0 * k + (k0 + kc) * r_n]);
+                        by_rows!(r_n, simd, w, xs, first, bias, out, c);
+                    }
+                    None => {
+                        let xs = InPlace { a: &a[i0 * k + k0..], k, kc };
+                        by_rows!(r_n, simd, w, xs, first, bias, out, c);
+                    }
                 }
             }
         }
     }
 }
 
+
+/// Where a micro-tile's k block of A is: packed ([kk][row]) or A's own rows.
+trait TileInput: Copy {
+    /// `f(w[kk], the tile's R values at kk)` for kk in the block, in k order.
+    fn for_each_k<const R: usize, W>(self, w: &[W], f: impl FnMut(&W, [f32; R]));
+}
+
+/// A tile's packed block, [kk][R].
+#[derive(Clone, Copy)]
+struct Packed<'a>(&'a [f32]);
+
+impl TileInput for Packed<'_> {
+    #[inline(always)]
+    fn for_each_k<const R: usize, W>(self, w: &[W], mut f: impl FnMut(&W, [f32; R])) {
+        let (xs, _) = self.0.as_chunks::<R>();
+        for (wk, &x) in w.iter().zip(xs) {
+            f(wk, x);
+        }
+    }
+}
+
+/// A tile's block read from A's rows in place: row r at `a[r·k..]`, `kc` terms.
+#[derive(Clone, Copy)]
+struct InPlace<'a> {
+    a: &'a [f32],
+    k: usize,
+    kc: usize,
+}
+
+impl TileInput for InPlace<'_> {
+    #[inline(always)]
+    fn for_each_k<const R: usize, W>(self, w: &[W], mut f: impl FnMut(&W, [f32; R])) {
+        let rows: [&[f32]; R] = std::array::from_fn(|r| &self.a[r * self.k..r * self.k + self.kc]);
+        for (kk, wk) in w.iter().enumerate().take(self.kc) {
+            f(wk, std::array::from_fn(|r| rows[r][kk]));
+        }
+    }
+}
+
 /// One micro-tile of R rows: the first R row segments of `out` at columns `cols`, from one k
-/// block of a panel, `w` ([kk] → V vectors), and the tile's packed rows `xs` ([kk][R]).
+/// block of a panel, `w` ([kk] → V vectors), and the tile's rows of A for the block, `xs`.
 #[inline(always)]
-fn tile<S: Simd, const V: usize, const R: usize>(simd: S, w: &[[S::f32s; V]], xs: &[f32], first: bool, bias: Option<&[f32]>, out: &mut [&mut [f32]], cols: Range<usize>) {
-    let (xs, _) = xs.as_chunks::<R>();
+fn tile<S: Simd, const V: usize, const R: usize, X: TileInput>(simd: S, w: &[[S::f32s; V]], xs: X, first: bool, bias: Option<&[f32]>, out: &mut [&mut [f32]], cols: Range<usize>) {
     let mut acc: [[S::f32s; V]; R] = std::array::from_fn(|r| load::<S, V>(simd, first, &out[r][cols.clone()]));
-    for (wk, xk) in w.iter().zip(xs) {
-        for (acc_r, &x) in acc.iter_mut().zip(xk) {
+    xs.for_each_k::<R, _>(w, |wk, x| {
+        for (acc_r, &x) in acc.iter_mut().zip(&x) {
             let x = simd.splat_f32s(x);
             for v in 0..V {
                 acc_r[v] = simd.mul_add_f32s(x, wk[v], acc_r[v]);
             }
         }
-    }
+    });
     for (acc_r, row) in acc.iter().zip(out.iter_mut()) {
         store::<S, V>(acc_r, bias, &mut row[cols.clone()]);
     }
@@ -359,18 +418,25 @@ mod tests {
 
     #[test]
     fn a_row_gets_the_same_bits_whatever_rows_surround_it() {
-        // k over one block of KC, so partial sums are stored and resumed.
-        let (k, n) = (300, 300);
-        let (a, w) = (data(37 * k, 4), data(k * n, 5));
-        let packed = PackedLinear::new(&w, k, n, None).expect("fits");
-        let mut whole = vec![0.0; 37 * n];
-        packed.forward(&a, &mut whole);
-        // Each row alone, and row ranges that cut the micro-tiles differently.
-        for (start, len) in [(0, 1), (5, 1), (3, 7), (10, 27), (36, 1)] {
-            let mut part = vec![0.0; len * n];
-            packed.forward(&a[start * k..(start + len) * k], &mut part);
-            assert_eq!(part, whole[start * n..(start + len) * n], "rows {start}..{}", start + len);
+        // k over one block of KC, so partial sums are stored and resumed; 300 columns pack A's
+        // tiles, 40 read them from A in place.
+        let k = 300;
+        for n in [300, 40] {
+            let (a, w) = (data(37 * k, 4), data(k * n, 5));
+            let packed = PackedLinear::new(&w, k, n, None).expect("fits");
+            let mut whole = vec![0.0; 37 * n];
+            packed.forward(&a, &mut whole);
+            let want = naive(&a, &w, &vec![0.0; n], k, n);
+            assert!(whole.iter().zip(&want).all(|(x, y)| (x - y).abs() <= 1e-5 * (k as f32).sqrt()), "{n} columns");
+            // Each row alone, and row ranges that cut the micro-tiles differently.
+            for (start, len) in [(0, 1), (5, 1), (3, 7), (10, 27), (36, 1)] {
+                let mut part = vec![0.0; len * n];
+                packed.forward(&a[start * k..(start + len) * k], &mut part);
+                assert_eq!(part, whole[start * n..(start + len) * n], "{n} columns, rows {start}..{}", start + len);
+            }
         }
+        let n = 300;
+        let packed = PackedLinear::new(&data(k * n, 5), k, n, None).expect("fits");
         // A product big enough to run on several threads gives the same bits as one thread.
         let big = data(600 * k, 6);
         let mut threaded = vec![0.0; 600 * n];
@@ -378,6 +444,12 @@ mod tests {
         let mut serial = vec![0.0; 600 * n];
         let pool = rayon::ThreadPoolBuilder::new().num_threads(1).build().expect("pool");
         pool.install(|| packed.forward(&big, &mut serial));
+        assert_eq!(threaded, serial);
+        // The same with 40 columns (A read in place, threads split rows and panels).
+        let narrow = PackedLinear::new(&data(k * 40, 12), k, 40, None).expect("fits");
+        let (mut threaded, mut serial) = (vec![0.0; 600 * 40], vec![0.0; 600 * 40]);
+        narrow.forward(&big, &mut threaded);
+        pool.install(|| narrow.forward(&big, &mut serial));
         assert_eq!(threaded, serial);
         // A few rows across many panels: threads split the columns.
         let (k, n) = (300, 1100);
