@@ -4,7 +4,8 @@
 //! Why not the backend's matmul: a streamed denoising step multiplies 8–40 rows by each
 //! weight, where burn's per-call cost (allocation, layout checks, re-packing W every call)
 //! outweighs the arithmetic. Packing W once and writing into caller-owned buffers leaves only
-//! the arithmetic.
+//! the arithmetic. A is packed into micro-tiles per product where enough output panels reuse
+//! it, and read in place where they are few.
 //!
 //! Every output element is `bias + Σ_k a[i][k]·W[k][j]`, accumulated in k order by one fused
 //! multiply-add per term, whatever the row count, the row's position, the column's panel or
@@ -35,7 +36,8 @@ const fn tile_rows(v: usize) -> usize {
 }
 /// Terms of k per block: a panel's block (KC × 16 floats, 16 KiB) stays in L1.
 const KC: usize = 256;
-/// Multiply-adds above which a product is split across rayon's threads (by rows).
+/// Multiply-adds above which a product is split across rayon's threads (by panel groups and,
+/// for tall products, row blocks).
 const PARALLEL_MACS: usize = 1 << 22;
 
 /// A linear layer's weight [k, n] and optional bias [n], packed as ⌈n/16⌉ panels of [k][16] (zero past
