@@ -118,7 +118,9 @@ impl PackedLinear {
         // waiting for it costs a wake-up, which on a loaded machine can outlast the product.
         let threads = if m * n * k >= PARALLEL_MACS { rayon::current_num_threads() } else { 1 };
         let panels = n.div_ceil(NR);
-        let groups = if threads > 1 { (2 * threads).min(panels) } else { 1 };
+        // Groups only for short products: tall ones split by rows, each task over all panels,
+        // which keeps A packed and read once per panel.
+        let groups = if threads > 1 && m < 4 * threads * MR { (2 * threads).min(panels) } else { 1 };
         // Row blocks: at most MAX_ROW_BLOCK rows (a panel stays in L1 while the block's rows stay
         // in L2), and enough of them for 2 tasks a thread when there are few panel groups.
         let wanted = m.div_ceil(MAX_ROW_BLOCK).max(if threads > 1 { (2 * threads).div_ceil(groups) } else { 1 });
