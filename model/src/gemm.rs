@@ -156,8 +156,8 @@ impl PackedLinear {
 }
 
 /// Panels a thread's group must have for A to be packed: packing costs about as much as
-/// one panel's multiply-adds over the same rows (measured: with 1–4 panels, broadcasting from
-/// A's rows in place is 1.2–2.5× faster; from 10 on, packing is).
+/// one panel's multiply-adds over the same rows (measured on one thread: with 1–4 panels,
+/// broadcasting from A's rows in place is 1.3–3.2× faster; from 10 on, packing is).
 const PACK_PANELS: usize = 8;
 
 /// Most rows one pass through the panels takes (240 rows of k = 640 are 600 KiB), a multiple
@@ -286,7 +286,6 @@ fn rows<S: Simd, const V: usize>(simd: S, job: Rows<'_, '_>) {
         }
     }
 }
-
 
 /// Where a micro-tile's k block of A is: packed ([kk][row]) or A's own rows.
 trait TileInput: Copy {
