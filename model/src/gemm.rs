@@ -14,39 +14,49 @@
 //! AVX2 + FMA, SSE4, NEON or scalar), without `unsafe` here; the width changes how many
 //! elements one instruction computes, never the order of an element's terms.
 
+use std::cell::RefCell;
 use std::ops::Range;
 
 use pulp::{Arch, Simd, WithSimd};
 use rayon::prelude::*;
 
-/// Output columns per packed panel (one AVX-512 vector, two AVX2 ones).
-const NR: usize = 16;
-/// Accumulator vectors of a micro-tile: enough independent multiply-add chains to cover the
-/// FMA units' latency (2 units × 4 cycles), few enough to stay in registers beside the weight
-/// vectors and a broadcast (16 on AVX2 and SSE, 32 on AVX-512 and NEON).
+/// Output columns per packed panel (two AVX-512 vectors, four AVX2 ones).
+const NR: usize = 32;
+/// Columns a micro-tile covers below AVX-512 (and on a panel's narrow last half): one AVX-512
+/// vector, two AVX2 ones, four SSE / NEON ones.
+const HALF: usize = NR / 2;
+/// Accumulator vectors of a half-panel micro-tile: enough independent multiply-add chains to
+/// cover the FMA units' latency (2 units × 4 cycles), few enough to stay in registers beside
+/// the weight vectors and a broadcast (16 on AVX2 and SSE). AVX-512's 32 registers hold a
+/// whole panel's tile, 12 rows × 2 vectors: each broadcast of A then feeds two multiply-adds,
+/// 14 loads per 24 of them instead of 13 per 12, which is what kept the kernel off its peak.
 const ACCUMULATORS: usize = 12;
-/// Most rows of a micro-tile: 12 × 1 vector on AVX-512, 6 × 2 on AVX2, 3 × 4 on SSE / NEON
-/// (a last tile of fewer rows has its own kernel, never a one-row loop, whose chain of
-/// dependent multiply-adds would run at a fraction of the rate).
+/// Most rows of a micro-tile: 12 on AVX-512 (× 2 vectors, or × 1 on a narrow half), 6 × 2
+/// vectors on AVX2, 3 × 4 on SSE / NEON (a last tile of fewer rows has its own kernel, never
+/// a one-row loop, whose chain of dependent multiply-adds would run at a fraction of the rate).
 const MR: usize = ACCUMULATORS;
 
-/// Rows of a micro-tile when a panel is `v` vectors across.
+/// Rows of a micro-tile when a half panel is `v` vectors across.
 const fn tile_rows(v: usize) -> usize {
     ACCUMULATORS / v
 }
-/// Terms of k per block: a panel's block (KC × 16 floats, 16 KiB) stays in L1.
-const KC: usize = 256;
+/// Most terms of k per block (k is cut into equal blocks of at most this). A panel's block
+/// outgrows L1, yet measured on one thread (best of 12 s interleaved, AVX-512), the paper's
+/// [400, 1280] × [1280, 5120] and [400, 5120] × [5120, 1280] ran at 39 / 49 GFLOP/s with
+/// blocks of 128, 51 / 55 with 256, 60 / 64 with 512 and 66 / 69 with 1024: fewer blocks
+/// store and reload fewer partial sums, and the prefetcher keeps a panel's stream ahead.
+const KC: usize = 1024;
 /// Multiply-adds above which a product is split across rayon's threads (by panel groups and,
 /// for tall products, row blocks).
 const PARALLEL_MACS: usize = 1 << 22;
 
-/// A linear layer's weight [k, n] and optional bias [n], packed as ⌈n/16⌉ panels of [k][16] (zero past
+/// A linear layer's weight [k, n] and optional bias [n], packed as ⌈n/32⌉ panels of [k][32] (zero past
 /// column n).
 #[derive(Debug, Clone)]
 pub struct PackedLinear {
     k: usize,
     n: usize,
-    panels: Vec<f32>,
+    panels: Aligned,
     bias: Option<Vec<f32>>,
 }
 
@@ -67,11 +77,12 @@ impl PackedLinear {
         if k == 0 || n == 0 {
             return None;
         }
-        let mut panels = vec![0.0; n.div_ceil(NR) * k * NR];
+        let mut panels = Aligned::zeros(n.div_ceil(NR) * k * NR);
+        let dst = panels.get_mut();
         for kk in 0..k {
             let src = row(kk).get(..n)?;
             for (p, cols) in src.chunks(NR).enumerate() {
-                panels[(p * k + kk) * NR..(p * k + kk) * NR + cols.len()].copy_from_slice(cols);
+                dst[(p * k + kk) * NR..(p * k + kk) * NR + cols.len()].copy_from_slice(cols);
             }
         }
         Some(Self { k, n, panels, bias: None })
@@ -83,11 +94,12 @@ impl PackedLinear {
         if k == 0 || n == 0 {
             return None;
         }
-        let mut panels = vec![0.0; n.div_ceil(NR) * k * NR];
+        let mut panels = Aligned::zeros(n.div_ceil(NR) * k * NR);
+        let dst = panels.get_mut();
         for j in 0..n {
             let (p, c) = (j / NR, j % NR);
             for (kk, &v) in column(j).get(..k)?.iter().enumerate() {
-                panels[(p * k + kk) * NR + c] = v;
+                dst[(p * k + kk) * NR + c] = v;
             }
         }
         Some(Self { k, n, panels, bias: None })
@@ -106,6 +118,11 @@ impl PackedLinear {
     /// `out[i] = a[i] · W + bias` for the `a.len() / k` rows of `a` ([m, k] → [m, n]).
     /// `out` must hold m·n values (it is overwritten); extra values are left alone.
     pub fn forward(&self, a: &[f32], out: &mut [f32]) {
+        self.forward_on(Widest, a, out);
+    }
+
+    /// [`forward`](Self::forward) on the SIMD width `isa` picks (tests run every width).
+    fn forward_on(&self, isa: impl Isa, a: &[f32], out: &mut [f32]) {
         let (k, n) = (self.k, self.n);
         let m = (a.len() / k).min(out.len() / n);
         let (a, out) = (&a[..m * k], &mut out[..m * n]);
@@ -125,10 +142,23 @@ impl PackedLinear {
         // in L2), and enough of them for 2 tasks a thread when there are few panel groups.
         let wanted = m.div_ceil(MAX_ROW_BLOCK).max(if threads > 1 { (2 * threads).div_ceil(groups) } else { 1 });
         let block = m.div_ceil(wanted.min(m.div_ceil(MR))).next_multiple_of(MR).min(MAX_ROW_BLOCK);
-        let first_panel = |g: usize| g * panels / groups;
         // A in micro-tiles, packed once for every group and thread, where enough panels read
         // each tile to repay the copy; with fewer, the tiles broadcast from A's rows in place.
-        let packed = if panels / groups >= PACK_PANELS { pack_tiles(a, k, Arch::new().dispatch(TileRows)) } else { Vec::new() };
+        let mr = if panels / groups >= PACK_PANELS { isa.run(TileRows) } else { 0 };
+        with_pack_buffer(if mr > 0 { a.len() } else { 0 }, |packed| {
+            pack_tiles(a, k, mr, packed);
+            self.run_tasks(isa, a, packed, out, Split { threads, groups, block });
+        });
+    }
+
+    /// The product's tasks as `split` cuts them; `packed` is A in micro-tiles, or empty (tiles
+    /// read A in place).
+    fn run_tasks(&self, isa: impl Isa, a: &[f32], packed: &[f32], out: &mut [f32], split: Split) {
+        let Split { threads, groups, block } = split;
+        let (k, n) = (self.k, self.n);
+        let m = a.len() / k;
+        let panels = n.div_ceil(NR);
+        let first_panel = |g: usize| g * panels / groups;
         // Each group's segment of every row of `out`, so that groups write side by side.
         let mut segments: Vec<Vec<&mut [f32]>> = (0..groups).map(|_| Vec::with_capacity(m)).collect();
         for row in out.chunks_exact_mut(n) {
@@ -143,7 +173,7 @@ impl PackedLinear {
         let run = |g: usize, i: usize, out: &mut [&mut [f32]]| {
             let rows = i * block * k..(i * block + out.len()) * k;
             let packed = packed.get(rows.clone());
-            Arch::new().dispatch(Rows { w: self, a: &a[rows], packed, out, panels: first_panel(g)..first_panel(g + 1) });
+            isa.run(Rows { w: self, a: &a[rows], packed, out, panels: first_panel(g)..first_panel(g + 1) });
         };
         if threads > 1 {
             segments.par_iter_mut().enumerate().for_each(|(g, segs)| segs.par_chunks_mut(block).enumerate().for_each(|(i, out)| run(g, i, out)));
@@ -155,22 +185,48 @@ impl PackedLinear {
     }
 }
 
+/// How a product is cut into tasks: `groups` groups of panels × blocks of `block` rows, run on
+/// `threads` threads.
+#[derive(Clone, Copy)]
+struct Split {
+    threads: usize,
+    groups: usize,
+    block: usize,
+}
+
+/// Where a product's SIMD width comes from.
+trait Isa: Copy + Send + Sync {
+    fn run<Op: WithSimd>(self, op: Op) -> Op::Output;
+}
+
+/// The widest SIMD this CPU has, detected at run time.
+#[derive(Clone, Copy)]
+struct Widest;
+
+impl Isa for Widest {
+    #[inline(always)]
+    fn run<Op: WithSimd>(self, op: Op) -> Op::Output {
+        Arch::new().dispatch(op)
+    }
+}
+
 /// Panels a thread's group must have for A to be packed: packing costs about as much as
-/// one panel's multiply-adds over the same rows (measured on one thread: with 1–4 panels,
-/// broadcasting from A's rows in place is 1.3–3.2× faster; from 10 on, packing is).
-const PACK_PANELS: usize = 8;
+/// 16 columns' multiply-adds over the same rows (measured on one thread with 16-column
+/// panels: with 1–4 of them, broadcasting from A's rows in place is 1.3–3.2× faster; from 10
+/// on, packing is). So 128 columns.
+const PACK_PANELS: usize = 128 / NR;
 
 /// Most rows one pass through the panels takes (240 rows of k = 640 are 600 KiB), a multiple
 /// of every tile height so that only a block's last tile is short.
 const MAX_ROW_BLOCK: usize = 240;
 
-/// A's rows in micro-tiles of `mr` rows (the last as many as are left), each tile [kk][row]
-/// over all of k, so a k block of a tile is one contiguous run; empty when `mr` is 0 (no SIMD).
-fn pack_tiles(a: &[f32], k: usize, mr: usize) -> Vec<f32> {
+/// A's rows into `packed` in micro-tiles of `mr` rows (the last as many as are left), each
+/// tile [kk][row] over all of k, so a k block of a tile is one contiguous run; nothing when
+/// `mr` is 0 (not packed, or no SIMD).
+fn pack_tiles(a: &[f32], k: usize, mr: usize, packed: &mut [f32]) {
     if mr == 0 {
-        return Vec::new();
+        return;
     }
-    let mut packed = vec![0.0; a.len()];
     for (src, dst) in a.chunks(mr * k).zip(packed.chunks_mut(mr * k)) {
         let r_n = src.len() / k;
         for (kk, d) in dst.chunks_exact_mut(r_n).enumerate() {
@@ -179,7 +235,29 @@ fn pack_tiles(a: &[f32], k: usize, mr: usize) -> Vec<f32> {
             }
         }
     }
-    packed
+}
+
+/// `f` on `len` floats of this thread's packing buffer, kept between products: a fresh
+/// buffer per product cost a zeroed allocation and, at the paper's size (up to 8 MB), its page
+/// faults. The buffer grows to the largest A this thread packs and lives as long as the thread.
+/// A product that starts while another on the same thread holds the buffer (rayon runs other
+/// tasks while a thread waits) gets a buffer of its own.
+fn with_pack_buffer<R>(len: usize, f: impl FnOnce(&mut [f32]) -> R) -> R {
+    thread_local! {
+        static BUFFER: RefCell<Aligned> = RefCell::new(Aligned::zeros(0));
+    }
+    if len == 0 {
+        return f(&mut []);
+    }
+    BUFFER.with(|cell| match cell.try_borrow_mut() {
+        Ok(mut buffer) => {
+            if buffer.len < len {
+                *buffer = Aligned::zeros(len);
+            }
+            f(&mut buffer.get_mut()[..len])
+        }
+        Err(_) => f(Aligned::zeros(len).get_mut()),
+    })
 }
 
 /// Rows of a micro-tile on this CPU's SIMD width (0 without SIMD lanes that divide a panel).
@@ -215,72 +293,83 @@ impl WithSimd for Rows<'_, '_> {
     #[inline(always)]
     fn with_simd<S: Simd>(self, simd: S) {
         match S::F32_LANES {
-            16 => rows::<S, 1>(simd, self),
-            8 => rows::<S, 2>(simd, self),
-            4 => rows::<S, 4>(simd, self),
+            16 => rows::<S, 2, 1>(simd, self),
+            8 => rows::<S, 4, 2>(simd, self),
+            4 => rows::<S, 8, 4>(simd, self),
             _ => rows_scalar(self),
         }
     }
 }
 
-/// Calls [`tile`] for the tile height `r_n` (1..=12), each height its own kernel.
+/// Calls [`tile`] `<S, VP, $v, $second, height>` for the tile height `r_n` (1..=12), each
+/// height its own kernel.
 macro_rules! by_rows {
-    ($r_n:expr, $simd:expr, $($arg:expr),*) => {
+    ($v:expr, $second:expr, $r_n:expr, $($arg:expr),*) => {
         match $r_n {
-            12 => tile::<S, V, 12, _>($simd, $($arg),*),
-            11 => tile::<S, V, 11, _>($simd, $($arg),*),
-            10 => tile::<S, V, 10, _>($simd, $($arg),*),
-            9 => tile::<S, V, 9, _>($simd, $($arg),*),
-            8 => tile::<S, V, 8, _>($simd, $($arg),*),
-            7 => tile::<S, V, 7, _>($simd, $($arg),*),
-            6 => tile::<S, V, 6, _>($simd, $($arg),*),
-            5 => tile::<S, V, 5, _>($simd, $($arg),*),
-            4 => tile::<S, V, 4, _>($simd, $($arg),*),
-            3 => tile::<S, V, 3, _>($simd, $($arg),*),
-            2 => tile::<S, V, 2, _>($simd, $($arg),*),
-            _ => tile::<S, V, 1, _>($simd, $($arg),*),
+            12 => tile::<S, VP, { $v }, { $second }, 12, _>($($arg),*),
+            11 => tile::<S, VP, { $v }, { $second }, 11, _>($($arg),*),
+            10 => tile::<S, VP, { $v }, { $second }, 10, _>($($arg),*),
+            9 => tile::<S, VP, { $v }, { $second }, 9, _>($($arg),*),
+            8 => tile::<S, VP, { $v }, { $second }, 8, _>($($arg),*),
+            7 => tile::<S, VP, { $v }, { $second }, 7, _>($($arg),*),
+            6 => tile::<S, VP, { $v }, { $second }, 6, _>($($arg),*),
+            5 => tile::<S, VP, { $v }, { $second }, 5, _>($($arg),*),
+            4 => tile::<S, VP, { $v }, { $second }, 4, _>($($arg),*),
+            3 => tile::<S, VP, { $v }, { $second }, 3, _>($($arg),*),
+            2 => tile::<S, VP, { $v }, { $second }, 2, _>($($arg),*),
+            _ => tile::<S, VP, { $v }, { $second }, 1, _>($($arg),*),
         }
     };
 }
 
-/// The product in blocks of [`KC`] terms of k (a panel's slice stays in L1), each through every
-/// panel in micro-tiles of [`tile_rows`]`(V)` rows (the last tile as many as are left), `V`
-/// vectors across.
+/// The product in equal blocks of at most [`KC`] terms of k, each through every panel (`VP` vectors across)
+/// in micro-tiles of [`tile_rows`]`(V)` rows (the last tile as many as are left), `V` vectors
+/// (a half panel) across. On AVX-512 a tile spans the whole panel where its second half has
+/// columns.
 /// A block continues the multiply-add chain of the one before from the partial sums it stored,
 /// so every element gets one chain in k order; the bias is added as the last block stores.
 #[inline(always)]
-fn rows<S: Simd, const V: usize>(simd: S, job: Rows<'_, '_>) {
+fn rows<S: Simd, const VP: usize, const V: usize>(simd: S, job: Rows<'_, '_>) {
     let Rows { w: lin, a, packed, out, panels: range } = job;
     let (k, n) = (lin.k, lin.n);
     let m = a.len() / k;
-    let Ok(panels) = bytemuck::try_cast_slice::<f32, S::f32s>(&lin.panels) else { return rows_scalar(Rows { w: lin, a, packed, out, panels: range }) };
+    let Ok(panels) = bytemuck::try_cast_slice::<f32, S::f32s>(lin.panels.get()) else { return rows_scalar(Rows { w: lin, a, packed, out, panels: range }) };
     if packed.is_some_and(|p| p.len() != a.len()) {
         return rows_scalar(Rows { w: lin, a, packed, out, panels: range });
     }
     let mr = tile_rows(V);
-    for k0 in (0..k).step_by(KC) {
-        let kc = KC.min(k - k0);
+    let whole = VP == 2 && V == 1;
+    let block = k.div_ceil(k.div_ceil(KC));
+    for k0 in (0..k).step_by(block) {
+        let kc = block.min(k - k0);
         let (first, last) = (k0 == 0, k0 + kc == k);
         for p in range.clone() {
-            let (w, _) = panels[(p * k + k0) * V..(p * k + k0 + kc) * V].as_chunks::<V>();
+            let (w, _) = panels[(p * k + k0) * VP..(p * k + k0 + kc) * VP].as_chunks::<VP>();
             let width = NR.min(n - p * NR);
-            let bias = lin.bias.as_deref().filter(|_| last).map(|b| &b[p * NR..p * NR + width]);
-            // The panel's columns within each row segment.
-            let c = (p - range.start) * NR..(p - range.start) * NR + width;
+            // The panel's columns within each row segment, and the bias, from column `from`.
+            let c0 = (p - range.start) * NR;
+            let cols = |from: usize| c0 + from..c0 + width;
+            let bias = |from: usize| lin.bias.as_deref().filter(|_| last).map(|b| &b[p * NR + from..p * NR + width]);
             for i0 in (0..m).step_by(mr) {
                 let r_n = mr.min(m - i0);
                 let out = &mut out[i0..];
-                let c = c.clone();
+                macro_rules! halves {
+                    ($xs:expr) => {{
+                        let xs = $xs;
+                        if whole && width > HALF {
+                            by_rows!(2, false, r_n, simd, w, xs, first, bias(0), &mut *out, cols(0));
+                        } else {
+                            by_rows!(V, false, r_n, simd, w, xs, first, bias(0), &mut *out, cols(0).start..cols(0).end.min(c0 + HALF));
+                            if width > HALF && !whole {
+                                by_rows!(V, true, r_n, simd, w, xs, first, bias(HALF), &mut *out, cols(HALF));
+                            }
+                        }
+                    }};
+                }
                 match packed {
                     // The tile's k block: tiles before it are full, so it starts at row i0's offset.
-                    Some(packed) => {
-                        let xs = Packed(&packed[i0 * k + k0 * r_n..i0 * k + (k0 + kc) * r_n]);
-                        by_rows!(r_n, simd, w, xs, first, bias, out, c);
-                    }
-                    None => {
-                        let xs = InPlace { a: &a[i0 * k + k0..], k, kc };
-                        by_rows!(r_n, simd, w, xs, first, bias, out, c);
-                    }
+                    Some(packed) => halves!(Packed(&packed[i0 * k + k0 * r_n..i0 * k + (k0 + kc) * r_n])),
+                    None => halves!(InPlace { a: &a[i0 * k + k0..], k, kc }),
                 }
             }
         }
@@ -326,20 +415,30 @@ impl TileInput for InPlace<'_> {
 }
 
 /// One micro-tile of R rows: the first R row segments of `out` at columns `cols`, from one k
-/// block of a panel, `w` ([kk] → V vectors), and the tile's rows of A for the block, `xs`.
+/// block of a panel, `w` ([kk] → VP vectors, of which the tile takes V: the first, or the
+/// second half's with `SECOND`), and the tile's rows of A for the block, `xs`.
 #[inline(always)]
-fn tile<S: Simd, const V: usize, const R: usize, X: TileInput>(simd: S, w: &[[S::f32s; V]], xs: X, first: bool, bias: Option<&[f32]>, out: &mut [&mut [f32]], cols: Range<usize>) {
+fn tile<S: Simd, const VP: usize, const V: usize, const SECOND: bool, const R: usize, X: TileInput>(
+    simd: S,
+    w: &[[S::f32s; VP]],
+    xs: X,
+    first: bool,
+    bias: Option<&[f32]>,
+    out: &mut [&mut [f32]],
+    cols: Range<usize>,
+) {
+    let o = if SECOND { V } else { 0 };
     let mut acc: [[S::f32s; V]; R] = std::array::from_fn(|r| load::<S, V>(simd, first, &out[r][cols.clone()]));
     xs.for_each_k::<R, _>(w, |wk, x| {
         for (acc_r, &x) in acc.iter_mut().zip(&x) {
             let x = simd.splat_f32s(x);
             for v in 0..V {
-                acc_r[v] = simd.mul_add_f32s(x, wk[v], acc_r[v]);
+                acc_r[v] = simd.mul_add_f32s(x, wk[o + v], acc_r[v]);
             }
         }
     });
     for (acc_r, row) in acc.iter().zip(out.iter_mut()) {
-        store::<S, V>(acc_r, bias, &mut row[cols.clone()]);
+        store::<S, V>(simd, acc_r, bias, &mut row[cols.clone()]);
     }
 }
 
@@ -349,19 +448,33 @@ fn load<S: Simd, const V: usize>(simd: S, first: bool, out: &[f32]) -> [S::f32s;
     if first {
         return [simd.splat_f32s(0.0); V];
     }
-    let mut buf = [0.0f32; NR];
-    buf[..out.len()].copy_from_slice(out);
-    let vs: &[S::f32s] = bytemuck::cast_slice(&buf);
-    std::array::from_fn(|v| vs[v])
+    std::array::from_fn(|v| read::<S>(simd, out.get(v * S::F32_LANES..).unwrap_or_default()))
 }
 
 /// Stores a tile row's sums, with the bias (if any) added when the chain is complete.
 #[inline(always)]
-fn store<S: Simd, const V: usize>(acc: &[S::f32s; V], bias: Option<&[f32]>, out: &mut [f32]) {
-    let flat: &[f32] = bytemuck::cast_slice(acc.as_slice());
-    match bias {
-        Some(bias) => out.iter_mut().zip(flat).zip(bias).for_each(|((o, &s), &b)| *o = s + b),
-        None => out.copy_from_slice(&flat[..out.len()]),
+fn store<S: Simd, const V: usize>(simd: S, acc: &[S::f32s; V], bias: Option<&[f32]>, out: &mut [f32]) {
+    for (v, &sum) in acc.iter().enumerate() {
+        let from = v * S::F32_LANES;
+        let Some(out) = out.get_mut(from..) else { break };
+        let sum = match bias.and_then(|b| b.get(from..)) {
+            Some(bias) => simd.add_f32s(sum, read::<S>(simd, bias)),
+            None => sum,
+        };
+        match out.get_mut(..S::F32_LANES) {
+            Some(full) => full.copy_from_slice(bytemuck::cast_slice(std::slice::from_ref(&sum))),
+            None => simd.partial_store_f32s(out, sum),
+        }
+    }
+}
+
+/// One vector from the front of `xs`: a plain load where it holds a whole vector (pulp's
+/// masked load is a call), masked past the end of a narrow panel.
+#[inline(always)]
+fn read<S: Simd>(simd: S, xs: &[f32]) -> S::f32s {
+    match xs.get(..S::F32_LANES) {
+        Some(full) => bytemuck::pod_read_unaligned(bytemuck::cast_slice(full)),
+        None => simd.partial_load_f32s(xs),
     }
 }
 
@@ -371,7 +484,7 @@ fn rows_scalar(job: Rows<'_, '_>) {
     let (k, n) = (lin.k, lin.n);
     for (row, o) in a.chunks_exact(k).zip(out.iter_mut()) {
         for p in panels.clone() {
-            let w = &lin.panels[p * k * NR..(p + 1) * k * NR];
+            let w = &lin.panels.get()[p * k * NR..(p + 1) * k * NR];
             let mut acc = [0.0f32; NR];
             for (kk, &x) in row.iter().enumerate() {
                 for (c, acc_c) in acc.iter_mut().enumerate() {
@@ -383,6 +496,42 @@ fn rows_scalar(job: Rows<'_, '_>) {
                 o[c0 + c] = lin.bias.as_ref().map_or(*s, |b| s + b[p * NR + c]);
             }
         }
+    }
+}
+
+/// f32s that start on a 64-byte boundary, so that no vector load of a panel or a packed tile
+/// straddles two cache lines (a `Vec<f32>` is only 16-byte aligned: every AVX-512 load of W
+/// was split; aligning measured 63 → 68 GFLOP/s on [200, 256] × [256, 1024], one thread).
+#[derive(Debug)]
+struct Aligned {
+    buf: Vec<f32>,
+    start: usize,
+    len: usize,
+}
+
+impl Aligned {
+    fn zeros(len: usize) -> Self {
+        const SLACK: usize = 64 / size_of::<f32>() - 1;
+        let buf = vec![0.0; len + SLACK];
+        let start = buf.as_ptr().align_offset(64).min(SLACK);
+        Self { buf, start, len }
+    }
+
+    fn get(&self) -> &[f32] {
+        &self.buf[self.start..self.start + self.len]
+    }
+
+    fn get_mut(&mut self) -> &mut [f32] {
+        &mut self.buf[self.start..self.start + self.len]
+    }
+}
+
+impl Clone for Aligned {
+    // A copy of the Vec lands wherever the allocator puts it: align it again.
+    fn clone(&self) -> Self {
+        let mut copy = Self::zeros(self.len);
+        copy.get_mut().copy_from_slice(self.get());
+        copy
     }
 }
 
@@ -406,16 +555,48 @@ mod tests {
         a.chunks_exact(k).flat_map(|row| (0..n).map(move |j| b[j] as f64 + (0..k).map(|kk| row[kk] as f64 * w[kk * n + j] as f64).sum::<f64>())).map(|v| v as f32).collect()
     }
 
+    /// A SIMD width chosen by the test: pulp's portable emulations run the 4-, 8- and 16-lane
+    /// kernels (SSE / NEON, AVX2, AVX-512) on any machine, with fused multiply-adds.
+    #[derive(Clone, Copy)]
+    struct On<S>(S);
+
+    impl<S: Simd + Send + Sync> Isa for On<S> {
+        fn run<Op: WithSimd>(self, op: Op) -> Op::Output {
+            self.0.vectorize(op)
+        }
+    }
+
+    fn on_every_width(packed: &PackedLinear, a: &[f32], out_len: usize) -> [Vec<f32>; 5] {
+        let run = |isa: &dyn Fn(&mut Vec<f32>)| {
+            let mut out = vec![f32::NAN; out_len];
+            isa(&mut out);
+            out
+        };
+        [
+            run(&|o| packed.forward(a, o)),
+            run(&|o| packed.forward_on(On(pulp::Scalar128b), a, o)),
+            run(&|o| packed.forward_on(On(pulp::Scalar256b), a, o)),
+            run(&|o| packed.forward_on(On(pulp::Scalar512b), a, o)),
+            run(&|o| packed.forward_on(On(pulp::Scalar::new()), a, o)),
+        ]
+    }
+
     #[test]
-    fn products_match_a_double_precision_reference() {
-        for (m, k, n) in [(1, 1, 1), (3, 5, 7), (4, 16, 16), (9, 160, 69), (17, 33, 300), (64, 640, 160)] {
+    fn products_match_a_double_precision_reference_at_every_simd_width() {
+        // Narrow panels (7, 40 = 32 + 8, 48 = 32 + a half), k over one block of KC (2100 is three).
+        for (m, k, n) in [(1, 1, 1), (3, 5, 7), (4, 16, 16), (9, 160, 69), (17, 33, 300), (13, 2100, 40), (25, 64, 48), (64, 640, 160)] {
             let (a, w, b) = (data(m * k, 1), data(k * n, 2), data(n, 3));
             let packed = PackedLinear::new(&w, k, n, Some(&b)).expect("fits");
-            let mut out = vec![f32::NAN; m * n];
-            packed.forward(&a, &mut out);
             let want = naive(&a, &w, &b, k, n);
-            let err = out.iter().zip(&want).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
-            assert!(err <= 1e-5 * (k as f32).sqrt(), "[{m}, {k}] × [{k}, {n}]: max error {err}");
+            let outs = on_every_width(&packed, &a, m * n);
+            for (width, out) in ["widest", "4 lanes", "8 lanes", "16 lanes", "scalar"].iter().zip(&outs) {
+                let err = out.iter().zip(&want).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+                assert!(err <= 1e-5 * (k as f32).sqrt(), "{width}, [{m}, {k}] × [{k}, {n}]: max error {err}");
+            }
+            // Every element is one chain of fused multiply-adds in k order whatever the width.
+            for (width, out) in ["4 lanes", "8 lanes", "16 lanes", "scalar"].iter().zip(&outs[1..]) {
+                assert_eq!(out, &outs[0], "{width} against the widest, [{m}, {k}] × [{k}, {n}]");
+            }
         }
     }
 
@@ -423,7 +604,7 @@ mod tests {
     fn a_row_gets_the_same_bits_whatever_rows_surround_it() {
         // k over one block of KC, so partial sums are stored and resumed; 300 columns pack A's
         // tiles, 40 read them from A in place.
-        let k = 300;
+        let k = KC + 88;
         for n in [300, 40] {
             let (a, w) = (data(37 * k, 4), data(k * n, 5));
             let packed = PackedLinear::new(&w, k, n, None).expect("fits");
@@ -438,7 +619,8 @@ mod tests {
                 assert_eq!(part, whole[start * n..(start + len) * n], "{n} columns, rows {start}..{}", start + len);
             }
         }
-        let n = 300;
+        // Threads: k of one block is enough here.
+        let (k, n) = (300, 300);
         let packed = PackedLinear::new(&data(k * n, 5), k, n, None).expect("fits");
         // A product big enough to run on several threads gives the same bits as one thread.
         let big = data(600 * k, 6);
