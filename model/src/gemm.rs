@@ -144,7 +144,7 @@ impl PackedLinear {
         let block = m.div_ceil(wanted.min(m.div_ceil(MR))).next_multiple_of(MR).min(MAX_ROW_BLOCK);
         // A in micro-tiles, packed once for every group and thread, where enough panels read
         // each tile to repay the copy; with fewer, the tiles broadcast from A's rows in place.
-        let mr = if panels / groups >= PACK_PANELS { isa.run(TileRows) } else { 0 };
+        let mr = if n / groups >= PACK_COLUMNS { isa.run(TileRows) } else { 0 };
         with_pack_buffer(if mr > 0 { a.len() } else { 0 }, |packed| {
             pack_tiles(a, k, mr, packed);
             self.run_tasks(isa, a, packed, out, Split { threads, groups, block });
@@ -210,11 +210,12 @@ impl Isa for Widest {
     }
 }
 
-/// Panels a thread's group must have for A to be packed: packing costs about as much as
-/// 16 columns' multiply-adds over the same rows (measured on one thread with 16-column
-/// panels: with 1–4 of them, broadcasting from A's rows in place is 1.3–3.2× faster; from 10
-/// on, packing is). So 128 columns.
-const PACK_PANELS: usize = 128 / NR;
+/// Columns a thread's group must have for A to be packed: packing costs about as much as a
+/// few columns' multiply-adds over the same rows. Measured on one thread (best of 6 s
+/// interleaved, AVX-512, GFLOP/s packed / in place): [16, 160] × [160, 16] 16 / 35, × [160, 40]
+/// 27 / 30, × [160, 64] 40 / 30, × [160, 96] 46 / 36, [200, 160] × [160, 64] 43 / 34, and from
+/// 640 columns on packing is 1.4–2.3× faster.
+const PACK_COLUMNS: usize = 64;
 
 /// Most rows one pass through the panels takes (240 rows of k = 640 are 600 KiB), a multiple
 /// of every tile height so that only a block's last tile is short.
