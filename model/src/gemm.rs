@@ -138,8 +138,9 @@ impl PackedLinear {
         // Groups only for short products: tall ones split by rows, each task over all panels,
         // which keeps A packed and read once per panel.
         let groups = if threads > 1 && m < 4 * threads * MR { (2 * threads).min(panels) } else { 1 };
-        // Row blocks: at most MAX_ROW_BLOCK rows (a panel stays in L1 while the block's rows stay
-        // in L2), and enough of them for 2 tasks a thread when there are few panel groups.
+        // Row blocks: at most MAX_ROW_BLOCK rows (the block's packed rows stay in L2 while the
+        // panels stream past), and enough of them for 2 tasks a thread when there are few panel
+        // groups.
         let wanted = m.div_ceil(MAX_ROW_BLOCK).max(if threads > 1 { (2 * threads).div_ceil(groups) } else { 1 });
         let block = m.div_ceil(wanted.min(m.div_ceil(MR))).next_multiple_of(MR).min(MAX_ROW_BLOCK);
         // A in micro-tiles, packed once for every group and thread, where enough panels read
@@ -217,8 +218,9 @@ impl Isa for Widest {
 /// 640 columns on packing is 1.4–2.3× faster.
 const PACK_COLUMNS: usize = 64;
 
-/// Most rows one pass through the panels takes (240 rows of k = 640 are 600 KiB), a multiple
-/// of every tile height so that only a block's last tile is short.
+/// Most rows one pass through the panels takes, a multiple of every tile height so that only a
+/// block's last tile is short. 240 rows of a 1024-term k block are 960 KiB, yet on the paper's
+/// products 120-row blocks measured no faster (one and two threads, AVX-512 with 1 MiB of L2).
 const MAX_ROW_BLOCK: usize = 240;
 
 /// A's rows into `packed` in micro-tiles of `mr` rows (the last as many as are left), each
@@ -323,9 +325,9 @@ macro_rules! by_rows {
     };
 }
 
-/// The product in equal blocks of at most [`KC`] terms of k, each through every panel (`VP` vectors across)
-/// in micro-tiles of [`tile_rows`]`(V)` rows (the last tile as many as are left), `V` vectors
-/// (a half panel) across. On AVX-512 a tile spans the whole panel where its second half has
+/// The product in equal blocks of at most [`KC`] terms of k, each through every panel (`VP`
+/// vectors across) in micro-tiles of [`tile_rows`]`(V)` rows (the last tile as many as are
+/// left), `V` vectors (a half panel) across. On AVX-512 a tile spans the whole panel where its second half has
 /// columns.
 /// A block continues the multiply-add chain of the one before from the partial sums it stored,
 /// so every element gets one chain in k order; the bias is added as the last block stores.
