@@ -3,7 +3,8 @@
 //! regime of real-time streaming, where fixed per-operation cost shows), the first chunk at
 //! DDIM-20 and DDIM-10, a 10 s line at DDIM-20, lines per second at batch 1 / 4 / 8, one step
 //! of larger networks (small, 512 × 6, the paper's 1280 × 12; random weights) on 400 frames,
-//! and the GEMM rate on the demo's layer shapes and on square ones.
+//! and the GEMM rate on the demo's layer shapes and on square ones, against the multiply-add
+//! peak of one core and of all threads at once.
 //!
 //! A step's time excludes the audio condition (made once per line). `cargo bench -p
 //! persona_gestor_model --bench denoiser` (add `-- --quick` for fewer repetitions, `-- --only
@@ -73,9 +74,20 @@ fn gemm_rate(m: usize, k: usize, n: usize, reps: usize, device: &Device) -> f64 
     2.0 * (m * k * n) as f64 / ms / 1e9
 }
 
-/// One core's multiply-add peak in GFLOP/s: 12 independent chains of vector multiply-adds
-/// held in registers (pulp's widest SIMD), no memory traffic.
+/// One core's multiply-add peak in GFLOP/s, median of 5 runs of [`fma_rate`].
 fn fma_peak() -> f64 {
+    median((0..5).map(|_| fma_rate()).collect())
+}
+
+/// The multiply-add peak of all of rayon's threads at once (the sum of their rates while
+/// every one runs [`fma_rate`]; median of 3), what a product on all threads can reach.
+fn fma_peak_all_threads() -> f64 {
+    median((0..3).map(|_| rayon::broadcast(|_| fma_rate()).iter().sum()).collect())
+}
+
+/// One run's multiply-add rate in GFLOP/s on this thread: 12 independent chains of vector
+/// multiply-adds held in registers (pulp's widest SIMD), no memory traffic.
+fn fma_rate() -> f64 {
     struct Peak(usize);
     impl pulp::WithSimd for Peak {
         type Output = f32;
@@ -93,15 +105,11 @@ fn fma_peak() -> f64 {
         }
     }
     let iters = 20_000_000;
-    let secs = median(
-        (0..5)
-            .map(|_| {
-                let t = Instant::now();
-                black_box(pulp::Arch::new().dispatch(Peak(black_box(iters))));
-                t.elapsed().as_secs_f64()
-            })
-            .collect(),
-    );
+    let secs = {
+        let t = Instant::now();
+        black_box(pulp::Arch::new().dispatch(Peak(black_box(iters))));
+        t.elapsed().as_secs_f64()
+    };
     struct Lanes;
     impl pulp::WithSimd for Lanes {
         type Output = usize;
@@ -296,11 +304,16 @@ fn main() {
     // GEMM on the layer shapes of a 16-frame streamed step and of a whole 10 s line.
     let h = cfg.hidden;
     let mlp = (h as f64 * cfg.mlp_ratio).round() as usize;
-    if run("gemm") {
-        println!("\none core's multiply-add peak (12 register chains): {:.1} GFLOP/s", fma_peak());
-    }
-    println!("\n| GEMM [m, k] × [k, n] | burn matmul GFLOP/s | packed GFLOP/s |\n| --- | ---: | ---: |");
+    let all_threads = if run("gemm") {
+        let all = fma_peak_all_threads();
+        println!("\none core's multiply-add peak (12 register chains): {:.1} GFLOP/s; all {} threads at once: {all:.1}", fma_peak(), rayon::current_num_threads());
+        all
+    } else {
+        f64::NAN
+    };
+    println!("\n| GEMM [m, k] × [k, n] | burn matmul GFLOP/s | packed GFLOP/s | packed, % of all threads' peak |\n| --- | ---: | ---: | ---: |");
     for (m, k, n) in [(16, h, 4 * 6 * h + 2 * h), (16, h, 3 * h), (16, h, mlp), (16, mlp, h), (200, h, 6 * h), (200, h, mlp), (200, mlp, h), (400, 512, 2048), (400, 1280, 5120), (1024, 1024, 1024), (2048, 2048, 2048)].into_iter().filter(|_| run("gemm")) {
-        println!("| [{m}, {k}] × [{k}, {n}] | {:.1} | {:.1} |", gemm_rate(m, k, n, reps, &device), packed_rate(m, k, n, reps));
+        let packed = packed_rate(m, k, n, reps);
+        println!("| [{m}, {k}] × [{k}, {n}] | {:.1} | {packed:.1} | {:.0} % |", gemm_rate(m, k, n, reps, &device), 100.0 * packed / all_threads);
     }
 }
