@@ -672,6 +672,31 @@ mod tests {
     }
 
     #[test]
+    fn a_product_inside_another_gets_its_own_packing_buffer() {
+        let (outer_ptr, inner_ptr) = with_pack_buffer(100, |outer| {
+            outer.fill(1.0);
+            // As when rayon runs another product's task on a thread that is waiting.
+            let inner_ptr = with_pack_buffer(300, |inner| {
+                assert_eq!(inner.len(), 300);
+                inner.fill(2.0);
+                inner.as_ptr()
+            });
+            assert!(outer.iter().all(|&v| v == 1.0), "the inner product wrote into the outer one's buffer");
+            (outer.as_ptr(), inner_ptr)
+        });
+        assert_ne!(outer_ptr, inner_ptr);
+        // The thread's buffer is kept, grown when asked for more, and starts on a cache line.
+        let again = with_pack_buffer(50, |b| b.as_ptr());
+        assert_eq!(again, outer_ptr);
+        let grown = with_pack_buffer(5000, |b| {
+            assert_eq!(b.len(), 5000);
+            b.as_ptr()
+        });
+        assert_eq!(grown as usize % 64, 0);
+        assert!(with_pack_buffer(0, |b| b.is_empty()));
+    }
+
+    #[test]
     fn shapes_that_do_not_fit_are_refused() {
         assert!(PackedLinear::new(&[0.0; 6], 2, 4, None).is_none());
         assert!(PackedLinear::new(&[0.0; 8], 2, 4, Some(&[0.0; 3])).is_none());
