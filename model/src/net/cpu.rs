@@ -33,7 +33,8 @@ struct CpuBlock {
     out: PackedLinear,
     fc1: PackedLinear,
     fc2: PackedLinear,
-    /// f(−d) for d = 0..context, per head: [heads][context].
+    /// f(−d) per head, oldest distance first: [heads][context] with d = context − 1 − index,
+    /// so that a query's keys, in frame order, read it forwards.
     past: Vec<f32>,
 }
 
@@ -103,7 +104,7 @@ impl CpuNet {
                 out: packed(&blk.out)?,
                 fc1: packed(&blk.fc1)?,
                 fc2: packed(&blk.fc2)?,
-                past: values(blk.tisa.past(context))?,
+                past: values(blk.tisa.past(context))?.chunks(context).flat_map(|head| head.iter().rev().copied()).collect(),
             });
         }
         take_modulation(&net.final_layer.modulation)?;
@@ -280,17 +281,31 @@ fn softmax_rows(scores: &mut [f32], span: Range<usize>, i0: usize, scale: f32, p
         let i = i0 + r;
         let first = (i + 1).saturating_sub(context).max(oldest);
         let seen = first - span.start..i + 1 - span.start;
-        let mut max = f32::NEG_INFINITY;
-        for (j, v) in s.iter_mut().enumerate().take(seen.end).skip(seen.start) {
-            *v = *v * scale + past[i - (span.start + j)];
-            max = max.max(*v);
-        }
+        // Keys first..=i are at distances i − first down to 0.
+        let bias = &past[context - 1 - (i - first)..context];
+        s[seen.clone()].iter_mut().zip(bias).for_each(|(v, &b)| *v = *v * scale + b);
+        let max = lane_max(&s[seen.clone()]);
         s[seen.clone()].iter_mut().for_each(|v| *v = exp_fast(*v - max));
         let inv = 1.0 / s[seen.clone()].iter().sum::<f32>();
         s[seen.clone()].iter_mut().for_each(|v| *v *= inv);
         s[..seen.start].fill(0.0);
         s[seen.end..].fill(0.0);
     }
+}
+
+/// The largest value (−∞ for none; NaN ignored, as `f32::max`), in 16 lanes: a maximum is
+/// exact in any order, so it is the sequential fold's value, without its serial chain.
+#[inline(always)]
+fn lane_max(v: &[f32]) -> f32 {
+    let mut lanes = [f32::NEG_INFINITY; 16];
+    let chunks = v.chunks_exact(16);
+    let tail = chunks.remainder();
+    for c in chunks {
+        for (m, &x) in lanes.iter_mut().zip(c) {
+            *m = m.max(x);
+        }
+    }
+    tail.iter().chain(&lanes).fold(f32::NEG_INFINITY, |m, &x| m.max(x))
 }
 
 /// `x[r] = LN(h[r])·γ·(1 + scale_r) + shift_r` for every row, (shift_r, scale_r) = `ss(r)`.
