@@ -79,6 +79,8 @@ pub struct EvalRow {
     pub static_fraction_teacher: f64,
     /// Average jerk before the post-filter (m/s³).
     pub jerk_raw: f64,
+    /// The Savitzky–Golay (window, order) applied before scoring, `None` for raw output.
+    pub post_filter: Option<(usize, usize)>,
     /// Wall seconds to generate all lines.
     pub seconds: f64,
 }
@@ -215,6 +217,41 @@ pub struct EvalPlan {
     pub student: Option<PathBuf>,
 }
 
+/// The post-filter generated clips get before they are scored.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum PostFilter {
+    /// The checkpoint's own ([`GestureGenerator::default_smoothing`]), as the plugin, `generate`
+    /// and `bake` apply it.
+    #[default]
+    Checkpoint,
+    /// None: the network's raw output.
+    Raw,
+    /// Savitzky–Golay of (window, order).
+    SavGol(usize, usize),
+}
+
+impl std::str::FromStr for PostFilter {
+    type Err = String;
+
+    /// `checkpoint`, `none`, or `WINDOW,ORDER` with an odd window above the order.
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s.trim() {
+            "checkpoint" => Ok(Self::Checkpoint),
+            "none" | "raw" => Ok(Self::Raw),
+            other => {
+                let parts: Vec<&str> = other.split(',').map(str::trim).collect();
+                let [Ok(window), Ok(order)] = parts.iter().map(|p| p.parse::<usize>()).collect::<Vec<_>>()[..] else {
+                    return Err(format!("`{other}` is not `checkpoint`, `none` or WINDOW,ORDER (e.g. 11,4)"));
+                };
+                if window % 2 == 0 || order >= window || window > 401 {
+                    return Err(format!("a Savitzky–Golay window must be odd, at most 401 and above the order: got ({window}, {order})"));
+                }
+                Ok(Self::SavGol(window, order))
+            }
+        }
+    }
+}
+
 /// Lines of the held-out set drawn as contact sheets (the first of each of this many personas).
 pub const SHEET_LINES: usize = 3;
 
@@ -233,7 +270,7 @@ pub struct Sheet {
 /// Runs the evaluation. `reference` is a corpus (with metadata.csv) of teacher motion that the
 /// classifier and the FGD autoencoder are trained on; `heldout` holds the lines to generate.
 /// Returns a row per run and [`SHEET_LINES`] contact sheets (teacher and every run).
-pub fn evaluate(checkpoint: &Path, reference: &Path, heldout: &Path, plan: &EvalPlan, smooth: Option<(usize, usize)>, seed: u64, device: &Device) -> Result<(Vec<EvalRow>, Vec<Sheet>), ModelError> {
+pub fn evaluate(checkpoint: &Path, reference: &Path, heldout: &Path, plan: &EvalPlan, filter: PostFilter, seed: u64, device: &Device) -> Result<(Vec<EvalRow>, Vec<Sheet>), ModelError> {
     let model = open_generator(checkpoint, None, device.clone())?;
     let student = if plan.distilled.is_empty() {
         None
@@ -245,6 +282,12 @@ pub fn evaluate(checkpoint: &Path, reference: &Path, heldout: &Path, plan: &Eval
         }
         Some(student)
     };
+    let smooth = match filter {
+        PostFilter::Checkpoint => model.default_smoothing(),
+        PostFilter::Raw => None,
+        PostFilter::SavGol(w, o) => Some((w, o)),
+    };
+    log::info!("post-filter: {}", filter_label(smooth));
     let mut runs: Vec<(String, &dyn GestureGenerator, SamplerKind)> = plan.samplers.iter().map(|k| (sampler_label(k), model.as_ref(), *k)).collect();
     if let Some(s) = &student {
         runs.extend(plan.distilled.iter().map(|&n| (format!("distilled-{n}"), s as &dyn GestureGenerator, ddim(n, persona_gestor_model::STUDENT_GRID))));
@@ -335,6 +378,7 @@ pub fn evaluate(checkpoint: &Path, reference: &Path, heldout: &Path, plan: &Eval
             static_fraction: static_fraction(&speeds),
             static_fraction_teacher: static_fraction(&teacher_speeds),
             jerk_raw: mean(&jk_raw),
+            post_filter: smooth,
             seconds,
         });
     }
@@ -389,9 +433,16 @@ pub fn parse_grid(name: &str) -> Result<TimestepGrid, String> {
     }
 }
 
-/// A markdown table of the rows, then a second one of motion energy against the teacher.
+/// How a report names a post-filter.
+fn filter_label(smooth: Option<(usize, usize)>) -> String {
+    smooth.map_or_else(|| "none (raw network output)".into(), |(w, o)| format!("Savitzky–Golay, window {w}, order {o}"))
+}
+
+/// A markdown table of the rows, then a second one of motion energy against the teacher,
+/// under a line naming the post-filter.
 pub fn table(rows: &[EvalRow]) -> String {
-    let mut s = quality_table(rows);
+    let mut s = rows.first().map_or_else(String::new, |r| format!("Post-filter: {}.\n\n", filter_label(r.post_filter)));
+    s += &quality_table(rows);
     s += "\nMotion energy against the teacher (1.00 = the teacher's): spread of positions about the clip mean / mean speed, per joint group, after the post-filter and (raw) before it; wrist-speed distance is Wasserstein-1 between per-frame speeds of the faster wrist; static frames have that wrist below 2 cm/s. A group the teacher holds still (spread under 2 mm: the planted feet) is given in millimetres instead.\n\n";
     s += "| sampler |";
     for g in JointGroup::ALL {
@@ -458,6 +509,17 @@ mod tests {
     use super::{Energy, EvalRow, PersonaClassifier, energy_ratios, plot, table};
 
     #[test]
+    fn post_filters_parse_and_bad_ones_are_refused() {
+        use super::PostFilter;
+        assert_eq!("checkpoint".parse(), Ok(PostFilter::Checkpoint));
+        assert_eq!("none".parse(), Ok(PostFilter::Raw));
+        assert_eq!("11, 4".parse(), Ok(PostFilter::SavGol(11, 4)));
+        for bad in ["21", "10,4", "5,5", "403,4", "a,b", "11,4,2", ""] {
+            assert!(bad.parse::<PostFilter>().is_err(), "{bad:?} refused");
+        }
+    }
+
+    #[test]
     fn energy_columns_hold_ratios_to_the_teacher() {
         let e = |spread: f64, speed: f64| [Energy { spread, speed }; 4];
         let ratios = energy_ratios(&[e(0.2, 1.0), e(0.4, 3.0)], &[e(0.1, 1.0), e(0.2, 1.0)]);
@@ -482,9 +544,11 @@ mod tests {
             static_fraction: 0.25,
             static_fraction_teacher: 0.2,
             jerk_raw: 150.0,
+            post_filter: Some((11, 4)),
             seconds: 1.0,
         };
         let text = table(&[row.clone()]);
+        assert!(text.starts_with("Post-filter: Savitzky–Golay, window 11, order 4."), "{text}");
         let header = text.lines().find(|l| l.contains("hands energy")).expect("energy header");
         assert_eq!(header.matches("energy").count(), 4, "{header}");
         assert!(text.contains("| 0.000 / 0.040 |"), "planted-foot speed beside the skate ratio: {text}");

@@ -61,6 +61,9 @@ pub struct TrainOptions {
     /// uniformly; 0 is the paper's uniform draw. On the LDM schedule almost half the steps
     /// have SNR < 10⁻³, where ε ≈ x_t and the loss teaches next to nothing.
     pub focus: f64,
+    /// Weight of the velocity term (see [`PersonaGestorNet::loss_with_velocity`]); 0 is the
+    /// paper's plain ε-MSE.
+    pub velocity: f32,
     /// Seed of windows, steps and noise.
     pub seed: u64,
 }
@@ -231,7 +234,7 @@ pub fn train(opts: &TrainOptions, device: &Device) -> Result<TrainState, ModelEr
         let weights: Vec<f32> = steps.iter().map(|&t| opts.min_snr_gamma.map_or(1.0, |g| schedule.min_snr_weight(t, g) as f32)).collect();
         let seeds: Vec<u64> = (0..opts.batch).map(|_| rng.next_u64()).collect();
         let noise = SeededNoise::new(&seeds, &lengths).normal([opts.batch, max, d], &ad);
-        let loss = net.loss_weighted(x0, &cond, &steps, noise, &schedule, &weights)?;
+        let loss = net.loss_with_velocity(x0, &cond, &steps, noise, &schedule, &weights, opts.velocity)?;
         let value = loss.clone().into_scalar::<f32>();
         if !value.is_finite() {
             return Err(bad(format!("loss became {value} at step {}", state.step)));

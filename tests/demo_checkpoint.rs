@@ -2,7 +2,7 @@
 //! right length, finite, feet planted, beats near the speech.
 
 use persona_gestor::model::audio::load_wav;
-use persona_gestor::model::{CancelToken, GestureModel, SamplerOptions};
+use persona_gestor::model::{CancelToken, GestureGenerator, GestureModel, SamplerOptions};
 use persona_gestor::motion::contact::{ContactConfig, find_legs, skate_report};
 use persona_gestor::motion::filter::savgol_smooth;
 use persona_gestor::motion::metrics::{beat_align, motion_beats};
@@ -25,7 +25,10 @@ fn demo_checkpoint_generates_plausible_motion() {
     let mut out = model.generate(&wave, SamplerOptions::default(), 0, &CancelToken::new()).expect("generate");
     assert_eq!(out.frames, (wave.seconds() * 20.0).round() as usize);
     assert!(out.data.iter().all(|v| v.is_finite() && v.abs() <= 6.0 + 1e-3));
-    savgol_smooth(&mut out.data, out.channels, 21, 4);
+    // The checkpoint names its own post-filter; the plugin and `generate` apply it.
+    assert_eq!(model.default_smoothing(), Some((13, 4)));
+    let (w, o) = model.default_smoothing().expect("a post-filter");
+    savgol_smooth(&mut out.data, out.channels, w, o);
     let clip = MotionClip::from_features(&pipe, &out.data).expect("decode");
     let poses = clip.to_poses(Default::default());
     let legs = find_legs(&pipe.skeleton).expect("legs");
@@ -56,7 +59,8 @@ fn demo_checkpoint_infers_the_persona_from_the_voice() {
     for take in &lines {
         let wave = load_wav(&take.wav).expect("line");
         let mut out = model.generate(&wave, SamplerOptions::default(), 1, &CancelToken::new()).expect("generate");
-        savgol_smooth(&mut out.data, out.channels, 21, 4);
+        let (w, o) = model.default_smoothing().expect("a post-filter");
+        savgol_smooth(&mut out.data, out.channels, w, o);
         let guess = classifier.predict(&style_vector(&out.data, out.channels));
         correct.push(guess == take.persona);
         println!("{} → {guess}", take.persona);

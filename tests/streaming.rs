@@ -20,8 +20,9 @@ fn demo_lines_stream_to_exactly_the_offline_clip() {
     for steps in [10, 20] {
         let options = SamplerOptions::new(SamplerKind::Ddim { steps, eta: 0.0, grid: TimestepGrid::Trailing });
         let mut whole = model.generate_with(&wave, options, 5, &mut |_| ControlFlow::Continue(())).expect("offline");
-        persona_gestor::motion::filter::savgol_smooth(&mut whole.data, whole.channels, 21, 4);
-        let mut stream = SmoothedStream::new(model.stream(&wave, options, 5).expect("stream"), whole.channels, Some((21, 4)), ChunkPlan::default());
+        let (w, o) = model.default_smoothing().expect("the demo checkpoint names a post-filter");
+        persona_gestor::motion::filter::savgol_smooth(&mut whole.data, whole.channels, w, o);
+        let mut stream = SmoothedStream::new(model.stream(&wave, options, 5).expect("stream"), whole.channels, Some((w, o)), ChunkPlan::default());
         let (mut data, mut sizes) = (Vec::new(), Vec::new());
         while let Some(chunk) = stream.next_chunk(&mut |_| ControlFlow::Continue(())).expect("chunk") {
             sizes.push(chunk.frames);

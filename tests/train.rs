@@ -55,6 +55,7 @@ fn tiny_training_learns_resumes_and_generates() {
         final_lr: Some(5e-4),
         min_snr_gamma: Some(5.0),
         focus: 0.5,
+        velocity: 1.0,
         seed: 3,
     };
     let device = burn::tensor::Device::flex();

@@ -14,8 +14,7 @@ use crate::sampler::{Prediction, SamplerKind, StepEvent};
 use crate::schedule::TimestepGrid;
 use crate::stream::{BatchStream, FeatureStream};
 
-/// The Savitzky–Golay post-filter of spec §c.14: window 21 frames, order 4.
-pub const DEFAULT_SMOOTHING: (usize, usize) = (21, 4);
+pub use crate::net::DEFAULT_SMOOTHING;
 
 /// Frames an offline generation computes at once (20 s at 20 fps): large enough that per-step
 /// overhead does not matter, small enough that a 5-minute line needs no more memory than a
@@ -76,11 +75,11 @@ impl GestureGenerator for GestureModel {
         self.net().config().min_seconds()
     }
 
-    /// The authors' optional 21/4 filter, on for our models: it removes the frame-to-frame
-    /// jitter of a small, briefly trained denoiser without moving the beats. (The released
-    /// large models were evaluated without it, so [`ReleasedModel`] keeps `None`.)
+    /// The checkpoint's own filter ([`PersonaGestorConfig::smoothing`](crate::net::PersonaGestorConfig::smoothing)):
+    /// it removes the frame-to-frame jitter of a small, briefly trained denoiser. (The released
+    /// large models were evaluated without one, so [`ReleasedModel`] keeps `None`.)
     fn default_smoothing(&self) -> Option<(usize, usize)> {
-        Some(DEFAULT_SMOOTHING)
+        self.net().config().smoothing
     }
 
     fn stream<'a>(&'a self, wave: &Waveform, options: SamplerOptions, seed: u64) -> Result<Box<dyn FeatureStream + 'a>> {

@@ -80,3 +80,26 @@ fn item_weights_scale_the_loss() {
     assert!(net.loss_weighted(x0.clone(), &cond, &[400], noise.clone(), &schedule, &[f32::NAN]).is_err());
     assert!(net.loss_weighted(x0, &cond, &[400], noise, &schedule, &[1.0, 1.0]).is_err(), "one weight per item");
 }
+
+#[test]
+fn velocity_term_is_the_mse_of_residual_differences() {
+    let device = common::device();
+    let (net, cond, x0, noise) = setup(&device);
+    let schedule = net.schedule();
+    let (t, w, lambda) = (250, 0.5f32, 2.0f32);
+    let with = |v: f32| net.loss_with_velocity(x0.clone(), &cond, &[t], noise.clone(), &schedule, &[w], v).expect("loss").into_scalar::<f32>();
+    let (a, b) = schedule.q_sample_coefs(t);
+    let x_t = x0.clone() * (a as f32) + noise.clone() * (b as f32);
+    let r: Vec<f32> = common::values(&net.predict_eps(x_t, &cond, &[t]).expect("eps")).iter().zip(common::values(&noise)).map(|(e, n)| e - n).collect();
+    let plain = w * r.iter().map(|v| v * v).sum::<f32>() / r.len() as f32;
+    let diffs = (0..19 * D).map(|i| (r[i + D] - r[i]).powi(2)).sum::<f32>() / (19 * D) as f32;
+    let want = plain + lambda * w * diffs;
+    let got = with(lambda);
+    assert!((got - want).abs() < 1e-5 * want.max(1.0), "{got} vs {want}");
+    // The term is a real addition here (the residual is not constant over frames).
+    assert!(diffs > 0.1 * plain / w, "{diffs} vs {plain}");
+    assert_eq!(with(0.0), net.loss_weighted(x0.clone(), &cond, &[t], noise.clone(), &schedule, &[w]).expect("loss").into_scalar::<f32>());
+    for bad in [-1.0, f32::NAN, f32::INFINITY] {
+        assert!(net.loss_with_velocity(x0.clone(), &cond, &[t], noise.clone(), &schedule, &[w], bad).is_err(), "{bad} refused");
+    }
+}

@@ -65,7 +65,7 @@ enum Command {
         /// Fitted motion pipeline (JSON) for BVH output; defaults to `<checkpoint>.pipeline.json`.
         #[arg(long)]
         pipeline: Option<PathBuf>,
-        /// Skip the Savitzky–Golay (21, 4) post-filter our models apply (the released ones never do).
+        /// Skip the Savitzky–Golay post-filter our checkpoints name in their config (the released models have none).
         #[arg(long)]
         no_smooth: bool,
         /// Generate in chunks as a game would (0.5 s first, then doubling up to 4 s), logging
@@ -196,6 +196,9 @@ enum Command {
         /// Share of steps drawn from the informative range (SNR ≥ 1e-3) rather than uniformly.
         #[arg(long, default_value_t = 0.0)]
         focus: f64,
+        /// Weight of a loss on the ε residual's frame-to-frame differences (0: the paper's ε-MSE).
+        #[arg(long, default_value_t = 0.0)]
+        velocity_loss: f32,
         /// Seed.
         #[arg(long, default_value_t = 0)]
         seed: u64,
@@ -292,9 +295,10 @@ enum Command {
         /// Where to write the report (`.md`; the plot goes beside it as `.svg`).
         #[arg(long)]
         report: Option<PathBuf>,
-        /// Savitzky–Golay smoothing of the generated features, `WINDOW,ORDER` (e.g. 21,4).
-        #[arg(long, value_delimiter = ',')]
-        smooth: Option<Vec<usize>>,
+        /// Post-filter of the generated features before scoring: `checkpoint` (its own, as the
+        /// plugin applies it), `none`, or Savitzky–Golay `WINDOW,ORDER` (e.g. 11,4).
+        #[arg(long, default_value = "checkpoint")]
+        smooth: persona_gestor::eval::PostFilter,
         /// Noise seed.
         #[arg(long, default_value_t = 0)]
         seed: u64,
@@ -453,9 +457,9 @@ fn run(cli: Cli) -> Result<(), ModelError> {
             log::info!("wrote {} takes under {} in {:.1} s", takes.len(), out.display(), start.elapsed().as_secs_f64());
             Ok(())
         }
-        Command::Train { data, out, preset, wavlm, window, batch, lr, warmup, clip, steps, minutes, save_every, mirror, resume, final_lr, min_snr_gamma, focus, seed, device: dev } => {
+        Command::Train { data, out, preset, wavlm, window, batch, lr, warmup, clip, steps, minutes, save_every, mirror, resume, final_lr, min_snr_gamma, focus, velocity_loss, seed, device: dev } => {
             let device = persona_gestor::model::backend::device_by_name(&dev)?;
-            let opts = persona_gestor::train::TrainOptions { data, out: out.clone(), preset, wavlm, window, batch, lr, warmup, clip, steps, minutes, save_every: save_every.max(1), mirror, resume, final_lr, min_snr_gamma, focus: focus.clamp(0.0, 1.0), seed };
+            let opts = persona_gestor::train::TrainOptions { data, out: out.clone(), preset, wavlm, window, batch, lr, warmup, clip, steps, minutes, save_every: save_every.max(1), mirror, resume, final_lr, min_snr_gamma, focus: focus.clamp(0.0, 1.0), velocity: velocity_loss, seed };
             let state = persona_gestor::train::train(&opts, &device)?;
             log::info!(
                 "{}: {} steps, {:.1} min in all, last loss {:.4}",
@@ -474,7 +478,6 @@ fn run(cli: Cli) -> Result<(), ModelError> {
             Ok(())
         }
         Command::Eval { checkpoint, reference, data, steps, grid, ddpm, distilled, student, report, smooth, seed } => {
-            let smooth = smooth.and_then(|v| match v.as_slice() { [w, o] => Some((*w, *o)), _ => None });
             let mut kinds: Vec<SamplerKind> = grid.iter().flat_map(|&g| steps.iter().map(move |&s| persona_gestor::eval::ddim(s, g))).collect();
             if ddpm {
                 kinds.push(SamplerKind::Ddpm);

@@ -83,6 +83,21 @@ pub struct PersonaGestorConfig {
     /// few-step student).
     #[serde(default)]
     pub prediction: Prediction,
+    /// The Savitzky–Golay post-filter (window, order) this network's output is meant to get,
+    /// `None` for raw output. Configs without the field get the spec's [`DEFAULT_SMOOTHING`].
+    /// It belongs to the checkpoint: how much jitter there is to remove depends on how the
+    /// network was trained, and a wider window also removes real motion (a 21-frame window at
+    /// 20 fps passes 0.36 of a 2 Hz gesture) and holds streamed output back by window / 2
+    /// frames.
+    #[serde(default = "default_smoothing")]
+    pub smoothing: Option<(usize, usize)>,
+}
+
+/// The Savitzky–Golay post-filter of spec §c.14: window 21 frames, order 4.
+pub const DEFAULT_SMOOTHING: (usize, usize) = (21, 4);
+
+fn default_smoothing() -> Option<(usize, usize)> {
+    Some(DEFAULT_SMOOTHING)
 }
 
 /// Attention context of configs that do not name one: the longest training window
@@ -115,6 +130,7 @@ impl PersonaGestorConfig {
             zero_init: true,
             context_frames: DEFAULT_CONTEXT_FRAMES,
             prediction: Prediction::Eps,
+            smoothing: Some(DEFAULT_SMOOTHING),
         }
     }
 
@@ -197,6 +213,11 @@ impl PersonaGestorConfig {
         }
         if !(self.mlp_ratio > 0.0 && self.mlp_ratio <= 64.0) {
             return Err(ModelError::InvalidConfig(format!("mlp_ratio = {} is outside (0, 64]", self.mlp_ratio)));
+        }
+        if let Some((window, order)) = self.smoothing {
+            if window % 2 == 0 || window > 401 || order >= window {
+                return Err(ModelError::InvalidConfig(format!("smoothing ({window}, {order}) needs an odd window of at most 401 frames and an order below it")));
+            }
         }
         if let LocalExtractorConfig::Wavlm { wavlm, layer, .. } = &self.local {
             wavlm.validate()?;

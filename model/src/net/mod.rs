@@ -16,7 +16,7 @@ mod tisa;
 
 pub use block::{ATTENTION_TILE, AdaLnBlock, FinalLayer, KvCache, MASKED, modulate};
 pub use cpu::CpuNet;
-pub use config::{DEFAULT_CONTEXT_FRAMES, LocalExtractorConfig, PersonaGestorConfig};
+pub use config::{DEFAULT_CONTEXT_FRAMES, DEFAULT_SMOOTHING, LocalExtractorConfig, PersonaGestorConfig};
 pub use downsample::{Downsampler, TOKEN_CENTRE_OFFSET, TOKEN_HOP, resample_tokens, resample_tokens_at};
 pub use stream::{AudioCondition, NetStream};
 pub use step::StepEmbedding;
@@ -234,7 +234,20 @@ impl PersonaGestorNet {
 
     /// [`loss`](Self::loss) with one weight per item (e.g. [`NoiseSchedule::min_snr_weight`]).
     pub fn loss_weighted(&self, x0: Tensor<3>, cond: &Condition, t: &[usize], noise: Tensor<3>, schedule: &NoiseSchedule, weights: &[f32]) -> Result<Tensor<1>> {
+        self.loss_with_velocity(x0, cond, t, noise, schedule, weights, 0.0)
+    }
+
+    /// [`loss_weighted`](Self::loss_weighted) plus `velocity` × the same weighted MSE of the
+    /// residual's frame-to-frame differences, (ε̂ − ε)[i+1] − (ε̂ − ε)[i], over pairs of valid
+    /// frames. An error that flips sign every frame costs 1 + 4·`velocity` times its plain MSE, a
+    /// constant one 1×: the sample's last DDIM jump turns frame-to-frame error into jitter,
+    /// which a post-filter can only remove along with real motion.
+    #[allow(clippy::too_many_arguments)]
+    pub fn loss_with_velocity(&self, x0: Tensor<3>, cond: &Condition, t: &[usize], noise: Tensor<3>, schedule: &NoiseSchedule, weights: &[f32], velocity: f32) -> Result<Tensor<1>> {
         let [b, frames, d] = x0.dims();
+        if !velocity.is_finite() || velocity < 0.0 {
+            return Err(ModelError::InvalidInput(format!("velocity weight must be finite and non-negative, got {velocity}")));
+        }
         let device = x0.device();
         if t.iter().any(|&s| s >= schedule.len()) {
             return Err(ModelError::InvalidInput("training step outside the schedule".into()));
@@ -249,7 +262,17 @@ impl PersonaGestorNet {
         let mask: Vec<f32> = cond.lengths.iter().zip(weights).flat_map(|(&len, &w)| (0..frames).map(move |i| if i < len { w } else { 0.0 })).collect();
         let mask = Tensor::<1>::from_data(TensorData::new(mask, [b * frames]), &device).reshape([b, frames, 1]);
         let valid = (cond.lengths.iter().sum::<usize>() * d).max(1) as f64;
-        Ok(((eps - noise).powi_scalar(2) * mask).sum() / valid)
+        let residual = eps - noise;
+        let plain = (residual.clone().powi_scalar(2) * mask).sum() / valid;
+        if velocity == 0.0 || frames < 2 {
+            return Ok(plain);
+        }
+        // Pair (i, i + 1) counts when both frames are valid.
+        let pairs: Vec<f32> = cond.lengths.iter().zip(weights).flat_map(|(&len, &w)| (0..frames - 1).map(move |i| if i + 1 < len { w } else { 0.0 })).collect();
+        let valid_pairs = (cond.lengths.iter().map(|&l| l.saturating_sub(1)).sum::<usize>() * d).max(1) as f64;
+        let pairs = Tensor::<1>::from_data(TensorData::new(pairs, [b * (frames - 1)]), &device).reshape([b, frames - 1, 1]);
+        let diff = residual.clone().narrow(1, 1, frames - 1) - residual.narrow(1, 0, frames - 1);
+        Ok(plain + (diff.powi_scalar(2) * pairs).sum() * (f64::from(velocity) / valid_pairs))
     }
 
     /// Saves the weights as safetensors and the config as JSON beside them (`<stem>.json`).
