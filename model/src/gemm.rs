@@ -429,9 +429,17 @@ struct InPlace<'a> {
 impl TileInput for InPlace<'_> {
     #[inline(always)]
     fn for_each_k<const R: usize, W>(self, w: &[W], mut f: impl FnMut(&W, [f32; R])) {
-        let rows: [&[f32]; R] = std::array::from_fn(|r| &self.a[r * self.k..r * self.k + self.kc]);
+        // Loops rather than `array::from_fn` (see `tile`).
+        let mut rows: [&[f32]; R] = [&[]; R];
+        for (r, row) in rows.iter_mut().enumerate() {
+            *row = &self.a[r * self.k..r * self.k + self.kc];
+        }
         for (kk, wk) in w.iter().enumerate().take(self.kc) {
-            f(wk, std::array::from_fn(|r| rows[r][kk]));
+            let mut x = [0.0; R];
+            for (x, row) in x.iter_mut().zip(&rows) {
+                *x = row[kk];
+            }
+            f(wk, x);
         }
     }
 }
@@ -450,7 +458,14 @@ fn tile<S: Simd, const VP: usize, const V: usize, const SECOND: bool, const R: u
     cols: Range<usize>,
 ) {
     let o = if SECOND { V } else { 0 };
-    let mut acc: [[S::f32s; V]; R] = std::array::from_fn(|r| load::<S, V>(simd, first, &out[r][cols.clone()]));
+    // Plain loops, not `array::from_fn`: its closure was not inlined into the SIMD context, and
+    // a call per row (each with a vzeroupper) took 15 % of a k = 160 product's time.
+    let mut acc = [[simd.splat_f32s(0.0); V]; R];
+    if !first {
+        for (acc_r, row) in acc.iter_mut().zip(out.iter()) {
+            load::<S, V>(simd, &row[cols.clone()], acc_r);
+        }
+    }
     xs.for_each_k::<R, _>(w, |wk, x| {
         for (acc_r, &x) in acc.iter_mut().zip(&x) {
             let x = simd.splat_f32s(x);
@@ -464,13 +479,12 @@ fn tile<S: Simd, const VP: usize, const V: usize, const SECOND: bool, const R: u
     }
 }
 
-/// Zeros for a chain's start, else the partial sums an earlier k block stored in `out`.
+/// The partial sums an earlier k block stored in `out`.
 #[inline(always)]
-fn load<S: Simd, const V: usize>(simd: S, first: bool, out: &[f32]) -> [S::f32s; V] {
-    if first {
-        return [simd.splat_f32s(0.0); V];
+fn load<S: Simd, const V: usize>(simd: S, out: &[f32], acc: &mut [S::f32s; V]) {
+    for (v, a) in acc.iter_mut().enumerate() {
+        *a = read::<S>(simd, out.get(v * S::F32_LANES..).unwrap_or_default());
     }
-    std::array::from_fn(|v| read::<S>(simd, out.get(v * S::F32_LANES..).unwrap_or_default()))
 }
 
 /// Stores a tile row's sums, with the bias (if any) added when the chain is complete.
