@@ -74,35 +74,64 @@ impl PackedLinear {
     /// A [k, n] weight without a bias from its rows, `row(kk)` of length ≥ n (one head's
     /// slice of attention values, say).
     pub fn from_rows<'a>(k: usize, n: usize, row: impl Fn(usize) -> &'a [f32]) -> Option<Self> {
-        if k == 0 || n == 0 {
-            return None;
-        }
-        let mut panels = Aligned::zeros(n.div_ceil(NR) * k * NR);
-        let dst = panels.get_mut();
-        for kk in 0..k {
-            let src = row(kk).get(..n)?;
-            for (p, cols) in src.chunks(NR).enumerate() {
-                dst[(p * k + kk) * NR..(p * k + kk) * NR + cols.len()].copy_from_slice(cols);
-            }
-        }
-        Some(Self { k, n, panels, bias: None })
+        let mut packed = Self::empty();
+        packed.refill_rows(k, n, row).then_some(packed)
     }
 
     /// A [k, n] weight without a bias from its columns, `column(j)` of length ≥ k (attention's
     /// keys, for scores q · kᵀ).
     pub fn from_columns<'a>(k: usize, n: usize, column: impl Fn(usize) -> &'a [f32]) -> Option<Self> {
-        if k == 0 || n == 0 {
-            return None;
+        let mut packed = Self::empty();
+        packed.refill_columns(k, n, column).then_some(packed)
+    }
+
+    /// No weight yet: for [`refill_rows`](Self::refill_rows) and
+    /// [`refill_columns`](Self::refill_columns).
+    pub(crate) fn empty() -> Self {
+        Self { k: 0, n: 0, panels: Aligned::zeros(0), bias: None }
+    }
+
+    /// [`from_rows`](Self::from_rows) into this weight's buffer, which is kept when large
+    /// enough (attention packs a tile's values this way, with no allocation per tile). False,
+    /// and a weight not to be used, where a row is short or a size is 0.
+    pub(crate) fn refill_rows<'a>(&mut self, k: usize, n: usize, row: impl Fn(usize) -> &'a [f32]) -> bool {
+        let Some(dst) = self.reshape(k, n) else { return false };
+        for kk in 0..k {
+            let Some(src) = row(kk).get(..n) else { return false };
+            for (p, cols) in src.chunks(NR).enumerate() {
+                dst[(p * k + kk) * NR..(p * k + kk) * NR + cols.len()].copy_from_slice(cols);
+            }
         }
-        let mut panels = Aligned::zeros(n.div_ceil(NR) * k * NR);
-        let dst = panels.get_mut();
+        true
+    }
+
+    /// [`from_columns`](Self::from_columns) into this weight's buffer, as
+    /// [`refill_rows`](Self::refill_rows).
+    pub(crate) fn refill_columns<'a>(&mut self, k: usize, n: usize, column: impl Fn(usize) -> &'a [f32]) -> bool {
+        let Some(dst) = self.reshape(k, n) else { return false };
         for j in 0..n {
             let (p, c) = (j / NR, j % NR);
-            for (kk, &v) in column(j).get(..k)?.iter().enumerate() {
+            let Some(src) = column(j).get(..k) else { return false };
+            for (kk, &v) in src.iter().enumerate() {
                 dst[(p * k + kk) * NR + c] = v;
             }
         }
-        Some(Self { k, n, panels, bias: None })
+        true
+    }
+
+    /// Makes this a bias-free [k, n] weight over its own buffer and returns the panels to fill.
+    /// Every value the fill does not write is zero: only the last panel has such values (its
+    /// columns past n), so only it is cleared.
+    fn reshape(&mut self, k: usize, n: usize) -> Option<&mut [f32]> {
+        if k == 0 || n == 0 {
+            return None;
+        }
+        let len = n.div_ceil(NR).checked_mul(k * NR)?;
+        self.panels.resize(len);
+        (self.k, self.n, self.bias) = (k, n, None);
+        let dst = self.panels.get_mut();
+        dst[len - k * NR..].fill(0.0);
+        Some(dst)
     }
 
     /// Input width.
@@ -553,6 +582,16 @@ impl Aligned {
         Self { buf, start, len }
     }
 
+    /// `len` values over the same allocation where it holds them (their contents are then
+    /// left as they were), else over a fresh zeroed one.
+    fn resize(&mut self, len: usize) {
+        if self.buf.len() - self.start >= len {
+            self.len = len;
+        } else {
+            *self = Self::zeros(len);
+        }
+    }
+
     fn get(&self) -> &[f32] {
         &self.buf[self.start..self.start + self.len]
     }
@@ -707,6 +746,25 @@ mod tests {
             let column = |j: usize| if j == short { &wt[..k - 1] } else { &wt[j * k..] };
             assert!(PackedLinear::from_columns(k, n, column).is_none(), "a short column {short} is refused");
         }
+        // One buffer refilled with other shapes (smaller, then larger than it held, over stale
+        // values) packs what a fresh one does.
+        let mut reused = PackedLinear::from_columns(k, n, |j| &wt[j * k..]).expect("fits");
+        for (k2, n2) in [(20, 40), (37, 75), (50, 90), (5, 7)] {
+            let w2 = data(k2 * n2, (k2 * n2) as u32);
+            let a2 = data(3 * k2, 9);
+            let fresh = PackedLinear::from_rows(k2, n2, |kk| &w2[kk * n2..]).expect("fits");
+            assert!(reused.refill_rows(k2, n2, |kk| &w2[kk * n2..]));
+            let (mut want, mut got) = (vec![0.0; 3 * n2], vec![0.0; 3 * n2]);
+            fresh.forward(&a2, &mut want);
+            reused.forward(&a2, &mut got);
+            assert_eq!(got, want, "[{k2}, {n2}] by rows");
+            assert_eq!(reused.panels.get(), fresh.panels.get(), "padding cleared too");
+            let wt2: Vec<f32> = (0..n2).flat_map(|j| (0..k2).map(|kk| w2[kk * n2 + j]).collect::<Vec<_>>()).collect();
+            assert!(reused.refill_columns(k2, n2, |j| &wt2[j * k2..]));
+            reused.forward(&a2, &mut got);
+            assert_eq!(got, want, "[{k2}, {n2}] by columns");
+        }
+        assert!(!reused.refill_rows(0, 4, |_| &w[..]) && !reused.refill_columns(4, 3, |_| &w[..2]), "empty or short input refused");
     }
 
     #[test]

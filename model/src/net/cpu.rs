@@ -231,6 +231,8 @@ impl CpuNet {
         let mut q = Vec::new();
         let mut scores = Vec::new();
         let mut out = Vec::new();
+        // A tile's keys (as columns) and values, packed over the same two buffers every tile.
+        let (mut kt, mut v) = (PackedLinear::empty(), PackedLinear::empty());
         for item in 0..b {
             let (keys, vals) = (&cache.keys[item], &cache.values[item]);
             for head in 0..heads {
@@ -240,9 +242,9 @@ impl CpuNet {
                     let (i0, i1) = (frames.start + tile, frames.start + tile + rows);
                     let span = (i0 + 1).saturating_sub(self.context).max(cache.start)..i1;
                     let at = |t: &'a [f32], j: usize| &t[(span.start + j - cache.start) * hd + head * dh..];
-                    let (Some(kt), Some(v)) = (PackedLinear::from_columns(dh, span.len(), |j| at(keys, j)), PackedLinear::from_rows(span.len(), dh, |j| at(vals, j))) else {
+                    if !kt.refill_columns(dh, span.len(), |j| at(keys, j)) || !v.refill_rows(span.len(), dh, |j| at(vals, j)) {
                         continue;
-                    };
+                    }
                     q.clear();
                     for r in tile..tile + rows {
                         let row = (item * n + r) * 3 * hd + head * dh;
