@@ -161,6 +161,10 @@ fn draw_step(rng: &mut Xoshiro, n: usize, informative: usize, focus: f64) -> usi
 
 /// Runs (or resumes) training. Returns the final state.
 pub fn train(opts: &TrainOptions, device: &Device) -> Result<TrainState, ModelError> {
+    // Refused before minutes of data loading, not at the first step.
+    if !opts.velocity.is_finite() || opts.velocity < 0.0 {
+        return Err(bad(format!("--velocity-loss must be finite and non-negative, got {}", opts.velocity)));
+    }
     let ad = device.clone().autodiff();
     ad.seed(opts.seed);
     let pipe_path = with_ext(&opts.out, "pipeline.json");

@@ -59,6 +59,11 @@ fn tiny_training_learns_resumes_and_generates() {
         seed: 3,
     };
     let device = burn::tensor::Device::flex();
+    for bad in [-1.0, f32::NAN] {
+        let err = train(&TrainOptions { velocity: bad, ..opts.clone() }, &device).expect_err("a bad velocity weight is refused");
+        assert!(err.to_string().contains("--velocity-loss"), "{err}");
+        assert!(!out.exists(), "refused before anything is written");
+    }
     let first = train(&opts, &device).expect("train");
     assert_eq!(first.step, 60);
     let (l0, l1) = (first.losses[0].1, first.losses.last().expect("losses").1);
