@@ -233,7 +233,7 @@ pub enum PostFilter {
 impl std::str::FromStr for PostFilter {
     type Err = String;
 
-    /// `checkpoint`, `none`, or `WINDOW,ORDER` with an odd window above the order.
+    /// `checkpoint`, `none`, or `WINDOW,ORDER` (see [`savgol_problem`](persona_gestor_motion::filter::savgol_problem)).
     fn from_str(s: &str) -> Result<Self, String> {
         match s.trim() {
             "checkpoint" => Ok(Self::Checkpoint),
@@ -243,10 +243,7 @@ impl std::str::FromStr for PostFilter {
                 let [Ok(window), Ok(order)] = parts.iter().map(|p| p.parse::<usize>()).collect::<Vec<_>>()[..] else {
                     return Err(format!("`{other}` is not `checkpoint`, `none` or WINDOW,ORDER (e.g. 11,4)"));
                 };
-                if window % 2 == 0 || order >= window || window > 401 {
-                    return Err(format!("a Savitzky–Golay window must be odd, at most 401 and above the order: got ({window}, {order})"));
-                }
-                Ok(Self::SavGol(window, order))
+                persona_gestor_motion::filter::savgol_problem(window, order).map_or(Ok(Self::SavGol(window, order)), Err)
             }
         }
     }

@@ -231,21 +231,22 @@ fn the_post_filter_comes_from_the_checkpoint() {
     let config: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(path.with_extension("json")).expect("config")).expect("json");
     assert_eq!(config["smoothing"], serde_json::json!([21, 4]), "saved with the checkpoint");
     let bytes = std::fs::read(&path).expect("weights");
-    let with = |smoothing: serde_json::Value| {
+    // `None`: the field left out, as in configs written before it existed.
+    let with = |smoothing: Option<serde_json::Value>| {
         let mut c = config.clone();
         match smoothing {
-            serde_json::Value::String(_) => drop(c.as_object_mut().expect("object").remove("smoothing")),
-            v => c["smoothing"] = v,
+            None => drop(c.as_object_mut().expect("object").remove("smoothing")),
+            Some(v) => c["smoothing"] = v,
         }
         let LocalExtractorConfig::LogMel(mel) = untrained().local else { panic!("tiny uses log-mel") };
         PersonaGestorNet::from_bytes(bytes.clone(), &c.to_string(), "net", &device).map(|net| GestureModel::new(net, LocalExtractor::log_mel(mel), device.clone()))
     };
     // Older configs have no field: the spec's 21 / 4.
-    assert_eq!(with(serde_json::json!("absent")).expect("loads").default_smoothing(), Some((21, 4)));
-    assert_eq!(with(serde_json::json!([11, 4])).expect("loads").default_smoothing(), Some((11, 4)));
-    assert_eq!(with(serde_json::Value::Null).expect("loads").default_smoothing(), None);
+    assert_eq!(with(None).expect("loads").default_smoothing(), Some((21, 4)));
+    assert_eq!(with(Some(serde_json::json!([11, 4]))).expect("loads").default_smoothing(), Some((11, 4)));
+    assert_eq!(with(Some(serde_json::Value::Null)).expect("loads").default_smoothing(), None);
     for bad in [serde_json::json!([10, 4]), serde_json::json!([5, 5]), serde_json::json!([403, 4])] {
-        let err = with(bad.clone()).expect_err("refused");
+        let err = with(Some(bad.clone())).expect_err("refused");
         assert!(err.to_string().contains("odd window"), "{bad}: {err}");
     }
     std::fs::remove_dir_all(&dir).ok();

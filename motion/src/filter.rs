@@ -41,6 +41,16 @@ pub fn savgol_weights(window: usize, order: usize) -> Vec<f64> {
     xs.iter().map(|&x| y.iter().enumerate().map(|(k, yk)| yk * x.powi(k as i32)).sum()).collect()
 }
 
+/// Widest window a configured post-filter may name (20 s at 20 fps).
+pub const MAX_SAVGOL_WINDOW: usize = 401;
+
+/// Why (window, order) is not a post-filter to configure, if it is not: the window must be odd,
+/// at most [`MAX_SAVGOL_WINDOW`], and above the order.
+pub fn savgol_problem(window: usize, order: usize) -> Option<String> {
+    (window.is_multiple_of(2) || window > MAX_SAVGOL_WINDOW || order >= window)
+        .then(|| format!("a Savitzky–Golay post-filter needs an odd window of at most {MAX_SAVGOL_WINDOW} frames, above the order: got ({window}, {order})"))
+}
+
 /// Smooths every channel of row-major `[frames, dim]` data in place; edges repeat the end
 /// frames. Windows longer than the clip shrink to fit; `window` < 3 or `order` ≥ `window` leave
 /// the data as it is.
@@ -130,6 +140,16 @@ impl SavgolStream {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn post_filter_shapes_are_checked() {
+        for ok in [(1, 0), (13, 4), (21, 4), (401, 10)] {
+            assert_eq!(savgol_problem(ok.0, ok.1), None, "{ok:?}");
+        }
+        for bad in [(0, 0), (10, 4), (5, 5), (5, 7), (403, 4)] {
+            assert!(savgol_problem(bad.0, bad.1).is_some_and(|m| m.contains("odd window")), "{bad:?}");
+        }
+    }
 
     #[test]
     fn weights_match_scipy_and_keep_polynomials() {

@@ -214,8 +214,8 @@ impl PersonaGestorConfig {
         if !(self.mlp_ratio > 0.0 && self.mlp_ratio <= 64.0) {
             return Err(ModelError::InvalidConfig(format!("mlp_ratio = {} is outside (0, 64]", self.mlp_ratio)));
         }
-        if let Some((window, order)) = self.smoothing.filter(|&(w, o)| w % 2 == 0 || w > 401 || o >= w) {
-            return Err(ModelError::InvalidConfig(format!("smoothing ({window}, {order}) needs an odd window of at most 401 frames and an order below it")));
+        if let Some(problem) = self.smoothing.and_then(|(w, o)| persona_gestor_motion::filter::savgol_problem(w, o)) {
+            return Err(ModelError::InvalidConfig(format!("smoothing: {problem}")));
         }
         if let LocalExtractorConfig::Wavlm { wavlm, layer, .. } = &self.local {
             wavlm.validate()?;
