@@ -9,7 +9,7 @@
 //! A step's time excludes the audio condition (made once per line). `cargo bench -p
 //! persona_gestor_model --bench denoiser` (add `-- --quick` for fewer repetitions, `-- --only
 //! TABLE` for one table of step, chunk, batch, batchfirst, presets, gemm; for profiles,
-//! `--cpu-only` skips burn's path in the step and preset tables, `--frames N` and `--sweeps N`
+//! `--cpu-only` skips burn's path in the step, chunk and preset tables, `--frames N` and `--sweeps N`
 //! time the step on N frames only, N sweeps of the line, and `--preset NAME` one network).
 //! `RAYON_NUM_THREADS` sets the threads both paths use.
 
@@ -204,7 +204,7 @@ fn main() {
     let student = GestureModel::load(&persona_gestor_model::student_path(&root().join("assets/demo/persona_gestor_demo.safetensors")), None, device.clone()).ok();
     let teacher_runs = [20, 10].into_iter().flat_map(|s| [(format!("DDIM-{s}"), s, &backend, "burn ops"), (format!("DDIM-{s}"), s, &model, "CPU kernels")]);
     let student_runs = student.iter().flat_map(|m| [4, 2, 1].map(|s| (format!("distilled-{s}"), s, m, "CPU kernels")));
-    for (label, steps, model, path) in teacher_runs.chain(student_runs).filter(|_| run("chunk")) {
+    for (label, steps, model, path) in teacher_runs.chain(student_runs).filter(|r| run("chunk") && !(cpu_only && r.3 == "burn ops")) {
         let first = median(
             (0..reps)
                 .map(|_| {

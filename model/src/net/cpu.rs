@@ -17,6 +17,7 @@ use std::ops::Range;
 use burn::tensor::{Device, Tensor, TensorData};
 
 use super::PersonaGestorNet;
+use super::cpu_downsample::CpuDownsampler;
 use crate::gemm::PackedLinear;
 use crate::kernels::{exp_fast, gelu_tanh_scalar, silu_scalar};
 
@@ -53,6 +54,9 @@ pub struct CpuNet {
     modulation: PackedLinear,
     final_gamma: Vec<f32>,
     decoder: PackedLinear,
+    /// The audio condition's down-sampler (`None`: a conv this path does not cover; the
+    /// backend computes z_l).
+    downsampler: Option<CpuDownsampler>,
 }
 
 impl std::fmt::Debug for CpuNet {
@@ -139,7 +143,13 @@ impl CpuNet {
             modulation: PackedLinear::new(&joint, hidden, total, Some(&mod_biases))?,
             final_gamma: values(net.final_layer.norm.gamma.val())?,
             decoder: packed(&net.final_layer.decoder)?,
+            downsampler: CpuDownsampler::new(&net.downsampler),
         })
+    }
+
+    /// The down-sampler on this path, if it covers the network's.
+    pub(crate) fn downsampler(&self) -> Option<&CpuDownsampler> {
+        self.downsampler.as_ref()
     }
 
     /// The gesture encoder for `frames`, reading x's frames `window` ([B, window length, D]),

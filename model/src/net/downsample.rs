@@ -19,12 +19,14 @@ use burn::tensor::{Device, Int, Tensor, TensorData};
 pub const TOKEN_CENTRE_OFFSET: f64 = 0.0125;
 /// Token hop in seconds.
 pub const TOKEN_HOP: f64 = 0.02;
+/// The LayerNorm's epsilon (burn's default, named so that the CPU path uses the same).
+pub(crate) const NORM_EPS: f64 = 1e-5;
 
 /// Conv1d(D' → H, k, stride 2) → LayerNorm → LeakyReLU(0.2) → Dropout.
 #[derive(Module, Debug)]
 pub struct Downsampler {
-    conv: Conv1d,
-    norm: LayerNorm,
+    pub(crate) conv: Conv1d,
+    pub(crate) norm: LayerNorm,
     dropout: Dropout,
 }
 
@@ -36,7 +38,7 @@ impl Downsampler {
                 .with_stride(2)
                 .with_padding(PaddingConfig1d::Explicit(kernel / 2, kernel / 2))
                 .init(device),
-            norm: LayerNormConfig::new(hidden).init(device),
+            norm: LayerNormConfig::new(hidden).with_epsilon(NORM_EPS).init(device),
             dropout: DropoutConfig::new(dropout).init(),
         }
     }

@@ -8,6 +8,7 @@
 mod block;
 mod config;
 mod cpu;
+mod cpu_downsample;
 mod downsample;
 mod step;
 mod stream;

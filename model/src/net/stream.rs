@@ -83,7 +83,7 @@ impl PersonaGestorNet {
             return Err(ModelError::InvalidInput("empty batch".into()));
         }
         let lengths = conditions.iter().map(AudioCondition::frames).collect();
-        Ok(NetStream { net: self, conditions, lengths, caches: Vec::new(), steps: HashMap::new(), biases: HashMap::new(), cpu: None, cpu_caches: Vec::new(), cpu_scratch: CpuScratch::default(), z_host: Vec::new(), steps_host: HashMap::new() })
+        Ok(NetStream { net: self, conditions, lengths, caches: Vec::new(), steps: HashMap::new(), biases: HashMap::new(), cpu: None, cpu_caches: Vec::new(), cpu_scratch: CpuScratch::default(), z_host: Vec::new(), fused_host: Vec::new(), steps_host: HashMap::new() })
     }
 }
 
@@ -107,8 +107,11 @@ pub struct NetStream<'a> {
     cpu_caches: Vec<Vec<CpuKv>>,
     /// The CPU path's step buffers, reused from step to step.
     cpu_scratch: CpuScratch,
-    /// z_l of each item read back so far, [frames][H] (for `cpu`: once per piece, not per step).
+    /// z_l of each item computed on the CPU path (or read back) so far, [frames][H] (for
+    /// `cpu`: once per piece, not per step).
     z_host: Vec<Vec<f32>>,
+    /// Each item's fused tokens [T'][C], read back once for the CPU down-sampler.
+    fused_host: Vec<Vec<f32>>,
     /// n′(t) per diffusion step, [B][H] (for `cpu`).
     steps_host: HashMap<usize, Vec<f32>>,
 }
@@ -167,14 +170,27 @@ impl NetStream<'_> {
         let b = self.conditions.len();
         self.z_host.resize_with(b, Vec::new);
         let mut c = vec![0.0; b * n * hidden];
+        self.fused_host.resize_with(b, Vec::new);
+        let fps = self.net.config().fps;
+        let downsampler = self.cpu.as_ref().and_then(|cpu| cpu.downsampler());
         for (item, cond) in self.conditions.iter_mut().enumerate() {
             let valid = frames.end.min(cond.frames).saturating_sub(frames.start);
             if valid > 0 {
-                self.net.extend_condition(cond, frames.start + valid);
                 let host = &mut self.z_host[item];
                 let have = host.len() / hidden;
-                if let Some(z) = cond.z_l.as_ref().filter(|_| cond.ready() > have) {
-                    host.extend(z.clone().narrow(1, have, cond.ready() - have).into_data().convert::<f32>().try_into_vec::<f32>().ok()?);
+                let until = frames.start + valid;
+                if let Some(ds) = downsampler.filter(|_| until > have) {
+                    // Whole pieces, so that a streamed line's products are not one frame tall.
+                    let fused = &mut self.fused_host[item];
+                    if fused.is_empty() {
+                        *fused = cond.fused.clone().into_data().convert::<f32>().try_into_vec::<f32>().ok()?;
+                    }
+                    ds.frames(fused, cond.frames, fps, have..until.next_multiple_of(CONDITION_PIECE).min(cond.frames), host)?;
+                } else if downsampler.is_none() {
+                    self.net.extend_condition(cond, until);
+                    if let Some(z) = cond.z_l.as_ref().filter(|_| cond.ready() > have) {
+                        host.extend(z.clone().narrow(1, have, cond.ready() - have).into_data().convert::<f32>().try_into_vec::<f32>().ok()?);
+                    }
                 }
                 let rows = host.get(frames.start * hidden..(frames.start + valid) * hidden)?;
                 c[item * n * hidden..(item * n + valid) * hidden].copy_from_slice(rows);
