@@ -10,6 +10,7 @@ use burn::optim::{AdamWConfig, GradientsParams};
 use burn::optim::grad_clipping::GradientClippingConfig;
 use burn::tensor::{Device, Tensor, TensorData};
 use persona_gestor_model::audio::{MODEL_SAMPLE_RATE, Waveform, load_wav};
+use persona_gestor_model::ema::Ema;
 use persona_gestor_model::extractor::LocalExtractor;
 use persona_gestor_model::net::{PersonaGestorConfig, PersonaGestorNet};
 use persona_gestor_model::noise::{SeededNoise, Xoshiro};
@@ -64,6 +65,9 @@ pub struct TrainOptions {
     /// Weight of the velocity term (see [`PersonaGestorNet::loss_with_velocity`]); 0 is the
     /// paper's plain ε-MSE.
     pub velocity: f32,
+    /// Keep an exponential moving average of the weights with this decay (e.g. 0.999) and save
+    /// it as a second, complete checkpoint beside `out` ([`ema_path`]); `None`: no average.
+    pub ema: Option<f64>,
     /// Seed of windows, steps and noise.
     pub seed: u64,
 }
@@ -77,6 +81,15 @@ pub struct TrainState {
     pub losses: Vec<(usize, f32)>,
     /// Wall seconds spent over all runs.
     pub seconds: f64,
+    /// Updates folded into the weight average so far (0 when no run kept one).
+    #[serde(default)]
+    pub ema_updates: u64,
+}
+
+/// Where `train --ema` writes the averaged checkpoint for `out`: `<stem>.ema.safetensors`,
+/// with its own `.json` config and `.pipeline.json`, so every tool loads it like any other.
+pub fn ema_path(out: &Path) -> PathBuf {
+    with_ext(out, "ema.safetensors")
 }
 
 pub(crate) struct Take {
@@ -165,6 +178,9 @@ pub fn train(opts: &TrainOptions, device: &Device) -> Result<TrainState, ModelEr
     if !opts.velocity.is_finite() || opts.velocity < 0.0 {
         return Err(bad(format!("--velocity-loss must be finite and non-negative, got {}", opts.velocity)));
     }
+    if let Some(d) = opts.ema.filter(|d| !(0.0..1.0).contains(d)) {
+        return Err(bad(format!("--ema must lie in [0, 1), got {d}")));
+    }
     let ad = device.clone().autodiff();
     ad.seed(opts.seed);
     let pipe_path = with_ext(&opts.out, "pipeline.json");
@@ -198,6 +214,23 @@ pub fn train(opts: &TrainOptions, device: &Device) -> Result<TrainState, ModelEr
     let extractor = LocalExtractor::from_config(&net.config().local, opts.wavlm.as_deref(), device)?;
     let schedule = net.schedule();
     let informative = (0..schedule.len()).take_while(|&t| schedule.snr(t) >= INFORMATIVE_SNR).count();
+    let mut ema = match opts.ema {
+        None => None,
+        Some(decay) => {
+            let path = ema_path(&opts.out);
+            Some(if opts.resume && path.exists() {
+                let shadow = PersonaGestorNet::load(&path, device)?;
+                if shadow.config() != net.config() {
+                    return Err(bad(format!("{} was averaged for another network config", path.display())));
+                }
+                Ema::resume(shadow, decay, state.ema_updates)?
+            } else {
+                // The warm-up is there to forget a fresh initialisation; weights resumed after
+                // N steps count as N updates, so a trained checkpoint starts at the full decay.
+                Ema::new(&net, decay, state.step as u64)?
+            })
+        }
+    };
     let mut optim = AdamWConfig::new().with_weight_decay(0.01).with_grad_clipping(Some(GradientClippingConfig::Norm(opts.clip))).init();
     if opts.resume && optim_path.exists() {
         optim = optim.load(&optim_path).map_err(|e| ModelError::BadFile { path: optim_path.clone(), reason: format!("{e:?}") })?;
@@ -245,6 +278,10 @@ pub fn train(opts: &TrainOptions, device: &Device) -> Result<TrainState, ModelEr
         }
         let grads = GradientsParams::from_grads(loss.backward(), &net);
         net = optim.step(lr_at(state.step, opts), net, grads);
+        if let Some(e) = ema.as_mut() {
+            e.update(&net)?;
+            state.ema_updates = e.updates();
+        }
         state.step += 1;
         acc += value;
         acc_n += 1;
@@ -256,13 +293,23 @@ pub fn train(opts: &TrainOptions, device: &Device) -> Result<TrainState, ModelEr
         }
         bar.set_position(state.step as u64);
         if state.step % opts.save_every == 0 {
+            save_ema(ema.as_ref(), &pipeline, &opts.out)?;
             save(&net, &optim, &state, started, &opts.out, TITLE)?;
         }
     }
     bar.finish();
+    save_ema(ema.as_ref(), &pipeline, &opts.out)?;
     save(&net, &optim, &state, started, &opts.out, TITLE)?;
     state.seconds += started.elapsed().as_secs_f64();
     Ok(state)
+}
+
+/// Writes the averaged network with its config and a copy of the motion pipeline.
+fn save_ema(ema: Option<&Ema<PersonaGestorNet>>, pipeline: &MotionPipeline, out: &Path) -> Result<(), ModelError> {
+    let Some(ema) = ema else { return Ok(()) };
+    let path = ema_path(out);
+    ema.shadow().save(&path)?;
+    pipeline.save(&path.with_extension("pipeline.json")).map_err(|e| bad(e.to_string()))
 }
 
 const TITLE: &str = "Training loss (epsilon MSE)";

@@ -7,7 +7,7 @@ use persona_gestor::corpus::{CorpusSpec, write_corpus};
 use persona_gestor::distill::{DistillOptions, distill, distill_progressive, student_path};
 use persona_gestor::model::sampler::{Prediction, SamplerKind};
 use persona_gestor::model::schedule::TimestepGrid;
-use persona_gestor::train::{TrainOptions, train};
+use persona_gestor::train::{TrainOptions, ema_path, train};
 use persona_gestor::model::{CancelToken, GestureFeatures, GestureGenerator, GestureModel, STUDENT_GRID, SamplerOptions, open_generator_with_student};
 use persona_gestor::model::audio::load_wav;
 use persona_gestor::motion::{Bvh, MotionClip, MotionPipeline};
@@ -56,6 +56,7 @@ fn tiny_training_learns_resumes_and_generates() {
         min_snr_gamma: Some(5.0),
         focus: 0.5,
         velocity: 1.0,
+        ema: Some(0.9),
         seed: 3,
     };
     let device = burn::tensor::Device::flex();
@@ -64,19 +65,34 @@ fn tiny_training_learns_resumes_and_generates() {
         assert!(err.to_string().contains("--velocity-loss"), "{err}");
         assert!(!out.exists(), "refused before anything is written");
     }
+    for bad in [1.0, -0.5, f64::NAN] {
+        let err = train(&TrainOptions { ema: Some(bad), ..opts.clone() }, &device).expect_err("a bad EMA decay is refused");
+        assert!(err.to_string().contains("--ema"), "{err}");
+        assert!(!out.exists(), "refused before anything is written");
+    }
     let first = train(&opts, &device).expect("train");
     assert_eq!(first.step, 60);
     let (l0, l1) = (first.losses[0].1, first.losses.last().expect("losses").1);
     assert!(l1 < 0.9 * l0, "loss {l0} → {l1}");
-    for ext in ["json", "pipeline.json", "optim", "state.json", "loss.svg"] {
+    for ext in ["json", "pipeline.json", "optim", "state.json", "loss.svg", "ema.safetensors", "ema.json", "ema.pipeline.json"] {
         assert!(out.with_extension(ext).exists(), "{ext} written");
     }
+    assert_eq!(first.ema_updates, 60, "one average update per optimiser step");
+    let averaged = std::fs::read(ema_path(&out)).expect("EMA weights");
+    assert_ne!(averaged, std::fs::read(&out).expect("weights"), "the average is not the last step's weights");
     opts.resume = true;
     opts.steps = 80;
     let second = train(&opts, &device).expect("resume");
     assert_eq!(second.step, 80);
     assert_eq!(second.losses[..first.losses.len()], first.losses[..], "history kept");
     assert!(second.losses.last().expect("loss").1 < l0);
+    assert_eq!(second.ema_updates, 80, "the resumed run continues the saved average");
+    assert_ne!(std::fs::read(ema_path(&out)).expect("EMA weights"), averaged, "the average moved on");
+    // The average is a complete checkpoint: it loads and generates like the trained one.
+    let smoothed = GestureModel::load(&ema_path(&out), None, device.clone()).expect("load the average");
+    let wave0 = load_wav(&takes[0].wav).expect("wav");
+    let clip = smoothed.generate(&wave0, SamplerOptions::new(SamplerKind::Ddim { steps: 4, eta: 0.0, grid: TimestepGrid::default() }), 0, &CancelToken::new()).expect("generate from the average");
+    assert!(clip.data.iter().all(|v| v.is_finite()));
 
     let model = GestureModel::load(&out, None, device.clone()).expect("load checkpoint");
     let pipe = MotionPipeline::load(&out.with_extension("pipeline.json")).expect("pipeline");

@@ -2,6 +2,7 @@
 
 pub mod audio;
 pub mod backend;
+pub mod ema;
 pub mod error;
 pub mod extractor;
 pub mod fgd;

@@ -199,6 +199,10 @@ enum Command {
         /// Weight of a loss on the ε residual's frame-to-frame differences (0: the paper's ε-MSE).
         #[arg(long, default_value_t = 0.0)]
         velocity_loss: f32,
+        /// Also keep an exponential moving average of the weights with this decay (e.g. 0.999),
+        /// saved as a complete checkpoint `<out stem>.ema.safetensors`.
+        #[arg(long)]
+        ema: Option<f64>,
         /// Seed.
         #[arg(long, default_value_t = 0)]
         seed: u64,
@@ -457,9 +461,9 @@ fn run(cli: Cli) -> Result<(), ModelError> {
             log::info!("wrote {} takes under {} in {:.1} s", takes.len(), out.display(), start.elapsed().as_secs_f64());
             Ok(())
         }
-        Command::Train { data, out, preset, wavlm, window, batch, lr, warmup, clip, steps, minutes, save_every, mirror, resume, final_lr, min_snr_gamma, focus, velocity_loss, seed, device: dev } => {
+        Command::Train { data, out, preset, wavlm, window, batch, lr, warmup, clip, steps, minutes, save_every, mirror, resume, final_lr, min_snr_gamma, focus, velocity_loss, ema, seed, device: dev } => {
             let device = persona_gestor::model::backend::device_by_name(&dev)?;
-            let opts = persona_gestor::train::TrainOptions { data, out: out.clone(), preset, wavlm, window, batch, lr, warmup, clip, steps, minutes, save_every: save_every.max(1), mirror, resume, final_lr, min_snr_gamma, focus: focus.clamp(0.0, 1.0), velocity: velocity_loss, seed };
+            let opts = persona_gestor::train::TrainOptions { data, out: out.clone(), preset, wavlm, window, batch, lr, warmup, clip, steps, minutes, save_every: save_every.max(1), mirror, resume, final_lr, min_snr_gamma, focus: focus.clamp(0.0, 1.0), velocity: velocity_loss, ema, seed };
             let state = persona_gestor::train::train(&opts, &device)?;
             log::info!(
                 "{}: {} steps, {:.1} min in all, last loss {:.4}",
