@@ -334,35 +334,55 @@ fn a_smoothed_batch_gives_every_line_what_it_gets_alone() {
     }
 }
 
+/// ε̂ of one step over `ranges` of a line's frames (each with its encoder reach), on the CPU
+/// path `cpu` or (`None`) the backend's.
+fn eps_in_ranges(m: &GestureModel, wave: &Waveform, frames: usize, cpu: Option<std::sync::Arc<persona_gestor_model::net::CpuNet>>, ranges: &[(usize, usize)]) -> Vec<f32> {
+    let device = m.device().clone();
+    let tokens = LocalExtractor::log_mel(persona_gestor_model::mel::LogMelConfig::new(16)).tokens(wave, &device).expect("tokens");
+    let x: Vec<f32> = { let mut r = Xoshiro::new(8); (0..frames * D).map(|_| r.normal() as f32).collect() };
+    let xt = Tensor::<3>::from_data(TensorData::new(x, [1, frames, D]), &device);
+    let net = m.net();
+    let mut stream = net.stream(vec![net.audio_condition(tokens, frames).expect("cond")]).expect("stream").with_cpu(cpu);
+    let mut got = Vec::new();
+    for &(a, e) in ranges {
+        let window = a.saturating_sub(1)..(e + 1).min(frames);
+        let xw = xt.clone().narrow(1, window.start, window.len());
+        got.extend(common::values(&stream.eps_frames(0, 420, &xw, window, a..e).expect("range")));
+    }
+    got
+}
+
 #[test]
 fn the_cpu_path_computes_what_the_backend_computes() {
     let m = model(config(8));
     let cpu = m.cpu_net().cloned();
     assert!(cpu.is_some(), "a model on the CPU backend packs its blocks");
-    let device = m.device().clone();
     let wave = speech_like(2.5, 130.0, 6);
-    let tokens = LocalExtractor::log_mel(persona_gestor_model::mel::LogMelConfig::new(16)).tokens(&wave, &device).expect("tokens");
     let frames = 50;
-    let x: Vec<f32> = { let mut r = Xoshiro::new(8); (0..frames * D).map(|_| r.normal() as f32).collect() };
-    let xt = Tensor::<3>::from_data(TensorData::new(x, [1, frames, D]), &device);
-    let net = m.net();
-    let run = |cpu: Option<std::sync::Arc<persona_gestor_model::net::CpuNet>>, ranges: &[(usize, usize)]| {
-        let mut stream = net.stream(vec![net.audio_condition(tokens.clone(), frames).expect("cond")]).expect("stream").with_cpu(cpu);
-        let mut got = Vec::new();
-        for &(a, e) in ranges {
-            let window = a.saturating_sub(1)..(e + 1).min(frames);
-            let xw = xt.clone().narrow(1, window.start, window.len());
-            got.extend(common::values(&stream.eps_frames(0, 420, &xw, window, a..e).expect("range")));
-        }
-        got
-    };
-    let backend = run(None, &[(0, frames)]);
-    let whole = run(cpu.clone(), &[(0, frames)]);
+    let backend = eps_in_ranges(&m, &wave, frames, None, &[(0, frames)]);
+    let whole = eps_in_ranges(&m, &wave, frames, cpu.clone(), &[(0, frames)]);
     let scale = backend.iter().fold(0.0f32, |s, v| s.max(v.abs()));
     let diff = common::max_abs_diff(&whole, &backend);
     assert!(diff <= 1e-5 * scale.max(1.0), "CPU path off the backend by {diff} (scale {scale})");
     // In pieces (one frame, past the 8-frame context, a long one) the CPU path is bit-exact.
-    assert_eq!(run(cpu, &[(0, 1), (1, 2), (2, 13), (13, 14), (14, 41), (41, 50)]), whole);
+    assert_eq!(eps_in_ranges(&m, &wave, frames, cpu, &[(0, 1), (1, 2), (2, 13), (13, 14), (14, 41), (41, 50)]), whole);
+}
+
+#[test]
+fn a_long_step_runs_on_several_threads_with_the_same_bits() {
+    // 400 frames of a 96-wide network against a 64-frame context: one call is over the
+    // thresholds where attention heads and the element-wise passes go to rayon's threads;
+    // 10-frame pieces stay on one.
+    let m = model(PersonaGestorConfig { hidden: 96, heads: 4, ..config(64) });
+    let cpu = m.cpu_net().cloned();
+    let wave = speech_like(20.0, 150.0, 3);
+    let frames = 400;
+    let whole = eps_in_ranges(&m, &wave, frames, cpu.clone(), &[(0, frames)]);
+    let pieces: Vec<(usize, usize)> = (0..frames).step_by(10).map(|a| (a, a + 10)).collect();
+    assert_eq!(eps_in_ranges(&m, &wave, frames, cpu, &pieces), whole);
+    let backend = eps_in_ranges(&m, &wave, frames, None, &[(0, frames)]);
+    let scale = backend.iter().fold(0.0f32, |s, v| s.max(v.abs()));
+    assert!(common::max_abs_diff(&whole, &backend) <= 1e-5 * scale.max(1.0));
 }
 
 #[test]

@@ -1,7 +1,10 @@
 //! The AdaLN blocks and the final layer for inference on the CPU, on plain buffers: weights
 //! packed once per model ([`PackedLinear`]), every block's and the final layer's modulation in
 //! one product per step (they all read silu(c)), LayerNorm, modulation, gates and residuals in
-//! single passes, attention one query at a time against per-(step, block) key/value caches.
+//! single passes, attention in query tiles against per-(step, block) key/value caches. On a long
+//! step (40 frames and up) attention runs one task per (item, head) on rayon's threads and the
+//! element-wise passes in row blocks, which on two cores were a third of a 200-frame step on
+//! one of them.
 //!
 //! A streamed denoising step computes 8–40 frames, where the backend's per-operation cost
 //! (some 300 tensor operations per step, each allocating) was most of the time. Here a step is
@@ -15,6 +18,7 @@
 use std::ops::Range;
 
 use burn::tensor::{Device, Tensor, TensorData};
+use rayon::prelude::*;
 
 use super::PersonaGestorNet;
 use super::cpu_downsample::CpuDownsampler;
@@ -23,6 +27,11 @@ use crate::kernels::{exp_fast, gelu_tanh_scalar, silu_scalar};
 
 /// Queries per attention tile (a tile's scores and outputs are one product each).
 const QUERY_TILE: usize = 16;
+
+/// Multiply-adds (scores and outputs, all heads) above which a step's attention heads run on
+/// rayon's threads: 40 frames of the demo network and up. Below, the hand-off costs about
+/// what the work does; above, attention was a quarter of a 200-frame step on one of two cores.
+const PARALLEL_ATTENTION_MACS: usize = 1 << 21;
 
 /// LayerNorm epsilon of the blocks and the final layer ([`super::block::plain_layer_norm`]).
 pub(crate) const LN_EPS: f32 = 1e-6;
@@ -191,7 +200,8 @@ impl CpuNet {
         }
         let mut h = self.encode(&values(x.clone())?, b, lengths, window, frames.clone());
         let hd = self.hidden;
-        let silu_c: Vec<f32> = wide(|| c.iter().map(|&v| silu_scalar(v)).collect());
+        let mut silu_c = c.to_vec();
+        rows_wide(&mut silu_c, hd, |_, s| s.iter_mut().for_each(|v| *v = silu_scalar(*v)));
         let width = self.modulation.n();
         let mlp = self.blocks.first().map_or(0, |blk| blk.fc1.n());
         let CpuScratch { mods, x, qkv, y, o, f } = scratch;
@@ -207,71 +217,86 @@ impl CpuNet {
         for (j, (blk, cache)) in self.blocks.iter().zip(caches.iter_mut()).enumerate() {
             let part = |r: usize, s: usize| &mods[r * width + (6 * j + s) * hd..r * width + (6 * j + s + 1) * hd];
             // Attention.
-            wide(|| norm_modulate(&h, &blk.gamma, |r| (part(r, 0), part(r, 1)), x, hd));
+            rows_wide(x, hd, |r0, x| norm_modulate(&h[r0 * hd..r0 * hd + x.len()], &blk.gamma, |r| (part(r0 + r, 0), part(r0 + r, 1)), x, hd));
             blk.qkv.forward(x, qkv);
             cache.append(frames.start, qkv, b, n, hd);
             self.attention(blk, cache, qkv, frames.clone(), b, y);
             cache.trim((frames.end + 1).saturating_sub(self.context));
             blk.out.forward(y, o);
-            wide(|| gated_residual(&mut h, o, |r| part(r, 2), hd));
+            rows_wide(&mut h, hd, |r0, h| gated_residual(h, &o[r0 * hd..r0 * hd + h.len()], |r| part(r0 + r, 2), hd));
             // MLP.
-            wide(|| norm_modulate(&h, &blk.gamma, |r| (part(r, 3), part(r, 4)), x, hd));
+            rows_wide(x, hd, |r0, x| norm_modulate(&h[r0 * hd..r0 * hd + x.len()], &blk.gamma, |r| (part(r0 + r, 3), part(r0 + r, 4)), x, hd));
             blk.fc1.forward(x, f);
-            wide(|| f.iter_mut().for_each(|v| *v = gelu_tanh_scalar(*v)));
+            rows_wide(f, mlp, |_, f| f.iter_mut().for_each(|v| *v = gelu_tanh_scalar(*v)));
             blk.fc2.forward(f, o);
-            wide(|| gated_residual(&mut h, o, |r| part(r, 5), hd));
+            rows_wide(&mut h, hd, |r0, h| gated_residual(h, &o[r0 * hd..r0 * hd + h.len()], |r| part(r0 + r, 5), hd));
         }
         let last = 6 * self.blocks.len();
-        wide(|| norm_modulate(&h, &self.final_gamma, |r| (&mods[r * width + last * hd..r * width + (last + 1) * hd], &mods[r * width + (last + 1) * hd..r * width + (last + 2) * hd]), x, hd));
+        let final_part = |r: usize, s: usize| &mods[r * width + (last + s) * hd..r * width + (last + s + 1) * hd];
+        rows_wide(x, hd, |r0, x| norm_modulate(&h[r0 * hd..r0 * hd + x.len()], &self.final_gamma, |r| (final_part(r0 + r, 0), final_part(r0 + r, 1)), x, hd));
         let mut eps = vec![0.0; b * n * self.channels];
         self.decoder.forward(x, &mut eps);
         Some(Tensor::from_data(TensorData::new(eps, [b, n, self.channels]), &device))
     }
 
     /// Causal attention with TISA scores over the last `context` frames: `qkv` [B·n, 3H]
-    /// (q, k, v side by side, heads within each) → `y` [B·n, H]. Queries go in tiles of
+    /// (q, k, v side by side, heads within each) → `y` [B·n, H]. Each (item, head) is one
+    /// task ([`attention_head`](Self::attention_head)); tasks run on rayon's threads when the
+    /// step is long enough to repay the hand-off, and write their own rows, so the result
+    /// does not depend on how they are scheduled.
+    fn attention(&self, blk: &CpuBlock, cache: &CpuKv, qkv: &[f32], frames: Range<usize>, b: usize, y: &mut [f32]) {
+        let (hd, heads, n) = (self.hidden, self.heads, frames.len());
+        let dh = hd / heads;
+        let tasks: Vec<(usize, usize)> = (0..b).flat_map(|item| (0..heads).map(move |head| (item, head))).collect();
+        let keys = (n + self.context).min(frames.end.saturating_sub(cache.start));
+        let run = |&(item, head): &(usize, usize)| self.attention_head(blk, cache, qkv, frames.clone(), item, head);
+        let outs: Vec<Vec<f32>> = if tasks.len() > 1 && 2 * tasks.len() * n * keys * dh >= PARALLEL_ATTENTION_MACS {
+            tasks.par_iter().map(run).collect()
+        } else {
+            tasks.iter().map(run).collect()
+        };
+        for (&(item, head), out) in tasks.iter().zip(&outs) {
+            for (r, o) in out.chunks_exact(dh).enumerate() {
+                let row = (item * n + r) * hd + head * dh;
+                y[row..row + dh].copy_from_slice(o);
+            }
+        }
+    }
+
+    /// One item's and head's attention output, [n][H / heads]. Queries go in tiles of
     /// [`QUERY_TILE`], each tile's scores and output as two products against the keys its
     /// queries see. A query's scores are its own dot products; its softmax runs over its own
     /// keys in frame order, and keys outside them get weight exactly 0: so its output does not
     /// depend on the tile it falls in, nor on how the line is chunked.
-    fn attention<'a>(&self, blk: &CpuBlock, cache: &'a CpuKv, qkv: &[f32], frames: Range<usize>, b: usize, y: &mut [f32]) {
+    fn attention_head(&self, blk: &CpuBlock, cache: &CpuKv, qkv: &[f32], frames: Range<usize>, item: usize, head: usize) -> Vec<f32> {
         let (hd, heads, n) = (self.hidden, self.heads, frames.len());
         let dh = hd / heads;
         let scale = (1.0 / (dh as f64).sqrt()) as f32;
-        let mut q = Vec::new();
-        let mut scores = Vec::new();
-        let mut out = Vec::new();
+        let mut y = vec![0.0; n * dh];
+        let (mut q, mut scores) = (Vec::new(), Vec::new());
         // A tile's keys (as columns) and values, packed over the same two buffers every tile.
         let (mut kt, mut v) = (PackedLinear::empty(), PackedLinear::empty());
-        for item in 0..b {
-            let (keys, vals) = (&cache.keys[item], &cache.values[item]);
-            for head in 0..heads {
-                let past = &blk.past[head * self.context..(head + 1) * self.context];
-                for tile in (0..n).step_by(QUERY_TILE) {
-                    let rows = QUERY_TILE.min(n - tile);
-                    let (i0, i1) = (frames.start + tile, frames.start + tile + rows);
-                    let span = (i0 + 1).saturating_sub(self.context).max(cache.start)..i1;
-                    let at = |t: &'a [f32], j: usize| &t[(span.start + j - cache.start) * hd + head * dh..];
-                    if !kt.refill_columns(dh, span.len(), |j| at(keys, j)) || !v.refill_rows(span.len(), dh, |j| at(vals, j)) {
-                        continue;
-                    }
-                    q.clear();
-                    for r in tile..tile + rows {
-                        let row = (item * n + r) * 3 * hd + head * dh;
-                        q.extend_from_slice(&qkv[row..row + dh]);
-                    }
-                    scores.resize(rows * span.len(), 0.0);
-                    kt.forward(&q, &mut scores);
-                    wide(|| softmax_rows(&mut scores, span.clone(), i0, scale, past, cache.start, self.context));
-                    out.resize(rows * dh, 0.0);
-                    v.forward(&scores, &mut out);
-                    for (r, o) in out.chunks_exact(dh).enumerate() {
-                        let row = (item * n + tile + r) * hd + head * dh;
-                        y[row..row + dh].copy_from_slice(o);
-                    }
-                }
+        let (keys, vals) = (&cache.keys[item], &cache.values[item]);
+        let past = &blk.past[head * self.context..(head + 1) * self.context];
+        for tile in (0..n).step_by(QUERY_TILE) {
+            let rows = QUERY_TILE.min(n - tile);
+            let (i0, i1) = (frames.start + tile, frames.start + tile + rows);
+            let span = (i0 + 1).saturating_sub(self.context).max(cache.start)..i1;
+            let at = |j: usize| (span.start + j - cache.start) * hd + head * dh;
+            if !kt.refill_columns(dh, span.len(), |j| &keys[at(j)..]) || !v.refill_rows(span.len(), dh, |j| &vals[at(j)..]) {
+                continue;
             }
+            q.clear();
+            for r in tile..tile + rows {
+                let row = (item * n + r) * 3 * hd + head * dh;
+                q.extend_from_slice(&qkv[row..row + dh]);
+            }
+            scores.resize(rows * span.len(), 0.0);
+            kt.forward(&q, &mut scores);
+            wide(|| softmax_rows(&mut scores, span.clone(), i0, scale, past, cache.start, self.context));
+            v.forward(&scores, &mut y[tile * dh..(tile + rows) * dh]);
         }
+        y
     }
 }
 
@@ -282,6 +307,24 @@ impl CpuNet {
 fn wide<R>(f: impl FnOnce() -> R) -> R {
     pulp::Arch::new().dispatch(f)
 }
+
+/// `f(first_row, rows)` over `out` in whole rows of `width` values, inside [`wide`]; split
+/// across rayon's threads when `out` holds at least [`PARALLEL_VALUES`]. Every pass given
+/// here is row by row, so the split never changes a value.
+fn rows_wide(out: &mut [f32], width: usize, f: impl Fn(usize, &mut [f32]) + Sync) {
+    let rows = out.len() / width.max(1);
+    let threads = rayon::current_num_threads();
+    if out.len() < PARALLEL_VALUES || threads < 2 || rows < 2 {
+        return wide(|| f(0, out));
+    }
+    let per = rows.div_ceil(2 * threads);
+    out.par_chunks_mut(per * width).enumerate().for_each(|(i, chunk)| wide(|| f(i * per, chunk)));
+}
+
+/// Values from which a step's element-wise passes (LayerNorm and modulation, gates, GELU,
+/// SiLU) are split across threads: 200 frames of the demo network (32 000 values a pass,
+/// 128 000 in the GELU) and up; a 40-frame step stays on one.
+const PARALLEL_VALUES: usize = 1 << 15;
 
 /// Scores of a query tile → attention weights, in place: `scores` [rows, span.len()] of
 /// queries i0.. against keys `span`. Query i sees keys [max(i + 1 − context, oldest), i]: its

@@ -179,6 +179,15 @@ impl NetStream<'_> {
                 let host = &mut self.z_host[item];
                 let have = host.len() / hidden;
                 let until = frames.start + valid;
+                if until > have && downsampler.is_none() {
+                    self.net.extend_condition(cond, until);
+                }
+                // z_l the condition holds (made by the backend, or ahead by the caller) is used
+                // as is; the CPU down-sampler makes the rest.
+                if let Some(z) = cond.z_l.as_ref().filter(|_| cond.ready() > have) {
+                    host.extend(z.clone().narrow(1, have, cond.ready() - have).into_data().convert::<f32>().try_into_vec::<f32>().ok()?);
+                }
+                let have = host.len() / hidden;
                 if let Some(ds) = downsampler.filter(|_| until > have) {
                     // Whole pieces, so that a streamed line's products are not one frame tall.
                     let fused = &mut self.fused_host[item];
@@ -186,11 +195,6 @@ impl NetStream<'_> {
                         *fused = cond.fused.clone().into_data().convert::<f32>().try_into_vec::<f32>().ok()?;
                     }
                     ds.frames(fused, cond.frames, fps, have..until.next_multiple_of(CONDITION_PIECE).min(cond.frames), host)?;
-                } else if downsampler.is_none() {
-                    self.net.extend_condition(cond, until);
-                    if let Some(z) = cond.z_l.as_ref().filter(|_| cond.ready() > have) {
-                        host.extend(z.clone().narrow(1, have, cond.ready() - have).into_data().convert::<f32>().try_into_vec::<f32>().ok()?);
-                    }
                 }
                 let rows = host.get(frames.start * hidden..(frames.start + valid) * hidden)?;
                 c[item * n * hidden..(item * n + valid) * hidden].copy_from_slice(rows);
