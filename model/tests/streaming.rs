@@ -371,8 +371,7 @@ fn the_cpu_path_computes_what_the_backend_computes() {
 #[test]
 fn a_long_step_runs_on_several_threads_with_the_same_bits() {
     // 400 frames of a 96-wide network against a 64-frame context: one call is over the
-    // thresholds where attention heads and the element-wise passes go to rayon's threads;
-    // 10-frame pieces stay on one.
+    // threshold where attention heads go to rayon's threads; 10-frame pieces stay on one.
     let m = model(PersonaGestorConfig { hidden: 96, heads: 4, ..config(64) });
     let cpu = m.cpu_net().cloned();
     let wave = speech_like(20.0, 150.0, 3);

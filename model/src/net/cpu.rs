@@ -2,9 +2,8 @@
 //! packed once per model ([`PackedLinear`]), every block's and the final layer's modulation in
 //! one product per step (they all read silu(c)), LayerNorm, modulation, gates and residuals in
 //! single passes, attention in query tiles against per-(step, block) key/value caches. On a long
-//! step (40 frames and up) attention runs one task per (item, head) on rayon's threads and the
-//! element-wise passes in row blocks, which on two cores were a third of a 200-frame step on
-//! one of them.
+//! step (40 frames and up) attention runs one task per (item, head) on rayon's threads: on one
+//! of two cores it was 28–31 % of a 200-frame step.
 //!
 //! A streamed denoising step computes 8–40 frames, where the backend's per-operation cost
 //! (some 300 tensor operations per step, each allocating) was most of the time. Here a step is
@@ -200,8 +199,7 @@ impl CpuNet {
         }
         let mut h = self.encode(&values(x.clone())?, b, lengths, window, frames.clone());
         let hd = self.hidden;
-        let mut silu_c = c.to_vec();
-        rows_wide(&mut silu_c, hd, |_, s| s.iter_mut().for_each(|v| *v = silu_scalar(*v)));
+        let silu_c: Vec<f32> = wide(|| c.iter().map(|&v| silu_scalar(v)).collect());
         let width = self.modulation.n();
         let mlp = self.blocks.first().map_or(0, |blk| blk.fc1.n());
         let CpuScratch { mods, x, qkv, y, o, f } = scratch;
@@ -217,23 +215,23 @@ impl CpuNet {
         for (j, (blk, cache)) in self.blocks.iter().zip(caches.iter_mut()).enumerate() {
             let part = |r: usize, s: usize| &mods[r * width + (6 * j + s) * hd..r * width + (6 * j + s + 1) * hd];
             // Attention.
-            rows_wide(x, hd, |r0, x| norm_modulate(&h[r0 * hd..r0 * hd + x.len()], &blk.gamma, |r| (part(r0 + r, 0), part(r0 + r, 1)), x, hd));
+            wide(|| norm_modulate(&h, &blk.gamma, |r| (part(r, 0), part(r, 1)), x, hd));
             blk.qkv.forward(x, qkv);
             cache.append(frames.start, qkv, b, n, hd);
             self.attention(blk, cache, qkv, frames.clone(), b, y);
             cache.trim((frames.end + 1).saturating_sub(self.context));
             blk.out.forward(y, o);
-            rows_wide(&mut h, hd, |r0, h| gated_residual(h, &o[r0 * hd..r0 * hd + h.len()], |r| part(r0 + r, 2), hd));
+            wide(|| gated_residual(&mut h, o, |r| part(r, 2), hd));
             // MLP.
-            rows_wide(x, hd, |r0, x| norm_modulate(&h[r0 * hd..r0 * hd + x.len()], &blk.gamma, |r| (part(r0 + r, 3), part(r0 + r, 4)), x, hd));
+            wide(|| norm_modulate(&h, &blk.gamma, |r| (part(r, 3), part(r, 4)), x, hd));
             blk.fc1.forward(x, f);
-            rows_wide(f, mlp, |_, f| f.iter_mut().for_each(|v| *v = gelu_tanh_scalar(*v)));
+            wide(|| f.iter_mut().for_each(|v| *v = gelu_tanh_scalar(*v)));
             blk.fc2.forward(f, o);
-            rows_wide(&mut h, hd, |r0, h| gated_residual(h, &o[r0 * hd..r0 * hd + h.len()], |r| part(r0 + r, 5), hd));
+            wide(|| gated_residual(&mut h, o, |r| part(r, 5), hd));
         }
         let last = 6 * self.blocks.len();
         let final_part = |r: usize, s: usize| &mods[r * width + (last + s) * hd..r * width + (last + s + 1) * hd];
-        rows_wide(x, hd, |r0, x| norm_modulate(&h[r0 * hd..r0 * hd + x.len()], &self.final_gamma, |r| (final_part(r0 + r, 0), final_part(r0 + r, 1)), x, hd));
+        wide(|| norm_modulate(&h, &self.final_gamma, |r| (final_part(r, 0), final_part(r, 1)), x, hd));
         let mut eps = vec![0.0; b * n * self.channels];
         self.decoder.forward(x, &mut eps);
         Some(Tensor::from_data(TensorData::new(eps, [b, n, self.channels]), &device))
@@ -307,24 +305,6 @@ impl CpuNet {
 fn wide<R>(f: impl FnOnce() -> R) -> R {
     pulp::Arch::new().dispatch(f)
 }
-
-/// `f(first_row, rows)` over `out` in whole rows of `width` values, inside [`wide`]; split
-/// across rayon's threads when `out` holds at least [`PARALLEL_VALUES`]. Every pass given
-/// here is row by row, so the split never changes a value.
-fn rows_wide(out: &mut [f32], width: usize, f: impl Fn(usize, &mut [f32]) + Sync) {
-    let rows = out.len() / width.max(1);
-    let threads = rayon::current_num_threads();
-    if out.len() < PARALLEL_VALUES || threads < 2 || rows < 2 {
-        return wide(|| f(0, out));
-    }
-    let per = rows.div_ceil(2 * threads);
-    out.par_chunks_mut(per * width).enumerate().for_each(|(i, chunk)| wide(|| f(i * per, chunk)));
-}
-
-/// Values from which a step's element-wise passes (LayerNorm and modulation, gates, GELU,
-/// SiLU) are split across threads: 200 frames of the demo network (32 000 values a pass,
-/// 128 000 in the GELU) and up; a 40-frame step stays on one.
-const PARALLEL_VALUES: usize = 1 << 15;
 
 /// Scores of a query tile → attention weights, in place: `scores` [rows, span.len()] of
 /// queries i0.. against keys `span`. Query i sees keys [max(i + 1 − context, oldest), i]: its
