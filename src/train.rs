@@ -167,15 +167,6 @@ fn lr_at(step: usize, opts: &TrainOptions) -> f64 {
     }
 }
 
-/// The factor on the learning rate of a run resumed without optimiser state at step `from`:
-/// a linear ramp from 1 / warmup to 1 over `warmup` steps (1 when nothing is re-warmed).
-fn rewarm(step: usize, from: Option<usize>, warmup: usize) -> f64 {
-    match from {
-        Some(from) if warmup > 0 => ((step.saturating_sub(from) + 1) as f64 / warmup as f64).min(1.0),
-        _ => 1.0,
-    }
-}
-
 /// One training step index: from the informative range with probability `focus`, else uniform.
 fn draw_step(rng: &mut Xoshiro, n: usize, informative: usize, focus: f64) -> usize {
     if focus > 0.0 && informative > 0 && rng.uniform() < focus { rng.below(informative) } else { rng.below(n) }
@@ -241,15 +232,8 @@ pub fn train(opts: &TrainOptions, device: &Device) -> Result<TrainState, ModelEr
         }
     };
     let mut optim = AdamWConfig::new().with_weight_decay(0.01).with_grad_clipping(Some(GradientClippingConfig::Norm(opts.clip))).init();
-    // A resumed network without its optimiser state warms up again: fresh AdamW moves every
-    // weight by about the learning rate on its first steps, which knocked the demo checkpoint
-    // from FGD 0.09 to 3.6 within 250 steps.
-    let mut rewarm_from = None;
     if opts.resume && optim_path.exists() {
         optim = optim.load(&optim_path).map_err(|e| ModelError::BadFile { path: optim_path.clone(), reason: format!("{e:?}") })?;
-    } else if opts.resume && opts.warmup > 0 {
-        log::warn!("{} is missing: the learning rate warms up again over {} steps", optim_path.display(), opts.warmup);
-        rewarm_from = Some(state.step);
     }
     let spf = (f64::from(MODEL_SAMPLE_RATE) / fps).round() as usize;
     let d = pipeline.dim();
@@ -293,7 +277,7 @@ pub fn train(opts: &TrainOptions, device: &Device) -> Result<TrainState, ModelEr
             return Err(bad(format!("loss became {value} at step {}", state.step)));
         }
         let grads = GradientsParams::from_grads(loss.backward(), &net);
-        net = optim.step(lr_at(state.step, opts) * rewarm(state.step, rewarm_from, opts.warmup), net, grads);
+        net = optim.step(lr_at(state.step, opts), net, grads);
         if let Some(e) = ema.as_mut() {
             e.update(&net)?;
             state.ema_updates = e.updates();
@@ -344,19 +328,4 @@ pub(crate) fn save(net: &PersonaGestorNet, optim: &burn::optim::ModuleOptimizer,
     let svg = line_chart(title, "step", "loss", &[Series { label: "train".into(), points: s.losses.iter().map(|&(x, y)| (x as f64, f64::from(y))).collect() }], true);
     let svg_path = with_ext(out, "loss.svg");
     std::fs::write(&svg_path, svg).map_err(|source| ModelError::Io { path: svg_path, source })
-}
-
-#[cfg(test)]
-mod tests {
-    use super::rewarm;
-
-    #[test]
-    fn a_resume_without_optimiser_state_ramps_the_rate_up_again() {
-        assert_eq!(rewarm(11_000, Some(11_000), 200), 1.0 / 200.0);
-        assert_eq!(rewarm(11_099, Some(11_000), 200), 0.5);
-        assert_eq!(rewarm(11_199, Some(11_000), 200), 1.0);
-        assert_eq!(rewarm(20_000, Some(11_000), 200), 1.0);
-        assert_eq!(rewarm(11_000, None, 200), 1.0);
-        assert_eq!(rewarm(11_000, Some(11_000), 0), 1.0);
-    }
 }
