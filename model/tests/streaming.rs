@@ -399,9 +399,11 @@ fn the_cpu_path_streams_bit_exactly_and_follows_the_backend_through_sampling() {
     assert_eq!(data, whole.data, "chunks give the whole line's bits");
     assert!(slow.cpu_net().is_none());
     let reference = slow.generate_with(&wave, options, 5, &mut go).expect("backend");
-    // Rounding differences in ε̂ (≈ 1e-6) grow through the steps by √(1 − ᾱ)/√ᾱ at the noisy
-    // end: 1e-4 of the clip's scale; a wrong block would be off by the scale itself.
+    // Rounding differences in ε̂ (≈ 1e-6, and z_l's 201-tap sums in another order) grow
+    // through the steps by √(1 − ᾱ)/√ᾱ at the noisy end: up to 1.1e-4 of the clip's scale over
+    // 22 random networks (0.2e-4 before z_l left the backend), so 1e-3; a wrong block would be
+    // off by the scale itself.
     let scale = reference.data.iter().fold(0.0f32, |s, v| s.max(v.abs()));
     let diff = common::max_abs_diff(&whole.data, &reference.data);
-    assert!(diff <= 1e-4 * scale, "six DDIM steps on the CPU path end {diff} from the backend's (scale {scale})");
+    assert!(diff <= 1e-3 * scale, "six DDIM steps on the CPU path end {diff} from the backend's (scale {scale})");
 }
