@@ -203,12 +203,11 @@ impl CpuNet {
         let width = self.modulation.n();
         let mlp = self.blocks.first().map_or(0, |blk| blk.fc1.n());
         let CpuScratch { mods, x, qkv, y, o, f } = scratch;
-        // Products and passes overwrite every value they own; attention's output starts at 0.
-        for (buf, len) in [(&mut *mods, b * n * width), (&mut *x, b * n * hd), (&mut *qkv, b * n * 3 * hd), (&mut *o, b * n * hd), (&mut *f, b * n * mlp)] {
+        // Products, passes and attention (every item's and head's rows) overwrite every value
+        // they own, so stale values need no clearing.
+        for (buf, len) in [(&mut *mods, b * n * width), (&mut *x, b * n * hd), (&mut *qkv, b * n * 3 * hd), (&mut *y, b * n * hd), (&mut *o, b * n * hd), (&mut *f, b * n * mlp)] {
             buf.resize(len, 0.0);
         }
-        y.clear();
-        y.resize(b * n * hd, 0.0);
         let (mods, x, qkv, y, o, f) = (&mut mods[..], &mut x[..], &mut qkv[..], &mut y[..], &mut o[..], &mut f[..]);
         self.modulation.forward(&silu_c, mods);
         caches.resize_with(self.blocks.len(), CpuKv::default);
