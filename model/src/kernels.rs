@@ -11,19 +11,24 @@ use burn::tensor::{Device, Tensor, TensorData};
 const SQRT_2_OVER_PI: f32 = 0.797_884_6;
 
 /// e^a for a ∈ [−88, 88]: 2^k·e^r with |r| ≤ ln2/2 and a degree-6 polynomial (Cephes' expf
-/// coefficients, relative error ≈ 1e-7). Branch-free, so loops over it vectorise.
+/// coefficients, relative error ≈ 1e-7). Branch-free and free of float-to-int casts, so loops
+/// over it vectorise.
 #[inline(always)]
 pub(crate) fn exp_fast(a: f32) -> f32 {
     let a = a.clamp(-87.0, 87.0);
     // Round to nearest with the 1.5·2²³ trick: plain adds, where `round` would be a libm call
     // that stops the loop from vectorising.
     const SHIFT: f32 = 12_582_912.0;
-    let k = (a * std::f32::consts::LOG2_E + SHIFT) - SHIFT;
+    let shifted = a * std::f32::consts::LOG2_E + SHIFT;
+    let k = shifted - SHIFT;
+    // The same k as an integer, read from the shifted float's low mantissa bits: `k as i32`
+    // (a saturating cast) kept the loops around this scalar, 2.4× slower in the GELU pass.
+    let ki = (shifted.to_bits() as i32).wrapping_sub(SHIFT.to_bits() as i32);
     // ln 2 split in two so that r keeps full precision.
     let r = a - k * 0.693_359_4 - k * -2.121_944_4e-4;
     let z = r * r;
     let p = (((((1.987_569_2e-4 * r + 1.398_2e-3) * r + 8.333_452e-3) * r + 4.166_579_6e-2) * r + 0.166_666_65) * r + 0.5) * z + r + 1.0;
-    p * f32::from_bits(((k as i32 + 127) as u32) << 23)
+    p * f32::from_bits((ki.wrapping_add(127) as u32) << 23)
 }
 
 /// The tanh-approximated GELU of one value: 0.5·x·(1 + tanh(√(2/π)(x + 0.044715x³))),
@@ -72,6 +77,26 @@ pub fn silu<const D: usize>(x: Tensor<D>) -> Tensor<D> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// e^a, with k taken by a cast as it was before: the bit trick must give the same k.
+    fn exp_by_cast(a: f32) -> f32 {
+        let a = a.clamp(-87.0, 87.0);
+        let k = (a * std::f32::consts::LOG2_E + 12_582_912.0) - 12_582_912.0;
+        let r = a - k * 0.693_359_4 - k * -2.121_944_4e-4;
+        let z = r * r;
+        let p = (((((1.987_569_2e-4 * r + 1.398_2e-3) * r + 8.333_452e-3) * r + 4.166_579_6e-2) * r + 0.166_666_65) * r + 0.5) * z + r + 1.0;
+        p * f32::from_bits(((k as i32 + 127) as u32) << 23)
+    }
+
+    #[test]
+    fn fast_exp_is_close_to_exp_and_its_exponent_is_the_rounded_one() {
+        for a in (-200_000..=200_000).map(|i| i as f32 * 4.5e-4).chain([-1e9, -88.0, -87.0, 87.0, 88.0, 1e9, 0.0, -0.0]) {
+            let got = exp_fast(a);
+            assert_eq!(got.to_bits(), exp_by_cast(a).to_bits(), "a = {a}");
+            let want = f64::from(a.clamp(-87.0, 87.0)).exp();
+            assert!((f64::from(got) - want).abs() <= 3e-7 * want, "a = {a}: {got} vs {want}");
+        }
+    }
 
     #[test]
     fn fast_gelu_matches_the_tanh_gelu() {

@@ -317,22 +317,26 @@ fn softmax_rows(scores: &mut [f32], span: Range<usize>, i0: usize, scale: f32, p
         let seen = first - span.start..i + 1 - span.start;
         // Keys first..=i are at distances i − first down to 0.
         let bias = &past[context - 1 - (i - first)..context];
-        s[seen.clone()].iter_mut().zip(bias).for_each(|(v, &b)| *v = *v * scale + b);
-        let max = lane_max(&s[seen.clone()]);
-        s[seen.clone()].iter_mut().for_each(|v| *v = exp_fast(*v - max));
-        let inv = 1.0 / s[seen.clone()].iter().sum::<f32>();
-        s[seen.clone()].iter_mut().for_each(|v| *v *= inv);
+        let row = &mut s[seen.clone()];
+        row.iter_mut().zip(bias).for_each(|(v, &b)| *v = *v * scale + b);
+        let max = lane_max(row);
+        row.iter_mut().for_each(|v| *v = exp_fast(*v - max));
+        let inv = 1.0 / lane_sum(row, |v| v);
+        row.iter_mut().for_each(|v| *v *= inv);
         s[..seen.start].fill(0.0);
         s[seen.end..].fill(0.0);
     }
 }
 
-/// The largest value (−∞ for none; NaN ignored, as `f32::max`), in 16 lanes: a maximum is
-/// exact in any order, so it is the sequential fold's value, without its serial chain.
+/// Lanes of [`lane_max`] and [`lane_sum`]: one AVX-512 register, two AVX2 ones.
+const LANES: usize = 16;
+
+/// The largest value (−∞ for none; NaN ignored, as `f32::max`), in [`LANES`] lanes: a maximum
+/// is exact in any order, so it is the sequential fold's value, without its serial chain.
 #[inline(always)]
 fn lane_max(v: &[f32]) -> f32 {
-    let mut lanes = [f32::NEG_INFINITY; 16];
-    let chunks = v.chunks_exact(16);
+    let mut lanes = [f32::NEG_INFINITY; LANES];
+    let chunks = v.chunks_exact(LANES);
     let tail = chunks.remainder();
     for c in chunks {
         for (m, &x) in lanes.iter_mut().zip(c) {
@@ -342,12 +346,29 @@ fn lane_max(v: &[f32]) -> f32 {
     tail.iter().chain(&lanes).fold(f32::NEG_INFINITY, |m, &x| m.max(x))
 }
 
+/// Σ f(v) in [`LANES`] lanes (element j goes to lane j mod 16, the lanes are then added in
+/// order, then the tail): a fixed order for a given length, so a row's sum depends on that row
+/// alone, without the serial chain of a sequential sum (one add per 4 cycles: 6 % of a
+/// 200-frame step in the softmax and LayerNorm rows).
+#[inline(always)]
+fn lane_sum(v: &[f32], f: impl Fn(f32) -> f32) -> f32 {
+    let mut lanes = [0.0f32; LANES];
+    let chunks = v.chunks_exact(LANES);
+    let tail = chunks.remainder();
+    for c in chunks {
+        for (a, &x) in lanes.iter_mut().zip(c) {
+            *a += f(x);
+        }
+    }
+    lanes.iter().copied().chain(tail.iter().map(|&x| f(x))).fold(0.0, |a, x| a + x)
+}
+
 /// `x[r] = LN(h[r])·γ·(1 + scale_r) + shift_r` for every row, (shift_r, scale_r) = `ss(r)`.
 #[inline(always)]
 fn norm_modulate<'a>(h: &[f32], gamma: &[f32], ss: impl Fn(usize) -> (&'a [f32], &'a [f32]), x: &mut [f32], hd: usize) {
     for (r, (hr, xr)) in h.chunks_exact(hd).zip(x.chunks_exact_mut(hd)).enumerate() {
-        let mean = hr.iter().sum::<f32>() / hd as f32;
-        let var = hr.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / hd as f32;
+        let mean = lane_sum(hr, |v| v) / hd as f32;
+        let var = lane_sum(hr, |v| (v - mean) * (v - mean)) / hd as f32;
         let inv = 1.0 / (var + LN_EPS).sqrt();
         let (shift, scale) = ss(r);
         for ((((xo, &hv), &g), &sh), &sc) in xr.iter_mut().zip(hr).zip(gamma).zip(shift).zip(scale) {
