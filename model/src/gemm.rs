@@ -61,6 +61,9 @@ pub struct PackedLinear {
 }
 
 impl PackedLinear {
+    /// Columns per panel: [`forward_columns`](Self::forward_columns) ranges start on a multiple.
+    pub(crate) const PANEL: usize = NR;
+
     /// Packs `weight` ([k, n], row-major, as burn's `Linear` holds it) and an optional bias.
     /// `None` when the lengths do not fit.
     pub fn new(weight: &[f32], k: usize, n: usize, bias: Option<&[f32]>) -> Option<Self> {
@@ -150,6 +153,31 @@ impl PackedLinear {
         self.forward_on(Widest, a, out);
     }
 
+    /// Columns `cols` of [`forward`](Self::forward)'s product, on the caller's thread:
+    /// `out[i]` = (a[i] · W + bias)[cols], [m, cols.len()]. `cols.start` must be on a panel
+    /// boundary (a multiple of 32) and `cols.end` ≤ n; false (and `out` untouched) otherwise.
+    /// Each value is the one `forward` gives, bit for bit. Attention packs a step's keys once
+    /// and takes each query tile's keys as such a range.
+    pub(crate) fn forward_columns(&self, a: &[f32], cols: Range<usize>, out: &mut [f32]) -> bool {
+        self.forward_columns_on(Widest, a, cols, out)
+    }
+
+    fn forward_columns_on(&self, isa: impl Isa, a: &[f32], cols: Range<usize>, out: &mut [f32]) -> bool {
+        let (k, w) = (self.k, cols.len());
+        if k == 0 || w == 0 || cols.start % NR != 0 || cols.end > self.n {
+            return false;
+        }
+        let m = (a.len() / k).min(out.len() / w);
+        let a = &a[..m * k];
+        let mut rows: Vec<&mut [f32]> = out[..m * w].chunks_exact_mut(w).collect();
+        let mr = if w >= PACK_COLUMNS { isa.run(TileRows) } else { 0 };
+        with_pack_buffer(if mr > 0 { a.len() } else { 0 }, |packed| {
+            pack_tiles(a, k, mr, packed);
+            isa.run(Rows { w: self, a, packed: packed.get(..a.len()).filter(|_| mr > 0), out: &mut rows, panels: cols.start / NR..cols.end.div_ceil(NR), n: cols.end });
+        });
+        true
+    }
+
     /// [`forward`](Self::forward) on the SIMD width `isa` picks (tests run every width).
     fn forward_on(&self, isa: impl Isa, a: &[f32], out: &mut [f32]) {
         let (k, n) = (self.k, self.n);
@@ -203,7 +231,7 @@ impl PackedLinear {
         let run = |g: usize, i: usize, out: &mut [&mut [f32]]| {
             let rows = i * block * k..(i * block + out.len()) * k;
             let packed = packed.get(rows.clone());
-            isa.run(Rows { w: self, a: &a[rows], packed, out, panels: first_panel(g)..first_panel(g + 1) });
+            isa.run(Rows { w: self, a: &a[rows], packed, out, panels: first_panel(g)..first_panel(g + 1), n });
         };
         if threads > 1 {
             segments.par_iter_mut().enumerate().for_each(|(g, segs)| segs.par_chunks_mut(block).enumerate().for_each(|(i, out)| run(g, i, out)));
@@ -336,6 +364,9 @@ struct Rows<'a, 'o> {
     packed: Option<&'a [f32]>,
     out: &'a mut [&'o mut [f32]],
     panels: Range<usize>,
+    /// Columns before this one exist (W's n, or the end of [`PackedLinear::forward_columns`]'s
+    /// range): the last panel's width.
+    n: usize,
 }
 
 impl WithSimd for Rows<'_, '_> {
@@ -381,12 +412,12 @@ macro_rules! by_rows {
 /// so every element gets one chain in k order; the bias is added as the last block stores.
 #[inline(always)]
 fn rows<S: Simd, const VP: usize, const V: usize>(simd: S, job: Rows<'_, '_>) {
-    let Rows { w: lin, a, packed, out, panels: range } = job;
-    let (k, n) = (lin.k, lin.n);
+    let Rows { w: lin, a, packed, out, panels: range, n } = job;
+    let k = lin.k;
     let m = a.len() / k;
-    let Ok(panels) = bytemuck::try_cast_slice::<f32, S::f32s>(lin.panels.get()) else { return rows_scalar(Rows { w: lin, a, packed, out, panels: range }) };
+    let Ok(panels) = bytemuck::try_cast_slice::<f32, S::f32s>(lin.panels.get()) else { return rows_scalar(Rows { w: lin, a, packed, out, panels: range, n }) };
     if packed.is_some_and(|p| p.len() != a.len()) {
-        return rows_scalar(Rows { w: lin, a, packed, out, panels: range });
+        return rows_scalar(Rows { w: lin, a, packed, out, panels: range, n });
     }
     let mr = tile_rows(V);
     let whole = VP == 2 && V == 1;
@@ -545,8 +576,8 @@ fn read<S: Simd>(simd: S, xs: &[f32]) -> S::f32s {
 
 /// Without SIMD lanes that divide a panel: the same sums with `f32::mul_add`.
 fn rows_scalar(job: Rows<'_, '_>) {
-    let Rows { w: lin, a, out, panels, .. } = job;
-    let (k, n) = (lin.k, lin.n);
+    let Rows { w: lin, a, out, panels, n, .. } = job;
+    let k = lin.k;
     for (row, o) in a.chunks_exact(k).zip(out.iter_mut()) {
         for p in panels.clone() {
             let w = &lin.panels.get()[p * k * NR..(p + 1) * k * NR];
@@ -723,6 +754,38 @@ mod tests {
         let mut row = vec![0.0; n];
         wide.forward(&a[12 * k..], &mut row);
         assert_eq!(row, threaded[12 * n..]);
+    }
+
+    #[test]
+    fn a_column_range_gets_the_columns_of_the_whole_product_bit_for_bit() {
+        // Ranges narrow (A in place) and wide (A packed), ending inside a panel, with a bias.
+        let (m, k, n) = (13, 40, 230);
+        let (a, w, b) = (data(m * k, 13), data(k * n, 14), data(n, 15));
+        let packed = PackedLinear::new(&w, k, n, Some(&b)).expect("fits");
+        let whole = &on_every_width(&packed, &a, m * n)[0];
+        for cols in [0..1, 0..230, 32..40, 64..230, 96..200, 224..230] {
+            let run = |isa: &dyn Fn(&mut Vec<f32>) -> bool| {
+                let mut out = vec![f32::NAN; m * cols.len()];
+                assert!(isa(&mut out), "{cols:?} refused");
+                out
+            };
+            let want: Vec<f32> = whole.chunks_exact(n).flat_map(|row| row[cols.clone()].to_vec()).collect();
+            let outs = [
+                run(&|o| packed.forward_columns(&a, cols.clone(), o)),
+                run(&|o| packed.forward_columns_on(On(pulp::Scalar128b), &a, cols.clone(), o)),
+                run(&|o| packed.forward_columns_on(On(pulp::Scalar512b), &a, cols.clone(), o)),
+                run(&|o| packed.forward_columns_on(On(pulp::Scalar::new()), &a, cols.clone(), o)),
+            ];
+            for out in &outs {
+                assert_eq!(out, &want, "columns {cols:?}");
+            }
+        }
+        // Off a panel boundary, past n or empty: refused, nothing written.
+        for cols in [1..40, 200..231, 32..32] {
+            let mut out = vec![7.0; m * 40];
+            assert!(!packed.forward_columns(&a, cols.clone(), &mut out), "{cols:?}");
+            assert!(out.iter().all(|&v| v == 7.0));
+        }
     }
 
     #[test]

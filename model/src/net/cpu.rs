@@ -271,16 +271,23 @@ impl CpuNet {
         let scale = (1.0 / (dh as f64).sqrt()) as f32;
         let mut y = vec![0.0; n * dh];
         let (mut q, mut scores) = (Vec::new(), Vec::new());
-        // A tile's keys (as columns) and values, packed over the same two buffers every tile.
-        let (mut kt, mut v) = (PackedLinear::empty(), PackedLinear::empty());
         let (keys, vals) = (&cache.keys[item], &cache.values[item]);
+        let at = |key: usize| (key - cache.start) * hd + head * dh;
+        // Every key of the step, as columns, packed once: each tile reads its keys as a range of
+        // panels (packing them per tile was 4.7 % of a line).
+        let held = cache.start..frames.end;
+        let Some(kt) = PackedLinear::from_columns(dh, held.len(), |j| &keys[at(held.start + j)..]) else { return y };
+        // A tile's values, packed over the same buffer every tile.
+        let mut v = PackedLinear::empty();
         let past = &blk.past[head * self.context..(head + 1) * self.context];
         for tile in (0..n).step_by(QUERY_TILE) {
             let rows = QUERY_TILE.min(n - tile);
             let (i0, i1) = (frames.start + tile, frames.start + tile + rows);
-            let span = (i0 + 1).saturating_sub(self.context).max(cache.start)..i1;
-            let at = |j: usize| (span.start + j - cache.start) * hd + head * dh;
-            if !kt.refill_columns(dh, span.len(), |j| &keys[at(j)..]) || !v.refill_rows(span.len(), dh, |j| &vals[at(j)..]) {
+            // From the panel that holds the tile's oldest key: keys before it (and after each
+            // query) get weight exactly 0.
+            let oldest = (i0 + 1).saturating_sub(self.context).max(cache.start);
+            let span = oldest - (oldest - cache.start) % PackedLinear::PANEL..i1;
+            if !v.refill_rows(span.len(), dh, |j| &vals[at(span.start + j)..]) {
                 continue;
             }
             q.clear();
@@ -289,7 +296,9 @@ impl CpuNet {
                 q.extend_from_slice(&qkv[row..row + dh]);
             }
             scores.resize(rows * span.len(), 0.0);
-            kt.forward(&q, &mut scores);
+            if !kt.forward_columns(&q, span.start - cache.start..span.end - cache.start, &mut scores) {
+                continue;
+            }
             wide(|| softmax_rows(&mut scores, span.clone(), i0, scale, past, cache.start, self.context));
             v.forward(&scores, &mut y[tile * dh..(tile + rows) * dh]);
         }
