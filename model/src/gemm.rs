@@ -20,6 +20,8 @@ use std::ops::Range;
 use pulp::{Arch, Simd, WithSimd};
 use rayon::prelude::*;
 
+use crate::kernels::gelu_tanh_scalar;
+
 /// Output columns per packed panel (two AVX-512 vectors, four AVX2 ones).
 const NR: usize = 32;
 /// Columns a micro-tile covers below AVX-512 (and on a panel's narrow last half): one AVX-512
@@ -58,9 +60,27 @@ pub struct PackedLinear {
     n: usize,
     panels: Aligned,
     bias: Option<Vec<f32>>,
+    /// Applied to each output as its last k block is stored.
+    epilogue: Epilogue,
+}
+
+/// An element-wise function a product applies to its outputs while they are still in L1, in
+/// place of a pass over the whole output after it (and on every thread the product uses).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Epilogue {
+    /// Outputs as summed (plus bias).
+    None,
+    /// [`gelu_tanh_scalar`] of each: the MLP's first layer.
+    GeluTanh,
 }
 
 impl PackedLinear {
+    /// This weight with `epilogue` applied to every output (bit for bit the function of what
+    /// [`forward`](Self::forward) gave without it).
+    pub(crate) fn with_epilogue(self, epilogue: Epilogue) -> Self {
+        Self { epilogue, ..self }
+    }
+
     /// Columns per panel: [`forward_columns`](Self::forward_columns) ranges start on a multiple.
     pub(crate) const PANEL: usize = NR;
 
@@ -91,7 +111,7 @@ impl PackedLinear {
     /// No weight yet: for [`refill_rows`](Self::refill_rows) and
     /// [`refill_columns`](Self::refill_columns).
     pub(crate) fn empty() -> Self {
-        Self { k: 0, n: 0, panels: Aligned::zeros(0), bias: None }
+        Self { k: 0, n: 0, panels: Aligned::zeros(0), bias: None, epilogue: Epilogue::None }
     }
 
     /// [`from_rows`](Self::from_rows) into this weight's buffer, which is kept when large
@@ -131,7 +151,7 @@ impl PackedLinear {
         }
         let len = n.div_ceil(NR).checked_mul(k * NR)?;
         self.panels.resize(len);
-        (self.k, self.n, self.bias) = (k, n, None);
+        (self.k, self.n, self.bias, self.epilogue) = (k, n, None, Epilogue::None);
         let dst = self.panels.get_mut();
         dst[len - k * NR..].fill(0.0);
         Some(dst)
@@ -453,6 +473,9 @@ fn rows<S: Simd, const VP: usize, const V: usize>(simd: S, job: Rows<'_, '_>) {
                     Some(packed) => halves!(Packed(&packed[i0 * k + k0 * r_n..i0 * k + (k0 + kc) * r_n])),
                     None => halves!(InPlace { a: &a[i0 * k + k0..], k, kc }),
                 }
+                if last && lin.epilogue == Epilogue::GeluTanh {
+                    out[..r_n].iter_mut().for_each(|row| row[cols(0)].iter_mut().for_each(|v| *v = gelu_tanh_scalar(*v)));
+                }
             }
         }
     }
@@ -589,7 +612,8 @@ fn rows_scalar(job: Rows<'_, '_>) {
             }
             let c0 = (p - panels.start) * NR;
             for (c, s) in acc.iter().enumerate().take(NR.min(n - p * NR)) {
-                o[c0 + c] = lin.bias.as_ref().map_or(*s, |b| s + b[p * NR + c]);
+                let v = lin.bias.as_ref().map_or(*s, |b| s + b[p * NR + c]);
+                o[c0 + c] = if lin.epilogue == Epilogue::GeluTanh { gelu_tanh_scalar(v) } else { v };
             }
         }
     }
@@ -785,6 +809,21 @@ mod tests {
             let mut out = vec![7.0; m * 40];
             assert!(!packed.forward_columns(&a, cols.clone(), &mut out), "{cols:?}");
             assert!(out.iter().all(|&v| v == 7.0));
+        }
+    }
+
+    #[test]
+    fn the_gelu_epilogue_is_the_gelu_of_each_output_once() {
+        // k over one block of KC (applied once, after the last block), A packed (300 columns)
+        // and in place (40), threads (600 rows).
+        for (m, k, n) in [(13, KC + 88, 300), (13, 160, 40), (600, 300, 300), (3, 5, 7)] {
+            let (a, w, b) = (data(m * k, 16), data(k * n, 17), data(n, 18));
+            let plain = PackedLinear::new(&w, k, n, Some(&b)).expect("fits");
+            let fused = plain.clone().with_epilogue(Epilogue::GeluTanh);
+            let want: Vec<f32> = on_every_width(&plain, &a, m * n)[0].iter().map(|&v| gelu_tanh_scalar(v)).collect();
+            for (width, out) in ["widest", "4 lanes", "8 lanes", "16 lanes", "scalar"].iter().zip(on_every_width(&fused, &a, m * n)) {
+                assert_eq!(out, want, "{width}, [{m}, {k}] × [{k}, {n}]");
+            }
         }
     }
 

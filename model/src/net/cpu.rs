@@ -21,8 +21,8 @@ use rayon::prelude::*;
 
 use super::PersonaGestorNet;
 use super::cpu_downsample::CpuDownsampler;
-use crate::gemm::PackedLinear;
-use crate::kernels::{exp_fast, gelu_tanh_scalar, silu_scalar};
+use crate::gemm::{Epilogue, PackedLinear};
+use crate::kernels::{exp_fast, silu_scalar};
 
 /// Queries per attention tile (a tile's scores and outputs are one product each).
 const QUERY_TILE: usize = 16;
@@ -114,7 +114,8 @@ impl CpuNet {
                 gamma: values(blk.norm.gamma.val())?,
                 qkv: packed(&blk.qkv)?,
                 out: packed(&blk.out)?,
-                fc1: packed(&blk.fc1)?,
+                // The MLP's GELU as fc1 stores its outputs, not as a pass over them.
+                fc1: packed(&blk.fc1)?.with_epilogue(Epilogue::GeluTanh),
                 fc2: packed(&blk.fc2)?,
                 past: values(blk.tisa.past(context))?.chunks(context).flat_map(|head| head.iter().rev().copied()).collect(),
             });
@@ -224,7 +225,6 @@ impl CpuNet {
             // MLP.
             wide(|| norm_modulate(&h, &blk.gamma, |r| (part(r, 3), part(r, 4)), x, hd));
             blk.fc1.forward(x, f);
-            wide(|| f.iter_mut().for_each(|v| *v = gelu_tanh_scalar(*v)));
             blk.fc2.forward(f, o);
             wide(|| gated_residual(&mut h, o, |r| part(r, 5), hd));
         }
