@@ -84,6 +84,10 @@ pub struct TrainState {
     /// Updates folded into the weight average so far (0 when no run kept one).
     #[serde(default)]
     pub ema_updates: u64,
+    /// Learning rate of the last optimiser step (`None` in states written before it was kept):
+    /// what a resume should continue from.
+    #[serde(default)]
+    pub lr: Option<f64>,
 }
 
 /// Where `train --ema` writes the averaged checkpoint for `out`: `<stem>.ema.safetensors`,
@@ -231,6 +235,15 @@ pub fn train(opts: &TrainOptions, device: &Device) -> Result<TrainState, ModelEr
             })
         }
     };
+    // Resuming a trained network well above the rate it ended on undoes training: the demo
+    // checkpoint (its recipe decays to 2e-5), resumed at 8.5e-5, went from FGD 0.086 to 3.6
+    // in 250 steps.
+    if let Some(last) = state.lr.filter(|_| state.step < opts.steps) {
+        let next = lr_at(state.step, opts);
+        if next > 2.0 * last {
+            log::warn!("resuming at learning rate {next:.3e}, {:.1}× the {last:.3e} this checkpoint's last step used: expect its quality to drop before it recovers", next / last);
+        }
+    }
     let mut optim = AdamWConfig::new().with_weight_decay(0.01).with_grad_clipping(Some(GradientClippingConfig::Norm(opts.clip))).init();
     if opts.resume && optim_path.exists() {
         optim = optim.load(&optim_path).map_err(|e| ModelError::BadFile { path: optim_path.clone(), reason: format!("{e:?}") })?;
@@ -277,7 +290,9 @@ pub fn train(opts: &TrainOptions, device: &Device) -> Result<TrainState, ModelEr
             return Err(bad(format!("loss became {value} at step {}", state.step)));
         }
         let grads = GradientsParams::from_grads(loss.backward(), &net);
-        net = optim.step(lr_at(state.step, opts), net, grads);
+        let lr = lr_at(state.step, opts);
+        net = optim.step(lr, net, grads);
+        state.lr = Some(lr);
         if let Some(e) = ema.as_mut() {
             e.update(&net)?;
             state.ema_updates = e.updates();

@@ -78,6 +78,11 @@ fn tiny_training_learns_resumes_and_generates() {
         assert!(out.with_extension(ext).exists(), "{ext} written");
     }
     assert_eq!(first.ema_updates, 60, "one average update per optimiser step");
+    // The last step's learning rate is kept: step 59 of a cosine from 2e-3 (after 5 warm-up
+    // steps) to 5e-4 at step 60.
+    let cosine = |step: f64, steps: f64| 5e-4 + (2e-3 - 5e-4) * 0.5 * (1.0 + (std::f64::consts::PI * (step - 5.0) / (steps - 5.0)).cos());
+    let kept: persona_gestor::train::TrainState = serde_json::from_str(&std::fs::read_to_string(out.with_extension("state.json")).expect("state")).expect("state JSON");
+    assert!((kept.lr.expect("lr kept") - cosine(59.0, 60.0)).abs() < 1e-12, "{:?}", kept.lr);
     let averaged = std::fs::read(ema_path(&out)).expect("EMA weights");
     assert_ne!(averaged, std::fs::read(&out).expect("weights"), "the average is not the last step's weights");
     opts.resume = true;
@@ -87,6 +92,7 @@ fn tiny_training_learns_resumes_and_generates() {
     assert_eq!(second.losses[..first.losses.len()], first.losses[..], "history kept");
     assert!(second.losses.last().expect("loss").1 < l0);
     assert_eq!(second.ema_updates, 80, "the resumed run continues the saved average");
+    assert!((second.lr.expect("lr kept") - cosine(79.0, 80.0)).abs() < 1e-12, "{:?}", second.lr);
     assert_ne!(std::fs::read(ema_path(&out)).expect("EMA weights"), averaged, "the average moved on");
     // The average is a complete checkpoint: it loads and generates like the trained one.
     let smoothed = GestureModel::load(&ema_path(&out), None, device.clone()).expect("load the average");
