@@ -216,10 +216,14 @@ impl PackedLinear {
         // which keeps A packed and read once per panel.
         let groups = if threads > 1 && m < 4 * threads * MR { (2 * threads).min(panels) } else { 1 };
         // Row blocks: at most MAX_ROW_BLOCK rows (the block's packed rows stay in L2 while the
-        // panels stream past), and enough of them for 2 tasks a thread when there are few panel
-        // groups.
-        let wanted = m.div_ceil(MAX_ROW_BLOCK).max(if threads > 1 { (2 * threads).div_ceil(groups) } else { 1 });
-        let block = m.div_ceil(wanted.min(m.div_ceil(MR))).next_multiple_of(MR).min(MAX_ROW_BLOCK);
+        // panels stream past).
+        let block = if threads > 1 && groups == 1 {
+            row_block(m, k * n, threads)
+        } else {
+            // Enough blocks for 2 tasks a thread when there are few panel groups.
+            let wanted = m.div_ceil(MAX_ROW_BLOCK).max(if threads > 1 { (2 * threads).div_ceil(groups) } else { 1 });
+            m.div_ceil(wanted.min(m.div_ceil(MR))).next_multiple_of(MR).min(MAX_ROW_BLOCK)
+        };
         // A in micro-tiles, packed once for every group and thread, where enough panels read
         // each tile to repay the copy; with fewer, the tiles broadcast from A's rows in place.
         let mr = if n / groups >= PACK_COLUMNS { isa.run(TileRows) } else { 0 };
@@ -286,6 +290,29 @@ impl Isa for Widest {
     fn run<Op: WithSimd>(self, op: Op) -> Op::Output {
         Arch::new().dispatch(op)
     }
+}
+
+/// Weights below this many values (4 MiB) are re-read from cache cheaply enough for row
+/// blocks of two micro-tiles.
+const SMALL_WEIGHT: usize = 1 << 20;
+
+/// Rows per task of a product split by rows only, on `threads` threads: whole micro-tiles.
+/// Before, 4 equal blocks of ceil(m / 4) rows left 200 rows as 60 + 60 + 60 + 20, one thread
+/// doing 120. Median GFLOP/s (probe outside the repo, 2 threads, 30 interleaved runs), before →
+/// after: blocks of 24 rows for small weights, [200, 160] × [160, 4160] 73.5 → 94.0,
+/// [200, 160] × [160, 640] 73.2 → 83.5 (at 400 rows within noise: [400, 512] × [512, 1536]
+/// 92.8 → 92.3, [400, 256] × [256, 1024] 91.2 → 89.2); one block of 204 rows a thread for
+/// larger ones, [400, 512] × [512, 2048] 90.7 → 98.2, [400, 1280] × [1280, 5120] 84.9 → 90.7.
+fn row_block(m: usize, weight: usize, threads: usize) -> usize {
+    let tiles = m.div_ceil(MR);
+    let per_block = if weight < SMALL_WEIGHT {
+        // Small weights: tasks of two tiles, which the threads take as they come free.
+        2
+    } else {
+        let blocks = threads * tiles.div_ceil(threads * (MAX_ROW_BLOCK / MR));
+        tiles.div_ceil(blocks)
+    };
+    per_block * MR
 }
 
 /// Columns a thread's group must have for A to be packed: packing costs about as much as a
