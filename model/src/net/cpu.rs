@@ -1,7 +1,8 @@
 //! The AdaLN blocks and the final layer for inference on the CPU, on plain buffers: weights
 //! packed once per model ([`PackedLinear`]), every block's and the final layer's modulation in
 //! one product per step (they all read silu(c)), LayerNorm, modulation, gates and residuals in
-//! single passes, attention in query tiles against per-(step, block) key/value caches. On a long
+//! single passes, the MLP's GELU as fc1's epilogue, attention in query tiles against
+//! per-(step, block) key/value caches (a step's keys packed once per item and head). On a long
 //! step (40 frames and up) attention runs one task per (item, head) on rayon's threads: on one
 //! of two cores it was 28–31 % of a 200-frame step.
 //!
