@@ -18,6 +18,7 @@
 use std::ops::Range;
 
 use burn::tensor::{Device, Tensor, TensorData};
+use pulp::{Simd, WithSimd};
 use rayon::prelude::*;
 
 use super::PersonaGestorNet;
@@ -201,7 +202,7 @@ impl CpuNet {
         }
         let mut h = self.encode(&values(x.clone())?, b, lengths, window, frames.clone());
         let hd = self.hidden;
-        let silu_c: Vec<f32> = wide(|| c.iter().map(|&v| silu_scalar(v)).collect());
+        let silu_c: Vec<f32> = wide(Silu(c));
         let width = self.modulation.n();
         let mlp = self.blocks.first().map_or(0, |blk| blk.fc1.n());
         let CpuScratch { mods, x, qkv, y, o, f } = scratch;
@@ -214,24 +215,24 @@ impl CpuNet {
         self.modulation.forward(&silu_c, mods);
         caches.resize_with(self.blocks.len(), CpuKv::default);
         for (j, (blk, cache)) in self.blocks.iter().zip(caches.iter_mut()).enumerate() {
-            let part = |r: usize, s: usize| &mods[r * width + (6 * j + s) * hd..r * width + (6 * j + s + 1) * hd];
+            // Column of part s of this block's modulation in a row of `mods`.
+            let part = |s: usize| (6 * j + s) * hd;
             // Attention.
-            wide(|| norm_modulate(&h, &blk.gamma, |r| (part(r, 0), part(r, 1)), x, hd));
+            wide(NormModulate { h: &h, gamma: &blk.gamma, mods, width, shift: part(0), scale: part(1), x });
             blk.qkv.forward(x, qkv);
             cache.append(frames.start, qkv, b, n, hd);
             self.attention(blk, cache, qkv, frames.clone(), b, y);
             cache.trim((frames.end + 1).saturating_sub(self.context));
             blk.out.forward(y, o);
-            wide(|| gated_residual(&mut h, o, |r| part(r, 2), hd));
+            wide(GatedResidual { h: &mut h, o, mods, width, gate: part(2) });
             // MLP.
-            wide(|| norm_modulate(&h, &blk.gamma, |r| (part(r, 3), part(r, 4)), x, hd));
+            wide(NormModulate { h: &h, gamma: &blk.gamma, mods, width, shift: part(3), scale: part(4), x });
             blk.fc1.forward(x, f);
             blk.fc2.forward(f, o);
-            wide(|| gated_residual(&mut h, o, |r| part(r, 5), hd));
+            wide(GatedResidual { h: &mut h, o, mods, width, gate: part(5) });
         }
-        let last = 6 * self.blocks.len();
-        let final_part = |r: usize, s: usize| &mods[r * width + (last + s) * hd..r * width + (last + s + 1) * hd];
-        wide(|| norm_modulate(&h, &self.final_gamma, |r| (final_part(r, 0), final_part(r, 1)), x, hd));
+        let last = 6 * self.blocks.len() * hd;
+        wide(NormModulate { h: &h, gamma: &self.final_gamma, mods, width, shift: last, scale: last + hd, x });
         let mut eps = vec![0.0; b * n * self.channels];
         self.decoder.forward(x, &mut eps);
         Some(Tensor::from_data(TensorData::new(eps, [b, n, self.channels]), &device))
@@ -300,25 +301,135 @@ impl CpuNet {
             if !kt.forward_columns(&q, span.start - cache.start..span.end - cache.start, &mut scores) {
                 continue;
             }
-            wide(|| softmax_rows(&mut scores, span.clone(), i0, scale, past, cache.start, self.context));
+            wide(SoftmaxRows { scores: &mut scores, span: span.clone(), i0, scale, past, oldest: cache.start, context: self.context });
             v.forward(&scores, &mut y[tile * dh..(tile + rows) * dh]);
         }
         y
     }
 }
 
-/// Runs `f` inside pulp's dispatch, so that the element-wise loops inlined into it are
-/// compiled for the widest SIMD the CPU has (16 lanes on AVX-512, 8 on AVX2, not SSE2's 4). Rust
-/// never fuses a multiply and an add on its own, so the results are the plain loop's.
+/// An element-wise pass, run by [`wide`].
+trait Pass {
+    type Output;
+    /// The pass's loops; implementations are `#[inline(always)]`, so that they land inside the
+    /// SIMD context.
+    fn run(self) -> Self::Output;
+}
+
+/// A [`Pass`] as pulp's SIMD operation.
+struct Wide<P>(P);
+
+impl<P: Pass> WithSimd for Wide<P> {
+    type Output = P::Output;
+
+    #[inline(always)]
+    fn with_simd<S: Simd>(self, _: S) -> P::Output {
+        self.0.run()
+    }
+}
+
+/// Runs `pass` inside pulp's dispatch, so that its loops are compiled for the widest SIMD the
+/// CPU has (16 lanes on AVX-512, 8 on AVX2, not SSE2's 4). A closure handed to `dispatch`
+/// was not inlined there: profiled on the AVX-512 machine, the softmax and LayerNorm passes ran
+/// as 4-lane SSE code. Rust never fuses a multiply and an add on its own, so the results are
+/// the plain loop's.
 #[inline(always)]
-fn wide<R>(f: impl FnOnce() -> R) -> R {
-    pulp::Arch::new().dispatch(f)
+fn wide<P: Pass>(pass: P) -> P::Output {
+    pulp::Arch::new().dispatch(Wide(pass))
+}
+
+/// SiLU of every value.
+struct Silu<'a>(&'a [f32]);
+
+impl Pass for Silu<'_> {
+    type Output = Vec<f32>;
+
+    #[inline(always)]
+    fn run(self) -> Vec<f32> {
+        self.0.iter().map(|&v| silu_scalar(v)).collect()
+    }
+}
+
+/// `x[r] = LN(h[r])·γ·(1 + scale_r) + shift_r` for every row, shift_r and scale_r the H values
+/// from columns `shift` and `scale` of row r of `mods` ([rows, width]).
+struct NormModulate<'a> {
+    h: &'a [f32],
+    gamma: &'a [f32],
+    mods: &'a [f32],
+    width: usize,
+    shift: usize,
+    scale: usize,
+    x: &'a mut [f32],
+}
+
+impl Pass for NormModulate<'_> {
+    type Output = ();
+
+    #[inline(always)]
+    fn run(self) {
+        let Self { h, gamma, mods, width, shift, scale, x } = self;
+        let hd = gamma.len();
+        for ((hr, xr), m) in h.chunks_exact(hd).zip(x.chunks_exact_mut(hd)).zip(mods.chunks_exact(width)) {
+            let mean = lane_sum(hr, |v| v) / hd as f32;
+            let var = lane_sum(hr, |v| (v - mean) * (v - mean)) / hd as f32;
+            let inv = 1.0 / (var + LN_EPS).sqrt();
+            for ((((xo, &hv), &g), &sh), &sc) in xr.iter_mut().zip(hr).zip(gamma).zip(&m[shift..shift + hd]).zip(&m[scale..scale + hd]) {
+                let v = (hv - mean) * inv * g;
+                *xo = v * sc + v + sh;
+            }
+        }
+    }
+}
+
+/// `h[r] += gate_r ⊙ o[r]` for every row, gate_r the H values from column `gate` of row r of
+/// `mods` ([rows, width]).
+struct GatedResidual<'a> {
+    h: &'a mut [f32],
+    o: &'a [f32],
+    mods: &'a [f32],
+    width: usize,
+    gate: usize,
+}
+
+impl Pass for GatedResidual<'_> {
+    type Output = ();
+
+    #[inline(always)]
+    fn run(self) {
+        let Self { h, o, mods, width, gate } = self;
+        let hd = h.len() / (mods.len() / width).max(1);
+        for ((hr, or), m) in h.chunks_exact_mut(hd).zip(o.chunks_exact(hd)).zip(mods.chunks_exact(width)) {
+            for ((hv, &ov), &g) in hr.iter_mut().zip(or).zip(&m[gate..gate + hd]) {
+                *hv += g * ov;
+            }
+        }
+    }
 }
 
 /// Scores of a query tile → attention weights, in place: `scores` [rows, span.len()] of
 /// queries i0.. against keys `span`. Query i sees keys [max(i + 1 − context, oldest), i]: its
 /// scores get ×`scale` and the TISA term f(−(i − key)) (`past`), a softmax over them in frame
 /// order, and every other key weight exactly 0.
+struct SoftmaxRows<'a> {
+    scores: &'a mut [f32],
+    span: Range<usize>,
+    i0: usize,
+    scale: f32,
+    past: &'a [f32],
+    oldest: usize,
+    context: usize,
+}
+
+impl Pass for SoftmaxRows<'_> {
+    type Output = ();
+
+    #[inline(always)]
+    fn run(self) {
+        let Self { scores, span, i0, scale, past, oldest, context } = self;
+        softmax_rows(scores, span, i0, scale, past, oldest, context);
+    }
+}
+
 #[inline(always)]
 fn softmax_rows(scores: &mut [f32], span: Range<usize>, i0: usize, scale: f32, past: &[f32], oldest: usize, context: usize) {
     for (r, s) in scores.chunks_exact_mut(span.len()).enumerate() {
@@ -371,31 +482,6 @@ fn lane_sum(v: &[f32], f: impl Fn(f32) -> f32) -> f32 {
         }
     }
     lanes.iter().copied().chain(tail.iter().map(|&x| f(x))).fold(0.0, |a, x| a + x)
-}
-
-/// `x[r] = LN(h[r])·γ·(1 + scale_r) + shift_r` for every row, (shift_r, scale_r) = `ss(r)`.
-#[inline(always)]
-fn norm_modulate<'a>(h: &[f32], gamma: &[f32], ss: impl Fn(usize) -> (&'a [f32], &'a [f32]), x: &mut [f32], hd: usize) {
-    for (r, (hr, xr)) in h.chunks_exact(hd).zip(x.chunks_exact_mut(hd)).enumerate() {
-        let mean = lane_sum(hr, |v| v) / hd as f32;
-        let var = lane_sum(hr, |v| (v - mean) * (v - mean)) / hd as f32;
-        let inv = 1.0 / (var + LN_EPS).sqrt();
-        let (shift, scale) = ss(r);
-        for ((((xo, &hv), &g), &sh), &sc) in xr.iter_mut().zip(hr).zip(gamma).zip(shift).zip(scale) {
-            let v = (hv - mean) * inv * g;
-            *xo = v * sc + v + sh;
-        }
-    }
-}
-
-/// `h[r] += gate_r ⊙ o[r]` for every row.
-#[inline(always)]
-fn gated_residual<'a>(h: &mut [f32], o: &[f32], gate: impl Fn(usize) -> &'a [f32], hd: usize) {
-    for (r, (hr, or)) in h.chunks_exact_mut(hd).zip(o.chunks_exact(hd)).enumerate() {
-        for ((hv, &ov), &g) in hr.iter_mut().zip(or).zip(gate(r)) {
-            *hv += g * ov;
-        }
-    }
 }
 
 /// The buffers a step's products and passes write, kept by the stream between steps so that a
