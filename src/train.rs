@@ -237,7 +237,7 @@ pub fn train(opts: &TrainOptions, device: &Device) -> Result<TrainState, ModelEr
     };
     // Resuming a trained network well above the rate it ended on undoes training: the demo
     // checkpoint (its recipe decays to 2e-5), resumed at 8.5e-5, went from FGD 0.086 to 3.6
-    // in 250 steps.
+    // in 250 steps (at 2e-5 it held 0.092 for 250 steps; its live weights still swung later).
     if let Some(last) = state.lr.filter(|_| state.step < opts.steps) {
         let next = lr_at(state.step, opts);
         if next > 2.0 * last {
