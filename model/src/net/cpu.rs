@@ -426,26 +426,21 @@ impl Pass for SoftmaxRows<'_> {
     #[inline(always)]
     fn run(self) {
         let Self { scores, span, i0, scale, past, oldest, context } = self;
-        softmax_rows(scores, span, i0, scale, past, oldest, context);
-    }
-}
-
-#[inline(always)]
-fn softmax_rows(scores: &mut [f32], span: Range<usize>, i0: usize, scale: f32, past: &[f32], oldest: usize, context: usize) {
-    for (r, s) in scores.chunks_exact_mut(span.len()).enumerate() {
-        let i = i0 + r;
-        let first = (i + 1).saturating_sub(context).max(oldest);
-        let seen = first - span.start..i + 1 - span.start;
-        // Keys first..=i are at distances i − first down to 0.
-        let bias = &past[context - 1 - (i - first)..context];
-        let row = &mut s[seen.clone()];
-        row.iter_mut().zip(bias).for_each(|(v, &b)| *v = *v * scale + b);
-        let max = lane_max(row);
-        row.iter_mut().for_each(|v| *v = exp_fast(*v - max));
-        let inv = 1.0 / lane_sum(row, |v| v);
-        row.iter_mut().for_each(|v| *v *= inv);
-        s[..seen.start].fill(0.0);
-        s[seen.end..].fill(0.0);
+        for (r, s) in scores.chunks_exact_mut(span.len()).enumerate() {
+            let i = i0 + r;
+            let first = (i + 1).saturating_sub(context).max(oldest);
+            let seen = first - span.start..i + 1 - span.start;
+            // Keys first..=i are at distances i − first down to 0.
+            let bias = &past[context - 1 - (i - first)..context];
+            let row = &mut s[seen.clone()];
+            row.iter_mut().zip(bias).for_each(|(v, &b)| *v = *v * scale + b);
+            let max = lane_max(row);
+            row.iter_mut().for_each(|v| *v = exp_fast(*v - max));
+            let inv = 1.0 / lane_sum(row, |v| v);
+            row.iter_mut().for_each(|v| *v *= inv);
+            s[..seen.start].fill(0.0);
+            s[seen.end..].fill(0.0);
+        }
     }
 }
 
