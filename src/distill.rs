@@ -1,32 +1,30 @@
-//! Few-step distillation (`persona-gestor distill`): a v-predicting student that maps the
-//! teacher's starting noise to the teacher's DDIM sample in 1 to 4 steps.
+//! Few-step distillation (`persona-gestor distill`): a student that takes the teacher's DDIM
+//! path in fewer steps.
 //!
-//! Method (pair distillation on the diffusion path, "reflow" in the VP parametrisation):
-//! 1. The teacher (DDIM-`teacher_steps`, η = 0, the shipped x̂₀ clamp) samples many training
-//!    windows, each from its own seeded noise z: pairs (z, x̂₀*) with the window's audio.
-//! 2. The student, initialised from the teacher, sees x_t = √ᾱ·x̂₀* + √(1−ᾱ)·z and learns
-//!    v* = √ᾱ·z − √(1−ᾱ)·x̂₀*, weighted max(ᾱ, 1−ᾱ) (x̂₀-error with truncated SNR weighting).
+//! Two methods:
+//! - **Pair distillation** (the default; a v-predicting student): the teacher (DDIM-
+//!   `teacher_steps`, η = 0, the shipped x̂₀ clamp) samples many training windows, each from its
+//!   own seeded noise z, and the student, initialised from the teacher, sees
+//!   x_t = √ᾱ·x̂₀* + √(1−ᾱ)·z and learns v* = √ᾱ·z − √(1−ᾱ)·x̂₀*, weighted max(ᾱ, 1−ᾱ). One
+//!   network serves 1, 2 and 4 steps, and the teacher runs once, before training. But it
+//!   regresses to the mean where the teacher's sample depends on noise the student cannot see
+//!   (a k-step staircase reads k frames of x_T ahead; the teacher's 25 steps read 25): on the
+//!   demo model it kept about half the motion energy.
+//! - **Progressive distillation** (`progressive`, Salimans & Ho 2022): stage by stage the
+//!   student learns to take in one DDIM step the teacher's two, from real data noised to each
+//!   of its grid steps; every stage's student is the next stage's teacher, and trailing grids
+//!   with S − 1 = 24, 12, 6, 3 jumps nest, so each student step spans exactly two teacher
+//!   steps. The loss is the student's landing point against the teacher's, relative to its
+//!   larger part (signal or noise), weighed per output error ([`landing_loss_scale`]); jumps
+//!   are drawn in proportion to that weight, since half of a trailing grid lies where
+//!   ᾱ < 10⁻³ and a step there barely moves the sample.
 //!
-//! Why this and not progressive distillation or consistency training: on that path a DDIM
-//! step from x_t whose x̂₀ and ε̂ are right lands on the same path, so one network serves 1, 2
-//! and 4 steps (progressive distillation needs a round and a network per halving, and its
-//! targets for 4 steps and for 1 step from the same x_T conflict); every training input is
-//! exactly a state the sampler visits (no exposure gap); and the teacher runs once, before
-//! training, instead of at every step, which is what a 2-core CPU can afford.
-//! Pair distillation regresses to the mean where the teacher's sample depends on noise the
-//! student cannot see (a k-step staircase reads k frames of x_T ahead; the teacher's 25 steps
-//! read 25): on the demo model it kept about half the motion energy. So `progressive` runs
-//! progressive distillation (Salimans & Ho 2022) instead: stage by stage the student learns to
-//! take in one DDIM step the teacher's two, from real data noised to each of its grid steps;
-//! every stage's student is the next stage's teacher, and trailing grids with S − 1 = 24, 12,
-//! 6, 3 jumps nest, so each student step spans exactly two teacher steps. The target is the v
-//! whose DDIM step lands on the teacher's point (finite even at ᾱ ≈ 0, where the x̂₀ target of
-//! the paper divides by √ᾱ), weighted by the landing point's error relative to its larger part
-//! (signal or noise); jumps are drawn in proportion to that weight, since half of a trailing
-//! grid lies where ᾱ < 10⁻³ and a step there barely moves the sample.
-//!
-//! Why v: on the LDM schedule ᾱ₉₉₉ ≈ 5e-13, so an ε-student's x̂₀ at the first step is its
-//! error magnified 10⁶ times; x̂₀ = √ᾱ·x − √(1−ᾱ)·v is not.
+//! The first stage's student is its init in the init's own parametrisation: by default the
+//! teacher itself (ε), so it starts exactly at the teacher's DDIM. An ε-network read as a
+//! v-network (what this did before) predicts x̂₀ ≈ −x at high noise, and 300 stage steps from
+//! there measured FGD 26. An ε-student cannot take one step from pure noise (its x̂₀ at
+//! t = 999 divides its error by √ᾱ₉₉₉ ≈ 7e-7), so 1- and 2-step students are v-networks from
+//! pair distillation; progressive chains from 25 steps end at 4.
 
 use std::io::{Read, Write};
 use std::path::{Path, PathBuf};
@@ -88,7 +86,8 @@ pub struct DistillOptions {
     /// stages (e.g. 13, 7, 4 from a 25-step teacher; each halves the jumps: S − 1 =
     /// (S_before − 1) / 2). Empty: pair distillation.
     pub progressive: Vec<usize>,
-    /// Initial student weights (a v-network); default: the teacher's.
+    /// Initial weights of a progressive run's first student, in their own parametrisation (ε
+    /// or v); default: the teacher's. Pair distillation always starts from the teacher's.
     pub init: Option<PathBuf>,
 }
 
@@ -149,6 +148,14 @@ impl Pairs {
     }
 }
 
+/// Creates the folder `out` is to be written in.
+fn create_parent(out: &Path) -> Result<(), ModelError> {
+    match out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        Some(dir) => std::fs::create_dir_all(dir).map_err(io_err(dir)),
+        None => Ok(()),
+    }
+}
+
 fn window_audio(take: &Take, start: usize, frames: usize, spf: usize) -> Result<Waveform, ModelError> {
     let a0 = (start * spf).min(take.audio.len());
     let a1 = ((start + frames) * spf).min(take.audio.len());
@@ -156,12 +163,10 @@ fn window_audio(take: &Take, start: usize, frames: usize, spf: usize) -> Result<
 }
 
 /// Step 1: the teacher's samples of `opts.pairs` random windows (in batches of 8).
-fn make_pairs(opts: &DistillOptions, teacher: &GestureModel, takes: &[Take], frames: usize, spf: usize) -> Result<Pairs, ModelError> {
+fn make_pairs(opts: &DistillOptions, teacher: &GestureModel, data: &Windows) -> Result<Pairs, ModelError> {
     let dim = teacher.net().config().motion_channels;
-    let long: Vec<usize> = (0..takes.len()).filter(|&i| takes[i].frames >= frames && takes[i].audio.len() >= frames * spf).collect();
-    if long.is_empty() {
-        return Err(ModelError::InvalidInput(format!("no take is {frames} frames long with its audio")));
-    }
+    let Windows { takes, long, frames, spf } = data;
+    let (frames, spf) = (*frames, *spf);
     let mut rng = Xoshiro::new(opts.seed ^ 0xD157_111E);
     let options = SamplerOptions::new(SamplerKind::Ddim { steps: opts.teacher_steps, eta: 0.0, grid: STUDENT_GRID });
     let mut pairs = Pairs { frames, dim, items: Vec::with_capacity(opts.pairs), x0: Vec::with_capacity(opts.pairs * frames * dim) };
@@ -220,21 +225,17 @@ pub fn distill(opts: &DistillOptions, device: &Device) -> Result<TrainState, Mod
     if tcfg.prediction != Prediction::Eps {
         return Err(ModelError::InvalidInput(format!("{} is already a student", opts.teacher.display())));
     }
-    let pipeline = MotionPipeline::load(&opts.teacher.with_extension("pipeline.json")).map_err(|e| ModelError::InvalidInput(e.to_string()))?;
-    let (_, takes) = load_data(&opts.data, pipeline.config.mirror, Some(pipeline))?;
-    let fps = tcfg.fps;
-    let frames = ((opts.window.min(20.0) * fps).round() as usize).clamp(4, tcfg.context_frames.max(4));
-    let spf = (f64::from(MODEL_SAMPLE_RATE) / fps).round() as usize;
+    let data = Windows::load(opts, &tcfg)?;
+    let Windows { takes, frames, spf, .. } = &data;
+    let (frames, spf) = (*frames, *spf);
     let pairs_path = opts.out.with_extension("pairs");
     let pairs = match Pairs::load(&pairs_path) {
         Ok(p) if p.frames == frames && p.dim == tcfg.motion_channels && p.items.len() >= opts.pairs && p.items.iter().all(|i| i.0 < takes.len()) => p,
         _ => {
             let started = Instant::now();
-            let p = make_pairs(opts, &teacher, &takes, frames, spf)?;
+            let p = make_pairs(opts, &teacher, &data)?;
             log::info!("{} teacher samples (DDIM-{}) in {:.0} s", p.items.len(), opts.teacher_steps, started.elapsed().as_secs_f64());
-            if let Some(dir) = opts.out.parent().filter(|d| !d.as_os_str().is_empty()) {
-                std::fs::create_dir_all(dir).map_err(io_err(dir))?;
-            }
+            create_parent(&opts.out)?;
             p.save(&pairs_path)?;
             p
         }
@@ -364,6 +365,23 @@ fn landing_weight(schedule: &persona_gestor_model::schedule::NoiseSchedule, t: u
     (sb2 * sa - sa2 * sb).powi(2) / (sa2 * sa2).max(sb2 * sb2)
 }
 
+/// The factor on a student jump's squared landing error (its DDIM step's point against the
+/// teacher's) that makes it `landing_weight` × the squared error of the student's output.
+/// A v-student's landing error is c·(v − v*), c = σ'α − α'σ, so the factor is
+/// 1/max(α'², σ'²): the error relative to the landing point's larger part (signal or noise).
+/// An ε-student's is c/α·(ε − ε*): toward pure noise 1/α magnifies its error, and the teacher's
+/// own in the target, up to 10⁶ times (taken as it is, that measured as jitter after 100
+/// steps: jerk 4× the teacher's, 8× raw), so its factor is α² times that: jumps near pure noise,
+/// which barely move the sample, then stay as the teacher made them.
+fn landing_loss_scale(prediction: Prediction, schedule: &persona_gestor_model::schedule::NoiseSchedule, t: usize, to: Option<usize>) -> f64 {
+    let (sa2, sb2) = to.map_or((1.0, 0.0), |s| schedule.q_sample_coefs(s));
+    let per_output = match prediction {
+        Prediction::V => 1.0,
+        Prediction::Eps => schedule.q_sample_coefs(t).0.powi(2),
+    };
+    per_output / (sa2 * sa2).max(sb2 * sb2)
+}
+
 /// Sampling chances ∝ weight, with a floor of 1 % of the largest so that no jump goes untrained.
 fn jump_chances(weights: &[f64]) -> Vec<f64> {
     let top = weights.iter().copied().fold(0.0, f64::max);
@@ -384,6 +402,54 @@ fn pick(chances: &[f64], u: f64) -> usize {
     chances.len().saturating_sub(1)
 }
 
+/// The training takes cut into windows of the teacher's context (pair distillation samples the
+/// teacher on them; progressive stages draw real motion with its audio).
+struct Windows {
+    takes: Vec<Take>,
+    /// Takes at least a window long, with their audio.
+    long: Vec<usize>,
+    frames: usize,
+    /// Audio samples per frame.
+    spf: usize,
+}
+
+/// One batch of windows: motion [B·T·D] and each window's audio tokens (for the student's
+/// autodiff graph and for the teacher's plain one).
+struct Drawn {
+    x0: Vec<f32>,
+    items: Vec<(Tensor<3>, usize)>,
+    titems: Vec<(Tensor<3>, usize)>,
+}
+
+impl Windows {
+    fn load(opts: &DistillOptions, tcfg: &PersonaGestorConfig) -> Result<Self, ModelError> {
+        let pipeline = MotionPipeline::load(&opts.teacher.with_extension("pipeline.json")).map_err(|e| ModelError::InvalidInput(e.to_string()))?;
+        let (_, takes) = load_data(&opts.data, pipeline.config.mirror, Some(pipeline))?;
+        let frames = ((opts.window.min(20.0) * tcfg.fps).round() as usize).clamp(4, tcfg.context_frames.max(4));
+        let spf = (f64::from(MODEL_SAMPLE_RATE) / tcfg.fps).round() as usize;
+        let long: Vec<usize> = (0..takes.len()).filter(|&i| takes[i].frames >= frames && takes[i].audio.len() >= frames * spf).collect();
+        if long.is_empty() {
+            return Err(ModelError::InvalidInput(format!("no take is {frames} frames long with its audio")));
+        }
+        Ok(Self { takes, long, frames, spf })
+    }
+
+    fn draw(&self, rng: &mut Xoshiro, b: usize, d: usize, extractor: &LocalExtractor, device: &Device, ad: &Device) -> Result<Drawn, ModelError> {
+        let frames = self.frames;
+        let mut x0 = Vec::with_capacity(b * frames * d);
+        let (mut items, mut titems) = (Vec::with_capacity(b), Vec::with_capacity(b));
+        for _ in 0..b {
+            let take = &self.takes[self.long[rng.below(self.long.len())]];
+            let start = rng.below(take.frames - frames + 1);
+            x0.extend_from_slice(&take.features[start * d..(start + frames) * d]);
+            let tokens = extractor.tokens(&window_audio(take, start, frames, self.spf)?, device)?;
+            items.push((Tensor::from_data(tokens.clone().into_data(), ad), frames));
+            titems.push((tokens, frames));
+        }
+        Ok(Drawn { x0, items, titems })
+    }
+}
+
 /// Runs progressive distillation: one stage per entry of `opts.progressive`, each from the
 /// previous stage's student (the first from `opts.teacher` at `opts.teacher_steps`), each
 /// stopping after `opts.steps` optimiser steps or `opts.minutes / stages` minutes. The last
@@ -394,15 +460,8 @@ pub fn distill_progressive(opts: &DistillOptions, device: &Device) -> Result<Tra
     }
     let first = PersonaGestorNet::load(&opts.teacher, device)?;
     let tcfg = first.config().clone();
-    let pipeline = MotionPipeline::load(&opts.teacher.with_extension("pipeline.json")).map_err(|e| ModelError::InvalidInput(e.to_string()))?;
-    let (_, takes) = load_data(&opts.data, pipeline.config.mirror, Some(pipeline))?;
-    let fps = tcfg.fps;
-    let frames = ((opts.window.min(20.0) * fps).round() as usize).clamp(4, tcfg.context_frames.max(4));
-    let spf = (f64::from(MODEL_SAMPLE_RATE) / fps).round() as usize;
-    let long: Vec<usize> = (0..takes.len()).filter(|&i| takes[i].frames >= frames && takes[i].audio.len() >= frames * spf).collect();
-    if long.is_empty() {
-        return Err(ModelError::InvalidInput(format!("no take is {frames} frames long with its audio")));
-    }
+    let data = Windows::load(opts, &tcfg)?;
+    create_parent(&opts.out)?;
     let mut before = opts.teacher_steps;
     for &s in &opts.progressive {
         if s < 1 || before < 2 || (before - 1) != 2 * (s.max(1) - 1) {
@@ -423,7 +482,14 @@ pub fn distill_progressive(opts: &DistillOptions, device: &Device) -> Result<Tra
         let ad = device.clone().autodiff();
         ad.seed(opts.seed + stage as u64);
         let init = if stage == 0 { opts.init.clone().unwrap_or_else(|| opts.teacher.clone()) } else { teacher_path.clone() };
-        let cfg = PersonaGestorConfig { prediction: Prediction::V, cond_dropout: 0.0, ..tcfg.clone() };
+        // The student starts as its init in the init's own parametrisation: the teacher itself
+        // (ε) by default, so the first stage begins at the teacher's DDIM, not from ε-weights
+        // read as a v-network (which predict x̂₀ ≈ −x at high noise: FGD 26 after 300 steps).
+        let init_cfg = PersonaGestorNet::load(&init, device)?.config().clone();
+        if init_cfg.motion_channels != tcfg.motion_channels {
+            return Err(ModelError::InvalidInput(format!("{} is not a student of {}", init.display(), opts.teacher.display())));
+        }
+        let cfg = PersonaGestorConfig { cond_dropout: 0.0, ..init_cfg };
         let json = serde_json::to_string(&cfg).map_err(|e| ModelError::InvalidConfig(e.to_string()))?;
         let bytes = std::fs::read(&init).map_err(io_err(&init))?;
         let mut net = PersonaGestorNet::from_bytes(bytes, &json, &init.display().to_string(), &ad)?;
@@ -446,16 +512,8 @@ pub fn distill_progressive(opts: &DistillOptions, device: &Device) -> Result<Tra
             if minutes.is_some_and(|m| started.elapsed().as_secs_f64() > m * 60.0) {
                 break;
             }
-            let mut x0 = Vec::with_capacity(b * frames * d);
-            let (mut items, mut titems) = (Vec::with_capacity(b), Vec::with_capacity(b));
-            for _ in 0..b {
-                let take = &takes[long[rng.below(long.len())]];
-                let start = rng.below(take.frames - frames + 1);
-                x0.extend_from_slice(&take.features[start * d..(start + frames) * d]);
-                let tokens = extractor.tokens(&window_audio(take, start, frames, spf)?, device)?;
-                items.push((Tensor::from_data(tokens.clone().into_data(), &ad), frames));
-                titems.push((tokens, frames));
-            }
+            let Drawn { x0, items, titems } = data.draw(&mut rng, b, d, &extractor, device, &ad)?;
+            let frames = data.frames;
             // One grid jump for the whole batch: the teacher's two steps are batched together.
             let j = pick(&chances, rng.uniform());
             let (t, to) = grid[j];
@@ -472,22 +530,16 @@ pub fn distill_progressive(opts: &DistillOptions, device: &Device) -> Result<Tra
                 (Some(m), Some(_)) if Some(m) != to => ddim_jump(&teacher, ddim_jump(&teacher, x_t.clone(), &tcond, t, Some(m), clip)?, &tcond, m, to, clip)?,
                 _ => ddim_jump(&teacher, x_t.clone(), &tcond, t, to, clip)?,
             };
-            // The v that lands one student DDIM step on the target. With x̂₀ = αx − σv and
-            // ε̂ = σx + αv, a step to (α', σ') gives x' = A·x + c·v with A = α'α + σ'σ and
-            // c = σ'α − α'σ, so v* = (x_target − A·x)/c. Solving for v (not x̂₀) keeps the
-            // target finite where the SNR is ~0 (x̂₀ would divide by α ≈ 1e-6 at t = 999).
-            let (sa2, sb2) = to.map_or((1.0, 0.0), |s| schedule.q_sample_coefs(s));
-            let (a_coef, c_coef) = (sa2 * sa + sb2 * sb, sb2 * sa - sa2 * sb);
-            let v_target = (target - x_t.clone() * (a_coef as f32)) * ((1.0 / c_coef) as f32);
-            let v_target = Tensor::<3>::from_data(v_target.into_data(), &ad);
+            // The student's own DDIM step (its x̂₀ clamped as the sampler does), compared with the
+            // teacher's two where they land ([`landing_loss_scale`]).
             let x_t = Tensor::<3>::from_data(x_t.into_data(), &ad);
+            let target = Tensor::<3>::from_data(target.into_data(), &ad);
             let cond = net.condition(items)?;
-            let v = net.predict_eps(x_t, &cond, &vec![t; b])?;
-            // Weighted as the landing point's error relative to its larger part (signal or
-            // noise), c²/max(α'², σ'²), importance-sampled: weight / (chance · jumps) keeps the
-            // mean loss that of uniform sampling.
-            let scale = weights[j] / (chances[j] * grid.len() as f64);
-            let loss = (v - v_target).powi_scalar(2).mean() * (scale as f32);
+            let landing = ddim_jump(&net, x_t, &cond, t, to, clip)?;
+            // Importance-sampled: 1 / (chance · jumps) keeps the mean loss that of uniform
+            // sampling.
+            let scale = landing_loss_scale(net.config().prediction, &schedule, t, to) / (chances[j] * grid.len() as f64);
+            let loss = (landing - target).powi_scalar(2).mean() * (scale as f32);
             let value = loss.clone().into_scalar::<f32>();
             if !value.is_finite() {
                 return Err(ModelError::InvalidInput(format!("loss became {value} at stage {} step {}", stage + 1, stage_state.step)));
@@ -505,10 +557,10 @@ pub fn distill_progressive(opts: &DistillOptions, device: &Device) -> Result<Tra
                 (acc, acc_n) = (0.0, 0);
             }
             if stage_state.step % opts.save_every.max(1) == 0 {
-                save(&net, &optim, &stage_state, started, &out, "Progressive distillation loss (weighted v MSE)")?;
+                save(&net, &optim, &stage_state, started, &out, "Progressive distillation loss (relative landing MSE)")?;
             }
         }
-        save(&net, &optim, &stage_state, started, &out, "Progressive distillation loss (weighted v MSE)")?;
+        save(&net, &optim, &stage_state, started, &out, "Progressive distillation loss (relative landing MSE)")?;
         state.seconds += started.elapsed().as_secs_f64();
         log::info!("stage {}: {} steps in {:.1} min, last loss {:.4}", stage + 1, stage_state.step, started.elapsed().as_secs_f64() / 60.0, stage_state.losses.last().map_or(f32::NAN, |l| l.1));
         teacher_path = out;
@@ -521,7 +573,34 @@ pub fn distill_progressive(opts: &DistillOptions, device: &Device) -> Result<Tra
 mod tests {
     use persona_gestor_model::schedule::{BetaSchedule, NoiseSchedule};
 
-    use super::{jump_chances, jumps, landing_weight, pick};
+    use persona_gestor_model::sampler::Prediction;
+
+    use super::{jump_chances, jumps, landing_loss_scale, landing_weight, pick};
+
+    #[test]
+    fn landing_errors_are_weighed_as_errors_of_the_students_output() {
+        let s = NoiseSchedule::new(BetaSchedule::LDM, 1000);
+        for (t, to) in [(999, Some(916)), (583, Some(500)), (250, Some(166)), (83, Some(0)), (0, None), (333, None)] {
+            let ((a, b), (a2, b2)) = (s.q_sample_coefs(t), to.map_or((1.0, 0.0), |u| s.q_sample_coefs(u)));
+            // The landing point x' = α'·x̂₀ + σ'·ε̂ moved by an output error δ, by hand.
+            let x = 0.7;
+            let land_v = |v: f64| a2 * (a * x - b * v) + b2 * (b * x + a * v);
+            let land_eps = |e: f64| a2 * (x - b * e) / a + b2 * e;
+            let (v, e, delta) = (0.3, -0.4, 1e-3);
+            let dv = land_v(v + delta) - land_v(v);
+            let de = land_eps(e + delta) - land_eps(e);
+            let want = landing_weight(&s, t, to) * delta * delta;
+            let got_v = landing_loss_scale(Prediction::V, &s, t, to) * dv * dv;
+            let got_e = landing_loss_scale(Prediction::Eps, &s, t, to) * de * de;
+            assert!((got_v - want).abs() <= 1e-6 * want.max(1e-30), "v at {t} → {to:?}: {got_v} vs {want}");
+            assert!((got_e - want).abs() <= 1e-6 * want.max(1e-30), "ε at {t} → {to:?}: {got_e} vs {want}");
+        }
+        // An ε-student's raw landing error near pure noise is its output error ×1/α: weighed
+        // raw, 999 → 916 would count ~10¹² times its v-weight.
+        let (a, _) = s.q_sample_coefs(999);
+        assert!(landing_loss_scale(Prediction::Eps, &s, 999, Some(916)) < 1e-9 * landing_loss_scale(Prediction::V, &s, 999, Some(916)));
+        assert!(a < 1e-6);
+    }
 
     #[test]
     fn student_grids_nest_in_their_teachers() {

@@ -11,7 +11,7 @@ use std::path::{Path, PathBuf};
 use burn::tensor::Device;
 use persona_gestor_model::audio::{Waveform, load_wav};
 use persona_gestor_model::fgd::{FgdConfig, FgdEvaluator};
-use persona_gestor_model::sampler::{Prediction, SamplerKind};
+use persona_gestor_model::sampler::SamplerKind;
 use persona_gestor_model::schedule::TimestepGrid;
 use persona_gestor_model::{CancelToken, GestureGenerator, GestureModel, ModelError, SamplerOptions, open_generator, student_path};
 use persona_gestor_motion::contact::{ContactConfig, SkateReport, find_legs, skate_report};
@@ -274,7 +274,7 @@ pub fn evaluate(checkpoint: &Path, reference: &Path, heldout: &Path, plan: &Eval
     } else {
         let path = plan.student.clone().unwrap_or_else(|| student_path(checkpoint));
         let student = GestureModel::load(&path, None, device.clone())?;
-        if student.net().config().prediction != Prediction::V || student.net().config().motion_channels != model.motion_channels() {
+        if student.net().config().motion_channels != model.motion_channels() {
             return Err(ModelError::InvalidInput(format!("{} is not a distilled student of {}", path.display(), checkpoint.display())));
         }
         Some(student)

@@ -178,6 +178,14 @@ fn tiny_training_learns_resumes_and_generates() {
     assert_eq!(s3.net().config().prediction, Prediction::V);
     let three = s3.generate(&wave, SamplerOptions::new(SamplerKind::Ddim { steps: 3, eta: 0.0, grid: TimestepGrid::Trailing }), 0, &CancelToken::new()).expect("three steps");
     assert!(three.data.iter().all(|v| v.is_finite()));
+    // Without an init, the first stage's student is the teacher itself in its own (ε)
+    // parametrisation: after 0 steps it samples bit for bit as the teacher does.
+    let same = root.join("same.safetensors");
+    let z = DistillOptions { out: same.clone(), init: None, progressive: vec![5], steps: 0, ..p.clone() };
+    assert_eq!(distill_progressive(&z, &device).expect("a stage of 0 steps").step, 0);
+    let s5 = GestureModel::load(&same, None, device.clone()).expect("the ε-student loads");
+    assert_eq!(s5.net().config().prediction, Prediction::Eps);
+    assert_eq!(counted_on(&s5, &wave, 5, STUDENT_GRID, 3).0.data, counted_on(&model, &wave, 5, STUDENT_GRID, 3).0.data, "the teacher's DDIM");
     let bad = DistillOptions { progressive: vec![4], ..p };
     assert!(distill_progressive(&bad, &device).is_err(), "9 → 4 steps does not halve 8 jumps");
     std::fs::remove_dir_all(&root).ok();

@@ -10,7 +10,7 @@ use crate::audio::Waveform;
 use crate::error::{ModelError, Result};
 use crate::pipeline::{CancelToken, GestureFeatures, GestureModel, ModelStream, SamplerOptions};
 use crate::released::{ReleasedModel, is_released};
-use crate::sampler::{Prediction, SamplerKind, StepEvent};
+use crate::sampler::{SamplerKind, StepEvent};
 use crate::schedule::TimestepGrid;
 use crate::stream::{BatchStream, FeatureStream};
 
@@ -149,12 +149,10 @@ pub struct WithStudent {
 }
 
 impl WithStudent {
-    /// Pairs a teacher with a v-predicting student of the same feature layout.
+    /// Pairs a teacher with a student (v-predicting from pair distillation, ε or v from
+    /// progressive distillation) of the same feature layout.
     pub fn new(teacher: Box<dyn GestureGenerator>, student: GestureModel, max_steps: usize) -> Result<Self> {
         let cfg = student.net().config();
-        if cfg.prediction != Prediction::V {
-            return Err(ModelError::InvalidConfig("a student predicts v (its config says `\"prediction\": \"v\"`)".into()));
-        }
         if cfg.motion_channels != teacher.motion_channels() || (cfg.fps - teacher.fps()).abs() > 1e-9 {
             return Err(ModelError::InvalidConfig(format!(
                 "student has {} channels at {} fps, the teacher {} at {}",

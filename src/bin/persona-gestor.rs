@@ -210,8 +210,10 @@ enum Command {
         #[arg(long, default_value = "flex")]
         device: String,
     },
-    /// Distil a checkpoint into a 1–4 step v-predicting student (written beside it as
-    /// `<stem>.distilled.safetensors` unless `--out` says otherwise).
+    /// Distil a checkpoint into a few-step student (written beside it as
+    /// `<stem>.distilled.safetensors` unless `--out` says otherwise): a 1–4 step v-predicting
+    /// one from teacher samples, or with `--progressive` one that halves the steps stage by
+    /// stage, starting as the teacher itself.
     Distill {
         /// The teacher checkpoint.
         #[arg(long)]
@@ -263,7 +265,8 @@ enum Command {
         /// last at `--out`); `--steps` is per stage, `--minutes` in all. It does not `--resume`.
         #[arg(long, value_delimiter = ',')]
         progressive: Vec<usize>,
-        /// Initial weights of the first stage's student (a v-network; default the teacher's).
+        /// Initial weights of a progressive run's first student, in their own parametrisation
+        /// (ε or v; default the teacher's). Pair distillation always starts from the teacher.
         #[arg(long)]
         init: Option<PathBuf>,
     },
