@@ -148,6 +148,13 @@ impl Pairs {
     }
 }
 
+/// The config saved beside a checkpoint's weights (`<stem>.json`), without loading the weights.
+fn read_config(weights: &Path) -> Result<PersonaGestorConfig, ModelError> {
+    let path = weights.with_extension("json");
+    let text = std::fs::read_to_string(&path).map_err(io_err(&path))?;
+    serde_json::from_str(&text).map_err(|e| ModelError::BadFile { path, reason: e.to_string() })
+}
+
 /// Creates the folder `out` is to be written in.
 fn create_parent(out: &Path) -> Result<(), ModelError> {
     match out.parent().filter(|d| !d.as_os_str().is_empty()) {
@@ -458,8 +465,7 @@ pub fn distill_progressive(opts: &DistillOptions, device: &Device) -> Result<Tra
     if opts.resume {
         return Err(ModelError::InvalidInput("progressive distillation does not resume: its stages are short, rerun it".into()));
     }
-    let first = PersonaGestorNet::load(&opts.teacher, device)?;
-    let tcfg = first.config().clone();
+    let tcfg = read_config(&opts.teacher)?;
     let data = Windows::load(opts, &tcfg)?;
     create_parent(&opts.out)?;
     let mut before = opts.teacher_steps;
@@ -470,7 +476,7 @@ pub fn distill_progressive(opts: &DistillOptions, device: &Device) -> Result<Tra
         before = s;
     }
     let extractor = LocalExtractor::from_config(&tcfg.local, None, device)?;
-    let (b, d) = (opts.batch.max(1), tcfg.motion_channels);
+    let (b, d, frames) = (opts.batch.max(1), tcfg.motion_channels, data.frames);
     let clip = persona_gestor_model::sampler::DEFAULT_CLIP as f32;
     let stem = opts.out.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
     let mut teacher_path = opts.teacher.clone();
@@ -485,7 +491,7 @@ pub fn distill_progressive(opts: &DistillOptions, device: &Device) -> Result<Tra
         // The student starts as its init in the init's own parametrisation: the teacher itself
         // (ε) by default, so the first stage begins at the teacher's DDIM, not from ε-weights
         // read as a v-network (which predict x̂₀ ≈ −x at high noise: FGD 26 after 300 steps).
-        let init_cfg = PersonaGestorNet::load(&init, device)?.config().clone();
+        let init_cfg = read_config(&init)?;
         if init_cfg.motion_channels != tcfg.motion_channels {
             return Err(ModelError::InvalidInput(format!("{} is not a student of {}", init.display(), opts.teacher.display())));
         }
@@ -513,7 +519,6 @@ pub fn distill_progressive(opts: &DistillOptions, device: &Device) -> Result<Tra
                 break;
             }
             let Drawn { x0, items, titems } = data.draw(&mut rng, b, d, &extractor, device, &ad)?;
-            let frames = data.frames;
             // One grid jump for the whole batch: the teacher's two steps are batched together.
             let j = pick(&chances, rng.uniform());
             let (t, to) = grid[j];
