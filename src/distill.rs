@@ -83,8 +83,8 @@ pub struct DistillOptions {
     /// Seed of windows, noise and steps.
     pub seed: u64,
     /// Progressive distillation instead of pairs: the student step counts of successive
-    /// stages (e.g. 13, 7, 4 from a 25-step teacher; each halves the jumps: S − 1 =
-    /// (S_before − 1) / 2). Empty: pair distillation.
+    /// stages, each half the one before (e.g. 8, 4 from a 16-step teacher: on
+    /// [`STUDENT_GRID`] every other teacher step is a student's). Empty: pair distillation.
     pub progressive: Vec<usize>,
     /// Initial weights of a progressive run's first student, in their own parametrisation (ε
     /// or v); default: the teacher's. Pair distillation always starts from the teacher's.
@@ -363,6 +363,13 @@ fn jumps(n: usize, steps: usize) -> Vec<(usize, Option<usize>)> {
     (0..g.len()).map(|k| (g[k], g.get(k + 1).copied())).collect()
 }
 
+/// Whether `s` student steps make every jump two of the `before` teacher steps' on
+/// [`STUDENT_GRID`] over `n` timesteps (the last student step's jump to the sample too).
+fn halves(n: usize, before: usize, s: usize) -> bool {
+    let (g, h) = (STUDENT_GRID.timesteps(n, s), STUDENT_GRID.timesteps(n, before));
+    s >= 1 && h.len() == 2 * g.len() && h.iter().step_by(2).eq(g.iter())
+}
+
 /// The loss weight of a student jump `t → to`: c²/max(α'², σ'²) with c = σ'α − α'σ, the
 /// factor from an error in v to the landing point's error relative to its larger part
 /// (signal or noise). `to = None` is the clean sample (α' = 1, σ' = 0).
@@ -468,10 +475,11 @@ pub fn distill_progressive(opts: &DistillOptions, device: &Device) -> Result<Tra
     let tcfg = read_config(&opts.teacher)?;
     let data = Windows::load(opts, &tcfg)?;
     create_parent(&opts.out)?;
+    let n = tcfg.diffusion_steps;
     let mut before = opts.teacher_steps;
     for &s in &opts.progressive {
-        if s < 1 || before < 2 || (before - 1) != 2 * (s.max(1) - 1) {
-            return Err(ModelError::InvalidInput(format!("a stage from {before} to {s} steps does not halve the jumps (need S − 1 = (S_before − 1) / 2)")));
+        if !halves(n, before, s) {
+            return Err(ModelError::InvalidInput(format!("a stage from {before} to {s} steps does not halve the jumps (need S = S_before / 2 on the student grid)")));
         }
         before = s;
     }
@@ -523,17 +531,17 @@ pub fn distill_progressive(opts: &DistillOptions, device: &Device) -> Result<Tra
             let j = pick(&chances, rng.uniform());
             let (t, to) = grid[j];
             let k = teacher_grid.iter().position(|&g| g == t).ok_or_else(|| ModelError::InvalidInput(format!("t = {t} is not on the teacher's grid")))?;
-            let mid = teacher_grid.get(k + 1).copied();
+            let mid = teacher_grid.get(k + 1).copied().filter(|&m| Some(m) != to);
             let seeds: Vec<u64> = (0..b).map(|_| rng.next_u64()).collect();
             let z = SeededNoise::new(&seeds, &vec![frames; b]).normal([b, frames, d], device);
             let x0 = Tensor::<3>::from_data(TensorData::new(x0, [b, frames, d]), device);
             let (sa, sb) = schedule.q_sample_coefs(t);
             let x_t = x0 * (sa as f32) + z * (sb as f32);
             let tcond = teacher.condition(titems)?;
-            // The teacher's two steps t → mid → to (its last step alone goes to the sample).
-            let target = match (mid, to) {
-                (Some(m), Some(_)) if Some(m) != to => ddim_jump(&teacher, ddim_jump(&teacher, x_t.clone(), &tcond, t, Some(m), clip)?, &tcond, m, to, clip)?,
-                _ => ddim_jump(&teacher, x_t.clone(), &tcond, t, to, clip)?,
+            // The teacher's two steps t → mid → to (`to` the sample after the last).
+            let target = match mid {
+                Some(m) => ddim_jump(&teacher, ddim_jump(&teacher, x_t.clone(), &tcond, t, Some(m), clip)?, &tcond, m, to, clip)?,
+                None => ddim_jump(&teacher, x_t.clone(), &tcond, t, to, clip)?,
             };
             // The student's own DDIM step (its x̂₀ clamped as the sampler does), compared with the
             // teacher's two where they land ([`landing_loss_scale`]).
@@ -580,7 +588,7 @@ mod tests {
 
     use persona_gestor_model::sampler::Prediction;
 
-    use super::{jump_chances, jumps, landing_loss_scale, landing_weight, pick};
+    use super::{halves, jump_chances, jumps, landing_loss_scale, landing_weight, pick};
 
     #[test]
     fn landing_errors_are_weighed_as_errors_of_the_students_output() {
@@ -610,17 +618,17 @@ mod tests {
     #[test]
     fn student_grids_nest_in_their_teachers() {
         // Every student jump t → to spans exactly two teacher jumps: t and to are on the
-        // teacher's grid with one teacher step between them.
-        for (teacher, student) in [(25, 13), (13, 7), (7, 4)] {
+        // teacher's grid with one teacher step between them, the last jump to the sample too.
+        for (teacher, student) in [(16, 8), (8, 4), (4, 2), (2, 1), (10, 5)] {
+            assert!(halves(1000, teacher, student), "{teacher} → {student}");
             let t = jumps(1000, teacher);
             for (from, to) in jumps(1000, student) {
                 let k = t.iter().position(|&(a, _)| a == from).expect("on the teacher's grid");
-                match to {
-                    Some(_) => assert_eq!(t.get(k + 1).and_then(|&(_, b)| b), to, "{teacher} → {student}: {from} → {to:?}"),
-                    // The last jump, from t = 0 to the clean sample, is the teacher's last too.
-                    None => assert_eq!(t[k].1, None, "{teacher} → {student}: {from} → clean"),
-                }
+                assert_eq!(t[k + 1].1, to, "{teacher} → {student}: {from} → {to:?}");
             }
+        }
+        for (teacher, student) in [(25, 13), (16, 4), (9, 4), (8, 8), (2, 0), (0, 0)] {
+            assert!(!halves(1000, teacher, student), "{teacher} → {student} is no halving");
         }
     }
 

@@ -411,6 +411,7 @@ pub fn sampler_label(k: &SamplerKind) -> String {
             TimestepGrid::Strided => format!("DDIM-{steps}"),
             TimestepGrid::Trailing => format!("DDIM-{steps} (linspace)"),
             TimestepGrid::Uniform => format!("DDIM-{steps} (uniform)"),
+            TimestepGrid::Truncated => format!("DDIM-{steps} (truncated)"),
         },
     }
 }
@@ -420,13 +421,15 @@ pub fn ddim(steps: usize, grid: TimestepGrid) -> SamplerKind {
     SamplerKind::Ddim { steps, eta: 0.0, grid }
 }
 
-/// Parses a grid name: `strided` (the default), `linspace` (alias `trailing`), `uniform`.
+/// Parses a grid name: `strided` (the default), `linspace` (alias `trailing`), `uniform`,
+/// `truncated`.
 pub fn parse_grid(name: &str) -> Result<TimestepGrid, String> {
     match name {
         "strided" => Ok(TimestepGrid::Strided),
         "linspace" | "trailing" => Ok(TimestepGrid::Trailing),
         "uniform" => Ok(TimestepGrid::Uniform),
-        other => Err(format!("unknown grid {other:?} (strided, linspace, uniform)")),
+        "truncated" => Ok(TimestepGrid::Truncated),
+        other => Err(format!("unknown grid {other:?} (strided, linspace, uniform, truncated)")),
     }
 }
 
@@ -486,10 +489,11 @@ pub fn plot(rows: &[EvalRow]) -> String {
         s if s.starts_with("distilled") => ", distilled",
         s if s.ends_with("(linspace)") => ", linspace grid",
         s if s.ends_with("(uniform)") => ", uniform grid",
+        s if s.ends_with("(truncated)") => ", truncated grid",
         _ => "",
     };
     let mut series = Vec::new();
-    for who in ["", ", linspace grid", ", uniform grid", ", distilled"] {
+    for who in ["", ", linspace grid", ", uniform grid", ", truncated grid", ", distilled"] {
         let rows: Vec<&EvalRow> = rows.iter().filter(|r| group(r) == who).collect();
         if rows.is_empty() {
             continue;
@@ -555,12 +559,12 @@ mod tests {
 
         // The plot: a series per grid and for the student, each point at its step count.
         let at = |sampler: &str| EvalRow { sampler: sampler.into(), ..row.clone() };
-        let svg = plot(&[at("DDIM-4"), at("DDIM-10"), at("DDIM-4 (linspace)"), at("DDIM-10 (linspace)"), at("DDPM-1000"), at("distilled-1"), at("distilled-4")]);
-        for label in [">FGD (feature)<", ">FGD (feature), linspace grid<", ">FGD (feature), distilled<"] {
+        let svg = plot(&[at("DDIM-4"), at("DDIM-10"), at("DDIM-4 (linspace)"), at("DDIM-10 (linspace)"), at("DDIM-4 (truncated)"), at("DDPM-1000"), at("distilled-1"), at("distilled-4")]);
+        for label in [">FGD (feature)<", ">FGD (feature), linspace grid<", ">FGD (feature), truncated grid<", ">FGD (feature), distilled<"] {
             assert!(svg.contains(label), "{label}");
         }
         let points: Vec<usize> = svg.split("points='").skip(1).map(|p| p[..p.find('\'').expect("closed")].split(' ').filter(|s| !s.is_empty()).count()).collect();
-        assert_eq!(points, vec![3, 3, 3, 2, 2, 2, 2, 2, 2], "strided with DDPM, linspace, student: no point lost to parsing");
+        assert_eq!(points, vec![3, 3, 3, 2, 2, 2, 1, 1, 1, 2, 2, 2], "strided with DDPM, linspace, truncated, student: no point lost to parsing");
     }
 
     /// One informative feature among many that the teacher holds (almost) constant: a clip

@@ -166,27 +166,27 @@ fn tiny_training_learns_resumes_and_generates() {
     let again = DistillOptions { teacher: student.clone(), out: root.join("again.safetensors"), resume: false, ..d.clone() };
     assert!(distill(&again, &device).is_err());
 
-    // Progressive distillation 9 → 5 → 3 steps from the pair student: each stage writes its
+    // Progressive distillation 8 → 4 → 2 steps from the pair student: each stage writes its
     // student, the last one at `out`, and stage lists that do not halve the jumps are refused.
     let prog_out = root.join("prog.safetensors");
-    let p = DistillOptions { out: prog_out.clone(), teacher_steps: 9, progressive: vec![5, 3], init: Some(student.clone()), steps: 6, resume: false, ..d };
+    let p = DistillOptions { out: prog_out.clone(), teacher_steps: 8, progressive: vec![4, 2], init: Some(student.clone()), steps: 6, resume: false, ..d };
     let state = distill_progressive(&p, &device).expect("progressive");
     assert_eq!(state.step, 12, "6 steps per stage");
     assert!(state.losses.iter().all(|l| l.1.is_finite()));
-    assert!(root.join("prog.s5.safetensors").exists(), "the first stage's student");
-    let s3 = GestureModel::load(&prog_out, None, device.clone()).expect("last student loads");
-    assert_eq!(s3.net().config().prediction, Prediction::V);
-    let three = s3.generate(&wave, SamplerOptions::new(SamplerKind::Ddim { steps: 3, eta: 0.0, grid: TimestepGrid::Trailing }), 0, &CancelToken::new()).expect("three steps");
-    assert!(three.data.iter().all(|v| v.is_finite()));
+    assert!(root.join("prog.s4.safetensors").exists(), "the first stage's student");
+    let s2 = GestureModel::load(&prog_out, None, device.clone()).expect("last student loads");
+    assert_eq!(s2.net().config().prediction, Prediction::V);
+    let two = s2.generate(&wave, SamplerOptions::new(SamplerKind::Ddim { steps: 2, eta: 0.0, grid: STUDENT_GRID }), 0, &CancelToken::new()).expect("two steps");
+    assert!(two.data.iter().all(|v| v.is_finite()));
     // Without an init, the first stage's student is the teacher itself in its own (ε)
     // parametrisation: after 0 steps it samples bit for bit as the teacher does.
     let same = root.join("same.safetensors");
-    let z = DistillOptions { out: same.clone(), init: None, progressive: vec![5], steps: 0, ..p.clone() };
+    let z = DistillOptions { out: same.clone(), init: None, progressive: vec![4], steps: 0, ..p.clone() };
     assert_eq!(distill_progressive(&z, &device).expect("a stage of 0 steps").step, 0);
-    let s5 = GestureModel::load(&same, None, device.clone()).expect("the ε-student loads");
-    assert_eq!(s5.net().config().prediction, Prediction::Eps);
-    assert_eq!(counted_on(&s5, &wave, 5, STUDENT_GRID, 3).0.data, counted_on(&model, &wave, 5, STUDENT_GRID, 3).0.data, "the teacher's DDIM");
-    let bad = DistillOptions { progressive: vec![4], ..p };
-    assert!(distill_progressive(&bad, &device).is_err(), "9 → 4 steps does not halve 8 jumps");
+    let s4 = GestureModel::load(&same, None, device.clone()).expect("the ε-student loads");
+    assert_eq!(s4.net().config().prediction, Prediction::Eps);
+    assert_eq!(counted_on(&s4, &wave, 4, STUDENT_GRID, 3).0.data, counted_on(&model, &wave, 4, STUDENT_GRID, 3).0.data, "the teacher's DDIM");
+    let bad = DistillOptions { progressive: vec![3], ..p };
+    assert!(distill_progressive(&bad, &device).is_err(), "8 → 3 steps does not halve 8 jumps");
     std::fs::remove_dir_all(&root).ok();
 }

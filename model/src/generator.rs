@@ -127,9 +127,11 @@ pub fn open_generator(weights: &Path, wavlm_dir: Option<&Path>, device: Device) 
 /// student is trained for 1, 2 and 4 steps; above that the teacher's own DDIM is as good.
 pub const STUDENT_MAX_STEPS: usize = 4;
 
-/// The grid students are distilled on and run on, whatever grid a request names: the
-/// progressive stages nest on it (S − 1 = 24, 12, 6, 3 jumps).
-pub const STUDENT_GRID: TimestepGrid = TimestepGrid::Trailing;
+/// The grid students are distilled on and run on, whatever grid a request names: progressive
+/// stages nest on it (16, 8, 4 steps: every other step of a stage's teacher is its student's),
+/// and it leaves out the top fifth of the LDM schedule, where an ε-network's steps barely
+/// move the sample.
+pub const STUDENT_GRID: TimestepGrid = TimestepGrid::Truncated;
 
 /// The distilled student's file beside a checkpoint: `<stem>.distilled.safetensors` (config
 /// `<stem>.distilled.json`; it shares the checkpoint's motion pipeline).

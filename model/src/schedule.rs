@@ -125,6 +125,14 @@ pub enum TimestepGrid {
     /// held-out lines it gives DDIM-10 a feature FGD of 0.115 where `Trailing` gives 0.393.
     #[default]
     Strided,
+    /// τᵢ = round(M − i·M/S) − 1, i = 0..S, M = ⌊0.8·N⌋: the strided grid over the lower
+    /// 80 % of the schedule. On the LDM schedule ᾱ < 10⁻⁶ above t = 800, where an
+    /// ε-network's x̂₀ is its error magnified over 10³ times and a step lands where α′ ≈ 0:
+    /// the strided grid's steps up there barely move the sample (DDIM-5 strided, from 999,
+    /// scores as DDIM-4 here from 799: FGD 0.388 / 0.399 on the demo model's held-out lines).
+    /// Halving S keeps every other step (for even S), so progressive distillation's students
+    /// run on it; at 4 steps it gives the demo model FGD 0.399 where `Strided` gives 5.9.
+    Truncated,
 }
 
 impl TimestepGrid {
@@ -136,7 +144,8 @@ impl TimestepGrid {
             TimestepGrid::Trailing => (0..s)
                 .map(|i| ((i as f64) * (n - 1) as f64 / (s - 1) as f64).round_ties_even() as usize)
                 .collect(),
-            TimestepGrid::Strided => (0..s).rev().map(|i| ((n as f64 - i as f64 * n as f64 / s as f64).round() as usize).saturating_sub(1)).collect(),
+            TimestepGrid::Strided => strided(n, n, s),
+            TimestepGrid::Truncated => strided(n, (n * 4 / 5).max(1), s),
             TimestepGrid::Uniform => {
                 let c = n / s;
                 (0..s).map(|i| i * c).collect()
@@ -146,6 +155,12 @@ impl TimestepGrid {
         ts.reverse();
         ts
     }
+}
+
+/// `s` ascending steps round(m − i·m/s) − 1 (clamped to 0..n), from t = m − 1 in strides of
+/// m/s.
+fn strided(n: usize, m: usize, s: usize) -> Vec<usize> {
+    (0..s).rev().map(|i| ((m as f64 - i as f64 * m as f64 / s as f64).round() as usize).saturating_sub(1).min(n - 1)).collect()
 }
 
 #[cfg(test)]
@@ -179,6 +194,22 @@ mod tests {
         // Non-divisible S rounds each stride: 1000/3 → 999, 666, 332.
         assert_eq!(TimestepGrid::Strided.timesteps(1000, 3), vec![999, 666, 332]);
         assert_eq!(TimestepGrid::Strided.timesteps(1000, 1000), (0..1000).rev().collect::<Vec<_>>());
+    }
+
+    #[test]
+    fn truncated_grid_strides_below_t_800_and_nests_under_halving() {
+        let g = |s| TimestepGrid::Truncated.timesteps(1000, s);
+        assert_eq!(g(4), vec![799, 599, 399, 199]);
+        assert_eq!(g(1), vec![799]);
+        assert_eq!(g(16)[..3], [799, 749, 699]);
+        assert_eq!(*g(16).last().unwrap(), 49);
+        for s in [1, 2, 3, 4, 5, 8, 10] {
+            let half: Vec<usize> = g(2 * s).into_iter().step_by(2).collect();
+            assert_eq!(half, g(s), "{s} in {}", 2 * s);
+        }
+        // Past 800 steps the grid has no room left: it stops at every t below 800 once.
+        assert_eq!(g(5000), (0..800).rev().collect::<Vec<_>>());
+        assert_eq!(TimestepGrid::Truncated.timesteps(1, 3), vec![0]);
     }
 }
 

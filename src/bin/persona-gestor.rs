@@ -260,8 +260,8 @@ enum Command {
         /// Seed.
         #[arg(long, default_value_t = 0)]
         seed: u64,
-        /// Progressive distillation: student step counts per stage (e.g. 13,7,4 from
-        /// `--teacher-steps 25`; each stage's student is written as `<stem>.sN.safetensors`, the
+        /// Progressive distillation: student step counts per stage, each half the last (e.g.
+        /// 8,4 from `--teacher-steps 16`, on the truncated grid); each stage's student is written as `<stem>.sN.safetensors`, the
         /// last at `--out`); `--steps` is per stage, `--minutes` in all. It does not `--resume`.
         #[arg(long, value_delimiter = ',')]
         progressive: Vec<usize>,
@@ -286,8 +286,9 @@ enum Command {
         #[arg(long, value_delimiter = ',', default_value = "5,10,20,50")]
         steps: Vec<usize>,
         /// DDIM timestep grids to compare: `strided` (the default, diffusers' trailing: from
-        /// t = 999 in strides of 1000/S) and `linspace` (round(linspace(0, 999, S)), the
-        /// spec's, whose last step is at t = 0); rows of other grids than `strided` say so.
+        /// t = 999 in strides of 1000/S), `truncated` (from t = 799 in strides of 800/S, the
+        /// students' grid), `linspace` (round(linspace(0, 999, S)), the spec's, whose last step
+        /// is at t = 0) and `uniform`; rows of other grids than `strided` say so.
         #[arg(long, value_delimiter = ',', default_value = "strided", value_parser = persona_gestor::eval::parse_grid)]
         grid: Vec<TimestepGrid>,
         /// Also run 1000-step DDPM.
