@@ -34,6 +34,7 @@ use burn::optim::grad_clipping::GradientClippingConfig;
 use burn::optim::{AdamWConfig, GradientsParams};
 use burn::tensor::{Device, Tensor, TensorData};
 use persona_gestor_model::audio::{MODEL_SAMPLE_RATE, Waveform};
+use persona_gestor_model::ema::Ema;
 use persona_gestor_model::extractor::LocalExtractor;
 use persona_gestor_model::net::{PersonaGestorConfig, PersonaGestorNet};
 use persona_gestor_model::noise::{SeededNoise, Xoshiro};
@@ -89,6 +90,14 @@ pub struct DistillOptions {
     /// Initial weights of a progressive run's first student, in their own parametrisation (ε
     /// or v); default: the teacher's. Pair distillation always starts from the teacher's.
     pub init: Option<PathBuf>,
+    /// Progressive stages: weight of the landing error's frame-to-frame differences beside the
+    /// error itself (0: none). A squared error on the landing point barely sees small
+    /// high-frequency errors, which are what a player sees as jitter.
+    pub velocity: f32,
+    /// Progressive stages: decay of an exponential moving average of each stage's student; the
+    /// average is what the stage writes and what teaches the next stage (`None`: the live
+    /// weights).
+    pub ema: Option<f64>,
 }
 
 /// Teacher samples with what made them.
@@ -338,6 +347,28 @@ pub fn distill(opts: &DistillOptions, device: &Device) -> Result<TrainState, Mod
     Ok(state)
 }
 
+/// Writes a stage's student at `out`: the live weights, or their average when there is one
+/// (the live weights then go beside it as `<stem>.live.safetensors`, for comparison).
+fn save_stage(net: &PersonaGestorNet, average: Option<&Ema<PersonaGestorNet>>, optim: &burn::optim::ModuleOptimizer, state: &TrainState, started: Instant, out: &Path) -> Result<(), ModelError> {
+    const TITLE: &str = "Progressive distillation loss (relative landing MSE)";
+    let Some(average) = average else { return save(net, optim, state, started, out, TITLE) };
+    let stem = out.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+    save(net, optim, state, started, &out.with_file_name(format!("{stem}.live.safetensors")), TITLE)?;
+    average.shadow().save(out)
+}
+
+/// Mean squared landing error, plus `velocity` × the mean square of its frame-to-frame
+/// differences: [B, T, D] → a scalar.
+fn landing_loss(error: Tensor<3>, velocity: f32) -> Tensor<1> {
+    let frames = error.dims()[1];
+    let plain = error.clone().powi_scalar(2).mean();
+    if velocity == 0.0 || frames < 2 {
+        return plain;
+    }
+    let diff = error.clone().narrow(1, 1, frames - 1) - error.narrow(1, 0, frames - 1);
+    plain + diff.powi_scalar(2).mean() * velocity
+}
+
 /// One deterministic DDIM jump of `net` from `t` to `to` (`None`: to the clean sample), with
 /// the sampler's x̂₀ clamp, on whole windows: [B, T, D] → [B, T, D].
 fn ddim_jump(net: &PersonaGestorNet, x: Tensor<3>, cond: &persona_gestor_model::net::Condition, t: usize, to: Option<usize>, clip: f32) -> Result<Tensor<3>, ModelError> {
@@ -472,6 +503,12 @@ pub fn distill_progressive(opts: &DistillOptions, device: &Device) -> Result<Tra
     if opts.resume {
         return Err(ModelError::InvalidInput("progressive distillation does not resume: its stages are short, rerun it".into()));
     }
+    if !opts.velocity.is_finite() || opts.velocity < 0.0 {
+        return Err(ModelError::InvalidInput(format!("the velocity weight must be finite and non-negative, got {}", opts.velocity)));
+    }
+    if let Some(d) = opts.ema.filter(|d| !(0.0..1.0).contains(d)) {
+        return Err(ModelError::InvalidInput(format!("the EMA decay must lie in [0, 1), got {d}")));
+    }
     let tcfg = read_config(&opts.teacher)?;
     let data = Windows::load(opts, &tcfg)?;
     create_parent(&opts.out)?;
@@ -515,6 +552,7 @@ pub fn distill_progressive(opts: &DistillOptions, device: &Device) -> Result<Tra
         let weights: Vec<f64> = grid.iter().map(|&(t, to)| landing_weight(&schedule, t, to)).collect();
         let chances = jump_chances(&weights);
         log::info!("stage {}: jumps {grid:?}, weights {:?}", stage + 1, weights.iter().map(|w| format!("{w:.2e}")).collect::<Vec<_>>());
+        let mut average = opts.ema.map(|d| Ema::new(&net, d, 0)).transpose()?;
         let mut optim = AdamWConfig::new().with_weight_decay(0.0).with_grad_clipping(Some(GradientClippingConfig::Norm(opts.clip))).init();
         let mut rng = Xoshiro::new(opts.seed ^ 0x9D15_7111 ^ ((stage as u64) << 32));
         let out = if stage + 1 == opts.progressive.len() { opts.out.clone() } else { opts.out.with_file_name(format!("{stem}.s{steps}.safetensors")) };
@@ -552,13 +590,16 @@ pub fn distill_progressive(opts: &DistillOptions, device: &Device) -> Result<Tra
             // Importance-sampled: 1 / (chance · jumps) keeps the mean loss that of uniform
             // sampling.
             let scale = landing_loss_scale(net.config().prediction, &schedule, t, to) / (chances[j] * grid.len() as f64);
-            let loss = (landing - target).powi_scalar(2).mean() * (scale as f32);
+            let loss = landing_loss(landing - target, opts.velocity) * (scale as f32);
             let value = loss.clone().into_scalar::<f32>();
             if !value.is_finite() {
                 return Err(ModelError::InvalidInput(format!("loss became {value} at stage {} step {}", stage + 1, stage_state.step)));
             }
             let grads = GradientsParams::from_grads(loss.backward(), &net);
             net = optim.step(lr_at(stage_state.step, opts), net, grads);
+            if let Some(a) = average.as_mut() {
+                a.update(&net)?;
+            }
             stage_state.step += 1;
             state.step += 1;
             acc += value;
@@ -570,10 +611,10 @@ pub fn distill_progressive(opts: &DistillOptions, device: &Device) -> Result<Tra
                 (acc, acc_n) = (0.0, 0);
             }
             if stage_state.step % opts.save_every.max(1) == 0 {
-                save(&net, &optim, &stage_state, started, &out, "Progressive distillation loss (relative landing MSE)")?;
+                save_stage(&net, average.as_ref(), &optim, &stage_state, started, &out)?;
             }
         }
-        save(&net, &optim, &stage_state, started, &out, "Progressive distillation loss (relative landing MSE)")?;
+        save_stage(&net, average.as_ref(), &optim, &stage_state, started, &out)?;
         state.seconds += started.elapsed().as_secs_f64();
         log::info!("stage {}: {} steps in {:.1} min, last loss {:.4}", stage + 1, stage_state.step, started.elapsed().as_secs_f64() / 60.0, stage_state.losses.last().map_or(f32::NAN, |l| l.1));
         teacher_path = out;
@@ -588,7 +629,9 @@ mod tests {
 
     use persona_gestor_model::sampler::Prediction;
 
-    use super::{halves, jump_chances, jumps, landing_loss_scale, landing_weight, pick};
+    use burn::tensor::{Tensor, TensorData};
+
+    use super::{halves, jump_chances, jumps, landing_loss, landing_loss_scale, landing_weight, pick};
 
     #[test]
     fn landing_errors_are_weighed_as_errors_of_the_students_output() {
@@ -613,6 +656,22 @@ mod tests {
         let (a, _) = s.q_sample_coefs(999);
         assert!(landing_loss_scale(Prediction::Eps, &s, 999, Some(916)) < 1e-9 * landing_loss_scale(Prediction::V, &s, 999, Some(916)));
         assert!(a < 1e-6);
+    }
+
+    #[test]
+    fn the_velocity_term_adds_the_mean_square_of_frame_differences() {
+        let device = burn::tensor::Device::flex();
+        // Two channels over three frames: errors (1, 0), (3, 0), (2, 4).
+        let error = || Tensor::<3>::from_data(TensorData::new(vec![1.0f32, 0.0, 3.0, 0.0, 2.0, 4.0], [1, 3, 2]), &device);
+        let plain = (1.0 + 9.0 + 4.0 + 16.0) / 6.0;
+        // Differences (2, 0) and (−1, 4): mean square (4 + 0 + 1 + 16) / 4.
+        let diffs = 21.0 / 4.0;
+        let at = |w: f32| landing_loss(error(), w).into_scalar::<f32>();
+        assert!((at(0.0) - plain).abs() < 1e-6, "{}", at(0.0));
+        assert!((at(2.0) - (plain + 2.0 * diffs)).abs() < 1e-5, "{}", at(2.0));
+        // One frame has no difference: the plain error alone.
+        let one = Tensor::<3>::from_data(TensorData::new(vec![3.0f32], [1, 1, 1]), &device);
+        assert!((landing_loss(one, 5.0).into_scalar::<f32>() - 9.0).abs() < 1e-6);
     }
 
     #[test]

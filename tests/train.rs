@@ -129,6 +129,8 @@ fn tiny_training_learns_resumes_and_generates() {
         seed: 5,
         progressive: Vec::new(),
         init: None,
+        velocity: 0.0,
+        ema: None,
     };
     let first = distill(&d, &device).expect("distill");
     assert_eq!(first.step, 40);
@@ -186,6 +188,16 @@ fn tiny_training_learns_resumes_and_generates() {
     let s4 = GestureModel::load(&same, None, device.clone()).expect("the ε-student loads");
     assert_eq!(s4.net().config().prediction, Prediction::Eps);
     assert_eq!(counted_on(&s4, &wave, 4, STUDENT_GRID, 3).0.data, counted_on(&model, &wave, 4, STUDENT_GRID, 3).0.data, "the teacher's DDIM");
+    // With a velocity term and an average: the average is the stage's student, the live
+    // weights lie beside it, and the two differ after a few steps.
+    let avg = root.join("avg.safetensors");
+    let v = DistillOptions { out: avg.clone(), init: None, progressive: vec![4], steps: 3, velocity: 1.0, ema: Some(0.9), ..p.clone() };
+    assert_eq!(distill_progressive(&v, &device).expect("velocity and average").step, 3);
+    let (mean, live) = (GestureModel::load(&avg, None, device.clone()).expect("the average loads"), GestureModel::load(&root.join("avg.live.safetensors"), None, device.clone()).expect("the live student loads"));
+    assert_ne!(counted_on(&mean, &wave, 4, STUDENT_GRID, 3).0.data, counted_on(&live, &wave, 4, STUDENT_GRID, 3).0.data, "average and live weights differ");
+    for wrong in [DistillOptions { velocity: -1.0, ..v.clone() }, DistillOptions { velocity: f32::NAN, ..v.clone() }, DistillOptions { ema: Some(1.0), ..v.clone() }] {
+        assert!(distill_progressive(&wrong, &device).is_err(), "refused: velocity {} ema {:?}", wrong.velocity, wrong.ema);
+    }
     let bad = DistillOptions { progressive: vec![3], ..p };
     assert!(distill_progressive(&bad, &device).is_err(), "8 → 3 steps does not halve 8 jumps");
     std::fs::remove_dir_all(&root).ok();

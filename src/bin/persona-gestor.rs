@@ -269,6 +269,15 @@ enum Command {
         /// (ε or v; default the teacher's). Pair distillation always starts from the teacher.
         #[arg(long)]
         init: Option<PathBuf>,
+        /// Progressive stages: weight of the landing error's frame-to-frame differences (0:
+        /// none), against jitter.
+        #[arg(long, default_value_t = 0.0)]
+        velocity_loss: f32,
+        /// Progressive stages: EMA decay of each stage's student (e.g. 0.995); the average is
+        /// written and teaches the next stage, the live weights go beside it as
+        /// `<stem>.live.safetensors`.
+        #[arg(long)]
+        ema: Option<f64>,
     },
     /// Evaluate a checkpoint on held-out lines against the teacher (table and SVG plot).
     Eval {
@@ -478,9 +487,9 @@ fn run(cli: Cli) -> Result<(), ModelError> {
             );
             Ok(())
         }
-        Command::Distill { teacher, data, out, teacher_steps, pairs, window, batch, lr, warmup, clip, steps, minutes, save_every, resume, seed, progressive, init } => {
+        Command::Distill { teacher, data, out, teacher_steps, pairs, window, batch, lr, warmup, clip, steps, minutes, save_every, resume, seed, progressive, init, velocity_loss, ema } => {
             let out = out.unwrap_or_else(|| persona_gestor::distill::student_path(&teacher));
-            let opts = persona_gestor::distill::DistillOptions { teacher, data, out: out.clone(), teacher_steps, pairs, window, batch, lr, warmup, clip, steps, minutes, save_every, resume, seed, progressive, init };
+            let opts = persona_gestor::distill::DistillOptions { teacher, data, out: out.clone(), teacher_steps, pairs, window, batch, lr, warmup, clip, steps, minutes, save_every, resume, seed, progressive, init, velocity: velocity_loss, ema };
             let state = if opts.progressive.is_empty() { persona_gestor::distill::distill(&opts, &device)? } else { persona_gestor::distill::distill_progressive(&opts, &device)? };
             log::info!("{}: {} steps, {:.1} min in all, last loss {:.4}", out.display(), state.step, state.seconds / 60.0, state.losses.last().map_or(f32::NAN, |l| l.1));
             Ok(())
