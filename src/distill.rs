@@ -540,7 +540,7 @@ pub fn distill_progressive(opts: &DistillOptions, device: &Device) -> Result<Tra
         if init_cfg.motion_channels != tcfg.motion_channels {
             return Err(ModelError::InvalidInput(format!("{} is not a student of {}", init.display(), opts.teacher.display())));
         }
-        let cfg = PersonaGestorConfig { cond_dropout: 0.0, ..init_cfg };
+        let cfg = PersonaGestorConfig { cond_dropout: 0.0, student_steps: Some(steps), ..init_cfg };
         let json = serde_json::to_string(&cfg).map_err(|e| ModelError::InvalidConfig(e.to_string()))?;
         let bytes = std::fs::read(&init).map_err(io_err(&init))?;
         let mut net = PersonaGestorNet::from_bytes(bytes, &json, &init.display().to_string(), &ad)?;

@@ -123,8 +123,9 @@ pub fn open_generator(weights: &Path, wavlm_dir: Option<&Path>, device: Device) 
     }
 }
 
-/// Longest DDIM run (in steps) that [`WithStudent`] hands to its student by default: the
-/// student is trained for 1, 2 and 4 steps; above that the teacher's own DDIM is as good.
+/// Longest DDIM run (in steps) that [`WithStudent`] hands to a pair student by default: it is
+/// trained for 1, 2 and 4 steps. A progressive student takes the one count it was trained
+/// for instead (`student_steps` in its config).
 pub const STUDENT_MAX_STEPS: usize = 4;
 
 /// The grid students are distilled on and run on, whatever grid a request names: progressive
@@ -141,8 +142,9 @@ pub fn student_path(weights: &Path) -> PathBuf {
 }
 
 /// A checkpoint with its distilled few-step student (`persona-gestor distill`): deterministic
-/// DDIM runs (η = 0) of at most `max_steps` steps go to the student, on [`STUDENT_GRID`],
-/// everything else to the teacher. Both make the same features for the same pipeline, so callers see one model.
+/// DDIM runs (η = 0) of the steps the student was trained for go to it, on [`STUDENT_GRID`]
+/// (a progressive student: its config's `student_steps`; a pair student: at most
+/// `max_steps`), everything else to the teacher. Both make the same features for the same pipeline, so callers see one model.
 #[derive(Debug)]
 pub struct WithStudent {
     teacher: Box<dyn GestureGenerator>,
@@ -174,7 +176,8 @@ impl WithStudent {
 
     /// Whether `options` run on the student.
     pub fn uses_student(&self, options: &SamplerOptions) -> bool {
-        matches!(options.kind, SamplerKind::Ddim { steps, eta, .. } if steps <= self.max_steps && eta == 0.0)
+        let trained = |steps: usize| self.student.net().config().student_steps.map_or(steps <= self.max_steps, |n| steps == n);
+        matches!(options.kind, SamplerKind::Ddim { steps, eta, .. } if trained(steps) && eta == 0.0)
     }
 
     /// The generator for `options` and the options it runs with.

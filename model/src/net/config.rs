@@ -91,6 +91,12 @@ pub struct PersonaGestorConfig {
     /// frames.
     #[serde(default = "default_smoothing")]
     pub smoothing: Option<(usize, usize)>,
+    /// The DDIM step count a progressive student's last stage trained it for: a checkpoint's
+    /// [`WithStudent`](crate::WithStudent) hands it requests of that many steps only (such a
+    /// student, an ε-network from the teacher, cannot take one or two steps). `None`: no such
+    /// student (teachers, and pair students, which take 1 to 4 steps).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub student_steps: Option<usize>,
 }
 
 /// The Savitzky–Golay post-filter of spec §c.14: window 21 frames, order 4.
@@ -131,6 +137,7 @@ impl PersonaGestorConfig {
             context_frames: DEFAULT_CONTEXT_FRAMES,
             prediction: Prediction::Eps,
             smoothing: Some(DEFAULT_SMOOTHING),
+            student_steps: None,
         }
     }
 
