@@ -45,8 +45,9 @@ enum Command {
         /// HF WavLM folder, for models that use WavLM.
         #[arg(long)]
         wavlm: Option<PathBuf>,
-        /// DDIM steps (with η = 0, up to 4 run on the checkpoint's distilled student when one
-        /// lies beside it; `PERSONA_GESTOR_STUDENT=off` turns that off).
+        /// DDIM steps (with η = 0, the count a distilled student beside the checkpoint was
+        /// trained for runs on it: 8 for the bundled demo's; `PERSONA_GESTOR_STUDENT=off`
+        /// turns that off).
         #[arg(long, default_value_t = 20)]
         steps: usize,
         /// DDIM eta.
