@@ -569,7 +569,8 @@ pub fn distill_progressive(opts: &DistillOptions, device: &Device) -> Result<Tra
             let j = pick(&chances, rng.uniform());
             let (t, to) = grid[j];
             let k = teacher_grid.iter().position(|&g| g == t).ok_or_else(|| ModelError::InvalidInput(format!("t = {t} is not on the teacher's grid")))?;
-            let mid = teacher_grid.get(k + 1).copied().filter(|&m| Some(m) != to);
+            // On a halving grid every student jump has one teacher step inside it.
+            let mid = teacher_grid.get(k + 1).copied().ok_or_else(|| ModelError::InvalidInput(format!("no teacher step follows t = {t}")))?;
             let seeds: Vec<u64> = (0..b).map(|_| rng.next_u64()).collect();
             let z = SeededNoise::new(&seeds, &vec![frames; b]).normal([b, frames, d], device);
             let x0 = Tensor::<3>::from_data(TensorData::new(x0, [b, frames, d]), device);
@@ -577,10 +578,7 @@ pub fn distill_progressive(opts: &DistillOptions, device: &Device) -> Result<Tra
             let x_t = x0 * (sa as f32) + z * (sb as f32);
             let tcond = teacher.condition(titems)?;
             // The teacher's two steps t → mid → to (`to` the sample after the last).
-            let target = match mid {
-                Some(m) => ddim_jump(&teacher, ddim_jump(&teacher, x_t.clone(), &tcond, t, Some(m), clip)?, &tcond, m, to, clip)?,
-                None => ddim_jump(&teacher, x_t.clone(), &tcond, t, to, clip)?,
-            };
+            let target = ddim_jump(&teacher, ddim_jump(&teacher, x_t.clone(), &tcond, t, Some(mid), clip)?, &tcond, mid, to, clip)?;
             // The student's own DDIM step (its x̂₀ clamped as the sampler does), compared with the
             // teacher's two where they land ([`landing_loss_scale`]).
             let x_t = Tensor::<3>::from_data(x_t.into_data(), &ad);
