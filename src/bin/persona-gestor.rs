@@ -50,6 +50,11 @@ enum Command {
         /// turns that off).
         #[arg(long, default_value_t = 20)]
         steps: usize,
+        /// DDIM timestep grid: `strided` (the default), `truncated` (from t = 799: far better
+        /// below 8 steps, FGD 0.399 against 5.98 at 4 on the demo model), `linspace`, `uniform`.
+        /// A distilled student always runs on its own grid.
+        #[arg(long, default_value = "strided", value_parser = persona_gestor::eval::parse_grid)]
+        grid: TimestepGrid,
         /// DDIM eta.
         #[arg(long, default_value_t = 0.0)]
         eta: f64,
@@ -361,7 +366,7 @@ fn main() -> ExitCode {
 fn run(cli: Cli) -> Result<(), ModelError> {
     let device = Device::flex();
     match cli.command {
-        Command::Generate { wav, checkpoint, untrained, channels, wavlm, steps, eta, ddpm, seed, out, pipeline, no_smooth, stream } => {
+        Command::Generate { wav, checkpoint, untrained, channels, wavlm, steps, grid, eta, ddpm, seed, out, pipeline, no_smooth, stream } => {
             let default_ckpt = (checkpoint.is_none() && untrained.is_none()).then(|| Path::new(env!("CARGO_MANIFEST_DIR")).join(DEMO_CHECKPOINT));
             let pipeline = pipeline.or_else(|| checkpoint.as_ref().or(default_ckpt.as_ref()).map(|c| c.with_extension("pipeline.json")));
             let model: Box<dyn GestureGenerator> = match (checkpoint, untrained) {
@@ -380,7 +385,7 @@ fn run(cli: Cli) -> Result<(), ModelError> {
                     open_generator_with_student(&demo, None, device)?
                 }
             };
-            let kind = if ddpm { SamplerKind::Ddpm } else { SamplerKind::Ddim { steps, eta, grid: TimestepGrid::default() } };
+            let kind = if ddpm { SamplerKind::Ddpm } else { SamplerKind::Ddim { steps, eta, grid } };
             let wave = load_wav(&wav)?;
             let start = std::time::Instant::now();
             let smoothing = model.default_smoothing().filter(|_| !no_smooth);
