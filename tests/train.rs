@@ -182,11 +182,10 @@ fn tiny_training_learns_resumes_and_generates() {
     assert!(two.data.iter().all(|v| v.is_finite()));
     // A progressive student takes the step count its last stage trained it for, no other.
     assert_eq!(s2.net().config().student_steps, Some(2));
-    let teacher = GestureModel::load(&out, None, device.clone()).expect("teacher");
     let with = WithStudent::new(Box::new(GestureModel::load(&out, None, device.clone()).expect("teacher")), GestureModel::load(&prog_out, None, device.clone()).expect("student"), 4).expect("pair");
     assert_eq!(counted(&with, &wave, 2, 3).0.data, counted_on(&s2, &wave, 2, STUDENT_GRID, 3).0.data, "2 steps: the student");
     for n in [1, 4] {
-        assert_eq!(counted(&with, &wave, n, 3).0.data, counted(&teacher, &wave, n, 3).0.data, "{n} steps: the teacher");
+        assert_eq!(counted(&with, &wave, n, 3).0.data, counted(&model, &wave, n, 3).0.data, "{n} steps: the teacher");
     }
     // Without an init, the first stage's student is the teacher itself in its own (ε)
     // parametrisation: after 0 steps it samples bit for bit as the teacher does.
