@@ -136,6 +136,17 @@ pub enum TimestepGrid {
 }
 
 impl TimestepGrid {
+    /// Below this many steps [`TimestepGrid::for_steps`] picks [`TimestepGrid::Truncated`].
+    pub const TRUNCATED_BELOW: usize = 10;
+
+    /// The grid for an S-step run when the caller names none: [`TimestepGrid::Truncated`]
+    /// below 10 steps, [`TimestepGrid::Strided`] from 10. On the demo model's 36 held-out
+    /// lines, truncated against strided scores FGD 0.40 / 5.98 at 4 steps, 0.31 / 0.71 at 6,
+    /// 0.11 / 0.76 at 8 and 0.31 / 0.40 at 9, but 0.18 / 0.11 at 10 and 0.098 / 0.086 at 20.
+    pub fn for_steps(s: usize) -> Self {
+        if s < Self::TRUNCATED_BELOW { TimestepGrid::Truncated } else { TimestepGrid::Strided }
+    }
+
     /// The S steps in execution order (descending). `S` is clamped to 1..=N.
     pub fn timesteps(self, n: usize, s: usize) -> Vec<usize> {
         let s = s.clamp(1, n);
@@ -187,6 +198,12 @@ mod tests {
     #[test]
     fn strided_grid_starts_at_the_top_and_skips_t_zero() {
         assert_eq!(TimestepGrid::default(), TimestepGrid::Strided);
+        assert_eq!(TimestepGrid::for_steps(20), TimestepGrid::Strided);
+        assert_eq!(TimestepGrid::for_steps(10), TimestepGrid::Strided);
+        assert_eq!(TimestepGrid::for_steps(9), TimestepGrid::Truncated);
+        assert_eq!(TimestepGrid::for_steps(4), TimestepGrid::Truncated);
+        assert_eq!(TimestepGrid::for_steps(0), TimestepGrid::Truncated);
+        assert_eq!(TimestepGrid::for_steps(4).timesteps(1000, 4), vec![799, 599, 399, 199]);
         assert_eq!(TimestepGrid::Strided.timesteps(1000, 4), vec![999, 749, 499, 249]);
         assert_eq!(TimestepGrid::Strided.timesteps(1000, 1), vec![999]);
         let g = TimestepGrid::Strided.timesteps(1000, 20);

@@ -26,6 +26,8 @@ pub struct EngineRequest {
     pub seed: u64,
     /// DDIM steps.
     pub steps: usize,
+    /// The timesteps they visit (a distilled student keeps its own grid).
+    pub grid: TimestepGrid,
     /// DDIM η.
     pub eta: f64,
     /// Bake a foot lock into the clip (needs the whole line, so such a line starts playing
@@ -194,7 +196,7 @@ impl ModelEngine {
 
 impl GestureEngine for ModelEngine {
     fn start<'a>(&'a self, request: &EngineRequest) -> Result<Box<dyn LineStream + 'a>, GestureError> {
-        let kind = SamplerKind::Ddim { steps: request.steps.max(1), eta: request.eta, grid: TimestepGrid::default() };
+        let kind = SamplerKind::Ddim { steps: request.steps.max(1), eta: request.eta, grid: request.grid };
         let stream = self.model.stream(&request.audio.model_input, SamplerOptions::new(kind), request.seed)?;
         // A foot-locked line needs all its frames before the lock: one chunk.
         let plan = if request.foot_lock { ChunkPlan::whole() } else { request.chunks };
@@ -204,10 +206,10 @@ impl GestureEngine for ModelEngine {
 
     fn start_batch<'a>(&'a self, requests: &[EngineRequest]) -> Option<Result<Box<dyn BatchLines + 'a>, GestureError>> {
         let first = requests.first()?;
-        if requests.iter().any(|r| r.foot_lock || r.steps != first.steps || r.eta != first.eta || r.chunks != first.chunks) {
+        if requests.iter().any(|r| r.foot_lock || r.steps != first.steps || r.grid != first.grid || r.eta != first.eta || r.chunks != first.chunks) {
             return None;
         }
-        let kind = SamplerKind::Ddim { steps: first.steps.max(1), eta: first.eta, grid: TimestepGrid::default() };
+        let kind = SamplerKind::Ddim { steps: first.steps.max(1), eta: first.eta, grid: first.grid };
         let items: Vec<(&persona_gestor_model::audio::Waveform, u64)> = requests.iter().map(|r| (&*r.audio.model_input, r.seed)).collect();
         let stream = match self.model.stream_batch(&items, SamplerOptions::new(kind))? {
             Ok(s) => s,

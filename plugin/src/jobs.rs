@@ -9,6 +9,7 @@ use std::time::Instant;
 use bevy::ecs::lifecycle::HookContext;
 use bevy::ecs::world::DeferredWorld;
 use bevy::prelude::*;
+use persona_gestor_model::schedule::TimestepGrid;
 use persona_gestor_motion::MotionClip;
 
 use crate::audio::{DialogueAudio, SoundId};
@@ -30,6 +31,7 @@ struct Pending {
     /// Everything but the audio, which is resolved when the job starts.
     seed: u64,
     steps: usize,
+    grid: TimestepGrid,
     eta: f64,
     foot_lock: bool,
     chunks: persona_gestor_model::ChunkPlan,
@@ -225,6 +227,7 @@ pub(crate) fn accept_requests(
             line: req.line.clone(),
             seed,
             steps: eff.ddim_steps,
+            grid: eff.grid,
             eta: eff.eta,
             foot_lock: eff.foot_lock,
             chunks: settings.chunk_plan(),
@@ -348,6 +351,7 @@ pub(crate) fn start_jobs(
             audio,
             seed: p.seed,
             steps: p.steps,
+            grid: p.grid,
             eta: p.eta,
             foot_lock: p.foot_lock,
             chunks: p.chunks,

@@ -36,7 +36,7 @@ pub use layer::{GestureLayer, JointMask};
 pub use checkpoint::{GestureCheckpoint, GestureCheckpointLoader};
 pub use library::{GestureLibraries, GestureLibrary, GestureLibraryLoader};
 pub use rig::{BonePreset, RigBinding, RigMap};
-pub use settings::{GestureOverrides, GestureSettings, SeedPolicy};
+pub use settings::{GestureOverrides, GestureSettings, SeedPolicy, StepGrid};
 pub use speaker::{
     DialogueRequest, FootSkate, GestureCancelled, GestureFailed, GestureReady, GestureStarted, Playback, PlaybackFinished, Speaker, SpeakerCommands, SpeakerState, StopSpeaking,
 };

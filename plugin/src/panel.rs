@@ -6,7 +6,7 @@ use bevy_egui::{EguiContexts, EguiPlugin, EguiPrimaryContextPass, egui};
 
 use crate::engine::EngineStatus;
 use crate::jobs::GestureJobs;
-use crate::settings::{GestureSettings, SeedPolicy};
+use crate::settings::{GestureSettings, SeedPolicy, StepGrid};
 use crate::speaker::{FootSkate, Speaker, SpeakerState};
 
 /// Panel visibility and its toggle key.
@@ -67,6 +67,11 @@ fn draw_panel(mut contexts: EguiContexts, status: Res<EngineStatus>, jobs: Res<G
             ui.label(format!("first motion: last {:.0} ms, mean {:.0} ms over {}", 1e3 * last.latency, 1e3 * mean, jobs.history.len()));
         }
         ui.add(egui::Slider::new(&mut settings.ddim_steps, 1..=100).text("DDIM steps"));
+        egui::ComboBox::from_label("grid").selected_text(format!("{:?}", settings.grid)).show_ui(ui, |ui| {
+            for g in [StepGrid::Auto, StepGrid::Strided, StepGrid::Truncated] {
+                ui.selectable_value(&mut settings.grid, g, format!("{g:?}"));
+            }
+        });
         ui.add(egui::Slider::new(&mut settings.eta, 0.0..=1.0).text("eta"));
         let seed = match settings.seed_policy {
             SeedPolicy::Fixed(s) => format!("fixed {s}"),

@@ -6,7 +6,7 @@ pub use crate::engine::{ComputeDevice, EngineSource, EngineStatus, EngineStatusC
 pub use crate::error::GestureError;
 pub use crate::layer::{GestureLayer, JointMask};
 pub use crate::rig::{BonePreset, RigMap};
-pub use crate::settings::{GestureOverrides, GestureSettings, SeedPolicy};
+pub use crate::settings::{GestureOverrides, GestureSettings, SeedPolicy, StepGrid};
 pub use crate::speaker::{
     DialogueRequest, FootSkate, GestureCancelled, GestureFailed, GestureReady, GestureStarted, PlaybackFinished, Speaker, SpeakerCommands, SpeakerState, StopSpeaking,
 };

@@ -1,6 +1,33 @@
 //! Runtime tunables (a reflected resource) and per-character overrides (a component).
 
 use bevy::prelude::*;
+use persona_gestor_model::schedule::TimestepGrid;
+
+/// Which timesteps a line's DDIM steps visit.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Reflect)]
+#[non_exhaustive]
+pub enum StepGrid {
+    /// The truncated grid below 10 steps, the strided one from 10
+    /// ([`TimestepGrid::for_steps`]): whichever scores better on the demo model's held-out
+    /// lines at that count (at 4 steps FGD 0.40 against the strided grid's 5.98).
+    #[default]
+    Auto,
+    /// From t = 999 in strides of 1000 / S ([`TimestepGrid::Strided`]).
+    Strided,
+    /// From t = 799 in strides of 800 / S ([`TimestepGrid::Truncated`]).
+    Truncated,
+}
+
+impl StepGrid {
+    /// The model's grid for `steps` steps.
+    pub fn resolve(self, steps: usize) -> TimestepGrid {
+        match self {
+            StepGrid::Auto => TimestepGrid::for_steps(steps),
+            StepGrid::Strided => TimestepGrid::Strided,
+            StepGrid::Truncated => TimestepGrid::Truncated,
+        }
+    }
+}
 
 /// How each line's noise seed is chosen.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Reflect)]
@@ -17,11 +44,15 @@ pub enum SeedPolicy {
 #[derive(Resource, Debug, Clone, PartialEq, Reflect)]
 #[reflect(Resource)]
 pub struct GestureSettings {
-    /// DDIM steps per line (strided grid). With η = 0, the step count a distilled student
-    /// beside the engine's checkpoint was trained for runs on it (see
-    /// [`persona_gestor_model::WithStudent`]): 8 for the bundled demo model's, which at 8 steps
-    /// scores as the teacher does at 20 (FGD 0.082 against 0.086 on the held-out lines).
+    /// DDIM steps per line (on [`GestureSettings::grid`]). With η = 0, the step count a
+    /// distilled student beside a checkpoint file (`EngineSource::Checkpoint`) was trained for
+    /// runs on it (see [`persona_gestor_model::WithStudent`]): 8 for the demo model's
+    /// `assets/demo/persona_gestor_demo.distilled.safetensors`, which at 8 steps scores as the
+    /// teacher does at 20 (FGD 0.082 against 0.086 on the held-out lines). The embedded
+    /// default engine has no student: at 8 steps it runs the teacher (FGD 0.111).
     pub ddim_steps: usize,
+    /// Timesteps the DDIM steps visit (a distilled student keeps its own).
+    pub grid: StepGrid,
     /// DDIM stochasticity η (0 = deterministic given the seed).
     pub eta: f64,
     /// Seed choice.
@@ -57,6 +88,7 @@ impl Default for GestureSettings {
     fn default() -> Self {
         Self {
             ddim_steps: 20,
+            grid: StepGrid::Auto,
             eta: 0.0,
             seed_policy: SeedPolicy::PerLine,
             blend_in: 0.3,
@@ -80,6 +112,8 @@ impl Default for GestureSettings {
 pub struct GestureOverrides {
     /// DDIM steps.
     pub ddim_steps: Option<usize>,
+    /// Timestep grid.
+    pub grid: Option<StepGrid>,
     /// η.
     pub eta: Option<f64>,
     /// Fixed seed for this character.
@@ -95,6 +129,8 @@ pub struct GestureOverrides {
 pub struct EffectiveSettings {
     /// DDIM steps.
     pub ddim_steps: usize,
+    /// The model's timestep grid for those steps.
+    pub grid: TimestepGrid,
     /// η.
     pub eta: f64,
     /// Fixed seed, if any.
@@ -109,8 +145,10 @@ impl GestureSettings {
     /// Applies `overrides`.
     pub fn effective(&self, overrides: Option<&GestureOverrides>) -> EffectiveSettings {
         let o = overrides.cloned().unwrap_or_default();
+        let ddim_steps = o.ddim_steps.unwrap_or(self.ddim_steps).max(1);
         EffectiveSettings {
-            ddim_steps: o.ddim_steps.unwrap_or(self.ddim_steps).max(1),
+            ddim_steps,
+            grid: o.grid.unwrap_or(self.grid).resolve(ddim_steps),
             eta: o.eta.unwrap_or(self.eta),
             seed: o.seed.or(match self.seed_policy {
                 SeedPolicy::Fixed(s) => Some(s),

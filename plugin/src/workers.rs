@@ -13,6 +13,7 @@ use std::time::{Duration, Instant};
 use bevy::prelude::Resource;
 use persona_gestor_model::ChunkPlan;
 use persona_gestor_model::audio::Pcm;
+use persona_gestor_model::schedule::TimestepGrid;
 
 use crate::dialogue::DialogueClip;
 use crate::engine::{BatchLines, EngineRequest, GestureEngine, JobProgress, LineChunk, LineStream};
@@ -59,6 +60,7 @@ pub(crate) struct LineJob {
     pub audio: LineAudio,
     pub seed: u64,
     pub steps: usize,
+    pub grid: TimestepGrid,
     pub eta: f64,
     pub foot_lock: bool,
     pub chunks: ChunkPlan,
@@ -227,7 +229,7 @@ fn audio_of(job: &LineJob) -> Result<Arc<DialogueClip>, GestureError> {
 }
 
 fn request_of(job: &LineJob, audio: Arc<DialogueClip>) -> EngineRequest {
-    EngineRequest { audio, seed: job.seed, steps: job.steps, eta: job.eta, foot_lock: job.foot_lock, chunks: job.chunks }
+    EngineRequest { audio, seed: job.seed, steps: job.steps, grid: job.grid, eta: job.eta, foot_lock: job.foot_lock, chunks: job.chunks }
 }
 
 /// Starts one line from its request (or ends it with the error).
@@ -392,7 +394,7 @@ fn run(shared: &Shared, engine: &dyn GestureEngine) {
             let mut take = Vec::new();
             let share = inbox.lines.len().div_ceil(shared.workers).clamp(1, MAX_BATCH);
             if let Some(first) = inbox.lines.pop_front() {
-                let same = |j: &LineJob| j.steps == first.steps && j.eta == first.eta && j.chunks == first.chunks && !j.foot_lock && !first.foot_lock;
+                let same = |j: &LineJob| j.steps == first.steps && j.grid == first.grid && j.eta == first.eta && j.chunks == first.chunks && !j.foot_lock && !first.foot_lock;
                 let mut i = 0;
                 while i < inbox.lines.len() && take.len() + 1 < share {
                     if same(&inbox.lines[i]) {

@@ -715,3 +715,46 @@ fn with_a_listener_lines_play_at_the_speaker() {
     assert!(run_until(&mut flat, 500, has("ready")));
     assert!(matches!(audio_events(&flat).first(), Some(AudioEvent::Played { spatial: false, .. })));
 }
+
+/// Records each line's steps and grid, then runs the stub.
+struct RecordingEngine {
+    stub: StubEngine,
+    seen: Arc<std::sync::Mutex<Vec<(u64, usize, persona_gestor_model::schedule::TimestepGrid)>>>,
+}
+
+impl GestureEngine for RecordingEngine {
+    fn start<'a>(&'a self, request: &EngineRequest) -> Result<Box<dyn LineStream + 'a>, GestureError> {
+        self.seen.lock().expect("lock").push((request.seed, request.steps, request.grid));
+        self.stub.start(request)
+    }
+    fn skeleton(&self) -> &Skeleton {
+        &self.stub.skeleton
+    }
+}
+
+#[test]
+fn few_step_lines_run_on_the_truncated_grid_unless_told_otherwise() {
+    use persona_gestor_model::schedule::TimestepGrid;
+    let seen = Arc::new(std::sync::Mutex::new(Vec::new()));
+    let engine = RecordingEngine { stub: StubEngine::default(), seen: seen.clone() };
+    let mut app = app_with(EngineSource::Custom(Arc::new(engine)), GestureSettings::default());
+    // (overrides, the grid the engine must be asked for); the seed names the speaker.
+    let cases = [
+        (GestureOverrides::default(), 20, TimestepGrid::Strided),
+        (GestureOverrides { ddim_steps: Some(4), ..default() }, 4, TimestepGrid::Truncated),
+        (GestureOverrides { ddim_steps: Some(9), ..default() }, 9, TimestepGrid::Truncated),
+        (GestureOverrides { ddim_steps: Some(10), ..default() }, 10, TimestepGrid::Strided),
+        (GestureOverrides { ddim_steps: Some(4), grid: Some(StepGrid::Strided), ..default() }, 4, TimestepGrid::Strided),
+        (GestureOverrides { grid: Some(StepGrid::Truncated), ..default() }, 20, TimestepGrid::Truncated),
+    ];
+    for (i, (o, ..)) in cases.iter().enumerate() {
+        let (speaker, _) = spawn_speaker(&mut app);
+        app.world_mut().entity_mut(speaker).insert(GestureOverrides { seed: Some(i as u64), ..o.clone() });
+        request(&mut app, speaker, silence(0.3));
+    }
+    assert!(run_until(&mut app, 500, |l| l.iter().filter(|e| e.starts_with("ready")).count() == cases.len()));
+    let mut got = seen.lock().expect("lock").clone();
+    got.sort_by_key(|s| s.0);
+    let want: Vec<_> = cases.iter().enumerate().map(|(i, (_, s, g))| (i as u64, *s, *g)).collect();
+    assert_eq!(got, want);
+}

@@ -50,11 +50,12 @@ enum Command {
         /// turns that off).
         #[arg(long, default_value_t = 20)]
         steps: usize,
-        /// DDIM timestep grid: `strided` (the default), `truncated` (from t = 799: far better
-        /// below 8 steps, FGD 0.399 against 5.98 at 4 on the demo model), `linspace`, `uniform`.
-        /// A distilled student always runs on its own grid.
-        #[arg(long, default_value = "strided", value_parser = persona_gestor::eval::parse_grid)]
-        grid: TimestepGrid,
+        /// DDIM timestep grid: `truncated` (from t = 799) below 10 steps and `strided` from 10
+        /// when absent (on the demo model truncated scores FGD 0.399 against 5.98 at 4 steps,
+        /// strided 0.110 against 0.183 at 10); `linspace`, `uniform`. A distilled student always
+        /// runs on its own grid.
+        #[arg(long, value_parser = persona_gestor::eval::parse_grid)]
+        grid: Option<TimestepGrid>,
         /// DDIM eta.
         #[arg(long, default_value_t = 0.0)]
         eta: f64,
@@ -385,7 +386,7 @@ fn run(cli: Cli) -> Result<(), ModelError> {
                     open_generator_with_student(&demo, None, device)?
                 }
             };
-            let kind = if ddpm { SamplerKind::Ddpm } else { SamplerKind::Ddim { steps, eta, grid } };
+            let kind = if ddpm { SamplerKind::Ddpm } else { SamplerKind::Ddim { steps, eta, grid: grid.unwrap_or(TimestepGrid::for_steps(steps)) } };
             let wave = load_wav(&wav)?;
             let start = std::time::Instant::now();
             let smoothing = model.default_smoothing().filter(|_| !no_smooth);
