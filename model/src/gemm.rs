@@ -48,6 +48,14 @@ const fn tile_rows(v: usize) -> usize {
 /// blocks of 128, 51 / 55 with 256, 60 / 64 with 512 and 66 / 69 with 1024: fewer blocks
 /// store and reload fewer partial sums, and the prefetcher keeps a panel's stream ahead.
 const KC: usize = 1024;
+/// Tall products with at least this many times more columns than rows (a weight at least
+/// twice A's size) split by panel groups: a row block streams all of its group's W past its
+/// rows, so W is read from cache once per row block and A once per group. Median GFLOP/s on
+/// two threads (probe outside the repo, 25 interleaved runs, 2-vCPU AMD EPYC with 512 KiB of
+/// L2 a core), rows only → groups: [200, 160] × [160, 4160] 159 → 179, [800, 160] ×
+/// [160, 4160] 149 → 168, [1600, 160] × [160, 4160] 148 → 167, [200, 160] × [160, 640]
+/// 158 → 166; below the ratio groups measured no faster.
+const WIDE: usize = 2;
 /// Multiply-adds above which a product is split across rayon's threads (by panel groups and,
 /// for tall products, row blocks).
 const PARALLEL_MACS: usize = 1 << 22;
@@ -212,9 +220,9 @@ impl PackedLinear {
         // waiting for it costs a wake-up, which on a loaded machine can outlast the product.
         let threads = if m * n * k >= PARALLEL_MACS { rayon::current_num_threads() } else { 1 };
         let panels = n.div_ceil(NR);
-        // Groups only for short products: tall ones split by rows, each task over all panels,
-        // which keeps A packed and read once per panel.
-        let groups = if threads > 1 && m < 4 * threads * MR { (2 * threads).min(panels) } else { 1 };
+        // Groups for short products and wide ones ([`WIDE`]); other tall products split by
+        // rows, each task over all panels, which keeps A packed and read once per panel.
+        let groups = if threads > 1 && (m < 4 * threads * MR || n >= WIDE * m) { (2 * threads).min(panels) } else { 1 };
         // Row blocks: at most MAX_ROW_BLOCK rows (the block's packed rows stay in L2 while the
         // panels stream past).
         let block = if threads > 1 && groups == 1 {
@@ -805,6 +813,15 @@ mod tests {
         let mut row = vec![0.0; n];
         wide.forward(&a[12 * k..], &mut row);
         assert_eq!(row, threaded[12 * n..]);
+        // Many rows and over twice as many columns: threads split panels and rows.
+        let tall = data(120 * k, 13);
+        let (mut threaded, mut serial) = (vec![0.0; 120 * n], vec![0.0; 120 * n]);
+        wide.forward(&tall, &mut threaded);
+        pool.install(|| wide.forward(&tall, &mut serial));
+        assert_eq!(threaded, serial);
+        let mut rows = vec![0.0; 7 * n];
+        wide.forward(&tall[50 * k..57 * k], &mut rows);
+        assert_eq!(rows, threaded[50 * n..57 * n]);
     }
 
     #[test]
