@@ -200,7 +200,7 @@ impl PackedLinear {
         let mut rows: Vec<&mut [f32]> = out[..m * w].chunks_exact_mut(w).collect();
         let mr = if w >= PACK_COLUMNS { isa.run(TileRows) } else { 0 };
         with_pack_buffer(if mr > 0 { a.len() } else { 0 }, |packed| {
-            pack_tiles(a, k, mr, packed);
+            pack_tiles(a, k, mr, m, packed);
             isa.run(Rows { w: self, a, packed: packed.get(..a.len()).filter(|_| mr > 0), out: &mut rows, panels: cols.start / NR..cols.end.div_ceil(NR), n: cols.end });
         });
         true
@@ -236,7 +236,7 @@ impl PackedLinear {
         // each tile to repay the copy; with fewer, the tiles broadcast from A's rows in place.
         let mr = if n / groups >= PACK_COLUMNS { isa.run(TileRows) } else { 0 };
         with_pack_buffer(if mr > 0 { a.len() } else { 0 }, |packed| {
-            pack_tiles(a, k, mr, packed);
+            pack_tiles(a, k, mr, block, packed);
             self.run_tasks(isa, a, packed, out, Split { threads, groups, block });
         });
     }
@@ -335,22 +335,40 @@ const PACK_COLUMNS: usize = 64;
 /// products 120-row blocks measured no faster (one and two threads, AVX-512 with 1 MiB of L2).
 const MAX_ROW_BLOCK: usize = 240;
 
-/// A's rows into `packed` in micro-tiles of `mr` rows (the last as many as are left), each
-/// tile [kk][row] over all of k, so a k block of a tile is one contiguous run; nothing when
-/// `mr` is 0 (not packed, or no SIMD).
-fn pack_tiles(a: &[f32], k: usize, mr: usize, packed: &mut [f32]) {
-    if mr == 0 {
+/// The micro-tiles of `m` rows as (first row, rows): `mr` rows each, except that a short last
+/// tile (at most `mr / 2` rows) evens out with the full one before it. A tile of r rows keeps
+/// 2r multiply-add chains in flight (r on a narrow half panel), too few below 8 to hide the FMA latency:
+/// single-threaded on AVX2, [m, 160] × [160, 4160] took 93 µs at 6 rows, 145–149 at 8 (6 + 2) and
+/// 156–158 at 10 (6 + 4). Which tile a row falls in never changes its bits.
+fn tiles(m: usize, mr: usize) -> impl Iterator<Item = (usize, usize)> {
+    let mr = mr.max(1);
+    let rem = m % mr;
+    let even = m > mr && rem > 0 && rem <= mr / 2;
+    let full = if even { m / mr - 1 } else { m / mr };
+    let tail = if even { [(mr + rem).div_ceil(2), (mr + rem) / 2] } else { [rem, 0] };
+    let tail_rows = (0..2).filter(move |&i| tail[i] > 0).map(move |i| (full * mr + if i == 1 { tail[0] } else { 0 }, tail[i]));
+    (0..full).map(move |i| (i * mr, mr)).chain(tail_rows)
+}
+
+/// A's rows into `packed` in micro-tiles ([`tiles`] of `mr` rows within each block of `block`
+/// rows, as [`rows`] walks them), each tile [kk][row] over all of k, so a k block of a tile is
+/// one contiguous run; nothing when `mr` is 0 (not packed, or no SIMD).
+fn pack_tiles(a: &[f32], k: usize, mr: usize, block: usize, packed: &mut [f32]) {
+    if mr == 0 || k == 0 {
         return;
     }
-    for (src, dst) in a.chunks(mr * k).zip(packed.chunks_mut(mr * k)) {
-        match src.len() / k {
-            12 => pack_tile::<12>(src, k, dst),
-            6 => pack_tile::<6>(src, k, dst),
-            3 => pack_tile::<3>(src, k, dst),
-            r_n => {
-                for (kk, d) in dst.chunks_exact_mut(r_n).enumerate() {
-                    for (r, v) in d.iter_mut().enumerate() {
-                        *v = src[r * k + kk];
+    for (a, packed) in a.chunks(block.max(1) * k).zip(packed.chunks_mut(block.max(1) * k)) {
+        for (i0, r_n) in tiles(a.len() / k, mr) {
+            let (src, dst) = (&a[i0 * k..(i0 + r_n) * k], &mut packed[i0 * k..(i0 + r_n) * k]);
+            match r_n {
+                12 => pack_tile::<12>(src, k, dst),
+                6 => pack_tile::<6>(src, k, dst),
+                3 => pack_tile::<3>(src, k, dst),
+                _ => {
+                    for (kk, d) in dst.chunks_exact_mut(r_n).enumerate() {
+                        for (r, v) in d.iter_mut().enumerate() {
+                            *v = src[r * k + kk];
+                        }
                     }
                 }
             }
@@ -487,8 +505,7 @@ fn rows<S: Simd, const VP: usize, const V: usize>(simd: S, job: Rows<'_, '_>) {
             let c0 = (p - range.start) * NR;
             let cols = |from: usize| c0 + from..c0 + width;
             let bias = |from: usize| lin.bias.as_deref().filter(|_| last).map(|b| &b[p * NR + from..p * NR + width]);
-            for i0 in (0..m).step_by(mr) {
-                let r_n = mr.min(m - i0);
+            for (i0, r_n) in tiles(m, mr) {
                 let out = &mut out[i0..];
                 macro_rules! halves {
                     ($xs:expr) => {{
@@ -504,7 +521,7 @@ fn rows<S: Simd, const VP: usize, const V: usize>(simd: S, job: Rows<'_, '_>) {
                     }};
                 }
                 match packed {
-                    // The tile's k block: tiles before it are full, so it starts at row i0's offset.
+                    // The tile's k block: its rows are packed from row i0's offset, [kk][r_n].
                     Some(packed) => halves!(Packed(&packed[i0 * k + k0 * r_n..i0 * k + (k0 + kc) * r_n])),
                     None => halves!(InPlace { a: &a[i0 * k + k0..], k, kc }),
                 }
@@ -936,6 +953,31 @@ mod tests {
         });
         assert_eq!(grown as usize % 64, 0);
         assert!(with_pack_buffer(0, |b| b.is_empty()));
+    }
+
+    #[test]
+    fn a_short_last_tile_evens_out_with_the_one_before() {
+        let t = |m, mr| tiles(m, mr).collect::<Vec<_>>();
+        assert_eq!(t(8, 6), [(0, 4), (4, 4)]);
+        assert_eq!(t(9, 6), [(0, 5), (5, 4)]);
+        assert_eq!(t(10, 6), [(0, 6), (6, 4)]);
+        assert_eq!(t(20, 6), [(0, 6), (6, 6), (12, 4), (16, 4)]);
+        assert_eq!(t(13, 12), [(0, 7), (7, 6)]);
+        assert_eq!(t(4, 3), [(0, 2), (2, 2)]);
+        assert_eq!(t(5, 6), [(0, 5)]);
+        assert_eq!(t(12, 6), [(0, 6), (6, 6)]);
+        assert_eq!(t(0, 6), []);
+        // Any m: contiguous tiles of 1..=mr rows covering 0..m.
+        for mr in [3, 6, 12] {
+            for m in 0..60 {
+                let mut at = 0;
+                for (i0, r) in tiles(m, mr) {
+                    assert!(i0 == at && (1..=mr).contains(&r), "m {m} mr {mr}: {:?}", t(m, mr));
+                    at += r;
+                }
+                assert_eq!(at, m);
+            }
+        }
     }
 
     #[test]
