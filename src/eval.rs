@@ -421,6 +421,15 @@ pub fn ddim(steps: usize, grid: TimestepGrid) -> SamplerKind {
     SamplerKind::Ddim { steps, eta: 0.0, grid }
 }
 
+/// Parses a DDIM step count: a whole number of at least 1.
+pub fn parse_steps(v: &str) -> Result<usize, String> {
+    match v.parse::<usize>() {
+        Ok(0) => Err("0 DDIM steps: a sampler needs at least 1".into()),
+        Ok(n) => Ok(n),
+        Err(e) => Err(format!("{v:?} is not a step count: {e}")),
+    }
+}
+
 /// Parses a grid name: `strided` (the default), `linspace` (alias `trailing`), `uniform`,
 /// `truncated`.
 pub fn parse_grid(name: &str) -> Result<TimestepGrid, String> {

@@ -167,3 +167,22 @@ fn shards_in_separate_processes_merge_into_the_single_bake() {
     assert!(!ok && log.contains("missing lines"), "{log}");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn zero_steps_refuse_the_bake_or_fail_only_their_own_line() {
+    let dir = scratch("zero-steps");
+    let input = lines(&dir);
+    let out = dir.join("out");
+    let err = run(&BakeOptions { steps: 0, ..options(&input, &out) }).expect_err("0 steps for every line");
+    assert!(err.to_string().contains("0 DDIM steps"), "{err}");
+    assert!(!out.exists(), "nothing written");
+    // One line of the list asks for 0 steps: it fails, the other bakes.
+    let list = input.join("lines.csv");
+    std::fs::write(&list, "path,steps\ngreeting.wav,0\nmira_1.wav,\n").expect("list");
+    let summary = bake(&options(&list, &out));
+    assert_eq!(summary.done, 1, "{:?}", summary.failed);
+    assert_eq!(summary.failed.len(), 1);
+    assert_eq!(summary.failed[0].0, "greeting");
+    assert!(summary.failed[0].1.contains("0 DDIM steps"), "{:?}", summary.failed);
+    std::fs::remove_dir_all(&dir).ok();
+}

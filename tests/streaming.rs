@@ -58,3 +58,15 @@ fn generate_stream_writes_the_same_file() {
     }
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn zero_steps_are_refused_before_any_work() {
+    let wav = root().join("assets/lines/greeting.wav");
+    for args in [vec!["generate".as_ref(), wav.as_os_str(), "--steps".as_ref(), "0".as_ref()], vec!["bake".as_ref(), wav.as_os_str(), "--steps".as_ref(), "0".as_ref()]] {
+        let res = std::process::Command::new(env!("CARGO_BIN_EXE_persona-gestor")).args(&args).output().expect("run the CLI");
+        let err = String::from_utf8_lossy(&res.stderr);
+        assert_eq!(res.status.code(), Some(2), "{args:?}: {err}");
+        assert!(err.contains("at least 1"), "{err}");
+        assert!(res.stdout.is_empty(), "{args:?} wrote output");
+    }
+}

@@ -49,7 +49,7 @@ pub struct GestureSettings {
     /// runs on it (see [`persona_gestor_model::WithStudent`]): 8 for the demo model's
     /// `assets/demo/persona_gestor_demo.distilled.safetensors`, which at 8 steps scores as the
     /// teacher does at 20 (FGD 0.082 against 0.086 on the held-out lines). The embedded
-    /// default engine has no student: at 8 steps it runs the teacher (FGD 0.111).
+    /// default engine has no student: at 8 steps it runs the teacher (FGD 0.111). 0 counts as 1.
     pub ddim_steps: usize,
     /// Timesteps the DDIM steps visit (a distilled student keeps its own).
     pub grid: StepGrid,

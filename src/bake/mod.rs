@@ -163,8 +163,9 @@ fn prepare(base: &Path, root: &Path, spec: LineSpec, opts: &BakeOptions, info: &
     let source = slash(&rel);
     let id = slash(&rel.with_extension(""));
     let seed = spec.seed.unwrap_or_else(|| derived_seed(opts.seed, &id));
-    let steps = spec.steps.unwrap_or(opts.steps).max(1);
-    let audio = read_pcm(&path).map(|pcm| (pcm.seconds(), cache_key(info, &pcm, seed, steps)));
+    let steps = spec.steps.unwrap_or(opts.steps);
+    let audio = if steps == 0 { Err(format!("{source}: 0 DDIM steps (a line needs at least 1)")) } else { read_pcm(&path).map(|pcm| (pcm.seconds(), cache_key(info, &pcm, seed, steps))) };
+    let steps = steps.max(1);
     Prepared { spec, path, id, source, seed, steps, audio }
 }
 
@@ -247,6 +248,9 @@ fn generate(model: &dyn GestureGenerator, lines: &[&Prepared], eta: f64) -> Vec<
 
 /// Runs (this shard of) a bake.
 pub fn run(opts: &BakeOptions) -> Result<BakeSummary, BakeError> {
+    if opts.steps == 0 {
+        return Err(BakeError::Input("0 DDIM steps (a line needs at least 1)".into()));
+    }
     let (base, specs) = read_input(&opts.input)?;
     let root = opts.asset_root.clone().unwrap_or_else(|| if opts.input.is_dir() { opts.input.clone() } else { base.clone() });
     let device = Device::flex();

@@ -48,7 +48,7 @@ enum Command {
         /// DDIM steps (with η = 0, the count a distilled student beside the checkpoint was
         /// trained for runs on it: 8 for the bundled demo's; `PERSONA_GESTOR_STUDENT=off`
         /// turns that off).
-        #[arg(long, default_value_t = 20)]
+        #[arg(long, default_value_t = 20, value_parser = persona_gestor::eval::parse_steps)]
         steps: usize,
         /// DDIM timestep grid: `truncated` (from t = 799) below 10 steps and `strided` from 10
         /// when absent (on the demo model truncated scores FGD 0.399 against 5.98 at 4 steps,
@@ -100,7 +100,7 @@ enum Command {
         #[arg(long)]
         asset_root: Option<PathBuf>,
         /// DDIM steps of lines that name none.
-        #[arg(long, default_value_t = 20)]
+        #[arg(long, default_value_t = 20, value_parser = persona_gestor::eval::parse_steps)]
         steps: usize,
         /// DDIM eta.
         #[arg(long, default_value_t = 0.0)]
@@ -299,7 +299,7 @@ enum Command {
         #[arg(long)]
         data: PathBuf,
         /// DDIM step counts to compare.
-        #[arg(long, value_delimiter = ',', default_value = "5,10,20,50")]
+        #[arg(long, value_delimiter = ',', default_value = "5,10,20,50", value_parser = persona_gestor::eval::parse_steps)]
         steps: Vec<usize>,
         /// DDIM timestep grids to compare: `strided` (the default, diffusers' trailing: from
         /// t = 999 in strides of 1000/S), `truncated` (from t = 799 in strides of 800/S, the
