@@ -150,6 +150,50 @@ impl PackedLinear {
         true
     }
 
+    /// Appends `new` columns, `column(j)` of length ≥ k for j in 0..new, after the ones held,
+    /// which keep their place: attention's keys, packed once as a line streams in rather than
+    /// again for every chunk. False (and a weight not to be used) where a column is short, k
+    /// is 0 or differs from the held columns'.
+    pub(crate) fn push_columns<'a>(&mut self, k: usize, new: usize, column: impl Fn(usize) -> &'a [f32]) -> bool {
+        if k == 0 || (self.n > 0 && k != self.k) {
+            return false;
+        }
+        let (old, n) = (self.n, self.n + new);
+        let (had, len) = (old.div_ceil(NR) * k * NR, n.div_ceil(NR) * k * NR);
+        if self.panels.capacity() < len {
+            // Twice what is needed: a line's keys grow a chunk at a time.
+            let mut grown = Aligned::zeros(len.max(2 * had));
+            grown.get_mut()[..had].copy_from_slice(&self.panels.get()[..had]);
+            self.panels = grown;
+        }
+        self.panels.resize(len);
+        (self.k, self.n, self.bias, self.epilogue) = (k, n, None, Epilogue::None);
+        let dst = self.panels.get_mut();
+        // New panels may hold what dropped ones left: columns past n must read zero.
+        dst[had..].fill(0.0);
+        for j in 0..new {
+            let (p, c) = ((old + j) / NR, (old + j) % NR);
+            let Some(src) = column(j).get(..k) else { return false };
+            for (kk, &v) in src.iter().enumerate() {
+                dst[(p * k + kk) * NR + c] = v;
+            }
+        }
+        true
+    }
+
+    /// Drops the first `panels` panels (their 32 columns each; all columns if fewer are held),
+    /// moving the rest to the front.
+    pub(crate) fn drop_panels(&mut self, panels: usize) {
+        let d = panels.min(self.n.div_ceil(NR));
+        if d == 0 {
+            return;
+        }
+        let len = self.n.div_ceil(NR) * self.k * NR;
+        self.panels.get_mut().copy_within(d * self.k * NR..len, 0);
+        self.panels.resize(len - d * self.k * NR);
+        self.n = self.n.saturating_sub(d * NR);
+    }
+
     /// Makes this a bias-free [k, n] weight over its own buffer and returns the panels to fill.
     /// Every value the fill does not write is zero: only the last panel has such values (its
     /// columns past n), so only it is cleared.
@@ -692,11 +736,16 @@ impl Aligned {
     /// `len` values over the same allocation where it holds them (their contents are then
     /// left as they were), else over a fresh zeroed one.
     fn resize(&mut self, len: usize) {
-        if self.buf.len() - self.start >= len {
+        if self.capacity() >= len {
             self.len = len;
         } else {
             *self = Self::zeros(len);
         }
+    }
+
+    /// Values this allocation holds from its aligned start.
+    fn capacity(&self) -> usize {
+        self.buf.len() - self.start
     }
 
     fn get(&self) -> &[f32] {
@@ -953,6 +1002,33 @@ mod tests {
         });
         assert_eq!(grown as usize % 64, 0);
         assert!(with_pack_buffer(0, |b| b.is_empty()));
+    }
+
+    #[test]
+    fn columns_pushed_in_chunks_and_dropped_by_panels_pack_as_at_once() {
+        // Keys as a line streams in: chunks of 10, 7, 40 and 30 columns, panels dropped from the
+        // front between them; each state packs as `from_columns` of the columns held.
+        let (k, stride) = (40, 160);
+        let keys = data(200 * stride, 21);
+        let column = |j: usize| &keys[j * stride + 40..];
+        let mut pushed = PackedLinear::empty();
+        let (mut first, mut next) = (0, 0);
+        for (chunk, drop) in [(10, 0), (7, 0), (40, 1), (30, 0), (50, 2), (1, 0)] {
+            assert!(pushed.push_columns(k, chunk, |j| column(next + j)));
+            next += chunk;
+            pushed.drop_panels(drop);
+            first = (first + drop * NR).min(next);
+            let whole = PackedLinear::from_columns(k, next - first, |j| column(first + j)).expect("fits");
+            assert_eq!((pushed.k(), pushed.n()), (whole.k(), whole.n()));
+            assert_eq!(pushed.panels.get(), whole.panels.get(), "held {first}..{next}");
+        }
+        // Dropping more panels than are held empties it; a column of another k is refused.
+        pushed.drop_panels(100);
+        assert_eq!(pushed.n(), 0);
+        let mut other = PackedLinear::empty();
+        assert!(other.push_columns(k, 3, column));
+        assert!(!other.push_columns(k + 1, 3, column), "a different k");
+        assert!(!other.push_columns(k, 1, |_| &keys[..5]), "a short column");
     }
 
     #[test]

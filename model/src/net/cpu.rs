@@ -2,7 +2,7 @@
 //! packed once per model ([`PackedLinear`]), every block's and the final layer's modulation in
 //! one product per step (they all read silu(c)), LayerNorm, modulation, gates and residuals in
 //! single passes, the MLP's GELU as fc1's epilogue, attention in query tiles against
-//! per-(step, block) key/value caches (a step's keys packed once per item and head). On a long
+//! per-(step, block) key/value caches (keys packed once per item and head, as frames arrive). On a long
 //! step (40 frames and up) attention runs one task per (item, head) on rayon's threads: on one
 //! of two cores it was 28–31 % of a 200-frame step.
 //!
@@ -220,7 +220,7 @@ impl CpuNet {
             // Attention.
             wide(NormModulate { h: &h, gamma: &blk.gamma, mods, width, shift: part(0), scale: part(1), x });
             blk.qkv.forward(x, qkv);
-            cache.append(frames.start, qkv, b, n, hd);
+            cache.append(frames.start, qkv, b, n, hd, self.heads);
             self.attention(blk, cache, qkv, frames.clone(), b, y);
             cache.trim((frames.end + 1).saturating_sub(self.context));
             blk.out.forward(y, o);
@@ -273,12 +273,12 @@ impl CpuNet {
         let scale = (1.0 / (dh as f64).sqrt()) as f32;
         let mut y = vec![0.0; n * dh];
         let (mut q, mut scores) = (Vec::new(), Vec::new());
-        let (keys, vals) = (&cache.keys[item], &cache.values[item]);
+        let Some(vals) = cache.values.get(item) else { return y };
         let at = |key: usize| (key - cache.start) * hd + head * dh;
-        // Every key of the step, as columns, packed once: each tile reads its keys as a range of
-        // panels (packing them per tile was 4.7 % of a line).
+        // Every key of the step, as columns, packed as they arrived: each tile reads its keys
+        // as a range of panels.
         let held = cache.start..frames.end;
-        let Some(kt) = PackedLinear::from_columns(dh, held.len(), |j| &keys[at(held.start + j)..]) else { return y };
+        let Some(kt) = cache.keys.get(item).and_then(|k| k.get(head)).filter(|kt| kt.n() == held.len() && kt.k() == dh) else { return y };
         // A tile's values, packed over the same buffer every tile.
         let mut v = PackedLinear::empty();
         let past = &blk.past[head * self.context..(head + 1) * self.context];
@@ -493,44 +493,57 @@ pub(crate) struct CpuScratch {
 }
 
 /// Keys and values of one block at one denoising step for frames [start, start + len) of each
-/// item, [len][H] per item: what later frames attend to, trimmed to the context.
+/// item: what later frames attend to, trimmed to the context. The keys are packed as columns
+/// once, per item and head, as frames arrive (repacking a chunk's whole context had been 40 %
+/// of its attention at 8–10 frames); the values are rows, [len][H] per item.
 #[derive(Debug, Default)]
 pub(crate) struct CpuKv {
     start: usize,
     len: usize,
-    keys: Vec<Vec<f32>>,
+    /// [item][head]: the head's keys of frames start.., column j = frame start + j.
+    keys: Vec<Vec<PackedLinear>>,
     values: Vec<Vec<f32>>,
 }
 
 impl CpuKv {
-    /// Adds the keys and values of frames from `at` on (from `qkv` [B·n, 3H]); a gap or a
-    /// restart drops what was held.
-    fn append(&mut self, at: usize, qkv: &[f32], b: usize, n: usize, hd: usize) {
-        if self.keys.len() != b || self.start + self.len != at {
-            self.keys = vec![Vec::new(); b];
+    /// Adds the keys and values of frames from `at` on (from `qkv` [B·n, 3H], `heads` heads);
+    /// a gap or a restart drops what was held.
+    fn append(&mut self, at: usize, qkv: &[f32], b: usize, n: usize, hd: usize, heads: usize) {
+        if self.values.len() != b || self.start + self.len != at || self.keys.first().is_some_and(|k| k.len() != heads) {
+            self.keys = (0..b).map(|_| (0..heads).map(|_| PackedLinear::empty()).collect()).collect();
             self.values = vec![Vec::new(); b];
             self.start = at;
             self.len = 0;
         }
-        for item in 0..b {
+        let dh = hd / heads.max(1);
+        for (item, (keys, values)) in self.keys.iter_mut().zip(&mut self.values).enumerate() {
+            let row = |r: usize| &qkv[(item * n + r) * 3 * hd..(item * n + r + 1) * 3 * hd];
+            for (head, kt) in keys.iter_mut().enumerate() {
+                // Cannot fail: every column is a whole head's slice of a qkv row.
+                kt.push_columns(dh, n, |r| &row(r)[hd + head * dh..2 * hd]);
+            }
             for r in 0..n {
-                let row = &qkv[(item * n + r) * 3 * hd..(item * n + r + 1) * 3 * hd];
-                self.keys[item].extend_from_slice(&row[hd..2 * hd]);
-                self.values[item].extend_from_slice(&row[2 * hd..]);
+                values.extend_from_slice(&row(r)[2 * hd..]);
             }
         }
         self.len += n;
     }
 
-    /// Drops frames before `keep_from`.
+    /// Drops frames before `keep_from` in whole panels of packed keys, so `start` keeps its
+    /// place on the panel grid: up to a panel's frames before `keep_from` stay, and attention
+    /// gives them weight exactly 0 as it does any key before a query's context.
     fn trim(&mut self, keep_from: usize) {
-        let drop = keep_from.saturating_sub(self.start).min(self.len);
+        let panel = PackedLinear::PANEL;
+        let drop = keep_from.saturating_sub(self.start).min(self.len) / panel * panel;
         if drop == 0 {
             return;
         }
-        let hd = self.keys.first().map_or(0, |k| k.len() / self.len.max(1));
-        for t in self.keys.iter_mut().chain(self.values.iter_mut()) {
-            t.drain(..drop * hd);
+        let hd = self.values.first().map_or(0, |v| v.len() / self.len.max(1));
+        for v in &mut self.values {
+            v.drain(..drop * hd);
+        }
+        for kt in self.keys.iter_mut().flatten() {
+            kt.drop_panels(drop / panel);
         }
         self.start += drop;
         self.len -= drop;
