@@ -139,15 +139,8 @@ impl PackedLinear {
     /// [`from_columns`](Self::from_columns) into this weight's buffer, as
     /// [`refill_rows`](Self::refill_rows).
     pub(crate) fn refill_columns<'a>(&mut self, k: usize, n: usize, column: impl Fn(usize) -> &'a [f32]) -> bool {
-        let Some(dst) = self.reshape(k, n) else { return false };
-        for j in 0..n {
-            let (p, c) = (j / NR, j % NR);
-            let Some(src) = column(j).get(..k) else { return false };
-            for (kk, &v) in src.iter().enumerate() {
-                dst[(p * k + kk) * NR + c] = v;
-            }
-        }
-        true
+        self.n = 0;
+        n > 0 && self.push_columns(k, n, column)
     }
 
     /// Appends `new` columns, `column(j)` of length ≥ k for j in 0..new, after the ones held,
