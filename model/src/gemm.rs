@@ -109,8 +109,8 @@ impl PackedLinear {
         packed.refill_rows(k, n, row).then_some(packed)
     }
 
-    /// A [k, n] weight without a bias from its columns, `column(j)` of length ≥ k (attention's
-    /// keys, for scores q · kᵀ).
+    /// A [k, n] weight without a bias from its columns, `column(j)` of length ≥ k (keys, for
+    /// scores q · kᵀ; attention grows its keys' packing with [`push_columns`](Self::push_columns)).
     pub fn from_columns<'a>(k: usize, n: usize, column: impl Fn(usize) -> &'a [f32]) -> Option<Self> {
         let mut packed = Self::empty();
         packed.refill_columns(k, n, column).then_some(packed)
