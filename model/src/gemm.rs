@@ -110,7 +110,7 @@ impl PackedLinear {
     }
 
     /// A [k, n] weight without a bias from its columns, `column(j)` of length ≥ k (keys, for
-    /// scores q · kᵀ; attention grows its keys' packing with [`push_columns`](Self::push_columns)).
+    /// scores q · kᵀ; attention grows its keys' packing with `push_columns`).
     pub fn from_columns<'a>(k: usize, n: usize, column: impl Fn(usize) -> &'a [f32]) -> Option<Self> {
         let mut packed = Self::empty();
         packed.refill_columns(k, n, column).then_some(packed)
