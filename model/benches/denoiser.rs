@@ -26,7 +26,7 @@ use persona_gestor_model::net::{CpuNet, PersonaGestorConfig, PersonaGestorNet};
 use persona_gestor_model::noise::Xoshiro;
 use persona_gestor_model::sampler::{ChunkDenoiser, SamplerKind, StepEvent};
 use persona_gestor_model::schedule::TimestepGrid;
-use persona_gestor_model::{ChunkPlan, GestureGenerator, GestureModel, SamplerOptions, SmoothedStream};
+use persona_gestor_model::{ChunkPlan, GestureGenerator, GestureModel, SamplerOptions, SmoothedStream, WeightPrecision};
 
 fn root() -> &'static Path {
     Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/.."))
@@ -122,9 +122,10 @@ fn fma_rate() -> f64 {
     (iters * 12 * lanes * 2) as f64 / secs / 1e9
 }
 
-/// GFLOP/s of the packed product on [m, k] × [k, n] (bias included, median of `reps`).
-fn packed_rate(m: usize, k: usize, n: usize, reps: usize) -> f64 {
-    let w = PackedLinear::new(&randn(k * n, 2), k, n, None).expect("fits");
+/// GFLOP/s of the packed product on [m, k] × [k, n] with weights in `precision` (median of
+/// `reps`).
+fn packed_rate(m: usize, k: usize, n: usize, reps: usize, precision: WeightPrecision) -> f64 {
+    let w = PackedLinear::new(&randn(k * n, 2), k, n, None).expect("fits").to_precision(precision);
     let a = randn(m * k, 1);
     let mut out = vec![0.0; m * n];
     w.forward(&a, &mut out);
@@ -176,8 +177,14 @@ fn main() {
     let x = Tensor::<3>::from_data(TensorData::new(randn(frames * channels, 3), [1, frames, channels]), &device);
     println!("| denoising step on n frames (context full) | path | ms | ms per frame | GFLOP/s |\n| ---: | --- | ---: | ---: | ---: |");
     let steps_on = [8usize, 16, 40, 200].into_iter().filter(|&n| run("step") && only_frames.is_none_or(|f| f == n));
-    for (n, cpu) in steps_on.flat_map(|n| [(n, None), (n, model.cpu_net().cloned())]).filter(|(_, c)| c.is_some() || !cpu_only) {
-        let path = if cpu.is_some() { "CPU kernels" } else { "burn ops" };
+    // The same step with bf16 weights (`GestureModel::with_weights`).
+    let bf16 = model.cpu_net().and_then(|_| CpuNet::new(net)).map(|c| std::sync::Arc::new(c.with_precision(WeightPrecision::Bf16)));
+    for (n, cpu) in steps_on.flat_map(|n| [(n, None), (n, model.cpu_net().cloned()), (n, bf16.clone())]).filter(|(_, c)| c.is_some() || !cpu_only) {
+        let path = match &cpu {
+            None => "burn ops",
+            Some(c) if c.precision() == WeightPrecision::Bf16 => "CPU kernels, bf16",
+            Some(_) => "CPU kernels",
+        };
         let mut times = Vec::new();
         for _ in 0..sweeps.unwrap_or(if quick { 1 } else { 3 }) {
             let mut stream = net.stream(vec![cond.clone()]).expect("stream").with_cpu(cpu.clone());
@@ -281,7 +288,8 @@ fn main() {
             net.extend_condition(&mut cond, frames);
             let x = Tensor::<3>::from_data(TensorData::new(randn(frames * channels, 6), [1, frames, channels]), &device);
             let gflop = cfg.flops_per_step(frames) / 1e9;
-            for (path, cpu) in [("burn ops", None), ("CPU kernels", cpu)].into_iter().filter(|(_, c)| c.is_some() || !cpu_only) {
+            let bf16 = CpuNet::new(&net).map(|c| std::sync::Arc::new(c.with_precision(WeightPrecision::Bf16)));
+            for (path, cpu) in [("burn ops", None), ("CPU kernels", cpu.clone()), ("CPU kernels, bf16", bf16.clone())].into_iter().filter(|(_, c)| c.is_some() || !cpu_only) {
                 let reps = if name == "paper" || quick { 1 } else { 3 };
                 let secs = median(
                     (0..reps)
@@ -298,6 +306,25 @@ fn main() {
                 );
                 println!("| {name} ({} × {}) | {gflop:.1} | {path} | {secs:.3} | {:.1} |", cfg.hidden, cfg.blocks, gflop / secs);
             }
+            // A streamed step of 16 frames, where every weight streams past few rows: the 400
+            // frames in 16-frame ranges, the median of the ranges after the first 8.
+            for (path, cpu) in [("CPU kernels", cpu), ("CPU kernels, bf16", bf16)].into_iter().filter(|(_, c)| c.is_some()) {
+                let n = 16;
+                let mut stream = net.stream(vec![cond.clone()]).expect("stream").with_cpu(cpu);
+                let times: Vec<f64> = (0..frames / n)
+                    .map(|i| {
+                        let (a, window) = (i * n, (i * n).saturating_sub(1)..((i + 1) * n + 1).min(frames));
+                        let xw = x.clone().narrow(1, window.start, window.len());
+                        let t = Instant::now();
+                        black_box(stream.eps_frames(0, 500, &xw, window, a..a + n).expect("eps").into_data());
+                        t.elapsed().as_secs_f64()
+                    })
+                    .skip(8)
+                    .collect();
+                let secs = median(times);
+                let gflop = cfg.flops_per_step(n) / 1e9;
+                println!("| {name}, streamed {n} frames | {gflop:.2} | {path} | {secs:.4} | {:.1} |", gflop / secs);
+            }
         }
     }
 
@@ -311,9 +338,10 @@ fn main() {
     } else {
         f64::NAN
     };
-    println!("\n| GEMM [m, k] × [k, n] | burn matmul GFLOP/s | packed GFLOP/s | packed, % of all threads' peak |\n| --- | ---: | ---: | ---: |");
+    println!("\n| GEMM [m, k] × [k, n] | burn matmul GFLOP/s | packed GFLOP/s | packed, % of all threads' peak | packed bf16 weights, GFLOP/s |\n| --- | ---: | ---: | ---: | ---: |");
     for (m, k, n) in [(16, h, 4 * 6 * h + 2 * h), (16, h, 3 * h), (16, h, mlp), (16, mlp, h), (200, h, 6 * h), (200, h, mlp), (200, mlp, h), (400, 512, 2048), (400, 1280, 5120), (1024, 1024, 1024), (2048, 2048, 2048)].into_iter().filter(|_| run("gemm")) {
-        let packed = packed_rate(m, k, n, reps);
-        println!("| [{m}, {k}] × [{k}, {n}] | {:.1} | {packed:.1} | {:.0} % |", gemm_rate(m, k, n, reps, &device), 100.0 * packed / all_threads);
+        let packed = packed_rate(m, k, n, reps, WeightPrecision::F32);
+        let bf16 = packed_rate(m, k, n, reps, WeightPrecision::Bf16);
+        println!("| [{m}, {k}] × [{k}, {n}] | {:.1} | {packed:.1} | {:.0} % | {bf16:.1} |", gemm_rate(m, k, n, reps, &device), 100.0 * packed / all_threads);
     }
 }

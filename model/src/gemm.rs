@@ -60,13 +60,28 @@ const WIDE: usize = 2;
 /// for tall products, row blocks).
 const PARALLEL_MACS: usize = 1 << 22;
 
+/// How a packed weight holds its values.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum WeightPrecision {
+    /// As trained.
+    #[default]
+    F32,
+    /// Rounded to bf16 (to nearest, ties to even): half the bytes to stream, widened to f32 in
+    /// registers (a shift or a mask per vector), summed in f32 as before. For steps whose
+    /// weights stream from memory rather than cache; an opt-in, never a default.
+    Bf16,
+}
+
 /// A linear layer's weight [k, n] and optional bias [n], packed as ⌈n/32⌉ panels of [k][32] (zero past
-/// column n).
+/// column n). In bf16 a panel's 32 values at one kk are 16 words, each two bf16 values
+/// (see [`PackedLinear::to_precision`]).
 #[derive(Debug, Clone)]
 pub struct PackedLinear {
     k: usize,
     n: usize,
     panels: Aligned,
+    /// 0: f32 panels; else bf16 panels laid out for SIMD vectors of this many f32 lanes.
+    bf16_lanes: usize,
     bias: Option<Vec<f32>>,
     /// Applied to each output as its last k block is stored.
     epilogue: Epilogue,
@@ -119,7 +134,7 @@ impl PackedLinear {
     /// No weight yet: for [`refill_rows`](Self::refill_rows) and
     /// [`refill_columns`](Self::refill_columns).
     pub(crate) fn empty() -> Self {
-        Self { k: 0, n: 0, panels: Aligned::zeros(0), bias: None, epilogue: Epilogue::None }
+        Self { k: 0, n: 0, panels: Aligned::zeros(0), bf16_lanes: 0, bias: None, epilogue: Epilogue::None }
     }
 
     /// [`from_rows`](Self::from_rows) into this weight's buffer, which is kept when large
@@ -148,9 +163,10 @@ impl PackedLinear {
     /// again for every chunk. False (and a weight not to be used) where a column is short, k
     /// is 0 or differs from the held columns'.
     pub(crate) fn push_columns<'a>(&mut self, k: usize, new: usize, column: impl Fn(usize) -> &'a [f32]) -> bool {
-        if k == 0 || (self.n > 0 && k != self.k) {
+        if k == 0 || (self.n > 0 && (k != self.k || self.bf16_lanes != 0)) {
             return false;
         }
+        self.bf16_lanes = 0;
         let (old, n) = (self.n, self.n + new);
         let (had, len) = (old.div_ceil(NR) * k * NR, n.div_ceil(NR) * k * NR);
         if self.panels.capacity() < len {
@@ -181,9 +197,10 @@ impl PackedLinear {
         if d == 0 {
             return;
         }
-        let len = self.n.div_ceil(NR) * self.k * NR;
-        self.panels.get_mut().copy_within(d * self.k * NR..len, 0);
-        self.panels.resize(len - d * self.k * NR);
+        let per = self.k * self.slots();
+        let len = self.n.div_ceil(NR) * per;
+        self.panels.get_mut().copy_within(d * per..len, 0);
+        self.panels.resize(len - d * per);
         self.n = self.n.saturating_sub(d * NR);
     }
 
@@ -196,10 +213,78 @@ impl PackedLinear {
         }
         let len = n.div_ceil(NR).checked_mul(k * NR)?;
         self.panels.resize(len);
-        (self.k, self.n, self.bias, self.epilogue) = (k, n, None, Epilogue::None);
+        (self.k, self.n, self.bias, self.epilogue, self.bf16_lanes) = (k, n, None, Epilogue::None, 0);
         let dst = self.panels.get_mut();
         dst[len - k * NR..].fill(0.0);
         Some(dst)
+    }
+
+    /// 4-byte slots a panel takes per kk: 32 f32 values, or 16 words of two bf16 each.
+    fn slots(&self) -> usize {
+        if self.bf16_lanes == 0 { NR } else { NR / 2 }
+    }
+
+    /// How this weight holds its values.
+    pub fn precision(&self) -> WeightPrecision {
+        if self.bf16_lanes == 0 { WeightPrecision::F32 } else { WeightPrecision::Bf16 }
+    }
+
+    /// This weight in `precision` (itself where it already is, or where this CPU has no SIMD
+    /// lanes that divide a panel: bf16 then stays f32).
+    pub fn to_precision(&self, precision: WeightPrecision) -> Self {
+        match precision {
+            WeightPrecision::F32 if self.bf16_lanes != 0 => self.widened(),
+            WeightPrecision::Bf16 if self.bf16_lanes == 0 => self.to_bf16(Widest.run(Lanes)),
+            _ => self.clone(),
+        }
+    }
+
+    /// The weight's values rounded to bf16, laid out for SIMD vectors of `lanes` f32 (4, 8 or
+    /// 16; a copy as it is otherwise): at each kk of a panel, the 4-byte word `q·lanes + l` holds
+    /// column `2q·lanes + l` in its low half and `(2q + 1)·lanes + l` in its high half, so one
+    /// vector load gives f32 vectors 2q and 2q + 1 by a shift and a mask. The bias stays f32.
+    fn to_bf16(&self, lanes: usize) -> Self {
+        if self.bf16_lanes != 0 || !matches!(lanes, 4 | 8 | 16) {
+            return self.clone();
+        }
+        let (k, slots) = (self.k, NR / 2);
+        let src = self.panels.get();
+        let panels = src.len() / (k * NR).max(1);
+        let mut dst = Aligned::zeros(panels * k * slots);
+        for (from, to) in src.chunks_exact(NR).zip(dst.get_mut().chunks_exact_mut(slots)) {
+            let mut words = [0u32; NR / 2];
+            for (c, &v) in from.iter().enumerate() {
+                let (j, l) = (c / lanes, c % lanes);
+                words[(j / 2) * lanes + l] |= u32::from(bf16_bits(v)) << if j % 2 == 1 { 16 } else { 0 };
+            }
+            for (t, w) in to.iter_mut().zip(words) {
+                *t = f32::from_bits(w);
+            }
+        }
+        Self { k, n: self.n, panels: dst, bf16_lanes: lanes, bias: self.bias.clone(), epilogue: self.epilogue }
+    }
+
+    /// A bf16 weight's values as f32 panels (exactly the bf16 values).
+    fn widened(&self) -> Self {
+        let mut out = Aligned::zeros(self.n.div_ceil(NR) * self.k * NR);
+        for (i, v) in out.get_mut().iter_mut().enumerate() {
+            let (p, kk, c) = (i / (self.k * NR), i / NR % self.k, i % NR);
+            *v = self.value(p, kk, c);
+        }
+        Self { k: self.k, n: self.n, panels: out, bf16_lanes: 0, bias: self.bias.clone(), epilogue: self.epilogue }
+    }
+
+    /// W[kk][32p + c] as the kernel reads it.
+    fn value(&self, p: usize, kk: usize, c: usize) -> f32 {
+        let panels = self.panels.get();
+        match self.bf16_lanes {
+            0 => panels[(p * self.k + kk) * NR + c],
+            lanes => {
+                let (j, l) = (c / lanes, c % lanes);
+                let w = panels[(p * self.k + kk) * (NR / 2) + (j / 2) * lanes + l].to_bits();
+                f32::from_bits(if j % 2 == 1 { w & 0xFFFF_0000 } else { w << 16 })
+            }
+        }
     }
 
     /// Input width.
@@ -238,7 +323,7 @@ impl PackedLinear {
         let mr = if w >= PACK_COLUMNS { isa.run(TileRows) } else { 0 };
         with_pack_buffer(if mr > 0 { a.len() } else { 0 }, |packed| {
             pack_tiles(a, k, mr, m, packed);
-            isa.run(Rows { w: self, a, packed: packed.get(..a.len()).filter(|_| mr > 0), out: &mut rows, panels: cols.start / NR..cols.end.div_ceil(NR), n: cols.end });
+            run_rows(isa, Rows { w: self, a, packed: packed.get(..a.len()).filter(|_| mr > 0), out: &mut rows, panels: cols.start / NR..cols.end.div_ceil(NR), n: cols.end });
         });
         true
     }
@@ -300,7 +385,7 @@ impl PackedLinear {
         let run = |g: usize, i: usize, out: &mut [&mut [f32]]| {
             let rows = i * block * k..(i * block + out.len()) * k;
             let packed = packed.get(rows.clone());
-            isa.run(Rows { w: self, a: &a[rows], packed, out, panels: first_panel(g)..first_panel(g + 1), n });
+            run_rows(isa, Rows { w: self, a: &a[rows], packed, out, panels: first_panel(g)..first_panel(g + 1), n });
         };
         if threads > 1 {
             segments.par_iter_mut().enumerate().for_each(|(g, segs)| segs.par_chunks_mut(block).enumerate().for_each(|(i, out)| run(g, i, out)));
@@ -449,6 +534,28 @@ fn with_pack_buffer<R>(len: usize, f: impl FnOnce(&mut [f32]) -> R) -> R {
     })
 }
 
+/// The bf16 value nearest `v` (ties to even), as its 16 bits: f32's top half, rounded. NaN
+/// stays NaN.
+fn bf16_bits(v: f32) -> u16 {
+    let b = v.to_bits();
+    if v.is_nan() {
+        return ((b >> 16) | 0x40) as u16;
+    }
+    ((b + 0x7FFF + ((b >> 16) & 1)) >> 16) as u16
+}
+
+/// f32 lanes of this CPU's SIMD vectors where they divide a panel (4, 8 or 16), else 0.
+struct Lanes;
+
+impl WithSimd for Lanes {
+    type Output = usize;
+
+    #[inline(always)]
+    fn with_simd<S: Simd>(self, _: S) -> usize {
+        if matches!(S::F32_LANES, 4 | 8 | 16) { S::F32_LANES } else { 0 }
+    }
+}
+
 /// Rows of a micro-tile on this CPU's SIMD width (0 without SIMD lanes that divide a panel).
 struct TileRows;
 
@@ -484,32 +591,106 @@ impl WithSimd for Rows<'_, '_> {
 
     #[inline(always)]
     fn with_simd<S: Simd>(self, simd: S) {
-        match S::F32_LANES {
-            16 => rows::<S, 2, 1>(simd, self),
-            8 => rows::<S, 4, 2>(simd, self),
-            4 => rows::<S, 8, 4>(simd, self),
+        match (S::F32_LANES, self.w.bf16_lanes) {
+            (16, 0) => rows::<S, F32s<2>, 1>(simd, self),
+            (8, 0) => rows::<S, F32s<4>, 2>(simd, self),
+            (4, 0) => rows::<S, F32s<8>, 4>(simd, self),
             _ => rows_scalar(self),
         }
     }
 }
 
-/// Calls [`tile`] `<S, VP, $v, $second, height>` for the tile height `r_n` (1..=12), each
+/// [`Rows`] of a bf16 weight: its own SIMD function, so the f32 kernels' stays as it was.
+struct Bf16Rows<'a, 'o>(Rows<'a, 'o>);
+
+impl WithSimd for Bf16Rows<'_, '_> {
+    type Output = ();
+
+    #[inline(always)]
+    fn with_simd<S: Simd>(self, simd: S) {
+        // A bf16 panel is laid out for one width; another width (tests) takes the scalar path.
+        match (S::F32_LANES, self.0.w.bf16_lanes) {
+            (16, 16) => rows::<S, Bf16s<1>, 1>(simd, self.0),
+            (8, 8) => rows::<S, Bf16s<2>, 2>(simd, self.0),
+            (4, 4) => rows::<S, Bf16s<4>, 4>(simd, self.0),
+            _ => rows_scalar(self.0),
+        }
+    }
+}
+
+/// `job` on `isa`'s SIMD width, through the kernel of its weight's precision.
+fn run_rows(isa: impl Isa, job: Rows<'_, '_>) {
+    if job.w.bf16_lanes == 0 { isa.run(job) } else { isa.run(Bf16Rows(job)) }
+}
+
+/// How a micro-tile reads a panel's values at one kk as f32 vectors.
+trait Panel<S: Simd> {
+    /// One kk of a panel.
+    type K: Copy;
+    /// Whether a vector takes work to make (then a tile makes each once per kk, for all rows).
+    const WIDENED: bool;
+    /// The panels of `buf` (a weight's slots), one `K` per kk; `None` if misaligned.
+    fn cast(buf: &[f32]) -> Option<&[Self::K]>;
+    /// The panel's f32 vector `j` (columns j·lanes..) at this kk.
+    fn vector(simd: S, wk: &Self::K, j: usize) -> S::f32s;
+}
+
+/// f32 panels, `VP` vectors across.
+struct F32s<const VP: usize>;
+
+impl<S: Simd, const VP: usize> Panel<S> for F32s<VP> {
+    type K = [S::f32s; VP];
+    const WIDENED: bool = false;
+
+    #[inline(always)]
+    fn cast(buf: &[f32]) -> Option<&[Self::K]> {
+        Some(bytemuck::try_cast_slice::<f32, S::f32s>(buf).ok()?.as_chunks::<VP>().0)
+    }
+
+    #[inline(always)]
+    fn vector(_: S, wk: &Self::K, j: usize) -> S::f32s {
+        wk[j]
+    }
+}
+
+/// bf16 panels, `WP` word vectors across (each two f32 vectors: [`PackedLinear::to_bf16`]).
+struct Bf16s<const WP: usize>;
+
+impl<S: Simd, const WP: usize> Panel<S> for Bf16s<WP> {
+    type K = [S::u32s; WP];
+    const WIDENED: bool = true;
+
+    #[inline(always)]
+    fn cast(buf: &[f32]) -> Option<&[Self::K]> {
+        Some(bytemuck::try_cast_slice::<f32, S::u32s>(buf).ok()?.as_chunks::<WP>().0)
+    }
+
+    #[inline(always)]
+    fn vector(simd: S, wk: &Self::K, j: usize) -> S::f32s {
+        let w = wk[j / 2];
+        // bf16 is f32's top half: the low value moves up, the high one keeps its place.
+        let bits = if j.is_multiple_of(2) { simd.wrapping_dyn_shl_u32s(w, simd.splat_u32s(16)) } else { simd.and_u32s(w, simd.splat_u32s(0xFFFF_0000)) };
+        simd.transmute_f32s_u32s(bits)
+    }
+}
+
+/// Calls [`tile`] `<S, D, $v, $second, height>` for the tile height `r_n` (1..=12), each
 /// height its own kernel.
 macro_rules! by_rows {
     ($v:expr, $second:expr, $r_n:expr, $($arg:expr),*) => {
         match $r_n {
-            12 => tile::<S, VP, { $v }, { $second }, 12, _>($($arg),*),
-            11 => tile::<S, VP, { $v }, { $second }, 11, _>($($arg),*),
-            10 => tile::<S, VP, { $v }, { $second }, 10, _>($($arg),*),
-            9 => tile::<S, VP, { $v }, { $second }, 9, _>($($arg),*),
-            8 => tile::<S, VP, { $v }, { $second }, 8, _>($($arg),*),
-            7 => tile::<S, VP, { $v }, { $second }, 7, _>($($arg),*),
-            6 => tile::<S, VP, { $v }, { $second }, 6, _>($($arg),*),
-            5 => tile::<S, VP, { $v }, { $second }, 5, _>($($arg),*),
-            4 => tile::<S, VP, { $v }, { $second }, 4, _>($($arg),*),
-            3 => tile::<S, VP, { $v }, { $second }, 3, _>($($arg),*),
-            2 => tile::<S, VP, { $v }, { $second }, 2, _>($($arg),*),
-            _ => tile::<S, VP, { $v }, { $second }, 1, _>($($arg),*),
+            12 => tile::<S, D, { $v }, { $second }, 12, _>($($arg),*),
+            11 => tile::<S, D, { $v }, { $second }, 11, _>($($arg),*),
+            10 => tile::<S, D, { $v }, { $second }, 10, _>($($arg),*),
+            9 => tile::<S, D, { $v }, { $second }, 9, _>($($arg),*),
+            8 => tile::<S, D, { $v }, { $second }, 8, _>($($arg),*),
+            7 => tile::<S, D, { $v }, { $second }, 7, _>($($arg),*),
+            6 => tile::<S, D, { $v }, { $second }, 6, _>($($arg),*),
+            5 => tile::<S, D, { $v }, { $second }, 5, _>($($arg),*),
+            4 => tile::<S, D, { $v }, { $second }, 4, _>($($arg),*),
+            3 => tile::<S, D, { $v }, { $second }, 3, _>($($arg),*),
+            2 => tile::<S, D, { $v }, { $second }, 2, _>($($arg),*),
+            _ => tile::<S, D, { $v }, { $second }, 1, _>($($arg),*),
         }
     };
 }
@@ -521,22 +702,23 @@ macro_rules! by_rows {
 /// A block continues the multiply-add chain of the one before from the partial sums it stored,
 /// so every element gets one chain in k order; the bias is added as the last block stores.
 #[inline(always)]
-fn rows<S: Simd, const VP: usize, const V: usize>(simd: S, job: Rows<'_, '_>) {
+fn rows<S: Simd, D: Panel<S>, const V: usize>(simd: S, job: Rows<'_, '_>) {
     let Rows { w: lin, a, packed, out, panels: range, n } = job;
     let k = lin.k;
     let m = a.len() / k;
-    let Ok(panels) = bytemuck::try_cast_slice::<f32, S::f32s>(lin.panels.get()) else { return rows_scalar(Rows { w: lin, a, packed, out, panels: range, n }) };
+    let Some(panels) = D::cast(lin.panels.get()) else { return rows_scalar(Rows { w: lin, a, packed, out, panels: range, n }) };
     if packed.is_some_and(|p| p.len() != a.len()) {
         return rows_scalar(Rows { w: lin, a, packed, out, panels: range, n });
     }
     let mr = tile_rows(V);
-    let whole = VP == 2 && V == 1;
+    // AVX-512: a panel is two vectors, a half one, and a tile may span the whole panel.
+    let whole = V == 1;
     let block = k.div_ceil(k.div_ceil(KC));
     for k0 in (0..k).step_by(block) {
         let kc = block.min(k - k0);
         let (first, last) = (k0 == 0, k0 + kc == k);
         for p in range.clone() {
-            let (w, _) = panels[(p * k + k0) * VP..(p * k + k0 + kc) * VP].as_chunks::<VP>();
+            let w = &panels[p * k + k0..p * k + k0 + kc];
             let width = NR.min(n - p * NR);
             // The panel's columns within each row segment, and the bias, from column `from`.
             let c0 = (p - range.start) * NR;
@@ -617,12 +799,12 @@ impl TileInput for InPlace<'_> {
 }
 
 /// One micro-tile of R rows: the first R row segments of `out` at columns `cols`, from one k
-/// block of a panel, `w` ([kk] → VP vectors, of which the tile takes V: the first, or the
-/// second half's with `SECOND`), and the tile's rows of A for the block, `xs`.
+/// block of a panel, `w` ([kk] → the panel's vectors as `D` reads them, of which the tile
+/// takes V: the first, or the second half's with `SECOND`), and the tile's rows of A for the block, `xs`.
 #[inline(always)]
-fn tile<S: Simd, const VP: usize, const V: usize, const SECOND: bool, const R: usize, X: TileInput>(
+fn tile<S: Simd, D: Panel<S>, const V: usize, const SECOND: bool, const R: usize, X: TileInput>(
     simd: S,
-    w: &[[S::f32s; VP]],
+    w: &[D::K],
     xs: X,
     first: bool,
     bias: Option<&[f32]>,
@@ -639,10 +821,26 @@ fn tile<S: Simd, const VP: usize, const V: usize, const SECOND: bool, const R: u
         }
     }
     xs.for_each_k::<R, _>(w, |wk, x| {
-        for (acc_r, &x) in acc.iter_mut().zip(&x) {
-            let x = simd.splat_f32s(x);
-            for v in 0..V {
-                acc_r[v] = simd.mul_add_f32s(x, wk[o + v], acc_r[v]);
+        if D::WIDENED {
+            // The tile's weight vectors at this kk, widened once for all its rows.
+            let mut wv = [simd.splat_f32s(0.0); V];
+            for (v, wv) in wv.iter_mut().enumerate() {
+                *wv = D::vector(simd, wk, o + v);
+            }
+            for (acc_r, &x) in acc.iter_mut().zip(&x) {
+                let x = simd.splat_f32s(x);
+                for v in 0..V {
+                    acc_r[v] = simd.mul_add_f32s(x, wv[v], acc_r[v]);
+                }
+            }
+        } else {
+            // f32 vectors read where they are used, which leaves them to the multiply-adds'
+            // memory operands and the registers to the accumulators.
+            for (acc_r, &x) in acc.iter_mut().zip(&x) {
+                let x = simd.splat_f32s(x);
+                for v in 0..V {
+                    acc_r[v] = simd.mul_add_f32s(x, D::vector(simd, wk, o + v), acc_r[v]);
+                }
             }
         }
     });
@@ -692,11 +890,10 @@ fn rows_scalar(job: Rows<'_, '_>) {
     let k = lin.k;
     for (row, o) in a.chunks_exact(k).zip(out.iter_mut()) {
         for p in panels.clone() {
-            let w = &lin.panels.get()[p * k * NR..(p + 1) * k * NR];
             let mut acc = [0.0f32; NR];
             for (kk, &x) in row.iter().enumerate() {
                 for (c, acc_c) in acc.iter_mut().enumerate() {
-                    *acc_c = x.mul_add(w[kk * NR + c], *acc_c);
+                    *acc_c = x.mul_add(lin.value(p, kk, c), *acc_c);
                 }
             }
             let c0 = (p - panels.start) * NR;
@@ -1046,6 +1243,70 @@ mod tests {
                 }
                 assert_eq!(at, m);
             }
+        }
+    }
+
+    #[test]
+    fn bf16_rounds_to_nearest_with_ties_to_even() {
+        let at = |bits: u32| bf16_bits(f32::from_bits(bits));
+        assert_eq!(at(1.0f32.to_bits()), 0x3F80);
+        assert_eq!(at(0x3F80_8000), 0x3F80, "a tie rounds to the even 0x3F80");
+        assert_eq!(at(0x3F81_8000), 0x3F82, "a tie rounds to the even 0x3F82");
+        assert_eq!(at(0x3F80_8001), 0x3F81, "past the tie: up");
+        assert_eq!(at(0x3F80_7FFF), 0x3F80, "below the tie: down");
+        assert_eq!(at((-2.5f32).to_bits()), 0xC020);
+        assert_eq!(at(0x7F7F_FFFF), 0x7F80, "the largest f32 rounds to infinity");
+        assert!(f32::from_bits(u32::from(at(f32::NAN.to_bits())) << 16).is_nan());
+    }
+
+    /// `w`'s values rounded to bf16, as f32.
+    fn rounded(w: &[f32]) -> Vec<f32> {
+        w.iter().map(|&v| f32::from_bits(u32::from(bf16_bits(v)) << 16)).collect()
+    }
+
+    #[test]
+    fn bf16_weights_give_the_f32_kernels_bits_on_their_rounded_values_at_every_width() {
+        // Narrow last panels, k over KC, row counts that pack A and ones that read it in place.
+        for (m, k, n) in [(1, 1, 1), (3, 5, 7), (9, 160, 69), (13, 2100, 40), (25, 64, 48), (10, 160, 4160), (64, 640, 160)] {
+            let (a, w, b) = (data(m * k, 11), data(k * n, 12), data(n, 13));
+            let f32w = PackedLinear::new(&w, k, n, Some(&b)).expect("fits");
+            let want = on_every_width(&PackedLinear::new(&rounded(&w), k, n, Some(&b)).expect("fits"), &a, m * n);
+            let bf = f32w.to_precision(WeightPrecision::Bf16);
+            assert_eq!(bf.precision(), WeightPrecision::Bf16);
+            assert_eq!(bf.panels.get().len() * 2, f32w.panels.get().len(), "half the bytes");
+            let mut out = vec![f32::NAN; m * n];
+            bf.forward(&a, &mut out);
+            assert_eq!(out, want[0], "widest, [{m}, {k}] × [{k}, {n}]");
+            // Each width on a panel laid out for it, and on one laid out for another (the
+            // scalar path reads any layout).
+            for (lanes, got) in [4, 8, 16].map(|l| (l, f32w.to_bf16(l))) {
+                let outs = on_every_width(&got, &a, m * n);
+                for (width, out) in ["widest", "4 lanes", "8 lanes", "16 lanes", "scalar"].iter().zip(&outs) {
+                    assert_eq!(out, &want[0], "bf16 for {lanes} lanes run on {width}, [{m}, {k}] × [{k}, {n}]");
+                }
+            }
+            // Back to f32: exactly the rounded values.
+            let back = bf.to_precision(WeightPrecision::F32);
+            assert_eq!((back.precision(), back.panels.get()), (WeightPrecision::F32, PackedLinear::new(&rounded(&w), k, n, None).expect("fits").panels.get()));
+        }
+    }
+
+    #[test]
+    fn a_bf16_weight_takes_no_pushed_columns_and_drops_whole_panels() {
+        let (k, n) = (24, 70);
+        let w = data(k * n, 21);
+        let mut bf = PackedLinear::new(&w, k, n, None).expect("fits").to_bf16(8);
+        let col = vec![0.5f32; k];
+        assert!(!bf.push_columns(k, 1, |_| &col), "bf16 panels hold no f32 columns");
+        // Dropping a panel leaves the product of the rest: columns 32.. of the whole.
+        let a = data(3 * k, 22);
+        let mut whole = vec![0.0; 3 * n];
+        bf.forward(&a, &mut whole);
+        bf.drop_panels(1);
+        let mut rest = vec![0.0; 3 * (n - 32)];
+        bf.forward(&a, &mut rest);
+        for r in 0..3 {
+            assert_eq!(rest[r * (n - 32)..(r + 1) * (n - 32)], whole[r * n + 32..(r + 1) * n]);
         }
     }
 

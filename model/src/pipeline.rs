@@ -9,6 +9,7 @@ use burn::tensor::Device;
 
 use crate::audio::Waveform;
 use crate::error::{ModelError, Result};
+use crate::gemm::WeightPrecision;
 use crate::extractor::LocalExtractor;
 use crate::net::{AudioCondition, CpuNet, NetStream, PersonaGestorNet};
 use crate::noise::FrameNoise;
@@ -79,6 +80,20 @@ pub struct GestureModel {
     cpu: Option<Arc<CpuNet>>,
 }
 
+/// The step weights' precision `PERSONA_GESTOR_WEIGHTS` asks for: `bf16`, or f32 (unset,
+/// `f32`, or anything else, which is logged).
+fn weights_from_env() -> WeightPrecision {
+    match std::env::var("PERSONA_GESTOR_WEIGHTS") {
+        Ok(v) if v.eq_ignore_ascii_case("bf16") => WeightPrecision::Bf16,
+        Ok(v) if v.is_empty() || v.eq_ignore_ascii_case("f32") => WeightPrecision::F32,
+        Ok(v) => {
+            log::warn!("PERSONA_GESTOR_WEIGHTS={v:?} is neither bf16 nor f32: the weights stay f32");
+            WeightPrecision::F32
+        }
+        Err(_) => WeightPrecision::F32,
+    }
+}
+
 impl GestureModel {
     /// Pairs a network with an extractor whose token width it accepts.
     pub fn new(net: PersonaGestorNet, extractor: LocalExtractor, device: Device) -> Self {
@@ -87,7 +102,9 @@ impl GestureModel {
         // PERSONA_GESTOR_CPU_KERNELS=off keeps burn's operations (for comparisons, or to rule
         // the CPU path out when chasing a problem).
         let off = std::env::var("PERSONA_GESTOR_CPU_KERNELS").is_ok_and(|v| v.eq_ignore_ascii_case("off") || v == "0");
-        let cpu = if off { None } else { CpuNet::new(&net).map(Arc::new) };
+        // PERSONA_GESTOR_WEIGHTS=bf16 opts into bf16 step weights ([`Self::with_weights`]).
+        let precision = weights_from_env();
+        let cpu = if off { None } else { CpuNet::new(&net).map(|c| Arc::new(c.with_precision(precision))) };
         Self { net, extractor, schedule, device, downsample_weight, cpu }
     }
 
@@ -116,6 +133,16 @@ impl GestureModel {
     /// streams use them).
     pub fn cpu_net(&self) -> Option<&Arc<CpuNet>> {
         self.cpu.as_ref()
+    }
+
+    /// The CPU path's step weights in `precision` (bf16: half the bytes a step streams, for
+    /// networks whose weights outgrow the cache; the demo model's held-out scores were
+    /// unchanged within their seed noise). No effect off the CPU path.
+    pub fn with_weights(mut self, precision: WeightPrecision) -> Self {
+        if self.cpu.as_ref().is_some_and(|c| c.precision() != precision) {
+            self.cpu = CpuNet::new(&self.net).map(|c| Arc::new(c.with_precision(precision)));
+        }
+        self
     }
 
     /// Generates through the backend's tensor operations even on the CPU (for comparisons:

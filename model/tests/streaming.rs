@@ -407,3 +407,25 @@ fn the_cpu_path_streams_bit_exactly_and_follows_the_backend_through_sampling() {
     let diff = common::max_abs_diff(&whole.data, &reference.data);
     assert!(diff <= 1e-3 * scale, "six DDIM steps on the CPU path end {diff} from the backend's (scale {scale})");
 }
+
+#[test]
+fn bf16_weights_stream_bit_exactly_and_stay_near_the_f32_step() {
+    let m = model(PersonaGestorConfig { hidden: 64, heads: 4, ..config(8) });
+    let wave = speech_like(2.5, 140.0, 4);
+    let frames = 50;
+    let f32_step = eps_in_ranges(&m, &wave, frames, m.cpu_net().cloned(), &[(0, frames)]);
+    let m = m.with_weights(persona_gestor_model::WeightPrecision::Bf16);
+    let cpu = m.cpu_net().cloned();
+    assert_eq!(cpu.as_ref().map(|c| c.precision()), Some(persona_gestor_model::WeightPrecision::Bf16));
+    let whole = eps_in_ranges(&m, &wave, frames, cpu.clone(), &[(0, frames)]);
+    // In pieces, bf16 weights give the whole step's bits as f32 ones do.
+    assert_eq!(eps_in_ranges(&m, &wave, frames, cpu, &[(0, 1), (1, 9), (9, 33), (33, 50)]), whole);
+    // Each weight moves by at most 2⁻⁹ of itself: ε̂ by well under 1 % of its scale, yet it
+    // moves (a path that ignored the setting would give the f32 bits).
+    let scale = f32_step.iter().fold(0.0f32, |s, v| s.max(v.abs()));
+    let diff = common::max_abs_diff(&whole, &f32_step);
+    assert!(diff > 0.0 && diff <= 1e-2 * scale, "bf16 step off the f32 one by {diff} (scale {scale})");
+    // And back: f32 weights give the f32 bits again.
+    let back = m.with_weights(persona_gestor_model::WeightPrecision::F32);
+    assert_eq!(eps_in_ranges(&back, &wave, frames, back.cpu_net().cloned(), &[(0, frames)]), f32_step);
+}

@@ -23,7 +23,7 @@ use rayon::prelude::*;
 
 use super::PersonaGestorNet;
 use super::cpu_downsample::CpuDownsampler;
-use crate::gemm::{Epilogue, PackedLinear};
+use crate::gemm::{Epilogue, PackedLinear, WeightPrecision};
 use crate::kernels::{exp_fast, silu_scalar};
 
 /// Queries per attention tile (a tile's scores and outputs are one product each).
@@ -156,6 +156,24 @@ impl CpuNet {
             decoder: packed(&net.final_layer.decoder)?,
             downsampler: CpuDownsampler::new(&net.downsampler),
         })
+    }
+
+    /// These weights in `precision`: every product a denoising step runs (encoder, qkv, out,
+    /// MLP, modulation, decoder). The per-line down-sampler, biases and norms stay f32.
+    pub fn with_precision(self, precision: WeightPrecision) -> Self {
+        let to = |w: PackedLinear| w.to_precision(precision);
+        Self {
+            encoder: to(self.encoder),
+            modulation: to(self.modulation),
+            decoder: to(self.decoder),
+            blocks: self.blocks.into_iter().map(|b| CpuBlock { qkv: to(b.qkv), out: to(b.out), fc1: to(b.fc1), fc2: to(b.fc2), ..b }).collect(),
+            ..self
+        }
+    }
+
+    /// How the step's weights are held.
+    pub fn precision(&self) -> WeightPrecision {
+        self.decoder.precision()
     }
 
     /// The down-sampler on this path, if it covers the network's.
