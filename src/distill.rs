@@ -25,6 +25,12 @@
 //! there measured FGD 26. An ε-student cannot take one step from pure noise (its x̂₀ at
 //! t = 999 divides its error by √ᾱ₉₉₉ ≈ 7e-7), so 1- and 2-step students are v-networks from
 //! pair distillation; progressive chains from 25 steps end at 4.
+//!
+//! A progressive run can also make its first student a v-network (`prediction`): a first
+//! stage at the teacher's own count then only changes the parametrisation (its targets:
+//! `CONVERT_FROM_DATA_BELOW`), and v-students weigh every jump by Salimans & Ho's truncated
+//! SNR (`jump_weight`). On the demo the converted network under-dispersed (0.43 of the
+//! teacher's spread after 800 steps): see the README's few-step section.
 
 use std::io::{Read, Write};
 use std::path::{Path, PathBuf};
@@ -90,6 +96,10 @@ pub struct DistillOptions {
     /// Initial weights of a progressive run's first student, in their own parametrisation (ε
     /// or v); default: the teacher's. Pair distillation always starts from the teacher's.
     pub init: Option<PathBuf>,
+    /// What the first progressive student's output stands for (`None`: its init's). A v-student
+    /// from ε weights should first take a stage at the teacher's own step count (e.g.
+    /// `progressive: [16, 8, 4]` from 16): that stage only changes the parametrisation.
+    pub prediction: Option<Prediction>,
     /// Progressive stages: weight of the landing error's frame-to-frame differences beside the
     /// error itself (0: none). A squared error on the landing point barely sees small
     /// high-frequency errors, which are what a player sees as jitter.
@@ -357,6 +367,23 @@ fn save_stage(net: &PersonaGestorNet, average: Option<&Ema<PersonaGestorNet>>, o
     average.shadow().save(out)
 }
 
+/// ᾱ below which a stage that turns an ε-teacher into a v-student takes the data's own landing
+/// point as its target, not the teacher's: the teacher's x̂₀ there is its error ×σ/α > 10
+/// (t ≥ 549 on the demo's schedule; clamped garbage near 799). On the demo, the teacher's
+/// targets everywhere measured a loss of 3–5 (in units of v²) that did not fall in 400 steps;
+/// the data's everywhere fell to 0.05 but sampled at 0.43 of the teacher's spread (FGD 7.8 at
+/// 16 steps after 600 steps).
+const CONVERT_FROM_DATA_BELOW: f64 = 0.01;
+
+/// Parses what a student predicts: `eps` (alias `epsilon`) or `v`.
+pub fn parse_prediction(name: &str) -> Result<Prediction, String> {
+    match name {
+        "eps" | "epsilon" => Ok(Prediction::Eps),
+        "v" => Ok(Prediction::V),
+        other => Err(format!("unknown prediction {other:?} (eps, v)")),
+    }
+}
+
 /// Mean squared landing error, plus `velocity` × the mean square of its frame-to-frame
 /// differences: [B, T, D] → a scalar.
 fn landing_loss(error: Tensor<3>, velocity: f32) -> Tensor<1> {
@@ -401,6 +428,12 @@ fn halves(n: usize, before: usize, s: usize) -> bool {
     s >= 1 && h.len() == 2 * g.len() && h.iter().step_by(2).eq(g.iter())
 }
 
+/// Whether a stage from `before` to `s` steps is one this runs: a halving, or a stage at the
+/// same count (one teacher step per jump: a change of parametrisation, or more training).
+fn stage_fits(n: usize, before: usize, s: usize) -> bool {
+    (s >= 1 && s == before) || halves(n, before, s)
+}
+
 /// The loss weight of a student jump `t → to`: c²/max(α'², σ'²) with c = σ'α − α'σ, the
 /// factor from an error in v to the landing point's error relative to its larger part
 /// (signal or noise). `to = None` is the clean sample (α' = 1, σ' = 0).
@@ -410,21 +443,38 @@ fn landing_weight(schedule: &persona_gestor_model::schedule::NoiseSchedule, t: u
     (sb2 * sa - sa2 * sb).powi(2) / (sa2 * sa2).max(sb2 * sb2)
 }
 
+/// The expected weight of a jump's squared output error: what the jump chances are drawn in
+/// proportion to, and what [`landing_loss_scale`] turns into a factor on the landing error.
+/// - **ε-students:** [`landing_weight`], the landing point's error relative to its larger part.
+///   Near pure noise it is ~0 (there an ε-student's x̂₀ is its error ×1/α, and training on it
+///   measured as jitter), so those jumps stay as the teacher made them.
+/// - **v-students:** max(α², σ²), Salimans & Ho's truncated-SNR weight max(SNR, 1) on the x̂₀
+///   error (x̂₀ = α·x − σ·v moves by σ·δv), nearly the same for every jump. The first jumps of
+///   a few-step grid, 799 → 599 and 599 → 399 on the demo's, set most of what later steps
+///   refine (α at 399 is 0.36), and here they are trained as much as the last.
+fn jump_weight(prediction: Prediction, schedule: &persona_gestor_model::schedule::NoiseSchedule, t: usize, to: Option<usize>) -> f64 {
+    match prediction {
+        Prediction::Eps => landing_weight(schedule, t, to),
+        Prediction::V => {
+            let (sa, sb) = schedule.q_sample_coefs(t);
+            (sa * sa).max(sb * sb)
+        }
+    }
+}
+
 /// The factor on a student jump's squared landing error (its DDIM step's point against the
-/// teacher's) that makes it `landing_weight` × the squared error of the student's output.
-/// A v-student's landing error is c·(v − v*), c = σ'α − α'σ, so the factor is
-/// 1/max(α'², σ'²): the error relative to the landing point's larger part (signal or noise).
-/// An ε-student's is c/α·(ε − ε*): toward pure noise 1/α magnifies its error, and the teacher's
-/// own in the target, up to 10⁶ times (taken as it is, that measured as jitter after 100
-/// steps: jerk 4× the teacher's, 8× raw), so its factor is α² times that: jumps near pure noise,
-/// which barely move the sample, then stay as the teacher made them.
+/// teacher's) that makes it [`jump_weight`] × the squared error of the student's output.
+/// A v-student's landing error is c·(v − v*), c = σ'α − α'σ; an ε-student's is c/α·(ε − ε*).
+/// Both factors are finite wherever c ≠ 0 (every jump to a lower timestep).
 fn landing_loss_scale(prediction: Prediction, schedule: &persona_gestor_model::schedule::NoiseSchedule, t: usize, to: Option<usize>) -> f64 {
+    let (sa, sb) = schedule.q_sample_coefs(t);
     let (sa2, sb2) = to.map_or((1.0, 0.0), |s| schedule.q_sample_coefs(s));
+    let c = sb2 * sa - sa2 * sb;
     let per_output = match prediction {
-        Prediction::V => 1.0,
-        Prediction::Eps => schedule.q_sample_coefs(t).0.powi(2),
+        Prediction::V => c,
+        Prediction::Eps => c / sa,
     };
-    per_output / (sa2 * sa2).max(sb2 * sb2)
+    jump_weight(prediction, schedule, t, to) / (per_output * per_output).max(f64::MIN_POSITIVE)
 }
 
 /// Sampling chances ∝ weight, with a floor of 1 % of the largest so that no jump goes untrained.
@@ -515,8 +565,8 @@ pub fn distill_progressive(opts: &DistillOptions, device: &Device) -> Result<Tra
     let n = tcfg.diffusion_steps;
     let mut before = opts.teacher_steps;
     for &s in &opts.progressive {
-        if !halves(n, before, s) {
-            return Err(ModelError::InvalidInput(format!("a stage from {before} to {s} steps does not halve the jumps (need S = S_before / 2 on the student grid)")));
+        if !stage_fits(n, before, s) {
+            return Err(ModelError::InvalidInput(format!("a stage from {before} to {s} steps neither halves the jumps nor keeps them (need S = S_before / 2 on the student grid, or S = S_before)")));
         }
         before = s;
     }
@@ -540,7 +590,14 @@ pub fn distill_progressive(opts: &DistillOptions, device: &Device) -> Result<Tra
         if init_cfg.motion_channels != tcfg.motion_channels {
             return Err(ModelError::InvalidInput(format!("{} is not a student of {}", init.display(), opts.teacher.display())));
         }
-        let cfg = PersonaGestorConfig { cond_dropout: 0.0, student_steps: Some(steps), ..init_cfg };
+        let prediction = if stage == 0 { opts.prediction.unwrap_or(init_cfg.prediction) } else { init_cfg.prediction };
+        // A stage at the teacher's count that changes ε into v learns v from the data where the
+        // teacher's x̂₀ says nothing ([`CONVERT_FROM_DATA_BELOW`]), from the teacher elsewhere.
+        let converting = steps == teacher_steps && prediction != teacher.config().prediction;
+        if converting {
+            log::info!("stage {}: {:?} → {prediction:?} at {steps} steps: the data's landing as the target where ᾱ < {CONVERT_FROM_DATA_BELOW}, the teacher's elsewhere", stage + 1, teacher.config().prediction);
+        }
+        let cfg = PersonaGestorConfig { cond_dropout: 0.0, student_steps: Some(steps), prediction, ..init_cfg };
         let json = serde_json::to_string(&cfg).map_err(|e| ModelError::InvalidConfig(e.to_string()))?;
         let bytes = std::fs::read(&init).map_err(io_err(&init))?;
         let mut net = PersonaGestorNet::from_bytes(bytes, &json, &init.display().to_string(), &ad)?;
@@ -549,7 +606,7 @@ pub fn distill_progressive(opts: &DistillOptions, device: &Device) -> Result<Tra
         let teacher_grid = STUDENT_GRID.timesteps(schedule.len(), teacher_steps);
         // Each jump's loss weight (the landing point's error relative to its larger part) and
         // the chance of training on it: near-pure-noise jumps weigh ~0 and would waste steps.
-        let weights: Vec<f64> = grid.iter().map(|&(t, to)| landing_weight(&schedule, t, to)).collect();
+        let weights: Vec<f64> = grid.iter().map(|&(t, to)| jump_weight(prediction, &schedule, t, to)).collect();
         let chances = jump_chances(&weights);
         log::info!("stage {}: jumps {grid:?}, weights {:?}", stage + 1, weights.iter().map(|w| format!("{w:.2e}")).collect::<Vec<_>>());
         let mut average = opts.ema.map(|d| Ema::new(&net, d, 0)).transpose()?;
@@ -569,16 +626,26 @@ pub fn distill_progressive(opts: &DistillOptions, device: &Device) -> Result<Tra
             let j = pick(&chances, rng.uniform());
             let (t, to) = grid[j];
             let k = teacher_grid.iter().position(|&g| g == t).ok_or_else(|| ModelError::InvalidInput(format!("t = {t} is not on the teacher's grid")))?;
-            // On a halving grid every student jump has one teacher step inside it.
-            let mid = teacher_grid.get(k + 1).copied().ok_or_else(|| ModelError::InvalidInput(format!("no teacher step follows t = {t}")))?;
+            // On a halving grid every student jump has one teacher step inside it; at the same
+            // count the teacher takes the student's jump in one step.
+            let mid = if steps == teacher_steps { None } else { Some(teacher_grid.get(k + 1).copied().ok_or_else(|| ModelError::InvalidInput(format!("no teacher step follows t = {t}")))?) };
             let seeds: Vec<u64> = (0..b).map(|_| rng.next_u64()).collect();
             let z = SeededNoise::new(&seeds, &vec![frames; b]).normal([b, frames, d], device);
             let x0 = Tensor::<3>::from_data(TensorData::new(x0, [b, frames, d]), device);
             let (sa, sb) = schedule.q_sample_coefs(t);
-            let x_t = x0 * (sa as f32) + z * (sb as f32);
-            let tcond = teacher.condition(titems)?;
-            // The teacher's two steps t → mid → to (`to` the sample after the last).
-            let target = ddim_jump(&teacher, ddim_jump(&teacher, x_t.clone(), &tcond, t, Some(mid), clip)?, &tcond, mid, to, clip)?;
+            let x_t = x0.clone() * (sa as f32) + z.clone() * (sb as f32);
+            let target = if converting && sa * sa < CONVERT_FROM_DATA_BELOW {
+                // The data's own landing: x₀ and the noise at `to`, a DDIM step with x̂₀ = x₀.
+                let (sa2, sb2) = to.map_or((1.0, 0.0), |s| schedule.q_sample_coefs(s));
+                x0 * (sa2 as f32) + z * (sb2 as f32)
+            } else {
+                let tcond = teacher.condition(titems)?;
+                // The teacher's two steps t → mid → to (`to` the sample after the last), or its one.
+                match mid {
+                    Some(mid) => ddim_jump(&teacher, ddim_jump(&teacher, x_t.clone(), &tcond, t, Some(mid), clip)?, &tcond, mid, to, clip)?,
+                    None => ddim_jump(&teacher, x_t.clone(), &tcond, t, to, clip)?,
+                }
+            };
             // The student's own DDIM step (its x̂₀ clamped as the sampler does), compared with the
             // teacher's two where they land ([`landing_loss_scale`]).
             let x_t = Tensor::<3>::from_data(x_t.into_data(), &ad);
@@ -629,7 +696,7 @@ mod tests {
 
     use burn::tensor::{Tensor, TensorData};
 
-    use super::{halves, jump_chances, jumps, landing_loss, landing_loss_scale, landing_weight, pick};
+    use super::{halves, jump_chances, jump_weight, jumps, landing_loss, landing_loss_scale, landing_weight, pick, stage_fits};
 
     #[test]
     fn landing_errors_are_weighed_as_errors_of_the_students_output() {
@@ -643,12 +710,22 @@ mod tests {
             let (v, e, delta) = (0.3, -0.4, 1e-3);
             let dv = land_v(v + delta) - land_v(v);
             let de = land_eps(e + delta) - land_eps(e);
-            let want = landing_weight(&s, t, to) * delta * delta;
+            // ε: the landing point's relative error; v: truncated SNR, max(α², σ²), by hand.
+            let want_e = landing_weight(&s, t, to) * delta * delta;
+            let want_v = (a * a).max(b * b) * delta * delta;
+            assert!((jump_weight(Prediction::V, &s, t, to) * delta * delta - want_v).abs() <= 1e-12 * want_v);
             let got_v = landing_loss_scale(Prediction::V, &s, t, to) * dv * dv;
             let got_e = landing_loss_scale(Prediction::Eps, &s, t, to) * de * de;
-            assert!((got_v - want).abs() <= 1e-6 * want.max(1e-30), "v at {t} → {to:?}: {got_v} vs {want}");
-            assert!((got_e - want).abs() <= 1e-6 * want.max(1e-30), "ε at {t} → {to:?}: {got_e} vs {want}");
+            assert!((got_v - want_v).abs() <= 1e-6 * want_v, "v at {t} → {to:?}: {got_v} vs {want_v}");
+            assert!((got_e - want_e).abs() <= 1e-6 * want_e.max(1e-30), "ε at {t} → {to:?}: {got_e} vs {want_e}");
         }
+        // A v-student's jumps weigh within a factor of 2 of each other, from pure noise to the
+        // sample; an ε-student's first jump of the 4-step grid weighs ~10⁻⁶ of its last.
+        let g = super::jumps(1000, 4);
+        let wv: Vec<f64> = g.iter().map(|&(t, to)| jump_weight(Prediction::V, &s, t, to)).collect();
+        assert!(wv.iter().all(|&w| (0.5..=1.0).contains(&w)), "{wv:?}");
+        let we: Vec<f64> = g.iter().map(|&(t, to)| jump_weight(Prediction::Eps, &s, t, to)).collect();
+        assert!(we[0] < 1e-2 * we[3], "{we:?}");
         // An ε-student's raw landing error near pure noise is its output error ×1/α: weighed
         // raw, 999 → 916 would count ~10¹² times its v-weight.
         let (a, _) = s.q_sample_coefs(999);
@@ -687,6 +764,9 @@ mod tests {
         for (teacher, student) in [(25, 13), (16, 4), (9, 4), (8, 8), (2, 0), (0, 0)] {
             assert!(!halves(1000, teacher, student), "{teacher} → {student} is no halving");
         }
+        // A stage also runs at its teacher's count (one teacher step per jump), never at 0.
+        assert!(stage_fits(1000, 16, 16) && stage_fits(1000, 16, 8) && stage_fits(1000, 1, 1));
+        assert!(!stage_fits(1000, 16, 4) && !stage_fits(1000, 0, 0) && !stage_fits(1000, 8, 3));
     }
 
     #[test]

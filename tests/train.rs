@@ -129,6 +129,7 @@ fn tiny_training_learns_resumes_and_generates() {
         seed: 5,
         progressive: Vec::new(),
         init: None,
+        prediction: None,
         velocity: 0.0,
         ema: None,
     };
@@ -205,6 +206,16 @@ fn tiny_training_learns_resumes_and_generates() {
     for wrong in [DistillOptions { velocity: -1.0, ..v.clone() }, DistillOptions { velocity: f32::NAN, ..v.clone() }, DistillOptions { ema: Some(1.0), ..v.clone() }] {
         assert!(distill_progressive(&wrong, &device).is_err(), "refused: velocity {} ema {:?}", wrong.velocity, wrong.ema);
     }
+    // A v-student of the ε teacher: a first stage at the teacher's own count changes the
+    // parametrisation (one teacher step per jump), the next halves it; both predict v.
+    let conv = root.join("conv.safetensors");
+    let c = DistillOptions { out: conv.clone(), init: None, prediction: Some(Prediction::V), progressive: vec![8, 4], steps: 2, ..p.clone() };
+    assert_eq!(distill_progressive(&c, &device).expect("ε → v, then halved").step, 4);
+    let s8 = GestureModel::load(&root.join("conv.s8.safetensors"), None, device.clone()).expect("the converted student loads");
+    assert_eq!((s8.net().config().prediction, s8.net().config().student_steps), (Prediction::V, Some(8)));
+    let cv = GestureModel::load(&conv, None, device.clone()).expect("the halved v-student loads");
+    assert_eq!((cv.net().config().prediction, cv.net().config().student_steps), (Prediction::V, Some(4)));
+    assert!(counted_on(&cv, &wave, 4, STUDENT_GRID, 3).0.data.iter().all(|v| v.is_finite()));
     let bad = DistillOptions { progressive: vec![3], ..p };
     assert!(distill_progressive(&bad, &device).is_err(), "8 → 3 steps does not halve 8 jumps");
     std::fs::remove_dir_all(&root).ok();

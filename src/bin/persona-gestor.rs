@@ -276,6 +276,11 @@ enum Command {
         /// (ε or v; default the teacher's). Pair distillation always starts from the teacher.
         #[arg(long)]
         init: Option<PathBuf>,
+        /// What the first progressive student predicts: `eps` or `v` (default: its init's). A
+        /// v-student of an ε teacher starts with a stage at the teacher's own count, e.g.
+        /// `--teacher-steps 16 --progressive 16,8,4 --prediction v`.
+        #[arg(long, value_parser = persona_gestor::distill::parse_prediction)]
+        prediction: Option<persona_gestor_model::sampler::Prediction>,
         /// Progressive stages: weight of the landing error's frame-to-frame differences (0:
         /// none), against jitter.
         #[arg(long, default_value_t = 0.0)]
@@ -494,9 +499,9 @@ fn run(cli: Cli) -> Result<(), ModelError> {
             );
             Ok(())
         }
-        Command::Distill { teacher, data, out, teacher_steps, pairs, window, batch, lr, warmup, clip, steps, minutes, save_every, resume, seed, progressive, init, velocity_loss, ema } => {
+        Command::Distill { teacher, data, out, teacher_steps, pairs, window, batch, lr, warmup, clip, steps, minutes, save_every, resume, seed, progressive, init, prediction, velocity_loss, ema } => {
             let out = out.unwrap_or_else(|| persona_gestor::distill::student_path(&teacher));
-            let opts = persona_gestor::distill::DistillOptions { teacher, data, out: out.clone(), teacher_steps, pairs, window, batch, lr, warmup, clip, steps, minutes, save_every, resume, seed, progressive, init, velocity: velocity_loss, ema };
+            let opts = persona_gestor::distill::DistillOptions { teacher, data, out: out.clone(), teacher_steps, pairs, window, batch, lr, warmup, clip, steps, minutes, save_every, resume, seed, progressive, init, prediction, velocity: velocity_loss, ema };
             let state = if opts.progressive.is_empty() { persona_gestor::distill::distill(&opts, &device)? } else { persona_gestor::distill::distill_progressive(&opts, &device)? };
             log::info!("{}: {} steps, {:.1} min in all, last loss {:.4}", out.display(), state.step, state.seconds / 60.0, state.losses.last().map_or(f32::NAN, |l| l.1));
             Ok(())
