@@ -720,7 +720,8 @@ mod tests {
             assert!((got_e - want_e).abs() <= 1e-6 * want_e.max(1e-30), "ε at {t} → {to:?}: {got_e} vs {want_e}");
         }
         // A v-student's jumps weigh within a factor of 2 of each other, from pure noise to the
-        // sample; an ε-student's first jump of the 4-step grid weighs ~10⁻⁶ of its last.
+        // sample; an ε-student's first jump of the 4-step grid under 1 % of its last (1.5e-3
+        // against 0.28 on the demo's schedule).
         let g = super::jumps(1000, 4);
         let wv: Vec<f64> = g.iter().map(|&(t, to)| jump_weight(Prediction::V, &s, t, to)).collect();
         assert!(wv.iter().all(|&w| (0.5..=1.0).contains(&w)), "{wv:?}");
