@@ -8,6 +8,7 @@ use burn::tensor::Device;
 
 use crate::audio::Waveform;
 use crate::error::{ModelError, Result};
+use crate::gemm::WeightPrecision;
 use crate::pipeline::{CancelToken, GestureFeatures, GestureModel, ModelStream, SamplerOptions};
 use crate::released::{ReleasedModel, is_released};
 use crate::sampler::{SamplerKind, StepEvent};
@@ -60,11 +61,19 @@ pub trait GestureGenerator: Send + Sync + std::fmt::Debug {
     fn generate_cancellable(&self, wave: &Waveform, options: SamplerOptions, seed: u64, cancel: &CancelToken) -> Result<GestureFeatures> {
         self.generate_with(wave, options, seed, &mut |_| if cancel.is_cancelled() { ControlFlow::Break(()) } else { ControlFlow::Continue(()) })
     }
+
+    /// Holds the CPU path's step weights in `precision` ([`GestureModel::with_weights`]); a
+    /// generator without that path (the released family, wgpu) keeps its own.
+    fn set_weights(&mut self, _precision: WeightPrecision) {}
 }
 
 impl GestureGenerator for GestureModel {
     fn motion_channels(&self) -> usize {
         self.net().config().motion_channels
+    }
+
+    fn set_weights(&mut self, precision: WeightPrecision) {
+        self.hold_weights(precision);
     }
 
     fn fps(&self) -> f64 {
@@ -192,6 +201,10 @@ impl WithStudent {
 impl GestureGenerator for WithStudent {
     fn motion_channels(&self) -> usize {
         self.teacher.motion_channels()
+    }
+    fn set_weights(&mut self, precision: WeightPrecision) {
+        self.teacher.set_weights(precision);
+        self.student.set_weights(precision);
     }
     fn fps(&self) -> f64 {
         self.teacher.fps()

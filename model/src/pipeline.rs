@@ -139,10 +139,15 @@ impl GestureModel {
     /// networks whose weights outgrow the cache; the demo model's held-out scores were
     /// unchanged within their seed noise). No effect off the CPU path.
     pub fn with_weights(mut self, precision: WeightPrecision) -> Self {
+        self.hold_weights(precision);
+        self
+    }
+
+    /// [`with_weights`](Self::with_weights) in place.
+    pub(crate) fn hold_weights(&mut self, precision: WeightPrecision) {
         if self.cpu.as_ref().is_some_and(|c| c.precision() != precision) {
             self.cpu = CpuNet::new(&self.net).map(|c| Arc::new(c.with_precision(precision)));
         }
-        self
     }
 
     /// Generates through the backend's tensor operations even on the CPU (for comparisons:

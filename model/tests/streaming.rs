@@ -425,7 +425,16 @@ fn bf16_weights_stream_bit_exactly_and_stay_near_the_f32_step() {
     let scale = f32_step.iter().fold(0.0f32, |s, v| s.max(v.abs()));
     let diff = common::max_abs_diff(&whole, &f32_step);
     assert!(diff > 0.0 && diff <= 1e-2 * scale, "bf16 step off the f32 one by {diff} (scale {scale})");
+    let options = SamplerOptions::new(SamplerKind::Ddim { steps: 4, eta: 0.0, grid: TimestepGrid::Trailing });
+    let want = m.generate_with(&wave, options, 2, &mut go).expect("bf16 line");
     // And back: f32 weights give the f32 bits again.
     let back = m.with_weights(persona_gestor_model::WeightPrecision::F32);
     assert_eq!(eps_in_ranges(&back, &wave, frames, back.cpu_net().cloned(), &[(0, frames)]), f32_step);
+    // Through the generator trait (what the plugin's engine holds): the same bf16 line.
+    let mut boxed: Box<dyn GestureGenerator> = Box::new(back);
+    let f32_line = boxed.generate_with(&wave, options, 2, &mut go).expect("f32 line");
+    boxed.set_weights(persona_gestor_model::WeightPrecision::Bf16);
+    let got = boxed.generate_with(&wave, options, 2, &mut go).expect("bf16 line");
+    assert_eq!(got.data, want.data);
+    assert_ne!(got.data, f32_line.data);
 }

@@ -9,7 +9,7 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use bevy::prelude::*;
 use persona_gestor_model::sampler::{SamplerKind, SamplerOptions};
 use persona_gestor_model::schedule::TimestepGrid;
-use persona_gestor_model::{CancelToken, ChunkPlan, GestureGenerator, GestureModel, SmoothedBatch, SmoothedStream, open_generator_with_student};
+use persona_gestor_model::{CancelToken, ChunkPlan, GestureGenerator, GestureModel, SmoothedBatch, SmoothedStream, WeightPrecision, open_generator_with_student};
 use persona_gestor_motion::clip::ClipDecoder;
 use persona_gestor_motion::contact::{ContactConfig, Leg, estimate_floor, find_legs, foot_lock, world_positions};
 use persona_gestor_motion::{ClipFrame, MotionClip, MotionPipeline, Skeleton};
@@ -191,6 +191,21 @@ impl ModelEngine {
     /// The motion pipeline.
     pub fn pipeline(&self) -> &MotionPipeline {
         &self.pipeline
+    }
+
+    /// The model's CPU step weights in `precision` (see
+    /// [`GestureModel::with_weights`]; the released family and wgpu keep theirs).
+    pub fn with_weights(mut self, precision: WeightPrecision) -> Self {
+        self.model.set_weights(precision);
+        self
+    }
+
+    /// [`with_weights`](Self::with_weights) where `weights` says so, else as loaded.
+    pub(crate) fn holding(self, weights: Option<WeightPrecision>) -> Self {
+        match weights {
+            Some(p) => self.with_weights(p),
+            None => self,
+        }
     }
 }
 
@@ -421,10 +436,16 @@ impl std::fmt::Debug for EngineSource {
 impl EngineSource {
     /// Builds the engine (slow for checkpoints: run it off the frame).
     pub fn open(&self, device: ComputeDevice) -> Result<Arc<dyn GestureEngine>, GestureError> {
+        self.open_with_weights(device, None)
+    }
+
+    /// [`open`](Self::open) with the model's CPU step weights in `weights` (`None`: f32, or
+    /// what `PERSONA_GESTOR_WEIGHTS` says); a custom engine is as it was made.
+    pub fn open_with_weights(&self, device: ComputeDevice, weights: Option<WeightPrecision>) -> Result<Arc<dyn GestureEngine>, GestureError> {
         match self {
             #[cfg(feature = "bundled-model")]
-            Self::Bundled => Ok(Arc::new(ModelEngine::bundled(device.device())?)),
-            Self::Checkpoint { weights, wavlm } => Ok(Arc::new(ModelEngine::load(weights, wavlm.as_deref(), device.device())?)),
+            Self::Bundled => Ok(Arc::new(ModelEngine::bundled(device.device())?.holding(weights))),
+            Self::Checkpoint { weights: path, wavlm } => Ok(Arc::new(ModelEngine::load(path, wavlm.as_deref(), device.device())?.holding(weights))),
             Self::Asset(path) => Err(GestureError::EngineUnavailable(format!("{path}: a checkpoint asset loads through the AssetServer (add AssetPlugin)"))),
             Self::Custom(e) => Ok(e.clone()),
         }

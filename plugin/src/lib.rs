@@ -37,6 +37,8 @@ pub use checkpoint::{GestureCheckpoint, GestureCheckpointLoader};
 pub use library::{GestureLibraries, GestureLibrary, GestureLibraryLoader};
 pub use rig::{BonePreset, RigBinding, RigMap};
 pub use settings::{GestureOverrides, GestureSettings, SeedPolicy, StepGrid};
+/// How the model's CPU step weights are held ([`PersonaGestorPlugins::with_weights`]).
+pub use persona_gestor_model::WeightPrecision;
 pub use speaker::{
     DialogueRequest, FootSkate, GestureCancelled, GestureFailed, GestureReady, GestureStarted, Playback, PlaybackFinished, Speaker, SpeakerCommands, SpeakerState, StopSpeaking,
 };
@@ -85,11 +87,15 @@ pub struct PersonaGestorPlugin {
     pub worker_threads: Option<usize>,
     /// Bake manifests (asset paths) whose clips play instead of generating their lines.
     pub libraries: Vec<String>,
+    /// The model's CPU step weights: `Some(WeightPrecision::Bf16)` halves the bytes each
+    /// denoising step streams (an opt-in; see the README's Backends section). `None`: f32, or
+    /// what `PERSONA_GESTOR_WEIGHTS` says.
+    pub weights: Option<WeightPrecision>,
 }
 
 impl Default for PersonaGestorPlugin {
     fn default() -> Self {
-        Self { engine: EngineSource::default(), device: ComputeDevice::default(), audio: AudioBackendChoice::Auto, settings: GestureSettings::default(), worker_threads: None, libraries: Vec::new() }
+        Self { engine: EngineSource::default(), device: ComputeDevice::default(), audio: AudioBackendChoice::Auto, settings: GestureSettings::default(), worker_threads: None, libraries: Vec::new(), weights: None }
     }
 }
 
@@ -141,7 +147,7 @@ impl Plugin for PersonaGestorPlugin {
         // Removing `Speaker` (or despawning it) cancels its line and stops its audio.
         app.world_mut().register_component_hooks::<Speaker>().on_remove(jobs::speaker_removed);
         app.insert_resource(self.settings.clone())
-            .insert_resource(loading::EngineConfig { source: self.engine.clone(), device: self.device, threads })
+            .insert_resource(loading::EngineConfig { source: self.engine.clone(), device: self.device, weights: self.weights, threads })
             .init_resource::<EngineStatus>()
             .init_resource::<GestureLibraries>()
             .init_resource::<GestureJobs>()
@@ -188,6 +194,12 @@ impl PersonaGestorPlugins {
     /// With initial settings.
     pub fn with_settings(mut self, settings: GestureSettings) -> Self {
         self.core.settings = settings;
+        self
+    }
+    /// With the model's CPU step weights in `precision` (bf16: an opt-in for large networks
+    /// and streamed steps; the default is f32).
+    pub fn with_weights(mut self, precision: WeightPrecision) -> Self {
+        self.core.weights = Some(precision);
         self
     }
     /// With a dedicated pool of `n` threads for the model's CPU maths.

@@ -18,6 +18,7 @@ use crate::workers::Workers;
 pub(crate) struct EngineConfig {
     pub source: EngineSource,
     pub device: ComputeDevice,
+    pub weights: Option<persona_gestor_model::WeightPrecision>,
     pub threads: Option<Arc<rayon::ThreadPool>>,
 }
 
@@ -34,6 +35,7 @@ pub(crate) struct EngineLoad {
 pub(crate) struct EngineAsset {
     handle: Handle<GestureCheckpoint>,
     device: ComputeDevice,
+    weights: Option<persona_gestor_model::WeightPrecision>,
     threads: Option<Arc<rayon::ThreadPool>>,
     started: Instant,
 }
@@ -56,13 +58,13 @@ fn spawn_load(open: impl FnOnce() -> Result<Arc<dyn GestureEngine>, GestureError
 /// checkpoint asset is asked of the `AssetServer` first).
 pub(crate) fn start_engine_load(mut commands: Commands, config: Option<Res<EngineConfig>>, server: Option<Res<AssetServer>>) {
     let Some(config) = config else { return };
-    let (source, device, threads) = (config.source.clone(), config.device, config.threads.clone());
+    let (source, device, weights, threads) = (config.source.clone(), config.device, config.weights, config.threads.clone());
     commands.remove_resource::<EngineConfig>();
     if let (EngineSource::Asset(path), Some(server)) = (&source, &server) {
-        commands.insert_resource(EngineAsset { handle: server.load(path.clone()), device, threads, started: Instant::now() });
+        commands.insert_resource(EngineAsset { handle: server.load(path.clone()), device, weights, threads, started: Instant::now() });
         return;
     }
-    commands.insert_resource(spawn_load(move || source.open(device), threads, Instant::now()));
+    commands.insert_resource(spawn_load(move || source.open_with_weights(device, weights), threads, Instant::now()));
 }
 
 /// Starts the load task once the checkpoint asset is in, or fails the engine if it cannot load.
@@ -76,8 +78,8 @@ pub(crate) fn await_engine_asset(
 ) {
     let (Some(wait), Some(server)) = (wait, server) else { return };
     if let Some(checkpoint) = checkpoints.as_ref().and_then(|c| c.get(&wait.handle)) {
-        let (checkpoint, device) = (checkpoint.clone(), wait.device);
-        commands.insert_resource(spawn_load(move || Ok(Arc::new(ModelEngine::from_checkpoint(&checkpoint, device.device())?) as Arc<dyn GestureEngine>), wait.threads.clone(), wait.started));
+        let (checkpoint, device, weights) = (checkpoint.clone(), wait.device, wait.weights);
+        commands.insert_resource(spawn_load(move || Ok(Arc::new(ModelEngine::from_checkpoint(&checkpoint, device.device())?.holding(weights)) as Arc<dyn GestureEngine>), wait.threads.clone(), wait.started));
         commands.remove_resource::<EngineAsset>();
     } else if let bevy::asset::LoadState::Failed(e) = server.load_state(&wait.handle) {
         commands.remove_resource::<EngineAsset>();

@@ -8,7 +8,7 @@ use bevy::prelude::*;
 use bevy::time::TimeUpdateStrategy;
 use bevy_persona_gestor::audio::AudioEvent;
 use bevy_persona_gestor::prelude::*;
-use bevy_persona_gestor::{DialogueAudio, StubEngine};
+use bevy_persona_gestor::{DialogueAudio, StubEngine, WeightPrecision};
 use persona_gestor_motion::Skeleton;
 
 fn spawn_rig(app: &mut App, skeleton: &Skeleton) -> (Entity, Vec<Entity>) {
@@ -124,10 +124,15 @@ fn wav_lines_load_through_the_asset_server_and_play_at_their_own_rate() {
 
 /// The clip each speaker played, with the bundled model and a fixed seed.
 fn clips_of(lines: &[&str]) -> Vec<Vec<persona_gestor_motion::ClipFrame>> {
+    clips_with(lines, PersonaGestorPlugins::default())
+}
+
+/// [`clips_of`] with the given plugins (audio and settings set here).
+fn clips_with(lines: &[&str], plugins: PersonaGestorPlugins) -> Vec<Vec<persona_gestor_motion::ClipFrame>> {
     let mut app = App::new();
     app.add_plugins((MinimalPlugins, TransformPlugin))
         .insert_resource(TimeUpdateStrategy::ManualDuration(Duration::from_millis(50)))
-        .add_plugins(PersonaGestorPlugins::default().with_audio(AudioBackendChoice::None).with_settings(GestureSettings { seed_policy: SeedPolicy::Fixed(3), ddim_steps: 6, ..GestureSettings::default() }));
+        .add_plugins(plugins.with_audio(AudioBackendChoice::None).with_settings(GestureSettings { seed_policy: SeedPolicy::Fixed(3), ddim_steps: 6, ..GestureSettings::default() }));
     let skeleton = Skeleton::canonical_humanoid(true);
     let speakers: Vec<Entity> = lines.iter().map(|_| spawn_rig(&mut app, &skeleton).0).collect();
     for (&s, name) in speakers.iter().zip(lines) {
@@ -149,6 +154,20 @@ fn lines_generated_as_one_batch_are_the_lines_generated_alone() {
     assert_eq!(together[1].len(), alone[0].len());
     let worst = together[1].iter().zip(&alone[0]).flat_map(|(a, b)| a.rotations.iter().zip(&b.rotations).map(|(p, q)| p.angle_to(*q))).fold(0.0f64, f64::max);
     assert!(worst < 1e-4, "a batched line differs from its solo run by {worst} rad");
+}
+
+#[test]
+fn bf16_weights_reach_the_bundled_engine() {
+    let worst = |a: &[persona_gestor_motion::ClipFrame], b: &[persona_gestor_motion::ClipFrame]| a.iter().zip(b).flat_map(|(a, b)| a.rotations.iter().zip(&b.rotations).map(|(p, q)| p.angle_to(*q))).fold(0.0f64, f64::max);
+    let plain = clips_of(&["bram_2.wav"]);
+    let f32 = clips_with(&["bram_2.wav"], PersonaGestorPlugins::default().with_weights(WeightPrecision::F32));
+    let bf16 = clips_with(&["bram_2.wav"], PersonaGestorPlugins::default().with_weights(WeightPrecision::Bf16));
+    assert!(plain[0] == f32[0], "f32 is the default, frame for frame");
+    assert_eq!(bf16[0].len(), plain[0].len());
+    // The setting reaches the model (the clip moves) and moves it by rounding only.
+    let off = worst(&plain[0], &bf16[0]);
+    eprintln!("bf16 clip off the f32 one by {off} rad");
+    assert!(plain[0] != bf16[0] && off < 0.1, "bf16 clip off the f32 one by {off} rad");
 }
 
 /// An asset folder with two lines, and a bake (BVH + manifest, as `persona-gestor bake`
