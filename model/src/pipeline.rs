@@ -81,13 +81,15 @@ pub struct GestureModel {
 }
 
 /// The step weights' precision `PERSONA_GESTOR_WEIGHTS` asks for: `bf16`, or f32 (unset,
-/// `f32`, or anything else, which is logged).
+/// `f32`, or anything else, which is logged once).
 fn weights_from_env() -> WeightPrecision {
     match std::env::var("PERSONA_GESTOR_WEIGHTS") {
         Ok(v) if v.eq_ignore_ascii_case("bf16") => WeightPrecision::Bf16,
         Ok(v) if v.is_empty() || v.eq_ignore_ascii_case("f32") => WeightPrecision::F32,
         Ok(v) => {
-            log::warn!("PERSONA_GESTOR_WEIGHTS={v:?} is neither bf16 nor f32: the weights stay f32");
+            // Once per process, not once per model (a checkpoint and its student are two).
+            static WARNED: std::sync::Once = std::sync::Once::new();
+            WARNED.call_once(|| log::warn!("PERSONA_GESTOR_WEIGHTS={v:?} is neither bf16 nor f32: the weights stay f32"));
             WeightPrecision::F32
         }
         Err(_) => WeightPrecision::F32,
