@@ -14,6 +14,7 @@ use persona_gestor_model::ema::Ema;
 use persona_gestor_model::extractor::LocalExtractor;
 use persona_gestor_model::net::{PersonaGestorConfig, PersonaGestorNet};
 use persona_gestor_model::noise::{SeededNoise, Xoshiro};
+use persona_gestor_model::sampler::Prediction;
 use persona_gestor_model::ModelError;
 use persona_gestor_motion::dataset::scan_dataset;
 use persona_gestor_motion::{Bvh, MotionPipeline, PipelineConfig};
@@ -56,8 +57,12 @@ pub struct TrainOptions {
     /// Cosine decay of the learning rate after warm-up, down to this at `steps` (`None`:
     /// constant, as in the paper).
     pub final_lr: Option<f64>,
-    /// Weight each item's ε-loss by min(SNR, γ) / SNR (`None`: unweighted, as in the paper).
+    /// Weight each item's loss by min(SNR, γ) / SNR for an ε-network, min(SNR, γ) / (SNR + 1)
+    /// for a v-network: the same weight on x̂₀'s error (`None`: unweighted, as in the paper).
     pub min_snr_gamma: Option<f64>,
+    /// What a new network predicts (`None`: ε, as in the paper). A resumed network keeps its
+    /// own; naming another is refused.
+    pub prediction: Option<Prediction>,
     /// Share of steps drawn from the informative range (SNR ≥ [`INFORMATIVE_SNR`]) instead of
     /// uniformly; 0 is the paper's uniform draw. On the LDM schedule almost half the steps
     /// have SNR < 10⁻³, where ε ≈ x_t and the loss teaches next to nothing.
@@ -206,8 +211,11 @@ pub fn train(opts: &TrainOptions, device: &Device) -> Result<TrainState, ModelEr
     // A new network attends over at most its training window: it never sees a longer past.
     let mut net = match resumed {
         Some(n) => n,
-        None => PersonaGestorNet::new(PersonaGestorConfig { context_frames: window, ..PersonaGestorConfig::preset(&opts.preset, pipeline.dim())? }, &ad)?,
+        None => PersonaGestorNet::new(PersonaGestorConfig { context_frames: window, prediction: opts.prediction.unwrap_or_default(), ..PersonaGestorConfig::preset(&opts.preset, pipeline.dim())? }, &ad)?,
     };
+    if let Some(p) = opts.prediction.filter(|&p| p != net.config().prediction) {
+        return Err(bad(format!("{} predicts {:?}; it cannot be resumed as a {p:?}-network", opts.out.display(), net.config().prediction)));
+    }
     if net.config().motion_channels != pipeline.dim() {
         return Err(bad(format!("checkpoint has {} channels, the data {}", net.config().motion_channels, pipeline.dim())));
     }
@@ -218,6 +226,8 @@ pub fn train(opts: &TrainOptions, device: &Device) -> Result<TrainState, ModelEr
     let extractor = LocalExtractor::from_config(&net.config().local, opts.wavlm.as_deref(), device)?;
     let schedule = net.schedule();
     let informative = (0..schedule.len()).take_while(|&t| schedule.snr(t) >= INFORMATIVE_SNR).count();
+    let prediction = net.config().prediction;
+    log::info!("the network predicts {prediction:?}");
     let mut ema = match opts.ema {
         None => None,
         Some(decay) => {
@@ -281,7 +291,15 @@ pub fn train(opts: &TrainOptions, device: &Device) -> Result<TrainState, ModelEr
         let x0 = Tensor::<3>::from_data(TensorData::new(x0, [opts.batch, window, d]), &ad).narrow(1, 0, max);
         let cond = net.condition(items)?;
         let steps: Vec<usize> = (0..opts.batch).map(|_| draw_step(&mut rng, schedule.len(), informative, opts.focus)).collect();
-        let weights: Vec<f32> = steps.iter().map(|&t| opts.min_snr_gamma.map_or(1.0, |g| schedule.min_snr_weight(t, g) as f32)).collect();
+        let weights: Vec<f32> = steps
+            .iter()
+            .map(|&t| {
+                opts.min_snr_gamma.map_or(1.0, |g| match prediction {
+                    Prediction::Eps => schedule.min_snr_weight(t, g),
+                    Prediction::V => schedule.min_snr_weight_v(t, g),
+                }) as f32
+            })
+            .collect();
         let seeds: Vec<u64> = (0..opts.batch).map(|_| rng.next_u64()).collect();
         let noise = SeededNoise::new(&seeds, &lengths).normal([opts.batch, max, d], &ad);
         let loss = net.loss_with_velocity(x0, &cond, &steps, noise, &schedule, &weights, opts.velocity)?;

@@ -54,6 +54,7 @@ fn tiny_training_learns_resumes_and_generates() {
         resume: false,
         final_lr: Some(5e-4),
         min_snr_gamma: Some(5.0),
+        prediction: None,
         focus: 0.5,
         velocity: 1.0,
         ema: Some(0.9),
@@ -85,6 +86,17 @@ fn tiny_training_learns_resumes_and_generates() {
     assert!((kept.lr.expect("lr kept") - cosine(59.0, 60.0)).abs() < 1e-12, "{:?}", kept.lr);
     let averaged = std::fs::read(ema_path(&out)).expect("EMA weights");
     assert_ne!(averaged, std::fs::read(&out).expect("weights"), "the average is not the last step's weights");
+    // A v-network: its config says so, its loss is another one from the first step, and it
+    // resumes as itself but not as an ε-network.
+    let v_out = root.join("ckpt/tiny_v.safetensors");
+    let v_opts = TrainOptions { out: v_out.clone(), prediction: Some(Prediction::V), steps: 20, save_every: 20, ema: None, ..opts.clone() };
+    let v_state = train(&v_opts, &device).expect("train a v-network");
+    assert!(v_state.losses.iter().all(|l| l.1.is_finite() && l.1 > 0.0), "{:?}", v_state.losses);
+    assert_ne!(v_state.losses[0].1, first.losses[0].1, "same windows and noise, another target");
+    assert_eq!(GestureModel::load(&v_out, None, device.clone()).expect("the v-network loads").net().config().prediction, Prediction::V);
+    let err = train(&TrainOptions { resume: true, prediction: Some(Prediction::Eps), steps: 25, ..v_opts.clone() }, &device).expect_err("a v-network is not resumed as an ε-network");
+    assert!(err.to_string().contains("predicts V"), "{err}");
+    assert_eq!(train(&TrainOptions { resume: true, prediction: None, steps: 25, ..v_opts }, &device).expect("resume the v-network").step, 25);
     opts.resume = true;
     opts.steps = 80;
     let second = train(&opts, &device).expect("resume");

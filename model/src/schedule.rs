@@ -108,6 +108,14 @@ impl NoiseSchedule {
         let snr = self.snr(t);
         snr.min(gamma) / snr.max(f64::MIN_POSITIVE)
     }
+
+    /// Min-SNR-γ for a v-network's loss: min(SNR, γ) / (SNR + 1). A v error is x̂₀'s error
+    /// × √(SNR + 1), so this puts the same weight on x̂₀ as [`min_snr_weight`](Self::min_snr_weight)
+    /// does for an ε-network (whose ε error is x̂₀'s × √SNR).
+    pub fn min_snr_weight_v(&self, t: usize, gamma: f64) -> f64 {
+        let snr = self.snr(t);
+        snr.min(gamma) / (snr + 1.0)
+    }
 }
 
 /// Which steps a strided DDIM run visits.
@@ -246,5 +254,23 @@ mod weight_tests {
         assert_eq!(s.min_snr_weight(t, 5.0), 1.0);
         assert_eq!(s.min_snr_weight(999, 5.0), 1.0);
         assert!(s.min_snr_weight(t - 1, 5.0) < 1.0);
+    }
+
+    #[test]
+    fn min_snr_weight_v_weighs_x0_as_the_eps_weight_does() {
+        let s = NoiseSchedule::new(BetaSchedule::LDM, 1000);
+        for t in [0, 50, 150, 400, 700, 999] {
+            let (a, b) = s.q_sample_coefs(t);
+            // Per unit of x̂₀'s squared error: ε error² = SNR·e², v error² = (SNR + 1)·e².
+            let (snr, eps_per_x0, v_per_x0) = (s.snr(t), (a / b).powi(2), 1.0 / (b * b));
+            assert!((eps_per_x0 - snr).abs() <= 1e-9 * snr.max(1.0), "t = {t}");
+            let want = s.min_snr_weight(t, 5.0) * eps_per_x0;
+            let got = s.min_snr_weight_v(t, 5.0) * v_per_x0;
+            assert!((got - want).abs() <= 1e-9 * want.max(1e-12), "t = {t}: {got} vs {want}");
+        }
+        // t = 0: SNR 9999, so 5 / 10000.
+        assert!((s.min_snr_weight_v(0, 5.0) - 5.0 / 10_000.0).abs() < 1e-9);
+        // Pure noise: SNR → 0, weight → 0, as the ε weight's x̂₀ share does.
+        assert!(s.min_snr_weight_v(999, 5.0) < 1e-6);
     }
 }

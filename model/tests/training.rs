@@ -1,4 +1,5 @@
-//! The ε-MSE loss of paper Algorithm 1: its value, and that AdamW on it learns.
+//! The ε-MSE loss of paper Algorithm 1 (and a v-network's v-MSE): its value, and that AdamW on
+//! it learns.
 
 mod common;
 
@@ -8,6 +9,7 @@ use persona_gestor_model::extractor::LocalExtractor;
 use persona_gestor_model::mel::LogMelConfig;
 use persona_gestor_model::net::{PersonaGestorConfig, PersonaGestorNet};
 use persona_gestor_model::noise::Xoshiro;
+use persona_gestor_model::sampler::Prediction;
 use persona_gestor_model::audio::Waveform;
 
 const D: usize = 4;
@@ -42,6 +44,28 @@ fn loss_is_the_mse_of_predicted_noise() {
     let eps = common::values(&net.predict_eps(x_t, &cond, &[t]).expect("eps"));
     let want = eps.iter().zip(common::values(&noise)).map(|(e, n)| (e - n).powi(2)).sum::<f32>() / eps.len() as f32;
     assert!((loss - want).abs() < 1e-5 * want.max(1.0), "{loss} vs {want}");
+}
+
+#[test]
+fn a_v_networks_loss_is_the_mse_of_predicted_velocity() {
+    let device = common::device();
+    let cfg = PersonaGestorConfig { zero_init: false, cond_dropout: 0.0, prediction: Prediction::V, ..PersonaGestorConfig::tiny(D) };
+    let net = PersonaGestorNet::new(cfg, &device).expect("net");
+    let (_, _, x0, noise) = setup(&device);
+    let cond = net.condition(vec![(cond_tokens(&device), 20)]).expect("cond");
+    let schedule = net.schedule();
+    for t in [30, 321, 990] {
+        let loss = net.loss(x0.clone(), &cond, &[t], noise.clone(), &schedule).expect("loss").into_scalar::<f32>();
+        let (a, b) = schedule.q_sample_coefs(t);
+        let x_t = x0.clone() * (a as f32) + noise.clone() * (b as f32);
+        let out = common::values(&net.predict_eps(x_t, &cond, &[t]).expect("v"));
+        let v: Vec<f32> = common::values(&noise).iter().zip(common::values(&x0)).map(|(e, x)| a as f32 * e - b as f32 * x).collect();
+        let want = out.iter().zip(&v).map(|(o, v)| (o - v).powi(2)).sum::<f32>() / out.len() as f32;
+        assert!((loss - want).abs() < 1e-5 * want.max(1.0), "t = {t}: {loss} vs {want}");
+        // Not the ε target: at t = 990 (ᾱ ≈ 1e-7) v ≈ −x₀, far from ε.
+        let eps_mse = out.iter().zip(common::values(&noise)).map(|(o, n)| (o - n).powi(2)).sum::<f32>() / out.len() as f32;
+        assert!((loss - eps_mse).abs() > 1e-3 * want.max(1e-3), "t = {t}: the v loss is not the ε loss");
+    }
 }
 
 #[test]

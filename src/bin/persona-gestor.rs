@@ -197,13 +197,18 @@ enum Command {
         /// Cosine-decay the learning rate to this by `--steps` (constant when absent).
         #[arg(long)]
         final_lr: Option<f64>,
-        /// Min-SNR-γ loss weighting (unweighted ε-MSE when absent).
+        /// Min-SNR-γ loss weighting (unweighted MSE when absent).
         #[arg(long)]
         min_snr_gamma: Option<f64>,
+        /// What a new network predicts: `eps` (the paper's) or `v` (√ᾱ·ε − √(1−ᾱ)·x₀, whose
+        /// unweighted MSE weighs x̂₀'s error by SNR + 1, so the noisy steps count). A resume keeps
+        /// the checkpoint's.
+        #[arg(long, value_parser = persona_gestor::distill::parse_prediction)]
+        prediction: Option<persona_gestor_model::sampler::Prediction>,
         /// Share of steps drawn from the informative range (SNR ≥ 1e-3) rather than uniformly.
         #[arg(long, default_value_t = 0.0)]
         focus: f64,
-        /// Weight of a loss on the ε residual's frame-to-frame differences (0: the paper's ε-MSE).
+        /// Weight of a loss on the residual's frame-to-frame differences (0: the paper's MSE).
         #[arg(long, default_value_t = 0.0)]
         velocity_loss: f32,
         /// Also keep an exponential moving average of the weights with this decay (e.g. 0.999),
@@ -486,9 +491,9 @@ fn run(cli: Cli) -> Result<(), ModelError> {
             log::info!("wrote {} takes under {} in {:.1} s", takes.len(), out.display(), start.elapsed().as_secs_f64());
             Ok(())
         }
-        Command::Train { data, out, preset, wavlm, window, batch, lr, warmup, clip, steps, minutes, save_every, mirror, resume, final_lr, min_snr_gamma, focus, velocity_loss, ema, seed, device: dev } => {
+        Command::Train { data, out, preset, wavlm, window, batch, lr, warmup, clip, steps, minutes, save_every, mirror, resume, final_lr, min_snr_gamma, prediction, focus, velocity_loss, ema, seed, device: dev } => {
             let device = persona_gestor::model::backend::device_by_name(&dev)?;
-            let opts = persona_gestor::train::TrainOptions { data, out: out.clone(), preset, wavlm, window, batch, lr, warmup, clip, steps, minutes, save_every: save_every.max(1), mirror, resume, final_lr, min_snr_gamma, focus: focus.clamp(0.0, 1.0), velocity: velocity_loss, ema, seed };
+            let opts = persona_gestor::train::TrainOptions { data, out: out.clone(), preset, wavlm, window, batch, lr, warmup, clip, steps, minutes, save_every: save_every.max(1), mirror, resume, final_lr, min_snr_gamma, prediction, focus: focus.clamp(0.0, 1.0), velocity: velocity_loss, ema, seed };
             let state = persona_gestor::train::train(&opts, &device)?;
             log::info!(
                 "{}: {} steps, {:.1} min in all, last loss {:.4}",

@@ -34,6 +34,7 @@ use burn::store::{ModuleSnapshot, SafetensorsStore};
 use burn::tensor::{Device, Int, Tensor, TensorData};
 
 use crate::error::{ModelError, Result};
+use crate::sampler::Prediction;
 use crate::schedule::NoiseSchedule;
 
 /// The audio condition of a whole batch (training and whole-sequence evaluation), computed
@@ -227,8 +228,10 @@ impl PersonaGestorNet {
         (&self.blocks, &self.final_layer)
     }
 
-    /// Epsilon-MSE of paper Algorithm 1 over the valid frames: x_t = √ᾱ x₀ + √(1−ᾱ) ε.
-    /// `x0`, `noise`: [B, T, D]; `t`: one step per item.
+    /// MSE of the network's output against its target over the valid frames, with x_t = √ᾱ x₀ +
+    /// √(1−ᾱ) ε: the noise ε for an ε-network (paper Algorithm 1), v = √ᾱ ε − √(1−ᾱ) x₀ for a
+    /// v-network (the config's `prediction` says which). `x0`, `noise`: [B, T, D]; `t`: one
+    /// step per item.
     pub fn loss(&self, x0: Tensor<3>, cond: &Condition, t: &[usize], noise: Tensor<3>, schedule: &NoiseSchedule) -> Result<Tensor<1>> {
         self.loss_weighted(x0, cond, t, noise, schedule, &vec![1.0; t.len()])
     }
@@ -239,7 +242,7 @@ impl PersonaGestorNet {
     }
 
     /// [`loss_weighted`](Self::loss_weighted) plus `velocity` × the same weighted MSE of the
-    /// residual's frame-to-frame differences, (ε̂ − ε)[i+1] − (ε̂ − ε)[i], over pairs of valid
+    /// residual's frame-to-frame differences, r[i+1] − r[i] with r = ε̂ − ε (or v̂ − v), over pairs of valid
     /// frames. An error that flips sign every frame costs 1 + 4·`velocity` times its plain MSE, a
     /// constant one 1×: the sample's last DDIM jump turns frame-to-frame error into jitter,
     /// which a post-filter can only remove along with real motion.
@@ -258,12 +261,16 @@ impl PersonaGestorNet {
         }
         let (sa, sb): (Vec<f32>, Vec<f32>) = t.iter().map(|&s| { let (a, b) = schedule.q_sample_coefs(s); (a as f32, b as f32) }).unzip();
         let col = |v: Vec<f32>| Tensor::<1>::from_data(TensorData::new(v, [b]), &device).reshape([b, 1, 1]);
-        let x_t = x0 * col(sa) + noise.clone() * col(sb);
-        let eps = self.predict_eps(x_t, cond, t)?;
+        let x_t = x0.clone() * col(sa.clone()) + noise.clone() * col(sb.clone());
+        let out = self.predict_eps(x_t, cond, t)?;
+        let target = match self.config.prediction {
+            Prediction::Eps => noise,
+            Prediction::V => noise * col(sa) - x0 * col(sb),
+        };
         let mask: Vec<f32> = cond.lengths.iter().zip(weights).flat_map(|(&len, &w)| (0..frames).map(move |i| if i < len { w } else { 0.0 })).collect();
         let mask = Tensor::<1>::from_data(TensorData::new(mask, [b * frames]), &device).reshape([b, frames, 1]);
         let valid = (cond.lengths.iter().sum::<usize>() * d).max(1) as f64;
-        let residual = eps - noise;
+        let residual = out - target;
         let plain = (residual.clone().powi_scalar(2) * mask).sum() / valid;
         if velocity == 0.0 || frames < 2 {
             return Ok(plain);
