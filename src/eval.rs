@@ -28,12 +28,12 @@ use crate::sheet::{SheetRow, contact_sheet};
 pub const FGD_WINDOW: usize = 60;
 
 /// One evaluated line.
-struct Line {
-    wav: PathBuf,
-    persona: String,
-    audio: Waveform,
+pub(crate) struct Line {
+    pub(crate) wav: PathBuf,
+    pub(crate) persona: String,
+    pub(crate) audio: Waveform,
     /// Teacher features at 20 fps (scaled).
-    teacher: Vec<f32>,
+    pub(crate) teacher: Vec<f32>,
 }
 
 /// Metrics of one sampler setting.
@@ -191,7 +191,8 @@ fn positions(pipe: &MotionPipeline, data: &[f32]) -> Result<Vec<Vec<Vec3>>, Mode
     Ok(poses.iter().map(|p| pipe.skeleton.forward_kinematics(p).positions).collect())
 }
 
-fn load_lines(dir: &Path, pipe: &MotionPipeline) -> Result<Vec<Line>, ModelError> {
+/// The lines listed in `dir/metadata.csv`, each with its audio and its teacher's features.
+pub(crate) fn load_lines(dir: &Path, pipe: &MotionPipeline) -> Result<Vec<Line>, ModelError> {
     let mut lines = Vec::new();
     for (wav, persona) in read_csv(&dir.join("metadata.csv"))? {
         let audio = load_wav(&wav)?;

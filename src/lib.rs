@@ -9,6 +9,7 @@ pub mod inspect;
 pub mod mannequin;
 pub mod corpus;
 pub mod distill;
+pub mod denoise;
 pub mod eval;
 pub mod plot;
 pub mod sheet;

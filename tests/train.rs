@@ -4,6 +4,7 @@
 //! takes the checkpoint's few-step requests; then progressive distillation. Needs espeak-ng.
 
 use persona_gestor::corpus::{CorpusSpec, write_corpus};
+use persona_gestor::denoise::denoise_levels;
 use persona_gestor::distill::{DistillOptions, distill, distill_progressive, student_path};
 use persona_gestor::model::sampler::{Prediction, SamplerKind};
 use persona_gestor::model::schedule::TimestepGrid;
@@ -97,6 +98,17 @@ fn tiny_training_learns_resumes_and_generates() {
     let err = train(&TrainOptions { resume: true, prediction: Some(Prediction::Eps), steps: 25, ..v_opts.clone() }, &device).expect_err("a v-network is not resumed as an ε-network");
     assert!(err.to_string().contains("predicts V"), "{err}");
     assert_eq!(train(&TrainOptions { resume: true, prediction: None, steps: 25, ..v_opts }, &device).expect("resume the v-network").step, 25);
+    // One-step denoising by noise level: near the truth at t = 10 for both; at t = 900 the
+    // ε-network's x̂₀ is its error × 1/√ᾱ (clamped), the v-network's stays near the clip.
+    let (eps_rows, v_rows) = (denoise_levels(&out, &opts.data, &[10, 900], 0, &device).expect("probe ε"), denoise_levels(&v_out, &opts.data, &[10, 900], 0, &device).expect("probe v"));
+    assert_eq!(eps_rows.iter().map(|r| r.t).collect::<Vec<_>>(), vec![10, 900]);
+    for rows in [&eps_rows, &v_rows] {
+        assert!(rows[0].error < 0.05 && (rows[0].slope - 1.0).abs() < 0.05, "{rows:?}");
+    }
+    assert!(eps_rows[1].error > 5.0 && v_rows[1].error < 5.0, "{eps_rows:?} {v_rows:?}");
+    assert_eq!(denoise_levels(&v_out, &opts.data, &[10, 900], 0, &device).expect("again"), v_rows, "seeded");
+    assert!(denoise_levels(&out, &opts.data, &[1000], 0, &device).is_err(), "t = N is no step");
+    assert!(denoise_levels(&out, &opts.data, &[], 0, &device).is_err(), "no level");
     opts.resume = true;
     opts.steps = 80;
     let second = train(&opts, &device).expect("resume");

@@ -337,6 +337,24 @@ enum Command {
         #[arg(long, default_value_t = 0)]
         seed: u64,
     },
+    /// Noise held-out teacher motion to chosen steps and score the network's one-step x̂₀
+    /// against it (error, slope and spread about each clip's mean): which noise levels a
+    /// checkpoint gets right, in seconds, to compare recipes before sampling them.
+    Denoise {
+        /// The checkpoint (ε- or v-network).
+        #[arg(long)]
+        checkpoint: PathBuf,
+        /// Folder of lines with `metadata.csv` (`file,persona`) and the teacher's BVH beside
+        /// each WAV.
+        #[arg(long)]
+        data: PathBuf,
+        /// Steps to noise to.
+        #[arg(long, value_delimiter = ',', default_value = "20,50,100,200,300,400,500,600,700,800,900")]
+        levels: Vec<usize>,
+        /// Noise seed.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
     /// Write the procedural mannequin (the default character) as a skinned `.glb`.
     Mannequin {
         /// Output file.
@@ -537,6 +555,11 @@ fn run(cli: Cli) -> Result<(), ModelError> {
                 std::fs::write(&svg, persona_gestor::eval::plot(&rows)).map_err(|source| ModelError::Io { path: svg, source })?;
             }
             Ok(())
+        }
+        Command::Denoise { checkpoint, data, levels, seed } => {
+            let rows = persona_gestor::denoise::denoise_levels(&checkpoint, &data, &levels, seed, &device)?;
+            let table = persona_gestor::denoise::level_table(&rows);
+            std::io::stdout().lock().write_all(table.as_bytes()).map_err(|source| ModelError::Io { path: "stdout".into(), source })
         }
         Command::Mannequin { out, no_fingers } => {
             if let Some(dir) = out.parent() {
