@@ -60,6 +60,11 @@ pub struct TrainOptions {
     /// Weight each item's loss by min(SNR, γ) / SNR for an ε-network, min(SNR, γ) / (SNR + 1)
     /// for a v-network: the same weight on x̂₀'s error (`None`: unweighted, as in the paper).
     pub min_snr_gamma: Option<f64>,
+    /// With a v-network, the least weight on x̂₀'s error (a loss weight of min(max(SNR,
+    /// floor), γ) / (SNR + 1), see [`v_weight`](persona_gestor_model::schedule::NoiseSchedule::v_weight)); 1 keeps the noisy steps, where
+    /// min-SNR-γ alone weighs them by SNR ≪ 1. Refused for an ε-network, whose x̂₀ at those
+    /// steps is its error × 1/√SNR.
+    pub snr_floor: Option<f64>,
     /// What a new network predicts (`None`: ε, as in the paper). A resumed network keeps its
     /// own; naming another is refused.
     pub prediction: Option<Prediction>,
@@ -187,6 +192,9 @@ pub fn train(opts: &TrainOptions, device: &Device) -> Result<TrainState, ModelEr
     if !opts.velocity.is_finite() || opts.velocity < 0.0 {
         return Err(bad(format!("--velocity-loss must be finite and non-negative, got {}", opts.velocity)));
     }
+    if let Some(f) = opts.snr_floor.filter(|f| !(f.is_finite() && *f > 0.0 && opts.min_snr_gamma.is_none_or(|g| *f <= g))) {
+        return Err(bad(format!("--snr-floor must be positive, finite and at most --min-snr-gamma, got {f}")));
+    }
     if let Some(d) = opts.ema.filter(|d| !(0.0..1.0).contains(d)) {
         return Err(bad(format!("--ema must lie in [0, 1), got {d}")));
     }
@@ -215,6 +223,9 @@ pub fn train(opts: &TrainOptions, device: &Device) -> Result<TrainState, ModelEr
     };
     if let Some(p) = opts.prediction.filter(|&p| p != net.config().prediction) {
         return Err(bad(format!("{} predicts {:?}; it cannot be resumed as a {p:?}-network", opts.out.display(), net.config().prediction)));
+    }
+    if opts.snr_floor.is_some() && net.config().prediction != Prediction::V {
+        return Err(bad("--snr-floor needs a v-network (--prediction v): an ε-network's x̂₀ at low SNR is its error × 1/√SNR".into()));
     }
     if net.config().motion_channels != pipeline.dim() {
         return Err(bad(format!("checkpoint has {} channels, the data {}", net.config().motion_channels, pipeline.dim())));
@@ -294,9 +305,9 @@ pub fn train(opts: &TrainOptions, device: &Device) -> Result<TrainState, ModelEr
         let weights: Vec<f32> = steps
             .iter()
             .map(|&t| {
-                opts.min_snr_gamma.map_or(1.0, |g| match prediction {
-                    Prediction::Eps => schedule.min_snr_weight(t, g),
-                    Prediction::V => schedule.min_snr_weight_v(t, g),
+                (match prediction {
+                    Prediction::Eps => opts.min_snr_gamma.map_or(1.0, |g| schedule.min_snr_weight(t, g)),
+                    Prediction::V => schedule.v_weight(t, opts.snr_floor, opts.min_snr_gamma),
                 }) as f32
             })
             .collect();

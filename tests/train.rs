@@ -55,6 +55,7 @@ fn tiny_training_learns_resumes_and_generates() {
         resume: false,
         final_lr: Some(5e-4),
         min_snr_gamma: Some(5.0),
+        snr_floor: None,
         prediction: None,
         focus: 0.5,
         velocity: 1.0,
@@ -90,7 +91,12 @@ fn tiny_training_learns_resumes_and_generates() {
     // A v-network: its config says so, its loss is another one from the first step, and it
     // resumes as itself but not as an ε-network.
     let v_out = root.join("ckpt/tiny_v.safetensors");
-    let v_opts = TrainOptions { out: v_out.clone(), prediction: Some(Prediction::V), steps: 20, save_every: 20, ema: None, ..opts.clone() };
+    for bad in [0.0, -1.0, f64::NAN, 6.0] {
+        let err = train(&TrainOptions { out: v_out.clone(), prediction: Some(Prediction::V), snr_floor: Some(bad), ..opts.clone() }, &device).expect_err("a bad floor is refused");
+        assert!(err.to_string().contains("--snr-floor"), "{bad}: {err}");
+    }
+    assert!(!v_out.exists(), "refused before anything is written");
+    let v_opts = TrainOptions { out: v_out.clone(), prediction: Some(Prediction::V), snr_floor: Some(1.0), steps: 20, save_every: 20, ema: None, ..opts.clone() };
     let v_state = train(&v_opts, &device).expect("train a v-network");
     assert!(v_state.losses.iter().all(|l| l.1.is_finite() && l.1 > 0.0), "{:?}", v_state.losses);
     assert_ne!(v_state.losses[0].1, first.losses[0].1, "same windows and noise, another target");
@@ -98,6 +104,8 @@ fn tiny_training_learns_resumes_and_generates() {
     let err = train(&TrainOptions { resume: true, prediction: Some(Prediction::Eps), steps: 25, ..v_opts.clone() }, &device).expect_err("a v-network is not resumed as an ε-network");
     assert!(err.to_string().contains("predicts V"), "{err}");
     assert_eq!(train(&TrainOptions { resume: true, prediction: None, steps: 25, ..v_opts }, &device).expect("resume the v-network").step, 25);
+    let err = train(&TrainOptions { resume: true, snr_floor: Some(1.0), steps: 65, ..opts.clone() }, &device).expect_err("no floor for an ε-network");
+    assert!(err.to_string().contains("--snr-floor needs a v-network"), "{err}");
     // One-step denoising by noise level: near the truth at t = 10 for both; at t = 900 the
     // ε-network's x̂₀ is its error × 1/√ᾱ (clamped), the v-network's stays near the clip.
     let (eps_rows, v_rows) = (denoise_levels(&out, &opts.data, &[10, 900], 0, &device).expect("probe ε"), denoise_levels(&v_out, &opts.data, &[10, 900], 0, &device).expect("probe v"));

@@ -109,12 +109,19 @@ impl NoiseSchedule {
         snr.min(gamma) / snr.max(f64::MIN_POSITIVE)
     }
 
-    /// Min-SNR-γ for a v-network's loss: min(SNR, γ) / (SNR + 1). A v error is x̂₀'s error
-    /// × √(SNR + 1), so this puts the same weight on x̂₀ as [`min_snr_weight`](Self::min_snr_weight)
-    /// does for an ε-network (whose ε error is x̂₀'s × √SNR).
-    pub fn min_snr_weight_v(&self, t: usize, gamma: f64) -> f64 {
+    /// A v-network's loss weight that puts min(max(SNR, `floor`), `gamma`) on x̂₀'s squared
+    /// error (either bound optional; with neither the weight is 1, plain v-MSE, which puts
+    /// SNR + 1 on it). A v error is x̂₀'s error × √(SNR + 1), so `gamma` alone is min-SNR-γ with
+    /// the same weight on x̂₀ as [`min_snr_weight`](Self::min_snr_weight) gives an ε-network,
+    /// and `floor` 1 is Salimans & Ho's truncated SNR, which keeps the noisy steps (SNR < 1,
+    /// where a sample's amplitude is decided) at full weight instead of SNR.
+    pub fn v_weight(&self, t: usize, floor: Option<f64>, gamma: Option<f64>) -> f64 {
         let snr = self.snr(t);
-        snr.min(gamma) / (snr + 1.0)
+        if floor.is_none() && gamma.is_none() {
+            return 1.0;
+        }
+        let w = gamma.map_or(snr, |g| snr.min(g));
+        floor.map_or(w, |f| w.max(f)) / (snr + 1.0)
     }
 }
 
@@ -257,20 +264,28 @@ mod weight_tests {
     }
 
     #[test]
-    fn min_snr_weight_v_weighs_x0_as_the_eps_weight_does() {
+    fn v_weights_weigh_x0_as_named() {
         let s = NoiseSchedule::new(BetaSchedule::LDM, 1000);
         for t in [0, 50, 150, 400, 700, 999] {
             let (a, b) = s.q_sample_coefs(t);
             // Per unit of x̂₀'s squared error: ε error² = SNR·e², v error² = (SNR + 1)·e².
             let (snr, eps_per_x0, v_per_x0) = (s.snr(t), (a / b).powi(2), 1.0 / (b * b));
             assert!((eps_per_x0 - snr).abs() <= 1e-9 * snr.max(1.0), "t = {t}");
+            let close = |got: f64, want: f64| (got - want).abs() <= 1e-9 * want.max(1e-12);
+            // γ alone: the ε-network's min-SNR weight on x̂₀.
             let want = s.min_snr_weight(t, 5.0) * eps_per_x0;
-            let got = s.min_snr_weight_v(t, 5.0) * v_per_x0;
-            assert!((got - want).abs() <= 1e-9 * want.max(1e-12), "t = {t}: {got} vs {want}");
+            assert!(close(s.v_weight(t, None, Some(5.0)) * v_per_x0, want), "t = {t}");
+            // Floor 1 and γ 5: x̂₀ weighed by SNR clamped to [1, 5].
+            assert!(close(s.v_weight(t, Some(1.0), Some(5.0)) * v_per_x0, snr.clamp(1.0, 5.0)), "t = {t}");
+            // Floor alone: max(SNR, 1).
+            assert!(close(s.v_weight(t, Some(1.0), None) * v_per_x0, snr.max(1.0)), "t = {t}");
+            // Neither: plain v-MSE.
+            assert_eq!(s.v_weight(t, None, None), 1.0);
         }
-        // t = 0: SNR 9999, so 5 / 10000.
-        assert!((s.min_snr_weight_v(0, 5.0) - 5.0 / 10_000.0).abs() < 1e-9);
-        // Pure noise: SNR → 0, weight → 0, as the ε weight's x̂₀ share does.
-        assert!(s.min_snr_weight_v(999, 5.0) < 1e-6);
+        // t = 0: SNR 9999, so 5 / 10000 with γ 5.
+        assert!((s.v_weight(0, Some(1.0), Some(5.0)) - 5.0 / 10_000.0).abs() < 1e-9);
+        // Pure noise: min-SNR's weight vanishes, the floor keeps it at 1.
+        assert!(s.v_weight(999, None, Some(5.0)) < 1e-6);
+        assert!((s.v_weight(999, Some(1.0), Some(5.0)) - 1.0).abs() < 1e-6);
     }
 }

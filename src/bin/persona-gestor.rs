@@ -200,6 +200,10 @@ enum Command {
         /// Min-SNR-γ loss weighting (unweighted MSE when absent).
         #[arg(long)]
         min_snr_gamma: Option<f64>,
+        /// With `--prediction v`: the least weight on x̂₀'s error (1: Salimans & Ho's truncated
+        /// SNR, which keeps the noisy steps that `--min-snr-gamma` alone weighs by SNR).
+        #[arg(long)]
+        snr_floor: Option<f64>,
         /// What a new network predicts: `eps` (the paper's) or `v` (√ᾱ·ε − √(1−ᾱ)·x₀, whose
         /// unweighted MSE weighs x̂₀'s error by SNR + 1, so the noisy steps count). A resume keeps
         /// the checkpoint's.
@@ -509,9 +513,9 @@ fn run(cli: Cli) -> Result<(), ModelError> {
             log::info!("wrote {} takes under {} in {:.1} s", takes.len(), out.display(), start.elapsed().as_secs_f64());
             Ok(())
         }
-        Command::Train { data, out, preset, wavlm, window, batch, lr, warmup, clip, steps, minutes, save_every, mirror, resume, final_lr, min_snr_gamma, prediction, focus, velocity_loss, ema, seed, device: dev } => {
+        Command::Train { data, out, preset, wavlm, window, batch, lr, warmup, clip, steps, minutes, save_every, mirror, resume, final_lr, min_snr_gamma, snr_floor, prediction, focus, velocity_loss, ema, seed, device: dev } => {
             let device = persona_gestor::model::backend::device_by_name(&dev)?;
-            let opts = persona_gestor::train::TrainOptions { data, out: out.clone(), preset, wavlm, window, batch, lr, warmup, clip, steps, minutes, save_every: save_every.max(1), mirror, resume, final_lr, min_snr_gamma, prediction, focus: focus.clamp(0.0, 1.0), velocity: velocity_loss, ema, seed };
+            let opts = persona_gestor::train::TrainOptions { data, out: out.clone(), preset, wavlm, window, batch, lr, warmup, clip, steps, minutes, save_every: save_every.max(1), mirror, resume, final_lr, min_snr_gamma, snr_floor, prediction, focus: focus.clamp(0.0, 1.0), velocity: velocity_loss, ema, seed };
             let state = persona_gestor::train::train(&opts, &device)?;
             log::info!(
                 "{}: {} steps, {:.1} min in all, last loss {:.4}",
