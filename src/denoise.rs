@@ -11,7 +11,7 @@ use burn::tensor::{Device, Tensor, TensorData};
 use persona_gestor_model::extractor::LocalExtractor;
 use persona_gestor_model::net::PersonaGestorNet;
 use persona_gestor_model::noise::Xoshiro;
-use persona_gestor_model::sampler::{DEFAULT_CLIP, Prediction};
+use persona_gestor_model::sampler::DEFAULT_CLIP;
 use persona_gestor_model::ModelError;
 use persona_gestor_motion::MotionPipeline;
 
@@ -90,12 +90,7 @@ pub fn denoise_levels(checkpoint: &Path, heldout: &Path, levels: &[usize], seed:
             let z: Vec<f32> = (0..frames * d).map(|_| rng.normal() as f32).collect();
             let (a, b) = schedule.q_sample_coefs(t);
             let x_t = x0.clone() * (a as f32) + Tensor::<3>::from_data(TensorData::new(z, [1, frames, d]), device) * (b as f32);
-            let out = net.predict_eps(x_t.clone(), &cond, &[t])?;
-            let x0_hat = match net.config().prediction {
-                Prediction::Eps => (x_t - out * (b as f32)) / (a as f32),
-                Prediction::V => x_t * (a as f32) - out * (b as f32),
-            };
-            let estimate: Vec<f32> = x0_hat.clamp(-clip, clip).into_data().convert::<f32>().try_to_vec::<f32>().map_err(|e| ModelError::InvalidInput(format!("{e:?}")))?;
+            let estimate: Vec<f32> = net.predict_x0(x_t, &cond, &[t])?.clamp(-clip, clip).into_data().convert::<f32>().try_to_vec::<f32>().map_err(|e| ModelError::InvalidInput(format!("{e:?}")))?;
             let (e, s, r) = compare(truth, &estimate, d);
             if e.is_finite() {
                 let row = &mut sums[k];

@@ -401,13 +401,8 @@ fn landing_loss(error: Tensor<3>, velocity: f32) -> Tensor<1> {
 fn ddim_jump(net: &PersonaGestorNet, x: Tensor<3>, cond: &persona_gestor_model::net::Condition, t: usize, to: Option<usize>, clip: f32) -> Result<Tensor<3>, ModelError> {
     let schedule = net.schedule();
     let b = x.dims()[0];
-    let out = net.predict_eps(x.clone(), cond, &vec![t; b])?;
+    let x0 = net.predict_x0(x.clone(), cond, &vec![t; b])?.clamp(-clip, clip);
     let (sa, sb) = schedule.q_sample_coefs(t);
-    let x0 = match net.config().prediction {
-        Prediction::V => x.clone() * (sa as f32) - out * (sb as f32),
-        Prediction::Eps => (x.clone() - out * (sb as f32)) * ((1.0 / sa) as f32),
-    }
-    .clamp(-clip, clip);
     let Some(to) = to else { return Ok(x0) };
     let eps = (x - x0.clone() * (sa as f32)) * ((1.0 / sb) as f32);
     let (sa2, sb2) = schedule.q_sample_coefs(to);

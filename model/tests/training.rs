@@ -41,7 +41,11 @@ fn loss_is_the_mse_of_predicted_noise() {
     let loss = net.loss(x0.clone(), &cond, &[t], noise.clone(), &schedule).expect("loss").into_scalar::<f32>();
     let (a, b) = schedule.q_sample_coefs(t);
     let x_t = x0 * (a as f32) + noise.clone() * (b as f32);
-    let eps = common::values(&net.predict_eps(x_t, &cond, &[t]).expect("eps"));
+    let eps = common::values(&net.predict_eps(x_t.clone(), &cond, &[t]).expect("eps"));
+    // x̂₀ = (x − √(1−ᾱ)·ε̂) / √ᾱ.
+    let x0_hat = common::values(&net.predict_x0(x_t.clone(), &cond, &[t]).expect("x̂₀"));
+    let want_x0: Vec<f32> = common::values(&x_t).iter().zip(&eps).map(|(x, e)| (x - b as f32 * e) / a as f32).collect();
+    assert!(common::max_abs_diff(&x0_hat, &want_x0) < 1e-5, "x̂₀");
     let want = eps.iter().zip(common::values(&noise)).map(|(e, n)| (e - n).powi(2)).sum::<f32>() / eps.len() as f32;
     assert!((loss - want).abs() < 1e-5 * want.max(1.0), "{loss} vs {want}");
 }
@@ -58,7 +62,11 @@ fn a_v_networks_loss_is_the_mse_of_predicted_velocity() {
         let loss = net.loss(x0.clone(), &cond, &[t], noise.clone(), &schedule).expect("loss").into_scalar::<f32>();
         let (a, b) = schedule.q_sample_coefs(t);
         let x_t = x0.clone() * (a as f32) + noise.clone() * (b as f32);
-        let out = common::values(&net.predict_eps(x_t, &cond, &[t]).expect("v"));
+        let out = common::values(&net.predict_eps(x_t.clone(), &cond, &[t]).expect("v"));
+        // x̂₀ = √ᾱ·x − √(1−ᾱ)·v̂.
+        let x0_hat = common::values(&net.predict_x0(x_t.clone(), &cond, &[t]).expect("x̂₀"));
+        let want_x0: Vec<f32> = common::values(&x_t).iter().zip(&out).map(|(x, o)| a as f32 * x - b as f32 * o).collect();
+        assert!(common::max_abs_diff(&x0_hat, &want_x0) < 1e-5, "t = {t}");
         let v: Vec<f32> = common::values(&noise).iter().zip(common::values(&x0)).map(|(e, x)| a as f32 * e - b as f32 * x).collect();
         let want = out.iter().zip(&v).map(|(o, v)| (o - v).powi(2)).sum::<f32>() / out.len() as f32;
         assert!((loss - want).abs() < 1e-5 * want.max(1.0), "t = {t}: {loss} vs {want}");

@@ -186,6 +186,22 @@ impl PersonaGestorNet {
         Ok(self.final_layer.forward(h, c))
     }
 
+    /// The network's x̂₀ at per-item steps `t`, unclamped: (x − √(1−ᾱ)·ε̂) / √ᾱ for an
+    /// ε-network, √ᾱ·x − √(1−ᾱ)·v̂ for a v-network. `x` [B, T, D] → [B, T, D].
+    pub fn predict_x0(&self, x: Tensor<3>, cond: &Condition, t: &[usize]) -> Result<Tensor<3>> {
+        let out = self.predict_eps(x.clone(), cond, t)?;
+        let schedule = self.schedule();
+        let device = x.device();
+        let col = |f: &dyn Fn(f64, f64) -> f64| {
+            let v: Vec<f32> = t.iter().map(|&s| { let (a, b) = schedule.q_sample_coefs(s); f(a, b) as f32 }).collect();
+            Tensor::<1>::from_data(TensorData::new(v, [t.len()]), &device).reshape([t.len(), 1, 1])
+        };
+        Ok(match self.config.prediction {
+            Prediction::Eps => (x - out * col(&|_, b| b)) * col(&|a, _| 1.0 / a),
+            Prediction::V => x * col(&|a, _| a) - out * col(&|_, b| b),
+        })
+    }
+
     /// Per-step look-ahead of ε̂ in frames: the gesture encoder's half kernel (attention is
     /// causal and everything else acts per frame).
     pub fn lookahead(&self) -> usize {
