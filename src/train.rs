@@ -75,6 +75,9 @@ pub struct TrainOptions {
     /// Weight of the velocity term (see [`PersonaGestorNet::loss_with_velocity`]); 0 is the
     /// paper's plain ε-MSE.
     pub velocity: f32,
+    /// Share of items trained without their audio (the whole condition z_l zeroed), so the
+    /// network cannot lean on the audio alone and must read x_t; 0 (the paper's) never drops it.
+    pub drop_condition: f64,
     /// Keep an exponential moving average of the weights with this decay (e.g. 0.999) and save
     /// it as a second, complete checkpoint beside `out` ([`ema_path`]); `None`: no average.
     pub ema: Option<f64>,
@@ -195,6 +198,9 @@ pub fn train(opts: &TrainOptions, device: &Device) -> Result<TrainState, ModelEr
     if let Some(f) = opts.snr_floor.filter(|f| !(f.is_finite() && *f > 0.0 && opts.min_snr_gamma.is_none_or(|g| *f <= g))) {
         return Err(bad(format!("--snr-floor must be positive, finite and at most --min-snr-gamma, got {f}")));
     }
+    if !(0.0..1.0).contains(&opts.drop_condition) {
+        return Err(bad(format!("--drop-condition must lie in [0, 1), got {}", opts.drop_condition)));
+    }
     if let Some(d) = opts.ema.filter(|d| !(0.0..1.0).contains(d)) {
         return Err(bad(format!("--ema must lie in [0, 1), got {d}")));
     }
@@ -300,7 +306,11 @@ pub fn train(opts: &TrainOptions, device: &Device) -> Result<TrainState, ModelEr
         }
         let max = *lengths.iter().max().unwrap_or(&window);
         let x0 = Tensor::<3>::from_data(TensorData::new(x0, [opts.batch, window, d]), &ad).narrow(1, 0, max);
-        let cond = net.condition(items)?;
+        let mut cond = net.condition(items)?;
+        if opts.drop_condition > 0.0 {
+            let keep: Vec<f32> = (0..opts.batch).map(|_| if rng.uniform() < opts.drop_condition { 0.0 } else { 1.0 }).collect();
+            cond.features = cond.features * Tensor::<1>::from_data(TensorData::new(keep, [opts.batch]), &ad).reshape([opts.batch, 1, 1]);
+        }
         let steps: Vec<usize> = (0..opts.batch).map(|_| draw_step(&mut rng, schedule.len(), informative, opts.focus)).collect();
         let weights: Vec<f32> = steps
             .iter()

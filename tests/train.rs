@@ -60,6 +60,7 @@ fn tiny_training_learns_resumes_and_generates() {
         focus: 0.5,
         velocity: 1.0,
         ema: Some(0.9),
+        drop_condition: 0.0,
         seed: 3,
     };
     let device = burn::tensor::Device::flex();
@@ -88,6 +89,15 @@ fn tiny_training_learns_resumes_and_generates() {
     assert!((kept.lr.expect("lr kept") - cosine(59.0, 60.0)).abs() < 1e-12, "{:?}", kept.lr);
     let averaged = std::fs::read(ema_path(&out)).expect("EMA weights");
     assert_ne!(averaged, std::fs::read(&out).expect("weights"), "the average is not the last step's weights");
+    // Dropping the whole condition for some items changes what is learnt; bad shares are refused.
+    for bad in [1.0, -0.1, f64::NAN] {
+        let err = train(&TrainOptions { out: root.join("ckpt/drop.safetensors"), drop_condition: bad, ..opts.clone() }, &device).expect_err("a bad share is refused");
+        assert!(err.to_string().contains("--drop-condition"), "{bad}: {err}");
+    }
+    let short = |name: &str, drop: f64| train(&TrainOptions { out: root.join(name), drop_condition: drop, steps: 10, save_every: 10, ema: None, ..opts.clone() }, &device).expect("a short run");
+    let (kept, dropped) = (short("ckpt/kept.safetensors", 0.0), short("ckpt/drop.safetensors", 0.5));
+    assert!(dropped.losses[0].1.is_finite());
+    assert_ne!(kept.losses[0].1, dropped.losses[0].1, "half the items lost their audio");
     // A v-network: its config says so, its loss is another one from the first step, and it
     // resumes as itself but not as an ε-network.
     let v_out = root.join("ckpt/tiny_v.safetensors");

@@ -219,6 +219,9 @@ enum Command {
         /// saved as a complete checkpoint `<out stem>.ema.safetensors`.
         #[arg(long)]
         ema: Option<f64>,
+        /// Share of items trained with their whole audio condition zeroed (0: never).
+        #[arg(long, default_value_t = 0.0)]
+        drop_condition: f64,
         /// Seed.
         #[arg(long, default_value_t = 0)]
         seed: u64,
@@ -513,9 +516,9 @@ fn run(cli: Cli) -> Result<(), ModelError> {
             log::info!("wrote {} takes under {} in {:.1} s", takes.len(), out.display(), start.elapsed().as_secs_f64());
             Ok(())
         }
-        Command::Train { data, out, preset, wavlm, window, batch, lr, warmup, clip, steps, minutes, save_every, mirror, resume, final_lr, min_snr_gamma, snr_floor, prediction, focus, velocity_loss, ema, seed, device: dev } => {
+        Command::Train { data, out, preset, wavlm, window, batch, lr, warmup, clip, steps, minutes, save_every, mirror, resume, final_lr, min_snr_gamma, snr_floor, prediction, focus, velocity_loss, ema, drop_condition, seed, device: dev } => {
             let device = persona_gestor::model::backend::device_by_name(&dev)?;
-            let opts = persona_gestor::train::TrainOptions { data, out: out.clone(), preset, wavlm, window, batch, lr, warmup, clip, steps, minutes, save_every: save_every.max(1), mirror, resume, final_lr, min_snr_gamma, snr_floor, prediction, focus: focus.clamp(0.0, 1.0), velocity: velocity_loss, ema, seed };
+            let opts = persona_gestor::train::TrainOptions { data, out: out.clone(), preset, wavlm, window, batch, lr, warmup, clip, steps, minutes, save_every: save_every.max(1), mirror, resume, final_lr, min_snr_gamma, snr_floor, prediction, focus: focus.clamp(0.0, 1.0), velocity: velocity_loss, ema, drop_condition, seed };
             let state = persona_gestor::train::train(&opts, &device)?;
             log::info!(
                 "{}: {} steps, {:.1} min in all, last loss {:.4}",
