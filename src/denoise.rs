@@ -1,9 +1,10 @@
 //! One-step denoising of held-out motion by noise level (`persona-gestor denoise`): noise each
 //! line's teacher motion to step t, ask the network for x̂₀ once, and compare it with the
 //! truth. Seconds per checkpoint, where sampling and scoring a report takes minutes, and it
-//! says at which noise levels a network loses the motion: a sampler's spread is decided where
-//! x̂₀ still follows x_t but no longer recovers all of x₀ (t ≈ 300–500 on the demo's
-//! schedule), so two recipes can be told apart there long before their samples can.
+//! says at which noise levels a network loses the motion (on the demo's schedule x̂₀ stops
+//! following x_t between t ≈ 300 and 600). It scores the network on noised data, not on its
+//! own trajectory, so it complements a sampled report rather than replacing it: a v-network
+//! that probed as well as an ε-network still sampled far smaller motion.
 
 use std::path::Path;
 
