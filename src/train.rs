@@ -308,7 +308,9 @@ pub fn train(opts: &TrainOptions, device: &Device) -> Result<TrainState, ModelEr
         let x0 = Tensor::<3>::from_data(TensorData::new(x0, [opts.batch, window, d]), &ad).narrow(1, 0, max);
         let mut cond = net.condition(items)?;
         if opts.drop_condition > 0.0 {
-            let keep: Vec<f32> = (0..opts.batch).map(|_| if rng.uniform() < opts.drop_condition { 0.0 } else { 1.0 }).collect();
+            // Its own stream, so windows, steps and noise are those of the same run without it.
+            let mut coin = Xoshiro::new(opts.seed ^ 0xD209_C0DE ^ (state.step as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15));
+            let keep: Vec<f32> = (0..opts.batch).map(|_| if coin.uniform() < opts.drop_condition { 0.0 } else { 1.0 }).collect();
             cond.features = cond.features * Tensor::<1>::from_data(TensorData::new(keep, [opts.batch]), &ad).reshape([opts.batch, 1, 1]);
         }
         let steps: Vec<usize> = (0..opts.batch).map(|_| draw_step(&mut rng, schedule.len(), informative, opts.focus)).collect();

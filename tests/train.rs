@@ -97,7 +97,10 @@ fn tiny_training_learns_resumes_and_generates() {
     let short = |name: &str, drop: f64| train(&TrainOptions { out: root.join(name), drop_condition: drop, steps: 10, save_every: 10, ema: None, ..opts.clone() }, &device).expect("a short run");
     let (kept, dropped) = (short("ckpt/kept.safetensors", 0.0), short("ckpt/drop.safetensors", 0.5));
     assert!(dropped.losses[0].1.is_finite());
+    // The coin has its own stream: same windows, steps and noise, so only the zeroed audio
+    // can make the losses differ.
     assert_ne!(kept.losses[0].1, dropped.losses[0].1, "half the items lost their audio");
+    assert_eq!(kept.losses[0].1, short("ckpt/kept2.safetensors", 0.0).losses[0].1, "a run is repeatable, so the difference is the dropped audio");
     // A v-network: its config says so, its loss is another one from the first step, and it
     // resumes as itself but not as an ε-network.
     let v_out = root.join("ckpt/tiny_v.safetensors");
