@@ -11,7 +11,7 @@ use std::path::{Path, PathBuf};
 use burn::tensor::Device;
 use persona_gestor_model::audio::{Waveform, load_wav};
 use persona_gestor_model::fgd::{FgdConfig, FgdEvaluator};
-use persona_gestor_model::sampler::SamplerKind;
+use persona_gestor_model::sampler::{DEFAULT_CLIP, SamplerKind};
 use persona_gestor_model::schedule::TimestepGrid;
 use persona_gestor_model::{CancelToken, GestureGenerator, GestureModel, ModelError, SamplerOptions, open_generator, student_path};
 use persona_gestor_motion::contact::{ContactConfig, SkateReport, find_legs, skate_report};
@@ -208,7 +208,7 @@ pub(crate) fn load_lines(dir: &Path, pipe: &MotionPipeline) -> Result<Vec<Line>,
 
 /// What to evaluate: the checkpoint's own samplers, and its distilled student at some step
 /// counts.
-#[derive(Debug, Clone, Default)]
+#[derive(Debug, Clone)]
 pub struct EvalPlan {
     /// The checkpoint's samplers (rows `DDIM-N`, `DDPM-1000`).
     pub samplers: Vec<SamplerKind>,
@@ -216,6 +216,18 @@ pub struct EvalPlan {
     pub distilled: Vec<usize>,
     /// The student (default: [`student_path`] of the checkpoint).
     pub student: Option<PathBuf>,
+    /// x̂₀ clamp of every run ([`SamplerOptions::clip_denoised`]); rows whose clamp is not the
+    /// plugin's [`DEFAULT_CLIP`] say so.
+    pub clip_denoised: Option<f64>,
+    /// Classifier-free guidance weight of every run ([`SamplerOptions::guidance`]); rows with
+    /// one say so.
+    pub guidance: Option<f64>,
+}
+
+impl Default for EvalPlan {
+    fn default() -> Self {
+        Self { samplers: Vec::new(), distilled: Vec::new(), student: None, clip_denoised: Some(DEFAULT_CLIP), guidance: None }
+    }
 }
 
 /// The post-filter generated clips get before they are scored.
@@ -286,9 +298,11 @@ pub fn evaluate(checkpoint: &Path, reference: &Path, heldout: &Path, plan: &Eval
         PostFilter::SavGol(w, o) => Some((w, o)),
     };
     log::info!("post-filter: {}", filter_label(smooth));
-    let mut runs: Vec<(String, &dyn GestureGenerator, SamplerKind)> = plan.samplers.iter().map(|k| (sampler_label(k), model.as_ref(), *k)).collect();
+    let clip = plan.clip_denoised;
+    let label = |name: String| run_label(name, clip, plan.guidance);
+    let mut runs: Vec<(String, &dyn GestureGenerator, SamplerKind)> = plan.samplers.iter().map(|k| (label(sampler_label(k)), model.as_ref(), *k)).collect();
     if let Some(s) = &student {
-        runs.extend(plan.distilled.iter().map(|&n| (format!("distilled-{n}"), s as &dyn GestureGenerator, ddim(n, persona_gestor_model::STUDENT_GRID))));
+        runs.extend(plan.distilled.iter().map(|&n| (label(format!("distilled-{n}")), s as &dyn GestureGenerator, ddim(n, persona_gestor_model::STUDENT_GRID))));
     }
     let pipe = MotionPipeline::load(&checkpoint.with_extension("pipeline.json")).map_err(|e| ModelError::InvalidInput(e.to_string()))?;
     let dim = pipe.dim();
@@ -328,7 +342,7 @@ pub fn evaluate(checkpoint: &Path, reference: &Path, heldout: &Path, plan: &Eval
         let (mut ba, mut sk, mut sk_speed, mut jk, mut correct) = (Vec::new(), Vec::new(), Vec::new(), Vec::new(), 0usize);
         let (mut gen_energy, mut raw_energy, mut speeds, mut jk_raw) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
         for (i, l) in lines.iter().enumerate() {
-            let mut g = model.generate_cancellable(&l.audio, SamplerOptions::new(*kind), seed + i as u64, &CancelToken::new())?;
+            let mut g = model.generate_cancellable(&l.audio, SamplerOptions { kind: *kind, clip_denoised: clip, guidance: plan.guidance }, seed + i as u64, &CancelToken::new())?;
             let raw_pos = positions(&pipe, &g.data)?;
             raw_energy.push(group_energy(&raw_pos, &groups));
             jk_raw.push(average_jerk(&raw_pos, 20.0));
@@ -404,22 +418,79 @@ fn to_windows(data: &[f32], dim: usize) -> Vec<Vec<f32>> {
     data.chunks(w).filter(|c| c.len() == w).map(<[f32]>::to_vec).collect()
 }
 
-/// `DDIM-20` (the default grid), `DDIM-20 (linspace)`, `DDPM-1000`.
+/// `DDIM-20` (the default grid, η = 0), `DDIM-20 (linspace)`, `DDIM-20 (η 0.5)`, `DDPM-1000`.
 pub fn sampler_label(k: &SamplerKind) -> String {
-    match k {
+    match *k {
         SamplerKind::Ddpm => "DDPM-1000".into(),
-        SamplerKind::Ddim { steps, grid, .. } => match grid {
-            TimestepGrid::Strided => format!("DDIM-{steps}"),
-            TimestepGrid::Trailing => format!("DDIM-{steps} (linspace)"),
-            TimestepGrid::Uniform => format!("DDIM-{steps} (uniform)"),
-            TimestepGrid::Truncated => format!("DDIM-{steps} (truncated)"),
-        },
+        SamplerKind::Ddim { steps, grid, eta } => {
+            let grid = match grid {
+                TimestepGrid::Strided => None,
+                TimestepGrid::Trailing => Some("linspace"),
+                TimestepGrid::Uniform => Some("uniform"),
+                TimestepGrid::Truncated => Some("truncated"),
+            };
+            let eta = (eta != 0.0).then(|| format!("η {eta}"));
+            let notes: Vec<String> = grid.map(String::from).into_iter().chain(eta).collect();
+            if notes.is_empty() { format!("DDIM-{steps}") } else { format!("DDIM-{steps} ({})", notes.join(", ")) }
+        }
     }
+}
+
+/// A run's label with what differs from the plugin's sampling: `DDIM-20 [clip ±1]`,
+/// `DDIM-20 [unclipped]`, `DDIM-20 [guidance 2]`.
+fn run_label(label: String, clip: Option<f64>, guidance: Option<f64>) -> String {
+    let clip = match clip {
+        Some(c) if c == DEFAULT_CLIP => None,
+        Some(c) => Some(format!("clip ±{c}")),
+        None => Some("unclipped".to_owned()),
+    };
+    let guidance = guidance.filter(|&w| w != 1.0).map(|w| format!("guidance {w}"));
+    let notes: Vec<String> = clip.into_iter().chain(guidance).collect();
+    if notes.is_empty() { label } else { format!("{label} [{}]", notes.join(", ")) }
 }
 
 /// DDIM at `steps` on `grid` (η = 0).
 pub fn ddim(steps: usize, grid: TimestepGrid) -> SamplerKind {
-    SamplerKind::Ddim { steps, eta: 0.0, grid }
+    ddim_eta(steps, grid, 0.0)
+}
+
+/// DDIM at `steps` on `grid` with stochasticity η (0: deterministic, 1: DDPM-like variance).
+pub fn ddim_eta(steps: usize, grid: TimestepGrid, eta: f64) -> SamplerKind {
+    SamplerKind::Ddim { steps, eta, grid }
+}
+
+/// An x̂₀ clamp in standard deviations; `None` samples unclipped.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Clamp(pub Option<f64>);
+
+/// Parses an x̂₀ clamp: a positive number of standard deviations, or `none` for unclipped.
+pub fn parse_clip(v: &str) -> Result<Clamp, String> {
+    if v == "none" {
+        return Ok(Clamp(None));
+    }
+    match v.parse::<f64>() {
+        Ok(c) if c.is_finite() && c > 0.0 => Ok(Clamp(Some(c))),
+        Ok(c) => Err(format!("clip {c}: the clamp must be a positive number of standard deviations (or `none`)")),
+        Err(e) => Err(format!("{v:?} is not a clamp: {e}")),
+    }
+}
+
+/// Parses a classifier-free guidance weight: a finite number of at least 0 (1 is none).
+pub fn parse_guidance(v: &str) -> Result<f64, String> {
+    match v.parse::<f64>() {
+        Ok(w) if w.is_finite() && w >= 0.0 => Ok(w),
+        Ok(w) => Err(format!("guidance {w}: the weight must be a finite number of at least 0")),
+        Err(e) => Err(format!("{v:?} is not a guidance weight: {e}")),
+    }
+}
+
+/// Parses DDIM's η: a number in [0, 1].
+pub fn parse_eta(v: &str) -> Result<f64, String> {
+    match v.parse::<f64>() {
+        Ok(e) if (0.0..=1.0).contains(&e) => Ok(e),
+        Ok(e) => Err(format!("η {e}: DDIM's stochasticity lies in [0, 1]")),
+        Err(e) => Err(format!("{v:?} is not an η: {e}")),
+    }
 }
 
 /// Parses a DDIM step count: a whole number of at least 1.
@@ -527,6 +598,32 @@ mod tests {
         assert_eq!("11, 4".parse(), Ok(PostFilter::SavGol(11, 4)));
         for bad in ["21", "10,4", "5,5", "403,4", "a,b", "11,4,2", ""] {
             assert!(bad.parse::<PostFilter>().is_err(), "{bad:?} refused");
+        }
+    }
+
+    #[test]
+    fn labels_name_what_differs_from_the_plugin() {
+        use super::{DEFAULT_CLIP, TimestepGrid, ddim_eta, parse_clip, parse_eta, run_label, sampler_label};
+        assert_eq!(sampler_label(&ddim_eta(20, TimestepGrid::Strided, 0.0)), "DDIM-20");
+        assert_eq!(sampler_label(&ddim_eta(4, TimestepGrid::Truncated, 0.0)), "DDIM-4 (truncated)");
+        assert_eq!(sampler_label(&ddim_eta(20, TimestepGrid::Strided, 0.5)), "DDIM-20 (η 0.5)");
+        assert_eq!(sampler_label(&ddim_eta(8, TimestepGrid::Truncated, 1.0)), "DDIM-8 (truncated, η 1)");
+        assert_eq!(run_label("DDIM-20".into(), Some(DEFAULT_CLIP), None), "DDIM-20");
+        assert_eq!(run_label("DDIM-20".into(), Some(DEFAULT_CLIP), Some(1.0)), "DDIM-20");
+        assert_eq!(run_label("DDIM-20".into(), Some(1.0), None), "DDIM-20 [clip ±1]");
+        assert_eq!(run_label("distilled-4".into(), None, Some(2.5)), "distilled-4 [unclipped, guidance 2.5]");
+        assert_eq!(parse_clip("none"), Ok(super::Clamp(None)));
+        assert_eq!(parse_clip("1.5"), Ok(super::Clamp(Some(1.5))));
+        for bad in ["0", "-1", "NaN", "inf", "x"] {
+            assert!(parse_clip(bad).is_err(), "{bad}");
+        }
+        assert_eq!(super::parse_guidance("2"), Ok(2.0));
+        for bad in ["-1", "NaN", "inf", "x"] {
+            assert!(super::parse_guidance(bad).is_err(), "{bad}");
+        }
+        assert_eq!(parse_eta("0.3"), Ok(0.3));
+        for bad in ["-0.1", "1.5", "NaN", "x"] {
+            assert!(parse_eta(bad).is_err(), "{bad}");
         }
     }
 

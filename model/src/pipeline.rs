@@ -14,7 +14,7 @@ use crate::extractor::LocalExtractor;
 use crate::net::{AudioCondition, CpuNet, NetStream, PersonaGestorNet};
 use crate::noise::FrameNoise;
 use crate::generator::OFFLINE_CHUNK;
-use crate::sampler::{Staircase, StepEvent, seeded_staircase};
+use crate::sampler::{Guided, Staircase, StepEvent, seeded_staircase};
 use crate::stream::BatchStream;
 use crate::schedule::NoiseSchedule;
 
@@ -200,8 +200,15 @@ impl GestureModel {
         }
         let waves: Vec<&Waveform> = items.iter().map(|(w, _)| *w).collect();
         let seeds: Vec<u64> = items.iter().map(|(_, s)| *s).collect();
-        let denoiser = self.net.stream(self.conditions(&waves)?)?.with_cpu(self.cpu.clone());
-        let lengths = denoiser.lengths().to_vec();
+        let conditions = self.conditions(&waves)?;
+        let denoiser = match options.guidance.filter(|&w| w != 1.0) {
+            None => Guided::plain(self.net.stream(conditions)?.with_cpu(self.cpu.clone())),
+            Some(w) => {
+                let uncond = self.net.stream(conditions.clone())?.with_cpu(self.cpu.clone()).unconditional();
+                Guided::new(self.net.stream(conditions)?.with_cpu(self.cpu.clone()), uncond, w)?
+            }
+        };
+        let lengths = denoiser.conditional().lengths().to_vec();
         let cfg = self.net.config();
         let stairs = seeded_staircase(denoiser, &self.schedule, cfg.prediction, options, &seeds, &lengths, cfg.motion_channels, &self.device)?;
         Ok(ModelStream { stairs, lengths, channels: cfg.motion_channels, fps: cfg.fps })
@@ -245,7 +252,7 @@ impl BatchStream for ModelStream<'_> {
 /// A batch of lines being generated chunk by chunk through the one sampling core.
 #[derive(Debug)]
 pub struct ModelStream<'a> {
-    stairs: Staircase<NetStream<'a>, FrameNoise>,
+    stairs: Staircase<Guided<NetStream<'a>>, FrameNoise>,
     lengths: Vec<usize>,
     channels: usize,
     fps: f64,

@@ -102,11 +102,17 @@ pub struct SamplerOptions {
     pub kind: SamplerKind,
     /// Clamp x̂₀ to ±this at every step (standardised features); `None` samples unclipped.
     pub clip_denoised: Option<f64>,
+    /// Classifier-free guidance weight w: the network's output is taken as
+    /// u + w·(c − u), c with the audio condition and u without it (z_l = 0), which costs a
+    /// second pass per step. Only a network trained with `train --drop-condition` knows what
+    /// to do without its audio. `None` (or 1) runs the conditional network alone.
+    #[serde(default)]
+    pub guidance: Option<f64>,
 }
 
 impl Default for SamplerOptions {
     fn default() -> Self {
-        Self { kind: SamplerKind::default(), clip_denoised: Some(DEFAULT_CLIP) }
+        Self { kind: SamplerKind::default(), clip_denoised: Some(DEFAULT_CLIP), guidance: None }
     }
 }
 
@@ -436,6 +442,54 @@ pub fn seeded_staircase<D: ChunkDenoiser>(
     let shape = [seeds.len(), frames, channels];
     let start = StartNoise::Seeded(SeededNoise::new(seeds, lengths));
     Ok(Staircase::new(denoiser, schedule, options.kind, shape, start, FrameNoise::new(seeds, lengths), options.clip_denoised, device.clone())?.predicting(prediction))
+}
+
+/// Classifier-free guidance over two chunk denoisers of one batch: `cond` sees the audio,
+/// `uncond` the same lines without it; their outputs combine as u + w·(c − u). Both keep their
+/// own caches, so streaming stays exact. Without `uncond` it is `cond` alone.
+#[derive(Debug)]
+pub struct Guided<D> {
+    cond: D,
+    uncond: Option<(D, f64)>,
+}
+
+impl<D: ChunkDenoiser> Guided<D> {
+    /// `cond` alone.
+    pub fn plain(cond: D) -> Self {
+        Self { cond, uncond: None }
+    }
+
+    /// `cond` guided away from `uncond` with weight `w` (finite, at least 0; 1 is `cond`).
+    pub fn new(cond: D, uncond: D, w: f64) -> Result<Self> {
+        if !w.is_finite() || w < 0.0 {
+            return Err(ModelError::InvalidInput(format!("guidance weight {w}: it must be a finite number of at least 0")));
+        }
+        Ok(Self { cond, uncond: Some((uncond, w)) })
+    }
+
+    /// The conditional denoiser.
+    pub fn conditional(&self) -> &D {
+        &self.cond
+    }
+}
+
+impl<D: ChunkDenoiser> ChunkDenoiser for Guided<D> {
+    fn lookahead(&self) -> usize {
+        self.cond.lookahead()
+    }
+    fn lookback(&self) -> usize {
+        self.cond.lookback()
+    }
+    fn eps_frames(&mut self, step: usize, t: usize, x: &Tensor<3>, window: Range<usize>, frames: Range<usize>) -> Result<Tensor<3>> {
+        let c = self.cond.eps_frames(step, t, x, window.clone(), frames.clone())?;
+        match &mut self.uncond {
+            None => Ok(c),
+            Some((uncond, w)) => {
+                let u = uncond.eps_frames(step, t, x, window, frames)?;
+                Ok(u.clone() + (c - u) * (*w as f32))
+            }
+        }
+    }
 }
 
 /// A whole-sequence [`Denoiser`] seen as a chunk denoiser whose look-ahead is the whole

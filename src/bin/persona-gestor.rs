@@ -327,6 +327,17 @@ enum Command {
         /// Also run 1000-step DDPM.
         #[arg(long)]
         ddpm: bool,
+        /// DDIM's η for the checkpoint's DDIM rows (0: deterministic; 1: DDPM-like variance).
+        #[arg(long, default_value_t = 0.0, value_parser = persona_gestor::eval::parse_eta)]
+        eta: f64,
+        /// Clamp of x̂₀ at every step, in standard deviations, or `none` (the plugin's is 6);
+        /// rows with another clamp say so.
+        #[arg(long, default_value = "6", value_parser = persona_gestor::eval::parse_clip)]
+        clip: persona_gestor::eval::Clamp,
+        /// Classifier-free guidance weight w (u + w·(c − u), a second pass per step) for every
+        /// row; needs a checkpoint trained with `--drop-condition`.
+        #[arg(long, value_parser = persona_gestor::eval::parse_guidance)]
+        guidance: Option<f64>,
         /// Student step counts to add as `distilled-N` rows (e.g. 1,2,4).
         #[arg(long, value_delimiter = ',')]
         distilled: Vec<usize>,
@@ -536,12 +547,12 @@ fn run(cli: Cli) -> Result<(), ModelError> {
             log::info!("{}: {} steps, {:.1} min in all, last loss {:.4}", out.display(), state.step, state.seconds / 60.0, state.losses.last().map_or(f32::NAN, |l| l.1));
             Ok(())
         }
-        Command::Eval { checkpoint, reference, data, steps, grid, ddpm, distilled, student, report, smooth, seed } => {
-            let mut kinds: Vec<SamplerKind> = grid.iter().flat_map(|&g| steps.iter().map(move |&s| persona_gestor::eval::ddim(s, g))).collect();
+        Command::Eval { checkpoint, reference, data, steps, grid, ddpm, eta, clip, guidance, distilled, student, report, smooth, seed } => {
+            let mut kinds: Vec<SamplerKind> = grid.iter().flat_map(|&g| steps.iter().map(move |&s| persona_gestor::eval::ddim_eta(s, g, eta))).collect();
             if ddpm {
                 kinds.push(SamplerKind::Ddpm);
             }
-            let plan = persona_gestor::eval::EvalPlan { samplers: kinds, distilled, student };
+            let plan = persona_gestor::eval::EvalPlan { samplers: kinds, distilled, student, clip_denoised: clip.0, guidance };
             let (rows, sheets) = persona_gestor::eval::evaluate(&checkpoint, &reference, &data, &plan, smooth, seed, &device)?;
             let mut table = persona_gestor::eval::table(&rows);
             std::io::stdout().lock().write_all(table.as_bytes()).map_err(|source| ModelError::Io { path: "stdout".into(), source })?;

@@ -83,7 +83,21 @@ impl PersonaGestorNet {
             return Err(ModelError::InvalidInput("empty batch".into()));
         }
         let lengths = conditions.iter().map(AudioCondition::frames).collect();
-        Ok(NetStream { net: self, conditions, lengths, caches: Vec::new(), steps: HashMap::new(), biases: HashMap::new(), cpu: None, cpu_caches: Vec::new(), cpu_scratch: CpuScratch::default(), z_host: Vec::new(), fused_host: Vec::new(), steps_host: HashMap::new() })
+        Ok(NetStream {
+            net: self,
+            conditions,
+            lengths,
+            unconditional: false,
+            caches: Vec::new(),
+            steps: HashMap::new(),
+            biases: HashMap::new(),
+            cpu: None,
+            cpu_caches: Vec::new(),
+            cpu_scratch: CpuScratch::default(),
+            z_host: Vec::new(),
+            fused_host: Vec::new(),
+            steps_host: HashMap::new(),
+        })
     }
 }
 
@@ -95,6 +109,9 @@ pub struct NetStream<'a> {
     net: &'a PersonaGestorNet,
     conditions: Vec<AudioCondition>,
     lengths: Vec<usize>,
+    /// z_l = 0 for every frame (what `train --drop-condition` shows the network): the
+    /// unconditional half of classifier-free guidance.
+    unconditional: bool,
     /// [step][block].
     caches: Vec<Vec<KvCache>>,
     /// n′(t) per diffusion step, [B, 1, H].
@@ -133,6 +150,13 @@ impl NetStream<'_> {
         self
     }
 
+    /// The same stream with z_l zeroed (the lines keep their lengths): the network's ε̂ without
+    /// the audio, as trained by `train --drop-condition`.
+    pub fn unconditional(mut self) -> Self {
+        self.unconditional = true;
+        self
+    }
+
     /// Valid frames per item.
     pub fn lengths(&self) -> &[usize] {
         &self.lengths
@@ -146,6 +170,9 @@ impl NetStream<'_> {
     /// z_l for `frames` of every item, zero past an item's end: [B, n, H].
     fn features(&mut self, frames: Range<usize>, device: &Device) -> Tensor<3> {
         let hidden = self.net.config().hidden;
+        if self.unconditional {
+            return Tensor::zeros([self.conditions.len(), frames.len(), hidden], device);
+        }
         let pieces = self
             .conditions
             .iter_mut()
@@ -175,7 +202,7 @@ impl NetStream<'_> {
         let downsampler = self.cpu.as_ref().and_then(|cpu| cpu.downsampler());
         for (item, cond) in self.conditions.iter_mut().enumerate() {
             let valid = frames.end.min(cond.frames).saturating_sub(frames.start);
-            if valid > 0 {
+            if valid > 0 && !self.unconditional {
                 let host = &mut self.z_host[item];
                 let have = host.len() / hidden;
                 let until = frames.start + valid;

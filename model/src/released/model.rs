@@ -159,6 +159,9 @@ impl GestureGenerator for ReleasedModel {
 
     fn stream<'a>(&'a self, wave: &Waveform, options: SamplerOptions, seed: u64) -> Result<Box<dyn FeatureStream + 'a>> {
         wave.require_at_least(self.min_seconds())?;
+        if options.guidance.is_some_and(|w| w != 1.0) {
+            return Err(ModelError::InvalidInput("the released networks were trained with their audio always present: they have no unconditional output to guide against".into()));
+        }
         let frames = wave.samples().len().div_ceil(SAMPLES_PER_FRAME).max(1);
         Ok(Box::new(ReleasedStream { model: self, wave: wave.clone(), options, seed, frames, whole: None, emitted: 0 }))
     }

@@ -1,0 +1,136 @@
+//! Classifier-free guidance: the unconditional pass is the network with z_l zeroed (what
+//! `train --drop-condition` shows it), guided sampling streams exactly, and a weight of 1 is
+//! the plain sampler.
+
+mod common;
+
+use std::ops::ControlFlow;
+
+use burn::tensor::{Tensor, TensorData};
+use persona_gestor_model::audio::Waveform;
+use persona_gestor_model::extractor::LocalExtractor;
+use persona_gestor_model::generator::GestureGenerator;
+use persona_gestor_model::net::{Condition, CpuNet, LocalExtractorConfig, PersonaGestorConfig, PersonaGestorNet};
+use persona_gestor_model::noise::Xoshiro;
+use persona_gestor_model::sampler::{ChunkDenoiser, Guided, SamplerKind, SamplerOptions};
+use persona_gestor_model::schedule::TimestepGrid;
+use persona_gestor_model::{GestureModel, ModelError};
+
+const D: usize = 6;
+
+fn model() -> GestureModel {
+    let device = common::device();
+    let config = PersonaGestorConfig { zero_init: false, context_frames: 12, ..PersonaGestorConfig::tiny(D) };
+    let LocalExtractorConfig::LogMel(mel) = config.local.clone() else { panic!("tiny uses log-mel") };
+    GestureModel::new(PersonaGestorNet::new(config, &device).expect("net"), LocalExtractor::log_mel(mel), device)
+}
+
+fn speech_like(seconds: f64, pitch: f32) -> Waveform {
+    let n = (seconds * 16_000.0).round() as usize;
+    let mut rng = Xoshiro::new(4);
+    let samples = (0..n)
+        .map(|i| {
+            let t = i as f32 / 16_000.0;
+            let env = 0.5 + 0.5 * (2.0 * std::f32::consts::PI * 2.0 * t).sin();
+            0.3 * env * (2.0 * std::f32::consts::PI * pitch * t).sin() + 0.02 * rng.normal() as f32
+        })
+        .collect();
+    Waveform::from_samples_16k(samples).expect("finite")
+}
+
+fn go(_: &persona_gestor_model::sampler::StepEvent<'_>) -> ControlFlow<()> {
+    ControlFlow::Continue(())
+}
+
+/// One step's output over a whole line of `frames`, from a stream of the line (conditional,
+/// or unconditional), on the CPU path `cpu` or the backend.
+fn stream_eps(m: &GestureModel, wave: &Waveform, frames: usize, x: &Tensor<3>, unconditional: bool, cpu: Option<std::sync::Arc<CpuNet>>) -> Vec<f32> {
+    let tokens = LocalExtractor::log_mel(persona_gestor_model::mel::LogMelConfig::new(16)).tokens(wave, m.device()).expect("tokens");
+    let net = m.net();
+    let stream = net.stream(vec![net.audio_condition(tokens, frames).expect("cond")]).expect("stream").with_cpu(cpu);
+    let mut stream = if unconditional { stream.unconditional() } else { stream };
+    common::values(&stream.eps_frames(0, 420, x, 0..frames, 0..frames).expect("eps"))
+}
+
+#[test]
+fn the_unconditional_pass_is_the_network_with_its_condition_zeroed() {
+    let m = model();
+    let device = m.device().clone();
+    let wave = speech_like(2.0, 150.0);
+    let frames = 40;
+    let x: Vec<f32> = {
+        let mut r = Xoshiro::new(2);
+        (0..frames * D).map(|_| r.normal() as f32).collect()
+    };
+    let x = Tensor::<3>::from_data(TensorData::new(x, [1, frames, D]), &device);
+    // What training shows the network for a dropped item: the whole condition times 0.
+    let tokens = LocalExtractor::log_mel(persona_gestor_model::mel::LogMelConfig::new(16)).tokens(&wave, &device).expect("tokens");
+    let cond = m.net().condition(vec![(tokens, frames)]).expect("cond");
+    let dropped = Condition { features: cond.features.clone() * 0.0, lengths: cond.lengths.clone() };
+    let want = common::values(&m.net().predict_eps(x.clone(), &dropped, &[420]).expect("dropped"));
+    let with_audio = common::values(&m.net().predict_eps(x.clone(), &cond, &[420]).expect("conditional"));
+    let scale = want.iter().fold(0.0f32, |s, v| s.max(v.abs()));
+    assert!(common::max_abs_diff(&want, &with_audio) > 1e-2 * scale, "the audio must matter for this test to see anything");
+    for cpu in [None, m.cpu_net().cloned()] {
+        let path = if cpu.is_some() { "CPU path" } else { "backend" };
+        let got = stream_eps(&m, &wave, frames, &x, true, cpu.clone());
+        let diff = common::max_abs_diff(&got, &want);
+        assert!(diff <= 1e-5 * scale.max(1.0), "{path}: unconditional stream off the zeroed condition by {diff} (scale {scale})");
+        let cond_stream = stream_eps(&m, &wave, frames, &x, false, cpu);
+        assert!(common::max_abs_diff(&cond_stream, &with_audio) <= 1e-5 * scale.max(1.0), "{path}: conditional stream");
+    }
+}
+
+#[test]
+fn guided_output_is_u_plus_w_times_c_minus_u() {
+    let m = model();
+    let device = m.device().clone();
+    let wave = speech_like(1.5, 170.0);
+    let frames = 30;
+    let tokens = LocalExtractor::log_mel(persona_gestor_model::mel::LogMelConfig::new(16)).tokens(&wave, &device).expect("tokens");
+    let net = m.net();
+    let cond = net.audio_condition(tokens, frames).expect("cond");
+    let x: Vec<f32> = {
+        let mut r = Xoshiro::new(3);
+        (0..frames * D).map(|_| r.normal() as f32).collect()
+    };
+    let x = Tensor::<3>::from_data(TensorData::new(x, [1, frames, D]), &device);
+    let c = stream_eps(&m, &wave, frames, &x, false, m.cpu_net().cloned());
+    let u = stream_eps(&m, &wave, frames, &x, true, m.cpu_net().cloned());
+    let w = 2.5f32;
+    let mut guided = Guided::new(net.stream(vec![cond.clone()]).expect("c").with_cpu(m.cpu_net().cloned()), net.stream(vec![cond]).expect("u").with_cpu(m.cpu_net().cloned()).unconditional(), f64::from(w)).expect("guided");
+    let got = common::values(&guided.eps_frames(0, 420, &x, 0..frames, 0..frames).expect("eps"));
+    let want: Vec<f32> = u.iter().zip(&c).map(|(u, c)| u + w * (c - u)).collect();
+    let scale = want.iter().fold(0.0f32, |s, v| s.max(v.abs()));
+    assert!(common::max_abs_diff(&got, &want) <= 1e-5 * scale.max(1.0));
+    for bad in [-0.5, f64::NAN, f64::INFINITY] {
+        let cond = net.audio_condition(LocalExtractor::log_mel(persona_gestor_model::mel::LogMelConfig::new(16)).tokens(&wave, &device).expect("tokens"), frames).expect("cond");
+        let made = Guided::new(net.stream(vec![cond.clone()]).expect("c"), net.stream(vec![cond]).expect("u").unconditional(), bad);
+        assert!(matches!(made, Err(ModelError::InvalidInput(_))), "weight {bad} must be refused");
+    }
+}
+
+#[test]
+fn guided_sampling_streams_exactly_and_a_weight_of_one_is_the_plain_sampler() {
+    let m = model();
+    let wave = speech_like(3.0, 140.0);
+    let kind = SamplerKind::Ddim { steps: 5, eta: 0.4, grid: TimestepGrid::Trailing };
+    let plain = SamplerOptions::new(kind);
+    let guided = SamplerOptions { guidance: Some(2.0), ..plain };
+    let whole = m.generate_with(&wave, guided, 7, &mut go).expect("guided");
+    assert!(whole.data.iter().all(|v| v.is_finite()));
+    let mut stream = m.stream(&wave, guided, 7).expect("stream");
+    let mut data = Vec::new();
+    for size in [1, 9, 4].into_iter().cycle() {
+        if stream.is_done() {
+            break;
+        }
+        data.extend(stream.next_chunk(size, &mut go).expect("chunk").data);
+    }
+    assert_eq!(data, whole.data, "a guided line in chunks is the whole guided line");
+    let reference = m.generate_with(&wave, plain, 7, &mut go).expect("plain");
+    assert_eq!(m.generate_with(&wave, SamplerOptions { guidance: Some(1.0), ..plain }, 7, &mut go).expect("w = 1").data, reference.data);
+    let scale = reference.data.iter().fold(0.0f32, |s, v| s.max(v.abs()));
+    assert!(common::max_abs_diff(&whole.data, &reference.data) > 1e-3 * scale, "guidance 2 must change the clip");
+    assert!(matches!(m.generate_with(&wave, SamplerOptions { guidance: Some(-1.0), ..plain }, 7, &mut go), Err(ModelError::InvalidInput(_))));
+}
