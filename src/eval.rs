@@ -11,7 +11,7 @@ use std::path::{Path, PathBuf};
 use burn::tensor::Device;
 use persona_gestor_model::audio::{Waveform, load_wav};
 use persona_gestor_model::fgd::{FgdConfig, FgdEvaluator};
-use persona_gestor_model::sampler::{DEFAULT_CLIP, SamplerKind};
+use persona_gestor_model::sampler::{DEFAULT_CLIP, Guidance, SamplerKind};
 use persona_gestor_model::schedule::TimestepGrid;
 use persona_gestor_model::{CancelToken, GestureGenerator, GestureModel, ModelError, SamplerOptions, open_generator, student_path};
 use persona_gestor_motion::contact::{ContactConfig, SkateReport, find_legs, skate_report};
@@ -221,7 +221,7 @@ pub struct EvalPlan {
     pub clip_denoised: Option<f64>,
     /// Classifier-free guidance weight of every run ([`SamplerOptions::guidance`]); rows with
     /// one say so.
-    pub guidance: Option<f64>,
+    pub guidance: Option<Guidance>,
 }
 
 impl Default for EvalPlan {
@@ -437,14 +437,20 @@ pub fn sampler_label(k: &SamplerKind) -> String {
 }
 
 /// A run's label with what differs from the plugin's sampling: `DDIM-20 [clip ±1]`,
-/// `DDIM-20 [unclipped]`, `DDIM-20 [guidance 2]`.
-fn run_label(label: String, clip: Option<f64>, guidance: Option<f64>) -> String {
+/// `DDIM-20 [unclipped]`, `DDIM-20 [guidance 2]`, `DDIM-20 [guidance 2 at t 0–600]`.
+fn run_label(label: String, clip: Option<f64>, guidance: Option<Guidance>) -> String {
     let clip = match clip {
         Some(c) if c == DEFAULT_CLIP => None,
         Some(c) => Some(format!("clip ±{c}")),
         None => Some("unclipped".to_owned()),
     };
-    let guidance = guidance.filter(|&w| w != 1.0).map(|w| format!("guidance {w}"));
+    let guidance = guidance.filter(Guidance::is_active).map(|g| {
+        let style = if g.keep_style { " keeping style" } else { "" };
+        match g.steps {
+            (0, usize::MAX) => format!("guidance {}{style}", g.weight),
+            (lo, hi) => format!("guidance {}{style} at t {lo}–{hi}", g.weight),
+        }
+    });
     let notes: Vec<String> = clip.into_iter().chain(guidance).collect();
     if notes.is_empty() { label } else { format!("{label} [{}]", notes.join(", ")) }
 }
@@ -482,6 +488,20 @@ pub fn parse_guidance(v: &str) -> Result<f64, String> {
         Ok(w) => Err(format!("guidance {w}: the weight must be a finite number of at least 0")),
         Err(e) => Err(format!("{v:?} is not a guidance weight: {e}")),
     }
+}
+
+/// Parses the diffusion steps guidance applies at: `LO,HI` (inclusive, LO ≤ HI).
+pub fn parse_guided_steps(v: &str) -> Result<(usize, usize), String> {
+    let parts: Vec<&str> = v.split(',').collect();
+    let [lo, hi] = parts.as_slice() else {
+        return Err(format!("{v:?}: give the guided steps as LO,HI"));
+    };
+    let step = |s: &str| s.trim().parse::<usize>().map_err(|e| format!("{s:?} is not a diffusion step: {e}"));
+    let (lo, hi) = (step(lo)?, step(hi)?);
+    if lo > hi {
+        return Err(format!("guided steps {lo},{hi}: the first must not exceed the second"));
+    }
+    Ok((lo, hi))
 }
 
 /// Parses DDIM's η: a number in [0, 1].
@@ -603,21 +623,27 @@ mod tests {
 
     #[test]
     fn labels_name_what_differs_from_the_plugin() {
-        use super::{DEFAULT_CLIP, TimestepGrid, ddim_eta, parse_clip, parse_eta, run_label, sampler_label};
+        use super::{DEFAULT_CLIP, Guidance, TimestepGrid, ddim_eta, parse_clip, parse_eta, run_label, sampler_label};
         assert_eq!(sampler_label(&ddim_eta(20, TimestepGrid::Strided, 0.0)), "DDIM-20");
         assert_eq!(sampler_label(&ddim_eta(4, TimestepGrid::Truncated, 0.0)), "DDIM-4 (truncated)");
         assert_eq!(sampler_label(&ddim_eta(20, TimestepGrid::Strided, 0.5)), "DDIM-20 (η 0.5)");
         assert_eq!(sampler_label(&ddim_eta(8, TimestepGrid::Truncated, 1.0)), "DDIM-8 (truncated, η 1)");
         assert_eq!(run_label("DDIM-20".into(), Some(DEFAULT_CLIP), None), "DDIM-20");
-        assert_eq!(run_label("DDIM-20".into(), Some(DEFAULT_CLIP), Some(1.0)), "DDIM-20");
+        assert_eq!(run_label("DDIM-20".into(), Some(DEFAULT_CLIP), Some(Guidance::new(1.0))), "DDIM-20");
+        assert_eq!(run_label("DDIM-20".into(), Some(DEFAULT_CLIP), Some(Guidance { weight: 2.0, steps: (0, 600), keep_style: false })), "DDIM-20 [guidance 2 at t 0–600]");
+        assert_eq!(run_label("DDIM-4".into(), Some(DEFAULT_CLIP), Some(Guidance { keep_style: true, ..Guidance::new(1.5) })), "DDIM-4 [guidance 1.5 keeping style]");
         assert_eq!(run_label("DDIM-20".into(), Some(1.0), None), "DDIM-20 [clip ±1]");
-        assert_eq!(run_label("distilled-4".into(), None, Some(2.5)), "distilled-4 [unclipped, guidance 2.5]");
+        assert_eq!(run_label("distilled-4".into(), None, Some(Guidance::new(2.5))), "distilled-4 [unclipped, guidance 2.5]");
         assert_eq!(parse_clip("none"), Ok(super::Clamp(None)));
         assert_eq!(parse_clip("1.5"), Ok(super::Clamp(Some(1.5))));
         for bad in ["0", "-1", "NaN", "inf", "x"] {
             assert!(parse_clip(bad).is_err(), "{bad}");
         }
         assert_eq!(super::parse_guidance("2"), Ok(2.0));
+        assert_eq!(super::parse_guided_steps("0,600"), Ok((0, 600)));
+        for bad in ["600,0", "5", "a,b", "1,2,3", "-1,4"] {
+            assert!(super::parse_guided_steps(bad).is_err(), "{bad}");
+        }
         for bad in ["-1", "NaN", "inf", "x"] {
             assert!(super::parse_guidance(bad).is_err(), "{bad}");
         }

@@ -78,6 +78,11 @@ pub struct TrainOptions {
     /// Share of items trained without their audio (the whole condition z_l zeroed), so the
     /// network cannot lean on the audio alone and must read x_t; 0 (the paper's) never drops it.
     pub drop_condition: f64,
+    /// Share of items trained without their audio but with their persona (z_l = DS(z_s), the
+    /// style token alone), for guidance that keeps the style
+    /// ([`Guidance::keep_style`](persona_gestor_model::sampler::Guidance)); drawn with the same
+    /// coin as `drop_condition`, so the two shares add up.
+    pub drop_audio: f64,
     /// Keep an exponential moving average of the weights with this decay (e.g. 0.999) and save
     /// it as a second, complete checkpoint beside `out` ([`ema_path`]); `None`: no average.
     pub ema: Option<f64>,
@@ -201,6 +206,9 @@ pub fn train(opts: &TrainOptions, device: &Device) -> Result<TrainState, ModelEr
     if !(0.0..1.0).contains(&opts.drop_condition) {
         return Err(bad(format!("--drop-condition must lie in [0, 1), got {}", opts.drop_condition)));
     }
+    if !(0.0..1.0).contains(&opts.drop_audio) || opts.drop_condition + opts.drop_audio >= 1.0 {
+        return Err(bad(format!("--drop-audio must lie in [0, 1) and leave some items their audio beside --drop-condition, got {} and {}", opts.drop_audio, opts.drop_condition)));
+    }
     if let Some(d) = opts.ema.filter(|d| !(0.0..1.0).contains(d)) {
         return Err(bad(format!("--ema must lie in [0, 1), got {d}")));
     }
@@ -306,11 +314,13 @@ pub fn train(opts: &TrainOptions, device: &Device) -> Result<TrainState, ModelEr
         }
         let max = *lengths.iter().max().unwrap_or(&window);
         let x0 = Tensor::<3>::from_data(TensorData::new(x0, [opts.batch, window, d]), &ad).narrow(1, 0, max);
-        let mut cond = net.condition(items)?;
+        // Its own stream, so windows, steps and noise are those of the same run without drops.
+        let mut coin = Xoshiro::new(opts.seed ^ 0xD209_C0DE ^ (state.step as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15));
+        let draws: Vec<f64> = (0..opts.batch).map(|_| coin.uniform()).collect();
+        let keep_audio: Vec<bool> = draws.iter().map(|&u| !(opts.drop_condition..opts.drop_condition + opts.drop_audio).contains(&u)).collect();
+        let mut cond = net.condition_keeping_audio(items, &keep_audio)?;
         if opts.drop_condition > 0.0 {
-            // Its own stream, so windows, steps and noise are those of the same run without it.
-            let mut coin = Xoshiro::new(opts.seed ^ 0xD209_C0DE ^ (state.step as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15));
-            let keep: Vec<f32> = (0..opts.batch).map(|_| if coin.uniform() < opts.drop_condition { 0.0 } else { 1.0 }).collect();
+            let keep: Vec<f32> = draws.iter().map(|&u| if u < opts.drop_condition { 0.0 } else { 1.0 }).collect();
             cond.features = cond.features * Tensor::<1>::from_data(TensorData::new(keep, [opts.batch]), &ad).reshape([opts.batch, 1, 1]);
         }
         let steps: Vec<usize> = (0..opts.batch).map(|_| draw_step(&mut rng, schedule.len(), informative, opts.focus)).collect();

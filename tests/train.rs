@@ -61,6 +61,7 @@ fn tiny_training_learns_resumes_and_generates() {
         velocity: 1.0,
         ema: Some(0.9),
         drop_condition: 0.0,
+        drop_audio: 0.0,
         seed: 3,
     };
     let device = burn::tensor::Device::flex();
@@ -101,6 +102,16 @@ fn tiny_training_learns_resumes_and_generates() {
     // can make the losses differ.
     assert_ne!(kept.losses[0].1, dropped.losses[0].1, "half the items lost their audio");
     assert_eq!(kept.losses[0].1, short("ckpt/kept2.safetensors", 0.0).losses[0].1, "a run is repeatable, so the difference is the dropped audio");
+    // Dropping the audio but keeping the style token is a third loss; shares that leave no
+    // item its audio are refused.
+    for (audio, whole) in [(1.0, 0.0), (-0.1, 0.0), (f64::NAN, 0.0), (0.5, 0.5)] {
+        let err = train(&TrainOptions { out: root.join("ckpt/drop_audio.safetensors"), drop_audio: audio, drop_condition: whole, ..opts.clone() }, &device).expect_err("a bad share is refused");
+        assert!(err.to_string().contains("--drop-audio"), "{audio}, {whole}: {err}");
+    }
+    let styled = train(&TrainOptions { out: root.join("ckpt/styled.safetensors"), drop_audio: 0.5, steps: 10, save_every: 10, ema: None, ..opts.clone() }, &device).expect("a short run");
+    assert!(styled.losses[0].1.is_finite());
+    assert_ne!(styled.losses[0].1, kept.losses[0].1, "half the items lost their audio");
+    assert_ne!(styled.losses[0].1, dropped.losses[0].1, "but kept their style token");
     // A v-network: its config says so, its loss is another one from the first step, and it
     // resumes as itself but not as an ε-network.
     let v_out = root.join("ckpt/tiny_v.safetensors");

@@ -14,7 +14,7 @@ use crate::extractor::LocalExtractor;
 use crate::net::{AudioCondition, CpuNet, NetStream, PersonaGestorNet};
 use crate::noise::FrameNoise;
 use crate::generator::OFFLINE_CHUNK;
-use crate::sampler::{Guided, Staircase, StepEvent, seeded_staircase};
+use crate::sampler::{Guidance, Guided, Staircase, StepEvent, seeded_staircase};
 use crate::stream::BatchStream;
 use crate::schedule::NoiseSchedule;
 
@@ -201,11 +201,15 @@ impl GestureModel {
         let waves: Vec<&Waveform> = items.iter().map(|(w, _)| *w).collect();
         let seeds: Vec<u64> = items.iter().map(|(_, s)| *s).collect();
         let conditions = self.conditions(&waves)?;
-        let denoiser = match options.guidance.filter(|&w| w != 1.0) {
+        let denoiser = match options.guidance.filter(Guidance::is_active) {
             None => Guided::plain(self.net.stream(conditions)?.with_cpu(self.cpu.clone())),
-            Some(w) => {
-                let uncond = self.net.stream(conditions.clone())?.with_cpu(self.cpu.clone()).unconditional();
-                Guided::new(self.net.stream(conditions)?.with_cpu(self.cpu.clone()), uncond, w)?
+            Some(g) => {
+                let uncond = if g.keep_style {
+                    self.net.stream(conditions.iter().map(AudioCondition::without_audio).collect())?.with_cpu(self.cpu.clone())
+                } else {
+                    self.net.stream(conditions.clone())?.with_cpu(self.cpu.clone()).unconditional()
+                };
+                Guided::new(self.net.stream(conditions)?.with_cpu(self.cpu.clone()), uncond, g)?
             }
         };
         let lengths = denoiser.conditional().lengths().to_vec();

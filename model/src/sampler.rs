@@ -102,12 +102,49 @@ pub struct SamplerOptions {
     pub kind: SamplerKind,
     /// Clamp x̂₀ to ±this at every step (standardised features); `None` samples unclipped.
     pub clip_denoised: Option<f64>,
-    /// Classifier-free guidance weight w: the network's output is taken as
-    /// u + w·(c − u), c with the audio condition and u without it (z_l = 0), which costs a
-    /// second pass per step. Only a network trained with `train --drop-condition` knows what
-    /// to do without its audio. `None` (or 1) runs the conditional network alone.
+    /// Classifier-free guidance ([`Guidance`]): a second, unconditional pass per guided step.
+    /// Only a network trained with `train --drop-condition` knows what to do without its
+    /// audio. `None` (or a weight of 1) runs the conditional network alone.
     #[serde(default)]
-    pub guidance: Option<f64>,
+    pub guidance: Option<Guidance>,
+}
+
+/// Classifier-free guidance: the network's output is taken as u + w·(c − u), c with the audio
+/// condition and u without it, at the diffusion steps `steps` (inclusive); the other steps
+/// take c alone and skip the second pass.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Guidance {
+    /// The weight w (1: c alone; 0: u alone).
+    pub weight: f64,
+    /// Lowest and highest diffusion step guided.
+    #[serde(default = "Guidance::every_step")]
+    pub steps: (usize, usize),
+    /// What u is without: the whole condition (z_l = 0, for networks trained with
+    /// `train --drop-condition`; `false`) or the audio alone, keeping the persona's style
+    /// token (z_l = DS(z_s), for `train --drop-audio`; `true`).
+    #[serde(default)]
+    pub keep_style: bool,
+}
+
+impl Guidance {
+    /// Weight `weight` at every step, against the network without its whole condition.
+    pub fn new(weight: f64) -> Self {
+        Self { weight, steps: Self::every_step(), keep_style: false }
+    }
+
+    fn every_step() -> (usize, usize) {
+        (0, usize::MAX)
+    }
+
+    /// Whether diffusion step `t` is guided.
+    pub fn applies(&self, t: usize) -> bool {
+        (self.steps.0..=self.steps.1).contains(&t)
+    }
+
+    /// Whether it changes anything: a weight other than 1 on a non-empty range of steps.
+    pub fn is_active(&self) -> bool {
+        self.weight != 1.0 && self.steps.0 <= self.steps.1
+    }
 }
 
 impl Default for SamplerOptions {
@@ -445,12 +482,13 @@ pub fn seeded_staircase<D: ChunkDenoiser>(
 }
 
 /// Classifier-free guidance over two chunk denoisers of one batch: `cond` sees the audio,
-/// `uncond` the same lines without it; their outputs combine as u + w·(c − u). Both keep their
-/// own caches, so streaming stays exact. Without `uncond` it is `cond` alone.
+/// `uncond` the same lines without it; their outputs combine as u + w·(c − u) at the guided
+/// steps. Both keep their own caches, so streaming stays exact. Without `uncond` it is `cond`
+/// alone.
 #[derive(Debug)]
 pub struct Guided<D> {
     cond: D,
-    uncond: Option<(D, f64)>,
+    uncond: Option<(D, Guidance)>,
 }
 
 impl<D: ChunkDenoiser> Guided<D> {
@@ -459,12 +497,13 @@ impl<D: ChunkDenoiser> Guided<D> {
         Self { cond, uncond: None }
     }
 
-    /// `cond` guided away from `uncond` with weight `w` (finite, at least 0; 1 is `cond`).
-    pub fn new(cond: D, uncond: D, w: f64) -> Result<Self> {
+    /// `cond` guided away from `uncond` (weight finite and at least 0; 1 is `cond`).
+    pub fn new(cond: D, uncond: D, guidance: Guidance) -> Result<Self> {
+        let w = guidance.weight;
         if !w.is_finite() || w < 0.0 {
             return Err(ModelError::InvalidInput(format!("guidance weight {w}: it must be a finite number of at least 0")));
         }
-        Ok(Self { cond, uncond: Some((uncond, w)) })
+        Ok(Self { cond, uncond: Some((uncond, guidance)) })
     }
 
     /// The conditional denoiser.
@@ -483,11 +522,11 @@ impl<D: ChunkDenoiser> ChunkDenoiser for Guided<D> {
     fn eps_frames(&mut self, step: usize, t: usize, x: &Tensor<3>, window: Range<usize>, frames: Range<usize>) -> Result<Tensor<3>> {
         let c = self.cond.eps_frames(step, t, x, window.clone(), frames.clone())?;
         match &mut self.uncond {
-            None => Ok(c),
-            Some((uncond, w)) => {
+            Some((uncond, g)) if g.applies(t) => {
                 let u = uncond.eps_frames(step, t, x, window, frames)?;
-                Ok(u.clone() + (c - u) * (*w as f32))
+                Ok(u.clone() + (c - u) * (g.weight as f32))
             }
+            _ => Ok(c),
         }
     }
 }

@@ -12,7 +12,7 @@ use persona_gestor_model::extractor::LocalExtractor;
 use persona_gestor_model::generator::GestureGenerator;
 use persona_gestor_model::net::{Condition, CpuNet, LocalExtractorConfig, PersonaGestorConfig, PersonaGestorNet};
 use persona_gestor_model::noise::Xoshiro;
-use persona_gestor_model::sampler::{ChunkDenoiser, Guided, SamplerKind, SamplerOptions};
+use persona_gestor_model::sampler::{ChunkDenoiser, Guidance, Guided, SamplerKind, SamplerOptions};
 use persona_gestor_model::schedule::TimestepGrid;
 use persona_gestor_model::{GestureModel, ModelError};
 
@@ -42,13 +42,27 @@ fn go(_: &persona_gestor_model::sampler::StepEvent<'_>) -> ControlFlow<()> {
     ControlFlow::Continue(())
 }
 
-/// One step's output over a whole line of `frames`, from a stream of the line (conditional,
-/// or unconditional), on the CPU path `cpu` or the backend.
-fn stream_eps(m: &GestureModel, wave: &Waveform, frames: usize, x: &Tensor<3>, unconditional: bool, cpu: Option<std::sync::Arc<CpuNet>>) -> Vec<f32> {
+/// What a stream of the line sees.
+#[derive(Clone, Copy)]
+enum Pass {
+    Conditional,
+    /// z_l = 0.
+    Unconditional,
+    /// z_l = DS(z_s).
+    StyleOnly,
+}
+
+/// One step's output over a whole line of `frames`, from a stream of the line, on the CPU path
+/// `cpu` or the backend.
+fn stream_eps(m: &GestureModel, wave: &Waveform, frames: usize, x: &Tensor<3>, pass: Pass, cpu: Option<std::sync::Arc<CpuNet>>) -> Vec<f32> {
     let tokens = LocalExtractor::log_mel(persona_gestor_model::mel::LogMelConfig::new(16)).tokens(wave, m.device()).expect("tokens");
     let net = m.net();
-    let stream = net.stream(vec![net.audio_condition(tokens, frames).expect("cond")]).expect("stream").with_cpu(cpu);
-    let mut stream = if unconditional { stream.unconditional() } else { stream };
+    let cond = net.audio_condition(tokens, frames).expect("cond");
+    let mut stream = match pass {
+        Pass::Conditional => net.stream(vec![cond]).expect("stream").with_cpu(cpu),
+        Pass::Unconditional => net.stream(vec![cond]).expect("stream").with_cpu(cpu).unconditional(),
+        Pass::StyleOnly => net.stream(vec![cond.without_audio()]).expect("stream").with_cpu(cpu),
+    };
     common::values(&stream.eps_frames(0, 420, x, 0..frames, 0..frames).expect("eps"))
 }
 
@@ -71,12 +85,21 @@ fn the_unconditional_pass_is_the_network_with_its_condition_zeroed() {
     let with_audio = common::values(&m.net().predict_eps(x.clone(), &cond, &[420]).expect("conditional"));
     let scale = want.iter().fold(0.0f32, |s, v| s.max(v.abs()));
     assert!(common::max_abs_diff(&want, &with_audio) > 1e-2 * scale, "the audio must matter for this test to see anything");
+    // Without the audio but with the style token: what `train --drop-audio` shows it.
+    let tokens = LocalExtractor::log_mel(persona_gestor_model::mel::LogMelConfig::new(16)).tokens(&wave, &device).expect("tokens");
+    let styled = m.net().condition_keeping_audio(vec![(tokens, frames)], &[false]).expect("style only");
+    let style_only = common::values(&m.net().predict_eps(x.clone(), &styled, &[420]).expect("style only"));
+    assert!(common::max_abs_diff(&style_only, &want) > 1e-2 * scale, "the style token must matter");
+    assert!(common::max_abs_diff(&style_only, &with_audio) > 1e-2 * scale, "the audio must matter beside the style");
     for cpu in [None, m.cpu_net().cloned()] {
         let path = if cpu.is_some() { "CPU path" } else { "backend" };
-        let got = stream_eps(&m, &wave, frames, &x, true, cpu.clone());
+        let got = stream_eps(&m, &wave, frames, &x, Pass::Unconditional, cpu.clone());
         let diff = common::max_abs_diff(&got, &want);
         assert!(diff <= 1e-5 * scale.max(1.0), "{path}: unconditional stream off the zeroed condition by {diff} (scale {scale})");
-        let cond_stream = stream_eps(&m, &wave, frames, &x, false, cpu);
+        let got = stream_eps(&m, &wave, frames, &x, Pass::StyleOnly, cpu.clone());
+        let diff = common::max_abs_diff(&got, &style_only);
+        assert!(diff <= 1e-5 * scale.max(1.0), "{path}: style-only stream off the style-only condition by {diff} (scale {scale})");
+        let cond_stream = stream_eps(&m, &wave, frames, &x, Pass::Conditional, cpu);
         assert!(common::max_abs_diff(&cond_stream, &with_audio) <= 1e-5 * scale.max(1.0), "{path}: conditional stream");
     }
 }
@@ -95,17 +118,17 @@ fn guided_output_is_u_plus_w_times_c_minus_u() {
         (0..frames * D).map(|_| r.normal() as f32).collect()
     };
     let x = Tensor::<3>::from_data(TensorData::new(x, [1, frames, D]), &device);
-    let c = stream_eps(&m, &wave, frames, &x, false, m.cpu_net().cloned());
-    let u = stream_eps(&m, &wave, frames, &x, true, m.cpu_net().cloned());
+    let c = stream_eps(&m, &wave, frames, &x, Pass::Conditional, m.cpu_net().cloned());
+    let u = stream_eps(&m, &wave, frames, &x, Pass::Unconditional, m.cpu_net().cloned());
     let w = 2.5f32;
-    let mut guided = Guided::new(net.stream(vec![cond.clone()]).expect("c").with_cpu(m.cpu_net().cloned()), net.stream(vec![cond]).expect("u").with_cpu(m.cpu_net().cloned()).unconditional(), f64::from(w)).expect("guided");
+    let mut guided = Guided::new(net.stream(vec![cond.clone()]).expect("c").with_cpu(m.cpu_net().cloned()), net.stream(vec![cond]).expect("u").with_cpu(m.cpu_net().cloned()).unconditional(), Guidance::new(f64::from(w))).expect("guided");
     let got = common::values(&guided.eps_frames(0, 420, &x, 0..frames, 0..frames).expect("eps"));
     let want: Vec<f32> = u.iter().zip(&c).map(|(u, c)| u + w * (c - u)).collect();
     let scale = want.iter().fold(0.0f32, |s, v| s.max(v.abs()));
     assert!(common::max_abs_diff(&got, &want) <= 1e-5 * scale.max(1.0));
     for bad in [-0.5, f64::NAN, f64::INFINITY] {
         let cond = net.audio_condition(LocalExtractor::log_mel(persona_gestor_model::mel::LogMelConfig::new(16)).tokens(&wave, &device).expect("tokens"), frames).expect("cond");
-        let made = Guided::new(net.stream(vec![cond.clone()]).expect("c"), net.stream(vec![cond]).expect("u").unconditional(), bad);
+        let made = Guided::new(net.stream(vec![cond.clone()]).expect("c"), net.stream(vec![cond]).expect("u").unconditional(), Guidance::new(bad));
         assert!(matches!(made, Err(ModelError::InvalidInput(_))), "weight {bad} must be refused");
     }
 }
@@ -116,7 +139,7 @@ fn guided_sampling_streams_exactly_and_a_weight_of_one_is_the_plain_sampler() {
     let wave = speech_like(3.0, 140.0);
     let kind = SamplerKind::Ddim { steps: 5, eta: 0.4, grid: TimestepGrid::Trailing };
     let plain = SamplerOptions::new(kind);
-    let guided = SamplerOptions { guidance: Some(2.0), ..plain };
+    let guided = SamplerOptions { guidance: Some(Guidance::new(2.0)), ..plain };
     let whole = m.generate_with(&wave, guided, 7, &mut go).expect("guided");
     assert!(whole.data.iter().all(|v| v.is_finite()));
     let mut stream = m.stream(&wave, guided, 7).expect("stream");
@@ -129,8 +152,43 @@ fn guided_sampling_streams_exactly_and_a_weight_of_one_is_the_plain_sampler() {
     }
     assert_eq!(data, whole.data, "a guided line in chunks is the whole guided line");
     let reference = m.generate_with(&wave, plain, 7, &mut go).expect("plain");
-    assert_eq!(m.generate_with(&wave, SamplerOptions { guidance: Some(1.0), ..plain }, 7, &mut go).expect("w = 1").data, reference.data);
+    assert_eq!(m.generate_with(&wave, SamplerOptions { guidance: Some(Guidance::new(1.0)), ..plain }, 7, &mut go).expect("w = 1").data, reference.data);
     let scale = reference.data.iter().fold(0.0f32, |s, v| s.max(v.abs()));
     assert!(common::max_abs_diff(&whole.data, &reference.data) > 1e-3 * scale, "guidance 2 must change the clip");
-    assert!(matches!(m.generate_with(&wave, SamplerOptions { guidance: Some(-1.0), ..plain }, 7, &mut go), Err(ModelError::InvalidInput(_))));
+    assert!(matches!(m.generate_with(&wave, SamplerOptions { guidance: Some(Guidance::new(-1.0)), ..plain }, 7, &mut go), Err(ModelError::InvalidInput(_))));
+}
+
+#[test]
+fn guidance_applies_only_at_the_steps_it_names() {
+    let m = model();
+    let wave = speech_like(2.0, 160.0);
+    // Trailing, 5 steps: t = 999, 749, 500, 250, 0.
+    let plain = SamplerOptions::new(SamplerKind::Ddim { steps: 5, eta: 0.0, grid: TimestepGrid::Trailing });
+    let with = |steps: (usize, usize)| SamplerOptions { guidance: Some(Guidance { weight: 3.0, steps, keep_style: false }), ..plain };
+    let run = |o: SamplerOptions| m.generate_with(&wave, o, 2, &mut go).expect("clip").data;
+    let reference = run(plain);
+    assert_eq!(run(with((800, 990))), reference, "no step of the grid lies in 800..=990");
+    assert_eq!(run(with((600, 100))), reference, "an empty range guides nothing");
+    let low = run(with((0, 300)));
+    let every = run(with((0, 999)));
+    let scale = reference.iter().fold(0.0f32, |s, v| s.max(v.abs()));
+    assert!(common::max_abs_diff(&low, &reference) > 1e-4 * scale, "the two low steps are guided");
+    assert!(common::max_abs_diff(&low, &every) > 1e-4 * scale, "the three high steps are not");
+    let mut stream = m.stream(&wave, with((0, 300)), 2).expect("stream");
+    let mut data = Vec::new();
+    while !stream.is_done() {
+        data.extend(stream.next_chunk(6, &mut go).expect("chunk").data);
+    }
+    assert_eq!(data, low, "a partly guided line streams exactly");
+    // Against the style-only pass: another clip than against the zeroed condition, and it
+    // streams exactly too.
+    let styled = SamplerOptions { guidance: Some(Guidance { keep_style: true, ..Guidance::new(3.0) }), ..plain };
+    let kept = run(styled);
+    assert!(common::max_abs_diff(&kept, &every) > 1e-4 * scale, "the style-only pass is another u");
+    let mut stream = m.stream(&wave, styled, 2).expect("stream");
+    let mut data = Vec::new();
+    while !stream.is_done() {
+        data.extend(stream.next_chunk(7, &mut go).expect("chunk").data);
+    }
+    assert_eq!(data, kept);
 }

@@ -222,6 +222,10 @@ enum Command {
         /// Share of items trained with their whole audio condition zeroed (0: never).
         #[arg(long, default_value_t = 0.0)]
         drop_condition: f64,
+        /// Share of items trained without their audio but with their persona's style token
+        /// (for `eval --guidance … --guidance-keep-style`; 0: never).
+        #[arg(long, default_value_t = 0.0)]
+        drop_audio: f64,
         /// Seed.
         #[arg(long, default_value_t = 0)]
         seed: u64,
@@ -338,6 +342,14 @@ enum Command {
         /// row; needs a checkpoint trained with `--drop-condition`.
         #[arg(long, value_parser = persona_gestor::eval::parse_guidance)]
         guidance: Option<f64>,
+        /// Diffusion steps `LO,HI` (inclusive) that `--guidance` applies at (default: all);
+        /// the others take the conditional pass alone.
+        #[arg(long, value_parser = persona_gestor::eval::parse_guided_steps, requires = "guidance")]
+        guidance_steps: Option<(usize, usize)>,
+        /// Guide against the network without its audio but with its persona's style token (a
+        /// checkpoint trained with `--drop-audio`) instead of without its whole condition.
+        #[arg(long, requires = "guidance")]
+        guidance_keep_style: bool,
         /// Student step counts to add as `distilled-N` rows (e.g. 1,2,4).
         #[arg(long, value_delimiter = ',')]
         distilled: Vec<usize>,
@@ -527,9 +539,9 @@ fn run(cli: Cli) -> Result<(), ModelError> {
             log::info!("wrote {} takes under {} in {:.1} s", takes.len(), out.display(), start.elapsed().as_secs_f64());
             Ok(())
         }
-        Command::Train { data, out, preset, wavlm, window, batch, lr, warmup, clip, steps, minutes, save_every, mirror, resume, final_lr, min_snr_gamma, snr_floor, prediction, focus, velocity_loss, ema, drop_condition, seed, device: dev } => {
+        Command::Train { data, out, preset, wavlm, window, batch, lr, warmup, clip, steps, minutes, save_every, mirror, resume, final_lr, min_snr_gamma, snr_floor, prediction, focus, velocity_loss, ema, drop_condition, drop_audio, seed, device: dev } => {
             let device = persona_gestor::model::backend::device_by_name(&dev)?;
-            let opts = persona_gestor::train::TrainOptions { data, out: out.clone(), preset, wavlm, window, batch, lr, warmup, clip, steps, minutes, save_every: save_every.max(1), mirror, resume, final_lr, min_snr_gamma, snr_floor, prediction, focus: focus.clamp(0.0, 1.0), velocity: velocity_loss, ema, drop_condition, seed };
+            let opts = persona_gestor::train::TrainOptions { data, out: out.clone(), preset, wavlm, window, batch, lr, warmup, clip, steps, minutes, save_every: save_every.max(1), mirror, resume, final_lr, min_snr_gamma, snr_floor, prediction, focus: focus.clamp(0.0, 1.0), velocity: velocity_loss, ema, drop_condition, drop_audio, seed };
             let state = persona_gestor::train::train(&opts, &device)?;
             log::info!(
                 "{}: {} steps, {:.1} min in all, last loss {:.4}",
@@ -547,12 +559,12 @@ fn run(cli: Cli) -> Result<(), ModelError> {
             log::info!("{}: {} steps, {:.1} min in all, last loss {:.4}", out.display(), state.step, state.seconds / 60.0, state.losses.last().map_or(f32::NAN, |l| l.1));
             Ok(())
         }
-        Command::Eval { checkpoint, reference, data, steps, grid, ddpm, eta, clip, guidance, distilled, student, report, smooth, seed } => {
+        Command::Eval { checkpoint, reference, data, steps, grid, ddpm, eta, clip, guidance, guidance_steps, guidance_keep_style, distilled, student, report, smooth, seed } => {
             let mut kinds: Vec<SamplerKind> = grid.iter().flat_map(|&g| steps.iter().map(move |&s| persona_gestor::eval::ddim_eta(s, g, eta))).collect();
             if ddpm {
                 kinds.push(SamplerKind::Ddpm);
             }
-            let plan = persona_gestor::eval::EvalPlan { samplers: kinds, distilled, student, clip_denoised: clip.0, guidance };
+            let plan = persona_gestor::eval::EvalPlan { samplers: kinds, distilled, student, clip_denoised: clip.0, guidance: guidance.map(|weight| persona_gestor_model::sampler::Guidance { weight, steps: guidance_steps.unwrap_or((0, usize::MAX)), keep_style: guidance_keep_style }) };
             let (rows, sheets) = persona_gestor::eval::evaluate(&checkpoint, &reference, &data, &plan, smooth, seed, &device)?;
             let mut table = persona_gestor::eval::table(&rows);
             std::io::stdout().lock().write_all(table.as_bytes()).map_err(|source| ModelError::Io { path: "stdout".into(), source })?;

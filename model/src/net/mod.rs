@@ -114,12 +114,18 @@ impl PersonaGestorNet {
     /// z_a + z_s: the projected tokens with the clip's style token added, [1, T', D'].
     /// The style token pools the whole clip; everything after it is local in time.
     pub(crate) fn fused_tokens(&self, tokens: Tensor<3>) -> Tensor<3> {
+        self.fused_and_style(tokens).0
+    }
+
+    /// z_a + z_s, and z_s alone in the same shape (the tokens without their audio), both
+    /// [1, T', D'].
+    pub(crate) fn fused_and_style(&self, tokens: Tensor<3>) -> (Tensor<3>, Tensor<3>) {
         let z_a = match &self.token_proj {
             Some(p) => p.forward(tokens),
             None => tokens,
         };
         let z_s = self.style.forward(z_a.clone());
-        z_a + z_s
+        (z_a.clone() + z_s.clone(), z_a.zeros_like() + z_s)
     }
 
     /// Frames `range` of z_l from fused tokens (see [`Downsampler::forward_unfolded`]).
@@ -142,17 +148,31 @@ impl PersonaGestorNet {
     /// Items are processed one by one (so padding never leaks into the audio branch) and then
     /// zero-padded to the longest.
     pub fn condition(&self, items: Vec<(Tensor<3>, usize)>) -> Result<Condition> {
+        let keep = vec![true; items.len()];
+        self.condition_keeping_audio(items, &keep)
+    }
+
+    /// [`condition`](Self::condition) with the audio taken out of the items whose `keep_audio`
+    /// is false: their z_l is DS(z_s), the down-sampled style token alone, so they keep the
+    /// persona the whole clip gives (what `train --drop-audio` trains on, and the
+    /// unconditional pass of guidance that keeps the style).
+    pub fn condition_keeping_audio(&self, items: Vec<(Tensor<3>, usize)>, keep_audio: &[bool]) -> Result<Condition> {
         let Some(max) = items.iter().map(|(_, f)| *f).max() else {
             return Err(ModelError::InvalidInput("empty batch".into()));
         };
         if items.iter().any(|(tok, f)| *f == 0 || tok.dims()[1] == 0 || tok.dims()[0] != 1) {
             return Err(ModelError::InvalidInput("every item needs one row of tokens and at least one frame".into()));
         }
+        if keep_audio.len() != items.len() {
+            return Err(ModelError::InvalidInput(format!("{} audio flags for {} items", keep_audio.len(), items.len())));
+        }
         let lengths: Vec<usize> = items.iter().map(|(_, f)| *f).collect();
         let feats = items
             .into_iter()
-            .map(|(tok, frames)| {
-                let z = self.fuzzy_features(tok, frames);
+            .zip(keep_audio)
+            .map(|((tok, frames), &keep)| {
+                let (fused, style) = self.fused_and_style(tok);
+                let z = self.downsampler.forward(if keep { fused } else { style }, frames, self.config.fps);
                 if frames < max { z.pad((0, 0, 0, max - frames), 0.0) } else { z }
             })
             .collect();

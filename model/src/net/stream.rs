@@ -27,6 +27,8 @@ const MIN_ROWS: usize = 2;
 #[derive(Debug, Clone)]
 pub struct AudioCondition {
     fused: Tensor<3>,
+    /// z_s alone in the shape of `fused`: the line's persona without its audio.
+    style: Tensor<3>,
     frames: usize,
     z_l: Option<Tensor<3>>,
     /// The down-sampler's weight unfolded for its product form (shared by a model's lines).
@@ -43,6 +45,12 @@ impl AudioCondition {
     pub fn ready(&self) -> usize {
         self.z_l.as_ref().map_or(0, |z| z.dims()[1])
     }
+
+    /// The same line without its audio: z_l = DS(z_s), the style token alone (what
+    /// `train --drop-audio` shows the network), for guidance that keeps the persona.
+    pub fn without_audio(&self) -> AudioCondition {
+        AudioCondition { fused: self.style.clone(), style: self.style.clone(), frames: self.frames, z_l: None, weight: self.weight.clone() }
+    }
 }
 
 impl PersonaGestorNet {
@@ -58,7 +66,8 @@ impl PersonaGestorNet {
         if frames == 0 || tokens.dims()[0] != 1 || tokens.dims()[1] == 0 {
             return Err(ModelError::InvalidInput(format!("a line needs one row of tokens and at least one frame, got tokens {:?} for {frames} frames", tokens.dims())));
         }
-        Ok(AudioCondition { fused: self.fused_tokens(tokens), frames, z_l: None, weight })
+        let (fused, style) = self.fused_and_style(tokens);
+        Ok(AudioCondition { fused, style, frames, z_l: None, weight })
     }
 
     /// Computes z_l up to at least frame `until` (in whole pieces, at most the line).

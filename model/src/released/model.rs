@@ -159,7 +159,7 @@ impl GestureGenerator for ReleasedModel {
 
     fn stream<'a>(&'a self, wave: &Waveform, options: SamplerOptions, seed: u64) -> Result<Box<dyn FeatureStream + 'a>> {
         wave.require_at_least(self.min_seconds())?;
-        if options.guidance.is_some_and(|w| w != 1.0) {
+        if options.guidance.is_some_and(|g| g.is_active()) {
             return Err(ModelError::InvalidInput("the released networks were trained with their audio always present: they have no unconditional output to guide against".into()));
         }
         let frames = wave.samples().len().div_ceil(SAMPLES_PER_FRAME).max(1);
