@@ -38,6 +38,13 @@ fn speech_like(seconds: f64, pitch: f32) -> Waveform {
     Waveform::from_samples_16k(samples).expect("finite")
 }
 
+/// A standard-normal x_t of one line, [1, frames, D].
+fn noisy_state(frames: usize, seed: u64, device: &burn::tensor::Device) -> Tensor<3> {
+    let mut r = Xoshiro::new(seed);
+    let x: Vec<f32> = (0..frames * D).map(|_| r.normal() as f32).collect();
+    Tensor::from_data(TensorData::new(x, [1, frames, D]), device)
+}
+
 fn go(_: &persona_gestor_model::sampler::StepEvent<'_>) -> ControlFlow<()> {
     ControlFlow::Continue(())
 }
@@ -72,11 +79,7 @@ fn the_unconditional_pass_is_the_network_with_its_condition_zeroed() {
     let device = m.device().clone();
     let wave = speech_like(2.0, 150.0);
     let frames = 40;
-    let x: Vec<f32> = {
-        let mut r = Xoshiro::new(2);
-        (0..frames * D).map(|_| r.normal() as f32).collect()
-    };
-    let x = Tensor::<3>::from_data(TensorData::new(x, [1, frames, D]), &device);
+    let x = noisy_state(frames, 2, &device);
     // What training shows the network for a dropped item: the whole condition times 0.
     let tokens = LocalExtractor::log_mel(persona_gestor_model::mel::LogMelConfig::new(16)).tokens(&wave, &device).expect("tokens");
     let cond = m.net().condition(vec![(tokens, frames)]).expect("cond");
@@ -113,11 +116,7 @@ fn guided_output_is_u_plus_w_times_c_minus_u() {
     let tokens = LocalExtractor::log_mel(persona_gestor_model::mel::LogMelConfig::new(16)).tokens(&wave, &device).expect("tokens");
     let net = m.net();
     let cond = net.audio_condition(tokens, frames).expect("cond");
-    let x: Vec<f32> = {
-        let mut r = Xoshiro::new(3);
-        (0..frames * D).map(|_| r.normal() as f32).collect()
-    };
-    let x = Tensor::<3>::from_data(TensorData::new(x, [1, frames, D]), &device);
+    let x = noisy_state(frames, 3, &device);
     let c = stream_eps(&m, &wave, frames, &x, Pass::Conditional, m.cpu_net().cloned());
     let u = stream_eps(&m, &wave, frames, &x, Pass::Unconditional, m.cpu_net().cloned());
     let w = 2.5f32;
