@@ -103,8 +103,9 @@ pub struct SamplerOptions {
     /// Clamp x̂₀ to ±this at every step (standardised features); `None` samples unclipped.
     pub clip_denoised: Option<f64>,
     /// Classifier-free guidance ([`Guidance`]): a second, unconditional pass per guided step.
-    /// Only a network trained with `train --drop-condition` knows what to do without its
-    /// audio. `None` (or a weight of 1) runs the conditional network alone.
+    /// Only a network trained with `train --drop-condition` (or `--drop-audio`, for
+    /// [`Guidance::keep_style`]) knows what to do without its audio. `None` (or a weight of
+    /// 1) runs the conditional network alone.
     #[serde(default)]
     pub guidance: Option<Guidance>,
 }

@@ -339,7 +339,8 @@ enum Command {
         #[arg(long, default_value = "6", value_parser = persona_gestor::eval::parse_clip)]
         clip: persona_gestor::eval::Clamp,
         /// Classifier-free guidance weight w (u + w·(c − u), a second pass per step) for every
-        /// row; needs a checkpoint trained with `--drop-condition`.
+        /// row; needs a checkpoint trained with `--drop-condition` (or `--drop-audio`, with
+        /// `--guidance-keep-style`).
         #[arg(long, value_parser = persona_gestor::eval::parse_guidance)]
         guidance: Option<f64>,
         /// Diffusion steps `LO,HI` (inclusive) that `--guidance` applies at (default: all);
