@@ -300,6 +300,12 @@ fn released_model_generates_whole_lines_in_windows() {
     let cancel = CancelToken::new();
     cancel.cancel();
     assert!(matches!(model.generate_cancellable(&wave, opts, 0, &cancel), Err(ModelError::Cancelled)));
+    // These networks never saw a line without its audio: guidance is refused, a weight of 1
+    // (no guidance) is not.
+    let guided = SamplerOptions { guidance: Some(persona_gestor_model::sampler::Guidance::new(2.0)), ..opts };
+    assert!(matches!(model.generate_cancellable(&short, guided, 0, &CancelToken::new()), Err(ModelError::InvalidInput(_))));
+    let unit = SamplerOptions { guidance: Some(persona_gestor_model::sampler::Guidance::new(1.0)), ..opts };
+    assert_eq!(model.generate_cancellable(&short, unit, 0, &CancelToken::new()).expect("w = 1").frames, 20);
     // A WavLM of the wrong width is refused.
     let wide = WavLm::zeros(WavLmConfig { hidden_size: 32, num_conv_pos_embedding_groups: 4, conv_dim: vec![8; 7], ..WavLmConfig::large() }, &device).expect("wavlm");
     assert!(ReleasedModel::new(open(), wide, None, device.clone()).is_err());
