@@ -481,13 +481,12 @@ pub fn parse_clip(v: &str) -> Result<Clamp, String> {
     }
 }
 
-/// Parses a classifier-free guidance weight: a finite number of at least 0 (1 is none).
+/// Parses a classifier-free guidance weight: a finite number of at least 0 (1 is none), by
+/// the sampler's own rule ([`Guidance::check`]).
 pub fn parse_guidance(v: &str) -> Result<f64, String> {
-    match v.parse::<f64>() {
-        Ok(w) if w.is_finite() && w >= 0.0 => Ok(w),
-        Ok(w) => Err(format!("guidance {w}: the weight must be a finite number of at least 0")),
-        Err(e) => Err(format!("{v:?} is not a guidance weight: {e}")),
-    }
+    let w = v.parse::<f64>().map_err(|e| format!("{v:?} is not a guidance weight: {e}"))?;
+    Guidance::new(w).check().map_err(|e| e.to_string())?;
+    Ok(w)
 }
 
 /// Parses the diffusion steps guidance applies at: `LO,HI` (inclusive, LO ≤ HI).

@@ -142,6 +142,15 @@ impl Guidance {
         (self.steps.0..=self.steps.1).contains(&t)
     }
 
+    /// Refuses a weight that is not a finite number of at least 0.
+    pub fn check(&self) -> Result<()> {
+        let w = self.weight;
+        if !w.is_finite() || w < 0.0 {
+            return Err(ModelError::InvalidInput(format!("guidance weight {w}: it must be a finite number of at least 0")));
+        }
+        Ok(())
+    }
+
     /// Whether it changes anything: a weight other than 1 on a non-empty range of steps.
     pub fn is_active(&self) -> bool {
         self.weight != 1.0 && self.steps.0 <= self.steps.1
@@ -500,10 +509,7 @@ impl<D: ChunkDenoiser> Guided<D> {
 
     /// `cond` guided away from `uncond` (weight finite and at least 0; 1 is `cond`).
     pub fn new(cond: D, uncond: D, guidance: Guidance) -> Result<Self> {
-        let w = guidance.weight;
-        if !w.is_finite() || w < 0.0 {
-            return Err(ModelError::InvalidInput(format!("guidance weight {w}: it must be a finite number of at least 0")));
-        }
+        guidance.check()?;
         Ok(Self { cond, uncond: Some((uncond, guidance)) })
     }
 
