@@ -44,7 +44,8 @@ use persona_gestor_model::ema::Ema;
 use persona_gestor_model::extractor::LocalExtractor;
 use persona_gestor_model::net::{PersonaGestorConfig, PersonaGestorNet};
 use persona_gestor_model::noise::{SeededNoise, Xoshiro};
-use persona_gestor_model::sampler::{Prediction, SamplerKind};
+use persona_gestor_model::net::Condition;
+use persona_gestor_model::sampler::{Guidance, Prediction, SamplerKind};
 pub use persona_gestor_model::student_path;
 use persona_gestor_model::{GestureModel, ModelError, STUDENT_GRID, SamplerOptions};
 use persona_gestor_motion::MotionPipeline;
@@ -108,6 +109,12 @@ pub struct DistillOptions {
     /// average is what the stage writes and what teaches the next stage (`None`: the live
     /// weights).
     pub ema: Option<f64>,
+    /// Classifier-free guidance weight of the teacher (`None`: the teacher checkpoint's own,
+    /// [`PersonaGestorConfig::guidance`]). The student learns the guided jumps, so it runs one
+    /// pass per step and its config carries no guidance (Meng et al. 2023, "On distillation of
+    /// guided diffusion models"; one fixed weight here). Pair distillation samples its pairs
+    /// with it; a progressive run's first stage guides its teacher's two steps.
+    pub guidance: Option<f64>,
 }
 
 /// Teacher samples with what made them.
@@ -194,7 +201,9 @@ fn make_pairs(opts: &DistillOptions, teacher: &GestureModel, data: &Windows) -> 
     let Windows { takes, long, frames, spf } = data;
     let (frames, spf) = (*frames, *spf);
     let mut rng = Xoshiro::new(opts.seed ^ 0xD157_111E);
-    let options = SamplerOptions::new(SamplerKind::Ddim { steps: opts.teacher_steps, eta: 0.0, grid: STUDENT_GRID });
+    let guidance = teacher_guidance(opts.guidance, teacher.net().config())?;
+    // Named even when unguided, so a weight of 1 overrides the checkpoint's own.
+    let options = SamplerOptions { guidance: Some(guidance.unwrap_or(Guidance::new(1.0))), ..SamplerOptions::new(SamplerKind::Ddim { steps: opts.teacher_steps, eta: 0.0, grid: STUDENT_GRID }) };
     let mut pairs = Pairs { frames, dim, items: Vec::with_capacity(opts.pairs), x0: Vec::with_capacity(opts.pairs * frames * dim) };
     let bar = indicatif::ProgressBar::new(opts.pairs as u64);
     bar.set_style(indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} teacher samples {per_sec} ETA {eta}").unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()));
@@ -279,7 +288,7 @@ pub fn distill(opts: &DistillOptions, device: &Device) -> Result<TrainState, Mod
     } else {
         // The teacher's weights under a v-predicting config without condition dropout (the
         // targets are the teacher's conditioned samples).
-        let cfg = PersonaGestorConfig { prediction: Prediction::V, cond_dropout: 0.0, ..tcfg.clone() };
+        let cfg = PersonaGestorConfig { prediction: Prediction::V, cond_dropout: 0.0, guidance: None, ..tcfg.clone() };
         let json = serde_json::to_string(&cfg).map_err(|e| ModelError::InvalidConfig(e.to_string()))?;
         let bytes = std::fs::read(&opts.teacher).map_err(io_err(&opts.teacher))?;
         (PersonaGestorNet::from_bytes(bytes, &json, &opts.teacher.display().to_string(), &ad)?, TrainState::default())
@@ -396,12 +405,53 @@ fn landing_loss(error: Tensor<3>, velocity: f32) -> Tensor<1> {
     plain + diff.powi_scalar(2).mean() * velocity
 }
 
+/// A teacher's guidance in a distillation step: the batch's condition without its audio (as
+/// the sampler's unconditional pass sees it) and the guidance.
+struct Guide {
+    uncond: Condition,
+    guidance: Guidance,
+}
+
+impl Guide {
+    /// `guidance`'s unconditional condition for the batch `items` of `net`, beside `cond` (their
+    /// conditional one).
+    fn new(net: &PersonaGestorNet, items: Vec<(Tensor<3>, usize)>, cond: &Condition, guidance: Guidance) -> Result<Self, ModelError> {
+        let uncond = if guidance.keep_style {
+            net.condition_keeping_audio(items, &vec![false; cond.lengths.len()])?
+        } else {
+            Condition { features: cond.features.zeros_like(), lengths: cond.lengths.clone() }
+        };
+        Ok(Self { uncond, guidance })
+    }
+}
+
+/// The guidance of a distillation's teacher: `weight` if given, else the checkpoint's own;
+/// `None` where it would change nothing.
+fn teacher_guidance(weight: Option<f64>, cfg: &PersonaGestorConfig) -> Result<Option<Guidance>, ModelError> {
+    let g = match weight {
+        Some(w) => Some(Guidance { weight: w, ..cfg.guidance.unwrap_or(Guidance::new(w)) }),
+        None => cfg.guidance,
+    };
+    if let Some(g) = &g {
+        g.check()?;
+    }
+    Ok(g.filter(Guidance::is_active))
+}
+
 /// One deterministic DDIM jump of `net` from `t` to `to` (`None`: to the clean sample), with
-/// the sampler's x̂₀ clamp, on whole windows: [B, T, D] → [B, T, D].
-fn ddim_jump(net: &PersonaGestorNet, x: Tensor<3>, cond: &persona_gestor_model::net::Condition, t: usize, to: Option<usize>, clip: f32) -> Result<Tensor<3>, ModelError> {
+/// the sampler's x̂₀ clamp, on whole windows: [B, T, D] → [B, T, D]. With `guide`, x̂₀ is the
+/// guided one, u + w·(c − u) of the two passes' (x̂₀ is linear in the network's output, so
+/// this is the sampler's guided step).
+fn ddim_jump(net: &PersonaGestorNet, x: Tensor<3>, cond: &Condition, guide: Option<&Guide>, t: usize, to: Option<usize>, clip: f32) -> Result<Tensor<3>, ModelError> {
     let schedule = net.schedule();
     let b = x.dims()[0];
-    let x0 = net.predict_x0(x.clone(), cond, &vec![t; b])?.clamp(-clip, clip);
+    let ts = vec![t; b];
+    let mut x0 = net.predict_x0(x.clone(), cond, &ts)?;
+    if let Some(g) = guide.filter(|g| g.guidance.applies(t)) {
+        let u = net.predict_x0(x.clone(), &g.uncond, &ts)?;
+        x0 = u.clone() + (x0 - u) * (g.guidance.weight as f32);
+    }
+    let x0 = x0.clamp(-clip, clip);
     let (sa, sb) = schedule.q_sample_coefs(t);
     let Some(to) = to else { return Ok(x0) };
     let eps = (x - x0.clone() * (sa as f32)) * ((1.0 / sb) as f32);
@@ -592,7 +642,13 @@ pub fn distill_progressive(opts: &DistillOptions, device: &Device) -> Result<Tra
         if converting {
             log::info!("stage {}: {:?} → {prediction:?} at {steps} steps: the data's landing as the target where ᾱ < {CONVERT_FROM_DATA_BELOW}, the teacher's elsewhere", stage + 1, teacher.config().prediction);
         }
-        let cfg = PersonaGestorConfig { cond_dropout: 0.0, student_steps: Some(steps), prediction, ..init_cfg };
+        // Only the first stage's teacher is guided (if at all); its student learns the guided
+        // jumps, so no stage's student carries guidance of its own.
+        let guidance = if stage == 0 { teacher_guidance(opts.guidance, teacher.config())? } else { None };
+        if let Some(g) = guidance {
+            log::info!("stage 1: the teacher guided at weight {} (t {:?}{})", g.weight, g.steps, if g.keep_style { ", keeping style" } else { "" });
+        }
+        let cfg = PersonaGestorConfig { cond_dropout: 0.0, student_steps: Some(steps), prediction, guidance: None, ..init_cfg };
         let json = serde_json::to_string(&cfg).map_err(|e| ModelError::InvalidConfig(e.to_string()))?;
         let bytes = std::fs::read(&init).map_err(io_err(&init))?;
         let mut net = PersonaGestorNet::from_bytes(bytes, &json, &init.display().to_string(), &ad)?;
@@ -634,11 +690,13 @@ pub fn distill_progressive(opts: &DistillOptions, device: &Device) -> Result<Tra
                 let (sa2, sb2) = to.map_or((1.0, 0.0), |s| schedule.q_sample_coefs(s));
                 x0 * (sa2 as f32) + z * (sb2 as f32)
             } else {
-                let tcond = teacher.condition(titems)?;
+                let tcond = teacher.condition(titems.clone())?;
+                let guide = guidance.map(|g| Guide::new(&teacher, titems, &tcond, g)).transpose()?;
+                let guide = guide.as_ref();
                 // The teacher's two steps t → mid → to (`to` the sample after the last), or its one.
                 match mid {
-                    Some(mid) => ddim_jump(&teacher, ddim_jump(&teacher, x_t.clone(), &tcond, t, Some(mid), clip)?, &tcond, mid, to, clip)?,
-                    None => ddim_jump(&teacher, x_t.clone(), &tcond, t, to, clip)?,
+                    Some(mid) => ddim_jump(&teacher, ddim_jump(&teacher, x_t.clone(), &tcond, guide, t, Some(mid), clip)?, &tcond, guide, mid, to, clip)?,
+                    None => ddim_jump(&teacher, x_t.clone(), &tcond, guide, t, to, clip)?,
                 }
             };
             // The student's own DDIM step (its x̂₀ clamped as the sampler does), compared with the
@@ -646,7 +704,7 @@ pub fn distill_progressive(opts: &DistillOptions, device: &Device) -> Result<Tra
             let x_t = Tensor::<3>::from_data(x_t.into_data(), &ad);
             let target = Tensor::<3>::from_data(target.into_data(), &ad);
             let cond = net.condition(items)?;
-            let landing = ddim_jump(&net, x_t, &cond, t, to, clip)?;
+            let landing = ddim_jump(&net, x_t, &cond, None, t, to, clip)?;
             // Importance-sampled: 1 / (chance · jumps) keeps the mean loss that of uniform
             // sampling.
             let scale = landing_loss_scale(net.config().prediction, &schedule, t, to) / (chances[j] * grid.len() as f64);

@@ -41,8 +41,10 @@ pub(crate) struct Line {
 pub struct EvalRow {
     /// Label, e.g. `DDIM-20`.
     pub sampler: String,
-    /// FGD in the autoencoder's feature space.
+    /// FGD in the autoencoder's feature space (the mean over samples, each scored alone).
     pub fgd_feature: f64,
+    /// Standard deviation of `fgd_feature` over the samples (0 with one sample).
+    pub fgd_feature_sd: f64,
     /// FGD on raw feature windows.
     pub fgd_raw: f64,
     /// BeatAlign of the generated motion.
@@ -219,14 +221,21 @@ pub struct EvalPlan {
     /// x̂₀ clamp of every run ([`SamplerOptions::clip_denoised`]); rows whose clamp is not the
     /// plugin's [`DEFAULT_CLIP`] say so.
     pub clip_denoised: Option<f64>,
-    /// Classifier-free guidance weight of every run ([`SamplerOptions::guidance`]); rows with
-    /// one say so.
+    /// Classifier-free guidance of the teacher's runs ([`SamplerOptions::guidance`]; `None`:
+    /// the checkpoint's own, as the plugin samples); rows with one named say so. Students'
+    /// rows run as their config says.
     pub guidance: Option<Guidance>,
+    /// Clips generated per held-out line, each from its own noise (at least 1). FGD from one
+    /// clip of each of 36 lines moves by ±25 % with the seed (the demo's DDIM-20: 0.086 to
+    /// 0.165 over seeds 0–3). FGD is scored per sample (one clip per line, as many as the
+    /// teacher's: pooling them measured higher, 0.215, a bias of the unequal sample counts)
+    /// and averaged; every other metric pools the clips of all samples.
+    pub samples: usize,
 }
 
 impl Default for EvalPlan {
     fn default() -> Self {
-        Self { samplers: Vec::new(), distilled: Vec::new(), student: None, clip_denoised: Some(DEFAULT_CLIP), guidance: None }
+        Self { samplers: Vec::new(), distilled: Vec::new(), student: None, clip_denoised: Some(DEFAULT_CLIP), guidance: None, samples: 1 }
     }
 }
 
@@ -299,19 +308,27 @@ pub fn evaluate(checkpoint: &Path, reference: &Path, heldout: &Path, plan: &Eval
     };
     log::info!("post-filter: {}", filter_label(smooth));
     let clip = plan.clip_denoised;
-    let label = |name: String| run_label(name, clip, plan.guidance);
-    let mut runs: Vec<(String, &dyn GestureGenerator, SamplerKind)> = plan.samplers.iter().map(|k| (label(sampler_label(k)), model.as_ref(), *k)).collect();
+    // `--guidance` is the teacher's: a student runs as its config says (one that learnt a
+    // guided teacher carries no guidance of its own).
+    let mut runs: Vec<(String, &dyn GestureGenerator, SamplerKind, Option<Guidance>)> =
+        plan.samplers.iter().map(|k| (run_label(sampler_label(k), clip, plan.guidance), model.as_ref(), *k, plan.guidance)).collect();
     if let Some(s) = &student {
-        runs.extend(plan.distilled.iter().map(|&n| (label(format!("distilled-{n}")), s as &dyn GestureGenerator, ddim(n, persona_gestor_model::STUDENT_GRID))));
+        runs.extend(plan.distilled.iter().map(|&n| (run_label(format!("distilled-{n}"), clip, None), s as &dyn GestureGenerator, ddim(n, persona_gestor_model::STUDENT_GRID), None)));
     }
     let pipe = MotionPipeline::load(&checkpoint.with_extension("pipeline.json")).map_err(|e| ModelError::InvalidInput(e.to_string()))?;
     let dim = pipe.dim();
     let refs = load_lines(reference, &pipe)?;
     let lines = load_lines(heldout, &pipe)?;
     let classifier = PersonaClassifier::fit(&refs.iter().map(|l| (style_vector(&l.teacher, dim), l.persona.clone())).collect::<Vec<_>>());
-    let ref_windows: Vec<Vec<f32>> = refs.iter().flat_map(|l| windows(&l.teacher.iter().map(|&v| f64::from(v)).collect::<Vec<_>>(), dim, FGD_WINDOW, FGD_WINDOW / 2)).map(|w| w.iter().map(|&v| v as f32).collect()).collect();
-    let (fgd_net, _) = FgdEvaluator::train(FgdConfig { epochs: 20, ..FgdConfig::new(FGD_WINDOW, dim) }, &ref_windows, device)?;
-    let teacher_windows: Vec<Vec<f32>> = lines.iter().flat_map(|l| to_windows(&l.teacher, dim)).collect();
+    let keep = moving_channels(refs.iter().map(|l| l.teacher.as_slice()), dim);
+    if keep.len() < dim {
+        let names = pipe.feature_names();
+        log::info!("FGD leaves out {} feature channels that do not move in the reference: {:?}", dim - keep.len(), (0..dim).filter(|c| !keep.contains(c)).map(|c| names[c]).collect::<Vec<_>>());
+    }
+    let fgd_dim = keep.len();
+    let ref_windows: Vec<Vec<f32>> = refs.iter().flat_map(|l| windows(&select_channels(&l.teacher, dim, &keep).iter().map(|&v| f64::from(v)).collect::<Vec<_>>(), fgd_dim, FGD_WINDOW, FGD_WINDOW / 2)).map(|w| w.iter().map(|&v| v as f32).collect()).collect();
+    let (fgd_net, _) = FgdEvaluator::train(FgdConfig { epochs: 20, ..FgdConfig::new(FGD_WINDOW, fgd_dim) }, &ref_windows, device)?;
+    let teacher_windows: Vec<Vec<f32>> = lines.iter().flat_map(|l| to_windows(&select_channels(&l.teacher, dim, &keep), fgd_dim)).collect();
     let onsets: Vec<Vec<f64>> = lines.iter().map(|l| detect_onsets(l.audio.samples(), 16_000, &OnsetConfig::default())).collect();
     let teacher_pos: Vec<Vec<Vec<Vec3>>> = lines.iter().map(|l| positions(&pipe, &l.teacher)).collect::<Result<_, _>>()?;
     let legs = find_legs(&pipe.skeleton);
@@ -336,23 +353,24 @@ pub fn evaluate(checkpoint: &Path, reference: &Path, heldout: &Path, plan: &Eval
     }
     let mut sheet_rows: Vec<Vec<SheetRow>> = sheet_lines.iter().map(|&i| vec![SheetRow { label: "teacher".into(), frames: teacher_pos[i].clone() }]).collect();
     let mut rows = Vec::new();
-    for (label, model, kind) in &runs {
+    for (label, model, kind, guidance) in &runs {
         let start = std::time::Instant::now();
-        let mut gen_windows = Vec::new();
+        let mut gen_windows: Vec<Vec<Vec<f32>>> = vec![Vec::new(); plan.samples.max(1)];
         let (mut ba, mut sk, mut sk_speed, mut jk, mut correct) = (Vec::new(), Vec::new(), Vec::new(), Vec::new(), 0usize);
         let (mut gen_energy, mut raw_energy, mut speeds, mut jk_raw) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
-        for (i, l) in lines.iter().enumerate() {
-            let mut g = model.generate_cancellable(&l.audio, SamplerOptions { kind: *kind, clip_denoised: clip, guidance: plan.guidance }, seed + i as u64, &CancelToken::new())?;
+        for (k, i, line_seed) in sample_seeds(seed, plan.samples, lines.len()) {
+            let l = &lines[i];
+            let mut g = model.generate_cancellable(&l.audio, SamplerOptions { kind: *kind, clip_denoised: clip, guidance: *guidance }, line_seed, &CancelToken::new())?;
             let raw_pos = positions(&pipe, &g.data)?;
             raw_energy.push(group_energy(&raw_pos, &groups));
             jk_raw.push(average_jerk(&raw_pos, 20.0));
             if let Some((w, o)) = smooth {
                 persona_gestor_motion::filter::savgol_smooth(&mut g.data, dim, w, o);
             }
-            gen_windows.extend(to_windows(&g.data, dim));
+            gen_windows[k].extend(to_windows(&select_channels(&g.data, dim, &keep), fgd_dim));
             let pos = positions(&pipe, &g.data)?;
-            if let Some(k) = sheet_lines.iter().position(|&j| j == i) {
-                sheet_rows[k].push(SheetRow { label: label.clone(), frames: pos.clone() });
+            if let Some(row) = sheet_lines.iter().position(|&j| j == i).filter(|_| k == 0) {
+                sheet_rows[row].push(SheetRow { label: label.clone(), frames: pos.clone() });
             }
             ba.push(beat_align(&onsets[i], &motion_beats(&pos, 20.0), 0.15));
             jk.push(average_jerk(&pos, 20.0));
@@ -370,17 +388,21 @@ pub fn evaluate(checkpoint: &Path, reference: &Path, heldout: &Path, plan: &Eval
         }
         let seconds = start.elapsed().as_secs_f64();
         let raw = |w: &[Vec<f32>]| w.iter().map(|x| x.iter().map(|&v| f64::from(v)).collect()).collect::<Vec<Vec<f64>>>();
+        let fgd: Vec<f64> = gen_windows.iter().map(|g| fgd_net.fgd(&teacher_windows, g).unwrap_or(f64::NAN)).collect();
+        let fgd_raw: Vec<f64> = gen_windows.iter().map(|g| frechet_distance(&raw(&teacher_windows), &raw(g)).unwrap_or(f64::NAN)).collect();
+        let (fgd_feature, fgd_feature_sd) = mean_sd(&fgd);
         rows.push(EvalRow {
             sampler: label.clone(),
-            fgd_feature: fgd_net.fgd(&teacher_windows, &gen_windows).unwrap_or(f64::NAN),
-            fgd_raw: frechet_distance(&raw(&teacher_windows), &raw(&gen_windows)).unwrap_or(f64::NAN),
+            fgd_feature,
+            fgd_feature_sd,
+            fgd_raw: mean_sd(&fgd_raw).0,
             beat_align: mean(&ba),
             beat_align_teacher: ba_teacher,
             skate: mean(&sk),
             skate_speed: mean(&sk_speed),
             jerk: mean(&jk),
             jerk_teacher,
-            persona_accuracy: correct as f64 / lines.len() as f64,
+            persona_accuracy: correct as f64 / (lines.len() * plan.samples.max(1)) as f64,
             persona_accuracy_teacher: acc_teacher,
             energy_ratio: energy_ratios(&gen_energy, &teacher_energy),
             energy_ratio_raw: energy_ratios(&raw_energy, &teacher_energy),
@@ -406,11 +428,56 @@ pub fn evaluate(checkpoint: &Path, reference: &Path, heldout: &Path, plan: &Eval
     Ok((rows, sheets))
 }
 
+/// Mean and (sample) standard deviation; the deviation is 0 for fewer than two values.
+fn mean_sd(v: &[f64]) -> (f64, f64) {
+    let n = v.len() as f64;
+    let mean = v.iter().sum::<f64>() / n.max(1.0);
+    let sd = if v.len() < 2 { 0.0 } else { (v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0)).sqrt() };
+    (mean, sd)
+}
+
+/// The clips of a run: (sample k, line i, seed), sample k of line i seeded `seed + k·lines + i`,
+/// so sample 0 is what one sample per line gives and no two clips share noise.
+fn sample_seeds(seed: u64, samples: usize, lines: usize) -> Vec<(usize, usize, u64)> {
+    (0..samples.max(1)).flat_map(|k| (0..lines).map(move |i| (k, i, seed.wrapping_add((k * lines + i) as u64)))).collect()
+}
+
 /// Mean horizontal speed of the planted feet over the frames with a foot down (m/s): the skate
 /// ratio only counts frames above GMD's 0.5 m/s, so slow sliding shows only here.
 fn planted_speed(report: &SkateReport) -> f64 {
     let planted: Vec<f64> = report.contact.iter().zip(&report.skate_speed).filter(|(c, _)| c[0] || c[1]).map(|(_, &v)| v).collect();
     planted.iter().sum::<f64>() / planted.len().max(1) as f64
+}
+
+/// Standard deviation (in the checkpoint's standardised features, 1 over its training data)
+/// below which a channel does not move in the reference.
+const STILL_CHANNEL: f64 = 1e-3;
+
+/// The feature channels FGD compares: those that move in the reference clips. A checkpoint fit
+/// on other data can keep a channel the reference never moves (root velocity, where only its
+/// own training takes step); divided by the reference's ~0 spread it swamps the distance (FGD
+/// 4e7 measured, against 1.2e3 on the raw windows).
+fn moving_channels<'a>(clips: impl Iterator<Item = &'a [f32]>, dim: usize) -> Vec<usize> {
+    let (mut n, mut sum, mut sq) = (0usize, vec![0.0f64; dim], vec![0.0f64; dim]);
+    for clip in clips {
+        for frame in clip.chunks_exact(dim) {
+            n += 1;
+            for (c, &v) in frame.iter().enumerate() {
+                sum[c] += f64::from(v);
+                sq[c] += f64::from(v) * f64::from(v);
+            }
+        }
+    }
+    let n = n.max(1) as f64;
+    (0..dim).filter(|&c| (sq[c] / n - (sum[c] / n).powi(2)).max(0.0).sqrt() > STILL_CHANNEL).collect()
+}
+
+/// Frames [T·dim] reduced to the channels `keep`: [T·keep.len()].
+fn select_channels(data: &[f32], dim: usize, keep: &[usize]) -> Vec<f32> {
+    if keep.len() == dim {
+        return data.to_vec();
+    }
+    data.chunks_exact(dim).flat_map(|f| keep.iter().map(move |&c| f[c])).collect()
 }
 
 fn to_windows(data: &[f32], dim: usize) -> Vec<Vec<f32>> {
@@ -437,14 +504,19 @@ pub fn sampler_label(k: &SamplerKind) -> String {
 }
 
 /// A run's label with what differs from the plugin's sampling: `DDIM-20 [clip ±1]`,
-/// `DDIM-20 [unclipped]`, `DDIM-20 [guidance 2]`, `DDIM-20 [guidance 2 at t 0–600]`.
+/// `DDIM-20 [unclipped]`, `DDIM-20 [guidance 2]`, `DDIM-20 [guidance 2 at t 0–600]`,
+/// `DDIM-20 [unguided]` (a weight of 1 named, which turns a checkpoint's own guidance off).
+/// Guidance that is not named is the checkpoint's own, which the plugin samples with too.
 fn run_label(label: String, clip: Option<f64>, guidance: Option<Guidance>) -> String {
     let clip = match clip {
         Some(c) if c == DEFAULT_CLIP => None,
         Some(c) => Some(format!("clip ±{c}")),
         None => Some("unclipped".to_owned()),
     };
-    let guidance = guidance.filter(Guidance::is_active).map(|g| {
+    let guidance = guidance.map(|g| {
+        if !g.is_active() {
+            return "unguided".to_owned();
+        }
         let style = if g.keep_style { " keeping style" } else { "" };
         match g.steps {
             (0, usize::MAX) => format!("guidance {}{style}", g.weight),
@@ -570,8 +642,8 @@ fn quality_table(rows: &[EvalRow]) -> String {
     let mut s = String::from("| sampler | FGD feature | FGD raw | BeatAlign (teacher) | skate ratio / planted-foot speed m/s | jerk (teacher) m/s³ | persona accuracy (teacher) | seconds |\n| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |\n");
     for r in rows {
         s += &format!(
-            "| {} | {:.3} | {:.1} | {:.3} ({:.3}) | {:.3} / {:.3} | {:.1} ({:.1}) | {:.0}% ({:.0}%) | {:.1} |\n",
-            r.sampler, r.fgd_feature, r.fgd_raw, r.beat_align, r.beat_align_teacher, r.skate, r.skate_speed, r.jerk, r.jerk_teacher, 100.0 * r.persona_accuracy, 100.0 * r.persona_accuracy_teacher, r.seconds
+            "| {} | {} | {:.1} | {:.3} ({:.3}) | {:.3} / {:.3} | {:.1} ({:.1}) | {:.0}% ({:.0}%) | {:.1} |\n",
+            r.sampler, if r.fgd_feature_sd > 0.0 { format!("{:.3} ± {:.3}", r.fgd_feature, r.fgd_feature_sd) } else { format!("{:.3}", r.fgd_feature) }, r.fgd_raw, r.beat_align, r.beat_align_teacher, r.skate, r.skate_speed, r.jerk, r.jerk_teacher, 100.0 * r.persona_accuracy, 100.0 * r.persona_accuracy_teacher, r.seconds
         );
     }
     s
@@ -621,6 +693,36 @@ mod tests {
     }
 
     #[test]
+    fn fgd_compares_the_channels_that_move_in_the_reference() {
+        // Three channels over three frames: the middle one still (as a root velocity in takes
+        // that never step), the last barely moving, the first moving.
+        let a = [0.0f32, 0.5, 1.0, 1.0, 0.5, 1.0001, -1.0, 0.5, 1.0];
+        let b = [2.0f32, 0.5, 1.0];
+        let keep = super::moving_channels([&a[..], &b[..]].into_iter(), 3);
+        assert_eq!(keep, vec![0]);
+        assert_eq!(super::moving_channels([&a[..]].into_iter(), 3), vec![0], "1e-4 is still");
+        assert_eq!(super::select_channels(&a, 3, &[0, 2]), vec![0.0, 1.0, 1.0, 1.0001, -1.0, 1.0]);
+        assert_eq!(super::select_channels(&a, 3, &[0, 1, 2]), a.to_vec());
+        assert!(super::moving_channels(std::iter::empty(), 2).is_empty(), "no frames: nothing moves");
+    }
+
+    #[test]
+    fn every_sample_of_every_line_gets_its_own_noise_and_the_first_is_the_single_samples() {
+        let one = super::sample_seeds(7, 1, 3);
+        assert_eq!(one, vec![(0, 0, 7), (0, 1, 8), (0, 2, 9)]);
+        let three = super::sample_seeds(7, 3, 3);
+        assert_eq!(three.len(), 9);
+        assert_eq!(three[..3], one[..], "sample 0 is the one-sample run");
+        let seeds: std::collections::BTreeSet<u64> = three.iter().map(|c| c.2).collect();
+        assert_eq!(seeds.len(), 9, "no two clips share a seed");
+        assert_eq!(three[4], (1, 1, 11));
+        assert_eq!(super::sample_seeds(0, 0, 2).len(), 2, "at least one sample per line");
+        let (m, sd) = super::mean_sd(&[1.0, 2.0, 3.0]);
+        assert!((m - 2.0).abs() < 1e-12 && (sd - 1.0).abs() < 1e-12, "{m} {sd}");
+        assert_eq!(super::mean_sd(&[0.4]), (0.4, 0.0));
+    }
+
+    #[test]
     fn labels_name_what_differs_from_the_plugin() {
         use super::{DEFAULT_CLIP, Guidance, TimestepGrid, ddim_eta, parse_clip, parse_eta, run_label, sampler_label};
         assert_eq!(sampler_label(&ddim_eta(20, TimestepGrid::Strided, 0.0)), "DDIM-20");
@@ -628,7 +730,7 @@ mod tests {
         assert_eq!(sampler_label(&ddim_eta(20, TimestepGrid::Strided, 0.5)), "DDIM-20 (η 0.5)");
         assert_eq!(sampler_label(&ddim_eta(8, TimestepGrid::Truncated, 1.0)), "DDIM-8 (truncated, η 1)");
         assert_eq!(run_label("DDIM-20".into(), Some(DEFAULT_CLIP), None), "DDIM-20");
-        assert_eq!(run_label("DDIM-20".into(), Some(DEFAULT_CLIP), Some(Guidance::new(1.0))), "DDIM-20");
+        assert_eq!(run_label("DDIM-20".into(), Some(DEFAULT_CLIP), Some(Guidance::new(1.0))), "DDIM-20 [unguided]");
         assert_eq!(run_label("DDIM-20".into(), Some(DEFAULT_CLIP), Some(Guidance { weight: 2.0, steps: (0, 600), keep_style: false })), "DDIM-20 [guidance 2 at t 0–600]");
         assert_eq!(run_label("DDIM-4".into(), Some(DEFAULT_CLIP), Some(Guidance { keep_style: true, ..Guidance::new(1.5) })), "DDIM-4 [guidance 1.5 keeping style]");
         assert_eq!(run_label("DDIM-20".into(), Some(1.0), None), "DDIM-20 [clip ±1]");
@@ -660,6 +762,7 @@ mod tests {
         let row = EvalRow {
             sampler: "DDIM-4".into(),
             fgd_feature: 0.1,
+            fgd_feature_sd: 0.0,
             fgd_raw: 1.0,
             beat_align: 0.5,
             beat_align_teacher: 0.6,

@@ -188,6 +188,7 @@ fn tiny_training_learns_resumes_and_generates() {
         prediction: None,
         velocity: 0.0,
         ema: None,
+        guidance: None,
     };
     let first = distill(&d, &device).expect("distill");
     assert_eq!(first.step, 40);
@@ -259,7 +260,20 @@ fn tiny_training_learns_resumes_and_generates() {
     assert_eq!(distill_progressive(&v, &device).expect("velocity and average").step, 3);
     let (mean, live) = (GestureModel::load(&avg, None, device.clone()).expect("the average loads"), GestureModel::load(&root.join("avg.live.safetensors"), None, device.clone()).expect("the live student loads"));
     assert_ne!(counted_on(&mean, &wave, 4, STUDENT_GRID, 3).0.data, counted_on(&live, &wave, 4, STUDENT_GRID, 3).0.data, "average and live weights differ");
-    for wrong in [DistillOptions { velocity: -1.0, ..v.clone() }, DistillOptions { velocity: f32::NAN, ..v.clone() }, DistillOptions { ema: Some(1.0), ..v.clone() }] {
+    // A guided teacher: the first stage learns its guided steps (another student than the
+    // unguided one's from the same draws), a weight of 1 is the unguided teacher, and the
+    // student carries no guidance of its own.
+    let guided = root.join("guided.safetensors");
+    let g = DistillOptions { out: guided.clone(), guidance: Some(3.0), ..v.clone() };
+    assert_eq!(distill_progressive(&g, &device).expect("a guided teacher").step, 3);
+    let gs = GestureModel::load(&guided, None, device.clone()).expect("the guided student loads");
+    assert_eq!(gs.net().config().guidance, None, "the student runs one pass per step");
+    assert_ne!(counted_on(&gs, &wave, 4, STUDENT_GRID, 3).0.data, counted_on(&mean, &wave, 4, STUDENT_GRID, 3).0.data, "guidance changes what the student learns");
+    let unit = root.join("unit.safetensors");
+    assert_eq!(distill_progressive(&DistillOptions { out: unit.clone(), guidance: Some(1.0), ..v.clone() }, &device).expect("weight 1").step, 3);
+    let us = GestureModel::load(&unit, None, device.clone()).expect("the weight-1 student loads");
+    assert_eq!(counted_on(&us, &wave, 4, STUDENT_GRID, 3).0.data, counted_on(&mean, &wave, 4, STUDENT_GRID, 3).0.data, "a weight of 1 is the unguided teacher");
+    for wrong in [DistillOptions { velocity: -1.0, ..v.clone() }, DistillOptions { velocity: f32::NAN, ..v.clone() }, DistillOptions { ema: Some(1.0), ..v.clone() }, DistillOptions { guidance: Some(-1.0), ..v.clone() }] {
         assert!(distill_progressive(&wrong, &device).is_err(), "refused: velocity {} ema {:?}", wrong.velocity, wrong.ema);
     }
     // A v-student of the ε teacher: a first stage at the teacher's own count changes the

@@ -201,7 +201,8 @@ impl GestureModel {
         let waves: Vec<&Waveform> = items.iter().map(|(w, _)| *w).collect();
         let seeds: Vec<u64> = items.iter().map(|(_, s)| *s).collect();
         let conditions = self.conditions(&waves)?;
-        let denoiser = match options.guidance.filter(Guidance::is_active) {
+        // The caller's guidance, else the checkpoint's own (a weight of 1 turns it off).
+        let denoiser = match options.guidance.or(self.net.config().guidance).filter(Guidance::is_active) {
             None => Guided::plain(self.net.stream(conditions)?.with_cpu(self.cpu.clone())),
             Some(g) => {
                 let uncond = if g.keep_style {

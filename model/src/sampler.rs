@@ -104,8 +104,9 @@ pub struct SamplerOptions {
     pub clip_denoised: Option<f64>,
     /// Classifier-free guidance ([`Guidance`]): a second, unconditional pass per guided step.
     /// Only a network trained with `train --drop-condition` (or `--drop-audio`, for
-    /// [`Guidance::keep_style`]) knows what to do without its audio. `None` (or a weight of
-    /// 1) runs the conditional network alone.
+    /// [`Guidance::keep_style`]) knows what to do without its audio. `None` takes the
+    /// checkpoint's own ([`PersonaGestorConfig::guidance`](crate::net::PersonaGestorConfig::guidance));
+    /// a weight of 1 runs the conditional network alone.
     #[serde(default)]
     pub guidance: Option<Guidance>,
 }

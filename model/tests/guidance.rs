@@ -191,3 +191,36 @@ fn guidance_applies_only_at_the_steps_it_names() {
     }
     assert_eq!(data, kept);
 }
+
+#[test]
+fn a_checkpoints_own_guidance_is_the_default_and_a_weight_of_one_turns_it_off() {
+    let device = common::device();
+    let m = model();
+    let dir = std::env::temp_dir().join(format!("pg_guidance_default_{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("dir");
+    let weights = dir.join("g.safetensors");
+    m.net().save(&weights).expect("save");
+    let own = Guidance { weight: 2.5, steps: (200, 999), keep_style: false };
+    let cfg = PersonaGestorConfig { guidance: Some(own), ..m.net().config().clone() };
+    std::fs::write(weights.with_extension("json"), serde_json::to_string(&cfg).expect("json")).expect("config");
+    let LocalExtractorConfig::LogMel(mel) = cfg.local.clone() else { panic!("tiny uses log-mel") };
+    let guided = GestureModel::new(PersonaGestorNet::load(&weights, &device).expect("load"), LocalExtractor::log_mel(mel), device.clone());
+    assert_eq!(guided.net().config().guidance, Some(own), "the guidance survives the round trip");
+
+    let wave = speech_like(2.0, 150.0);
+    let plain = SamplerOptions::new(SamplerKind::Ddim { steps: 5, eta: 0.0, grid: TimestepGrid::Trailing });
+    let run = |m: &GestureModel, o: SamplerOptions| m.generate_with(&wave, o, 3, &mut go).expect("clip").data;
+    assert_eq!(run(&guided, plain), run(&m, SamplerOptions { guidance: Some(own), ..plain }), "no guidance named: the checkpoint's");
+    assert_eq!(run(&guided, SamplerOptions { guidance: Some(Guidance::new(1.0)), ..plain }), run(&m, plain), "a weight of 1 is the plain sampler");
+    let other = SamplerOptions { guidance: Some(Guidance::new(1.5)), ..plain };
+    assert_eq!(run(&guided, other), run(&m, other), "a named guidance wins over the checkpoint's");
+
+    // A config whose guidance is not a weight is refused when it loads, not when it samples.
+    for bad in ["-1.0", "1e400"] {
+        let text = serde_json::to_string(&cfg).expect("json").replace("\"weight\":2.5", &format!("\"weight\":{bad}"));
+        assert!(text.contains(bad), "the weight was replaced");
+        std::fs::write(weights.with_extension("json"), text).expect("config");
+        assert!(PersonaGestorNet::load(&weights, &device).is_err(), "weight {bad} must be refused");
+    }
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -306,6 +306,10 @@ enum Command {
         /// `<stem>.live.safetensors`.
         #[arg(long)]
         ema: Option<f64>,
+        /// The teacher's classifier-free guidance weight (default: the teacher checkpoint's
+        /// own; 1: none). The student learns the guided steps and runs one pass per step.
+        #[arg(long, value_parser = persona_gestor::eval::parse_guidance)]
+        guidance: Option<f64>,
     },
     /// Evaluate a checkpoint on held-out lines against the teacher (table and SVG plot).
     Eval {
@@ -338,9 +342,10 @@ enum Command {
         /// rows with another clamp say so.
         #[arg(long, default_value = "6", value_parser = persona_gestor::eval::parse_clip)]
         clip: persona_gestor::eval::Clamp,
-        /// Classifier-free guidance weight w (u + w·(c − u), a second pass per step) for every
-        /// row; needs a checkpoint trained with `--drop-condition` (or `--drop-audio`, with
-        /// `--guidance-keep-style`).
+        /// Classifier-free guidance weight w (u + w·(c − u), a second pass per step) for the
+        /// teacher's rows (default: the checkpoint's own, `guidance` in its config; 1: none);
+        /// needs a checkpoint trained with `--drop-condition` (or `--drop-audio`, with
+        /// `--guidance-keep-style`). `distilled-N` rows run as the student's config says.
         #[arg(long, value_parser = persona_gestor::eval::parse_guidance)]
         guidance: Option<f64>,
         /// Diffusion steps `LO,HI` (inclusive) that `--guidance` applies at (default: all);
@@ -367,6 +372,10 @@ enum Command {
         /// Noise seed.
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        /// Clips per held-out line, each from its own noise; the metrics pool them (FGD from
+        /// one clip per line moves by about ±25 % with the seed).
+        #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..=64))]
+        samples: u64,
     },
     /// Noise held-out teacher motion to chosen steps and score the network's one-step x̂₀
     /// against it (error, slope and spread about each clip's mean): which noise levels a
@@ -553,19 +562,19 @@ fn run(cli: Cli) -> Result<(), ModelError> {
             );
             Ok(())
         }
-        Command::Distill { teacher, data, out, teacher_steps, pairs, window, batch, lr, warmup, clip, steps, minutes, save_every, resume, seed, progressive, init, prediction, velocity_loss, ema } => {
+        Command::Distill { teacher, data, out, teacher_steps, pairs, window, batch, lr, warmup, clip, steps, minutes, save_every, resume, seed, progressive, init, prediction, velocity_loss, ema, guidance } => {
             let out = out.unwrap_or_else(|| persona_gestor::distill::student_path(&teacher));
-            let opts = persona_gestor::distill::DistillOptions { teacher, data, out: out.clone(), teacher_steps, pairs, window, batch, lr, warmup, clip, steps, minutes, save_every, resume, seed, progressive, init, prediction, velocity: velocity_loss, ema };
+            let opts = persona_gestor::distill::DistillOptions { teacher, data, out: out.clone(), teacher_steps, pairs, window, batch, lr, warmup, clip, steps, minutes, save_every, resume, seed, progressive, init, prediction, velocity: velocity_loss, ema, guidance };
             let state = if opts.progressive.is_empty() { persona_gestor::distill::distill(&opts, &device)? } else { persona_gestor::distill::distill_progressive(&opts, &device)? };
             log::info!("{}: {} steps, {:.1} min in all, last loss {:.4}", out.display(), state.step, state.seconds / 60.0, state.losses.last().map_or(f32::NAN, |l| l.1));
             Ok(())
         }
-        Command::Eval { checkpoint, reference, data, steps, grid, ddpm, eta, clip, guidance, guidance_steps, guidance_keep_style, distilled, student, report, smooth, seed } => {
+        Command::Eval { checkpoint, reference, data, steps, grid, ddpm, eta, clip, guidance, guidance_steps, guidance_keep_style, distilled, student, report, smooth, seed, samples } => {
             let mut kinds: Vec<SamplerKind> = grid.iter().flat_map(|&g| steps.iter().map(move |&s| persona_gestor::eval::ddim_eta(s, g, eta))).collect();
             if ddpm {
                 kinds.push(SamplerKind::Ddpm);
             }
-            let plan = persona_gestor::eval::EvalPlan { samplers: kinds, distilled, student, clip_denoised: clip.0, guidance: guidance.map(|weight| persona_gestor_model::sampler::Guidance { weight, steps: guidance_steps.unwrap_or((0, usize::MAX)), keep_style: guidance_keep_style }) };
+            let plan = persona_gestor::eval::EvalPlan { samplers: kinds, distilled, student, clip_denoised: clip.0, guidance: guidance.map(|weight| persona_gestor_model::sampler::Guidance { weight, steps: guidance_steps.unwrap_or((0, usize::MAX)), keep_style: guidance_keep_style }), samples: samples as usize };
             let (rows, sheets) = persona_gestor::eval::evaluate(&checkpoint, &reference, &data, &plan, smooth, seed, &device)?;
             let mut table = persona_gestor::eval::table(&rows);
             std::io::stdout().lock().write_all(table.as_bytes()).map_err(|source| ModelError::Io { path: "stdout".into(), source })?;

@@ -4,7 +4,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{ModelError, Result};
 use crate::mel::LogMelConfig;
-use crate::sampler::Prediction;
+use crate::sampler::{Guidance, Prediction};
 use crate::schedule::BetaSchedule;
 use crate::wavlm::WavLmConfig;
 
@@ -97,6 +97,13 @@ pub struct PersonaGestorConfig {
     /// student (teachers, and pair students, which take 1 to 4 steps).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub student_steps: Option<usize>,
+    /// The classifier-free guidance this network is sampled with when the caller names none
+    /// ([`SamplerOptions::guidance`](crate::sampler::SamplerOptions::guidance)): set on a
+    /// network trained with `train --drop-condition` (or `--drop-audio`), whose unguided
+    /// samples are the audio's conditional mean, too still. `None`: unguided (the paper's
+    /// networks, and students that learnt a guided teacher's jumps, so one pass per step).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub guidance: Option<Guidance>,
 }
 
 /// The Savitzky–Golay post-filter of spec §c.14: window 21 frames, order 4.
@@ -138,6 +145,7 @@ impl PersonaGestorConfig {
             prediction: Prediction::Eps,
             smoothing: Some(DEFAULT_SMOOTHING),
             student_steps: None,
+            guidance: None,
         }
     }
 
@@ -220,6 +228,9 @@ impl PersonaGestorConfig {
         }
         if !(self.mlp_ratio > 0.0 && self.mlp_ratio <= 64.0) {
             return Err(ModelError::InvalidConfig(format!("mlp_ratio = {} is outside (0, 64]", self.mlp_ratio)));
+        }
+        if let Some(e) = self.guidance.and_then(|g| g.check().err()) {
+            return Err(ModelError::InvalidConfig(format!("guidance: {e}")));
         }
         if let Some(problem) = self.smoothing.and_then(|(w, o)| persona_gestor_motion::filter::savgol_problem(w, o)) {
             return Err(ModelError::InvalidConfig(format!("smoothing: {problem}")));
