@@ -41,6 +41,9 @@ pub(crate) struct Line {
 pub struct EvalRow {
     /// Label, e.g. `DDIM-20`.
     pub sampler: String,
+    /// The post-filter's energy ratios on the teacher's own clips (spread, speed per group;
+    /// `None` without a filter): what the energy columns can reach at most.
+    pub filter_ceiling: Option<[(f64, f64); 4]>,
     /// FGD in the autoencoder's feature space (the mean over samples, each scored alone).
     pub fgd_feature: f64,
     /// Standard deviation of `fgd_feature` over the samples (0 with one sample).
@@ -343,6 +346,22 @@ pub fn evaluate(checkpoint: &Path, reference: &Path, heldout: &Path, plan: &Eval
     let groups: [Vec<usize>; 4] = JointGroup::ALL.map(|g| g.joints(&pipe.skeleton));
     let wrists: Vec<usize> = ["LeftHand", "RightHand"].iter().filter_map(|n| pipe.skeleton.index(n)).collect();
     let teacher_energy: Vec<[Energy; 4]> = teacher_pos.iter().map(|p| group_energy(p, &groups)).collect();
+    // What the post-filter alone leaves of the teacher's own motion: the most the energy
+    // columns can show for a network that made the teacher's clips exactly.
+    let filter_ceiling = match smooth {
+        None => None,
+        Some((w, o)) => {
+            let filtered: Vec<[Energy; 4]> = lines
+                .iter()
+                .map(|l| {
+                    let mut d = l.teacher.clone();
+                    persona_gestor_motion::filter::savgol_smooth(&mut d, dim, w, o);
+                    positions(&pipe, &d).map(|p| group_energy(&p, &groups))
+                })
+                .collect::<Result<_, _>>()?;
+            Some(energy_ratios(&filtered, &teacher_energy))
+        }
+    };
     let teacher_speeds: Vec<f64> = teacher_pos.iter().flat_map(|p| wrist_speeds(p, &wrists, 20.0)).collect();
     let acc_teacher = lines.iter().filter(|l| classifier.predict(&style_vector(&l.teacher, dim)) == l.persona).count() as f64 / lines.len() as f64;
     let mut sheet_lines: Vec<usize> = Vec::new();
@@ -413,6 +432,7 @@ pub fn evaluate(checkpoint: &Path, reference: &Path, heldout: &Path, plan: &Eval
             static_fraction_teacher: static_fraction(&teacher_speeds),
             jerk_raw: mean(&jk_raw),
             post_filter: smooth,
+            filter_ceiling,
             seconds,
         });
     }
@@ -616,6 +636,10 @@ pub fn table(rows: &[EvalRow]) -> String {
     let mut s = rows.first().map_or_else(String::new, |r| format!("Post-filter: {}.\n\n", filter_label(r.post_filter)));
     s += &quality_table(rows);
     s += "\nMotion energy against the teacher (1.00 = the teacher's): spread of positions about the clip mean / mean speed, per joint group, after the post-filter and (raw) before it; wrist-speed distance is Wasserstein-1 between per-frame speeds of the faster wrist; static frames have that wrist below 2 cm/s. A group the teacher holds still (spread under 2 mm: the planted feet) is given in millimetres instead.\n\n";
+    if let Some(c) = rows.first().and_then(|r| r.filter_ceiling) {
+        let groups: Vec<String> = JointGroup::ALL.iter().zip(&c).zip(&rows[0].energy_teacher).filter(|(_, t)| t.0 >= STILL_SPREAD).map(|((g, r), _)| format!("{} {:.2} / {:.2}", g.label(), r.0, r.1)).collect();
+        s += &format!("The post-filter alone, on the teacher's own clips, leaves spread / speed {}: the most a network can show here.\n\n", groups.join(", "));
+    }
     s += "| sampler |";
     for g in JointGroup::ALL {
         s += &format!(" {} energy, spread / speed (raw) |", g.label());
@@ -781,9 +805,11 @@ mod tests {
             static_fraction_teacher: 0.2,
             jerk_raw: 150.0,
             post_filter: Some((11, 4)),
+            filter_ceiling: Some([(1.0, 0.96), (1.0, 0.86), (0.99, 0.8), (90.0, 20.0)]),
             seconds: 1.0,
         };
         let text = table(&[row.clone()]);
+        assert!(text.contains("leaves spread / speed hands 1.00 / 0.96, arms 1.00 / 0.86, spine/head 0.99 / 0.80: the most"), "the ceiling, without the still feet: {text}");
         assert!(text.starts_with("Post-filter: Savitzky–Golay, window 11, order 4."), "{text}");
         let header = text.lines().find(|l| l.contains("hands energy")).expect("energy header");
         assert_eq!(header.matches("energy").count(), 4, "{header}");
