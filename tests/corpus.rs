@@ -17,7 +17,24 @@ fn tmp(name: &str) -> std::path::PathBuf {
 
 fn spec(out: std::path::PathBuf) -> CorpusSpec {
     let sentences = ["Listen carefully, because I am only going to explain this once, and then never again.", "Take the left path at the old oak, then follow the river all the way downstream to the mill."];
-    CorpusSpec { out, sentences: sentences.iter().map(|s| (*s).to_owned()).collect(), seed: 7 }
+    CorpusSpec { out, sentences: sentences.iter().map(|s| (*s).to_owned()).collect(), seed: 7, session: 0 }
+}
+
+#[test]
+fn a_second_session_adds_its_takes_beside_the_first() {
+    let dir = tmp("sessions");
+    let first = write_corpus(&CorpusSpec { sentences: vec!["Well met, traveller.".into()], ..spec(dir.clone()) }).expect("session 0");
+    let more = CorpusSpec { sentences: vec!["Mind the dog.".into()], seed: 8, session: 1, ..spec(dir.clone()) };
+    let second = write_corpus(&more).expect("session 1");
+    write_corpus(&more).expect("session 1 again");
+    assert!(second.iter().all(|t| t.wav.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.contains("_1_1_1."))), "session 1 in the names");
+    let csv = std::fs::read_to_string(dir.join("metadata.csv")).expect("csv");
+    let rows: Vec<&str> = csv.lines().skip(1).collect();
+    assert_eq!(rows.len(), first.len() + second.len(), "both sessions, each take once: {csv}");
+    assert!(rows[..first.len()].iter().all(|r| r.contains("_0_1_1.wav")), "the first session's rows first: {csv}");
+    let ds = scan_dataset(&dir).expect("scan");
+    assert_eq!(ds.takes.len(), first.len() + second.len());
+    std::fs::remove_dir_all(&dir).ok();
 }
 
 #[test]

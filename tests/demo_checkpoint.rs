@@ -50,11 +50,11 @@ fn demo_checkpoint_infers_the_persona_from_the_voice() {
     let (root, model, pipe) = demo();
     let dir = std::env::temp_dir().join(format!("pg-demo-persona-{}", std::process::id()));
     let features = |bvh: &std::path::Path| pipe.transform(&persona_gestor::motion::Bvh::load(bvh).expect("bvh")).expect("features").remove(0).data;
-    let train = write_corpus(&CorpusSpec { out: dir.join("train"), sentences: TEXT_BANK[..3].iter().map(|s| (*s).to_owned()).collect(), seed: 0 }).expect("corpus");
+    let train = write_corpus(&CorpusSpec { out: dir.join("train"), sentences: TEXT_BANK[..3].iter().map(|s| (*s).to_owned()).collect(), seed: 0, session: 0 }).expect("corpus");
     let classifier = PersonaClassifier::fit(&train.iter().map(|t| (style_vector(&features(&t.bvh), pipe.dim()), t.persona.clone())).collect::<Vec<_>>());
     let heldout = std::fs::read_to_string(root.join("assets/eval/heldout_sentences.txt")).expect("held-out sentences");
     let sentence = heldout.lines().next().expect("a sentence").to_owned();
-    let lines = write_corpus(&CorpusSpec { out: dir.join("heldout"), sentences: vec![sentence], seed: 9 }).expect("held-out corpus");
+    let lines = write_corpus(&CorpusSpec { out: dir.join("heldout"), sentences: vec![sentence], seed: 9, session: 0 }).expect("held-out corpus");
     let mut correct = Vec::new();
     for take in &lines {
         let wave = load_wav(&take.wav).expect("line");

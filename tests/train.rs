@@ -36,7 +36,7 @@ fn tiny_training_learns_resumes_and_generates() {
     let root = std::env::temp_dir().join(format!("pg-train-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&root);
     let data = root.join("corpus");
-    let takes = write_corpus(&CorpusSpec { out: data.clone(), sentences: vec!["I have been waiting all morning. What took you so long?".into()], seed: 1 }).expect("corpus");
+    let takes = write_corpus(&CorpusSpec { out: data.clone(), sentences: vec!["I have been waiting all morning. What took you so long?".into()], seed: 1, session: 0 }).expect("corpus");
     let out = root.join("ckpt/tiny.safetensors");
     let mut opts = TrainOptions {
         data,

@@ -148,6 +148,10 @@ enum Command {
         /// Base seed.
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        /// Session number in the file names: a second session into the same folder (other
+        /// sentences, another seed) adds its takes beside the first's in `metadata.csv`.
+        #[arg(long, default_value_t = 0)]
+        session: u32,
     },
     /// Train the paper variant on a paired WAV + BVH folder (the corpus, BEAT, ZEGGS, Trinity).
     Train {
@@ -530,7 +534,7 @@ fn run(cli: Cli) -> Result<(), ModelError> {
             }
             if failed == 0 { Ok(()) } else { Err(ModelError::InvalidInput(format!("{failed} of {} files failed", files.len()))) }
         }
-        Command::Corpus { out, sentences, limit, seed } => {
+        Command::Corpus { out, sentences, limit, seed, session } => {
             let mut lines: Vec<String> = match sentences {
                 Some(p) => std::fs::read_to_string(&p)
                     .map_err(|source| ModelError::Io { path: p.clone(), source })?
@@ -545,7 +549,7 @@ fn run(cli: Cli) -> Result<(), ModelError> {
                 lines.truncate(n);
             }
             let start = std::time::Instant::now();
-            let takes = persona_gestor::corpus::write_corpus(&persona_gestor::corpus::CorpusSpec { out: out.clone(), sentences: lines, seed })?;
+            let takes = persona_gestor::corpus::write_corpus(&persona_gestor::corpus::CorpusSpec { out: out.clone(), sentences: lines, seed, session })?;
             log::info!("wrote {} takes under {} in {:.1} s", takes.len(), out.display(), start.elapsed().as_secs_f64());
             Ok(())
         }

@@ -23,6 +23,10 @@ pub struct CorpusSpec {
     pub sentences: Vec<String>,
     /// Base seed.
     pub seed: u64,
+    /// Session number in the file names (BEAT's `<speaker>_<name>_<session>_<i>_<i>`): a second
+    /// session written into the same folder, with other sentences or another seed, adds its
+    /// takes beside the first's.
+    pub session: u32,
 }
 
 /// One written take.
@@ -47,8 +51,10 @@ pub fn speak(persona: &Persona, text: &str, wav: &Path) -> Result<(), ModelError
     if status.success() { Ok(()) } else { Err(ModelError::InvalidConfig(format!("espeak-ng failed on {text:?}"))) }
 }
 
-/// Writes the corpus: `<out>/<k>/<k>_<persona>_0_<i>_<i>.{wav,bvh}` and `<out>/metadata.csv`
-/// (`file,persona`). Deterministic for a given spec.
+/// Writes the corpus: `<out>/<k>/<k>_<persona>_<session>_<i>_<i>.{wav,bvh}` and
+/// `<out>/metadata.csv` (`file,persona`), which keeps the rows of other files already listed
+/// there (another session's takes) and lists each of this spec's once. Deterministic for a
+/// given spec.
 pub fn write_corpus(spec: &CorpusSpec) -> Result<Vec<CorpusTake>, ModelError> {
     let io = |path: &Path| {
         let path = path.to_owned();
@@ -60,7 +66,7 @@ pub fn write_corpus(spec: &CorpusSpec) -> Result<Vec<CorpusTake>, ModelError> {
         let dir = spec.out.join((k + 1).to_string());
         std::fs::create_dir_all(&dir).map_err(io(&dir))?;
         for (i, text) in spec.sentences.iter().enumerate() {
-            let stem = format!("{}_{}_0_{}_{}", k + 1, persona.name, i + 1, i + 1);
+            let stem = format!("{}_{}_{}_{}_{}", k + 1, persona.name, spec.session, i + 1, i + 1);
             let wav = dir.join(format!("{stem}.wav"));
             let bvh = dir.join(format!("{stem}.bvh"));
             speak(persona, text, &wav)?;
@@ -72,11 +78,17 @@ pub fn write_corpus(spec: &CorpusSpec) -> Result<Vec<CorpusTake>, ModelError> {
         }
     }
     let meta = spec.out.join("metadata.csv");
+    let rows: Vec<String> = takes.iter().map(|t| format!("{},{}", t.wav.strip_prefix(&spec.out).unwrap_or(&t.wav).display(), t.persona)).collect();
+    // Rows of other takes already listed stay (another session's), in their order, first.
+    let kept: Vec<String> = match std::fs::read_to_string(&meta) {
+        Ok(text) => text.lines().skip(1).filter(|l| !l.trim().is_empty() && !rows.iter().any(|r| r.split(',').next() == l.split(',').next())).map(str::to_owned).collect(),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Vec::new(),
+        Err(e) => return Err(ModelError::Io { path: meta, source: e }),
+    };
     let mut f = std::fs::File::create(&meta).map_err(io(&meta))?;
     writeln!(f, "file,persona").map_err(io(&meta))?;
-    for t in &takes {
-        let rel = t.wav.strip_prefix(&spec.out).unwrap_or(&t.wav);
-        writeln!(f, "{},{}", rel.display(), t.persona).map_err(io(&meta))?;
+    for row in kept.iter().chain(&rows) {
+        writeln!(f, "{row}").map_err(io(&meta))?;
     }
     Ok(takes)
 }
