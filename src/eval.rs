@@ -229,8 +229,8 @@ pub struct EvalPlan {
     /// rows run as their config says.
     pub guidance: Option<Guidance>,
     /// Clips generated per held-out line, each from its own noise (at least 1). FGD from one
-    /// clip of each of 36 lines moves by ±25 % with the seed (the demo's DDIM-20: 0.086 to
-    /// 0.165 over seeds 0–3). FGD is scored per sample (one clip per line, as many as the
+    /// clip of each of 36 lines moves by a quarter or more with the seed (the demo's DDIM-20:
+    /// 0.086 to 0.165 over seeds 0–3, 0.203 ± 0.078 over 4 samples). FGD is scored per sample (one clip per line, as many as the
     /// teacher's: pooling them measured higher, 0.215, a bias of the unequal sample counts)
     /// and averaged; every other metric pools the clips of all samples.
     pub samples: usize,

@@ -376,8 +376,9 @@ enum Command {
         /// Noise seed.
         #[arg(long, default_value_t = 0)]
         seed: u64,
-        /// Clips per held-out line, each from its own noise; the metrics pool them (FGD from
-        /// one clip per line moves by about ±25 % with the seed).
+        /// Clips per held-out line, each from its own noise: FGD is scored per sample and given
+        /// as mean ± sd (from one clip per line it moves by a quarter or more with the seed),
+        /// the other metrics pool all clips.
         #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..=64))]
         samples: u64,
     },
