@@ -270,7 +270,9 @@ fn baked_lines_play_when_the_engine_cannot_load_and_live_lines_fail() {
     app.world_mut().commands().entity(speaker).say(server.load::<DialogueClip>("lines/hello.wav"));
     assert!(update_until(&mut app, 500, |a| !a.world().resource::<Seen>().0.is_empty()));
     assert_eq!(app.world().resource::<Seen>().0, ["ready 1"]);
-    assert!(matches!(app.world().resource::<EngineStatus>(), EngineStatus::Failed(_)));
+    // The engine's load runs as a task of its own: the baked line can be ready before it has
+    // failed (seen once under a loaded test run), so wait for the failure instead of racing it.
+    assert!(update_until(&mut app, 500, |a| matches!(a.world().resource::<EngineStatus>(), EngineStatus::Failed(_))), "the missing engine is reported as failed");
     app.world_mut().commands().entity(speaker).say(server.load::<DialogueClip>("lines/live.wav"));
     assert!(update_until(&mut app, 500, |a| a.world().resource::<Seen>().0.iter().any(|e| e.starts_with("failed"))));
     let seen = &app.world().resource::<Seen>().0;
