@@ -324,6 +324,9 @@ pub fn evaluate(checkpoint: &Path, reference: &Path, heldout: &Path, plan: &Eval
     let lines = load_lines(heldout, &pipe)?;
     let classifier = PersonaClassifier::fit(&refs.iter().map(|l| (style_vector(&l.teacher, dim), l.persona.clone())).collect::<Vec<_>>());
     let keep = moving_channels(refs.iter().map(|l| l.teacher.as_slice()), dim);
+    if keep.is_empty() {
+        return Err(ModelError::InvalidInput(format!("no feature channel moves in the reference {}: FGD has nothing to compare", reference.display())));
+    }
     if keep.len() < dim {
         let names = pipe.feature_names();
         log::info!("FGD leaves out {} feature channels that do not move in the reference: {:?}", dim - keep.len(), (0..dim).filter(|c| !keep.contains(c)).map(|c| names[c]).collect::<Vec<_>>());
