@@ -88,6 +88,24 @@ pub struct TrainOptions {
     pub ema: Option<f64>,
     /// Seed of windows, steps and noise.
     pub seed: u64,
+    /// The post-filter a new network's config names (`Some(None)`: none; `None`: the preset's,
+    /// the spec's Savitzky–Golay 21/4). It does not change training; it is what `generate`, `bake`,
+    /// `eval` and the plugin apply to the network's output. A resumed network keeps its own.
+    pub smoothing: Option<Option<(usize, usize)>>,
+}
+
+/// A post-filter named on the command line: Savitzky–Golay (window, order), or `None` for none.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Smoothing(pub Option<(usize, usize)>);
+
+/// Parses `train --smoothing`: `W,O` (Savitzky–Golay window and order) or `none`.
+pub fn parse_smoothing(v: &str) -> Result<Smoothing, String> {
+    let parsed = v.parse::<crate::eval::PostFilter>().map_err(|e| format!("{e} (train takes WINDOW,ORDER or none)"))?;
+    match parsed {
+        crate::eval::PostFilter::SavGol(w, o) => Ok(Smoothing(Some((w, o)))),
+        crate::eval::PostFilter::Raw => Ok(Smoothing(None)),
+        crate::eval::PostFilter::Checkpoint => Err(format!("{v:?}: name a filter (`W,O`) or `none`")),
+    }
 }
 
 /// What survives between runs besides weights and optimiser.
@@ -233,8 +251,15 @@ pub fn train(opts: &TrainOptions, device: &Device) -> Result<TrainState, ModelEr
     // A new network attends over at most its training window: it never sees a longer past.
     let mut net = match resumed {
         Some(n) => n,
-        None => PersonaGestorNet::new(PersonaGestorConfig { context_frames: window, prediction: opts.prediction.unwrap_or_default(), ..PersonaGestorConfig::preset(&opts.preset, pipeline.dim())? }, &ad)?,
+        None => {
+            let preset = PersonaGestorConfig::preset(&opts.preset, pipeline.dim())?;
+            let smoothing = opts.smoothing.unwrap_or(preset.smoothing);
+            PersonaGestorNet::new(PersonaGestorConfig { context_frames: window, prediction: opts.prediction.unwrap_or_default(), smoothing, ..preset }, &ad)?
+        }
     };
+    if let Some(s) = opts.smoothing.filter(|&s| s != net.config().smoothing) {
+        return Err(bad(format!("{} is post-filtered by {:?}; a resumed network keeps its own (edit its .json to change it, not {s:?})", opts.out.display(), net.config().smoothing)));
+    }
     if let Some(p) = opts.prediction.filter(|&p| p != net.config().prediction) {
         return Err(bad(format!("{} predicts {:?}; it cannot be resumed as a {p:?}-network", opts.out.display(), net.config().prediction)));
     }

@@ -8,7 +8,7 @@ use persona_gestor::denoise::denoise_levels;
 use persona_gestor::distill::{DistillOptions, distill, distill_progressive, student_path};
 use persona_gestor::model::sampler::{Prediction, SamplerKind};
 use persona_gestor::model::schedule::TimestepGrid;
-use persona_gestor::train::{TrainOptions, ema_path, train};
+use persona_gestor::train::{Smoothing, TrainOptions, ema_path, parse_smoothing, train};
 use persona_gestor::model::{CancelToken, GestureFeatures, GestureGenerator, GestureModel, STUDENT_GRID, SamplerOptions, WithStudent, open_generator_with_student};
 use persona_gestor::model::audio::load_wav;
 use persona_gestor::motion::{Bvh, MotionClip, MotionPipeline};
@@ -63,6 +63,7 @@ fn tiny_training_learns_resumes_and_generates() {
         drop_condition: 0.0,
         drop_audio: 0.0,
         seed: 3,
+        smoothing: None,
     };
     let device = burn::tensor::Device::flex();
     for bad in [-1.0, f32::NAN] {
@@ -112,6 +113,21 @@ fn tiny_training_learns_resumes_and_generates() {
     assert!(styled.losses[0].1.is_finite());
     assert_ne!(styled.losses[0].1, kept.losses[0].1, "half the items lost their audio");
     assert_ne!(styled.losses[0].1, dropped.losses[0].1, "but kept their style token");
+    assert_eq!(parse_smoothing("17,4"), Ok(Smoothing(Some((17, 4)))));
+    assert_eq!(parse_smoothing("none"), Ok(Smoothing(None)));
+    for bad in ["checkpoint", "10,4", "5,5", "x"] {
+        assert!(parse_smoothing(bad).is_err(), "{bad}");
+    }
+    // The post-filter a new network names: the preset's (the spec's 21/4) unless told; the
+    // filter does not change training; a resume keeps the network's own.
+    let filtered = root.join("ckpt/filtered.safetensors");
+    let light = train(&TrainOptions { out: filtered.clone(), smoothing: Some(Some((17, 4))), steps: 10, save_every: 10, ema: None, ..opts.clone() }, &device).expect("a short run");
+    assert_eq!(light.losses, kept.losses, "the filter is not part of training");
+    assert_eq!(GestureModel::load(&filtered, None, device.clone()).expect("loads").default_smoothing(), Some((17, 4)));
+    assert_eq!(GestureModel::load(&root.join("ckpt/kept.safetensors"), None, device.clone()).expect("loads").default_smoothing(), Some((21, 4)), "the preset's");
+    let err = train(&TrainOptions { out: filtered.clone(), smoothing: Some(None), resume: true, steps: 12, ema: None, ..opts.clone() }, &device).expect_err("a resume that changes the filter is refused");
+    assert!(err.to_string().contains("keeps its own"), "{err}");
+    assert!(train(&TrainOptions { out: filtered, smoothing: Some(Some((17, 4))), resume: true, steps: 12, save_every: 10, ema: None, ..opts.clone() }, &device).is_ok(), "naming its own filter again resumes");
     // A v-network: its config says so, its loss is another one from the first step, and it
     // resumes as itself but not as an ε-network.
     let v_out = root.join("ckpt/tiny_v.safetensors");

@@ -230,6 +230,10 @@ enum Command {
         /// (for `eval --guidance … --guidance-keep-style`; 0: never).
         #[arg(long, default_value_t = 0.0)]
         drop_audio: f64,
+        /// Post-filter a new network's config names: Savitzky–Golay `W,O` (e.g. 17,4) or `none`
+        /// (default: the spec's 21,4). It is what generate, bake, eval and the plugin apply.
+        #[arg(long, value_parser = persona_gestor::train::parse_smoothing)]
+        smoothing: Option<persona_gestor::train::Smoothing>,
         /// Seed.
         #[arg(long, default_value_t = 0)]
         seed: u64,
@@ -554,9 +558,9 @@ fn run(cli: Cli) -> Result<(), ModelError> {
             log::info!("wrote {} takes under {} in {:.1} s", takes.len(), out.display(), start.elapsed().as_secs_f64());
             Ok(())
         }
-        Command::Train { data, out, preset, wavlm, window, batch, lr, warmup, clip, steps, minutes, save_every, mirror, resume, final_lr, min_snr_gamma, snr_floor, prediction, focus, velocity_loss, ema, drop_condition, drop_audio, seed, device: dev } => {
+        Command::Train { data, out, preset, wavlm, window, batch, lr, warmup, clip, steps, minutes, save_every, mirror, resume, final_lr, min_snr_gamma, snr_floor, prediction, focus, velocity_loss, ema, drop_condition, drop_audio, smoothing, seed, device: dev } => {
             let device = persona_gestor::model::backend::device_by_name(&dev)?;
-            let opts = persona_gestor::train::TrainOptions { data, out: out.clone(), preset, wavlm, window, batch, lr, warmup, clip, steps, minutes, save_every: save_every.max(1), mirror, resume, final_lr, min_snr_gamma, snr_floor, prediction, focus: focus.clamp(0.0, 1.0), velocity: velocity_loss, ema, drop_condition, drop_audio, seed };
+            let opts = persona_gestor::train::TrainOptions { data, out: out.clone(), preset, wavlm, window, batch, lr, warmup, clip, steps, minutes, save_every: save_every.max(1), mirror, resume, final_lr, min_snr_gamma, snr_floor, prediction, focus: focus.clamp(0.0, 1.0), velocity: velocity_loss, ema, drop_condition, drop_audio, seed, smoothing: smoothing.map(|s| s.0) };
             let state = persona_gestor::train::train(&opts, &device)?;
             log::info!(
                 "{}: {} steps, {:.1} min in all, last loss {:.4}",
