@@ -230,9 +230,10 @@ pub struct EvalPlan {
     pub guidance: Option<Guidance>,
     /// Clips generated per held-out line, each from its own noise (at least 1). FGD from one
     /// clip of each of 36 lines moves by a quarter or more with the seed (the demo's DDIM-20:
-    /// 0.086 to 0.165 over seeds 0–3, 0.203 ± 0.078 over 4 samples). FGD is scored per sample (one clip per line, as many as the
-    /// teacher's: pooling them measured higher, 0.215, a bias of the unequal sample counts)
-    /// and averaged; every other metric pools the clips of all samples.
+    /// 0.086 to 0.165 over seeds 0–3, 0.203 ± 0.078 over 4 samples). FGD is scored per
+    /// sample (one clip per line, as many as the teacher's: pooling them measured higher,
+    /// 0.215, a bias of the unequal sample counts) and averaged; every other metric pools the
+    /// clips of all samples.
     pub samples: usize,
 }
 
@@ -335,6 +336,7 @@ pub fn evaluate(checkpoint: &Path, reference: &Path, heldout: &Path, plan: &Eval
     let ref_windows: Vec<Vec<f32>> = refs.iter().flat_map(|l| windows(&select_channels(&l.teacher, dim, &keep).iter().map(|&v| f64::from(v)).collect::<Vec<_>>(), fgd_dim, FGD_WINDOW, FGD_WINDOW / 2)).map(|w| w.iter().map(|&v| v as f32).collect()).collect();
     let (fgd_net, _) = FgdEvaluator::train(FgdConfig { epochs: 20, ..FgdConfig::new(FGD_WINDOW, fgd_dim) }, &ref_windows, device)?;
     let teacher_windows: Vec<Vec<f32>> = lines.iter().flat_map(|l| to_windows(&select_channels(&l.teacher, dim, &keep), fgd_dim)).collect();
+    let teacher_raw = to_f64(&teacher_windows);
     let onsets: Vec<Vec<f64>> = lines.iter().map(|l| detect_onsets(l.audio.samples(), 16_000, &OnsetConfig::default())).collect();
     let teacher_pos: Vec<Vec<Vec<Vec3>>> = lines.iter().map(|l| positions(&pipe, &l.teacher)).collect::<Result<_, _>>()?;
     let legs = find_legs(&pipe.skeleton);
@@ -409,9 +411,8 @@ pub fn evaluate(checkpoint: &Path, reference: &Path, heldout: &Path, plan: &Eval
             log::info!("{label}: {} generated, classified as {guess}", l.wav.display());
         }
         let seconds = start.elapsed().as_secs_f64();
-        let raw = |w: &[Vec<f32>]| w.iter().map(|x| x.iter().map(|&v| f64::from(v)).collect()).collect::<Vec<Vec<f64>>>();
         let fgd: Vec<f64> = gen_windows.iter().map(|g| fgd_net.fgd(&teacher_windows, g).unwrap_or(f64::NAN)).collect();
-        let fgd_raw: Vec<f64> = gen_windows.iter().map(|g| frechet_distance(&raw(&teacher_windows), &raw(g)).unwrap_or(f64::NAN)).collect();
+        let fgd_raw: Vec<f64> = gen_windows.iter().map(|g| frechet_distance(&teacher_raw, &to_f64(g)).unwrap_or(f64::NAN)).collect();
         let (fgd_feature, fgd_feature_sd) = mean_sd(&fgd);
         rows.push(EvalRow {
             sampler: label.clone(),
@@ -501,6 +502,11 @@ fn select_channels(data: &[f32], dim: usize, keep: &[usize]) -> Vec<f32> {
         return data.to_vec();
     }
     data.chunks_exact(dim).flat_map(|f| keep.iter().map(move |&c| f[c])).collect()
+}
+
+/// Windows in f64, for the raw-feature Fréchet distance.
+fn to_f64(windows: &[Vec<f32>]) -> Vec<Vec<f64>> {
+    windows.iter().map(|w| w.iter().map(|&v| f64::from(v)).collect()).collect()
 }
 
 fn to_windows(data: &[f32], dim: usize) -> Vec<Vec<f32>> {
