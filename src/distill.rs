@@ -47,7 +47,8 @@ use persona_gestor_model::noise::{SeededNoise, Xoshiro};
 use persona_gestor_model::net::Condition;
 use persona_gestor_model::sampler::{Guidance, Prediction, SamplerKind};
 pub use persona_gestor_model::student_path;
-use persona_gestor_model::{GestureModel, ModelError, STUDENT_GRID, SamplerOptions};
+use persona_gestor_model::schedule::TimestepGrid;
+use persona_gestor_model::{GestureModel, ModelError, SamplerOptions};
 use persona_gestor_motion::MotionPipeline;
 
 use crate::train::{Take, TrainState, load_data, save};
@@ -92,7 +93,7 @@ pub struct DistillOptions {
     pub seed: u64,
     /// Progressive distillation instead of pairs: the student step counts of successive
     /// stages, each half the one before (e.g. 8, 4 from a 16-step teacher: on
-    /// [`STUDENT_GRID`] every other teacher step is a student's). Empty: pair distillation.
+    /// the student grid every other teacher step is a student's). Empty: pair distillation.
     pub progressive: Vec<usize>,
     /// Initial weights of a progressive run's first student, in their own parametrisation (ε
     /// or v); default: the teacher's. Pair distillation always starts from the teacher's.
@@ -115,6 +116,18 @@ pub struct DistillOptions {
     /// guided diffusion models"; one fixed weight here). Pair distillation samples its pairs
     /// with it; a progressive run's first stage guides its teacher's two steps.
     pub guidance: Option<f64>,
+    /// The grid the teacher's steps and the student's run on (`None`: the teacher's own
+    /// few-step grid, [`PersonaGestorConfig::few_step_grid`]); written into the student's
+    /// config, which runs every request on it. Strided and truncated grids both nest when
+    /// halved.
+    pub grid: Option<TimestepGrid>,
+}
+
+impl DistillOptions {
+    /// The grid of this run's teacher and student steps.
+    fn grid(&self, teacher: &PersonaGestorConfig) -> TimestepGrid {
+        self.grid.unwrap_or(teacher.few_step_grid)
+    }
 }
 
 /// Teacher samples with what made them.
@@ -203,7 +216,7 @@ fn make_pairs(opts: &DistillOptions, teacher: &GestureModel, data: &Windows) -> 
     let mut rng = Xoshiro::new(opts.seed ^ 0xD157_111E);
     let guidance = teacher_guidance(opts.guidance, teacher.net().config())?;
     // Named even when unguided, so a weight of 1 overrides the checkpoint's own.
-    let options = SamplerOptions { guidance: Some(guidance.unwrap_or(Guidance::new(1.0))), ..SamplerOptions::new(SamplerKind::Ddim { steps: opts.teacher_steps, eta: 0.0, grid: STUDENT_GRID }) };
+    let options = SamplerOptions { guidance: Some(guidance.unwrap_or(Guidance::new(1.0))), ..SamplerOptions::new(SamplerKind::Ddim { steps: opts.teacher_steps, eta: 0.0, grid: opts.grid(teacher.net().config()) }) };
     let mut pairs = Pairs { frames, dim, items: Vec::with_capacity(opts.pairs), x0: Vec::with_capacity(opts.pairs * frames * dim) };
     let bar = indicatif::ProgressBar::new(opts.pairs as u64);
     bar.set_style(indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} teacher samples {per_sec} ETA {eta}").unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()));
@@ -234,9 +247,9 @@ fn make_pairs(opts: &DistillOptions, teacher: &GestureModel, data: &Windows) -> 
 
 /// The student's diffusion step for one draw: a timestep of a [`STUDENT_STEPS`] grid half the
 /// time, else uniform over the schedule.
-fn draw_student_step(rng: &mut Xoshiro, n: usize) -> usize {
+fn draw_student_step(rng: &mut Xoshiro, grid: TimestepGrid, n: usize) -> usize {
     if rng.uniform() < 0.5 {
-        let grid = STUDENT_GRID.timesteps(n, STUDENT_STEPS[rng.below(STUDENT_STEPS.len())]);
+        let grid = grid.timesteps(n, STUDENT_STEPS[rng.below(STUDENT_STEPS.len())]);
         grid[rng.below(grid.len())]
     } else {
         rng.below(n)
@@ -288,7 +301,7 @@ pub fn distill(opts: &DistillOptions, device: &Device) -> Result<TrainState, Mod
     } else {
         // The teacher's weights under a v-predicting config without condition dropout (the
         // targets are the teacher's conditioned samples).
-        let cfg = PersonaGestorConfig { prediction: Prediction::V, cond_dropout: 0.0, guidance: None, ..tcfg.clone() };
+        let cfg = PersonaGestorConfig { prediction: Prediction::V, cond_dropout: 0.0, guidance: None, few_step_grid: opts.grid(&tcfg), ..tcfg.clone() };
         let json = serde_json::to_string(&cfg).map_err(|e| ModelError::InvalidConfig(e.to_string()))?;
         let bytes = std::fs::read(&opts.teacher).map_err(io_err(&opts.teacher))?;
         (PersonaGestorNet::from_bytes(bytes, &json, &opts.teacher.display().to_string(), &ad)?, TrainState::default())
@@ -328,7 +341,7 @@ pub fn distill(opts: &DistillOptions, device: &Device) -> Result<TrainState, Mod
         // The very noise the teacher started from.
         let z = SeededNoise::new(&seeds, &vec![frames; b]).normal([b, frames, d], &ad);
         let x0 = Tensor::<3>::from_data(TensorData::new(x0, [b, frames, d]), &ad);
-        let steps: Vec<usize> = (0..b).map(|_| draw_student_step(&mut rng, schedule.len())).collect();
+        let steps: Vec<usize> = (0..b).map(|_| draw_student_step(&mut rng, net.config().few_step_grid, schedule.len())).collect();
         let coefs: Vec<(f64, f64)> = steps.iter().map(|&t| schedule.q_sample_coefs(t)).collect();
         let col = |f: &dyn Fn(f64, f64) -> f64| Tensor::<1>::from_data(TensorData::new(coefs.iter().map(|&(a, s)| f(a, s) as f32).collect::<Vec<_>>(), [b]), &ad).reshape([b, 1, 1]);
         let (sa, sb) = (col(&|a, _| a), col(&|_, s| s));
@@ -461,22 +474,22 @@ fn ddim_jump(net: &PersonaGestorNet, x: Tensor<3>, cond: &Condition, guide: Opti
 
 /// The grid a stage's student runs: `steps` trailing timesteps, each followed by the next (the
 /// last by the clean sample).
-fn jumps(n: usize, steps: usize) -> Vec<(usize, Option<usize>)> {
-    let g = STUDENT_GRID.timesteps(n, steps);
+fn jumps(grid: TimestepGrid, n: usize, steps: usize) -> Vec<(usize, Option<usize>)> {
+    let g = grid.timesteps(n, steps);
     (0..g.len()).map(|k| (g[k], g.get(k + 1).copied())).collect()
 }
 
 /// Whether `s` student steps make every jump two of the `before` teacher steps' on
-/// [`STUDENT_GRID`] over `n` timesteps (the last student step's jump to the sample too).
-fn halves(n: usize, before: usize, s: usize) -> bool {
-    let (g, h) = (STUDENT_GRID.timesteps(n, s), STUDENT_GRID.timesteps(n, before));
+/// `grid` over `n` timesteps (the last student step's jump to the sample too).
+fn halves(grid: TimestepGrid, n: usize, before: usize, s: usize) -> bool {
+    let (g, h) = (grid.timesteps(n, s), grid.timesteps(n, before));
     s >= 1 && h.len() == 2 * g.len() && h.iter().step_by(2).eq(g.iter())
 }
 
 /// Whether a stage from `before` to `s` steps is one this runs: a halving, or a stage at the
 /// same count (one teacher step per jump: a change of parametrisation, or more training).
-fn stage_fits(n: usize, before: usize, s: usize) -> bool {
-    (s >= 1 && s == before) || halves(n, before, s)
+fn stage_fits(grid: TimestepGrid, n: usize, before: usize, s: usize) -> bool {
+    (s >= 1 && s == before) || halves(grid, n, before, s)
 }
 
 /// The loss weight of a student jump `t → to`: c²/max(α'², σ'²) with c = σ'α − α'σ, the
@@ -608,9 +621,10 @@ pub fn distill_progressive(opts: &DistillOptions, device: &Device) -> Result<Tra
     let data = Windows::load(opts, &tcfg)?;
     create_parent(&opts.out)?;
     let n = tcfg.diffusion_steps;
+    let student_grid = opts.grid(&tcfg);
     let mut before = opts.teacher_steps;
     for &s in &opts.progressive {
-        if !stage_fits(n, before, s) {
+        if !stage_fits(student_grid, n, before, s) {
             return Err(ModelError::InvalidInput(format!("a stage from {before} to {s} steps neither halves the jumps nor keeps them (need S = S_before / 2 on the student grid, or S = S_before)")));
         }
         before = s;
@@ -648,13 +662,13 @@ pub fn distill_progressive(opts: &DistillOptions, device: &Device) -> Result<Tra
         if let Some(g) = guidance {
             log::info!("stage 1: the teacher guided at weight {} (t {:?}{})", g.weight, g.steps, if g.keep_style { ", keeping style" } else { "" });
         }
-        let cfg = PersonaGestorConfig { cond_dropout: 0.0, student_steps: Some(steps), prediction, guidance: None, ..init_cfg };
+        let cfg = PersonaGestorConfig { cond_dropout: 0.0, student_steps: Some(steps), prediction, guidance: None, few_step_grid: student_grid, ..init_cfg };
         let json = serde_json::to_string(&cfg).map_err(|e| ModelError::InvalidConfig(e.to_string()))?;
         let bytes = std::fs::read(&init).map_err(io_err(&init))?;
         let mut net = PersonaGestorNet::from_bytes(bytes, &json, &init.display().to_string(), &ad)?;
         let schedule = net.schedule();
-        let grid = jumps(schedule.len(), steps);
-        let teacher_grid = STUDENT_GRID.timesteps(schedule.len(), teacher_steps);
+        let grid = jumps(student_grid, schedule.len(), steps);
+        let teacher_grid = student_grid.timesteps(schedule.len(), teacher_steps);
         // Each jump's loss weight (the landing point's error relative to its larger part) and
         // the chance of training on it: near-pure-noise jumps weigh ~0 and would waste steps.
         let weights: Vec<f64> = grid.iter().map(|&(t, to)| jump_weight(prediction, &schedule, t, to)).collect();
@@ -743,7 +757,7 @@ pub fn distill_progressive(opts: &DistillOptions, device: &Device) -> Result<Tra
 
 #[cfg(test)]
 mod tests {
-    use persona_gestor_model::schedule::{BetaSchedule, NoiseSchedule};
+    use persona_gestor_model::schedule::{BetaSchedule, NoiseSchedule, TimestepGrid};
 
     use persona_gestor_model::sampler::Prediction;
 
@@ -775,7 +789,7 @@ mod tests {
         // A v-student's jumps weigh within a factor of 2 of each other, from pure noise to the
         // sample; an ε-student's first jump of the 4-step grid under 1 % of its last (1.5e-3
         // against 0.28 on the demo's schedule).
-        let g = super::jumps(1000, 4);
+        let g = super::jumps(TimestepGrid::Truncated, 1000, 4);
         let wv: Vec<f64> = g.iter().map(|&(t, to)| jump_weight(Prediction::V, &s, t, to)).collect();
         assert!(wv.iter().all(|&w| (0.5..=1.0).contains(&w)), "{wv:?}");
         let we: Vec<f64> = g.iter().map(|&(t, to)| jump_weight(Prediction::Eps, &s, t, to)).collect();
@@ -806,21 +820,29 @@ mod tests {
     #[test]
     fn student_grids_nest_in_their_teachers() {
         // Every student jump t → to spans exactly two teacher jumps: t and to are on the
-        // teacher's grid with one teacher step between them, the last jump to the sample too.
-        for (teacher, student) in [(16, 8), (8, 4), (4, 2), (2, 1), (10, 5)] {
-            assert!(halves(1000, teacher, student), "{teacher} → {student}");
-            let t = jumps(1000, teacher);
-            for (from, to) in jumps(1000, student) {
-                let k = t.iter().position(|&(a, _)| a == from).expect("on the teacher's grid");
-                assert_eq!(t[k + 1].1, to, "{teacher} → {student}: {from} → {to:?}");
+        // teacher's grid with one teacher step between them, the last jump to the sample too;
+        // on the truncated grid and on the strided one.
+        for grid in [TimestepGrid::Truncated, TimestepGrid::Strided] {
+            for (teacher, student) in [(16, 8), (8, 4), (4, 2), (2, 1), (10, 5)] {
+                assert!(halves(grid, 1000, teacher, student), "{grid:?} {teacher} → {student}");
+                let t = jumps(grid, 1000, teacher);
+                for (from, to) in jumps(grid, 1000, student) {
+                    let k = t.iter().position(|&(a, _)| a == from).expect("on the teacher's grid");
+                    assert_eq!(t[k + 1].1, to, "{grid:?} {teacher} → {student}: {from} → {to:?}");
+                }
             }
+            for (teacher, student) in [(25, 13), (16, 4), (9, 4), (8, 8), (2, 0), (0, 0)] {
+                assert!(!halves(grid, 1000, teacher, student), "{grid:?} {teacher} → {student} is no halving");
+            }
+            // A stage also runs at its teacher's count (one teacher step per jump), never at 0.
+            assert!(stage_fits(grid, 1000, 16, 16) && stage_fits(grid, 1000, 16, 8) && stage_fits(grid, 1000, 1, 1));
+            assert!(!stage_fits(grid, 1000, 16, 4) && !stage_fits(grid, 1000, 0, 0) && !stage_fits(grid, 1000, 8, 3));
         }
-        for (teacher, student) in [(25, 13), (16, 4), (9, 4), (8, 8), (2, 0), (0, 0)] {
-            assert!(!halves(1000, teacher, student), "{teacher} → {student} is no halving");
-        }
-        // A stage also runs at its teacher's count (one teacher step per jump), never at 0.
-        assert!(stage_fits(1000, 16, 16) && stage_fits(1000, 16, 8) && stage_fits(1000, 1, 1));
-        assert!(!stage_fits(1000, 16, 4) && !stage_fits(1000, 0, 0) && !stage_fits(1000, 8, 3));
+        // The strided grid's 4-step student starts at pure noise, the truncated one's below it.
+        assert_eq!(jumps(TimestepGrid::Strided, 1000, 2), vec![(999, Some(499)), (499, None)]);
+        assert_eq!(jumps(TimestepGrid::Truncated, 1000, 2), vec![(799, Some(399)), (399, None)]);
+        // The trailing (linspace) grid does not halve: 8 steps end at t = 0, 4 do too but skip 571.
+        assert!(!halves(TimestepGrid::Trailing, 1000, 8, 4));
     }
 
     #[test]

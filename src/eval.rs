@@ -317,7 +317,7 @@ pub fn evaluate(checkpoint: &Path, reference: &Path, heldout: &Path, plan: &Eval
     let mut runs: Vec<(String, &dyn GestureGenerator, SamplerKind, Option<Guidance>)> =
         plan.samplers.iter().map(|k| (run_label(sampler_label(k), clip, plan.guidance), model.as_ref(), *k, plan.guidance)).collect();
     if let Some(s) = &student {
-        runs.extend(plan.distilled.iter().map(|&n| (run_label(format!("distilled-{n}"), clip, None), s as &dyn GestureGenerator, ddim(n, persona_gestor_model::STUDENT_GRID), None)));
+        runs.extend(plan.distilled.iter().map(|&n| (run_label(format!("distilled-{n}"), clip, None), s as &dyn GestureGenerator, ddim(n, s.net().config().few_step_grid), None)));
     }
     let pipe = MotionPipeline::load(&checkpoint.with_extension("pipeline.json")).map_err(|e| ModelError::InvalidInput(e.to_string()))?;
     let dim = pipe.dim();

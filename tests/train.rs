@@ -9,7 +9,7 @@ use persona_gestor::distill::{DistillOptions, distill, distill_progressive, stud
 use persona_gestor::model::sampler::{Prediction, SamplerKind};
 use persona_gestor::model::schedule::TimestepGrid;
 use persona_gestor::train::{Smoothing, TrainOptions, ema_path, parse_smoothing, train};
-use persona_gestor::model::{CancelToken, GestureFeatures, GestureGenerator, GestureModel, STUDENT_GRID, SamplerOptions, WithStudent, open_generator_with_student};
+use persona_gestor::model::{CancelToken, GestureFeatures, GestureGenerator, GestureModel, SamplerOptions, WithStudent, open_generator_with_student};
 use persona_gestor::model::audio::load_wav;
 use persona_gestor::motion::{Bvh, MotionClip, MotionPipeline};
 
@@ -205,6 +205,7 @@ fn tiny_training_learns_resumes_and_generates() {
         velocity: 0.0,
         ema: None,
         guidance: None,
+        grid: None,
     };
     let first = distill(&d, &device).expect("distill");
     assert_eq!(first.step, 40);
@@ -234,10 +235,10 @@ fn tiny_training_learns_resumes_and_generates() {
     // The checkpoint with its student beside it hands ≤ 4 steps to the student (on the grid
     // students are distilled on, whichever a request names), more to itself.
     let both = open_generator_with_student(&out, None, device.clone()).expect("open with student");
-    assert_eq!(counted(both.as_ref(), &wave, 4, 3).0.data, counted_on(&s, &wave, 4, STUDENT_GRID, 3).0.data, "4 steps: the student");
+    assert_eq!(counted(both.as_ref(), &wave, 4, 3).0.data, counted_on(&s, &wave, 4, TimestepGrid::Truncated, 3).0.data, "4 steps: the student");
     assert_eq!(counted(both.as_ref(), &wave, 5, 3).0.data, counted(&model, &wave, 5, 3).0.data, "5 steps: the teacher");
     assert_ne!(counted(&s, &wave, 5, 3).0.data, counted(&model, &wave, 5, 3).0.data, "student and teacher differ");
-    assert_ne!(counted(&s, &wave, 4, 3).0.data, counted_on(&s, &wave, 4, STUDENT_GRID, 3).0.data, "the grid matters");
+    assert_ne!(counted(&s, &wave, 4, 3).0.data, counted_on(&s, &wave, 4, TimestepGrid::Truncated, 3).0.data, "the grid matters");
     // A student cannot be distilled again.
     let again = DistillOptions { teacher: student.clone(), out: root.join("again.safetensors"), resume: false, ..d.clone() };
     assert!(distill(&again, &device).is_err());
@@ -252,12 +253,12 @@ fn tiny_training_learns_resumes_and_generates() {
     assert!(root.join("prog.s4.safetensors").exists(), "the first stage's student");
     let s2 = GestureModel::load(&prog_out, None, device.clone()).expect("last student loads");
     assert_eq!(s2.net().config().prediction, Prediction::V);
-    let two = s2.generate(&wave, SamplerOptions::new(SamplerKind::Ddim { steps: 2, eta: 0.0, grid: STUDENT_GRID }), 0, &CancelToken::new()).expect("two steps");
+    let two = s2.generate(&wave, SamplerOptions::new(SamplerKind::Ddim { steps: 2, eta: 0.0, grid: TimestepGrid::Truncated }), 0, &CancelToken::new()).expect("two steps");
     assert!(two.data.iter().all(|v| v.is_finite()));
     // A progressive student takes the step count its last stage trained it for, no other.
     assert_eq!(s2.net().config().student_steps, Some(2));
     let with = WithStudent::new(Box::new(GestureModel::load(&out, None, device.clone()).expect("teacher")), GestureModel::load(&prog_out, None, device.clone()).expect("student"), 4).expect("pair");
-    assert_eq!(counted(&with, &wave, 2, 3).0.data, counted_on(&s2, &wave, 2, STUDENT_GRID, 3).0.data, "2 steps: the student");
+    assert_eq!(counted(&with, &wave, 2, 3).0.data, counted_on(&s2, &wave, 2, TimestepGrid::Truncated, 3).0.data, "2 steps: the student");
     for n in [1, 4] {
         assert_eq!(counted(&with, &wave, n, 3).0.data, counted(&model, &wave, n, 3).0.data, "{n} steps: the teacher");
     }
@@ -268,14 +269,14 @@ fn tiny_training_learns_resumes_and_generates() {
     assert_eq!(distill_progressive(&z, &device).expect("a stage of 0 steps").step, 0);
     let s4 = GestureModel::load(&same, None, device.clone()).expect("the ε-student loads");
     assert_eq!(s4.net().config().prediction, Prediction::Eps);
-    assert_eq!(counted_on(&s4, &wave, 4, STUDENT_GRID, 3).0.data, counted_on(&model, &wave, 4, STUDENT_GRID, 3).0.data, "the teacher's DDIM");
+    assert_eq!(counted_on(&s4, &wave, 4, TimestepGrid::Truncated, 3).0.data, counted_on(&model, &wave, 4, TimestepGrid::Truncated, 3).0.data, "the teacher's DDIM");
     // With a velocity term and an average: the average is the stage's student, the live
     // weights lie beside it, and the two differ after a few steps.
     let avg = root.join("avg.safetensors");
     let v = DistillOptions { out: avg.clone(), init: None, progressive: vec![4], steps: 3, velocity: 1.0, ema: Some(0.9), ..p.clone() };
     assert_eq!(distill_progressive(&v, &device).expect("velocity and average").step, 3);
     let (mean, live) = (GestureModel::load(&avg, None, device.clone()).expect("the average loads"), GestureModel::load(&root.join("avg.live.safetensors"), None, device.clone()).expect("the live student loads"));
-    assert_ne!(counted_on(&mean, &wave, 4, STUDENT_GRID, 3).0.data, counted_on(&live, &wave, 4, STUDENT_GRID, 3).0.data, "average and live weights differ");
+    assert_ne!(counted_on(&mean, &wave, 4, TimestepGrid::Truncated, 3).0.data, counted_on(&live, &wave, 4, TimestepGrid::Truncated, 3).0.data, "average and live weights differ");
     // A guided teacher: the first stage learns its guided steps (another student than the
     // unguided one's from the same draws), a weight of 1 is the unguided teacher, and the
     // student carries no guidance of its own.
@@ -284,11 +285,11 @@ fn tiny_training_learns_resumes_and_generates() {
     assert_eq!(distill_progressive(&g, &device).expect("a guided teacher").step, 3);
     let gs = GestureModel::load(&guided, None, device.clone()).expect("the guided student loads");
     assert_eq!(gs.net().config().guidance, None, "the student runs one pass per step");
-    assert_ne!(counted_on(&gs, &wave, 4, STUDENT_GRID, 3).0.data, counted_on(&mean, &wave, 4, STUDENT_GRID, 3).0.data, "guidance changes what the student learns");
+    assert_ne!(counted_on(&gs, &wave, 4, TimestepGrid::Truncated, 3).0.data, counted_on(&mean, &wave, 4, TimestepGrid::Truncated, 3).0.data, "guidance changes what the student learns");
     let unit = root.join("unit.safetensors");
     assert_eq!(distill_progressive(&DistillOptions { out: unit.clone(), guidance: Some(1.0), ..v.clone() }, &device).expect("weight 1").step, 3);
     let us = GestureModel::load(&unit, None, device.clone()).expect("the weight-1 student loads");
-    assert_eq!(counted_on(&us, &wave, 4, STUDENT_GRID, 3).0.data, counted_on(&mean, &wave, 4, STUDENT_GRID, 3).0.data, "a weight of 1 is the unguided teacher");
+    assert_eq!(counted_on(&us, &wave, 4, TimestepGrid::Truncated, 3).0.data, counted_on(&mean, &wave, 4, TimestepGrid::Truncated, 3).0.data, "a weight of 1 is the unguided teacher");
     for wrong in [DistillOptions { velocity: -1.0, ..v.clone() }, DistillOptions { velocity: f32::NAN, ..v.clone() }, DistillOptions { ema: Some(1.0), ..v.clone() }, DistillOptions { guidance: Some(-1.0), ..v.clone() }] {
         assert!(distill_progressive(&wrong, &device).is_err(), "refused: velocity {} ema {:?}", wrong.velocity, wrong.ema);
     }
@@ -301,7 +302,20 @@ fn tiny_training_learns_resumes_and_generates() {
     assert_eq!((s8.net().config().prediction, s8.net().config().student_steps), (Prediction::V, Some(8)));
     let cv = GestureModel::load(&conv, None, device.clone()).expect("the halved v-student loads");
     assert_eq!((cv.net().config().prediction, cv.net().config().student_steps), (Prediction::V, Some(4)));
-    assert!(counted_on(&cv, &wave, 4, STUDENT_GRID, 3).0.data.iter().all(|v| v.is_finite()));
+    assert!(counted_on(&cv, &wave, 4, TimestepGrid::Truncated, 3).0.data.iter().all(|v| v.is_finite()));
+    // On the strided grid: the student's config names it, its checkpoint hands it 4-step
+    // requests on it whatever grid they name, and reports it as the grid of 4 steps; the
+    // truncated default's student (`mean`) says so too.
+    assert_eq!(mean.net().config().few_step_grid, TimestepGrid::Truncated);
+    let strided = root.join("strided.safetensors");
+    assert_eq!(distill_progressive(&DistillOptions { out: strided.clone(), grid: Some(TimestepGrid::Strided), ..v.clone() }, &device).expect("a strided student").step, 3);
+    let ss = GestureModel::load(&strided, None, device.clone()).expect("the strided student loads");
+    assert_eq!(ss.net().config().few_step_grid, TimestepGrid::Strided);
+    let (on_strided, on_truncated) = (counted_on(&ss, &wave, 4, TimestepGrid::Strided, 3).0.data, counted_on(&ss, &wave, 4, TimestepGrid::Truncated, 3).0.data);
+    assert_ne!(on_strided, on_truncated, "the grids differ");
+    let with = WithStudent::new(Box::new(GestureModel::load(&out, None, device.clone()).expect("teacher")), ss, 4).expect("pair");
+    assert_eq!(counted_on(&with, &wave, 4, TimestepGrid::Truncated, 3).0.data, on_strided, "the student's own grid");
+    assert_eq!((with.grid_for_steps(4), with.grid_for_steps(5), with.grid_for_steps(10)), (TimestepGrid::Strided, TimestepGrid::Truncated, TimestepGrid::Strided));
     let bad = DistillOptions { progressive: vec![3], ..p };
     assert!(distill_progressive(&bad, &device).is_err(), "8 → 3 steps does not halve 8 jumps");
     std::fs::remove_dir_all(&root).ok();

@@ -34,6 +34,11 @@ pub trait GestureGenerator: Send + Sync + std::fmt::Debug {
     fn default_smoothing(&self) -> Option<(usize, usize)> {
         None
     }
+    /// The grid of a `steps`-step DDIM run whose caller names none ([`TimestepGrid::for_steps`]
+    /// with this model's few-step grid; the truncated one unless its config says otherwise).
+    fn grid_for_steps(&self, steps: usize) -> TimestepGrid {
+        TimestepGrid::for_steps(steps, TimestepGrid::Truncated)
+    }
     /// Starts generating one utterance as a stream of chunks (see [`FeatureStream`]).
     fn stream<'a>(&'a self, wave: &Waveform, options: SamplerOptions, seed: u64) -> Result<Box<dyn FeatureStream + 'a>>;
 
@@ -91,6 +96,10 @@ impl GestureGenerator for GestureModel {
         self.net().config().smoothing
     }
 
+    fn grid_for_steps(&self, steps: usize) -> TimestepGrid {
+        TimestepGrid::for_steps(steps, self.net().config().few_step_grid)
+    }
+
     fn stream<'a>(&'a self, wave: &Waveform, options: SamplerOptions, seed: u64) -> Result<Box<dyn FeatureStream + 'a>> {
         Ok(Box::new(SingleLine(GestureModel::stream_batch(self, &[(wave, seed)], options)?)))
     }
@@ -137,12 +146,6 @@ pub fn open_generator(weights: &Path, wavlm_dir: Option<&Path>, device: Device) 
 /// for instead (`student_steps` in its config).
 pub const STUDENT_MAX_STEPS: usize = 4;
 
-/// The grid students are distilled on and run on, whatever grid a request names: progressive
-/// stages nest on it (16, 8, 4 steps: every other step of a stage's teacher is its student's),
-/// and it leaves out the top fifth of the LDM schedule, where an ε-network's steps barely
-/// move the sample.
-pub const STUDENT_GRID: TimestepGrid = TimestepGrid::Truncated;
-
 /// The distilled student's file beside a checkpoint: `<stem>.distilled.safetensors` (config
 /// `<stem>.distilled.json`; it shares the checkpoint's motion pipeline).
 pub fn student_path(weights: &Path) -> PathBuf {
@@ -151,8 +154,8 @@ pub fn student_path(weights: &Path) -> PathBuf {
 }
 
 /// A checkpoint with its distilled few-step student (`persona-gestor distill`): deterministic
-/// DDIM runs (η = 0) of the steps the student was trained for go to it, on [`STUDENT_GRID`]
-/// (a progressive student: its config's `student_steps`; a pair student: at most
+/// DDIM runs (η = 0) of the steps the student was trained for go to it, on the grid it was
+/// distilled on ([`PersonaGestorConfig::few_step_grid`](crate::net::PersonaGestorConfig::few_step_grid) of its config; a progressive student: its config's `student_steps`; a pair student: at most
 /// `max_steps`), everything else to the teacher. Both make the same features for the same pipeline, so callers see one model.
 #[derive(Debug)]
 pub struct WithStudent {
@@ -185,14 +188,20 @@ impl WithStudent {
 
     /// Whether `options` run on the student.
     pub fn uses_student(&self, options: &SamplerOptions) -> bool {
-        let trained = |steps: usize| self.student.net().config().student_steps.map_or(steps <= self.max_steps, |n| steps == n);
-        matches!(options.kind, SamplerKind::Ddim { steps, eta, .. } if trained(steps) && eta == 0.0)
+        matches!(options.kind, SamplerKind::Ddim { steps, eta, .. } if self.trained_for(steps) && eta == 0.0)
+    }
+
+    /// Whether the student was trained for `steps` steps.
+    fn trained_for(&self, steps: usize) -> bool {
+        self.student.net().config().student_steps.map_or(steps <= self.max_steps, |n| steps == n)
     }
 
     /// The generator for `options` and the options it runs with.
     fn pick(&self, options: SamplerOptions) -> (&dyn GestureGenerator, SamplerOptions) {
         match options.kind {
-            SamplerKind::Ddim { steps, eta, .. } if self.uses_student(&options) => (&self.student, SamplerOptions { kind: SamplerKind::Ddim { steps, eta, grid: STUDENT_GRID }, ..options }),
+            SamplerKind::Ddim { steps, eta, .. } if self.uses_student(&options) => {
+                (&self.student, SamplerOptions { kind: SamplerKind::Ddim { steps, eta, grid: self.student.net().config().few_step_grid }, ..options })
+            }
             _ => (self.teacher.as_ref(), options),
         }
     }
@@ -214,6 +223,9 @@ impl GestureGenerator for WithStudent {
     }
     fn default_smoothing(&self) -> Option<(usize, usize)> {
         self.teacher.default_smoothing()
+    }
+    fn grid_for_steps(&self, steps: usize) -> TimestepGrid {
+        if self.trained_for(steps) { self.student.net().config().few_step_grid } else { self.teacher.grid_for_steps(steps) }
     }
     fn stream<'a>(&'a self, wave: &Waveform, options: SamplerOptions, seed: u64) -> Result<Box<dyn FeatureStream + 'a>> {
         let (model, options) = self.pick(options);

@@ -151,15 +151,17 @@ pub enum TimestepGrid {
 }
 
 impl TimestepGrid {
-    /// Below this many steps [`TimestepGrid::for_steps`] picks [`TimestepGrid::Truncated`].
+    /// Below this many steps [`TimestepGrid::for_steps`] picks a network's few-step grid.
     pub const TRUNCATED_BELOW: usize = 10;
 
-    /// The grid for an S-step run when the caller names none: [`TimestepGrid::Truncated`]
-    /// below 10 steps, [`TimestepGrid::Strided`] from 10. On the demo model's 36 held-out
-    /// lines, truncated against strided scores FGD 0.40 / 5.98 at 4 steps, 0.31 / 0.71 at 6,
-    /// 0.11 / 0.76 at 8 and 0.31 / 0.40 at 9, but 0.18 / 0.11 at 10 and 0.098 / 0.086 at 20.
-    pub fn for_steps(s: usize) -> Self {
-        if s < Self::TRUNCATED_BELOW { TimestepGrid::Truncated } else { TimestepGrid::Strided }
+    /// The grid for an S-step run when the caller names none: `few_step` (a network's own,
+    /// [`PersonaGestorConfig::few_step_grid`](crate::net::PersonaGestorConfig::few_step_grid))
+    /// below 10 steps, [`TimestepGrid::Strided`] from 10. For the ε demo model of the first
+    /// rounds the few-step grid was the truncated one: on its 36 held-out lines truncated
+    /// against strided scored FGD 0.40 / 5.98 at 4 steps, 0.31 / 0.71 at 6, 0.11 / 0.76 at 8
+    /// and 0.31 / 0.40 at 9, but 0.18 / 0.11 at 10 and 0.098 / 0.086 at 20.
+    pub fn for_steps(s: usize, few_step: TimestepGrid) -> Self {
+        if s < Self::TRUNCATED_BELOW { few_step } else { TimestepGrid::Strided }
     }
 
     /// The S steps in execution order (descending). `S` is clamped to 1..=N.
@@ -213,12 +215,15 @@ mod tests {
     #[test]
     fn strided_grid_starts_at_the_top_and_skips_t_zero() {
         assert_eq!(TimestepGrid::default(), TimestepGrid::Strided);
-        assert_eq!(TimestepGrid::for_steps(20), TimestepGrid::Strided);
-        assert_eq!(TimestepGrid::for_steps(10), TimestepGrid::Strided);
-        assert_eq!(TimestepGrid::for_steps(9), TimestepGrid::Truncated);
-        assert_eq!(TimestepGrid::for_steps(4), TimestepGrid::Truncated);
-        assert_eq!(TimestepGrid::for_steps(0), TimestepGrid::Truncated);
-        assert_eq!(TimestepGrid::for_steps(4).timesteps(1000, 4), vec![799, 599, 399, 199]);
+        let t = TimestepGrid::Truncated;
+        assert_eq!(TimestepGrid::for_steps(20, t), TimestepGrid::Strided);
+        assert_eq!(TimestepGrid::for_steps(10, t), TimestepGrid::Strided);
+        assert_eq!(TimestepGrid::for_steps(9, t), TimestepGrid::Truncated);
+        assert_eq!(TimestepGrid::for_steps(4, t), TimestepGrid::Truncated);
+        assert_eq!(TimestepGrid::for_steps(0, t), TimestepGrid::Truncated);
+        assert_eq!(TimestepGrid::for_steps(4, t).timesteps(1000, 4), vec![799, 599, 399, 199]);
+        assert_eq!(TimestepGrid::for_steps(4, TimestepGrid::Strided).timesteps(1000, 4), vec![999, 749, 499, 249]);
+        assert_eq!(TimestepGrid::for_steps(12, TimestepGrid::Truncated), TimestepGrid::Strided);
         assert_eq!(TimestepGrid::Strided.timesteps(1000, 4), vec![999, 749, 499, 249]);
         assert_eq!(TimestepGrid::Strided.timesteps(1000, 1), vec![999]);
         let g = TimestepGrid::Strided.timesteps(1000, 20);

@@ -249,5 +249,22 @@ fn the_post_filter_comes_from_the_checkpoint() {
         let err = with(Some(bad.clone())).expect_err("refused");
         assert!(err.to_string().contains("odd window"), "{bad}: {err}");
     }
+    // So does the grid of its few-step runs: the truncated one for configs without the field,
+    // the strided one from 10 steps whatever the config says.
+    let grid = |few: Option<&str>| {
+        let mut c = config.clone();
+        match few {
+            None => drop(c.as_object_mut().expect("object").remove("few_step_grid")),
+            Some(g) => c["few_step_grid"] = serde_json::json!(g),
+        }
+        let LocalExtractorConfig::LogMel(mel) = untrained().local else { panic!("tiny uses log-mel") };
+        PersonaGestorNet::from_bytes(bytes.clone(), &c.to_string(), "net", &device).map(|net| GestureModel::new(net, LocalExtractor::log_mel(mel), device.clone()))
+    };
+    assert_eq!(config["few_step_grid"], serde_json::json!("truncated"), "saved with the checkpoint");
+    use persona_gestor_model::schedule::TimestepGrid;
+    let at = |m: &GestureModel| [4, 9, 10].map(|s| m.grid_for_steps(s));
+    assert_eq!(at(&grid(None).expect("loads")), [TimestepGrid::Truncated, TimestepGrid::Truncated, TimestepGrid::Strided]);
+    assert_eq!(at(&grid(Some("strided")).expect("loads")), [TimestepGrid::Strided; 3]);
+    assert!(grid(Some("sideways")).is_err(), "an unknown grid is refused");
     std::fs::remove_dir_all(&dir).ok();
 }

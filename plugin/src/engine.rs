@@ -26,8 +26,9 @@ pub struct EngineRequest {
     pub seed: u64,
     /// DDIM steps.
     pub steps: usize,
-    /// The timesteps they visit (a distilled student keeps its own grid).
-    pub grid: TimestepGrid,
+    /// The timesteps they visit (a distilled student keeps its own grid); `None`: the model's
+    /// own grid for that many steps ([`GestureGenerator::grid_for_steps`]).
+    pub grid: Option<TimestepGrid>,
     /// DDIM η.
     pub eta: f64,
     /// Bake a foot lock into the clip (needs the whole line, so such a line starts playing
@@ -211,7 +212,8 @@ impl ModelEngine {
 
 impl GestureEngine for ModelEngine {
     fn start<'a>(&'a self, request: &EngineRequest) -> Result<Box<dyn LineStream + 'a>, GestureError> {
-        let kind = SamplerKind::Ddim { steps: request.steps.max(1), eta: request.eta, grid: request.grid };
+        let steps = request.steps.max(1);
+        let kind = SamplerKind::Ddim { steps, eta: request.eta, grid: request.grid.unwrap_or_else(|| self.model.grid_for_steps(steps)) };
         let stream = self.model.stream(&request.audio.model_input, SamplerOptions::new(kind), request.seed)?;
         // A foot-locked line needs all its frames before the lock: one chunk.
         let plan = if request.foot_lock { ChunkPlan::whole() } else { request.chunks };
@@ -224,7 +226,8 @@ impl GestureEngine for ModelEngine {
         if requests.iter().any(|r| r.foot_lock || r.steps != first.steps || r.grid != first.grid || r.eta != first.eta || r.chunks != first.chunks) {
             return None;
         }
-        let kind = SamplerKind::Ddim { steps: first.steps.max(1), eta: first.eta, grid: first.grid };
+        let steps = first.steps.max(1);
+        let kind = SamplerKind::Ddim { steps, eta: first.eta, grid: first.grid.unwrap_or_else(|| self.model.grid_for_steps(steps)) };
         let items: Vec<(&persona_gestor_model::audio::Waveform, u64)> = requests.iter().map(|r| (&*r.audio.model_input, r.seed)).collect();
         let stream = match self.model.stream_batch(&items, SamplerOptions::new(kind))? {
             Ok(s) => s,

@@ -31,7 +31,7 @@ struct Pending {
     /// Everything but the audio, which is resolved when the job starts.
     seed: u64,
     steps: usize,
-    grid: TimestepGrid,
+    grid: Option<TimestepGrid>,
     eta: f64,
     foot_lock: bool,
     chunks: persona_gestor_model::ChunkPlan,

@@ -7,9 +7,13 @@ use persona_gestor_model::schedule::TimestepGrid;
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Reflect)]
 #[non_exhaustive]
 pub enum StepGrid {
-    /// The truncated grid below 10 steps, the strided one from 10
-    /// ([`TimestepGrid::for_steps`]): whichever scores better on the demo model's held-out
-    /// lines at that count (at 4 steps FGD 0.40 against the strided grid's 5.98).
+    /// The model's own grid for the step count ([`GestureGenerator::grid_for_steps`]): its
+    /// few-step grid below 10 steps, the strided one from 10
+    /// ([`TimestepGrid::for_steps`]). The bundled model's few-step grid is the strided one
+    /// (at 4 steps FGD 0.10 against the truncated grid's 0.47 on its held-out lines); an
+    /// ε-network's is the truncated one.
+    ///
+    /// [`GestureGenerator::grid_for_steps`]: persona_gestor_model::GestureGenerator::grid_for_steps
     #[default]
     Auto,
     /// From t = 999 in strides of 1000 / S ([`TimestepGrid::Strided`]).
@@ -19,12 +23,12 @@ pub enum StepGrid {
 }
 
 impl StepGrid {
-    /// The model's grid for `steps` steps.
-    pub fn resolve(self, steps: usize) -> TimestepGrid {
+    /// The model's grid this names; `None` for [`StepGrid::Auto`] (the engine's model picks).
+    pub fn resolve(self) -> Option<TimestepGrid> {
         match self {
-            StepGrid::Auto => TimestepGrid::for_steps(steps),
-            StepGrid::Strided => TimestepGrid::Strided,
-            StepGrid::Truncated => TimestepGrid::Truncated,
+            StepGrid::Auto => None,
+            StepGrid::Strided => Some(TimestepGrid::Strided),
+            StepGrid::Truncated => Some(TimestepGrid::Truncated),
         }
     }
 }
@@ -129,8 +133,8 @@ pub struct GestureOverrides {
 pub struct EffectiveSettings {
     /// DDIM steps.
     pub ddim_steps: usize,
-    /// The model's timestep grid for those steps.
-    pub grid: TimestepGrid,
+    /// The model's timestep grid for those steps (`None`: the model's own).
+    pub grid: Option<TimestepGrid>,
     /// η.
     pub eta: f64,
     /// Fixed seed, if any.
@@ -148,7 +152,7 @@ impl GestureSettings {
         let ddim_steps = o.ddim_steps.unwrap_or(self.ddim_steps).max(1);
         EffectiveSettings {
             ddim_steps,
-            grid: o.grid.unwrap_or(self.grid).resolve(ddim_steps),
+            grid: o.grid.unwrap_or(self.grid).resolve(),
             eta: o.eta.unwrap_or(self.eta),
             seed: o.seed.or(match self.seed_policy {
                 SeedPolicy::Fixed(s) => Some(s),

@@ -60,7 +60,7 @@ pub(crate) struct LineJob {
     pub audio: LineAudio,
     pub seed: u64,
     pub steps: usize,
-    pub grid: TimestepGrid,
+    pub grid: Option<TimestepGrid>,
     pub eta: f64,
     pub foot_lock: bool,
     pub chunks: ChunkPlan,

@@ -719,7 +719,7 @@ fn with_a_listener_lines_play_at_the_speaker() {
 /// Records each line's steps and grid, then runs the stub.
 struct RecordingEngine {
     stub: StubEngine,
-    seen: Arc<std::sync::Mutex<Vec<(u64, usize, persona_gestor_model::schedule::TimestepGrid)>>>,
+    seen: Arc<std::sync::Mutex<Vec<(u64, usize, Option<persona_gestor_model::schedule::TimestepGrid>)>>>,
 }
 
 impl GestureEngine for RecordingEngine {
@@ -733,19 +733,21 @@ impl GestureEngine for RecordingEngine {
 }
 
 #[test]
-fn few_step_lines_run_on_the_truncated_grid_unless_told_otherwise() {
+fn lines_leave_the_grid_to_the_model_unless_told_otherwise() {
     use persona_gestor_model::schedule::TimestepGrid;
     let seen = Arc::new(std::sync::Mutex::new(Vec::new()));
     let engine = RecordingEngine { stub: StubEngine::default(), seen: seen.clone() };
     let mut app = app_with(EngineSource::Custom(Arc::new(engine)), GestureSettings::default());
-    // (overrides, the grid the engine must be asked for); the seed names the speaker.
+    // (overrides, the steps and grid the engine must be asked for: `None` leaves it to the
+    // engine's model); the seed names the speaker.
+    let steps = GestureSettings::default().ddim_steps;
     let cases = [
-        (GestureOverrides::default(), 20, TimestepGrid::Strided),
-        (GestureOverrides { ddim_steps: Some(4), ..default() }, 4, TimestepGrid::Truncated),
-        (GestureOverrides { ddim_steps: Some(9), ..default() }, 9, TimestepGrid::Truncated),
-        (GestureOverrides { ddim_steps: Some(10), ..default() }, 10, TimestepGrid::Strided),
-        (GestureOverrides { ddim_steps: Some(4), grid: Some(StepGrid::Strided), ..default() }, 4, TimestepGrid::Strided),
-        (GestureOverrides { grid: Some(StepGrid::Truncated), ..default() }, 20, TimestepGrid::Truncated),
+        (GestureOverrides::default(), steps, None),
+        (GestureOverrides { ddim_steps: Some(9), ..default() }, 9, None),
+        (GestureOverrides { ddim_steps: Some(20), ..default() }, 20, None),
+        (GestureOverrides { ddim_steps: Some(4), grid: Some(StepGrid::Strided), ..default() }, 4, Some(TimestepGrid::Strided)),
+        (GestureOverrides { ddim_steps: Some(20), grid: Some(StepGrid::Truncated), ..default() }, 20, Some(TimestepGrid::Truncated)),
+        (GestureOverrides { grid: Some(StepGrid::Auto), ..default() }, steps, None),
     ];
     for (i, (o, ..)) in cases.iter().enumerate() {
         let (speaker, _) = spawn_speaker(&mut app);

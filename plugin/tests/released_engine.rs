@@ -45,7 +45,7 @@ fn model_engine_runs_a_released_checkpoint() {
     let engine = ModelEngine::new(model, nine_channel_pipeline()).expect("engine");
     let samples: Vec<f32> = (0..48_000).map(|i| (i as f32 * 0.02).sin() * 0.2).collect();
     let audio = Arc::new(DialogueClip::from_pcm(Pcm { interleaved: samples, channels: 1, sample_rate: 16_000 }).expect("clip"));
-    let request = EngineRequest { audio, seed: 1, steps: 4, grid: persona_gestor_model::schedule::TimestepGrid::Strided, eta: 0.0, foot_lock: false, chunks: ChunkPlan::default() };
+    let request = EngineRequest { audio, seed: 1, steps: 4, grid: Some(persona_gestor_model::schedule::TimestepGrid::Strided), eta: 0.0, foot_lock: false, chunks: ChunkPlan::default() };
     let progress = JobProgress::default();
     let mut chunks: Vec<LineChunk> = Vec::new();
     let mut line = engine.start(&request).expect("starts");

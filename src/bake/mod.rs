@@ -110,8 +110,9 @@ pub fn cache_key(info: &BakeInfo, pcm: &Pcm, seed: u64, steps: usize) -> String 
     h.update(&(o as u64).to_le_bytes());
     h.update(&seed.to_le_bytes());
     h.update(&(steps as u64).to_le_bytes());
-    // The grid follows the step count, but which grid a count gets has changed before.
-    h.update(format!("{:?}", TimestepGrid::for_steps(steps)).as_bytes());
+    // The grid follows the step count, but which grid a count gets has changed before (the
+    // rule for configs without a few-step grid; a config's own is in the checkpoint's hash).
+    h.update(format!("{:?}", TimestepGrid::for_steps(steps, TimestepGrid::Truncated)).as_bytes());
     h.update(&pcm.sample_rate.to_le_bytes());
     h.update(&(pcm.channels as u64).to_le_bytes());
     for v in &pcm.interleaved {
@@ -203,12 +204,12 @@ fn write_line(out: &Path, line: &Prepared, key: &str, feats: &GestureFeatures, p
     })
 }
 
-/// Generates lines with the same steps together (one batch when the model can, on
-/// [`TimestepGrid::for_steps`]'s grid), smoothed like the offline path; returns each line's
+/// Generates lines with the same steps together (one batch when the model can, on the model's
+/// grid for that count, [`GestureGenerator::grid_for_steps`]), smoothed like the offline path; returns each line's
 /// features or why not.
 fn generate(model: &dyn GestureGenerator, lines: &[&Prepared], eta: f64) -> Vec<Result<GestureFeatures, String>> {
     let Some(steps) = lines.first().map(|l| l.steps) else { return Vec::new() };
-    let options = SamplerOptions::new(SamplerKind::Ddim { steps, eta, grid: TimestepGrid::for_steps(steps) });
+    let options = SamplerOptions::new(SamplerKind::Ddim { steps, eta, grid: model.grid_for_steps(steps) });
     let waves: Vec<Result<persona_gestor_model::audio::Waveform, String>> =
         lines.iter().map(|l| l.audio.as_ref().map_err(Clone::clone).and_then(|_| read_pcm(&l.path)?.to_waveform().map_err(|e| e.to_string()))).collect();
     let mut go = |_: &persona_gestor_model::sampler::StepEvent<'_>| ControlFlow::Continue(());

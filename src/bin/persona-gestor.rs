@@ -50,10 +50,10 @@ enum Command {
         /// turns that off).
         #[arg(long, default_value_t = 20, value_parser = persona_gestor::eval::parse_steps)]
         steps: usize,
-        /// DDIM timestep grid: `truncated` (from t = 799) below 10 steps and `strided` from 10
-        /// when absent (on the demo model truncated scores FGD 0.399 against 5.98 at 4 steps,
-        /// strided 0.110 against 0.183 at 10); `linspace`, `uniform`. A distilled student always
-        /// runs on its own grid.
+        /// DDIM timestep grid: when absent, the checkpoint's few-step grid below 10 steps
+        /// (`few_step_grid` in its config; `truncated`, from t = 799, for configs without it) and
+        /// `strided` from 10; also `linspace`, `uniform`. A distilled student always runs on its
+        /// own grid.
         #[arg(long, value_parser = persona_gestor::eval::parse_grid)]
         grid: Option<TimestepGrid>,
         /// DDIM eta.
@@ -292,7 +292,7 @@ enum Command {
         #[arg(long, default_value_t = 0)]
         seed: u64,
         /// Progressive distillation: student step counts per stage, each half the last (e.g.
-        /// 8,4 from `--teacher-steps 16`, on the truncated grid); each stage's student is written as `<stem>.sN.safetensors`, the
+        /// 8,4 from `--teacher-steps 16`, on `--grid`); each stage's student is written as `<stem>.sN.safetensors`, the
         /// last at `--out`); `--steps` is per stage, `--minutes` in all. It does not `--resume`.
         #[arg(long, value_delimiter = ',')]
         progressive: Vec<usize>,
@@ -318,6 +318,10 @@ enum Command {
         /// own; 1: none). The student learns the guided steps and runs one pass per step.
         #[arg(long, value_parser = persona_gestor::eval::parse_guidance)]
         guidance: Option<f64>,
+        /// The grid of the teacher's and the student's steps, `strided` or `truncated` (both
+        /// nest when halved; default: the teacher's few-step grid). The student runs on it.
+        #[arg(long, value_parser = persona_gestor::eval::parse_grid)]
+        grid: Option<TimestepGrid>,
     },
     /// Evaluate a checkpoint on held-out lines against the teacher (table and SVG plot).
     Eval {
@@ -336,7 +340,7 @@ enum Command {
         steps: Vec<usize>,
         /// DDIM timestep grids to compare: `strided` (the default, diffusers' trailing: from
         /// t = 999 in strides of 1000/S), `truncated` (from t = 799 in strides of 800/S, the
-        /// students' grid), `linspace` (round(linspace(0, 999, S)), the spec's, whose last step
+        /// ε-networks' few-step grid), `linspace` (round(linspace(0, 999, S)), the spec's, whose last step
         /// is at t = 0) and `uniform`; rows of other grids than `strided` say so.
         #[arg(long, value_delimiter = ',', default_value = "strided", value_parser = persona_gestor::eval::parse_grid)]
         grid: Vec<TimestepGrid>,
@@ -463,7 +467,7 @@ fn run(cli: Cli) -> Result<(), ModelError> {
                     open_generator_with_student(&demo, None, device)?
                 }
             };
-            let kind = if ddpm { SamplerKind::Ddpm } else { SamplerKind::Ddim { steps, eta, grid: grid.unwrap_or(TimestepGrid::for_steps(steps)) } };
+            let kind = if ddpm { SamplerKind::Ddpm } else { SamplerKind::Ddim { steps, eta, grid: grid.unwrap_or_else(|| model.grid_for_steps(steps)) } };
             let wave = load_wav(&wav)?;
             let start = std::time::Instant::now();
             let smoothing = model.default_smoothing().filter(|_| !no_smooth);
@@ -571,9 +575,9 @@ fn run(cli: Cli) -> Result<(), ModelError> {
             );
             Ok(())
         }
-        Command::Distill { teacher, data, out, teacher_steps, pairs, window, batch, lr, warmup, clip, steps, minutes, save_every, resume, seed, progressive, init, prediction, velocity_loss, ema, guidance } => {
+        Command::Distill { teacher, data, out, teacher_steps, pairs, window, batch, lr, warmup, clip, steps, minutes, save_every, resume, seed, progressive, init, prediction, velocity_loss, ema, guidance, grid } => {
             let out = out.unwrap_or_else(|| persona_gestor::distill::student_path(&teacher));
-            let opts = persona_gestor::distill::DistillOptions { teacher, data, out: out.clone(), teacher_steps, pairs, window, batch, lr, warmup, clip, steps, minutes, save_every, resume, seed, progressive, init, prediction, velocity: velocity_loss, ema, guidance };
+            let opts = persona_gestor::distill::DistillOptions { teacher, data, out: out.clone(), teacher_steps, pairs, window, batch, lr, warmup, clip, steps, minutes, save_every, resume, seed, progressive, init, prediction, velocity: velocity_loss, ema, guidance, grid };
             let state = if opts.progressive.is_empty() { persona_gestor::distill::distill(&opts, &device)? } else { persona_gestor::distill::distill_progressive(&opts, &device)? };
             log::info!("{}: {} steps, {:.1} min in all, last loss {:.4}", out.display(), state.step, state.seconds / 60.0, state.losses.last().map_or(f32::NAN, |l| l.1));
             Ok(())

@@ -5,7 +5,7 @@ use serde::{Deserialize, Serialize};
 use crate::error::{ModelError, Result};
 use crate::mel::LogMelConfig;
 use crate::sampler::{Guidance, Prediction};
-use crate::schedule::BetaSchedule;
+use crate::schedule::{BetaSchedule, TimestepGrid};
 use crate::wavlm::WavLmConfig;
 
 /// Which local extractor produces the audio tokens (50 tokens/s either way).
@@ -104,10 +104,22 @@ pub struct PersonaGestorConfig {
     /// networks, and students that learnt a guided teacher's jumps, so one pass per step).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub guidance: Option<Guidance>,
+    /// The grid of this network's few-step runs: DDIM runs of fewer than
+    /// [`TimestepGrid::TRUNCATED_BELOW`] steps take it when the caller names none, and a
+    /// distilled student runs every request on it (the grid it was distilled on). Which grid
+    /// wins at few steps depends on the network: an ε-network's steps above t = 800 barely move
+    /// the sample, so the truncated grid (configs without the field) is its better one; the
+    /// guided v-network of `assets/demo` scores DDIM-4 FGD 0.10 strided against 0.47 truncated.
+    #[serde(default = "default_few_step_grid")]
+    pub few_step_grid: TimestepGrid,
 }
 
 /// The Savitzky–Golay post-filter of spec §c.14: window 21 frames, order 4.
 pub const DEFAULT_SMOOTHING: (usize, usize) = (21, 4);
+
+fn default_few_step_grid() -> TimestepGrid {
+    TimestepGrid::Truncated
+}
 
 fn default_smoothing() -> Option<(usize, usize)> {
     Some(DEFAULT_SMOOTHING)
@@ -146,6 +158,7 @@ impl PersonaGestorConfig {
             smoothing: Some(DEFAULT_SMOOTHING),
             student_steps: None,
             guidance: None,
+            few_step_grid: TimestepGrid::Truncated,
         }
     }
 
