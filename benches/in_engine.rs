@@ -1,6 +1,6 @@
 //! In-engine benchmark: a headless Bevy app with 1, 4, 8 and 16 NPCs that ask for a line at
 //! the same moment, with the default plugin (the bundled demo model, streamed generation on
-//! the worker pool). For DDIM-20 and DDIM-10 it reports request → first motion latency
+//! the worker pool). For DDIM-20 and DDIM-4 (the plugin's default) it reports request → first motion latency
 //! (p50 / p95 / max over the NPCs), late chunks (a line caught up with its generation and
 //! held), seconds of motion generated per second of wall time, frame time p50 / p99 against
 //! an idle baseline with the same NPCs, and peak memory; prints a table and writes
@@ -163,7 +163,7 @@ fn svg(rows: &[Row]) -> String {
     }
     s += &format!("<line x1='{pad}' y1='{}' x2='{}' y2='{}' stroke='#999' stroke-dasharray='4'/><text x='{}' y='{}' fill='#666'>150 ms</text>\n", y(0.15), w - pad, y(0.15), w - pad - 50.0, y(0.15) - 4.0);
     for (i, n) in counts.iter().enumerate() {
-        for (k, (steps, color)) in [(20usize, "#c55"), (10, "#58a")].iter().enumerate() {
+        for (k, (steps, color)) in [(20usize, "#c55"), (4, "#58a")].iter().enumerate() {
             let Some(r) = rows.iter().find(|r| r.npcs == *n && r.steps == *steps) else { continue };
             let bw = 22.0;
             let x0 = x(i) - bw + k as f64 * bw;
@@ -172,7 +172,7 @@ fn svg(rows: &[Row]) -> String {
         }
         s += &format!("<text x='{}' y='{}' text-anchor='middle'>{n} NPCs</text>\n", x(i), h - pad + 16.0);
     }
-    s += &format!("<text x='{pad}' y='{}'>red: DDIM-20, blue: DDIM-10 (labels in ms)</text>\n</svg>\n", h - 14.0);
+    s += &format!("<text x='{pad}' y='{}'>red: DDIM-20, blue: DDIM-4, the default (labels in ms)</text>\n</svg>\n", h - 14.0);
     s
 }
 
@@ -182,7 +182,7 @@ fn main() {
     let counts: &[usize] = if quick { &[1, 4] } else { &[1, 4, 8, 16] };
     let mut rows = Vec::new();
     for &n in counts {
-        for steps in [20, 10] {
+        for steps in [20, 4] {
             rows.push(run(n, steps, threads));
         }
     }

@@ -1,5 +1,6 @@
 //! Streaming benchmark of the bundled demo model, outside the engine: time to the first chunk
-//! (what a player waits for) at DDIM-20 and DDIM-10, the cost of one denoising step on the few
+//! (what a player waits for) at DDIM-20, DDIM-10 and DDIM-4 (the plugin's default), each on the
+//! model's own grid for that count and with its own guidance, the cost of one denoising step on the few
 //! frames a streamed step computes (8, 16, 40), and the cost and peak memory of a whole line
 //! against its length (5–300 s, each length in a fresh process so peak RSS is its own).
 //! Prints tables and writes `target/bench-stream.svg` (copied to `assets/eval/stream_cost.svg`).
@@ -16,7 +17,6 @@ use persona_gestor::model::audio::{Waveform, load_wav};
 use persona_gestor::model::extractor::LocalExtractor;
 use persona_gestor::model::noise::Xoshiro;
 use persona_gestor::model::sampler::{ChunkDenoiser, SamplerKind, SamplerOptions};
-use persona_gestor::model::schedule::TimestepGrid;
 use persona_gestor::model::{ChunkPlan, GestureGenerator, GestureModel, SmoothedStream};
 
 fn root() -> &'static Path {
@@ -32,9 +32,13 @@ fn median(mut xs: Vec<f64>) -> f64 {
     xs[xs.len() / 2]
 }
 
-fn ddim(steps: usize) -> SamplerOptions {
-    SamplerOptions::new(SamplerKind::Ddim { steps, eta: 0.0, grid: TimestepGrid::Trailing })
+/// DDIM-`steps` as the plugin and `generate` run it: on the model's grid for that count.
+fn ddim(model: &GestureModel, steps: usize) -> SamplerOptions {
+    SamplerOptions::new(SamplerKind::Ddim { steps, eta: 0.0, grid: model.grid_for_steps(steps) })
 }
+
+/// The step counts of the first-chunk table.
+const STEPS: [usize; 3] = [20, 10, 4];
 
 fn peak_rss_mb() -> f64 {
     std::fs::read_to_string("/proc/self/status")
@@ -55,7 +59,7 @@ fn one_length(seconds: f64) {
     let model = demo();
     let wave = line_of(seconds);
     let t = Instant::now();
-    let out = model.generate_with(&wave, ddim(20), 1, &mut |_| ControlFlow::Continue(())).expect("line");
+    let out = model.generate_with(&wave, ddim(&model, 20), 1, &mut |_| ControlFlow::Continue(())).expect("line");
     black_box(out.data.len());
     println!("{seconds} {} {}", t.elapsed().as_secs_f64(), peak_rss_mb());
 }
@@ -71,14 +75,14 @@ fn main() {
     let wave = load_wav(root().join("assets/lines/greeting.wav")).expect("line");
     let channels = model.motion_channels();
 
-    println!("| demo model, greeting.wav (7.45 s) | DDIM-20 | DDIM-10 |\n| --- | ---: | ---: |");
+    println!("| demo model, greeting.wav (7.45 s) | DDIM-20 | DDIM-10 | DDIM-4 |\n| --- | ---: | ---: | ---: |");
     let mut first = Vec::new();
     let mut whole = Vec::new();
-    for steps in [20, 10] {
+    for steps in STEPS {
         let (mut f, mut w) = (Vec::new(), Vec::new());
         for _ in 0..reps {
             let t = Instant::now();
-            let mut s = SmoothedStream::new(model.stream(&wave, ddim(steps), 1).expect("stream"), channels, model.default_smoothing(), ChunkPlan::default());
+            let mut s = SmoothedStream::new(model.stream(&wave, ddim(&model, steps), 1).expect("stream"), channels, model.default_smoothing(), ChunkPlan::default());
             let mut go = |_: &persona_gestor::model::sampler::StepEvent<'_>| ControlFlow::Continue(());
             black_box(s.next_chunk(&mut go).expect("chunk"));
             f.push(t.elapsed().as_secs_f64() * 1e3);
@@ -88,9 +92,10 @@ fn main() {
         first.push(median(f));
         whole.push(median(w));
     }
-    println!("| first chunk (0.5 s of motion), ms | {:.0} | {:.0} |", first[0], first[1]);
-    println!("| whole line streamed, ms | {:.0} | {:.0} |", whole[0], whole[1]);
-    println!("| real-time factor (motion s per compute s) | {:.1} | {:.1} |", wave.seconds() * 1e3 / whole[0], wave.seconds() * 1e3 / whole[1]);
+    let row = |xs: &[f64], f: &dyn Fn(f64) -> String| xs.iter().map(|&x| f(x)).collect::<Vec<_>>().join(" | ");
+    println!("| first chunk (0.5 s of motion), ms | {} |", row(&first, &|x| format!("{x:.0}")));
+    println!("| whole line streamed, ms | {} |", row(&whole, &|x| format!("{x:.0}")));
+    println!("| real-time factor (motion s per compute s) | {} |", row(&whole, &|x| format!("{:.1}", wave.seconds() * 1e3 / x)));
 
     // One step on the few frames a streamed step computes: its fixed cost shows.
     let device = Device::flex();

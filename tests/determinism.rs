@@ -93,7 +93,11 @@ fn the_plugin_plays_the_same_clip_with_any_worker_threads_and_as_the_cli_writes_
     let bvh = persona_gestor::motion::Bvh::parse(&std::fs::read_to_string(&out).expect("bvh")).expect("parses");
     let poses = bvh.poses();
     assert_eq!(poses.len(), one.frames.len());
-    let worst = poses.iter().zip(&one.frames).flat_map(|(p, f)| p.rotations.iter().zip(&f.rotations).map(|(a, b)| a.angle_to(*b))).fold(0.0f64, f64::max);
+    // A clip's root rotation is relative to its heading (the plugin turns the character's
+    // `Transform` by the yaw rate); the BVH's is the whole rotation, so compare the clip's poses,
+    // which put the heading back in.
+    let played = one.to_poses(Default::default());
+    let worst = poses.iter().zip(&played).flat_map(|(p, f)| p.rotations.iter().zip(&f.rotations).map(|(a, b)| a.angle_to(*b))).fold(0.0f64, f64::max);
     assert!(worst < 1e-5, "the plugin's clip is {worst} rad from the CLI's");
     std::fs::remove_dir_all(&dir).ok();
 }

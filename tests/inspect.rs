@@ -18,8 +18,8 @@ fn inspect_describes_good_assets_and_names_what_is_wrong_with_bad_ones() {
     let (ok, text) = inspect(&[&line, &ckpt, &pipe]);
     assert!(ok, "{text}");
     assert!(text.contains("sample rate: 22050 Hz") && text.contains("duration: 7.448 s"), "{text}");
-    assert!(text.contains("parameters: 4095189") && text.contains("loads: yes: 69 features at 20 fps") && text.contains("53 joints, matches"), "{text}");
-    assert!(text.contains("kind: motion pipeline") && text.contains("features: 69"), "{text}");
+    assert!(text.contains("parameters: 4096471") && text.contains("loads: yes: 71 features at 20 fps") && text.contains("53 joints, matches"), "{text}");
+    assert!(text.contains("kind: motion pipeline") && text.contains("features: 71"), "{text}");
 
     let dir = std::env::temp_dir().join(format!("pg-inspect-{}", std::process::id()));
     std::fs::create_dir_all(&dir).expect("tmp");

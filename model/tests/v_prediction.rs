@@ -88,8 +88,13 @@ fn an_exact_eps_network_cannot_take_one_step_from_the_noisiest_step_in_f32() {
 
 #[test]
 fn configs_without_the_field_predict_eps() {
+    // The demo config (a v-network's) without its `prediction`, as configs were written
+    // before the field existed.
     let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../assets/demo/persona_gestor_demo.json")).expect("demo config");
-    let cfg: PersonaGestorConfig = serde_json::from_str(&text).expect("parses");
+    let mut json: serde_json::Value = serde_json::from_str(&text).expect("json");
+    assert_eq!(json["prediction"], serde_json::json!("v"), "the demo network predicts v");
+    json.as_object_mut().expect("object").remove("prediction");
+    let cfg: PersonaGestorConfig = serde_json::from_value(json).expect("parses");
     assert_eq!(cfg.prediction, Prediction::Eps);
     let student = PersonaGestorConfig { prediction: Prediction::V, ..cfg };
     let back: PersonaGestorConfig = serde_json::from_str(&serde_json::to_string(&student).expect("json")).expect("parses");

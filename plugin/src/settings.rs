@@ -48,12 +48,14 @@ pub enum SeedPolicy {
 #[derive(Resource, Debug, Clone, PartialEq, Reflect)]
 #[reflect(Resource)]
 pub struct GestureSettings {
-    /// DDIM steps per line (on [`GestureSettings::grid`]). With η = 0, the step count a
-    /// distilled student beside a checkpoint file (`EngineSource::Checkpoint`) was trained for
-    /// runs on it (see [`persona_gestor_model::WithStudent`]): 8 for the demo model's
-    /// `assets/demo/persona_gestor_demo.distilled.safetensors`, which at 8 steps scores as the
-    /// teacher does at 20 (FGD 0.082 against 0.086 on the held-out lines). The embedded
-    /// default engine has no student: at 8 steps it runs the teacher (FGD 0.111). 0 counts as 1.
+    /// DDIM steps per line (on [`GestureSettings::grid`]); 4 by default. The bundled model is
+    /// sampled with classifier-free guidance (two network passes a step), and on its 36
+    /// held-out lines its 4 steps on its own (strided) grid score as its 20 do (FGD
+    /// 0.102 ± 0.012 against 0.098 ± 0.015, four clips per line) at a fifth of the cost; 20
+    /// steps keep the teacher's motion energy closer (spine spread 1.10 against 1.19). With
+    /// η = 0, the step count a distilled student beside a checkpoint file
+    /// (`EngineSource::Checkpoint`) was trained for runs on it (see
+    /// [`persona_gestor_model::WithStudent`]); the bundled model has none. 0 counts as 1.
     pub ddim_steps: usize,
     /// Timesteps the DDIM steps visit (a distilled student keeps its own).
     pub grid: StepGrid,
@@ -91,7 +93,7 @@ pub struct GestureSettings {
 impl Default for GestureSettings {
     fn default() -> Self {
         Self {
-            ddim_steps: 20,
+            ddim_steps: 4,
             grid: StepGrid::Auto,
             eta: 0.0,
             seed_policy: SeedPolicy::PerLine,

@@ -46,8 +46,8 @@ enum Command {
         #[arg(long)]
         wavlm: Option<PathBuf>,
         /// DDIM steps (with η = 0, the count a distilled student beside the checkpoint was
-        /// trained for runs on it: 8 for the bundled demo's; `PERSONA_GESTOR_STUDENT=off`
-        /// turns that off).
+        /// trained for runs on it; `PERSONA_GESTOR_STUDENT=off` turns that off). The bundled
+        /// checkpoint has no student; its 4 steps score as its 20 do.
         #[arg(long, default_value_t = 20, value_parser = persona_gestor::eval::parse_steps)]
         steps: usize,
         /// DDIM timestep grid: when absent, the checkpoint's few-step grid below 10 steps
