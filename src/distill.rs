@@ -625,7 +625,7 @@ pub fn distill_progressive(opts: &DistillOptions, device: &Device) -> Result<Tra
     let mut before = opts.teacher_steps;
     for &s in &opts.progressive {
         if !stage_fits(student_grid, n, before, s) {
-            return Err(ModelError::InvalidInput(format!("a stage from {before} to {s} steps neither halves the jumps nor keeps them (need S = S_before / 2 on the student grid, or S = S_before)")));
+            return Err(ModelError::InvalidInput(format!("a stage from {before} to {s} steps neither halves the jumps nor keeps them (need S = S_before / 2 on the {student_grid:?} grid, or S = S_before)")));
         }
         before = s;
     }

@@ -299,6 +299,9 @@ pub fn evaluate(checkpoint: &Path, reference: &Path, heldout: &Path, plan: &Eval
         None
     } else {
         let path = plan.student.clone().unwrap_or_else(|| student_path(checkpoint));
+        if !path.exists() {
+            return Err(ModelError::InvalidInput(format!("`distilled` rows need a student: there is none at {} (make one with `persona-gestor distill`, or name it with --student)", path.display())));
+        }
         let student = GestureModel::load(&path, None, device.clone())?;
         if student.net().config().motion_channels != model.motion_channels() {
             return Err(ModelError::InvalidInput(format!("{} is not a distilled student of {}", path.display(), checkpoint.display())));

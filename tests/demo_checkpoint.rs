@@ -74,3 +74,17 @@ fn demo_checkpoint_infers_the_persona_from_the_voice() {
     assert_eq!(correct.len(), 6);
     assert!(correct.iter().filter(|&&c| c).count() >= 5, "personas recognised: {correct:?}");
 }
+
+/// `distilled-N` rows of a checkpoint with no student beside it (the bundled one has none) are
+/// refused with a typed error that says what to do, before anything is generated.
+#[test]
+fn distilled_rows_without_a_student_are_refused() {
+    use persona_gestor::eval::{EvalPlan, PostFilter, evaluate};
+    let (root, ..) = demo();
+    let weights = root.join("assets/demo/persona_gestor_demo.safetensors");
+    assert!(!persona_gestor::model::student_path(&weights).exists(), "the bundled checkpoint has no student");
+    let plan = EvalPlan { distilled: vec![4], ..EvalPlan::default() };
+    let nowhere = root.join("no-such-folder");
+    let err = evaluate(&weights, &nowhere, &nowhere, &plan, PostFilter::Checkpoint, 0, &burn::tensor::Device::flex()).expect_err("refused");
+    assert!(matches!(err, persona_gestor::model::ModelError::InvalidInput(_)) && err.to_string().contains("need a student") && err.to_string().contains("--student"), "{err}");
+}
