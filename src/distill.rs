@@ -121,6 +121,10 @@ pub struct DistillOptions {
     /// config, which runs every request on it. Strided and truncated grids both nest when
     /// halved.
     pub grid: Option<TimestepGrid>,
+    /// Progressive stages: a jump after the first is trained on where the student's own
+    /// earlier jumps take the noised window (as when it samples), not on the data noised to
+    /// the jump's start; the teacher's target is taken from there too.
+    pub own_path: bool,
 }
 
 impl DistillOptions {
@@ -472,6 +476,20 @@ fn ddim_jump(net: &PersonaGestorNet, x: Tensor<3>, cond: &Condition, guide: Opti
     Ok(x0 * (sa2 as f32) + eps * (sb2 as f32))
 }
 
+/// Where the student's own first jumps (`before`, from the grid's first step) take the window
+/// `x0` noised by `z` to that step: the input its next jump meets when it samples, rather than
+/// the data noised to the same step. No gradient flows through it.
+fn own_path(net: &PersonaGestorNet, cond: &Condition, before: &[(usize, Option<usize>)], x0: Tensor<3>, z: Tensor<3>, clip: f32, ad: &Device) -> Result<Tensor<3>, ModelError> {
+    let device = x0.device();
+    let Some(&(first, _)) = before.first() else { return Ok(x0) };
+    let (sa, sb) = net.schedule().q_sample_coefs(first);
+    let mut x = Tensor::<3>::from_data((x0 * (sa as f32) + z * (sb as f32)).into_data(), ad);
+    for &(t, to) in before {
+        x = ddim_jump(net, x, cond, None, t, to, clip)?.detach();
+    }
+    Ok(Tensor::<3>::from_data(x.into_data(), &device))
+}
+
 /// The grid a stage's student runs: `steps` trailing timesteps, each followed by the next (the
 /// last by the clean sample).
 fn jumps(grid: TimestepGrid, n: usize, steps: usize) -> Vec<(usize, Option<usize>)> {
@@ -698,7 +716,12 @@ pub fn distill_progressive(opts: &DistillOptions, device: &Device) -> Result<Tra
             let z = SeededNoise::new(&seeds, &vec![frames; b]).normal([b, frames, d], device);
             let x0 = Tensor::<3>::from_data(TensorData::new(x0, [b, frames, d]), device);
             let (sa, sb) = schedule.q_sample_coefs(t);
-            let x_t = x0.clone() * (sa as f32) + z.clone() * (sb as f32);
+            let cond = net.condition(items)?;
+            let x_t = if opts.own_path && j > 0 {
+                own_path(&net, &cond, &grid[..j], x0.clone(), z.clone(), clip, &ad)?
+            } else {
+                x0.clone() * (sa as f32) + z.clone() * (sb as f32)
+            };
             let target = if converting && sa * sa < CONVERT_FROM_DATA_BELOW {
                 // The data's own landing: x₀ and the noise at `to`, a DDIM step with x̂₀ = x₀.
                 let (sa2, sb2) = to.map_or((1.0, 0.0), |s| schedule.q_sample_coefs(s));
@@ -717,7 +740,6 @@ pub fn distill_progressive(opts: &DistillOptions, device: &Device) -> Result<Tra
             // teacher's two where they land ([`landing_loss_scale`]).
             let x_t = Tensor::<3>::from_data(x_t.into_data(), &ad);
             let target = Tensor::<3>::from_data(target.into_data(), &ad);
-            let cond = net.condition(items)?;
             let landing = ddim_jump(&net, x_t, &cond, None, t, to, clip)?;
             // Importance-sampled: 1 / (chance · jumps) keeps the mean loss that of uniform
             // sampling.

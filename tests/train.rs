@@ -206,6 +206,7 @@ fn tiny_training_learns_resumes_and_generates() {
         ema: None,
         guidance: None,
         grid: None,
+        own_path: false,
     };
     let first = distill(&d, &device).expect("distill");
     assert_eq!(first.step, 40);
@@ -303,6 +304,16 @@ fn tiny_training_learns_resumes_and_generates() {
     let cv = GestureModel::load(&conv, None, device.clone()).expect("the halved v-student loads");
     assert_eq!((cv.net().config().prediction, cv.net().config().student_steps), (Prediction::V, Some(4)));
     assert!(counted_on(&cv, &wave, 4, TimestepGrid::Truncated, 3).0.data.iter().all(|v| v.is_finite()));
+    // Trained on its own path, the student learns from other inputs (its own earlier jumps'
+    // landings), deterministically.
+    let own = root.join("own.safetensors");
+    let o = DistillOptions { out: own.clone(), own_path: true, ..v.clone() };
+    assert_eq!(distill_progressive(&o, &device).expect("on its own path").step, 3);
+    let own_clip = counted_on(&GestureModel::load(&own, None, device.clone()).expect("loads"), &wave, 4, TimestepGrid::Truncated, 3).0.data;
+    assert_ne!(own_clip, counted_on(&mean, &wave, 4, TimestepGrid::Truncated, 3).0.data, "another student than the data-noised one");
+    assert!(own_clip.iter().all(|v| v.is_finite()));
+    distill_progressive(&DistillOptions { out: root.join("own2.safetensors"), ..o.clone() }, &device).expect("again");
+    assert_eq!(counted_on(&GestureModel::load(&root.join("own2.safetensors"), None, device.clone()).expect("loads"), &wave, 4, TimestepGrid::Truncated, 3).0.data, own_clip, "deterministic");
     // On the strided grid: the student's config names it, its checkpoint hands it 4-step
     // requests on it whatever grid they name, and reports it as the grid of 4 steps; the
     // truncated default's student (`mean`) says so too.

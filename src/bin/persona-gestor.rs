@@ -322,6 +322,11 @@ enum Command {
         /// nest when halved; default: the teacher's few-step grid). The student runs on it.
         #[arg(long, value_parser = persona_gestor::eval::parse_grid)]
         grid: Option<TimestepGrid>,
+        /// Progressive stages: train each jump after the first on where the student's own
+        /// earlier jumps take the noised window (as when it samples), not on the data noised
+        /// to that step.
+        #[arg(long)]
+        own_path: bool,
     },
     /// Evaluate a checkpoint on held-out lines against the teacher (table and SVG plot).
     Eval {
@@ -575,9 +580,9 @@ fn run(cli: Cli) -> Result<(), ModelError> {
             );
             Ok(())
         }
-        Command::Distill { teacher, data, out, teacher_steps, pairs, window, batch, lr, warmup, clip, steps, minutes, save_every, resume, seed, progressive, init, prediction, velocity_loss, ema, guidance, grid } => {
+        Command::Distill { teacher, data, out, teacher_steps, pairs, window, batch, lr, warmup, clip, steps, minutes, save_every, resume, seed, progressive, init, prediction, velocity_loss, ema, guidance, grid, own_path } => {
             let out = out.unwrap_or_else(|| persona_gestor::distill::student_path(&teacher));
-            let opts = persona_gestor::distill::DistillOptions { teacher, data, out: out.clone(), teacher_steps, pairs, window, batch, lr, warmup, clip, steps, minutes, save_every, resume, seed, progressive, init, prediction, velocity: velocity_loss, ema, guidance, grid };
+            let opts = persona_gestor::distill::DistillOptions { teacher, data, out: out.clone(), teacher_steps, pairs, window, batch, lr, warmup, clip, steps, minutes, save_every, resume, seed, progressive, init, prediction, velocity: velocity_loss, ema, guidance, grid, own_path };
             let state = if opts.progressive.is_empty() { persona_gestor::distill::distill(&opts, &device)? } else { persona_gestor::distill::distill_progressive(&opts, &device)? };
             log::info!("{}: {} steps, {:.1} min in all, last loss {:.4}", out.display(), state.step, state.seconds / 60.0, state.losses.last().map_or(f32::NAN, |l| l.1));
             Ok(())
