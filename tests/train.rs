@@ -315,8 +315,9 @@ fn tiny_training_learns_resumes_and_generates() {
     distill_progressive(&DistillOptions { out: root.join("own2.safetensors"), ..o.clone() }, &device).expect("again");
     assert_eq!(counted_on(&GestureModel::load(&root.join("own2.safetensors"), None, device.clone()).expect("loads"), &wave, 4, TimestepGrid::Truncated, 3).0.data, own_clip, "deterministic");
     // On the strided grid: the student's config names it, its checkpoint hands it 4-step
-    // requests on it whatever grid they name, and reports it as the grid of 4 steps; the
-    // truncated default's student (`mean`) says so too.
+    // requests on it whatever grid they name, and a request it does not take (η ≠ 0) runs
+    // on the teacher's own grid for 4 steps (truncated); the truncated default's student
+    // (`mean`) names its grid too.
     assert_eq!(mean.net().config().few_step_grid, TimestepGrid::Truncated);
     let strided = root.join("strided.safetensors");
     assert_eq!(distill_progressive(&DistillOptions { out: strided.clone(), grid: Some(TimestepGrid::Strided), ..v.clone() }, &device).expect("a strided student").step, 3);
@@ -326,7 +327,9 @@ fn tiny_training_learns_resumes_and_generates() {
     assert_ne!(on_strided, on_truncated, "the grids differ");
     let with = WithStudent::new(Box::new(GestureModel::load(&out, None, device.clone()).expect("teacher")), ss, 4).expect("pair");
     assert_eq!(counted_on(&with, &wave, 4, TimestepGrid::Truncated, 3).0.data, on_strided, "the student's own grid");
-    assert_eq!((with.grid_for_steps(4), with.grid_for_steps(5), with.grid_for_steps(10)), (TimestepGrid::Strided, TimestepGrid::Truncated, TimestepGrid::Strided));
+    assert_eq!((with.grid_for_steps(4), with.grid_for_steps(5), with.grid_for_steps(10)), (TimestepGrid::Truncated, TimestepGrid::Truncated, TimestepGrid::Strided));
+    let noisy = |m: &dyn GestureGenerator, grid| m.generate_cancellable(&wave, SamplerOptions::new(SamplerKind::Ddim { steps: 4, eta: 0.5, grid }), 3, &CancelToken::new()).expect("η 0.5").data;
+    assert_eq!(noisy(&with, with.grid_for_steps(4)), noisy(&model, TimestepGrid::Truncated), "η ≠ 0: the teacher on its grid");
     let bad = DistillOptions { progressive: vec![3], ..p };
     assert!(distill_progressive(&bad, &device).is_err(), "8 → 3 steps does not halve 8 jumps");
     std::fs::remove_dir_all(&root).ok();

@@ -224,8 +224,11 @@ impl GestureGenerator for WithStudent {
     fn default_smoothing(&self) -> Option<(usize, usize)> {
         self.teacher.default_smoothing()
     }
+    /// The teacher's: a request that goes to the student runs on the student's own grid
+    /// whatever it names, and one that does not (η ≠ 0, or another step count) is the
+    /// teacher's, so this must be its grid even at the student's step count.
     fn grid_for_steps(&self, steps: usize) -> TimestepGrid {
-        if self.trained_for(steps) { self.student.net().config().few_step_grid } else { self.teacher.grid_for_steps(steps) }
+        self.teacher.grid_for_steps(steps)
     }
     fn stream<'a>(&'a self, wave: &Waveform, options: SamplerOptions, seed: u64) -> Result<Box<dyn FeatureStream + 'a>> {
         let (model, options) = self.pick(options);

@@ -210,10 +210,17 @@ impl ModelEngine {
     }
 }
 
+impl ModelEngine {
+    /// A request's DDIM run: at least one step, on the grid it names or the model's own.
+    fn sampler(&self, request: &EngineRequest) -> SamplerKind {
+        let steps = request.steps.max(1);
+        SamplerKind::Ddim { steps, eta: request.eta, grid: request.grid.unwrap_or_else(|| self.model.grid_for_steps(steps)) }
+    }
+}
+
 impl GestureEngine for ModelEngine {
     fn start<'a>(&'a self, request: &EngineRequest) -> Result<Box<dyn LineStream + 'a>, GestureError> {
-        let steps = request.steps.max(1);
-        let kind = SamplerKind::Ddim { steps, eta: request.eta, grid: request.grid.unwrap_or_else(|| self.model.grid_for_steps(steps)) };
+        let kind = self.sampler(request);
         let stream = self.model.stream(&request.audio.model_input, SamplerOptions::new(kind), request.seed)?;
         // A foot-locked line needs all its frames before the lock: one chunk.
         let plan = if request.foot_lock { ChunkPlan::whole() } else { request.chunks };
@@ -226,8 +233,7 @@ impl GestureEngine for ModelEngine {
         if requests.iter().any(|r| r.foot_lock || r.steps != first.steps || r.grid != first.grid || r.eta != first.eta || r.chunks != first.chunks) {
             return None;
         }
-        let steps = first.steps.max(1);
-        let kind = SamplerKind::Ddim { steps, eta: first.eta, grid: first.grid.unwrap_or_else(|| self.model.grid_for_steps(steps)) };
+        let kind = self.sampler(first);
         let items: Vec<(&persona_gestor_model::audio::Waveform, u64)> = requests.iter().map(|r| (&*r.audio.model_input, r.seed)).collect();
         let stream = match self.model.stream_batch(&items, SamplerOptions::new(kind))? {
             Ok(s) => s,
