@@ -892,4 +892,45 @@ mod tests {
         assert_eq!(pick(&c, c[0] + 0.5 * c[1]), 1);
         assert_eq!(pick(&c, 1.0), 2);
     }
+
+    /// The teacher's guided jumps that distillation trains on, chained over the grid from
+    /// the sampler's own x_T, are the sampler's guided DDIM: a student that matched them
+    /// would sample what the teacher samples. (The bundled network guides keeping the style:
+    /// both unconditional passes must take the audio out the same way.)
+    #[test]
+    fn guided_teacher_jumps_chain_into_the_samplers_guided_ddim() {
+        use super::{Guide, ddim_jump};
+        use persona_gestor_model::audio::load_wav;
+        use persona_gestor_model::extractor::LocalExtractor;
+        use persona_gestor_model::noise::SeededNoise;
+        use persona_gestor_model::sampler::SamplerKind;
+        use persona_gestor_model::{CancelToken, GestureModel, SamplerOptions};
+        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+        let device = burn::tensor::Device::flex();
+        let model = GestureModel::load(&root.join("assets/demo/persona_gestor_demo.safetensors"), None, device.clone()).unwrap();
+        let wave = load_wav(&root.join("assets/lines/greeting.wav")).unwrap();
+        let net = model.net();
+        let cfg = net.config().clone();
+        let guidance = cfg.guidance.unwrap();
+        let grid = cfg.few_step_grid;
+        let seed = 11;
+        let clip = persona_gestor_model::sampler::DEFAULT_CLIP;
+        let options = SamplerOptions { kind: SamplerKind::Ddim { steps: 4, eta: 0.0, grid }, clip_denoised: Some(clip), guidance: None };
+        let sampled = model.generate(&wave, options, seed, &CancelToken::new()).unwrap();
+        let frames = sampled.frames;
+        let d = cfg.motion_channels;
+        let extractor = LocalExtractor::from_config(&cfg.local, None, &device).unwrap();
+        let tokens = extractor.tokens(&wave, &device).unwrap();
+        let items = vec![(tokens, frames)];
+        let cond = net.condition(items.clone()).unwrap();
+        let guide = Guide::new(net, items, &cond, guidance).unwrap();
+        let mut x = SeededNoise::new(&[seed], &[frames]).normal([1, frames, d], &device);
+        for (t, to) in jumps(grid, cfg.diffusion_steps, 4) {
+            x = ddim_jump(net, x, &cond, Some(&guide), t, to, clip as f32).unwrap();
+        }
+        let chained = x.into_data().convert::<f32>().try_into_vec::<f32>().expect("f32");
+        let worst = chained.iter().zip(&sampled.data).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+        let scale = sampled.data.iter().map(|v| v.abs()).fold(0.0f32, f32::max);
+        assert!(worst < 1e-3 * scale.max(1.0), "chained jumps differ from the sampler by {worst} (values up to {scale})");
+    }
 }

@@ -27,9 +27,10 @@ fn demo_checkpoint_generates_plausible_motion() {
     assert!(out.data.iter().all(|v| v.is_finite() && v.abs() <= 6.0 + 1e-3));
     // The checkpoint names its own post-filter; the plugin and `generate` apply it.
     assert_eq!(model.default_smoothing(), Some((17, 4)));
-    // And its sampling: guided at 2.4 (a v-network trained with condition dropout), few steps
-    // on the strided grid, which the plugin's default of 4 steps takes.
-    assert_eq!(model.net().config().guidance.map(|g| g.weight), Some(2.4));
+    // And its sampling: guided at 2.7 against its own persona without the audio (a v-network
+    // trained with condition and audio dropout), few steps on the strided grid, which the
+    // plugin's default of 4 steps takes.
+    assert_eq!(model.net().config().guidance.map(|g| (g.weight, g.keep_style)), Some((2.7, true)));
     let steps = bevy_persona_gestor::prelude::GestureSettings::default().ddim_steps;
     assert_eq!((steps, model.grid_for_steps(steps)), (4, persona_gestor::model::schedule::TimestepGrid::Strided));
     let (w, o) = model.default_smoothing().expect("a post-filter");
