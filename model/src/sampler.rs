@@ -143,11 +143,16 @@ impl Guidance {
         (self.steps.0..=self.steps.1).contains(&t)
     }
 
-    /// Refuses a weight that is not a finite number of at least 0.
+    /// Refuses a weight that is not a finite number of at least 0, and a range of steps whose
+    /// first exceeds its last (it would guide nothing, silently).
     pub fn check(&self) -> Result<()> {
         let w = self.weight;
         if !w.is_finite() || w < 0.0 {
             return Err(ModelError::InvalidInput(format!("guidance weight {w}: it must be a finite number of at least 0")));
+        }
+        let (lo, hi) = self.steps;
+        if lo > hi {
+            return Err(ModelError::InvalidInput(format!("guided steps {lo}..={hi}: the first must not exceed the last")));
         }
         Ok(())
     }

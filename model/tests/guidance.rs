@@ -222,5 +222,11 @@ fn a_checkpoints_own_guidance_is_the_default_and_a_weight_of_one_turns_it_off() 
         std::fs::write(weights.with_extension("json"), text).expect("config");
         assert!(PersonaGestorNet::load(&weights, &device).is_err(), "weight {bad} must be refused");
     }
+    // Nor is a range of steps that runs backwards (it would guide no step, silently).
+    let text = serde_json::to_string(&cfg).expect("json").replace("\"steps\":[200,999]", "\"steps\":[999,200]");
+    assert!(text.contains("[999,200]"), "the range was replaced");
+    std::fs::write(weights.with_extension("json"), text).expect("config");
+    let err = PersonaGestorNet::load(&weights, &device).expect_err("a backwards range must be refused");
+    assert!(err.to_string().contains("999"), "the error names the range: {err}");
     std::fs::remove_dir_all(&dir).ok();
 }

@@ -49,10 +49,10 @@ pub enum SeedPolicy {
 #[reflect(Resource)]
 pub struct GestureSettings {
     /// DDIM steps per line (on [`GestureSettings::grid`]); 4 by default. The bundled model is
-    /// sampled with classifier-free guidance (two network passes a step), and on its 36
-    /// held-out lines its 4 steps on its own (strided) grid score as its 20 do (FGD
-    /// 0.102 ± 0.012 against 0.098 ± 0.015, four clips per line) at a fifth of the cost; 20
-    /// steps keep the teacher's motion energy closer (spine spread 1.10 against 1.19). With
+    /// sampled with classifier-free guidance against its persona without the audio (two
+    /// network passes a step), and on 144 held-out lines its 4 steps on its own (strided)
+    /// grid score as well as its 20 (FGD 0.013 ± 0.003 against 0.029 ± 0.005, two clips per
+    /// line) at a fifth of the cost, every joint group's spread within 0.9–1.1. With
     /// η = 0, the step count a distilled student beside a checkpoint file
     /// (`EngineSource::Checkpoint`) was trained for runs on it (see
     /// [`persona_gestor_model::WithStudent`]); the bundled model has none. 0 counts as 1.
