@@ -96,6 +96,42 @@ impl CpuDownsampler {
         }
         Some(())
     }
+
+    /// The frames of a line of `frames` frames whose window lies wholly inside the line: they
+    /// read no padding.
+    fn interior(&self, frames: usize) -> Range<usize> {
+        // Frame t reads positions 2t − k/2 .. 2t − k/2 + k of the 2·frames there are.
+        let (half, k) = (self.kernel / 2, self.kernel);
+        let start = half.div_ceil(2);
+        let end = (2 * frames + half + 2).saturating_sub(k) / 2;
+        start..end.max(start)
+    }
+
+    /// [`frames`](Self::frames) for a line whose tokens are all one vector (the style token
+    /// alone, guidance's condition without the audio): a frame that reads no padding reads
+    /// the same window as every other such frame, so it gets the row `interior` holds (made
+    /// on first use), bit for bit what `frames` computes; only the ~k/4 frames at each end
+    /// are computed. `tokens` must be constant (the caller checks, [`is_constant`]).
+    pub(crate) fn constant_frames(&self, tokens: &[f32], frames: usize, fps: f64, range: Range<usize>, out: &mut Vec<f32>, interior: &mut Vec<f32>) -> Option<()> {
+        let inside = self.interior(frames);
+        let (lo, hi) = (range.start.max(inside.start).min(range.end), range.end.min(inside.end).max(range.start));
+        if lo >= hi {
+            return self.frames(tokens, frames, fps, range, out);
+        }
+        self.frames(tokens, frames, fps, range.start..lo, out)?;
+        if interior.is_empty() {
+            self.frames(tokens, frames, fps, inside.start..inside.start + 1, interior)?;
+        }
+        for _ in lo..hi {
+            out.extend_from_slice(interior);
+        }
+        self.frames(tokens, frames, fps, hi..range.end, out)
+    }
+}
+
+/// Whether every row of `tokens` ([T'][C]) equals the first.
+pub(crate) fn is_constant(tokens: &[f32], c: usize) -> bool {
+    c > 0 && tokens.len() % c == 0 && tokens.chunks_exact(c).all(|row| row == &tokens[..c])
 }
 
 /// [`super::downsample::resample_tokens_at`] on values: `tokens` [T'][C] linearly interpolated
@@ -156,5 +192,39 @@ mod tests {
         assert!(cpu.frames(&[], frames, 20.0, 0..3, &mut out).is_none());
         assert!(cpu.frames(&tokens, frames, 20.0, 3..3, &mut out).is_some());
         assert!(out.is_empty());
+    }
+
+    #[test]
+    fn a_constant_line_reuses_its_interior_row_bit_for_bit() {
+        let device = Device::flex();
+        let (c, hidden) = (6, 40);
+        let ds = Downsampler::new(c, hidden, 201, 0.0, &device);
+        let cpu = CpuDownsampler::new(&ds).expect("packed");
+        let mut r = crate::noise::Xoshiro::new(4);
+        let token: Vec<f32> = (0..c).map(|_| r.normal() as f32).collect();
+        // Lines with no interior frame (≤ 100), one (101) and many, in every cut.
+        for frames in [30, 100, 101, 102, 161] {
+            let tokens: Vec<f32> = (0..frames * 5 / 2).flat_map(|_| token.iter().copied()).collect();
+            assert!(is_constant(&tokens, c));
+            let mut whole = Vec::new();
+            cpu.frames(&tokens, frames, 20.0, 0..frames, &mut whole).expect("frames");
+            let inside = cpu.interior(frames);
+            for t in 0..frames {
+                // The interior is exactly the frames that read no padding: 2t − 100 ≥ 0 and
+                // 2t + 101 ≤ 2·frames.
+                assert_eq!(inside.contains(&t), 2 * t >= 100 && 2 * t + 101 <= 2 * frames, "frame {t} of {frames}");
+            }
+            for cuts in [vec![0, frames], vec![0, 16.min(frames), 49.min(frames), 51.min(frames), frames], vec![0, 1, frames / 2, frames - 1, frames]] {
+                let (mut pieces, mut row) = (Vec::new(), Vec::new());
+                for w in cuts.windows(2) {
+                    cpu.constant_frames(&tokens, frames, 20.0, w[0]..w[1], &mut pieces, &mut row).expect("piece");
+                }
+                assert!(pieces == whole, "{frames} frames, cuts {cuts:?}");
+                assert_eq!(row.is_empty(), inside.is_empty());
+            }
+        }
+        // A line of many tokens is not constant.
+        let mixed: Vec<f32> = (0..10 * c).map(|i| (i / c) as f32).collect();
+        assert!(!is_constant(&mixed, c) && !is_constant(&mixed, 0) && is_constant(&mixed[..c], c));
     }
 }

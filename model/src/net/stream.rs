@@ -9,6 +9,7 @@ use std::sync::Arc;
 use burn::tensor::{Device, Tensor};
 
 use super::cpu::{CpuKv, CpuScratch};
+use super::cpu_downsample::is_constant;
 use super::{CpuNet, KvCache, PersonaGestorNet};
 use crate::error::{ModelError, Result};
 use crate::sampler::ChunkDenoiser;
@@ -105,6 +106,7 @@ impl PersonaGestorNet {
             cpu_scratch: CpuScratch::default(),
             z_host: Vec::new(),
             fused_host: Vec::new(),
+            interior_host: Vec::new(),
             steps_host: HashMap::new(),
         })
     }
@@ -138,6 +140,10 @@ pub struct NetStream<'a> {
     z_host: Vec<Vec<f32>>,
     /// Each item's fused tokens [T'][C], read back once for the CPU down-sampler.
     fused_host: Vec<Vec<f32>>,
+    /// Per item whose tokens are all one vector (the style token alone: guidance's pass without
+    /// the audio), the z_l row every frame away from the line's ends shares; made once, it
+    /// saves that pass the down-sampler's product (see [`constant_frames`](super::cpu_downsample::CpuDownsampler::constant_frames)).
+    interior_host: Vec<Option<Vec<f32>>>,
     /// n′(t) per diffusion step, [B][H] (for `cpu`).
     steps_host: HashMap<usize, Vec<f32>>,
 }
@@ -207,6 +213,7 @@ impl NetStream<'_> {
         self.z_host.resize_with(b, Vec::new);
         let mut c = vec![0.0; b * n * hidden];
         self.fused_host.resize_with(b, Vec::new);
+        self.interior_host.resize_with(b, || None);
         let fps = self.net.config().fps;
         let downsampler = self.cpu.as_ref().and_then(|cpu| cpu.downsampler());
         for (item, cond) in self.conditions.iter_mut().enumerate() {
@@ -229,8 +236,13 @@ impl NetStream<'_> {
                     let fused = &mut self.fused_host[item];
                     if fused.is_empty() {
                         *fused = cond.fused.clone().into_data().convert::<f32>().try_into_vec::<f32>().ok()?;
+                        self.interior_host[item] = is_constant(fused, cond.fused.dims()[2]).then(Vec::new);
                     }
-                    ds.frames(fused, cond.frames, fps, have..until.next_multiple_of(CONDITION_PIECE).min(cond.frames), host)?;
+                    let range = have..until.next_multiple_of(CONDITION_PIECE).min(cond.frames);
+                    match self.interior_host[item].as_mut() {
+                        Some(row) => ds.constant_frames(fused, cond.frames, fps, range, host, row)?,
+                        None => ds.frames(fused, cond.frames, fps, range, host)?,
+                    }
                 }
                 let rows = host.get(frames.start * hidden..(frames.start + valid) * hidden)?;
                 c[item * n * hidden..(item * n + valid) * hidden].copy_from_slice(rows);
