@@ -37,6 +37,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use burn::optim::grad_clipping::GradientClippingConfig;
+use burn::module::{Module, ModuleVisitor, Param, ParamGroup};
 use burn::optim::{AdamWConfig, GradientsParams};
 use burn::tensor::{Device, Tensor, TensorData};
 use persona_gestor_model::audio::{MODEL_SAMPLE_RATE, Waveform};
@@ -125,6 +126,15 @@ pub struct DistillOptions {
     /// earlier jumps take the noised window (as when it samples), not on the data noised to
     /// the jump's start; the teacher's target is taken from there too.
     pub own_path: bool,
+    /// Progressive stages: train only the parameters whose module path contains one of these
+    /// (e.g. `modulation`: the AdaLN layers that turn step and condition into each block's
+    /// scale, shift and gate); the rest keep the teacher's weights. Empty: all of them.
+    pub train_only: Vec<String>,
+    /// Progressive stages: draw the jumps uniformly and divide each one's loss by a running
+    /// mean of its own, so that every jump pulls as hard as the others. By default a jump's
+    /// loss is its output error weighed by SNR, where the low-noise jump (which finishes the
+    /// hands' detail) weighs least and is drawn least.
+    pub balance_jumps: bool,
 }
 
 impl DistillOptions {
@@ -381,6 +391,23 @@ pub fn distill(opts: &DistillOptions, device: &Device) -> Result<TrainState, Mod
     save(&net, &optim, &state, started, &opts.out, title)?;
     state.seconds += started.elapsed().as_secs_f64();
     Ok(state)
+}
+
+/// How many of a module's float parameters take gradients, and how many it has.
+fn trainable_params<M: Module>(module: &M) -> (usize, usize) {
+    struct Count(usize, usize);
+    impl ModuleVisitor for Count {
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            let n = param.shape().num_elements();
+            self.1 += n;
+            if param.is_require_grad() {
+                self.0 += n;
+            }
+        }
+    }
+    let mut count = Count(0, 0);
+    module.visit(&mut count);
+    (count.0, count.1)
 }
 
 /// Writes a stage's student at `out`: the live weights, or their average when there is one
@@ -684,6 +711,14 @@ pub fn distill_progressive(opts: &DistillOptions, device: &Device) -> Result<Tra
         let json = serde_json::to_string(&cfg).map_err(|e| ModelError::InvalidConfig(e.to_string()))?;
         let bytes = std::fs::read(&init).map_err(io_err(&init))?;
         let mut net = PersonaGestorNet::from_bytes(bytes, &json, &init.display().to_string(), &ad)?;
+        if !opts.train_only.is_empty() {
+            net = net.set_require_grad(false).set_require_grad_group(ParamGroup::from_any_predicates(opts.train_only.clone()), true);
+            let (trained, all) = trainable_params(&net);
+            if trained == 0 {
+                return Err(ModelError::InvalidInput(format!("no parameter's path contains any of {:?}", opts.train_only)));
+            }
+            log::info!("stage {}: training {trained} of {all} parameters (paths containing {:?})", stage + 1, opts.train_only);
+        }
         let schedule = net.schedule();
         let grid = jumps(student_grid, schedule.len(), steps);
         let teacher_grid = student_grid.timesteps(schedule.len(), teacher_steps);
@@ -693,6 +728,8 @@ pub fn distill_progressive(opts: &DistillOptions, device: &Device) -> Result<Tra
         let chances = jump_chances(&weights);
         log::info!("stage {}: jumps {grid:?}, weights {:?}", stage + 1, weights.iter().map(|w| format!("{w:.2e}")).collect::<Vec<_>>());
         let mut average = opts.ema.map(|d| Ema::new(&net, d, 0)).transpose()?;
+        // Per jump, the running mean of its unweighed loss (`balance_jumps`).
+        let mut running: Vec<Option<f64>> = vec![None; grid.len()];
         let mut optim = AdamWConfig::new().with_weight_decay(0.0).with_grad_clipping(Some(GradientClippingConfig::Norm(opts.clip))).init();
         let mut rng = Xoshiro::new(opts.seed ^ 0x9D15_7111 ^ ((stage as u64) << 32));
         let out = if stage + 1 == opts.progressive.len() { opts.out.clone() } else { opts.out.with_file_name(format!("{stem}.s{steps}.safetensors")) };
@@ -706,7 +743,7 @@ pub fn distill_progressive(opts: &DistillOptions, device: &Device) -> Result<Tra
             }
             let Drawn { x0, items, titems } = data.draw(&mut rng, b, d, &extractor, device, &ad)?;
             // One grid jump for the whole batch: the teacher's two steps are batched together.
-            let j = pick(&chances, rng.uniform());
+            let j = if opts.balance_jumps { ((rng.uniform() * grid.len() as f64) as usize).min(grid.len() - 1) } else { pick(&chances, rng.uniform()) };
             let (t, to) = grid[j];
             let k = teacher_grid.iter().position(|&g| g == t).ok_or_else(|| ModelError::InvalidInput(format!("t = {t} is not on the teacher's grid")))?;
             // On a halving grid every student jump has one teacher step inside it; at the same
@@ -743,8 +780,16 @@ pub fn distill_progressive(opts: &DistillOptions, device: &Device) -> Result<Tra
             let landing = ddim_jump(&net, x_t, &cond, None, t, to, clip)?;
             // Importance-sampled: 1 / (chance · jumps) keeps the mean loss that of uniform
             // sampling.
-            let scale = landing_loss_scale(net.config().prediction, &schedule, t, to) / (chances[j] * grid.len() as f64);
-            let loss = landing_loss(landing - target, opts.velocity) * (scale as f32);
+            let raw = landing_loss(landing - target, opts.velocity);
+            let scale = if opts.balance_jumps {
+                let value = raw.clone().into_scalar::<f32>() as f64;
+                let mean = *running[j].get_or_insert(value);
+                running[j] = Some(0.9 * mean + 0.1 * value);
+                1.0 / mean.max(f64::MIN_POSITIVE)
+            } else {
+                landing_loss_scale(net.config().prediction, &schedule, t, to) / (chances[j] * grid.len() as f64)
+            };
+            let loss = raw * (scale as f32);
             let value = loss.clone().into_scalar::<f32>();
             if !value.is_finite() {
                 return Err(ModelError::InvalidInput(format!("loss became {value} at stage {} step {}", stage + 1, stage_state.step)));

@@ -207,6 +207,8 @@ fn tiny_training_learns_resumes_and_generates() {
         guidance: None,
         grid: None,
         own_path: false,
+        train_only: Vec::new(),
+        balance_jumps: false,
     };
     let first = distill(&d, &device).expect("distill");
     assert_eq!(first.step, 40);
@@ -314,6 +316,34 @@ fn tiny_training_learns_resumes_and_generates() {
     assert!(own_clip.iter().all(|v| v.is_finite()));
     distill_progressive(&DistillOptions { out: root.join("own2.safetensors"), ..o.clone() }, &device).expect("again");
     assert_eq!(counted_on(&GestureModel::load(&root.join("own2.safetensors"), None, device.clone()).expect("loads"), &wave, 4, TimestepGrid::Truncated, 3).0.data, own_clip, "deterministic");
+    // With the jumps balanced (drawn uniformly, each loss over its own running mean) the
+    // student trains on other draws and weights: another student, deterministically.
+    let bal = root.join("balanced.safetensors");
+    let bo = DistillOptions { out: bal.clone(), balance_jumps: true, ..o.clone() };
+    assert_eq!(distill_progressive(&bo, &device).expect("balanced").step, 3);
+    let bal_clip = counted_on(&GestureModel::load(&bal, None, device.clone()).expect("loads"), &wave, 4, TimestepGrid::Truncated, 3).0.data;
+    assert_ne!(bal_clip, own_clip, "balancing changes what the student learns");
+    distill_progressive(&DistillOptions { out: root.join("balanced2.safetensors"), ..bo.clone() }, &device).expect("again");
+    assert_eq!(counted_on(&GestureModel::load(&root.join("balanced2.safetensors"), None, device.clone()).expect("loads"), &wave, 4, TimestepGrid::Truncated, 3).0.data, bal_clip, "deterministic");
+    // Trained only in its AdaLN modulation, the student keeps every other weight of the
+    // teacher bit for bit and changes the modulation; a path matching nothing is refused.
+    let mods = root.join("mods.safetensors");
+    let m = DistillOptions { out: mods.clone(), train_only: vec!["modulation".into()], ema: None, ..v.clone() };
+    assert_eq!(distill_progressive(&m, &device).expect("modulation only").step, 3);
+    let (tb, sb) = (std::fs::read(&out).expect("teacher"), std::fs::read(&mods).expect("student"));
+    let (tt, st) = (safetensors::SafeTensors::deserialize(&tb).expect("teacher"), safetensors::SafeTensors::deserialize(&sb).expect("student"));
+    let (mut kept, mut moved) = (0, 0);
+    for name in tt.names() {
+        let same = tt.tensor(name).expect("teacher's").data() == st.tensor(name).expect("the student's").data();
+        if name.contains("modulation") {
+            moved += usize::from(!same);
+        } else {
+            assert!(same, "{name} is frozen");
+            kept += 1;
+        }
+    }
+    assert!(kept > 10 && moved > 0, "{kept} kept, {moved} moved");
+    assert!(distill_progressive(&DistillOptions { out: root.join("none.safetensors"), train_only: vec!["no such layer".into()], ..m.clone() }, &device).is_err());
     // On the strided grid: the student's config names it, its checkpoint hands it 4-step
     // requests on it whatever grid they name, and a request it does not take (η ≠ 0) runs
     // on the teacher's own grid for 4 steps (truncated); the truncated default's student
