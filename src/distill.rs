@@ -115,7 +115,8 @@ pub struct DistillOptions {
     /// [`PersonaGestorConfig::guidance`]). The student learns the guided jumps, so it runs one
     /// pass per step and its config carries no guidance (Meng et al. 2023, "On distillation of
     /// guided diffusion models"; one fixed weight here). Pair distillation samples its pairs
-    /// with it; a progressive run's first stage guides its teacher's two steps.
+    /// with it; a progressive run's first stage guides its teacher's two steps. With
+    /// [`guided_student`](Self::guided_student) every stage keeps it instead.
     pub guidance: Option<f64>,
     /// The grid the teacher's steps and the student's run on (`None`: the teacher's own
     /// few-step grid, [`PersonaGestorConfig::few_step_grid`]); written into the student's
@@ -135,6 +136,12 @@ pub struct DistillOptions {
     /// loss is its output error weighed by SNR, where the low-noise jump (which finishes the
     /// hands' detail) weighs least and is drawn least.
     pub balance_jumps: bool,
+    /// Progressive stages: the student keeps its teacher's guidance and runs both passes per
+    /// step (with the audio, and without it), trained through their guided combination. It
+    /// learns to halve the guided teacher's steps rather than to fold the guidance into one
+    /// pass, which every one-pass student of the guided checkpoints did with a quarter of the
+    /// hands' spread lost. Its config carries the guidance; it needs a guided teacher.
+    pub guided_student: bool,
 }
 
 impl DistillOptions {
@@ -225,8 +232,11 @@ fn window_audio(take: &Take, start: usize, frames: usize, spf: usize) -> Result<
 /// Step 1: the teacher's samples of `opts.pairs` random windows (in batches of 8).
 fn make_pairs(opts: &DistillOptions, teacher: &GestureModel, data: &Windows) -> Result<Pairs, ModelError> {
     let dim = teacher.net().config().motion_channels;
-    let Windows { takes, long, frames, spf } = data;
+    let Windows { takes, long, frames, spf, .. } = data;
     let (frames, spf) = (*frames, *spf);
+    if long.is_empty() {
+        return Err(ModelError::InvalidInput(format!("no take is {frames} frames long with its audio")));
+    }
     let mut rng = Xoshiro::new(opts.seed ^ 0xD157_111E);
     let guidance = teacher_guidance(opts.guidance, teacher.net().config())?;
     // Named even when unguided, so a weight of 1 overrides the checkpoint's own.
@@ -506,13 +516,13 @@ fn ddim_jump(net: &PersonaGestorNet, x: Tensor<3>, cond: &Condition, guide: Opti
 /// Where the student's own first jumps (`before`, from the grid's first step) take the window
 /// `x0` noised by `z` to that step: the input its next jump meets when it samples, rather than
 /// the data noised to the same step. No gradient flows through it.
-fn own_path(net: &PersonaGestorNet, cond: &Condition, before: &[(usize, Option<usize>)], x0: Tensor<3>, z: Tensor<3>, clip: f32, ad: &Device) -> Result<Tensor<3>, ModelError> {
+fn own_path(net: &PersonaGestorNet, cond: &Condition, guide: Option<&Guide>, before: &[(usize, Option<usize>)], x0: Tensor<3>, z: Tensor<3>, clip: f32, ad: &Device) -> Result<Tensor<3>, ModelError> {
     let device = x0.device();
     let Some(&(first, _)) = before.first() else { return Ok(x0) };
     let (sa, sb) = net.schedule().q_sample_coefs(first);
     let mut x = Tensor::<3>::from_data((x0 * (sa as f32) + z * (sb as f32)).into_data(), ad);
     for &(t, to) in before {
-        x = ddim_jump(net, x, cond, None, t, to, clip)?.detach();
+        x = ddim_jump(net, x, cond, guide, t, to, clip)?.detach();
     }
     Ok(Tensor::<3>::from_data(x.into_data(), &device))
 }
@@ -600,20 +610,26 @@ fn pick(chances: &[f64], u: f64) -> usize {
     chances.len().saturating_sub(1)
 }
 
+/// Shortest take a progressive stage draws, in frames (2 s at the demo's 20 fps).
+const MIN_DRAW_FRAMES: usize = 40;
+
 /// The training takes cut into windows of the teacher's context (pair distillation samples the
 /// teacher on them; progressive stages draw real motion with its audio).
 struct Windows {
     takes: Vec<Take>,
-    /// Takes at least a window long, with their audio.
+    /// Takes at least a window long, with their audio (pair distillation's windows).
     long: Vec<usize>,
+    /// Takes a progressive stage draws: at least [`MIN_DRAW_FRAMES`] (or a window) long.
+    drawable: Vec<usize>,
     frames: usize,
     /// Audio samples per frame.
     spf: usize,
 }
 
 /// One batch of windows: motion [B·T·D] and each window's audio tokens (for the student's
-/// autodiff graph and for the teacher's plain one).
+/// autodiff graph and for the teacher's plain one), `frames` long.
 struct Drawn {
+    frames: usize,
     x0: Vec<f32>,
     items: Vec<(Tensor<3>, usize)>,
     titems: Vec<(Tensor<3>, usize)>,
@@ -625,26 +641,45 @@ impl Windows {
         let (_, takes) = load_data(&opts.data, pipeline.config.mirror, Some(pipeline))?;
         let frames = ((opts.window.min(20.0) * tcfg.fps).round() as usize).clamp(4, tcfg.context_frames.max(4));
         let spf = (f64::from(MODEL_SAMPLE_RATE) / tcfg.fps).round() as usize;
-        let long: Vec<usize> = (0..takes.len()).filter(|&i| takes[i].frames >= frames && takes[i].audio.len() >= frames * spf).collect();
-        if long.is_empty() {
-            return Err(ModelError::InvalidInput(format!("no take is {frames} frames long with its audio")));
-        }
-        Ok(Self { takes, long, frames, spf })
+        Self::new(takes, frames, spf)
     }
 
+    /// `takes` in windows of up to `frames`, `spf` audio samples a frame.
+    fn new(takes: Vec<Take>, frames: usize, spf: usize) -> Result<Self, ModelError> {
+        let avail = |t: &Take| t.frames.min(t.audio.len() / spf.max(1));
+        let long: Vec<usize> = (0..takes.len()).filter(|&i| avail(&takes[i]) >= frames).collect();
+        let drawable: Vec<usize> = (0..takes.len()).filter(|&i| avail(&takes[i]) >= frames.min(MIN_DRAW_FRAMES)).collect();
+        if drawable.is_empty() {
+            return Err(ModelError::InvalidInput(format!("no take is {} frames long with its audio", frames.min(MIN_DRAW_FRAMES))));
+        }
+        Ok(Self { takes, long, drawable, frames, spf: spf.max(1) })
+    }
+
+    /// Frames of take `i` that have their audio.
+    fn avail(&self, i: usize) -> usize {
+        self.takes[i].frames.min(self.takes[i].audio.len() / self.spf)
+    }
+
+    /// A progressive stage's batch. It is as long as its first take allows, up to a window,
+    /// and the rest are drawn from takes at least that long: most lines are shorter than the
+    /// network's context, and fixed windows kept only the longest takes (16 of the 480 in
+    /// `big` are 6 s long), which every student had been trained on alone.
     fn draw(&self, rng: &mut Xoshiro, b: usize, d: usize, extractor: &LocalExtractor, device: &Device, ad: &Device) -> Result<Drawn, ModelError> {
-        let frames = self.frames;
+        let first = self.drawable[rng.below(self.drawable.len())];
+        let frames = self.avail(first).min(self.frames);
+        let fit: Vec<usize> = self.drawable.iter().copied().filter(|&i| self.avail(i) >= frames).collect();
         let mut x0 = Vec::with_capacity(b * frames * d);
         let (mut items, mut titems) = (Vec::with_capacity(b), Vec::with_capacity(b));
-        for _ in 0..b {
-            let take = &self.takes[self.long[rng.below(self.long.len())]];
-            let start = rng.below(take.frames - frames + 1);
+        for k in 0..b {
+            let i = if k == 0 { first } else { fit[rng.below(fit.len())] };
+            let take = &self.takes[i];
+            let start = rng.below(self.avail(i) - frames + 1);
             x0.extend_from_slice(&take.features[start * d..(start + frames) * d]);
             let tokens = extractor.tokens(&window_audio(take, start, frames, self.spf)?, device)?;
             items.push((Tensor::from_data(tokens.clone().into_data(), ad), frames));
             titems.push((tokens, frames));
         }
-        Ok(Drawn { x0, items, titems })
+        Ok(Drawn { frames, x0, items, titems })
     }
 }
 
@@ -675,7 +710,7 @@ pub fn distill_progressive(opts: &DistillOptions, device: &Device) -> Result<Tra
         before = s;
     }
     let extractor = LocalExtractor::from_config(&tcfg.local, None, device)?;
-    let (b, d, frames) = (opts.batch.max(1), tcfg.motion_channels, data.frames);
+    let (b, d) = (opts.batch.max(1), tcfg.motion_channels);
     let clip = persona_gestor_model::sampler::DEFAULT_CLIP as f32;
     let stem = opts.out.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
     let mut teacher_path = opts.teacher.clone();
@@ -701,13 +736,18 @@ pub fn distill_progressive(opts: &DistillOptions, device: &Device) -> Result<Tra
         if converting {
             log::info!("stage {}: {:?} → {prediction:?} at {steps} steps: the data's landing as the target where ᾱ < {CONVERT_FROM_DATA_BELOW}, the teacher's elsewhere", stage + 1, teacher.config().prediction);
         }
-        // Only the first stage's teacher is guided (if at all); its student learns the guided
-        // jumps, so no stage's student carries guidance of its own.
-        let guidance = if stage == 0 { teacher_guidance(opts.guidance, teacher.config())? } else { None };
-        if let Some(g) = guidance {
-            log::info!("stage 1: the teacher guided at weight {} (t {:?}{})", g.weight, g.steps, if g.keep_style { ", keeping style" } else { "" });
+        // The first stage's teacher guides as asked (or as its config says); a one-pass student
+        // learns the guided jumps and carries no guidance, so later stages' teachers guide
+        // only where the student keeps it (`guided_student`).
+        let guidance = if stage == 0 { teacher_guidance(opts.guidance, teacher.config())? } else { teacher.config().guidance.filter(Guidance::is_active) };
+        if opts.guided_student && guidance.is_none() {
+            return Err(ModelError::InvalidInput(format!("a guided student needs a guided teacher: {} has no guidance (give --guidance W)", teacher_path.display())));
         }
-        let cfg = PersonaGestorConfig { cond_dropout: 0.0, student_steps: Some(steps), prediction, guidance: None, few_step_grid: student_grid, ..init_cfg };
+        if let Some(g) = guidance {
+            log::info!("stage {}: the teacher guided at weight {} (t {:?}{}), the student {}", stage + 1, g.weight, g.steps, if g.keep_style { ", keeping style" } else { "" }, if opts.guided_student { "too" } else { "in one pass" });
+        }
+        let student_guidance = if opts.guided_student { guidance } else { None };
+        let cfg = PersonaGestorConfig { cond_dropout: 0.0, student_steps: Some(steps), prediction, guidance: student_guidance, few_step_grid: student_grid, ..init_cfg };
         let json = serde_json::to_string(&cfg).map_err(|e| ModelError::InvalidConfig(e.to_string()))?;
         let bytes = std::fs::read(&init).map_err(io_err(&init))?;
         let mut net = PersonaGestorNet::from_bytes(bytes, &json, &init.display().to_string(), &ad)?;
@@ -741,7 +781,7 @@ pub fn distill_progressive(opts: &DistillOptions, device: &Device) -> Result<Tra
             if minutes.is_some_and(|m| started.elapsed().as_secs_f64() > m * 60.0) {
                 break;
             }
-            let Drawn { x0, items, titems } = data.draw(&mut rng, b, d, &extractor, device, &ad)?;
+            let Drawn { frames, x0, items, titems } = data.draw(&mut rng, b, d, &extractor, device, &ad)?;
             // One grid jump for the whole batch: the teacher's two steps are batched together.
             let j = if opts.balance_jumps { ((rng.uniform() * grid.len() as f64) as usize).min(grid.len() - 1) } else { pick(&chances, rng.uniform()) };
             let (t, to) = grid[j];
@@ -753,9 +793,11 @@ pub fn distill_progressive(opts: &DistillOptions, device: &Device) -> Result<Tra
             let z = SeededNoise::new(&seeds, &vec![frames; b]).normal([b, frames, d], device);
             let x0 = Tensor::<3>::from_data(TensorData::new(x0, [b, frames, d]), device);
             let (sa, sb) = schedule.q_sample_coefs(t);
-            let cond = net.condition(items)?;
+            let cond = net.condition(items.clone())?;
+            // A guided student's own unconditional pass, with gradients through both.
+            let sguide = student_guidance.map(|g| Guide::new(&net, items, &cond, g)).transpose()?;
             let x_t = if opts.own_path && j > 0 {
-                own_path(&net, &cond, &grid[..j], x0.clone(), z.clone(), clip, &ad)?
+                own_path(&net, &cond, sguide.as_ref(), &grid[..j], x0.clone(), z.clone(), clip, &ad)?
             } else {
                 x0.clone() * (sa as f32) + z.clone() * (sb as f32)
             };
@@ -777,7 +819,7 @@ pub fn distill_progressive(opts: &DistillOptions, device: &Device) -> Result<Tra
             // teacher's two where they land ([`landing_loss_scale`]).
             let x_t = Tensor::<3>::from_data(x_t.into_data(), &ad);
             let target = Tensor::<3>::from_data(target.into_data(), &ad);
-            let landing = ddim_jump(&net, x_t, &cond, None, t, to, clip)?;
+            let landing = ddim_jump(&net, x_t, &cond, sguide.as_ref(), t, to, clip)?;
             // Importance-sampled: 1 / (chance · jumps) keeps the mean loss that of uniform
             // sampling.
             let raw = landing_loss(landing - target, opts.velocity);
@@ -830,7 +872,39 @@ mod tests {
 
     use burn::tensor::{Tensor, TensorData};
 
-    use super::{halves, jump_chances, jump_weight, jumps, landing_loss, landing_loss_scale, landing_weight, pick, stage_fits};
+    use super::{MIN_DRAW_FRAMES, Windows, halves, jump_chances, jump_weight, jumps, landing_loss, landing_loss_scale, landing_weight, pick, stage_fits};
+
+    #[test]
+    fn batches_take_lines_shorter_than_a_window() {
+        use crate::train::Take;
+        use persona_gestor_model::extractor::LocalExtractor;
+        use persona_gestor_model::net::PersonaGestorConfig;
+        use persona_gestor_model::noise::Xoshiro;
+        // Feature channels: the take's tag and the frame's index, so a window shows where it came from.
+        let (spf, d) = (800, 2);
+        let take = |frames: usize, tag: f32| Take { features: (0..frames).flat_map(|f| [tag, f as f32]).collect(), frames, audio: vec![0.01; frames * spf] };
+        let w = Windows::new(vec![take(30, 0.0), take(50, 1.0), take(70, 2.0), take(200, 3.0)], 120, spf).expect("windows");
+        assert_eq!((w.long.clone(), w.drawable.clone()), (vec![3], vec![1, 2, 3]), "the 30-frame take is under {MIN_DRAW_FRAMES}");
+        let device = burn::tensor::Device::default();
+        let extractor = LocalExtractor::from_config(&PersonaGestorConfig::demo(d).local, None, &device).expect("log-mel");
+        let mut rng = Xoshiro::new(3);
+        let mut lengths = std::collections::BTreeSet::new();
+        for _ in 0..40 {
+            let drawn = w.draw(&mut rng, 3, d, &extractor, &device, &device).expect("a batch");
+            let f = drawn.frames;
+            lengths.insert(f);
+            assert_eq!((drawn.x0.len(), drawn.items.len()), (3 * f * d, 3));
+            assert!(drawn.items.iter().all(|(_, n)| *n == f) && drawn.titems.len() == 3, "every window {f} frames");
+            for window in drawn.x0.chunks(f * d) {
+                let (tag, first) = (window[0], window[1] as usize);
+                let len = [0, 50, 70, 200][tag as usize];
+                assert!(tag >= 1.0 && first + f <= len, "inside a drawable take");
+                assert!(window.chunks(d).enumerate().all(|(k, v)| v[0] == tag && v[1] as usize == first + k), "contiguous");
+            }
+        }
+        assert_eq!(lengths, [50, 70, 120].into(), "each batch as long as its first take allows, up to the window");
+        assert!(Windows::new(vec![take(30, 0.0)], 120, spf).is_err(), "nothing to draw");
+    }
 
     #[test]
     fn landing_errors_are_weighed_as_errors_of_the_students_output() {

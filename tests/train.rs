@@ -6,7 +6,7 @@
 use persona_gestor::corpus::{CorpusSpec, write_corpus};
 use persona_gestor::denoise::denoise_levels;
 use persona_gestor::distill::{DistillOptions, distill, distill_progressive, student_path};
-use persona_gestor::model::sampler::{Prediction, SamplerKind};
+use persona_gestor::model::sampler::{Guidance, Prediction, SamplerKind};
 use persona_gestor::model::schedule::TimestepGrid;
 use persona_gestor::train::{Smoothing, TrainOptions, ema_path, parse_smoothing, train};
 use persona_gestor::model::{CancelToken, GestureFeatures, GestureGenerator, GestureModel, SamplerOptions, WithStudent, open_generator_with_student};
@@ -209,6 +209,7 @@ fn tiny_training_learns_resumes_and_generates() {
         own_path: false,
         train_only: Vec::new(),
         balance_jumps: false,
+        guided_student: false,
     };
     let first = distill(&d, &device).expect("distill");
     assert_eq!(first.step, 40);
@@ -293,6 +294,23 @@ fn tiny_training_learns_resumes_and_generates() {
     assert_eq!(distill_progressive(&DistillOptions { out: unit.clone(), guidance: Some(1.0), ..v.clone() }, &device).expect("weight 1").step, 3);
     let us = GestureModel::load(&unit, None, device.clone()).expect("the weight-1 student loads");
     assert_eq!(counted_on(&us, &wave, 4, TimestepGrid::Truncated, 3).0.data, counted_on(&mean, &wave, 4, TimestepGrid::Truncated, 3).0.data, "a weight of 1 is the unguided teacher");
+    // A guided student keeps the guidance (its config carries it, so it samples with two
+    // passes a step): untrained, it is the teacher's guided DDIM bit for bit; trained, another
+    // student than the one-pass one. Without a guided teacher it is refused.
+    let kept = root.join("kept.safetensors");
+    let k = DistillOptions { out: kept.clone(), guidance: Some(3.0), guided_student: true, steps: 0, ..v.clone() };
+    assert_eq!(distill_progressive(&k, &device).expect("an untrained guided student").step, 0);
+    let ks = GestureModel::load(&kept, None, device.clone()).expect("the guided student loads");
+    assert_eq!(ks.net().config().guidance, Some(Guidance::new(3.0)), "the student keeps the guidance");
+    let guided_teacher = SamplerOptions { guidance: Some(Guidance::new(3.0)), ..SamplerOptions::new(SamplerKind::Ddim { steps: 4, eta: 0.0, grid: TimestepGrid::Truncated }) };
+    let teacher_clip = model.generate(&wave, guided_teacher, 3, &CancelToken::new()).expect("the guided teacher").data;
+    assert_eq!(counted_on(&ks, &wave, 4, TimestepGrid::Truncated, 3).0.data, teacher_clip, "the teacher's guided DDIM-4");
+    assert_eq!(distill_progressive(&DistillOptions { steps: 3, own_path: true, ..k.clone() }, &device).expect("a guided student").step, 3);
+    let trained = counted_on(&GestureModel::load(&kept, None, device.clone()).expect("loads"), &wave, 4, TimestepGrid::Truncated, 3).0.data;
+    assert_ne!(trained, teacher_clip, "it learns");
+    assert_ne!(trained, counted_on(&gs, &wave, 4, TimestepGrid::Truncated, 3).0.data, "another student than the one-pass one");
+    assert!(trained.iter().all(|v| v.is_finite()));
+    assert!(distill_progressive(&DistillOptions { out: root.join("unguided.safetensors"), guidance: None, ..k.clone() }, &device).is_err(), "no guidance to keep");
     for wrong in [DistillOptions { velocity: -1.0, ..v.clone() }, DistillOptions { velocity: f32::NAN, ..v.clone() }, DistillOptions { ema: Some(1.0), ..v.clone() }, DistillOptions { guidance: Some(-1.0), ..v.clone() }] {
         assert!(distill_progressive(&wrong, &device).is_err(), "refused: velocity {} ema {:?}", wrong.velocity, wrong.ema);
     }

@@ -47,7 +47,7 @@ enum Command {
         wavlm: Option<PathBuf>,
         /// DDIM steps (with η = 0, the count a distilled student beside the checkpoint was
         /// trained for runs on it; `PERSONA_GESTOR_STUDENT=off` turns that off). The bundled
-        /// checkpoint has no student; its 4 steps score as its 20 do.
+        /// checkpoint's student takes 2 (guided, 4 passes), its own 4 steps take 8.
         #[arg(long, default_value_t = 20, value_parser = persona_gestor::eval::parse_steps)]
         steps: usize,
         /// DDIM timestep grid: when absent, the checkpoint's few-step grid below 10 steps
@@ -335,6 +335,11 @@ enum Command {
         /// running mean, so that the low-noise jump trains as hard as the others.
         #[arg(long)]
         balance_jumps: bool,
+        /// Progressive stages: the student keeps the teacher's guidance (two passes per step)
+        /// and learns to halve its guided steps; without it the student folds the guidance
+        /// into one pass.
+        #[arg(long)]
+        guided_student: bool,
     },
     /// Evaluate a checkpoint on held-out lines against the teacher (table and SVG plot).
     Eval {
@@ -588,9 +593,9 @@ fn run(cli: Cli) -> Result<(), ModelError> {
             );
             Ok(())
         }
-        Command::Distill { teacher, data, out, teacher_steps, pairs, window, batch, lr, warmup, clip, steps, minutes, save_every, resume, seed, progressive, init, prediction, velocity_loss, ema, guidance, grid, own_path, train_only, balance_jumps } => {
+        Command::Distill { teacher, data, out, teacher_steps, pairs, window, batch, lr, warmup, clip, steps, minutes, save_every, resume, seed, progressive, init, prediction, velocity_loss, ema, guidance, grid, own_path, train_only, balance_jumps, guided_student } => {
             let out = out.unwrap_or_else(|| persona_gestor::distill::student_path(&teacher));
-            let opts = persona_gestor::distill::DistillOptions { teacher, data, out: out.clone(), teacher_steps, pairs, window, batch, lr, warmup, clip, steps, minutes, save_every, resume, seed, progressive, init, prediction, velocity: velocity_loss, ema, guidance, grid, own_path, train_only, balance_jumps };
+            let opts = persona_gestor::distill::DistillOptions { teacher, data, out: out.clone(), teacher_steps, pairs, window, batch, lr, warmup, clip, steps, minutes, save_every, resume, seed, progressive, init, prediction, velocity: velocity_loss, ema, guidance, grid, own_path, train_only, balance_jumps, guided_student };
             let state = if opts.progressive.is_empty() { persona_gestor::distill::distill(&opts, &device)? } else { persona_gestor::distill::distill_progressive(&opts, &device)? };
             log::info!("{}: {} steps, {:.1} min in all, last loss {:.4}", out.display(), state.step, state.seconds / 60.0, state.losses.last().map_or(f32::NAN, |l| l.1));
             Ok(())
