@@ -76,16 +76,62 @@ fn demo_checkpoint_infers_the_persona_from_the_voice() {
     assert!(correct.iter().filter(|&&c| c).count() >= 5, "personas recognised: {correct:?}");
 }
 
-/// `distilled-N` rows of a checkpoint with no student beside it (the bundled one has none) are
-/// refused with a typed error that says what to do, before anything is generated.
+/// `distilled-N` rows of a checkpoint with no student beside it are refused with a typed
+/// error that says what to do, before anything is generated.
 #[test]
 fn distilled_rows_without_a_student_are_refused() {
     use persona_gestor::eval::{EvalPlan, PostFilter, evaluate};
     let (root, ..) = demo();
-    let weights = root.join("assets/demo/persona_gestor_demo.safetensors");
-    assert!(!persona_gestor::model::student_path(&weights).exists(), "the bundled checkpoint has no student");
+    let dir = std::env::temp_dir().join(format!("pg-demo-nostudent-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("temp dir");
+    for ext in ["safetensors", "json", "pipeline.json"] {
+        std::fs::copy(root.join(format!("assets/demo/persona_gestor_demo.{ext}")), dir.join(format!("alone.{ext}"))).expect("copy");
+    }
+    let weights = dir.join("alone.safetensors");
     let plan = EvalPlan { distilled: vec![4], ..EvalPlan::default() };
     let nowhere = root.join("no-such-folder");
     let err = evaluate(&weights, &nowhere, &nowhere, &plan, PostFilter::Checkpoint, 0, &burn::tensor::Device::flex()).expect_err("refused");
+    let _ = std::fs::remove_dir_all(&dir);
     assert!(matches!(err, persona_gestor::model::ModelError::InvalidInput(_)) && err.to_string().contains("need a student") && err.to_string().contains("--student"), "{err}");
+}
+
+/// The bundled checkpoint's distilled student: two guided steps (its config keeps the
+/// teacher's guidance, two passes a step), found beside the checkpoint, and what a 2-step
+/// request gets, deterministically; other step counts stay the checkpoint's. Its clip moves
+/// about as much as the checkpoint's own 4 steps (a student that collapsed to the mean pose,
+/// or one that jitters, would not).
+#[test]
+fn the_bundled_student_takes_two_step_requests() {
+    use persona_gestor::model::sampler::SamplerKind;
+    use persona_gestor::model::schedule::TimestepGrid;
+    let (root, teacher, _) = demo();
+    let weights = root.join("assets/demo/persona_gestor_demo.safetensors");
+    let student = GestureModel::load(&persona_gestor::model::student_path(&weights), None, burn::tensor::Device::flex()).expect("the student loads");
+    let cfg = student.net().config();
+    assert_eq!((cfg.student_steps, cfg.few_step_grid), (Some(2), TimestepGrid::Strided));
+    assert_eq!(cfg.guidance, teacher.net().config().guidance, "the teacher's guidance");
+    let both = persona_gestor::model::open_generator_with_student(&weights, None, burn::tensor::Device::flex()).expect("checkpoint and student");
+    let wave = load_wav(&root.join("assets/lines/bram_1.wav")).expect("line");
+    let run = |model: &dyn GestureGenerator, steps: usize| {
+        let options = SamplerOptions::new(SamplerKind::Ddim { steps, eta: 0.0, grid: TimestepGrid::Strided });
+        model.generate_cancellable(&wave, options, 5, &CancelToken::new()).expect("generate").data
+    };
+    let two = run(both.as_ref(), 2);
+    assert_eq!(two, run(&student, 2), "2 steps: the student");
+    assert_eq!(two, run(both.as_ref(), 2), "deterministic");
+    assert_ne!(two, run(&teacher, 2), "not the checkpoint's own 2 steps");
+    let four = run(&teacher, 4);
+    assert_eq!(run(both.as_ref(), 4), four, "4 steps: the checkpoint");
+    assert!(two.iter().all(|v| v.is_finite() && v.abs() <= 6.0 + 1e-3));
+    // Spread of every channel about its mean, over the line, against the checkpoint's DDIM-4.
+    let spread = |data: &[f32]| {
+        let d = teacher.motion_channels();
+        let frames = data.len() / d;
+        (0..d).map(|c| {
+            let mean = (0..frames).map(|f| data[f * d + c]).sum::<f32>() / frames as f32;
+            ((0..frames).map(|f| (data[f * d + c] - mean).powi(2)).sum::<f32>() / frames as f32).sqrt()
+        }).sum::<f32>()
+    };
+    let ratio = spread(&two) / spread(&four);
+    assert!((0.8..1.25).contains(&ratio), "spread against the checkpoint's 4 steps: {ratio}");
 }

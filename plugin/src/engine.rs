@@ -135,6 +135,10 @@ mod bundled {
     pub const WEIGHTS: &[u8] = include_bytes!("../../assets/demo/persona_gestor_demo.safetensors");
     pub const CONFIG: &str = include_str!("../../assets/demo/persona_gestor_demo.json");
     pub const PIPELINE: &str = include_str!("../../assets/demo/persona_gestor_demo.pipeline.json");
+    /// Its distilled student (2 guided steps where the checkpoint takes 4; see the README's
+    /// *Few steps*).
+    pub const STUDENT_WEIGHTS: &[u8] = include_bytes!("../../assets/demo/persona_gestor_demo.distilled.safetensors");
+    pub const STUDENT_CONFIG: &str = include_str!("../../assets/demo/persona_gestor_demo.distilled.json");
 }
 
 impl ModelEngine {
@@ -173,10 +177,19 @@ impl ModelEngine {
         Self::from_boxed(model, pipeline)
     }
 
-    /// The bundled demo checkpoint (embedded with the `bundled-model` feature).
+    /// The bundled demo checkpoint (embedded with the `bundled-model` feature), with its
+    /// distilled student for the step count it was trained for (as
+    /// [`open_generator_with_student`] pairs a checkpoint file with the student beside it;
+    /// `PERSONA_GESTOR_STUDENT=off` leaves it out).
     #[cfg(feature = "bundled-model")]
     pub fn bundled(device: burn::tensor::Device) -> Result<Self, GestureError> {
-        Self::from_parts(bundled::WEIGHTS.to_vec(), bundled::CONFIG, bundled::PIPELINE, "bundled demo checkpoint", device)
+        let teacher = GestureModel::from_bytes(bundled::WEIGHTS.to_vec(), bundled::CONFIG, "bundled demo checkpoint", device.clone())?;
+        let pipeline = MotionPipeline::from_json(bundled::PIPELINE)?;
+        if !persona_gestor_model::students_enabled() {
+            return Self::new(teacher, pipeline);
+        }
+        let student = GestureModel::from_bytes(bundled::STUDENT_WEIGHTS.to_vec(), bundled::STUDENT_CONFIG, "bundled demo student", device)?;
+        Self::new(persona_gestor_model::WithStudent::new(Box::new(teacher), student, persona_gestor_model::STUDENT_MAX_STEPS)?, pipeline)
     }
 
     /// A checkpoint of ours loaded as an asset.
