@@ -1,13 +1,15 @@
 //! In-engine benchmark: a headless Bevy app with 1, 4, 8 and 16 NPCs that ask for a line at
 //! the same moment, with the default plugin (the bundled demo model, streamed generation on
-//! the worker pool). For DDIM-20 and DDIM-4 (the plugin's default) it reports request → first motion latency
+//! the worker pool). For DDIM-20, DDIM-4 (the plugin's default) and 2 steps (the bundled
+//! distilled student) it reports request → first motion latency
 //! (p50 / p95 / max over the NPCs), late chunks (a line caught up with its generation and
 //! held), seconds of motion generated per second of wall time, frame time p50 / p99 against
 //! an idle baseline with the same NPCs, and peak memory; prints a table and writes
 //! `target/bench-in-engine.svg` (copied to `assets/eval/in_engine.svg` for the README).
 //!
 //! `cargo bench --bench in_engine` (add `-- --quick` for 1 and 4 NPCs only, `-- --threads N`
-//! for N worker threads instead of the default: cores less one). Frames are paced at 60 Hz
+//! for N worker threads instead of the default: cores less one; `-- --steps 20,4` for other
+//! step counts). Frames are paced at 60 Hz
 //! like a game with vsync; the line is the bundled 7.45 s `greeting.wav`.
 
 use std::sync::Arc;
@@ -163,16 +165,16 @@ fn svg(rows: &[Row]) -> String {
     }
     s += &format!("<line x1='{pad}' y1='{}' x2='{}' y2='{}' stroke='#999' stroke-dasharray='4'/><text x='{}' y='{}' fill='#666'>150 ms</text>\n", y(0.15), w - pad, y(0.15), w - pad - 50.0, y(0.15) - 4.0);
     for (i, n) in counts.iter().enumerate() {
-        for (k, (steps, color)) in [(20usize, "#c55"), (4, "#58a")].iter().enumerate() {
+        for (k, (steps, color)) in [(20usize, "#c55"), (4, "#58a"), (2, "#5a5")].iter().enumerate() {
             let Some(r) = rows.iter().find(|r| r.npcs == *n && r.steps == *steps) else { continue };
             let bw = 22.0;
-            let x0 = x(i) - bw + k as f64 * bw;
+            let x0 = x(i) - 1.5 * bw + k as f64 * bw;
             s += &format!("<rect x='{x0}' y='{}' width='{bw}' height='{}' fill='{color}'/>\n", y(r.latency.1), h - pad - y(r.latency.1));
             s += &format!("<text x='{}' y='{}' text-anchor='middle' font-size='10'>{:.0}</text>\n", x0 + bw / 2.0, y(r.latency.1) - 4.0, 1e3 * r.latency.1);
         }
         s += &format!("<text x='{}' y='{}' text-anchor='middle'>{n} NPCs</text>\n", x(i), h - pad + 16.0);
     }
-    s += &format!("<text x='{pad}' y='{}'>red: DDIM-20, blue: DDIM-4, the default (labels in ms)</text>\n</svg>\n", h - 14.0);
+    s += &format!("<text x='{pad}' y='{}'>red: DDIM-20, blue: DDIM-4 (the default), green: 2 steps on the distilled student (labels in ms)</text>\n</svg>\n", h - 14.0);
     s
 }
 
@@ -180,9 +182,12 @@ fn main() {
     let quick = std::env::args().any(|a| a == "--quick");
     let threads = std::env::args().skip_while(|a| a != "--threads").nth(1).and_then(|v| v.parse().ok()).unwrap_or_else(default_worker_threads);
     let counts: &[usize] = if quick { &[1, 4] } else { &[1, 4, 8, 16] };
+    // 2 steps run on the bundled checkpoint's distilled student (`PERSONA_GESTOR_STUDENT=off`:
+    // on the checkpoint itself).
+    let steps_list: Vec<usize> = std::env::args().skip_while(|a| a != "--steps").nth(1).map_or_else(|| vec![20, 4, 2], |v| v.split(',').filter_map(|s| s.parse().ok()).collect());
     let mut rows = Vec::new();
     for &n in counts {
-        for steps in [20, 4] {
+        for &steps in &steps_list {
             rows.push(run(n, steps, threads));
         }
     }

@@ -71,7 +71,8 @@ pub struct DistillOptions {
     pub teacher_steps: usize,
     /// Teacher samples to make.
     pub pairs: usize,
-    /// Window length, seconds.
+    /// Window length, seconds: pair distillation's windows; a progressive stage's longest (its
+    /// batches are as long as their first take allows, from 2 s up to this).
     pub window: f64,
     /// Windows per optimiser step.
     pub batch: usize,

@@ -261,7 +261,8 @@ enum Command {
         /// Teacher samples (windows) to distil from.
         #[arg(long, default_value_t = 1600)]
         pairs: usize,
-        /// Window length in seconds.
+        /// Window length in seconds (progressive stages: the longest; each batch is as long
+        /// as its first take allows, from 2 s up to this).
         #[arg(long, default_value_t = 6.0)]
         window: f64,
         /// Windows per step.
