@@ -54,7 +54,8 @@ pub struct GestureSettings {
     /// grid score as well as its 20 (FGD 0.013 ± 0.003 against 0.029 ± 0.005, two clips per
     /// line) at a fifth of the cost, every joint group's spread within 0.9–1.1. With
     /// η = 0, the step count a distilled student beside a checkpoint file
-    /// (`EngineSource::Checkpoint`) was trained for runs on it (see
+    /// (`EngineSource::Checkpoint`), or embedded beside the bundled one, was trained for runs
+    /// on it (see
     /// [`persona_gestor_model::WithStudent`]). The bundled model's student takes 2 steps
     /// (guided too: 4 passes a line where the model's own 4 steps take 8), so `ddim_steps: 2`
     /// halves the cost of a line; see the README's *Few steps* for how it scores. 0 counts
