@@ -35,7 +35,9 @@ fn spawn_npc(app: &mut App, x: f32) -> Entity {
     for j in &s.joints {
         let parent = j.parent.map_or(speaker, |p| bones[p]);
         let t = Vec3::new(j.offset[0] as f32, j.offset[1] as f32, j.offset[2] as f32);
-        bones.push(app.world_mut().spawn((Name::new(j.name.clone()), Transform::from_translation(t), ChildOf(parent))).id());
+        bones.push(
+            app.world_mut().spawn((Name::new(j.name.clone()), Transform::from_translation(t), ChildOf(parent))).id(),
+        );
     }
     speaker
 }
@@ -49,7 +51,12 @@ fn percentile(xs: &[f64], p: f64) -> f64 {
 fn peak_rss_mb() -> f64 {
     std::fs::read_to_string("/proc/self/status")
         .ok()
-        .and_then(|s| s.lines().find(|l| l.starts_with("VmHWM")).and_then(|l| l.split_whitespace().nth(1)).and_then(|v| v.parse::<f64>().ok()))
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("VmHWM"))
+                .and_then(|l| l.split_whitespace().nth(1))
+                .and_then(|v| v.parse::<f64>().ok())
+        })
         .map_or(f64::NAN, |kb| kb / 1024.0)
 }
 
@@ -88,15 +95,23 @@ fn collect(mut ready: MessageReader<GestureReady>, mut out: ResMut<Latencies>) {
 fn run(npcs: usize, steps: usize, threads: usize) -> Row {
     let mut app = App::new();
     app.init_resource::<Latencies>().add_systems(Last, collect);
-    app.add_plugins((MinimalPlugins, TransformPlugin)).insert_resource(TimeUpdateStrategy::ManualDuration(FRAME)).add_plugins(
-        PersonaGestorPlugins::default()
-            .with_audio(AudioBackendChoice::Mock)
-            .with_worker_threads(threads)
-            .with_settings(GestureSettings { ddim_steps: steps, max_concurrent_jobs: npcs, ..GestureSettings::default() }),
-    );
+    app.add_plugins((MinimalPlugins, TransformPlugin))
+        .insert_resource(TimeUpdateStrategy::ManualDuration(FRAME))
+        .add_plugins(
+            PersonaGestorPlugins::default()
+                .with_audio(AudioBackendChoice::Mock)
+                .with_worker_threads(threads)
+                .with_settings(GestureSettings {
+                    ddim_steps: steps,
+                    max_concurrent_jobs: npcs,
+                    ..GestureSettings::default()
+                }),
+        );
     let speakers: Vec<Entity> = (0..npcs).map(|i| spawn_npc(&mut app, i as f32)).collect();
     let started = Instant::now();
-    while *app.world().resource::<EngineStatus>() == EngineStatus::Loading && started.elapsed() < Duration::from_secs(60) {
+    while *app.world().resource::<EngineStatus>() == EngineStatus::Loading
+        && started.elapsed() < Duration::from_secs(60)
+    {
         frame(&mut app);
     }
     for _ in 0..30 {
@@ -124,7 +139,10 @@ fn run(npcs: usize, steps: usize, threads: usize) -> Row {
                 late[i] = late[i].max(p.late_chunks());
             }
         }
-        if generated_by.is_none() && ready_at.iter().all(Option::is_some) && app.world().resource::<GestureJobs>().running() == 0 {
+        if generated_by.is_none()
+            && ready_at.iter().all(Option::is_some)
+            && app.world().resource::<GestureJobs>().running() == 0
+        {
             generated_by = Some(t0.elapsed().as_secs_f64());
         }
         if !any_busy && ready_at.iter().all(Option::is_some) {
@@ -132,7 +150,10 @@ fn run(npcs: usize, steps: usize, threads: usize) -> Row {
         }
     }
     let reported = &app.world().resource::<Latencies>().0;
-    let lat: Vec<f64> = speakers.iter().map(|s| reported.iter().find(|(e, _)| e == s).map_or(f64::NAN, |(_, l)| f64::from(*l))).collect();
+    let lat: Vec<f64> = speakers
+        .iter()
+        .map(|s| reported.iter().find(|(e, _)| e == s).map_or(f64::NAN, |(_, l)| f64::from(*l)))
+        .collect();
     let motion = npcs as f64 * clip.seconds();
     Row {
         npcs,
@@ -157,34 +178,69 @@ fn svg(rows: &[Row]) -> String {
     };
     let x = |i: usize| pad + (w - 2.0 * pad) * (i as f64 + 0.5) / counts.len() as f64;
     let y = |v: f64| h - pad - (h - 2.0 * pad) * v / max;
-    let mut s = format!("<svg xmlns='http://www.w3.org/2000/svg' width='{w}' height='{h}' font-family='sans-serif' font-size='12'>\n<rect width='100%' height='100%' fill='white'/>\n");
-    s += &format!("<text x='{}' y='20' text-anchor='middle'>Request to first motion (s), p95 over the NPCs, demo model</text>\n", w / 2.0);
+    let mut s = format!(
+        "<svg xmlns='http://www.w3.org/2000/svg' width='{w}' height='{h}' font-family='sans-serif' font-size='12'>\n<rect width='100%' height='100%' fill='white'/>\n"
+    );
+    s += &format!(
+        "<text x='{}' y='20' text-anchor='middle'>Request to first motion (s), p95 over the NPCs, demo model</text>\n",
+        w / 2.0
+    );
     s += &format!("<line x1='{pad}' y1='{}' x2='{}' y2='{}' stroke='black'/>\n", h - pad, w - pad, h - pad);
     for (k, tick) in [0.0, max / 2.0, max].iter().enumerate() {
-        s += &format!("<text x='{}' y='{}' text-anchor='end'>{tick:.2}</text>\n", pad - 6.0, y(*tick) + 4.0 - 0.0 * k as f64);
+        s += &format!(
+            "<text x='{}' y='{}' text-anchor='end'>{tick:.2}</text>\n",
+            pad - 6.0,
+            y(*tick) + 4.0 - 0.0 * k as f64
+        );
     }
-    s += &format!("<line x1='{pad}' y1='{}' x2='{}' y2='{}' stroke='#999' stroke-dasharray='4'/><text x='{}' y='{}' fill='#666'>150 ms</text>\n", y(0.15), w - pad, y(0.15), w - pad - 50.0, y(0.15) - 4.0);
+    s += &format!(
+        "<line x1='{pad}' y1='{}' x2='{}' y2='{}' stroke='#999' stroke-dasharray='4'/><text x='{}' y='{}' fill='#666'>150 ms</text>\n",
+        y(0.15),
+        w - pad,
+        y(0.15),
+        w - pad - 50.0,
+        y(0.15) - 4.0
+    );
     for (i, n) in counts.iter().enumerate() {
         for (k, (steps, color)) in [(20usize, "#c55"), (4, "#58a"), (2, "#5a5")].iter().enumerate() {
             let Some(r) = rows.iter().find(|r| r.npcs == *n && r.steps == *steps) else { continue };
             let bw = 22.0;
             let x0 = x(i) - 1.5 * bw + k as f64 * bw;
-            s += &format!("<rect x='{x0}' y='{}' width='{bw}' height='{}' fill='{color}'/>\n", y(r.latency.1), h - pad - y(r.latency.1));
-            s += &format!("<text x='{}' y='{}' text-anchor='middle' font-size='10'>{:.0}</text>\n", x0 + bw / 2.0, y(r.latency.1) - 4.0, 1e3 * r.latency.1);
+            s += &format!(
+                "<rect x='{x0}' y='{}' width='{bw}' height='{}' fill='{color}'/>\n",
+                y(r.latency.1),
+                h - pad - y(r.latency.1)
+            );
+            s += &format!(
+                "<text x='{}' y='{}' text-anchor='middle' font-size='10'>{:.0}</text>\n",
+                x0 + bw / 2.0,
+                y(r.latency.1) - 4.0,
+                1e3 * r.latency.1
+            );
         }
         s += &format!("<text x='{}' y='{}' text-anchor='middle'>{n} NPCs</text>\n", x(i), h - pad + 16.0);
     }
-    s += &format!("<text x='{pad}' y='{}'>red: DDIM-20, blue: DDIM-4 (the default), green: 2 steps on the distilled student (labels in ms)</text>\n</svg>\n", h - 14.0);
+    s += &format!(
+        "<text x='{pad}' y='{}'>red: DDIM-20, blue: DDIM-4 (the default), green: 2 steps on the distilled student (labels in ms)</text>\n</svg>\n",
+        h - 14.0
+    );
     s
 }
 
 fn main() {
     let quick = std::env::args().any(|a| a == "--quick");
-    let threads = std::env::args().skip_while(|a| a != "--threads").nth(1).and_then(|v| v.parse().ok()).unwrap_or_else(default_worker_threads);
+    let threads = std::env::args()
+        .skip_while(|a| a != "--threads")
+        .nth(1)
+        .and_then(|v| v.parse().ok())
+        .unwrap_or_else(default_worker_threads);
     let counts: &[usize] = if quick { &[1, 4] } else { &[1, 4, 8, 16] };
     // 2 steps run on the bundled checkpoint's distilled student (`PERSONA_GESTOR_STUDENT=off`:
     // on the checkpoint itself).
-    let steps_list: Vec<usize> = std::env::args().skip_while(|a| a != "--steps").nth(1).map_or_else(|| vec![20, 4, 2], |v| v.split(',').filter_map(|s| s.parse().ok()).collect());
+    let steps_list: Vec<usize> = std::env::args()
+        .skip_while(|a| a != "--steps")
+        .nth(1)
+        .map_or_else(|| vec![20, 4, 2], |v| v.split(',').filter_map(|s| s.parse().ok()).collect());
     let mut rows = Vec::new();
     for &n in counts {
         for &steps in &steps_list {
@@ -192,7 +248,9 @@ fn main() {
         }
     }
     println!("worker threads: {threads}; line: greeting.wav (7.45 s); frames paced at 60 Hz");
-    println!("| NPCs | DDIM | first motion p50 / p95 / max (ms) | late chunks (NPCs) | motion s / s | idle p50 / p99 (ms) | generating p50 / p99 (ms) | p99 rise (ms) | peak RSS (MB) |");
+    println!(
+        "| NPCs | DDIM | first motion p50 / p95 / max (ms) | late chunks (NPCs) | motion s / s | idle p50 / p99 (ms) | generating p50 / p99 (ms) | p99 rise (ms) | peak RSS (MB) |"
+    );
     println!("| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |");
     for r in &rows {
         println!(

@@ -31,12 +31,16 @@ fn time<F: FnMut()>(reps: usize, mut f: F) -> f64 {
 /// by `setup` outside the timed region.
 fn time_with<T, S: FnMut() -> T, F: FnMut(T)>(reps: usize, mut setup: S, mut run: F) -> f64 {
     run(setup());
-    median((0..reps).map(|_| {
-        let input = setup();
-        let s = Instant::now();
-        run(input);
-        s.elapsed().as_secs_f64()
-    }).collect())
+    median(
+        (0..reps)
+            .map(|_| {
+                let input = setup();
+                let s = Instant::now();
+                run(input);
+                s.elapsed().as_secs_f64()
+            })
+            .collect(),
+    )
 }
 
 fn randn(n: usize, seed: u64) -> Vec<f32> {
@@ -46,7 +50,8 @@ fn randn(n: usize, seed: u64) -> Vec<f32> {
 
 fn speech(seconds: f64) -> Waveform {
     let n = (seconds * 16_000.0) as usize;
-    Waveform::from_samples_16k((0..n).map(|i| 0.3 * ((i as f32) * 0.05).sin() * ((i as f32) * 0.0007).sin()).collect()).expect("finite")
+    Waveform::from_samples_16k((0..n).map(|i| 0.3 * ((i as f32) * 0.05).sin() * ((i as f32) * 0.0007).sin()).collect())
+        .expect("finite")
 }
 
 fn main() {
@@ -59,14 +64,18 @@ fn main() {
     let mut peak: f64 = 0.0;
     for n in [1024usize, 2048] {
         let mut seed = 0;
-        let secs = time_with(reps, || {
-            seed += 1;
-            let a = Tensor::<2>::from_data(TensorData::new(randn(n * n, seed), [n, n]), &device);
-            let b = Tensor::<2>::from_data(TensorData::new(randn(n * n, seed + 100), [n, n]), &device);
-            (a, b)
-        }, |(a, b)| {
-            black_box(a.matmul(b).into_data());
-        });
+        let secs = time_with(
+            reps,
+            || {
+                seed += 1;
+                let a = Tensor::<2>::from_data(TensorData::new(randn(n * n, seed), [n, n]), &device);
+                let b = Tensor::<2>::from_data(TensorData::new(randn(n * n, seed + 100), [n, n]), &device);
+                (a, b)
+            },
+            |(a, b)| {
+                black_box(a.matmul(b).into_data());
+            },
+        );
         let gflops = 2.0 * (n as f64).powi(3) / secs / 1e9;
         peak = peak.max(gflops);
         rows.push((format!("GEMM {n}x{n} (flex)"), secs * 1e3, format!("{gflops:.1} GFLOP/s")));
@@ -85,26 +94,44 @@ fn main() {
         let cond = model.net().condition(vec![(tokens, frames)]).expect("cond");
         let flops = cfg.flops_per_step(frames);
         let mut seed = 0;
-        let step = time_with(reps, || {
-            seed += 1;
-            Tensor::<3>::from_data(TensorData::new(randn(frames * 75, seed), [1, frames, 75]), &device)
-        }, |x| {
-            black_box(model.net().predict_eps(x, &cond, &[500]).expect("eps").into_data());
-        });
-        rows.push((format!("small: one denoiser step, {seconds} s ({frames} frames)"), step * 1e3,
-            format!("{:.2} GFLOP, {:.1} GFLOP/s = {:.0}% of GEMM peak", flops / 1e9, flops / step / 1e9, 100.0 * flops / step / 1e9 / peak)));
+        let step = time_with(
+            reps,
+            || {
+                seed += 1;
+                Tensor::<3>::from_data(TensorData::new(randn(frames * 75, seed), [1, frames, 75]), &device)
+            },
+            |x| {
+                black_box(model.net().predict_eps(x, &cond, &[500]).expect("eps").into_data());
+            },
+        );
+        rows.push((
+            format!("small: one denoiser step, {seconds} s ({frames} frames)"),
+            step * 1e3,
+            format!(
+                "{:.2} GFLOP, {:.1} GFLOP/s = {:.0}% of GEMM peak",
+                flops / 1e9,
+                flops / step / 1e9,
+                100.0 * flops / step / 1e9 / peak
+            ),
+        ));
         let cond_t = time(reps, || {
             let tokens = LocalExtractor::log_mel(mel_cfg.clone()).tokens(&wave, &device).expect("tokens");
             black_box(model.net().condition(vec![(tokens, frames)]).expect("cond").features.into_data());
         });
-        rows.push((format!("small: audio condition (log-mel + style + downsampler), {seconds} s"), cond_t * 1e3,
-            format!("{:.2} GFLOP", cfg.flops_condition(frames, LogMel::num_tokens(wave.samples().len())) / 1e9)));
+        rows.push((
+            format!("small: audio condition (log-mel + style + downsampler), {seconds} s"),
+            cond_t * 1e3,
+            format!("{:.2} GFLOP", cfg.flops_condition(frames, LogMel::num_tokens(wave.samples().len())) / 1e9),
+        ));
         let opts = SamplerOptions::new(SamplerKind::Ddim { steps: 20, eta: 0.0, grid: Default::default() });
         let full = time(reps.min(3), || {
             black_box(model.generate_batch(&[(&wave, 1)], opts, &mut |_| ControlFlow::Continue(())).expect("clip"));
         });
-        rows.push((format!("small: DDIM-20 clip incl. features, {seconds} s"), full * 1e3,
-            format!("{:.1}x real time", seconds / full)));
+        rows.push((
+            format!("small: DDIM-20 clip incl. features, {seconds} s"),
+            full * 1e3,
+            format!("{:.1}x real time", seconds / full),
+        ));
     }
 
     let wave10 = speech(10.0);
@@ -116,9 +143,13 @@ fn main() {
 
     let wavlm = WavLm::zeros(WavLmConfig::base(), &device).expect("wavlm");
     let (wl_reps, wl_layers) = (reps.min(3), 12);
-    let t = time_with(wl_reps, || Tensor::<2>::from_data(TensorData::new(wave10.samples().to_vec(), [1, 160_000]), &device), |x| {
-        black_box(wavlm.hidden_state(x, wl_layers).expect("wavlm").into_data());
-    });
+    let t = time_with(
+        wl_reps,
+        || Tensor::<2>::from_data(TensorData::new(wave10.samples().to_vec(), [1, 160_000]), &device),
+        |x| {
+            black_box(wavlm.hidden_state(x, wl_layers).expect("wavlm").into_data());
+        },
+    );
     rows.push(("WavLM-Base-sized, 12 layers, 10 s".into(), t * 1e3, format!("{:.1}x real time", 10.0 / t)));
 
     let mut table = String::from("| benchmark | ms | notes |\n| --- | ---: | --- |\n");
@@ -133,4 +164,3 @@ fn main() {
         eprintln!("could not write {}: {e}", out.display());
     }
 }
-

@@ -16,7 +16,12 @@ use persona_gestor_motion::Skeleton;
 fn rss_mb() -> f64 {
     std::fs::read_to_string("/proc/self/status")
         .ok()
-        .and_then(|s| s.lines().find(|l| l.starts_with("VmRSS")).and_then(|l| l.split_whitespace().nth(1)).and_then(|v| v.parse::<f64>().ok()))
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("VmRSS"))
+                .and_then(|l| l.split_whitespace().nth(1))
+                .and_then(|v| v.parse::<f64>().ok())
+        })
         .map_or(f64::NAN, |kb| kb / 1024.0)
 }
 
@@ -25,12 +30,23 @@ fn main() {
     let started = Instant::now();
     // 8 ms of wall time per 33 ms frame: the game runs at 4x, so the engine meets about four
     // times the demand a real-time game would put on it.
-    let report = soak::soak(EngineSource::default(), &Skeleton::canonical_humanoid(true), GestureSettings::default(), 200, 16, 7, Duration::from_millis(8), |n| marks.push((n, rss_mb())));
+    let report = soak::soak(
+        EngineSource::default(),
+        &Skeleton::canonical_humanoid(true),
+        GestureSettings::default(),
+        200,
+        16,
+        7,
+        Duration::from_millis(8),
+        |n| marks.push((n, rss_mb())),
+    );
     let warm = marks.first().map_or(f64::NAN, |m| m.1);
     let end = rss_mb();
     let wall = started.elapsed().as_secs_f64();
     println!("soak: bundled model, DDIM-{}, 200 requests, 16 speakers", GestureSettings::default().ddim_steps);
-    println!("| requests | ready | failed | cancelled | doubled | unanswered | jobs left | sounds left | simulated s | wall s |");
+    println!(
+        "| requests | ready | failed | cancelled | doubled | unanswered | jobs left | sounds left | simulated s | wall s |"
+    );
     println!("| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |");
     println!(
         "| {} | {} | {} | {} | {} | {} | {} | {} | {:.0} | {:.1} |",
@@ -45,8 +61,17 @@ fn main() {
         report.simulated_seconds,
         wall
     );
-    println!("RSS by requests ended: {}", marks.iter().map(|(n, mb)| format!("{n}: {mb:.1} MB")).collect::<Vec<_>>().join(", "));
-    println!("RSS after the first 20 requests ended: {warm:.1} MB; at the end: {end:.1} MB ({:+.1} %)", 100.0 * (end / warm - 1.0));
+    println!(
+        "RSS by requests ended: {}",
+        marks.iter().map(|(n, mb)| format!("{n}: {mb:.1} MB")).collect::<Vec<_>>().join(", ")
+    );
+    println!(
+        "RSS after the first 20 requests ended: {warm:.1} MB; at the end: {end:.1} MB ({:+.1} %)",
+        100.0 * (end / warm - 1.0)
+    );
     assert_eq!(report.ready + report.failed + report.cancelled, report.requests, "every request ends: {report:?}");
-    assert!(report.doubled.is_empty() && report.unanswered.is_empty() && report.jobs_left == 0 && report.sounds_left == 0, "{report:?}");
+    assert!(
+        report.doubled.is_empty() && report.unanswered.is_empty() && report.jobs_left == 0 && report.sounds_left == 0,
+        "{report:?}"
+    );
 }

@@ -24,7 +24,8 @@ fn root() -> &'static Path {
 }
 
 fn demo() -> GestureModel {
-    GestureModel::load(&root().join("assets/demo/persona_gestor_demo.safetensors"), None, Device::flex()).expect("demo checkpoint")
+    GestureModel::load(&root().join("assets/demo/persona_gestor_demo.safetensors"), None, Device::flex())
+        .expect("demo checkpoint")
 }
 
 fn median(mut xs: Vec<f64>) -> f64 {
@@ -43,7 +44,12 @@ const STEPS: [usize; 3] = [20, 10, 4];
 fn peak_rss_mb() -> f64 {
     std::fs::read_to_string("/proc/self/status")
         .ok()
-        .and_then(|s| s.lines().find(|l| l.starts_with("VmHWM")).and_then(|l| l.split_whitespace().nth(1)).and_then(|v| v.parse::<f64>().ok()))
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("VmHWM"))
+                .and_then(|l| l.split_whitespace().nth(1))
+                .and_then(|v| v.parse::<f64>().ok())
+        })
         .map_or(f64::NAN, |kb| kb / 1024.0)
 }
 
@@ -66,7 +72,9 @@ fn one_length(seconds: f64) {
 
 fn main() {
     let args: Vec<String> = std::env::args().collect();
-    if let Some(s) = args.iter().position(|a| a == "--one-length").and_then(|i| args.get(i + 1)).and_then(|v| v.parse().ok()) {
+    if let Some(s) =
+        args.iter().position(|a| a == "--one-length").and_then(|i| args.get(i + 1)).and_then(|v| v.parse().ok())
+    {
         return one_length(s);
     }
     let quick = args.iter().any(|a| a == "--quick");
@@ -82,7 +90,12 @@ fn main() {
         let (mut f, mut w) = (Vec::new(), Vec::new());
         for _ in 0..reps {
             let t = Instant::now();
-            let mut s = SmoothedStream::new(model.stream(&wave, ddim(&model, steps), 1).expect("stream"), channels, model.default_smoothing(), ChunkPlan::default());
+            let mut s = SmoothedStream::new(
+                model.stream(&wave, ddim(&model, steps), 1).expect("stream"),
+                channels,
+                model.default_smoothing(),
+                ChunkPlan::default(),
+            );
             let mut go = |_: &persona_gestor::model::sampler::StepEvent<'_>| ControlFlow::Continue(());
             black_box(s.next_chunk(&mut go).expect("chunk"));
             f.push(t.elapsed().as_secs_f64() * 1e3);
@@ -95,12 +108,18 @@ fn main() {
     let row = |xs: &[f64], f: &dyn Fn(f64) -> String| xs.iter().map(|&x| f(x)).collect::<Vec<_>>().join(" | ");
     println!("| first chunk (0.5 s of motion), ms | {} |", row(&first, &|x| format!("{x:.0}")));
     println!("| whole line streamed, ms | {} |", row(&whole, &|x| format!("{x:.0}")));
-    println!("| real-time factor (motion s per compute s) | {} |", row(&whole, &|x| format!("{:.1}", wave.seconds() * 1e3 / x)));
+    println!(
+        "| real-time factor (motion s per compute s) | {} |",
+        row(&whole, &|x| format!("{:.1}", wave.seconds() * 1e3 / x))
+    );
 
     // One step on the few frames a streamed step computes: its fixed cost shows.
     let device = Device::flex();
     let net = model.net();
-    let tokens = LocalExtractor::from_config(&net.config().local, None, &device).expect("extractor").tokens(&wave, &device).expect("tokens");
+    let tokens = LocalExtractor::from_config(&net.config().local, None, &device)
+        .expect("extractor")
+        .tokens(&wave, &device)
+        .expect("tokens");
     println!("\n| denoising step on n frames (demo) | ms | ms per frame |\n| ---: | ---: | ---: |");
     for n in [8usize, 16, 40, 149] {
         let mut times = Vec::new();
@@ -111,7 +130,10 @@ fn main() {
             let mut cond = net.audio_condition(tokens.clone(), 149).expect("cond");
             net.extend_condition(&mut cond, 149);
             let mut stream = net.stream(vec![cond]).expect("stream").with_cpu(model.cpu_net().cloned());
-            let x = Tensor::<3>::from_data(TensorData::new((0..149 * channels).map(|_| r.normal() as f32).collect::<Vec<_>>(), [1, 149, channels]), &device);
+            let x = Tensor::<3>::from_data(
+                TensorData::new((0..149 * channels).map(|_| r.normal() as f32).collect::<Vec<_>>(), [1, 149, channels]),
+                &device,
+            );
             // Warm the condition and caches with the frames before, then time the range.
             let a = 149 - n;
             if a > 0 {
@@ -131,7 +153,9 @@ fn main() {
     let lengths: &[f64] = if quick { &[5.0, 20.0, 60.0] } else { &[5.0, 10.0, 20.0, 60.0, 300.0] };
     let exe = std::env::current_exe().expect("exe");
     let mut points = Vec::new();
-    println!("\n| line length (s) | DDIM-20 wall (s) | s per s of speech | peak RSS (MB) |\n| ---: | ---: | ---: | ---: |");
+    println!(
+        "\n| line length (s) | DDIM-20 wall (s) | s per s of speech | peak RSS (MB) |\n| ---: | ---: | ---: | ---: |"
+    );
     for &s in lengths {
         let out = std::process::Command::new(&exe).args(["--one-length", &s.to_string()]).output().expect("child");
         let text = String::from_utf8_lossy(&out.stdout);
@@ -156,15 +180,43 @@ fn plot(points: &[(f64, f64, f64)]) -> String {
     let x = |v: f64| pad + (w - 2.0 * pad) * v / xmax;
     let yt = |v: f64| h - pad - (h - 2.0 * pad) * v / tmax;
     let ym = |v: f64| h - pad - (h - 2.0 * pad) * v / mmax;
-    let mut s = format!("<svg xmlns='http://www.w3.org/2000/svg' width='{w}' height='{h}' font-family='sans-serif' font-size='12'>\n<rect width='100%' height='100%' fill='white'/>\n");
-    s += &format!("<text x='{}' y='20' text-anchor='middle'>Demo model, DDIM-20: time (red, s) and peak memory (blue, MB) by line length</text>\n", w / 2.0);
+    let mut s = format!(
+        "<svg xmlns='http://www.w3.org/2000/svg' width='{w}' height='{h}' font-family='sans-serif' font-size='12'>\n<rect width='100%' height='100%' fill='white'/>\n"
+    );
+    s += &format!(
+        "<text x='{}' y='20' text-anchor='middle'>Demo model, DDIM-20: time (red, s) and peak memory (blue, MB) by line length</text>\n",
+        w / 2.0
+    );
     s += &format!("<line x1='{pad}' y1='{}' x2='{}' y2='{}' stroke='black'/>\n", h - pad, w - pad, h - pad);
-    let path = |f: &dyn Fn(&(f64, f64, f64)) -> (f64, f64)| points.iter().map(|p| { let (a, b) = f(p); format!("{a:.1},{b:.1}") }).collect::<Vec<_>>().join(" ");
+    let path = |f: &dyn Fn(&(f64, f64, f64)) -> (f64, f64)| {
+        points
+            .iter()
+            .map(|p| {
+                let (a, b) = f(p);
+                format!("{a:.1},{b:.1}")
+            })
+            .collect::<Vec<_>>()
+            .join(" ")
+    };
     s += &format!("<polyline fill='none' stroke='#c55' stroke-width='2' points='{}'/>\n", path(&|p| (x(p.0), yt(p.1))));
     s += &format!("<polyline fill='none' stroke='#58a' stroke-width='2' points='{}'/>\n", path(&|p| (x(p.0), ym(p.2))));
     for p in points {
-        s += &format!("<circle cx='{:.1}' cy='{:.1}' r='3' fill='#c55'/><text x='{:.1}' y='{:.1}' font-size='10' fill='#c55'>{:.1} s</text>\n", x(p.0), yt(p.1), x(p.0) + 4.0, yt(p.1) - 4.0, p.1);
-        s += &format!("<circle cx='{:.1}' cy='{:.1}' r='3' fill='#58a'/><text x='{:.1}' y='{:.1}' font-size='10' fill='#58a'>{:.0} MB</text>\n", x(p.0), ym(p.2), x(p.0) + 4.0, ym(p.2) + 12.0, p.2);
+        s += &format!(
+            "<circle cx='{:.1}' cy='{:.1}' r='3' fill='#c55'/><text x='{:.1}' y='{:.1}' font-size='10' fill='#c55'>{:.1} s</text>\n",
+            x(p.0),
+            yt(p.1),
+            x(p.0) + 4.0,
+            yt(p.1) - 4.0,
+            p.1
+        );
+        s += &format!(
+            "<circle cx='{:.1}' cy='{:.1}' r='3' fill='#58a'/><text x='{:.1}' y='{:.1}' font-size='10' fill='#58a'>{:.0} MB</text>\n",
+            x(p.0),
+            ym(p.2),
+            x(p.0) + 4.0,
+            ym(p.2) + 12.0,
+            p.2
+        );
         s += &format!("<text x='{:.1}' y='{}' text-anchor='middle'>{:.0} s</text>\n", x(p.0), h - pad + 16.0, p.0);
     }
     s += "</svg>\n";

@@ -19,7 +19,11 @@ fn main() -> AppExit {
 
 fn setup(mut commands: Commands, assets: Res<AssetServer>) {
     // The line is heard from the camera.
-    commands.spawn((Camera3d::default(), DialogueListener, Transform::from_xyz(0.0, 1.4, 2.8).looking_at(Vec3::new(0.0, 1.1, 0.0), Vec3::Y)));
+    commands.spawn((
+        Camera3d::default(),
+        DialogueListener,
+        Transform::from_xyz(0.0, 1.4, 2.8).looking_at(Vec3::new(0.0, 1.1, 0.0), Vec3::Y),
+    ));
     commands.spawn((DirectionalLight::default(), Transform::from_xyz(2.0, 4.0, 3.0).looking_at(Vec3::ZERO, Vec3::Y)));
     // Any humanoid glTF works; the bundled mannequin uses the model's own bone names.
     let character = assets.load(GltfAssetLabel::Scene(0).from_asset("characters/mannequin.glb"));

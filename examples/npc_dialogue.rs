@@ -87,12 +87,18 @@ fn main() -> AppExit {
     let mut app = App::new();
     if smoke {
         // A fixed 30 fps clock: the screenshot shows the same moment however slow the renderer.
-        app.insert_resource(bevy::time::TimeUpdateStrategy::ManualDuration(std::time::Duration::from_secs_f32(1.0 / 30.0)));
+        app.insert_resource(bevy::time::TimeUpdateStrategy::ManualDuration(std::time::Duration::from_secs_f32(
+            1.0 / 30.0,
+        )));
     }
     app.add_plugins(
         DefaultPlugins
             .set(WindowPlugin {
-                primary_window: Some(Window { title: "Persona-Gestor: NPC dialogue".into(), resolution: (1280, 720).into(), ..default() }),
+                primary_window: Some(Window {
+                    title: "Persona-Gestor: NPC dialogue".into(),
+                    resolution: (1280, 720).into(),
+                    ..default()
+                }),
                 ..default()
             })
             // The repository's assets, wherever the binary is started from.
@@ -107,12 +113,28 @@ fn main() -> AppExit {
     .run()
 }
 
-fn setup(mut commands: Commands, assets: Res<AssetServer>, mut meshes: ResMut<Assets<Mesh>>, mut materials: ResMut<Assets<StandardMaterial>>, options: Res<Options>) {
+fn setup(
+    mut commands: Commands,
+    assets: Res<AssetServer>,
+    mut meshes: ResMut<Assets<Mesh>>,
+    mut materials: ResMut<Assets<StandardMaterial>>,
+    options: Res<Options>,
+) {
     // Framed so that all three NPCs and the player are in view, the panel docked top left.
-    commands.spawn((Camera3d::default(), DialogueListener, Transform::from_xyz(0.9, 2.3, 6.6).looking_at(Vec3::new(0.5, 0.95, 0.0), Vec3::Y)));
-    commands.spawn((DirectionalLight { illuminance: 9_000.0, shadow_maps_enabled: true, ..default() }, Transform::from_xyz(3.0, 6.0, 4.0).looking_at(Vec3::ZERO, Vec3::Y)));
+    commands.spawn((
+        Camera3d::default(),
+        DialogueListener,
+        Transform::from_xyz(0.9, 2.3, 6.6).looking_at(Vec3::new(0.5, 0.95, 0.0), Vec3::Y),
+    ));
+    commands.spawn((
+        DirectionalLight { illuminance: 9_000.0, shadow_maps_enabled: true, ..default() },
+        Transform::from_xyz(3.0, 6.0, 4.0).looking_at(Vec3::ZERO, Vec3::Y),
+    ));
     commands.insert_resource(GlobalAmbientLight { brightness: 450.0, ..default() });
-    commands.spawn((Mesh3d(meshes.add(Plane3d::default().mesh().size(16.0, 16.0))), MeshMaterial3d(materials.add(Color::srgb(0.35, 0.45, 0.32)))));
+    commands.spawn((
+        Mesh3d(meshes.add(Plane3d::default().mesh().size(16.0, 16.0))),
+        MeshMaterial3d(materials.add(Color::srgb(0.35, 0.45, 0.32))),
+    ));
     commands.spawn((
         Player,
         Name::new("Player"),
@@ -145,7 +167,16 @@ fn setup(mut commands: Commands, assets: Res<AssetServer>, mut meshes: ResMut<As
 
 fn move_player(keys: Res<ButtonInput<KeyCode>>, time: Res<Time>, mut player: Query<&mut Transform, With<Player>>) {
     let mut d = Vec3::ZERO;
-    for (k, v) in [(KeyCode::KeyW, -Vec3::Z), (KeyCode::ArrowUp, -Vec3::Z), (KeyCode::KeyS, Vec3::Z), (KeyCode::ArrowDown, Vec3::Z), (KeyCode::KeyA, -Vec3::X), (KeyCode::ArrowLeft, -Vec3::X), (KeyCode::KeyD, Vec3::X), (KeyCode::ArrowRight, Vec3::X)] {
+    for (k, v) in [
+        (KeyCode::KeyW, -Vec3::Z),
+        (KeyCode::ArrowUp, -Vec3::Z),
+        (KeyCode::KeyS, Vec3::Z),
+        (KeyCode::ArrowDown, Vec3::Z),
+        (KeyCode::KeyA, -Vec3::X),
+        (KeyCode::ArrowLeft, -Vec3::X),
+        (KeyCode::KeyD, Vec3::X),
+        (KeyCode::ArrowRight, Vec3::X),
+    ] {
         if keys.pressed(k) {
             d += v;
         }
@@ -155,7 +186,11 @@ fn move_player(keys: Res<ButtonInput<KeyCode>>, time: Res<Time>, mut player: Que
     }
 }
 
-fn talk_on_approach(mut commands: Commands, player: Query<&Transform, With<Player>>, mut npcs: Query<(Entity, &GlobalTransform, &SpeakerState, &mut Npc)>) {
+fn talk_on_approach(
+    mut commands: Commands,
+    player: Query<&Transform, With<Player>>,
+    mut npcs: Query<(Entity, &GlobalTransform, &SpeakerState, &mut Npc)>,
+) {
     let Ok(p) = player.single() else { return };
     for (e, at, state, mut npc) in &mut npcs {
         let near = at.translation().with_y(0.0).distance(p.translation.with_y(0.0)) < TALK_DISTANCE;
@@ -169,7 +204,11 @@ fn talk_on_approach(mut commands: Commands, player: Query<&Transform, With<Playe
 }
 
 /// A talking NPC turns to face the player (the line's own root motion adds to this).
-fn face_the_player(time: Res<Time>, player: Query<&Transform, (With<Player>, Without<Npc>)>, mut npcs: Query<(&mut Transform, &SpeakerState), With<Npc>>) {
+fn face_the_player(
+    time: Res<Time>,
+    player: Query<&Transform, (With<Player>, Without<Npc>)>,
+    mut npcs: Query<(&mut Transform, &SpeakerState), With<Npc>>,
+) {
     let Ok(p) = player.single() else { return };
     for (mut t, state) in &mut npcs {
         if !state.is_busy() {
@@ -193,12 +232,21 @@ fn cool_down(time: Res<Time>, mut npcs: Query<(&SpeakerState, &mut Npc)>) {
     }
 }
 
-fn step_in_place(time: Res<Time>, mut walkers: Query<(Entity, &mut StepInPlace)>, children: Query<&Children>, names: Query<&Name>, mut bones: Query<&mut Transform>) {
+fn step_in_place(
+    time: Res<Time>,
+    mut walkers: Query<(Entity, &mut StepInPlace)>,
+    children: Query<&Children>,
+    names: Query<&Name>,
+    mut bones: Query<&mut Transform>,
+) {
     let t = time.elapsed_secs();
     for (root, mut walk) in &mut walkers {
         if walk.legs.is_none() {
-            let find = |want: &str| children.iter_descendants(root).find(|&e| names.get(e).is_ok_and(|n| n.as_str() == want));
-            if let (Some(a), Some(b), Some(c), Some(d)) = (find("LeftUpLeg"), find("LeftLeg"), find("RightUpLeg"), find("RightLeg")) {
+            let find =
+                |want: &str| children.iter_descendants(root).find(|&e| names.get(e).is_ok_and(|n| n.as_str() == want));
+            if let (Some(a), Some(b), Some(c), Some(d)) =
+                (find("LeftUpLeg"), find("LeftLeg"), find("RightUpLeg"), find("RightLeg"))
+            {
                 walk.legs = Some([a, b, c, d]);
             }
         }
@@ -223,7 +271,11 @@ fn smoke_run(mut commands: Commands, options: Res<Options>, mut frame: Local<u32
         let strip = options.strip_every.is_some_and(|k| k > 0 && *frame % k == 0 && *frame < frames);
         if strip {
             let stem = path.with_extension("");
-            commands.spawn(Screenshot::primary_window()).observe(save_to_disk(PathBuf::from(format!("{}_{:04}.png", stem.display(), *frame))));
+            commands.spawn(Screenshot::primary_window()).observe(save_to_disk(PathBuf::from(format!(
+                "{}_{:04}.png",
+                stem.display(),
+                *frame
+            ))));
         }
         if *frame == frames {
             commands.spawn(Screenshot::primary_window()).observe(save_to_disk(path.clone()));

@@ -9,11 +9,11 @@
 use std::path::Path;
 
 use burn::tensor::{Device, Tensor, TensorData};
+use persona_gestor_model::ModelError;
 use persona_gestor_model::extractor::LocalExtractor;
 use persona_gestor_model::net::PersonaGestorNet;
 use persona_gestor_model::noise::Xoshiro;
 use persona_gestor_model::sampler::DEFAULT_CLIP;
-use persona_gestor_model::ModelError;
 use persona_gestor_motion::MotionPipeline;
 
 use crate::eval::load_lines;
@@ -59,7 +59,13 @@ pub fn compare(truth: &[f32], estimate: &[f32], dim: usize) -> (f64, f64, f64) {
 /// Probes `checkpoint` (one of our networks, ε or v) on the lines of `heldout` (a folder with
 /// `metadata.csv` and each line's teacher BVH beside its WAV) at `levels`. The noise of each
 /// (line, level) comes from `seed`; x̂₀ is clamped to ±[`DEFAULT_CLIP`] as the sampler does.
-pub fn denoise_levels(checkpoint: &Path, heldout: &Path, levels: &[usize], seed: u64, device: &Device) -> Result<Vec<LevelRow>, ModelError> {
+pub fn denoise_levels(
+    checkpoint: &Path,
+    heldout: &Path,
+    levels: &[usize],
+    seed: u64,
+    device: &Device,
+) -> Result<Vec<LevelRow>, ModelError> {
     let net = PersonaGestorNet::load(checkpoint, device)?;
     let n = net.config().diffusion_steps;
     if levels.is_empty() {
@@ -69,10 +75,16 @@ pub fn denoise_levels(checkpoint: &Path, heldout: &Path, levels: &[usize], seed:
         return Err(ModelError::InvalidInput(format!("noise level {bad} is not a step of the {n}-step schedule")));
     }
     let extractor = LocalExtractor::from_config(&net.config().local, None, device)?;
-    let pipe = MotionPipeline::load(&checkpoint.with_extension("pipeline.json")).map_err(|e| ModelError::InvalidInput(e.to_string()))?;
+    let pipe = MotionPipeline::load(&checkpoint.with_extension("pipeline.json"))
+        .map_err(|e| ModelError::InvalidInput(e.to_string()))?;
     let d = net.config().motion_channels;
     if pipe.dim() != d {
-        return Err(ModelError::InvalidInput(format!("{} has {} channels, its pipeline {}", checkpoint.display(), d, pipe.dim())));
+        return Err(ModelError::InvalidInput(format!(
+            "{} has {} channels, its pipeline {}",
+            checkpoint.display(),
+            d,
+            pipe.dim()
+        )));
     }
     let schedule = net.schedule();
     let lines = load_lines(heldout, &pipe)?;
@@ -90,8 +102,15 @@ pub fn denoise_levels(checkpoint: &Path, heldout: &Path, levels: &[usize], seed:
             let mut rng = Xoshiro::new(seed ^ ((li as u64) << 20) ^ t as u64);
             let z: Vec<f32> = (0..frames * d).map(|_| rng.normal() as f32).collect();
             let (a, b) = schedule.q_sample_coefs(t);
-            let x_t = x0.clone() * (a as f32) + Tensor::<3>::from_data(TensorData::new(z, [1, frames, d]), device) * (b as f32);
-            let estimate: Vec<f32> = net.predict_x0(x_t, &cond, &[t])?.clamp(-clip, clip).into_data().convert::<f32>().try_to_vec::<f32>().map_err(|e| ModelError::InvalidInput(format!("{e:?}")))?;
+            let x_t = x0.clone() * (a as f32)
+                + Tensor::<3>::from_data(TensorData::new(z, [1, frames, d]), device) * (b as f32);
+            let estimate: Vec<f32> = net
+                .predict_x0(x_t, &cond, &[t])?
+                .clamp(-clip, clip)
+                .into_data()
+                .convert::<f32>()
+                .try_to_vec::<f32>()
+                .map_err(|e| ModelError::InvalidInput(format!("{e:?}")))?;
             let (e, s, r) = compare(truth, &estimate, d);
             if e.is_finite() {
                 let row = &mut sums[k];
@@ -105,7 +124,13 @@ pub fn denoise_levels(checkpoint: &Path, heldout: &Path, levels: &[usize], seed:
         .map(|(&t, (e, s, r, count))| {
             // No line with motion: nothing to say.
             let mean = |v: f64| if count == 0 { f64::NAN } else { v / count as f64 };
-            LevelRow { t, alpha_bar: schedule.q_sample_coefs(t).0.powi(2), error: mean(e), slope: mean(s), spread: mean(r) }
+            LevelRow {
+                t,
+                alpha_bar: schedule.q_sample_coefs(t).0.powi(2),
+                error: mean(e),
+                slope: mean(s),
+                spread: mean(r),
+            }
         })
         .collect())
 }
@@ -139,12 +164,21 @@ mod tests {
         let (e, s, r) = compare(&truth, &flat, dim);
         assert!(close(e, 1.0) && close(s, 0.0) && close(r, 0.0), "{e} {s} {r}");
         // Half the motion about the mean: error (1/2)² = 0.25, slope 0.5, spread 0.5.
-        let half: Vec<f32> = truth.iter().enumerate().map(|(i, &v)| if i % 2 == 0 { m0 + 0.5 * (v - m0) } else { m1 + 0.5 * (v - m1) }).collect();
+        let half: Vec<f32> = truth
+            .iter()
+            .enumerate()
+            .map(|(i, &v)| if i % 2 == 0 { m0 + 0.5 * (v - m0) } else { m1 + 0.5 * (v - m1) })
+            .collect();
         let (e, s, r) = compare(&truth, &half, dim);
         assert!(close(e, 0.25) && close(s, 0.5) && close(r, 0.5), "{e} {s} {r}");
         // Twice the motion, shifted by 1: the shift adds 1 per value to the error.
-        let var: f64 = truth.iter().enumerate().map(|(i, &v)| f64::from(v - if i % 2 == 0 { m0 } else { m1 }).powi(2)).sum();
-        let double: Vec<f32> = truth.iter().enumerate().map(|(i, &v)| 1.0 + if i % 2 == 0 { m0 + 2.0 * (v - m0) } else { m1 + 2.0 * (v - m1) }).collect();
+        let var: f64 =
+            truth.iter().enumerate().map(|(i, &v)| f64::from(v - if i % 2 == 0 { m0 } else { m1 }).powi(2)).sum();
+        let double: Vec<f32> = truth
+            .iter()
+            .enumerate()
+            .map(|(i, &v)| 1.0 + if i % 2 == 0 { m0 + 2.0 * (v - m0) } else { m1 + 2.0 * (v - m1) })
+            .collect();
         let (e, s, r) = compare(&truth, &double, dim);
         assert!(close(e, 1.0 + 16.0 / var) && close(s, 2.0) && close(r, 2.0), "{e} {s} {r}");
         // A still truth says nothing.

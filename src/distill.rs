@@ -36,19 +36,19 @@ use std::io::{Read, Write};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use burn::optim::grad_clipping::GradientClippingConfig;
 use burn::module::{Module, ModuleVisitor, Param, ParamGroup};
+use burn::optim::grad_clipping::GradientClippingConfig;
 use burn::optim::{AdamWConfig, GradientsParams};
 use burn::tensor::{Device, Tensor, TensorData};
 use persona_gestor_model::audio::{MODEL_SAMPLE_RATE, Waveform};
 use persona_gestor_model::ema::Ema;
 use persona_gestor_model::extractor::LocalExtractor;
+use persona_gestor_model::net::Condition;
 use persona_gestor_model::net::{PersonaGestorConfig, PersonaGestorNet};
 use persona_gestor_model::noise::{SeededNoise, Xoshiro};
-use persona_gestor_model::net::Condition;
 use persona_gestor_model::sampler::{Guidance, Prediction, SamplerKind};
-pub use persona_gestor_model::student_path;
 use persona_gestor_model::schedule::TimestepGrid;
+pub use persona_gestor_model::student_path;
 use persona_gestor_model::{GestureModel, ModelError, SamplerOptions};
 use persona_gestor_motion::MotionPipeline;
 
@@ -193,9 +193,14 @@ impl Pairs {
             return Err(bad("not a pairs file"));
         }
         let word = |i: usize| bytes.get(i..i + 8).map(|b| u64::from_le_bytes(b.try_into().unwrap_or([0; 8])));
-        let (Some(frames), Some(dim), Some(n)) = (word(8), word(16), word(24)) else { return Err(bad("truncated header")) };
+        let (Some(frames), Some(dim), Some(n)) = (word(8), word(16), word(24)) else {
+            return Err(bad("truncated header"));
+        };
         let (frames, dim, n) = (frames as usize, dim as usize, n as usize);
-        let need = n.checked_mul(24).and_then(|h| n.checked_mul(frames)?.checked_mul(dim)?.checked_mul(4)?.checked_add(h)).and_then(|b| b.checked_add(32));
+        let need = n
+            .checked_mul(24)
+            .and_then(|h| n.checked_mul(frames)?.checked_mul(dim)?.checked_mul(4)?.checked_add(h))
+            .and_then(|b| b.checked_add(32));
         if need != Some(bytes.len()) {
             return Err(bad("size does not match its header"));
         }
@@ -241,10 +246,21 @@ fn make_pairs(opts: &DistillOptions, teacher: &GestureModel, data: &Windows) -> 
     let mut rng = Xoshiro::new(opts.seed ^ 0xD157_111E);
     let guidance = teacher_guidance(opts.guidance, teacher.net().config())?;
     // Named even when unguided, so a weight of 1 overrides the checkpoint's own.
-    let options = SamplerOptions { guidance: Some(guidance.unwrap_or(Guidance::new(1.0))), ..SamplerOptions::new(SamplerKind::Ddim { steps: opts.teacher_steps, eta: 0.0, grid: opts.grid(teacher.net().config()) }) };
-    let mut pairs = Pairs { frames, dim, items: Vec::with_capacity(opts.pairs), x0: Vec::with_capacity(opts.pairs * frames * dim) };
+    let options = SamplerOptions {
+        guidance: Some(guidance.unwrap_or(Guidance::new(1.0))),
+        ..SamplerOptions::new(SamplerKind::Ddim {
+            steps: opts.teacher_steps,
+            eta: 0.0,
+            grid: opts.grid(teacher.net().config()),
+        })
+    };
+    let mut pairs =
+        Pairs { frames, dim, items: Vec::with_capacity(opts.pairs), x0: Vec::with_capacity(opts.pairs * frames * dim) };
     let bar = indicatif::ProgressBar::new(opts.pairs as u64);
-    bar.set_style(indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} teacher samples {per_sec} ETA {eta}").unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()));
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} teacher samples {per_sec} ETA {eta}")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
     while pairs.items.len() < opts.pairs {
         let n = (opts.pairs - pairs.items.len()).min(8);
         let picks: Vec<(usize, usize, u64)> = (0..n)
@@ -253,12 +269,18 @@ fn make_pairs(opts: &DistillOptions, teacher: &GestureModel, data: &Windows) -> 
                 (take, rng.below(takes[take].frames - frames + 1), rng.next_u64())
             })
             .collect();
-        let waves = picks.iter().map(|&(take, start, _)| window_audio(&takes[take], start, frames, spf)).collect::<Result<Vec<_>, _>>()?;
+        let waves = picks
+            .iter()
+            .map(|&(take, start, _)| window_audio(&takes[take], start, frames, spf))
+            .collect::<Result<Vec<_>, _>>()?;
         let items: Vec<(&Waveform, u64)> = waves.iter().zip(&picks).map(|(w, p)| (w, p.2)).collect();
         let out = teacher.generate_batch(&items, options, &mut |_| std::ops::ControlFlow::Continue(()))?;
         for (o, p) in out.iter().zip(&picks) {
             if o.frames != frames || o.data.len() != frames * dim {
-                return Err(ModelError::InvalidInput(format!("teacher gave {} frames for a window of {frames}", o.frames)));
+                return Err(ModelError::InvalidInput(format!(
+                    "teacher gave {} frames for a window of {frames}",
+                    o.frames
+                )));
             }
             o.check_finite()?;
             pairs.x0.extend_from_slice(&o.data);
@@ -303,11 +325,23 @@ pub fn distill(opts: &DistillOptions, device: &Device) -> Result<TrainState, Mod
     let (frames, spf) = (*frames, *spf);
     let pairs_path = opts.out.with_extension("pairs");
     let pairs = match Pairs::load(&pairs_path) {
-        Ok(p) if p.frames == frames && p.dim == tcfg.motion_channels && p.items.len() >= opts.pairs && p.items.iter().all(|i| i.0 < takes.len()) => p,
+        Ok(p)
+            if p.frames == frames
+                && p.dim == tcfg.motion_channels
+                && p.items.len() >= opts.pairs
+                && p.items.iter().all(|i| i.0 < takes.len()) =>
+        {
+            p
+        }
         _ => {
             let started = Instant::now();
             let p = make_pairs(opts, &teacher, &data)?;
-            log::info!("{} teacher samples (DDIM-{}) in {:.0} s", p.items.len(), opts.teacher_steps, started.elapsed().as_secs_f64());
+            log::info!(
+                "{} teacher samples (DDIM-{}) in {:.0} s",
+                p.items.len(),
+                opts.teacher_steps,
+                started.elapsed().as_secs_f64()
+            );
             create_parent(&opts.out)?;
             p.save(&pairs_path)?;
             p
@@ -321,31 +355,50 @@ pub fn distill(opts: &DistillOptions, device: &Device) -> Result<TrainState, Mod
     let optim_path = opts.out.with_extension("optim");
     let (mut net, mut state) = if opts.resume {
         let text = std::fs::read_to_string(&state_path).map_err(io_err(&state_path))?;
-        let state: TrainState = serde_json::from_str(&text).map_err(|e| ModelError::BadFile { path: state_path.clone(), reason: e.to_string() })?;
+        let state: TrainState = serde_json::from_str(&text)
+            .map_err(|e| ModelError::BadFile { path: state_path.clone(), reason: e.to_string() })?;
         (PersonaGestorNet::load(&opts.out, &ad)?, state)
     } else {
         // The teacher's weights under a v-predicting config without condition dropout (the
         // targets are the teacher's conditioned samples).
-        let cfg = PersonaGestorConfig { prediction: Prediction::V, cond_dropout: 0.0, guidance: None, few_step_grid: opts.grid(&tcfg), ..tcfg.clone() };
+        let cfg = PersonaGestorConfig {
+            prediction: Prediction::V,
+            cond_dropout: 0.0,
+            guidance: None,
+            few_step_grid: opts.grid(&tcfg),
+            ..tcfg.clone()
+        };
         let json = serde_json::to_string(&cfg).map_err(|e| ModelError::InvalidConfig(e.to_string()))?;
         let bytes = std::fs::read(&opts.teacher).map_err(io_err(&opts.teacher))?;
         (PersonaGestorNet::from_bytes(bytes, &json, &opts.teacher.display().to_string(), &ad)?, TrainState::default())
     };
     if net.config().prediction != Prediction::V || net.config().motion_channels != tcfg.motion_channels {
-        return Err(ModelError::InvalidInput(format!("{} is not a student of {}", opts.out.display(), opts.teacher.display())));
+        return Err(ModelError::InvalidInput(format!(
+            "{} is not a student of {}",
+            opts.out.display(),
+            opts.teacher.display()
+        )));
     }
     let extractor = LocalExtractor::from_config(&net.config().local, None, device)?;
     let schedule = net.schedule();
-    let mut optim = AdamWConfig::new().with_weight_decay(0.0).with_grad_clipping(Some(GradientClippingConfig::Norm(opts.clip))).init();
+    let mut optim = AdamWConfig::new()
+        .with_weight_decay(0.0)
+        .with_grad_clipping(Some(GradientClippingConfig::Norm(opts.clip)))
+        .init();
     if opts.resume && optim_path.exists() {
-        optim = optim.load(&optim_path).map_err(|e| ModelError::BadFile { path: optim_path.clone(), reason: format!("{e:?}") })?;
+        optim = optim
+            .load(&optim_path)
+            .map_err(|e| ModelError::BadFile { path: optim_path.clone(), reason: format!("{e:?}") })?;
     }
     let (b, d) = (opts.batch.max(1), tcfg.motion_channels);
     let mut rng = Xoshiro::new(opts.seed ^ (state.step as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ 0x5747);
     let started = Instant::now();
     let bar = indicatif::ProgressBar::new(opts.steps as u64);
     bar.set_position(state.step as u64);
-    bar.set_style(indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} steps {msg}").unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()));
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} steps {msg}")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
     let (mut acc, mut acc_n, mut run_steps) = (0.0f32, 0usize, 0usize);
     let title = "Distillation loss (weighted v MSE)";
     let per = frames * d;
@@ -366,9 +419,16 @@ pub fn distill(opts: &DistillOptions, device: &Device) -> Result<TrainState, Mod
         // The very noise the teacher started from.
         let z = SeededNoise::new(&seeds, &vec![frames; b]).normal([b, frames, d], &ad);
         let x0 = Tensor::<3>::from_data(TensorData::new(x0, [b, frames, d]), &ad);
-        let steps: Vec<usize> = (0..b).map(|_| draw_student_step(&mut rng, net.config().few_step_grid, schedule.len())).collect();
+        let steps: Vec<usize> =
+            (0..b).map(|_| draw_student_step(&mut rng, net.config().few_step_grid, schedule.len())).collect();
         let coefs: Vec<(f64, f64)> = steps.iter().map(|&t| schedule.q_sample_coefs(t)).collect();
-        let col = |f: &dyn Fn(f64, f64) -> f64| Tensor::<1>::from_data(TensorData::new(coefs.iter().map(|&(a, s)| f(a, s) as f32).collect::<Vec<_>>(), [b]), &ad).reshape([b, 1, 1]);
+        let col = |f: &dyn Fn(f64, f64) -> f64| {
+            Tensor::<1>::from_data(
+                TensorData::new(coefs.iter().map(|&(a, s)| f(a, s) as f32).collect::<Vec<_>>(), [b]),
+                &ad,
+            )
+            .reshape([b, 1, 1])
+        };
         let (sa, sb) = (col(&|a, _| a), col(&|_, s| s));
         let x_t = x0.clone() * sa.clone() + z.clone() * sb.clone();
         let v_target = z * sa - x0 * sb;
@@ -423,7 +483,14 @@ fn trainable_params<M: Module>(module: &M) -> (usize, usize) {
 
 /// Writes a stage's student at `out`: the live weights, or their average when there is one
 /// (the live weights then go beside it as `<stem>.live.safetensors`, for comparison).
-fn save_stage(net: &PersonaGestorNet, average: Option<&Ema<PersonaGestorNet>>, optim: &burn::optim::ModuleOptimizer, state: &TrainState, started: Instant, out: &Path) -> Result<(), ModelError> {
+fn save_stage(
+    net: &PersonaGestorNet,
+    average: Option<&Ema<PersonaGestorNet>>,
+    optim: &burn::optim::ModuleOptimizer,
+    state: &TrainState,
+    started: Instant,
+    out: &Path,
+) -> Result<(), ModelError> {
     const TITLE: &str = "Progressive distillation loss (relative landing MSE)";
     let Some(average) = average else { return save(net, optim, state, started, out, TITLE) };
     let stem = out.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
@@ -470,7 +537,12 @@ struct Guide {
 impl Guide {
     /// `guidance`'s unconditional condition for the batch `items` of `net`, beside `cond` (their
     /// conditional one).
-    fn new(net: &PersonaGestorNet, items: Vec<(Tensor<3>, usize)>, cond: &Condition, guidance: Guidance) -> Result<Self, ModelError> {
+    fn new(
+        net: &PersonaGestorNet,
+        items: Vec<(Tensor<3>, usize)>,
+        cond: &Condition,
+        guidance: Guidance,
+    ) -> Result<Self, ModelError> {
         let uncond = if guidance.keep_style {
             net.condition_keeping_audio(items, &vec![false; cond.lengths.len()])?
         } else {
@@ -497,7 +569,15 @@ fn teacher_guidance(weight: Option<f64>, cfg: &PersonaGestorConfig) -> Result<Op
 /// the sampler's x̂₀ clamp, on whole windows: [B, T, D] → [B, T, D]. With `guide`, x̂₀ is the
 /// guided one, u + w·(c − u) of the two passes' (x̂₀ is linear in the network's output, so
 /// this is the sampler's guided step).
-fn ddim_jump(net: &PersonaGestorNet, x: Tensor<3>, cond: &Condition, guide: Option<&Guide>, t: usize, to: Option<usize>, clip: f32) -> Result<Tensor<3>, ModelError> {
+fn ddim_jump(
+    net: &PersonaGestorNet,
+    x: Tensor<3>,
+    cond: &Condition,
+    guide: Option<&Guide>,
+    t: usize,
+    to: Option<usize>,
+    clip: f32,
+) -> Result<Tensor<3>, ModelError> {
     let schedule = net.schedule();
     let b = x.dims()[0];
     let ts = vec![t; b];
@@ -517,7 +597,16 @@ fn ddim_jump(net: &PersonaGestorNet, x: Tensor<3>, cond: &Condition, guide: Opti
 /// Where the student's own first jumps (`before`, from the grid's first step) take the window
 /// `x0` noised by `z` to that step: the input its next jump meets when it samples, rather than
 /// the data noised to the same step. No gradient flows through it.
-fn own_path(net: &PersonaGestorNet, cond: &Condition, guide: Option<&Guide>, before: &[(usize, Option<usize>)], x0: Tensor<3>, z: Tensor<3>, clip: f32, ad: &Device) -> Result<Tensor<3>, ModelError> {
+fn own_path(
+    net: &PersonaGestorNet,
+    cond: &Condition,
+    guide: Option<&Guide>,
+    before: &[(usize, Option<usize>)],
+    x0: Tensor<3>,
+    z: Tensor<3>,
+    clip: f32,
+    ad: &Device,
+) -> Result<Tensor<3>, ModelError> {
     let device = x0.device();
     let Some(&(first, _)) = before.first() else { return Ok(x0) };
     let (sa, sb) = net.schedule().q_sample_coefs(first);
@@ -566,7 +655,12 @@ fn landing_weight(schedule: &persona_gestor_model::schedule::NoiseSchedule, t: u
 ///   error (x̂₀ = α·x − σ·v moves by σ·δv), nearly the same for every jump. The first jumps of
 ///   a few-step grid, 799 → 599 and 599 → 399 on the demo's, set most of what later steps
 ///   refine (α at 399 is 0.36), and here they are trained as much as the last.
-fn jump_weight(prediction: Prediction, schedule: &persona_gestor_model::schedule::NoiseSchedule, t: usize, to: Option<usize>) -> f64 {
+fn jump_weight(
+    prediction: Prediction,
+    schedule: &persona_gestor_model::schedule::NoiseSchedule,
+    t: usize,
+    to: Option<usize>,
+) -> f64 {
     match prediction {
         Prediction::Eps => landing_weight(schedule, t, to),
         Prediction::V => {
@@ -580,7 +674,12 @@ fn jump_weight(prediction: Prediction, schedule: &persona_gestor_model::schedule
 /// teacher's) that makes it [`jump_weight`] × the squared error of the student's output.
 /// A v-student's landing error is c·(v − v*), c = σ'α − α'σ; an ε-student's is c/α·(ε − ε*).
 /// Both factors are finite wherever c ≠ 0 (every jump to a lower timestep).
-fn landing_loss_scale(prediction: Prediction, schedule: &persona_gestor_model::schedule::NoiseSchedule, t: usize, to: Option<usize>) -> f64 {
+fn landing_loss_scale(
+    prediction: Prediction,
+    schedule: &persona_gestor_model::schedule::NoiseSchedule,
+    t: usize,
+    to: Option<usize>,
+) -> f64 {
     let (sa, sb) = schedule.q_sample_coefs(t);
     let (sa2, sb2) = to.map_or((1.0, 0.0), |s| schedule.q_sample_coefs(s));
     let c = sb2 * sa - sa2 * sb;
@@ -638,7 +737,8 @@ struct Drawn {
 
 impl Windows {
     fn load(opts: &DistillOptions, tcfg: &PersonaGestorConfig) -> Result<Self, ModelError> {
-        let pipeline = MotionPipeline::load(&opts.teacher.with_extension("pipeline.json")).map_err(|e| ModelError::InvalidInput(e.to_string()))?;
+        let pipeline = MotionPipeline::load(&opts.teacher.with_extension("pipeline.json"))
+            .map_err(|e| ModelError::InvalidInput(e.to_string()))?;
         let (_, takes) = load_data(&opts.data, pipeline.config.mirror, Some(pipeline))?;
         let frames = ((opts.window.min(20.0) * tcfg.fps).round() as usize).clamp(4, tcfg.context_frames.max(4));
         let spf = (f64::from(MODEL_SAMPLE_RATE) / tcfg.fps).round() as usize;
@@ -649,9 +749,13 @@ impl Windows {
     fn new(takes: Vec<Take>, frames: usize, spf: usize) -> Result<Self, ModelError> {
         let avail = |t: &Take| t.frames.min(t.audio.len() / spf.max(1));
         let long: Vec<usize> = (0..takes.len()).filter(|&i| avail(&takes[i]) >= frames).collect();
-        let drawable: Vec<usize> = (0..takes.len()).filter(|&i| avail(&takes[i]) >= frames.min(MIN_DRAW_FRAMES)).collect();
+        let drawable: Vec<usize> =
+            (0..takes.len()).filter(|&i| avail(&takes[i]) >= frames.min(MIN_DRAW_FRAMES)).collect();
         if drawable.is_empty() {
-            return Err(ModelError::InvalidInput(format!("no take is {} frames long with its audio", frames.min(MIN_DRAW_FRAMES))));
+            return Err(ModelError::InvalidInput(format!(
+                "no take is {} frames long with its audio",
+                frames.min(MIN_DRAW_FRAMES)
+            )));
         }
         Ok(Self { takes, long, drawable, frames, spf: spf.max(1) })
     }
@@ -665,7 +769,15 @@ impl Windows {
     /// and the rest are drawn from takes at least that long: most lines are shorter than the
     /// network's context, and fixed windows kept only the longest takes (16 of the 480 in
     /// `big` are 6 s long), which every student had been trained on alone.
-    fn draw(&self, rng: &mut Xoshiro, b: usize, d: usize, extractor: &LocalExtractor, device: &Device, ad: &Device) -> Result<Drawn, ModelError> {
+    fn draw(
+        &self,
+        rng: &mut Xoshiro,
+        b: usize,
+        d: usize,
+        extractor: &LocalExtractor,
+        device: &Device,
+        ad: &Device,
+    ) -> Result<Drawn, ModelError> {
         let first = self.drawable[rng.below(self.drawable.len())];
         let frames = self.avail(first).min(self.frames);
         let fit: Vec<usize> = self.drawable.iter().copied().filter(|&i| self.avail(i) >= frames).collect();
@@ -690,10 +802,15 @@ impl Windows {
 /// stage's student is written to `opts.out`, earlier ones beside it as `<stem>.sN.safetensors`.
 pub fn distill_progressive(opts: &DistillOptions, device: &Device) -> Result<TrainState, ModelError> {
     if opts.resume {
-        return Err(ModelError::InvalidInput("progressive distillation does not resume: its stages are short, rerun it".into()));
+        return Err(ModelError::InvalidInput(
+            "progressive distillation does not resume: its stages are short, rerun it".into(),
+        ));
     }
     if !opts.velocity.is_finite() || opts.velocity < 0.0 {
-        return Err(ModelError::InvalidInput(format!("the velocity weight must be finite and non-negative, got {}", opts.velocity)));
+        return Err(ModelError::InvalidInput(format!(
+            "the velocity weight must be finite and non-negative, got {}",
+            opts.velocity
+        )));
     }
     if let Some(d) = opts.ema.filter(|d| !(0.0..1.0).contains(d)) {
         return Err(ModelError::InvalidInput(format!("the EMA decay must lie in [0, 1), got {d}")));
@@ -706,7 +823,9 @@ pub fn distill_progressive(opts: &DistillOptions, device: &Device) -> Result<Tra
     let mut before = opts.teacher_steps;
     for &s in &opts.progressive {
         if !stage_fits(student_grid, n, before, s) {
-            return Err(ModelError::InvalidInput(format!("a stage from {before} to {s} steps neither halves the jumps nor keeps them (need S = S_before / 2 on the {student_grid:?} grid, or S = S_before)")));
+            return Err(ModelError::InvalidInput(format!(
+                "a stage from {before} to {s} steps neither halves the jumps nor keeps them (need S = S_before / 2 on the {student_grid:?} grid, or S = S_before)"
+            )));
         }
         before = s;
     }
@@ -722,43 +841,82 @@ pub fn distill_progressive(opts: &DistillOptions, device: &Device) -> Result<Tra
         let teacher = PersonaGestorNet::load(&teacher_path, device)?;
         let ad = device.clone().autodiff();
         ad.seed(opts.seed + stage as u64);
-        let init = if stage == 0 { opts.init.clone().unwrap_or_else(|| opts.teacher.clone()) } else { teacher_path.clone() };
+        let init =
+            if stage == 0 { opts.init.clone().unwrap_or_else(|| opts.teacher.clone()) } else { teacher_path.clone() };
         // The student starts as its init in the init's own parametrisation: the teacher itself
         // (ε) by default, so the first stage begins at the teacher's DDIM, not from ε-weights
         // read as a v-network (which predict x̂₀ ≈ −x at high noise: FGD 26 after 300 steps).
         let init_cfg = read_config(&init)?;
         if init_cfg.motion_channels != tcfg.motion_channels {
-            return Err(ModelError::InvalidInput(format!("{} is not a student of {}", init.display(), opts.teacher.display())));
+            return Err(ModelError::InvalidInput(format!(
+                "{} is not a student of {}",
+                init.display(),
+                opts.teacher.display()
+            )));
         }
         let prediction = if stage == 0 { opts.prediction.unwrap_or(init_cfg.prediction) } else { init_cfg.prediction };
         // A stage at the teacher's count that changes ε into v learns v from the data where the
         // teacher's x̂₀ says nothing ([`CONVERT_FROM_DATA_BELOW`]), from the teacher elsewhere.
         let converting = steps == teacher_steps && prediction != teacher.config().prediction;
         if converting {
-            log::info!("stage {}: {:?} → {prediction:?} at {steps} steps: the data's landing as the target where ᾱ < {CONVERT_FROM_DATA_BELOW}, the teacher's elsewhere", stage + 1, teacher.config().prediction);
+            log::info!(
+                "stage {}: {:?} → {prediction:?} at {steps} steps: the data's landing as the target where ᾱ < {CONVERT_FROM_DATA_BELOW}, the teacher's elsewhere",
+                stage + 1,
+                teacher.config().prediction
+            );
         }
         // The first stage's teacher guides as asked (or as its config says); a one-pass student
         // learns the guided jumps and carries no guidance, so later stages' teachers guide
         // only where the student keeps it (`guided_student`).
-        let guidance = if stage == 0 { teacher_guidance(opts.guidance, teacher.config())? } else { teacher.config().guidance.filter(Guidance::is_active) };
+        let guidance = if stage == 0 {
+            teacher_guidance(opts.guidance, teacher.config())?
+        } else {
+            teacher.config().guidance.filter(Guidance::is_active)
+        };
         if opts.guided_student && guidance.is_none() {
-            return Err(ModelError::InvalidInput(format!("a guided student needs a guided teacher: {} has no guidance (give --guidance W)", teacher_path.display())));
+            return Err(ModelError::InvalidInput(format!(
+                "a guided student needs a guided teacher: {} has no guidance (give --guidance W)",
+                teacher_path.display()
+            )));
         }
         if let Some(g) = guidance {
-            log::info!("stage {}: the teacher guided at weight {} (t {:?}{}), the student {}", stage + 1, g.weight, g.steps, if g.keep_style { ", keeping style" } else { "" }, if opts.guided_student { "too" } else { "in one pass" });
+            log::info!(
+                "stage {}: the teacher guided at weight {} (t {:?}{}), the student {}",
+                stage + 1,
+                g.weight,
+                g.steps,
+                if g.keep_style { ", keeping style" } else { "" },
+                if opts.guided_student { "too" } else { "in one pass" }
+            );
         }
         let student_guidance = if opts.guided_student { guidance } else { None };
-        let cfg = PersonaGestorConfig { cond_dropout: 0.0, student_steps: Some(steps), prediction, guidance: student_guidance, few_step_grid: student_grid, ..init_cfg };
+        let cfg = PersonaGestorConfig {
+            cond_dropout: 0.0,
+            student_steps: Some(steps),
+            prediction,
+            guidance: student_guidance,
+            few_step_grid: student_grid,
+            ..init_cfg
+        };
         let json = serde_json::to_string(&cfg).map_err(|e| ModelError::InvalidConfig(e.to_string()))?;
         let bytes = std::fs::read(&init).map_err(io_err(&init))?;
         let mut net = PersonaGestorNet::from_bytes(bytes, &json, &init.display().to_string(), &ad)?;
         if !opts.train_only.is_empty() {
-            net = net.set_require_grad(false).set_require_grad_group(ParamGroup::from_any_predicates(opts.train_only.clone()), true);
+            net = net
+                .set_require_grad(false)
+                .set_require_grad_group(ParamGroup::from_any_predicates(opts.train_only.clone()), true);
             let (trained, all) = trainable_params(&net);
             if trained == 0 {
-                return Err(ModelError::InvalidInput(format!("no parameter's path contains any of {:?}", opts.train_only)));
+                return Err(ModelError::InvalidInput(format!(
+                    "no parameter's path contains any of {:?}",
+                    opts.train_only
+                )));
             }
-            log::info!("stage {}: training {trained} of {all} parameters (paths containing {:?})", stage + 1, opts.train_only);
+            log::info!(
+                "stage {}: training {trained} of {all} parameters (paths containing {:?})",
+                stage + 1,
+                opts.train_only
+            );
         }
         let schedule = net.schedule();
         let grid = jumps(student_grid, schedule.len(), steps);
@@ -767,13 +925,24 @@ pub fn distill_progressive(opts: &DistillOptions, device: &Device) -> Result<Tra
         // the chance of training on it: near-pure-noise jumps weigh ~0 and would waste steps.
         let weights: Vec<f64> = grid.iter().map(|&(t, to)| jump_weight(prediction, &schedule, t, to)).collect();
         let chances = jump_chances(&weights);
-        log::info!("stage {}: jumps {grid:?}, weights {:?}", stage + 1, weights.iter().map(|w| format!("{w:.2e}")).collect::<Vec<_>>());
+        log::info!(
+            "stage {}: jumps {grid:?}, weights {:?}",
+            stage + 1,
+            weights.iter().map(|w| format!("{w:.2e}")).collect::<Vec<_>>()
+        );
         let mut average = opts.ema.map(|d| Ema::new(&net, d, 0)).transpose()?;
         // Per jump, the running mean of its unweighed loss (`balance_jumps`).
         let mut running: Vec<Option<f64>> = vec![None; grid.len()];
-        let mut optim = AdamWConfig::new().with_weight_decay(0.0).with_grad_clipping(Some(GradientClippingConfig::Norm(opts.clip))).init();
+        let mut optim = AdamWConfig::new()
+            .with_weight_decay(0.0)
+            .with_grad_clipping(Some(GradientClippingConfig::Norm(opts.clip)))
+            .init();
         let mut rng = Xoshiro::new(opts.seed ^ 0x9D15_7111 ^ ((stage as u64) << 32));
-        let out = if stage + 1 == opts.progressive.len() { opts.out.clone() } else { opts.out.with_file_name(format!("{stem}.s{steps}.safetensors")) };
+        let out = if stage + 1 == opts.progressive.len() {
+            opts.out.clone()
+        } else {
+            opts.out.with_file_name(format!("{stem}.s{steps}.safetensors"))
+        };
         let started = Instant::now();
         let mut stage_state = TrainState::default();
         let (mut acc, mut acc_n) = (0.0f32, 0usize);
@@ -784,12 +953,28 @@ pub fn distill_progressive(opts: &DistillOptions, device: &Device) -> Result<Tra
             }
             let Drawn { frames, x0, items, titems } = data.draw(&mut rng, b, d, &extractor, device, &ad)?;
             // One grid jump for the whole batch: the teacher's two steps are batched together.
-            let j = if opts.balance_jumps { ((rng.uniform() * grid.len() as f64) as usize).min(grid.len() - 1) } else { pick(&chances, rng.uniform()) };
+            let j = if opts.balance_jumps {
+                ((rng.uniform() * grid.len() as f64) as usize).min(grid.len() - 1)
+            } else {
+                pick(&chances, rng.uniform())
+            };
             let (t, to) = grid[j];
-            let k = teacher_grid.iter().position(|&g| g == t).ok_or_else(|| ModelError::InvalidInput(format!("t = {t} is not on the teacher's grid")))?;
+            let k = teacher_grid
+                .iter()
+                .position(|&g| g == t)
+                .ok_or_else(|| ModelError::InvalidInput(format!("t = {t} is not on the teacher's grid")))?;
             // On a halving grid every student jump has one teacher step inside it; at the same
             // count the teacher takes the student's jump in one step.
-            let mid = if steps == teacher_steps { None } else { Some(teacher_grid.get(k + 1).copied().ok_or_else(|| ModelError::InvalidInput(format!("no teacher step follows t = {t}")))?) };
+            let mid = if steps == teacher_steps {
+                None
+            } else {
+                Some(
+                    teacher_grid
+                        .get(k + 1)
+                        .copied()
+                        .ok_or_else(|| ModelError::InvalidInput(format!("no teacher step follows t = {t}")))?,
+                )
+            };
             let seeds: Vec<u64> = (0..b).map(|_| rng.next_u64()).collect();
             let z = SeededNoise::new(&seeds, &vec![frames; b]).normal([b, frames, d], device);
             let x0 = Tensor::<3>::from_data(TensorData::new(x0, [b, frames, d]), device);
@@ -812,7 +997,15 @@ pub fn distill_progressive(opts: &DistillOptions, device: &Device) -> Result<Tra
                 let guide = guide.as_ref();
                 // The teacher's two steps t → mid → to (`to` the sample after the last), or its one.
                 match mid {
-                    Some(mid) => ddim_jump(&teacher, ddim_jump(&teacher, x_t.clone(), &tcond, guide, t, Some(mid), clip)?, &tcond, guide, mid, to, clip)?,
+                    Some(mid) => ddim_jump(
+                        &teacher,
+                        ddim_jump(&teacher, x_t.clone(), &tcond, guide, t, Some(mid), clip)?,
+                        &tcond,
+                        guide,
+                        mid,
+                        to,
+                        clip,
+                    )?,
                     None => ddim_jump(&teacher, x_t.clone(), &tcond, guide, t, to, clip)?,
                 }
             };
@@ -835,7 +1028,11 @@ pub fn distill_progressive(opts: &DistillOptions, device: &Device) -> Result<Tra
             let loss = raw * (scale as f32);
             let value = loss.clone().into_scalar::<f32>();
             if !value.is_finite() {
-                return Err(ModelError::InvalidInput(format!("loss became {value} at stage {} step {}", stage + 1, stage_state.step)));
+                return Err(ModelError::InvalidInput(format!(
+                    "loss became {value} at stage {} step {}",
+                    stage + 1,
+                    stage_state.step
+                )));
             }
             let grads = GradientsParams::from_grads(loss.backward(), &net);
             net = optim.step(lr_at(stage_state.step, opts), net, grads);
@@ -858,7 +1055,13 @@ pub fn distill_progressive(opts: &DistillOptions, device: &Device) -> Result<Tra
         }
         save_stage(&net, average.as_ref(), &optim, &stage_state, started, &out)?;
         state.seconds += started.elapsed().as_secs_f64();
-        log::info!("stage {}: {} steps in {:.1} min, last loss {:.4}", stage + 1, stage_state.step, started.elapsed().as_secs_f64() / 60.0, stage_state.losses.last().map_or(f32::NAN, |l| l.1));
+        log::info!(
+            "stage {}: {} steps in {:.1} min, last loss {:.4}",
+            stage + 1,
+            stage_state.step,
+            started.elapsed().as_secs_f64() / 60.0,
+            stage_state.losses.last().map_or(f32::NAN, |l| l.1)
+        );
         teacher_path = out;
         teacher_steps = steps;
     }
@@ -873,7 +1076,10 @@ mod tests {
 
     use burn::tensor::{Tensor, TensorData};
 
-    use super::{MIN_DRAW_FRAMES, Windows, halves, jump_chances, jump_weight, jumps, landing_loss, landing_loss_scale, landing_weight, pick, stage_fits};
+    use super::{
+        MIN_DRAW_FRAMES, Windows, halves, jump_chances, jump_weight, jumps, landing_loss, landing_loss_scale,
+        landing_weight, pick, stage_fits,
+    };
 
     #[test]
     fn batches_take_lines_shorter_than_a_window() {
@@ -883,11 +1089,21 @@ mod tests {
         use persona_gestor_model::noise::Xoshiro;
         // Feature channels: the take's tag and the frame's index, so a window shows where it came from.
         let (spf, d) = (800, 2);
-        let take = |frames: usize, tag: f32| Take { features: (0..frames).flat_map(|f| [tag, f as f32]).collect(), frames, audio: vec![0.01; frames * spf] };
-        let w = Windows::new(vec![take(30, 0.0), take(50, 1.0), take(70, 2.0), take(200, 3.0)], 120, spf).expect("windows");
-        assert_eq!((w.long.clone(), w.drawable.clone()), (vec![3], vec![1, 2, 3]), "the 30-frame take is under {MIN_DRAW_FRAMES}");
+        let take = |frames: usize, tag: f32| Take {
+            features: (0..frames).flat_map(|f| [tag, f as f32]).collect(),
+            frames,
+            audio: vec![0.01; frames * spf],
+        };
+        let w =
+            Windows::new(vec![take(30, 0.0), take(50, 1.0), take(70, 2.0), take(200, 3.0)], 120, spf).expect("windows");
+        assert_eq!(
+            (w.long.clone(), w.drawable.clone()),
+            (vec![3], vec![1, 2, 3]),
+            "the 30-frame take is under {MIN_DRAW_FRAMES}"
+        );
         let device = burn::tensor::Device::default();
-        let extractor = LocalExtractor::from_config(&PersonaGestorConfig::demo(d).local, None, &device).expect("log-mel");
+        let extractor =
+            LocalExtractor::from_config(&PersonaGestorConfig::demo(d).local, None, &device).expect("log-mel");
         let mut rng = Xoshiro::new(3);
         let mut lengths = std::collections::BTreeSet::new();
         for _ in 0..40 {
@@ -900,7 +1116,10 @@ mod tests {
                 let (tag, first) = (window[0], window[1] as usize);
                 let len = [0, 50, 70, 200][tag as usize];
                 assert!(tag >= 1.0 && first + f <= len, "inside a drawable take");
-                assert!(window.chunks(d).enumerate().all(|(k, v)| v[0] == tag && v[1] as usize == first + k), "contiguous");
+                assert!(
+                    window.chunks(d).enumerate().all(|(k, v)| v[0] == tag && v[1] as usize == first + k),
+                    "contiguous"
+                );
             }
         }
         assert_eq!(lengths, [50, 70, 120].into(), "each batch as long as its first take allows, up to the window");
@@ -939,7 +1158,10 @@ mod tests {
         // An ε-student's raw landing error near pure noise is its output error ×1/α: weighed
         // raw, 999 → 916 would count ~10¹² times its v-weight.
         let (a, _) = s.q_sample_coefs(999);
-        assert!(landing_loss_scale(Prediction::Eps, &s, 999, Some(916)) < 1e-9 * landing_loss_scale(Prediction::V, &s, 999, Some(916)));
+        assert!(
+            landing_loss_scale(Prediction::Eps, &s, 999, Some(916))
+                < 1e-9 * landing_loss_scale(Prediction::V, &s, 999, Some(916))
+        );
         assert!(a < 1e-6);
     }
 
@@ -947,7 +1169,8 @@ mod tests {
     fn the_velocity_term_adds_the_mean_square_of_frame_differences() {
         let device = burn::tensor::Device::flex();
         // Two channels over three frames: errors (1, 0), (3, 0), (2, 4).
-        let error = || Tensor::<3>::from_data(TensorData::new(vec![1.0f32, 0.0, 3.0, 0.0, 2.0, 4.0], [1, 3, 2]), &device);
+        let error =
+            || Tensor::<3>::from_data(TensorData::new(vec![1.0f32, 0.0, 3.0, 0.0, 2.0, 4.0], [1, 3, 2]), &device);
         let plain = (1.0 + 9.0 + 4.0 + 16.0) / 6.0;
         // Differences (2, 0) and (−1, 4): mean square (4 + 0 + 1 + 16) / 4.
         let diffs = 21.0 / 4.0;
@@ -1027,7 +1250,8 @@ mod tests {
         use persona_gestor_model::{CancelToken, GestureModel, SamplerOptions};
         let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
         let device = burn::tensor::Device::flex();
-        let model = GestureModel::load(&root.join("assets/demo/persona_gestor_demo.safetensors"), None, device.clone()).unwrap();
+        let model = GestureModel::load(&root.join("assets/demo/persona_gestor_demo.safetensors"), None, device.clone())
+            .unwrap();
         let wave = load_wav(&root.join("assets/lines/greeting.wav")).unwrap();
         let net = model.net();
         let cfg = net.config().clone();
@@ -1035,7 +1259,11 @@ mod tests {
         let grid = cfg.few_step_grid;
         let seed = 11;
         let clip = persona_gestor_model::sampler::DEFAULT_CLIP;
-        let options = SamplerOptions { kind: SamplerKind::Ddim { steps: 4, eta: 0.0, grid }, clip_denoised: Some(clip), guidance: None };
+        let options = SamplerOptions {
+            kind: SamplerKind::Ddim { steps: 4, eta: 0.0, grid },
+            clip_denoised: Some(clip),
+            guidance: None,
+        };
         let sampled = model.generate(&wave, options, seed, &CancelToken::new()).unwrap();
         let frames = sampled.frames;
         let d = cfg.motion_channels;
@@ -1051,6 +1279,9 @@ mod tests {
         let chained = x.into_data().convert::<f32>().try_into_vec::<f32>().expect("f32");
         let worst = chained.iter().zip(&sampled.data).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
         let scale = sampled.data.iter().map(|v| v.abs()).fold(0.0f32, f32::max);
-        assert!(worst < 1e-3 * scale.max(1.0), "chained jumps differ from the sampler by {worst} (values up to {scale})");
+        assert!(
+            worst < 1e-3 * scale.max(1.0),
+            "chained jumps differ from the sampler by {worst} (values up to {scale})"
+        );
     }
 }

@@ -13,7 +13,9 @@ use persona_gestor_model::audio::{Waveform, load_wav};
 use persona_gestor_model::fgd::{FgdConfig, FgdEvaluator};
 use persona_gestor_model::sampler::{DEFAULT_CLIP, Guidance, SamplerKind};
 use persona_gestor_model::schedule::TimestepGrid;
-use persona_gestor_model::{CancelToken, GestureGenerator, GestureModel, ModelError, SamplerOptions, open_generator, student_path};
+use persona_gestor_model::{
+    CancelToken, GestureGenerator, GestureModel, ModelError, SamplerOptions, open_generator, student_path,
+};
 use persona_gestor_motion::contact::{ContactConfig, SkateReport, find_legs, skate_report};
 use persona_gestor_motion::energy::{Energy, JointGroup, energy, static_fraction, wasserstein1, wrist_speeds};
 use persona_gestor_motion::metrics::{average_jerk, beat_align, frechet_distance, motion_beats, windows};
@@ -107,14 +109,26 @@ fn energy_means(v: &[[Energy; 4]]) -> [(f64, f64); 4] {
 
 /// Mean over lines of generated / mean over lines of teacher, per group and measure.
 fn energy_ratios(generated: &[[Energy; 4]], teacher: &[[Energy; 4]]) -> [(f64, f64); 4] {
-    let mean = |v: &[[Energy; 4]], g: usize, f: fn(&Energy) -> f64| v.iter().map(|e| f(&e[g])).sum::<f64>() / v.len().max(1) as f64;
-    std::array::from_fn(|g| (mean(generated, g, |e| e.spread) / mean(teacher, g, |e| e.spread), mean(generated, g, |e| e.speed) / mean(teacher, g, |e| e.speed)))
+    let mean = |v: &[[Energy; 4]], g: usize, f: fn(&Energy) -> f64| {
+        v.iter().map(|e| f(&e[g])).sum::<f64>() / v.len().max(1) as f64
+    };
+    std::array::from_fn(|g| {
+        (
+            mean(generated, g, |e| e.spread) / mean(teacher, g, |e| e.spread),
+            mean(generated, g, |e| e.speed) / mean(teacher, g, |e| e.speed),
+        )
+    })
 }
 
 fn read_csv(path: &Path) -> Result<Vec<(PathBuf, String)>, ModelError> {
     let text = std::fs::read_to_string(path).map_err(|source| ModelError::Io { path: path.to_owned(), source })?;
     let dir = path.parent().unwrap_or(Path::new("."));
-    Ok(text.lines().skip(1).filter_map(|l| l.split_once(',')).map(|(f, p)| (dir.join(f.trim()), p.trim().to_owned())).collect())
+    Ok(text
+        .lines()
+        .skip(1)
+        .filter_map(|l| l.split_once(','))
+        .map(|(f, p)| (dir.join(f.trim()), p.trim().to_owned()))
+        .collect())
 }
 
 /// Per-clip style vector: mean and standard deviation of every feature channel.
@@ -166,10 +180,13 @@ impl PersonaClassifier {
             e.0.iter_mut().zip(v).for_each(|(a, b)| *a += b);
             e.1 += 1;
         }
-        let means: BTreeMap<String, Vec<f64>> = sums.into_iter().map(|(p, (s, c))| (p, s.iter().map(|x| x / c as f64).collect())).collect();
+        let means: BTreeMap<String, Vec<f64>> =
+            sums.into_iter().map(|(p, (s, c))| (p, s.iter().map(|x| x / c as f64).collect())).collect();
         let mean: Vec<f64> = (0..d).map(|k| samples.iter().map(|s| s.0[k]).sum::<f64>() / n).collect();
-        let within: Vec<f64> = (0..d).map(|k| samples.iter().map(|(v, p)| (v[k] - means[p][k]).powi(2)).sum::<f64>() / n).collect();
-        let total: Vec<f64> = (0..d).map(|k| samples.iter().map(|(v, _)| (v[k] - mean[k]).powi(2)).sum::<f64>() / n).collect();
+        let within: Vec<f64> =
+            (0..d).map(|k| samples.iter().map(|(v, p)| (v[k] - means[p][k]).powi(2)).sum::<f64>() / n).collect();
+        let total: Vec<f64> =
+            (0..d).map(|k| samples.iter().map(|(v, _)| (v[k] - mean[k]).powi(2)).sum::<f64>() / n).collect();
         let floor = CLASSIFIER_FLOOR * CLASSIFIER_FLOOR;
         let fisher: Vec<f64> = (0..d).map(|k| (total[k] - within[k]).max(0.0) / within[k].max(floor)).collect();
         let mut features: Vec<usize> = (0..d).collect();
@@ -184,7 +201,17 @@ impl PersonaClassifier {
     pub fn predict(&self, v: &[f64]) -> String {
         self.centroids
             .iter()
-            .map(|(p, c)| (p, self.features.iter().zip(c).zip(&self.scale).map(|((&k, m), s)| ((v[k] - m) / s).powi(2)).sum::<f64>()))
+            .map(|(p, c)| {
+                (
+                    p,
+                    self.features
+                        .iter()
+                        .zip(c)
+                        .zip(&self.scale)
+                        .map(|((&k, m), s)| ((v[k] - m) / s).powi(2))
+                        .sum::<f64>(),
+                )
+            })
             .min_by(|a, b| a.1.total_cmp(&b.1))
             .map_or_else(String::new, |(p, _)| p.clone())
     }
@@ -239,7 +266,14 @@ pub struct EvalPlan {
 
 impl Default for EvalPlan {
     fn default() -> Self {
-        Self { samplers: Vec::new(), distilled: Vec::new(), student: None, clip_denoised: Some(DEFAULT_CLIP), guidance: None, samples: 1 }
+        Self {
+            samplers: Vec::new(),
+            distilled: Vec::new(),
+            student: None,
+            clip_denoised: Some(DEFAULT_CLIP),
+            guidance: None,
+            samples: 1,
+        }
     }
 }
 
@@ -269,7 +303,8 @@ impl std::str::FromStr for PostFilter {
                 let [Ok(window), Ok(order)] = parts.iter().map(|p| p.parse::<usize>()).collect::<Vec<_>>()[..] else {
                     return Err(format!("`{other}` is not `checkpoint`, `none` or WINDOW,ORDER (e.g. 11,4)"));
                 };
-                persona_gestor_motion::filter::savgol_problem(window, order).map_or(Ok(Self::SavGol(window, order)), Err)
+                persona_gestor_motion::filter::savgol_problem(window, order)
+                    .map_or(Ok(Self::SavGol(window, order)), Err)
             }
         }
     }
@@ -293,18 +328,33 @@ pub struct Sheet {
 /// Runs the evaluation. `reference` is a corpus (with metadata.csv) of teacher motion that the
 /// classifier and the FGD autoencoder are trained on; `heldout` holds the lines to generate.
 /// Returns a row per run and [`SHEET_LINES`] contact sheets (teacher and every run).
-pub fn evaluate(checkpoint: &Path, reference: &Path, heldout: &Path, plan: &EvalPlan, filter: PostFilter, seed: u64, device: &Device) -> Result<(Vec<EvalRow>, Vec<Sheet>), ModelError> {
+pub fn evaluate(
+    checkpoint: &Path,
+    reference: &Path,
+    heldout: &Path,
+    plan: &EvalPlan,
+    filter: PostFilter,
+    seed: u64,
+    device: &Device,
+) -> Result<(Vec<EvalRow>, Vec<Sheet>), ModelError> {
     let model = open_generator(checkpoint, None, device.clone())?;
     let student = if plan.distilled.is_empty() {
         None
     } else {
         let path = plan.student.clone().unwrap_or_else(|| student_path(checkpoint));
         if !path.exists() {
-            return Err(ModelError::InvalidInput(format!("`distilled` rows need a student: there is none at {} (make one with `persona-gestor distill`, or name it with --student)", path.display())));
+            return Err(ModelError::InvalidInput(format!(
+                "`distilled` rows need a student: there is none at {} (make one with `persona-gestor distill`, or name it with --student)",
+                path.display()
+            )));
         }
         let student = GestureModel::load(&path, None, device.clone())?;
         if student.net().config().motion_channels != model.motion_channels() {
-            return Err(ModelError::InvalidInput(format!("{} is not a distilled student of {}", path.display(), checkpoint.display())));
+            return Err(ModelError::InvalidInput(format!(
+                "{} is not a distilled student of {}",
+                path.display(),
+                checkpoint.display()
+            )));
         }
         Some(student)
     };
@@ -317,39 +367,81 @@ pub fn evaluate(checkpoint: &Path, reference: &Path, heldout: &Path, plan: &Eval
     let clip = plan.clip_denoised;
     // `--guidance` is the teacher's: a student runs as its config says (one that learnt a
     // guided teacher carries no guidance of its own).
-    let mut runs: Vec<(String, &dyn GestureGenerator, SamplerKind, Option<Guidance>)> =
-        plan.samplers.iter().map(|k| (run_label(sampler_label(k), clip, plan.guidance), model.as_ref(), *k, plan.guidance)).collect();
+    let mut runs: Vec<(String, &dyn GestureGenerator, SamplerKind, Option<Guidance>)> = plan
+        .samplers
+        .iter()
+        .map(|k| (run_label(sampler_label(k), clip, plan.guidance), model.as_ref(), *k, plan.guidance))
+        .collect();
     if let Some(s) = &student {
-        runs.extend(plan.distilled.iter().map(|&n| (run_label(format!("distilled-{n}"), clip, None), s as &dyn GestureGenerator, ddim(n, s.net().config().few_step_grid), None)));
+        runs.extend(plan.distilled.iter().map(|&n| {
+            (
+                run_label(format!("distilled-{n}"), clip, None),
+                s as &dyn GestureGenerator,
+                ddim(n, s.net().config().few_step_grid),
+                None,
+            )
+        }));
     }
-    let pipe = MotionPipeline::load(&checkpoint.with_extension("pipeline.json")).map_err(|e| ModelError::InvalidInput(e.to_string()))?;
+    let pipe = MotionPipeline::load(&checkpoint.with_extension("pipeline.json"))
+        .map_err(|e| ModelError::InvalidInput(e.to_string()))?;
     let dim = pipe.dim();
     let refs = load_lines(reference, &pipe)?;
     let lines = load_lines(heldout, &pipe)?;
-    let classifier = PersonaClassifier::fit(&refs.iter().map(|l| (style_vector(&l.teacher, dim), l.persona.clone())).collect::<Vec<_>>());
+    let classifier = PersonaClassifier::fit(
+        &refs.iter().map(|l| (style_vector(&l.teacher, dim), l.persona.clone())).collect::<Vec<_>>(),
+    );
     let keep = moving_channels(refs.iter().map(|l| l.teacher.as_slice()), dim);
     if keep.is_empty() {
-        return Err(ModelError::InvalidInput(format!("no feature channel moves in the reference {}: FGD has nothing to compare", reference.display())));
+        return Err(ModelError::InvalidInput(format!(
+            "no feature channel moves in the reference {}: FGD has nothing to compare",
+            reference.display()
+        )));
     }
     if keep.len() < dim {
         let names = pipe.feature_names();
-        log::info!("FGD leaves out {} feature channels that do not move in the reference: {:?}", dim - keep.len(), (0..dim).filter(|c| !keep.contains(c)).map(|c| names[c]).collect::<Vec<_>>());
+        log::info!(
+            "FGD leaves out {} feature channels that do not move in the reference: {:?}",
+            dim - keep.len(),
+            (0..dim).filter(|c| !keep.contains(c)).map(|c| names[c]).collect::<Vec<_>>()
+        );
     }
     let fgd_dim = keep.len();
-    let ref_windows: Vec<Vec<f32>> = refs.iter().flat_map(|l| windows(&select_channels(&l.teacher, dim, &keep).iter().map(|&v| f64::from(v)).collect::<Vec<_>>(), fgd_dim, FGD_WINDOW, FGD_WINDOW / 2)).map(|w| w.iter().map(|&v| v as f32).collect()).collect();
-    let (fgd_net, _) = FgdEvaluator::train(FgdConfig { epochs: 20, ..FgdConfig::new(FGD_WINDOW, fgd_dim) }, &ref_windows, device)?;
-    let teacher_windows: Vec<Vec<f32>> = lines.iter().flat_map(|l| to_windows(&select_channels(&l.teacher, dim, &keep), fgd_dim)).collect();
+    let ref_windows: Vec<Vec<f32>> = refs
+        .iter()
+        .flat_map(|l| {
+            windows(
+                &select_channels(&l.teacher, dim, &keep).iter().map(|&v| f64::from(v)).collect::<Vec<_>>(),
+                fgd_dim,
+                FGD_WINDOW,
+                FGD_WINDOW / 2,
+            )
+        })
+        .map(|w| w.iter().map(|&v| v as f32).collect())
+        .collect();
+    let (fgd_net, _) =
+        FgdEvaluator::train(FgdConfig { epochs: 20, ..FgdConfig::new(FGD_WINDOW, fgd_dim) }, &ref_windows, device)?;
+    let teacher_windows: Vec<Vec<f32>> =
+        lines.iter().flat_map(|l| to_windows(&select_channels(&l.teacher, dim, &keep), fgd_dim)).collect();
     let teacher_raw = to_f64(&teacher_windows);
-    let onsets: Vec<Vec<f64>> = lines.iter().map(|l| detect_onsets(l.audio.samples(), 16_000, &OnsetConfig::default())).collect();
-    let teacher_pos: Vec<Vec<Vec<Vec3>>> = lines.iter().map(|l| positions(&pipe, &l.teacher)).collect::<Result<_, _>>()?;
+    let onsets: Vec<Vec<f64>> =
+        lines.iter().map(|l| detect_onsets(l.audio.samples(), 16_000, &OnsetConfig::default())).collect();
+    let teacher_pos: Vec<Vec<Vec<Vec3>>> =
+        lines.iter().map(|l| positions(&pipe, &l.teacher)).collect::<Result<_, _>>()?;
     let legs = find_legs(&pipe.skeleton);
     let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
-    let ba_teacher = mean(&teacher_pos.iter().zip(&onsets).map(|(p, o)| beat_align(o, &motion_beats(p, 20.0), 0.15)).collect::<Vec<_>>());
+    let ba_teacher = mean(
+        &teacher_pos.iter().zip(&onsets).map(|(p, o)| beat_align(o, &motion_beats(p, 20.0), 0.15)).collect::<Vec<_>>(),
+    );
     let jerk_teacher = mean(&teacher_pos.iter().map(|p| average_jerk(p, 20.0)).collect::<Vec<_>>());
     let names = pipe.feature_names();
     log::debug!(
         "persona classifier features: {}",
-        classifier.features.iter().map(|&k| format!("{}.{}", names[k / 2], if k % 2 == 0 { "mean" } else { "std" })).collect::<Vec<_>>().join(", ")
+        classifier
+            .features
+            .iter()
+            .map(|&k| format!("{}.{}", names[k / 2], if k % 2 == 0 { "mean" } else { "std" }))
+            .collect::<Vec<_>>()
+            .join(", ")
     );
     let groups: [Vec<usize>; 4] = JointGroup::ALL.map(|g| g.joints(&pipe.skeleton));
     let wrists: Vec<usize> = ["LeftHand", "RightHand"].iter().filter_map(|n| pipe.skeleton.index(n)).collect();
@@ -371,23 +463,34 @@ pub fn evaluate(checkpoint: &Path, reference: &Path, heldout: &Path, plan: &Eval
         }
     };
     let teacher_speeds: Vec<f64> = teacher_pos.iter().flat_map(|p| wrist_speeds(p, &wrists, 20.0)).collect();
-    let acc_teacher = lines.iter().filter(|l| classifier.predict(&style_vector(&l.teacher, dim)) == l.persona).count() as f64 / lines.len() as f64;
+    let acc_teacher = lines.iter().filter(|l| classifier.predict(&style_vector(&l.teacher, dim)) == l.persona).count()
+        as f64
+        / lines.len() as f64;
     let mut sheet_lines: Vec<usize> = Vec::new();
     for (i, l) in lines.iter().enumerate() {
         if sheet_lines.len() < SHEET_LINES && !sheet_lines.iter().any(|&j| lines[j].persona == l.persona) {
             sheet_lines.push(i);
         }
     }
-    let mut sheet_rows: Vec<Vec<SheetRow>> = sheet_lines.iter().map(|&i| vec![SheetRow { label: "teacher".into(), frames: teacher_pos[i].clone() }]).collect();
+    let mut sheet_rows: Vec<Vec<SheetRow>> = sheet_lines
+        .iter()
+        .map(|&i| vec![SheetRow { label: "teacher".into(), frames: teacher_pos[i].clone() }])
+        .collect();
     let mut rows = Vec::new();
     for (label, model, kind, guidance) in &runs {
         let start = std::time::Instant::now();
         let mut gen_windows: Vec<Vec<Vec<f32>>> = vec![Vec::new(); plan.samples.max(1)];
-        let (mut ba, mut sk, mut sk_speed, mut jk, mut correct) = (Vec::new(), Vec::new(), Vec::new(), Vec::new(), 0usize);
+        let (mut ba, mut sk, mut sk_speed, mut jk, mut correct) =
+            (Vec::new(), Vec::new(), Vec::new(), Vec::new(), 0usize);
         let (mut gen_energy, mut raw_energy, mut speeds, mut jk_raw) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
         for (k, i, line_seed) in sample_seeds(seed, plan.samples, lines.len()) {
             let l = &lines[i];
-            let mut g = model.generate_cancellable(&l.audio, SamplerOptions { kind: *kind, clip_denoised: clip, guidance: *guidance }, line_seed, &CancelToken::new())?;
+            let mut g = model.generate_cancellable(
+                &l.audio,
+                SamplerOptions { kind: *kind, clip_denoised: clip, guidance: *guidance },
+                line_seed,
+                &CancelToken::new(),
+            )?;
             let raw_pos = positions(&pipe, &g.data)?;
             raw_energy.push(group_energy(&raw_pos, &groups));
             jk_raw.push(average_jerk(&raw_pos, 20.0));
@@ -404,8 +507,15 @@ pub fn evaluate(checkpoint: &Path, reference: &Path, heldout: &Path, plan: &Eval
             gen_energy.push(group_energy(&pos, &groups));
             speeds.extend(wrist_speeds(&pos, &wrists, 20.0));
             if let Some(legs) = &legs {
-                let clip = MotionClip::from_features(&pipe, &g.data).map_err(|e| ModelError::InvalidInput(e.to_string()))?;
-                let report = skate_report(&pipe.skeleton, &clip.to_poses(Default::default()), legs, 20.0, &ContactConfig::default());
+                let clip =
+                    MotionClip::from_features(&pipe, &g.data).map_err(|e| ModelError::InvalidInput(e.to_string()))?;
+                let report = skate_report(
+                    &pipe.skeleton,
+                    &clip.to_poses(Default::default()),
+                    legs,
+                    20.0,
+                    &ContactConfig::default(),
+                );
                 sk.push(report.ratio);
                 sk_speed.push(planted_speed(&report));
             }
@@ -415,7 +525,8 @@ pub fn evaluate(checkpoint: &Path, reference: &Path, heldout: &Path, plan: &Eval
         }
         let seconds = start.elapsed().as_secs_f64();
         let fgd: Vec<f64> = gen_windows.iter().map(|g| fgd_net.fgd(&teacher_windows, g).unwrap_or(f64::NAN)).collect();
-        let fgd_raw: Vec<f64> = gen_windows.iter().map(|g| frechet_distance(&teacher_raw, &to_f64(g)).unwrap_or(f64::NAN)).collect();
+        let fgd_raw: Vec<f64> =
+            gen_windows.iter().map(|g| frechet_distance(&teacher_raw, &to_f64(g)).unwrap_or(f64::NAN)).collect();
         let (fgd_feature, fgd_feature_sd) = mean_sd(&fgd);
         rows.push(EvalRow {
             sampler: label.clone(),
@@ -447,8 +558,15 @@ pub fn evaluate(checkpoint: &Path, reference: &Path, heldout: &Path, plan: &Eval
         .iter()
         .zip(&sheet_rows)
         .map(|(&i, r)| {
-            let name = lines[i].wav.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| format!("line-{i}"));
-            let title = format!("{name} ({}): stick figures from the front, wrist paths since the previous column", lines[i].persona);
+            let name = lines[i]
+                .wav
+                .file_stem()
+                .map(|s| s.to_string_lossy().into_owned())
+                .unwrap_or_else(|| format!("line-{i}"));
+            let title = format!(
+                "{name} ({}): stick figures from the front, wrist paths since the previous column",
+                lines[i].persona
+            );
             Sheet { svg: contact_sheet(&title, &pipe.skeleton, r, 20.0, SHEET_COLUMNS), name }
         })
         .collect();
@@ -466,13 +584,16 @@ fn mean_sd(v: &[f64]) -> (f64, f64) {
 /// The clips of a run: (sample k, line i, seed), sample k of line i seeded `seed + k·lines + i`,
 /// so sample 0 is what one sample per line gives and no two clips share noise.
 fn sample_seeds(seed: u64, samples: usize, lines: usize) -> Vec<(usize, usize, u64)> {
-    (0..samples.max(1)).flat_map(|k| (0..lines).map(move |i| (k, i, seed.wrapping_add((k * lines + i) as u64)))).collect()
+    (0..samples.max(1))
+        .flat_map(|k| (0..lines).map(move |i| (k, i, seed.wrapping_add((k * lines + i) as u64))))
+        .collect()
 }
 
 /// Mean horizontal speed of the planted feet over the frames with a foot down (m/s): the skate
 /// ratio only counts frames above GMD's 0.5 m/s, so slow sliding shows only here.
 fn planted_speed(report: &SkateReport) -> f64 {
-    let planted: Vec<f64> = report.contact.iter().zip(&report.skate_speed).filter(|(c, _)| c[0] || c[1]).map(|(_, &v)| v).collect();
+    let planted: Vec<f64> =
+        report.contact.iter().zip(&report.skate_speed).filter(|(c, _)| c[0] || c[1]).map(|(_, &v)| v).collect();
     planted.iter().sum::<f64>() / planted.len().max(1) as f64
 }
 
@@ -649,8 +770,17 @@ pub fn table(rows: &[EvalRow]) -> String {
     s += &quality_table(rows);
     s += "\nMotion energy against the teacher (1.00 = the teacher's): spread of positions about the clip mean / mean speed, per joint group, after the post-filter and (raw) before it; wrist-speed distance is Wasserstein-1 between per-frame speeds of the faster wrist; static frames have that wrist below 2 cm/s. A group the teacher holds still (spread under 2 mm: the planted feet) is given in millimetres instead.\n\n";
     if let Some(c) = rows.first().and_then(|r| r.filter_ceiling) {
-        let groups: Vec<String> = JointGroup::ALL.iter().zip(&c).zip(&rows[0].energy_teacher).filter(|(_, t)| t.0 >= STILL_SPREAD).map(|((g, r), _)| format!("{} {:.2} / {:.2}", g.label(), r.0, r.1)).collect();
-        s += &format!("The post-filter alone, on the teacher's own clips, leaves spread / speed {}: the most a network can show here.\n\n", groups.join(", "));
+        let groups: Vec<String> = JointGroup::ALL
+            .iter()
+            .zip(&c)
+            .zip(&rows[0].energy_teacher)
+            .filter(|(_, t)| t.0 >= STILL_SPREAD)
+            .map(|((g, r), _)| format!("{} {:.2} / {:.2}", g.label(), r.0, r.1))
+            .collect();
+        s += &format!(
+            "The post-filter alone, on the teacher's own clips, leaves spread / speed {}: the most a network can show here.\n\n",
+            groups.join(", ")
+        );
     }
     s += "| sampler |";
     for g in JointGroup::ALL {
@@ -662,24 +792,54 @@ pub fn table(rows: &[EvalRow]) -> String {
     for r in rows {
         s += &format!("| {} |", r.sampler);
         for g in 0..JointGroup::ALL.len() {
-            let (e, raw, t, abs) = (r.energy_ratio[g], r.energy_ratio_raw[g], r.energy_teacher[g], r.energy_generated[g]);
+            let (e, raw, t, abs) =
+                (r.energy_ratio[g], r.energy_ratio_raw[g], r.energy_teacher[g], r.energy_generated[g]);
             if t.0 < STILL_SPREAD {
-                s += &format!(" {:.1} mm / {:.1} mm/s (teacher {:.1} / {:.1}) |", 1e3 * abs.0, 1e3 * abs.1, 1e3 * t.0, 1e3 * t.1);
+                s += &format!(
+                    " {:.1} mm / {:.1} mm/s (teacher {:.1} / {:.1}) |",
+                    1e3 * abs.0,
+                    1e3 * abs.1,
+                    1e3 * t.0,
+                    1e3 * t.1
+                );
             } else {
                 s += &format!(" {:.2} / {:.2} ({:.2} / {:.2}) |", e.0, e.1, raw.0, raw.1);
             }
         }
-        s += &format!(" {:.3} | {:.0}% ({:.0}%) | {:.1} |\n", r.wrist_speed_w1, 100.0 * r.static_fraction, 100.0 * r.static_fraction_teacher, r.jerk_raw);
+        s += &format!(
+            " {:.3} | {:.0}% ({:.0}%) | {:.1} |\n",
+            r.wrist_speed_w1,
+            100.0 * r.static_fraction,
+            100.0 * r.static_fraction_teacher,
+            r.jerk_raw
+        );
     }
     s
 }
 
 fn quality_table(rows: &[EvalRow]) -> String {
-    let mut s = String::from("| sampler | FGD feature | FGD raw | BeatAlign (teacher) | skate ratio / planted-foot speed m/s | jerk (teacher) m/s³ | persona accuracy (teacher) | seconds |\n| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |\n");
+    let mut s = String::from(
+        "| sampler | FGD feature | FGD raw | BeatAlign (teacher) | skate ratio / planted-foot speed m/s | jerk (teacher) m/s³ | persona accuracy (teacher) | seconds |\n| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |\n",
+    );
     for r in rows {
         s += &format!(
             "| {} | {} | {:.1} | {:.3} ({:.3}) | {:.3} / {:.3} | {:.1} ({:.1}) | {:.0}% ({:.0}%) | {:.1} |\n",
-            r.sampler, if r.fgd_feature_sd > 0.0 { format!("{:.3} ± {:.3}", r.fgd_feature, r.fgd_feature_sd) } else { format!("{:.3}", r.fgd_feature) }, r.fgd_raw, r.beat_align, r.beat_align_teacher, r.skate, r.skate_speed, r.jerk, r.jerk_teacher, 100.0 * r.persona_accuracy, 100.0 * r.persona_accuracy_teacher, r.seconds
+            r.sampler,
+            if r.fgd_feature_sd > 0.0 {
+                format!("{:.3} ± {:.3}", r.fgd_feature, r.fgd_feature_sd)
+            } else {
+                format!("{:.3}", r.fgd_feature)
+            },
+            r.fgd_raw,
+            r.beat_align,
+            r.beat_align_teacher,
+            r.skate,
+            r.skate_speed,
+            r.jerk,
+            r.jerk_teacher,
+            100.0 * r.persona_accuracy,
+            100.0 * r.persona_accuracy_teacher,
+            r.seconds
         );
     }
     s
@@ -706,9 +866,18 @@ pub fn plot(rows: &[EvalRow]) -> String {
         if rows.is_empty() {
             continue;
         }
-        series.push(Series { label: format!("FGD (feature){who}"), points: rows.iter().map(|r| (steps(r), r.fgd_feature)).collect() });
-        series.push(Series { label: format!("persona accuracy{who}"), points: rows.iter().map(|r| (steps(r), r.persona_accuracy)).collect() });
-        series.push(Series { label: format!("BeatAlign{who}"), points: rows.iter().map(|r| (steps(r), r.beat_align)).collect() });
+        series.push(Series {
+            label: format!("FGD (feature){who}"),
+            points: rows.iter().map(|r| (steps(r), r.fgd_feature)).collect(),
+        });
+        series.push(Series {
+            label: format!("persona accuracy{who}"),
+            points: rows.iter().map(|r| (steps(r), r.persona_accuracy)).collect(),
+        });
+        series.push(Series {
+            label: format!("BeatAlign{who}"),
+            points: rows.iter().map(|r| (steps(r), r.beat_align)).collect(),
+        });
     }
     line_chart("Quality against sampler steps", "denoising steps (log10)", "value", &series, false)
 }
@@ -767,10 +936,23 @@ mod tests {
         assert_eq!(sampler_label(&ddim_eta(8, TimestepGrid::Truncated, 1.0)), "DDIM-8 (truncated, η 1)");
         assert_eq!(run_label("DDIM-20".into(), Some(DEFAULT_CLIP), None), "DDIM-20");
         assert_eq!(run_label("DDIM-20".into(), Some(DEFAULT_CLIP), Some(Guidance::new(1.0))), "DDIM-20 [unguided]");
-        assert_eq!(run_label("DDIM-20".into(), Some(DEFAULT_CLIP), Some(Guidance { weight: 2.0, steps: (0, 600), keep_style: false })), "DDIM-20 [guidance 2 at t 0–600]");
-        assert_eq!(run_label("DDIM-4".into(), Some(DEFAULT_CLIP), Some(Guidance { keep_style: true, ..Guidance::new(1.5) })), "DDIM-4 [guidance 1.5 keeping style]");
+        assert_eq!(
+            run_label(
+                "DDIM-20".into(),
+                Some(DEFAULT_CLIP),
+                Some(Guidance { weight: 2.0, steps: (0, 600), keep_style: false })
+            ),
+            "DDIM-20 [guidance 2 at t 0–600]"
+        );
+        assert_eq!(
+            run_label("DDIM-4".into(), Some(DEFAULT_CLIP), Some(Guidance { keep_style: true, ..Guidance::new(1.5) })),
+            "DDIM-4 [guidance 1.5 keeping style]"
+        );
         assert_eq!(run_label("DDIM-20".into(), Some(1.0), None), "DDIM-20 [clip ±1]");
-        assert_eq!(run_label("distilled-4".into(), None, Some(Guidance::new(2.5))), "distilled-4 [unclipped, guidance 2.5]");
+        assert_eq!(
+            run_label("distilled-4".into(), None, Some(Guidance::new(2.5))),
+            "distilled-4 [unclipped, guidance 2.5]"
+        );
         assert_eq!(parse_clip("none"), Ok(super::Clamp(None)));
         assert_eq!(parse_clip("1.5"), Ok(super::Clamp(Some(1.5))));
         for bad in ["0", "-1", "NaN", "inf", "x"] {
@@ -821,23 +1003,53 @@ mod tests {
             seconds: 1.0,
         };
         let text = table(&[row.clone()]);
-        assert!(text.contains("leaves spread / speed hands 1.00 / 0.96, arms 1.00 / 0.86, spine/head 0.99 / 0.80: the most"), "the ceiling, without the still feet: {text}");
+        assert!(
+            text.contains(
+                "leaves spread / speed hands 1.00 / 0.96, arms 1.00 / 0.86, spine/head 0.99 / 0.80: the most"
+            ),
+            "the ceiling, without the still feet: {text}"
+        );
         assert!(text.starts_with("Post-filter: Savitzky–Golay, window 11, order 4."), "{text}");
         let header = text.lines().find(|l| l.contains("hands energy")).expect("energy header");
         assert_eq!(header.matches("energy").count(), 4, "{header}");
         assert!(text.contains("| 0.000 / 0.040 |"), "planted-foot speed beside the skate ratio: {text}");
         // Still feet: millimetres, not a ratio over a near-zero teacher.
         assert!(text.contains("| 4.0 mm / 12.0 mm/s (teacher 0.5 / 1.0) |"), "{text}");
-        assert!(text.contains("| DDIM-4 | 0.91 / 0.87 (0.95 / 1.21) |") && text.contains("| 0.012 | 25% (20%) | 150.0 |"), "{text}");
+        assert!(
+            text.contains("| DDIM-4 | 0.91 / 0.87 (0.95 / 1.21) |") && text.contains("| 0.012 | 25% (20%) | 150.0 |"),
+            "{text}"
+        );
 
         // The plot: a series per grid and for the student, each point at its step count.
         let at = |sampler: &str| EvalRow { sampler: sampler.into(), ..row.clone() };
-        let svg = plot(&[at("DDIM-4"), at("DDIM-10"), at("DDIM-4 (linspace)"), at("DDIM-10 (linspace)"), at("DDIM-4 (truncated)"), at("DDPM-1000"), at("distilled-1"), at("distilled-4")]);
-        for label in [">FGD (feature)<", ">FGD (feature), linspace grid<", ">FGD (feature), truncated grid<", ">FGD (feature), distilled<"] {
+        let svg = plot(&[
+            at("DDIM-4"),
+            at("DDIM-10"),
+            at("DDIM-4 (linspace)"),
+            at("DDIM-10 (linspace)"),
+            at("DDIM-4 (truncated)"),
+            at("DDPM-1000"),
+            at("distilled-1"),
+            at("distilled-4"),
+        ]);
+        for label in [
+            ">FGD (feature)<",
+            ">FGD (feature), linspace grid<",
+            ">FGD (feature), truncated grid<",
+            ">FGD (feature), distilled<",
+        ] {
             assert!(svg.contains(label), "{label}");
         }
-        let points: Vec<usize> = svg.split("points='").skip(1).map(|p| p[..p.find('\'').expect("closed")].split(' ').filter(|s| !s.is_empty()).count()).collect();
-        assert_eq!(points, vec![3, 3, 3, 2, 2, 2, 1, 1, 1, 2, 2, 2], "strided with DDPM, linspace, truncated, student: no point lost to parsing");
+        let points: Vec<usize> = svg
+            .split("points='")
+            .skip(1)
+            .map(|p| p[..p.find('\'').expect("closed")].split(' ').filter(|s| !s.is_empty()).count())
+            .collect();
+        assert_eq!(
+            points,
+            vec![3, 3, 3, 2, 2, 2, 1, 1, 1, 2, 2, 2],
+            "strided with DDPM, linspace, truncated, student: no point lost to parsing"
+        );
     }
 
     /// One informative feature among many that the teacher holds (almost) constant: a clip

@@ -50,7 +50,15 @@ impl GlbBuffer {
 
     /// Appends an accessor over a new view of `bytes`; `extra` adds fields such as
     /// `min` / `max`. Returns its index.
-    pub fn accessor(&mut self, bytes: &[u8], target: Option<u32>, component: u32, count: usize, kind: &str, extra: Value) -> usize {
+    pub fn accessor(
+        &mut self,
+        bytes: &[u8],
+        target: Option<u32>,
+        component: u32,
+        count: usize,
+        kind: &str,
+        extra: Value,
+    ) -> usize {
         let view = self.view(bytes, target);
         let mut a = json!({"bufferView": view, "componentType": component, "count": count, "type": kind});
         if let (Some(a), Value::Object(extra)) = (a.as_object_mut(), extra) {
@@ -90,7 +98,8 @@ pub fn joint_nodes(s: &Skeleton, first: usize) -> Vec<Value> {
         .iter()
         .enumerate()
         .map(|(i, j)| {
-            let mut node = json!({"name": j.name, "translation": [j.offset[0] as f32, j.offset[1] as f32, j.offset[2] as f32]});
+            let mut node =
+                json!({"name": j.name, "translation": [j.offset[0] as f32, j.offset[1] as f32, j.offset[2] as f32]});
             if !children[i].is_empty() {
                 node["children"] = json!(children[i].iter().map(|c| c + first).collect::<Vec<_>>());
             }
@@ -103,7 +112,9 @@ pub fn joint_nodes(s: &Skeleton, first: usize) -> Vec<Value> {
 /// minus each joint's rest position), column-major.
 pub fn inverse_binds(s: &Skeleton) -> Vec<u8> {
     let world = s.forward_kinematics(&s.rest_pose()).positions;
-    f32_bytes(world.iter().flat_map(|p| [1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, -p[0] as f32, -p[1] as f32, -p[2] as f32, 1.0]))
+    f32_bytes(world.iter().flat_map(|p| {
+        [1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, -p[0] as f32, -p[1] as f32, -p[2] as f32, 1.0]
+    }))
 }
 
 fn quat_xyzw(q: Quat) -> [f32; 4] {
@@ -124,7 +135,8 @@ pub fn clip_glb(clip: &MotionClip, name: &str) -> Vec<u8> {
     let mut samplers = Vec::new();
     let mut channels = Vec::new();
     for j in 0..s.len() {
-        let rot = f32_bytes(poses.iter().flat_map(|p| quat_xyzw(p.rotations.get(j).copied().unwrap_or(Quat::IDENTITY))));
+        let rot =
+            f32_bytes(poses.iter().flat_map(|p| quat_xyzw(p.rotations.get(j).copied().unwrap_or(Quat::IDENTITY))));
         let out = buf.accessor(&rot, None, 5126, frames, "VEC4", json!({}));
         channels.push(json!({"sampler": samplers.len(), "target": {"node": j + 1, "path": "rotation"}}));
         samplers.push(json!({"input": input, "output": out, "interpolation": "LINEAR"}));

@@ -63,7 +63,8 @@ pub fn inspect(path: &Path) -> Result<Vec<(String, String)>, InspectError> {
             ])
         }
         "bvh" => {
-            let text = String::from_utf8(read()?).map_err(|e| InspectError::Json(format!("{}: not UTF-8 text: {e}", path.display())))?;
+            let text = String::from_utf8(read()?)
+                .map_err(|e| InspectError::Json(format!("{}: not UTF-8 text: {e}", path.display())))?;
             let bvh = Bvh::parse(&text).map_err(MotionError::from)?;
             Ok(vec![
                 kv("kind", "BVH motion".into()),
@@ -77,7 +78,11 @@ pub fn inspect(path: &Path) -> Result<Vec<(String, String)>, InspectError> {
         "safetensors" | "ckpt" | "pt" | "pth" => {
             let tensors = read_weights(path)?;
             let params: usize = tensors.values().map(|t| t.data.len()).sum();
-            let mut out = vec![kv("kind", "checkpoint".into()), kv("tensors", tensors.len().to_string()), kv("parameters", params.to_string())];
+            let mut out = vec![
+                kv("kind", "checkpoint".into()),
+                kv("tensors", tensors.len().to_string()),
+                kv("parameters", params.to_string()),
+            ];
             drop(tensors);
             let model = open_generator(path, None, Device::flex())?;
             out.push(kv("loads", format!("yes: {} features at {} fps", model.motion_channels(), model.fps())));
@@ -86,7 +91,12 @@ pub fn inspect(path: &Path) -> Result<Vec<(String, String)>, InspectError> {
                 let p = MotionPipeline::load(&pipe)?;
                 p.validate().map_err(|e| InspectError::Json(format!("{}: {e}", pipe.display())))?;
                 if p.dim() != model.motion_channels() {
-                    return Err(InspectError::Json(format!("{}: {} features, the model {}", pipe.display(), p.dim(), model.motion_channels())));
+                    return Err(InspectError::Json(format!(
+                        "{}: {} features, the model {}",
+                        pipe.display(),
+                        p.dim(),
+                        model.motion_channels()
+                    )));
                 }
                 out.push(kv("pipeline", format!("{} ({} joints, matches)", pipe.display(), p.skeleton.len())));
             } else {
@@ -95,15 +105,23 @@ pub fn inspect(path: &Path) -> Result<Vec<(String, String)>, InspectError> {
             Ok(out)
         }
         "json" => {
-            let text = String::from_utf8(read()?).map_err(|e| InspectError::Json(format!("{}: not UTF-8 text: {e}", path.display())))?;
+            let text = String::from_utf8(read()?)
+                .map_err(|e| InspectError::Json(format!("{}: not UTF-8 text: {e}", path.display())))?;
             if name.ends_with(".pipeline.json") {
                 let p = MotionPipeline::from_json(&text)?;
                 p.validate().map_err(|e| InspectError::Json(format!("{}: {e}", path.display())))?;
-                return Ok(vec![kv("kind", "motion pipeline".into()), kv("features", p.dim().to_string()), kv("joints", p.skeleton.len().to_string()), kv("fps", format!("{}", p.config.fps))]);
+                return Ok(vec![
+                    kv("kind", "motion pipeline".into()),
+                    kv("features", p.dim().to_string()),
+                    kv("joints", p.skeleton.len().to_string()),
+                    kv("fps", format!("{}", p.config.fps)),
+                ]);
             }
-            let value: serde_json::Value = serde_json::from_str(&text).map_err(|e| InspectError::Json(format!("{}: {e}", path.display())))?;
+            let value: serde_json::Value =
+                serde_json::from_str(&text).map_err(|e| InspectError::Json(format!("{}: {e}", path.display())))?;
             if value.get("schema").is_some() && value.get("lines").is_some() {
-                let m = BakeManifest::from_json(&text).map_err(|e| InspectError::Json(format!("{}: bake manifest: {e}", path.display())))?;
+                let m = BakeManifest::from_json(&text)
+                    .map_err(|e| InspectError::Json(format!("{}: bake manifest: {e}", path.display())))?;
                 let seconds: f64 = m.lines.iter().map(|l| l.duration).sum();
                 return Ok(vec![
                     kv("kind", format!("bake manifest (schema {})", m.schema)),
@@ -112,7 +130,9 @@ pub fn inspect(path: &Path) -> Result<Vec<(String, String)>, InspectError> {
                     kv("checkpoint", m.bake.checkpoint),
                 ]);
             }
-            let cfg: PersonaGestorConfig = serde_json::from_value(value).map_err(|e| InspectError::Json(format!("{}: not a pipeline, config or bake manifest: {e}", path.display())))?;
+            let cfg: PersonaGestorConfig = serde_json::from_value(value).map_err(|e| {
+                InspectError::Json(format!("{}: not a pipeline, config or bake manifest: {e}", path.display()))
+            })?;
             Ok(vec![kv("kind", "network config".into()), kv("config", serde_json::to_string(&cfg).unwrap_or_default())])
         }
         _ => Err(InspectError::Unknown(path.display().to_string())),

@@ -4,13 +4,13 @@ pub use persona_gestor_model as model;
 pub use persona_gestor_motion as motion;
 
 pub mod bake;
+pub mod corpus;
+pub mod denoise;
+pub mod distill;
+pub mod eval;
 pub mod gltf;
 pub mod inspect;
 pub mod mannequin;
-pub mod corpus;
-pub mod distill;
-pub mod denoise;
-pub mod eval;
 pub mod plot;
 pub mod sheet;
 pub mod train;

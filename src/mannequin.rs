@@ -6,8 +6,8 @@
 //! palms and three-segment fingers. Joint nodes carry the canonical names, so the plugin's
 //! canonical bone preset maps them.
 
-use persona_gestor_motion::rotation::{Vec3, add, cross, norm, scale, sub};
 use persona_gestor_motion::Skeleton;
+use persona_gestor_motion::rotation::{Vec3, add, cross, norm, scale, sub};
 use serde_json::json;
 
 use crate::gltf::{ARRAY_BUFFER, ELEMENT_ARRAY_BUFFER, GlbBuffer, f32_bytes, inverse_binds, joint_nodes};
@@ -131,7 +131,11 @@ fn segments(s: &Skeleton, world: &[Vec3], children: &[Vec<usize>], i: usize) -> 
         ],
         // A palm reaches for the middle finger's base.
         n @ ("LeftHand" | "RightHand") => {
-            let to = children[i].iter().find(|&&c| s.joints[c].name.contains("Middle")).or(children[i].first()).map_or_else(|| add(p, j.end_site.unwrap_or([0.08, 0.0, 0.0])), |&c| world[c]);
+            let to = children[i]
+                .iter()
+                .find(|&&c| s.joints[c].name.contains("Middle"))
+                .or(children[i].first())
+                .map_or_else(|| add(p, j.end_site.unwrap_or([0.08, 0.0, 0.0])), |&c| world[c]);
             vec![(p, to, shape_of(n))]
         }
         _ => {
@@ -165,14 +169,45 @@ pub fn mannequin_glb(fingers: bool) -> Vec<u8> {
         (lo, hi)
     });
     let mut buf = GlbBuffer::default();
-    let pos = buf.accessor(&f32_bytes(m.pos.iter().flatten().copied()), Some(ARRAY_BUFFER), 5126, n, "VEC3", json!({"min": lo, "max": hi}));
+    let pos = buf.accessor(
+        &f32_bytes(m.pos.iter().flatten().copied()),
+        Some(ARRAY_BUFFER),
+        5126,
+        n,
+        "VEC3",
+        json!({"min": lo, "max": hi}),
+    );
     let nrm = buf.accessor(&f32_bytes(m.nrm.iter().flatten().copied()), Some(ARRAY_BUFFER), 5126, n, "VEC3", json!({}));
-    let jnt = buf.accessor(&m.joint.iter().flat_map(|&j| [j, 0, 0, 0]).flat_map(u16::to_le_bytes).collect::<Vec<u8>>(), Some(ARRAY_BUFFER), 5123, n, "VEC4", json!({}));
-    let wgt = buf.accessor(&f32_bytes(m.joint.iter().flat_map(|_| [1.0f32, 0.0, 0.0, 0.0])), Some(ARRAY_BUFFER), 5126, n, "VEC4", json!({}));
-    let idx = buf.accessor(&m.idx.iter().flat_map(|i| i.to_le_bytes()).collect::<Vec<u8>>(), Some(ELEMENT_ARRAY_BUFFER), 5125, m.idx.len(), "SCALAR", json!({}));
+    let jnt = buf.accessor(
+        &m.joint.iter().flat_map(|&j| [j, 0, 0, 0]).flat_map(u16::to_le_bytes).collect::<Vec<u8>>(),
+        Some(ARRAY_BUFFER),
+        5123,
+        n,
+        "VEC4",
+        json!({}),
+    );
+    let wgt = buf.accessor(
+        &f32_bytes(m.joint.iter().flat_map(|_| [1.0f32, 0.0, 0.0, 0.0])),
+        Some(ARRAY_BUFFER),
+        5126,
+        n,
+        "VEC4",
+        json!({}),
+    );
+    let idx = buf.accessor(
+        &m.idx.iter().flat_map(|i| i.to_le_bytes()).collect::<Vec<u8>>(),
+        Some(ELEMENT_ARRAY_BUFFER),
+        5125,
+        m.idx.len(),
+        "SCALAR",
+        json!({}),
+    );
     let ibm = buf.accessor(&inverse_binds(&s), None, 5126, s.len(), "MAT4", json!({}));
     // Node 0: the character root; node 1: the skinned mesh; nodes 2.. : joints.
-    let mut nodes = vec![json!({"name": crate::gltf::ARMATURE, "children": [1, 2]}), json!({"name": "MannequinMesh", "mesh": 0, "skin": 0})];
+    let mut nodes = vec![
+        json!({"name": crate::gltf::ARMATURE, "children": [1, 2]}),
+        json!({"name": "MannequinMesh", "mesh": 0, "skin": 0}),
+    ];
     nodes.extend(joint_nodes(&s, 2));
     let doc = json!({
         "asset": {"version": "2.0", "generator": "persona-gestor mannequin"},

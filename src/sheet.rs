@@ -24,7 +24,8 @@ const TOP: f64 = 40.0;
 pub fn contact_sheet(title: &str, skeleton: &Skeleton, rows: &[SheetRow], fps: f64, columns: usize) -> String {
     let columns = columns.max(1);
     let frames = rows.iter().map(|r| r.frames.len()).min().unwrap_or(0);
-    let picks: Vec<usize> = (0..columns).map(|c| if columns == 1 { 0 } else { c * frames.saturating_sub(1) / (columns - 1) }).collect();
+    let picks: Vec<usize> =
+        (0..columns).map(|c| if columns == 1 { 0 } else { c * frames.saturating_sub(1) / (columns - 1) }).collect();
     let wrists: Vec<usize> = ["LeftHand", "RightHand"].iter().filter_map(|n| skeleton.index(n)).collect();
     // Centre every figure on its root's horizontal position; y stays world height.
     let local = |p: &[Vec3], j: usize| -> (f64, f64) { (p[j][0] - p[0][0], p[j][1]) };
@@ -43,10 +44,16 @@ pub fn contact_sheet(title: &str, skeleton: &Skeleton, rows: &[SheetRow], fps: f
     let span = (hi.0 - lo.0).max(hi.1 - lo.1).max(1e-6);
     let scale = 0.9 * (CELL_H - 20.0).min(CELL_W * 1.4) / span;
     let (w, h) = (LABEL_W + CELL_W * columns as f64, TOP + CELL_H * rows.len() as f64 + 10.0);
-    let mut s = format!("<svg xmlns='http://www.w3.org/2000/svg' width='{w:.0}' height='{h:.0}' font-family='sans-serif' font-size='11'>\n<rect width='100%' height='100%' fill='white'/>\n<style>.b{{fill:none;stroke:#2471a3;stroke-width:1.4}}.w{{fill:none;stroke:#f5b041;stroke-width:1}}</style>\n");
+    let mut s = format!(
+        "<svg xmlns='http://www.w3.org/2000/svg' width='{w:.0}' height='{h:.0}' font-family='sans-serif' font-size='11'>\n<rect width='100%' height='100%' fill='white'/>\n<style>.b{{fill:none;stroke:#2471a3;stroke-width:1.4}}.w{{fill:none;stroke:#f5b041;stroke-width:1}}</style>\n"
+    );
     s += &format!("<text x='{:.0}' y='18' text-anchor='middle' font-size='13'>{}</text>\n", w / 2.0, escape(title));
     for (c, &f) in picks.iter().enumerate() {
-        s += &format!("<text x='{:.1}' y='34' text-anchor='middle' fill='#566573'>{:.1} s</text>\n", LABEL_W + CELL_W * (c as f64 + 0.5), f as f64 / fps);
+        s += &format!(
+            "<text x='{:.1}' y='34' text-anchor='middle' fill='#566573'>{:.1} s</text>\n",
+            LABEL_W + CELL_W * (c as f64 + 0.5),
+            f as f64 / fps
+        );
     }
     for (ri, row) in rows.iter().enumerate() {
         let y0 = TOP + CELL_H * ri as f64;
@@ -96,7 +103,10 @@ mod tests {
     fn a_sheet_draws_every_bone_of_every_figure() {
         let sk = Skeleton::canonical_humanoid(false);
         let rest = sk.forward_kinematics(&sk.rest_pose()).positions;
-        let rows = vec![SheetRow { label: "teacher".into(), frames: vec![rest.clone(); 30] }, SheetRow { label: "a <b>".into(), frames: vec![rest; 40] }];
+        let rows = vec![
+            SheetRow { label: "teacher".into(), frames: vec![rest.clone(); 30] },
+            SheetRow { label: "a <b>".into(), frames: vec![rest; 40] },
+        ];
         let svg = contact_sheet("line 1", &sk, &rows, 20.0, 5);
         let bones = sk.joints.iter().filter(|j| j.parent.is_some()).count();
         let figures: Vec<&str> = svg.split("<path class='b' d='").skip(1).collect();

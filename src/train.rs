@@ -6,16 +6,16 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use burn::optim::{AdamWConfig, GradientsParams};
 use burn::optim::grad_clipping::GradientClippingConfig;
+use burn::optim::{AdamWConfig, GradientsParams};
 use burn::tensor::{Device, Tensor, TensorData};
+use persona_gestor_model::ModelError;
 use persona_gestor_model::audio::{MODEL_SAMPLE_RATE, Waveform, load_wav};
 use persona_gestor_model::ema::Ema;
 use persona_gestor_model::extractor::LocalExtractor;
 use persona_gestor_model::net::{PersonaGestorConfig, PersonaGestorNet};
 use persona_gestor_model::noise::{SeededNoise, Xoshiro};
 use persona_gestor_model::sampler::Prediction;
-use persona_gestor_model::ModelError;
 use persona_gestor_motion::dataset::scan_dataset;
 use persona_gestor_motion::{Bvh, MotionPipeline, PipelineConfig};
 use serde::{Deserialize, Serialize};
@@ -149,7 +149,11 @@ fn bad(msg: String) -> ModelError {
 }
 
 /// Loads every pair, fits (or reuses) the motion pipeline and returns features with audio.
-pub(crate) fn load_data(data: &Path, mirror: bool, pipeline: Option<MotionPipeline>) -> Result<(MotionPipeline, Vec<Take>), ModelError> {
+pub(crate) fn load_data(
+    data: &Path,
+    mirror: bool,
+    pipeline: Option<MotionPipeline>,
+) -> Result<(MotionPipeline, Vec<Take>), ModelError> {
     let ds = scan_dataset(data).map_err(|e| bad(e.to_string()))?;
     if !ds.unpaired.is_empty() {
         log::warn!("{} files without a partner are skipped", ds.unpaired.len());
@@ -173,7 +177,8 @@ pub(crate) fn load_data(data: &Path, mirror: bool, pipeline: Option<MotionPipeli
         Some(p) => p,
         None => {
             let refs: Vec<&Bvh> = bvhs.iter().collect();
-            MotionPipeline::fit(PipelineConfig { mirror, ..PipelineConfig::default() }, &refs).map_err(|e| bad(e.to_string()))?
+            MotionPipeline::fit(PipelineConfig { mirror, ..PipelineConfig::default() }, &refs)
+                .map_err(|e| bad(e.to_string()))?
         }
     };
     let mut takes = Vec::new();
@@ -185,7 +190,11 @@ pub(crate) fn load_data(data: &Path, mirror: bool, pipeline: Option<MotionPipeli
             if frames < 4 {
                 continue;
             }
-            takes.push(Take { features: clip.data[..frames * pipeline.dim()].to_vec(), frames, audio: w.samples().to_vec() });
+            takes.push(Take {
+                features: clip.data[..frames * pipeline.dim()].to_vec(),
+                frames,
+                audio: w.samples().to_vec(),
+            });
         }
     }
     Ok((pipeline, takes))
@@ -218,14 +227,19 @@ pub fn train(opts: &TrainOptions, device: &Device) -> Result<TrainState, ModelEr
     if !opts.velocity.is_finite() || opts.velocity < 0.0 {
         return Err(bad(format!("--velocity-loss must be finite and non-negative, got {}", opts.velocity)));
     }
-    if let Some(f) = opts.snr_floor.filter(|f| !(f.is_finite() && *f > 0.0 && opts.min_snr_gamma.is_none_or(|g| *f <= g))) {
+    if let Some(f) =
+        opts.snr_floor.filter(|f| !(f.is_finite() && *f > 0.0 && opts.min_snr_gamma.is_none_or(|g| *f <= g)))
+    {
         return Err(bad(format!("--snr-floor must be positive, finite and at most --min-snr-gamma, got {f}")));
     }
     if !(0.0..1.0).contains(&opts.drop_condition) {
         return Err(bad(format!("--drop-condition must lie in [0, 1), got {}", opts.drop_condition)));
     }
     if !(0.0..1.0).contains(&opts.drop_audio) || opts.drop_condition + opts.drop_audio >= 1.0 {
-        return Err(bad(format!("--drop-audio must lie in [0, 1) and leave some items their audio beside --drop-condition, got {} and {}", opts.drop_audio, opts.drop_condition)));
+        return Err(bad(format!(
+            "--drop-audio must lie in [0, 1) and leave some items their audio beside --drop-condition, got {} and {}",
+            opts.drop_audio, opts.drop_condition
+        )));
     }
     if let Some(d) = opts.ema.filter(|d| !(0.0..1.0).contains(d)) {
         return Err(bad(format!("--ema must lie in [0, 1), got {d}")));
@@ -237,15 +251,22 @@ pub fn train(opts: &TrainOptions, device: &Device) -> Result<TrainState, ModelEr
     let optim_path = with_ext(&opts.out, "optim");
     let (resumed, mut state, pipeline) = if opts.resume {
         let net = PersonaGestorNet::load(&opts.out, &ad)?;
-        let text = std::fs::read_to_string(&state_path).map_err(|source| ModelError::Io { path: state_path.clone(), source })?;
-        let state: TrainState = serde_json::from_str(&text).map_err(|e| ModelError::BadFile { path: state_path.clone(), reason: e.to_string() })?;
+        let text = std::fs::read_to_string(&state_path)
+            .map_err(|source| ModelError::Io { path: state_path.clone(), source })?;
+        let state: TrainState = serde_json::from_str(&text)
+            .map_err(|e| ModelError::BadFile { path: state_path.clone(), reason: e.to_string() })?;
         let pipeline = MotionPipeline::load(&pipe_path).map_err(|e| bad(e.to_string()))?;
         (Some(net), state, Some(pipeline))
     } else {
         (None, TrainState::default(), None)
     };
     let (pipeline, takes) = load_data(&opts.data, opts.mirror, pipeline)?;
-    log::info!("{} windows-worth of takes ({} s of motion), {} feature channels", takes.len(), takes.iter().map(|t| t.frames).sum::<usize>() as f64 / pipeline.config.fps, pipeline.dim());
+    log::info!(
+        "{} windows-worth of takes ({} s of motion), {} feature channels",
+        takes.len(),
+        takes.iter().map(|t| t.frames).sum::<usize>() as f64 / pipeline.config.fps,
+        pipeline.dim()
+    );
     let fps = pipeline.config.fps;
     let window = ((opts.window.min(20.0) * fps).round() as usize).max(4);
     // A new network attends over at most its training window: it never sees a longer past.
@@ -254,20 +275,42 @@ pub fn train(opts: &TrainOptions, device: &Device) -> Result<TrainState, ModelEr
         None => {
             let preset = PersonaGestorConfig::preset(&opts.preset, pipeline.dim())?;
             let smoothing = opts.smoothing.unwrap_or(preset.smoothing);
-            PersonaGestorNet::new(PersonaGestorConfig { context_frames: window, prediction: opts.prediction.unwrap_or_default(), smoothing, ..preset }, &ad)?
+            PersonaGestorNet::new(
+                PersonaGestorConfig {
+                    context_frames: window,
+                    prediction: opts.prediction.unwrap_or_default(),
+                    smoothing,
+                    ..preset
+                },
+                &ad,
+            )?
         }
     };
     if let Some(s) = opts.smoothing.filter(|&s| s != net.config().smoothing) {
-        return Err(bad(format!("{} is post-filtered by {:?}; a resumed network keeps its own (edit its .json to change it, not {s:?})", opts.out.display(), net.config().smoothing)));
+        return Err(bad(format!(
+            "{} is post-filtered by {:?}; a resumed network keeps its own (edit its .json to change it, not {s:?})",
+            opts.out.display(),
+            net.config().smoothing
+        )));
     }
     if let Some(p) = opts.prediction.filter(|&p| p != net.config().prediction) {
-        return Err(bad(format!("{} predicts {:?}; it cannot be resumed as a {p:?}-network", opts.out.display(), net.config().prediction)));
+        return Err(bad(format!(
+            "{} predicts {:?}; it cannot be resumed as a {p:?}-network",
+            opts.out.display(),
+            net.config().prediction
+        )));
     }
     if opts.snr_floor.is_some() && net.config().prediction != Prediction::V {
-        return Err(bad("--snr-floor needs a v-network (--prediction v): an ε-network's x̂₀ at low SNR is its error × 1/√SNR".into()));
+        return Err(bad(
+            "--snr-floor needs a v-network (--prediction v): an ε-network's x̂₀ at low SNR is its error × 1/√SNR".into(),
+        ));
     }
     if net.config().motion_channels != pipeline.dim() {
-        return Err(bad(format!("checkpoint has {} channels, the data {}", net.config().motion_channels, pipeline.dim())));
+        return Err(bad(format!(
+            "checkpoint has {} channels, the data {}",
+            net.config().motion_channels,
+            pipeline.dim()
+        )));
     }
     if let Some(dir) = opts.out.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).map_err(|source| ModelError::Io { path: dir.to_owned(), source })?;
@@ -301,12 +344,20 @@ pub fn train(opts: &TrainOptions, device: &Device) -> Result<TrainState, ModelEr
     if let Some(last) = state.lr.filter(|_| state.step < opts.steps) {
         let next = lr_at(state.step, opts);
         if next > 2.0 * last {
-            log::warn!("resuming at learning rate {next:.3e}, {:.1}× the {last:.3e} this checkpoint's last step used: expect its quality to drop before it recovers", next / last);
+            log::warn!(
+                "resuming at learning rate {next:.3e}, {:.1}× the {last:.3e} this checkpoint's last step used: expect its quality to drop before it recovers",
+                next / last
+            );
         }
     }
-    let mut optim = AdamWConfig::new().with_weight_decay(0.01).with_grad_clipping(Some(GradientClippingConfig::Norm(opts.clip))).init();
+    let mut optim = AdamWConfig::new()
+        .with_weight_decay(0.01)
+        .with_grad_clipping(Some(GradientClippingConfig::Norm(opts.clip)))
+        .init();
     if opts.resume && optim_path.exists() {
-        optim = optim.load(&optim_path).map_err(|e| ModelError::BadFile { path: optim_path.clone(), reason: format!("{e:?}") })?;
+        optim = optim
+            .load(&optim_path)
+            .map_err(|e| ModelError::BadFile { path: optim_path.clone(), reason: format!("{e:?}") })?;
     }
     let spf = (f64::from(MODEL_SAMPLE_RATE) / fps).round() as usize;
     let d = pipeline.dim();
@@ -314,7 +365,10 @@ pub fn train(opts: &TrainOptions, device: &Device) -> Result<TrainState, ModelEr
     let started = Instant::now();
     let bar = indicatif::ProgressBar::new(opts.steps as u64);
     bar.set_position(state.step as u64);
-    bar.set_style(indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} steps {msg}").unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()));
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} steps {msg}")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
     let (mut acc, mut acc_n) = (0.0f32, 0usize);
     let log_every = 10;
     while state.step < opts.steps {
@@ -342,13 +396,16 @@ pub fn train(opts: &TrainOptions, device: &Device) -> Result<TrainState, ModelEr
         // Its own stream, so windows, steps and noise are those of the same run without drops.
         let mut coin = Xoshiro::new(opts.seed ^ 0xD209_C0DE ^ (state.step as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15));
         let draws: Vec<f64> = (0..opts.batch).map(|_| coin.uniform()).collect();
-        let keep_audio: Vec<bool> = draws.iter().map(|&u| !(opts.drop_condition..opts.drop_condition + opts.drop_audio).contains(&u)).collect();
+        let keep_audio: Vec<bool> =
+            draws.iter().map(|&u| !(opts.drop_condition..opts.drop_condition + opts.drop_audio).contains(&u)).collect();
         let mut cond = net.condition_keeping_audio(items, &keep_audio)?;
         if opts.drop_condition > 0.0 {
             let keep: Vec<f32> = draws.iter().map(|&u| if u < opts.drop_condition { 0.0 } else { 1.0 }).collect();
-            cond.features = cond.features * Tensor::<1>::from_data(TensorData::new(keep, [opts.batch]), &ad).reshape([opts.batch, 1, 1]);
+            cond.features = cond.features
+                * Tensor::<1>::from_data(TensorData::new(keep, [opts.batch]), &ad).reshape([opts.batch, 1, 1]);
         }
-        let steps: Vec<usize> = (0..opts.batch).map(|_| draw_step(&mut rng, schedule.len(), informative, opts.focus)).collect();
+        let steps: Vec<usize> =
+            (0..opts.batch).map(|_| draw_step(&mut rng, schedule.len(), informative, opts.focus)).collect();
         let weights: Vec<f32> = steps
             .iter()
             .map(|&t| {
@@ -407,7 +464,14 @@ const TITLE: &str = "Training loss (epsilon MSE)";
 
 /// Writes the network (with its config), the optimiser state, the training state and the loss
 /// plot (titled `title`) beside `out`.
-pub(crate) fn save(net: &PersonaGestorNet, optim: &burn::optim::ModuleOptimizer, state: &TrainState, started: Instant, out: &Path, title: &str) -> Result<(), ModelError> {
+pub(crate) fn save(
+    net: &PersonaGestorNet,
+    optim: &burn::optim::ModuleOptimizer,
+    state: &TrainState,
+    started: Instant,
+    out: &Path,
+    title: &str,
+) -> Result<(), ModelError> {
     net.save(out)?;
     let optim_path = with_ext(out, "optim");
     optim.save(&optim_path).map_err(|e| ModelError::BadFile { path: optim_path, reason: format!("{e:?}") })?;
@@ -416,7 +480,13 @@ pub(crate) fn save(net: &PersonaGestorNet, optim: &burn::optim::ModuleOptimizer,
     let state_path = with_ext(out, "state.json");
     let json = serde_json::to_string(&s).map_err(|e| ModelError::InvalidConfig(e.to_string()))?;
     std::fs::write(&state_path, json).map_err(|source| ModelError::Io { path: state_path, source })?;
-    let svg = line_chart(title, "step", "loss", &[Series { label: "train".into(), points: s.losses.iter().map(|&(x, y)| (x as f64, f64::from(y))).collect() }], true);
+    let svg = line_chart(
+        title,
+        "step",
+        "loss",
+        &[Series { label: "train".into(), points: s.losses.iter().map(|&(x, y)| (x as f64, f64::from(y))).collect() }],
+        true,
+    );
     let svg_path = with_ext(out, "loss.svg");
     std::fs::write(&svg_path, svg).map_err(|source| ModelError::Io { path: svg_path, source })
 }

@@ -53,7 +53,8 @@ fn bake(opts: &BakeOptions) -> BakeSummary {
 }
 
 fn manifest(out: &Path) -> BakeManifest {
-    BakeManifest::from_json(&std::fs::read_to_string(out.join("manifest.json")).expect("manifest")).expect("valid manifest")
+    BakeManifest::from_json(&std::fs::read_to_string(out.join("manifest.json")).expect("manifest"))
+        .expect("valid manifest")
 }
 
 fn read(out: &Path, name: &str) -> Vec<u8> {
@@ -76,7 +77,9 @@ fn a_bake_writes_clips_caches_them_and_regenerates_bit_identically() {
     assert_eq!(m.schema, persona_gestor::motion::bake::SCHEMA_VERSION);
     assert_eq!(m.expected, ["broken", "greeting", "mira_1", "odo/odo_2"]);
     assert_eq!(m.lines.iter().map(|l| l.id.as_str()).collect::<Vec<_>>(), ["greeting", "mira_1", "odo/odo_2"]);
-    let pipeline = persona_gestor::motion::MotionPipeline::load(&root().join("assets/demo/persona_gestor_demo.pipeline.json")).expect("pipeline");
+    let pipeline =
+        persona_gestor::motion::MotionPipeline::load(&root().join("assets/demo/persona_gestor_demo.pipeline.json"))
+            .expect("pipeline");
     for l in &m.lines {
         assert_eq!(l.source, format!("{}.wav", l.id));
         assert!((l.duration - l.frames as f64 / 20.0).abs() < 1e-9 && l.frames > 90, "{l:?}");
@@ -86,7 +89,11 @@ fn a_bake_writes_clips_caches_them_and_regenerates_bit_identically() {
         let skin = gltf.skins().next().expect("a skin");
         assert_eq!(skin.joints().count(), pipeline.skeleton.len());
         let anim = gltf.animations().next().expect("an animation");
-        assert_eq!(anim.channels().count(), pipeline.skeleton.len() + 1, "a rotation per joint and the root's translation");
+        assert_eq!(
+            anim.channels().count(),
+            pipeline.skeleton.len() + 1,
+            "a rotation per joint and the root's translation"
+        );
         let input = anim.channels().next().expect("channel").sampler().input();
         assert_eq!(input.count(), l.frames);
         let last = input.max().and_then(|v| v.as_array().and_then(|a| a[0].as_f64())).expect("max time");
@@ -153,7 +160,11 @@ fn shards_in_separate_processes_merge_into_the_single_bake() {
     let report = merge(&sharded).expect("merge");
     assert_eq!((report.shards, report.lines), (2, 3));
     assert!(report.missing.is_empty() && report.duplicates.is_empty());
-    assert_eq!(read(&sharded, "manifest.json"), read(&single, "manifest.json"), "the merged manifest is the single bake's");
+    assert_eq!(
+        read(&sharded, "manifest.json"),
+        read(&single, "manifest.json"),
+        "the merged manifest is the single bake's"
+    );
     for l in &manifest(&single).lines {
         for f in [&l.files.glb, &l.files.bvh] {
             assert_eq!(read(&sharded, f), read(&single, f), "{f}");

@@ -36,7 +36,8 @@ fn a_baked_glb_loads_in_bevys_gltf_loader() {
     };
     let summary = run(&opts).expect("bake");
     assert_eq!(summary.done, 1, "{:?}", summary.failed);
-    let manifest = BakeManifest::from_json(&std::fs::read_to_string(out.join("manifest.json")).expect("manifest")).expect("valid");
+    let manifest =
+        BakeManifest::from_json(&std::fs::read_to_string(out.join("manifest.json")).expect("manifest")).expect("valid");
     let line = &manifest.lines[0];
 
     let mut app = App::new();
@@ -70,14 +71,20 @@ fn a_baked_glb_loads_in_bevys_gltf_loader() {
     assert_eq!(gltf.animations.len(), 1);
     // Bevy makes skins only for skinned meshes (a clip has none); the joints are its nodes, by
     // name, which is how its animation targets bind to a character with the same bones.
-    let pipeline = persona_gestor::motion::MotionPipeline::load(&root.join("assets/demo/persona_gestor_demo.pipeline.json")).expect("pipeline");
+    let pipeline =
+        persona_gestor::motion::MotionPipeline::load(&root.join("assets/demo/persona_gestor_demo.pipeline.json"))
+            .expect("pipeline");
     for j in &pipeline.skeleton.joints {
         assert!(gltf.named_nodes.contains_key(j.name.as_str()), "no node named {}", j.name);
     }
     let clip = world.resource::<Assets<AnimationClip>>().get(&gltf.animations[0]).expect("clip");
     let expected = (line.frames - 1) as f32 / line.fps as f32;
     assert!((clip.duration() - expected).abs() < 1e-3, "the clip lasts {} s, the line {expected} s", clip.duration());
-    assert_eq!(clip.curves().len(), pipeline.skeleton.len(), "one animated target per joint (the root's translation shares the root's)");
+    assert_eq!(
+        clip.curves().len(),
+        pipeline.skeleton.len(),
+        "one animated target per joint (the root's translation shares the root's)"
+    );
     // The targets are named as the mannequin's bones are (root node, then the joint chain), so
     // the clip plays on it through an AnimationPlayer.
     let sk = &pipeline.skeleton;
@@ -90,13 +97,18 @@ fn a_baked_glb_loads_in_bevys_gltf_loader() {
         }
         names.push(persona_gestor::gltf::ARMATURE.to_owned());
         names.reverse();
-        let id = bevy::animation::AnimationTargetId::from_names(names.iter().map(|n| Name::new(n.clone())).collect::<Vec<_>>().iter());
+        let id = bevy::animation::AnimationTargetId::from_names(
+            names.iter().map(|n| Name::new(n.clone())).collect::<Vec<_>>().iter(),
+        );
         assert!(clip.curves_for_target(id).is_some(), "no curve for {}", names.join("/"));
         if j == 0 {
             let mannequin = gltf::Gltf::open(root.join("assets/characters/mannequin.glb")).expect("mannequin");
             let scene_root = mannequin.scenes().next().and_then(|s| s.nodes().next()).expect("root node");
             assert_eq!(scene_root.name(), Some(persona_gestor::gltf::ARMATURE));
-            assert!(scene_root.children().any(|c| c.name() == Some(joint.name.as_str())), "the mannequin's root joint sits under its root node");
+            assert!(
+                scene_root.children().any(|c| c.name() == Some(joint.name.as_str())),
+                "the mannequin's root joint sits under its root node"
+            );
         }
     }
     std::fs::remove_dir_all(&dir).ok();

@@ -16,18 +16,25 @@ fn tmp(name: &str) -> std::path::PathBuf {
 }
 
 fn spec(out: std::path::PathBuf) -> CorpusSpec {
-    let sentences = ["Listen carefully, because I am only going to explain this once, and then never again.", "Take the left path at the old oak, then follow the river all the way downstream to the mill."];
+    let sentences = [
+        "Listen carefully, because I am only going to explain this once, and then never again.",
+        "Take the left path at the old oak, then follow the river all the way downstream to the mill.",
+    ];
     CorpusSpec { out, sentences: sentences.iter().map(|s| (*s).to_owned()).collect(), seed: 7, session: 0 }
 }
 
 #[test]
 fn a_second_session_adds_its_takes_beside_the_first() {
     let dir = tmp("sessions");
-    let first = write_corpus(&CorpusSpec { sentences: vec!["Well met, traveller.".into()], ..spec(dir.clone()) }).expect("session 0");
+    let first = write_corpus(&CorpusSpec { sentences: vec!["Well met, traveller.".into()], ..spec(dir.clone()) })
+        .expect("session 0");
     let more = CorpusSpec { sentences: vec!["Mind the dog.".into()], seed: 8, session: 1, ..spec(dir.clone()) };
     let second = write_corpus(&more).expect("session 1");
     write_corpus(&more).expect("session 1 again");
-    assert!(second.iter().all(|t| t.wav.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.contains("_1_1_1."))), "session 1 in the names");
+    assert!(
+        second.iter().all(|t| t.wav.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.contains("_1_1_1."))),
+        "session 1 in the names"
+    );
     let csv = std::fs::read_to_string(dir.join("metadata.csv")).expect("csv");
     let rows: Vec<&str> = csv.lines().skip(1).collect();
     assert_eq!(rows.len(), first.len() + second.len(), "both sessions, each take once: {csv}");
@@ -45,7 +52,12 @@ fn corpus_is_deterministic_paired_and_readable() {
     assert_eq!(takes.len(), PERSONAS.len() * 2);
     for t in &takes {
         let rel = t.bvh.strip_prefix(&a).expect("inside");
-        assert_eq!(std::fs::read(&t.bvh).expect("bvh"), std::fs::read(b.join(rel)).expect("bvh"), "{} differs between runs", rel.display());
+        assert_eq!(
+            std::fs::read(&t.bvh).expect("bvh"),
+            std::fs::read(b.join(rel)).expect("bvh"),
+            "{} differs between runs",
+            rel.display()
+        );
     }
     let ds = scan_dataset(&a).expect("scan");
     assert_eq!(ds.layout, DatasetLayout::Beat);
@@ -71,14 +83,30 @@ fn corpus_is_deterministic_paired_and_readable() {
         let ba = beat_align(&onsets, &mb, 0.15);
         // The same motion beats against onsets moved by ±0.2 s and ±0.3 s: the alignment must
         // be specific to the speech, not just dense motion beats.
-        let ba_off = [-0.3, -0.2, 0.2, 0.3].iter().map(|d| beat_align(&onsets.iter().map(|t| t + d).collect::<Vec<_>>(), &mb, 0.15)).sum::<f64>() / 4.0;
+        let ba_off = [-0.3, -0.2, 0.2, 0.3]
+            .iter()
+            .map(|d| beat_align(&onsets.iter().map(|t| t + d).collect::<Vec<_>>(), &mb, 0.15))
+            .sum::<f64>()
+            / 4.0;
         let speed = |name: &str| {
             let j = bvh.skeleton.index(name).expect("hand");
-            pos.windows(2).map(|w| { let d = [w[1][j][0] - w[0][j][0], w[1][j][1] - w[0][j][1], w[1][j][2] - w[0][j][2]]; (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt() }).sum::<f64>()
+            pos.windows(2)
+                .map(|w| {
+                    let d = [w[1][j][0] - w[0][j][0], w[1][j][1] - w[0][j][1], w[1][j][2] - w[0][j][2]];
+                    (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt()
+                })
+                .sum::<f64>()
         };
         let (l, r) = (speed("LeftHand"), speed("RightHand"));
         right_share.push((t.persona.clone(), r / (l + r)));
-        println!("{}: {} frames, skate ratio {:.3}, contact {:.2}, BeatAlign {ba:.2} (onsets shifted: {ba_off:.2}), right-hand share {:.2}", t.bvh.display(), poses.len(), skate.ratio, skate.contact.iter().filter(|c| c[0] && c[1]).count() as f64 / poses.len() as f64, r / (l + r));
+        println!(
+            "{}: {} frames, skate ratio {:.3}, contact {:.2}, BeatAlign {ba:.2} (onsets shifted: {ba_off:.2}), right-hand share {:.2}",
+            t.bvh.display(),
+            poses.len(),
+            skate.ratio,
+            skate.contact.iter().filter(|c| c[0] && c[1]).count() as f64 / poses.len() as f64,
+            r / (l + r)
+        );
         assert!(skate.ratio < 0.05, "{}: feet skate ({})", t.bvh.display(), skate.ratio);
         beat_scores.push((ba, ba_off));
     }
@@ -90,4 +118,3 @@ fn corpus_is_deterministic_paired_and_readable() {
     std::fs::remove_dir_all(&a).ok();
     std::fs::remove_dir_all(&b).ok();
 }
-

@@ -40,7 +40,8 @@ fn demo_checkpoint_generates_plausible_motion() {
     let legs = find_legs(&pipe.skeleton).expect("legs");
     let skate = skate_report(&pipe.skeleton, &poses, &legs, 20.0, &ContactConfig::default());
     let pos: Vec<Vec<_>> = poses.iter().map(|p| pipe.skeleton.forward_kinematics(p).positions).collect();
-    let ba = beat_align(&detect_onsets(wave.samples(), 16_000, &OnsetConfig::default()), &motion_beats(&pos, 20.0), 0.15);
+    let ba =
+        beat_align(&detect_onsets(wave.samples(), 16_000, &OnsetConfig::default()), &motion_beats(&pos, 20.0), 0.15);
     println!("skate ratio {:.3}, BeatAlign {ba:.3}", skate.ratio);
     assert!(skate.ratio < 0.2, "feet skate: {}", skate.ratio);
     assert!(ba > 0.3, "BeatAlign {ba}");
@@ -55,12 +56,23 @@ fn demo_checkpoint_infers_the_persona_from_the_voice() {
     use persona_gestor::eval::{PersonaClassifier, style_vector};
     let (root, model, pipe) = demo();
     let dir = std::env::temp_dir().join(format!("pg-demo-persona-{}", std::process::id()));
-    let features = |bvh: &std::path::Path| pipe.transform(&persona_gestor::motion::Bvh::load(bvh).expect("bvh")).expect("features").remove(0).data;
-    let train = write_corpus(&CorpusSpec { out: dir.join("train"), sentences: TEXT_BANK[..3].iter().map(|s| (*s).to_owned()).collect(), seed: 0, session: 0 }).expect("corpus");
-    let classifier = PersonaClassifier::fit(&train.iter().map(|t| (style_vector(&features(&t.bvh), pipe.dim()), t.persona.clone())).collect::<Vec<_>>());
+    let features = |bvh: &std::path::Path| {
+        pipe.transform(&persona_gestor::motion::Bvh::load(bvh).expect("bvh")).expect("features").remove(0).data
+    };
+    let train = write_corpus(&CorpusSpec {
+        out: dir.join("train"),
+        sentences: TEXT_BANK[..3].iter().map(|s| (*s).to_owned()).collect(),
+        seed: 0,
+        session: 0,
+    })
+    .expect("corpus");
+    let classifier = PersonaClassifier::fit(
+        &train.iter().map(|t| (style_vector(&features(&t.bvh), pipe.dim()), t.persona.clone())).collect::<Vec<_>>(),
+    );
     let heldout = std::fs::read_to_string(root.join("assets/eval/heldout_sentences.txt")).expect("held-out sentences");
     let sentence = heldout.lines().next().expect("a sentence").to_owned();
-    let lines = write_corpus(&CorpusSpec { out: dir.join("heldout"), sentences: vec![sentence], seed: 9, session: 0 }).expect("held-out corpus");
+    let lines = write_corpus(&CorpusSpec { out: dir.join("heldout"), sentences: vec![sentence], seed: 9, session: 0 })
+        .expect("held-out corpus");
     let mut correct = Vec::new();
     for take in &lines {
         let wave = load_wav(&take.wav).expect("line");
@@ -85,14 +97,21 @@ fn distilled_rows_without_a_student_are_refused() {
     let dir = std::env::temp_dir().join(format!("pg-demo-nostudent-{}", std::process::id()));
     std::fs::create_dir_all(&dir).expect("temp dir");
     for ext in ["safetensors", "json", "pipeline.json"] {
-        std::fs::copy(root.join(format!("assets/demo/persona_gestor_demo.{ext}")), dir.join(format!("alone.{ext}"))).expect("copy");
+        std::fs::copy(root.join(format!("assets/demo/persona_gestor_demo.{ext}")), dir.join(format!("alone.{ext}")))
+            .expect("copy");
     }
     let weights = dir.join("alone.safetensors");
     let plan = EvalPlan { distilled: vec![4], ..EvalPlan::default() };
     let nowhere = root.join("no-such-folder");
-    let err = evaluate(&weights, &nowhere, &nowhere, &plan, PostFilter::Checkpoint, 0, &burn::tensor::Device::flex()).expect_err("refused");
+    let err = evaluate(&weights, &nowhere, &nowhere, &plan, PostFilter::Checkpoint, 0, &burn::tensor::Device::flex())
+        .expect_err("refused");
     let _ = std::fs::remove_dir_all(&dir);
-    assert!(matches!(err, persona_gestor::model::ModelError::InvalidInput(_)) && err.to_string().contains("need a student") && err.to_string().contains("--student"), "{err}");
+    assert!(
+        matches!(err, persona_gestor::model::ModelError::InvalidInput(_))
+            && err.to_string().contains("need a student")
+            && err.to_string().contains("--student"),
+        "{err}"
+    );
 }
 
 /// The bundled checkpoint's distilled student: two guided steps (its config keeps the
@@ -106,11 +125,14 @@ fn the_bundled_student_takes_two_step_requests() {
     use persona_gestor::model::schedule::TimestepGrid;
     let (root, teacher, _) = demo();
     let weights = root.join("assets/demo/persona_gestor_demo.safetensors");
-    let student = GestureModel::load(&persona_gestor::model::student_path(&weights), None, burn::tensor::Device::flex()).expect("the student loads");
+    let student =
+        GestureModel::load(&persona_gestor::model::student_path(&weights), None, burn::tensor::Device::flex())
+            .expect("the student loads");
     let cfg = student.net().config();
     assert_eq!((cfg.student_steps, cfg.few_step_grid), (Some(2), TimestepGrid::Strided));
     assert_eq!(cfg.guidance, teacher.net().config().guidance, "the teacher's guidance");
-    let both = persona_gestor::model::open_generator_with_student(&weights, None, burn::tensor::Device::flex()).expect("checkpoint and student");
+    let both = persona_gestor::model::open_generator_with_student(&weights, None, burn::tensor::Device::flex())
+        .expect("checkpoint and student");
     let wave = load_wav(&root.join("assets/lines/bram_1.wav")).expect("line");
     let run = |model: &dyn GestureGenerator, steps: usize| {
         let options = SamplerOptions::new(SamplerKind::Ddim { steps, eta: 0.0, grid: TimestepGrid::Strided });
@@ -127,10 +149,12 @@ fn the_bundled_student_takes_two_step_requests() {
     let spread = |data: &[f32]| {
         let d = teacher.motion_channels();
         let frames = data.len() / d;
-        (0..d).map(|c| {
-            let mean = (0..frames).map(|f| data[f * d + c]).sum::<f32>() / frames as f32;
-            ((0..frames).map(|f| (data[f * d + c] - mean).powi(2)).sum::<f32>() / frames as f32).sqrt()
-        }).sum::<f32>()
+        (0..d)
+            .map(|c| {
+                let mean = (0..frames).map(|f| data[f * d + c]).sum::<f32>() / frames as f32;
+                ((0..frames).map(|f| (data[f * d + c] - mean).powi(2)).sum::<f32>() / frames as f32).sqrt()
+            })
+            .sum::<f32>()
     };
     let ratio = spread(&two) / spread(&four);
     assert!((0.8..1.25).contains(&ratio), "spread against the checkpoint's 4 steps: {ratio}");

@@ -23,7 +23,18 @@ fn a_line_is_the_same_clip_across_threads_streaming_and_the_bake() {
     std::fs::copy(root.join("assets/lines/mira_2.wav"), &wav).expect("copy");
     let generate = |name: &str, threads: Option<usize>, extra: &[&str]| -> PathBuf {
         let out = dir.join(name);
-        let mut args: Vec<&std::ffi::OsStr> = vec!["generate".as_ref(), wav.as_os_str(), "--steps".as_ref(), "6".as_ref(), "--eta".as_ref(), "0.5".as_ref(), "--seed".as_ref(), "11".as_ref(), "--out".as_ref(), out.as_os_str()];
+        let mut args: Vec<&std::ffi::OsStr> = vec![
+            "generate".as_ref(),
+            wav.as_os_str(),
+            "--steps".as_ref(),
+            "6".as_ref(),
+            "--eta".as_ref(),
+            "0.5".as_ref(),
+            "--seed".as_ref(),
+            "11".as_ref(),
+            "--out".as_ref(),
+            out.as_os_str(),
+        ];
         args.extend(extra.iter().map(|s| std::ffi::OsStr::new(s)));
         cli(&args, threads);
         out
@@ -39,7 +50,10 @@ fn a_line_is_the_same_clip_across_threads_streaming_and_the_bake() {
     let list = dir.join("lines.json");
     std::fs::write(&list, r#"[{"path": "lines/mira_2.wav", "seed": 11, "steps": 6}]"#).expect("list");
     let out = dir.join("bake");
-    cli(&["bake".as_ref(), list.as_os_str(), "--eta".as_ref(), "0.5".as_ref(), "--out".as_ref(), out.as_os_str()], None);
+    cli(
+        &["bake".as_ref(), list.as_os_str(), "--eta".as_ref(), "0.5".as_ref(), "--out".as_ref(), out.as_os_str()],
+        None,
+    );
     assert!(read(&out.join("lines/mira_2.bvh")) == one, "the bake's BVH differs from generate's");
     std::fs::remove_dir_all(&dir).ok();
 }
@@ -49,11 +63,17 @@ fn plugin_clip(wav: &Path, threads: usize) -> persona_gestor::motion::MotionClip
     use bevy::prelude::*;
     use bevy::time::TimeUpdateStrategy;
     use bevy_persona_gestor::prelude::*;
-    let settings = GestureSettings { ddim_steps: 6, eta: 0.5, seed_policy: SeedPolicy::Fixed(11), ..GestureSettings::default() };
+    let settings =
+        GestureSettings { ddim_steps: 6, eta: 0.5, seed_policy: SeedPolicy::Fixed(11), ..GestureSettings::default() };
     let mut app = App::new();
     app.add_plugins((MinimalPlugins, TransformPlugin))
         .insert_resource(TimeUpdateStrategy::ManualDuration(std::time::Duration::from_millis(1)))
-        .add_plugins(PersonaGestorPlugins::default().with_audio(AudioBackendChoice::Mock).with_settings(settings).with_worker_threads(threads));
+        .add_plugins(
+            PersonaGestorPlugins::default()
+                .with_audio(AudioBackendChoice::Mock)
+                .with_settings(settings)
+                .with_worker_threads(threads),
+        );
     let skeleton = persona_gestor::motion::Skeleton::canonical_humanoid(true);
     let speaker = app.world_mut().spawn((Speaker::default(), Transform::default())).id();
     let mut bones: Vec<Entity> = Vec::new();
@@ -83,13 +103,30 @@ fn the_plugin_plays_the_same_clip_with_any_worker_threads_and_as_the_cli_writes_
     for n in [2, 4] {
         let other = plugin_clip(&wav, n);
         assert_eq!(other.frames.len(), one.frames.len());
-        assert!(other.frames.iter().zip(&one.frames).all(|(a, b)| a.rotations == b.rotations && a.velocity == b.velocity), "{n} worker threads play another clip than 1");
+        assert!(
+            other.frames.iter().zip(&one.frames).all(|(a, b)| a.rotations == b.rotations && a.velocity == b.velocity),
+            "{n} worker threads play another clip than 1"
+        );
     }
     // The CLI's BVH of the same line and settings: the same rotations, to the BVH's 6 decimals.
     let dir = std::env::temp_dir().join(format!("pg-determinism-plugin-{}", std::process::id()));
     std::fs::create_dir_all(&dir).expect("tmp");
     let out = dir.join("cli.bvh");
-    cli(&["generate".as_ref(), wav.as_os_str(), "--steps".as_ref(), "6".as_ref(), "--eta".as_ref(), "0.5".as_ref(), "--seed".as_ref(), "11".as_ref(), "--out".as_ref(), out.as_os_str()], None);
+    cli(
+        &[
+            "generate".as_ref(),
+            wav.as_os_str(),
+            "--steps".as_ref(),
+            "6".as_ref(),
+            "--eta".as_ref(),
+            "0.5".as_ref(),
+            "--seed".as_ref(),
+            "11".as_ref(),
+            "--out".as_ref(),
+            out.as_os_str(),
+        ],
+        None,
+    );
     let bvh = persona_gestor::motion::Bvh::parse(&std::fs::read_to_string(&out).expect("bvh")).expect("parses");
     let poses = bvh.poses();
     assert_eq!(poses.len(), one.frames.len());
@@ -97,7 +134,11 @@ fn the_plugin_plays_the_same_clip_with_any_worker_threads_and_as_the_cli_writes_
     // `Transform` by the yaw rate); the BVH's is the whole rotation, so compare the clip's poses,
     // which put the heading back in.
     let played = one.to_poses(Default::default());
-    let worst = poses.iter().zip(&played).flat_map(|(p, f)| p.rotations.iter().zip(&f.rotations).map(|(a, b)| a.angle_to(*b))).fold(0.0f64, f64::max);
+    let worst = poses
+        .iter()
+        .zip(&played)
+        .flat_map(|(p, f)| p.rotations.iter().zip(&f.rotations).map(|(a, b)| a.angle_to(*b)))
+        .fold(0.0f64, f64::max);
     assert!(worst < 1e-5, "the plugin's clip is {worst} rad from the CLI's");
     std::fs::remove_dir_all(&dir).ok();
 }

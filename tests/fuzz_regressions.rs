@@ -11,7 +11,11 @@ use std::path::Path;
 fn replay(target: &str, inputs: &str, check: fn(&[u8])) -> usize {
     let fuzz = Path::new(env!("CARGO_MANIFEST_DIR")).join("fuzz");
     let mut n = 0;
-    let mut dirs = vec![fuzz.join("seeds").join(inputs), fuzz.join("regressions").join(inputs), fuzz.join("regressions").join(target)];
+    let mut dirs = vec![
+        fuzz.join("seeds").join(inputs),
+        fuzz.join("regressions").join(inputs),
+        fuzz.join("regressions").join(target),
+    ];
     dirs.dedup();
     for dir in dirs {
         let Ok(entries) = std::fs::read_dir(&dir) else { continue };
@@ -20,7 +24,11 @@ fn replay(target: &str, inputs: &str, check: fn(&[u8])) -> usize {
         for f in files {
             let bytes = std::fs::read(&f).unwrap_or_else(|e| panic!("{}: {e}", f.display()));
             if let Err(p) = std::panic::catch_unwind(|| check(&bytes)) {
-                let why = p.downcast_ref::<String>().cloned().or_else(|| p.downcast_ref::<&str>().map(|s| (*s).to_owned())).unwrap_or_default();
+                let why = p
+                    .downcast_ref::<String>()
+                    .cloned()
+                    .or_else(|| p.downcast_ref::<&str>().map(|s| (*s).to_owned()))
+                    .unwrap_or_default();
                 panic!("{target}: {} panics: {why}", f.display());
             }
             n += 1;

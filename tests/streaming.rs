@@ -15,14 +15,24 @@ fn root() -> &'static Path {
 
 #[test]
 fn demo_lines_stream_to_exactly_the_offline_clip() {
-    let model = GestureModel::load(&root().join("assets/demo/persona_gestor_demo.safetensors"), None, burn::tensor::Device::flex()).expect("demo");
+    let model = GestureModel::load(
+        &root().join("assets/demo/persona_gestor_demo.safetensors"),
+        None,
+        burn::tensor::Device::flex(),
+    )
+    .expect("demo");
     let wave = load_wav(root().join("assets/lines/mira_2.wav")).expect("line");
     for steps in [10, 20] {
         let options = SamplerOptions::new(SamplerKind::Ddim { steps, eta: 0.0, grid: TimestepGrid::Trailing });
         let mut whole = model.generate_with(&wave, options, 5, &mut |_| ControlFlow::Continue(())).expect("offline");
         let (w, o) = model.default_smoothing().expect("the demo checkpoint names a post-filter");
         persona_gestor::motion::filter::savgol_smooth(&mut whole.data, whole.channels, w, o);
-        let mut stream = SmoothedStream::new(model.stream(&wave, options, 5).expect("stream"), whole.channels, Some((w, o)), ChunkPlan::default());
+        let mut stream = SmoothedStream::new(
+            model.stream(&wave, options, 5).expect("stream"),
+            whole.channels,
+            Some((w, o)),
+            ChunkPlan::default(),
+        );
         let (mut data, mut sizes) = (Vec::new(), Vec::new());
         while let Some(chunk) = stream.next_chunk(&mut |_| ControlFlow::Continue(())).expect("chunk") {
             sizes.push(chunk.frames);
@@ -41,7 +51,10 @@ fn generate_stream_writes_the_same_file() {
     std::fs::create_dir_all(&dir).expect("tmp");
     let run = |stream: bool, out: &Path| {
         let mut cmd = std::process::Command::new(env!("CARGO_BIN_EXE_persona-gestor"));
-        cmd.arg("generate").arg(root().join("assets/lines/greeting.wav")).args(["--steps", "10", "--seed", "3", "--out"]).arg(out);
+        cmd.arg("generate")
+            .arg(root().join("assets/lines/greeting.wav"))
+            .args(["--steps", "10", "--seed", "3", "--out"])
+            .arg(out);
         if stream {
             cmd.arg("--stream");
         }
@@ -62,8 +75,12 @@ fn generate_stream_writes_the_same_file() {
 #[test]
 fn zero_steps_are_refused_before_any_work() {
     let wav = root().join("assets/lines/greeting.wav");
-    for args in [vec!["generate".as_ref(), wav.as_os_str(), "--steps".as_ref(), "0".as_ref()], vec!["bake".as_ref(), wav.as_os_str(), "--steps".as_ref(), "0".as_ref()]] {
-        let res = std::process::Command::new(env!("CARGO_BIN_EXE_persona-gestor")).args(&args).output().expect("run the CLI");
+    for args in [
+        vec!["generate".as_ref(), wav.as_os_str(), "--steps".as_ref(), "0".as_ref()],
+        vec!["bake".as_ref(), wav.as_os_str(), "--steps".as_ref(), "0".as_ref()],
+    ] {
+        let res =
+            std::process::Command::new(env!("CARGO_BIN_EXE_persona-gestor")).args(&args).output().expect("run the CLI");
         let err = String::from_utf8_lossy(&res.stderr);
         assert_eq!(res.status.code(), Some(2), "{args:?}: {err}");
         assert!(err.contains("at least 1"), "{err}");

@@ -26,7 +26,9 @@ use persona_gestor_model::net::{CpuNet, PersonaGestorConfig, PersonaGestorNet};
 use persona_gestor_model::noise::Xoshiro;
 use persona_gestor_model::sampler::{ChunkDenoiser, SamplerKind, StepEvent};
 use persona_gestor_model::schedule::TimestepGrid;
-use persona_gestor_model::{ChunkPlan, GestureGenerator, GestureModel, SamplerOptions, SmoothedStream, WeightPrecision};
+use persona_gestor_model::{
+    ChunkPlan, GestureGenerator, GestureModel, SamplerOptions, SmoothedStream, WeightPrecision,
+};
 
 fn root() -> &'static Path {
     Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/.."))
@@ -150,36 +152,53 @@ fn main() {
     let run = |table: &str| only.as_deref().is_none_or(|o| o == table);
     // `--frames N` times the step on N frames only, `--cpu-only` skips burn's path (profiling;
     // steps and presets).
-    let only_frames: Option<usize> = args.iter().position(|a| a == "--frames").and_then(|i| args.get(i + 1)).and_then(|v| v.parse().ok());
+    let only_frames: Option<usize> =
+        args.iter().position(|a| a == "--frames").and_then(|i| args.get(i + 1)).and_then(|v| v.parse().ok());
     let cpu_only = args.iter().any(|a| a == "--cpu-only");
     // `--sweeps N` sweeps the line N times in the step table (a profile of the step alone).
-    let sweeps: Option<usize> = args.iter().position(|a| a == "--sweeps").and_then(|i| args.get(i + 1)).and_then(|v| v.parse().ok());
+    let sweeps: Option<usize> =
+        args.iter().position(|a| a == "--sweeps").and_then(|i| args.get(i + 1)).and_then(|v| v.parse().ok());
     // `--preset small|mid|paper` times one of the larger networks only.
     let only_preset = args.iter().position(|a| a == "--preset").and_then(|i| args.get(i + 1)).cloned();
     let reps = if quick { 3 } else { 9 };
     let device = Device::flex();
-    let model = GestureModel::load(&root().join("assets/demo/persona_gestor_demo.safetensors"), None, device.clone()).expect("demo checkpoint");
+    let model = GestureModel::load(&root().join("assets/demo/persona_gestor_demo.safetensors"), None, device.clone())
+        .expect("demo checkpoint");
     let net = model.net();
     let cfg = net.config().clone();
     let channels = cfg.motion_channels;
     let threads = std::env::var("RAYON_NUM_THREADS").unwrap_or_else(|_| "all".into());
-    println!("demo model (H {}, {} blocks, {} heads, D {}), threads: {threads}\n", cfg.hidden, cfg.blocks, cfg.heads, channels);
+    println!(
+        "demo model (H {}, {} blocks, {} heads, D {}), threads: {threads}\n",
+        cfg.hidden, cfg.blocks, cfg.heads, channels
+    );
 
     // One streamed step on n frames with the attention context full: a 30 s line swept in
     // n-frame ranges at one step, each range timed once the 120 frames before it are cached.
     let wave = line_of(7.45);
     let long = line_of(30.0);
     let frames = model.frames_for(&long);
-    let tokens = LocalExtractor::from_config(&cfg.local, None, &device).expect("extractor").tokens(&long, &device).expect("tokens");
+    let tokens = LocalExtractor::from_config(&cfg.local, None, &device)
+        .expect("extractor")
+        .tokens(&long, &device)
+        .expect("tokens");
     // z_l is made once per line, not per step: ready before anything is timed.
     let mut cond = net.audio_condition(tokens, frames).expect("cond");
     net.extend_condition(&mut cond, frames);
     let x = Tensor::<3>::from_data(TensorData::new(randn(frames * channels, 3), [1, frames, channels]), &device);
-    println!("| denoising step on n frames (context full) | path | ms | ms per frame | GFLOP/s |\n| ---: | --- | ---: | ---: | ---: |");
+    println!(
+        "| denoising step on n frames (context full) | path | ms | ms per frame | GFLOP/s |\n| ---: | --- | ---: | ---: | ---: |"
+    );
     let steps_on = [8usize, 16, 40, 200].into_iter().filter(|&n| run("step") && only_frames.is_none_or(|f| f == n));
     // The same step with bf16 weights (`GestureModel::with_weights`).
-    let bf16 = model.cpu_net().and_then(|_| CpuNet::new(net)).map(|c| std::sync::Arc::new(c.with_precision(WeightPrecision::Bf16)));
-    for (n, cpu) in steps_on.flat_map(|n| [(n, None), (n, model.cpu_net().cloned()), (n, bf16.clone())]).filter(|(_, c)| c.is_some() || !cpu_only) {
+    let bf16 = model
+        .cpu_net()
+        .and_then(|_| CpuNet::new(net))
+        .map(|c| std::sync::Arc::new(c.with_precision(WeightPrecision::Bf16)));
+    for (n, cpu) in steps_on
+        .flat_map(|n| [(n, None), (n, model.cpu_net().cloned()), (n, bf16.clone())])
+        .filter(|(_, c)| c.is_some() || !cpu_only)
+    {
         let path = match &cpu {
             None => "burn ops",
             Some(c) if c.precision() == WeightPrecision::Bf16 => "CPU kernels, bf16",
@@ -206,17 +225,33 @@ fn main() {
     // What a player waits for, and a whole line.
     println!("\n| sampler | path | first chunk (0.5 s), ms | 10 s line, ms |\n| --- | --- | ---: | ---: |");
     let ten = line_of(10.0);
-    let backend = GestureModel::load(&root().join("assets/demo/persona_gestor_demo.safetensors"), None, device.clone()).expect("demo checkpoint").without_cpu_kernels();
+    let backend = GestureModel::load(&root().join("assets/demo/persona_gestor_demo.safetensors"), None, device.clone())
+        .expect("demo checkpoint")
+        .without_cpu_kernels();
     // The distilled few-step student beside the demo checkpoint (`persona-gestor distill`).
-    let student = GestureModel::load(&persona_gestor_model::student_path(&root().join("assets/demo/persona_gestor_demo.safetensors")), None, device.clone()).ok();
-    let teacher_runs = [20, 10].into_iter().flat_map(|s| [(format!("DDIM-{s}"), s, &backend, "burn ops"), (format!("DDIM-{s}"), s, &model, "CPU kernels")]);
+    let student = GestureModel::load(
+        &persona_gestor_model::student_path(&root().join("assets/demo/persona_gestor_demo.safetensors")),
+        None,
+        device.clone(),
+    )
+    .ok();
+    let teacher_runs = [20, 10].into_iter().flat_map(|s| {
+        [(format!("DDIM-{s}"), s, &backend, "burn ops"), (format!("DDIM-{s}"), s, &model, "CPU kernels")]
+    });
     let student_runs = student.iter().flat_map(|m| [4, 2, 1].map(|s| (format!("distilled-{s}"), s, m, "CPU kernels")));
-    for (label, steps, model, path) in teacher_runs.chain(student_runs).filter(|r| run("chunk") && !(cpu_only && r.3 == "burn ops")) {
+    for (label, steps, model, path) in
+        teacher_runs.chain(student_runs).filter(|r| run("chunk") && !(cpu_only && r.3 == "burn ops"))
+    {
         let first = median(
             (0..reps)
                 .map(|_| {
                     let t = Instant::now();
-                    let mut s = SmoothedStream::new(model.stream(&wave, ddim(steps), 1).expect("stream"), channels, model.default_smoothing(), ChunkPlan::default());
+                    let mut s = SmoothedStream::new(
+                        model.stream(&wave, ddim(steps), 1).expect("stream"),
+                        channels,
+                        model.default_smoothing(),
+                        ChunkPlan::default(),
+                    );
                     black_box(s.next_chunk(&mut no_stop).expect("chunk"));
                     t.elapsed().as_secs_f64() * 1e3
                 })
@@ -235,8 +270,12 @@ fn main() {
     }
 
     // Lines per second when several NPCs' lines run as one batch.
-    println!("\n| batch (10 s lines) | sampler | path | s per batch | lines/s | s of motion per s |\n| ---: | --- | --- | ---: | ---: | ---: |");
-    let teacher_runs = [1usize, 4, 8].into_iter().flat_map(|b| [(b, "DDIM-20", 20, &backend, "burn ops"), (b, "DDIM-20", 20, &model, "CPU kernels")]);
+    println!(
+        "\n| batch (10 s lines) | sampler | path | s per batch | lines/s | s of motion per s |\n| ---: | --- | --- | ---: | ---: | ---: |"
+    );
+    let teacher_runs = [1usize, 4, 8]
+        .into_iter()
+        .flat_map(|b| [(b, "DDIM-20", 20, &backend, "burn ops"), (b, "DDIM-20", 20, &model, "CPU kernels")]);
     let student_runs = student.iter().flat_map(|m| [1usize, 4, 8].map(|b| (b, "distilled-4", 4, m, "CPU kernels")));
     for (b, label, steps, model, path) in teacher_runs.chain(student_runs).filter(|_| run("batch")) {
         let items: Vec<(&Waveform, u64)> = (0..b).map(|i| (&ten, i as u64)).collect();
@@ -254,8 +293,12 @@ fn main() {
 
     // First chunk of a batch of lines that start together (NPCs answering at once).
     if run("batchfirst") {
-        println!("\n| lines started together (7.45 s each, DDIM-20) | path | first 10 frames of all, ms |\n| ---: | --- | ---: |");
-        for (b, m, path) in [1usize, 4, 8, 16].into_iter().flat_map(|b| [(b, &backend, "burn ops"), (b, &model, "CPU kernels")]) {
+        println!(
+            "\n| lines started together (7.45 s each, DDIM-20) | path | first 10 frames of all, ms |\n| ---: | --- | ---: |"
+        );
+        for (b, m, path) in
+            [1usize, 4, 8, 16].into_iter().flat_map(|b| [(b, &backend, "burn ops"), (b, &model, "CPU kernels")])
+        {
             let items: Vec<(&Waveform, u64)> = (0..b).map(|i| (&wave, i as u64)).collect();
             let ms = median(
                 (0..reps.min(3))
@@ -275,21 +318,37 @@ fn main() {
     // batch 1, as the peer comparison of the kernels issue measured the released family
     // (`benches/peer/paper_variant_torch.py` is PyTorch's side).
     if run("presets") {
-        println!("\n| config (H × blocks) | GFLOP per step | path | s per step | GFLOP/s |\n| --- | ---: | --- | ---: | ---: |");
+        println!(
+            "\n| config (H × blocks) | GFLOP per step | path | s per step | GFLOP/s |\n| --- | ---: | --- | ---: | ---: |"
+        );
         let mid = |c: usize| PersonaGestorConfig { hidden: 512, blocks: 6, heads: 8, ..PersonaGestorConfig::small(c) };
-        for (name, cfg) in [("small", PersonaGestorConfig::small(channels)), ("mid", mid(channels)), ("paper", PersonaGestorConfig::paper(channels))].into_iter().filter(|(name, _)| only_preset.as_deref().is_none_or(|p| p == *name)) {
+        for (name, cfg) in [
+            ("small", PersonaGestorConfig::small(channels)),
+            ("mid", mid(channels)),
+            ("paper", PersonaGestorConfig::paper(channels)),
+        ]
+        .into_iter()
+        .filter(|(name, _)| only_preset.as_deref().is_none_or(|p| p == *name))
+        {
             let cfg = PersonaGestorConfig { zero_init: false, ..cfg };
             let frames = 400;
             let net = PersonaGestorNet::new(cfg.clone(), &device).expect("net");
             let cpu = CpuNet::new(&net).map(std::sync::Arc::new);
             let t_tok = 1000;
-            let tokens = Tensor::<3>::from_data(TensorData::new(randn(t_tok * cfg.local.token_dim(), 5), [1, t_tok, cfg.local.token_dim()]), &device);
+            let tokens = Tensor::<3>::from_data(
+                TensorData::new(randn(t_tok * cfg.local.token_dim(), 5), [1, t_tok, cfg.local.token_dim()]),
+                &device,
+            );
             let mut cond = net.audio_condition(tokens, frames).expect("cond");
             net.extend_condition(&mut cond, frames);
-            let x = Tensor::<3>::from_data(TensorData::new(randn(frames * channels, 6), [1, frames, channels]), &device);
+            let x =
+                Tensor::<3>::from_data(TensorData::new(randn(frames * channels, 6), [1, frames, channels]), &device);
             let gflop = cfg.flops_per_step(frames) / 1e9;
             let bf16 = CpuNet::new(&net).map(|c| std::sync::Arc::new(c.with_precision(WeightPrecision::Bf16)));
-            for (path, cpu) in [("burn ops", None), ("CPU kernels", cpu.clone()), ("CPU kernels, bf16", bf16.clone())].into_iter().filter(|(_, c)| c.is_some() || !cpu_only) {
+            for (path, cpu) in [("burn ops", None), ("CPU kernels", cpu.clone()), ("CPU kernels, bf16", bf16.clone())]
+                .into_iter()
+                .filter(|(_, c)| c.is_some() || !cpu_only)
+            {
                 let reps = if name == "paper" || quick { 1 } else { 3 };
                 let secs = median(
                     (0..reps)
@@ -304,11 +363,18 @@ fn main() {
                         })
                         .collect(),
                 );
-                println!("| {name} ({} × {}) | {gflop:.1} | {path} | {secs:.3} | {:.1} |", cfg.hidden, cfg.blocks, gflop / secs);
+                println!(
+                    "| {name} ({} × {}) | {gflop:.1} | {path} | {secs:.3} | {:.1} |",
+                    cfg.hidden,
+                    cfg.blocks,
+                    gflop / secs
+                );
             }
             // A streamed step of 16 frames, where every weight streams past few rows: the 400
             // frames in 16-frame ranges, the median of the ranges after the first 8.
-            for (path, cpu) in [("CPU kernels", cpu), ("CPU kernels, bf16", bf16)].into_iter().filter(|(_, c)| c.is_some()) {
+            for (path, cpu) in
+                [("CPU kernels", cpu), ("CPU kernels, bf16", bf16)].into_iter().filter(|(_, c)| c.is_some())
+            {
                 let n = 16;
                 let mut stream = net.stream(vec![cond.clone()]).expect("stream").with_cpu(cpu);
                 let times: Vec<f64> = (0..frames / n)
@@ -333,15 +399,40 @@ fn main() {
     let mlp = (h as f64 * cfg.mlp_ratio).round() as usize;
     let all_threads = if run("gemm") {
         let all = fma_peak_all_threads();
-        println!("\none core's multiply-add peak (12 register chains): {:.1} GFLOP/s; all {} threads at once: {all:.1}", fma_peak(), rayon::current_num_threads());
+        println!(
+            "\none core's multiply-add peak (12 register chains): {:.1} GFLOP/s; all {} threads at once: {all:.1}",
+            fma_peak(),
+            rayon::current_num_threads()
+        );
         all
     } else {
         f64::NAN
     };
-    println!("\n| GEMM [m, k] × [k, n] | burn matmul GFLOP/s | packed GFLOP/s | packed, % of all threads' peak | packed bf16 weights, GFLOP/s |\n| --- | ---: | ---: | ---: | ---: |");
-    for (m, k, n) in [(16, h, 4 * 6 * h + 2 * h), (16, h, 3 * h), (16, h, mlp), (16, mlp, h), (200, h, 6 * h), (200, h, mlp), (200, mlp, h), (400, 512, 2048), (400, 1280, 5120), (1024, 1024, 1024), (2048, 2048, 2048)].into_iter().filter(|_| run("gemm")) {
+    println!(
+        "\n| GEMM [m, k] × [k, n] | burn matmul GFLOP/s | packed GFLOP/s | packed, % of all threads' peak | packed bf16 weights, GFLOP/s |\n| --- | ---: | ---: | ---: | ---: |"
+    );
+    for (m, k, n) in [
+        (16, h, 4 * 6 * h + 2 * h),
+        (16, h, 3 * h),
+        (16, h, mlp),
+        (16, mlp, h),
+        (200, h, 6 * h),
+        (200, h, mlp),
+        (200, mlp, h),
+        (400, 512, 2048),
+        (400, 1280, 5120),
+        (1024, 1024, 1024),
+        (2048, 2048, 2048),
+    ]
+    .into_iter()
+    .filter(|_| run("gemm"))
+    {
         let packed = packed_rate(m, k, n, reps, WeightPrecision::F32);
         let bf16 = packed_rate(m, k, n, reps, WeightPrecision::Bf16);
-        println!("| [{m}, {k}] × [{k}, {n}] | {:.1} | {packed:.1} | {:.0} % | {bf16:.1} |", gemm_rate(m, k, n, reps, &device), 100.0 * packed / all_threads);
+        println!(
+            "| [{m}, {k}] × [{k}, {n}] | {:.1} | {packed:.1} | {:.0} % | {bf16:.1} |",
+            gemm_rate(m, k, n, reps, &device),
+            100.0 * packed / all_threads
+        );
     }
 }

@@ -104,8 +104,7 @@ impl Waveform {
 /// Reads a WAV file (integer PCM of 8–32 bits or IEEE float) into a 16 kHz mono waveform.
 pub fn load_wav(path: impl AsRef<Path>) -> Result<Waveform> {
     let path = path.as_ref();
-    let file = std::fs::File::open(path)
-        .map_err(|source| ModelError::Io { path: path.to_owned(), source })?;
+    let file = std::fs::File::open(path).map_err(|source| ModelError::Io { path: path.to_owned(), source })?;
     decode_wav(std::io::BufReader::new(file))
 }
 
@@ -164,7 +163,10 @@ pub fn decode_wav_pcm_limited<R: Read + Seek>(reader: R, limits: &AudioLimits) -
         match v {
             Ok(v) => {
                 if interleaved.len() >= cap {
-                    return Err(ModelError::AudioTooLong { got_seconds: (interleaved.len() / channels) as f64 / f64::from(spec.sample_rate), max_seconds: limits.max_seconds });
+                    return Err(ModelError::AudioTooLong {
+                        got_seconds: (interleaved.len() / channels) as f64 / f64::from(spec.sample_rate),
+                        max_seconds: limits.max_seconds,
+                    });
                 }
                 interleaved.push(v);
                 Ok(true)
@@ -236,11 +238,8 @@ pub fn resample(mono: &[f32], from_hz: u32, to_hz: u32) -> Result<Vec<f32>> {
     let mut resampler = Fft::<f32>::new(from_hz as usize, to_hz as usize, 1024, 1, FixedSync::Input)
         .map_err(|e| ModelError::Resample(e.to_string()))?;
     let input = [mono.to_vec()];
-    let adapter = SequentialSliceOfVecs::new(&input, 1, mono.len())
-        .map_err(|e| ModelError::Resample(e.to_string()))?;
-    let out = resampler
-        .process_all(&adapter, mono.len(), None)
-        .map_err(|e| ModelError::Resample(e.to_string()))?;
+    let adapter = SequentialSliceOfVecs::new(&input, 1, mono.len()).map_err(|e| ModelError::Resample(e.to_string()))?;
+    let out = resampler.process_all(&adapter, mono.len(), None).map_err(|e| ModelError::Resample(e.to_string()))?;
     Ok(out.take_data())
 }
 
@@ -248,7 +247,10 @@ pub fn resample(mono: &[f32], from_hz: u32, to_hz: u32) -> Result<Vec<f32>> {
 mod tests {
     use super::*;
 
-    fn wav_bytes(spec: hound::WavSpec, write: impl FnOnce(&mut hound::WavWriter<&mut std::io::Cursor<Vec<u8>>>)) -> Vec<u8> {
+    fn wav_bytes(
+        spec: hound::WavSpec,
+        write: impl FnOnce(&mut hound::WavWriter<&mut std::io::Cursor<Vec<u8>>>),
+    ) -> Vec<u8> {
         let mut cur = std::io::Cursor::new(Vec::new());
         {
             let mut w = hound::WavWriter::new(&mut cur, spec).unwrap();
@@ -260,7 +262,12 @@ mod tests {
 
     #[test]
     fn stereo_int16_44k_becomes_16k_mono_sine() {
-        let spec = hound::WavSpec { channels: 2, sample_rate: 44_100, bits_per_sample: 16, sample_format: hound::SampleFormat::Int };
+        let spec = hound::WavSpec {
+            channels: 2,
+            sample_rate: 44_100,
+            bits_per_sample: 16,
+            sample_format: hound::SampleFormat::Int,
+        };
         let n = 44_100;
         let bytes = wav_bytes(spec, |w| {
             for i in 0..n {
@@ -275,21 +282,37 @@ mod tests {
         // well under a sample (rubato trims its integer delay only).
         let err_at = |shift: f32| {
             (1000..15_000)
-                .map(|i| (wave.samples()[i] - 0.5 * (2.0 * std::f32::consts::PI * 440.0 * (i as f32 + shift) / 16_000.0).sin()).abs())
+                .map(|i| {
+                    (wave.samples()[i]
+                        - 0.5 * (2.0 * std::f32::consts::PI * 440.0 * (i as f32 + shift) / 16_000.0).sin())
+                    .abs()
+                })
                 .fold(0.0f32, f32::max)
         };
-        let (best_shift, best_err) = (-100..=100).map(|k| (k as f32 / 100.0, err_at(k as f32 / 100.0))).fold((0.0, f32::MAX), |a, b| if b.1 < a.1 { b } else { a });
+        let (best_shift, best_err) = (-100..=100)
+            .map(|k| (k as f32 / 100.0, err_at(k as f32 / 100.0)))
+            .fold((0.0, f32::MAX), |a, b| if b.1 < a.1 { b } else { a });
         assert!(best_shift.abs() < 0.3, "delay of {best_shift} samples");
         assert!(best_err < 1e-3, "max error {best_err} after aligning by {best_shift} samples");
     }
 
     #[test]
     fn float_and_24_bit_decode() {
-        let spec = hound::WavSpec { channels: 1, sample_rate: 16_000, bits_per_sample: 32, sample_format: hound::SampleFormat::Float };
+        let spec = hound::WavSpec {
+            channels: 1,
+            sample_rate: 16_000,
+            bits_per_sample: 32,
+            sample_format: hound::SampleFormat::Float,
+        };
         let bytes = wav_bytes(spec, |w| (0..800).for_each(|i| w.write_sample(i as f32 / 1000.0).unwrap()));
         let wave = decode_wav(std::io::Cursor::new(bytes)).unwrap();
         assert_eq!(wave.samples()[799], 0.799);
-        let spec = hound::WavSpec { channels: 1, sample_rate: 16_000, bits_per_sample: 24, sample_format: hound::SampleFormat::Int };
+        let spec = hound::WavSpec {
+            channels: 1,
+            sample_rate: 16_000,
+            bits_per_sample: 24,
+            sample_format: hound::SampleFormat::Int,
+        };
         let bytes = wav_bytes(spec, |w| (0..800).for_each(|_| w.write_sample(-(1i32 << 22)).unwrap()));
         let wave = decode_wav(std::io::Cursor::new(bytes)).unwrap();
         assert_eq!(wave.samples()[0], -0.5);
@@ -297,7 +320,12 @@ mod tests {
 
     #[test]
     fn bad_audio_gives_typed_errors() {
-        let spec = hound::WavSpec { channels: 1, sample_rate: 16_000, bits_per_sample: 32, sample_format: hound::SampleFormat::Float };
+        let spec = hound::WavSpec {
+            channels: 1,
+            sample_rate: 16_000,
+            bits_per_sample: 32,
+            sample_format: hound::SampleFormat::Float,
+        };
         let empty = wav_bytes(spec, |_| {});
         assert!(matches!(decode_wav(std::io::Cursor::new(empty)), Err(ModelError::EmptyAudio)));
         let nan = wav_bytes(spec, |w| {
@@ -323,28 +351,58 @@ mod tests {
 
     #[test]
     fn limits_name_the_cap_and_the_value() {
-        let spec = |rate| hound::WavSpec { channels: 1, sample_rate: rate, bits_per_sample: 16, sample_format: hound::SampleFormat::Int };
+        let spec = |rate| hound::WavSpec {
+            channels: 1,
+            sample_rate: rate,
+            bits_per_sample: 16,
+            sample_format: hound::SampleFormat::Int,
+        };
         // 16 samples declared at 1 Hz are not 16 s of speech.
         let one_hz = wav_bytes(spec(1), |w| (0..16).for_each(|_| w.write_sample(100i16).unwrap()));
-        assert!(matches!(decode_wav(std::io::Cursor::new(one_hz)), Err(ModelError::SampleRateOutOfRange { rate: 1, min: 4_000, max: 384_000 })));
+        assert!(matches!(
+            decode_wav(std::io::Cursor::new(one_hz)),
+            Err(ModelError::SampleRateOutOfRange { rate: 1, min: 4_000, max: 384_000 })
+        ));
         let fast = wav_bytes(spec(768_000), |w| (0..16).for_each(|_| w.write_sample(100i16).unwrap()));
-        assert!(matches!(decode_wav(std::io::Cursor::new(fast)), Err(ModelError::SampleRateOutOfRange { rate: 768_000, .. })));
+        assert!(matches!(
+            decode_wav(std::io::Cursor::new(fast)),
+            Err(ModelError::SampleRateOutOfRange { rate: 768_000, .. })
+        ));
         let second = wav_bytes(spec(16_000), |w| (0..16_000).for_each(|_| w.write_sample(100i16).unwrap()));
         let tight = AudioLimits { max_seconds: 0.5, ..AudioLimits::default() };
         match decode_wav_pcm_limited(std::io::Cursor::new(second.clone()), &tight) {
-            Err(ModelError::AudioTooLong { got_seconds, max_seconds }) => assert!((got_seconds - 0.5).abs() < 1e-3 && max_seconds == 0.5, "{got_seconds} {max_seconds}"),
+            Err(ModelError::AudioTooLong { got_seconds, max_seconds }) => {
+                assert!((got_seconds - 0.5).abs() < 1e-3 && max_seconds == 0.5, "{got_seconds} {max_seconds}")
+            }
             other => panic!("{other:?}"),
         }
-        assert_eq!(decode_wav_pcm(std::io::Cursor::new(second)).expect("within the default cap").interleaved.len(), 16_000);
+        assert_eq!(
+            decode_wav_pcm(std::io::Cursor::new(second)).expect("within the default cap").interleaved.len(),
+            16_000
+        );
         let stereo = hound::WavSpec { channels: 2, ..spec(16_000) };
         let two = wav_bytes(stereo, |w| (0..20).for_each(|_| w.write_sample(1i16).unwrap()));
-        assert!(matches!(decode_wav_pcm_limited(std::io::Cursor::new(two), &AudioLimits { max_channels: 1, ..AudioLimits::default() }), Err(ModelError::ChannelCount { channels: 2, max: 1 })));
-        assert!(matches!(Waveform::from_interleaved(&[0.0; 4], 0, 16_000), Err(ModelError::ChannelCount { channels: 0, .. })));
+        assert!(matches!(
+            decode_wav_pcm_limited(
+                std::io::Cursor::new(two),
+                &AudioLimits { max_channels: 1, ..AudioLimits::default() }
+            ),
+            Err(ModelError::ChannelCount { channels: 2, max: 1 })
+        ));
+        assert!(matches!(
+            Waveform::from_interleaved(&[0.0; 4], 0, 16_000),
+            Err(ModelError::ChannelCount { channels: 0, .. })
+        ));
     }
 
     #[test]
     fn a_streaming_header_is_read_to_the_end_and_a_short_file_is_truncated() {
-        let spec = hound::WavSpec { channels: 2, sample_rate: 22_050, bits_per_sample: 16, sample_format: hound::SampleFormat::Int };
+        let spec = hound::WavSpec {
+            channels: 2,
+            sample_rate: 22_050,
+            bits_per_sample: 16,
+            sample_format: hound::SampleFormat::Int,
+        };
         let good = wav_bytes(spec, |w| (0..2 * 300).for_each(|i| w.write_sample((i * 7) as i16).unwrap()));
         let expected = decode_wav_pcm(std::io::Cursor::new(good.clone())).expect("good");
         // A writer that could not seek back leaves placeholder lengths in the RIFF and data headers.

@@ -14,7 +14,9 @@ pub fn device_by_name(name: &str) -> Result<Device> {
         #[cfg(feature = "wgpu")]
         "wgpu" | "gpu" => Ok(Device::wgpu(Default::default())),
         #[cfg(not(feature = "wgpu"))]
-        "wgpu" | "gpu" => Err(ModelError::InvalidConfig("this build has no wgpu backend: rebuild with `--features wgpu`".into())),
+        "wgpu" | "gpu" => {
+            Err(ModelError::InvalidConfig("this build has no wgpu backend: rebuild with `--features wgpu`".into()))
+        }
         other => Err(ModelError::InvalidConfig(format!("unknown device `{other}` (one of {DEVICE_NAMES:?})"))),
     }
 }

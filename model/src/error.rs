@@ -69,7 +69,9 @@ pub enum ModelError {
         problems: Vec<String>,
     },
     /// A weight file declares more tensor data than its size allows (checked before reading).
-    #[error("{path} declares {declared} bytes of tensors (as f32); a file of its size may declare at most {limit} (weights::TORCH_DECLARED_PER_FILE_BYTE)")]
+    #[error(
+        "{path} declares {declared} bytes of tensors (as f32); a file of its size may declare at most {limit} (weights::TORCH_DECLARED_PER_FILE_BYTE)"
+    )]
     WeightsTooLarge {
         /// The file.
         path: PathBuf,

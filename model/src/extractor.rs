@@ -33,7 +33,9 @@ impl LocalExtractor {
             LocalExtractorConfig::LogMel(m) => Ok(Self::LogMel(LogMel::new(m.clone()))),
             LocalExtractorConfig::Wavlm { wavlm, layer, normalize_waveform } => {
                 let dir = wavlm_dir.ok_or_else(|| {
-                    ModelError::InvalidConfig("this model uses WavLM: pass the folder holding its config.json and model.safetensors".into())
+                    ModelError::InvalidConfig(
+                        "this model uses WavLM: pass the folder holding its config.json and model.safetensors".into(),
+                    )
                 })?;
                 let model = WavLm::from_hf_dir(dir, device)?;
                 if model.config().hidden_size != wavlm.hidden_size || model.config().num_hidden_layers < *layer {

@@ -176,7 +176,11 @@ impl FgdEvaluator {
             let x = batch_tensor(windows, chunk, &self.config, &self.mean, &self.std, &self.device);
             let z = self.net.encode(x);
             let latent = self.config.latent;
-            let v = z.into_data().convert::<f32>().try_to_vec::<f32>().map_err(|e| ModelError::InvalidInput(format!("{e:?}")))?;
+            let v = z
+                .into_data()
+                .convert::<f32>()
+                .try_to_vec::<f32>()
+                .map_err(|e| ModelError::InvalidInput(format!("{e:?}")))?;
             out.extend(v.chunks(latent).map(|c| c.iter().map(|&x| f64::from(x)).collect()));
         }
         Ok(out)
@@ -191,7 +195,9 @@ impl FgdEvaluator {
     /// Saves `<path>` (safetensors) and `<path>.json` beside it (config and normalisation).
     pub fn save(&self, path: &Path) -> Result<()> {
         let mut store = SafetensorsStore::from_file(path).overwrite(true);
-        self.net.save_into(&mut store).map_err(|e| ModelError::BadFile { path: path.to_owned(), reason: e.to_string() })?;
+        self.net
+            .save_into(&mut store)
+            .map_err(|e| ModelError::BadFile { path: path.to_owned(), reason: e.to_string() })?;
         let meta = FgdMeta { config: self.config.clone(), mean: self.mean.clone(), std: self.std.clone() };
         let json = serde_json::to_string(&meta).map_err(|e| ModelError::InvalidConfig(e.to_string()))?;
         let mp = path.with_extension("json");
@@ -202,7 +208,8 @@ impl FgdEvaluator {
     pub fn load(path: &Path, device: &Device) -> Result<Self> {
         let mp = path.with_extension("json");
         let text = std::fs::read_to_string(&mp).map_err(|source| ModelError::Io { path: mp.clone(), source })?;
-        let meta: FgdMeta = serde_json::from_str(&text).map_err(|e| ModelError::BadFile { path: mp, reason: e.to_string() })?;
+        let meta: FgdMeta =
+            serde_json::from_str(&text).map_err(|e| ModelError::BadFile { path: mp, reason: e.to_string() })?;
         let mut net = MotionAutoencoder::new(&meta.config, device)?;
         let res = net
             .load_from(&mut SafetensorsStore::from_file(path))
@@ -236,7 +243,14 @@ fn channel_stats(windows: &[Vec<f32>], dim: usize) -> (Vec<f32>, Vec<f32>) {
     (mean, std)
 }
 
-fn batch_tensor(windows: &[Vec<f32>], idx: &[usize], cfg: &FgdConfig, mean: &[f32], std: &[f32], device: &Device) -> Tensor<3> {
+fn batch_tensor(
+    windows: &[Vec<f32>],
+    idx: &[usize],
+    cfg: &FgdConfig,
+    mean: &[f32],
+    std: &[f32],
+    device: &Device,
+) -> Tensor<3> {
     let mut data = Vec::with_capacity(idx.len() * cfg.window * cfg.dim);
     for &i in idx {
         for frame in windows[i].chunks(cfg.dim) {

@@ -323,7 +323,17 @@ impl PackedLinear {
         let mr = if w >= PACK_COLUMNS { isa.run(TileRows) } else { 0 };
         with_pack_buffer(if mr > 0 { a.len() } else { 0 }, |packed| {
             pack_tiles(a, k, mr, m, packed);
-            run_rows(isa, Rows { w: self, a, packed: packed.get(..a.len()).filter(|_| mr > 0), out: &mut rows, panels: cols.start / NR..cols.end.div_ceil(NR), n: cols.end });
+            run_rows(
+                isa,
+                Rows {
+                    w: self,
+                    a,
+                    packed: packed.get(..a.len()).filter(|_| mr > 0),
+                    out: &mut rows,
+                    panels: cols.start / NR..cols.end.div_ceil(NR),
+                    n: cols.end,
+                },
+            );
         });
         true
     }
@@ -388,7 +398,10 @@ impl PackedLinear {
             run_rows(isa, Rows { w: self, a: &a[rows], packed, out, panels: first_panel(g)..first_panel(g + 1), n });
         };
         if threads > 1 {
-            segments.par_iter_mut().enumerate().for_each(|(g, segs)| segs.par_chunks_mut(block).enumerate().for_each(|(i, out)| run(g, i, out)));
+            segments
+                .par_iter_mut()
+                .enumerate()
+                .for_each(|(g, segs)| segs.par_chunks_mut(block).enumerate().for_each(|(i, out)| run(g, i, out)));
         } else {
             for (g, segs) in segments.iter_mut().enumerate() {
                 segs.chunks_mut(block).enumerate().for_each(|(i, out)| run(g, i, out));
@@ -468,7 +481,8 @@ fn tiles(m: usize, mr: usize) -> impl Iterator<Item = (usize, usize)> {
     let even = m > mr && rem > 0 && rem <= mr / 2;
     let full = if even { m / mr - 1 } else { m / mr };
     let tail = if even { [(mr + rem).div_ceil(2), (mr + rem) / 2] } else { [rem, 0] };
-    let tail_rows = (0..2).filter(move |&i| tail[i] > 0).map(move |i| (full * mr + if i == 1 { tail[0] } else { 0 }, tail[i]));
+    let tail_rows =
+        (0..2).filter(move |&i| tail[i] > 0).map(move |i| (full * mr + if i == 1 { tail[0] } else { 0 }, tail[i]));
     (0..full).map(move |i| (i * mr, mr)).chain(tail_rows)
 }
 
@@ -669,7 +683,11 @@ impl<S: Simd, const WP: usize> Panel<S> for Bf16s<WP> {
     fn vector(simd: S, wk: &Self::K, j: usize) -> S::f32s {
         let w = wk[j / 2];
         // bf16 is f32's top half: the low value moves up, the high one keeps its place.
-        let bits = if j.is_multiple_of(2) { simd.wrapping_dyn_shl_u32s(w, simd.splat_u32s(16)) } else { simd.and_u32s(w, simd.splat_u32s(0xFFFF_0000)) };
+        let bits = if j.is_multiple_of(2) {
+            simd.wrapping_dyn_shl_u32s(w, simd.splat_u32s(16))
+        } else {
+            simd.and_u32s(w, simd.splat_u32s(0xFFFF_0000))
+        };
         simd.transmute_f32s_u32s(bits)
     }
 }
@@ -706,7 +724,9 @@ fn rows<S: Simd, D: Panel<S>, const V: usize>(simd: S, job: Rows<'_, '_>) {
     let Rows { w: lin, a, packed, out, panels: range, n } = job;
     let k = lin.k;
     let m = a.len() / k;
-    let Some(panels) = D::cast(lin.panels.get()) else { return rows_scalar(Rows { w: lin, a, packed, out, panels: range, n }) };
+    let Some(panels) = D::cast(lin.panels.get()) else {
+        return rows_scalar(Rows { w: lin, a, packed, out, panels: range, n });
+    };
     if packed.is_some_and(|p| p.len() != a.len()) {
         return rows_scalar(Rows { w: lin, a, packed, out, panels: range, n });
     }
@@ -732,7 +752,18 @@ fn rows<S: Simd, D: Panel<S>, const V: usize>(simd: S, job: Rows<'_, '_>) {
                         if whole && width > HALF {
                             by_rows!(2, false, r_n, simd, w, xs, first, bias(0), &mut *out, cols(0));
                         } else {
-                            by_rows!(V, false, r_n, simd, w, xs, first, bias(0), &mut *out, cols(0).start..cols(0).end.min(c0 + HALF));
+                            by_rows!(
+                                V,
+                                false,
+                                r_n,
+                                simd,
+                                w,
+                                xs,
+                                first,
+                                bias(0),
+                                &mut *out,
+                                cols(0).start..cols(0).end.min(c0 + HALF)
+                            );
                             if width > HALF && !whole {
                                 by_rows!(V, true, r_n, simd, w, xs, first, bias(HALF), &mut *out, cols(HALF));
                             }
@@ -745,7 +776,9 @@ fn rows<S: Simd, D: Panel<S>, const V: usize>(simd: S, job: Rows<'_, '_>) {
                     None => halves!(InPlace { a: &a[i0 * k + k0..], k, kc }),
                 }
                 if last && lin.epilogue == Epilogue::GeluTanh {
-                    out[..r_n].iter_mut().for_each(|row| row[cols(0)].iter_mut().for_each(|v| *v = gelu_tanh_scalar(*v)));
+                    out[..r_n]
+                        .iter_mut()
+                        .for_each(|row| row[cols(0)].iter_mut().for_each(|v| *v = gelu_tanh_scalar(*v)));
                 }
             }
         }
@@ -973,7 +1006,12 @@ mod tests {
     }
 
     fn naive(a: &[f32], w: &[f32], b: &[f32], k: usize, n: usize) -> Vec<f32> {
-        a.chunks_exact(k).flat_map(|row| (0..n).map(move |j| b[j] as f64 + (0..k).map(|kk| row[kk] as f64 * w[kk * n + j] as f64).sum::<f64>())).map(|v| v as f32).collect()
+        a.chunks_exact(k)
+            .flat_map(|row| {
+                (0..n).map(move |j| b[j] as f64 + (0..k).map(|kk| row[kk] as f64 * w[kk * n + j] as f64).sum::<f64>())
+            })
+            .map(|v| v as f32)
+            .collect()
     }
 
     /// A SIMD width chosen by the test: pulp's portable emulations run the 4-, 8- and 16-lane
@@ -1005,7 +1043,16 @@ mod tests {
     #[test]
     fn products_match_a_double_precision_reference_at_every_simd_width() {
         // Narrow panels (7, 40 = 32 + 8, 48 = 32 + a half), k over one block of KC (2100 is three).
-        for (m, k, n) in [(1, 1, 1), (3, 5, 7), (4, 16, 16), (9, 160, 69), (17, 33, 300), (13, 2100, 40), (25, 64, 48), (64, 640, 160)] {
+        for (m, k, n) in [
+            (1, 1, 1),
+            (3, 5, 7),
+            (4, 16, 16),
+            (9, 160, 69),
+            (17, 33, 300),
+            (13, 2100, 40),
+            (25, 64, 48),
+            (64, 640, 160),
+        ] {
             let (a, w, b) = (data(m * k, 1), data(k * n, 2), data(n, 3));
             let packed = PackedLinear::new(&w, k, n, Some(&b)).expect("fits");
             let want = naive(&a, &w, &b, k, n);
@@ -1121,7 +1168,9 @@ mod tests {
             let plain = PackedLinear::new(&w, k, n, Some(&b)).expect("fits");
             let fused = plain.clone().with_epilogue(Epilogue::GeluTanh);
             let want: Vec<f32> = on_every_width(&plain, &a, m * n)[0].iter().map(|&v| gelu_tanh_scalar(v)).collect();
-            for (width, out) in ["widest", "4 lanes", "8 lanes", "16 lanes", "scalar"].iter().zip(on_every_width(&fused, &a, m * n)) {
+            for (width, out) in
+                ["widest", "4 lanes", "8 lanes", "16 lanes", "scalar"].iter().zip(on_every_width(&fused, &a, m * n))
+            {
                 assert_eq!(out, want, "{width}, [{m}, {k}] × [{k}, {n}]");
             }
         }
@@ -1166,7 +1215,10 @@ mod tests {
             reused.forward(&a2, &mut got);
             assert_eq!(got, want, "[{k2}, {n2}] by columns");
         }
-        assert!(!reused.refill_rows(0, 4, |_| &w[..]) && !reused.refill_columns(4, 3, |_| &w[..2]), "empty or short input refused");
+        assert!(
+            !reused.refill_rows(0, 4, |_| &w[..]) && !reused.refill_columns(4, 3, |_| &w[..2]),
+            "empty or short input refused"
+        );
     }
 
     #[test]
@@ -1267,7 +1319,9 @@ mod tests {
     #[test]
     fn bf16_weights_give_the_f32_kernels_bits_on_their_rounded_values_at_every_width() {
         // Narrow last panels, k over KC, row counts that pack A and ones that read it in place.
-        for (m, k, n) in [(1, 1, 1), (3, 5, 7), (9, 160, 69), (13, 2100, 40), (25, 64, 48), (10, 160, 4160), (64, 640, 160)] {
+        for (m, k, n) in
+            [(1, 1, 1), (3, 5, 7), (9, 160, 69), (13, 2100, 40), (25, 64, 48), (10, 160, 4160), (64, 640, 160)]
+        {
             let (a, w, b) = (data(m * k, 11), data(k * n, 12), data(n, 13));
             let f32w = PackedLinear::new(&w, k, n, Some(&b)).expect("fits");
             let want = on_every_width(&PackedLinear::new(&rounded(&w), k, n, Some(&b)).expect("fits"), &a, m * n);
@@ -1287,7 +1341,10 @@ mod tests {
             }
             // Back to f32: exactly the rounded values.
             let back = bf.to_precision(WeightPrecision::F32);
-            assert_eq!((back.precision(), back.panels.get()), (WeightPrecision::F32, PackedLinear::new(&rounded(&w), k, n, None).expect("fits").panels.get()));
+            assert_eq!(
+                (back.precision(), back.panels.get()),
+                (WeightPrecision::F32, PackedLinear::new(&rounded(&w), k, n, None).expect("fits").panels.get())
+            );
         }
     }
 

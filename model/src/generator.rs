@@ -40,11 +40,16 @@ pub trait GestureGenerator: Send + Sync + std::fmt::Debug {
         TimestepGrid::for_steps(steps, TimestepGrid::Truncated)
     }
     /// Starts generating one utterance as a stream of chunks (see [`FeatureStream`]).
-    fn stream<'a>(&'a self, wave: &Waveform, options: SamplerOptions, seed: u64) -> Result<Box<dyn FeatureStream + 'a>>;
+    fn stream<'a>(&'a self, wave: &Waveform, options: SamplerOptions, seed: u64)
+    -> Result<Box<dyn FeatureStream + 'a>>;
 
     /// Starts several utterances as one batch stream ([`BatchStream`]), if this model can run
     /// them through the network together; `None`: stream them one by one.
-    fn stream_batch<'a>(&'a self, _items: &[(&Waveform, u64)], _options: SamplerOptions) -> Option<Result<Box<dyn BatchStream + 'a>>> {
+    fn stream_batch<'a>(
+        &'a self,
+        _items: &[(&Waveform, u64)],
+        _options: SamplerOptions,
+    ) -> Option<Result<Box<dyn BatchStream + 'a>>> {
         None
     }
 
@@ -52,7 +57,13 @@ pub trait GestureGenerator: Send + Sync + std::fmt::Debug {
     /// `Break`. Deterministic for a given seed and backend. The stream, read in chunks of
     /// [`OFFLINE_CHUNK`] frames: the same clip as one chunk (streaming is exact), with memory
     /// bounded by the chunk instead of growing with the line.
-    fn generate_with(&self, wave: &Waveform, options: SamplerOptions, seed: u64, on_step: &mut dyn FnMut(&StepEvent<'_>) -> ControlFlow<()>) -> Result<GestureFeatures> {
+    fn generate_with(
+        &self,
+        wave: &Waveform,
+        options: SamplerOptions,
+        seed: u64,
+        on_step: &mut dyn FnMut(&StepEvent<'_>) -> ControlFlow<()>,
+    ) -> Result<GestureFeatures> {
         let mut stream = self.stream(wave, options, seed)?;
         let mut out = stream.next_chunk(OFFLINE_CHUNK, on_step)?;
         while !stream.is_done() {
@@ -63,8 +74,16 @@ pub trait GestureGenerator: Send + Sync + std::fmt::Debug {
     }
 
     /// [`generate_with`](Self::generate_with), cancelled through a token.
-    fn generate_cancellable(&self, wave: &Waveform, options: SamplerOptions, seed: u64, cancel: &CancelToken) -> Result<GestureFeatures> {
-        self.generate_with(wave, options, seed, &mut |_| if cancel.is_cancelled() { ControlFlow::Break(()) } else { ControlFlow::Continue(()) })
+    fn generate_cancellable(
+        &self,
+        wave: &Waveform,
+        options: SamplerOptions,
+        seed: u64,
+        cancel: &CancelToken,
+    ) -> Result<GestureFeatures> {
+        self.generate_with(wave, options, seed, &mut |_| {
+            if cancel.is_cancelled() { ControlFlow::Break(()) } else { ControlFlow::Continue(()) }
+        })
     }
 
     /// Holds the CPU path's step weights in `precision` ([`GestureModel::with_weights`]); a
@@ -100,11 +119,20 @@ impl GestureGenerator for GestureModel {
         TimestepGrid::for_steps(steps, self.net().config().few_step_grid)
     }
 
-    fn stream<'a>(&'a self, wave: &Waveform, options: SamplerOptions, seed: u64) -> Result<Box<dyn FeatureStream + 'a>> {
+    fn stream<'a>(
+        &'a self,
+        wave: &Waveform,
+        options: SamplerOptions,
+        seed: u64,
+    ) -> Result<Box<dyn FeatureStream + 'a>> {
         Ok(Box::new(SingleLine(GestureModel::stream_batch(self, &[(wave, seed)], options)?)))
     }
 
-    fn stream_batch<'a>(&'a self, items: &[(&Waveform, u64)], options: SamplerOptions) -> Option<Result<Box<dyn BatchStream + 'a>>> {
+    fn stream_batch<'a>(
+        &'a self,
+        items: &[(&Waveform, u64)],
+        options: SamplerOptions,
+    ) -> Option<Result<Box<dyn BatchStream + 'a>>> {
         Some(GestureModel::stream_batch(self, items, options).map(|s| Box::new(s) as Box<dyn BatchStream + 'a>))
     }
 }
@@ -119,7 +147,11 @@ impl FeatureStream for SingleLine<'_> {
     fn emitted(&self) -> usize {
         self.0.emitted()
     }
-    fn next_chunk(&mut self, frames: usize, on_step: &mut dyn FnMut(&StepEvent<'_>) -> ControlFlow<()>) -> Result<GestureFeatures> {
+    fn next_chunk(
+        &mut self,
+        frames: usize,
+        on_step: &mut dyn FnMut(&StepEvent<'_>) -> ControlFlow<()>,
+    ) -> Result<GestureFeatures> {
         if self.is_done() {
             return Err(ModelError::InvalidInput("the line is complete".into()));
         }
@@ -132,7 +164,10 @@ impl FeatureStream for SingleLine<'_> {
 /// `wavlm_dir` is the HF WavLM folder for models that need one and do not carry it.
 pub fn open_generator(weights: &Path, wavlm_dir: Option<&Path>, device: Device) -> Result<Box<dyn GestureGenerator>> {
     if !weights.exists() {
-        return Err(ModelError::Io { path: weights.to_owned(), source: std::io::Error::from(std::io::ErrorKind::NotFound) });
+        return Err(ModelError::Io {
+            path: weights.to_owned(),
+            source: std::io::Error::from(std::io::ErrorKind::NotFound),
+        });
     }
     if is_released(weights) {
         Ok(Box::new(ReleasedModel::open(weights, wavlm_dir, device)?))
@@ -199,9 +234,13 @@ impl WithStudent {
     /// The generator for `options` and the options it runs with.
     fn pick(&self, options: SamplerOptions) -> (&dyn GestureGenerator, SamplerOptions) {
         match options.kind {
-            SamplerKind::Ddim { steps, eta, .. } if self.uses_student(&options) => {
-                (&self.student, SamplerOptions { kind: SamplerKind::Ddim { steps, eta, grid: self.student.net().config().few_step_grid }, ..options })
-            }
+            SamplerKind::Ddim { steps, eta, .. } if self.uses_student(&options) => (
+                &self.student,
+                SamplerOptions {
+                    kind: SamplerKind::Ddim { steps, eta, grid: self.student.net().config().few_step_grid },
+                    ..options
+                },
+            ),
             _ => (self.teacher.as_ref(), options),
         }
     }
@@ -230,11 +269,20 @@ impl GestureGenerator for WithStudent {
     fn grid_for_steps(&self, steps: usize) -> TimestepGrid {
         self.teacher.grid_for_steps(steps)
     }
-    fn stream<'a>(&'a self, wave: &Waveform, options: SamplerOptions, seed: u64) -> Result<Box<dyn FeatureStream + 'a>> {
+    fn stream<'a>(
+        &'a self,
+        wave: &Waveform,
+        options: SamplerOptions,
+        seed: u64,
+    ) -> Result<Box<dyn FeatureStream + 'a>> {
         let (model, options) = self.pick(options);
         model.stream(wave, options, seed)
     }
-    fn stream_batch<'a>(&'a self, items: &[(&Waveform, u64)], options: SamplerOptions) -> Option<Result<Box<dyn BatchStream + 'a>>> {
+    fn stream_batch<'a>(
+        &'a self,
+        items: &[(&Waveform, u64)],
+        options: SamplerOptions,
+    ) -> Option<Result<Box<dyn BatchStream + 'a>>> {
         let (model, options) = self.pick(options);
         model.stream_batch(items, options)
     }
@@ -248,7 +296,11 @@ pub fn students_enabled() -> bool {
 
 /// [`open_generator`], paired with the distilled student beside the checkpoint
 /// ([`student_path`]) when there is one, unless `PERSONA_GESTOR_STUDENT=off`.
-pub fn open_generator_with_student(weights: &Path, wavlm_dir: Option<&Path>, device: Device) -> Result<Box<dyn GestureGenerator>> {
+pub fn open_generator_with_student(
+    weights: &Path,
+    wavlm_dir: Option<&Path>,
+    device: Device,
+) -> Result<Box<dyn GestureGenerator>> {
     let teacher = open_generator(weights, wavlm_dir, device.clone())?;
     let path = student_path(weights);
     if !students_enabled() || !path.exists() {

@@ -27,7 +27,11 @@ pub(crate) fn exp_fast(a: f32) -> f32 {
     // ln 2 split in two so that r keeps full precision.
     let r = a - k * 0.693_359_4 - k * -2.121_944_4e-4;
     let z = r * r;
-    let p = (((((1.987_569_2e-4 * r + 1.398_2e-3) * r + 8.333_452e-3) * r + 4.166_579_6e-2) * r + 0.166_666_65) * r + 0.5) * z + r + 1.0;
+    let p = (((((1.987_569_2e-4 * r + 1.398_2e-3) * r + 8.333_452e-3) * r + 4.166_579_6e-2) * r + 0.166_666_65) * r
+        + 0.5)
+        * z
+        + r
+        + 1.0;
     p * f32::from_bits((ki.wrapping_add(127) as u32) << 23)
 }
 
@@ -84,13 +88,19 @@ mod tests {
         let k = (a * std::f32::consts::LOG2_E + 12_582_912.0) - 12_582_912.0;
         let r = a - k * 0.693_359_4 - k * -2.121_944_4e-4;
         let z = r * r;
-        let p = (((((1.987_569_2e-4 * r + 1.398_2e-3) * r + 8.333_452e-3) * r + 4.166_579_6e-2) * r + 0.166_666_65) * r + 0.5) * z + r + 1.0;
+        let p = (((((1.987_569_2e-4 * r + 1.398_2e-3) * r + 8.333_452e-3) * r + 4.166_579_6e-2) * r + 0.166_666_65)
+            * r
+            + 0.5)
+            * z
+            + r
+            + 1.0;
         p * f32::from_bits(((k as i32 + 127) as u32) << 23)
     }
 
     #[test]
     fn fast_exp_is_close_to_exp_and_its_exponent_is_the_rounded_one() {
-        for a in (-200_000..=200_000).map(|i| i as f32 * 4.5e-4).chain([-1e9, -88.0, -87.0, 87.0, 88.0, 1e9, 0.0, -0.0]) {
+        for a in (-200_000..=200_000).map(|i| i as f32 * 4.5e-4).chain([-1e9, -88.0, -87.0, 87.0, 88.0, 1e9, 0.0, -0.0])
+        {
             let got = exp_fast(a);
             assert_eq!(got.to_bits(), exp_by_cast(a).to_bits(), "a = {a}");
             let want = f64::from(a.clamp(-87.0, 87.0)).exp();
@@ -115,7 +125,8 @@ mod tests {
         assert!(worst < 2e-6, "differs from burn's op by {worst}");
         let a = silu(t.clone()).into_data().convert::<f32>().try_into_vec::<f32>().expect("f32");
         let b = burn::tensor::activation::silu(t).into_data().convert::<f32>().try_into_vec::<f32>().expect("f32");
-        let worst = a.iter().zip(&b).zip(&xs).map(|((x, y), v)| (x - y).abs() / v.abs().max(1.0)).fold(0.0f32, f32::max);
+        let worst =
+            a.iter().zip(&b).zip(&xs).map(|((x, y), v)| (x - y).abs() / v.abs().max(1.0)).fold(0.0f32, f32::max);
         assert!(worst < 2e-6, "SiLU differs from burn's op by {worst}");
     }
 }

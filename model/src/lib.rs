@@ -22,6 +22,9 @@ pub mod weights;
 
 pub use error::{ModelError, Result};
 pub use gemm::WeightPrecision;
-pub use generator::{DEFAULT_SMOOTHING, GestureGenerator, OFFLINE_CHUNK, STUDENT_MAX_STEPS, WithStudent, open_generator, open_generator_with_student, student_path, students_enabled};
-pub use stream::{BatchStream, ChunkPlan, FeatureStream, SmoothedBatch, SmoothedStream};
+pub use generator::{
+    DEFAULT_SMOOTHING, GestureGenerator, OFFLINE_CHUNK, STUDENT_MAX_STEPS, WithStudent, open_generator,
+    open_generator_with_student, student_path, students_enabled,
+};
 pub use pipeline::{CancelToken, GestureFeatures, GestureModel, SamplerOptions};
+pub use stream::{BatchStream, ChunkPlan, FeatureStream, SmoothedBatch, SmoothedStream};

@@ -79,9 +79,8 @@ impl LogMel {
         let bins = n_fft / 2 + 1;
         let sr = f64::from(crate::audio::MODEL_SAMPLE_RATE);
         let (m0, m1) = (hz_to_mel(config.f_min), hz_to_mel(config.f_max.min(sr / 2.0)));
-        let edges: Vec<f64> = (0..config.n_mels + 2)
-            .map(|i| mel_to_hz(m0 + (m1 - m0) * i as f64 / (config.n_mels + 1) as f64))
-            .collect();
+        let edges: Vec<f64> =
+            (0..config.n_mels + 2).map(|i| mel_to_hz(m0 + (m1 - m0) * i as f64 / (config.n_mels + 1) as f64)).collect();
         let filters = (0..config.n_mels)
             .map(|m| {
                 let (lo, c, hi) = (edges[m], edges[m + 1], edges[m + 2]);
@@ -89,7 +88,13 @@ impl LogMel {
                 let dense: Vec<f32> = (0..bins)
                     .map(|b| {
                         let f = b as f64 * sr / n_fft as f64;
-                        let w = if f <= lo || f >= hi { 0.0 } else if f <= c { (f - lo) / (c - lo) } else { (hi - f) / (hi - c) };
+                        let w = if f <= lo || f >= hi {
+                            0.0
+                        } else if f <= c {
+                            (f - lo) / (c - lo)
+                        } else {
+                            (hi - f) / (hi - c)
+                        };
                         (w * norm) as f32
                     })
                     .collect();
@@ -152,14 +157,16 @@ mod tests {
     #[test]
     fn token_count_and_tone_band() {
         let mel = LogMel::new(LogMelConfig::new(40));
-        let tone: Vec<f32> = (0..16_000).map(|i| (2.0 * std::f32::consts::PI * 1000.0 * i as f32 / 16_000.0).sin()).collect();
+        let tone: Vec<f32> =
+            (0..16_000).map(|i| (2.0 * std::f32::consts::PI * 1000.0 * i as f32 / 16_000.0).sin()).collect();
         let tokens = mel.compute(&tone);
         assert_eq!(LogMel::num_tokens(16_000), 49);
         assert_eq!(tokens.len(), 49 * 40);
         // The band holding 1 kHz is the loudest in every frame.
         let frame = &tokens[20 * 40..21 * 40];
         let argmax = frame.iter().enumerate().fold((0, f32::MIN), |a, (i, &v)| if v > a.1 { (i, v) } else { a }).0;
-        let centre = |m: usize| mel_to_hz(hz_to_mel(0.0) + (hz_to_mel(8000.0) - hz_to_mel(0.0)) * (m + 1) as f64 / 41.0);
+        let centre =
+            |m: usize| mel_to_hz(hz_to_mel(0.0) + (hz_to_mel(8000.0) - hz_to_mel(0.0)) * (m + 1) as f64 / 41.0);
         assert!((centre(argmax) - 1000.0).abs() < 150.0, "band {argmax} at {} Hz", centre(argmax));
         assert!(mel.compute(&[0.0; 399]).is_empty());
     }

@@ -19,11 +19,25 @@ pub trait NoiseSource {
     /// Standard normals for sampler step `step` (0-based, in execution order) at frames
     /// `frames` of every item of a batch of `batch` items with `channels` channels:
     /// [batch, frames.len(), channels].
-    fn step_noise(&mut self, step: usize, frames: Range<usize>, batch: usize, channels: usize, device: &Device) -> Tensor<3>;
+    fn step_noise(
+        &mut self,
+        step: usize,
+        frames: Range<usize>,
+        batch: usize,
+        channels: usize,
+        device: &Device,
+    ) -> Tensor<3>;
 }
 
 impl<T: NoiseSource + ?Sized> NoiseSource for &mut T {
-    fn step_noise(&mut self, step: usize, frames: Range<usize>, batch: usize, channels: usize, device: &Device) -> Tensor<3> {
+    fn step_noise(
+        &mut self,
+        step: usize,
+        frames: Range<usize>,
+        batch: usize,
+        channels: usize,
+        device: &Device,
+    ) -> Tensor<3> {
         (**self).step_noise(step, frames, batch, channels, device)
     }
 }
@@ -148,12 +162,22 @@ impl FrameNoise {
 
     /// The seed of one (item seed, step, frame) generator.
     pub fn frame_seed(seed: u64, step: usize, frame: usize) -> u64 {
-        mix64(mix64(seed ^ 0x5DEE_CE66_D1CE_5EED).wrapping_add(step as u64) ^ (frame as u64).wrapping_mul(0xD6E8_FEB8_6659_FD93))
+        mix64(
+            mix64(seed ^ 0x5DEE_CE66_D1CE_5EED).wrapping_add(step as u64)
+                ^ (frame as u64).wrapping_mul(0xD6E8_FEB8_6659_FD93),
+        )
     }
 }
 
 impl NoiseSource for FrameNoise {
-    fn step_noise(&mut self, step: usize, frames: Range<usize>, batch: usize, channels: usize, device: &Device) -> Tensor<3> {
+    fn step_noise(
+        &mut self,
+        step: usize,
+        frames: Range<usize>,
+        batch: usize,
+        channels: usize,
+        device: &Device,
+    ) -> Tensor<3> {
         let n = frames.len();
         let mut data = vec![0.0f32; batch * n * channels];
         for (b, item) in data.chunks_mut(n * channels).enumerate() {
@@ -198,14 +222,22 @@ impl ReplayNoise {
 }
 
 impl NoiseSource for ReplayNoise {
-    fn step_noise(&mut self, step: usize, frames: Range<usize>, batch: usize, channels: usize, device: &Device) -> Tensor<3> {
+    fn step_noise(
+        &mut self,
+        step: usize,
+        frames: Range<usize>,
+        batch: usize,
+        channels: usize,
+        device: &Device,
+    ) -> Tensor<3> {
         self.used.insert(step);
         let n = frames.len();
         let total = self.frames.unwrap_or(frames.end);
         let data = match self.draws.get(step) {
-            Some(d) if d.len() == batch * total * channels => {
-                d.chunks(total * channels).flat_map(|item| item[frames.start * channels..frames.end * channels].iter().copied()).collect()
-            }
+            Some(d) if d.len() == batch * total * channels => d
+                .chunks(total * channels)
+                .flat_map(|item| item[frames.start * channels..frames.end * channels].iter().copied())
+                .collect(),
             // A replay that ran out or has the wrong size yields zeros; the caller's parity
             // check then fails loudly instead of this panicking.
             _ => vec![0.0; batch * n * channels],

@@ -9,14 +9,14 @@ use burn::tensor::Device;
 
 use crate::audio::Waveform;
 use crate::error::{ModelError, Result};
-use crate::gemm::WeightPrecision;
 use crate::extractor::LocalExtractor;
+use crate::gemm::WeightPrecision;
+use crate::generator::OFFLINE_CHUNK;
 use crate::net::{AudioCondition, CpuNet, NetStream, PersonaGestorNet};
 use crate::noise::FrameNoise;
-use crate::generator::OFFLINE_CHUNK;
 use crate::sampler::{Guidance, Guided, Staircase, StepEvent, seeded_staircase};
-use crate::stream::BatchStream;
 use crate::schedule::NoiseSchedule;
+use crate::stream::BatchStream;
 
 pub use crate::sampler::{DEFAULT_CLIP, SamplerOptions};
 
@@ -89,7 +89,8 @@ fn weights_from_env() -> WeightPrecision {
         Ok(v) => {
             // Once per process, not once per model (a checkpoint and its student are two).
             static WARNED: std::sync::Once = std::sync::Once::new();
-            WARNED.call_once(|| log::warn!("PERSONA_GESTOR_WEIGHTS={v:?} is neither bf16 nor f32: the weights stay f32"));
+            WARNED
+                .call_once(|| log::warn!("PERSONA_GESTOR_WEIGHTS={v:?} is neither bf16 nor f32: the weights stay f32"));
             WeightPrecision::F32
         }
         Err(_) => WeightPrecision::F32,
@@ -170,7 +171,13 @@ impl GestureModel {
     }
 
     /// Generates one utterance. Deterministic for a given seed and backend.
-    pub fn generate(&self, wave: &Waveform, options: SamplerOptions, seed: u64, cancel: &CancelToken) -> Result<GestureFeatures> {
+    pub fn generate(
+        &self,
+        wave: &Waveform,
+        options: SamplerOptions,
+        seed: u64,
+        cancel: &CancelToken,
+    ) -> Result<GestureFeatures> {
         let mut out = self.generate_batch(&[(wave, seed)], options, &mut |_| {
             if cancel.is_cancelled() { ControlFlow::Break(()) } else { ControlFlow::Continue(()) }
         })?;
@@ -206,7 +213,9 @@ impl GestureModel {
             None => Guided::plain(self.net.stream(conditions)?.with_cpu(self.cpu.clone())),
             Some(g) => {
                 let uncond = if g.keep_style {
-                    self.net.stream(conditions.iter().map(AudioCondition::without_audio).collect())?.with_cpu(self.cpu.clone())
+                    self.net
+                        .stream(conditions.iter().map(AudioCondition::without_audio).collect())?
+                        .with_cpu(self.cpu.clone())
                 } else {
                     self.net.stream(conditions.clone())?.with_cpu(self.cpu.clone()).unconditional()
                 };
@@ -215,7 +224,16 @@ impl GestureModel {
         };
         let lengths = denoiser.conditional().lengths().to_vec();
         let cfg = self.net.config();
-        let stairs = seeded_staircase(denoiser, &self.schedule, cfg.prediction, options, &seeds, &lengths, cfg.motion_channels, &self.device)?;
+        let stairs = seeded_staircase(
+            denoiser,
+            &self.schedule,
+            cfg.prediction,
+            options,
+            &seeds,
+            &lengths,
+            cfg.motion_channels,
+            &self.device,
+        )?;
         Ok(ModelStream { stairs, lengths, channels: cfg.motion_channels, fps: cfg.fps })
     }
 
@@ -249,7 +267,11 @@ impl BatchStream for ModelStream<'_> {
     fn emitted(&self) -> usize {
         self.stairs.emitted()
     }
-    fn next_chunk(&mut self, frames: usize, on_step: &mut dyn FnMut(&StepEvent<'_>) -> ControlFlow<()>) -> Result<Vec<GestureFeatures>> {
+    fn next_chunk(
+        &mut self,
+        frames: usize,
+        on_step: &mut dyn FnMut(&StepEvent<'_>) -> ControlFlow<()>,
+    ) -> Result<Vec<GestureFeatures>> {
         ModelStream::next_chunk(self, frames, on_step)
     }
 }
@@ -281,7 +303,11 @@ impl ModelStream<'_> {
 
     /// Generates the next `frames` frames (at least one, at most what is left) of every
     /// line; a line that has ended gets an empty chunk.
-    pub fn next_chunk(&mut self, frames: usize, on_step: &mut dyn FnMut(&StepEvent<'_>) -> ControlFlow<()>) -> Result<Vec<GestureFeatures>> {
+    pub fn next_chunk(
+        &mut self,
+        frames: usize,
+        on_step: &mut dyn FnMut(&StepEvent<'_>) -> ControlFlow<()>,
+    ) -> Result<Vec<GestureFeatures>> {
         let start = self.stairs.emitted();
         let until = (start + frames.max(1)).min(self.stairs.frames());
         let x = self.stairs.advance(until, on_step)?;
@@ -298,7 +324,12 @@ impl ModelStream<'_> {
             .enumerate()
             .map(|(b, &len)| {
                 let valid = len.min(until).saturating_sub(start);
-                GestureFeatures { frames: valid, channels: self.channels, fps: self.fps, data: data[b * per_item..b * per_item + valid * self.channels].to_vec() }
+                GestureFeatures {
+                    frames: valid,
+                    channels: self.channels,
+                    fps: self.fps,
+                    data: data[b * per_item..b * per_item + valid * self.channels].to_vec(),
+                }
             })
             .collect())
     }

@@ -44,7 +44,14 @@ pub trait ChunkDenoiser {
     /// `x` holds x_k's frames `window`, which is `frames` widened by the look-back and the
     /// look-ahead and clamped to the sequence. For one step, ranges come in order and
     /// contiguous, starting at frame 0.
-    fn eps_frames(&mut self, step: usize, t: usize, x: &Tensor<3>, window: Range<usize>, frames: Range<usize>) -> Result<Tensor<3>>;
+    fn eps_frames(
+        &mut self,
+        step: usize,
+        t: usize,
+        x: &Tensor<3>,
+        window: Range<usize>,
+        frames: Range<usize>,
+    ) -> Result<Tensor<3>>;
 }
 
 /// Which sampler to run.
@@ -148,11 +155,15 @@ impl Guidance {
     pub fn check(&self) -> Result<()> {
         let w = self.weight;
         if !w.is_finite() || w < 0.0 {
-            return Err(ModelError::InvalidInput(format!("guidance weight {w}: it must be a finite number of at least 0")));
+            return Err(ModelError::InvalidInput(format!(
+                "guidance weight {w}: it must be a finite number of at least 0"
+            )));
         }
         let (lo, hi) = self.steps;
         if lo > hi {
-            return Err(ModelError::InvalidInput(format!("guided steps {lo}..={hi}: the first must not exceed the last")));
+            return Err(ModelError::InvalidInput(format!(
+                "guided steps {lo}..={hi}: the first must not exceed the last"
+            )));
         }
         Ok(())
     }
@@ -283,7 +294,8 @@ impl Level {
 
     fn slice(&self, frames: Range<usize>) -> Option<Tensor<3>> {
         let d = self.data.as_ref()?;
-        (frames.start >= self.start && frames.end <= self.end()).then(|| d.clone().narrow(1, frames.start - self.start, frames.len()))
+        (frames.start >= self.start && frames.end <= self.end())
+            .then(|| d.clone().narrow(1, frames.start - self.start, frames.len()))
     }
 
     fn append(&mut self, x: Tensor<3>) {
@@ -300,7 +312,10 @@ impl Level {
         }
         let end = self.end();
         let keep_from = keep_from.min(end);
-        self.data = self.data.take().and_then(|d| (end > keep_from).then(|| d.narrow(1, keep_from - self.start, end - keep_from)));
+        self.data = self
+            .data
+            .take()
+            .and_then(|d| (end > keep_from).then(|| d.narrow(1, keep_from - self.start, end - keep_from)));
         self.start = keep_from;
     }
 }
@@ -323,7 +338,11 @@ pub struct Staircase<D, N> {
 
 impl<D, N> std::fmt::Debug for Staircase<D, N> {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Staircase").field("steps", &self.coefs.len()).field("shape", &self.shape).field("emitted", &self.emitted).finish_non_exhaustive()
+        f.debug_struct("Staircase")
+            .field("steps", &self.coefs.len())
+            .field("shape", &self.shape)
+            .field("emitted", &self.emitted)
+            .finish_non_exhaustive()
     }
 }
 
@@ -353,7 +372,18 @@ impl<D: ChunkDenoiser, N: NoiseSource> Staircase<D, N> {
         }
         let coefs = step_coefs(schedule, kind, &kind.timesteps(schedule.len()));
         let levels = (0..=coefs.len()).map(|_| Level { start: 0, data: None }).collect();
-        Ok(Self { denoiser, coefs, clip, prediction: Prediction::Eps, shape, levels, start: Some(start), noise, emitted: 0, device })
+        Ok(Self {
+            denoiser,
+            coefs,
+            clip,
+            prediction: Prediction::Eps,
+            shape,
+            levels,
+            start: Some(start),
+            noise,
+            emitted: 0,
+            device,
+        })
     }
 
     /// The same sampler for a denoiser whose output is `prediction` (ε unless told).
@@ -415,7 +445,11 @@ impl<D: ChunkDenoiser, N: NoiseSource> Staircase<D, N> {
     /// Runs the staircase until frames [emitted, until) of the clean sample are final and
     /// returns them: [B, until − emitted, D]. `on_step` sees every update and cancels by
     /// returning `Break` ([`ModelError::Cancelled`]).
-    pub fn advance(&mut self, until: usize, on_step: &mut dyn FnMut(&StepEvent<'_>) -> ControlFlow<()>) -> Result<Tensor<3>> {
+    pub fn advance(
+        &mut self,
+        until: usize,
+        on_step: &mut dyn FnMut(&StepEvent<'_>) -> ControlFlow<()>,
+    ) -> Result<Tensor<3>> {
         let t_total = self.frames();
         if until <= self.emitted || until > t_total {
             return Err(ModelError::InvalidInput(format!("chunk end {until} outside ({}, {t_total}]", self.emitted)));
@@ -433,11 +467,16 @@ impl<D: ChunkDenoiser, N: NoiseSource> Staircase<D, N> {
                 continue;
             }
             let window = frames.start.saturating_sub(back)..frames.end.saturating_add(ahead).min(t_total);
-            let x_win = self.levels[k].slice(window.clone()).ok_or_else(|| ModelError::InvalidInput(format!("step {k}: frames {window:?} of its input are not available")))?;
+            let x_win = self.levels[k].slice(window.clone()).ok_or_else(|| {
+                ModelError::InvalidInput(format!("step {k}: frames {window:?} of its input are not available"))
+            })?;
             let eps = self.denoiser.eps_frames(k, c.t, &x_win, window.clone(), frames.clone())?;
             let want = [b, frames.len(), d];
             if eps.dims() != want {
-                return Err(ModelError::InvalidInput(format!("denoiser returned {:?} for frames of {want:?}", eps.dims())));
+                return Err(ModelError::InvalidInput(format!(
+                    "denoiser returned {:?} for frames of {want:?}",
+                    eps.dims()
+                )));
             }
             let x = x_win.narrow(1, frames.start - window.start, frames.len());
             let mut next = match self.prediction {
@@ -446,7 +485,8 @@ impl<D: ChunkDenoiser, N: NoiseSource> Staircase<D, N> {
                         // Clamp x̂₀ and re-derive ε̂ from it, then take the step with the same formulas.
                         Some(clip) => {
                             let (sa, sb) = (c.abar.sqrt(), (1.0 - c.abar).sqrt());
-                            let x0 = ((x.clone() - eps * (sb as f32)) * ((1.0 / sa) as f32)).clamp(-clip as f32, clip as f32);
+                            let x0 = ((x.clone() - eps * (sb as f32)) * ((1.0 / sa) as f32))
+                                .clamp(-clip as f32, clip as f32);
                             (x.clone() - x0 * (sa as f32)) * ((1.0 / sb) as f32)
                         }
                         None => eps,
@@ -467,7 +507,9 @@ impl<D: ChunkDenoiser, N: NoiseSource> Staircase<D, N> {
                 return Err(ModelError::Cancelled);
             }
         }
-        let out = self.levels[total].slice(self.emitted..until).ok_or_else(|| ModelError::InvalidInput("the clean sample fell behind its chunk".into()))?;
+        let out = self.levels[total]
+            .slice(self.emitted..until)
+            .ok_or_else(|| ModelError::InvalidInput("the clean sample fell behind its chunk".into()))?;
         self.levels[total].trim(until);
         self.emitted = until;
         Ok(out)
@@ -494,7 +536,17 @@ pub fn seeded_staircase<D: ChunkDenoiser>(
     let frames = lengths.iter().copied().max().unwrap_or(0);
     let shape = [seeds.len(), frames, channels];
     let start = StartNoise::Seeded(SeededNoise::new(seeds, lengths));
-    Ok(Staircase::new(denoiser, schedule, options.kind, shape, start, FrameNoise::new(seeds, lengths), options.clip_denoised, device.clone())?.predicting(prediction))
+    Ok(Staircase::new(
+        denoiser,
+        schedule,
+        options.kind,
+        shape,
+        start,
+        FrameNoise::new(seeds, lengths),
+        options.clip_denoised,
+        device.clone(),
+    )?
+    .predicting(prediction))
 }
 
 /// Classifier-free guidance over two chunk denoisers of one batch: `cond` sees the audio,
@@ -532,7 +584,14 @@ impl<D: ChunkDenoiser> ChunkDenoiser for Guided<D> {
     fn lookback(&self) -> usize {
         self.cond.lookback()
     }
-    fn eps_frames(&mut self, step: usize, t: usize, x: &Tensor<3>, window: Range<usize>, frames: Range<usize>) -> Result<Tensor<3>> {
+    fn eps_frames(
+        &mut self,
+        step: usize,
+        t: usize,
+        x: &Tensor<3>,
+        window: Range<usize>,
+        frames: Range<usize>,
+    ) -> Result<Tensor<3>> {
         let c = self.cond.eps_frames(step, t, x, window.clone(), frames.clone())?;
         match &mut self.uncond {
             Some((uncond, g)) if g.applies(t) => {
@@ -566,7 +625,14 @@ impl<D: Denoiser> ChunkDenoiser for WholeSequence<D> {
     fn lookback(&self) -> usize {
         0
     }
-    fn eps_frames(&mut self, _step: usize, t: usize, x: &Tensor<3>, window: Range<usize>, frames: Range<usize>) -> Result<Tensor<3>> {
+    fn eps_frames(
+        &mut self,
+        _step: usize,
+        t: usize,
+        x: &Tensor<3>,
+        window: Range<usize>,
+        frames: Range<usize>,
+    ) -> Result<Tensor<3>> {
         if window != (0..self.frames) || frames != window {
             return Err(ModelError::InvalidInput(format!("a whole-sequence denoiser got frames {frames:?}")));
         }

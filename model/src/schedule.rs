@@ -51,9 +51,7 @@ impl NoiseSchedule {
                         let (a, b) = (beta_start.sqrt(), beta_end.sqrt());
                         (a + frac * (b - a)).powi(2)
                     }
-                    BetaSchedule::Linear { beta_start, beta_end } => {
-                        beta_start + frac * (beta_end - beta_start)
-                    }
+                    BetaSchedule::Linear { beta_start, beta_end } => beta_start + frac * (beta_end - beta_start),
                 }
             })
             .collect();
@@ -169,9 +167,9 @@ impl TimestepGrid {
         let s = s.clamp(1, n);
         let mut ts: Vec<usize> = match self {
             TimestepGrid::Trailing if s == 1 => vec![n - 1],
-            TimestepGrid::Trailing => (0..s)
-                .map(|i| ((i as f64) * (n - 1) as f64 / (s - 1) as f64).round_ties_even() as usize)
-                .collect(),
+            TimestepGrid::Trailing => {
+                (0..s).map(|i| ((i as f64) * (n - 1) as f64 / (s - 1) as f64).round_ties_even() as usize).collect()
+            }
             TimestepGrid::Strided => strided(n, n, s),
             TimestepGrid::Truncated => strided(n, (n * 4 / 5).max(1), s),
             TimestepGrid::Uniform => {
@@ -188,7 +186,10 @@ impl TimestepGrid {
 /// `s` ascending steps round(m − i·m/s) − 1 (clamped to 0..n), from t = m − 1 in strides of
 /// m/s.
 fn strided(n: usize, m: usize, s: usize) -> Vec<usize> {
-    (0..s).rev().map(|i| ((m as f64 - i as f64 * m as f64 / s as f64).round() as usize).saturating_sub(1).min(n - 1)).collect()
+    (0..s)
+        .rev()
+        .map(|i| ((m as f64 - i as f64 * m as f64 / s as f64).round() as usize).saturating_sub(1).min(n - 1))
+        .collect()
 }
 
 #[cfg(test)]

@@ -19,7 +19,11 @@ pub trait FeatureStream {
     fn emitted(&self) -> usize;
     /// The next `frames` frames (at least one, at most what is left); `on_step` sees every
     /// denoising update and cancels by returning `Break`.
-    fn next_chunk(&mut self, frames: usize, on_step: &mut dyn FnMut(&StepEvent<'_>) -> ControlFlow<()>) -> Result<GestureFeatures>;
+    fn next_chunk(
+        &mut self,
+        frames: usize,
+        on_step: &mut dyn FnMut(&StepEvent<'_>) -> ControlFlow<()>,
+    ) -> Result<GestureFeatures>;
     /// Whether every frame has been handed out.
     fn is_done(&self) -> bool {
         self.emitted() >= self.total_frames()
@@ -70,13 +74,21 @@ pub struct SmoothedStream<'a> {
 
 impl std::fmt::Debug for SmoothedStream<'_> {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("SmoothedStream").field("chunks", &self.chunks).field("emitted", &self.emitted).finish_non_exhaustive()
+        f.debug_struct("SmoothedStream")
+            .field("chunks", &self.chunks)
+            .field("emitted", &self.emitted)
+            .finish_non_exhaustive()
     }
 }
 
 impl<'a> SmoothedStream<'a> {
     /// `smoothing` is the Savitzky–Golay (window, order) to apply, `None` for raw output.
-    pub fn new(inner: Box<dyn FeatureStream + 'a>, channels: usize, smoothing: Option<(usize, usize)>, plan: ChunkPlan) -> Self {
+    pub fn new(
+        inner: Box<dyn FeatureStream + 'a>,
+        channels: usize,
+        smoothing: Option<(usize, usize)>,
+        plan: ChunkPlan,
+    ) -> Self {
         let frames = inner.total_frames();
         let filter = smoothing.map(|(w, o)| SavgolStream::new(channels, frames, w, o));
         Self { inner, filter, plan, chunks: 0, planned: 0, emitted: 0 }
@@ -99,7 +111,10 @@ impl<'a> SmoothedStream<'a> {
 
     /// Generates the next chunk and returns the frames that became final: at least one
     /// (unless the line is done), exactly the offline result at those frames.
-    pub fn next_chunk(&mut self, on_step: &mut dyn FnMut(&StepEvent<'_>) -> ControlFlow<()>) -> Result<Option<GestureFeatures>> {
+    pub fn next_chunk(
+        &mut self,
+        on_step: &mut dyn FnMut(&StepEvent<'_>) -> ControlFlow<()>,
+    ) -> Result<Option<GestureFeatures>> {
         let total = self.inner.total_frames();
         if self.is_done() {
             return Ok(None);
@@ -133,7 +148,11 @@ pub trait BatchStream {
     /// Frames handed out so far (the same for every line).
     fn emitted(&self) -> usize;
     /// The next `frames` frames of every line (empty for a line that has ended).
-    fn next_chunk(&mut self, frames: usize, on_step: &mut dyn FnMut(&StepEvent<'_>) -> ControlFlow<()>) -> Result<Vec<GestureFeatures>>;
+    fn next_chunk(
+        &mut self,
+        frames: usize,
+        on_step: &mut dyn FnMut(&StepEvent<'_>) -> ControlFlow<()>,
+    ) -> Result<Vec<GestureFeatures>>;
 }
 
 /// A [`BatchStream`] through each line's post-filter, cut by a [`ChunkPlan`]: every call hands
@@ -150,14 +169,23 @@ pub struct SmoothedBatch<'a> {
 
 impl std::fmt::Debug for SmoothedBatch<'_> {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("SmoothedBatch").field("lines", &self.emitted.len()).field("chunks", &self.chunks).finish_non_exhaustive()
+        f.debug_struct("SmoothedBatch")
+            .field("lines", &self.emitted.len())
+            .field("chunks", &self.chunks)
+            .finish_non_exhaustive()
     }
 }
 
 impl<'a> SmoothedBatch<'a> {
     /// `smoothing` as in [`SmoothedStream::new`].
-    pub fn new(inner: Box<dyn BatchStream + 'a>, channels: usize, smoothing: Option<(usize, usize)>, plan: ChunkPlan) -> Self {
-        let filters: Vec<Option<SavgolStream>> = inner.lengths().iter().map(|&n| smoothing.map(|(w, o)| SavgolStream::new(channels, n, w, o))).collect();
+    pub fn new(
+        inner: Box<dyn BatchStream + 'a>,
+        channels: usize,
+        smoothing: Option<(usize, usize)>,
+        plan: ChunkPlan,
+    ) -> Self {
+        let filters: Vec<Option<SavgolStream>> =
+            inner.lengths().iter().map(|&n| smoothing.map(|(w, o)| SavgolStream::new(channels, n, w, o))).collect();
         let delay = filters.iter().flatten().map(SavgolStream::delay).max().unwrap_or(0);
         let emitted = vec![0; filters.len()];
         Self { inner, filters, plan, chunks: 0, planned: 0, emitted, delay }
@@ -179,7 +207,10 @@ impl<'a> SmoothedBatch<'a> {
     }
 
     /// Generates the next chunk of the plan; per line, the frames that became final.
-    pub fn next_chunk(&mut self, on_step: &mut dyn FnMut(&StepEvent<'_>) -> ControlFlow<()>) -> Result<Vec<GestureFeatures>> {
+    pub fn next_chunk(
+        &mut self,
+        on_step: &mut dyn FnMut(&StepEvent<'_>) -> ControlFlow<()>,
+    ) -> Result<Vec<GestureFeatures>> {
         let longest = self.inner.lengths().iter().copied().max().unwrap_or(0);
         self.planned = self.planned.saturating_add(self.plan.chunk(self.chunks)).min(longest);
         self.chunks += 1;

@@ -37,16 +37,16 @@ pub fn parse_safetensors(bytes: &[u8]) -> Result<(BTreeMap<String, HostTensor>, 
         let raw = view.data();
         let data: Vec<f32> = match view.dtype() {
             Dtype::F32 => raw.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect(),
-            Dtype::F64 => raw
-                .chunks_exact(8)
-                .map(|b| f64::from_le_bytes(b.try_into().unwrap_or([0; 8])) as f32)
-                .collect(),
+            Dtype::F64 => {
+                raw.chunks_exact(8).map(|b| f64::from_le_bytes(b.try_into().unwrap_or([0; 8])) as f32).collect()
+            }
             Dtype::F16 => raw.chunks_exact(2).map(|b| f16_to_f32(u16::from_le_bytes([b[0], b[1]]))).collect(),
-            Dtype::BF16 => raw.chunks_exact(2).map(|b| f32::from_bits(u32::from(u16::from_le_bytes([b[0], b[1]])) << 16)).collect(),
-            Dtype::I64 => raw
-                .chunks_exact(8)
-                .map(|b| i64::from_le_bytes(b.try_into().unwrap_or([0; 8])) as f32)
-                .collect(),
+            Dtype::BF16 => {
+                raw.chunks_exact(2).map(|b| f32::from_bits(u32::from(u16::from_le_bytes([b[0], b[1]])) << 16)).collect()
+            }
+            Dtype::I64 => {
+                raw.chunks_exact(8).map(|b| i64::from_le_bytes(b.try_into().unwrap_or([0; 8])) as f32).collect()
+            }
             other => return Err(format!("tensor {name} has unsupported dtype {other:?}")),
         };
         out.insert(name, HostTensor { shape: view.shape().to_vec(), data });
@@ -78,11 +78,16 @@ pub fn read_torch(path: &Path) -> Result<BTreeMap<String, HostTensor>> {
     // than it can hold before allocating for it (see [`TORCH_DECLARED_PER_FILE_BYTE`]).
     let file_len = std::fs::metadata(path).map_err(|source| ModelError::Io { path: path.to_owned(), source })?.len();
     let tensors = reader.into_tensors();
-    let declared = tensors.values().fold(0u128, |sum, t| sum + t.shape().iter().fold(4u128, |n, &d| n.saturating_mul(d as u128)));
+    let declared =
+        tensors.values().fold(0u128, |sum, t| sum + t.shape().iter().fold(4u128, |n, &d| n.saturating_mul(d as u128)));
     let limit = u128::from(file_len) * u128::from(TORCH_DECLARED_PER_FILE_BYTE) + u128::from(TORCH_DECLARED_SLACK);
     if declared > limit {
         let clamp = |v: u128| u64::try_from(v).unwrap_or(u64::MAX);
-        return Err(ModelError::WeightsTooLarge { path: path.to_owned(), declared: clamp(declared), limit: clamp(limit) });
+        return Err(ModelError::WeightsTooLarge {
+            path: path.to_owned(),
+            declared: clamp(declared),
+            limit: clamp(limit),
+        });
     }
     let mut out = BTreeMap::new();
     for (name, tensor) in tensors {
@@ -93,7 +98,9 @@ pub fn read_torch(path: &Path) -> Result<BTreeMap<String, HostTensor>> {
             T::F32 => raw.chunks_exact(4).map(|b| f32::from_ne_bytes([b[0], b[1], b[2], b[3]])).collect(),
             T::F64 => raw.chunks_exact(8).map(|b| f64::from_ne_bytes(b.try_into().unwrap_or([0; 8])) as f32).collect(),
             T::F16 => raw.chunks_exact(2).map(|b| f16_to_f32(u16::from_ne_bytes([b[0], b[1]]))).collect(),
-            T::BF16 => raw.chunks_exact(2).map(|b| f32::from_bits(u32::from(u16::from_ne_bytes([b[0], b[1]])) << 16)).collect(),
+            T::BF16 => {
+                raw.chunks_exact(2).map(|b| f32::from_bits(u32::from(u16::from_ne_bytes([b[0], b[1]])) << 16)).collect()
+            }
             T::I64 => raw.chunks_exact(8).map(|b| i64::from_ne_bytes(b.try_into().unwrap_or([0; 8])) as f32).collect(),
             T::I32 => raw.chunks_exact(4).map(|b| i32::from_ne_bytes([b[0], b[1], b[2], b[3]]) as f32).collect(),
             other => return Err(bad(format!("tensor {name} has unsupported dtype {other:?}"))),
@@ -123,7 +130,10 @@ pub fn safetensors_header(path: &Path) -> Option<String> {
 /// [`read_torch`] reads (`.ckpt`, `.pt`, `.pth`, `.bin`). The kind is told from the bytes.
 pub fn read_weights(path: &Path) -> Result<BTreeMap<String, HostTensor>> {
     if !path.exists() {
-        return Err(ModelError::Io { path: path.to_owned(), source: std::io::Error::from(std::io::ErrorKind::NotFound) });
+        return Err(ModelError::Io {
+            path: path.to_owned(),
+            source: std::io::Error::from(std::io::ErrorKind::NotFound),
+        });
     }
     if safetensors_header(path).is_some() { read_safetensors(path).map(|(t, _)| t) } else { read_torch(path) }
 }
@@ -178,7 +188,14 @@ pub struct WeightLoader {
 impl WeightLoader {
     /// Loader over an in-memory tensor map.
     pub fn new(source: impl Into<String>, tensors: BTreeMap<String, HostTensor>, device: &Device) -> Self {
-        Self { source: source.into(), tensors, used: BTreeSet::new(), ignored: Vec::new(), problems: Vec::new(), device: device.clone() }
+        Self {
+            source: source.into(),
+            tensors,
+            used: BTreeSet::new(),
+            ignored: Vec::new(),
+            problems: Vec::new(),
+            device: device.clone(),
+        }
     }
 
     /// Loader over a safetensors file.
@@ -195,10 +212,8 @@ impl WeightLoader {
     /// Strips `prefix` from every key that has it (e.g. `wavlm.` from a task-head checkpoint).
     pub fn strip_prefix(&mut self, prefix: &str) {
         let tensors = std::mem::take(&mut self.tensors);
-        self.tensors = tensors
-            .into_iter()
-            .map(|(k, v)| (k.strip_prefix(prefix).map(str::to_owned).unwrap_or(k), v))
-            .collect();
+        self.tensors =
+            tensors.into_iter().map(|(k, v)| (k.strip_prefix(prefix).map(str::to_owned).unwrap_or(k), v)).collect();
     }
 
     /// Keys that may be present but are not used (e.g. training-only tensors).
@@ -263,7 +278,17 @@ impl WeightLoader {
 
     /// A PyTorch `nn.Conv1d` with weight [out, in/groups, k].
     #[allow(clippy::too_many_arguments)]
-    pub fn conv1d(&mut self, prefix: &str, c_in: usize, c_out: usize, kernel: usize, stride: usize, groups: usize, padding: usize, bias: bool) -> Conv1d {
+    pub fn conv1d(
+        &mut self,
+        prefix: &str,
+        c_in: usize,
+        c_out: usize,
+        kernel: usize,
+        stride: usize,
+        groups: usize,
+        padding: usize,
+        bias: bool,
+    ) -> Conv1d {
         let mut conv = Conv1dConfig::new(c_in, c_out, kernel)
             .with_stride(stride)
             .with_groups(groups)
@@ -309,13 +334,24 @@ mod tests {
     #[test]
     fn a_non_finite_weight_is_named_when_the_load_ends() {
         use super::{HostTensor, WeightLoader};
-        let tensors = [("a".to_owned(), HostTensor { shape: vec![3], data: vec![1.0, f32::NAN, 2.0] }), ("b".to_owned(), HostTensor { shape: vec![1], data: vec![f32::INFINITY] })].into_iter().collect();
+        let tensors = [
+            ("a".to_owned(), HostTensor { shape: vec![3], data: vec![1.0, f32::NAN, 2.0] }),
+            ("b".to_owned(), HostTensor { shape: vec![1], data: vec![f32::INFINITY] }),
+        ]
+        .into_iter()
+        .collect();
         let mut w = WeightLoader::new("test", tensors, &burn::tensor::Device::flex());
         let _ = w.take_raw("a", &[3]);
         let _ = w.take_raw("b", &[1]);
         match w.finish() {
             Err(crate::ModelError::WeightMismatch { problems, .. }) => {
-                assert_eq!(problems, ["tensor `a` holds a non-finite value (NaN at flat index 1)", "tensor `b` holds a non-finite value (inf at flat index 0)"]);
+                assert_eq!(
+                    problems,
+                    [
+                        "tensor `a` holds a non-finite value (NaN at flat index 1)",
+                        "tensor `b` holds a non-finite value (inf at flat index 0)"
+                    ]
+                );
             }
             other => panic!("{other:?}"),
         }

@@ -6,11 +6,11 @@ mod common;
 use std::ops::ControlFlow;
 
 use burn::tensor::{Tensor, TensorData};
+use persona_gestor_model::Result;
 use persona_gestor_model::noise::ReplayNoise;
 use persona_gestor_model::sampler::{Denoiser, SamplerKind, sample};
 use persona_gestor_model::schedule::{BetaSchedule, NoiseSchedule, TimestepGrid};
 use persona_gestor_model::weights::read_f64;
-use persona_gestor_model::Result;
 
 const STATE_TOL: f64 = 2e-5;
 
@@ -42,7 +42,10 @@ fn chunks(data: &[f64], n: usize) -> Vec<Vec<f64>> {
 
 #[test]
 fn schedules_match() {
-    let bytes = std::fs::read(common::fixture_dir("PERSONA_GESTOR_DIFFUSION_FIXTURES", "diffusion").join("schedules.safetensors")).expect("schedules fixture");
+    let bytes = std::fs::read(
+        common::fixture_dir("PERSONA_GESTOR_DIFFUSION_FIXTURES", "diffusion").join("schedules.safetensors"),
+    )
+    .expect("schedules fixture");
     for name in ["ldm_linear", "linear"] {
         let s = schedule_named(name);
         let (_, betas) = read_f64(&bytes, &format!("{name}.betas")).expect("betas");
@@ -76,7 +79,8 @@ fn every_sampler_trace_matches() {
 
 fn check_trace(bytes: &[u8], label: &str) {
     let (_, meta) = safetensors::SafeTensors::read_metadata(bytes).expect("header");
-    let info: serde_json::Value = serde_json::from_str(&meta.metadata().as_ref().expect("metadata")["fixture_info"]).expect("json");
+    let info: serde_json::Value =
+        serde_json::from_str(&meta.metadata().as_ref().expect("metadata")["fixture_info"]).expect("json");
     let schedule = schedule_named(info["schedule"].as_str().expect("schedule"));
     let kind = match info["kind"].as_str() {
         Some("ddim") => SamplerKind::Ddim {
@@ -156,8 +160,13 @@ fn clipping_bounds_the_denoised_estimate() {
     let schedule = NoiseSchedule::new(BetaSchedule::LDM, 1000);
     let x = Tensor::<3>::from_data(TensorData::new(vec![0.5f32; 12], [1, 4, 3]), &device);
     let kind = SamplerKind::Ddim { steps: 2, eta: 0.0, grid: TimestepGrid::Trailing };
-    let raw = sample(&Zero, &schedule, kind, x.clone(), &mut ReplayNoise::new(vec![]), &mut |_| ControlFlow::Continue(())).expect("raw");
-    let clipped = sample_clipped(&Zero, &schedule, kind, x, &mut ReplayNoise::new(vec![]), Some(6.0), &mut |_| ControlFlow::Continue(())).expect("clipped");
+    let raw =
+        sample(&Zero, &schedule, kind, x.clone(), &mut ReplayNoise::new(vec![]), &mut |_| ControlFlow::Continue(()))
+            .expect("raw");
+    let clipped = sample_clipped(&Zero, &schedule, kind, x, &mut ReplayNoise::new(vec![]), Some(6.0), &mut |_| {
+        ControlFlow::Continue(())
+    })
+    .expect("clipped");
     let max = |t: &Tensor<3>| common::values(t).iter().fold(0.0f32, |m, v| m.max(v.abs()));
     assert!(max(&raw) > 1e5, "{}", max(&raw));
     assert!(max(&clipped) <= 6.0 + 1e-3, "{}", max(&clipped));

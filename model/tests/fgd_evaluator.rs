@@ -14,7 +14,8 @@ fn windows(n: usize, seed: u64, jitter: f64) -> Vec<Vec<f32>> {
     let mut r = Xoshiro::new(seed);
     (0..n)
         .map(|_| {
-            let params: Vec<(f64, f64, f64)> = (0..D).map(|_| (0.5 + r.uniform(), r.uniform() * 6.28, 0.5 + r.uniform())).collect();
+            let params: Vec<(f64, f64, f64)> =
+                (0..D).map(|_| (0.5 + r.uniform(), r.uniform() * 6.28, 0.5 + r.uniform())).collect();
             (0..W)
                 .flat_map(|t| params.iter().map(move |&(f, ph, a)| (t, f, ph, a)).collect::<Vec<_>>())
                 .map(|(t, f, ph, a)| (a * (2.0 * std::f64::consts::PI * f * t as f64 / 20.0 + ph).sin()) as f32)

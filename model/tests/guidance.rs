@@ -61,8 +61,17 @@ enum Pass {
 
 /// One step's output over a whole line of `frames`, from a stream of the line, on the CPU path
 /// `cpu` or the backend.
-fn stream_eps(m: &GestureModel, wave: &Waveform, frames: usize, x: &Tensor<3>, pass: Pass, cpu: Option<std::sync::Arc<CpuNet>>) -> Vec<f32> {
-    let tokens = LocalExtractor::log_mel(persona_gestor_model::mel::LogMelConfig::new(16)).tokens(wave, m.device()).expect("tokens");
+fn stream_eps(
+    m: &GestureModel,
+    wave: &Waveform,
+    frames: usize,
+    x: &Tensor<3>,
+    pass: Pass,
+    cpu: Option<std::sync::Arc<CpuNet>>,
+) -> Vec<f32> {
+    let tokens = LocalExtractor::log_mel(persona_gestor_model::mel::LogMelConfig::new(16))
+        .tokens(wave, m.device())
+        .expect("tokens");
     let net = m.net();
     let cond = net.audio_condition(tokens, frames).expect("cond");
     let mut stream = match pass {
@@ -81,15 +90,22 @@ fn the_unconditional_pass_is_the_network_with_its_condition_zeroed() {
     let frames = 40;
     let x = noisy_state(frames, 2, &device);
     // What training shows the network for a dropped item: the whole condition times 0.
-    let tokens = LocalExtractor::log_mel(persona_gestor_model::mel::LogMelConfig::new(16)).tokens(&wave, &device).expect("tokens");
+    let tokens = LocalExtractor::log_mel(persona_gestor_model::mel::LogMelConfig::new(16))
+        .tokens(&wave, &device)
+        .expect("tokens");
     let cond = m.net().condition(vec![(tokens, frames)]).expect("cond");
     let dropped = Condition { features: cond.features.clone() * 0.0, lengths: cond.lengths.clone() };
     let want = common::values(&m.net().predict_eps(x.clone(), &dropped, &[420]).expect("dropped"));
     let with_audio = common::values(&m.net().predict_eps(x.clone(), &cond, &[420]).expect("conditional"));
     let scale = want.iter().fold(0.0f32, |s, v| s.max(v.abs()));
-    assert!(common::max_abs_diff(&want, &with_audio) > 1e-2 * scale, "the audio must matter for this test to see anything");
+    assert!(
+        common::max_abs_diff(&want, &with_audio) > 1e-2 * scale,
+        "the audio must matter for this test to see anything"
+    );
     // Without the audio but with the style token: what `train --drop-audio` shows it.
-    let tokens = LocalExtractor::log_mel(persona_gestor_model::mel::LogMelConfig::new(16)).tokens(&wave, &device).expect("tokens");
+    let tokens = LocalExtractor::log_mel(persona_gestor_model::mel::LogMelConfig::new(16))
+        .tokens(&wave, &device)
+        .expect("tokens");
     let styled = m.net().condition_keeping_audio(vec![(tokens, frames)], &[false]).expect("style only");
     let style_only = common::values(&m.net().predict_eps(x.clone(), &styled, &[420]).expect("style only"));
     assert!(common::max_abs_diff(&style_only, &want) > 1e-2 * scale, "the style token must matter");
@@ -98,10 +114,16 @@ fn the_unconditional_pass_is_the_network_with_its_condition_zeroed() {
         let path = if cpu.is_some() { "CPU path" } else { "backend" };
         let got = stream_eps(&m, &wave, frames, &x, Pass::Unconditional, cpu.clone());
         let diff = common::max_abs_diff(&got, &want);
-        assert!(diff <= 1e-5 * scale.max(1.0), "{path}: unconditional stream off the zeroed condition by {diff} (scale {scale})");
+        assert!(
+            diff <= 1e-5 * scale.max(1.0),
+            "{path}: unconditional stream off the zeroed condition by {diff} (scale {scale})"
+        );
         let got = stream_eps(&m, &wave, frames, &x, Pass::StyleOnly, cpu.clone());
         let diff = common::max_abs_diff(&got, &style_only);
-        assert!(diff <= 1e-5 * scale.max(1.0), "{path}: style-only stream off the style-only condition by {diff} (scale {scale})");
+        assert!(
+            diff <= 1e-5 * scale.max(1.0),
+            "{path}: style-only stream off the style-only condition by {diff} (scale {scale})"
+        );
         let cond_stream = stream_eps(&m, &wave, frames, &x, Pass::Conditional, cpu);
         assert!(common::max_abs_diff(&cond_stream, &with_audio) <= 1e-5 * scale.max(1.0), "{path}: conditional stream");
     }
@@ -113,21 +135,39 @@ fn guided_output_is_u_plus_w_times_c_minus_u() {
     let device = m.device().clone();
     let wave = speech_like(1.5, 170.0);
     let frames = 30;
-    let tokens = LocalExtractor::log_mel(persona_gestor_model::mel::LogMelConfig::new(16)).tokens(&wave, &device).expect("tokens");
+    let tokens = LocalExtractor::log_mel(persona_gestor_model::mel::LogMelConfig::new(16))
+        .tokens(&wave, &device)
+        .expect("tokens");
     let net = m.net();
     let cond = net.audio_condition(tokens, frames).expect("cond");
     let x = noisy_state(frames, 3, &device);
     let c = stream_eps(&m, &wave, frames, &x, Pass::Conditional, m.cpu_net().cloned());
     let u = stream_eps(&m, &wave, frames, &x, Pass::Unconditional, m.cpu_net().cloned());
     let w = 2.5f32;
-    let mut guided = Guided::new(net.stream(vec![cond.clone()]).expect("c").with_cpu(m.cpu_net().cloned()), net.stream(vec![cond]).expect("u").with_cpu(m.cpu_net().cloned()).unconditional(), Guidance::new(f64::from(w))).expect("guided");
+    let mut guided = Guided::new(
+        net.stream(vec![cond.clone()]).expect("c").with_cpu(m.cpu_net().cloned()),
+        net.stream(vec![cond]).expect("u").with_cpu(m.cpu_net().cloned()).unconditional(),
+        Guidance::new(f64::from(w)),
+    )
+    .expect("guided");
     let got = common::values(&guided.eps_frames(0, 420, &x, 0..frames, 0..frames).expect("eps"));
     let want: Vec<f32> = u.iter().zip(&c).map(|(u, c)| u + w * (c - u)).collect();
     let scale = want.iter().fold(0.0f32, |s, v| s.max(v.abs()));
     assert!(common::max_abs_diff(&got, &want) <= 1e-5 * scale.max(1.0));
     for bad in [-0.5, f64::NAN, f64::INFINITY] {
-        let cond = net.audio_condition(LocalExtractor::log_mel(persona_gestor_model::mel::LogMelConfig::new(16)).tokens(&wave, &device).expect("tokens"), frames).expect("cond");
-        let made = Guided::new(net.stream(vec![cond.clone()]).expect("c"), net.stream(vec![cond]).expect("u").unconditional(), Guidance::new(bad));
+        let cond = net
+            .audio_condition(
+                LocalExtractor::log_mel(persona_gestor_model::mel::LogMelConfig::new(16))
+                    .tokens(&wave, &device)
+                    .expect("tokens"),
+                frames,
+            )
+            .expect("cond");
+        let made = Guided::new(
+            net.stream(vec![cond.clone()]).expect("c"),
+            net.stream(vec![cond]).expect("u").unconditional(),
+            Guidance::new(bad),
+        );
         assert!(matches!(made, Err(ModelError::InvalidInput(_))), "weight {bad} must be refused");
     }
 }
@@ -151,10 +191,18 @@ fn guided_sampling_streams_exactly_and_a_weight_of_one_is_the_plain_sampler() {
     }
     assert_eq!(data, whole.data, "a guided line in chunks is the whole guided line");
     let reference = m.generate_with(&wave, plain, 7, &mut go).expect("plain");
-    assert_eq!(m.generate_with(&wave, SamplerOptions { guidance: Some(Guidance::new(1.0)), ..plain }, 7, &mut go).expect("w = 1").data, reference.data);
+    assert_eq!(
+        m.generate_with(&wave, SamplerOptions { guidance: Some(Guidance::new(1.0)), ..plain }, 7, &mut go)
+            .expect("w = 1")
+            .data,
+        reference.data
+    );
     let scale = reference.data.iter().fold(0.0f32, |s, v| s.max(v.abs()));
     assert!(common::max_abs_diff(&whole.data, &reference.data) > 1e-3 * scale, "guidance 2 must change the clip");
-    assert!(matches!(m.generate_with(&wave, SamplerOptions { guidance: Some(Guidance::new(-1.0)), ..plain }, 7, &mut go), Err(ModelError::InvalidInput(_))));
+    assert!(matches!(
+        m.generate_with(&wave, SamplerOptions { guidance: Some(Guidance::new(-1.0)), ..plain }, 7, &mut go),
+        Err(ModelError::InvalidInput(_))
+    ));
 }
 
 #[test]
@@ -163,7 +211,10 @@ fn guidance_applies_only_at_the_steps_it_names() {
     let wave = speech_like(2.0, 160.0);
     // Trailing, 5 steps: t = 999, 749, 500, 250, 0.
     let plain = SamplerOptions::new(SamplerKind::Ddim { steps: 5, eta: 0.0, grid: TimestepGrid::Trailing });
-    let with = |steps: (usize, usize)| SamplerOptions { guidance: Some(Guidance { weight: 3.0, steps, keep_style: false }), ..plain };
+    let with = |steps: (usize, usize)| SamplerOptions {
+        guidance: Some(Guidance { weight: 3.0, steps, keep_style: false }),
+        ..plain
+    };
     let run = |o: SamplerOptions| m.generate_with(&wave, o, 2, &mut go).expect("clip").data;
     let reference = run(plain);
     assert_eq!(run(with((800, 990))), reference, "no step of the grid lies in 800..=990");
@@ -204,14 +255,26 @@ fn a_checkpoints_own_guidance_is_the_default_and_a_weight_of_one_turns_it_off() 
     let cfg = PersonaGestorConfig { guidance: Some(own), ..m.net().config().clone() };
     std::fs::write(weights.with_extension("json"), serde_json::to_string(&cfg).expect("json")).expect("config");
     let LocalExtractorConfig::LogMel(mel) = cfg.local.clone() else { panic!("tiny uses log-mel") };
-    let guided = GestureModel::new(PersonaGestorNet::load(&weights, &device).expect("load"), LocalExtractor::log_mel(mel), device.clone());
+    let guided = GestureModel::new(
+        PersonaGestorNet::load(&weights, &device).expect("load"),
+        LocalExtractor::log_mel(mel),
+        device.clone(),
+    );
     assert_eq!(guided.net().config().guidance, Some(own), "the guidance survives the round trip");
 
     let wave = speech_like(2.0, 150.0);
     let plain = SamplerOptions::new(SamplerKind::Ddim { steps: 5, eta: 0.0, grid: TimestepGrid::Trailing });
     let run = |m: &GestureModel, o: SamplerOptions| m.generate_with(&wave, o, 3, &mut go).expect("clip").data;
-    assert_eq!(run(&guided, plain), run(&m, SamplerOptions { guidance: Some(own), ..plain }), "no guidance named: the checkpoint's");
-    assert_eq!(run(&guided, SamplerOptions { guidance: Some(Guidance::new(1.0)), ..plain }), run(&m, plain), "a weight of 1 is the plain sampler");
+    assert_eq!(
+        run(&guided, plain),
+        run(&m, SamplerOptions { guidance: Some(own), ..plain }),
+        "no guidance named: the checkpoint's"
+    );
+    assert_eq!(
+        run(&guided, SamplerOptions { guidance: Some(Guidance::new(1.0)), ..plain }),
+        run(&m, plain),
+        "a weight of 1 is the plain sampler"
+    );
     let other = SamplerOptions { guidance: Some(Guidance::new(1.5)), ..plain };
     assert_eq!(run(&guided, other), run(&m, other), "a named guidance wins over the checkpoint's");
 

@@ -51,13 +51,21 @@ fn attention_is_causal_up_to_the_encoder_reach() {
     let m = model(untrained());
     let device = m.device().clone();
     let wave = speech_like(2.0, 140.0);
-    let tokens = LocalExtractor::log_mel(persona_gestor_model::mel::LogMelConfig::new(16)).tokens(&wave, &device).expect("tokens");
+    let tokens = LocalExtractor::log_mel(persona_gestor_model::mel::LogMelConfig::new(16))
+        .tokens(&wave, &device)
+        .expect("tokens");
     let cond = m.net().condition(vec![(tokens, 40)]).expect("cond");
     let base = random([1, 40, D], 1);
     let j = 25;
     let mut perturbed = base.clone();
     perturbed[j * D..].iter_mut().for_each(|v| *v += 1.5);
-    let eps = |x: Vec<f32>| common::values(&m.net().predict_eps(Tensor::from_data(TensorData::new(x, [1, 40, D]), &device), &cond, &[500]).expect("eps"));
+    let eps = |x: Vec<f32>| {
+        common::values(
+            &m.net()
+                .predict_eps(Tensor::from_data(TensorData::new(x, [1, 40, D]), &device), &cond, &[500])
+                .expect("eps"),
+        )
+    };
     let (a, b) = (eps(base), eps(perturbed));
     // The k=3 encoder lets frame j reach frame j−1; nothing earlier may move.
     let before = common::max_abs_diff(&a[..(j - 1) * D], &b[..(j - 1) * D]);
@@ -82,7 +90,9 @@ fn tisa_scores_depend_only_on_offset() {
             for j in 0..t {
                 let k = j as f32 - i as f32;
                 let want: f32 = (0..kernels)
-                    .map(|s| amp[s * heads + h] * (-sharp[s * heads + h].abs() * (k - off[s * heads + h]).powi(2)).exp())
+                    .map(|s| {
+                        amp[s * heads + h] * (-sharp[s * heads + h].abs() * (k - off[s * heads + h]).powi(2)).exp()
+                    })
                     .sum();
                 let got = scores[(h * t + i) * t + j];
                 assert!((got - want).abs() < 1e-5, "h{h} i{i} j{j}: {got} vs {want}");
@@ -129,7 +139,8 @@ fn same_seed_same_clip_other_seed_other_clip() {
 fn batch_items_match_their_solo_runs() {
     let m = model(untrained());
     let (w1, w2) = (speech_like(1.3, 120.0), speech_like(0.6, 220.0));
-    let batch = m.generate_batch(&[(&w1, 3), (&w2, 4)], fast(), &mut |_| std::ops::ControlFlow::Continue(())).expect("batch");
+    let batch =
+        m.generate_batch(&[(&w1, 3), (&w2, 4)], fast(), &mut |_| std::ops::ControlFlow::Continue(())).expect("batch");
     let none = CancelToken::new();
     let solo1 = m.generate(&w1, fast(), 3, &none).expect("solo 1");
     let solo2 = m.generate(&w2, fast(), 4, &none).expect("solo 2");
@@ -168,7 +179,10 @@ fn checkpoint_round_trip_and_mismatch_errors() {
     let loaded = GestureModel::load(&path, None, device.clone()).expect("load");
     let wave = speech_like(0.5, 150.0);
     let none = CancelToken::new();
-    assert_eq!(m.generate(&wave, fast(), 5, &none).expect("a").data, loaded.generate(&wave, fast(), 5, &none).expect("b").data);
+    assert_eq!(
+        m.generate(&wave, fast(), 5, &none).expect("a").data,
+        loaded.generate(&wave, fast(), 5, &none).expect("b").data
+    );
     // A checkpoint of another width must be refused, naming tensors.
     let other = PersonaGestorNet::new(PersonaGestorConfig { hidden: 16, ..untrained() }, &device).expect("net");
     let other_path = dir.join("other.safetensors");
@@ -190,7 +204,6 @@ fn presets_have_the_documented_sizes() {
     assert!((5_000_000..15_000_000).contains(&n), "small preset has {n} parameters");
 }
 
-
 #[test]
 fn nan_weights_and_impossible_configs_are_refused_before_use() {
     let dir = std::env::temp_dir().join(format!("pg-nan-{}", std::process::id()));
@@ -204,7 +217,9 @@ fn nan_weights_and_impossible_configs_are_refused_before_use() {
     let n = bytes.len();
     bytes[n - 4..].copy_from_slice(&f32::NAN.to_le_bytes());
     match PersonaGestorNet::from_bytes(bytes.clone(), &config, "nan", &device) {
-        Err(ModelError::WeightMismatch { problems, .. }) => assert!(problems.len() == 1 && problems[0].contains("non-finite value (NaN"), "{problems:?}"),
+        Err(ModelError::WeightMismatch { problems, .. }) => {
+            assert!(problems.len() == 1 && problems[0].contains("non-finite value (NaN"), "{problems:?}")
+        }
         other => panic!("{other:?}"),
     }
     // A config asking for a billion-wide network is refused, not allocated.
@@ -228,7 +243,8 @@ fn the_post_filter_comes_from_the_checkpoint() {
     let path = dir.join("net.safetensors");
     let device = common::device();
     model(untrained()).net().save(&path).expect("save");
-    let config: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(path.with_extension("json")).expect("config")).expect("json");
+    let config: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(path.with_extension("json")).expect("config")).expect("json");
     assert_eq!(config["smoothing"], serde_json::json!([21, 4]), "saved with the checkpoint");
     let bytes = std::fs::read(&path).expect("weights");
     // `None`: the field left out, as in configs written before it existed.
@@ -239,7 +255,8 @@ fn the_post_filter_comes_from_the_checkpoint() {
             Some(v) => c["smoothing"] = v,
         }
         let LocalExtractorConfig::LogMel(mel) = untrained().local else { panic!("tiny uses log-mel") };
-        PersonaGestorNet::from_bytes(bytes.clone(), &c.to_string(), "net", &device).map(|net| GestureModel::new(net, LocalExtractor::log_mel(mel), device.clone()))
+        PersonaGestorNet::from_bytes(bytes.clone(), &c.to_string(), "net", &device)
+            .map(|net| GestureModel::new(net, LocalExtractor::log_mel(mel), device.clone()))
     };
     // Older configs have no field: the spec's 21 / 4.
     assert_eq!(with(None).expect("loads").default_smoothing(), Some((21, 4)));
@@ -258,12 +275,16 @@ fn the_post_filter_comes_from_the_checkpoint() {
             Some(g) => c["few_step_grid"] = serde_json::json!(g),
         }
         let LocalExtractorConfig::LogMel(mel) = untrained().local else { panic!("tiny uses log-mel") };
-        PersonaGestorNet::from_bytes(bytes.clone(), &c.to_string(), "net", &device).map(|net| GestureModel::new(net, LocalExtractor::log_mel(mel), device.clone()))
+        PersonaGestorNet::from_bytes(bytes.clone(), &c.to_string(), "net", &device)
+            .map(|net| GestureModel::new(net, LocalExtractor::log_mel(mel), device.clone()))
     };
     assert_eq!(config["few_step_grid"], serde_json::json!("truncated"), "saved with the checkpoint");
     use persona_gestor_model::schedule::TimestepGrid;
     let at = |m: &GestureModel| [4, 9, 10].map(|s| m.grid_for_steps(s));
-    assert_eq!(at(&grid(None).expect("loads")), [TimestepGrid::Truncated, TimestepGrid::Truncated, TimestepGrid::Strided]);
+    assert_eq!(
+        at(&grid(None).expect("loads")),
+        [TimestepGrid::Truncated, TimestepGrid::Truncated, TimestepGrid::Strided]
+    );
     assert_eq!(at(&grid(Some("strided")).expect("loads")), [TimestepGrid::Strided; 3]);
     assert!(grid(Some("sideways")).is_err(), "an unknown grid is refused");
     std::fs::remove_dir_all(&dir).ok();

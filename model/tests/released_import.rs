@@ -80,7 +80,11 @@ fn write_ckpt_as(path: &Path, tensors: &BTreeMap<String, HostTensor>, method: zi
         p.push(0x89); // False
         ordered_dict(&mut p);
         p.extend(b"tR");
-        let bytes: Vec<u8> = if long { t.data.iter().flat_map(|&v| (v as i64).to_le_bytes()).collect() } else { t.data.iter().flat_map(|v| v.to_le_bytes()).collect() };
+        let bytes: Vec<u8> = if long {
+            t.data.iter().flat_map(|&v| (v as i64).to_le_bytes()).collect()
+        } else {
+            t.data.iter().flat_map(|v| v.to_le_bytes()).collect()
+        };
         storages.push((i.to_string(), bytes));
     }
     p.push(b'u');
@@ -125,7 +129,11 @@ fn unilm_name(hf: &str, large: bool) -> String {
     ];
     if let Some(rest) = hf.strip_prefix("encoder.layers.") {
         let (l, tail) = rest.split_once('.').expect("layer index");
-        let tail = if let Some(t) = tail.strip_prefix("layer_norm.") { format!("self_attn_layer_norm.{t}") } else { tail.to_owned() };
+        let tail = if let Some(t) = tail.strip_prefix("layer_norm.") {
+            format!("self_attn_layer_norm.{t}")
+        } else {
+            tail.to_owned()
+        };
         let mut name = format!("encoder.layers.{l}.{tail}");
         for (from, to) in &rules[5..11] {
             if name.contains(from) {
@@ -142,7 +150,11 @@ fn unilm_name(hf: &str, large: bool) -> String {
         }
         return name;
     }
-    rules[..5].iter().chain(&rules[11..12]).find(|(from, _)| hf.starts_with(from)).map_or_else(|| hf.to_owned(), |(from, to)| hf.replacen(from, to, 1))
+    rules[..5]
+        .iter()
+        .chain(&rules[11..12])
+        .find(|(from, _)| hf.starts_with(from))
+        .map_or_else(|| hf.to_owned(), |(from, to)| hf.replacen(from, to, 1))
 }
 
 fn wavlm_fixture(variant: &str) -> (std::path::PathBuf, BTreeMap<String, HostTensor>) {
@@ -153,7 +165,13 @@ fn wavlm_fixture(variant: &str) -> (std::path::PathBuf, BTreeMap<String, HostTen
 
 fn hidden_states(model: &WavLm, wave: &HostTensor, device: &burn::tensor::Device) -> Vec<Vec<f32>> {
     let input = Tensor::<2>::from_data(TensorData::new(wave.data.clone(), [wave.shape[0], wave.shape[1]]), device);
-    model.forward(input, model.config().num_hidden_layers).expect("forward").hidden_states.iter().map(common::values).collect()
+    model
+        .forward(input, model.config().num_hidden_layers)
+        .expect("forward")
+        .hidden_states
+        .iter()
+        .map(common::values)
+        .collect()
 }
 
 #[test]
@@ -167,7 +185,8 @@ fn unilm_named_wavlm_matches_hf_outputs() {
         assert_eq!(inferred, hf_config, "{variant}: inferred geometry");
         let model = WavLm::from_unilm(variant, unilm, &device).expect("every unilm tensor maps");
         let prefix = if large { "large" } else { "base" };
-        let (expected, _) = read_safetensors(&dir.join(format!("outputs_{prefix}_style_speech_1s.safetensors"))).expect("outputs");
+        let (expected, _) =
+            read_safetensors(&dir.join(format!("outputs_{prefix}_style_speech_1s.safetensors"))).expect("outputs");
         for (i, got) in hidden_states(&model, &expected["input_waveform"], &device).iter().enumerate() {
             let d = common::max_abs_diff(got, &expected[&format!("hidden_state_{i}")].data);
             assert!(d <= 1e-4, "{variant}: hidden state {i} off by {d:e}");
@@ -214,7 +233,9 @@ fn lightning_ckpt_loads_network_and_wavlm() {
     // never in a real checkpoint) the step table may differ by an ulp: 1e-4 relative.
     let (inputs, _) = read_safetensors(&released.join("inputs.safetensors")).expect("inputs");
     let (outputs, _) = read_safetensors(&released.join("outputs.safetensors")).expect("outputs");
-    let t3 = |h: &HostTensor| Tensor::<3>::from_data(TensorData::new(h.data.clone(), [h.shape[0], h.shape[1], h.shape[2]]), &device);
+    let t3 = |h: &HostTensor| {
+        Tensor::<3>::from_data(TensorData::new(h.data.clone(), [h.shape[0], h.shape[1], h.shape[2]]), &device)
+    };
     let steps: Vec<usize> = inputs["n"].data.iter().map(|&v| v as usize).collect();
     let (eps, _) = ckpt.net.forward_traced(t3(&inputs["x_t"]), t3(&inputs["z_a"]), &steps).expect("forward");
     let want = &outputs["eps_hat"].data;
@@ -283,7 +304,12 @@ fn released_model_generates_whole_lines_in_windows() {
     let samples: Vec<f32> = (0..400_000).map(|i| (i as f32 * 0.01).sin() * 0.1).collect();
     let wave = Waveform::from_samples_16k(samples).expect("wave");
     let mut steps_seen = 0;
-    let a = model.generate_with(&wave, opts, 3, &mut |_| { steps_seen += 1; std::ops::ControlFlow::Continue(()) }).expect("generate");
+    let a = model
+        .generate_with(&wave, opts, 3, &mut |_| {
+            steps_seen += 1;
+            std::ops::ControlFlow::Continue(())
+        })
+        .expect("generate");
     assert_eq!((a.frames, a.channels, a.fps), (500, 9, 20.0));
     assert_eq!(a.data.len(), 500 * 9);
     assert_eq!(steps_seen, 3);
@@ -303,11 +329,18 @@ fn released_model_generates_whole_lines_in_windows() {
     // These networks never saw a line without its audio: guidance is refused, a weight of 1
     // (no guidance) is not.
     let guided = SamplerOptions { guidance: Some(persona_gestor_model::sampler::Guidance::new(2.0)), ..opts };
-    assert!(matches!(model.generate_cancellable(&short, guided, 0, &CancelToken::new()), Err(ModelError::InvalidInput(_))));
+    assert!(matches!(
+        model.generate_cancellable(&short, guided, 0, &CancelToken::new()),
+        Err(ModelError::InvalidInput(_))
+    ));
     let unit = SamplerOptions { guidance: Some(persona_gestor_model::sampler::Guidance::new(1.0)), ..opts };
     assert_eq!(model.generate_cancellable(&short, unit, 0, &CancelToken::new()).expect("w = 1").frames, 20);
     // A WavLM of the wrong width is refused.
-    let wide = WavLm::zeros(WavLmConfig { hidden_size: 32, num_conv_pos_embedding_groups: 4, conv_dim: vec![8; 7], ..WavLmConfig::large() }, &device).expect("wavlm");
+    let wide = WavLm::zeros(
+        WavLmConfig { hidden_size: 32, num_conv_pos_embedding_groups: 4, conv_dim: vec![8; 7], ..WavLmConfig::large() },
+        &device,
+    )
+    .expect("wavlm");
     assert!(ReleasedModel::new(open(), wide, None, device.clone()).is_err());
 }
 
@@ -320,7 +353,10 @@ fn exported_audio_scaler_loads_and_is_checked() {
     let write = |name: &str, n: usize, scale: f32| {
         let mean: Vec<u8> = (0..n).flat_map(|i| (i as f32 * 1e-6).to_le_bytes()).collect();
         let sc: Vec<u8> = (0..n).flat_map(|_| scale.to_le_bytes()).collect();
-        let views = [("mean", TensorView::new(Dtype::F32, vec![n], &mean).expect("view")), ("scale", TensorView::new(Dtype::F32, vec![n], &sc).expect("view"))];
+        let views = [
+            ("mean", TensorView::new(Dtype::F32, vec![n], &mean).expect("view")),
+            ("scale", TensorView::new(Dtype::F32, vec![n], &sc).expect("view")),
+        ];
         let path = dir.join(name);
         safetensors::serialize_to_file(views, None, &path).expect("write");
         path

@@ -28,15 +28,21 @@ fn rel(got: &[f32], want: &[f32]) -> f32 {
 /// `[B, T, C]` values at the given frames.
 fn at_frames(v: &[f32], shape: [usize; 3], frames: &[usize]) -> Vec<f32> {
     let [b, t, c] = shape;
-    (0..b).flat_map(|i| frames.iter().flat_map(move |&f| (0..c).map(move |k| (i, f, k)))).map(|(i, f, k)| v[(i * t + f) * c + k]).collect()
+    (0..b)
+        .flat_map(|i| frames.iter().flat_map(move |&f| (0..c).map(move |k| (i, f, k))))
+        .map(|(i, f, k)| v[(i * t + f) * c + k])
+        .collect()
 }
 
-fn load(device: &burn::tensor::Device) -> (ReleasedCheckpoint, BTreeMap<String, HostTensor>, BTreeMap<String, HostTensor>) {
+fn load(
+    device: &burn::tensor::Device,
+) -> (ReleasedCheckpoint, BTreeMap<String, HostTensor>, BTreeMap<String, HostTensor>) {
     let d = dir();
     let (outputs, _) = read_safetensors(&d.join("outputs.safetensors")).expect("outputs.safetensors");
     let (inputs, _) = read_safetensors(&d.join("inputs.safetensors")).expect("inputs.safetensors");
     let freqs = outputs.get("diffusion_embedding_freqs").map(|t| t.data.clone());
-    let ckpt = ReleasedCheckpoint::from_safetensors(&d.join("weights.safetensors"), freqs, device).expect("checkpoint loads with no missing or unexpected tensor");
+    let ckpt = ReleasedCheckpoint::from_safetensors(&d.join("weights.safetensors"), freqs, device)
+        .expect("checkpoint loads with no missing or unexpected tensor");
     (ckpt, inputs, outputs)
 }
 
@@ -45,7 +51,8 @@ fn every_intermediate_and_eps_match_the_authors_code() {
     let device = common::device();
     let (ckpt, inputs, outputs) = load(&device);
     let steps: Vec<usize> = inputs["n"].data.iter().map(|&v| v as usize).collect();
-    let (eps, trace) = ckpt.net.forward_traced(t3(&inputs["x_t"], &device), t3(&inputs["z_a"], &device), &steps).expect("forward");
+    let (eps, trace) =
+        ckpt.net.forward_traced(t3(&inputs["x_t"], &device), t3(&inputs["z_a"], &device), &steps).expect("forward");
     let frames: Vec<usize> = outputs["tap_frames"].data.iter().map(|&v| v as usize).collect();
     let mut checked = 0;
     // Full tensors.
@@ -94,7 +101,8 @@ fn every_intermediate_and_eps_match_the_authors_code() {
 fn the_stored_schedule_is_the_ldm_one() {
     let device = common::device();
     let (ckpt, _, _) = load(&device);
-    let ours = persona_gestor_model::schedule::NoiseSchedule::new(persona_gestor_model::schedule::BetaSchedule::LDM, 1000);
+    let ours =
+        persona_gestor_model::schedule::NoiseSchedule::new(persona_gestor_model::schedule::BetaSchedule::LDM, 1000);
     for t in [0, 1, 499, 998, 999] {
         assert!((ckpt.schedule.betas[t] - ours.betas[t]).abs() <= 1e-6 * ours.betas[t].max(1e-4), "beta {t}");
     }
@@ -106,7 +114,8 @@ fn a_missing_or_misshaped_tensor_is_named() {
     let (mut tensors, _) = read_safetensors(&dir().join("weights.safetensors")).expect("weights");
     tensors.remove("model.blocks.1.mlp.fc2.bias");
     tensors.get_mut("model.blocks.0.attn.0.module.attention.v_bias").expect("v_bias").shape = vec![12, 4];
-    let err = ReleasedCheckpoint::from_tensors("test".into(), tensors, None, &device).expect_err("must fail").to_string();
+    let err =
+        ReleasedCheckpoint::from_tensors("test".into(), tensors, None, &device).expect_err("must fail").to_string();
     assert!(err.contains("missing tensor `model.blocks.1.mlp.fc2.bias`"), "{err}");
     assert!(err.contains("v_bias` has shape [12, 4]"), "{err}");
 }
@@ -115,7 +124,15 @@ fn a_missing_or_misshaped_tensor_is_named() {
 fn ddpm_traces_replay_when_present() {
     let d = dir();
     let traces: Vec<_> = std::fs::read_dir(&d)
-        .map(|rd| rd.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.starts_with("ddpm_trace") && n.ends_with(".safetensors"))).collect())
+        .map(|rd| {
+            rd.filter_map(|e| e.ok().map(|e| e.path()))
+                .filter(|p| {
+                    p.file_name()
+                        .and_then(|n| n.to_str())
+                        .is_some_and(|n| n.starts_with("ddpm_trace") && n.ends_with(".safetensors"))
+                })
+                .collect()
+        })
         .unwrap_or_default();
     if traces.is_empty() {
         // The shared set ships none today (its README documents the format).
@@ -123,11 +140,15 @@ fn ddpm_traces_replay_when_present() {
     }
     let device = common::device();
     let (ckpt, inputs, _) = load(&device);
-    let (noise, _) = read_safetensors(&d.join("ddpm_noise.safetensors")).expect("ddpm_noise.safetensors beside the traces");
+    let (noise, _) =
+        read_safetensors(&d.join("ddpm_noise.safetensors")).expect("ddpm_noise.safetensors beside the traces");
     let z = &noise["Z"];
     let per = z.data.len() / z.shape[0];
     let za = &inputs["z_a"];
-    let z_a0 = Tensor::<3>::from_data(TensorData::new(za.data[..za.shape[1] * za.shape[2]].to_vec(), [1, za.shape[1], za.shape[2]]), &device);
+    let z_a0 = Tensor::<3>::from_data(
+        TensorData::new(za.data[..za.shape[1] * za.shape[2]].to_vec(), [1, za.shape[1], za.shape[2]]),
+        &device,
+    );
     let cond = ckpt.net.condition(z_a0).expect("cond");
     for tr in traces {
         let (t, _) = read_safetensors(&tr).expect("trace");
@@ -143,7 +164,8 @@ fn ddpm_traces_replay_when_present() {
             let c_x = 1.0 / (1.0 - beta).sqrt();
             let c_e = -beta / ((1.0 - beta).sqrt() * (1.0 - abar).sqrt());
             let sigma = if step > 0 { s.posterior_variance(step).sqrt() } else { 0.0 };
-            let zt = Tensor::<3>::from_data(TensorData::new(z.data[step * per..(step + 1) * per].to_vec(), shape), &device);
+            let zt =
+                Tensor::<3>::from_data(TensorData::new(z.data[step * per..(step + 1) * per].to_vec(), shape), &device);
             x = x * (c_x as f32) + eps * (c_e as f32) + zt * (sigma as f32);
             if save.get(k) == Some(&step) {
                 let want = &states.data[k * per..(k + 1) * per];

@@ -7,15 +7,15 @@ mod common;
 use std::ops::ControlFlow;
 
 use burn::tensor::{Tensor, TensorData};
+use persona_gestor_model::GestureModel;
 use persona_gestor_model::audio::Waveform;
 use persona_gestor_model::extractor::LocalExtractor;
 use persona_gestor_model::generator::GestureGenerator;
-use persona_gestor_model::stream::{ChunkPlan, SmoothedStream};
 use persona_gestor_model::net::{KvCache, LocalExtractorConfig, PersonaGestorConfig, PersonaGestorNet};
 use persona_gestor_model::noise::{FrameNoise, NoiseSource, Xoshiro};
 use persona_gestor_model::sampler::{ChunkDenoiser, SamplerKind, SamplerOptions, Staircase, StartNoise};
 use persona_gestor_model::schedule::TimestepGrid;
-use persona_gestor_model::GestureModel;
+use persona_gestor_model::stream::{ChunkPlan, SmoothedStream};
 
 const D: usize = 6;
 
@@ -51,7 +51,13 @@ fn go(_: &persona_gestor_model::sampler::StepEvent<'_>) -> ControlFlow<()> {
 }
 
 /// The line in chunks of the given sizes (the last one repeated until the line is done).
-fn chunked(m: &GestureModel, wave: &Waveform, options: SamplerOptions, seed: u64, sizes: &[usize]) -> (Vec<f32>, Vec<usize>) {
+fn chunked(
+    m: &GestureModel,
+    wave: &Waveform,
+    options: SamplerOptions,
+    seed: u64,
+    sizes: &[usize],
+) -> (Vec<f32>, Vec<usize>) {
     let mut stream = m.stream(wave, options, seed).expect("stream");
     let (mut data, mut got) = (Vec::new(), Vec::new());
     let mut i = 0;
@@ -87,7 +93,10 @@ fn chunked_generation_equals_offline() {
                 let (data, got) = chunked(&m, &wave, options, seed, sizes);
                 assert_eq!(got.iter().sum::<usize>(), whole.frames, "{sizes:?}: frames {got:?}");
                 let diff = common::max_abs_diff(&data, &whole.data);
-                assert!(diff <= 1e-5, "context {context}, {seconds} s, S={steps}, η={eta}, seed {seed}, chunks {sizes:?} ({got:?}): max |Δ| = {diff}");
+                assert!(
+                    diff <= 1e-5,
+                    "context {context}, {seconds} s, S={steps}, η={eta}, seed {seed}, chunks {sizes:?} ({got:?}): max |Δ| = {diff}"
+                );
             }
         }
     }
@@ -126,10 +135,15 @@ fn the_chunked_network_equals_the_whole_sequence_network() {
     let m = model(config(8));
     let device = m.device().clone();
     let wave = speech_like(2.0, 140.0, 4);
-    let tokens = LocalExtractor::log_mel(persona_gestor_model::mel::LogMelConfig::new(16)).tokens(&wave, &device).expect("tokens");
+    let tokens = LocalExtractor::log_mel(persona_gestor_model::mel::LogMelConfig::new(16))
+        .tokens(&wave, &device)
+        .expect("tokens");
     let frames = 40;
     let whole_cond = m.net().condition(vec![(tokens.clone(), frames)]).expect("cond");
-    let x: Vec<f32> = { let mut r = Xoshiro::new(2); (0..frames * D).map(|_| r.normal() as f32).collect() };
+    let x: Vec<f32> = {
+        let mut r = Xoshiro::new(2);
+        (0..frames * D).map(|_| r.normal() as f32).collect()
+    };
     let xt = Tensor::<3>::from_data(TensorData::new(x, [1, frames, D]), &device);
     let want = common::values(&m.net().predict_eps(xt.clone(), &whole_cond, &[300]).expect("eps"));
     let mut stream = m.net().stream(vec![m.net().audio_condition(tokens, frames).expect("cond")]).expect("stream");
@@ -149,20 +163,39 @@ fn a_frame_beyond_the_look_ahead_changes_nothing_before_it() {
     let l = m.net().lookahead();
     assert_eq!(l, 1, "the k = 3 gesture encoder reads one frame ahead");
     let wave = speech_like(2.0, 160.0, 6);
-    let tokens = LocalExtractor::log_mel(persona_gestor_model::mel::LogMelConfig::new(16)).tokens(&wave, &device).expect("tokens");
+    let tokens = LocalExtractor::log_mel(persona_gestor_model::mel::LogMelConfig::new(16))
+        .tokens(&wave, &device)
+        .expect("tokens");
     let frames = 40;
     let steps = 5;
     // Unclipped: a saturated x̂₀ clamp would cut the path from ε̂ to the state.
-    let options = SamplerOptions { clip_denoised: None, ..SamplerOptions::new(SamplerKind::Ddim { steps, eta: 0.8, grid: TimestepGrid::Trailing }) };
+    let options = SamplerOptions {
+        clip_denoised: None,
+        ..SamplerOptions::new(SamplerKind::Ddim { steps, eta: 0.8, grid: TimestepGrid::Trailing })
+    };
     let schedule = m.net().schedule();
     let run = |bump: Option<usize>, until: usize| {
-        let mut x: Vec<f32> = { let mut r = Xoshiro::new(8); (0..frames * D).map(|_| r.normal() as f32).collect() };
+        let mut x: Vec<f32> = {
+            let mut r = Xoshiro::new(8);
+            (0..frames * D).map(|_| r.normal() as f32).collect()
+        };
         if let Some(f) = bump {
             x[f * D..(f + 1) * D].iter_mut().for_each(|v| *v += 2.0);
         }
         let x_t = Tensor::<3>::from_data(TensorData::new(x, [1, frames, D]), &device);
-        let denoiser = m.net().stream(vec![m.net().audio_condition(tokens.clone(), frames).expect("cond")]).expect("stream");
-        let mut stairs = Staircase::new(denoiser, &schedule, options.kind, [1, frames, D], StartNoise::Tensor(x_t), FrameNoise::new(&[1], &[frames]), options.clip_denoised, device.clone()).expect("sampler");
+        let denoiser =
+            m.net().stream(vec![m.net().audio_condition(tokens.clone(), frames).expect("cond")]).expect("stream");
+        let mut stairs = Staircase::new(
+            denoiser,
+            &schedule,
+            options.kind,
+            [1, frames, D],
+            StartNoise::Tensor(x_t),
+            FrameNoise::new(&[1], &[frames]),
+            options.clip_denoised,
+            device.clone(),
+        )
+        .expect("sampler");
         common::values(&stairs.advance(until, &mut go).expect("advance"))
     };
     // The first C frames read x_T up to frame C − 1 + S·L: a change one frame further leaves
@@ -177,15 +210,25 @@ fn a_frame_beyond_the_look_ahead_changes_nothing_before_it() {
     let f = 20;
     let cond = m.net().condition(vec![(tokens.clone(), frames)]).expect("cond");
     let eps = |bump: bool| {
-        let mut x: Vec<f32> = { let mut r = Xoshiro::new(8); (0..frames * D).map(|_| r.normal() as f32).collect() };
+        let mut x: Vec<f32> = {
+            let mut r = Xoshiro::new(8);
+            (0..frames * D).map(|_| r.normal() as f32).collect()
+        };
         if bump {
             x[f * D..(f + 1) * D].iter_mut().for_each(|v| *v += 2.0);
         }
-        common::values(&m.net().predict_eps(Tensor::from_data(TensorData::new(x, [1, frames, D]), &device), &cond, &[700]).expect("eps"))
+        common::values(
+            &m.net()
+                .predict_eps(Tensor::from_data(TensorData::new(x, [1, frames, D]), &device), &cond, &[700])
+                .expect("eps"),
+        )
     };
     let (a, b) = (eps(false), eps(true));
     assert_eq!(&a[..(f - l) * D], &b[..(f - l) * D]);
-    assert!(common::max_abs_diff(&a[(f - l) * D..(f - l + 1) * D], &b[(f - l) * D..(f - l + 1) * D]) > 1e-4, "the look-ahead is smaller than the network's");
+    assert!(
+        common::max_abs_diff(&a[(f - l) * D..(f - l + 1) * D], &b[(f - l) * D..(f - l + 1) * D]) > 1e-4,
+        "the look-ahead is smaller than the network's"
+    );
     // The same holds for the whole line sampled in one go: the network itself reads no further.
     let whole = run(None, frames);
     let whole_beyond = run(Some(c + steps * l), frames);
@@ -200,15 +243,24 @@ fn attention_sees_only_its_context() {
     let m = model(config(context));
     let device = m.device().clone();
     let wave = speech_like(2.0, 130.0, 7);
-    let tokens = LocalExtractor::log_mel(persona_gestor_model::mel::LogMelConfig::new(16)).tokens(&wave, &device).expect("tokens");
+    let tokens = LocalExtractor::log_mel(persona_gestor_model::mel::LogMelConfig::new(16))
+        .tokens(&wave, &device)
+        .expect("tokens");
     let frames = 40;
     let cond = m.net().condition(vec![(tokens, frames)]).expect("cond");
     let eps = |bump: bool| {
-        let mut x: Vec<f32> = { let mut r = Xoshiro::new(3); (0..frames * D).map(|_| r.normal() as f32).collect() };
+        let mut x: Vec<f32> = {
+            let mut r = Xoshiro::new(3);
+            (0..frames * D).map(|_| r.normal() as f32).collect()
+        };
         if bump {
             x[5 * D..6 * D].iter_mut().for_each(|v| *v += 2.0);
         }
-        common::values(&m.net().predict_eps(Tensor::from_data(TensorData::new(x, [1, frames, D]), &device), &cond, &[400]).expect("eps"))
+        common::values(
+            &m.net()
+                .predict_eps(Tensor::from_data(TensorData::new(x, [1, frames, D]), &device), &cond, &[400])
+                .expect("eps"),
+        )
     };
     let (a, b) = (eps(false), eps(true));
     let reach = 5 + 1 + m.net().config().blocks * (context - 1);
@@ -221,7 +273,9 @@ fn the_condition_built_in_pieces_is_the_whole_condition() {
     let m = model(config(400));
     let device = m.device().clone();
     let wave = speech_like(3.1, 150.0, 9);
-    let tokens = LocalExtractor::log_mel(persona_gestor_model::mel::LogMelConfig::new(16)).tokens(&wave, &device).expect("tokens");
+    let tokens = LocalExtractor::log_mel(persona_gestor_model::mel::LogMelConfig::new(16))
+        .tokens(&wave, &device)
+        .expect("tokens");
     let frames = 62;
     let whole = common::values(&m.net().fuzzy_features(tokens.clone(), frames));
     let mut cond = m.net().audio_condition(tokens, frames).expect("cond");
@@ -233,7 +287,10 @@ fn the_condition_built_in_pieces_is_the_whole_condition() {
     // One step over the whole line reads z_l from the pieces; compare through the network.
     let x = Tensor::<3>::zeros([1, frames, D], &device);
     let via_pieces = common::values(&stream.eps_frames(0, 10, &x, 0..frames, 0..frames).expect("eps"));
-    let whole_cond = persona_gestor_model::net::Condition { features: Tensor::from_data(TensorData::new(whole, [1, frames, 32]), &device), lengths: vec![frames] };
+    let whole_cond = persona_gestor_model::net::Condition {
+        features: Tensor::from_data(TensorData::new(whole, [1, frames, 32]), &device),
+        lengths: vec![frames],
+    };
     let via_whole = common::values(&m.net().predict_eps(x, &whole_cond, &[10]).expect("eps"));
     assert!(common::max_abs_diff(&via_pieces, &via_whole) <= 1e-5);
 }
@@ -269,13 +326,17 @@ fn a_kv_cache_holds_at_most_the_context() {
     let m = model(config(5));
     let device = m.device().clone();
     let wave = speech_like(1.5, 150.0, 10);
-    let tokens = LocalExtractor::log_mel(persona_gestor_model::mel::LogMelConfig::new(16)).tokens(&wave, &device).expect("tokens");
+    let tokens = LocalExtractor::log_mel(persona_gestor_model::mel::LogMelConfig::new(16))
+        .tokens(&wave, &device)
+        .expect("tokens");
     let frames = 30;
     let cond = m.net().condition(vec![(tokens, frames)]).expect("cond");
     let blk = &m.net().blocks()[0];
     let mut cache = KvCache::default();
     let h = Tensor::<3>::ones([1, 30, 32], &device);
-    let _ = blk.forward(h, cond.features.clone(), 0..30, 5, &mut cache, &mut |nq, nk, off| blk.tisa().band_bias(nq, nk, off, 5));
+    let _ = blk.forward(h, cond.features.clone(), 0..30, 5, &mut cache, &mut |nq, nk, off| {
+        blk.tisa().band_bias(nq, nk, off, 5)
+    });
     // The next range starts in the tile at 16, whose first query reads keys from 12 on.
     assert_eq!(persona_gestor_model::net::ATTENTION_TILE, 16);
     assert_eq!((cache.end(), cache.len()), (30, 18));
@@ -315,7 +376,12 @@ fn a_smoothed_batch_gives_every_line_what_it_gets_alone() {
     let seeds = [5u64, 6, 7];
     let plan = ChunkPlan { first: 4, max: 16 };
     let items: Vec<(&Waveform, u64)> = waves.iter().zip(seeds).collect();
-    let mut batch = SmoothedBatch::new(GestureGenerator::stream_batch(&m, &items, options).expect("batchable").expect("batch"), D, Some((21, 4)), plan);
+    let mut batch = SmoothedBatch::new(
+        GestureGenerator::stream_batch(&m, &items, options).expect("batchable").expect("batch"),
+        D,
+        Some((21, 4)),
+        plan,
+    );
     assert_eq!(batch.lengths(), &[42, 14, 66]);
     let mut got = vec![Vec::new(); 3];
     let mut chunks = 0;
@@ -336,13 +402,25 @@ fn a_smoothed_batch_gives_every_line_what_it_gets_alone() {
 
 /// ε̂ of one step over `ranges` of a line's frames (each with its encoder reach), on the CPU
 /// path `cpu` or (`None`) the backend's.
-fn eps_in_ranges(m: &GestureModel, wave: &Waveform, frames: usize, cpu: Option<std::sync::Arc<persona_gestor_model::net::CpuNet>>, ranges: &[(usize, usize)]) -> Vec<f32> {
+fn eps_in_ranges(
+    m: &GestureModel,
+    wave: &Waveform,
+    frames: usize,
+    cpu: Option<std::sync::Arc<persona_gestor_model::net::CpuNet>>,
+    ranges: &[(usize, usize)],
+) -> Vec<f32> {
     let device = m.device().clone();
-    let tokens = LocalExtractor::log_mel(persona_gestor_model::mel::LogMelConfig::new(16)).tokens(wave, &device).expect("tokens");
-    let x: Vec<f32> = { let mut r = Xoshiro::new(8); (0..frames * D).map(|_| r.normal() as f32).collect() };
+    let tokens = LocalExtractor::log_mel(persona_gestor_model::mel::LogMelConfig::new(16))
+        .tokens(wave, &device)
+        .expect("tokens");
+    let x: Vec<f32> = {
+        let mut r = Xoshiro::new(8);
+        (0..frames * D).map(|_| r.normal() as f32).collect()
+    };
     let xt = Tensor::<3>::from_data(TensorData::new(x, [1, frames, D]), &device);
     let net = m.net();
-    let mut stream = net.stream(vec![net.audio_condition(tokens, frames).expect("cond")]).expect("stream").with_cpu(cpu);
+    let mut stream =
+        net.stream(vec![net.audio_condition(tokens, frames).expect("cond")]).expect("stream").with_cpu(cpu);
     let mut got = Vec::new();
     for &(a, e) in ranges {
         let window = a.saturating_sub(1)..(e + 1).min(frames);
@@ -390,7 +468,8 @@ fn the_cpu_path_streams_bit_exactly_and_follows_the_backend_through_sampling() {
     let cfg = config(12);
     let LocalExtractorConfig::LogMel(mel) = cfg.local.clone() else { panic!("tiny uses log-mel") };
     let net = PersonaGestorNet::new(cfg, &device).expect("net");
-    let slow = GestureModel::new(net.clone(), LocalExtractor::log_mel(mel.clone()), device.clone()).without_cpu_kernels();
+    let slow =
+        GestureModel::new(net.clone(), LocalExtractor::log_mel(mel.clone()), device.clone()).without_cpu_kernels();
     let fast = GestureModel::new(net, LocalExtractor::log_mel(mel), device);
     let wave = speech_like(3.0, 170.0, 9);
     let options = SamplerOptions::new(SamplerKind::Ddim { steps: 6, eta: 0.5, grid: TimestepGrid::Trailing });

@@ -5,12 +5,12 @@ mod common;
 
 use burn::optim::{AdamWConfig, GradientsParams};
 use burn::tensor::{Tensor, TensorData};
+use persona_gestor_model::audio::Waveform;
 use persona_gestor_model::extractor::LocalExtractor;
 use persona_gestor_model::mel::LogMelConfig;
 use persona_gestor_model::net::{PersonaGestorConfig, PersonaGestorNet};
 use persona_gestor_model::noise::Xoshiro;
 use persona_gestor_model::sampler::Prediction;
-use persona_gestor_model::audio::Waveform;
 
 const D: usize = 4;
 
@@ -19,7 +19,9 @@ fn randn(n: usize, seed: u64) -> Vec<f32> {
     (0..n).map(|_| r.normal() as f32).collect()
 }
 
-fn setup(device: &burn::tensor::Device) -> (PersonaGestorNet, persona_gestor_model::net::Condition, Tensor<3>, Tensor<3>) {
+fn setup(
+    device: &burn::tensor::Device,
+) -> (PersonaGestorNet, persona_gestor_model::net::Condition, Tensor<3>, Tensor<3>) {
     let cfg = PersonaGestorConfig { zero_init: false, cond_dropout: 0.0, ..PersonaGestorConfig::tiny(D) };
     let net = PersonaGestorNet::new(cfg, device).expect("net");
     let wave = Waveform::from_samples_16k(randn(16_000, 3).into_iter().map(|v| 0.1 * v).collect()).expect("wave");
@@ -53,7 +55,12 @@ fn loss_is_the_mse_of_predicted_noise() {
 #[test]
 fn a_v_networks_loss_is_the_mse_of_predicted_velocity() {
     let device = common::device();
-    let cfg = PersonaGestorConfig { zero_init: false, cond_dropout: 0.0, prediction: Prediction::V, ..PersonaGestorConfig::tiny(D) };
+    let cfg = PersonaGestorConfig {
+        zero_init: false,
+        cond_dropout: 0.0,
+        prediction: Prediction::V,
+        ..PersonaGestorConfig::tiny(D)
+    };
     let net = PersonaGestorNet::new(cfg, &device).expect("net");
     let (_, _, x0, noise) = setup(&device);
     let cond = net.condition(vec![(cond_tokens(&device), 20)]).expect("cond");
@@ -65,13 +72,16 @@ fn a_v_networks_loss_is_the_mse_of_predicted_velocity() {
         let out = common::values(&net.predict_eps(x_t.clone(), &cond, &[t]).expect("v"));
         // x̂₀ = √ᾱ·x − √(1−ᾱ)·v̂.
         let x0_hat = common::values(&net.predict_x0(x_t.clone(), &cond, &[t]).expect("x̂₀"));
-        let want_x0: Vec<f32> = common::values(&x_t).iter().zip(&out).map(|(x, o)| a as f32 * x - b as f32 * o).collect();
+        let want_x0: Vec<f32> =
+            common::values(&x_t).iter().zip(&out).map(|(x, o)| a as f32 * x - b as f32 * o).collect();
         assert!(common::max_abs_diff(&x0_hat, &want_x0) < 1e-5, "t = {t}");
-        let v: Vec<f32> = common::values(&noise).iter().zip(common::values(&x0)).map(|(e, x)| a as f32 * e - b as f32 * x).collect();
+        let v: Vec<f32> =
+            common::values(&noise).iter().zip(common::values(&x0)).map(|(e, x)| a as f32 * e - b as f32 * x).collect();
         let want = out.iter().zip(&v).map(|(o, v)| (o - v).powi(2)).sum::<f32>() / out.len() as f32;
         assert!((loss - want).abs() < 1e-5 * want.max(1.0), "t = {t}: {loss} vs {want}");
         // Not the ε target: at t = 990 (ᾱ ≈ 1e-7) v ≈ −x₀, far from ε.
-        let eps_mse = out.iter().zip(common::values(&noise)).map(|(o, n)| (o - n).powi(2)).sum::<f32>() / out.len() as f32;
+        let eps_mse =
+            out.iter().zip(common::values(&noise)).map(|(o, n)| (o - n).powi(2)).sum::<f32>() / out.len() as f32;
         assert!((loss - eps_mse).abs() > 1e-3 * want.max(1e-3), "t = {t}: the v loss is not the ε loss");
     }
 }
@@ -100,14 +110,16 @@ fn cond_tokens(device: &burn::tensor::Device) -> Tensor<3> {
     LocalExtractor::log_mel(LogMelConfig::new(16)).tokens(&wave, device).expect("tokens")
 }
 
-
 #[test]
 fn item_weights_scale_the_loss() {
     let device = common::device();
     let (net, cond, x0, noise) = setup(&device);
     let schedule = net.schedule();
     let plain = net.loss(x0.clone(), &cond, &[400], noise.clone(), &schedule).expect("loss").into_scalar::<f32>();
-    let weighted = net.loss_weighted(x0.clone(), &cond, &[400], noise.clone(), &schedule, &[0.25]).expect("loss").into_scalar::<f32>();
+    let weighted = net
+        .loss_weighted(x0.clone(), &cond, &[400], noise.clone(), &schedule, &[0.25])
+        .expect("loss")
+        .into_scalar::<f32>();
     assert!((weighted - 0.25 * plain).abs() <= 1e-6 * plain.max(1.0), "{weighted} vs {plain}");
     assert!(net.loss_weighted(x0.clone(), &cond, &[400], noise.clone(), &schedule, &[f32::NAN]).is_err());
     assert!(net.loss_weighted(x0, &cond, &[400], noise, &schedule, &[1.0, 1.0]).is_err(), "one weight per item");
@@ -119,10 +131,18 @@ fn velocity_term_is_the_mse_of_residual_differences() {
     let (net, cond, x0, noise) = setup(&device);
     let schedule = net.schedule();
     let (t, w, lambda) = (250, 0.5f32, 2.0f32);
-    let with = |v: f32| net.loss_with_velocity(x0.clone(), &cond, &[t], noise.clone(), &schedule, &[w], v).expect("loss").into_scalar::<f32>();
+    let with = |v: f32| {
+        net.loss_with_velocity(x0.clone(), &cond, &[t], noise.clone(), &schedule, &[w], v)
+            .expect("loss")
+            .into_scalar::<f32>()
+    };
     let (a, b) = schedule.q_sample_coefs(t);
     let x_t = x0.clone() * (a as f32) + noise.clone() * (b as f32);
-    let r: Vec<f32> = common::values(&net.predict_eps(x_t, &cond, &[t]).expect("eps")).iter().zip(common::values(&noise)).map(|(e, n)| e - n).collect();
+    let r: Vec<f32> = common::values(&net.predict_eps(x_t, &cond, &[t]).expect("eps"))
+        .iter()
+        .zip(common::values(&noise))
+        .map(|(e, n)| e - n)
+        .collect();
     let plain = w * r.iter().map(|v| v * v).sum::<f32>() / r.len() as f32;
     let diffs = (0..19 * D).map(|i| (r[i + D] - r[i]).powi(2)).sum::<f32>() / (19 * D) as f32;
     let want = plain + lambda * w * diffs;
@@ -130,8 +150,14 @@ fn velocity_term_is_the_mse_of_residual_differences() {
     assert!((got - want).abs() < 1e-5 * want.max(1.0), "{got} vs {want}");
     // The term is a real addition here (the residual is not constant over frames).
     assert!(diffs > 0.1 * plain / w, "{diffs} vs {plain}");
-    assert_eq!(with(0.0), net.loss_weighted(x0.clone(), &cond, &[t], noise.clone(), &schedule, &[w]).expect("loss").into_scalar::<f32>());
+    assert_eq!(
+        with(0.0),
+        net.loss_weighted(x0.clone(), &cond, &[t], noise.clone(), &schedule, &[w]).expect("loss").into_scalar::<f32>()
+    );
     for bad in [-1.0, f32::NAN, f32::INFINITY] {
-        assert!(net.loss_with_velocity(x0.clone(), &cond, &[t], noise.clone(), &schedule, &[w], bad).is_err(), "{bad} refused");
+        assert!(
+            net.loss_with_velocity(x0.clone(), &cond, &[t], noise.clone(), &schedule, &[w], bad).is_err(),
+            "{bad} refused"
+        );
     }
 }

@@ -4,11 +4,11 @@
 use std::ops::ControlFlow;
 
 use burn::tensor::{Device, Tensor, TensorData};
+use persona_gestor_model::Result;
 use persona_gestor_model::net::PersonaGestorConfig;
 use persona_gestor_model::noise::FrameNoise;
 use persona_gestor_model::sampler::{Denoiser, Prediction, SamplerKind, Staircase, StartNoise, WholeSequence};
 use persona_gestor_model::schedule::{BetaSchedule, NoiseSchedule, TimestepGrid};
-use persona_gestor_model::Result;
 
 const SHAPE: [usize; 3] = [1, 12, 5];
 
@@ -43,7 +43,18 @@ fn run(prediction: Prediction, steps: usize, clip: Option<f64>, x0: &[f32], z: &
     let oracle = Oracle { x0, schedule: schedule.clone(), prediction };
     let kind = SamplerKind::Ddim { steps, eta: 0.0, grid: TimestepGrid::Trailing };
     let whole = WholeSequence::new(&oracle, SHAPE[1]);
-    let mut stairs = Staircase::new(whole, &schedule, kind, SHAPE, StartNoise::Tensor(z), FrameNoise::new(&[0], &[SHAPE[1]]), clip, device).expect("sampler").predicting(prediction);
+    let mut stairs = Staircase::new(
+        whole,
+        &schedule,
+        kind,
+        SHAPE,
+        StartNoise::Tensor(z),
+        FrameNoise::new(&[0], &[SHAPE[1]]),
+        clip,
+        device,
+    )
+    .expect("sampler")
+    .predicting(prediction);
     let mut seen = 0;
     let out = stairs.advance(SHAPE[1], &mut |_| {
         seen += 1;
@@ -90,13 +101,15 @@ fn an_exact_eps_network_cannot_take_one_step_from_the_noisiest_step_in_f32() {
 fn configs_without_the_field_predict_eps() {
     // The demo config (a v-network's) without its `prediction`, as configs were written
     // before the field existed.
-    let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../assets/demo/persona_gestor_demo.json")).expect("demo config");
+    let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../assets/demo/persona_gestor_demo.json"))
+        .expect("demo config");
     let mut json: serde_json::Value = serde_json::from_str(&text).expect("json");
     assert_eq!(json["prediction"], serde_json::json!("v"), "the demo network predicts v");
     json.as_object_mut().expect("object").remove("prediction");
     let cfg: PersonaGestorConfig = serde_json::from_value(json).expect("parses");
     assert_eq!(cfg.prediction, Prediction::Eps);
     let student = PersonaGestorConfig { prediction: Prediction::V, ..cfg };
-    let back: PersonaGestorConfig = serde_json::from_str(&serde_json::to_string(&student).expect("json")).expect("parses");
+    let back: PersonaGestorConfig =
+        serde_json::from_str(&serde_json::to_string(&student).expect("json")).expect("parses");
     assert_eq!(back.prediction, Prediction::V);
 }

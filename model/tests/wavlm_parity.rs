@@ -20,14 +20,19 @@ fn every_fixture_matches_hf() {
     let mut files: Vec<_> = std::fs::read_dir(&dir)
         .unwrap_or_else(|e| panic!("fixture folder {} unreadable: {e}", dir.display()))
         .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| p.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.starts_with("outputs_") && n.ends_with(".safetensors")))
+        .filter(|p| {
+            p.file_name()
+                .and_then(|n| n.to_str())
+                .is_some_and(|n| n.starts_with("outputs_") && n.ends_with(".safetensors"))
+        })
         .collect();
     files.sort();
     assert!(!files.is_empty(), "no outputs_*.safetensors in {}", dir.display());
     let mut checked = 0;
     for file in &files {
         let (tensors, meta) = read_safetensors(file).expect("fixture reads");
-        let info: serde_json::Value = serde_json::from_str(meta.get("fixture_info").expect("fixture_info metadata")).expect("json");
+        let info: serde_json::Value =
+            serde_json::from_str(meta.get("fixture_info").expect("fixture_info metadata")).expect("json");
         let model_dir = info["model_dir"].as_str().expect("model_dir");
         for variant in [model_dir.to_owned(), format!("{model_dir}_weight_g_v")] {
             let mdir = dir.join(&variant);
@@ -40,7 +45,11 @@ fn every_fixture_matches_hf() {
     assert!(checked > 0, "no tensor compared");
 }
 
-fn check_model(mdir: &Path, expected: &std::collections::BTreeMap<String, persona_gestor_model::weights::HostTensor>, file: &Path) -> usize {
+fn check_model(
+    mdir: &Path,
+    expected: &std::collections::BTreeMap<String, persona_gestor_model::weights::HostTensor>,
+    file: &Path,
+) -> usize {
     let device = common::device();
     let model = WavLm::from_hf_dir(mdir, &device).unwrap_or_else(|e| panic!("{}: {e}", mdir.display()));
     let wave = &expected["input_waveform"];

@@ -34,15 +34,20 @@ impl Shard {
     /// From the environment of a cluster job, if the process runs in one.
     pub fn from_env(var: impl Fn(&str) -> Option<String>) -> Result<Option<Self>, String> {
         let num = |name: &str| -> Result<Option<usize>, String> {
-            var(name).map(|v| v.trim().parse::<usize>().map_err(|_| format!("{name}=`{v}` is not a number"))).transpose()
+            var(name)
+                .map(|v| v.trim().parse::<usize>().map_err(|_| format!("{name}=`{v}` is not a number")))
+                .transpose()
         };
         if let Some(index) = num("JOB_COMPLETION_INDEX")? {
-            let count = num("PERSONA_GESTOR_SHARDS")?.ok_or_else(|| "JOB_COMPLETION_INDEX is set: set PERSONA_GESTOR_SHARDS to the Job's completions".to_owned())?;
+            let count = num("PERSONA_GESTOR_SHARDS")?.ok_or_else(|| {
+                "JOB_COMPLETION_INDEX is set: set PERSONA_GESTOR_SHARDS to the Job's completions".to_owned()
+            })?;
             return Self::new(index, count).map(Some).ok_or_else(|| format!("Indexed Job shard {index} of {count}"));
         }
         if let (Some(id), Some(count)) = (num("SLURM_ARRAY_TASK_ID")?, num("SLURM_ARRAY_TASK_COUNT")?) {
             let min = num("SLURM_ARRAY_TASK_MIN")?.unwrap_or(0);
-            let index = id.checked_sub(min).ok_or_else(|| format!("Slurm task {id} below its array's minimum {min}"))?;
+            let index =
+                id.checked_sub(min).ok_or_else(|| format!("Slurm task {id} below its array's minimum {min}"))?;
             return Self::new(index, count).map(Some).ok_or_else(|| format!("Slurm array task {index} of {count}"));
         }
         Ok(None)
@@ -153,11 +158,23 @@ mod tests {
     fn shards_parse_and_come_from_cluster_environments() {
         assert_eq!(Shard::parse("2/5").expect("ok"), Shard { index: 2, count: 5 });
         assert!(Shard::parse("5/5").is_err() && Shard::parse("x").is_err() && Shard::parse("1/0").is_err());
-        let env = |pairs: &'static [(&'static str, &'static str)]| move |k: &str| pairs.iter().find(|(n, _)| *n == k).map(|(_, v)| (*v).to_owned());
-        assert_eq!(Shard::from_env(env(&[("JOB_COMPLETION_INDEX", "3"), ("PERSONA_GESTOR_SHARDS", "4")])).expect("k8s"), Some(Shard { index: 3, count: 4 }));
+        let env = |pairs: &'static [(&'static str, &'static str)]| {
+            move |k: &str| pairs.iter().find(|(n, _)| *n == k).map(|(_, v)| (*v).to_owned())
+        };
+        assert_eq!(
+            Shard::from_env(env(&[("JOB_COMPLETION_INDEX", "3"), ("PERSONA_GESTOR_SHARDS", "4")])).expect("k8s"),
+            Some(Shard { index: 3, count: 4 })
+        );
         assert!(Shard::from_env(env(&[("JOB_COMPLETION_INDEX", "3")])).is_err(), "the count is needed");
-        assert_eq!(Shard::from_env(env(&[("SLURM_ARRAY_TASK_ID", "11"), ("SLURM_ARRAY_TASK_COUNT", "4"), ("SLURM_ARRAY_TASK_MIN", "10")])).expect("slurm"), Some(Shard { index: 1, count: 4 }));
+        assert_eq!(
+            Shard::from_env(env(&[
+                ("SLURM_ARRAY_TASK_ID", "11"),
+                ("SLURM_ARRAY_TASK_COUNT", "4"),
+                ("SLURM_ARRAY_TASK_MIN", "10")
+            ]))
+            .expect("slurm"),
+            Some(Shard { index: 1, count: 4 })
+        );
         assert_eq!(Shard::from_env(env(&[])).expect("none"), None);
     }
-
 }

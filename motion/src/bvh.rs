@@ -146,7 +146,11 @@ impl<'a> Lexer<'a> {
 
     fn expect(&mut self, word: &'static str) -> Result<(), BvhError> {
         let t = self.next(word)?;
-        if t.eq_ignore_ascii_case(word) { Ok(()) } else { Err(self.err(BvhErrorKind::Structure(format!("expected `{word}`, found `{t}`")))) }
+        if t.eq_ignore_ascii_case(word) {
+            Ok(())
+        } else {
+            Err(self.err(BvhErrorKind::Structure(format!("expected `{word}`, found `{t}`"))))
+        }
     }
 
     fn number(&mut self, what: &'static str) -> Result<f64, BvhError> {
@@ -176,7 +180,8 @@ fn decimals_of(t: &str) -> usize {
 impl Bvh {
     /// Reads a file.
     pub fn load(path: &Path) -> Result<Self, BvhError> {
-        let text = std::fs::read_to_string(path).map_err(|e| BvhError::Io { path: path.display().to_string(), reason: e.to_string() })?;
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| BvhError::Io { path: path.display().to_string(), reason: e.to_string() })?;
         Self::parse(&text)
     }
 
@@ -199,7 +204,11 @@ impl Bvh {
             return Err(lx.err(BvhErrorKind::Structure(format!("bad frame count {declared}"))));
         }
         if declared > limits.max_frames as f64 {
-            return Err(lx.err(BvhErrorKind::Limit { what: "frames", limit: limits.max_frames, found: declared.min(usize::MAX as f64) as usize }));
+            return Err(lx.err(BvhErrorKind::Limit {
+                what: "frames",
+                limit: limits.max_frames,
+                found: declared.min(usize::MAX as f64) as usize,
+            }));
         }
         lx.expect("Frame")?;
         lx.expect("Time:")?;
@@ -211,7 +220,10 @@ impl Bvh {
         if lx.tok > 0 {
             if let Some((line, rest)) = lx.rest_of_line() {
                 if !rest.is_empty() {
-                    return Err(BvhError::Parse { line, kind: BvhErrorKind::Structure("values after the frame time".into()) });
+                    return Err(BvhError::Parse {
+                        line,
+                        kind: BvhErrorKind::Structure("values after the frame time".into()),
+                    });
                 }
             }
         }
@@ -230,7 +242,8 @@ impl Bvh {
             }
             let mut row = Vec::with_capacity(expected);
             for t in toks {
-                let v = parse_num(t).ok_or_else(|| BvhError::Parse { line, kind: BvhErrorKind::BadNumber((*t).to_owned()) })?;
+                let v = parse_num(t)
+                    .ok_or_else(|| BvhError::Parse { line, kind: BvhErrorKind::BadNumber((*t).to_owned()) })?;
                 decimals = decimals.max(decimals_of(t));
                 row.push(v);
             }
@@ -239,7 +252,12 @@ impl Bvh {
         if frames.len() != declared as usize {
             return Err(lx.err(BvhErrorKind::FrameCount { declared: declared as usize, got: frames.len() }));
         }
-        Ok(Self { skeleton: Skeleton { joints }, frame_time, frames, decimals: if decimals == 0 { 6 } else { decimals } })
+        Ok(Self {
+            skeleton: Skeleton { joints },
+            frame_time,
+            frames,
+            decimals: if decimals == 0 { 6 } else { decimals },
+        })
     }
 
     /// Frames per second.
@@ -282,7 +300,8 @@ impl Bvh {
                 for (i, j) in skeleton.joints.iter().enumerate() {
                     let rot: Vec<Channel> = j.channels.iter().copied().filter(|c| c.is_rotation()).collect();
                     let angles = match rot.as_slice() {
-                        [a, b, c] => EulerOrder::from_axes([a.axis(), b.axis(), c.axis()]).map(|o| quat_to_euler(o, pose.rotations[i])),
+                        [a, b, c] => EulerOrder::from_axes([a.axis(), b.axis(), c.axis()])
+                            .map(|o| quat_to_euler(o, pose.rotations[i])),
                         _ => None,
                     };
                     let mut r = 0;
@@ -316,10 +335,25 @@ impl Bvh {
             starts.push(at);
             at += j.channels.len();
         }
-        let order: Vec<(usize, usize)> = self.skeleton.depth_first().into_iter().map(|j| (starts[j], self.skeleton.joints[j].channels.len())).collect();
-        let _ = writeln!(out, "MOTION\nFrames: {}\nFrame Time: {:.*}", self.frames.len(), self.decimals.max(7), self.frame_time);
+        let order: Vec<(usize, usize)> = self
+            .skeleton
+            .depth_first()
+            .into_iter()
+            .map(|j| (starts[j], self.skeleton.joints[j].channels.len()))
+            .collect();
+        let _ = writeln!(
+            out,
+            "MOTION\nFrames: {}\nFrame Time: {:.*}",
+            self.frames.len(),
+            self.decimals.max(7),
+            self.frame_time
+        );
         for row in &self.frames {
-            let line: Vec<String> = order.iter().flat_map(|&(s, n)| row[s..s + n].iter()).map(|v| format!("{:.*}", self.decimals, v)).collect();
+            let line: Vec<String> = order
+                .iter()
+                .flat_map(|&(s, n)| row[s..s + n].iter())
+                .map(|v| format!("{:.*}", self.decimals, v))
+                .collect();
             out.push_str(&line.join(" "));
             out.push('\n');
         }
@@ -337,18 +371,33 @@ impl Bvh {
 fn parse_hierarchy(lx: &mut Lexer<'_>, root: String, limits: &BvhLimits) -> Result<Vec<Joint>, BvhError> {
     let mut joints: Vec<Joint> = Vec::new();
     let mut open: Vec<usize> = Vec::new();
-    let start = |lx: &mut Lexer<'_>, joints: &mut Vec<Joint>, open: &mut Vec<usize>, name: String| -> Result<(), BvhError> {
-        if joints.len() >= limits.max_joints {
-            return Err(lx.err(BvhErrorKind::Limit { what: "joints", limit: limits.max_joints, found: joints.len() + 1 }));
-        }
-        if open.len() >= limits.max_depth {
-            return Err(lx.err(BvhErrorKind::Limit { what: "nesting depth", limit: limits.max_depth, found: open.len() + 1 }));
-        }
-        lx.expect("{")?;
-        joints.push(Joint { name, parent: open.last().copied(), offset: [0.0; 3], channels: Vec::new(), end_site: None });
-        open.push(joints.len() - 1);
-        Ok(())
-    };
+    let start =
+        |lx: &mut Lexer<'_>, joints: &mut Vec<Joint>, open: &mut Vec<usize>, name: String| -> Result<(), BvhError> {
+            if joints.len() >= limits.max_joints {
+                return Err(lx.err(BvhErrorKind::Limit {
+                    what: "joints",
+                    limit: limits.max_joints,
+                    found: joints.len() + 1,
+                }));
+            }
+            if open.len() >= limits.max_depth {
+                return Err(lx.err(BvhErrorKind::Limit {
+                    what: "nesting depth",
+                    limit: limits.max_depth,
+                    found: open.len() + 1,
+                }));
+            }
+            lx.expect("{")?;
+            joints.push(Joint {
+                name,
+                parent: open.last().copied(),
+                offset: [0.0; 3],
+                channels: Vec::new(),
+                end_site: None,
+            });
+            open.push(joints.len() - 1);
+            Ok(())
+        };
     start(lx, &mut joints, &mut open, root)?;
     while let Some(&index) = open.last() {
         let t = lx.next("`}`")?;

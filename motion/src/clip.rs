@@ -1,8 +1,8 @@
 //! A decoded gesture clip ready to drive a character: per-frame local joint rotations and the
 //! root's height, heading-frame velocity and yaw rate, sampled at any time with slerp.
 
-use crate::features::MotionPipeline;
 use crate::error::MotionError;
+use crate::features::MotionPipeline;
 use crate::root::{Decomposer, Integrator, RootFrame, RootStart, decompose};
 use crate::rotation::Quat;
 use crate::skeleton::{Pose, Skeleton};
@@ -110,7 +110,12 @@ impl MotionClip {
         let root: Vec<RootFrame> = self
             .frames
             .iter()
-            .map(|f| RootFrame { height: f.root_height, velocity: f.velocity, yaw_rate: f.yaw_rate, local_rotation: f.rotations[0] })
+            .map(|f| RootFrame {
+                height: f.root_height,
+                velocity: f.velocity,
+                yaw_rate: f.yaw_rate,
+                local_rotation: f.rotations[0],
+            })
             .collect();
         let (pos, rot) = crate::root::integrate(&root, start);
         self.frames
@@ -141,7 +146,12 @@ pub struct ClipDecoder<'p> {
 impl<'p> ClipDecoder<'p> {
     /// A decoder whose clip starts at the origin facing +Z.
     pub fn new(pipeline: &'p MotionPipeline) -> Self {
-        Self { pipeline, integrator: Integrator::new(RootStart::default()), decomposer: Decomposer::default(), held: None }
+        Self {
+            pipeline,
+            integrator: Integrator::new(RootStart::default()),
+            decomposer: Decomposer::default(),
+            held: None,
+        }
     }
 
     /// Decodes rows of features [n, dim]; returns the frames now final (frame 0 comes out

@@ -74,7 +74,10 @@ pub fn world_positions(s: &Skeleton, poses: &[Pose]) -> Vec<Vec<Vec3>> {
 /// The floor: the 2nd percentile of the contact joints' heights over the clip (so a clip
 /// whose root height drifted is still judged against its own ground).
 pub fn estimate_floor(pos: &[Vec<Vec3>], legs: &[Leg; 2]) -> f64 {
-    let mut hs: Vec<f64> = pos.iter().flat_map(|p| legs.iter().flat_map(|l| l.contacts.iter().map(|&j| p[j][1])).collect::<Vec<_>>()).collect();
+    let mut hs: Vec<f64> = pos
+        .iter()
+        .flat_map(|p| legs.iter().flat_map(|l| l.contacts.iter().map(|&j| p[j][1])).collect::<Vec<_>>())
+        .collect();
     if hs.is_empty() {
         return 0.0;
     }
@@ -132,7 +135,14 @@ pub fn skate_report_from_positions(pos: &[Vec<Vec3>], legs: &[Leg; 2], fps: f64,
 /// Pins feet during contact: each contact segment keeps the ankle where it landed
 /// (horizontally), solved with two-bone IK on hip and knee; the foot keeps its world rotation
 /// and nothing above the hips changes. Transitions blend over `blend` frames.
-pub fn foot_lock(s: &Skeleton, poses: &[Pose], legs: &[Leg; 2], fps: f64, cfg: &ContactConfig, blend: usize) -> Vec<Pose> {
+pub fn foot_lock(
+    s: &Skeleton,
+    poses: &[Pose],
+    legs: &[Leg; 2],
+    fps: f64,
+    cfg: &ContactConfig,
+    blend: usize,
+) -> Vec<Pose> {
     let report = skate_report(s, poses, legs, fps, cfg);
     let mut out = poses.to_vec();
     let n = poses.len();
@@ -153,7 +163,13 @@ pub fn foot_lock(s: &Skeleton, poses: &[Pose], legs: &[Leg; 2], fps: f64, cfg: &
                 // Weight ramps in and out so the lock never pops.
                 let w_in = ((f - start + 1) as f64 / (blend + 1) as f64).min(1.0);
                 let w_out = ((end - f) as f64 / (blend + 1) as f64).min(1.0);
-                let w = if start == 0 { w_out } else if end == n { w_in } else { w_in.min(w_out) };
+                let w = if start == 0 {
+                    w_out
+                } else if end == n {
+                    w_in
+                } else {
+                    w_in.min(w_out)
+                };
                 let w = if blend == 0 { 1.0 } else { w };
                 let world = s.forward_kinematics(&out[f]);
                 let cur = world.positions[leg.ankle];

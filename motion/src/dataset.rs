@@ -46,7 +46,8 @@ pub struct Dataset {
 }
 
 fn walk(dir: &Path, out: &mut Vec<PathBuf>) -> Result<(), MotionError> {
-    let rd = std::fs::read_dir(dir).map_err(|e| MotionError::Io { path: dir.display().to_string(), reason: e.to_string() })?;
+    let rd = std::fs::read_dir(dir)
+        .map_err(|e| MotionError::Io { path: dir.display().to_string(), reason: e.to_string() })?;
     for entry in rd.flatten() {
         let p = entry.path();
         if p.is_dir() {
@@ -68,7 +69,10 @@ fn stem(p: &Path) -> String {
 
 fn is_beat_stem(s: &str) -> bool {
     let f: Vec<&str> = s.split('_').collect();
-    f.len() == 5 && f[0].chars().all(|c| c.is_ascii_digit()) && f[1].chars().all(char::is_alphabetic) && f[2..].iter().all(|x| x.chars().all(|c| c.is_ascii_digit()))
+    f.len() == 5
+        && f[0].chars().all(|c| c.is_ascii_digit())
+        && f[1].chars().all(char::is_alphabetic)
+        && f[2..].iter().all(|x| x.chars().all(|c| c.is_ascii_digit()))
 }
 
 fn is_zeggs_stem(s: &str) -> bool {
@@ -87,7 +91,11 @@ pub fn scan_dataset(root: &Path) -> Result<Dataset, MotionError> {
     let key = |p: &Path| -> (PathBuf, String) {
         let dir = p.parent().unwrap_or(Path::new("")).to_path_buf();
         let name = dir.file_name().and_then(|n| n.to_str()).unwrap_or("").to_ascii_lowercase();
-        let dir = if ["audio", "motion", "wav", "bvh"].contains(&name.as_str()) { dir.parent().unwrap_or(Path::new("")).to_path_buf() } else { dir };
+        let dir = if ["audio", "motion", "wav", "bvh"].contains(&name.as_str()) {
+            dir.parent().unwrap_or(Path::new("")).to_path_buf()
+        } else {
+            dir
+        };
         (dir, stem(p))
     };
     let mut map: BTreeMap<(PathBuf, String), (Option<PathBuf>, Option<PathBuf>)> = BTreeMap::new();

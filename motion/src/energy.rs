@@ -72,7 +72,13 @@ pub fn energy(pos: &[Vec<Vec3>], joints: &[usize], fps: f64) -> Energy {
     for &j in joints {
         // About the first frame, then the mean of the offsets: a still joint gives exactly 0.
         let first = pos[0][j];
-        let mean = pos.iter().fold([0.0; 3], |m, p| { let d = sub(p[j], first); [m[0] + d[0], m[1] + d[1], m[2] + d[2]] }).map(|v| v / frames as f64);
+        let mean = pos
+            .iter()
+            .fold([0.0; 3], |m, p| {
+                let d = sub(p[j], first);
+                [m[0] + d[0], m[1] + d[1], m[2] + d[2]]
+            })
+            .map(|v| v / frames as f64);
         sq += pos.iter().map(|p| norm(sub(sub(p[j], first), mean)).powi(2)).sum::<f64>();
         speed += pos.windows(2).map(|w| norm(sub(w[1][j], w[0][j])) * fps).sum::<f64>();
     }
@@ -156,12 +162,16 @@ mod tests {
         let (e1, e2) = (energy(&one, &[0, 1], fps), energy(&two, &[0, 1], fps));
         // Five whole turns: each joint stays 0.1 m from its mean.
         assert!((e1.spread - 0.1).abs() < 1e-9, "{e1:?}");
-        assert!((e2.spread / e1.spread - 2.0).abs() < 1e-9 && (e2.speed / e1.speed - 2.0).abs() < 1e-9, "{e1:?} {e2:?}");
+        assert!(
+            (e2.spread / e1.spread - 2.0).abs() < 1e-9 && (e2.speed / e1.speed - 2.0).abs() < 1e-9,
+            "{e1:?} {e2:?}"
+        );
         // Chord speed of a 0.1 m circle at 1 Hz sampled at 20 fps.
         let chord = 2.0 * 0.1 * (std::f64::consts::PI / fps).sin() * fps;
         assert!((e1.speed - chord).abs() < 1e-9, "{} vs {chord}", e1.speed);
         // A fixed offset of the whole clip changes nothing.
-        let moved: Vec<Vec<Vec3>> = one.iter().map(|f| f.iter().map(|p| [p[0] + 3.0, p[1], p[2] - 1.0]).collect()).collect();
+        let moved: Vec<Vec<Vec3>> =
+            one.iter().map(|f| f.iter().map(|p| [p[0] + 3.0, p[1], p[2] - 1.0]).collect()).collect();
         let em = energy(&moved, &[0, 1], fps);
         assert!((em.spread - e1.spread).abs() < 1e-9 && (em.speed - e1.speed).abs() < 1e-9);
     }
@@ -182,7 +192,8 @@ mod tests {
         let slow: Vec<Vec<Vec3>> = (0..21).map(|t| vec![[0.0005 * t as f64, 1.0, 0.0], [0.3, 1.0, 0.0]]).collect();
         assert_eq!(static_fraction(&wrist_speeds(&slow, &[0, 1], 20.0)), 1.0);
         // 2 mm per frame (4 cm/s) for half the clip.
-        let half: Vec<Vec<Vec3>> = (0..21).map(|t| vec![[0.002 * t.min(10) as f64, 1.0, 0.0], [0.3, 1.0, 0.0]]).collect();
+        let half: Vec<Vec<Vec3>> =
+            (0..21).map(|t| vec![[0.002 * t.min(10) as f64, 1.0, 0.0], [0.3, 1.0, 0.0]]).collect();
         assert!((static_fraction(&wrist_speeds(&half, &[0, 1], 20.0)) - 0.5).abs() < 1e-12);
     }
 

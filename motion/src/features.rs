@@ -121,7 +121,12 @@ impl MotionPipeline {
                 for p in &poses {
                     for (i, q) in p.rotations.iter().enumerate() {
                         let s = if q.dot(first[i]) < 0.0 { -1.0 } else { 1.0 };
-                        rot_sum[i] = [rot_sum[i][0] + s * q.w, rot_sum[i][1] + s * q.x, rot_sum[i][2] + s * q.y, rot_sum[i][3] + s * q.z];
+                        rot_sum[i] = [
+                            rot_sum[i][0] + s * q.w,
+                            rot_sum[i][1] + s * q.x,
+                            rot_sum[i][2] + s * q.y,
+                            rot_sum[i][3] + s * q.z,
+                        ];
                     }
                     for (i, t) in p.translations.iter().enumerate() {
                         trans_sum[i] = [trans_sum[i][0] + t[0], trans_sum[i][1] + t[1], trans_sum[i][2] + t[2]];
@@ -148,7 +153,8 @@ impl MotionPipeline {
             }
         }
         let pc = pose_count.max(1) as f64;
-        pipe.fill_rotations = rot_sum.iter().map(|s| Quat { w: s[0], x: s[1], y: s[2], z: s[3] }.normalized()).collect();
+        pipe.fill_rotations =
+            rot_sum.iter().map(|s| Quat { w: s[0], x: s[1], y: s[2], z: s[3] }.normalized()).collect();
         pipe.fill_translations = trans_sum.iter().map(|s| [s[0] / pc, s[1] / pc, s[2] / pc]).collect();
         Ok(pipe)
     }
@@ -161,9 +167,19 @@ impl MotionPipeline {
             return Err(MotionError::Empty("skeleton without joints".into()));
         }
         let selected = select_joints(&skeleton, config.joints.as_deref())?;
-        let mirror_map: Vec<usize> = skeleton.joints.iter().enumerate().map(|(i, j)| skeleton.index(&mirror_name(&j.name)).unwrap_or(i)).collect();
+        let mirror_map: Vec<usize> = skeleton
+            .joints
+            .iter()
+            .enumerate()
+            .map(|(i, j)| skeleton.index(&mirror_name(&j.name)).unwrap_or(i))
+            .collect();
         let root_name = &skeleton.joints[0].name;
-        let mut columns = vec![format!("{root_name}_Yposition"), format!("{root_name}_dXposition"), format!("{root_name}_dZposition"), format!("{root_name}_dYrotation")];
+        let mut columns = vec![
+            format!("{root_name}_Yposition"),
+            format!("{root_name}_dXposition"),
+            format!("{root_name}_dZposition"),
+            format!("{root_name}_dYrotation"),
+        ];
         for &j in &selected {
             let n = &skeleton.joints[j].name;
             columns.extend([format!("{n}_alpha"), format!("{n}_beta"), format!("{n}_gamma")]);
@@ -197,7 +213,10 @@ impl MotionPipeline {
         let a: Vec<&str> = self.skeleton.joints.iter().map(|j| j.name.as_str()).collect();
         let b: Vec<&str> = take.skeleton.joints.iter().map(|j| j.name.as_str()).collect();
         if a != b {
-            return Err(MotionError::SkeletonMismatch { take: b.first().copied().unwrap_or("?").to_owned(), reason: format!("{} joints vs {}", b.len(), a.len()) });
+            return Err(MotionError::SkeletonMismatch {
+                take: b.first().copied().unwrap_or("?").to_owned(),
+                reason: format!("{} joints vs {}", b.len(), a.len()),
+            });
         }
         Ok(())
     }
@@ -226,7 +245,13 @@ impl MotionPipeline {
         let mut exps: Vec<Vec<Vec3>> = self
             .selected
             .iter()
-            .map(|&j| poses.iter().enumerate().map(|(t, p)| if j == 0 { root[t].local_rotation.to_expmap() } else { p.rotations[j].to_expmap() }).collect())
+            .map(|&j| {
+                poses
+                    .iter()
+                    .enumerate()
+                    .map(|(t, p)| if j == 0 { root[t].local_rotation.to_expmap() } else { p.rotations[j].to_expmap() })
+                    .collect()
+            })
             .collect();
         exps.iter_mut().for_each(|e| unroll_expmaps(e));
         let rows = (0..poses.len())
@@ -253,7 +278,9 @@ impl MotionPipeline {
                 let (rows, start) = self.raw_rows(&poses);
                 let data = rows
                     .iter()
-                    .flat_map(|row| self.kept.iter().enumerate().map(move |(i, &c)| ((row[c] - self.mean[i]) / self.std[i]) as f32))
+                    .flat_map(|row| {
+                        self.kept.iter().enumerate().map(move |(i, &c)| ((row[c] - self.mean[i]) / self.std[i]) as f32)
+                    })
                     .collect();
                 FeatureClip { frames: rows.len(), data, start, mirrored: k == 1 }
             })
@@ -324,7 +351,11 @@ impl MotionPipeline {
         let io = |reason: String| MotionError::Io { path: path.display().to_string(), reason };
         let size = std::fs::metadata(path).map_err(|e| io(e.to_string()))?.len();
         if size > crate::error::MAX_JSON_BYTES as u64 {
-            return Err(MotionError::TooLarge { what: "pipeline file", limit: crate::error::MAX_JSON_BYTES, found: size as usize });
+            return Err(MotionError::TooLarge {
+                what: "pipeline file",
+                limit: crate::error::MAX_JSON_BYTES,
+                found: size as usize,
+            });
         }
         let text = std::fs::read_to_string(path).map_err(|e| io(e.to_string()))?;
         Self::from_json(&text).map_err(|e| io(e.to_string()))
@@ -367,12 +398,21 @@ impl MotionPipeline {
             return Err(format!("a kept or constant column is not below {cols}"));
         }
         if self.kept.len() != self.mean.len() || self.mean.len() != self.std.len() {
-            return Err(format!("{} kept columns, {} means, {} scales", self.kept.len(), self.mean.len(), self.std.len()));
+            return Err(format!(
+                "{} kept columns, {} means, {} scales",
+                self.kept.len(),
+                self.mean.len(),
+                self.std.len()
+            ));
         }
         if self.std.iter().chain(&self.mean).any(|v| !v.is_finite()) || self.std.iter().any(|&s| s <= 0.0) {
             return Err("means and scales must be finite, scales positive".into());
         }
-        if self.fill_rotations.len() != n || self.fill_translations.len() != n || self.mirror_map.len() != n || self.mirror_map.iter().any(|&m| m >= n) {
+        if self.fill_rotations.len() != n
+            || self.fill_translations.len() != n
+            || self.mirror_map.len() != n
+            || self.mirror_map.iter().any(|&m| m >= n)
+        {
             return Err(format!("fill and mirror arrays must have one entry per joint ({n})"));
         }
         if !(self.config.fps > 0.0 && self.config.fps.is_finite()) {
@@ -385,7 +425,8 @@ impl MotionPipeline {
 fn select_joints(skeleton: &Skeleton, names: Option<&[String]>) -> Result<Vec<usize>, MotionError> {
     let mut selected = vec![0];
     match names {
-        None => selected.extend((1..skeleton.len()).filter(|&i| skeleton.joints[i].channels.iter().any(|c| c.is_rotation()))),
+        None => selected
+            .extend((1..skeleton.len()).filter(|&i| skeleton.joints[i].channels.iter().any(|c| c.is_rotation()))),
         Some(names) => {
             for n in names {
                 let i = skeleton.index(n).ok_or_else(|| MotionError::UnknownJoint(n.clone()))?;

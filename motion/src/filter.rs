@@ -17,7 +17,15 @@ pub fn savgol_weights(window: usize, order: usize) -> Vec<f64> {
         }
     }
     // Solve ata · y = e₀ (Gauss–Jordan); then weight_i = Σ_k y_k x_iᵏ.
-    let mut aug: Vec<Vec<f64>> = ata.iter().enumerate().map(|(r, row)| { let mut v = row.clone(); v.push(if r == 0 { 1.0 } else { 0.0 }); v }).collect();
+    let mut aug: Vec<Vec<f64>> = ata
+        .iter()
+        .enumerate()
+        .map(|(r, row)| {
+            let mut v = row.clone();
+            v.push(if r == 0 { 1.0 } else { 0.0 });
+            v
+        })
+        .collect();
     for col in 0..m {
         let piv = (col..m).max_by(|&a, &b| aug[a][col].abs().total_cmp(&aug[b][col].abs())).unwrap_or(col);
         aug.swap(col, piv);
@@ -83,7 +91,8 @@ impl SavgolStream {
     /// A filter for a clip of `frames` rows of `dim` channels.
     pub fn new(dim: usize, frames: usize, window: usize, order: usize) -> Self {
         let window = window.min(if frames % 2 == 0 { frames.saturating_sub(1) } else { frames });
-        let weights = if window < 3 || order >= window || window % 2 == 0 { Vec::new() } else { savgol_weights(window, order) };
+        let weights =
+            if window < 3 || order >= window || window % 2 == 0 { Vec::new() } else { savgol_weights(window, order) };
         let half = weights.len() / 2;
         Self { dim, frames, weights, half, buffer: Vec::new(), start: 0, received: 0, emitted: 0 }
     }
@@ -160,7 +169,12 @@ mod tests {
             assert!((a - b).abs() < 1e-12);
         }
         // A cubic passes through an order-4 window-21 filter untouched (away from the edges).
-        let mut x: Vec<f32> = (0..60).map(|t| { let t = t as f32 / 10.0; t * t * t - 2.0 * t }).collect();
+        let mut x: Vec<f32> = (0..60)
+            .map(|t| {
+                let t = t as f32 / 10.0;
+                t * t * t - 2.0 * t
+            })
+            .collect();
         let orig = x.clone();
         savgol_smooth(&mut x, 1, 21, 4);
         for t in 10..50 {

@@ -13,11 +13,7 @@ pub fn windows(data: &[f64], dim: usize, n: usize, stride: usize) -> Vec<Vec<f64
         return Vec::new();
     }
     let frames = data.len() / dim;
-    (0..)
-        .map(|k| k * stride)
-        .take_while(|&s| s + n <= frames)
-        .map(|s| data[s * dim..(s + n) * dim].to_vec())
-        .collect()
+    (0..).map(|k| k * stride).take_while(|&s| s + n <= frames).map(|s| data[s * dim..(s + n) * dim].to_vec()).collect()
 }
 
 fn mean_cov(x: &[Vec<f64>]) -> Result<(DVector<f64>, DMatrix<f64>), MotionError> {
@@ -187,7 +183,8 @@ mod tests {
                 (0..d)
                     .map(|k| {
                         let (u, v) = (next().max(1e-300), next());
-                        (-2.0 * u.ln()).sqrt() * (2.0 * std::f64::consts::PI * v).cos() + if k == 0 { shift } else { 0.0 }
+                        (-2.0 * u.ln()).sqrt() * (2.0 * std::f64::consts::PI * v).cos()
+                            + if k == 0 { shift } else { 0.0 }
                     })
                     .collect()
             })
@@ -199,7 +196,14 @@ mod tests {
         let a = gaussian(4000, 5, 0.0, 1);
         assert!(frechet_distance(&a, &a).expect("fd") < 1e-9);
         // Same distribution, mean shifted by d along one axis: FD ≈ d².
-        let b: Vec<Vec<f64>> = a.iter().map(|r| { let mut r = r.clone(); r[0] += 2.0; r }).collect();
+        let b: Vec<Vec<f64>> = a
+            .iter()
+            .map(|r| {
+                let mut r = r.clone();
+                r[0] += 2.0;
+                r
+            })
+            .collect();
         assert!((frechet_distance(&a, &b).expect("fd") - 4.0).abs() < 1e-9);
         let c = gaussian(4000, 5, 3.0, 2);
         let fd = frechet_distance(&a, &c).expect("fd");
@@ -236,7 +240,12 @@ mod tests {
     #[test]
     fn jerk_of_a_cubic_is_its_third_derivative() {
         let fps = 20.0;
-        let pos: Vec<Vec<Vec3>> = (0..40).map(|t| { let s = t as f64 / fps; vec![[s * s * s, 0.0, 0.0]] }).collect();
+        let pos: Vec<Vec<Vec3>> = (0..40)
+            .map(|t| {
+                let s = t as f64 / fps;
+                vec![[s * s * s, 0.0, 0.0]]
+            })
+            .collect();
         assert!((average_jerk(&pos, fps) - 6.0).abs() < 1e-6);
         let acc = average_acceleration(&pos, fps);
         assert!(acc > 0.0);

@@ -28,7 +28,9 @@ pub fn spectral_flux(samples: &[f32], cfg: &OnsetConfig) -> Vec<f64> {
         return Vec::new();
     }
     let fft = RealFftPlanner::<f32>::new().plan_fft_forward(cfg.window);
-    let window: Vec<f32> = (0..cfg.window).map(|i| (0.5 - 0.5 * (2.0 * std::f64::consts::PI * i as f64 / cfg.window as f64).cos()) as f32).collect();
+    let window: Vec<f32> = (0..cfg.window)
+        .map(|i| (0.5 - 0.5 * (2.0 * std::f64::consts::PI * i as f64 / cfg.window as f64).cos()) as f32)
+        .collect();
     let mut input = fft.make_input_vec();
     let mut spec = fft.make_output_vec();
     let mut prev: Option<Vec<f64>> = None;

@@ -51,16 +51,25 @@ impl MotionPipeline {
         };
         let d = export.feature_columns.len();
         if export.scaler_mean.len() != d || export.scaler_scale.len() != d {
-            return Err(MotionError::Shape(format!("{d} feature columns but a scaler of {} means and {} scales", export.scaler_mean.len(), export.scaler_scale.len())));
+            return Err(MotionError::Shape(format!(
+                "{d} feature columns but a scaler of {} means and {} scales",
+                export.scaler_mean.len(),
+                export.scaler_scale.len()
+            )));
         }
         if let Some(bad) = export.scaler_scale.iter().position(|s| !s.is_finite() || *s <= 0.0) {
-            return Err(MotionError::Shape(format!("scale of `{}` is {}", export.feature_columns[bad], export.scaler_scale[bad])));
+            return Err(MotionError::Shape(format!(
+                "scale of `{}` is {}",
+                export.feature_columns[bad], export.scaler_scale[bad]
+            )));
         }
         let named = export.feature_columns.iter().chain(export.constants.iter().map(|(n, _)| n));
         let mut selected: Vec<usize> = Vec::new();
         for name in named {
             let Some(joint) = ["_alpha", "_beta", "_gamma"].iter().find_map(|s| name.strip_suffix(s)) else { continue };
-            let j = skeleton.index(joint).ok_or_else(|| MotionError::Shape(format!("column `{name}` names no joint of the hierarchy")))?;
+            let j = skeleton
+                .index(joint)
+                .ok_or_else(|| MotionError::Shape(format!("column `{name}` names no joint of the hierarchy")))?;
             if !selected.contains(&j) {
                 selected.push(j);
             }
@@ -70,12 +79,19 @@ impl MotionPipeline {
             selected.insert(0, 0);
         }
         let selected_names: Vec<String> = selected.iter().map(|&j| skeleton.joints[j].name.clone()).collect();
-        let config = PipelineConfig { fps: export.fps, mirror: export.mirror, joints: Some(selected_names), constant_eps: PipelineConfig::default().constant_eps };
+        let config = PipelineConfig {
+            fps: export.fps,
+            mirror: export.mirror,
+            joints: Some(selected_names),
+            constant_eps: PipelineConfig::default().constant_eps,
+        };
         let mut pipe = MotionPipeline::layout(config, skeleton)?;
         let index = |name: &str| pipe.columns.iter().position(|c| c == name);
         let mut kept = Vec::with_capacity(d);
         for name in &export.feature_columns {
-            kept.push(index(name).ok_or_else(|| MotionError::Shape(format!("feature column `{name}` is not in the pipeline's layout")))?);
+            kept.push(index(name).ok_or_else(|| {
+                MotionError::Shape(format!("feature column `{name}` is not in the pipeline's layout"))
+            })?);
         }
         let mut constants = Vec::new();
         for (name, value) in &export.constants {
@@ -83,14 +99,21 @@ impl MotionPipeline {
                 Some(c) => constants.push((c, *value)),
                 None if is_dropped_root_offset(name, &root) => {
                     if value.abs() > 1e-3 {
-                        log::warn!("constant root offset `{name}` = {value} is dropped (the inverse keeps the root on its integrated path)");
+                        log::warn!(
+                            "constant root offset `{name}` = {value} is dropped (the inverse keeps the root on its integrated path)"
+                        );
                     }
                 }
-                None => return Err(MotionError::Shape(format!("constant column `{name}` is not in the pipeline's layout"))),
+                None => {
+                    return Err(MotionError::Shape(format!("constant column `{name}` is not in the pipeline's layout")));
+                }
             }
         }
         if let Some(c) = (0..pipe.columns.len()).find(|c| !kept.contains(c) && !constants.iter().any(|(k, _)| k == c)) {
-            return Err(MotionError::Shape(format!("column `{}` is neither a feature nor a constant", pipe.columns[c])));
+            return Err(MotionError::Shape(format!(
+                "column `{}` is neither a feature nor a constant",
+                pipe.columns[c]
+            )));
         }
         let fill = bvh.frames.first().map(|_| bvh.pose(0)).unwrap_or_else(|| pipe.skeleton.rest_pose());
         pipe.kept = kept;
@@ -105,7 +128,10 @@ impl MotionPipeline {
     /// The export of this pipeline (what the script would write for it), with `fill` as the
     /// hierarchy's frame. Lets a pipeline fitted here be checked against [`from_pymo`](Self::from_pymo).
     pub fn to_pymo(&self) -> PymoExport {
-        let fill = crate::skeleton::Pose { rotations: self.fill_rotations.clone(), translations: self.fill_translations.clone() };
+        let fill = crate::skeleton::Pose {
+            rotations: self.fill_rotations.clone(),
+            translations: self.fill_translations.clone(),
+        };
         let bvh = Bvh::from_poses(self.skeleton.clone(), &[fill], 1.0 / self.config.fps);
         PymoExport {
             fps: self.config.fps,

@@ -53,9 +53,13 @@ pub struct RootFrame {
 pub fn decompose(positions: &[Vec3], rotations: &[Quat]) -> (Vec<RootFrame>, RootStart) {
     let n = positions.len().min(rotations.len());
     let mut d = Decomposer::default();
-    let mut frames: Vec<RootFrame> = positions[..n].iter().zip(&rotations[..n]).flat_map(|(p, r)| d.push(*p, *r)).collect();
+    let mut frames: Vec<RootFrame> =
+        positions[..n].iter().zip(&rotations[..n]).flat_map(|(p, r)| d.push(*p, *r)).collect();
     frames.extend(d.finish());
-    let start = RootStart { xz: positions.first().map_or([0.0; 2], |p| [p[0], p[2]]), yaw: rotations.first().map_or(0.0, |q| heading_yaw(*q)) };
+    let start = RootStart {
+        xz: positions.first().map_or([0.0; 2], |p| [p[0], p[2]]),
+        yaw: rotations.first().map_or(0.0, |q| heading_yaw(*q)),
+    };
     (frames, start)
 }
 
@@ -90,7 +94,8 @@ impl Decomposer {
                 Vec::new()
             }
             2 => {
-                let mut out: Vec<RootFrame> = self.first.take().into_iter().map(|f| RootFrame { velocity, yaw_rate, ..f }).collect();
+                let mut out: Vec<RootFrame> =
+                    self.first.take().into_iter().map(|f| RootFrame { velocity, yaw_rate, ..f }).collect();
                 out.push(frame);
                 out
             }
@@ -151,10 +156,12 @@ mod tests {
     #[test]
     fn walking_in_a_circle_round_trips() {
         let n = 200;
-        let positions: Vec<Vec3> = (0..n).map(|t| {
-            let a = t as f64 * 0.03;
-            [3.0 * (1.0 - a.cos()), 0.9 + 0.02 * (t as f64).sin(), 3.0 * a.sin()]
-        }).collect();
+        let positions: Vec<Vec3> = (0..n)
+            .map(|t| {
+                let a = t as f64 * 0.03;
+                [3.0 * (1.0 - a.cos()), 0.9 + 0.02 * (t as f64).sin(), 3.0 * a.sin()]
+            })
+            .collect();
         let rotations: Vec<Quat> = (0..n).map(|t| Quat::about(1, t as f64 * 0.03) * Quat::about(0, 0.1)).collect();
         let (frames, start) = decompose(&positions, &rotations);
         // Constant speed around the circle: the heading-frame velocity is constant forward.

@@ -180,7 +180,12 @@ impl Quat {
         }
         let theta = d.acos();
         let (wa, wb) = (((1.0 - t) * theta).sin() / theta.sin(), (t * theta).sin() / theta.sin());
-        Quat { w: wa * self.w + wb * b.w, x: wa * self.x + wb * b.x, y: wa * self.y + wb * b.y, z: wa * self.z + wb * b.z }
+        Quat {
+            w: wa * self.w + wb * b.w,
+            x: wa * self.x + wb * b.x,
+            y: wa * self.y + wb * b.y,
+            z: wa * self.z + wb * b.z,
+        }
     }
 }
 
@@ -293,7 +298,15 @@ mod tests {
 
     #[test]
     fn euler_round_trips_in_every_order() {
-        let samples = [[0.3, -0.7, 1.1], [-2.5, 0.2, 3.0], [1.0, 1.5, -0.4], [0.0, 0.0, 0.0], [3.1, -1.2, -3.1], [0.4, std::f64::consts::FRAC_PI_2, 0.3], [0.4, -std::f64::consts::FRAC_PI_2, -0.7]];
+        let samples = [
+            [0.3, -0.7, 1.1],
+            [-2.5, 0.2, 3.0],
+            [1.0, 1.5, -0.4],
+            [0.0, 0.0, 0.0],
+            [3.1, -1.2, -3.1],
+            [0.4, std::f64::consts::FRAC_PI_2, 0.3],
+            [0.4, -std::f64::consts::FRAC_PI_2, -0.7],
+        ];
         for order in EulerOrder::ALL {
             for a in samples {
                 let q = euler_to_quat(order, a);

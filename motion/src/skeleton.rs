@@ -165,7 +165,10 @@ impl Skeleton {
 
     /// The rest pose (identity rotations, every joint at its offset).
     pub fn rest_pose(&self) -> Pose {
-        Pose { translations: self.joints.iter().map(|j| j.offset).collect(), rotations: vec![Quat::IDENTITY; self.joints.len()] }
+        Pose {
+            translations: self.joints.iter().map(|j| j.offset).collect(),
+            rotations: vec![Quat::IDENTITY; self.joints.len()],
+        }
     }
 
     /// Forward kinematics: world positions and rotations of every joint.
@@ -210,7 +213,13 @@ impl Skeleton {
             let fore = b.joint(&format!("{side}ForeArm"), arm, [sx * 0.28, 0.0, 0.0]);
             let hand = b.joint(&format!("{side}Hand"), fore, [sx * 0.25, 0.0, 0.0]);
             if fingers {
-                for (f, (dz, len)) in [("Thumb", (0.03, 0.03)), ("Index", (0.025, 0.035)), ("Middle", (0.005, 0.038)), ("Ring", (-0.015, 0.035)), ("Pinky", (-0.032, 0.028))] {
+                for (f, (dz, len)) in [
+                    ("Thumb", (0.03, 0.03)),
+                    ("Index", (0.025, 0.035)),
+                    ("Middle", (0.005, 0.038)),
+                    ("Ring", (-0.015, 0.035)),
+                    ("Pinky", (-0.032, 0.028)),
+                ] {
                     let base = if f == "Thumb" { [sx * 0.025, -0.01, dz] } else { [sx * 0.09, 0.0, dz] };
                     let mut parent = hand;
                     let mut off = base;
@@ -251,7 +260,13 @@ impl Builder {
     }
 
     fn joint(&mut self, name: &str, parent: usize, offset: Vec3) -> usize {
-        self.joints.push(Joint { name: name.into(), parent: Some(parent), offset, channels: Self::ROT.to_vec(), end_site: None });
+        self.joints.push(Joint {
+            name: name.into(),
+            parent: Some(parent),
+            offset,
+            channels: Self::ROT.to_vec(),
+            end_site: None,
+        });
         self.joints.len() - 1
     }
 

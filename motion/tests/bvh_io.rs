@@ -78,10 +78,18 @@ const GOOD: &str = "HIERARCHY\nROOT Hips\n{\n OFFSET 0 0 0\n CHANNELS 6 Xpositio
 fn malformed_input_is_a_typed_error_with_a_line() {
     assert!(Bvh::parse(GOOD).is_ok());
     let cases: Vec<(String, usize, fn(&BvhErrorKind) -> bool)> = vec![
-        (GOOD.replace("OFFSET 0 1 0\n  CHANNELS", "OFFSET 0 x 0\n  CHANNELS"), 8, |k| matches!(k, BvhErrorKind::BadNumber(t) if t == "x")),
-        (GOOD.replace("0 1 2 3 4 5 6 7 8\n0 1", "0 1 2 3 4 5 6 7\n0 1"), 19, |k| matches!(k, BvhErrorKind::ChannelCount { expected: 9, got: 8 })),
+        (
+            GOOD.replace("OFFSET 0 1 0\n  CHANNELS", "OFFSET 0 x 0\n  CHANNELS"),
+            8,
+            |k| matches!(k, BvhErrorKind::BadNumber(t) if t == "x"),
+        ),
+        (GOOD.replace("0 1 2 3 4 5 6 7 8\n0 1", "0 1 2 3 4 5 6 7\n0 1"), 19, |k| {
+            matches!(k, BvhErrorKind::ChannelCount { expected: 9, got: 8 })
+        }),
         (GOOD.replace(" JOINT Spine", " JIONT Spine"), 6, |k| matches!(k, BvhErrorKind::UnknownKeyword(_))),
-        (GOOD.replace("Zrotation Xrotation Yrotation\n  End", "Zrotation Xrotation Wrotation\n  End"), 9, |k| matches!(k, BvhErrorKind::UnknownChannel(_))),
+        (GOOD.replace("Zrotation Xrotation Yrotation\n  End", "Zrotation Xrotation Wrotation\n  End"), 9, |k| {
+            matches!(k, BvhErrorKind::UnknownChannel(_))
+        }),
         (GOOD.replace("Frames: 2", "Frames: 3"), 20, |k| matches!(k, BvhErrorKind::FrameCount { declared: 3, got: 2 })),
         (GOOD[..GOOD.find("MOTION").unwrap_or(0) - 3].to_owned(), 14, |k| matches!(k, BvhErrorKind::UnexpectedEof(_))),
         (GOOD.replace("6 7 8\n0 1 2", "6 7 nan\n0 1 2"), 19, |k| matches!(k, BvhErrorKind::BadNumber(_))),
@@ -104,10 +112,22 @@ fn skeletons_in_any_joint_order_write_consistent_files() {
     use persona_gestor_motion::Quat;
     // Put the legs before the spine: parents still precede children, but not depth-first.
     let c = Skeleton::canonical_humanoid(false);
-    let legs: Vec<usize> = (0..c.len()).filter(|&i| c.joints[i].name.contains("Leg") || c.joints[i].name.contains("Foot") || c.joints[i].name.contains("Toe")).collect();
-    let order: Vec<usize> = std::iter::once(0).chain(legs.iter().copied()).chain((1..c.len()).filter(|i| !legs.contains(i))).collect();
+    let legs: Vec<usize> = (0..c.len())
+        .filter(|&i| {
+            c.joints[i].name.contains("Leg") || c.joints[i].name.contains("Foot") || c.joints[i].name.contains("Toe")
+        })
+        .collect();
+    let order: Vec<usize> =
+        std::iter::once(0).chain(legs.iter().copied()).chain((1..c.len()).filter(|i| !legs.contains(i))).collect();
     let new_index = |old: usize| order.iter().position(|&o| o == old).expect("in order");
-    let joints = order.iter().map(|&o| { let mut j = c.joints[o].clone(); j.parent = j.parent.map(new_index); j }).collect();
+    let joints = order
+        .iter()
+        .map(|&o| {
+            let mut j = c.joints[o].clone();
+            j.parent = j.parent.map(new_index);
+            j
+        })
+        .collect();
     let s = Skeleton { joints };
     let mut pose = s.rest_pose();
     for (i, q) in pose.rotations.iter_mut().enumerate() {
@@ -141,7 +161,10 @@ fn limits_refuse_huge_and_deep_files_before_allocating() {
         other => panic!("expected a limit error, got {other:?}"),
     };
     // A header declaring 10^15 frames is refused, not allocated.
-    assert_eq!(limit(&GOOD.replace("Frames: 2", "Frames: 1000000000000000"), &BvhLimits::default()), ("frames", 1_000_000, 1_000_000_000_000_000));
+    assert_eq!(
+        limit(&GOOD.replace("Frames: 2", "Frames: 1000000000000000"), &BvhLimits::default()),
+        ("frames", 1_000_000, 1_000_000_000_000_000)
+    );
     // Nesting 100 000 deep overflowed the stack of a recursive parser; it is a typed error.
     assert_eq!(limit(&chain(100_000), &BvhLimits::default()), ("nesting depth", 256, 257));
     assert_eq!(limit(&chain(40), &BvhLimits { max_joints: 30, ..BvhLimits::default() }), ("joints", 30, 31));

@@ -9,7 +9,9 @@ use persona_gestor_motion::{Bvh, MotionPipeline, PipelineConfig};
 fn files() -> Vec<std::path::PathBuf> {
     match std::env::var("PERSONA_GESTOR_BVH_FILES") {
         Ok(list) => list.split(':').filter(|s| !s.is_empty()).map(Into::into).collect(),
-        Err(_) => common::bvh_files_in(&common::shared_motion_dir()).into_iter().filter(|p| Bvh::load(p).is_ok()).collect(),
+        Err(_) => {
+            common::bvh_files_in(&common::shared_motion_dir()).into_iter().filter(|p| Bvh::load(p).is_ok()).collect()
+        }
     }
 }
 
@@ -25,7 +27,11 @@ fn features_invert_exactly() {
         let clip = &clips[0];
         let target = pipe.target_poses(&bvh);
         assert_eq!(clip.frames, target.len());
-        assert!((clip.frames as f64 - bvh.frames.len() as f64 / bvh.fps() * 20.0).abs() <= 1.5, "{} frames at 20 fps", clip.frames);
+        assert!(
+            (clip.frames as f64 - bvh.frames.len() as f64 / bvh.fps() * 20.0).abs() <= 1.5,
+            "{} frames at 20 fps",
+            clip.frames
+        );
         let back = pipe.inverse(&clip.data, clip.start).expect("inverse");
         let tol_units = 1e-4 * common::units_per_metre(&bvh);
         let (mut worst_pos, mut worst_rot) = (0.0f64, 0.0f64);
@@ -43,10 +49,25 @@ fn features_invert_exactly() {
         let rec: Vec<_> = target.iter().map(|p| p.root_position()).collect();
         let integ: Vec<_> = back.iter().map(|p| p.root_position()).collect();
         let path_m = persona_gestor_motion::root::ground_path_length(&rec) / common::units_per_metre(&bvh);
-        let end_err = rec.iter().zip(&integ).map(|(a, b)| ((a[0] - b[0]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()).fold(0.0, f64::max) / common::units_per_metre(&bvh);
-        println!("{}: root path {path_m:.2} m, worst root drift {end_err:.2e} m = {:.2e} m per metre travelled", f.display(), end_err / path_m.max(1e-9));
+        let end_err = rec
+            .iter()
+            .zip(&integ)
+            .map(|(a, b)| ((a[0] - b[0]).powi(2) + (a[2] - b[2]).powi(2)).sqrt())
+            .fold(0.0, f64::max)
+            / common::units_per_metre(&bvh);
+        println!(
+            "{}: root path {path_m:.2} m, worst root drift {end_err:.2e} m = {:.2e} m per metre travelled",
+            f.display(),
+            end_err / path_m.max(1e-9)
+        );
         assert!(end_err <= 1e-4 * path_m.max(1.0), "root drift {end_err} m over {path_m} m");
-        println!("{}: {} frames, worst position error {:.3e} m, worst rotation error {:.3e} rad", f.display(), clip.frames, worst_pos / common::units_per_metre(&bvh), worst_rot);
+        println!(
+            "{}: {} frames, worst position error {:.3e} m, worst rotation error {:.3e} rad",
+            f.display(),
+            clip.frames,
+            worst_pos / common::units_per_metre(&bvh),
+            worst_rot
+        );
         assert!(worst_pos <= tol_units, "{}: position error {worst_pos} units (tolerance {tol_units})", f.display());
         assert!(worst_rot <= 1e-4, "{}: rotation error {worst_rot} rad", f.display());
         // The fitted pipeline survives a save/load.
@@ -65,7 +86,10 @@ fn mirrored_copy_is_the_mirror_image() {
     let clips = pipe.transform(&bvh).expect("transform");
     assert_eq!(clips.len(), 2);
     assert!(clips[1].mirrored);
-    let start = persona_gestor_motion::root::RootStart { xz: [-clips[0].start.xz[0], clips[0].start.xz[1]], yaw: -clips[0].start.yaw };
+    let start = persona_gestor_motion::root::RootStart {
+        xz: [-clips[0].start.xz[0], clips[0].start.xz[1]],
+        yaw: -clips[0].start.yaw,
+    };
     let orig = pipe.inverse(&clips[0].data, clips[0].start).expect("orig");
     let mirr = pipe.inverse(&clips[1].data, start).expect("mirror");
     let l = bvh.skeleton.index("LeftHand").expect("LeftHand");
@@ -87,7 +111,9 @@ fn any_generated_clip_exports_as_bvh() {
     let pipe = MotionPipeline::fit(PipelineConfig::default(), &[&bvh]).expect("fit");
     // Arbitrary "generated" features: a smooth wander in the scaled space.
     let frames = 60;
-    let data: Vec<f32> = (0..frames * pipe.dim()).map(|i| (((i % pipe.dim()) as f32 * 0.7 + (i / pipe.dim()) as f32 * 0.05).sin()) * 0.8).collect();
+    let data: Vec<f32> = (0..frames * pipe.dim())
+        .map(|i| (((i % pipe.dim()) as f32 * 0.7 + (i / pipe.dim()) as f32 * 0.05).sin()) * 0.8)
+        .collect();
     let poses = pipe.inverse(&data, Default::default()).expect("inverse");
     let out = pipe.to_bvh(&poses);
     let text = out.to_text();
@@ -127,7 +153,13 @@ fn non_integer_rates_resample_with_slerp() {
         assert!((p.translations[0][0] - 0.01 * src).abs() < 1e-12);
     }
     // Integer ratios decimate (120 → 20 keeps every 6th frame, never the last one).
-    let many: Vec<_> = (0..13).map(|t| { let mut p = s.rest_pose(); p.translations[0][0] = t as f64; p }).collect();
+    let many: Vec<_> = (0..13)
+        .map(|t| {
+            let mut p = s.rest_pose();
+            p.translations[0][0] = t as f64;
+            p
+        })
+        .collect();
     let dec = resample_poses(&many, 120.0, 20.0);
     assert_eq!(dec.iter().map(|p| p.translations[0][0]).collect::<Vec<_>>(), vec![0.0, 6.0]);
 }

@@ -29,7 +29,9 @@ fn trinity_pairs_across_audio_and_motion_folders() {
     assert_eq!(ds.layout, DatasetLayout::Trinity);
     assert_eq!(ds.takes.len(), 3);
     assert_eq!(ds.takes[0].id, "Recording_001");
-    assert!(ds.takes[0].wav.ends_with("Audio/Recording_001.wav") && ds.takes[0].bvh.ends_with("Motion/Recording_001.bvh"));
+    assert!(
+        ds.takes[0].wav.ends_with("Audio/Recording_001.wav") && ds.takes[0].bvh.ends_with("Motion/Recording_001.bvh")
+    );
     assert_eq!(ds.unpaired.len(), 1);
     std::fs::remove_dir_all(&d).ok();
 }

@@ -32,10 +32,18 @@ fn injected_sliding_is_measured_and_locked_away() {
         let locked = foot_lock(&bvh.skeleton, &slid, &legs, fps, &cfg, 2);
         let fixed = skate_report(&bvh.skeleton, &locked, &legs, fps, &cfg);
         let contact_frames = sliding.contact.iter().filter(|c| c[0] || c[1]).count();
-        let mean = |r: &persona_gestor_motion::contact::SkateReport| r.skate_speed.iter().sum::<f64>() / r.skate_speed.len() as f64;
+        let mean = |r: &persona_gestor_motion::contact::SkateReport| {
+            r.skate_speed.iter().sum::<f64>() / r.skate_speed.len() as f64
+        };
         println!(
             "{name}: contact frames {contact_frames}/{}; skate ratio clean {:.3}, slid {:.3}, locked {:.3}; mean skate speed clean {:.3}, slid {:.3}, locked {:.3} m/s",
-            poses.len(), clean.ratio, sliding.ratio, fixed.ratio, mean(&clean), mean(&sliding), mean(&fixed)
+            poses.len(),
+            clean.ratio,
+            sliding.ratio,
+            fixed.ratio,
+            mean(&clean),
+            mean(&sliding),
+            mean(&fixed)
         );
         assert!(contact_frames > poses.len() / 4, "{name}: too few contacts to test");
         assert!(sliding.ratio > clean.ratio + 0.05, "{name}: injected sliding not measured");
@@ -73,7 +81,9 @@ fn a_gliding_figure_skates_and_a_standing_one_does_not() {
             })
             .collect()
     };
-    let mean = |r: &persona_gestor_motion::contact::SkateReport| r.skate_speed.iter().sum::<f64>() / r.skate_speed.len() as f64;
+    let mean = |r: &persona_gestor_motion::contact::SkateReport| {
+        r.skate_speed.iter().sum::<f64>() / r.skate_speed.len() as f64
+    };
     let still = skate_report(&s, &glide(1.0, 0), &legs, fps, &cfg);
     let gliding = skate_report(&s, &glide(1.0, frames), &legs, fps, &cfg);
     let half = skate_report(&s, &glide(1.0, frames / 2), &legs, fps, &cfg);

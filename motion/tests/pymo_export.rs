@@ -7,14 +7,22 @@ mod common;
 use persona_gestor_motion::{Bvh, MotionPipeline, PipelineConfig, PymoExport};
 
 fn take() -> Bvh {
-    let files: Vec<_> = common::bvh_files_in(&common::shared_motion_dir()).into_iter().filter(|p| Bvh::load(p).is_ok()).collect();
+    let files: Vec<_> =
+        common::bvh_files_in(&common::shared_motion_dir()).into_iter().filter(|p| Bvh::load(p).is_ok()).collect();
     let f = files.first().expect("a shared BVH file");
     Bvh::load(f).expect("parses")
 }
 
 /// A pipeline over every other rotating joint, so that the fill pose matters.
 fn fitted(bvh: &Bvh) -> MotionPipeline {
-    let names: Vec<String> = bvh.skeleton.joints.iter().filter(|j| j.channels.iter().any(|c| c.is_rotation())).map(|j| j.name.clone()).step_by(2).collect();
+    let names: Vec<String> = bvh
+        .skeleton
+        .joints
+        .iter()
+        .filter(|j| j.channels.iter().any(|c| c.is_rotation()))
+        .map(|j| j.name.clone())
+        .step_by(2)
+        .collect();
     MotionPipeline::fit(PipelineConfig { joints: Some(names), ..PipelineConfig::default() }, &[bvh]).expect("fit")
 }
 
@@ -43,7 +51,8 @@ fn rebuilt_pipeline_decodes_like_the_original() {
 
     let clip = pipe.transform(&bvh).expect("transform").remove(0);
     let d = pipe.dim();
-    let reordered: Vec<f32> = clip.data.chunks(d).flat_map(|row| row.iter().rev().copied().collect::<Vec<_>>()).collect();
+    let reordered: Vec<f32> =
+        clip.data.chunks(d).flat_map(|row| row.iter().rev().copied().collect::<Vec<_>>()).collect();
     let want = pipe.inverse(&clip.data, clip.start).expect("inverse");
     let got = rebuilt.inverse(&reordered, clip.start).expect("inverse of the rebuilt pipeline");
     let tol = 1e-4 * common::units_per_metre(&bvh);

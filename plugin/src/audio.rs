@@ -87,7 +87,10 @@ pub fn kira_frames(pcm: &Pcm) -> Arc<[Frame]> {
             1 => Frame::from_mono(f[0]),
             2 => Frame { left: f[0], right: f[1] },
             _ => {
-                let (l, r) = f.iter().enumerate().fold((0.0, 0.0), |(l, r), (i, &v)| if i % 2 == 0 { (l + v, r) } else { (l, r + v) });
+                let (l, r) = f
+                    .iter()
+                    .enumerate()
+                    .fold((0.0, 0.0), |(l, r), (i, &v)| if i % 2 == 0 { (l + v, r) } else { (l, r + v) });
                 Frame { left: l / c.div_ceil(2) as f32, right: r / (c / 2) as f32 }
             }
         })
@@ -144,14 +147,23 @@ where
         let data = StaticSoundData { sample_rate: pcm.sample_rate, frames, settings, slice: None };
         let (sound, track) = match (emitter, self.listener.as_ref().map(ListenerHandle::id)) {
             (Some(at), Some(listener)) => {
-                let mut track = self.manager.add_spatial_sub_track(listener, mint3(at), SpatialTrackBuilder::new()).map_err(|e| format!("{e:?}"))?;
+                let mut track = self
+                    .manager
+                    .add_spatial_sub_track(listener, mint3(at), SpatialTrackBuilder::new())
+                    .map_err(|e| format!("{e:?}"))?;
                 (track.play(data).map_err(|e| format!("{e:?}"))?, Some(track))
             }
             _ => (self.manager.play(data).map_err(|e| format!("{e:?}"))?, None),
         };
         self.next += 1;
         let id = SoundId(self.next);
-        self.record(AudioEvent::Played { id, sample_rate: pcm.sample_rate, channels: pcm.channels, frames: n, spatial: track.is_some() });
+        self.record(AudioEvent::Played {
+            id,
+            sample_rate: pcm.sample_rate,
+            channels: pcm.channels,
+            frames: n,
+            spatial: track.is_some(),
+        });
         self.sounds.push(Playing { id, sound, track });
         Ok(id)
     }
@@ -180,7 +192,8 @@ where
 
     fn stop(&mut self, id: SoundId, fade: f32) {
         if let Some(p) = self.find(id) {
-            let tween = Tween { duration: std::time::Duration::from_secs_f32(fade.clamp(0.0, 10.0)), ..Tween::default() };
+            let tween =
+                Tween { duration: std::time::Duration::from_secs_f32(fade.clamp(0.0, 10.0)), ..Tween::default() };
             p.sound.stop(tween);
             self.record(AudioEvent::Stopped(id));
         }
@@ -296,7 +309,11 @@ impl DialogueAudio {
     /// kira with the mock backend (no device; rendered from the frame clock), recording what it
     /// plays ([`events`](Self::events)).
     pub fn mock() -> Result<Self, String> {
-        let settings = AudioManagerSettings { backend_settings: MockBackendSettings { sample_rate: MOCK_RATE }, internal_buffer_size: MOCK_BLOCK, ..Default::default() };
+        let settings = AudioManagerSettings {
+            backend_settings: MockBackendSettings { sample_rate: MOCK_RATE },
+            internal_buffer_size: MOCK_BLOCK,
+            ..Default::default()
+        };
         let manager = AudioManager::<MockBackend>::new(settings).map_err(|e| format!("{e:?}"))?;
         let inner = KiraOut::new(manager, true);
         let events = inner.events.clone();
@@ -307,8 +324,13 @@ impl DialogueAudio {
     /// kira on the default output device.
     #[cfg(feature = "audio-device")]
     pub fn device() -> Result<Self, String> {
-        let manager = AudioManager::<kira::backend::cpal::CpalBackend>::new(AudioManagerSettings::default()).map_err(|e| format!("{e:?}"))?;
-        Ok(Self { out: Arc::new(Mutex::new(KiraOut::new(manager, false))), events: None, backend: AudioBackendKind::Device })
+        let manager = AudioManager::<kira::backend::cpal::CpalBackend>::new(AudioManagerSettings::default())
+            .map_err(|e| format!("{e:?}"))?;
+        Ok(Self {
+            out: Arc::new(Mutex::new(KiraOut::new(manager, false))),
+            events: None,
+            backend: AudioBackendKind::Device,
+        })
     }
 
     /// Runs `f` on the output (a poisoned lock yields `None`: audio is never worth a panic).
@@ -360,7 +382,11 @@ pub(crate) fn make_audio(choice: AudioBackendChoice) -> Option<DialogueAudio> {
 pub struct DialogueListener;
 
 /// Renders the mock backend and moves the listener (first in `PostUpdate`'s playback set).
-pub(crate) fn advance_audio(time: Res<Time>, audio: Option<Res<DialogueAudio>>, listener: Query<&GlobalTransform, With<DialogueListener>>) {
+pub(crate) fn advance_audio(
+    time: Res<Time>,
+    audio: Option<Res<DialogueAudio>>,
+    listener: Query<&GlobalTransform, With<DialogueListener>>,
+) {
     let Some(a) = audio else { return };
     let l = listener.iter().next().map(|g| g.compute_transform());
     a.with(|out| {

@@ -18,7 +18,8 @@ pub(crate) fn bind_rigs(
     for (speaker, map, children) in &speakers {
         let Some(children) = children else { continue };
         let mut bones: Vec<(Entity, String, Option<usize>, Transform)> = Vec::new();
-        let mut queue: std::collections::VecDeque<(Entity, Option<usize>)> = children.iter().map(|c| (c, None)).collect();
+        let mut queue: std::collections::VecDeque<(Entity, Option<usize>)> =
+            children.iter().map(|c| (c, None)).collect();
         while let Some((e, parent)) = queue.pop_front() {
             let Ok((name, tf, kids)) = nodes.get(e) else { continue };
             let idx = bones.len();
@@ -33,9 +34,12 @@ pub(crate) fn bind_rigs(
             continue;
         }
         if !binding.missing.is_empty() {
-            log::info!("speaker {speaker}: rig lacks {} model joints ({}); they are skipped", binding.missing.len(), binding.missing.join(", "));
+            log::info!(
+                "speaker {speaker}: rig lacks {} model joints ({}); they are skipped",
+                binding.missing.len(),
+                binding.missing.join(", ")
+            );
         }
         commands.entity(speaker).insert(binding);
     }
 }
-

@@ -34,14 +34,20 @@ impl AssetLoader for GestureCheckpointLoader {
     type Settings = ();
     type Error = GestureError;
 
-    async fn load(&self, reader: &mut dyn Reader, _settings: &(), load_context: &mut LoadContext<'_>) -> Result<GestureCheckpoint, GestureError> {
+    async fn load(
+        &self,
+        reader: &mut dyn Reader,
+        _settings: &(),
+        load_context: &mut LoadContext<'_>,
+    ) -> Result<GestureCheckpoint, GestureError> {
         let bad = |what: String| GestureError::AssetFailed(what);
         let path = load_context.path().path().to_path_buf();
         let mut weights = Vec::new();
         reader.read_to_end(&mut weights).await.map_err(|e| bad(format!("{}: {e}", path.display())))?;
         let mut beside = async |ext: &str| -> Result<String, GestureError> {
             let p = path.with_extension(ext);
-            let bytes = load_context.read_asset_bytes(p.clone()).await.map_err(|e| bad(format!("{}: {e}", p.display())))?;
+            let bytes =
+                load_context.read_asset_bytes(p.clone()).await.map_err(|e| bad(format!("{}: {e}", p.display())))?;
             String::from_utf8(bytes).map_err(|e| bad(format!("{}: {e}", p.display())))
         };
         let config = beside("json").await?;

@@ -85,10 +85,18 @@ impl AssetLoader for DialogueClipLoader {
     type Settings = DialogueClipSettings;
     type Error = GestureError;
 
-    async fn load(&self, reader: &mut dyn Reader, settings: &DialogueClipSettings, _load_context: &mut LoadContext<'_>) -> Result<DialogueClip, GestureError> {
+    async fn load(
+        &self,
+        reader: &mut dyn Reader,
+        settings: &DialogueClipSettings,
+        _load_context: &mut LoadContext<'_>,
+    ) -> Result<DialogueClip, GestureError> {
         let mut bytes = Vec::new();
         reader.read_to_end(&mut bytes).await.map_err(|e| GestureError::Audio(e.to_string()))?;
-        DialogueClip::from_wav_bytes_limited(&bytes, &AudioLimits { max_seconds: settings.max_seconds, ..AudioLimits::default() })
+        DialogueClip::from_wav_bytes_limited(
+            &bytes,
+            &AudioLimits { max_seconds: settings.max_seconds, ..AudioLimits::default() },
+        )
     }
 
     fn extensions(&self) -> &[&str] {

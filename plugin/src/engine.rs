@@ -9,7 +9,10 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use bevy::prelude::*;
 use persona_gestor_model::sampler::{SamplerKind, SamplerOptions};
 use persona_gestor_model::schedule::TimestepGrid;
-use persona_gestor_model::{CancelToken, ChunkPlan, GestureGenerator, GestureModel, SmoothedBatch, SmoothedStream, WeightPrecision, open_generator_with_student};
+use persona_gestor_model::{
+    CancelToken, ChunkPlan, GestureGenerator, GestureModel, SmoothedBatch, SmoothedStream, WeightPrecision,
+    open_generator_with_student,
+};
 use persona_gestor_motion::clip::ClipDecoder;
 use persona_gestor_motion::contact::{ContactConfig, Leg, estimate_floor, find_legs, foot_lock, world_positions};
 use persona_gestor_motion::{ClipFrame, MotionClip, MotionPipeline, Skeleton};
@@ -85,7 +88,10 @@ pub trait GestureEngine: Send + Sync + 'static {
     /// Starts lines that arrived together as one batch, if the engine can run them through
     /// its network at once (the workers only batch requests with the same steps, η and chunk
     /// plan). `None`: they are started one by one.
-    fn start_batch<'a>(&'a self, _requests: &[EngineRequest]) -> Option<Result<Box<dyn BatchLines + 'a>, GestureError>> {
+    fn start_batch<'a>(
+        &'a self,
+        _requests: &[EngineRequest],
+    ) -> Option<Result<Box<dyn BatchLines + 'a>, GestureError>> {
         None
     }
     /// The skeleton its clips use.
@@ -125,7 +131,10 @@ pub struct ModelEngine {
 
 impl std::fmt::Debug for ModelEngine {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("ModelEngine").field("model", &self.model).field("channels", &self.pipeline.dim()).finish_non_exhaustive()
+        f.debug_struct("ModelEngine")
+            .field("model", &self.model)
+            .field("channels", &self.pipeline.dim())
+            .finish_non_exhaustive()
     }
 }
 
@@ -171,7 +180,11 @@ impl ModelEngine {
     /// beside it, with the distilled student beside it if there is one (see
     /// [`open_generator_with_student`]). `wavlm` is the HF WavLM folder for models that need
     /// one and lack it.
-    pub fn load(weights: &std::path::Path, wavlm: Option<&std::path::Path>, device: burn::tensor::Device) -> Result<Self, GestureError> {
+    pub fn load(
+        weights: &std::path::Path,
+        wavlm: Option<&std::path::Path>,
+        device: burn::tensor::Device,
+    ) -> Result<Self, GestureError> {
         let model = open_generator_with_student(weights, wavlm, device)?;
         let pipeline = MotionPipeline::load(&weights.with_extension("pipeline.json"))?;
         Self::from_boxed(model, pipeline)
@@ -183,21 +196,53 @@ impl ModelEngine {
     /// `PERSONA_GESTOR_STUDENT=off` leaves it out).
     #[cfg(feature = "bundled-model")]
     pub fn bundled(device: burn::tensor::Device) -> Result<Self, GestureError> {
-        let teacher = GestureModel::from_bytes(bundled::WEIGHTS.to_vec(), bundled::CONFIG, "bundled demo checkpoint", device.clone())?;
+        let teacher = GestureModel::from_bytes(
+            bundled::WEIGHTS.to_vec(),
+            bundled::CONFIG,
+            "bundled demo checkpoint",
+            device.clone(),
+        )?;
         let pipeline = MotionPipeline::from_json(bundled::PIPELINE)?;
         if !persona_gestor_model::students_enabled() {
             return Self::new(teacher, pipeline);
         }
-        let student = GestureModel::from_bytes(bundled::STUDENT_WEIGHTS.to_vec(), bundled::STUDENT_CONFIG, "bundled demo student", device)?;
-        Self::new(persona_gestor_model::WithStudent::new(Box::new(teacher), student, persona_gestor_model::STUDENT_MAX_STEPS)?, pipeline)
+        let student = GestureModel::from_bytes(
+            bundled::STUDENT_WEIGHTS.to_vec(),
+            bundled::STUDENT_CONFIG,
+            "bundled demo student",
+            device,
+        )?;
+        Self::new(
+            persona_gestor_model::WithStudent::new(
+                Box::new(teacher),
+                student,
+                persona_gestor_model::STUDENT_MAX_STEPS,
+            )?,
+            pipeline,
+        )
     }
 
     /// A checkpoint of ours loaded as an asset.
-    pub fn from_checkpoint(checkpoint: &crate::checkpoint::GestureCheckpoint, device: burn::tensor::Device) -> Result<Self, GestureError> {
-        Self::from_parts(checkpoint.weights.to_vec(), &checkpoint.config, &checkpoint.pipeline, &checkpoint.name, device)
+    pub fn from_checkpoint(
+        checkpoint: &crate::checkpoint::GestureCheckpoint,
+        device: burn::tensor::Device,
+    ) -> Result<Self, GestureError> {
+        Self::from_parts(
+            checkpoint.weights.to_vec(),
+            &checkpoint.config,
+            &checkpoint.pipeline,
+            &checkpoint.name,
+            device,
+        )
     }
 
-    fn from_parts(weights: Vec<u8>, config: &str, pipeline: &str, name: &str, device: burn::tensor::Device) -> Result<Self, GestureError> {
+    fn from_parts(
+        weights: Vec<u8>,
+        config: &str,
+        pipeline: &str,
+        name: &str,
+        device: burn::tensor::Device,
+    ) -> Result<Self, GestureError> {
         let model = GestureModel::from_bytes(weights, config, name, device)?;
         Self::new(model, MotionPipeline::from_json(pipeline)?)
     }
@@ -227,7 +272,11 @@ impl ModelEngine {
     /// A request's DDIM run: at least one step, on the grid it names or the model's own.
     fn sampler(&self, request: &EngineRequest) -> SamplerKind {
         let steps = request.steps.max(1);
-        SamplerKind::Ddim { steps, eta: request.eta, grid: request.grid.unwrap_or_else(|| self.model.grid_for_steps(steps)) }
+        SamplerKind::Ddim {
+            steps,
+            eta: request.eta,
+            grid: request.grid.unwrap_or_else(|| self.model.grid_for_steps(steps)),
+        }
     }
 }
 
@@ -238,16 +287,29 @@ impl GestureEngine for ModelEngine {
         // A foot-locked line needs all its frames before the lock: one chunk.
         let plan = if request.foot_lock { ChunkPlan::whole() } else { request.chunks };
         let smoothed = SmoothedStream::new(stream, self.model.motion_channels(), self.smoothing, plan);
-        Ok(Box::new(ModelLine { smoothed, decoder: ClipDecoder::new(&self.pipeline), pipeline: &self.pipeline, foot_lock: request.foot_lock, done: 0 }))
+        Ok(Box::new(ModelLine {
+            smoothed,
+            decoder: ClipDecoder::new(&self.pipeline),
+            pipeline: &self.pipeline,
+            foot_lock: request.foot_lock,
+            done: 0,
+        }))
     }
 
     fn start_batch<'a>(&'a self, requests: &[EngineRequest]) -> Option<Result<Box<dyn BatchLines + 'a>, GestureError>> {
         let first = requests.first()?;
-        if requests.iter().any(|r| r.foot_lock || r.steps != first.steps || r.grid != first.grid || r.eta != first.eta || r.chunks != first.chunks) {
+        if requests.iter().any(|r| {
+            r.foot_lock
+                || r.steps != first.steps
+                || r.grid != first.grid
+                || r.eta != first.eta
+                || r.chunks != first.chunks
+        }) {
             return None;
         }
         let kind = self.sampler(first);
-        let items: Vec<(&persona_gestor_model::audio::Waveform, u64)> = requests.iter().map(|r| (&*r.audio.model_input, r.seed)).collect();
+        let items: Vec<(&persona_gestor_model::audio::Waveform, u64)> =
+            requests.iter().map(|r| (&*r.audio.model_input, r.seed)).collect();
         let stream = match self.model.stream_batch(&items, SamplerOptions::new(kind))? {
             Ok(s) => s,
             Err(e) => return Some(Err(e.into())),
@@ -328,7 +390,9 @@ impl LineStream for ModelLine<'_> {
     }
 
     fn next_chunk(&mut self, progress: &JobProgress) -> Result<Option<LineChunk>, GestureError> {
-        let mut on_step = |_: &persona_gestor_model::sampler::StepEvent<'_>| if progress.step() { std::ops::ControlFlow::Continue(()) } else { std::ops::ControlFlow::Break(()) };
+        let mut on_step = |_: &persona_gestor_model::sampler::StepEvent<'_>| {
+            if progress.step() { std::ops::ControlFlow::Continue(()) } else { std::ops::ControlFlow::Break(()) }
+        };
         let total = self.smoothed.total_frames();
         let fps = self.fps();
         loop {
@@ -463,12 +527,20 @@ impl EngineSource {
 
     /// [`open`](Self::open) with the model's CPU step weights in `weights` (`None`: f32, or
     /// what `PERSONA_GESTOR_WEIGHTS` says); a custom engine is as it was made.
-    pub fn open_with_weights(&self, device: ComputeDevice, weights: Option<WeightPrecision>) -> Result<Arc<dyn GestureEngine>, GestureError> {
+    pub fn open_with_weights(
+        &self,
+        device: ComputeDevice,
+        weights: Option<WeightPrecision>,
+    ) -> Result<Arc<dyn GestureEngine>, GestureError> {
         match self {
             #[cfg(feature = "bundled-model")]
             Self::Bundled => Ok(Arc::new(ModelEngine::bundled(device.device())?.holding(weights))),
-            Self::Checkpoint { weights: path, wavlm } => Ok(Arc::new(ModelEngine::load(path, wavlm.as_deref(), device.device())?.holding(weights))),
-            Self::Asset(path) => Err(GestureError::EngineUnavailable(format!("{path}: a checkpoint asset loads through the AssetServer (add AssetPlugin)"))),
+            Self::Checkpoint { weights: path, wavlm } => {
+                Ok(Arc::new(ModelEngine::load(path, wavlm.as_deref(), device.device())?.holding(weights)))
+            }
+            Self::Asset(path) => Err(GestureError::EngineUnavailable(format!(
+                "{path}: a checkpoint asset loads through the AssetServer (add AssetPlugin)"
+            ))),
             Self::Custom(e) => Ok(e.clone()),
         }
     }
@@ -507,6 +579,8 @@ pub struct EngineHandle {
 
 impl std::fmt::Debug for EngineHandle {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("EngineHandle").field("threads", &self.threads.as_ref().map(|t| t.current_num_threads())).finish_non_exhaustive()
+        f.debug_struct("EngineHandle")
+            .field("threads", &self.threads.as_ref().map(|t| t.current_num_threads()))
+            .finish_non_exhaustive()
     }
 }

@@ -17,11 +17,12 @@ use crate::dialogue::{DialogueClip, DialogueLine};
 use crate::engine::{EngineStatus, JobProgress, ModelSkeleton, analyse_feet};
 use crate::error::GestureError;
 use crate::layer::{GestureLayer, JointMask};
+use crate::library::{GestureLibraries, GestureLibrary};
 use crate::settings::{GestureOverrides, GestureSettings};
 use crate::speaker::{
-    DialogueRequest, FadingLine, FootSkate, GestureCancelled, GestureFailed, GestureReady, GestureStarted, Playback, PlaybackFinished, Speaker, SpeakerState, StopSpeaking,
+    DialogueRequest, FadingLine, FootSkate, GestureCancelled, GestureFailed, GestureReady, GestureStarted, Playback,
+    PlaybackFinished, Speaker, SpeakerState, StopSpeaking,
 };
-use crate::library::{GestureLibraries, GestureLibrary};
 use crate::workers::{LineAudio, LineEvent, LineJob, Mailbox, Workers};
 
 struct Pending {
@@ -99,7 +100,11 @@ impl GestureJobs {
     /// Progress of each live running job: (id, entity, frames done, frames total).
     pub fn progress(&self) -> Vec<(u64, Entity, usize, usize)> {
         use std::sync::atomic::Ordering::Relaxed;
-        self.running.iter().filter(|r| !r.cancelled).map(|r| (r.id, r.entity, r.progress.frames_done.load(Relaxed), r.progress.frames_total.load(Relaxed))).collect()
+        self.running
+            .iter()
+            .filter(|r| !r.cancelled)
+            .map(|r| (r.id, r.entity, r.progress.frames_done.load(Relaxed), r.progress.frames_total.load(Relaxed)))
+            .collect()
     }
 
     /// Cancels whatever `entity` has queued or generating; returns the jobs that had not yet
@@ -123,7 +128,13 @@ fn per_line_seed(entity: Entity, line: u64) -> u64 {
     persona_gestor_model::noise::mix64(entity.to_bits() ^ line.wrapping_mul(0x9E37_79B9_7F4A_7C15))
 }
 
-fn fail(commands: &mut Commands, failed: &mut MessageWriter<GestureFailed>, entity: Entity, job: u64, error: GestureError) {
+fn fail(
+    commands: &mut Commands,
+    failed: &mut MessageWriter<GestureFailed>,
+    entity: Entity,
+    job: u64,
+    error: GestureError,
+) {
     log::warn!("gesture job {job} for {entity} failed: {error}");
     let ev = GestureFailed { entity, job, error };
     failed.write(ev.clone());
@@ -141,7 +152,14 @@ fn cancelled(commands: &mut Commands, out: &mut MessageWriter<GestureCancelled>,
 }
 
 /// Ends a playing line now: its audio fades and its motion blends out as a [`FadingLine`].
-fn interrupt(commands: &mut Commands, audio: Option<&DialogueAudio>, finished: &mut MessageWriter<PlaybackFinished>, entity: Entity, mut p: Playback, fade: f32) {
+fn interrupt(
+    commands: &mut Commands,
+    audio: Option<&DialogueAudio>,
+    finished: &mut MessageWriter<PlaybackFinished>,
+    entity: Entity,
+    mut p: Playback,
+    fade: f32,
+) {
     if let (Some(id), Some(a)) = (p.audio.take(), audio) {
         a.with(|out| out.stop(id, fade));
     }
@@ -248,13 +266,17 @@ enum Resolved {
 fn resolve(line: &DialogueLine, clips: Option<&Assets<DialogueClip>>, server: Option<&AssetServer>) -> Resolved {
     match line {
         DialogueLine::Ready(c) => Resolved::Ready(LineAudio::Clip(c.clone())),
-        DialogueLine::Samples { samples, channels, sample_rate } => Resolved::Ready(LineAudio::Raw { samples: samples.clone(), channels: *channels, sample_rate: *sample_rate }),
+        DialogueLine::Samples { samples, channels, sample_rate } => {
+            Resolved::Ready(LineAudio::Raw { samples: samples.clone(), channels: *channels, sample_rate: *sample_rate })
+        }
         DialogueLine::Clip(h) => match clips.and_then(|c| c.get(h)) {
             Some(c) => Resolved::Ready(LineAudio::Clip(Arc::new(c.clone()))),
             None => match server.map(|s| s.load_state(h)) {
                 Some(bevy::asset::LoadState::Failed(e)) => Resolved::Failed(GestureError::AssetFailed(e.to_string())),
                 // No asset server: nothing will ever load it.
-                None => Resolved::Failed(GestureError::AssetFailed("no AssetServer: add AssetPlugin to load dialogue clips".into())),
+                None => Resolved::Failed(GestureError::AssetFailed(
+                    "no AssetServer: add AssetPlugin to load dialogue clips".into(),
+                )),
                 _ => Resolved::Waiting,
             },
         },
@@ -272,7 +294,11 @@ pub(crate) fn start_jobs(
     settings: Res<GestureSettings>,
     clips: Option<Res<Assets<DialogueClip>>>,
     server: Option<Res<AssetServer>>,
-    (libraries, baked, skeleton): (Res<GestureLibraries>, Option<Res<Assets<GestureLibrary>>>, Option<Res<ModelSkeleton>>),
+    (libraries, baked, skeleton): (
+        Res<GestureLibraries>,
+        Option<Res<Assets<GestureLibrary>>>,
+        Option<Res<ModelSkeleton>>,
+    ),
     mut jobs: ResMut<GestureJobs>,
     mut states: Query<&mut SpeakerState>,
     mut started: MessageWriter<GestureStarted>,
@@ -344,21 +370,25 @@ pub(crate) fn start_jobs(
             }
             log::debug!("job {}: a baked clip of {} frames, no generation", p.id, c.len());
             mailbox.post(LineEvent::Audio(clip));
-            mailbox.post(LineEvent::Chunk(crate::engine::LineChunk { total_frames: c.len(), fps: c.fps, frames: c.frames.clone() }));
+            mailbox.post(LineEvent::Chunk(crate::engine::LineChunk {
+                total_frames: c.len(),
+                fps: c.fps,
+                frames: c.frames.clone(),
+            }));
             mailbox.post(LineEvent::Done(Ok(())));
         } else {
             batch.push(LineJob {
-            audio,
-            seed: p.seed,
-            steps: p.steps,
-            grid: p.grid,
-            eta: p.eta,
-            foot_lock: p.foot_lock,
-            chunks: p.chunks,
-            progress: progress.clone(),
-            mailbox: mailbox.clone(),
-            requested: p.requested,
-        });
+                audio,
+                seed: p.seed,
+                steps: p.steps,
+                grid: p.grid,
+                eta: p.eta,
+                foot_lock: p.foot_lock,
+                chunks: p.chunks,
+                progress: progress.clone(),
+                mailbox: mailbox.clone(),
+                requested: p.requested,
+            });
         }
         *state = SpeakerState::Generating { job: p.id };
         let ev = GestureStarted { entity: p.entity, job: p.id };
@@ -399,7 +429,10 @@ fn baked_clip(
     let c = libraries.find(baked, &path)?;
     let fits = skeleton.is_none_or(|s| s.0.len() == c.skeleton.len());
     if !fits {
-        log::warn!("{path}: the baked clip's skeleton ({} joints) is not the engine's; generating it", c.skeleton.len());
+        log::warn!(
+            "{path}: the baked clip's skeleton ({} joints) is not the engine's; generating it",
+            c.skeleton.len()
+        );
     }
     (fits && !c.is_empty()).then(|| (c, clip.clone()))
 }
@@ -439,10 +472,15 @@ pub(crate) fn poll_jobs(
                         SpeakerState::Playing(p) if p.job == job.id => p.clip.frames.extend(chunk.frames),
                         _ => {
                             let sound = match (&audio, &job.audio) {
-                                (Some(a), Some(clip)) => a.with(|out| out.play(clip, Some(at.translation()), settings.volume)).and_then(|r| r.map_err(|e| log::warn!("dialogue audio did not start: {e}")).ok()),
+                                (Some(a), Some(clip)) => a
+                                    .with(|out| out.play(clip, Some(at.translation()), settings.volume))
+                                    .and_then(|r| r.map_err(|e| log::warn!("dialogue audio did not start: {e}")).ok()),
                                 _ => None,
                             };
-                            let skel = skeleton.as_ref().map_or_else(|| persona_gestor_motion::Skeleton::canonical_humanoid(false), |s| s.0.clone());
+                            let skel = skeleton.as_ref().map_or_else(
+                                || persona_gestor_motion::Skeleton::canonical_humanoid(false),
+                                |s| s.0.clone(),
+                            );
                             let feet = analyse_feet(&skel, chunk.fps, &chunk.frames);
                             let clip = MotionClip { skeleton: skel, fps: chunk.fps, frames: chunk.frames };
                             let latency = job.requested.elapsed().as_secs_f32();
@@ -488,7 +526,12 @@ pub(crate) fn poll_jobs(
                     p.complete = true;
                     p.total_frames = p.clip.len();
                 }
-                let record = JobRecord { id: job.id, latency: job.first_motion.unwrap_or_default(), motion_seconds: (job.frames as f64 / job.fps) as f32, compute: job.started.elapsed().as_secs_f32() };
+                let record = JobRecord {
+                    id: job.id,
+                    latency: job.first_motion.unwrap_or_default(),
+                    motion_seconds: (job.frames as f64 / job.fps) as f32,
+                    compute: job.started.elapsed().as_secs_f32(),
+                };
                 jobs.history.push_back(record);
                 while jobs.history.len() > 32 {
                     jobs.history.pop_front();
@@ -496,7 +539,13 @@ pub(crate) fn poll_jobs(
             }
             Ok(()) => {
                 *state = SpeakerState::Idle;
-                fail(&mut commands, &mut failed, job.entity, job.id, GestureError::Model("the engine produced no frame".into()));
+                fail(
+                    &mut commands,
+                    &mut failed,
+                    job.entity,
+                    job.id,
+                    GestureError::Model("the engine produced no frame".into()),
+                );
             }
             Err(GestureError::Cancelled) if !playing => {
                 *state = SpeakerState::Idle;

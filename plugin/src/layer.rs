@@ -25,7 +25,11 @@ impl JointMask {
             Self::FullBody => vec![true; skeleton.len()],
             Self::Joints(names) => skeleton.joints.iter().map(|j| names.contains(&j.name)).collect(),
             Self::UpperBody => {
-                let spine = skeleton.joints.iter().position(|j| j.name.starts_with("Spine")).or_else(|| skeleton.joints.iter().position(|j| j.name.to_ascii_lowercase().contains("spine")));
+                let spine = skeleton
+                    .joints
+                    .iter()
+                    .position(|j| j.name.starts_with("Spine"))
+                    .or_else(|| skeleton.joints.iter().position(|j| j.name.to_ascii_lowercase().contains("spine")));
                 let mut on = vec![false; skeleton.len()];
                 if let Some(s) = spine {
                     // Parents come before children, so one pass marks every descendant.

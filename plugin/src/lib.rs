@@ -1,8 +1,8 @@
 #![doc = include_str!("../README.md")]
 
 pub mod audio;
-pub mod checkpoint;
 mod binding;
+pub mod checkpoint;
 pub mod dialogue;
 pub mod engine;
 pub mod error;
@@ -28,19 +28,23 @@ use bevy::prelude::*;
 use bevy::transform::TransformSystems;
 
 pub use audio::{AudioBackendChoice, AudioEvent, DialogueAudio, DialogueListener};
+pub use checkpoint::{GestureCheckpoint, GestureCheckpointLoader};
 pub use dialogue::{DialogueClip, DialogueClipLoader, DialogueClipSettings, DialogueLine};
-pub use engine::{BatchLines, ComputeDevice, EngineRequest, EngineSource, EngineStatus, EngineStatusChanged, GestureEngine, JobProgress, LineChunk, LineStream, ModelEngine};
+pub use engine::{
+    BatchLines, ComputeDevice, EngineRequest, EngineSource, EngineStatus, EngineStatusChanged, GestureEngine,
+    JobProgress, LineChunk, LineStream, ModelEngine,
+};
 pub use error::GestureError;
 pub use jobs::{GestureJobs, JobRecord};
 pub use layer::{GestureLayer, JointMask};
-pub use checkpoint::{GestureCheckpoint, GestureCheckpointLoader};
 pub use library::{GestureLibraries, GestureLibrary, GestureLibraryLoader};
-pub use rig::{BonePreset, RigBinding, RigMap};
-pub use settings::{GestureOverrides, GestureSettings, SeedPolicy, StepGrid};
 /// How the model's CPU step weights are held ([`PersonaGestorPlugins::with_weights`]).
 pub use persona_gestor_model::WeightPrecision;
+pub use rig::{BonePreset, RigBinding, RigMap};
+pub use settings::{GestureOverrides, GestureSettings, SeedPolicy, StepGrid};
 pub use speaker::{
-    DialogueRequest, FootSkate, GestureCancelled, GestureFailed, GestureReady, GestureStarted, Playback, PlaybackFinished, Speaker, SpeakerCommands, SpeakerState, StopSpeaking,
+    DialogueRequest, FootSkate, GestureCancelled, GestureFailed, GestureReady, GestureStarted, Playback,
+    PlaybackFinished, Speaker, SpeakerCommands, SpeakerState, StopSpeaking,
 };
 pub use stub::StubEngine;
 
@@ -95,7 +99,15 @@ pub struct PersonaGestorPlugin {
 
 impl Default for PersonaGestorPlugin {
     fn default() -> Self {
-        Self { engine: EngineSource::default(), device: ComputeDevice::default(), audio: AudioBackendChoice::Auto, settings: GestureSettings::default(), worker_threads: None, libraries: Vec::new(), weights: None }
+        Self {
+            engine: EngineSource::default(),
+            device: ComputeDevice::default(),
+            audio: AudioBackendChoice::Auto,
+            settings: GestureSettings::default(),
+            worker_threads: None,
+            libraries: Vec::new(),
+            weights: None,
+        }
     }
 }
 
@@ -108,28 +120,38 @@ impl Plugin for PersonaGestorPlugin {
     fn finish(&self, app: &mut App) {
         // Say what is missing instead of adding it behind the user's back.
         if !app.is_plugin_added::<TaskPoolPlugin>() {
-            log::error!("PersonaGestorPlugin needs TaskPoolPlugin (in DefaultPlugins and MinimalPlugins): without it no line is generated");
+            log::error!(
+                "PersonaGestorPlugin needs TaskPoolPlugin (in DefaultPlugins and MinimalPlugins): without it no line is generated"
+            );
         }
         if !app.is_plugin_added::<bevy::time::TimePlugin>() {
-            log::error!("PersonaGestorPlugin needs TimePlugin (in DefaultPlugins and MinimalPlugins): lines cannot advance");
+            log::error!(
+                "PersonaGestorPlugin needs TimePlugin (in DefaultPlugins and MinimalPlugins): lines cannot advance"
+            );
         }
         if !app.is_plugin_added::<TransformPlugin>() {
-            log::warn!("PersonaGestorPlugin: TransformPlugin is missing, so bone poses are written but never propagated to GlobalTransform");
+            log::warn!(
+                "PersonaGestorPlugin: TransformPlugin is missing, so bone poses are written but never propagated to GlobalTransform"
+            );
         }
         if !app.is_plugin_added::<AssetPlugin>() {
-            log::info!("PersonaGestorPlugin: no AssetPlugin, so dialogue clips and glTF characters cannot load; send DialogueLine::Ready or Samples");
+            log::info!(
+                "PersonaGestorPlugin: no AssetPlugin, so dialogue clips and glTF characters cannot load; send DialogueLine::Ready or Samples"
+            );
         }
     }
 
     fn build(&self, app: &mut App) {
         let n = self.worker_threads.unwrap_or_else(default_worker_threads).max(1);
-        let threads = match rayon::ThreadPoolBuilder::new().num_threads(n).thread_name(|i| format!("persona-gestor-{i}")).build() {
-            Ok(p) => Some(Arc::new(p)),
-            Err(e) => {
-                log::warn!("could not start {n} gesture worker threads ({e}); using the global pool");
-                None
-            }
-        };
+        let threads =
+            match rayon::ThreadPoolBuilder::new().num_threads(n).thread_name(|i| format!("persona-gestor-{i}")).build()
+            {
+                Ok(p) => Some(Arc::new(p)),
+                Err(e) => {
+                    log::warn!("could not start {n} gesture worker threads ({e}); using the global pool");
+                    None
+                }
+            };
         if let Some(audio) = audio::make_audio(self.audio) {
             app.insert_resource(audio);
         }
@@ -147,7 +169,12 @@ impl Plugin for PersonaGestorPlugin {
         // Removing `Speaker` (or despawning it) cancels its line and stops its audio.
         app.world_mut().register_component_hooks::<Speaker>().on_remove(jobs::speaker_removed);
         app.insert_resource(self.settings.clone())
-            .insert_resource(loading::EngineConfig { source: self.engine.clone(), device: self.device, weights: self.weights, threads })
+            .insert_resource(loading::EngineConfig {
+                source: self.engine.clone(),
+                device: self.device,
+                weights: self.weights,
+                threads,
+            })
             .init_resource::<EngineStatus>()
             .init_resource::<GestureLibraries>()
             .init_resource::<GestureJobs>()
@@ -162,12 +189,34 @@ impl Plugin for PersonaGestorPlugin {
             .add_message::<PlaybackFinished>()
             .add_message::<EngineStatusChanged>()
             .register_diagnostic(Diagnostic::new(playback::SKATE_SPEED))
-            .configure_sets(PostUpdate, (GestureSystems::Playback, GestureSystems::Pose, GestureSystems::FootCheck).chain().after(AnimationSystems).before(TransformSystems::Propagate))
+            .configure_sets(
+                PostUpdate,
+                (GestureSystems::Playback, GestureSystems::Pose, GestureSystems::FootCheck)
+                    .chain()
+                    .after(AnimationSystems)
+                    .before(TransformSystems::Propagate),
+            )
             .add_systems(PreStartup, loading::start_engine_load)
-            .add_systems(Update, (loading::await_engine_asset, loading::poll_engine_load, jobs::accept_requests, jobs::start_jobs, jobs::poll_jobs, binding::bind_rigs).chain().in_set(GestureSystems::Jobs))
+            .add_systems(
+                Update,
+                (
+                    loading::await_engine_asset,
+                    loading::poll_engine_load,
+                    jobs::accept_requests,
+                    jobs::start_jobs,
+                    jobs::poll_jobs,
+                    binding::bind_rigs,
+                )
+                    .chain()
+                    .in_set(GestureSystems::Jobs),
+            )
             .add_systems(
                 PostUpdate,
-                ((audio::advance_audio, playback::advance_playback).chain().in_set(GestureSystems::Playback), playback::write_poses.in_set(GestureSystems::Pose), playback::check_feet.in_set(GestureSystems::FootCheck)),
+                (
+                    (audio::advance_audio, playback::advance_playback).chain().in_set(GestureSystems::Playback),
+                    playback::write_poses.in_set(GestureSystems::Pose),
+                    playback::check_feet.in_set(GestureSystems::FootCheck),
+                ),
             );
     }
 }

@@ -46,7 +46,12 @@ impl AssetLoader for GestureLibraryLoader {
     type Settings = ();
     type Error = GestureError;
 
-    async fn load(&self, reader: &mut dyn Reader, _settings: &(), load_context: &mut LoadContext<'_>) -> Result<GestureLibrary, GestureError> {
+    async fn load(
+        &self,
+        reader: &mut dyn Reader,
+        _settings: &(),
+        load_context: &mut LoadContext<'_>,
+    ) -> Result<GestureLibrary, GestureError> {
         let bad = |what: String| GestureError::AssetFailed(what);
         let mut bytes = Vec::new();
         reader.read_to_end(&mut bytes).await.map_err(|e| bad(e.to_string()))?;
@@ -56,7 +61,10 @@ impl AssetLoader for GestureLibraryLoader {
         let mut clips = HashMap::new();
         for line in &manifest.lines {
             let path = dir.join(&line.files.bvh);
-            let bytes = load_context.read_asset_bytes(path.clone()).await.map_err(|e| bad(format!("{}: {e}", path.display())))?;
+            let bytes = load_context
+                .read_asset_bytes(path.clone())
+                .await
+                .map_err(|e| bad(format!("{}: {e}", path.display())))?;
             let text = String::from_utf8(bytes).map_err(|e| bad(format!("{}: {e}", path.display())))?;
             let bvh = Bvh::parse(&text).map_err(|e| bad(format!("{}: {e}", path.display())))?;
             let poses = bvh.poses();
@@ -87,7 +95,11 @@ impl GestureLibraries {
 #[derive(Resource, Debug, Clone, Default)]
 pub(crate) struct LibraryPaths(pub Vec<String>);
 
-pub(crate) fn load_libraries(paths: Option<Res<LibraryPaths>>, server: Option<Res<AssetServer>>, mut libraries: ResMut<GestureLibraries>) {
+pub(crate) fn load_libraries(
+    paths: Option<Res<LibraryPaths>>,
+    server: Option<Res<AssetServer>>,
+    mut libraries: ResMut<GestureLibraries>,
+) {
     let (Some(paths), Some(server)) = (paths, server) else { return };
     libraries.0.extend(paths.0.iter().map(|p| server.load::<GestureLibrary>(p.clone())));
 }

@@ -9,7 +9,10 @@ use bevy::prelude::*;
 use bevy::tasks::{AsyncComputeTaskPool, Task, block_on, poll_once};
 
 use crate::checkpoint::GestureCheckpoint;
-use crate::engine::{ComputeDevice, EngineHandle, EngineSource, EngineStatus, EngineStatusChanged, GestureEngine, ModelEngine, ModelSkeleton};
+use crate::engine::{
+    ComputeDevice, EngineHandle, EngineSource, EngineStatus, EngineStatusChanged, GestureEngine, ModelEngine,
+    ModelSkeleton,
+};
 use crate::error::GestureError;
 use crate::workers::Workers;
 
@@ -42,10 +45,17 @@ pub(crate) struct EngineAsset {
 
 /// Builds the engine on `AsyncComputeTaskPool` (inside the worker pool, so its maths lands
 /// there), catching a panic as an error.
-fn spawn_load(open: impl FnOnce() -> Result<Arc<dyn GestureEngine>, GestureError> + Send + 'static, threads: Option<Arc<rayon::ThreadPool>>, started: Instant) -> EngineLoad {
+fn spawn_load(
+    open: impl FnOnce() -> Result<Arc<dyn GestureEngine>, GestureError> + Send + 'static,
+    threads: Option<Arc<rayon::ThreadPool>>,
+    started: Instant,
+) -> EngineLoad {
     let pool = threads.clone();
     let task = AsyncComputeTaskPool::get().spawn(async move {
-        let open = || std::panic::catch_unwind(std::panic::AssertUnwindSafe(open)).unwrap_or_else(|p| Err(GestureError::Panicked(crate::error::panic_message(&*p))));
+        let open = || {
+            std::panic::catch_unwind(std::panic::AssertUnwindSafe(open))
+                .unwrap_or_else(|p| Err(GestureError::Panicked(crate::error::panic_message(&*p))))
+        };
         match pool {
             Some(tp) => tp.install(open),
             None => open(),
@@ -56,12 +66,23 @@ fn spawn_load(open: impl FnOnce() -> Result<Arc<dyn GestureEngine>, GestureError
 
 /// Starts loading the engine on `AsyncComputeTaskPool` (a custom engine is ready at once; a
 /// checkpoint asset is asked of the `AssetServer` first).
-pub(crate) fn start_engine_load(mut commands: Commands, config: Option<Res<EngineConfig>>, server: Option<Res<AssetServer>>) {
+pub(crate) fn start_engine_load(
+    mut commands: Commands,
+    config: Option<Res<EngineConfig>>,
+    server: Option<Res<AssetServer>>,
+) {
     let Some(config) = config else { return };
-    let (source, device, weights, threads) = (config.source.clone(), config.device, config.weights, config.threads.clone());
+    let (source, device, weights, threads) =
+        (config.source.clone(), config.device, config.weights, config.threads.clone());
     commands.remove_resource::<EngineConfig>();
     if let (EngineSource::Asset(path), Some(server)) = (&source, &server) {
-        commands.insert_resource(EngineAsset { handle: server.load(path.clone()), device, weights, threads, started: Instant::now() });
+        commands.insert_resource(EngineAsset {
+            handle: server.load(path.clone()),
+            device,
+            weights,
+            threads,
+            started: Instant::now(),
+        });
         return;
     }
     commands.insert_resource(spawn_load(move || source.open_with_weights(device, weights), threads, Instant::now()));
@@ -79,7 +100,14 @@ pub(crate) fn await_engine_asset(
     let (Some(wait), Some(server)) = (wait, server) else { return };
     if let Some(checkpoint) = checkpoints.as_ref().and_then(|c| c.get(&wait.handle)) {
         let (checkpoint, device, weights) = (checkpoint.clone(), wait.device, wait.weights);
-        commands.insert_resource(spawn_load(move || Ok(Arc::new(ModelEngine::from_checkpoint(&checkpoint, device.device())?.holding(weights)) as Arc<dyn GestureEngine>), wait.threads.clone(), wait.started));
+        commands.insert_resource(spawn_load(
+            move || {
+                Ok(Arc::new(ModelEngine::from_checkpoint(&checkpoint, device.device())?.holding(weights))
+                    as Arc<dyn GestureEngine>)
+            },
+            wait.threads.clone(),
+            wait.started,
+        ));
         commands.remove_resource::<EngineAsset>();
     } else if let bevy::asset::LoadState::Failed(e) = server.load_state(&wait.handle) {
         commands.remove_resource::<EngineAsset>();

@@ -37,7 +37,9 @@ impl Plugin for GesturePanelPlugin {
 
     fn finish(&self, app: &mut App) {
         if !app.is_plugin_added::<EguiPlugin>() {
-            log::warn!("GesturePanelPlugin: EguiPlugin is not added, so the debug panel will not show; add bevy_egui::EguiPlugin::default()");
+            log::warn!(
+                "GesturePanelPlugin: EguiPlugin is not added, so the debug panel will not show; add bevy_egui::EguiPlugin::default()"
+            );
         }
     }
 }
@@ -48,54 +50,73 @@ fn toggle_panel(keys: Option<Res<ButtonInput<KeyCode>>>, mut panel: ResMut<Gestu
     }
 }
 
-fn draw_panel(mut contexts: EguiContexts, status: Res<EngineStatus>, jobs: Res<GestureJobs>, mut settings: ResMut<GestureSettings>, speakers: Query<(Entity, Option<&Name>, &SpeakerState, &FootSkate), With<Speaker>>) -> Result {
+fn draw_panel(
+    mut contexts: EguiContexts,
+    status: Res<EngineStatus>,
+    jobs: Res<GestureJobs>,
+    mut settings: ResMut<GestureSettings>,
+    speakers: Query<(Entity, Option<&Name>, &SpeakerState, &FootSkate), With<Speaker>>,
+) -> Result {
     let ctx = contexts.ctx_mut()?;
     // Docked to the top-left corner, out of the way of the scene.
-    egui::Window::new("Persona-Gestor").anchor(egui::Align2::LEFT_TOP, [8.0, 8.0]).default_width(260.0).resizable(false).show(ctx, |ui| {
-        let engine = match &*status {
-            EngineStatus::Loading => "loading".to_owned(),
-            EngineStatus::Ready => "ready".to_owned(),
-            EngineStatus::Failed(e) => format!("failed: {e}"),
-        };
-        ui.label(format!("engine: {engine}"));
-        ui.label(format!("jobs: {} queued, {} running", jobs.queued(), jobs.running()));
-        for (id, entity, done, total) in jobs.progress() {
-            ui.label(format!("  job {id} ({entity}): {done}/{total} frames"));
-        }
-        if let Some(last) = jobs.history.back() {
-            let mean = jobs.history.iter().map(|r| r.latency).sum::<f32>() / jobs.history.len() as f32;
-            ui.label(format!("first motion: last {:.0} ms, mean {:.0} ms over {}", 1e3 * last.latency, 1e3 * mean, jobs.history.len()));
-        }
-        ui.add(egui::Slider::new(&mut settings.ddim_steps, 1..=100).text("DDIM steps"));
-        egui::ComboBox::from_label("grid").selected_text(format!("{:?}", settings.grid)).show_ui(ui, |ui| {
-            for g in [StepGrid::Auto, StepGrid::Strided, StepGrid::Truncated] {
-                ui.selectable_value(&mut settings.grid, g, format!("{g:?}"));
+    egui::Window::new("Persona-Gestor")
+        .anchor(egui::Align2::LEFT_TOP, [8.0, 8.0])
+        .default_width(260.0)
+        .resizable(false)
+        .show(ctx, |ui| {
+            let engine = match &*status {
+                EngineStatus::Loading => "loading".to_owned(),
+                EngineStatus::Ready => "ready".to_owned(),
+                EngineStatus::Failed(e) => format!("failed: {e}"),
+            };
+            ui.label(format!("engine: {engine}"));
+            ui.label(format!("jobs: {} queued, {} running", jobs.queued(), jobs.running()));
+            for (id, entity, done, total) in jobs.progress() {
+                ui.label(format!("  job {id} ({entity}): {done}/{total} frames"));
+            }
+            if let Some(last) = jobs.history.back() {
+                let mean = jobs.history.iter().map(|r| r.latency).sum::<f32>() / jobs.history.len() as f32;
+                ui.label(format!(
+                    "first motion: last {:.0} ms, mean {:.0} ms over {}",
+                    1e3 * last.latency,
+                    1e3 * mean,
+                    jobs.history.len()
+                ));
+            }
+            ui.add(egui::Slider::new(&mut settings.ddim_steps, 1..=100).text("DDIM steps"));
+            egui::ComboBox::from_label("grid").selected_text(format!("{:?}", settings.grid)).show_ui(ui, |ui| {
+                for g in [StepGrid::Auto, StepGrid::Strided, StepGrid::Truncated] {
+                    ui.selectable_value(&mut settings.grid, g, format!("{g:?}"));
+                }
+            });
+            ui.add(egui::Slider::new(&mut settings.eta, 0.0..=1.0).text("eta"));
+            let seed = match settings.seed_policy {
+                SeedPolicy::Fixed(s) => format!("fixed {s}"),
+                SeedPolicy::PerLine => "per line".into(),
+            };
+            ui.label(format!("seed: {seed}"));
+            ui.checkbox(&mut settings.foot_lock, "foot lock");
+            ui.checkbox(&mut settings.root_motion, "root motion");
+            ui.separator();
+            for (e, name, state, skate) in &speakers {
+                let label = name.map_or_else(|| format!("{e}"), |n| n.as_str().to_owned());
+                let what = match state {
+                    SpeakerState::Queued { .. } => "queued".to_owned(),
+                    SpeakerState::Generating { .. } => "generating".to_owned(),
+                    SpeakerState::Playing(p) => {
+                        let (have, total) = p.frames();
+                        format!("speaking ({have}/{total} frames, {} late)", p.late_chunks())
+                    }
+                    _ => "idle".to_owned(),
+                };
+                ui.label(format!("{label}: {what}"));
+                let frac = (skate.mean_skate_speed / settings.skate_speed.max(1e-3)).clamp(0.0, 1.0);
+                ui.add(egui::ProgressBar::new(frac).text(format!(
+                    "skate {:.2} m/s, {:.0}% frames",
+                    skate.mean_skate_speed,
+                    100.0 * skate.ratio()
+                )));
             }
         });
-        ui.add(egui::Slider::new(&mut settings.eta, 0.0..=1.0).text("eta"));
-        let seed = match settings.seed_policy {
-            SeedPolicy::Fixed(s) => format!("fixed {s}"),
-            SeedPolicy::PerLine => "per line".into(),
-        };
-        ui.label(format!("seed: {seed}"));
-        ui.checkbox(&mut settings.foot_lock, "foot lock");
-        ui.checkbox(&mut settings.root_motion, "root motion");
-        ui.separator();
-        for (e, name, state, skate) in &speakers {
-            let label = name.map_or_else(|| format!("{e}"), |n| n.as_str().to_owned());
-            let what = match state {
-                SpeakerState::Queued { .. } => "queued".to_owned(),
-                SpeakerState::Generating { .. } => "generating".to_owned(),
-                SpeakerState::Playing(p) => {
-                    let (have, total) = p.frames();
-                    format!("speaking ({have}/{total} frames, {} late)", p.late_chunks())
-                }
-                _ => "idle".to_owned(),
-            };
-            ui.label(format!("{label}: {what}"));
-            let frac = (skate.mean_skate_speed / settings.skate_speed.max(1e-3)).clamp(0.0, 1.0);
-            ui.add(egui::ProgressBar::new(frac).text(format!("skate {:.2} m/s, {:.0}% frames", skate.mean_skate_speed, 100.0 * skate.ratio())));
-        }
-    });
     Ok(())
 }

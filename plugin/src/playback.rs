@@ -27,7 +27,13 @@ pub fn blend_weight(t: f32, duration: f32, blend_in: f32, blend_out: f32) -> f32
 fn envelope(t: f32, duration: f32, stop_at: Option<f32>, blend_in: f32, blend_out: f32) -> f32 {
     let w_in = if blend_in > 0.0 { (t / blend_in).clamp(0.0, 1.0) } else { 1.0 };
     let end = stop_at.map_or(duration, |s| s.min(duration));
-    let w_out = if t <= end { 1.0 } else if blend_out > 0.0 { (1.0 - (t - end) / blend_out).clamp(0.0, 1.0) } else { 0.0 };
+    let w_out = if t <= end {
+        1.0
+    } else if blend_out > 0.0 {
+        (1.0 - (t - end) / blend_out).clamp(0.0, 1.0)
+    } else {
+        0.0
+    };
     // A line stopped during its blend-in fades from where it got to.
     let w_in = stop_at.map_or(w_in, |s| w_in.min(if blend_in > 0.0 { (s / blend_in).clamp(0.0, 1.0) } else { 1.0 }));
     w_in.min(w_out)
@@ -54,7 +60,19 @@ pub(crate) fn advance_playback(
     time: Res<Time>,
     settings: Res<GestureSettings>,
     audio: Option<Res<DialogueAudio>>,
-    mut speakers: Query<(Entity, &mut SpeakerState, Option<&mut FadingLine>, &mut Transform, &GlobalTransform, &RigMap, Option<&RigBinding>, &mut FootSkate), With<Speaker>>,
+    mut speakers: Query<
+        (
+            Entity,
+            &mut SpeakerState,
+            Option<&mut FadingLine>,
+            &mut Transform,
+            &GlobalTransform,
+            &RigMap,
+            Option<&RigBinding>,
+            &mut FootSkate,
+        ),
+        With<Speaker>,
+    >,
     mut finished: MessageWriter<PlaybackFinished>,
 ) {
     let dt = time.delta_secs();
@@ -169,15 +187,31 @@ struct LineTarget {
     from: Option<(Arc<Vec<Transform>>, f32)>,
 }
 
-fn line_target(p: &Playback, binding: &RigBinding, map: &RigMap, neutral: &[Transform], intensity: f32, weight: f32, settings: &GestureSettings) -> Option<LineTarget> {
+fn line_target(
+    p: &Playback,
+    binding: &RigBinding,
+    map: &RigMap,
+    neutral: &[Transform],
+    intensity: f32,
+    weight: f32,
+    settings: &GestureSettings,
+) -> Option<LineTarget> {
     let s = p.pose.as_ref()?;
     let generated = binding.pose(&p.clip.skeleton, &s.rotations, s.root_height as f32, 1.0, map);
     let locals = generated
         .iter()
         .zip(neutral)
-        .map(|(g, n)| Transform { translation: n.translation.lerp(g.translation, intensity), rotation: scale_about(n.rotation, g.rotation, intensity), scale: g.scale })
+        .map(|(g, n)| Transform {
+            translation: n.translation.lerp(g.translation, intensity),
+            rotation: scale_about(n.rotation, g.rotation, intensity),
+            scale: g.scale,
+        })
         .collect();
-    let from = p.from_pose.clone().filter(|_| p.stop_at.is_none() && p.time < settings.blend_in).map(|f| (f, p.time / settings.blend_in));
+    let from = p
+        .from_pose
+        .clone()
+        .filter(|_| p.stop_at.is_none() && p.time < settings.blend_in)
+        .map(|f| (f, p.time / settings.blend_in));
     Some(LineTarget { locals, weight: (weight * p.weight(settings)).clamp(0.0, 1.0), from })
 }
 
@@ -192,7 +226,10 @@ pub(crate) fn write_poses(
     time: Res<Time>,
     settings: Res<GestureSettings>,
     skeleton: Option<Res<ModelSkeleton>>,
-    mut speakers: Query<(&mut SpeakerState, Option<&FadingLine>, &RigMap, &mut RigBinding, Option<&GestureLayer>), With<Speaker>>,
+    mut speakers: Query<
+        (&mut SpeakerState, Option<&FadingLine>, &RigMap, &mut RigBinding, Option<&GestureLayer>),
+        With<Speaker>,
+    >,
     mut bones: Query<&mut Transform, Without<Speaker>>,
 ) {
     let Some(skeleton) = skeleton else { return };
@@ -209,11 +246,15 @@ pub(crate) fn write_poses(
         // A new line takes a snapshot of where the bones are, to blend from.
         if let SpeakerState::Playing(p) = &mut *state {
             if p.from_pose.is_none() {
-                p.from_pose = Some(Arc::new(binding.bones.iter().map(|b| bones.get(b.entity).map_or(b.rest_local, |t| *t)).collect()));
+                p.from_pose = Some(Arc::new(
+                    binding.bones.iter().map(|b| bones.get(b.entity).map_or(b.rest_local, |t| *t)).collect(),
+                ));
             }
         }
         let target = match (&*state, fading) {
-            (SpeakerState::Playing(p), _) => line_target(p, &binding, map, &neutral, layer.intensity, layer.weight, &settings),
+            (SpeakerState::Playing(p), _) => {
+                line_target(p, &binding, map, &neutral, layer.intensity, layer.weight, &settings)
+            }
             (_, Some(f)) => line_target(&f.0, &binding, map, &neutral, layer.intensity, layer.weight, &settings),
             _ => None,
         };
@@ -231,12 +272,20 @@ pub(crate) fn write_poses(
                         _ if animated => *t,
                         Some((from, u)) => {
                             let f = from.get(i).copied().unwrap_or(neutral[i]);
-                            Transform { translation: f.translation.lerp(neutral[i].translation, *u), rotation: f.rotation.slerp(neutral[i].rotation, *u), scale: f.scale }
+                            Transform {
+                                translation: f.translation.lerp(neutral[i].translation, *u),
+                                rotation: f.rotation.slerp(neutral[i].rotation, *u),
+                                scale: f.scale,
+                            }
                         }
                         None => neutral[i],
                     };
                     let g = line.locals[i];
-                    let translation = if Some(i) == root_bone { base.translation.lerp(g.translation, line.weight) } else { base.translation };
+                    let translation = if Some(i) == root_bone {
+                        base.translation.lerp(g.translation, line.weight)
+                    } else {
+                        base.translation
+                    };
                     Transform { translation, rotation: base.rotation.slerp(g.rotation, line.weight), scale: t.scale }
                 }
                 // Nothing of ours drives it now: the game's animation keeps it, else the

@@ -8,6 +8,7 @@ pub use crate::layer::{GestureLayer, JointMask};
 pub use crate::rig::{BonePreset, RigMap};
 pub use crate::settings::{GestureOverrides, GestureSettings, SeedPolicy, StepGrid};
 pub use crate::speaker::{
-    DialogueRequest, FootSkate, GestureCancelled, GestureFailed, GestureReady, GestureStarted, PlaybackFinished, Speaker, SpeakerCommands, SpeakerState, StopSpeaking,
+    DialogueRequest, FootSkate, GestureCancelled, GestureFailed, GestureReady, GestureStarted, PlaybackFinished,
+    Speaker, SpeakerCommands, SpeakerState, StopSpeaking,
 };
 pub use crate::{GestureSystems, PersonaGestorPlugin, PersonaGestorPlugins};

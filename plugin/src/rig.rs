@@ -43,7 +43,12 @@ pub struct RigMap {
 
 impl Default for RigMap {
     fn default() -> Self {
-        Self { preset: BonePreset::Canonical, overrides: Vec::new(), model_to_character: Quat::IDENTITY, model_units_per_metre: 1.0 }
+        Self {
+            preset: BonePreset::Canonical,
+            overrides: Vec::new(),
+            model_to_character: Quat::IDENTITY,
+            model_units_per_metre: 1.0,
+        }
     }
 }
 
@@ -90,7 +95,9 @@ fn preset_names(preset: BonePreset, joint: &str) -> Vec<String> {
     let (side, base) = side_of(joint);
     match preset {
         BonePreset::Canonical => vec![joint.to_owned()],
-        BonePreset::Mixamo => ["mixamorig:", "mixamorig_", "mixamorig1:", "mixamorig"].iter().map(|p| format!("{p}{joint}")).collect(),
+        BonePreset::Mixamo => {
+            ["mixamorig:", "mixamorig_", "mixamorig1:", "mixamorig"].iter().map(|p| format!("{p}{joint}")).collect()
+        }
         BonePreset::Quaternius => {
             let suffix = side_word(side, (".L", ".R"));
             let name = match base {
@@ -130,7 +137,9 @@ fn preset_names(preset: BonePreset, joint: &str) -> Vec<String> {
                 "Foot" => &["foot"],
                 "ToeBase" => &["ball"],
                 other => match finger_parts(joint) {
-                    Some((finger, k, _)) if !other.is_empty() => return vec![format!("{}_0{k}{s}", finger.to_ascii_lowercase())],
+                    Some((finger, k, _)) if !other.is_empty() => {
+                        return vec![format!("{}_0{k}{s}", finger.to_ascii_lowercase())];
+                    }
                     _ => return Vec::new(),
                 },
             };
@@ -162,11 +171,8 @@ fn preset_names(preset: BonePreset, joint: &str) -> Vec<String> {
 
 /// `LeftHandIndex2` → ("Index", 2, side suffix of the Quaternius naming).
 fn finger_parts(joint: &str) -> Option<(&str, usize, &'static str)> {
-    let (side, rest) = if let Some(r) = joint.strip_prefix("LeftHand") {
-        (".L", r)
-    } else {
-        (".R", joint.strip_prefix("RightHand")?)
-    };
+    let (side, rest) =
+        if let Some(r) = joint.strip_prefix("LeftHand") { (".L", r) } else { (".R", joint.strip_prefix("RightHand")?) };
     let digit = rest.find(|c: char| c.is_ascii_digit())?;
     let (name, num) = rest.split_at(digit);
     Some((name, num.parse().ok()?, side))
@@ -181,7 +187,9 @@ fn finger_bone(preset: BonePreset, joint: &str, bone_names: &[&str]) -> Option<u
         BonePreset::Quaternius => bone_names
             .iter()
             .enumerate()
-            .filter_map(|(i, b)| b.strip_prefix(finger)?.strip_suffix(quaternius_side)?.parse::<usize>().ok().map(|n| (n, i)))
+            .filter_map(|(i, b)| {
+                b.strip_prefix(finger)?.strip_suffix(quaternius_side)?.parse::<usize>().ok().map(|n| (n, i))
+            })
             .collect(),
         // VRM 1.0 thumbs are metacarpal–proximal–distal, VRM 0.x proximal–intermediate–distal.
         BonePreset::Vrm => {
@@ -274,7 +282,11 @@ fn to_bevy(q: MQuat) -> Quat {
 
 /// Model rest positions (rest rotations are the identity in BVH convention).
 fn model_rest_positions(s: &Skeleton) -> Vec<Vec3> {
-    s.forward_kinematics(&s.rest_pose()).positions.iter().map(|p| Vec3::new(p[0] as f32, p[1] as f32, p[2] as f32)).collect()
+    s.forward_kinematics(&s.rest_pose())
+        .positions
+        .iter()
+        .map(|p| Vec3::new(p[0] as f32, p[1] as f32, p[2] as f32))
+        .collect()
 }
 
 /// Binds a rig given its bones in parent-first order: `(entity, name, parent index, rest local)`.
@@ -322,7 +334,11 @@ pub fn bind(skeleton: &Skeleton, bones: &[(Entity, String, Option<usize>, Transf
                 let jc = joint_of_bone[c].unwrap_or(j);
                 let d_m = m * (model_pos[jc] - model_pos[j]);
                 let d_r = rest_char[c].translation - rest_char[i].translation;
-                if d_m.length() > 1e-6 && d_r.length() > 1e-6 { Quat::from_rotation_arc(d_r.normalize(), d_m.normalize()) } else { inherited }
+                if d_m.length() > 1e-6 && d_r.length() > 1e-6 {
+                    Quat::from_rotation_arc(d_r.normalize(), d_m.normalize())
+                } else {
+                    inherited
+                }
             }
             _ => inherited,
         };
@@ -336,7 +352,15 @@ pub fn bind(skeleton: &Skeleton, bones: &[(Entity, String, Option<usize>, Transf
     let bound = bones
         .iter()
         .enumerate()
-        .map(|(i, (e, _, parent, local))| BoundBone { entity: *e, parent: *parent, joint: joint_of_bone[i], rest_local: *local, rest_char: rest_char[i], align: align[i], last_written: None })
+        .map(|(i, (e, _, parent, local))| BoundBone {
+            entity: *e,
+            parent: *parent,
+            joint: joint_of_bone[i],
+            rest_local: *local,
+            rest_char: rest_char[i],
+            align: align[i],
+            last_written: None,
+        })
         .collect();
     RigBinding { bones: bound, missing: mapping.missing, scale, root_bone, model_root_height }
 }
@@ -344,7 +368,14 @@ pub fn bind(skeleton: &Skeleton, bones: &[(Entity, String, Option<usize>, Transf
 impl RigBinding {
     /// Local transforms of every bone for model local rotations `rotations` (root relative to
     /// its heading) and root height, blended with the rest pose by `weight` ∈ [0, 1].
-    pub fn pose(&self, skeleton: &Skeleton, rotations: &[MQuat], root_height: f32, weight: f32, map: &RigMap) -> Vec<Transform> {
+    pub fn pose(
+        &self,
+        skeleton: &Skeleton,
+        rotations: &[MQuat],
+        root_height: f32,
+        weight: f32,
+        map: &RigMap,
+    ) -> Vec<Transform> {
         let m = map.model_to_character;
         let m_inv = m.inverse();
         // Model world rotations in character space.

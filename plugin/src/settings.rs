@@ -171,6 +171,9 @@ impl GestureSettings {
 
     /// How lines are cut into chunks.
     pub fn chunk_plan(&self) -> persona_gestor_model::ChunkPlan {
-        persona_gestor_model::ChunkPlan { first: self.first_chunk_frames.max(1), max: self.max_chunk_frames.max(self.first_chunk_frames).max(1) }
+        persona_gestor_model::ChunkPlan {
+            first: self.first_chunk_frames.max(1),
+            max: self.max_chunk_frames.max(self.first_chunk_frames).max(1),
+        }
     }
 }

@@ -31,7 +31,14 @@ pub struct StubEngine {
 
 impl Default for StubEngine {
     fn default() -> Self {
-        Self { skeleton: Skeleton::canonical_humanoid(false), steps: 4, step_time: Duration::from_millis(1), walk_speed: 0.0, turn_rate: 0.0, calls: Arc::default() }
+        Self {
+            skeleton: Skeleton::canonical_humanoid(false),
+            steps: 4,
+            step_time: Duration::from_millis(1),
+            walk_speed: 0.0,
+            turn_rate: 0.0,
+            calls: Arc::default(),
+        }
     }
 }
 
@@ -51,7 +58,12 @@ impl StubEngine {
         if let Some(h) = s.index("Head") {
             rotations[h] = Quat::about(0, 0.1 * phase.cos());
         }
-        ClipFrame { rotations, root_height: rest.translations.first().map_or(0.0, |t| t[1]), velocity: [0.0, self.walk_speed / fps], yaw_rate: self.turn_rate / fps }
+        ClipFrame {
+            rotations,
+            root_height: rest.translations.first().map_or(0.0, |t| t[1]),
+            velocity: [0.0, self.walk_speed / fps],
+            yaw_rate: self.turn_rate / fps,
+        }
     }
 }
 

@@ -102,13 +102,16 @@ impl Workers {
     /// Starts `count` workers on `pool` (each holds one of its threads; the model's own
     /// parallel maths runs on the same pool) or, without a pool, on threads of their own.
     pub(crate) fn start(engine: Arc<dyn GestureEngine>, pool: Option<&rayon::ThreadPool>, count: usize) -> Self {
-        let shared = Arc::new(Shared { inbox: Mutex::new(Inbox::default()), wake: Condvar::new(), workers: count.max(1) });
+        let shared =
+            Arc::new(Shared { inbox: Mutex::new(Inbox::default()), wake: Condvar::new(), workers: count.max(1) });
         for i in 0..count.max(1) {
             let (s, e) = (shared.clone(), engine.clone());
             match pool {
                 Some(p) => p.spawn(move || run(&s, &*e)),
                 None => {
-                    if let Err(err) = std::thread::Builder::new().name(format!("persona-gestor-{i}")).spawn(move || run(&s, &*e)) {
+                    if let Err(err) =
+                        std::thread::Builder::new().name(format!("persona-gestor-{i}")).spawn(move || run(&s, &*e))
+                    {
                         log::error!("could not start gesture worker {i}: {err}");
                     }
                 }
@@ -185,7 +188,14 @@ impl Unit<'_> {
     fn deadline(&self) -> Instant {
         match self {
             Self::One(a) => a.clock.deadline(),
-            Self::Batch(b) => b.clocks.iter().zip(&b.done).filter(|(_, d)| !**d).map(|(c, _)| c.deadline()).min().unwrap_or_else(Instant::now),
+            Self::Batch(b) => b
+                .clocks
+                .iter()
+                .zip(&b.done)
+                .filter(|(_, d)| !**d)
+                .map(|(c, _)| c.deadline())
+                .min()
+                .unwrap_or_else(Instant::now),
         }
     }
 
@@ -220,7 +230,11 @@ fn guarded<T>(f: impl FnOnce() -> Result<T, GestureError>) -> Result<T, GestureE
 fn audio_of(job: &LineJob) -> Result<Arc<DialogueClip>, GestureError> {
     let audio = match &job.audio {
         LineAudio::Clip(c) => c.clone(),
-        LineAudio::Raw { samples, channels, sample_rate } => Arc::new(DialogueClip::from_pcm(Pcm { interleaved: samples.to_vec(), channels: *channels, sample_rate: *sample_rate })?),
+        LineAudio::Raw { samples, channels, sample_rate } => Arc::new(DialogueClip::from_pcm(Pcm {
+            interleaved: samples.to_vec(),
+            channels: *channels,
+            sample_rate: *sample_rate,
+        })?),
     };
     // The sound's frames are made here, not on the frame that starts it.
     audio.playable();
@@ -229,11 +243,23 @@ fn audio_of(job: &LineJob) -> Result<Arc<DialogueClip>, GestureError> {
 }
 
 fn request_of(job: &LineJob, audio: Arc<DialogueClip>) -> EngineRequest {
-    EngineRequest { audio, seed: job.seed, steps: job.steps, grid: job.grid, eta: job.eta, foot_lock: job.foot_lock, chunks: job.chunks }
+    EngineRequest {
+        audio,
+        seed: job.seed,
+        steps: job.steps,
+        grid: job.grid,
+        eta: job.eta,
+        foot_lock: job.foot_lock,
+        chunks: job.chunks,
+    }
 }
 
 /// Starts one line from its request (or ends it with the error).
-fn start_one<'e>(engine: &'e dyn GestureEngine, job: LineJob, request: Result<EngineRequest, GestureError>) -> Option<Unit<'e>> {
+fn start_one<'e>(
+    engine: &'e dyn GestureEngine,
+    job: LineJob,
+    request: Result<EngineRequest, GestureError>,
+) -> Option<Unit<'e>> {
     match request.and_then(|r| guarded(|| engine.start(&r))) {
         Ok(stream) => {
             let clock = Clock::new(job.requested, stream.fps());
@@ -277,7 +303,9 @@ fn begin_all<'e>(engine: &'e dyn GestureEngine, jobs: Vec<LineJob>) -> Vec<Unit<
             vec![Unit::Batch(BatchActive { jobs: ok, lines, clocks, totals, done })]
         }
         // No batching: one by one (their audio is already posted).
-        Ok(None) => ok.into_iter().zip(requests).filter_map(|(job, request)| start_one(engine, job, Ok(request))).collect(),
+        Ok(None) => {
+            ok.into_iter().zip(requests).filter_map(|(job, request)| start_one(engine, job, Ok(request))).collect()
+        }
         Err(e) => {
             for job in ok {
                 job.mailbox.post(LineEvent::Done(Err(e.clone())));
@@ -291,10 +319,18 @@ fn begin_all<'e>(engine: &'e dyn GestureEngine, jobs: Vec<LineJob>) -> Vec<Unit<
 fn deliver(job: &LineJob, clock: &mut Clock, skeleton_len: usize, chunk: LineChunk) -> Result<(), GestureError> {
     // Frames that do not fit the skeleton would break every pose after them.
     if !(chunk.fps > 0.0 && chunk.fps.is_finite()) || chunk.frames.iter().any(|f| f.rotations.len() != skeleton_len) {
-        return Err(GestureError::Rig(format!("the engine made frames that do not fit its skeleton of {skeleton_len} joints at {} fps", chunk.fps)));
+        return Err(GestureError::Rig(format!(
+            "the engine made frames that do not fit its skeleton of {skeleton_len} joints at {} fps",
+            chunk.fps
+        )));
     }
     // A NaN pose would spread through the bones' transforms: the line fails instead.
-    let finite = |f: &persona_gestor_motion::ClipFrame| f.root_height.is_finite() && f.yaw_rate.is_finite() && f.velocity.iter().all(|v| v.is_finite()) && f.rotations.iter().all(|q| [q.w, q.x, q.y, q.z].iter().all(|v| v.is_finite()));
+    let finite = |f: &persona_gestor_motion::ClipFrame| {
+        f.root_height.is_finite()
+            && f.yaw_rate.is_finite()
+            && f.velocity.iter().all(|v| v.is_finite())
+            && f.rotations.iter().all(|q| [q.w, q.x, q.y, q.z].iter().all(|v| v.is_finite()))
+    };
     if let Some(i) = chunk.frames.iter().position(|f| !finite(f)) {
         return Err(GestureError::NonFinite { frame: clock.emitted + i });
     }
@@ -376,7 +412,10 @@ fn run(shared: &Shared, engine: &dyn GestureEngine) {
         let jobs: Vec<LineJob> = {
             let mut inbox = lock(&shared.inbox);
             while units.is_empty() && inbox.lines.is_empty() && !inbox.stop {
-                inbox = shared.wake.wait_timeout(inbox, Duration::from_millis(200)).map_or_else(|e| e.into_inner().0, |(g, _)| g);
+                inbox = shared
+                    .wake
+                    .wait_timeout(inbox, Duration::from_millis(200))
+                    .map_or_else(|e| e.into_inner().0, |(g, _)| g);
             }
             if inbox.stop {
                 drop(inbox);
@@ -394,7 +433,14 @@ fn run(shared: &Shared, engine: &dyn GestureEngine) {
             let mut take = Vec::new();
             let share = inbox.lines.len().div_ceil(shared.workers).clamp(1, MAX_BATCH);
             if let Some(first) = inbox.lines.pop_front() {
-                let same = |j: &LineJob| j.steps == first.steps && j.grid == first.grid && j.eta == first.eta && j.chunks == first.chunks && !j.foot_lock && !first.foot_lock;
+                let same = |j: &LineJob| {
+                    j.steps == first.steps
+                        && j.grid == first.grid
+                        && j.eta == first.eta
+                        && j.chunks == first.chunks
+                        && !j.foot_lock
+                        && !first.foot_lock
+                };
                 let mut i = 0;
                 while i < inbox.lines.len() && take.len() + 1 < share {
                     if same(&inbox.lines[i]) {

@@ -17,7 +17,9 @@ fn spawn_rig(app: &mut App, skeleton: &Skeleton) -> (Entity, Vec<Entity>) {
     for j in &skeleton.joints {
         let parent = j.parent.map_or(speaker, |p| bones[p]);
         let t = Vec3::new(j.offset[0] as f32, j.offset[1] as f32, j.offset[2] as f32);
-        bones.push(app.world_mut().spawn((Name::new(j.name.clone()), Transform::from_translation(t), ChildOf(parent))).id());
+        bones.push(
+            app.world_mut().spawn((Name::new(j.name.clone()), Transform::from_translation(t), ChildOf(parent))).id(),
+        );
     }
     (speaker, bones)
 }
@@ -29,7 +31,12 @@ fn repo() -> std::path::PathBuf {
 #[derive(Resource, Default)]
 struct Seen(Vec<String>);
 
-fn watch(mut seen: ResMut<Seen>, mut ready: MessageReader<GestureReady>, mut failed: MessageReader<GestureFailed>, mut done: MessageReader<PlaybackFinished>) {
+fn watch(
+    mut seen: ResMut<Seen>,
+    mut ready: MessageReader<GestureReady>,
+    mut failed: MessageReader<GestureFailed>,
+    mut done: MessageReader<PlaybackFinished>,
+) {
     seen.0.extend(ready.read().map(|e| format!("ready {}", e.job)));
     seen.0.extend(failed.read().map(|e| format!("failed {}: {}", e.job, e.error)));
     seen.0.extend(done.read().map(|e| format!("finished {}", e.job)));
@@ -59,14 +66,18 @@ fn the_default_plugin_generates_real_motion_with_the_bundled_model() {
     // The demo model's skeleton: the canonical humanoid with fingers.
     let skeleton = Skeleton::canonical_humanoid(true);
     let (speaker, bones) = spawn_rig(&mut app, &skeleton);
-    let clip = DialogueClip::from_wav_bytes(&std::fs::read(repo().join("assets/lines/greeting.wav")).expect("line")).expect("decodes");
+    let clip = DialogueClip::from_wav_bytes(&std::fs::read(repo().join("assets/lines/greeting.wav")).expect("line"))
+        .expect("decodes");
     let native_rate = clip.pcm.sample_rate;
     app.world_mut().write_message(DialogueRequest::new(speaker, DialogueLine::Ready(Arc::new(clip))));
     assert!(update_until(&mut app, 3000, |a| !a.world().resource::<Seen>().0.is_empty()), "no line became ready");
     assert_eq!(app.world().resource::<Seen>().0, ["ready 1"]);
     assert_eq!(*app.world().resource::<EngineStatus>(), EngineStatus::Ready);
     // Real motion: over two seconds the arms and head move by more than the idle sway.
-    let watched: Vec<Entity> = ["RightArm", "LeftForeArm", "Head", "RightHand"].iter().map(|n| bones[skeleton.index(n).expect("joint")]).collect();
+    let watched: Vec<Entity> = ["RightArm", "LeftForeArm", "Head", "RightHand"]
+        .iter()
+        .map(|n| bones[skeleton.index(n).expect("joint")])
+        .collect();
     let start: Vec<Quat> = watched.iter().map(|&b| app.world().get::<Transform>(b).expect("bone").rotation).collect();
     let mut travel = vec![0.0f32; watched.len()];
     for _ in 0..40 {
@@ -77,17 +88,23 @@ fn the_default_plugin_generates_real_motion_with_the_bundled_model() {
         }
     }
     assert!(travel.iter().sum::<f32>() > 0.2, "joints barely moved: {travel:?}");
-    let SpeakerState::Playing(p) = app.world().get::<SpeakerState>(speaker).expect("state") else { panic!("not playing") };
+    let SpeakerState::Playing(p) = app.world().get::<SpeakerState>(speaker).expect("state") else {
+        panic!("not playing")
+    };
     assert_eq!(p.frames().1, 149, "7.45 s at 20 fps");
     assert!(p.clip().frames.iter().all(|f| f.rotations.iter().all(|q| q.w.is_finite())));
     // Its audio plays from the file's own samples (espeak's 22.05 kHz), not the 16 kHz model input.
     let played = app.world().resource::<DialogueAudio>().events();
-    assert!(matches!(played.first(), Some(AudioEvent::Played { sample_rate, channels: 1, .. }) if *sample_rate == native_rate), "{played:?}");
+    assert!(
+        matches!(played.first(), Some(AudioEvent::Played { sample_rate, channels: 1, .. }) if *sample_rate == native_rate),
+        "{played:?}"
+    );
     assert_eq!(native_rate, 22_050);
 }
 
 fn write_wav(path: &std::path::Path, rate: u32, channels: u16, seconds: f32) {
-    let spec = hound::WavSpec { channels, sample_rate: rate, bits_per_sample: 16, sample_format: hound::SampleFormat::Int };
+    let spec =
+        hound::WavSpec { channels, sample_rate: rate, bits_per_sample: 16, sample_format: hound::SampleFormat::Int };
     let mut w = hound::WavWriter::create(path, spec).expect("wav");
     for i in 0..(seconds * rate as f32) as usize {
         for c in 0..channels {
@@ -107,17 +124,27 @@ fn wav_lines_load_through_the_asset_server_and_play_at_their_own_rate() {
     let (speaker, _) = spawn_rig(&mut app, &Skeleton::canonical_humanoid(false));
     let handle: Handle<DialogueClip> = app.world().resource::<AssetServer>().load("stereo.wav");
     app.world_mut().commands().entity(speaker).say(handle.clone());
-    assert!(update_until(&mut app, 2000, |a| !a.world().resource::<Seen>().0.is_empty()), "the asset line never played");
+    assert!(
+        update_until(&mut app, 2000, |a| !a.world().resource::<Seen>().0.is_empty()),
+        "the asset line never played"
+    );
     assert_eq!(app.world().resource::<Seen>().0, ["ready 1"]);
     let clip = app.world().resource::<Assets<DialogueClip>>().get(&handle).expect("loaded");
     assert_eq!((clip.pcm.sample_rate, clip.pcm.channels), (44_100, 2));
     assert!((clip.model_input.seconds() - 1.5).abs() < 1e-3, "the model input is 16 kHz mono of the same length");
     let played = app.world().resource::<DialogueAudio>().events();
-    assert!(matches!(played.first(), Some(AudioEvent::Played { sample_rate: 44_100, channels: 2, frames: 66_150, .. })), "{played:?}");
+    assert!(
+        matches!(played.first(), Some(AudioEvent::Played { sample_rate: 44_100, channels: 2, frames: 66_150, .. })),
+        "{played:?}"
+    );
     // A file that is not there fails its line with the asset's error.
     let missing: Handle<DialogueClip> = app.world().resource::<AssetServer>().load("missing.wav");
     app.world_mut().commands().entity(speaker).say(missing);
-    assert!(update_until(&mut app, 2000, |a| a.world().resource::<Seen>().0.iter().any(|e| e.starts_with("failed 2"))), "{:?}", app.world().resource::<Seen>().0);
+    assert!(
+        update_until(&mut app, 2000, |a| a.world().resource::<Seen>().0.iter().any(|e| e.starts_with("failed 2"))),
+        "{:?}",
+        app.world().resource::<Seen>().0
+    );
     assert!(app.world().resource::<Seen>().0.iter().any(|e| e.starts_with("failed 2: dialogue asset did not load")));
     std::fs::remove_dir_all(&dir).ok();
 }
@@ -132,19 +159,31 @@ fn clips_with(lines: &[&str], plugins: PersonaGestorPlugins) -> Vec<Vec<persona_
     let mut app = App::new();
     app.add_plugins((MinimalPlugins, TransformPlugin))
         .insert_resource(TimeUpdateStrategy::ManualDuration(Duration::from_millis(50)))
-        .add_plugins(plugins.with_audio(AudioBackendChoice::None).with_settings(GestureSettings { seed_policy: SeedPolicy::Fixed(3), ddim_steps: 6, ..GestureSettings::default() }));
+        .add_plugins(plugins.with_audio(AudioBackendChoice::None).with_settings(GestureSettings {
+            seed_policy: SeedPolicy::Fixed(3),
+            ddim_steps: 6,
+            ..GestureSettings::default()
+        }));
     let skeleton = Skeleton::canonical_humanoid(true);
     let speakers: Vec<Entity> = lines.iter().map(|_| spawn_rig(&mut app, &skeleton).0).collect();
     for (&s, name) in speakers.iter().zip(lines) {
-        let clip = DialogueClip::from_wav_bytes(&std::fs::read(repo().join("assets/lines").join(name)).expect("line")).expect("decodes");
+        let clip = DialogueClip::from_wav_bytes(&std::fs::read(repo().join("assets/lines").join(name)).expect("line"))
+            .expect("decodes");
         app.world_mut().write_message(DialogueRequest::new(s, DialogueLine::Ready(Arc::new(clip))));
     }
-    let complete = |a: &App| speakers.iter().all(|&s| matches!(a.world().get::<SpeakerState>(s), Some(SpeakerState::Playing(p)) if p.is_complete()));
+    let complete = |a: &App| {
+        speakers
+            .iter()
+            .all(|&s| matches!(a.world().get::<SpeakerState>(s), Some(SpeakerState::Playing(p)) if p.is_complete()))
+    };
     assert!(update_until(&mut app, 4000, complete), "lines did not complete");
-    speakers.iter().map(|&s| match app.world().get::<SpeakerState>(s) {
-        Some(SpeakerState::Playing(p)) => p.clip().frames.clone(),
-        _ => unreachable!("checked above"),
-    }).collect()
+    speakers
+        .iter()
+        .map(|&s| match app.world().get::<SpeakerState>(s) {
+            Some(SpeakerState::Playing(p)) => p.clip().frames.clone(),
+            _ => unreachable!("checked above"),
+        })
+        .collect()
 }
 
 #[test]
@@ -152,13 +191,22 @@ fn lines_generated_as_one_batch_are_the_lines_generated_alone() {
     let together = clips_of(&["mira_1.wav", "bram_2.wav", "odo_1.wav"]);
     let alone = clips_of(&["bram_2.wav"]);
     assert_eq!(together[1].len(), alone[0].len());
-    let worst = together[1].iter().zip(&alone[0]).flat_map(|(a, b)| a.rotations.iter().zip(&b.rotations).map(|(p, q)| p.angle_to(*q))).fold(0.0f64, f64::max);
+    let worst = together[1]
+        .iter()
+        .zip(&alone[0])
+        .flat_map(|(a, b)| a.rotations.iter().zip(&b.rotations).map(|(p, q)| p.angle_to(*q)))
+        .fold(0.0f64, f64::max);
     assert!(worst < 1e-4, "a batched line differs from its solo run by {worst} rad");
 }
 
 #[test]
 fn bf16_weights_reach_the_bundled_engine() {
-    let worst = |a: &[persona_gestor_motion::ClipFrame], b: &[persona_gestor_motion::ClipFrame]| a.iter().zip(b).flat_map(|(a, b)| a.rotations.iter().zip(&b.rotations).map(|(p, q)| p.angle_to(*q))).fold(0.0f64, f64::max);
+    let worst = |a: &[persona_gestor_motion::ClipFrame], b: &[persona_gestor_motion::ClipFrame]| {
+        a.iter()
+            .zip(b)
+            .flat_map(|(a, b)| a.rotations.iter().zip(&b.rotations).map(|(p, q)| p.angle_to(*q)))
+            .fold(0.0f64, f64::max)
+    };
     let plain = clips_of(&["bram_2.wav"]);
     let f32 = clips_with(&["bram_2.wav"], PersonaGestorPlugins::default().with_weights(WeightPrecision::F32));
     let bf16 = clips_with(&["bram_2.wav"], PersonaGestorPlugins::default().with_weights(WeightPrecision::Bf16));
@@ -183,12 +231,23 @@ fn baked_assets(name: &str) -> (std::path::PathBuf, Skeleton) {
     let poses: Vec<_> = (0..40)
         .map(|t| {
             let mut p = skeleton.rest_pose();
-            p.rotations[skeleton.index("RightArm").expect("arm")] = persona_gestor_motion::Quat::about(2, 0.5 + 0.01 * t as f64);
+            p.rotations[skeleton.index("RightArm").expect("arm")] =
+                persona_gestor_motion::Quat::about(2, 0.5 + 0.01 * t as f64);
             p
         })
         .collect();
-    std::fs::write(dir.join("bake/hello.bvh"), persona_gestor_motion::Bvh::from_poses(skeleton.clone(), &poses, 0.05).to_text()).expect("bvh");
-    let info = BakeInfo { checkpoint: "test".into(), checkpoint_hash: "0".into(), pipeline_hash: "0".into(), eta: 0.0, smoothing: None };
+    std::fs::write(
+        dir.join("bake/hello.bvh"),
+        persona_gestor_motion::Bvh::from_poses(skeleton.clone(), &poses, 0.05).to_text(),
+    )
+    .expect("bvh");
+    let info = BakeInfo {
+        checkpoint: "test".into(),
+        checkpoint_hash: "0".into(),
+        pipeline_hash: "0".into(),
+        eta: 0.0,
+        smoothing: None,
+    };
     let line = BakedLine {
         id: "lines/hello".into(),
         source: "lines/hello.wav".into(),
@@ -202,7 +261,13 @@ fn baked_assets(name: &str) -> (std::path::PathBuf, Skeleton) {
         key: "k".into(),
         files: LineFiles { glb: "hello.glb".into(), bvh: "hello.bvh".into(), csv: None },
     };
-    let manifest = BakeManifest { schema: SCHEMA_VERSION, bake: info, shard: None, expected: vec![line.id.clone()], lines: vec![line] };
+    let manifest = BakeManifest {
+        schema: SCHEMA_VERSION,
+        bake: info,
+        shard: None,
+        expected: vec![line.id.clone()],
+        lines: vec![line],
+    };
     std::fs::write(dir.join("bake/manifest.json"), manifest.to_json()).expect("manifest");
     (dir, skeleton)
 }
@@ -210,11 +275,15 @@ fn baked_assets(name: &str) -> (std::path::PathBuf, Skeleton) {
 /// A headless app whose assets are `dir`, with `plugins` on the mock audio backend.
 fn asset_app(dir: &std::path::Path, plugins: PersonaGestorPlugins) -> App {
     let mut app = App::new();
-    app.add_plugins((MinimalPlugins, TransformPlugin, AssetPlugin { file_path: dir.to_string_lossy().into_owned(), ..default() }))
-        .insert_resource(TimeUpdateStrategy::ManualDuration(Duration::from_millis(50)))
-        .add_plugins(plugins.with_audio(AudioBackendChoice::Mock))
-        .init_resource::<Seen>()
-        .add_systems(Last, watch);
+    app.add_plugins((
+        MinimalPlugins,
+        TransformPlugin,
+        AssetPlugin { file_path: dir.to_string_lossy().into_owned(), ..default() },
+    ))
+    .insert_resource(TimeUpdateStrategy::ManualDuration(Duration::from_millis(50)))
+    .add_plugins(plugins.with_audio(AudioBackendChoice::Mock))
+    .init_resource::<Seen>()
+    .add_systems(Last, watch);
     app
 }
 
@@ -239,12 +308,17 @@ fn a_baked_line_plays_at_once_without_calling_the_engine() {
     assert!(update_until(&mut app, 500, |a| !a.world().resource::<Seen>().0.is_empty()));
     assert_eq!(app.world().resource::<Seen>().0, ["ready 1"]);
     assert_eq!(calls.load(std::sync::atomic::Ordering::Relaxed), 0, "a baked line does not call the engine");
-    let SpeakerState::Playing(p) = app.world().get::<SpeakerState>(speaker).expect("state") else { panic!("not playing") };
+    let SpeakerState::Playing(p) = app.world().get::<SpeakerState>(speaker).expect("state") else {
+        panic!("not playing")
+    };
     assert_eq!(p.frames(), (40, 40));
     assert!(p.is_complete());
     // Its audio plays like any line's, and the rig takes the baked pose (the arm raised by
     // about 0.5-0.9 rad about z; the idle sway alone stays far below).
-    assert!(matches!(app.world().resource::<DialogueAudio>().events().first(), Some(AudioEvent::Played { sample_rate: 22_050, .. })));
+    assert!(matches!(
+        app.world().resource::<DialogueAudio>().events().first(),
+        Some(AudioEvent::Played { sample_rate: 22_050, .. })
+    ));
     let arm = bones[skeleton.index("RightArm").expect("arm")];
     let mut lift = 0.0f32;
     for _ in 0..20 {
@@ -272,7 +346,10 @@ fn baked_lines_play_when_the_engine_cannot_load_and_live_lines_fail() {
     assert_eq!(app.world().resource::<Seen>().0, ["ready 1"]);
     // The engine's load runs as a task of its own: the baked line can be ready before it has
     // failed (seen once under a loaded test run), so wait for the failure instead of racing it.
-    assert!(update_until(&mut app, 500, |a| matches!(a.world().resource::<EngineStatus>(), EngineStatus::Failed(_))), "the missing engine is reported as failed");
+    assert!(
+        update_until(&mut app, 500, |a| matches!(a.world().resource::<EngineStatus>(), EngineStatus::Failed(_))),
+        "the missing engine is reported as failed"
+    );
     app.world_mut().commands().entity(speaker).say(server.load::<DialogueClip>("lines/live.wav"));
     assert!(update_until(&mut app, 500, |a| a.world().resource::<Seen>().0.iter().any(|e| e.starts_with("failed"))));
     let seen = &app.world().resource::<Seen>().0;
@@ -286,14 +363,27 @@ fn a_checkpoint_asset_loads_through_the_asset_server_and_generates() {
     let dir = std::env::temp_dir().join(format!("pg-ckpt-asset-{}", std::process::id()));
     std::fs::create_dir_all(dir.join("models")).expect("tmp");
     for ext in ["safetensors", "json", "pipeline.json"] {
-        std::fs::copy(repo().join(format!("assets/demo/persona_gestor_demo.{ext}")), dir.join(format!("models/demo.{ext}"))).expect("copy checkpoint");
+        std::fs::copy(
+            repo().join(format!("assets/demo/persona_gestor_demo.{ext}")),
+            dir.join(format!("models/demo.{ext}")),
+        )
+        .expect("copy checkpoint");
     }
     std::fs::copy(repo().join("assets/demo/persona_gestor_demo.json"), dir.join("models/broken.json")).expect("config");
-    std::fs::copy(repo().join("assets/demo/persona_gestor_demo.pipeline.json"), dir.join("models/broken.pipeline.json")).expect("pipeline");
-    std::fs::write(dir.join("models/broken.safetensors"), b"\x08\x00\x00\x00\x00\x00\x00\x00{\"a\":1}").expect("broken weights");
+    std::fs::copy(
+        repo().join("assets/demo/persona_gestor_demo.pipeline.json"),
+        dir.join("models/broken.pipeline.json"),
+    )
+    .expect("pipeline");
+    std::fs::write(dir.join("models/broken.safetensors"), b"\x08\x00\x00\x00\x00\x00\x00\x00{\"a\":1}")
+        .expect("broken weights");
     let skeleton = Skeleton::canonical_humanoid(true);
-    let app_with = |path: &str| asset_app(&dir, PersonaGestorPlugins::default().with_engine(EngineSource::Asset(path.into())));
-    let clip = || DialogueClip::from_wav_bytes(&std::fs::read(repo().join("assets/lines/greeting.wav")).expect("line")).expect("decodes");
+    let app_with =
+        |path: &str| asset_app(&dir, PersonaGestorPlugins::default().with_engine(EngineSource::Asset(path.into())));
+    let clip = || {
+        DialogueClip::from_wav_bytes(&std::fs::read(repo().join("assets/lines/greeting.wav")).expect("line"))
+            .expect("decodes")
+    };
 
     let mut app = app_with("models/demo.safetensors");
     let (speaker, _) = spawn_rig(&mut app, &skeleton);
@@ -307,8 +397,13 @@ fn a_checkpoint_asset_loads_through_the_asset_server_and_generates() {
         let mut app = app_with(path);
         let (speaker, _) = spawn_rig(&mut app, &skeleton);
         app.world_mut().write_message(DialogueRequest::new(speaker, DialogueLine::Ready(Arc::new(clip()))));
-        assert!(update_until(&mut app, 1000, |a| !a.world().resource::<Seen>().0.is_empty()), "{path}: the line never ended");
-        let EngineStatus::Failed(reason) = app.world().resource::<EngineStatus>().clone() else { panic!("{path}: the engine did not fail") };
+        assert!(
+            update_until(&mut app, 1000, |a| !a.world().resource::<Seen>().0.is_empty()),
+            "{path}: the line never ended"
+        );
+        let EngineStatus::Failed(reason) = app.world().resource::<EngineStatus>().clone() else {
+            panic!("{path}: the engine did not fail")
+        };
         assert!(reason.contains(why), "{path}: {reason}");
         let seen = &app.world().resource::<Seen>().0;
         assert!(seen.len() == 1 && seen[0].starts_with("failed 1"), "{seen:?}");
@@ -338,7 +433,13 @@ fn a_reloaded_wav_is_what_the_next_request_says() {
     app.world_mut().commands().entity(speaker).say(handle);
     assert!(update_until(&mut app, 500, |a| a.world().resource::<Seen>().0.iter().any(|e| e == "ready 2")));
     assert!(update_until(&mut app, 100, |a| frames(a) == 60), "the new 3 s audio: {} frames", frames(&app));
-    let played: Vec<u32> = app.world().resource::<DialogueAudio>().events().iter().filter_map(|e| if let AudioEvent::Played { sample_rate, .. } = e { Some(*sample_rate) } else { None }).collect();
+    let played: Vec<u32> = app
+        .world()
+        .resource::<DialogueAudio>()
+        .events()
+        .iter()
+        .filter_map(|e| if let AudioEvent::Played { sample_rate, .. } = e { Some(*sample_rate) } else { None })
+        .collect();
     assert_eq!(played, [22_050, 44_100], "the second line plays the new file");
     std::fs::remove_dir_all(&dir).ok();
 }
@@ -350,7 +451,12 @@ fn a_wav_over_its_length_cap_fails_its_line_with_the_cap_named() {
     write_wav(&dir.join("lines/long.wav"), 16_000, 1, 2.0);
     let mut app = stub_app(&dir);
     let (speaker, _) = spawn_rig(&mut app, &Skeleton::canonical_humanoid(false));
-    let capped: Handle<DialogueClip> = app.world().resource::<AssetServer>().load_builder().with_settings(|s: &mut bevy_persona_gestor::DialogueClipSettings| s.max_seconds = 1.0).load("lines/long.wav");
+    let capped: Handle<DialogueClip> = app
+        .world()
+        .resource::<AssetServer>()
+        .load_builder()
+        .with_settings(|s: &mut bevy_persona_gestor::DialogueClipSettings| s.max_seconds = 1.0)
+        .load("lines/long.wav");
     app.world_mut().commands().entity(speaker).say(capped);
     assert!(update_until(&mut app, 500, |a| !a.world().resource::<Seen>().0.is_empty()));
     let seen = &app.world().resource::<Seen>().0;

@@ -10,7 +10,9 @@ use bevy::prelude::*;
 use bevy::time::TimeUpdateStrategy;
 use bevy_persona_gestor::audio::AudioEvent;
 use bevy_persona_gestor::prelude::*;
-use bevy_persona_gestor::{DialogueAudio, EngineRequest, GestureJobs, JobProgress, LineChunk, LineStream, Playback, StubEngine};
+use bevy_persona_gestor::{
+    DialogueAudio, EngineRequest, GestureJobs, JobProgress, LineChunk, LineStream, Playback, StubEngine,
+};
 use persona_gestor_motion::{MotionClip, Skeleton};
 
 const DT: Duration = Duration::from_millis(50);
@@ -52,7 +54,12 @@ fn app_with(engine: EngineSource, settings: GestureSettings) -> App {
     let mut app = App::new();
     app.add_plugins((MinimalPlugins, TransformPlugin))
         .insert_resource(TimeUpdateStrategy::ManualDuration(DT))
-        .add_plugins(PersonaGestorPlugins::default().with_engine(engine).with_audio(AudioBackendChoice::Mock).with_settings(settings))
+        .add_plugins(
+            PersonaGestorPlugins::default()
+                .with_engine(engine)
+                .with_audio(AudioBackendChoice::Mock)
+                .with_settings(settings),
+        )
         .init_resource::<Log>()
         .add_systems(Last, record);
     app
@@ -70,7 +77,9 @@ fn spawn_speaker(app: &mut App) -> (Entity, Vec<Entity>) {
     for j in &s.joints {
         let parent = j.parent.map_or(speaker, |p| bones[p]);
         let t = Vec3::new(j.offset[0] as f32, j.offset[1] as f32, j.offset[2] as f32);
-        bones.push(app.world_mut().spawn((Name::new(j.name.clone()), Transform::from_translation(t), ChildOf(parent))).id());
+        bones.push(
+            app.world_mut().spawn((Name::new(j.name.clone()), Transform::from_translation(t), ChildOf(parent))).id(),
+        );
     }
     (speaker, bones)
 }
@@ -128,7 +137,10 @@ fn request_started_ready_playing_finished() {
     assert!(app.world().get::<bevy_persona_gestor::RigBinding>(speaker).is_some());
     // The mock backend played the line's audio at its own rate and stopped it at the end.
     let ev = audio_events(&app);
-    assert!(matches!(ev.first(), Some(AudioEvent::Played { sample_rate: 16_000, channels: 1, frames: 16_000, .. })), "{ev:?}");
+    assert!(
+        matches!(ev.first(), Some(AudioEvent::Played { sample_rate: 16_000, channels: 1, frames: 16_000, .. })),
+        "{ev:?}"
+    );
     assert_eq!(app.world().resource::<DialogueAudio>().with(|o| o.active()), Some(0));
 }
 
@@ -256,7 +268,9 @@ fn a_new_line_interrupts_a_playing_one_and_cross_fades() {
     app.update();
     let log = &app.world().resource::<Log>().0;
     assert!(log.iter().any(|e| e == "finished 1 interrupted"), "{log:?}");
-    assert!(audio_events(&app).iter().any(|e| matches!(e, AudioEvent::Stopped(bevy_persona_gestor::audio::SoundId(1)))));
+    assert!(
+        audio_events(&app).iter().any(|e| matches!(e, AudioEvent::Stopped(bevy_persona_gestor::audio::SoundId(1))))
+    );
     // No snap: the arm moves only a little per frame across the switch.
     let mut last = before;
     let mut worst = app.world().get::<Transform>(arm).expect("arm").rotation.angle_between(before);
@@ -381,7 +395,10 @@ fn an_engine_that_fails_to_load_fails_every_request() {
     assert!(run_until(&mut app, 10, has("failed 2")));
     let log = &app.world().resource::<Log>().0;
     assert!(log.iter().any(|e| e.starts_with("engine Failed")), "{log:?}");
-    assert!(log.iter().filter(|e| e.starts_with("failed")).all(|e| e.contains("gesture engine unavailable")), "{log:?}");
+    assert!(
+        log.iter().filter(|e| e.starts_with("failed")).all(|e| e.contains("gesture engine unavailable")),
+        "{log:?}"
+    );
 }
 
 /// Panics on every line.
@@ -398,11 +415,18 @@ impl GestureEngine for Panicky {
 
 #[test]
 fn a_panicking_engine_fails_the_line_and_the_app_keeps_running() {
-    let mut app = app_with(EngineSource::Custom(Arc::new(Panicky(Skeleton::canonical_humanoid(false)))), GestureSettings::default());
+    let mut app = app_with(
+        EngineSource::Custom(Arc::new(Panicky(Skeleton::canonical_humanoid(false)))),
+        GestureSettings::default(),
+    );
     let (speaker, _) = spawn_speaker(&mut app);
     request(&mut app, speaker, silence(1.0));
     assert!(run_until(&mut app, 500, has("failed 1")));
-    assert!(app.world().resource::<Log>().0.iter().any(|e| e == "failed 1 generation panicked: the engine fell over"), "{:?}", app.world().resource::<Log>());
+    assert!(
+        app.world().resource::<Log>().0.iter().any(|e| e == "failed 1 generation panicked: the engine fell over"),
+        "{:?}",
+        app.world().resource::<Log>()
+    );
     request(&mut app, speaker, silence(1.0));
     assert!(run_until(&mut app, 500, has("failed 2")));
     assert_eq!(app.world().resource::<GestureJobs>().running(), 0);
@@ -445,7 +469,8 @@ impl LineStream for OneBadFrame<'_> {
 
 #[test]
 fn frames_that_do_not_fit_the_skeleton_fail_instead_of_panicking() {
-    let mut app = app_with(EngineSource::Custom(Arc::new(Mismatched(StubEngine::default(), false))), GestureSettings::default());
+    let mut app =
+        app_with(EngineSource::Custom(Arc::new(Mismatched(StubEngine::default(), false))), GestureSettings::default());
     let (speaker, _) = spawn_speaker(&mut app);
     request(&mut app, speaker, silence(1.0));
     assert!(run_until(&mut app, 500, has("failed 1")));
@@ -457,16 +482,23 @@ fn frames_that_do_not_fit_the_skeleton_fail_instead_of_panicking() {
 
 #[test]
 fn a_nan_pose_fails_the_line_and_never_reaches_the_bones() {
-    let mut app = app_with(EngineSource::Custom(Arc::new(Mismatched(StubEngine::default(), true))), GestureSettings::default());
+    let mut app =
+        app_with(EngineSource::Custom(Arc::new(Mismatched(StubEngine::default(), true))), GestureSettings::default());
     let (speaker, bones) = spawn_speaker(&mut app);
     request(&mut app, speaker, silence(1.0));
     assert!(run_until(&mut app, 500, has("failed 1")));
-    assert!(app.world().resource::<Log>().0.iter().any(|e| e.contains("non-finite value at frame 0")), "{:?}", app.world().resource::<Log>());
+    assert!(
+        app.world().resource::<Log>().0.iter().any(|e| e.contains("non-finite value at frame 0")),
+        "{:?}",
+        app.world().resource::<Log>()
+    );
     assert!(!app.world().resource::<Log>().0.iter().any(|e| e.starts_with("ready")));
     for _ in 0..5 {
         app.update();
     }
-    assert!(bones.iter().all(|&b| app.world().get::<Transform>(b).is_some_and(|t| t.rotation.is_finite() && t.translation.is_finite())));
+    assert!(bones.iter().all(|&b| {
+        app.world().get::<Transform>(b).is_some_and(|t| t.rotation.is_finite() && t.translation.is_finite())
+    }));
 }
 
 #[derive(Resource)]
@@ -558,7 +590,11 @@ fn root_motion_matches_the_motion_crates_integration() {
     }
     assert_eq!(playback(&app, speaker).expect("playing").late_chunks(), 0, "the stub keeps ahead");
     // Reference: the clip's channels integrated frame by frame by the motion crate.
-    let clip = MotionClip { skeleton: walker.skeleton.clone(), fps: 20.0, frames: (0..60).map(|t| walker.frame(t, 0, 20.0)).collect() };
+    let clip = MotionClip {
+        skeleton: walker.skeleton.clone(),
+        fps: 20.0,
+        frames: (0..60).map(|t| walker.frame(t, 0, 20.0)).collect(),
+    };
     let poses = clip.to_poses(Default::default());
     // The frame the line became ready already took step 1 (frame 0 → 1); the loop took the
     // next `frames` steps of 1/fps, so compare with the motion crate's frames 1 → frames + 1.
@@ -592,7 +628,12 @@ fn worker_threads_run_the_model_maths() {
     let mut app = App::new();
     app.add_plugins((MinimalPlugins, TransformPlugin))
         .insert_resource(TimeUpdateStrategy::ManualDuration(DT))
-        .add_plugins(PersonaGestorPlugins::default().with_engine(EngineSource::Custom(spy.clone())).with_audio(AudioBackendChoice::None).with_worker_threads(1))
+        .add_plugins(
+            PersonaGestorPlugins::default()
+                .with_engine(EngineSource::Custom(spy.clone()))
+                .with_audio(AudioBackendChoice::None)
+                .with_worker_threads(1),
+        )
         .init_resource::<Log>()
         .add_systems(Last, record);
     let (speaker, _) = spawn_speaker(&mut app);
@@ -619,7 +660,12 @@ fn one_worker_gives_every_line_its_first_chunk_before_finishing_any() {
     let mut app = App::new();
     app.add_plugins((MinimalPlugins, TransformPlugin))
         .insert_resource(TimeUpdateStrategy::ManualDuration(DT))
-        .add_plugins(PersonaGestorPlugins::default().with_engine(EngineSource::Custom(Arc::new(slow))).with_audio(AudioBackendChoice::Mock).with_worker_threads(1))
+        .add_plugins(
+            PersonaGestorPlugins::default()
+                .with_engine(EngineSource::Custom(Arc::new(slow)))
+                .with_audio(AudioBackendChoice::Mock)
+                .with_worker_threads(1),
+        )
         .init_resource::<Log>()
         .add_systems(Last, record);
     let speakers: Vec<Entity> = (0..4).map(|_| spawn_speaker(&mut app).0).collect();
@@ -650,7 +696,11 @@ fn stopping_mid_stream_frees_the_worker_and_the_audio() {
         app.update();
         let jobs = app.world().resource::<GestureJobs>();
         let sounds = app.world().resource::<DialogueAudio>().with(|o| o.active());
-        if jobs.running() == 0 && jobs.queued() == 0 && sounds == Some(0) && !app.world().get::<SpeakerState>(speaker).is_some_and(SpeakerState::is_busy) {
+        if jobs.running() == 0
+            && jobs.queued() == 0
+            && sounds == Some(0)
+            && !app.world().get::<SpeakerState>(speaker).is_some_and(SpeakerState::is_busy)
+        {
             freed = true;
             break;
         }
@@ -669,7 +719,10 @@ impl GestureEngine for BatchSpy {
     fn start<'a>(&'a self, request: &EngineRequest) -> Result<Box<dyn LineStream + 'a>, GestureError> {
         self.0.start(request)
     }
-    fn start_batch<'a>(&'a self, requests: &[EngineRequest]) -> Option<Result<Box<dyn bevy_persona_gestor::BatchLines + 'a>, GestureError>> {
+    fn start_batch<'a>(
+        &'a self,
+        requests: &[EngineRequest],
+    ) -> Option<Result<Box<dyn bevy_persona_gestor::BatchLines + 'a>, GestureError>> {
         if let Ok(mut v) = self.1.lock() {
             v.push(requests.len());
         }
@@ -686,7 +739,12 @@ fn lines_requested_together_are_offered_as_one_batch() {
     let mut app = App::new();
     app.add_plugins((MinimalPlugins, TransformPlugin))
         .insert_resource(TimeUpdateStrategy::ManualDuration(DT))
-        .add_plugins(PersonaGestorPlugins::default().with_engine(EngineSource::Custom(spy.clone())).with_audio(AudioBackendChoice::Mock).with_worker_threads(1))
+        .add_plugins(
+            PersonaGestorPlugins::default()
+                .with_engine(EngineSource::Custom(spy.clone()))
+                .with_audio(AudioBackendChoice::Mock)
+                .with_worker_threads(1),
+        )
         .init_resource::<Log>()
         .add_systems(Last, record);
     let speakers: Vec<Entity> = (0..3).map(|_| spawn_speaker(&mut app).0).collect();
@@ -707,7 +765,11 @@ fn with_a_listener_lines_play_at_the_speaker() {
     app.update();
     request(&mut app, speaker, silence(1.0));
     assert!(run_until(&mut app, 500, has("ready")));
-    assert!(matches!(audio_events(&app).first(), Some(AudioEvent::Played { spatial: true, .. })), "{:?}", audio_events(&app));
+    assert!(
+        matches!(audio_events(&app).first(), Some(AudioEvent::Played { spatial: true, .. })),
+        "{:?}",
+        audio_events(&app)
+    );
     // Without a listener the same line plays without position.
     let mut flat = test_app(StubEngine::default(), GestureSettings::default());
     let (speaker, _) = spawn_speaker(&mut flat);
@@ -745,8 +807,16 @@ fn lines_leave_the_grid_to_the_model_unless_told_otherwise() {
         (GestureOverrides::default(), steps, None),
         (GestureOverrides { ddim_steps: Some(9), ..default() }, 9, None),
         (GestureOverrides { ddim_steps: Some(20), ..default() }, 20, None),
-        (GestureOverrides { ddim_steps: Some(4), grid: Some(StepGrid::Strided), ..default() }, 4, Some(TimestepGrid::Strided)),
-        (GestureOverrides { ddim_steps: Some(20), grid: Some(StepGrid::Truncated), ..default() }, 20, Some(TimestepGrid::Truncated)),
+        (
+            GestureOverrides { ddim_steps: Some(4), grid: Some(StepGrid::Strided), ..default() },
+            4,
+            Some(TimestepGrid::Strided),
+        ),
+        (
+            GestureOverrides { ddim_steps: Some(20), grid: Some(StepGrid::Truncated), ..default() },
+            20,
+            Some(TimestepGrid::Truncated),
+        ),
         (GestureOverrides { grid: Some(StepGrid::Auto), ..default() }, steps, None),
     ];
     for (i, (o, ..)) in cases.iter().enumerate() {

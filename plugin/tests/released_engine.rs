@@ -16,7 +16,8 @@ use persona_gestor_model::wavlm::{WavLm, WavLmConfig};
 use persona_gestor_motion::{Bvh, MotionPipeline, PymoExport, Skeleton};
 
 fn released_dir() -> PathBuf {
-    std::env::var_os("PERSONA_GESTOR_RELEASED_FIXTURES").map_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/fixtures/released"), PathBuf::from)
+    std::env::var_os("PERSONA_GESTOR_RELEASED_FIXTURES")
+        .map_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/fixtures/released"), PathBuf::from)
 }
 
 /// A 9-channel pipeline on the canonical skeleton: root height, velocity and yaw rate, the root
@@ -24,17 +25,45 @@ fn released_dir() -> PathBuf {
 fn nine_channel_pipeline() -> MotionPipeline {
     let skeleton = Skeleton::canonical_humanoid(false);
     let hierarchy = Bvh::from_poses(skeleton.clone(), &[skeleton.rest_pose()], 0.05).to_text();
-    let feature_columns: Vec<String> = ["Hips_Yposition", "Hips_dXposition", "Hips_dZposition", "Hips_dYrotation", "Hips_alpha", "Hips_beta", "Hips_gamma", "Spine_alpha", "Spine_beta"].map(String::from).to_vec();
+    let feature_columns: Vec<String> = [
+        "Hips_Yposition",
+        "Hips_dXposition",
+        "Hips_dZposition",
+        "Hips_dYrotation",
+        "Hips_alpha",
+        "Hips_beta",
+        "Hips_gamma",
+        "Spine_alpha",
+        "Spine_beta",
+    ]
+    .map(String::from)
+    .to_vec();
     let mut scaler_mean = vec![0.0; 9];
     scaler_mean[0] = skeleton.rest_pose().root_position()[1];
-    let export = PymoExport { fps: 20.0, mirror: true, hierarchy, feature_columns, constants: vec![("Spine_gamma".into(), 0.0)], scaler_mean, scaler_scale: vec![0.02; 9] };
+    let export = PymoExport {
+        fps: 20.0,
+        mirror: true,
+        hierarchy,
+        feature_columns,
+        constants: vec![("Spine_gamma".into(), 0.0)],
+        scaler_mean,
+        scaler_scale: vec![0.02; 9],
+    };
     MotionPipeline::from_pymo(&export).expect("pipeline")
 }
 
 /// The fixture network with a zero-weight WavLM of its width (24) and the 12 layers it reads.
 fn released_model(device: &burn::tensor::Device) -> ReleasedModel {
     let ckpt = ReleasedCheckpoint::open(&released_dir().join("weights.safetensors"), device).expect("released fixture");
-    let config = WavLmConfig { hidden_size: 24, num_hidden_layers: 12, num_attention_heads: 4, intermediate_size: 48, conv_dim: vec![8; 7], num_conv_pos_embedding_groups: 4, ..WavLmConfig::large() };
+    let config = WavLmConfig {
+        hidden_size: 24,
+        num_hidden_layers: 12,
+        num_attention_heads: 4,
+        intermediate_size: 48,
+        conv_dim: vec![8; 7],
+        num_conv_pos_embedding_groups: 4,
+        ..WavLmConfig::large()
+    };
     ReleasedModel::new(ckpt, WavLm::zeros(config, device).expect("WavLM"), None, device.clone()).expect("model")
 }
 
@@ -44,8 +73,17 @@ fn model_engine_runs_a_released_checkpoint() {
     let model = released_model(&device);
     let engine = ModelEngine::new(model, nine_channel_pipeline()).expect("engine");
     let samples: Vec<f32> = (0..48_000).map(|i| (i as f32 * 0.02).sin() * 0.2).collect();
-    let audio = Arc::new(DialogueClip::from_pcm(Pcm { interleaved: samples, channels: 1, sample_rate: 16_000 }).expect("clip"));
-    let request = EngineRequest { audio, seed: 1, steps: 4, grid: Some(persona_gestor_model::schedule::TimestepGrid::Strided), eta: 0.0, foot_lock: false, chunks: ChunkPlan::default() };
+    let audio =
+        Arc::new(DialogueClip::from_pcm(Pcm { interleaved: samples, channels: 1, sample_rate: 16_000 }).expect("clip"));
+    let request = EngineRequest {
+        audio,
+        seed: 1,
+        steps: 4,
+        grid: Some(persona_gestor_model::schedule::TimestepGrid::Strided),
+        eta: 0.0,
+        foot_lock: false,
+        chunks: ChunkPlan::default(),
+    };
     let progress = JobProgress::default();
     let mut chunks: Vec<LineChunk> = Vec::new();
     let mut line = engine.start(&request).expect("starts");

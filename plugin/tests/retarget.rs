@@ -13,9 +13,11 @@ fn glb_nodes(path: &std::path::Path) -> Vec<(String, Option<usize>, Transform)> 
     let gltf: serde_json::Value = serde_json::from_slice(&bytes[20..20 + json_len]).expect("json");
     let nodes = gltf["nodes"].as_array().expect("nodes");
     let scene = &gltf["scenes"][gltf["scene"].as_u64().unwrap_or(0) as usize];
-    let f = |v: &serde_json::Value, i: usize, d: f32| v.get(i).and_then(serde_json::Value::as_f64).map_or(d, |x| x as f32);
+    let f =
+        |v: &serde_json::Value, i: usize, d: f32| v.get(i).and_then(serde_json::Value::as_f64).map_or(d, |x| x as f32);
     let mut out = Vec::new();
-    let mut queue: std::collections::VecDeque<(usize, Option<usize>)> = scene["nodes"].as_array().expect("roots").iter().map(|n| (n.as_u64().expect("idx") as usize, None)).collect();
+    let mut queue: std::collections::VecDeque<(usize, Option<usize>)> =
+        scene["nodes"].as_array().expect("roots").iter().map(|n| (n.as_u64().expect("idx") as usize, None)).collect();
     while let Some((n, parent)) = queue.pop_front() {
         let node = &nodes[n];
         let t = &node["translation"];
@@ -48,8 +50,11 @@ fn both_quaternius_rigs_map_every_joint_they_have() {
     ];
     for (file, mut expected_missing) in cases {
         let nodes = glb_nodes(&characters().join(file));
-        let bones: Vec<(Entity, String, Option<usize>, Transform)> =
-            nodes.iter().enumerate().map(|(i, (n, p, t))| (Entity::from_raw_u32(i as u32 + 1).expect("entity"), n.clone(), *p, *t)).collect();
+        let bones: Vec<(Entity, String, Option<usize>, Transform)> = nodes
+            .iter()
+            .enumerate()
+            .map(|(i, (n, p, t))| (Entity::from_raw_u32(i as u32 + 1).expect("entity"), n.clone(), *p, *t))
+            .collect();
         let binding = bind(&skeleton, &bones, &RigMap::quaternius());
         let mut missing = binding.missing.clone();
         missing.sort();
@@ -63,7 +68,8 @@ fn both_quaternius_rigs_map_every_joint_they_have() {
 
         // At the model's rest pose every mapped bone points where the model's bone points.
         let rest = skeleton.rest_pose();
-        let locals = binding.pose(&skeleton, &rest.rotations, skeleton.joints[0].offset[1] as f32, 1.0, &RigMap::quaternius());
+        let locals =
+            binding.pose(&skeleton, &rest.rotations, skeleton.joints[0].offset[1] as f32, 1.0, &RigMap::quaternius());
         let mut char_space: Vec<Transform> = Vec::new();
         for (b, l) in binding.bones.iter().zip(&locals) {
             let c = b.parent.map_or(*l, |p| char_space[p].mul_transform(*l));
@@ -75,10 +81,21 @@ fn both_quaternius_rigs_map_every_joint_they_have() {
         for (i, b) in binding.bones.iter().enumerate() {
             let Some(j) = b.joint else { continue };
             // Its first mapped child bone.
-            let Some((c, cj)) = binding.bones.iter().enumerate().find_map(|(c, cb)| (cb.parent == Some(i)).then_some(cb.joint.map(|cj| (c, cj))).flatten()) else { continue };
+            let Some((c, cj)) = binding
+                .bones
+                .iter()
+                .enumerate()
+                .find_map(|(c, cb)| (cb.parent == Some(i)).then_some(cb.joint.map(|cj| (c, cj))).flatten())
+            else {
+                continue;
+            };
             let d_rig = (char_space[c].translation - char_space[i].translation).normalize();
             let d_model = (v(model_pos[cj]) - v(model_pos[j])).normalize();
-            assert!(d_rig.angle_between(d_model) < 0.02, "{file}: {} points {d_rig}, model {d_model}", skeleton.joints[j].name);
+            assert!(
+                d_rig.angle_between(d_model) < 0.02,
+                "{file}: {} points {d_rig}, model {d_model}",
+                skeleton.joints[j].name
+            );
             checked += 1;
         }
         assert!(checked > 20, "{file}: only {checked} bones checked");
@@ -100,12 +117,17 @@ fn check_preset(preset: bevy_persona_gestor::BonePreset, name_of: impl Fn(&str) 
         let got = mapping.bone_of_joint[j].map(|b| names[b].clone());
         assert_eq!(got, want, "{preset:?}: {}", joint.name);
     }
-    let missing: Vec<String> = skeleton.joints.iter().filter(|j| name_of(&j.name).is_none()).map(|j| j.name.clone()).collect();
+    let missing: Vec<String> =
+        skeleton.joints.iter().filter(|j| name_of(&j.name).is_none()).map(|j| j.name.clone()).collect();
     assert_eq!(mapping.missing, missing, "{preset:?}");
 }
 
 fn side(joint: &str) -> (&str, &str) {
-    joint.strip_prefix("Left").map(|b| ("l", b)).or_else(|| joint.strip_prefix("Right").map(|b| ("r", b))).unwrap_or(("", joint))
+    joint
+        .strip_prefix("Left")
+        .map(|b| ("l", b))
+        .or_else(|| joint.strip_prefix("Right").map(|b| ("r", b)))
+        .unwrap_or(("", joint))
 }
 
 #[test]

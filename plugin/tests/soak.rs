@@ -6,8 +6,8 @@ mod common;
 
 use std::sync::Arc;
 
-use bevy_persona_gestor::prelude::*;
 use bevy_persona_gestor::StubEngine;
+use bevy_persona_gestor::prelude::*;
 use persona_gestor_motion::Skeleton;
 
 #[test]
@@ -16,7 +16,16 @@ fn every_request_ends_once_and_nothing_is_left_held() {
     // Slow enough (40 ms per simulated step) that new lines, stops and despawns land while
     // lines are still generating.
     let engine = StubEngine { step_time: std::time::Duration::from_millis(40), ..StubEngine::default() };
-    let report = common::soak::soak(EngineSource::Custom(Arc::new(engine)), &Skeleton::canonical_humanoid(false), settings, 200, 16, 7, std::time::Duration::from_micros(200), |_| {});
+    let report = common::soak::soak(
+        EngineSource::Custom(Arc::new(engine)),
+        &Skeleton::canonical_humanoid(false),
+        settings,
+        200,
+        16,
+        7,
+        std::time::Duration::from_micros(200),
+        |_| {},
+    );
     assert_eq!(report.requests, 200);
     assert_eq!(report.ready + report.failed + report.cancelled, report.requests, "{report:?}");
     assert!(report.doubled.is_empty() && report.unanswered.is_empty(), "{report:?}");

@@ -47,14 +47,23 @@ pub fn read_input(input: &Path) -> Result<(PathBuf, Vec<LineSpec>), BakeError> {
             }
         }
         found.sort();
-        return Ok((input.to_path_buf(), found.into_iter().map(|path| LineSpec { path, speaker: None, seed: None, steps: None, persona: None }).collect()));
+        return Ok((
+            input.to_path_buf(),
+            found
+                .into_iter()
+                .map(|path| LineSpec { path, speaker: None, seed: None, steps: None, persona: None })
+                .collect(),
+        ));
     }
     let base = input.parent().map_or_else(PathBuf::new, Path::to_path_buf);
     let text = std::fs::read_to_string(input).map_err(io)?;
     let lines = match input.extension().and_then(|e| e.to_str()).map(str::to_ascii_lowercase).as_deref() {
-        Some("json") => serde_json::from_str::<Vec<LineSpec>>(&text).map_err(|e| BakeError::Input(format!("{}: {e}", input.display())))?,
+        Some("json") => serde_json::from_str::<Vec<LineSpec>>(&text)
+            .map_err(|e| BakeError::Input(format!("{}: {e}", input.display())))?,
         Some("csv") => parse_csv(&text).map_err(|e| BakeError::Input(format!("{}: {e}", input.display())))?,
-        _ => return Err(BakeError::Input(format!("{}: not a folder, a .csv or a .json list of lines", input.display()))),
+        _ => {
+            return Err(BakeError::Input(format!("{}: not a folder, a .csv or a .json list of lines", input.display())));
+        }
     };
     if lines.is_empty() {
         return Err(BakeError::Input(format!("{}: no lines", input.display())));
@@ -66,15 +75,19 @@ pub fn read_input(input: &Path) -> Result<(PathBuf, Vec<LineSpec>), BakeError> {
 /// without commas; a field in double quotes may hold them).
 fn parse_csv(text: &str) -> Result<Vec<LineSpec>, String> {
     let mut rows = text.lines().map(str::trim).filter(|l| !l.is_empty() && !l.starts_with('#'));
-    let header: Vec<String> = split_csv(rows.next().ok_or("empty file")?).into_iter().map(|h| h.to_ascii_lowercase()).collect();
+    let header: Vec<String> =
+        split_csv(rows.next().ok_or("empty file")?).into_iter().map(|h| h.to_ascii_lowercase()).collect();
     let col = |name: &str| header.iter().position(|h| h == name);
     let path = col("path").ok_or("the header has no `path` column")?;
     let (speaker, seed, steps, persona) = (col("speaker"), col("seed"), col("steps"), col("persona"));
     rows.enumerate()
         .map(|(i, row)| {
             let f = split_csv(row);
-            let get = |c: Option<usize>| c.and_then(|c| f.get(c)).map(|s| s.trim().to_owned()).filter(|s| !s.is_empty());
-            let num = |c: Option<usize>, what: &str| get(c).map(|v| v.parse::<u64>().map_err(|e| format!("row {}: {what} `{v}`: {e}", i + 2))).transpose();
+            let get =
+                |c: Option<usize>| c.and_then(|c| f.get(c)).map(|s| s.trim().to_owned()).filter(|s| !s.is_empty());
+            let num = |c: Option<usize>, what: &str| {
+                get(c).map(|v| v.parse::<u64>().map_err(|e| format!("row {}: {what} `{v}`: {e}", i + 2))).transpose()
+            };
             Ok(LineSpec {
                 path: get(Some(path)).ok_or_else(|| format!("row {}: empty path", i + 2))?.into(),
                 speaker: get(speaker),

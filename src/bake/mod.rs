@@ -17,7 +17,10 @@ use burn::tensor::Device;
 use persona_gestor_model::audio::{Pcm, decode_wav_pcm};
 use persona_gestor_model::sampler::{SamplerKind, SamplerOptions};
 use persona_gestor_model::schedule::TimestepGrid;
-use persona_gestor_model::{ChunkPlan, GestureFeatures, GestureGenerator, ModelError, OFFLINE_CHUNK, SmoothedBatch, open_generator_with_student, student_path, students_enabled};
+use persona_gestor_model::{
+    ChunkPlan, GestureFeatures, GestureGenerator, ModelError, OFFLINE_CHUNK, SmoothedBatch,
+    open_generator_with_student, student_path, students_enabled,
+};
 use persona_gestor_motion::{MotionClip, MotionPipeline};
 
 use manifest::{BakeInfo, BakeManifest, BakedLine, LineFiles, LineSpec, SCHEMA_VERSION, read_input};
@@ -165,17 +168,32 @@ fn prepare(base: &Path, root: &Path, spec: LineSpec, opts: &BakeOptions, info: &
     let id = slash(&rel.with_extension(""));
     let seed = spec.seed.unwrap_or_else(|| derived_seed(opts.seed, &id));
     let steps = spec.steps.unwrap_or(opts.steps);
-    let audio = if steps == 0 { Err(format!("{source}: 0 DDIM steps (a line needs at least 1)")) } else { read_pcm(&path).map(|pcm| (pcm.seconds(), cache_key(info, &pcm, seed, steps))) };
+    let audio = if steps == 0 {
+        Err(format!("{source}: 0 DDIM steps (a line needs at least 1)"))
+    } else {
+        read_pcm(&path).map(|pcm| (pcm.seconds(), cache_key(info, &pcm, seed, steps)))
+    };
     let steps = steps.max(1);
     Prepared { spec, path, id, source, seed, steps, audio }
 }
 
 /// Writes one line's files; returns its manifest entry.
-fn write_line(out: &Path, line: &Prepared, key: &str, feats: &GestureFeatures, pipeline: &MotionPipeline, csv: bool) -> Result<BakedLine, String> {
+fn write_line(
+    out: &Path,
+    line: &Prepared,
+    key: &str,
+    feats: &GestureFeatures,
+    pipeline: &MotionPipeline,
+    csv: bool,
+) -> Result<BakedLine, String> {
     feats.check_finite().map_err(|e| e.to_string())?;
     let clip = MotionClip::from_features(pipeline, &feats.data).map_err(|e| e.to_string())?;
     let poses = pipeline.inverse(&feats.data, Default::default()).map_err(|e| e.to_string())?;
-    let files = LineFiles { glb: format!("{}.glb", line.id), bvh: format!("{}.bvh", line.id), csv: csv.then(|| format!("{}.csv", line.id)) };
+    let files = LineFiles {
+        glb: format!("{}.glb", line.id),
+        bvh: format!("{}.bvh", line.id),
+        csv: csv.then(|| format!("{}.csv", line.id)),
+    };
     let write = |name: &str, bytes: &[u8]| -> Result<(), String> {
         let path = out.join(name);
         if let Some(dir) = path.parent() {
@@ -186,7 +204,9 @@ fn write_line(out: &Path, line: &Prepared, key: &str, feats: &GestureFeatures, p
     write(&files.glb, &crate::gltf::clip_glb(&clip, &line.id))?;
     write(&files.bvh, pipeline.to_bvh(&poses).to_text().as_bytes())?;
     if let Some(name) = &files.csv {
-        let text: String = (0..feats.frames).map(|f| feats.frame(f).iter().map(|v| format!("{v:.6}")).collect::<Vec<_>>().join(",") + "\n").collect();
+        let text: String = (0..feats.frames)
+            .map(|f| feats.frame(f).iter().map(|v| format!("{v:.6}")).collect::<Vec<_>>().join(",") + "\n")
+            .collect();
         write(name, text.as_bytes())?;
     }
     Ok(BakedLine {
@@ -210,16 +230,32 @@ fn write_line(out: &Path, line: &Prepared, key: &str, feats: &GestureFeatures, p
 fn generate(model: &dyn GestureGenerator, lines: &[&Prepared], eta: f64) -> Vec<Result<GestureFeatures, String>> {
     let Some(steps) = lines.first().map(|l| l.steps) else { return Vec::new() };
     let options = SamplerOptions::new(SamplerKind::Ddim { steps, eta, grid: model.grid_for_steps(steps) });
-    let waves: Vec<Result<persona_gestor_model::audio::Waveform, String>> =
-        lines.iter().map(|l| l.audio.as_ref().map_err(Clone::clone).and_then(|_| read_pcm(&l.path)?.to_waveform().map_err(|e| e.to_string()))).collect();
+    let waves: Vec<Result<persona_gestor_model::audio::Waveform, String>> = lines
+        .iter()
+        .map(|l| {
+            l.audio
+                .as_ref()
+                .map_err(Clone::clone)
+                .and_then(|_| read_pcm(&l.path)?.to_waveform().map_err(|e| e.to_string()))
+        })
+        .collect();
     let mut go = |_: &persona_gestor_model::sampler::StepEvent<'_>| ControlFlow::Continue(());
     let smoothing = model.default_smoothing();
     if lines.len() > 1 && waves.iter().all(Result::is_ok) {
-        let items: Vec<(&persona_gestor_model::audio::Waveform, u64)> = waves.iter().zip(lines).filter_map(|(w, l)| w.as_ref().ok().map(|w| (w, l.seed))).collect();
+        let items: Vec<(&persona_gestor_model::audio::Waveform, u64)> =
+            waves.iter().zip(lines).filter_map(|(w, l)| w.as_ref().ok().map(|w| (w, l.seed))).collect();
         if let Some(Ok(stream)) = model.stream_batch(&items, options) {
             let plan = ChunkPlan { first: OFFLINE_CHUNK, max: OFFLINE_CHUNK };
             let mut batch = SmoothedBatch::new(stream, model.motion_channels(), smoothing, plan);
-            let mut out: Vec<GestureFeatures> = lines.iter().map(|_| GestureFeatures { frames: 0, channels: model.motion_channels(), fps: model.fps(), data: Vec::new() }).collect();
+            let mut out: Vec<GestureFeatures> = lines
+                .iter()
+                .map(|_| GestureFeatures {
+                    frames: 0,
+                    channels: model.motion_channels(),
+                    fps: model.fps(),
+                    data: Vec::new(),
+                })
+                .collect();
             while !batch.is_done() {
                 match batch.next_chunk(&mut go) {
                     Ok(chunks) => {
@@ -253,13 +289,18 @@ pub fn run(opts: &BakeOptions) -> Result<BakeSummary, BakeError> {
         return Err(BakeError::Input("0 DDIM steps (a line needs at least 1)".into()));
     }
     let (base, specs) = read_input(&opts.input)?;
-    let root = opts.asset_root.clone().unwrap_or_else(|| if opts.input.is_dir() { opts.input.clone() } else { base.clone() });
+    let root =
+        opts.asset_root.clone().unwrap_or_else(|| if opts.input.is_dir() { opts.input.clone() } else { base.clone() });
     let device = Device::flex();
     let model = open_generator_with_student(&opts.checkpoint, opts.wavlm.as_deref(), device)?;
     let pipe_path = opts.checkpoint.with_extension("pipeline.json");
     let pipeline = MotionPipeline::load(&pipe_path).map_err(|e| BakeError::Input(e.to_string()))?;
     if pipeline.dim() != model.motion_channels() {
-        return Err(BakeError::Input(format!("pipeline has {} features, the model {}", pipeline.dim(), model.motion_channels())));
+        return Err(BakeError::Input(format!(
+            "pipeline has {} features, the model {}",
+            pipeline.dim(),
+            model.motion_channels()
+        )));
     }
     let mut ckpt = blake3::Hasher::new();
     ckpt.update(hash_file(&opts.checkpoint)?.as_bytes());
@@ -273,16 +314,29 @@ pub fn run(opts: &BakeOptions) -> Result<BakeSummary, BakeError> {
         ckpt.update(hash_file(&student)?.as_bytes());
         ckpt.update(hash_file(&student.with_extension("json"))?.as_bytes());
     }
-    let info = BakeInfo { checkpoint: opts.checkpoint.display().to_string(), checkpoint_hash: hex(ckpt.finalize()), pipeline_hash: hex(hash_file(&pipe_path)?), eta: opts.eta, smoothing: model.default_smoothing() };
+    let info = BakeInfo {
+        checkpoint: opts.checkpoint.display().to_string(),
+        checkpoint_hash: hex(ckpt.finalize()),
+        pipeline_hash: hex(hash_file(&pipe_path)?),
+        eta: opts.eta,
+        smoothing: model.default_smoothing(),
+    };
     let lines: Vec<Prepared> = specs.into_iter().map(|s| prepare(&base, &root, s, opts, &info)).collect();
     let mut ids = BTreeSet::new();
     if let Some(dup) = lines.iter().find(|l| !ids.insert(l.id.clone())) {
         return Err(BakeError::Input(format!("line `{}` is listed twice", dup.id)));
     }
-    let assignment = shard::assign(&lines.iter().map(|l| (l.id.clone(), l.audio.as_ref().map_or_else(|_| l.id.clone(), |(_, k)| k.clone()), l.seconds())).collect::<Vec<_>>(), opts.shard.count);
+    let assignment = shard::assign(
+        &lines
+            .iter()
+            .map(|l| (l.id.clone(), l.audio.as_ref().map_or_else(|_| l.id.clone(), |(_, k)| k.clone()), l.seconds()))
+            .collect::<Vec<_>>(),
+        opts.shard.count,
+    );
     let mine: Vec<&Prepared> = lines.iter().filter(|l| assignment.get(&l.id) == Some(&opts.shard.index)).collect();
     std::fs::create_dir_all(&opts.out).map_err(|e| BakeError::Output(format!("{}: {e}", opts.out.display())))?;
-    let manifest_path = opts.out.join(if opts.shard.count == 1 { "manifest.json".to_owned() } else { opts.shard.manifest_name() });
+    let manifest_path =
+        opts.out.join(if opts.shard.count == 1 { "manifest.json".to_owned() } else { opts.shard.manifest_name() });
     // What an earlier bake left: reused where the key and the files still match.
     let mut previous: BTreeMap<String, BakedLine> = BTreeMap::new();
     for path in [opts.out.join("manifest.json"), manifest_path.clone()] {
@@ -290,7 +344,8 @@ pub fn run(opts: &BakeOptions) -> Result<BakeSummary, BakeError> {
             previous.extend(m.lines.into_iter().map(|l| (l.id.clone(), l)));
         }
     }
-    let mut summary = BakeSummary { elsewhere: lines.len() - mine.len(), manifest: manifest_path.clone(), ..BakeSummary::default() };
+    let mut summary =
+        BakeSummary { elsewhere: lines.len() - mine.len(), manifest: manifest_path.clone(), ..BakeSummary::default() };
     let mut baked = Vec::new();
     let mut todo: Vec<&Prepared> = Vec::new();
     for l in mine {
@@ -307,8 +362,12 @@ pub fn run(opts: &BakeOptions) -> Result<BakeSummary, BakeError> {
     }
     // Similar lengths batch well; the order is stable, so reruns batch the same way.
     todo.sort_by(|a, b| (a.steps, a.seconds().to_bits(), &a.id).cmp(&(b.steps, b.seconds().to_bits(), &b.id)));
-    let bar = if opts.progress { indicatif::ProgressBar::new(todo.len() as u64) } else { indicatif::ProgressBar::hidden() };
-    bar.set_style(indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} lines, {per_sec}, eta {eta} {msg}").unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()));
+    let bar =
+        if opts.progress { indicatif::ProgressBar::new(todo.len() as u64) } else { indicatif::ProgressBar::hidden() };
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} lines, {per_sec}, eta {eta} {msg}")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
     // Groups of lines with the same steps, run as batches; `jobs` threads take the next group
     // as they come free. Every line's clip is the one it gets alone, so neither the grouping
     // nor the thread count changes a file.
@@ -323,7 +382,10 @@ pub fn run(opts: &BakeOptions) -> Result<BakeSummary, BakeError> {
     let started = Instant::now();
     let next = std::sync::atomic::AtomicUsize::new(0);
     let results = std::sync::Mutex::new(Vec::new());
-    let jobs = opts.jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, usize::from)).clamp(1, groups.len().max(1));
+    let jobs = opts
+        .jobs
+        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, usize::from))
+        .clamp(1, groups.len().max(1));
     std::thread::scope(|scope| {
         for _ in 0..jobs {
             scope.spawn(|| {
@@ -372,7 +434,9 @@ pub fn run(opts: &BakeOptions) -> Result<BakeSummary, BakeError> {
 }
 
 fn files_exist(out: &Path, files: &LineFiles, csv: bool) -> bool {
-    out.join(&files.glb).is_file() && out.join(&files.bvh).is_file() && (!csv || files.csv.as_ref().is_some_and(|c| out.join(c).is_file()))
+    out.join(&files.glb).is_file()
+        && out.join(&files.bvh).is_file()
+        && (!csv || files.csv.as_ref().is_some_and(|c| out.join(c).is_file()))
 }
 
 /// What a merge found.
@@ -391,7 +455,10 @@ pub struct MergeReport {
 /// Whether two shards used the same model and settings (the checkpoint's path may differ
 /// between machines; its hash may not).
 fn same_model(a: &BakeInfo, b: &BakeInfo) -> bool {
-    a.checkpoint_hash == b.checkpoint_hash && a.pipeline_hash == b.pipeline_hash && a.eta.to_bits() == b.eta.to_bits() && a.smoothing == b.smoothing
+    a.checkpoint_hash == b.checkpoint_hash
+        && a.pipeline_hash == b.pipeline_hash
+        && a.eta.to_bits() == b.eta.to_bits()
+        && a.smoothing == b.smoothing
 }
 
 /// Joins the shard manifests in `out` into `out/manifest.json`.
@@ -399,7 +466,11 @@ pub fn merge(out: &Path) -> Result<MergeReport, BakeError> {
     let mut paths: Vec<PathBuf> = std::fs::read_dir(out)
         .map_err(|e| BakeError::Input(format!("{}: {e}", out.display())))?
         .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| p.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.starts_with("manifest.shard-") && n.ends_with(".json")))
+        .filter(|p| {
+            p.file_name()
+                .and_then(|n| n.to_str())
+                .is_some_and(|n| n.starts_with("manifest.shard-") && n.ends_with(".json"))
+        })
         .collect();
     paths.sort();
     if paths.is_empty() {
@@ -407,8 +478,15 @@ pub fn merge(out: &Path) -> Result<MergeReport, BakeError> {
     }
     let shards: Vec<BakeManifest> = paths.iter().map(|p| manifest::load(p)).collect::<Result<_, _>>()?;
     let first = &shards[0];
-    if let Some(odd) = shards.iter().find(|m| !same_model(&m.bake, &first.bake) || m.expected != first.expected || m.shard.map(|s| s.count) != first.shard.map(|s| s.count)) {
-        return Err(BakeError::Input(format!("shard manifests of different bakes (model, settings or lines differ): {:?} vs {:?}", first.shard, odd.shard)));
+    if let Some(odd) = shards.iter().find(|m| {
+        !same_model(&m.bake, &first.bake)
+            || m.expected != first.expected
+            || m.shard.map(|s| s.count) != first.shard.map(|s| s.count)
+    }) {
+        return Err(BakeError::Input(format!(
+            "shard manifests of different bakes (model, settings or lines differ): {:?} vs {:?}",
+            first.shard, odd.shard
+        )));
     }
     let mut by_id: BTreeMap<String, BakedLine> = BTreeMap::new();
     let mut report = MergeReport { shards: shards.len(), ..MergeReport::default() };
@@ -421,7 +499,13 @@ pub fn merge(out: &Path) -> Result<MergeReport, BakeError> {
     }
     report.missing = first.expected.iter().filter(|id| !by_id.contains_key(*id)).cloned().collect();
     report.lines = by_id.len();
-    let merged = BakeManifest { schema: SCHEMA_VERSION, bake: first.bake.clone(), shard: None, expected: first.expected.clone(), lines: by_id.into_values().collect() };
+    let merged = BakeManifest {
+        schema: SCHEMA_VERSION,
+        bake: first.bake.clone(),
+        shard: None,
+        expected: first.expected.clone(),
+        lines: by_id.into_values().collect(),
+    };
     manifest::save(&merged, &out.join("manifest.json"))?;
     Ok(report)
 }

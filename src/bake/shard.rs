@@ -17,7 +17,8 @@ pub fn assign(lines: &[(String, String, f64)], count: usize) -> BTreeMap<String,
     let mut load = vec![0.0f64; count.max(1)];
     let mut out = BTreeMap::new();
     for (id, _, seconds) in order {
-        let (best, _) = load.iter().enumerate().fold((0, f64::INFINITY), |acc, (i, &l)| if l < acc.1 { (i, l) } else { acc });
+        let (best, _) =
+            load.iter().enumerate().fold((0, f64::INFINITY), |acc, (i, &l)| if l < acc.1 { (i, l) } else { acc });
         load[best] += seconds.max(0.0);
         out.insert(id.clone(), best);
     }
@@ -30,7 +31,11 @@ mod tests {
 
     #[test]
     fn assignment_balances_by_duration_and_is_stable() {
-        let lines: Vec<(String, String, f64)> = (0..40).map(|i| (format!("line{i:02}"), format!("{:08x}", (i * 2_654_435_761u64) % 1_000_003), 1.0 + (i % 7) as f64)).collect();
+        let lines: Vec<(String, String, f64)> = (0..40)
+            .map(|i| {
+                (format!("line{i:02}"), format!("{:08x}", (i * 2_654_435_761u64) % 1_000_003), 1.0 + (i % 7) as f64)
+            })
+            .collect();
         let a = assign(&lines, 3);
         let mut shuffled = lines.clone();
         shuffled.reverse();

@@ -11,7 +11,10 @@ use persona_gestor::model::extractor::LocalExtractor;
 use persona_gestor::model::net::{PersonaGestorConfig, PersonaGestorNet};
 use persona_gestor::model::sampler::SamplerKind;
 use persona_gestor::model::schedule::TimestepGrid;
-use persona_gestor::model::{ChunkPlan, CancelToken, GestureFeatures, GestureGenerator, GestureModel, ModelError, SamplerOptions, SmoothedStream, open_generator_with_student};
+use persona_gestor::model::{
+    CancelToken, ChunkPlan, GestureFeatures, GestureGenerator, GestureModel, ModelError, SamplerOptions,
+    SmoothedStream, open_generator_with_student,
+};
 use persona_gestor::motion::MotionPipeline;
 
 /// The bundled demo checkpoint, relative to the repository.
@@ -467,13 +470,32 @@ fn main() -> ExitCode {
 fn run(cli: Cli) -> Result<(), ModelError> {
     let device = Device::flex();
     match cli.command {
-        Command::Generate { wav, checkpoint, untrained, channels, wavlm, steps, grid, eta, ddpm, seed, out, pipeline, no_smooth, stream } => {
-            let default_ckpt = (checkpoint.is_none() && untrained.is_none()).then(|| Path::new(env!("CARGO_MANIFEST_DIR")).join(DEMO_CHECKPOINT));
-            let pipeline = pipeline.or_else(|| checkpoint.as_ref().or(default_ckpt.as_ref()).map(|c| c.with_extension("pipeline.json")));
+        Command::Generate {
+            wav,
+            checkpoint,
+            untrained,
+            channels,
+            wavlm,
+            steps,
+            grid,
+            eta,
+            ddpm,
+            seed,
+            out,
+            pipeline,
+            no_smooth,
+            stream,
+        } => {
+            let default_ckpt = (checkpoint.is_none() && untrained.is_none())
+                .then(|| Path::new(env!("CARGO_MANIFEST_DIR")).join(DEMO_CHECKPOINT));
+            let pipeline = pipeline
+                .or_else(|| checkpoint.as_ref().or(default_ckpt.as_ref()).map(|c| c.with_extension("pipeline.json")));
             let model: Box<dyn GestureGenerator> = match (checkpoint, untrained) {
                 (Some(ckpt), _) => open_generator_with_student(&ckpt, wavlm.as_deref(), device)?,
                 (None, Some(preset)) => {
-                    log::warn!("untrained `{preset}` network: the output is noise-shaped, for smoke tests and timing only");
+                    log::warn!(
+                        "untrained `{preset}` network: the output is noise-shaped, for smoke tests and timing only"
+                    );
                     let cfg = PersonaGestorConfig::preset(&preset, channels)?;
                     let extractor = LocalExtractor::from_config(&cfg.local, wavlm.as_deref(), &device)?;
                     Box::new(GestureModel::new(PersonaGestorNet::new(cfg, &device)?, extractor, device))
@@ -481,19 +503,27 @@ fn run(cli: Cli) -> Result<(), ModelError> {
                 (None, None) => {
                     let demo = Path::new(env!("CARGO_MANIFEST_DIR")).join(DEMO_CHECKPOINT);
                     if !demo.exists() {
-                        return Err(ModelError::InvalidConfig(format!("no checkpoint given and no demo checkpoint at {}: pass --checkpoint, or --untrained small for a smoke run", demo.display())));
+                        return Err(ModelError::InvalidConfig(format!(
+                            "no checkpoint given and no demo checkpoint at {}: pass --checkpoint, or --untrained small for a smoke run",
+                            demo.display()
+                        )));
                     }
                     open_generator_with_student(&demo, None, device)?
                 }
             };
-            let kind = if ddpm { SamplerKind::Ddpm } else { SamplerKind::Ddim { steps, eta, grid: grid.unwrap_or_else(|| model.grid_for_steps(steps)) } };
+            let kind = if ddpm {
+                SamplerKind::Ddpm
+            } else {
+                SamplerKind::Ddim { steps, eta, grid: grid.unwrap_or_else(|| model.grid_for_steps(steps)) }
+            };
             let wave = load_wav(&wav)?;
             let start = std::time::Instant::now();
             let smoothing = model.default_smoothing().filter(|_| !no_smooth);
             let clip = if stream {
                 generate_streamed(model.as_ref(), &wave, SamplerOptions::new(kind), seed, smoothing, start)?
             } else {
-                let mut clip = model.generate_cancellable(&wave, SamplerOptions::new(kind), seed, &CancelToken::new())?;
+                let mut clip =
+                    model.generate_cancellable(&wave, SamplerOptions::new(kind), seed, &CancelToken::new())?;
                 if let Some((w, o)) = smoothing {
                     persona_gestor::motion::filter::savgol_smooth(&mut clip.data, clip.channels, w, o);
                 }
@@ -509,27 +539,70 @@ fn run(cli: Cli) -> Result<(), ModelError> {
             );
             clip.check_finite()?;
             match out {
-                Some(p) if p.extension().is_some_and(|e| e.eq_ignore_ascii_case("bvh")) => write_bvh(&clip, pipeline.as_deref(), &p),
+                Some(p) if p.extension().is_some_and(|e| e.eq_ignore_ascii_case("bvh")) => {
+                    write_bvh(&clip, pipeline.as_deref(), &p)
+                }
                 other => write_csv(&clip, other.as_deref()),
             }
         }
-        Command::Bake { input, out, checkpoint, wavlm, asset_root, steps, eta, seed, csv, shard, batch, jobs, merge } => {
+        Command::Bake {
+            input,
+            out,
+            checkpoint,
+            wavlm,
+            asset_root,
+            steps,
+            eta,
+            seed,
+            csv,
+            shard,
+            batch,
+            jobs,
+            merge,
+        } => {
             if merge {
                 let report = persona_gestor::bake::merge(&out).map_err(|e| ModelError::InvalidInput(e.to_string()))?;
-                log::info!("merged {} shard manifests: {} lines into {}", report.shards, report.lines, out.join("manifest.json").display());
+                log::info!(
+                    "merged {} shard manifests: {} lines into {}",
+                    report.shards,
+                    report.lines,
+                    out.join("manifest.json").display()
+                );
                 if !report.missing.is_empty() || !report.duplicates.is_empty() {
-                    return Err(ModelError::InvalidInput(format!("{} missing lines {:?}, {} duplicated {:?}", report.missing.len(), report.missing, report.duplicates.len(), report.duplicates)));
+                    return Err(ModelError::InvalidInput(format!(
+                        "{} missing lines {:?}, {} duplicated {:?}",
+                        report.missing.len(),
+                        report.missing,
+                        report.duplicates.len(),
+                        report.duplicates
+                    )));
                 }
                 return Ok(());
             }
-            let input = input.ok_or_else(|| ModelError::InvalidInput("bake needs an input folder or list (or --merge)".into()))?;
+            let input = input
+                .ok_or_else(|| ModelError::InvalidInput("bake needs an input folder or list (or --merge)".into()))?;
             let shard = match shard {
                 Some(s) => persona_gestor::bake::shard::Shard::parse(&s),
-                None => persona_gestor::bake::shard::Shard::from_env(|k| std::env::var(k).ok()).map(|s| s.unwrap_or(persona_gestor::bake::shard::Shard::WHOLE)),
+                None => persona_gestor::bake::shard::Shard::from_env(|k| std::env::var(k).ok())
+                    .map(|s| s.unwrap_or(persona_gestor::bake::shard::Shard::WHOLE)),
             }
             .map_err(ModelError::InvalidInput)?;
             let checkpoint = checkpoint.unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join(DEMO_CHECKPOINT));
-            let opts = persona_gestor::bake::BakeOptions { input, out, checkpoint, wavlm, asset_root, steps, eta, seed, csv, shard, batch, jobs, progress: true };
+            let opts = persona_gestor::bake::BakeOptions {
+                input,
+                out,
+                checkpoint,
+                wavlm,
+                asset_root,
+                steps,
+                eta,
+                seed,
+                csv,
+                shard,
+                batch,
+                jobs,
+                progress: true,
+            };
             let summary = persona_gestor::bake::run(&opts).map_err(|e| ModelError::InvalidInput(e.to_string()))?;
             let rate = if summary.seconds > 0.0 { 60.0 * summary.done as f64 / summary.seconds } else { 0.0 };
             log::info!(
@@ -545,14 +618,22 @@ fn run(cli: Cli) -> Result<(), ModelError> {
             for (id, why) in &summary.failed {
                 log::error!("{id}: {why}");
             }
-            if summary.failed.is_empty() { Ok(()) } else { Err(ModelError::InvalidInput(format!("{} lines failed", summary.failed.len()))) }
+            if summary.failed.is_empty() {
+                Ok(())
+            } else {
+                Err(ModelError::InvalidInput(format!("{} lines failed", summary.failed.len())))
+            }
         }
         Command::Inspect { files } => {
             let mut so = std::io::stdout().lock();
             let mut failed = 0;
             for f in &files {
                 let text = match persona_gestor::inspect::inspect(f) {
-                    Ok(rows) => format!("{}: ok\n{}", f.display(), rows.iter().map(|(k, v)| format!("  {k}: {v}\n")).collect::<String>()),
+                    Ok(rows) => format!(
+                        "{}: ok\n{}",
+                        f.display(),
+                        rows.iter().map(|(k, v)| format!("  {k}: {v}\n")).collect::<String>()
+                    ),
                     Err(e) => {
                         failed += 1;
                         format!("{}: FAILED\n  {e}\n", f.display())
@@ -560,7 +641,11 @@ fn run(cli: Cli) -> Result<(), ModelError> {
                 };
                 so.write_all(text.as_bytes()).map_err(|source| ModelError::Io { path: "stdout".into(), source })?;
             }
-            if failed == 0 { Ok(()) } else { Err(ModelError::InvalidInput(format!("{failed} of {} files failed", files.len()))) }
+            if failed == 0 {
+                Ok(())
+            } else {
+                Err(ModelError::InvalidInput(format!("{failed} of {} files failed", files.len())))
+            }
         }
         Command::Corpus { out, sentences, limit, seed, session } => {
             let mut lines: Vec<String> = match sentences {
@@ -577,13 +662,71 @@ fn run(cli: Cli) -> Result<(), ModelError> {
                 lines.truncate(n);
             }
             let start = std::time::Instant::now();
-            let takes = persona_gestor::corpus::write_corpus(&persona_gestor::corpus::CorpusSpec { out: out.clone(), sentences: lines, seed, session })?;
+            let takes = persona_gestor::corpus::write_corpus(&persona_gestor::corpus::CorpusSpec {
+                out: out.clone(),
+                sentences: lines,
+                seed,
+                session,
+            })?;
             log::info!("wrote {} takes under {} in {:.1} s", takes.len(), out.display(), start.elapsed().as_secs_f64());
             Ok(())
         }
-        Command::Train { data, out, preset, wavlm, window, batch, lr, warmup, clip, steps, minutes, save_every, mirror, resume, final_lr, min_snr_gamma, snr_floor, prediction, focus, velocity_loss, ema, drop_condition, drop_audio, smoothing, seed, device: dev } => {
+        Command::Train {
+            data,
+            out,
+            preset,
+            wavlm,
+            window,
+            batch,
+            lr,
+            warmup,
+            clip,
+            steps,
+            minutes,
+            save_every,
+            mirror,
+            resume,
+            final_lr,
+            min_snr_gamma,
+            snr_floor,
+            prediction,
+            focus,
+            velocity_loss,
+            ema,
+            drop_condition,
+            drop_audio,
+            smoothing,
+            seed,
+            device: dev,
+        } => {
             let device = persona_gestor::model::backend::device_by_name(&dev)?;
-            let opts = persona_gestor::train::TrainOptions { data, out: out.clone(), preset, wavlm, window, batch, lr, warmup, clip, steps, minutes, save_every: save_every.max(1), mirror, resume, final_lr, min_snr_gamma, snr_floor, prediction, focus: focus.clamp(0.0, 1.0), velocity: velocity_loss, ema, drop_condition, drop_audio, seed, smoothing: smoothing.map(|s| s.0) };
+            let opts = persona_gestor::train::TrainOptions {
+                data,
+                out: out.clone(),
+                preset,
+                wavlm,
+                window,
+                batch,
+                lr,
+                warmup,
+                clip,
+                steps,
+                minutes,
+                save_every: save_every.max(1),
+                mirror,
+                resume,
+                final_lr,
+                min_snr_gamma,
+                snr_floor,
+                prediction,
+                focus: focus.clamp(0.0, 1.0),
+                velocity: velocity_loss,
+                ema,
+                drop_condition,
+                drop_audio,
+                seed,
+                smoothing: smoothing.map(|s| s.0),
+            };
             let state = persona_gestor::train::train(&opts, &device)?;
             log::info!(
                 "{}: {} steps, {:.1} min in all, last loss {:.4}",
@@ -594,22 +737,122 @@ fn run(cli: Cli) -> Result<(), ModelError> {
             );
             Ok(())
         }
-        Command::Distill { teacher, data, out, teacher_steps, pairs, window, batch, lr, warmup, clip, steps, minutes, save_every, resume, seed, progressive, init, prediction, velocity_loss, ema, guidance, grid, own_path, train_only, balance_jumps, guided_student } => {
+        Command::Distill {
+            teacher,
+            data,
+            out,
+            teacher_steps,
+            pairs,
+            window,
+            batch,
+            lr,
+            warmup,
+            clip,
+            steps,
+            minutes,
+            save_every,
+            resume,
+            seed,
+            progressive,
+            init,
+            prediction,
+            velocity_loss,
+            ema,
+            guidance,
+            grid,
+            own_path,
+            train_only,
+            balance_jumps,
+            guided_student,
+        } => {
             let out = out.unwrap_or_else(|| persona_gestor::distill::student_path(&teacher));
-            let opts = persona_gestor::distill::DistillOptions { teacher, data, out: out.clone(), teacher_steps, pairs, window, batch, lr, warmup, clip, steps, minutes, save_every, resume, seed, progressive, init, prediction, velocity: velocity_loss, ema, guidance, grid, own_path, train_only, balance_jumps, guided_student };
-            let state = if opts.progressive.is_empty() { persona_gestor::distill::distill(&opts, &device)? } else { persona_gestor::distill::distill_progressive(&opts, &device)? };
-            log::info!("{}: {} steps, {:.1} min in all, last loss {:.4}", out.display(), state.step, state.seconds / 60.0, state.losses.last().map_or(f32::NAN, |l| l.1));
+            let opts = persona_gestor::distill::DistillOptions {
+                teacher,
+                data,
+                out: out.clone(),
+                teacher_steps,
+                pairs,
+                window,
+                batch,
+                lr,
+                warmup,
+                clip,
+                steps,
+                minutes,
+                save_every,
+                resume,
+                seed,
+                progressive,
+                init,
+                prediction,
+                velocity: velocity_loss,
+                ema,
+                guidance,
+                grid,
+                own_path,
+                train_only,
+                balance_jumps,
+                guided_student,
+            };
+            let state = if opts.progressive.is_empty() {
+                persona_gestor::distill::distill(&opts, &device)?
+            } else {
+                persona_gestor::distill::distill_progressive(&opts, &device)?
+            };
+            log::info!(
+                "{}: {} steps, {:.1} min in all, last loss {:.4}",
+                out.display(),
+                state.step,
+                state.seconds / 60.0,
+                state.losses.last().map_or(f32::NAN, |l| l.1)
+            );
             Ok(())
         }
-        Command::Eval { checkpoint, reference, data, steps, grid, ddpm, eta, clip, guidance, guidance_steps, guidance_keep_style, distilled, student, report, smooth, seed, samples } => {
-            let mut kinds: Vec<SamplerKind> = grid.iter().flat_map(|&g| steps.iter().map(move |&s| persona_gestor::eval::ddim_eta(s, g, eta))).collect();
+        Command::Eval {
+            checkpoint,
+            reference,
+            data,
+            steps,
+            grid,
+            ddpm,
+            eta,
+            clip,
+            guidance,
+            guidance_steps,
+            guidance_keep_style,
+            distilled,
+            student,
+            report,
+            smooth,
+            seed,
+            samples,
+        } => {
+            let mut kinds: Vec<SamplerKind> = grid
+                .iter()
+                .flat_map(|&g| steps.iter().map(move |&s| persona_gestor::eval::ddim_eta(s, g, eta)))
+                .collect();
             if ddpm {
                 kinds.push(SamplerKind::Ddpm);
             }
-            let plan = persona_gestor::eval::EvalPlan { samplers: kinds, distilled, student, clip_denoised: clip.0, guidance: guidance.map(|weight| persona_gestor_model::sampler::Guidance { weight, steps: guidance_steps.unwrap_or((0, usize::MAX)), keep_style: guidance_keep_style }), samples: samples as usize };
-            let (rows, sheets) = persona_gestor::eval::evaluate(&checkpoint, &reference, &data, &plan, smooth, seed, &device)?;
+            let plan = persona_gestor::eval::EvalPlan {
+                samplers: kinds,
+                distilled,
+                student,
+                clip_denoised: clip.0,
+                guidance: guidance.map(|weight| persona_gestor_model::sampler::Guidance {
+                    weight,
+                    steps: guidance_steps.unwrap_or((0, usize::MAX)),
+                    keep_style: guidance_keep_style,
+                }),
+                samples: samples as usize,
+            };
+            let (rows, sheets) =
+                persona_gestor::eval::evaluate(&checkpoint, &reference, &data, &plan, smooth, seed, &device)?;
             let mut table = persona_gestor::eval::table(&rows);
-            std::io::stdout().lock().write_all(table.as_bytes()).map_err(|source| ModelError::Io { path: "stdout".into(), source })?;
+            std::io::stdout()
+                .lock()
+                .write_all(table.as_bytes())
+                .map_err(|source| ModelError::Io { path: "stdout".into(), source })?;
             if let Some(p) = report {
                 // Contact sheets beside the report, linked from it.
                 let stem = p.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
@@ -619,19 +862,24 @@ fn run(cli: Cli) -> Result<(), ModelError> {
                 for sheet in &sheets {
                     let file = format!("{stem}.sheet-{}.svg", sheet.name);
                     let path = p.with_file_name(&file);
-                    std::fs::write(&path, &sheet.svg).map_err(|source| ModelError::Io { path: path.clone(), source })?;
+                    std::fs::write(&path, &sheet.svg)
+                        .map_err(|source| ModelError::Io { path: path.clone(), source })?;
                     table += &format!("![{}]({file})\n", sheet.name);
                 }
                 std::fs::write(&p, &table).map_err(|source| ModelError::Io { path: p.clone(), source })?;
                 let svg = p.with_extension("svg");
-                std::fs::write(&svg, persona_gestor::eval::plot(&rows)).map_err(|source| ModelError::Io { path: svg, source })?;
+                std::fs::write(&svg, persona_gestor::eval::plot(&rows))
+                    .map_err(|source| ModelError::Io { path: svg, source })?;
             }
             Ok(())
         }
         Command::Denoise { checkpoint, data, levels, seed } => {
             let rows = persona_gestor::denoise::denoise_levels(&checkpoint, &data, &levels, seed, &device)?;
             let table = persona_gestor::denoise::level_table(&rows);
-            std::io::stdout().lock().write_all(table.as_bytes()).map_err(|source| ModelError::Io { path: "stdout".into(), source })
+            std::io::stdout()
+                .lock()
+                .write_all(table.as_bytes())
+                .map_err(|source| ModelError::Io { path: "stdout".into(), source })
         }
         Command::Mannequin { out, no_fingers } => {
             if let Some(dir) = out.parent() {
@@ -664,13 +912,25 @@ fn run(cli: Cli) -> Result<(), ModelError> {
 }
 
 /// The line through the chunked sampler and the streaming post-filter, logging each chunk.
-fn generate_streamed(model: &dyn GestureGenerator, wave: &persona_gestor::model::audio::Waveform, options: SamplerOptions, seed: u64, smoothing: Option<(usize, usize)>, start: std::time::Instant) -> Result<GestureFeatures, ModelError> {
+fn generate_streamed(
+    model: &dyn GestureGenerator,
+    wave: &persona_gestor::model::audio::Waveform,
+    options: SamplerOptions,
+    seed: u64,
+    smoothing: Option<(usize, usize)>,
+    start: std::time::Instant,
+) -> Result<GestureFeatures, ModelError> {
     let channels = model.motion_channels();
     let mut stream = SmoothedStream::new(model.stream(wave, options, seed)?, channels, smoothing, ChunkPlan::default());
     let mut out = GestureFeatures { frames: 0, channels, fps: model.fps(), data: Vec::new() };
     let mut index = 0;
     while let Some(chunk) = stream.next_chunk(&mut |_| std::ops::ControlFlow::Continue(()))? {
-        log::info!("chunk {index}: frames {}..{} after {} ms", out.frames, out.frames + chunk.frames, start.elapsed().as_millis());
+        log::info!(
+            "chunk {index}: frames {}..{} after {} ms",
+            out.frames,
+            out.frames + chunk.frames,
+            start.elapsed().as_millis()
+        );
         out.frames += chunk.frames;
         out.data.extend(chunk.data);
         index += 1;
@@ -679,10 +939,15 @@ fn generate_streamed(model: &dyn GestureGenerator, wave: &persona_gestor::model:
 }
 
 fn write_bvh(clip: &GestureFeatures, pipeline: Option<&Path>, out: &Path) -> Result<(), ModelError> {
-    let pipe_path = pipeline.ok_or_else(|| ModelError::InvalidConfig("BVH output needs the motion pipeline: pass --pipeline".into()))?;
+    let pipe_path = pipeline
+        .ok_or_else(|| ModelError::InvalidConfig("BVH output needs the motion pipeline: pass --pipeline".into()))?;
     let pipe = MotionPipeline::load(pipe_path).map_err(|e| ModelError::InvalidConfig(e.to_string()))?;
     if pipe.dim() != clip.channels {
-        return Err(ModelError::InvalidConfig(format!("pipeline has {} features, the model {}", pipe.dim(), clip.channels)));
+        return Err(ModelError::InvalidConfig(format!(
+            "pipeline has {} features, the model {}",
+            pipe.dim(),
+            clip.channels
+        )));
     }
     let poses = pipe.inverse(&clip.data, Default::default()).map_err(|e| ModelError::InvalidInput(e.to_string()))?;
     pipe.to_bvh(&poses).save(out).map_err(|source| ModelError::Io { path: out.to_owned(), source })?;
@@ -699,6 +964,9 @@ fn write_csv(clip: &GestureFeatures, out: Option<&Path>) -> Result<(), ModelErro
     }
     match out {
         Some(p) => std::fs::write(p, text).map_err(|source| ModelError::Io { path: p.to_owned(), source }),
-        None => std::io::stdout().lock().write_all(text.as_bytes()).map_err(|source| ModelError::Io { path: "stdout".into(), source }),
+        None => std::io::stdout()
+            .lock()
+            .write_all(text.as_bytes())
+            .map_err(|source| ModelError::Io { path: "stdout".into(), source }),
     }
 }

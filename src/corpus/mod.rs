@@ -47,7 +47,11 @@ pub fn speak(persona: &Persona, text: &str, wav: &Path) -> Result<(), ModelError
         .arg(wav)
         .arg(text)
         .status()
-        .map_err(|e| ModelError::InvalidConfig(format!("espeak-ng could not run ({e}); install it with `apt-get install espeak-ng`")))?;
+        .map_err(|e| {
+            ModelError::InvalidConfig(format!(
+                "espeak-ng could not run ({e}); install it with `apt-get install espeak-ng`"
+            ))
+        })?;
     if status.success() { Ok(()) } else { Err(ModelError::InvalidConfig(format!("espeak-ng failed on {text:?}"))) }
 }
 
@@ -78,10 +82,18 @@ pub fn write_corpus(spec: &CorpusSpec) -> Result<Vec<CorpusTake>, ModelError> {
         }
     }
     let meta = spec.out.join("metadata.csv");
-    let rows: Vec<String> = takes.iter().map(|t| format!("{},{}", t.wav.strip_prefix(&spec.out).unwrap_or(&t.wav).display(), t.persona)).collect();
+    let rows: Vec<String> = takes
+        .iter()
+        .map(|t| format!("{},{}", t.wav.strip_prefix(&spec.out).unwrap_or(&t.wav).display(), t.persona))
+        .collect();
     // Rows of other takes already listed stay (another session's), in their order, first.
     let kept: Vec<String> = match std::fs::read_to_string(&meta) {
-        Ok(text) => text.lines().skip(1).filter(|l| !l.trim().is_empty() && !rows.iter().any(|r| r.split(',').next() == l.split(',').next())).map(str::to_owned).collect(),
+        Ok(text) => text
+            .lines()
+            .skip(1)
+            .filter(|l| !l.trim().is_empty() && !rows.iter().any(|r| r.split(',').next() == l.split(',').next()))
+            .map(str::to_owned)
+            .collect(),
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => Vec::new(),
         Err(e) => return Err(ModelError::Io { path: meta, source: e }),
     };

@@ -68,7 +68,11 @@ fn energy(samples: &[f32], sr: f64, frames: usize) -> Vec<f64> {
         .map(|f| {
             let c = (f as f64 / TEACHER_FPS * sr) as usize;
             let (lo, hi) = (c.saturating_sub(win / 2), (c + win / 2).min(samples.len()));
-            if hi <= lo { 0.0 } else { (samples[lo..hi].iter().map(|&s| f64::from(s) * f64::from(s)).sum::<f64>() / (hi - lo) as f64).sqrt() }
+            if hi <= lo {
+                0.0
+            } else {
+                (samples[lo..hi].iter().map(|&s| f64::from(s) * f64::from(s)).sum::<f64>() / (hi - lo) as f64).sqrt()
+            }
         })
         .collect();
     let max = e.iter().copied().fold(1e-9, f64::max);
@@ -94,7 +98,13 @@ pub fn teach(samples: &[f32], persona: &Persona, seed: u64) -> (Skeleton, Vec<Po
             continue;
         }
         let r = rng.uniform();
-        let hand = if r < persona.two_handed { Hand::Both } else if rng.uniform() < persona.right_handed { Hand::Right } else { Hand::Left };
+        let hand = if r < persona.two_handed {
+            Hand::Both
+        } else if rng.uniform() < persona.right_handed {
+            Hand::Right
+        } else {
+            Hand::Left
+        };
         let amp = persona.amplitude * (0.5 + 0.5 * e) * (0.85 + 0.3 * rng.uniform());
         beats.push(Beat { time: t, amp, hand, stressed: e > 0.6 });
     }
@@ -109,7 +119,13 @@ pub fn teach(samples: &[f32], persona: &Persona, seed: u64) -> (Skeleton, Vec<Po
         if quiet > 0.5 && free && t + 0.8 < seconds && rng.uniform() < persona.step * 0.1 {
             let ang = rng.uniform() * std::f64::consts::TAU;
             let d = 0.12 + 0.08 * rng.uniform();
-            steps.push(Step { start: t, dur: 0.8, delta: [d * ang.sin(), d * ang.cos()], yaw: 0.3 * (rng.uniform() - 0.5), lead: usize::from(rng.uniform() < 0.5) });
+            steps.push(Step {
+                start: t,
+                dur: 0.8,
+                delta: [d * ang.sin(), d * ang.cos()],
+                yaw: 0.3 * (rng.uniform() - 0.5),
+                lead: usize::from(rng.uniform() < 0.5),
+            });
             quiet = 0.0;
         }
     }
@@ -167,7 +183,11 @@ pub fn teach(samples: &[f32], persona: &Persona, seed: u64) -> (Skeleton, Vec<Po
         for (k, (side, sx)) in [("Left", 1.0), ("Right", -1.0)].into_iter().enumerate() {
             let down = -1.25 * sx + 0.6 * raise[k] * sx;
             set(&mut p, &format!("{side}Arm"), Quat::about(1, -0.55 * raise[k] * sx) * Quat::about(2, down));
-            set(&mut p, &format!("{side}ForeArm"), Quat::about(0, persona.palm * (0.3 + 0.7 * open) * sx) * Quat::about(1, -(0.3 + flex[k]) * sx));
+            set(
+                &mut p,
+                &format!("{side}ForeArm"),
+                Quat::about(0, persona.palm * (0.3 + 0.7 * open) * sx) * Quat::about(1, -(0.3 + flex[k]) * sx),
+            );
             set(&mut p, &format!("{side}Hand"), Quat::about(2, 0.15 * raise[k] * sx));
             let curl = persona.curl * (1.0 - 0.6 * open);
             for finger in ["Thumb", "Index", "Middle", "Ring", "Pinky"] {
@@ -179,7 +199,8 @@ pub fn teach(samples: &[f32], persona: &Persona, seed: u64) -> (Skeleton, Vec<Po
         }
         set(&mut p, "Head", Quat::about(0, nod + 0.03 * sway) * Quat::about(1, 0.05 * (0.4 * t + phase).sin()));
         // Root: weight shifts (lateral) and steps (translation and yaw); feet stay planted.
-        let shift: f64 = shifts.iter().map(|&(t0, a)| a * (smoothstep((t - t0) / 1.0) - smoothstep((t - t0 - 1.5) / 1.0))).sum();
+        let shift: f64 =
+            shifts.iter().map(|&(t0, a)| a * (smoothstep((t - t0) / 1.0) - smoothstep((t - t0 - 1.5) / 1.0))).sum();
         let mut xz = root_xz;
         let mut cur_yaw = yaw;
         for st in &steps {
@@ -199,7 +220,11 @@ pub fn teach(samples: &[f32], persona: &Persona, seed: u64) -> (Skeleton, Vec<Po
                     let lift = 0.06 * (std::f64::consts::PI * v).sin();
                     if v > 0.0 && v < 1.0 {
                         let sv = smoothstep(v);
-                        *anchor = [anchor[0] + (goal[0] - anchor[0]) * sv, target[1] + lift, anchor[2] + (goal[2] - anchor[2]) * sv];
+                        *anchor = [
+                            anchor[0] + (goal[0] - anchor[0]) * sv,
+                            target[1] + lift,
+                            anchor[2] + (goal[2] - anchor[2]) * sv,
+                        ];
                     } else if v >= 1.0 {
                         *anchor = goal;
                     }
@@ -213,7 +238,8 @@ pub fn teach(samples: &[f32], persona: &Persona, seed: u64) -> (Skeleton, Vec<Po
         }
         let heading = Quat::about(1, cur_yaw);
         let lateral = heading.rotate([shift, 0.0, 0.0]);
-        p.translations[0] = [xz[0] + lateral[0], rest.positions[0][1] - 0.015 - 0.01 * shift.abs() / 0.035, xz[1] + lateral[2]];
+        p.translations[0] =
+            [xz[0] + lateral[0], rest.positions[0][1] - 0.015 - 0.01 * shift.abs() / 0.035, xz[1] + lateral[2]];
         p.rotations[0] = heading * Quat::about(2, -0.8 * shift) * p.rotations[0];
         for (k, leg) in legs.iter().enumerate() {
             plant(&s, &mut p, leg, anchors[k], heading);

@@ -88,7 +88,9 @@ impl KvCache {
     /// Adds keys and values of frames from `at` on; returns everything held.
     fn append(&mut self, at: usize, k: Tensor<4>, v: Tensor<4>) -> (Tensor<4>, Tensor<4>) {
         let kv = match self.kv.take() {
-            Some((k0, v0)) if self.start + k0.dims()[2] == at => (Tensor::cat(vec![k0, k], 2), Tensor::cat(vec![v0, v], 2)),
+            Some((k0, v0)) if self.start + k0.dims()[2] == at => {
+                (Tensor::cat(vec![k0, k], 2), Tensor::cat(vec![v0, v], 2))
+            }
             // A gap (or a restart) leaves nothing earlier worth keeping.
             _ => {
                 self.start = at;
@@ -129,7 +131,14 @@ pub struct AdaLnBlock {
 
 impl AdaLnBlock {
     /// Width `hidden`, `heads` heads, MLP `hidden × mlp_ratio`.
-    pub fn new(hidden: usize, heads: usize, mlp_ratio: f64, tisa_kernels: usize, zero_init: bool, device: &Device) -> Self {
+    pub fn new(
+        hidden: usize,
+        heads: usize,
+        mlp_ratio: f64,
+        tisa_kernels: usize,
+        zero_init: bool,
+        device: &Device,
+    ) -> Self {
         let mlp = (hidden as f64 * mlp_ratio).round() as usize;
         Self {
             norm: plain_layer_norm(hidden, device),
@@ -160,7 +169,15 @@ impl AdaLnBlock {
     /// still see. `bias(nq, nk, offset)` gives the additive scores of a tile of nq queries
     /// against nk keys whose first key lies `offset` frames before the first query
     /// ([`Tisa::band_bias`] or a cache of it).
-    pub fn forward(&self, x: Tensor<3>, c: Tensor<3>, frames: Range<usize>, context: usize, cache: &mut KvCache, bias: &mut dyn FnMut(usize, usize, usize) -> Tensor<3>) -> Tensor<3> {
+    pub fn forward(
+        &self,
+        x: Tensor<3>,
+        c: Tensor<3>,
+        frames: Range<usize>,
+        context: usize,
+        cache: &mut KvCache,
+        bias: &mut dyn FnMut(usize, usize, usize) -> Tensor<3>,
+    ) -> Tensor<3> {
         let m = self.modulation.forward(silu(c));
         let [shift1, scale1, gate1, shift2, scale2, gate2] = split_last::<6>(&m);
         let h = self.attention(modulate(self.norm.forward(x.clone()), shift1, scale1), frames, context, cache, bias);
@@ -171,7 +188,14 @@ impl AdaLnBlock {
 
     /// Causal multi-head attention with TISA scores over a sliding context, on the fixed tile
     /// grid of [`ATTENTION_TILE`]; [B, n, H] → [B, n, H] (rows past `frames` are zero).
-    pub fn attention(&self, x: Tensor<3>, frames: Range<usize>, context: usize, cache: &mut KvCache, bias: &mut dyn FnMut(usize, usize, usize) -> Tensor<3>) -> Tensor<3> {
+    pub fn attention(
+        &self,
+        x: Tensor<3>,
+        frames: Range<usize>,
+        context: usize,
+        cache: &mut KvCache,
+        bias: &mut dyn FnMut(usize, usize, usize) -> Tensor<3>,
+    ) -> Tensor<3> {
         const Q: usize = ATTENTION_TILE;
         let [b, rows, d] = x.dims();
         let (h, n) = (self.heads, frames.len());
@@ -191,7 +215,8 @@ impl AdaLnBlock {
         // the range (those keys are in every valid query's future, so masked).
         let (a0, a1) = ((frames.start / Q) * Q, frames.end.div_ceil(Q) * Q);
         let span_start = (a0 + 1).saturating_sub(context).max(c0);
-        let pad_keys = |t: Tensor<4>| t.narrow(2, span_start - c0, frames.end - span_start).pad((0, 0, 0, a1 - frames.end), 0.0);
+        let pad_keys =
+            |t: Tensor<4>| t.narrow(2, span_start - c0, frames.end - span_start).pad((0, 0, 0, a1 - frames.end), 0.0);
         let (keys, values) = (pad_keys(keys), pad_keys(values));
         let q = q.pad((0, 0, frames.start - a0, a1 - frames.end), 0.0); // [B, h, a1 − a0, dh]
         let scale = 1.0 / (dh as f64).sqrt();
@@ -205,7 +230,8 @@ impl AdaLnBlock {
                 let qt = q.clone().narrow(2, tile - a0, Q);
                 let kt = keys.clone().narrow(2, first_key - span_start, nk);
                 let vt = values.clone().narrow(2, first_key - span_start, nk);
-                let logits = qt.matmul(kt.swap_dims(2, 3)) * scale + bias(Q, nk, tile - first_key).unsqueeze_dim::<4>(0);
+                let logits =
+                    qt.matmul(kt.swap_dims(2, 3)) * scale + bias(Q, nk, tile - first_key).unsqueeze_dim::<4>(0);
                 outs.push(softmax(logits, 3).matmul(vt));
                 tile += Q;
                 continue;
@@ -213,12 +239,15 @@ impl AdaLnBlock {
             // Steady tiles all read Q + context − 1 keys: batch them in one product.
             let count = ((a1 - tile) / Q).min(TILES_PER_BATCH);
             let nk = Q + context - 1;
-            let idx: Vec<i64> = (0..count).flat_map(|j| (0..nk).map(move |i| (tile + j * Q + 1 - context + i - span_start) as i64)).collect();
+            let idx: Vec<i64> = (0..count)
+                .flat_map(|j| (0..nk).map(move |i| (tile + j * Q + 1 - context + i - span_start) as i64))
+                .collect();
             let idx = Tensor::<1, Int>::from_data(TensorData::new(idx, [count * nk]), &device);
             let gather = |t: &Tensor<4>| t.clone().select(2, idx.clone()).reshape([b, h, count, nk, dh]);
             let (kt, vt) = (gather(&keys), gather(&values));
             let qt = q.clone().narrow(2, tile - a0, count * Q).reshape([b, h, count, Q, dh]);
-            let logits = qt.matmul(kt.swap_dims(3, 4)) * scale + bias(Q, nk, context - 1).unsqueeze_dim::<4>(1).unsqueeze_dim::<5>(0);
+            let logits = qt.matmul(kt.swap_dims(3, 4)) * scale
+                + bias(Q, nk, context - 1).unsqueeze_dim::<4>(1).unsqueeze_dim::<5>(0);
             outs.push(softmax(logits, 4).matmul(vt).reshape([b, h, count * Q, dh]));
             tile += count * Q;
         }

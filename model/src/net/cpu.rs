@@ -71,7 +71,10 @@ pub struct CpuNet {
 
 impl std::fmt::Debug for CpuNet {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("CpuNet").field("hidden", &self.hidden).field("blocks", &self.blocks.len()).finish_non_exhaustive()
+        f.debug_struct("CpuNet")
+            .field("hidden", &self.hidden)
+            .field("blocks", &self.blocks.len())
+            .finish_non_exhaustive()
     }
 }
 
@@ -119,7 +122,10 @@ impl CpuNet {
                 // The MLP's GELU as fc1 stores its outputs, not as a pass over them.
                 fc1: packed(&blk.fc1)?.with_epilogue(Epilogue::GeluTanh),
                 fc2: packed(&blk.fc2)?,
-                past: values(blk.tisa.past(context))?.chunks(context).flat_map(|head| head.iter().rev().copied()).collect(),
+                past: values(blk.tisa.past(context))?
+                    .chunks(context)
+                    .flat_map(|head| head.iter().rev().copied())
+                    .collect(),
             });
         }
         take_modulation(&net.final_layer.modulation)?;
@@ -138,7 +144,10 @@ impl CpuNet {
         if w.len() != hidden * d * k {
             return None;
         }
-        let unfolded: Vec<f32> = (0..k * d).flat_map(|jd| (0..hidden).map(move |o| (jd / d, jd % d, o))).map(|(j, dd, o)| w[(o * d + dd) * k + j]).collect();
+        let unfolded: Vec<f32> = (0..k * d)
+            .flat_map(|jd| (0..hidden).map(move |o| (jd / d, jd % d, o)))
+            .map(|(j, dd, o)| w[(o * d + dd) * k + j])
+            .collect();
         let bias = match &net.encoder.bias {
             Some(b) => Some(values(b.val())?),
             None => None,
@@ -166,7 +175,11 @@ impl CpuNet {
             encoder: to(self.encoder),
             modulation: to(self.modulation),
             decoder: to(self.decoder),
-            blocks: self.blocks.into_iter().map(|b| CpuBlock { qkv: to(b.qkv), out: to(b.out), fc1: to(b.fc1), fc2: to(b.fc2), ..b }).collect(),
+            blocks: self
+                .blocks
+                .into_iter()
+                .map(|b| CpuBlock { qkv: to(b.qkv), out: to(b.out), fc1: to(b.fc1), fc2: to(b.fc2), ..b })
+                .collect(),
             ..self
         }
     }
@@ -207,7 +220,16 @@ impl CpuNet {
     /// ε̂ for `frames` of every item: `x` [B, window length, D] (frames `window` of x_t) and
     /// `c` (condition plus step embedding) [B·n, H] → [B, n, D] with n = `frames.len()`.
     /// `caches[block]` holds each block's keys and values of earlier frames at this step.
-    pub(crate) fn forward(&self, x: &Tensor<3>, lengths: &[usize], window: Range<usize>, frames: Range<usize>, c: &[f32], caches: &mut Vec<CpuKv>, scratch: &mut CpuScratch) -> Option<Tensor<3>> {
+    pub(crate) fn forward(
+        &self,
+        x: &Tensor<3>,
+        lengths: &[usize],
+        window: Range<usize>,
+        frames: Range<usize>,
+        c: &[f32],
+        caches: &mut Vec<CpuKv>,
+        scratch: &mut CpuScratch,
+    ) -> Option<Tensor<3>> {
         let device = x.device();
         let [b, w, d] = x.dims();
         let n = frames.len();
@@ -226,7 +248,14 @@ impl CpuNet {
         let CpuScratch { mods, x, qkv, y, o, f } = scratch;
         // Products, passes and attention (every item's and head's rows) overwrite every value
         // they own, so stale values need no clearing.
-        for (buf, len) in [(&mut *mods, b * n * width), (&mut *x, b * n * hd), (&mut *qkv, b * n * 3 * hd), (&mut *y, b * n * hd), (&mut *o, b * n * hd), (&mut *f, b * n * mlp)] {
+        for (buf, len) in [
+            (&mut *mods, b * n * width),
+            (&mut *x, b * n * hd),
+            (&mut *qkv, b * n * 3 * hd),
+            (&mut *y, b * n * hd),
+            (&mut *o, b * n * hd),
+            (&mut *f, b * n * mlp),
+        ] {
             buf.resize(len, 0.0);
         }
         let (mods, x, qkv, y, o, f) = (&mut mods[..], &mut x[..], &mut qkv[..], &mut y[..], &mut o[..], &mut f[..]);
@@ -285,7 +314,15 @@ impl CpuNet {
     /// queries see. A query's scores are its own dot products; its softmax runs over its own
     /// keys in frame order, and keys outside them get weight exactly 0: so its output does not
     /// depend on the tile it falls in, nor on how the line is chunked.
-    fn attention_head(&self, blk: &CpuBlock, cache: &CpuKv, qkv: &[f32], frames: Range<usize>, item: usize, head: usize) -> Vec<f32> {
+    fn attention_head(
+        &self,
+        blk: &CpuBlock,
+        cache: &CpuKv,
+        qkv: &[f32],
+        frames: Range<usize>,
+        item: usize,
+        head: usize,
+    ) -> Vec<f32> {
         let (hd, heads, n) = (self.hidden, self.heads, frames.len());
         let dh = hd / heads;
         let scale = (1.0 / (dh as f64).sqrt()) as f32;
@@ -296,7 +333,10 @@ impl CpuNet {
         // Every key of the step, as columns, packed as they arrived: each tile reads its keys
         // as a range of panels.
         let held = cache.start..frames.end;
-        let Some(kt) = cache.keys.get(item).and_then(|k| k.get(head)).filter(|kt| kt.n() == held.len() && kt.k() == dh) else { return y };
+        let Some(kt) = cache.keys.get(item).and_then(|k| k.get(head)).filter(|kt| kt.n() == held.len() && kt.k() == dh)
+        else {
+            return y;
+        };
         // A tile's values, packed over the same buffer every tile.
         let mut v = PackedLinear::empty();
         let past = &blk.past[head * self.context..(head + 1) * self.context];
@@ -319,7 +359,15 @@ impl CpuNet {
             if !kt.forward_columns(&q, span.start - cache.start..span.end - cache.start, &mut scores) {
                 continue;
             }
-            wide(SoftmaxRows { scores: &mut scores, span: span.clone(), i0, scale, past, oldest: cache.start, context: self.context });
+            wide(SoftmaxRows {
+                scores: &mut scores,
+                span: span.clone(),
+                i0,
+                scale,
+                past,
+                oldest: cache.start,
+                context: self.context,
+            });
             v.forward(&scores, &mut y[tile * dh..(tile + rows) * dh]);
         }
         y
@@ -391,7 +439,9 @@ impl Pass for NormModulate<'_> {
             let mean = lane_sum(hr, |v| v) / hd as f32;
             let var = lane_sum(hr, |v| (v - mean) * (v - mean)) / hd as f32;
             let inv = 1.0 / (var + LN_EPS).sqrt();
-            for ((((xo, &hv), &g), &sh), &sc) in xr.iter_mut().zip(hr).zip(gamma).zip(&m[shift..shift + hd]).zip(&m[scale..scale + hd]) {
+            for ((((xo, &hv), &g), &sh), &sc) in
+                xr.iter_mut().zip(hr).zip(gamma).zip(&m[shift..shift + hd]).zip(&m[scale..scale + hd])
+            {
                 let v = (hv - mean) * inv * g;
                 *xo = v * sc + v + sh;
             }
@@ -527,7 +577,8 @@ impl CpuKv {
     /// Adds the keys and values of frames from `at` on (from `qkv` [B·n, 3H], `heads` heads);
     /// a gap or a restart drops what was held.
     fn append(&mut self, at: usize, qkv: &[f32], b: usize, n: usize, hd: usize, heads: usize) {
-        if self.values.len() != b || self.start + self.len != at || self.keys.first().is_some_and(|k| k.len() != heads) {
+        if self.values.len() != b || self.start + self.len != at || self.keys.first().is_some_and(|k| k.len() != heads)
+        {
             self.keys = (0..b).map(|_| (0..heads).map(|_| PackedLinear::empty()).collect()).collect();
             self.values = vec![Vec::new(); b];
             self.start = at;

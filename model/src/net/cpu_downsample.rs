@@ -49,7 +49,13 @@ impl CpuDownsampler {
             Some(b) => values(b.val())?,
             None => vec![0.0; hidden],
         };
-        Some(Self { conv: PackedLinear::new(&values(ds.unfolded_weight())?, kernel * channels, hidden, bias.as_deref())?, kernel, channels, gamma, beta })
+        Some(Self {
+            conv: PackedLinear::new(&values(ds.unfolded_weight())?, kernel * channels, hidden, bias.as_deref())?,
+            kernel,
+            channels,
+            gamma,
+            beta,
+        })
     }
 
     /// Output width H.
@@ -59,7 +65,14 @@ impl CpuDownsampler {
 
     /// Appends z_l frames `range` of a line of `frames` frames at `fps` to `out` ([n][H]),
     /// from its fused tokens `tokens` ([T'][C], 50 Hz). `None` when the shapes do not fit.
-    pub(crate) fn frames(&self, tokens: &[f32], frames: usize, fps: f64, range: Range<usize>, out: &mut Vec<f32>) -> Option<()> {
+    pub(crate) fn frames(
+        &self,
+        tokens: &[f32],
+        frames: usize,
+        fps: f64,
+        range: Range<usize>,
+        out: &mut Vec<f32>,
+    ) -> Option<()> {
         let (c, k, hidden) = (self.channels, self.kernel, self.hidden());
         let t_in = tokens.len() / c;
         if t_in == 0 || tokens.len() != t_in * c || range.end > frames || range.is_empty() {
@@ -78,7 +91,8 @@ impl CpuDownsampler {
             let (lo, hi) = (p.clamp(g0, g1), (p + k as i64).clamp(g0, g1));
             if hi > lo {
                 let dst = ((lo - p) as usize) * c;
-                w[dst..dst + (hi - lo) as usize * c].copy_from_slice(&grid[(lo - g0) as usize * c..(hi - g0) as usize * c]);
+                w[dst..dst + (hi - lo) as usize * c]
+                    .copy_from_slice(&grid[(lo - g0) as usize * c..(hi - g0) as usize * c]);
             }
         }
         let at = out.len();
@@ -112,7 +126,15 @@ impl CpuDownsampler {
     /// the same window as every other such frame, so it gets the row `interior` holds (made
     /// on first use), bit for bit what `frames` computes; only the ~k/4 frames at each end
     /// are computed. `tokens` must be constant (the caller checks, [`is_constant`]).
-    pub(crate) fn constant_frames(&self, tokens: &[f32], frames: usize, fps: f64, range: Range<usize>, out: &mut Vec<f32>, interior: &mut Vec<f32>) -> Option<()> {
+    pub(crate) fn constant_frames(
+        &self,
+        tokens: &[f32],
+        frames: usize,
+        fps: f64,
+        range: Range<usize>,
+        out: &mut Vec<f32>,
+        interior: &mut Vec<f32>,
+    ) -> Option<()> {
         let inside = self.interior(frames);
         let (lo, hi) = (range.start.max(inside.start).min(range.end), range.end.min(inside.end).max(range.start));
         if lo >= hi {
@@ -214,7 +236,11 @@ mod tests {
                 // 2t + 101 ≤ 2·frames.
                 assert_eq!(inside.contains(&t), 2 * t >= 100 && 2 * t + 101 <= 2 * frames, "frame {t} of {frames}");
             }
-            for cuts in [vec![0, frames], vec![0, 16.min(frames), 49.min(frames), 51.min(frames), frames], vec![0, 1, frames / 2, frames - 1, frames]] {
+            for cuts in [
+                vec![0, frames],
+                vec![0, 16.min(frames), 49.min(frames), 51.min(frames), frames],
+                vec![0, 1, frames / 2, frames - 1, frames],
+            ] {
                 let (mut pieces, mut row) = (Vec::new(), Vec::new());
                 for w in cuts.windows(2) {
                     cpu.constant_frames(&tokens, frames, 20.0, w[0]..w[1], &mut pieces, &mut row).expect("piece");

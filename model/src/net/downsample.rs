@@ -59,7 +59,8 @@ impl Downsampler {
         let grid = resample_tokens_at(tokens, p0 as usize..p1.max(p0) as usize, 2.0 * fps);
         let pad = ((p0 - lo) as usize, (hi - p1.max(p0)) as usize);
         let options = ConvOptions::new_with_padding([self.conv.stride], [pad], [self.conv.dilation], self.conv.groups);
-        let y = conv1d(grid.swap_dims(1, 2), self.conv.weight.val(), self.conv.bias.as_ref().map(|b| b.val()), options).swap_dims(1, 2);
+        let y = conv1d(grid.swap_dims(1, 2), self.conv.weight.val(), self.conv.bias.as_ref().map(|b| b.val()), options)
+            .swap_dims(1, 2);
         self.dropout.forward(leaky_relu(self.norm.forward(y), 0.2))
     }
 
@@ -74,7 +75,14 @@ impl Downsampler {
     /// about three times faster than the backend's direct conv on a CPU (which was most of a
     /// short line's first chunk). `weight` is [`unfolded_weight`](Self::unfolded_weight),
     /// made once per model. Inference only (dense-conv groups of 1).
-    pub fn forward_unfolded(&self, tokens: Tensor<3>, frames: usize, fps: f64, range: Range<usize>, weight: &Tensor<2>) -> Tensor<3> {
+    pub fn forward_unfolded(
+        &self,
+        tokens: Tensor<3>,
+        frames: usize,
+        fps: f64,
+        range: Range<usize>,
+        weight: &Tensor<2>,
+    ) -> Tensor<3> {
         let k = self.conv.kernel_size;
         let half = (k / 2) as i64;
         let positions = 2 * frames as i64;
@@ -147,23 +155,39 @@ mod tests {
         let ds = Downsampler::new(6, 5, 201, 0.0, &device);
         let mut r = crate::noise::Xoshiro::new(4);
         let t_in = 150;
-        let tokens = Tensor::<3>::from_data(TensorData::new((0..t_in * 6).map(|_| r.normal() as f32).collect::<Vec<_>>(), [1, t_in, 6]), &device);
+        let tokens = Tensor::<3>::from_data(
+            TensorData::new((0..t_in * 6).map(|_| r.normal() as f32).collect::<Vec<_>>(), [1, t_in, 6]),
+            &device,
+        );
         let frames = 61;
         // The reference: the module's own conv (padding k/2 each side) over the whole grid.
         let grid = resample_tokens(tokens.clone(), 2 * frames, 40.0);
         let conv = ds.conv.forward(grid.swap_dims(1, 2)).swap_dims(1, 2);
-        let want = leaky_relu(ds.norm.forward(conv), 0.2).into_data().convert::<f32>().try_into_vec::<f32>().expect("f32");
-        let got = ds.forward(tokens.clone(), frames, 20.0).into_data().convert::<f32>().try_into_vec::<f32>().expect("f32");
+        let want =
+            leaky_relu(ds.norm.forward(conv), 0.2).into_data().convert::<f32>().try_into_vec::<f32>().expect("f32");
+        let got =
+            ds.forward(tokens.clone(), frames, 20.0).into_data().convert::<f32>().try_into_vec::<f32>().expect("f32");
         let worst = want.iter().zip(&got).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
         assert_eq!(got.len(), frames * 5);
         assert!(worst < 1e-5, "the piecewise conv differs from the module's by {worst}");
         // A piece in the middle is the same frames of the whole, by the conv and unfolded.
-        let piece = ds.forward_frames(tokens.clone(), frames, 20.0, 20..33).into_data().convert::<f32>().try_into_vec::<f32>().expect("f32");
+        let piece = ds
+            .forward_frames(tokens.clone(), frames, 20.0, 20..33)
+            .into_data()
+            .convert::<f32>()
+            .try_into_vec::<f32>()
+            .expect("f32");
         assert!(piece.iter().zip(&got[20 * 5..33 * 5]).all(|(a, b)| (a - b).abs() < 1e-5));
         let w = ds.unfolded_weight();
         for range in [0..61, 0..7, 20..33, 55..61] {
-            let u = ds.forward_unfolded(tokens.clone(), frames, 20.0, range.clone(), &w).into_data().convert::<f32>().try_into_vec::<f32>().expect("f32");
-            let worst = u.iter().zip(&got[range.start * 5..range.end * 5]).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+            let u = ds
+                .forward_unfolded(tokens.clone(), frames, 20.0, range.clone(), &w)
+                .into_data()
+                .convert::<f32>()
+                .try_into_vec::<f32>()
+                .expect("f32");
+            let worst =
+                u.iter().zip(&got[range.start * 5..range.end * 5]).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
             assert!(worst < 1e-5, "unfolded {range:?} differs by {worst}");
         }
     }

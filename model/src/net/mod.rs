@@ -16,11 +16,11 @@ mod style;
 mod tisa;
 
 pub use block::{ATTENTION_TILE, AdaLnBlock, FinalLayer, KvCache, MASKED, modulate};
-pub use cpu::CpuNet;
 pub use config::{DEFAULT_CONTEXT_FRAMES, DEFAULT_SMOOTHING, LocalExtractorConfig, PersonaGestorConfig};
+pub use cpu::CpuNet;
 pub use downsample::{Downsampler, TOKEN_CENTRE_OFFSET, TOKEN_HOP, resample_tokens, resample_tokens_at};
-pub use stream::{AudioCondition, NetStream};
 pub use step::StepEmbedding;
+pub use stream::{AudioCondition, NetStream};
 pub use style::GlobalStyleExtractor;
 pub use tisa::Tisa;
 
@@ -80,7 +80,9 @@ impl PersonaGestorNet {
             downsampler: Downsampler::new(c.audio_dim, c.hidden, c.downsample_kernel, c.cond_dropout, device),
             step: StepEmbedding::new(c.step_embed_dim, c.hidden, device),
             encoder: Conv1dConfig::new(c.motion_channels, c.hidden, 3).init(device),
-            blocks: (0..c.blocks).map(|_| AdaLnBlock::new(c.hidden, c.heads, c.mlp_ratio, c.tisa_kernels, c.zero_init, device)).collect(),
+            blocks: (0..c.blocks)
+                .map(|_| AdaLnBlock::new(c.hidden, c.heads, c.mlp_ratio, c.tisa_kernels, c.zero_init, device))
+                .collect(),
             final_layer: FinalLayer::new(c.hidden, c.motion_channels, c.zero_init, device),
             config,
         })
@@ -129,7 +131,13 @@ impl PersonaGestorNet {
     }
 
     /// Frames `range` of z_l from fused tokens (see [`Downsampler::forward_unfolded`]).
-    pub(crate) fn fuzzy_frames(&self, fused: Tensor<3>, frames: usize, range: Range<usize>, weight: &Tensor<2>) -> Tensor<3> {
+    pub(crate) fn fuzzy_frames(
+        &self,
+        fused: Tensor<3>,
+        frames: usize,
+        range: Range<usize>,
+        weight: &Tensor<2>,
+    ) -> Tensor<3> {
         self.downsampler.forward_unfolded(fused, frames, self.config.fps, range, weight)
     }
 
@@ -164,7 +172,11 @@ impl PersonaGestorNet {
             return Err(ModelError::InvalidInput("every item needs one row of tokens and at least one frame".into()));
         }
         if keep_audio.len() != items.len() {
-            return Err(ModelError::InvalidInput(format!("{} audio flags for {} items", keep_audio.len(), items.len())));
+            return Err(ModelError::InvalidInput(format!(
+                "{} audio flags for {} items",
+                keep_audio.len(),
+                items.len()
+            )));
         }
         let lengths: Vec<usize> = items.iter().map(|(_, f)| *f).collect();
         let feats = items
@@ -201,7 +213,9 @@ impl PersonaGestorNet {
         let h = self.encode(x, &cond.lengths, 0..frames, 0..frames, frames);
         let ctx = self.config.context_frames;
         let h = self.blocks.iter().fold(h, |h, blk| {
-            blk.forward(h, c.clone(), 0..frames, ctx, &mut KvCache::default(), &mut |nq, nk, off| blk.tisa().band_bias(nq, nk, off, ctx))
+            blk.forward(h, c.clone(), 0..frames, ctx, &mut KvCache::default(), &mut |nq, nk, off| {
+                blk.tisa().band_bias(nq, nk, off, ctx)
+            })
         });
         Ok(self.final_layer.forward(h, c))
     }
@@ -213,7 +227,13 @@ impl PersonaGestorNet {
         let schedule = self.schedule();
         let device = x.device();
         let col = |f: &dyn Fn(f64, f64) -> f64| {
-            let v: Vec<f32> = t.iter().map(|&s| { let (a, b) = schedule.q_sample_coefs(s); f(a, b) as f32 }).collect();
+            let v: Vec<f32> = t
+                .iter()
+                .map(|&s| {
+                    let (a, b) = schedule.q_sample_coefs(s);
+                    f(a, b) as f32
+                })
+                .collect();
             Tensor::<1>::from_data(TensorData::new(v, [t.len()]), &device).reshape([t.len(), 1, 1])
         };
         Ok(match self.config.prediction {
@@ -232,7 +252,14 @@ impl PersonaGestorNet {
     /// length, D]), with replicate padding at each item's own ends, so a padded batch gives
     /// every item exactly what it would get alone: [B, rows, H], where rows past the range
     /// (`rows` ≥ `frames.len()`) are padding.
-    pub(crate) fn encode(&self, x: Tensor<3>, lengths: &[usize], window: Range<usize>, frames: Range<usize>, rows: usize) -> Tensor<3> {
+    pub(crate) fn encode(
+        &self,
+        x: Tensor<3>,
+        lengths: &[usize],
+        window: Range<usize>,
+        frames: Range<usize>,
+        rows: usize,
+    ) -> Tensor<3> {
         let [b, w, d] = x.dims();
         let device = x.device();
         let k = self.encoder.kernel_size;
@@ -244,7 +271,10 @@ impl PersonaGestorNet {
             .iter()
             .flat_map(|&len| {
                 let (w0, last, a) = (window.start as i64, w as i64 - 1, frames.start as i64);
-                (0..n as i64).flat_map(move |r| (0..k as i64).map(move |j| ((a + r + j - reach).clamp(0, len.max(1) as i64 - 1) - w0).clamp(0, last)))
+                (0..n as i64).flat_map(move |r| {
+                    (0..k as i64)
+                        .map(move |j| ((a + r + j - reach).clamp(0, len.max(1) as i64 - 1) - w0).clamp(0, last))
+                })
             })
             .collect();
         let idx = Tensor::<2, Int>::from_data(TensorData::new(idx, [b, n * k]), &device);
@@ -268,12 +298,27 @@ impl PersonaGestorNet {
     /// √(1−ᾱ) ε: the noise ε for an ε-network (paper Algorithm 1), v = √ᾱ ε − √(1−ᾱ) x₀ for a
     /// v-network (the config's `prediction` says which). `x0`, `noise`: [B, T, D]; `t`: one
     /// step per item.
-    pub fn loss(&self, x0: Tensor<3>, cond: &Condition, t: &[usize], noise: Tensor<3>, schedule: &NoiseSchedule) -> Result<Tensor<1>> {
+    pub fn loss(
+        &self,
+        x0: Tensor<3>,
+        cond: &Condition,
+        t: &[usize],
+        noise: Tensor<3>,
+        schedule: &NoiseSchedule,
+    ) -> Result<Tensor<1>> {
         self.loss_weighted(x0, cond, t, noise, schedule, &vec![1.0; t.len()])
     }
 
     /// [`loss`](Self::loss) with one weight per item (e.g. [`NoiseSchedule::min_snr_weight`]).
-    pub fn loss_weighted(&self, x0: Tensor<3>, cond: &Condition, t: &[usize], noise: Tensor<3>, schedule: &NoiseSchedule, weights: &[f32]) -> Result<Tensor<1>> {
+    pub fn loss_weighted(
+        &self,
+        x0: Tensor<3>,
+        cond: &Condition,
+        t: &[usize],
+        noise: Tensor<3>,
+        schedule: &NoiseSchedule,
+        weights: &[f32],
+    ) -> Result<Tensor<1>> {
         self.loss_with_velocity(x0, cond, t, noise, schedule, weights, 0.0)
     }
 
@@ -283,19 +328,38 @@ impl PersonaGestorNet {
     /// constant one 1×: the sample's last DDIM jump turns frame-to-frame error into jitter,
     /// which a post-filter can only remove along with real motion.
     #[allow(clippy::too_many_arguments)]
-    pub fn loss_with_velocity(&self, x0: Tensor<3>, cond: &Condition, t: &[usize], noise: Tensor<3>, schedule: &NoiseSchedule, weights: &[f32], velocity: f32) -> Result<Tensor<1>> {
+    pub fn loss_with_velocity(
+        &self,
+        x0: Tensor<3>,
+        cond: &Condition,
+        t: &[usize],
+        noise: Tensor<3>,
+        schedule: &NoiseSchedule,
+        weights: &[f32],
+        velocity: f32,
+    ) -> Result<Tensor<1>> {
         let [b, frames, d] = x0.dims();
         if !velocity.is_finite() || velocity < 0.0 {
-            return Err(ModelError::InvalidInput(format!("velocity weight must be finite and non-negative, got {velocity}")));
+            return Err(ModelError::InvalidInput(format!(
+                "velocity weight must be finite and non-negative, got {velocity}"
+            )));
         }
         let device = x0.device();
         if t.iter().any(|&s| s >= schedule.len()) {
             return Err(ModelError::InvalidInput("training step outside the schedule".into()));
         }
         if weights.len() != b || weights.iter().any(|w| !w.is_finite() || *w < 0.0) {
-            return Err(ModelError::InvalidInput(format!("need {b} finite, non-negative item weights, got {weights:?}")));
+            return Err(ModelError::InvalidInput(format!(
+                "need {b} finite, non-negative item weights, got {weights:?}"
+            )));
         }
-        let (sa, sb): (Vec<f32>, Vec<f32>) = t.iter().map(|&s| { let (a, b) = schedule.q_sample_coefs(s); (a as f32, b as f32) }).unzip();
+        let (sa, sb): (Vec<f32>, Vec<f32>) = t
+            .iter()
+            .map(|&s| {
+                let (a, b) = schedule.q_sample_coefs(s);
+                (a as f32, b as f32)
+            })
+            .unzip();
         let col = |v: Vec<f32>| Tensor::<1>::from_data(TensorData::new(v, [b]), &device).reshape([b, 1, 1]);
         let x_t = x0.clone() * col(sa.clone()) + noise.clone() * col(sb.clone());
         let out = self.predict_eps(x_t, cond, t)?;
@@ -303,7 +367,12 @@ impl PersonaGestorNet {
             Prediction::Eps => noise,
             Prediction::V => noise * col(sa) - x0 * col(sb),
         };
-        let mask: Vec<f32> = cond.lengths.iter().zip(weights).flat_map(|(&len, &w)| (0..frames).map(move |i| if i < len { w } else { 0.0 })).collect();
+        let mask: Vec<f32> = cond
+            .lengths
+            .iter()
+            .zip(weights)
+            .flat_map(|(&len, &w)| (0..frames).map(move |i| if i < len { w } else { 0.0 }))
+            .collect();
         let mask = Tensor::<1>::from_data(TensorData::new(mask, [b * frames]), &device).reshape([b, frames, 1]);
         let valid = (cond.lengths.iter().sum::<usize>() * d).max(1) as f64;
         let residual = out - target;
@@ -312,9 +381,15 @@ impl PersonaGestorNet {
             return Ok(plain);
         }
         // Pair (i, i + 1) counts when both frames are valid.
-        let pairs: Vec<f32> = cond.lengths.iter().zip(weights).flat_map(|(&len, &w)| (0..frames - 1).map(move |i| if i + 1 < len { w } else { 0.0 })).collect();
+        let pairs: Vec<f32> = cond
+            .lengths
+            .iter()
+            .zip(weights)
+            .flat_map(|(&len, &w)| (0..frames - 1).map(move |i| if i + 1 < len { w } else { 0.0 }))
+            .collect();
         let valid_pairs = (cond.lengths.iter().map(|&l| l.saturating_sub(1)).sum::<usize>() * d).max(1) as f64;
-        let pairs = Tensor::<1>::from_data(TensorData::new(pairs, [b * (frames - 1)]), &device).reshape([b, frames - 1, 1]);
+        let pairs =
+            Tensor::<1>::from_data(TensorData::new(pairs, [b * (frames - 1)]), &device).reshape([b, frames - 1, 1]);
         let diff = residual.clone().narrow(1, 1, frames - 1) - residual.narrow(1, 0, frames - 1);
         Ok(plain + (diff.powi_scalar(2) * pairs).sum() * (f64::from(velocity) / valid_pairs))
     }
@@ -322,7 +397,8 @@ impl PersonaGestorNet {
     /// Saves the weights as safetensors and the config as JSON beside them (`<stem>.json`).
     pub fn save(&self, weights: &Path) -> Result<()> {
         let mut store = SafetensorsStore::from_file(weights).overwrite(true);
-        self.save_into(&mut store).map_err(|e| ModelError::BadFile { path: weights.to_owned(), reason: e.to_string() })?;
+        self.save_into(&mut store)
+            .map_err(|e| ModelError::BadFile { path: weights.to_owned(), reason: e.to_string() })?;
         let json = serde_json::to_string_pretty(&self.config).map_err(|e| ModelError::InvalidConfig(e.to_string()))?;
         let cfg_path = weights.with_extension("json");
         std::fs::write(&cfg_path, json).map_err(|source| ModelError::Io { path: cfg_path, source })
@@ -332,7 +408,8 @@ impl PersonaGestorNet {
     /// named in the error.
     pub fn load(weights: &Path, device: &Device) -> Result<Self> {
         let cfg_path = weights.with_extension("json");
-        let text = std::fs::read_to_string(&cfg_path).map_err(|source| ModelError::Io { path: cfg_path.clone(), source })?;
+        let text =
+            std::fs::read_to_string(&cfg_path).map_err(|source| ModelError::Io { path: cfg_path.clone(), source })?;
         let bytes = std::fs::read(weights).map_err(|source| ModelError::Io { path: weights.to_owned(), source })?;
         Self::from_bytes(bytes, &text, &weights.display().to_string(), device)
     }
@@ -341,7 +418,8 @@ impl PersonaGestorNet {
     /// `name` labels errors.
     pub fn from_bytes(weights: Vec<u8>, config_json: &str, name: &str, device: &Device) -> Result<Self> {
         let bad_config = |reason: String| ModelError::BadFile { path: format!("{name} (config)").into(), reason };
-        persona_gestor_motion::error::check_json_size("network config", config_json).map_err(|e| bad_config(e.to_string()))?;
+        persona_gestor_motion::error::check_json_size("network config", config_json)
+            .map_err(|e| bad_config(e.to_string()))?;
         let config: PersonaGestorConfig = serde_json::from_str(config_json).map_err(|e| bad_config(e.to_string()))?;
         config.validate()?;
         // Before the network is allocated: a config that describes more parameters than the
@@ -349,13 +427,25 @@ impl PersonaGestorNet {
         // lower bound on the parameter count.
         let at_least = config.flops_per_step(1) / 2.0;
         if at_least * 4.0 > weights.len() as f64 {
-            return Err(ModelError::WeightMismatch { source_name: name.to_owned(), problems: vec![format!("the config describes at least {at_least:.0} parameters; the file holds {} bytes", weights.len())] });
+            return Err(ModelError::WeightMismatch {
+                source_name: name.to_owned(),
+                problems: vec![format!(
+                    "the config describes at least {at_least:.0} parameters; the file holds {} bytes",
+                    weights.len()
+                )],
+            });
         }
         // NaN or inf in a weight would make every frame non-finite: refuse it here, by name.
-        let (tensors, _) = crate::weights::parse_safetensors(&weights).map_err(|reason| ModelError::BadFile { path: name.into(), reason })?;
+        let (tensors, _) = crate::weights::parse_safetensors(&weights)
+            .map_err(|reason| ModelError::BadFile { path: name.into(), reason })?;
         let problems: Vec<String> = tensors
             .iter()
-            .filter_map(|(k, t)| t.data.iter().position(|v| !v.is_finite()).map(|i| format!("tensor `{k}` holds a non-finite value ({} at flat index {i})", t.data[i])))
+            .filter_map(|(k, t)| {
+                t.data
+                    .iter()
+                    .position(|v| !v.is_finite())
+                    .map(|i| format!("tensor `{k}` holds a non-finite value ({} at flat index {i})", t.data[i]))
+            })
             .collect();
         if !problems.is_empty() {
             return Err(ModelError::WeightMismatch { source_name: name.to_owned(), problems });
@@ -367,7 +457,8 @@ impl PersonaGestorNet {
     fn load_store(config: PersonaGestorConfig, store: SafetensorsStore, name: &str, device: &Device) -> Result<Self> {
         let mut net = Self::new(config, device)?;
         let mut store = store.allow_partial(true);
-        let res = net.load_from(&mut store).map_err(|e| ModelError::BadFile { path: name.into(), reason: e.to_string() })?;
+        let res =
+            net.load_from(&mut store).map_err(|e| ModelError::BadFile { path: name.into(), reason: e.to_string() })?;
         let mut problems: Vec<String> = res.missing.iter().map(|(p, _)| format!("missing tensor `{p}`")).collect();
         problems.extend(res.unused.iter().map(|p| format!("unexpected tensor `{p}`")));
         problems.extend(res.errors.iter().map(|e| format!("{e:?}")));

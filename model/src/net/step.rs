@@ -16,7 +16,11 @@ pub struct StepEmbedding {
 impl StepEmbedding {
     /// Table width `table_dim` (even), output width `hidden`.
     pub fn new(table_dim: usize, hidden: usize, device: &Device) -> Self {
-        Self { fc1: LinearConfig::new(table_dim, hidden).init(device), fc2: LinearConfig::new(hidden, hidden).init(device), table_dim }
+        Self {
+            fc1: LinearConfig::new(table_dim, hidden).init(device),
+            fc2: LinearConfig::new(hidden, hidden).init(device),
+            table_dim,
+        }
     }
 
     /// [cos(t·f_i), sin(t·f_i)] with f_i = 10000^(−i/half), computed in f64.

@@ -50,7 +50,13 @@ impl AudioCondition {
     /// The same line without its audio: z_l = DS(z_s), the style token alone (what
     /// `train --drop-audio` shows the network), for guidance that keeps the persona.
     pub fn without_audio(&self) -> AudioCondition {
-        AudioCondition { fused: self.style.clone(), style: self.style.clone(), frames: self.frames, z_l: None, weight: self.weight.clone() }
+        AudioCondition {
+            fused: self.style.clone(),
+            style: self.style.clone(),
+            frames: self.frames,
+            z_l: None,
+            weight: self.weight.clone(),
+        }
     }
 }
 
@@ -65,7 +71,10 @@ impl PersonaGestorNet {
     /// [`downsample_weight`](Self::downsample_weight), made once for many lines.
     pub fn audio_condition_with(&self, tokens: Tensor<3>, frames: usize, weight: Tensor<2>) -> Result<AudioCondition> {
         if frames == 0 || tokens.dims()[0] != 1 || tokens.dims()[1] == 0 {
-            return Err(ModelError::InvalidInput(format!("a line needs one row of tokens and at least one frame, got tokens {:?} for {frames} frames", tokens.dims())));
+            return Err(ModelError::InvalidInput(format!(
+                "a line needs one row of tokens and at least one frame, got tokens {:?} for {frames} frames",
+                tokens.dims()
+            )));
         }
         let (fused, style) = self.fused_and_style(tokens);
         Ok(AudioCondition { fused, style, frames, z_l: None, weight })
@@ -197,11 +206,18 @@ impl NetStream<'_> {
                     return Tensor::zeros([1, frames.len(), hidden], device);
                 }
                 self.net.extend_condition(c, frames.start + valid);
-                let z = c.z_l.clone().map_or_else(|| Tensor::zeros([1, valid, hidden], device), |z| z.narrow(1, frames.start, valid));
+                let z = c
+                    .z_l
+                    .clone()
+                    .map_or_else(|| Tensor::zeros([1, valid, hidden], device), |z| z.narrow(1, frames.start, valid));
                 if valid < frames.len() { z.pad((0, 0, 0, frames.len() - valid), 0.0) } else { z }
             })
             .collect::<Vec<_>>();
-        if pieces.len() == 1 { pieces.into_iter().next().unwrap_or_else(|| Tensor::zeros([1, frames.len(), hidden], device)) } else { Tensor::cat(pieces, 0) }
+        if pieces.len() == 1 {
+            pieces.into_iter().next().unwrap_or_else(|| Tensor::zeros([1, frames.len(), hidden], device))
+        } else {
+            Tensor::cat(pieces, 0)
+        }
     }
 
     /// z_l + n′(t) for `frames` of every item as values [B·n, H], z_l zero past an item's end
@@ -228,7 +244,14 @@ impl NetStream<'_> {
                 // z_l the condition holds (made by the backend, or ahead by the caller) is used
                 // as is; the CPU down-sampler makes the rest.
                 if let Some(z) = cond.z_l.as_ref().filter(|_| cond.ready() > have) {
-                    host.extend(z.clone().narrow(1, have, cond.ready() - have).into_data().convert::<f32>().try_into_vec::<f32>().ok()?);
+                    host.extend(
+                        z.clone()
+                            .narrow(1, have, cond.ready() - have)
+                            .into_data()
+                            .convert::<f32>()
+                            .try_into_vec::<f32>()
+                            .ok()?,
+                    );
                 }
                 let have = host.len() / hidden;
                 if let Some(ds) = downsampler.filter(|_| until > have) {
@@ -265,10 +288,22 @@ impl ChunkDenoiser for NetStream<'_> {
         self.net.lookahead()
     }
 
-    fn eps_frames(&mut self, step: usize, t: usize, x: &Tensor<3>, window: Range<usize>, frames: Range<usize>) -> Result<Tensor<3>> {
+    fn eps_frames(
+        &mut self,
+        step: usize,
+        t: usize,
+        x: &Tensor<3>,
+        window: Range<usize>,
+        frames: Range<usize>,
+    ) -> Result<Tensor<3>> {
         let cfg = self.net.config();
         let [b, w, d] = x.dims();
-        if d != cfg.motion_channels || b != self.lengths.len() || w != window.len() || frames.start < window.start || frames.end > window.end {
+        if d != cfg.motion_channels
+            || b != self.lengths.len()
+            || w != window.len()
+            || frames.start < window.start
+            || frames.end > window.end
+        {
             return Err(ModelError::InvalidInput(format!(
                 "x {:?} for window {window:?} and frames {frames:?} does not fit {} items with {} channels",
                 x.dims(),
@@ -280,11 +315,20 @@ impl ChunkDenoiser for NetStream<'_> {
             return Err(ModelError::InvalidInput(format!("step {t} ≥ N = {}", cfg.diffusion_steps)));
         }
         let device = x.device();
-        let embed = self.steps.entry(t).or_insert_with(|| self.net.step_embedding(&vec![t; b], &device).unsqueeze_dim::<3>(1)).clone();
+        let embed = self
+            .steps
+            .entry(t)
+            .or_insert_with(|| self.net.step_embedding(&vec![t; b], &device).unsqueeze_dim::<3>(1))
+            .clone();
         let n = frames.len();
         let rows = n.max(MIN_ROWS);
         if let Some(cpu) = self.cpu.clone() {
-            let misfit = || ModelError::InvalidInput(format!("the CPU network does not fit this stream's shapes ({} frames)", frames.len()));
+            let misfit = || {
+                ModelError::InvalidInput(format!(
+                    "the CPU network does not fit this stream's shapes ({} frames)",
+                    frames.len()
+                ))
+            };
             let e = match self.steps_host.get(&t) {
                 Some(e) => e.clone(),
                 None => {
@@ -297,7 +341,17 @@ impl ChunkDenoiser for NetStream<'_> {
             if self.cpu_caches.len() <= step {
                 self.cpu_caches.resize_with(step + 1, Vec::new);
             }
-            return cpu.forward(x, &self.lengths, window, frames.clone(), &c, &mut self.cpu_caches[step], &mut self.cpu_scratch).ok_or_else(misfit);
+            return cpu
+                .forward(
+                    x,
+                    &self.lengths,
+                    window,
+                    frames.clone(),
+                    &c,
+                    &mut self.cpu_caches[step],
+                    &mut self.cpu_scratch,
+                )
+                .ok_or_else(misfit);
         }
         let c = self.features(frames.clone(), &device) + embed;
         let c = if rows > n { c.pad((0, 0, 0, rows - n), 0.0) } else { c };
@@ -314,7 +368,9 @@ impl ChunkDenoiser for NetStream<'_> {
         }
         for (j, (blk, cache)) in blocks.iter().zip(caches.iter_mut()).enumerate() {
             let biases = &mut self.biases;
-            let mut bias = |nq: usize, nk: usize, off: usize| biases.entry((j, nq, nk, off)).or_insert_with(|| blk.tisa().band_bias(nq, nk, off, ctx)).clone();
+            let mut bias = |nq: usize, nk: usize, off: usize| {
+                biases.entry((j, nq, nk, off)).or_insert_with(|| blk.tisa().band_bias(nq, nk, off, ctx)).clone()
+            };
             h = blk.forward(h, c.clone(), frames.clone(), ctx, cache, &mut bias);
         }
         let eps = last.forward(h, c);

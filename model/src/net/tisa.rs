@@ -21,7 +21,8 @@ impl Tisa {
     /// Kernels spread over the past (offsets 0, −6, −12, …), unit-ish widths, small amplitudes.
     pub fn new(kernels: usize, heads: usize, device: &Device) -> Self {
         let fill = |f: &dyn Fn(usize, usize) -> f32| {
-            let data: Vec<f32> = (0..kernels).flat_map(|s| (0..heads).map(move |h| (s, h))).map(|(s, h)| f(s, h)).collect();
+            let data: Vec<f32> =
+                (0..kernels).flat_map(|s| (0..heads).map(move |h| (s, h))).map(|(s, h)| f(s, h)).collect();
             Param::from_tensor(Tensor::from_data(TensorData::new(data, [kernels, heads]), device))
         };
         Self {

@@ -9,7 +9,7 @@ use burn::nn::conv::Conv1dConfig;
 use burn::nn::{LayerNorm, PaddingConfig1d};
 use burn::tensor::{Device, Tensor, TensorData};
 
-use super::{ConvModule, ReleasedBlock, ReleasedDims, ReleasedNet, RelativeAttention, ln, schedule_from_betas};
+use super::{ConvModule, RelativeAttention, ReleasedBlock, ReleasedDims, ReleasedNet, ln, schedule_from_betas};
 use crate::error::{ModelError, Result};
 use crate::schedule::NoiseSchedule;
 use crate::wavlm::WavLm;
@@ -42,12 +42,18 @@ pub struct ReleasedCheckpoint {
 pub fn is_released(path: &Path) -> bool {
     match safetensors_header(path) {
         Some(header) => header.contains(&format!("\"{MARKER_KEY}\"")),
-        None => pytorch_reader::PytorchReader::with_top_level_key(path, "state_dict").is_ok() || pytorch_reader::PytorchReader::new(path).is_ok(),
+        None => {
+            pytorch_reader::PytorchReader::with_top_level_key(path, "state_dict").is_ok()
+                || pytorch_reader::PytorchReader::new(path).is_ok()
+        }
     }
 }
 
 fn shape_of(t: &BTreeMap<String, HostTensor>, key: &str) -> Result<Vec<usize>> {
-    t.get(key).map(|h| h.shape.clone()).ok_or_else(|| ModelError::WeightMismatch { source_name: "checkpoint".into(), problems: vec![format!("missing tensor `{key}`")] })
+    t.get(key).map(|h| h.shape.clone()).ok_or_else(|| ModelError::WeightMismatch {
+        source_name: "checkpoint".into(),
+        problems: vec![format!("missing tensor `{key}`")],
+    })
 }
 
 /// Reads the sizes off the tensors.
@@ -63,7 +69,9 @@ pub fn infer_dims(t: &BTreeMap<String, HostTensor>) -> Result<ReleasedDims> {
         }
         _ => Err(ModelError::WeightMismatch {
             source_name: "checkpoint".into(),
-            problems: vec![format!("inconsistent released shapes: style {style:?}, down-sampler {down:?}, decoder {dec:?}, u_bias {u:?}")],
+            problems: vec![format!(
+                "inconsistent released shapes: style {style:?}, down-sampler {down:?}, decoder {dec:?}, u_bias {u:?}"
+            )],
         }),
     }
 }
@@ -90,8 +98,14 @@ impl ReleasedCheckpoint {
 
     /// Builds from named tensors (authors' names). Tensors under [`WAVLM_PREFIX`] become the
     /// WavLM; every other missing, unexpected or mis-shaped tensor is named in the error.
-    pub fn from_tensors(source: String, tensors: BTreeMap<String, HostTensor>, freqs: Option<Vec<f32>>, device: &Device) -> Result<Self> {
-        let (wavlm_tensors, mut tensors): (BTreeMap<_, _>, BTreeMap<_, _>) = tensors.into_iter().partition(|(k, _)| k.starts_with(WAVLM_PREFIX));
+    pub fn from_tensors(
+        source: String,
+        tensors: BTreeMap<String, HostTensor>,
+        freqs: Option<Vec<f32>>,
+        device: &Device,
+    ) -> Result<Self> {
+        let (wavlm_tensors, mut tensors): (BTreeMap<_, _>, BTreeMap<_, _>) =
+            tensors.into_iter().partition(|(k, _)| k.starts_with(WAVLM_PREFIX));
         let wavlm = if wavlm_tensors.is_empty() {
             None
         } else {
@@ -104,7 +118,9 @@ impl ReleasedCheckpoint {
             (Some(t), _) if t.data.len() == h => t.data,
             (_, Some(f)) if f.len() == h => f,
             _ => {
-                log::warn!("{source}: no torch step-table frequencies; using powf, which differs from torch by an ulp in a few of {h} entries");
+                log::warn!(
+                    "{source}: no torch step-table frequencies; using powf, which differs from torch by an ulp in a few of {h} entries"
+                );
                 (0..h).map(|i| 10f32.powf(i as f32 * 4.0 / h as f32)).collect()
             }
         };
@@ -112,7 +128,20 @@ impl ReleasedCheckpoint {
         let mut w = WeightLoader::new(source, tensors, device);
         // Buffers we do not need: the other schedule arrays, the shared decoder copy, BN's
         // counter.
-        for k in ["alphas_cumprod", "alphas_cumprod_prev", "sqrt_alphas_cumprod", "sqrt_one_minus_alphas_cumprod", "log_one_minus_alphas_cumprod", "sqrt_recip_alphas_cumprod", "sqrt_recipm1_alphas_cumprod", "posterior_variance", "posterior_log_variance_clipped", "posterior_mean_coef1", "posterior_mean_coef2", "num_batches_tracked"] {
+        for k in [
+            "alphas_cumprod",
+            "alphas_cumprod_prev",
+            "sqrt_alphas_cumprod",
+            "sqrt_one_minus_alphas_cumprod",
+            "log_one_minus_alphas_cumprod",
+            "sqrt_recip_alphas_cumprod",
+            "sqrt_recipm1_alphas_cumprod",
+            "posterior_variance",
+            "posterior_log_variance_clipped",
+            "posterior_mean_coef1",
+            "posterior_mean_coef2",
+            "num_batches_tracked",
+        ] {
             w.ignore(k);
         }
         let betas = match betas {
@@ -140,8 +169,22 @@ impl ReleasedNet {
     fn load(dims: ReleasedDims, step_freqs: Vec<f32>, w: &mut WeightLoader, device: &Device) -> Self {
         let ReleasedDims { audio: a, hidden: h, motion: d, heads, blocks } = dims;
         let dh = h / heads;
-        let conv = |w: &mut WeightLoader, p: &str, cin: usize, cout: usize, k: usize, stride: usize, dil: usize, groups: usize, bias: bool| {
-            let mut c = Conv1dConfig::new(cin, cout, k).with_stride(stride).with_dilation(dil).with_groups(groups).with_bias(bias).with_padding(PaddingConfig1d::Valid).init(device);
+        let conv = |w: &mut WeightLoader,
+                    p: &str,
+                    cin: usize,
+                    cout: usize,
+                    k: usize,
+                    stride: usize,
+                    dil: usize,
+                    groups: usize,
+                    bias: bool| {
+            let mut c = Conv1dConfig::new(cin, cout, k)
+                .with_stride(stride)
+                .with_dilation(dil)
+                .with_groups(groups)
+                .with_bias(bias)
+                .with_padding(PaddingConfig1d::Valid)
+                .init(device);
             c.weight = Param::from_tensor(w.tensor(&format!("{p}.weight"), [cout, cin / groups, k]));
             if bias {
                 c.bias = Some(Param::from_tensor(w.tensor(&format!("{p}.bias"), [cout])));
@@ -160,7 +203,9 @@ impl ReleasedNet {
                 let p = format!("model.blocks.{i}");
                 let m = format!("{p}.attn.0.module");
                 let s = format!("{p}.attn.1.module.sequential");
-                let pe = w.tensor::<3>(&format!("{m}.positional_encoding.pe"), [1, super::WINDOW_FRAMES, h]).reshape([super::WINDOW_FRAMES, h]);
+                let pe = w
+                    .tensor::<3>(&format!("{m}.positional_encoding.pe"), [1, super::WINDOW_FRAMES, h])
+                    .reshape([super::WINDOW_FRAMES, h]);
                 let attention = RelativeAttention {
                     norm: norm(w, &format!("{m}.layer_norm"), h, 1e-5),
                     query: w.linear(&format!("{m}.attention.query_proj.linear"), h, h, true),
@@ -201,7 +246,21 @@ impl ReleasedNet {
             .collect();
         let final_linear = w.linear("model.final_layer.adaLN_modulation.1", h, 2 * h, true);
         let decoder = conv(w, "model.motion_decoder.net.1", h, d, 1, 1, 1, 1, true);
-        Self { style_conv, style_norm, down_conv, down_norm, step_freqs, step1, step2, encoder, blocks, final_norm: plain_norm(h, device), final_linear, decoder, dims }
+        Self {
+            style_conv,
+            style_norm,
+            down_conv,
+            down_norm,
+            step_freqs,
+            step1,
+            step2,
+            encoder,
+            blocks,
+            final_norm: plain_norm(h, device),
+            final_linear,
+            decoder,
+            dims,
+        }
     }
 }
 

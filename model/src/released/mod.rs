@@ -129,7 +129,8 @@ impl ReleasedCondition {
         let t = z_l.dims()[1];
         let device = z_l.device();
         // Relative shift: S_ij = Q_{i, T−1−(i−j)} for j ≤ i (j > i is masked anyway).
-        let idx: Vec<i64> = (0..t).flat_map(|i| (0..t).map(move |j| (t - 1 + j).saturating_sub(i).min(t - 1) as i64)).collect();
+        let idx: Vec<i64> =
+            (0..t).flat_map(|i| (0..t).map(move |j| (t - 1 + j).saturating_sub(i).min(t - 1) as i64)).collect();
         let mask: Vec<bool> = (0..t).flat_map(|i| (0..t).map(move |j| j >= i)).collect();
         Self {
             z_l,
@@ -176,7 +177,8 @@ impl RelativeAttention {
         let q = split(self.query.forward(x.clone()));
         let k = split(self.key.forward(x.clone()));
         let v = split(self.value.forward(x));
-        let pos = self.pos.forward(self.pe.clone().narrow(0, 0, t)).reshape([t, h, dh]).swap_dims(0, 1).unsqueeze_dim::<4>(0); // [1, h, T, dh]
+        let pos =
+            self.pos.forward(self.pe.clone().narrow(0, 0, t)).reshape([t, h, dh]).swap_dims(0, 1).unsqueeze_dim::<4>(0); // [1, h, T, dh]
         let u = self.u_bias.clone().reshape([1, h, 1, dh]);
         let vb = self.v_bias.clone().reshape([1, h, 1, dh]);
         let content = (q.clone() + u).matmul(k.swap_dims(2, 3)); // [B, h, T, T]
@@ -204,7 +206,14 @@ impl ConvModule {
 }
 
 impl ReleasedBlock {
-    fn forward(&self, x: Tensor<3>, c: Tensor<3>, cond: &ReleasedCondition, trace: &mut Trace<'_>, first: bool) -> Tensor<3> {
+    fn forward(
+        &self,
+        x: Tensor<3>,
+        c: Tensor<3>,
+        cond: &ReleasedCondition,
+        trace: &mut Trace<'_>,
+        first: bool,
+    ) -> Tensor<3> {
         let m = self.ada_linear.forward(self.ada_norm.forward(silu(c)));
         if first {
             record(trace, "block0_adaLN", &m);
@@ -215,7 +224,11 @@ impl ReleasedBlock {
         let y1 = y.clone() + mhsa.clone();
         let y2 = y1.clone() + self.conv.forward(y1);
         let x = x + gate1 * y2.clone();
-        let mlp = self.fc2.forward(gelu_approximate(self.fc1.forward(modulate(self.norm0.forward(x.clone()), shift2, scale2))));
+        let mlp = self.fc2.forward(gelu_approximate(self.fc1.forward(modulate(
+            self.norm0.forward(x.clone()),
+            shift2,
+            scale2,
+        ))));
         if first {
             record(trace, "block0_y", &y);
             record(trace, "block0_mhsa_out", &mhsa);
@@ -257,7 +270,11 @@ impl ReleasedNet {
     fn condition_traced(&self, z_a: Tensor<3>, trace: &mut Trace<'_>) -> Result<ReleasedCondition> {
         let [_, t, d] = z_a.dims();
         if t != WINDOW_TOKENS || d != self.dims.audio {
-            return Err(ModelError::InvalidInput(format!("released windows are [B, {WINDOW_TOKENS}, {}] tokens, got {:?}", self.dims.audio, z_a.dims())));
+            return Err(ModelError::InvalidInput(format!(
+                "released windows are [B, {WINDOW_TOKENS}, {}] tokens, got {:?}",
+                self.dims.audio,
+                z_a.dims()
+            )));
         }
         let z_s = self.style_norm.forward(self.style_conv.forward(z_a.clone().swap_dims(1, 2)).swap_dims(1, 2)); // [B, 1, D′]
         record(trace, "z_s", &z_s);
@@ -272,10 +289,21 @@ impl ReleasedNet {
         self.predict_eps_traced(x, cond, steps, &mut None)
     }
 
-    fn predict_eps_traced(&self, x: Tensor<3>, cond: &ReleasedCondition, steps: &[usize], trace: &mut Trace<'_>) -> Result<Tensor<3>> {
+    fn predict_eps_traced(
+        &self,
+        x: Tensor<3>,
+        cond: &ReleasedCondition,
+        steps: &[usize],
+        trace: &mut Trace<'_>,
+    ) -> Result<Tensor<3>> {
         let [b, t, d] = x.dims();
         if d != self.dims.motion || t != cond.z_l.dims()[1] || b != cond.z_l.dims()[0] || steps.len() != b {
-            return Err(ModelError::InvalidInput(format!("x {:?} does not fit a condition {:?} and {} steps", x.dims(), cond.z_l.dims(), steps.len())));
+            return Err(ModelError::InvalidInput(format!(
+                "x {:?} does not fit a condition {:?} and {} steps",
+                x.dims(),
+                cond.z_l.dims(),
+                steps.len()
+            )));
         }
         let device = x.device();
         let n_emb = self.step_embedding(steps, &device);
@@ -296,7 +324,12 @@ impl ReleasedNet {
     }
 
     /// One forward with every intermediate the parity fixtures hold (full frames).
-    pub fn forward_traced(&self, x: Tensor<3>, z_a: Tensor<3>, steps: &[usize]) -> Result<(Tensor<3>, BTreeMap<String, Tensor<3>>)> {
+    pub fn forward_traced(
+        &self,
+        x: Tensor<3>,
+        z_a: Tensor<3>,
+        steps: &[usize],
+    ) -> Result<(Tensor<3>, BTreeMap<String, Tensor<3>>)> {
         let mut map = BTreeMap::new();
         let mut trace: Trace<'_> = Some(&mut map);
         let cond = self.condition_traced(z_a, &mut trace)?;
@@ -309,7 +342,13 @@ impl ReleasedNet {
 pub fn schedule_from_betas(betas: &[f32]) -> NoiseSchedule {
     let betas: Vec<f64> = betas.iter().map(|&b| f64::from(b)).collect();
     let mut prod = 1.0;
-    let alphas_cumprod = betas.iter().map(|b| { prod *= 1.0 - b; prod }).collect();
+    let alphas_cumprod = betas
+        .iter()
+        .map(|b| {
+            prod *= 1.0 - b;
+            prod
+        })
+        .collect();
     NoiseSchedule { betas, alphas_cumprod }
 }
 

@@ -12,10 +12,10 @@ use super::{ReleasedCheckpoint, ReleasedCondition, ReleasedNet, WINDOW_FRAMES, W
 use crate::audio::Waveform;
 use crate::error::{ModelError, Result};
 use crate::generator::GestureGenerator;
-use crate::stream::FeatureStream;
 use crate::pipeline::{GestureFeatures, SamplerOptions};
 use crate::sampler::{Denoiser, Prediction, StepEvent, WholeSequence, seeded_staircase};
 use crate::schedule::NoiseSchedule;
+use crate::stream::FeatureStream;
 use crate::wavlm::{FeatExtractNorm, WavLm};
 use crate::weights::read_safetensors;
 
@@ -45,7 +45,10 @@ impl AudioScaler {
         let mut take = |k: &str| t.remove(k).map(|v| v.data).filter(|v| v.len() == WINDOW_SAMPLES);
         match (take("mean"), take("scale")) {
             (Some(mean), Some(scale)) if scale.iter().all(|s| s.is_finite() && *s > 0.0) => Ok(Self { mean, scale }),
-            _ => Err(ModelError::BadFile { path: path.to_owned(), reason: format!("needs `mean` and positive `scale`, {WINDOW_SAMPLES} values each") }),
+            _ => Err(ModelError::BadFile {
+                path: path.to_owned(),
+                reason: format!("needs `mean` and positive `scale`, {WINDOW_SAMPLES} values each"),
+            }),
         }
     }
 
@@ -88,16 +91,30 @@ pub fn input_scaler_path(checkpoint: &Path) -> PathBuf {
 impl ReleasedModel {
     /// Pairs a checkpoint with a WavLM. `normalize` follows the WavLM: Large normalises the
     /// waveform batch, Base+ does not (spec §c.1 step 4).
-    pub fn new(checkpoint: ReleasedCheckpoint, wavlm: WavLm, input_scaler: Option<AudioScaler>, device: Device) -> Result<Self> {
+    pub fn new(
+        checkpoint: ReleasedCheckpoint,
+        wavlm: WavLm,
+        input_scaler: Option<AudioScaler>,
+        device: Device,
+    ) -> Result<Self> {
         let ReleasedCheckpoint { net, schedule, .. } = checkpoint;
         if wavlm.hidden_size() != net.dims().audio {
-            return Err(ModelError::InvalidConfig(format!("WavLM width {} does not match the network's {}", wavlm.hidden_size(), net.dims().audio)));
+            return Err(ModelError::InvalidConfig(format!(
+                "WavLM width {} does not match the network's {}",
+                wavlm.hidden_size(),
+                net.dims().audio
+            )));
         }
         if wavlm.config().num_hidden_layers < WAVLM_LAYER {
-            return Err(ModelError::InvalidConfig(format!("WavLM has {} layers; the released model reads hidden state {WAVLM_LAYER}", wavlm.config().num_hidden_layers)));
+            return Err(ModelError::InvalidConfig(format!(
+                "WavLM has {} layers; the released model reads hidden state {WAVLM_LAYER}",
+                wavlm.config().num_hidden_layers
+            )));
         }
         if input_scaler.is_none() {
-            log::warn!("no audio input scaler: using raw waveforms (harmless for WavLM-Large, whose normalisation cancels it; Base+ models need it)");
+            log::warn!(
+                "no audio input scaler: using raw waveforms (harmless for WavLM-Large, whose normalisation cancels it; Base+ models need it)"
+            );
         }
         let normalize = wavlm.config().feat_extract_norm == FeatExtractNorm::Layer;
         Ok(Self { net, schedule, wavlm, input_scaler, normalize, device })
@@ -110,7 +127,12 @@ impl ReleasedModel {
         let wavlm = match (ckpt.wavlm.take(), wavlm_dir) {
             (_, Some(dir)) => WavLm::from_hf_dir(dir, &device)?,
             (Some(w), None) => w,
-            (None, None) => return Err(ModelError::InvalidConfig(format!("{} holds no WavLM: pass the HF WavLM-Large folder", checkpoint.display()))),
+            (None, None) => {
+                return Err(ModelError::InvalidConfig(format!(
+                    "{} holds no WavLM: pass the HF WavLM-Large folder",
+                    checkpoint.display()
+                )));
+            }
         };
         let scaler_path = input_scaler_path(checkpoint);
         let scaler = scaler_path.exists().then(|| AudioScaler::load(&scaler_path)).transpose()?;
@@ -157,7 +179,12 @@ impl GestureGenerator for ReleasedModel {
         0.025
     }
 
-    fn stream<'a>(&'a self, wave: &Waveform, options: SamplerOptions, seed: u64) -> Result<Box<dyn FeatureStream + 'a>> {
+    fn stream<'a>(
+        &'a self,
+        wave: &Waveform,
+        options: SamplerOptions,
+        seed: u64,
+    ) -> Result<Box<dyn FeatureStream + 'a>> {
         wave.require_at_least(self.min_seconds())?;
         if options.guidance.is_some_and(|g| g.is_active()) {
             return Err(ModelError::InvalidInput("the released networks were trained with their audio always present: they have no unconditional output to guide against".into()));
@@ -172,7 +199,13 @@ impl ReleasedModel {
     /// noise from the seed's stream w. The Conformer convolution in every block gives each
     /// step a look-ahead of one frame per block, and the windows are independent, so the
     /// line is sampled whole (the shared core with one chunk per window batch).
-    fn generate_whole(&self, wave: &Waveform, options: SamplerOptions, seed: u64, on_step: &mut dyn FnMut(&StepEvent<'_>) -> ControlFlow<()>) -> Result<GestureFeatures> {
+    fn generate_whole(
+        &self,
+        wave: &Waveform,
+        options: SamplerOptions,
+        seed: u64,
+        on_step: &mut dyn FnMut(&StepEvent<'_>) -> ControlFlow<()>,
+    ) -> Result<GestureFeatures> {
         let (n, batch) = self.windows(wave);
         let tokens = self.wavlm.hidden_state(batch, WAVLM_LAYER)?;
         let cond = self.net.condition(tokens)?;
@@ -180,9 +213,14 @@ impl ReleasedModel {
         let seeds: Vec<u64> = (0..n as u64).map(|w| seed.wrapping_add(w.wrapping_mul(0x9E37_79B9_7F4A_7C15))).collect();
         let lengths = vec![WINDOW_FRAMES; n];
         let denoiser = WholeSequence::new(Conditioned { net: &self.net, cond: &cond, windows: n }, WINDOW_FRAMES);
-        let mut stairs = seeded_staircase(denoiser, &self.schedule, Prediction::Eps, options, &seeds, &lengths, d, &self.device)?;
+        let mut stairs =
+            seeded_staircase(denoiser, &self.schedule, Prediction::Eps, options, &seeds, &lengths, d, &self.device)?;
         let x0 = stairs.advance(WINDOW_FRAMES, on_step)?;
-        let mut data = x0.into_data().convert::<f32>().try_into_vec::<f32>().map_err(|e| ModelError::InvalidInput(format!("reading the result: {e:?}")))?;
+        let mut data = x0
+            .into_data()
+            .convert::<f32>()
+            .try_into_vec::<f32>()
+            .map_err(|e| ModelError::InvalidInput(format!("reading the result: {e:?}")))?;
         let frames = wave.samples().len().div_ceil(SAMPLES_PER_FRAME).clamp(1, n * WINDOW_FRAMES);
         data.truncate(frames * d);
         Ok(GestureFeatures { frames, channels: d, fps: FPS, data })
@@ -209,7 +247,11 @@ impl FeatureStream for ReleasedStream<'_> {
         self.emitted
     }
 
-    fn next_chunk(&mut self, frames: usize, on_step: &mut dyn FnMut(&StepEvent<'_>) -> ControlFlow<()>) -> Result<GestureFeatures> {
+    fn next_chunk(
+        &mut self,
+        frames: usize,
+        on_step: &mut dyn FnMut(&StepEvent<'_>) -> ControlFlow<()>,
+    ) -> Result<GestureFeatures> {
         if self.emitted >= self.frames {
             return Err(ModelError::InvalidInput("the line is complete".into()));
         }
@@ -219,6 +261,11 @@ impl FeatureStream for ReleasedStream<'_> {
         let whole = self.whole.as_ref().ok_or_else(|| ModelError::InvalidInput("no result".into()))?;
         let (a, b) = (self.emitted, (self.emitted + frames.max(1)).min(whole.frames));
         self.emitted = b;
-        Ok(GestureFeatures { frames: b - a, channels: whole.channels, fps: whole.fps, data: whole.data[a * whole.channels..b * whole.channels].to_vec() })
+        Ok(GestureFeatures {
+            frames: b - a,
+            channels: whole.channels,
+            fps: whole.fps,
+            data: whole.data[a * whole.channels..b * whole.channels].to_vec(),
+        })
     }
 }

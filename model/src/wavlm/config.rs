@@ -61,7 +61,8 @@ impl WavLmConfig {
     /// Reads and checks an HF `config.json`.
     pub fn from_json_file(path: &Path) -> Result<Self> {
         let text = std::fs::read_to_string(path).map_err(|source| ModelError::Io { path: path.to_owned(), source })?;
-        let cfg: Self = serde_json::from_str(&text).map_err(|e| ModelError::BadFile { path: path.to_owned(), reason: e.to_string() })?;
+        let cfg: Self = serde_json::from_str(&text)
+            .map_err(|e| ModelError::BadFile { path: path.to_owned(), reason: e.to_string() })?;
         cfg.validate()?;
         Ok(cfg)
     }
@@ -103,11 +104,17 @@ impl WavLmConfig {
     /// Checks the consistency that the forward pass relies on.
     pub fn validate(&self) -> Result<()> {
         let bad = |m: String| Err(ModelError::InvalidConfig(m));
-        if self.conv_dim.is_empty() || self.conv_dim.len() != self.conv_kernel.len() || self.conv_dim.len() != self.conv_stride.len() {
+        if self.conv_dim.is_empty()
+            || self.conv_dim.len() != self.conv_kernel.len()
+            || self.conv_dim.len() != self.conv_stride.len()
+        {
             return bad("conv_dim, conv_kernel and conv_stride must be non-empty and of equal length".into());
         }
         if self.num_attention_heads == 0 || self.hidden_size % self.num_attention_heads != 0 {
-            return bad(format!("hidden_size {} is not divisible by {} heads", self.hidden_size, self.num_attention_heads));
+            return bad(format!(
+                "hidden_size {} is not divisible by {} heads",
+                self.hidden_size, self.num_attention_heads
+            ));
         }
         if self.num_conv_pos_embedding_groups == 0 || self.hidden_size % self.num_conv_pos_embedding_groups != 0 {
             return bad("hidden_size must be divisible by num_conv_pos_embedding_groups".into());
@@ -151,7 +158,8 @@ pub fn relative_bucket(rel: i64, num_buckets: usize, max_distance: usize) -> usi
         bucket += m;
     } else {
         // HF evaluates the log in f32 and truncates toward zero.
-        let ratio = ((m as f32 / max_exact as f32).ln() / (max_distance as f32 / max_exact as f32).ln()) * (nb - max_exact) as f32;
+        let ratio = ((m as f32 / max_exact as f32).ln() / (max_distance as f32 / max_exact as f32).ln())
+            * (nb - max_exact) as f32;
         let large = max_exact + ratio as i64;
         bucket += large.min(nb - 1);
     }

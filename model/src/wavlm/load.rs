@@ -4,8 +4,8 @@
 use std::path::Path;
 
 use burn::module::Param;
-use burn::nn::{GroupNormConfig, PaddingConfig1d};
 use burn::nn::conv::Conv1dConfig;
+use burn::nn::{GroupNormConfig, PaddingConfig1d};
 use burn::tensor::{Device, Tensor, TensorData};
 
 use super::{FeatExtractNorm, WavLm, WavLmConfig, WavLmLayer};
@@ -40,7 +40,8 @@ impl WavLm {
         let mut conv_layer_norms = Vec::new();
         let mut conv_group_norm = None;
         let mut c_in = 1;
-        for (i, ((&c, &k), &s)) in config.conv_dim.iter().zip(&config.conv_kernel).zip(&config.conv_stride).enumerate() {
+        for (i, ((&c, &k), &s)) in config.conv_dim.iter().zip(&config.conv_kernel).zip(&config.conv_stride).enumerate()
+        {
             let p = format!("feature_extractor.conv_layers.{i}");
             conv_layers.push(w.conv1d(&format!("{p}.conv"), c_in, c, k, s, 1, 0, config.conv_bias));
             match config.feat_extract_norm {
@@ -61,7 +62,9 @@ impl WavLm {
         let pos_conv = load_pos_conv(&config, w, &device);
         let encoder_layer_norm = w.layer_norm("encoder.layer_norm", d, eps);
         let heads = config.num_attention_heads;
-        let rel_attn_embed = Param::from_tensor(w.tensor("encoder.layers.0.attention.rel_attn_embed.weight", [config.num_buckets, heads]));
+        let rel_attn_embed = Param::from_tensor(
+            w.tensor("encoder.layers.0.attention.rel_attn_embed.weight", [config.num_buckets, heads]),
+        );
         let dh = d / heads;
         let layers = (0..config.num_hidden_layers)
             .map(|l| {
@@ -72,9 +75,16 @@ impl WavLm {
                     v_proj: w.linear(&format!("{p}.attention.v_proj"), d, d, true),
                     out_proj: w.linear(&format!("{p}.attention.out_proj"), d, d, true),
                     gru_rel_pos_linear: w.linear(&format!("{p}.attention.gru_rel_pos_linear"), dh, 8, true),
-                    gru_rel_pos_const: Param::from_tensor(w.tensor::<4>(&format!("{p}.attention.gru_rel_pos_const"), [1, heads, 1, 1]).reshape([heads])),
+                    gru_rel_pos_const: Param::from_tensor(
+                        w.tensor::<4>(&format!("{p}.attention.gru_rel_pos_const"), [1, heads, 1, 1]).reshape([heads]),
+                    ),
                     layer_norm: w.layer_norm(&format!("{p}.layer_norm"), d, eps),
-                    ffn_in: w.linear(&format!("{p}.feed_forward.intermediate_dense"), d, config.intermediate_size, true),
+                    ffn_in: w.linear(
+                        &format!("{p}.feed_forward.intermediate_dense"),
+                        d,
+                        config.intermediate_size,
+                        true,
+                    ),
                     ffn_out: w.linear(&format!("{p}.feed_forward.output_dense"), config.intermediate_size, d, true),
                     final_layer_norm: w.layer_norm(&format!("{p}.final_layer_norm"), d, eps),
                     heads,

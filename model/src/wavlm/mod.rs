@@ -127,17 +127,27 @@ impl WavLm {
             x = layer.forward(x, position_bias.clone());
             hidden_states.push(x.clone());
         }
-        let last_hidden_state = (max_layer == self.layers.len()).then(|| {
-            if self.config.do_stable_layer_norm { self.encoder_layer_norm.forward(x.clone()) } else { x }
-        });
-        Ok(WavLmOutput { conv_features, extract_features, projected_features, pos_conv_embedding, hidden_states, last_hidden_state, position_bias })
+        let last_hidden_state = (max_layer == self.layers.len())
+            .then(|| if self.config.do_stable_layer_norm { self.encoder_layer_norm.forward(x.clone()) } else { x });
+        Ok(WavLmOutput {
+            conv_features,
+            extract_features,
+            projected_features,
+            pos_conv_embedding,
+            hidden_states,
+            last_hidden_state,
+            position_bias,
+        })
     }
 
     /// HF `hidden_states[index]`: [B, T', D'] (index 0 is the encoder input, k the output of
     /// layer k; no final LayerNorm on any index).
     pub fn hidden_state(&self, wave: Tensor<2>, index: usize) -> Result<Tensor<3>> {
         if index > self.layers.len() {
-            return Err(ModelError::InvalidInput(format!("hidden state {index} requested of a {}-layer WavLM", self.layers.len())));
+            return Err(ModelError::InvalidInput(format!(
+                "hidden state {index} requested of a {}-layer WavLM",
+                self.layers.len()
+            )));
         }
         let mut out = self.forward(wave, index)?;
         out.hidden_states.pop().ok_or_else(|| ModelError::InvalidInput("no hidden state".into()))
@@ -154,9 +164,8 @@ impl WavLm {
     /// Layer 0's relative position bias `rel_attn_embed[bucket(j − i)]`, [heads, T, T].
     fn position_bias(&self, t: usize) -> Tensor<3> {
         let (nb, md) = (self.config.num_buckets, self.config.max_bucket_distance);
-        let idx: Vec<i64> = (0..t)
-            .flat_map(|i| (0..t).map(move |j| relative_bucket(j as i64 - i as i64, nb, md) as i64))
-            .collect();
+        let idx: Vec<i64> =
+            (0..t).flat_map(|i| (0..t).map(move |j| relative_bucket(j as i64 - i as i64, nb, md) as i64)).collect();
         let device = self.rel_attn_embed.device();
         let idx = Tensor::<1, Int>::from_data(TensorData::new(idx, [t * t]), &device);
         let heads = self.config.num_attention_heads;

@@ -42,9 +42,15 @@ pub fn hf_name(unilm: &str) -> Option<String> {
     let tail = if let Some(t) = tail.strip_prefix("self_attn.") {
         match t {
             "grep_a" => "attention.gru_rel_pos_const".to_owned(),
-            _ if t.starts_with("grep_linear.") => format!("attention.gru_rel_pos_linear.{}", &t["grep_linear.".len()..]),
-            _ if t.starts_with("relative_attention_bias.") => format!("attention.rel_attn_embed.{}", &t["relative_attention_bias.".len()..]),
-            _ if ["q_proj.", "k_proj.", "v_proj.", "out_proj."].iter().any(|p| t.starts_with(p)) => format!("attention.{t}"),
+            _ if t.starts_with("grep_linear.") => {
+                format!("attention.gru_rel_pos_linear.{}", &t["grep_linear.".len()..])
+            }
+            _ if t.starts_with("relative_attention_bias.") => {
+                format!("attention.rel_attn_embed.{}", &t["relative_attention_bias.".len()..])
+            }
+            _ if ["q_proj.", "k_proj.", "v_proj.", "out_proj."].iter().any(|p| t.starts_with(p)) => {
+                format!("attention.{t}")
+            }
             _ => return None,
         }
     } else if let Some(t) = tail.strip_prefix("self_attn_layer_norm.") {
@@ -66,26 +72,44 @@ pub fn hf_name(unilm: &str) -> Option<String> {
 /// and the Large recipe (layer-norm conv stack) always comes with the pre-LN encoder.
 pub fn config_from_unilm(tensors: &BTreeMap<String, HostTensor>) -> Result<WavLmConfig> {
     let shape = |k: &str| tensors.get(k).map(|t| t.shape.clone());
-    let missing = |k: &str| ModelError::WeightMismatch { source_name: "WavLM (unilm names)".into(), problems: vec![format!("missing tensor `{k}`")] };
+    let missing = |k: &str| ModelError::WeightMismatch {
+        source_name: "WavLM (unilm names)".into(),
+        problems: vec![format!("missing tensor `{k}`")],
+    };
     let proj = shape("post_extract_proj.weight").ok_or_else(|| missing("post_extract_proj.weight"))?;
     let fc1 = shape("encoder.layers.0.fc1.weight").ok_or_else(|| missing("encoder.layers.0.fc1.weight"))?;
-    let bias = shape("encoder.layers.0.self_attn.relative_attention_bias.weight").ok_or_else(|| missing("encoder.layers.0.self_attn.relative_attention_bias.weight"))?;
+    let bias = shape("encoder.layers.0.self_attn.relative_attention_bias.weight")
+        .ok_or_else(|| missing("encoder.layers.0.self_attn.relative_attention_bias.weight"))?;
     let pos = shape("encoder.pos_conv.0.weight_v").ok_or_else(|| missing("encoder.pos_conv.0.weight_v"))?;
-    let convs: Vec<Vec<usize>> = (0..).map_while(|i| shape(&format!("feature_extractor.conv_layers.{i}.0.weight"))).collect();
-    let (&[d, _], &[ffn, _], &[buckets, heads], &[_, per_group, kernel], false) = (proj.as_slice(), fc1.as_slice(), bias.as_slice(), pos.as_slice(), convs.is_empty()) else {
-        return Err(ModelError::WeightMismatch { source_name: "WavLM (unilm names)".into(), problems: vec![format!("unexpected shapes: post_extract_proj {proj:?}, fc1 {fc1:?}, relative_attention_bias {bias:?}, pos_conv {pos:?}")] });
+    let convs: Vec<Vec<usize>> =
+        (0..).map_while(|i| shape(&format!("feature_extractor.conv_layers.{i}.0.weight"))).collect();
+    let (&[d, _], &[ffn, _], &[buckets, heads], &[_, per_group, kernel], false) =
+        (proj.as_slice(), fc1.as_slice(), bias.as_slice(), pos.as_slice(), convs.is_empty())
+    else {
+        return Err(ModelError::WeightMismatch {
+            source_name: "WavLM (unilm names)".into(),
+            problems: vec![format!(
+                "unexpected shapes: post_extract_proj {proj:?}, fc1 {fc1:?}, relative_attention_bias {bias:?}, pos_conv {pos:?}"
+            )],
+        });
     };
     let layer_norm = tensors.contains_key("feature_extractor.conv_layers.0.2.1.weight");
     let base = WavLmConfig::base();
     let config = WavLmConfig {
         hidden_size: d,
-        num_hidden_layers: (0..).take_while(|l| tensors.contains_key(&format!("encoder.layers.{l}.fc1.weight"))).count(),
+        num_hidden_layers: (0..)
+            .take_while(|l| tensors.contains_key(&format!("encoder.layers.{l}.fc1.weight")))
+            .count(),
         num_attention_heads: heads,
         intermediate_size: ffn,
         conv_dim: convs.iter().map(|s| s[0]).collect(),
         conv_kernel: convs.iter().map(|s| s.get(2).copied().unwrap_or(1)).collect(),
         // Strides are not in any shape; every released WavLM uses the standard stack.
-        conv_stride: if convs.len() == base.conv_stride.len() { base.conv_stride.clone() } else { vec![2; convs.len()] },
+        conv_stride: if convs.len() == base.conv_stride.len() {
+            base.conv_stride.clone()
+        } else {
+            vec![2; convs.len()]
+        },
         conv_bias: tensors.contains_key("feature_extractor.conv_layers.0.0.bias"),
         feat_extract_norm: if layer_norm { FeatExtractNorm::Layer } else { FeatExtractNorm::Group },
         do_stable_layer_norm: layer_norm,
@@ -101,9 +125,16 @@ pub fn config_from_unilm(tensors: &BTreeMap<String, HostTensor>) -> Result<WavLm
 impl WavLm {
     /// Builds a WavLM from unilm-named tensors (geometry from [`config_from_unilm`]); every
     /// tensor without an HF counterpart is reported as unexpected.
-    pub fn from_unilm(source: &str, tensors: BTreeMap<String, HostTensor>, device: &burn::tensor::Device) -> Result<Self> {
+    pub fn from_unilm(
+        source: &str,
+        tensors: BTreeMap<String, HostTensor>,
+        device: &burn::tensor::Device,
+    ) -> Result<Self> {
         let config = config_from_unilm(&tensors)?;
-        let renamed = tensors.into_iter().map(|(k, v)| (hf_name(&k).unwrap_or_else(|| format!("{k} (unilm name with no HF counterpart)")), v)).collect();
+        let renamed = tensors
+            .into_iter()
+            .map(|(k, v)| (hf_name(&k).unwrap_or_else(|| format!("{k} (unilm name with no HF counterpart)")), v))
+            .collect();
         let mut loader = WeightLoader::new(source, renamed, device);
         Self::load(config, &mut loader).and_then(|m| loader.finish().map(|()| m))
     }

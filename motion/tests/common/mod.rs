@@ -11,7 +11,11 @@ pub fn shared_motion_dir() -> PathBuf {
 /// BVH files in a folder, sorted.
 pub fn bvh_files_in(dir: &std::path::Path) -> Vec<PathBuf> {
     let mut v: Vec<PathBuf> = std::fs::read_dir(dir)
-        .map(|rd| rd.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.extension().is_some_and(|e| e.eq_ignore_ascii_case("bvh"))).collect())
+        .map(|rd| {
+            rd.filter_map(|e| e.ok().map(|e| e.path()))
+                .filter(|p| p.extension().is_some_and(|e| e.eq_ignore_ascii_case("bvh")))
+                .collect()
+        })
         .unwrap_or_default();
     v.sort();
     v

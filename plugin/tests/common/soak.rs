@@ -47,7 +47,13 @@ struct Outcomes {
     failed_requests: usize,
 }
 
-fn collect(mut o: ResMut<Outcomes>, mut s: MessageReader<GestureStarted>, mut r: MessageReader<GestureReady>, mut f: MessageReader<GestureFailed>, mut c: MessageReader<GestureCancelled>) {
+fn collect(
+    mut o: ResMut<Outcomes>,
+    mut s: MessageReader<GestureStarted>,
+    mut r: MessageReader<GestureReady>,
+    mut f: MessageReader<GestureFailed>,
+    mut c: MessageReader<GestureCancelled>,
+) {
     for e in s.read() {
         o.started.insert(e.job, e.entity);
     }
@@ -121,11 +127,25 @@ fn bad(rng: &mut Lcg) -> DialogueLine {
 /// game asks relative to what the engine can do). `checkpoint` runs when 20, then every 50,
 /// requests have ended (memory figures), with the count.
 #[allow(clippy::too_many_arguments)]
-pub fn soak(engine: EngineSource, skeleton: &Skeleton, settings: GestureSettings, requests: usize, speakers: usize, seed: u64, pace: Duration, mut checkpoint: impl FnMut(usize)) -> SoakReport {
+pub fn soak(
+    engine: EngineSource,
+    skeleton: &Skeleton,
+    settings: GestureSettings,
+    requests: usize,
+    speakers: usize,
+    seed: u64,
+    pace: Duration,
+    mut checkpoint: impl FnMut(usize),
+) -> SoakReport {
     let mut app = App::new();
     app.add_plugins((MinimalPlugins, TransformPlugin))
         .insert_resource(TimeUpdateStrategy::ManualDuration(FRAME))
-        .add_plugins(PersonaGestorPlugins::default().with_engine(engine).with_audio(AudioBackendChoice::Mock).with_settings(settings))
+        .add_plugins(
+            PersonaGestorPlugins::default()
+                .with_engine(engine)
+                .with_audio(AudioBackendChoice::Mock)
+                .with_settings(settings),
+        )
         .init_resource::<Outcomes>()
         .add_systems(Last, collect);
     let mut slots: Vec<Entity> = (0..speakers).map(|i| spawn_speaker(app.world_mut(), skeleton, i)).collect();
