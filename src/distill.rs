@@ -30,7 +30,7 @@
 //! stage at the teacher's own count then only changes the parametrisation (its targets:
 //! `CONVERT_FROM_DATA_BELOW`), and v-students weigh every jump by Salimans & Ho's truncated
 //! SNR (`jump_weight`). On the demo the converted network under-dispersed (0.43 of the
-//! teacher's spread after 800 steps): see the README's few-step section.
+//! teacher's spread after 800 steps): see docs/research-log.md.
 
 use std::io::{Read, Write};
 use std::path::{Path, PathBuf};

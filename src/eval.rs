@@ -217,7 +217,7 @@ impl PersonaClassifier {
     }
 }
 
-fn positions(pipe: &MotionPipeline, data: &[f32]) -> Result<Vec<Vec<Vec3>>, ModelError> {
+pub(crate) fn positions(pipe: &MotionPipeline, data: &[f32]) -> Result<Vec<Vec<Vec3>>, ModelError> {
     let clip = MotionClip::from_features(pipe, data).map_err(|e| ModelError::InvalidInput(e.to_string()))?;
     let poses = clip.to_poses(Default::default());
     Ok(poses.iter().map(|p| pipe.skeleton.forward_kinematics(p).positions).collect())
@@ -574,7 +574,7 @@ pub fn evaluate(
 }
 
 /// Mean and (sample) standard deviation; the deviation is 0 for fewer than two values.
-fn mean_sd(v: &[f64]) -> (f64, f64) {
+pub(crate) fn mean_sd(v: &[f64]) -> (f64, f64) {
     let n = v.len() as f64;
     let mean = v.iter().sum::<f64>() / n.max(1.0);
     let sd = if v.len() < 2 { 0.0 } else { (v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0)).sqrt() };
@@ -605,7 +605,7 @@ const STILL_CHANNEL: f64 = 1e-3;
 /// on other data can keep a channel the reference never moves (root velocity, where only its
 /// own training takes step); divided by the reference's ~0 spread it swamps the distance (FGD
 /// 4e7 measured, against 1.2e3 on the raw windows).
-fn moving_channels<'a>(clips: impl Iterator<Item = &'a [f32]>, dim: usize) -> Vec<usize> {
+pub(crate) fn moving_channels<'a>(clips: impl Iterator<Item = &'a [f32]>, dim: usize) -> Vec<usize> {
     let (mut n, mut sum, mut sq) = (0usize, vec![0.0f64; dim], vec![0.0f64; dim]);
     for clip in clips {
         for frame in clip.chunks_exact(dim) {
@@ -621,7 +621,7 @@ fn moving_channels<'a>(clips: impl Iterator<Item = &'a [f32]>, dim: usize) -> Ve
 }
 
 /// Frames [T·dim] reduced to the channels `keep`: [T·keep.len()].
-fn select_channels(data: &[f32], dim: usize, keep: &[usize]) -> Vec<f32> {
+pub(crate) fn select_channels(data: &[f32], dim: usize, keep: &[usize]) -> Vec<f32> {
     if keep.len() == dim {
         return data.to_vec();
     }
@@ -633,7 +633,7 @@ fn to_f64(windows: &[Vec<f32>]) -> Vec<Vec<f64>> {
     windows.iter().map(|w| w.iter().map(|&v| f64::from(v)).collect()).collect()
 }
 
-fn to_windows(data: &[f32], dim: usize) -> Vec<Vec<f32>> {
+pub(crate) fn to_windows(data: &[f32], dim: usize) -> Vec<Vec<f32>> {
     let w = FGD_WINDOW * dim;
     data.chunks(w).filter(|c| c.len() == w).map(<[f32]>::to_vec).collect()
 }

@@ -3,6 +3,7 @@
 pub use persona_gestor_model as model;
 pub use persona_gestor_motion as motion;
 
+pub mod augment;
 pub mod bake;
 pub mod corpus;
 pub mod denoise;
@@ -14,3 +15,5 @@ pub mod mannequin;
 pub mod plot;
 pub mod sheet;
 pub mod train;
+pub mod voices;
+pub mod wav;

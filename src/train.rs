@@ -13,7 +13,7 @@ use persona_gestor_model::ModelError;
 use persona_gestor_model::audio::{MODEL_SAMPLE_RATE, Waveform, load_wav};
 use persona_gestor_model::ema::Ema;
 use persona_gestor_model::extractor::LocalExtractor;
-use persona_gestor_model::net::{PersonaGestorConfig, PersonaGestorNet};
+use persona_gestor_model::net::{LocalExtractorConfig, PersonaGestorConfig, PersonaGestorNet};
 use persona_gestor_model::noise::{SeededNoise, Xoshiro};
 use persona_gestor_model::sampler::Prediction;
 use persona_gestor_motion::dataset::scan_dataset;
@@ -88,6 +88,17 @@ pub struct TrainOptions {
     pub ema: Option<f64>,
     /// Seed of windows, steps and noise.
     pub seed: u64,
+    /// Share of windows whose audio is degraded before the network hears it (a room, a band
+    /// limit, noise, a level: [`crate::augment::degrade`]); 0 trains on the audio as it is.
+    /// Drawn from its own random stream, so runs without it are unchanged.
+    pub augment: f64,
+    /// Start a new run (step 0, fresh optimiser) from this checkpoint's weights, config and
+    /// motion pipeline instead of a fresh network (`--preset` is then ignored); with
+    /// `front_end`, its token projection is widened to the new extractor's channels
+    /// ([`PersonaGestorNet::widen_tokens`]).
+    pub init: Option<PathBuf>,
+    /// The local extractor of a new network (`None`: the preset's, or the `init` checkpoint's).
+    pub front_end: Option<LocalExtractorConfig>,
     /// The post-filter a new network's config names (`Some(None)`: none; `None`: the preset's,
     /// the spec's Savitzky–Golay 21/4). It does not change training; it is what `generate`, `bake`,
     /// `eval` and the plugin apply to the network's output. A resumed network keeps its own.
@@ -244,6 +255,12 @@ pub fn train(opts: &TrainOptions, device: &Device) -> Result<TrainState, ModelEr
     if let Some(d) = opts.ema.filter(|d| !(0.0..1.0).contains(d)) {
         return Err(bad(format!("--ema must lie in [0, 1), got {d}")));
     }
+    if !(0.0..=1.0).contains(&opts.augment) {
+        return Err(bad(format!("--augment must lie in [0, 1], got {}", opts.augment)));
+    }
+    if opts.resume && (opts.init.is_some() || opts.front_end.is_some()) {
+        return Err(bad("--resume continues a run as it was: it takes neither --init nor --front-end".into()));
+    }
     let ad = device.clone().autodiff();
     ad.seed(opts.seed);
     let pipe_path = with_ext(&opts.out, "pipeline.json");
@@ -257,6 +274,13 @@ pub fn train(opts: &TrainOptions, device: &Device) -> Result<TrainState, ModelEr
             .map_err(|e| ModelError::BadFile { path: state_path.clone(), reason: e.to_string() })?;
         let pipeline = MotionPipeline::load(&pipe_path).map_err(|e| bad(e.to_string()))?;
         (Some(net), state, Some(pipeline))
+    } else if let Some(init) = &opts.init {
+        let mut net = PersonaGestorNet::load(init, &ad)?;
+        if let Some(local) = opts.front_end.clone().filter(|l| *l != net.config().local) {
+            net = net.widen_tokens(local)?;
+        }
+        let pipeline = MotionPipeline::load(&init.with_extension("pipeline.json")).map_err(|e| bad(e.to_string()))?;
+        (Some(net), TrainState::default(), Some(pipeline))
     } else {
         (None, TrainState::default(), None)
     };
@@ -273,7 +297,10 @@ pub fn train(opts: &TrainOptions, device: &Device) -> Result<TrainState, ModelEr
     let mut net = match resumed {
         Some(n) => n,
         None => {
-            let preset = PersonaGestorConfig::preset(&opts.preset, pipeline.dim())?;
+            let mut preset = PersonaGestorConfig::preset(&opts.preset, pipeline.dim())?;
+            if let Some(local) = opts.front_end.clone() {
+                preset.local = local;
+            }
             let smoothing = opts.smoothing.unwrap_or(preset.smoothing);
             PersonaGestorNet::new(
                 PersonaGestorConfig {
@@ -379,6 +406,9 @@ pub fn train(opts: &TrainOptions, device: &Device) -> Result<TrainState, ModelEr
         let mut items = Vec::with_capacity(opts.batch);
         let mut x0 = vec![0.0f32; opts.batch * window * d];
         let mut lengths = Vec::with_capacity(opts.batch);
+        // Degradations draw from their own stream (one per step), so `--augment 0` runs are
+        // the runs of before it, and an augmented run is as deterministic.
+        let mut room = Xoshiro::new(opts.seed ^ 0xA0D1_0AE6 ^ (state.step as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15));
         for b in 0..opts.batch {
             let take = &takes[rng.below(takes.len())];
             let len = take.frames.min(window);
@@ -386,7 +416,14 @@ pub fn train(opts: &TrainOptions, device: &Device) -> Result<TrainState, ModelEr
             x0[b * window * d..(b * window + len) * d].copy_from_slice(&take.features[start * d..(start + len) * d]);
             let a0 = (start * spf).min(take.audio.len());
             let a1 = ((start + len) * spf).min(take.audio.len());
-            let wave = Waveform::from_samples_16k(take.audio[a0..a1].to_vec())?;
+            let audio = &take.audio[a0..a1];
+            let wave = if opts.augment > 0.0 && room.uniform() < opts.augment {
+                // Babble from two other takes, which may be this one: it is speech either way.
+                let others: Vec<&[f32]> = (0..2).map(|_| takes[room.below(takes.len())].audio.as_slice()).collect();
+                Waveform::from_samples_16k(crate::augment::degrade(audio, &others, &mut room).0)?
+            } else {
+                Waveform::from_samples_16k(audio.to_vec())?
+            };
             let tokens = extractor.tokens(&wave, device)?;
             items.push((Tensor::from_data(tokens.into_data(), &ad), len));
             lengths.push(len);

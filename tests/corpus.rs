@@ -20,7 +20,7 @@ fn spec(out: std::path::PathBuf) -> CorpusSpec {
         "Listen carefully, because I am only going to explain this once, and then never again.",
         "Take the left path at the old oak, then follow the river all the way downstream to the mill.",
     ];
-    CorpusSpec { out, sentences: sentences.iter().map(|s| (*s).to_owned()).collect(), seed: 7, session: 0 }
+    CorpusSpec::new(out, sentences.iter().map(|s| (*s).to_owned()).collect(), 7, 0)
 }
 
 #[test]

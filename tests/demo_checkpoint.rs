@@ -64,6 +64,8 @@ fn demo_checkpoint_infers_the_persona_from_the_voice() {
         sentences: TEXT_BANK[..3].iter().map(|s| (*s).to_owned()).collect(),
         seed: 0,
         session: 0,
+        voices: Vec::new(),
+        pauses: None,
     })
     .expect("corpus");
     let classifier = PersonaClassifier::fit(
@@ -71,8 +73,7 @@ fn demo_checkpoint_infers_the_persona_from_the_voice() {
     );
     let heldout = std::fs::read_to_string(root.join("assets/eval/heldout_sentences.txt")).expect("held-out sentences");
     let sentence = heldout.lines().next().expect("a sentence").to_owned();
-    let lines = write_corpus(&CorpusSpec { out: dir.join("heldout"), sentences: vec![sentence], seed: 9, session: 0 })
-        .expect("held-out corpus");
+    let lines = write_corpus(&CorpusSpec::new(dir.join("heldout"), vec![sentence], 9, 0)).expect("held-out corpus");
     let mut correct = Vec::new();
     for take in &lines {
         let wave = load_wav(&take.wav).expect("line");

@@ -1,6 +1,6 @@
 //! Replays the fuzz targets' seeds and every input a fuzzing run found (`fuzz/regressions/
 //! <target>/`) through the same checks on stable: none may panic. Fuzzing itself is a manual
-//! run with nightly (`cargo +nightly fuzz run <target>`; see the README).
+//! run with nightly (`cargo +nightly fuzz run <target>`; see docs/testing.md).
 
 #[path = "../fuzz/checks.rs"]
 mod checks;

@@ -55,6 +55,8 @@ fn tiny_training_learns_resumes_and_generates() {
         sentences: vec!["I have been waiting all morning. What took you so long?".into()],
         seed: 1,
         session: 0,
+        voices: Vec::new(),
+        pauses: None,
     })
     .expect("corpus");
     let out = root.join("ckpt/tiny.safetensors");
@@ -84,6 +86,9 @@ fn tiny_training_learns_resumes_and_generates() {
         drop_audio: 0.0,
         seed: 3,
         smoothing: None,
+        augment: 0.0,
+        init: None,
+        front_end: None,
     };
     let device = burn::tensor::Device::flex();
     for bad in [-1.0, f32::NAN] {

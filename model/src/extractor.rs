@@ -66,7 +66,7 @@ impl LocalExtractor {
         }
         match self {
             Self::LogMel(mel) => {
-                let n = mel.config().n_mels;
+                let n = mel.config().token_dim();
                 Ok(Tensor::from_data(TensorData::new(mel.compute(samples), [1, t, n]), device))
             }
             Self::Wavlm { model, layer, normalize_waveform } => {

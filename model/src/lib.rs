@@ -13,6 +13,7 @@ pub mod mel;
 pub mod net;
 pub mod noise;
 pub mod pipeline;
+pub mod prosody;
 pub mod released;
 pub mod sampler;
 pub mod schedule;

@@ -23,6 +23,40 @@ pub struct LogMelConfig {
     /// Highest band edge in Hz.
     #[serde(default = "default_fmax")]
     pub f_max: f64,
+    /// How band powers become token values.
+    #[serde(default, skip_serializing_if = "MelScaling::is_absolute")]
+    pub scaling: MelScaling,
+    /// Append the [`PROSODY_CHANNELS`](crate::prosody::PROSODY_CHANNELS) voice-independent
+    /// prosody channels ([`crate::prosody`]) after the bands.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub prosody: bool,
+}
+
+/// The log10 band power [`MelScaling::LineRelative`] puts every line's peak at.
+pub const LINE_RELATIVE_PEAK: f32 = 1.25;
+
+/// How [`LogMel`] scales band powers into tokens.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum MelScaling {
+    /// log10 power floored 8 decades below the line's peak, then (x + 4)/4 (configs without
+    /// the field). The tokens move with the recording's level, and a recording's noise floor
+    /// reads as sound where synthetic speech has digital silence.
+    #[default]
+    Absolute,
+    /// Relative to the line: each band floored 1 decade above its quietest tenth of the line
+    /// (its noise floor; never lower than 8 decades under the peak), then placed so the line's
+    /// peak lands where [`Absolute`](Self::Absolute) puts a peak of 10^1.25, the synthetic
+    /// corpus's typical one ((x − peak + 1.25 + 4)/4): a network trained on absolute tokens
+    /// reads the corpus's lines much as before, and neither the level nor a stationary noise
+    /// floor changes what silence looks like.
+    LineRelative,
+}
+
+impl MelScaling {
+    fn is_absolute(&self) -> bool {
+        *self == Self::Absolute
+    }
 }
 
 fn default_fft() -> usize {
@@ -38,9 +72,26 @@ pub const WINDOW: usize = 400;
 pub const HOP: usize = 320;
 
 impl LogMelConfig {
-    /// `n_mels` bands over 0–8 kHz with a 512-point FFT.
+    /// `n_mels` bands over 0–8 kHz with a 512-point FFT, absolute scaling, no prosody.
     pub fn new(n_mels: usize) -> Self {
-        Self { n_mels, n_fft: default_fft(), f_min: 0.0, f_max: default_fmax() }
+        Self {
+            n_mels,
+            n_fft: default_fft(),
+            f_min: 0.0,
+            f_max: default_fmax(),
+            scaling: MelScaling::Absolute,
+            prosody: false,
+        }
+    }
+
+    /// The voice-robust front end: `n_mels` bands scaled relative to the line, then prosody.
+    pub fn voice_robust(n_mels: usize) -> Self {
+        Self { scaling: MelScaling::LineRelative, prosody: true, ..Self::new(n_mels) }
+    }
+
+    /// Width of one token: the bands, and the prosody channels when on.
+    pub fn token_dim(&self) -> usize {
+        self.n_mels + if self.prosody { crate::prosody::PROSODY_CHANNELS } else { 0 }
     }
 }
 
@@ -53,6 +104,8 @@ pub struct LogMel {
     /// Triangular filters as (first bin, weights over their non-zero bins): each covers a few
     /// bins of the n_fft/2 + 1, so a frame costs a few hundred products, not 80 × 257.
     filters: Vec<(usize, Vec<f32>)>,
+    /// The prosody analysis, when the config asks for it.
+    prosody: Option<crate::prosody::Prosody>,
 }
 
 impl std::fmt::Debug for LogMel {
@@ -103,7 +156,8 @@ impl LogMel {
                 (first, dense[first..last].to_vec())
             })
             .collect();
-        Self { config: LogMelConfig { n_fft, ..config }, fft, window, filters }
+        let prosody = config.prosody.then(crate::prosody::Prosody::new);
+        Self { config: LogMelConfig { n_fft, ..config }, fft, window, filters, prosody }
     }
 
     /// The settings.
@@ -116,9 +170,42 @@ impl LogMel {
         if samples < WINDOW { 0 } else { (samples - WINDOW) / HOP + 1 }
     }
 
-    /// Log-mel tokens, row-major [T', n_mels], scaled to roughly [−1, 1]
-    /// (log10 power, floored 8 decades below the clip's peak, then (x + 4)/4).
+    /// Tokens, row-major [T', token_dim]: the bands scaled to roughly [−1, 1] as
+    /// [`MelScaling`] says, then the prosody channels when the config has them.
     pub fn compute(&self, samples: &[f32]) -> Vec<f32> {
+        let (t, n) = (Self::num_tokens(samples.len()), self.config.n_mels);
+        let mut bands = self.log_bands(samples);
+        let peak = bands.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+        for b in 0..n {
+            let floor = match self.config.scaling {
+                MelScaling::Absolute => peak - 8.0,
+                MelScaling::LineRelative => {
+                    let column: Vec<f32> = (0..t).map(|k| bands[k * n + b]).collect();
+                    (crate::prosody::quantile(&column, 0.1) + 1.0).max(peak - 8.0)
+                }
+            };
+            (0..t).for_each(|k| bands[k * n + b] = bands[k * n + b].max(floor));
+        }
+        // Onset strength reads the floored bands in decades, before they are scaled.
+        let extra = self.prosody.as_ref().map(|p| p.compute(samples, t, &bands, n));
+        match self.config.scaling {
+            MelScaling::Absolute => bands.iter_mut().for_each(|v| *v = (*v + 4.0) / 4.0),
+            MelScaling::LineRelative => {
+                bands.iter_mut().for_each(|v| *v = (*v - peak + LINE_RELATIVE_PEAK + 4.0) / 4.0)
+            }
+        }
+        let Some(extra) = extra else { return bands };
+        let p = crate::prosody::PROSODY_CHANNELS;
+        let mut out = Vec::with_capacity(t * (n + p));
+        for k in 0..t {
+            out.extend_from_slice(&bands[k * n..(k + 1) * n]);
+            out.extend_from_slice(&extra[k * p..(k + 1) * p]);
+        }
+        out
+    }
+
+    /// log10 band powers, row-major [T', n_mels], floored at 1e-10.
+    fn log_bands(&self, samples: &[f32]) -> Vec<f32> {
         let t = Self::num_tokens(samples.len());
         let n_fft = self.config.n_fft;
         let mut input = self.fft.make_input_vec();
@@ -141,10 +228,6 @@ impl LogMel {
                 let e: f32 = filt.iter().zip(&power[*first..]).map(|(a, b)| a * b).sum();
                 out.push(e.max(1e-10).log10());
             }
-        }
-        let peak = out.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-        for v in &mut out {
-            *v = (v.max(peak - 8.0) + 4.0) / 4.0;
         }
         out
     }

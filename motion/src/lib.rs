@@ -1,5 +1,6 @@
 #![doc = "Skeletons, BVH, rotations, the motion feature pipeline and its inverse, root motion,\nfoot contact and the evaluation metrics of Persona-Gestor. No burn, no Bevy."]
 
+pub mod activity;
 pub mod bake;
 pub mod bvh;
 pub mod clip;

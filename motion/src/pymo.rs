@@ -105,7 +105,9 @@ impl MotionPipeline {
                     }
                 }
                 None => {
-                    return Err(MotionError::Shape(format!("constant column `{name}` is not in the pipeline's layout")));
+                    return Err(MotionError::Shape(format!(
+                        "constant column `{name}` is not in the pipeline's layout"
+                    )));
                 }
             }
         }

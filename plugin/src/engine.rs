@@ -144,8 +144,8 @@ mod bundled {
     pub const WEIGHTS: &[u8] = include_bytes!("../../assets/demo/persona_gestor_demo.safetensors");
     pub const CONFIG: &str = include_str!("../../assets/demo/persona_gestor_demo.json");
     pub const PIPELINE: &str = include_str!("../../assets/demo/persona_gestor_demo.pipeline.json");
-    /// Its distilled student (2 guided steps where the checkpoint takes 4; see the README's
-    /// *Few steps*).
+    /// Its distilled student (2 guided steps where the checkpoint takes 4; see
+    /// docs/model-card.md).
     pub const STUDENT_WEIGHTS: &[u8] = include_bytes!("../../assets/demo/persona_gestor_demo.distilled.safetensors");
     pub const STUDENT_CONFIG: &str = include_str!("../../assets/demo/persona_gestor_demo.distilled.json");
 }

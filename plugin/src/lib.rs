@@ -92,7 +92,7 @@ pub struct PersonaGestorPlugin {
     /// Bake manifests (asset paths) whose clips play instead of generating their lines.
     pub libraries: Vec<String>,
     /// The model's CPU step weights: `Some(WeightPrecision::Bf16)` halves the bytes each
-    /// denoising step streams (an opt-in; see the README's Backends section). `None`: f32, or
+    /// denoising step streams (an opt-in; see docs/performance.md). `None`: f32, or
     /// what `PERSONA_GESTOR_WEIGHTS` says.
     pub weights: Option<WeightPrecision>,
 }

@@ -58,7 +58,7 @@ pub struct GestureSettings {
     /// on it (see
     /// [`persona_gestor_model::WithStudent`]). The bundled model's student takes 2 steps
     /// (guided too: 4 passes a line where the model's own 4 steps take 8), so `ddim_steps: 2`
-    /// halves the cost of a line; see the README's *Few steps* for how it scores. 0 counts
+    /// halves the cost of a line; see docs/model-card.md for how it scores. 0 counts
     /// as 1.
     pub ddim_steps: usize,
     /// Timesteps the DDIM steps visit (a distilled student keeps its own).

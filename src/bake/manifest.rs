@@ -62,7 +62,10 @@ pub fn read_input(input: &Path) -> Result<(PathBuf, Vec<LineSpec>), BakeError> {
             .map_err(|e| BakeError::Input(format!("{}: {e}", input.display())))?,
         Some("csv") => parse_csv(&text).map_err(|e| BakeError::Input(format!("{}: {e}", input.display())))?,
         _ => {
-            return Err(BakeError::Input(format!("{}: not a folder, a .csv or a .json list of lines", input.display())));
+            return Err(BakeError::Input(format!(
+                "{}: not a folder, a .csv or a .json list of lines",
+                input.display()
+            )));
         }
     };
     if lines.is_empty() {

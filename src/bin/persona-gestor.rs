@@ -28,6 +28,47 @@ struct Cli {
 }
 
 #[derive(Subcommand)]
+enum VoicesCommand {
+    /// Build a set: every source padded with its room tone, the seen espeak-ng lines padded
+    /// with silence, and the degraded versions (made with sox) of the sources marked `degrade`.
+    Build {
+        /// The sources list (`assets/eval/voices.csv`).
+        #[arg(long, default_value = "assets/eval/voices.csv")]
+        sources: PathBuf,
+        /// The folder `tools/fetch_voices.sh` fetched them into.
+        #[arg(long)]
+        root: PathBuf,
+        /// A folder of WAVs in the voices a network trained on (default: `assets/lines`).
+        #[arg(long, default_value = "assets/lines")]
+        seen: PathBuf,
+        /// Output folder (the clips and `set.csv`).
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Score a checkpoint on a built set; prints the report, or writes it with its figures.
+    Eval {
+        /// Network weights (default: the bundled demo checkpoint).
+        #[arg(long, default_value = DEMO_CHECKPOINT)]
+        checkpoint: PathBuf,
+        /// A corpus of teacher motion for the persona classifier and the FGD autoencoder.
+        #[arg(long)]
+        reference: PathBuf,
+        /// The built set.
+        #[arg(long)]
+        set: PathBuf,
+        /// DDIM step counts, a run each (the plugin runs 4; a student's count runs on it).
+        #[arg(long, value_delimiter = ',', default_value = "4", value_parser = persona_gestor::eval::parse_steps)]
+        steps: Vec<usize>,
+        /// Noise seed.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Write the report here (Markdown; figures beside it).
+        #[arg(long)]
+        report: Option<PathBuf>,
+    },
+}
+
+#[derive(Subcommand)]
 enum Command {
     /// Generate gesture features for a speech file.
     Generate {
@@ -35,7 +76,7 @@ enum Command {
         wav: PathBuf,
         /// Network weights: one of ours (`<name>.safetensors` with `<name>.json`, written by
         /// training) or the authors' released model (their Lightning `.ckpt`, or its
-        /// safetensors export; see README). Default: the bundled demo checkpoint.
+        /// safetensors export; see docs/released-checkpoints.md). Default: the bundled demo checkpoint.
         #[arg(long)]
         checkpoint: Option<PathBuf>,
         /// Run an untrained network of this preset (tiny, small, paper) instead of a checkpoint:
@@ -155,6 +196,42 @@ enum Command {
         /// sentences, another seed) adds its takes beside the first's in `metadata.csv`.
         #[arg(long, default_value_t = 0)]
         session: u32,
+        /// A voice pool (CSV `name,engine,persona`, e.g. `assets/train/voices.csv`): each take
+        /// is spoken by one of its voices of the take's persona instead of the persona's own.
+        #[arg(long)]
+        voices: Option<PathBuf>,
+        /// Takes of up to N sentences with silences between them (0.4 s to `--max-gap`), before
+        /// and after.
+        #[arg(long)]
+        pauses: Option<usize>,
+        /// Longest silence between two sentences of a take, seconds (with `--pauses`).
+        #[arg(long, default_value_t = 5.0, requires = "pauses")]
+        max_gap: f64,
+        /// Share of `--pauses` takes whose every other sentence another persona's voice speaks.
+        #[arg(long, default_value_t = 0.3, requires = "pauses")]
+        turns: f64,
+    },
+    /// The procedural teacher's motion for any speech file (the reference a network trained on
+    /// the corpus is scored against): a BVH at 60 fps on the canonical skeleton.
+    Teach {
+        /// Input WAV (any rate, depth, channel count).
+        wav: PathBuf,
+        /// Whose gesture style (one of the corpus's personas).
+        #[arg(long, default_value = "mira")]
+        persona: String,
+        /// Seed of the teacher's choices (hands, amplitudes, steps).
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Output BVH.
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// The real-voice evaluation: build a set of recordings and their degraded versions, and
+    /// score a checkpoint on it (hand speed in speech and in silence, settling in pauses, onset
+    /// alignment against chance, FGD against the teacher, the persona picked).
+    Voices {
+        #[command(subcommand)]
+        action: VoicesCommand,
     },
     /// Train the paper variant on a paired WAV + BVH folder (the corpus, BEAT, ZEGGS, Trinity).
     Train {
@@ -237,6 +314,19 @@ enum Command {
         /// (default: the spec's 21,4). It is what generate, bake, eval and the plugin apply.
         #[arg(long, value_parser = persona_gestor::train::parse_smoothing)]
         smoothing: Option<persona_gestor::train::Smoothing>,
+        /// Share of windows whose audio is degraded first (a room, a band limit, noise, a
+        /// level), so the network learns to hear speech through a recording (0: never).
+        #[arg(long, default_value_t = 0.0)]
+        augment: f64,
+        /// Start a new run from this checkpoint's weights, config and motion pipeline (step 0,
+        /// a fresh optimiser) instead of a fresh `--preset` network.
+        #[arg(long, conflicts_with = "resume")]
+        init: Option<PathBuf>,
+        /// The audio front end of the new network: `preset` (the preset's or the `--init`
+        /// checkpoint's) or `robust` (80 log-mel bands relative to the line, and five prosody
+        /// channels; widens an `--init` network's token projection).
+        #[arg(long, default_value = "preset", value_parser = ["preset", "robust"])]
+        front_end: String,
         /// Seed.
         #[arg(long, default_value_t = 0)]
         seed: u64,
@@ -647,7 +737,7 @@ fn run(cli: Cli) -> Result<(), ModelError> {
                 Err(ModelError::InvalidInput(format!("{failed} of {} files failed", files.len())))
             }
         }
-        Command::Corpus { out, sentences, limit, seed, session } => {
+        Command::Corpus { out, sentences, limit, seed, session, voices, pauses, max_gap, turns } => {
             let mut lines: Vec<String> = match sentences {
                 Some(p) => std::fs::read_to_string(&p)
                     .map_err(|source| ModelError::Io { path: p.clone(), source })?
@@ -662,13 +752,75 @@ fn run(cli: Cli) -> Result<(), ModelError> {
                 lines.truncate(n);
             }
             let start = std::time::Instant::now();
+            if !(max_gap.is_finite() && max_gap >= 0.4 && max_gap <= 60.0) || !(0.0..=1.0).contains(&turns) {
+                return Err(ModelError::InvalidInput(format!(
+                    "--max-gap must lie in [0.4, 60] s and --turns in [0, 1], got {max_gap} and {turns}"
+                )));
+            }
+            let voices = match voices {
+                Some(p) => persona_gestor::corpus::read_pool(&p)?,
+                None => Vec::new(),
+            };
+            let pauses = pauses.map(|n| persona_gestor::corpus::PausePlan { max_sentences: n.max(1), max_gap, turns });
             let takes = persona_gestor::corpus::write_corpus(&persona_gestor::corpus::CorpusSpec {
                 out: out.clone(),
                 sentences: lines,
                 seed,
                 session,
+                voices,
+                pauses,
             })?;
             log::info!("wrote {} takes under {} in {:.1} s", takes.len(), out.display(), start.elapsed().as_secs_f64());
+            Ok(())
+        }
+        Command::Teach { wav, persona, seed, out } => {
+            let persona = persona_gestor::corpus::persona(&persona)?;
+            let wave = load_wav(&wav)?;
+            let bvh = persona_gestor::corpus::teach_wave(&wave, persona, seed);
+            bvh.save(&out).map_err(|source| ModelError::Io { path: out.clone(), source })?;
+            log::info!("{}: {:.2} s taught as {} into {}", wav.display(), wave.seconds(), persona.name, out.display());
+            Ok(())
+        }
+        Command::Voices { action: VoicesCommand::Build { sources, root, seen, out } } => {
+            let sources = persona_gestor::voices::build::read_sources(&sources)?;
+            let clips = persona_gestor::voices::build::build(&sources, &root, Some(&seen), &out)?;
+            log::info!("{} clips from {} sources in {}", clips.len(), sources.len(), out.display());
+            Ok(())
+        }
+        Command::Voices { action: VoicesCommand::Eval { checkpoint, reference, set, steps, seed, report } } => {
+            let device = Device::flex();
+            let plan = persona_gestor::voices::report::VoiceEvalPlan { steps, seed };
+            let runs = persona_gestor::voices::report::evaluate(&checkpoint, &reference, &set, &plan, &device)?;
+            let stem = report
+                .as_ref()
+                .and_then(|p| p.file_stem())
+                .map(|s| s.to_string_lossy().into_owned())
+                .unwrap_or_else(|| "real_voices".into());
+            let header = format!(
+                "# Real voices: {}\n\n`persona-gestor voices eval --checkpoint {} --reference {} --set {} --steps {}`\n",
+                checkpoint.display(),
+                checkpoint.display(),
+                reference.display(),
+                set.display(),
+                plan.steps.iter().map(|s| s.to_string()).collect::<Vec<_>>().join(",")
+            );
+            let (md, figures) = persona_gestor::voices::report::markdown(&runs, &stem, &header);
+            match report {
+                Some(p) => {
+                    let dir = p.parent().map(Path::to_path_buf).unwrap_or_default();
+                    if !dir.as_os_str().is_empty() {
+                        std::fs::create_dir_all(&dir).map_err(|source| ModelError::Io { path: dir.clone(), source })?;
+                    }
+                    for (name, svg) in figures {
+                        let f = dir.join(name);
+                        std::fs::write(&f, svg).map_err(|source| ModelError::Io { path: f.clone(), source })?;
+                    }
+                    std::fs::write(&p, md).map_err(|source| ModelError::Io { path: p.clone(), source })?;
+                }
+                None => std::io::stdout()
+                    .write_all(md.as_bytes())
+                    .map_err(|source| ModelError::Io { path: "stdout".into(), source })?,
+            }
             Ok(())
         }
         Command::Train {
@@ -696,6 +848,9 @@ fn run(cli: Cli) -> Result<(), ModelError> {
             drop_condition,
             drop_audio,
             smoothing,
+            augment,
+            init,
+            front_end,
             seed,
             device: dev,
         } => {
@@ -726,6 +881,13 @@ fn run(cli: Cli) -> Result<(), ModelError> {
                 drop_audio,
                 seed,
                 smoothing: smoothing.map(|s| s.0),
+                augment,
+                init,
+                front_end: (front_end == "robust").then(|| {
+                    persona_gestor::model::net::LocalExtractorConfig::LogMel(
+                        persona_gestor::model::mel::LogMelConfig::voice_robust(80),
+                    )
+                }),
             };
             let state = persona_gestor::train::train(&opts, &device)?;
             log::info!(

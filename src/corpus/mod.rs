@@ -3,16 +3,34 @@
 
 pub mod personas;
 pub mod teacher;
+pub mod voices;
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
-use std::process::Command;
 
 use persona_gestor_model::ModelError;
-use persona_gestor_model::audio::load_wav;
+use persona_gestor_model::audio::{Waveform, load_wav};
 use persona_gestor_motion::Bvh;
 
 pub use personas::{PERSONAS, Persona, TEXT_BANK};
+pub use voices::{Engine, Voice, read_pool};
+
+/// The persona called `name`, or a typed error listing the names there are.
+pub fn persona(name: &str) -> Result<&'static Persona, ModelError> {
+    PERSONAS.iter().find(|p| p.name == name).ok_or_else(|| {
+        let names: Vec<&str> = PERSONAS.iter().map(|p| p.name).collect();
+        ModelError::InvalidInput(format!("no persona `{name}` (there are {})", names.join(", ")))
+    })
+}
+
+/// The teacher's motion for any speech (`persona-gestor teach`): the procedural teacher needs
+/// only the audio, so every recording has a reference motion to score a network against.
+/// `wave` is any [`Waveform`] (already 16 kHz mono); the clip is at
+/// [`teacher::TEACHER_FPS`], deterministic for a given `(wave, persona, seed)`.
+pub fn teach_wave(wave: &Waveform, persona: &Persona, seed: u64) -> Bvh {
+    let (skeleton, poses) = teacher::teach(wave.samples(), persona, seed);
+    Bvh::from_poses(skeleton, &poses, 1.0 / teacher::TEACHER_FPS)
+}
 
 /// What to generate.
 #[derive(Debug, Clone)]
@@ -27,6 +45,41 @@ pub struct CorpusSpec {
     /// session written into the same folder, with other sentences or another seed, adds its
     /// takes beside the first's.
     pub session: u32,
+    /// Voices to speak with instead of the personas' own (empty: each persona's espeak-ng
+    /// voice): each take of a persona is spoken by one of the pool's voices of that persona,
+    /// drawn from the seed (a persona with none keeps its own voice).
+    pub voices: Vec<Voice>,
+    /// Takes of several sentences with pauses between them (`None`: one sentence a take,
+    /// with only the synthesiser's own short silences).
+    pub pauses: Option<PausePlan>,
+}
+
+impl CorpusSpec {
+    /// One sentence a take, each persona in its own voice.
+    pub fn new(out: PathBuf, sentences: Vec<String>, seed: u64, session: u32) -> Self {
+        Self { out, sentences, seed, session, voices: Vec::new(), pauses: None }
+    }
+}
+
+/// How [`CorpusSpec::pauses`] joins sentences into takes. Take i of a persona is sentences
+/// i, i + 1, … (up to `max_sentences`, wrapping), with silence before, between and after
+/// them, so the teacher's rests and the settling into them are in the data: a network trained
+/// on single sentences never sees a pause longer than a breath.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PausePlan {
+    /// Most sentences in one take (at least 1).
+    pub max_sentences: usize,
+    /// Longest silence between two sentences, seconds (the shortest is 0.4 s).
+    pub max_gap: f64,
+    /// Share of the takes whose every other sentence is spoken by another persona's voice (a
+    /// second speaker taking turns; the take is still animated as its own persona).
+    pub turns: f64,
+}
+
+impl Default for PausePlan {
+    fn default() -> Self {
+        Self { max_sentences: 3, max_gap: 5.0, turns: 0.3 }
+    }
 }
 
 /// One written take.
@@ -40,19 +93,53 @@ pub struct CorpusTake {
     pub persona: String,
 }
 
-/// Speaks `text` with espeak-ng into `wav`.
+/// Speaks `text` with espeak-ng into `wav` in `persona`'s own voice.
 pub fn speak(persona: &Persona, text: &str, wav: &Path) -> Result<(), ModelError> {
-    let status = Command::new("espeak-ng")
-        .args(["-v", persona.voice, "-p", &persona.pitch.to_string(), "-s", &persona.rate.to_string(), "-w"])
-        .arg(wav)
-        .arg(text)
-        .status()
-        .map_err(|e| {
-            ModelError::InvalidConfig(format!(
-                "espeak-ng could not run ({e}); install it with `apt-get install espeak-ng`"
-            ))
-        })?;
-    if status.success() { Ok(()) } else { Err(ModelError::InvalidConfig(format!("espeak-ng failed on {text:?}"))) }
+    own_voice(persona).speak(text, wav)
+}
+
+/// The persona's own espeak-ng voice.
+fn own_voice(persona: &Persona) -> Engine {
+    Engine::Espeak { voice: persona.voice.to_owned(), pitch: persona.pitch, rate: persona.rate }
+}
+
+/// The voice of take `i` of persona `k`: one of the pool's for that persona, drawn from `seed`,
+/// or the persona's own.
+fn voice_for(spec: &CorpusSpec, k: usize, i: usize, salt: u64) -> Engine {
+    let mine: Vec<&Voice> = spec.voices.iter().filter(|v| v.persona == k).collect();
+    if mine.is_empty() {
+        return own_voice(&PERSONAS[k]);
+    }
+    let draw = persona_gestor_model::noise::mix64(spec.seed ^ salt ^ ((k as u64) << 40) ^ (i as u64));
+    mine[(draw % mine.len() as u64) as usize].engine.clone()
+}
+
+/// Speaks one take's audio (16 kHz): the sentence, or under a [`PausePlan`] several with
+/// silences between them.
+fn take_audio(spec: &CorpusSpec, k: usize, i: usize, scratch: &Path) -> Result<Vec<f32>, ModelError> {
+    let say = |engine: &Engine, text: &str| -> Result<Vec<f32>, ModelError> {
+        engine.speak(text, scratch)?;
+        Ok(load_wav(scratch)?.samples().to_vec())
+    };
+    let main = voice_for(spec, k, i, 0);
+    let Some(plan) = spec.pauses else { return say(&main, &spec.sentences[i]) };
+    let mut rng =
+        persona_gestor_model::noise::Xoshiro::new(spec.seed ^ 0x5EED_0F_9A05E ^ ((k as u64) << 32) ^ i as u64);
+    let count = 1 + rng.below(plan.max_sentences.max(1));
+    let other = (k + 1 + rng.below(PERSONAS.len() - 1)) % PERSONAS.len();
+    let turns = rng.uniform() < plan.turns;
+    let second = voice_for(spec, other, i, 1);
+    let silence = |seconds: f64| vec![0.0f32; (seconds * 16_000.0) as usize];
+    let mut audio = silence(2.0 * rng.uniform());
+    for n in 0..count {
+        if n > 0 {
+            audio.extend(silence(0.4 + (plan.max_gap - 0.4).max(0.0) * rng.uniform()));
+        }
+        let engine = if turns && n % 2 == 1 { &second } else { &main };
+        audio.extend(say(engine, &spec.sentences[(i + n) % spec.sentences.len()])?);
+    }
+    audio.extend(silence(3.0 * rng.uniform()));
+    Ok(audio)
 }
 
 /// Writes the corpus: `<out>/<k>/<k>_<persona>_<session>_<i>_<i>.{wav,bvh}` and
@@ -73,11 +160,17 @@ pub fn write_corpus(spec: &CorpusSpec) -> Result<Vec<CorpusTake>, ModelError> {
             let stem = format!("{}_{}_{}_{}_{}", k + 1, persona.name, spec.session, i + 1, i + 1);
             let wav = dir.join(format!("{stem}.wav"));
             let bvh = dir.join(format!("{stem}.bvh"));
-            speak(persona, text, &wav)?;
+            if spec.voices.is_empty() && spec.pauses.is_none() {
+                speak(persona, text, &wav)?;
+            } else {
+                let scratch = dir.join(format!("{stem}.part.wav"));
+                let audio = take_audio(spec, k, i, &scratch);
+                std::fs::remove_file(&scratch).ok();
+                crate::wav::write_wav(&wav, &audio?, 16_000, 1)?;
+            }
             let wave = load_wav(&wav)?;
             let seed = spec.seed ^ ((k as u64) << 32) ^ (i as u64).wrapping_mul(0x9E37_79B9);
-            let (skeleton, poses) = teacher::teach(wave.samples(), persona, seed);
-            Bvh::from_poses(skeleton, &poses, 1.0 / teacher::TEACHER_FPS).save(&bvh).map_err(io(&bvh))?;
+            teach_wave(&wave, persona, seed).save(&bvh).map_err(io(&bvh))?;
             takes.push(CorpusTake { wav, bvh, persona: persona.name.to_owned() });
         }
     }

@@ -61,7 +61,12 @@ struct Step {
     lead: usize,
 }
 
-/// RMS energy per teacher frame, normalised to a maximum of 1 and lightly smoothed.
+/// RMS energy per teacher frame over the recording's noise floor, normalised to a maximum of
+/// 1 and lightly smoothed. The floor is twice the quietest frame's RMS, taken out in power when
+/// it is within 34 dB of the loudest frame's (where the teacher's beat threshold, a tenth of the
+/// loudest, comes within reach): a real recording's hiss, hum or room then
+/// no longer reads as quiet speech with beats in it, and synthetic speech, whose quietest
+/// frames are digital silence or all but, keeps its plain RMS (the corpus does not change).
 fn energy(samples: &[f32], sr: f64, frames: usize) -> Vec<f64> {
     let win = (0.03 * sr) as usize;
     let mut e: Vec<f64> = (0..frames)
@@ -75,6 +80,11 @@ fn energy(samples: &[f32], sr: f64, frames: usize) -> Vec<f64> {
             }
         })
         .collect();
+    let floor = 2.0 * e.iter().copied().fold(f64::INFINITY, f64::min);
+    let loudest = e.iter().copied().fold(0.0, f64::max);
+    if floor.is_finite() && floor > 0.02 * loudest {
+        e.iter_mut().for_each(|v| *v = (*v * *v - floor * floor).max(0.0).sqrt());
+    }
     let max = e.iter().copied().fold(1e-9, f64::max);
     e.iter_mut().for_each(|v| *v /= max);
     persona_gestor_motion::metrics::gaussian_smooth(&e, 2.0)

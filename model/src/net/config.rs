@@ -31,7 +31,7 @@ impl LocalExtractorConfig {
     pub fn token_dim(&self) -> usize {
         match self {
             Self::Wavlm { wavlm, .. } => wavlm.hidden_size,
-            Self::LogMel(m) => m.n_mels,
+            Self::LogMel(m) => m.token_dim(),
         }
     }
 }

@@ -394,6 +394,36 @@ impl PersonaGestorNet {
         Ok(plain + (diff.powi_scalar(2) * pairs).sum() * (f64::from(velocity) / valid_pairs))
     }
 
+    /// The same network reading the tokens of another local extractor whose first channels are
+    /// this one's (e.g. the log-mel bands with prosody channels after them): the token
+    /// projection gains zero input rows for the new channels, so the widened network computes
+    /// what this one did until training teaches it the rest. Refused when the network has no
+    /// projection (token width = audio width), or the new tokens are narrower.
+    pub fn widen_tokens(mut self, local: LocalExtractorConfig) -> Result<Self> {
+        let (old, new) = (self.config.local.token_dim(), local.token_dim());
+        let Some(proj) = self.token_proj.take() else {
+            return Err(ModelError::InvalidConfig(
+                "this network has no token projection (its tokens are its audio width): it cannot widen them".into(),
+            ));
+        };
+        if new < old {
+            return Err(ModelError::InvalidConfig(format!(
+                "tokens of width {new} cannot replace this network's {old}: they must start with them"
+            )));
+        }
+        let weight = proj.weight.val();
+        let [_, out] = weight.dims();
+        let rows = Tensor::<2>::zeros([new - old, out], &weight.device());
+        self.token_proj = Some(Linear {
+            // Detached: on an autodiff device the joined tensor is a result, not a parameter.
+            weight: burn::module::Param::from_tensor(Tensor::cat(vec![weight, rows], 0).detach()),
+            bias: proj.bias,
+        });
+        self.config.local = local;
+        self.config.validate()?;
+        Ok(self)
+    }
+
     /// Saves the weights as safetensors and the config as JSON beside them (`<stem>.json`).
     pub fn save(&self, weights: &Path) -> Result<()> {
         let mut store = SafetensorsStore::from_file(weights).overwrite(true);

@@ -81,7 +81,7 @@ fn norm(w: &mut WeightLoader, prefix: &str, dim: usize, eps: f64) -> LayerNorm {
 }
 
 impl ReleasedCheckpoint {
-    /// Loads an exported safetensors state dict (see the README for the export script).
+    /// Loads an exported safetensors state dict (see docs/released-checkpoints.md for the export script).
     /// `freqs` overrides the step-table frequencies when the file lacks [`FREQS_KEY`].
     pub fn from_safetensors(path: &Path, freqs: Option<Vec<f32>>, device: &Device) -> Result<Self> {
         let (tensors, _) = read_safetensors(path)?;
