@@ -1277,8 +1277,10 @@ mod tests {
             x = ddim_jump(net, x, &cond, Some(&guide), t, to, clip as f32).unwrap();
         }
         let chained = x.into_data().convert::<f32>().try_into_vec::<f32>().expect("f32");
-        let worst = chained.iter().zip(&sampled.data).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
-        let scale = sampled.data.iter().map(|v| v.abs()).fold(0.0f32, f32::max);
+        // NaN-aware: a NaN anywhere must fail the bound (f32::max would drop it).
+        let nan_max = |m: f32, v: f32| if m.is_nan() || v.is_nan() { f32::NAN } else { m.max(v) };
+        let worst = chained.iter().zip(&sampled.data).map(|(a, b)| (a - b).abs()).fold(0.0f32, nan_max);
+        let scale = sampled.data.iter().map(|v| v.abs()).fold(0.0f32, nan_max);
         assert!(
             worst < 1e-3 * scale.max(1.0),
             "chained jumps differ from the sampler by {worst} (values up to {scale})"

@@ -13,7 +13,7 @@ use persona_gestor_model::ModelError;
 use persona_gestor_model::audio::{MODEL_SAMPLE_RATE, Waveform, load_wav};
 use persona_gestor_model::ema::Ema;
 use persona_gestor_model::extractor::LocalExtractor;
-use persona_gestor_model::net::{LocalExtractorConfig, PersonaGestorConfig, PersonaGestorNet};
+use persona_gestor_model::net::{Condition, LocalExtractorConfig, PersonaGestorConfig, PersonaGestorNet};
 use persona_gestor_model::noise::{SeededNoise, Xoshiro};
 use persona_gestor_model::sampler::Prediction;
 use persona_gestor_motion::dataset::scan_dataset;
@@ -99,6 +99,12 @@ pub struct TrainOptions {
     pub init: Option<PathBuf>,
     /// The local extractor of a new network (`None`: the preset's, or the `init` checkpoint's).
     pub front_end: Option<LocalExtractorConfig>,
+    /// Seconds of the take's audio either side of a window that its condition is computed
+    /// from (the window's frames are then cut out of it), so a window's edges hear what a
+    /// line's frames hear at inference, where the condition covers the whole line; 0 gives
+    /// each window only its own audio, and its kernel-201 down-sampler zeros for up to 2.5 s
+    /// at both ends.
+    pub audio_context: f64,
     /// The post-filter a new network's config names (`Some(None)`: none; `None`: the preset's,
     /// the spec's Savitzky–Golay 21/4). It does not change training; it is what `generate`, `bake`,
     /// `eval` and the plugin apply to the network's output. A resumed network keeps its own.
@@ -255,6 +261,9 @@ pub fn train(opts: &TrainOptions, device: &Device) -> Result<TrainState, ModelEr
     if let Some(d) = opts.ema.filter(|d| !(0.0..1.0).contains(d)) {
         return Err(bad(format!("--ema must lie in [0, 1), got {d}")));
     }
+    if !(opts.audio_context.is_finite() && (0.0..=20.0).contains(&opts.audio_context)) {
+        return Err(bad(format!("--audio-context must lie in [0, 20] s, got {}", opts.audio_context)));
+    }
     if !(0.0..=1.0).contains(&opts.augment) {
         return Err(bad(format!("--augment must lie in [0, 1], got {}", opts.augment)));
     }
@@ -387,6 +396,7 @@ pub fn train(opts: &TrainOptions, device: &Device) -> Result<TrainState, ModelEr
             .map_err(|e| ModelError::BadFile { path: optim_path.clone(), reason: format!("{e:?}") })?;
     }
     let spf = (f64::from(MODEL_SAMPLE_RATE) / fps).round() as usize;
+    let margin = (opts.audio_context * fps).round() as usize;
     let d = pipeline.dim();
     let mut rng = Xoshiro::new(opts.seed ^ (state.step as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15));
     let started = Instant::now();
@@ -406,6 +416,7 @@ pub fn train(opts: &TrainOptions, device: &Device) -> Result<TrainState, ModelEr
         let mut items = Vec::with_capacity(opts.batch);
         let mut x0 = vec![0.0f32; opts.batch * window * d];
         let mut lengths = Vec::with_capacity(opts.batch);
+        let mut offsets = Vec::with_capacity(opts.batch);
         // Degradations draw from their own stream (one per step), so `--augment 0` runs are
         // the runs of before it, and an augmented run is as deterministic.
         let mut room = Xoshiro::new(opts.seed ^ 0xA0D1_0AE6 ^ (state.step as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15));
@@ -414,8 +425,10 @@ pub fn train(opts: &TrainOptions, device: &Device) -> Result<TrainState, ModelEr
             let len = take.frames.min(window);
             let start = rng.below(take.frames - len + 1);
             x0[b * window * d..(b * window + len) * d].copy_from_slice(&take.features[start * d..(start + len) * d]);
-            let a0 = (start * spf).min(take.audio.len());
-            let a1 = ((start + len) * spf).min(take.audio.len());
+            // The audio around the window too (`audio_context`), whole frames of it.
+            let (f0, f1) = (start.saturating_sub(margin), (start + len + margin).min(take.frames));
+            let a0 = (f0 * spf).min(take.audio.len());
+            let a1 = (f1 * spf).min(take.audio.len());
             let audio = &take.audio[a0..a1];
             let wave = if opts.augment > 0.0 && room.uniform() < opts.augment {
                 // Babble from two other takes, which may be this one: it is speech either way.
@@ -425,7 +438,8 @@ pub fn train(opts: &TrainOptions, device: &Device) -> Result<TrainState, ModelEr
                 Waveform::from_samples_16k(audio.to_vec())?
             };
             let tokens = extractor.tokens(&wave, device)?;
-            items.push((Tensor::from_data(tokens.into_data(), &ad), len));
+            items.push((Tensor::from_data(tokens.into_data(), &ad), f1 - f0));
+            offsets.push(start - f0);
             lengths.push(len);
         }
         let max = *lengths.iter().max().unwrap_or(&window);
@@ -436,6 +450,9 @@ pub fn train(opts: &TrainOptions, device: &Device) -> Result<TrainState, ModelEr
         let keep_audio: Vec<bool> =
             draws.iter().map(|&u| !(opts.drop_condition..opts.drop_condition + opts.drop_audio).contains(&u)).collect();
         let mut cond = net.condition_keeping_audio(items, &keep_audio)?;
+        if margin > 0 {
+            cond = crop_condition(cond, &offsets, &lengths);
+        }
         if opts.drop_condition > 0.0 {
             let keep: Vec<f32> = draws.iter().map(|&u| if u < opts.drop_condition { 0.0 } else { 1.0 }).collect();
             cond.features = cond.features
@@ -487,6 +504,21 @@ pub fn train(opts: &TrainOptions, device: &Device) -> Result<TrainState, ModelEr
     save(&net, &optim, &state, started, &opts.out, TITLE)?;
     state.seconds += started.elapsed().as_secs_f64();
     Ok(state)
+}
+
+/// Each item's frames `offsets[b]..offsets[b] + lengths[b]` of a condition computed over a
+/// wider span, zero-padded to the longest again.
+fn crop_condition(cond: Condition, offsets: &[usize], lengths: &[usize]) -> Condition {
+    let max = lengths.iter().copied().max().unwrap_or(0);
+    let [_, _, h] = cond.features.dims();
+    let items = (0..lengths.len())
+        .map(|b| {
+            let item = cond.features.clone().narrow(0, b, 1).narrow(1, offsets[b], lengths[b]);
+            if lengths[b] < max { item.pad((0, 0, 0, max - lengths[b]), 0.0) } else { item }
+        })
+        .collect::<Vec<_>>();
+    debug_assert!(items.iter().all(|t| t.dims()[2] == h));
+    Condition { features: Tensor::cat(items, 0), lengths: lengths.to_vec() }
 }
 
 /// Writes the averaged network with its config and a copy of the motion pipeline.

@@ -138,7 +138,7 @@ fn the_plugin_plays_the_same_clip_with_any_worker_threads_and_as_the_cli_writes_
         .iter()
         .zip(&played)
         .flat_map(|(p, f)| p.rotations.iter().zip(&f.rotations).map(|(a, b)| a.angle_to(*b)))
-        .fold(0.0f64, f64::max);
+        .fold(0.0f64, |m, d| if m.is_nan() || d.is_nan() { f64::NAN } else { m.max(d) });
     assert!(worst < 1e-5, "the plugin's clip is {worst} rad from the CLI's");
     std::fs::remove_dir_all(&dir).ok();
 }

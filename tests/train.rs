@@ -87,6 +87,7 @@ fn tiny_training_learns_resumes_and_generates() {
         seed: 3,
         smoothing: None,
         augment: 0.0,
+        audio_context: 0.0,
         init: None,
         front_end: None,
     };

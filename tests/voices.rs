@@ -175,6 +175,7 @@ fn training_can_start_from_a_checkpoint_with_a_wider_front_end_and_degraded_audi
         seed: 3,
         smoothing: None,
         augment: 0.0,
+        audio_context: 0.0,
         init: None,
         // 24 bands against the tiny preset's 16-wide audio: a token projection to widen.
         front_end: mel(LogMelConfig::new(24)),

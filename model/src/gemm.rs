@@ -1058,7 +1058,7 @@ mod tests {
             let want = naive(&a, &w, &b, k, n);
             let outs = on_every_width(&packed, &a, m * n);
             for (width, out) in ["widest", "4 lanes", "8 lanes", "16 lanes", "scalar"].iter().zip(&outs) {
-                let err = out.iter().zip(&want).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+                let err = crate::testing::max_abs_diff(out, &want);
                 assert!(err <= 1e-5 * (k as f32).sqrt(), "{width}, [{m}, {k}] × [{k}, {n}]: max error {err}");
             }
             // Every element is one chain of fused multiply-adds in k order whatever the width.

@@ -121,12 +121,12 @@ mod tests {
         let t = Tensor::<2>::from_data(TensorData::new(xs[..4000].to_vec(), [40, 100]), &device);
         let a = gelu_tanh(t.clone()).into_data().convert::<f32>().try_into_vec::<f32>().expect("f32");
         let b = gelu_approximate(t.clone()).into_data().convert::<f32>().try_into_vec::<f32>().expect("f32");
-        let worst = a.iter().zip(&b).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+        let worst = crate::testing::max_abs_diff(&a, &b);
         assert!(worst < 2e-6, "differs from burn's op by {worst}");
         let a = silu(t.clone()).into_data().convert::<f32>().try_into_vec::<f32>().expect("f32");
         let b = burn::tensor::activation::silu(t).into_data().convert::<f32>().try_into_vec::<f32>().expect("f32");
         let worst =
-            a.iter().zip(&b).zip(&xs).map(|((x, y), v)| (x - y).abs() / v.abs().max(1.0)).fold(0.0f32, f32::max);
+            crate::testing::worst(a.iter().zip(&b).zip(&xs).map(|((x, y), v)| (x - y).abs() / v.abs().max(1.0)));
         assert!(worst < 2e-6, "SiLU differs from burn's op by {worst}");
     }
 }

@@ -29,3 +29,28 @@ pub use generator::{
 };
 pub use pipeline::{CancelToken, GestureFeatures, GestureModel, SamplerOptions};
 pub use stream::{BatchStream, ChunkPlan, FeatureStream, SmoothedBatch, SmoothedStream};
+
+/// Helpers of the unit tests.
+#[cfg(test)]
+pub(crate) mod testing {
+    /// Max |a − b|; NaN when either holds a NaN, so no tolerance passes it (`f32::max` would
+    /// drop the NaN).
+    pub(crate) fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
+        assert_eq!(a.len(), b.len(), "length mismatch");
+        worst(a.iter().zip(b).map(|(x, y)| (x - y).abs()))
+    }
+
+    /// The largest of `values`, NaN if any is NaN, 0 for none.
+    pub(crate) fn worst(values: impl IntoIterator<Item = f32>) -> f32 {
+        values.into_iter().fold(0.0, |m, v| if m.is_nan() || v.is_nan() { f32::NAN } else { m.max(v) })
+    }
+
+    #[test]
+    fn a_nan_fails_every_comparison() {
+        assert_eq!(max_abs_diff(&[1.0, 2.0], &[1.25, 2.0]), 0.25);
+        let d = max_abs_diff(&[1.0, f32::NAN], &[1.0, 2.0]);
+        assert!(!(d <= 1.0) && !(d > 1.0));
+        assert!(worst([f32::NAN, 1.0]).is_nan() && worst([1.0, f32::NAN]).is_nan());
+        assert_eq!(worst(Vec::new()), 0.0);
+    }
+}

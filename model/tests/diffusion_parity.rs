@@ -31,9 +31,27 @@ fn schedule_named(name: &str) -> NoiseSchedule {
     }
 }
 
+/// Max |got − want| over max |want|; NaN when either holds a NaN (a NaN must fail, and
+/// `f64::max` would drop it).
 fn rel_err(got: &[f32], want: &[f64]) -> f64 {
-    let scale = want.iter().fold(0.0f64, |m, v| m.max(v.abs())).max(f64::MIN_POSITIVE);
-    got.iter().zip(want).map(|(g, w)| (f64::from(*g) - w).abs()).fold(0.0, f64::max) / scale
+    assert_eq!(got.len(), want.len(), "length mismatch");
+    let nan_max = |m: f64, v: f64| if m.is_nan() || v.is_nan() { f64::NAN } else { m.max(v) };
+    let scale = want.iter().map(|v| v.abs()).fold(0.0, nan_max).max(f64::MIN_POSITIVE);
+    got.iter().zip(want).map(|(g, w)| (f64::from(*g) - w).abs()).fold(0.0, nan_max) / scale
+}
+
+#[test]
+fn the_comparators_fail_on_nan() {
+    assert_eq!(rel_err(&[1.0, 2.0], &[1.0, 2.5]), 0.2);
+    assert!(rel_err(&[1.0, f32::NAN], &[1.0, 2.0]).is_nan());
+    assert!(rel_err(&[1.0, 2.0], &[f64::NAN, 2.0]).is_nan());
+    assert_eq!(common::max_abs_diff(&[1.0, 2.0], &[1.5, 2.0]), 0.5);
+    for (a, b) in [([f32::NAN, 0.0], [0.0, 0.0]), ([0.0, 0.0], [0.0, f32::NAN])] {
+        let d = common::max_abs_diff(&a, &b);
+        assert!(!(d <= 1e-3) && !(d > 1e-3), "a NaN passes neither comparison: {d}");
+    }
+    assert!(common::worst([0.1, f32::NAN, 0.2]).is_nan());
+    assert_eq!(common::worst([0.1, 0.3, 0.2]), 0.3);
 }
 
 fn chunks(data: &[f64], n: usize) -> Vec<Vec<f64>> {

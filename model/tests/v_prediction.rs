@@ -64,8 +64,13 @@ fn run(prediction: Prediction, steps: usize, clip: Option<f64>, x0: &[f32], z: &
     out.expect("sample").into_data().try_into_vec::<f32>().expect("f32")
 }
 
+/// Max |a − b|, NaN when either holds a NaN (so no tolerance passes it).
 fn max_err(a: &[f32], b: &[f32]) -> f32 {
-    a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max)
+    assert_eq!(a.len(), b.len(), "length mismatch");
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, |m, d| if m.is_nan() || d.is_nan() { f32::NAN } else { m.max(d) })
 }
 
 #[test]

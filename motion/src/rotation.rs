@@ -336,10 +336,11 @@ mod tests {
         }
         // A rotation sweeping through π about Y flips the exp map unless unrolled.
         let mut seq: Vec<Vec3> = (0..40).map(|i| Quat::about(1, 2.8 + i as f64 * 0.02).to_expmap()).collect();
-        let raw_jump = (1..seq.len()).map(|t| norm(sub(seq[t], seq[t - 1]))).fold(0.0, f64::max);
+        let nan_max = |m: f64, v: f64| if m.is_nan() || v.is_nan() { f64::NAN } else { m.max(v) };
+        let raw_jump = (1..seq.len()).map(|t| norm(sub(seq[t], seq[t - 1]))).fold(0.0, nan_max);
         assert!(raw_jump > 5.0);
         unroll_expmaps(&mut seq);
-        let jump = (1..seq.len()).map(|t| norm(sub(seq[t], seq[t - 1]))).fold(0.0, f64::max);
+        let jump = (1..seq.len()).map(|t| norm(sub(seq[t], seq[t - 1]))).fold(0.0, nan_max);
         assert!(jump < 0.03, "{jump}");
         for (i, e) in seq.iter().enumerate() {
             assert!(close(Quat::from_expmap(*e), Quat::about(1, 2.8 + i as f64 * 0.02)));

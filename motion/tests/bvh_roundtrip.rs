@@ -39,10 +39,11 @@ fn features_invert_exactly() {
             let wa = bvh.skeleton.forward_kinematics(a);
             let wb = bvh.skeleton.forward_kinematics(b);
             for (pa, pb) in wa.positions.iter().zip(&wb.positions) {
-                worst_pos = worst_pos.max((0..3).map(|k| (pa[k] - pb[k]).abs()).fold(0.0, f64::max));
+                worst_pos =
+                    common::nan_max(worst_pos, (0..3).map(|k| (pa[k] - pb[k]).abs()).fold(0.0, common::nan_max));
             }
             for (qa, qb) in a.rotations.iter().zip(&b.rotations) {
-                worst_rot = worst_rot.max(qa.angle_to(*qb));
+                worst_rot = common::nan_max(worst_rot, qa.angle_to(*qb));
             }
         }
         // Root trajectory integrated from f32 velocity and yaw rate against the recorded path.
@@ -53,7 +54,7 @@ fn features_invert_exactly() {
             .iter()
             .zip(&integ)
             .map(|(a, b)| ((a[0] - b[0]).powi(2) + (a[2] - b[2]).powi(2)).sqrt())
-            .fold(0.0, f64::max)
+            .fold(0.0, common::nan_max)
             / common::units_per_metre(&bvh);
         println!(
             "{}: root path {path_m:.2} m, worst root drift {end_err:.2e} m = {:.2e} m per metre travelled",

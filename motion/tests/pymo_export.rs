@@ -60,10 +60,10 @@ fn rebuilt_pipeline_decodes_like_the_original() {
     for (a, b) in want.iter().zip(&got) {
         let (wa, wb) = (bvh.skeleton.forward_kinematics(a), bvh.skeleton.forward_kinematics(b));
         for (pa, pb) in wa.positions.iter().zip(&wb.positions) {
-            worst_pos = worst_pos.max((0..3).map(|k| (pa[k] - pb[k]).abs()).fold(0.0, f64::max));
+            worst_pos = common::nan_max(worst_pos, (0..3).map(|k| (pa[k] - pb[k]).abs()).fold(0.0, common::nan_max));
         }
         for (qa, qb) in a.rotations.iter().zip(&b.rotations) {
-            worst_rot = worst_rot.max(qa.angle_to(*qb));
+            worst_rot = common::nan_max(worst_rot, qa.angle_to(*qb));
         }
     }
     // The fill pose travels as BVH text (6 decimals of a degree), nothing else is rounded.

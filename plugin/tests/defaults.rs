@@ -11,6 +11,12 @@ use bevy_persona_gestor::prelude::*;
 use bevy_persona_gestor::{DialogueAudio, StubEngine, WeightPrecision};
 use persona_gestor_motion::Skeleton;
 
+/// `max` that keeps a NaN (for folds: a NaN anywhere makes the result NaN, which fails every
+/// bound; `f64::max` would drop it).
+fn nan_max(a: f64, b: f64) -> f64 {
+    if a.is_nan() || b.is_nan() { f64::NAN } else { a.max(b) }
+}
+
 fn spawn_rig(app: &mut App, skeleton: &Skeleton) -> (Entity, Vec<Entity>) {
     let speaker = app.world_mut().spawn((Speaker::default(), Transform::default())).id();
     let mut bones: Vec<Entity> = Vec::new();
@@ -195,7 +201,7 @@ fn lines_generated_as_one_batch_are_the_lines_generated_alone() {
         .iter()
         .zip(&alone[0])
         .flat_map(|(a, b)| a.rotations.iter().zip(&b.rotations).map(|(p, q)| p.angle_to(*q)))
-        .fold(0.0f64, f64::max);
+        .fold(0.0f64, nan_max);
     assert!(worst < 1e-4, "a batched line differs from its solo run by {worst} rad");
 }
 
@@ -205,7 +211,7 @@ fn bf16_weights_reach_the_bundled_engine() {
         a.iter()
             .zip(b)
             .flat_map(|(a, b)| a.rotations.iter().zip(&b.rotations).map(|(p, q)| p.angle_to(*q)))
-            .fold(0.0f64, f64::max)
+            .fold(0.0f64, nan_max)
     };
     let plain = clips_of(&["bram_2.wav"]);
     let f32 = clips_with(&["bram_2.wav"], PersonaGestorPlugins::default().with_weights(WeightPrecision::F32));

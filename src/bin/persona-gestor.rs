@@ -327,6 +327,10 @@ enum Command {
         /// channels; widens an `--init` network's token projection).
         #[arg(long, default_value = "preset", value_parser = ["preset", "robust"])]
         front_end: String,
+        /// Seconds of the take's audio either side of each window that its condition hears
+        /// (as a line's frames hear their neighbours' audio at inference); 0: the window's own.
+        #[arg(long, default_value_t = 0.0)]
+        audio_context: f64,
         /// Seed.
         #[arg(long, default_value_t = 0)]
         seed: u64,
@@ -851,6 +855,7 @@ fn run(cli: Cli) -> Result<(), ModelError> {
             augment,
             init,
             front_end,
+            audio_context,
             seed,
             device: dev,
         } => {
@@ -883,6 +888,7 @@ fn run(cli: Cli) -> Result<(), ModelError> {
                 smoothing: smoothing.map(|s| s.0),
                 augment,
                 init,
+                audio_context,
                 front_end: (front_end == "robust").then(|| {
                     persona_gestor::model::net::LocalExtractorConfig::LogMel(
                         persona_gestor::model::mel::LogMelConfig::voice_robust(80),

@@ -197,7 +197,7 @@ mod tests {
         let mut whole = Vec::new();
         cpu.frames(&tokens, frames, 20.0, 0..frames, &mut whole).expect("frames");
         assert_eq!(whole.len(), frames * hidden);
-        let worst = want.iter().zip(&whole).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+        let worst = crate::testing::max_abs_diff(&want, &whole);
         assert!(worst < 1e-4, "the CPU down-sampler differs from the module's by {worst}");
         // Any cut into pieces gives the same bits, padding frames at both ends included.
         for cuts in [vec![0, 7, 61], vec![0, 1, 2, 33, 60, 61], vec![0, 16, 32, 48, 61]] {

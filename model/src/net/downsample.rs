@@ -167,7 +167,7 @@ mod tests {
             leaky_relu(ds.norm.forward(conv), 0.2).into_data().convert::<f32>().try_into_vec::<f32>().expect("f32");
         let got =
             ds.forward(tokens.clone(), frames, 20.0).into_data().convert::<f32>().try_into_vec::<f32>().expect("f32");
-        let worst = want.iter().zip(&got).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+        let worst = crate::testing::max_abs_diff(&want, &got);
         assert_eq!(got.len(), frames * 5);
         assert!(worst < 1e-5, "the piecewise conv differs from the module's by {worst}");
         // A piece in the middle is the same frames of the whole, by the conv and unfolded.
@@ -186,8 +186,7 @@ mod tests {
                 .convert::<f32>()
                 .try_into_vec::<f32>()
                 .expect("f32");
-            let worst =
-                u.iter().zip(&got[range.start * 5..range.end * 5]).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+            let worst = crate::testing::max_abs_diff(&u, &got[range.start * 5..range.end * 5]);
             assert!(worst < 1e-5, "unfolded {range:?} differs by {worst}");
         }
     }

@@ -18,10 +18,16 @@ pub fn device() -> Device {
     Device::flex()
 }
 
-/// Max |a − b| over two equally long slices.
+/// Max |a − b| over two equally long slices; NaN when either holds a NaN anywhere (so every
+/// `d <= tol` and `d > tol` fails on it: `f32::max` would drop a NaN and report 0).
 pub fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
     assert_eq!(a.len(), b.len(), "length mismatch");
-    a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max)
+    worst(a.iter().zip(b).map(|(x, y)| (x - y).abs()))
+}
+
+/// The largest of `values`, NaN if any is NaN, 0 for none.
+pub fn worst(values: impl IntoIterator<Item = f32>) -> f32 {
+    values.into_iter().fold(0.0, |m, v| if m.is_nan() || v.is_nan() { f32::NAN } else { m.max(v) })
 }
 
 /// A tensor's values as f32.

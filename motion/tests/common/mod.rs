@@ -25,3 +25,9 @@ pub fn bvh_files_in(dir: &std::path::Path) -> Vec<PathBuf> {
 pub fn units_per_metre(bvh: &persona_gestor_motion::Bvh) -> f64 {
     bvh.skeleton.rest_height() / 1.7
 }
+
+/// `max` that keeps a NaN (for folds: a NaN anywhere makes the result NaN, which fails every
+/// bound; `f64::max` would drop it).
+pub fn nan_max(a: f64, b: f64) -> f64 {
+    if a.is_nan() || b.is_nan() { f64::NAN } else { a.max(b) }
+}
