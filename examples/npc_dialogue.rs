@@ -268,7 +268,7 @@ fn smoke_run(mut commands: Commands, options: Res<Options>, mut frame: Local<u32
     let Some(frames) = options.frames else { return };
     *frame += 1;
     if let Some(path) = &options.screenshot {
-        let strip = options.strip_every.is_some_and(|k| k > 0 && *frame % k == 0 && *frame < frames);
+        let strip = options.strip_every.is_some_and(|k| k > 0 && (*frame).is_multiple_of(k) && *frame < frames);
         if strip {
             let stem = path.with_extension("");
             commands.spawn(Screenshot::primary_window()).observe(save_to_disk(PathBuf::from(format!(

@@ -76,12 +76,14 @@ pub fn torch(data: &[u8]) {
 /// network config, a bake manifest.
 pub fn json(data: &[u8]) {
     let Ok(text) = std::str::from_utf8(data) else { return };
-    if let Ok(p) = MotionPipeline::from_json(text) {
-        if p.validate().is_ok() && p.dim() > 0 && p.dim() < 4096 {
-            let frame = vec![0.0f32; p.dim()];
-            if let Ok(poses) = p.inverse(&frame, Default::default()) {
-                assert_eq!(poses.len(), 1);
-            }
+    if let Ok(p) = MotionPipeline::from_json(text)
+        && p.validate().is_ok()
+        && p.dim() > 0
+        && p.dim() < 4096
+    {
+        let frame = vec![0.0f32; p.dim()];
+        if let Ok(poses) = p.inverse(&frame, Default::default()) {
+            assert_eq!(poses.len(), 1);
         }
     }
     if let Ok(cfg) = serde_json::from_str::<PersonaGestorConfig>(text) {

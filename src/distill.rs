@@ -1252,7 +1252,7 @@ mod tests {
         let device = burn::tensor::Device::flex();
         let model = GestureModel::load(&root.join("assets/demo/persona_gestor_demo.safetensors"), None, device.clone())
             .unwrap();
-        let wave = load_wav(&root.join("assets/lines/greeting.wav")).unwrap();
+        let wave = load_wav(root.join("assets/lines/greeting.wav")).unwrap();
         let net = model.net();
         let cfg = net.config().clone();
         let guidance = cfg.guidance.unwrap();

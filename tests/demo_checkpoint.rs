@@ -21,7 +21,7 @@ fn demo() -> (&'static std::path::Path, GestureModel, MotionPipeline) {
 #[test]
 fn demo_checkpoint_generates_plausible_motion() {
     let (root, model, pipe) = demo();
-    let wave = load_wav(&root.join("assets/lines/bram_1.wav")).expect("line");
+    let wave = load_wav(root.join("assets/lines/bram_1.wav")).expect("line");
     let mut out = model.generate(&wave, SamplerOptions::default(), 0, &CancelToken::new()).expect("generate");
     assert_eq!(out.frames, (wave.seconds() * 20.0).round() as usize);
     assert!(out.data.iter().all(|v| v.is_finite() && v.abs() <= 6.0 + 1e-3));
@@ -134,7 +134,7 @@ fn the_bundled_student_takes_two_step_requests() {
     assert_eq!(cfg.guidance, teacher.net().config().guidance, "the teacher's guidance");
     let both = persona_gestor::model::open_generator_with_student(&weights, None, burn::tensor::Device::flex())
         .expect("checkpoint and student");
-    let wave = load_wav(&root.join("assets/lines/bram_1.wav")).expect("line");
+    let wave = load_wav(root.join("assets/lines/bram_1.wav")).expect("line");
     let run = |model: &dyn GestureGenerator, steps: usize| {
         let options = SamplerOptions::new(SamplerKind::Ddim { steps, eta: 0.0, grid: TimestepGrid::Strided });
         model.generate_cancellable(&wave, options, 5, &CancelToken::new()).expect("generate").data

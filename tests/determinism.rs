@@ -35,7 +35,7 @@ fn a_line_is_the_same_clip_across_threads_streaming_and_the_bake() {
             "--out".as_ref(),
             out.as_os_str(),
         ];
-        args.extend(extra.iter().map(|s| std::ffi::OsStr::new(s)));
+        args.extend(extra.iter().map(std::ffi::OsStr::new));
         cli(&args, threads);
         out
     };
@@ -85,10 +85,10 @@ fn plugin_clip(wav: &Path, threads: usize) -> persona_gestor::motion::MotionClip
     app.world_mut().write_message(DialogueRequest::new(speaker, DialogueLine::Ready(std::sync::Arc::new(clip))));
     for _ in 0..20_000 {
         app.update();
-        if let Some(SpeakerState::Playing(p)) = app.world().get::<SpeakerState>(speaker) {
-            if p.is_complete() {
-                return p.clip().clone();
-            }
+        if let Some(SpeakerState::Playing(p)) = app.world().get::<SpeakerState>(speaker)
+            && p.is_complete()
+        {
+            return p.clip().clone();
         }
         std::thread::sleep(std::time::Duration::from_millis(1));
     }

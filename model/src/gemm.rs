@@ -314,7 +314,7 @@ impl PackedLinear {
 
     fn forward_columns_on(&self, isa: impl Isa, a: &[f32], cols: Range<usize>, out: &mut [f32]) -> bool {
         let (k, w) = (self.k, cols.len());
-        if k == 0 || w == 0 || cols.start % NR != 0 || cols.end > self.n {
+        if k == 0 || w == 0 || !cols.start.is_multiple_of(NR) || cols.end > self.n {
             return false;
         }
         let m = (a.len() / k).min(out.len() / w);

@@ -362,13 +362,13 @@ impl<D: ChunkDenoiser, N: NoiseSource> Staircase<D, N> {
         if schedule.is_empty() {
             return Err(ModelError::InvalidConfig("empty noise schedule".into()));
         }
-        if shape.iter().any(|&s| s == 0) {
+        if shape.contains(&0) {
             return Err(ModelError::InvalidInput(format!("cannot sample an empty sequence {shape:?}")));
         }
-        if let StartNoise::Tensor(x) = &start {
-            if x.dims() != shape {
-                return Err(ModelError::InvalidInput(format!("x_T is {:?}, the sequence {shape:?}", x.dims())));
-            }
+        if let StartNoise::Tensor(x) = &start
+            && x.dims() != shape
+        {
+            return Err(ModelError::InvalidInput(format!("x_T is {:?}, the sequence {shape:?}", x.dims())));
         }
         let coefs = step_coefs(schedule, kind, &kind.timesteps(schedule.len()));
         let levels = (0..=coefs.len()).map(|_| Level { start: 0, data: None }).collect();

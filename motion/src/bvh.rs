@@ -217,15 +217,11 @@ impl Bvh {
             return Err(lx.err(BvhErrorKind::Structure(format!("frame time must be positive, got {frame_time}"))));
         }
         // The frame time may share its line with nothing else; frames start on the next line.
-        if lx.tok > 0 {
-            if let Some((line, rest)) = lx.rest_of_line() {
-                if !rest.is_empty() {
-                    return Err(BvhError::Parse {
-                        line,
-                        kind: BvhErrorKind::Structure("values after the frame time".into()),
-                    });
-                }
-            }
+        if lx.tok > 0
+            && let Some((line, rest)) = lx.rest_of_line()
+            && !rest.is_empty()
+        {
+            return Err(BvhError::Parse { line, kind: BvhErrorKind::Structure("values after the frame time".into()) });
         }
         let expected: usize = joints.iter().map(|j| j.channels.len()).sum();
         let mut frames = Vec::with_capacity((declared as usize).min(lx.lines.len().saturating_sub(lx.pos)));

@@ -158,7 +158,7 @@ impl<'p> ClipDecoder<'p> {
     /// with frame 1).
     pub fn push(&mut self, data: &[f32]) -> Result<Vec<ClipFrame>, MotionError> {
         let d = self.pipeline.dim();
-        if d == 0 || data.len() % d != 0 {
+        if d == 0 || !data.len().is_multiple_of(d) {
             return Err(MotionError::Shape(format!("{} values do not make rows of {d} features", data.len())));
         }
         let mut out = Vec::with_capacity(data.len() / d + 1);

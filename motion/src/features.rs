@@ -290,7 +290,7 @@ impl MotionPipeline {
     /// The exact inverse: scaled features [frames, dim] → poses at the pipeline's rate.
     pub fn inverse(&self, data: &[f32], start: RootStart) -> Result<Vec<Pose>, MotionError> {
         let d = self.dim();
-        if d == 0 || data.len() % d != 0 {
+        if d == 0 || !data.len().is_multiple_of(d) {
             return Err(MotionError::Shape(format!("{} values do not make rows of {d} features", data.len())));
         }
         let mut root = Integrator::new(start);

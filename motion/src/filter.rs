@@ -90,7 +90,7 @@ pub struct SavgolStream {
 impl SavgolStream {
     /// A filter for a clip of `frames` rows of `dim` channels.
     pub fn new(dim: usize, frames: usize, window: usize, order: usize) -> Self {
-        let window = window.min(if frames % 2 == 0 { frames.saturating_sub(1) } else { frames });
+        let window = window.min(if frames.is_multiple_of(2) { frames.saturating_sub(1) } else { frames });
         let weights =
             if window < 3 || order >= window || window % 2 == 0 { Vec::new() } else { savgol_weights(window, order) };
         let half = weights.len() / 2;

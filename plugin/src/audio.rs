@@ -118,10 +118,10 @@ impl<B: Backend> KiraOut<B> {
     }
 
     fn record(&self, e: AudioEvent) {
-        if let Some(log) = &self.events {
-            if let Ok(mut l) = log.lock() {
-                l.push(e);
-            }
+        if let Some(log) = &self.events
+            && let Ok(mut l) = log.lock()
+        {
+            l.push(e);
         }
     }
 

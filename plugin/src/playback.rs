@@ -92,10 +92,10 @@ pub(crate) fn advance_playback(
             a.with(|out| {
                 out.set_emitter(id, at.translation());
                 // While its audio plays, the audio clock leads so lips and hands stay in sync.
-                if !p.holding {
-                    if let Some(pos) = out.position(id) {
-                        clock = pos as f32;
-                    }
+                if !p.holding
+                    && let Some(pos) = out.position(id)
+                {
+                    clock = pos as f32;
                 }
             });
         }
@@ -125,16 +125,18 @@ pub(crate) fn advance_playback(
         p.time = if late { playable.max(p.time) } else { clock };
         let duration = p.duration();
         p.pose = p.clip.sample(f64::from(p.time.min(duration)));
-        if p.root_motion && p.time <= duration && step > 0.0 {
-            if let Some(s) = &p.pose {
-                let w = p.weight(&settings);
-                let scale = binding.map_or(1.0 / map.model_units_per_metre, |b| b.scale);
-                // Yaw first, then move along the new heading (the motion crate's integration).
-                let heading = (tf.rotation * Quat::from_rotation_y(s.yaw_rate as f32 * step * w)).normalize();
-                let v = map.model_to_character * Vec3::new(s.velocity[0] as f32, 0.0, s.velocity[1] as f32);
-                tf.rotation = heading;
-                tf.translation += heading * v * (step * w * scale);
-            }
+        if p.root_motion
+            && p.time <= duration
+            && step > 0.0
+            && let Some(s) = &p.pose
+        {
+            let w = p.weight(&settings);
+            let scale = binding.map_or(1.0 / map.model_units_per_metre, |b| b.scale);
+            // Yaw first, then move along the new heading (the motion crate's integration).
+            let heading = (tf.rotation * Quat::from_rotation_y(s.yaw_rate as f32 * step * w)).normalize();
+            let v = map.model_to_character * Vec3::new(s.velocity[0] as f32, 0.0, s.velocity[1] as f32);
+            tf.rotation = heading;
+            tf.translation += heading * v * (step * w * scale);
         }
         if p.is_over(&settings) {
             if let (Some(id), Some(a)) = (p.audio, &audio) {
@@ -244,12 +246,12 @@ pub(crate) fn write_poses(
             binding.bones.iter().map(|b| b.rest_local).collect()
         };
         // A new line takes a snapshot of where the bones are, to blend from.
-        if let SpeakerState::Playing(p) = &mut *state {
-            if p.from_pose.is_none() {
-                p.from_pose = Some(Arc::new(
-                    binding.bones.iter().map(|b| bones.get(b.entity).map_or(b.rest_local, |t| *t)).collect(),
-                ));
-            }
+        if let SpeakerState::Playing(p) = &mut *state
+            && p.from_pose.is_none()
+        {
+            p.from_pose = Some(Arc::new(
+                binding.bones.iter().map(|b| bones.get(b.entity).map_or(b.rest_local, |t| *t)).collect(),
+            ));
         }
         let target = match (&*state, fading) {
             (SpeakerState::Playing(p), _) => {

@@ -142,7 +142,7 @@ pub fn teach(samples: &[f32], persona: &Persona, seed: u64) -> (Skeleton, Vec<Po
     let mut shifts: Vec<(f64, f64)> = Vec::new();
     let mut t = 1.0 + 2.0 * rng.uniform();
     while t < seconds {
-        shifts.push((t, if shifts.len() % 2 == 0 { 1.0 } else { -1.0 } * (0.02 + 0.015 * rng.uniform())));
+        shifts.push((t, if shifts.len().is_multiple_of(2) { 1.0 } else { -1.0 } * (0.02 + 0.015 * rng.uniform())));
         t += 2.5 + 3.0 * rng.uniform();
     }
 

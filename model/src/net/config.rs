@@ -209,13 +209,17 @@ impl PersonaGestorConfig {
     /// Checks the numbers the network relies on.
     pub fn validate(&self) -> Result<()> {
         let bad = |m: &str| Err(ModelError::InvalidConfig(m.to_owned()));
-        if self.heads == 0 || self.hidden % self.heads != 0 {
+        if self.heads == 0 || !self.hidden.is_multiple_of(self.heads) {
             return bad("hidden must be divisible by heads");
         }
-        if self.downsample_kernel % 2 == 0 || self.style_kernel % 2 == 0 {
+        if self.downsample_kernel.is_multiple_of(2) || self.style_kernel.is_multiple_of(2) {
             return bad("downsample_kernel and style_kernel must be odd");
         }
-        if self.motion_channels == 0 || self.audio_dim == 0 || self.blocks == 0 || self.step_embed_dim % 2 != 0 {
+        if self.motion_channels == 0
+            || self.audio_dim == 0
+            || self.blocks == 0
+            || !self.step_embed_dim.is_multiple_of(2)
+        {
             return bad("motion_channels, audio_dim and blocks must be positive, step_embed_dim even");
         }
         if !(self.fps > 0.0) || self.diffusion_steps < 2 {

@@ -153,7 +153,7 @@ impl CpuDownsampler {
 
 /// Whether every row of `tokens` ([T'][C]) equals the first.
 pub(crate) fn is_constant(tokens: &[f32], c: usize) -> bool {
-    c > 0 && tokens.len() % c == 0 && tokens.chunks_exact(c).all(|row| row == &tokens[..c])
+    c > 0 && tokens.len().is_multiple_of(c) && tokens.chunks_exact(c).all(|row| row == &tokens[..c])
 }
 
 /// [`super::downsample::resample_tokens_at`] on values: `tokens` [T'][C] linearly interpolated

@@ -110,13 +110,15 @@ impl WavLmConfig {
         {
             return bad("conv_dim, conv_kernel and conv_stride must be non-empty and of equal length".into());
         }
-        if self.num_attention_heads == 0 || self.hidden_size % self.num_attention_heads != 0 {
+        if self.num_attention_heads == 0 || !self.hidden_size.is_multiple_of(self.num_attention_heads) {
             return bad(format!(
                 "hidden_size {} is not divisible by {} heads",
                 self.hidden_size, self.num_attention_heads
             ));
         }
-        if self.num_conv_pos_embedding_groups == 0 || self.hidden_size % self.num_conv_pos_embedding_groups != 0 {
+        if self.num_conv_pos_embedding_groups == 0
+            || !self.hidden_size.is_multiple_of(self.num_conv_pos_embedding_groups)
+        {
             return bad("hidden_size must be divisible by num_conv_pos_embedding_groups".into());
         }
         if self.num_buckets < 4 || self.num_hidden_layers == 0 {

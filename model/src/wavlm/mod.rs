@@ -90,10 +90,10 @@ impl WavLm {
         let mut x = wave.unsqueeze_dim::<3>(1);
         for (i, conv) in self.conv_layers.iter().enumerate() {
             x = conv.forward(x);
-            if i == 0 {
-                if let Some(gn) = &self.conv_group_norm {
-                    x = gn.forward(x);
-                }
+            if i == 0
+                && let Some(gn) = &self.conv_group_norm
+            {
+                x = gn.forward(x);
             }
             if let Some(ln) = self.conv_layer_norms.get(i) {
                 x = ln.forward(x.swap_dims(1, 2)).swap_dims(1, 2);
