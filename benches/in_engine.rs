@@ -11,6 +11,8 @@
 //! for N worker threads instead of the default: cores less one; `-- --steps 20,4` for other
 //! step counts). Frames are paced at 60 Hz
 //! like a game with vsync; the line is the bundled 7.45 s `greeting.wav`.
+// A benchmark reports its tables on stdout and its progress on stderr.
+#![allow(clippy::print_stdout, clippy::print_stderr)]
 
 use std::sync::Arc;
 use std::time::{Duration, Instant};

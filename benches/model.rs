@@ -3,6 +3,8 @@
 //!
 //! `cargo bench --bench model` (add `-- --quick` for one repetition each). Writes
 //! `target/bench-model.json` besides the table.
+// A benchmark reports its tables on stdout and its progress on stderr.
+#![allow(clippy::print_stdout, clippy::print_stderr)]
 
 use std::hint::black_box;
 use std::ops::ControlFlow;

@@ -4,6 +4,8 @@
 //! at the end (the target: within 10 %).
 //!
 //! `cargo bench --bench soak` (release).
+// A benchmark reports its tables on stdout and its progress on stderr.
+#![allow(clippy::print_stdout, clippy::print_stderr)]
 
 #[path = "../plugin/tests/common/soak.rs"]
 mod soak;

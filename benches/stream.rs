@@ -6,6 +6,8 @@
 //! Prints tables and writes `target/bench-stream.svg` (copied to `assets/eval/stream_cost.svg`).
 //!
 //! `cargo bench --bench stream` (add `-- --quick` for fewer repetitions and lengths).
+// A benchmark reports its tables on stdout and its progress on stderr.
+#![allow(clippy::print_stdout, clippy::print_stderr)]
 
 use std::hint::black_box;
 use std::ops::ControlFlow;
@@ -172,7 +174,10 @@ fn main() {
     }
 }
 
-fn plot(points: &[(f64, f64, f64)]) -> String {
+/// A line's length (s), its wall time (s) and its peak memory (MB).
+type Point = (f64, f64, f64);
+
+fn plot(points: &[Point]) -> String {
     let (w, h, pad) = (640.0, 360.0, 56.0);
     let xmax = points.iter().map(|p| p.0).fold(1.0, f64::max);
     let tmax = points.iter().map(|p| p.1).fold(0.1, f64::max) * 1.1;
@@ -188,7 +193,7 @@ fn plot(points: &[(f64, f64, f64)]) -> String {
         w / 2.0
     );
     s += &format!("<line x1='{pad}' y1='{}' x2='{}' y2='{}' stroke='black'/>\n", h - pad, w - pad, h - pad);
-    let path = |f: &dyn Fn(&(f64, f64, f64)) -> (f64, f64)| {
+    let path = |f: &dyn Fn(&Point) -> (f64, f64)| {
         points
             .iter()
             .map(|p| {

@@ -13,6 +13,8 @@
 //! The engine is the bundled demo checkpoint unless `--checkpoint PATH` names another. Lines
 //! baked into `assets/bake/` (`persona-gestor bake assets/lines --out assets/bake --asset-root
 //! assets`) play from the bake; the rest, or all with `--live`, are generated as they are said.
+// The example reports to the terminal that runs it.
+#![allow(clippy::print_stdout, clippy::print_stderr)]
 
 use std::path::PathBuf;
 

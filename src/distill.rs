@@ -15,7 +15,7 @@
 //!   of its grid steps; every stage's student is the next stage's teacher, and trailing grids
 //!   with S − 1 = 24, 12, 6, 3 jumps nest, so each student step spans exactly two teacher
 //!   steps. The loss is the student's landing point against the teacher's, relative to its
-//!   larger part (signal or noise), weighed per output error ([`landing_loss_scale`]); jumps
+//!   larger part (signal or noise), weighed per output error (`landing_loss_scale`); jumps
 //!   are drawn in proportion to that weight, since half of a trailing grid lies where
 //!   ᾱ < 10⁻³ and a step there barely moves the sample.
 //!
@@ -597,6 +597,8 @@ fn ddim_jump(
 /// Where the student's own first jumps (`before`, from the grid's first step) take the window
 /// `x0` noised by `z` to that step: the input its next jump meets when it samples, rather than
 /// the data noised to the same step. No gradient flows through it.
+// Internal: the network, its condition and guide, the path and the window are all distinct inputs.
+#[allow(clippy::too_many_arguments)]
 fn own_path(
     net: &PersonaGestorNet,
     cond: &Condition,

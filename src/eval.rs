@@ -154,7 +154,7 @@ const CLASSIFIER_FLOOR: f64 = 0.1;
 /// Nearest-centroid persona classifier on style vectors, restricted to the
 /// [`CLASSIFIER_FEATURES`] features with the highest Fisher ratio (between-persona over pooled
 /// within-persona variance) on its training motion, each scaled by its pooled within-persona
-/// standard deviation, floored at [`CLASSIFIER_FLOOR`].
+/// standard deviation, floored at `CLASSIFIER_FLOOR`.
 ///
 /// Why the floor and the selection: the synthetic teacher holds some style features exactly
 /// constant (a persona's lean does not vary within a clip, so its spread is ~1e-5 σ). Without a
@@ -1002,7 +1002,7 @@ mod tests {
             filter_ceiling: Some([(1.0, 0.96), (1.0, 0.86), (0.99, 0.8), (90.0, 20.0)]),
             seconds: 1.0,
         };
-        let text = table(&[row.clone()]);
+        let text = table(std::slice::from_ref(&row));
         assert!(
             text.contains(
                 "leaves spread / speed hands 1.00 / 0.96, arms 1.00 / 0.86, spine/head 0.99 / 0.80: the most"

@@ -1,5 +1,7 @@
 //! The synthetic corpus: deterministic, in the BEAT layout, with beats on the speech, planted
 //! feet, and styles that tell the personas apart. Needs espeak-ng (installed by .ci/run).
+// Tests print what they measured, for the log of a failing run.
+#![allow(clippy::print_stdout, clippy::print_stderr)]
 
 use persona_gestor::corpus::{CorpusSpec, PERSONAS, write_corpus};
 use persona_gestor::model::audio::load_wav;

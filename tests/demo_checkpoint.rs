@@ -1,5 +1,7 @@
 //! The bundled demo checkpoint loads and turns a bundled line into plausible motion: the
 //! right length, finite, feet planted, beats near the speech.
+// Tests print what they measured, for the log of a failing run.
+#![allow(clippy::print_stdout, clippy::print_stderr)]
 
 use persona_gestor::model::audio::load_wav;
 use persona_gestor::model::{CancelToken, GestureGenerator, GestureModel, SamplerOptions};

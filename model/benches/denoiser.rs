@@ -12,6 +12,8 @@
 //! `--cpu-only` skips burn's path in the step, chunk and preset tables, `--frames N` and `--sweeps N`
 //! time the step on N frames only, N sweeps of the line, and `--preset NAME` one network).
 //! `RAYON_NUM_THREADS` sets the threads both paths use.
+// A benchmark reports its tables on stdout and its progress on stderr.
+#![allow(clippy::print_stdout, clippy::print_stderr)]
 
 use std::hint::black_box;
 use std::ops::ControlFlow;

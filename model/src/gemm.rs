@@ -72,7 +72,7 @@ pub enum WeightPrecision {
     Bf16,
 }
 
-/// A linear layer's weight [k, n] and optional bias [n], packed as ⌈n/32⌉ panels of [k][32] (zero past
+/// A linear layer's weight `[k, n]` and optional bias `[n]`, packed as ⌈n/32⌉ panels of `[k][32]` (zero past
 /// column n). In bf16 a panel's 32 values at one kk are 16 words, each two bf16 values
 /// (see [`PackedLinear::to_precision`]).
 #[derive(Debug, Clone)]
@@ -834,6 +834,9 @@ impl TileInput for InPlace<'_> {
 /// One micro-tile of R rows: the first R row segments of `out` at columns `cols`, from one k
 /// block of a panel, `w` ([kk] → the panel's vectors as `D` reads them, of which the tile
 /// takes V: the first, or the second half's with `SECOND`), and the tile's rows of A for the block, `xs`.
+// The widened branch indexes its V vectors like the f32 branch (which needs `o + v`); V is const
+// and the loops unroll. (An allow on the loop itself is not seen inside the closure.)
+#[allow(clippy::needless_range_loop)]
 #[inline(always)]
 fn tile<S: Simd, D: Panel<S>, const V: usize, const SECOND: bool, const R: usize, X: TileInput>(
     simd: S,

@@ -349,6 +349,8 @@ impl<D, N> std::fmt::Debug for Staircase<D, N> {
 impl<D: ChunkDenoiser, N: NoiseSource> Staircase<D, N> {
     /// A sampler over a [B, T, D] sequence. `clip` clamps x̂₀ to ±clip at every step (see
     /// [`sample_clipped`]).
+    // Public API: each argument is an independent setting; a settings struct would break callers.
+    #[allow(clippy::too_many_arguments)]
     pub fn new(
         denoiser: D,
         schedule: &NoiseSchedule,
@@ -520,6 +522,8 @@ impl<D: ChunkDenoiser, N: NoiseSource> Staircase<D, N> {
 /// as the longest): x_T from each seed's sequential stream, per-(step, frame) noise from the
 /// same seed. Both families and every entry point start here, so a clip depends only on its
 /// own seed, settings and audio.
+// Public API: each argument is an independent setting; a settings struct would break callers.
+#[allow(clippy::too_many_arguments)]
 pub fn seeded_staircase<D: ChunkDenoiser>(
     denoiser: D,
     schedule: &NoiseSchedule,

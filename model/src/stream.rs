@@ -133,7 +133,7 @@ impl<'a> SmoothedStream<'a> {
                 None => rows.extend(chunk.data),
             }
         }
-        let frames = if channels == 0 { 0 } else { rows.len() / channels };
+        let frames = rows.len().checked_div(channels).unwrap_or(0);
         self.emitted += frames;
         Ok(Some(GestureFeatures { frames, channels, fps, data: rows }))
     }
@@ -232,7 +232,7 @@ impl<'a> SmoothedBatch<'a> {
             .into_iter()
             .enumerate()
             .map(|(b, data)| {
-                let frames = if channels == 0 { 0 } else { data.len() / channels };
+                let frames = data.len().checked_div(channels).unwrap_or(0);
                 self.emitted[b] += frames;
                 GestureFeatures { frames, channels, fps, data }
             })

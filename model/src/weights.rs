@@ -21,14 +21,17 @@ pub struct HostTensor {
     pub data: Vec<f32>,
 }
 
+/// A safetensors file's tensors by name and its header's metadata.
+pub type SafetensorsContents = (BTreeMap<String, HostTensor>, BTreeMap<String, String>);
+
 /// Reads every tensor of a safetensors file as f32 (F16, BF16 and F64 are converted).
-pub fn read_safetensors(path: &Path) -> Result<(BTreeMap<String, HostTensor>, BTreeMap<String, String>)> {
+pub fn read_safetensors(path: &Path) -> Result<SafetensorsContents> {
     let bytes = std::fs::read(path).map_err(|source| ModelError::Io { path: path.to_owned(), source })?;
     parse_safetensors(&bytes).map_err(|reason| ModelError::BadFile { path: path.to_owned(), reason })
 }
 
 /// Parses safetensors bytes into tensors and the header's metadata.
-pub fn parse_safetensors(bytes: &[u8]) -> Result<(BTreeMap<String, HostTensor>, BTreeMap<String, String>), String> {
+pub fn parse_safetensors(bytes: &[u8]) -> Result<SafetensorsContents, String> {
     let (_, meta) = SafeTensors::read_metadata(bytes).map_err(|e| e.to_string())?;
     let metadata = meta.metadata().clone().unwrap_or_default().into_iter().collect();
     let st = SafeTensors::deserialize(bytes).map_err(|e| e.to_string())?;

@@ -1,4 +1,6 @@
 //! The FGD feature space: the autoencoder learns, and its FGD ranks motion sensibly.
+// Tests print what they measured, for the log of a failing run.
+#![allow(clippy::print_stdout, clippy::print_stderr)]
 
 mod common;
 
@@ -15,7 +17,7 @@ fn windows(n: usize, seed: u64, jitter: f64) -> Vec<Vec<f32>> {
     (0..n)
         .map(|_| {
             let params: Vec<(f64, f64, f64)> =
-                (0..D).map(|_| (0.5 + r.uniform(), r.uniform() * 6.28, 0.5 + r.uniform())).collect();
+                (0..D).map(|_| (0.5 + r.uniform(), r.uniform() * std::f64::consts::TAU, 0.5 + r.uniform())).collect();
             (0..W)
                 .flat_map(|t| params.iter().map(move |&(f, ph, a)| (t, f, ph, a)).collect::<Vec<_>>())
                 .map(|(t, f, ph, a)| (a * (2.0 * std::f64::consts::PI * f * t as f64 / 20.0 + ph).sin()) as f32)

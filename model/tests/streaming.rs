@@ -75,7 +75,8 @@ fn chunked(
 fn chunked_generation_equals_offline() {
     // (context, seconds, steps, η, chunkings). 1.3 s = 26 frames; 7.2 s = 144 frames, longer
     // than an attention tile (128) and many times the context.
-    let cases: &[(usize, f64, usize, f64, &[&[usize]])] = &[
+    type Case = (usize, f64, usize, f64, &'static [&'static [usize]]);
+    let cases: &[Case] = &[
         (400, 1.3, 4, 0.0, &[&[1], &[10, 15, 1], &[3, 7], &[25, 1]]),
         (400, 1.3, 20, 0.7, &[&[10, 20], &[2, 5, 11]]),
         (12, 1.3, 6, 1.0, &[&[4], &[13, 13]]),

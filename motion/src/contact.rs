@@ -159,6 +159,8 @@ pub fn foot_lock(
             }
             let end = t; // exclusive
             let anchor = s.forward_kinematics(&out[start]).positions[leg.ankle];
+            // `f` is the frame number the lock's weight ramps are computed from, not just an index.
+            #[allow(clippy::needless_range_loop)]
             for f in start..end {
                 // Weight ramps in and out so the lock never pops.
                 let w_in = ((f - start + 1) as f64 / (blend + 1) as f64).min(1.0);

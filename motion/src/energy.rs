@@ -60,7 +60,7 @@ pub struct Energy {
     pub speed: f64,
 }
 
-/// [`Energy`] of `joints` in world positions `pos` ([frame][joint]) at `fps`. Zero for an
+/// [`Energy`] of `joints` in world positions `pos` (`[frame][joint]`) at `fps`. Zero for an
 /// empty selection or a clip of fewer than two frames.
 pub fn energy(pos: &[Vec<Vec3>], joints: &[usize], fps: f64) -> Energy {
     let frames = pos.len();

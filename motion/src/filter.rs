@@ -10,9 +10,9 @@ pub fn savgol_weights(window: usize, order: usize) -> Vec<f64> {
     let xs: Vec<f64> = (-half..=half).map(|x| x as f64).collect();
     let mut ata = vec![vec![0.0; m]; m];
     for &x in &xs {
-        for r in 0..m {
-            for c in 0..m {
-                ata[r][c] += x.powi((r + c) as i32);
+        for (r, row) in ata.iter_mut().enumerate() {
+            for (c, a) in row.iter_mut().enumerate() {
+                *a += x.powi((r + c) as i32);
             }
         }
     }
@@ -39,6 +39,8 @@ pub fn savgol_weights(window: usize, order: usize) -> Vec<f64> {
         for r in 0..m {
             if r != col {
                 let f = aug[r][col];
+                // Row r is updated from row col of the same matrix: indices read clearest.
+                #[allow(clippy::needless_range_loop)]
                 for c in 0..=m {
                     aug[r][c] -= f * aug[col][c];
                 }

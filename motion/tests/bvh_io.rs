@@ -77,7 +77,8 @@ const GOOD: &str = "HIERARCHY\nROOT Hips\n{\n OFFSET 0 0 0\n CHANNELS 6 Xpositio
 #[test]
 fn malformed_input_is_a_typed_error_with_a_line() {
     assert!(Bvh::parse(GOOD).is_ok());
-    let cases: Vec<(String, usize, fn(&BvhErrorKind) -> bool)> = vec![
+    type Case = (String, usize, fn(&BvhErrorKind) -> bool);
+    let cases: Vec<Case> = vec![
         (
             GOOD.replace("OFFSET 0 1 0\n  CHANNELS", "OFFSET 0 x 0\n  CHANNELS"),
             8,

@@ -1,6 +1,8 @@
 //! Features → inverse → FK reproduces the downsampled take: joint world positions within
 //! 1e-4 m and local rotations within 1e-4 rad, on every file of `PERSONA_GESTOR_BVH_FILES`
 //! (colon-separated; default: the BVH files in ../shared/assets/motion that parse).
+// Tests print what they measured, for the log of a failing run.
+#![allow(clippy::print_stdout, clippy::print_stderr)]
 
 mod common;
 

@@ -1,5 +1,7 @@
 //! Skating on a real take with injected sliding, and the foot lock that removes it while
 //! leaving the upper body untouched.
+// Tests print what they measured, for the log of a failing run.
+#![allow(clippy::print_stdout, clippy::print_stderr)]
 
 mod common;
 

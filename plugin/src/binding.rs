@@ -7,11 +7,15 @@ use crate::engine::ModelSkeleton;
 use crate::rig::{RigBinding, RigMap, bind};
 use crate::speaker::Speaker;
 
+/// Speakers whose rig is not bound yet, with their bone map and children.
+type UnboundSpeakers<'w, 's> =
+    Query<'w, 's, (Entity, &'static RigMap, Option<&'static Children>), (With<Speaker>, Without<RigBinding>)>;
+
 /// Finds the bones under each unbound speaker and binds them once any bone exists.
 pub(crate) fn bind_rigs(
     mut commands: Commands,
     skeleton: Option<Res<ModelSkeleton>>,
-    speakers: Query<(Entity, &RigMap, Option<&Children>), (With<Speaker>, Without<RigBinding>)>,
+    speakers: UnboundSpeakers,
     nodes: Query<(Option<&Name>, &Transform, Option<&Children>)>,
 ) {
     let Some(skeleton) = skeleton else { return };

@@ -283,6 +283,10 @@ fn resolve(line: &DialogueLine, clips: Option<&Assets<DialogueClip>>, server: Op
     }
 }
 
+/// The gesture libraries: the registered ones, the baked assets and the model's skeleton.
+type LibraryParams<'w> =
+    (Res<'w, GestureLibraries>, Option<Res<'w, Assets<GestureLibrary>>>, Option<Res<'w, ModelSkeleton>>);
+
 /// Hands queued lines whose audio is ready to the workers while fewer than
 /// `max_concurrent_jobs` are generating; fails every waiting line when the engine could not
 /// load.
@@ -294,11 +298,7 @@ pub(crate) fn start_jobs(
     settings: Res<GestureSettings>,
     clips: Option<Res<Assets<DialogueClip>>>,
     server: Option<Res<AssetServer>>,
-    (libraries, baked, skeleton): (
-        Res<GestureLibraries>,
-        Option<Res<Assets<GestureLibrary>>>,
-        Option<Res<ModelSkeleton>>,
-    ),
+    (libraries, baked, skeleton): LibraryParams,
     mut jobs: ResMut<GestureJobs>,
     mut states: Query<&mut SpeakerState>,
     mut started: MessageWriter<GestureStarted>,

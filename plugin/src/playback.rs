@@ -304,11 +304,19 @@ pub(crate) fn write_poses(
     }
 }
 
+/// Speakers with what the foot check reads and the skate readout it writes.
+type FootSpeakers<'w, 's> = Query<
+    'w,
+    's,
+    (&'static SpeakerState, &'static Transform, &'static RigMap, Option<&'static RigBinding>, &'static mut FootSkate),
+    With<Speaker>,
+>;
+
 /// Foot contact and skate speed of each playing speaker, in metres and m/s.
 pub(crate) fn check_feet(
     settings: Res<GestureSettings>,
     time: Res<Time>,
-    mut speakers: Query<(&SpeakerState, &Transform, &RigMap, Option<&RigBinding>, &mut FootSkate), With<Speaker>>,
+    mut speakers: FootSpeakers,
     mut diagnostics: Diagnostics,
 ) {
     let dt = time.delta_secs();

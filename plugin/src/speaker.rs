@@ -35,6 +35,9 @@ impl Speaker {
 }
 
 /// Where a speaker is in a line.
+// `Playing` is the common state of a busy speaker; boxing it would add an allocation per line
+// and an indirection to every frame's read of this component.
+#[allow(clippy::large_enum_variant)]
 #[derive(Component, Debug, Clone, Default)]
 #[non_exhaustive]
 pub enum SpeakerState {

@@ -1,5 +1,7 @@
 //! The plugin as a game meets it: the default plugin runs the bundled model, WAV lines load
 //! through the `AssetServer` and play at their own rate, and a missing file fails its line.
+// Tests print what they measured, for the log of a failing run.
+#![allow(clippy::print_stdout, clippy::print_stderr)]
 
 use std::sync::Arc;
 use std::time::Duration;

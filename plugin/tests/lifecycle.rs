@@ -778,10 +778,13 @@ fn with_a_listener_lines_play_at_the_speaker() {
     assert!(matches!(audio_events(&flat).first(), Some(AudioEvent::Played { spatial: false, .. })));
 }
 
+/// Each line's seed, steps and grid, as the engine saw them.
+type Seen = Arc<std::sync::Mutex<Vec<(u64, usize, Option<persona_gestor_model::schedule::TimestepGrid>)>>>;
+
 /// Records each line's steps and grid, then runs the stub.
 struct RecordingEngine {
     stub: StubEngine,
-    seen: Arc<std::sync::Mutex<Vec<(u64, usize, Option<persona_gestor_model::schedule::TimestepGrid>)>>>,
+    seen: Seen,
 }
 
 impl GestureEngine for RecordingEngine {

@@ -756,7 +756,7 @@ fn run(cli: Cli) -> Result<(), ModelError> {
                 lines.truncate(n);
             }
             let start = std::time::Instant::now();
-            if !(max_gap.is_finite() && (0.4..=60.0).contains(&max_gap)) || !(0.0..=1.0).contains(&turns) {
+            if !(max_gap.is_finite() && (0.4..=60.0).contains(&max_gap) && (0.0..=1.0).contains(&turns)) {
                 return Err(ModelError::InvalidInput(format!(
                     "--max-gap must lie in [0.4, 60] s and --turns in [0, 1], got {max_gap} and {turns}"
                 )));

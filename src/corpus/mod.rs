@@ -124,7 +124,7 @@ fn take_audio(spec: &CorpusSpec, k: usize, i: usize, scratch: &Path) -> Result<V
     let main = voice_for(spec, k, i, 0);
     let Some(plan) = spec.pauses else { return say(&main, &spec.sentences[i]) };
     let mut rng =
-        persona_gestor_model::noise::Xoshiro::new(spec.seed ^ 0x5EED_0F_9A05E ^ ((k as u64) << 32) ^ i as u64);
+        persona_gestor_model::noise::Xoshiro::new(spec.seed ^ 0x05EE_D0F9_A05E ^ ((k as u64) << 32) ^ i as u64);
     let count = 1 + rng.below(plan.max_sentences.max(1));
     let other = (k + 1 + rng.below(PERSONAS.len() - 1)) % PERSONAS.len();
     let turns = rng.uniform() < plan.turns;

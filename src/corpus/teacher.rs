@@ -122,6 +122,8 @@ pub fn teach(samples: &[f32], persona: &Persona, seed: u64) -> (Skeleton, Vec<Po
     // Steps at long pauses; weight shifts every few seconds.
     let mut steps: Vec<Step> = Vec::new();
     let mut quiet = 0.0;
+    // `f` is the frame number (the time `t` comes from it); `en` has one value per frame.
+    #[allow(clippy::needless_range_loop)]
     for f in 0..frames {
         let t = f as f64 / TEACHER_FPS;
         quiet = if en[f] < 0.08 { quiet + 1.0 / TEACHER_FPS } else { 0.0 };
@@ -153,6 +155,8 @@ pub fn teach(samples: &[f32], persona: &Persona, seed: u64) -> (Skeleton, Vec<Po
     let phase = rng.uniform() * std::f64::consts::TAU;
     let mut poses = Vec::with_capacity(frames);
     let (mut root_xz, mut yaw) = ([0.0f64, 0.0f64], 0.0f64);
+    // `f` is the frame number (the time `t` comes from it); `en` has one value per frame.
+    #[allow(clippy::needless_range_loop)]
     for f in 0..frames {
         let t = f as f64 / TEACHER_FPS;
         let mut p = s.rest_pose();

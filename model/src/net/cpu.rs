@@ -220,6 +220,8 @@ impl CpuNet {
     /// ε̂ for `frames` of every item: `x` [B, window length, D] (frames `window` of x_t) and
     /// `c` (condition plus step embedding) [B·n, H] → [B, n, D] with n = `frames.len()`.
     /// `caches[block]` holds each block's keys and values of earlier frames at this step.
+    // Internal hot path: the inputs, the caches and the scratch are all distinct borrows.
+    #[allow(clippy::too_many_arguments)]
     pub(crate) fn forward(
         &self,
         x: &Tensor<3>,

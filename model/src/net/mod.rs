@@ -323,7 +323,7 @@ impl PersonaGestorNet {
     }
 
     /// [`loss_weighted`](Self::loss_weighted) plus `velocity` × the same weighted MSE of the
-    /// residual's frame-to-frame differences, r[i+1] − r[i] with r = ε̂ − ε (or v̂ − v), over pairs of valid
+    /// residual's frame-to-frame differences, `r[i+1] − r[i]` with r = ε̂ − ε (or v̂ − v), over pairs of valid
     /// frames. An error that flips sign every frame costs 1 + 4·`velocity` times its plain MSE, a
     /// constant one 1×: the sample's last DDIM jump turns frame-to-frame error into jitter,
     /// which a post-filter can only remove along with real motion.

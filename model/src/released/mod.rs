@@ -245,7 +245,7 @@ impl ReleasedNet {
         self.dims
     }
 
-    /// Rows E[n] of the DiffWave step table, as torch builds them in f32: [B, 2H].
+    /// Rows `E[n]` of the DiffWave step table, as torch builds them in f32: [B, 2H].
     pub fn step_table(&self, steps: &[usize], device: &Device) -> Tensor<2> {
         let h = self.step_freqs.len();
         let mut data = Vec::with_capacity(steps.len() * 2 * h);
@@ -257,7 +257,7 @@ impl ReleasedNet {
         Tensor::from_data(TensorData::new(data, [steps.len(), 2 * h]), device)
     }
 
-    /// n′ = SiLU(W₂ SiLU(W₁ E[n] + b₁) + b₂): [B, 1, H].
+    /// n′ = SiLU(W₂ SiLU(W₁ `E[n]` + b₁) + b₂): [B, 1, H].
     pub fn step_embedding(&self, steps: &[usize], device: &Device) -> Tensor<3> {
         silu(self.step2.forward(silu(self.step1.forward(self.step_table(steps, device))))).unsqueeze_dim::<3>(1)
     }
