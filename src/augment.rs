@@ -144,8 +144,8 @@ pub struct Degradation {
     pub peak_dbfs: f64,
 }
 
-/// Degrades `x` (16 kHz) as a recording might: a room (40 %), a band limit (40 %: telephone,
-/// low-pass or high-pass), noise (50 %: white, pink, brown, or babble from `babble`, 0–30 dB
+/// Degrades `x` (16 kHz) as a recording might: a room (40 %), a band limit (50 %: telephone
+/// half the time, else a low-pass or a high-pass), noise (50 %: white, pink, brown, or babble from `babble`, 0–30 dB
 /// SNR), a faint noise floor (30 %), and always a peak level from −35 to 0 dBFS with 16-bit
 /// rounding. Deterministic for a given `rng` state.
 pub fn degrade(x: &[f32], babble: &[&[f32]], rng: &mut Xoshiro) -> (Vec<f32>, Degradation) {
@@ -157,11 +157,11 @@ pub fn degrade(x: &[f32], babble: &[&[f32]], rng: &mut Xoshiro) -> (Vec<f32>, De
         y = reverb(&y, rt60, -3.0 + 13.0 * rng.uniform(), rng);
         d.reverb = Some(rt60);
     }
-    if rng.uniform() < 0.4 {
+    if rng.uniform() < 0.5 {
         let r = rng.uniform();
-        let (lo, hi) = if r < 0.35 {
+        let (lo, hi) = if r < 0.5 {
             (Some(300.0), Some(3400.0))
-        } else if r < 0.7 {
+        } else if r < 0.8 {
             (None, Some(2500.0 + 4500.0 * rng.uniform()))
         } else {
             (Some(80.0 + 320.0 * rng.uniform()), None)

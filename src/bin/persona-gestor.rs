@@ -323,9 +323,10 @@ enum Command {
         #[arg(long, conflicts_with = "resume")]
         init: Option<PathBuf>,
         /// The audio front end of the new network: `preset` (the preset's or the `--init`
-        /// checkpoint's) or `robust` (80 log-mel bands relative to the line, and five prosody
-        /// channels; widens an `--init` network's token projection).
-        #[arg(long, default_value = "preset", value_parser = ["preset", "robust"])]
+        /// checkpoint's), `prosody` (its 80 log-mel bands as they are, and five prosody
+        /// channels after them) or `robust` (the bands relative to the line, and the prosody
+        /// channels); the last two widen an `--init` network's token projection.
+        #[arg(long, default_value = "preset", value_parser = ["preset", "prosody", "robust"])]
         front_end: String,
         /// Seconds of the take's audio either side of each window that its condition hears
         /// (as a line's frames hear their neighbours' audio at inference); 0: the window's own.
@@ -889,11 +890,15 @@ fn run(cli: Cli) -> Result<(), ModelError> {
                 augment,
                 init,
                 audio_context,
-                front_end: (front_end == "robust").then(|| {
-                    persona_gestor::model::net::LocalExtractorConfig::LogMel(
-                        persona_gestor::model::mel::LogMelConfig::voice_robust(80),
-                    )
-                }),
+                front_end: match front_end.as_str() {
+                    "robust" => Some(persona_gestor::model::mel::LogMelConfig::voice_robust(80)),
+                    "prosody" => Some(persona_gestor::model::mel::LogMelConfig {
+                        prosody: true,
+                        ..persona_gestor::model::mel::LogMelConfig::new(80)
+                    }),
+                    _ => None,
+                }
+                .map(persona_gestor::model::net::LocalExtractorConfig::LogMel),
             };
             let state = persona_gestor::train::train(&opts, &device)?;
             log::info!(

@@ -15,6 +15,10 @@ use super::personas::Persona;
 /// Frame rate the teacher animates at (the pipeline downsamples by 3 to 20 fps).
 pub const TEACHER_FPS: f64 = 60.0;
 
+/// Share of the would-be steps at long pauses the teacher takes: a persona with a step chance
+/// of 0.3 steps in about one pause of 3 s in five, and one of 0.02 almost never.
+pub const STEP_KEEP: f64 = 0.05;
+
 /// Raised-cosine bump of half-width `w` centred on `c`.
 fn bump(t: f64, c: f64, w: f64) -> f64 {
     let u = (t - c) / w;
@@ -97,6 +101,7 @@ pub fn teach(samples: &[f32], persona: &Persona, seed: u64) -> (Skeleton, Vec<Po
     let seconds = samples.len() as f64 / sr;
     let frames = ((seconds * TEACHER_FPS).ceil() as usize).max(2);
     let mut rng = Xoshiro::new(seed);
+    let mut keep = Xoshiro::new(seed ^ 0x57E9_5EED);
     let en = energy(samples, sr, frames);
     let at = |t: f64| en[((t * TEACHER_FPS) as usize).min(frames - 1)];
 
@@ -128,7 +133,12 @@ pub fn teach(samples: &[f32], persona: &Persona, seed: u64) -> (Skeleton, Vec<Po
         let t = f as f64 / TEACHER_FPS;
         quiet = if en[f] < 0.08 { quiet + 1.0 / TEACHER_FPS } else { 0.0 };
         let free = steps.last().is_none_or(|st| t > st.start + st.dur + 0.5);
-        if quiet > 0.5 && free && t + 0.8 < seconds && rng.uniform() < persona.step * 0.1 {
+        // Each frame of a long pause may start a step; one in STEP_KEEP of those that would
+        // have is kept, on a stream of its own, so a take that never stepped before is
+        // unchanged (the first session of the corpus is byte-identical) and a pause of several
+        // seconds no longer almost always ends in a step.
+        if quiet > 0.5 && free && t + 0.8 < seconds && rng.uniform() < persona.step * 0.1 && keep.uniform() < STEP_KEEP
+        {
             let ang = rng.uniform() * std::f64::consts::TAU;
             let d = 0.12 + 0.08 * rng.uniform();
             steps.push(Step {

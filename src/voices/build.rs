@@ -89,30 +89,34 @@ pub fn read_sources(path: &Path) -> Result<Vec<Source>, ModelError> {
 
 const SR: usize = MODEL_SAMPLE_RATE as usize;
 
-/// The quietest 0.4 s of `x` (by RMS, in 0.1 s steps), repeated with 50 ms cross-fades to
-/// `len` samples: the recording's own room tone, for its pauses. Zeros when `x` is shorter
-/// than a second (or digitally silent somewhere).
+/// The recording's own room tone, `len` samples of it, for its pauses: its quietest tenth of
+/// 20 ms pieces (at least 20 of them), in their order, joined with 5 ms cross-fades and
+/// repeated. Pieces rather than one stretch, because a gated or edited recording may have no
+/// quiet stretch longer than a breath. Zeros when `x` is shorter than a second.
 pub fn room_tone(x: &[f32], len: usize) -> Vec<f32> {
-    let (win, fade) = (SR * 4 / 10, SR / 20);
-    if x.len() < SR {
+    let (piece, fade) = (SR / 50, SR / 200);
+    if x.len() < SR || len == 0 {
         return vec![0.0; len];
     }
-    let rms = |s: usize| x[s..s + win].iter().map(|v| v * v).sum::<f32>();
-    let start = (0..=x.len() - win).step_by(SR / 10).min_by(|&a, &b| rms(a).total_cmp(&rms(b))).unwrap_or(0);
-    let piece = &x[start..start + win];
+    let energy: Vec<f32> = x.chunks_exact(piece).map(|c| c.iter().map(|v| v * v).sum()).collect();
+    let mut order: Vec<usize> = (0..energy.len()).collect();
+    order.sort_by(|&a, &b| energy[a].total_cmp(&energy[b]));
+    let mut quiet: Vec<usize> = order[..(energy.len() / 10).max(20).min(energy.len())].to_vec();
+    quiet.sort_unstable();
     let mut out = vec![0.0f32; len];
     let mut at = 0usize;
-    while at < len {
-        for (i, &v) in piece.iter().enumerate() {
-            let j = at + i;
-            if j >= len {
-                break;
+    'fill: loop {
+        for &k in &quiet {
+            for (i, &v) in x[k * piece..(k + 1) * piece].iter().enumerate() {
+                let j = at + i;
+                if j >= len {
+                    break 'fill;
+                }
+                let g = (i.min(piece - 1 - i) as f32 / fade as f32).min(1.0);
+                out[j] += g * v;
             }
-            // Fade each repetition in and out so the joins do not click.
-            let g = (i.min(win - 1 - i) as f32 / fade as f32).min(1.0);
-            out[j] += g * v;
+            at += piece - fade;
         }
-        at += win - fade;
     }
     out
 }
@@ -292,6 +296,11 @@ mod tests {
         let tone = room_tone(&x, 3 * SR);
         assert_eq!(tone.len(), 3 * SR);
         assert!(tone.iter().all(|v| v.abs() <= 0.0021), "room tone is the hiss");
+        // A gated recording whose silences are all shorter than a piece of speech: its
+        // quiet pieces are the gate's zeros, not the speech around them.
+        let gated: Vec<f32> =
+            (0..2 * SR).map(|i| if (i / 1600) % 4 == 0 { 0.0 } else { 0.3 * (i as f32 * 0.05).sin() }).collect();
+        assert!(room_tone(&gated, SR).iter().all(|&v| v == 0.0));
         assert!(tone[SR..2 * SR].iter().map(|v| v.abs()).sum::<f32>() > 0.0);
         let p = pad(&x, 1.0, 0.5, false);
         assert_eq!(p.len(), x.len() + SR + SR / 2);
