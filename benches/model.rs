@@ -103,7 +103,7 @@ fn main() {
                 Tensor::<3>::from_data(TensorData::new(randn(frames * 75, seed), [1, frames, 75]), &device)
             },
             |x| {
-                black_box(model.net().predict_eps(x, &cond, &[500]).expect("eps").into_data());
+                black_box(model.net().predict(x, &cond, &[500]).expect("eps").into_data());
             },
         );
         rows.push((

@@ -434,7 +434,7 @@ pub fn distill(opts: &DistillOptions, device: &Device) -> Result<TrainState, Mod
         let v_target = z * sa - x0 * sb;
         let weight = col(&|a, s| (a * a).max(s * s));
         let cond = net.condition(items)?;
-        let v = net.predict_eps(x_t, &cond, &steps)?;
+        let v = net.predict(x_t, &cond, &steps)?;
         let loss = ((v - v_target).powi_scalar(2) * weight).mean();
         let value = loss.clone().into_scalar::<f32>();
         if !value.is_finite() {

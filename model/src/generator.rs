@@ -1,5 +1,6 @@
-//! One interface over both model families, so that the CLI and the plugin drive the demo
-//! model and the authors' released checkpoints alike.
+//! Opening a checkpoint as a [`GestureGenerator`] of whichever family it holds
+//! ([`open_generator`]), paired with its distilled student ([`WithStudent`]), and
+//! [`GestureModel`]'s side of that interface.
 
 use std::ops::ControlFlow;
 use std::path::{Path, PathBuf};
@@ -9,87 +10,15 @@ use burn::tensor::Device;
 use crate::audio::Waveform;
 use crate::error::{ModelError, Result};
 use crate::gemm::WeightPrecision;
-use crate::pipeline::{CancelToken, GestureFeatures, GestureModel, ModelStream, SamplerOptions};
+use crate::gesture_model::{GestureModel, ModelStream, SamplerOptions};
+use crate::output::GestureFeatures;
 use crate::released::{ReleasedModel, is_released};
 use crate::sampler::{SamplerKind, StepEvent};
 use crate::schedule::TimestepGrid;
 use crate::stream::{BatchStream, FeatureStream};
 
+pub use crate::gesture_generator::{GestureGenerator, OFFLINE_CHUNK};
 pub use crate::net::DEFAULT_SMOOTHING;
-
-/// Frames an offline generation computes at once (20 s at 20 fps): large enough that per-step
-/// overhead does not matter, small enough that a 5-minute line needs no more memory than a
-/// 20-second one.
-pub const OFFLINE_CHUNK: usize = 400;
-
-/// Speech in, standardised gesture features out.
-pub trait GestureGenerator: Send + Sync + std::fmt::Debug {
-    /// Feature channels per frame.
-    fn motion_channels(&self) -> usize;
-    /// Output frame rate.
-    fn fps(&self) -> f64;
-    /// Shortest audio accepted, seconds.
-    fn min_seconds(&self) -> f64;
-    /// Savitzky–Golay post-filter (window, order) its output is meant to get, if any.
-    fn default_smoothing(&self) -> Option<(usize, usize)> {
-        None
-    }
-    /// The grid of a `steps`-step DDIM run whose caller names none ([`TimestepGrid::for_steps`]
-    /// with this model's few-step grid; the truncated one unless its config says otherwise).
-    fn grid_for_steps(&self, steps: usize) -> TimestepGrid {
-        TimestepGrid::for_steps(steps, TimestepGrid::Truncated)
-    }
-    /// Starts generating one utterance as a stream of chunks (see [`FeatureStream`]).
-    fn stream<'a>(&'a self, wave: &Waveform, options: SamplerOptions, seed: u64)
-    -> Result<Box<dyn FeatureStream + 'a>>;
-
-    /// Starts several utterances as one batch stream ([`BatchStream`]), if this model can run
-    /// them through the network together; `None`: stream them one by one.
-    fn stream_batch<'a>(
-        &'a self,
-        _items: &[(&Waveform, u64)],
-        _options: SamplerOptions,
-    ) -> Option<Result<Box<dyn BatchStream + 'a>>> {
-        None
-    }
-
-    /// Generates one utterance; `on_step` sees every denoising step and cancels by returning
-    /// `Break`. Deterministic for a given seed and backend. The stream, read in chunks of
-    /// [`OFFLINE_CHUNK`] frames: the same clip as one chunk (streaming is exact), with memory
-    /// bounded by the chunk instead of growing with the line.
-    fn generate_with(
-        &self,
-        wave: &Waveform,
-        options: SamplerOptions,
-        seed: u64,
-        on_step: &mut dyn FnMut(&StepEvent<'_>) -> ControlFlow<()>,
-    ) -> Result<GestureFeatures> {
-        let mut stream = self.stream(wave, options, seed)?;
-        let mut out = stream.next_chunk(OFFLINE_CHUNK, on_step)?;
-        while !stream.is_done() {
-            out.data.extend(stream.next_chunk(OFFLINE_CHUNK, on_step)?.data);
-        }
-        out.frames = out.data.len() / out.channels.max(1);
-        Ok(out)
-    }
-
-    /// [`generate_with`](Self::generate_with), cancelled through a token.
-    fn generate_cancellable(
-        &self,
-        wave: &Waveform,
-        options: SamplerOptions,
-        seed: u64,
-        cancel: &CancelToken,
-    ) -> Result<GestureFeatures> {
-        self.generate_with(wave, options, seed, &mut |_| {
-            if cancel.is_cancelled() { ControlFlow::Break(()) } else { ControlFlow::Continue(()) }
-        })
-    }
-
-    /// Holds the CPU path's step weights in `precision` ([`GestureModel::with_weights`]); a
-    /// generator without that path (the released family, wgpu) keeps its own.
-    fn set_weights(&mut self, _precision: WeightPrecision) {}
-}
 
 impl GestureGenerator for GestureModel {
     fn motion_channels(&self) -> usize {

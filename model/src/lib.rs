@@ -8,26 +8,31 @@ pub mod extractor;
 pub mod fgd;
 pub mod gemm;
 pub mod generator;
+pub mod gesture_generator;
+pub mod gesture_model;
 pub mod kernels;
 pub mod mel;
 pub mod net;
 pub mod noise;
-pub mod pipeline;
+pub mod output;
 pub mod prosody;
 pub mod released;
 pub mod sampler;
 pub mod schedule;
 pub mod stream;
+pub mod tokens;
 pub mod wavlm;
 pub mod weights;
 
 pub use error::{ModelError, Result};
 pub use gemm::WeightPrecision;
 pub use generator::{
-    DEFAULT_SMOOTHING, GestureGenerator, OFFLINE_CHUNK, STUDENT_MAX_STEPS, WithStudent, open_generator,
-    open_generator_with_student, student_path, students_enabled,
+    DEFAULT_SMOOTHING, STUDENT_MAX_STEPS, WithStudent, open_generator, open_generator_with_student, student_path,
+    students_enabled,
 };
-pub use pipeline::{CancelToken, GestureFeatures, GestureModel, SamplerOptions};
+pub use gesture_generator::{GestureGenerator, OFFLINE_CHUNK};
+pub use gesture_model::{GestureModel, SamplerOptions};
+pub use output::{CancelToken, GestureFeatures};
 pub use stream::{BatchStream, ChunkPlan, FeatureStream, SmoothedBatch, SmoothedStream};
 
 /// Helpers of the unit tests.

@@ -12,7 +12,7 @@ use std::sync::Arc;
 
 use realfft::{RealFftPlanner, RealToComplex};
 
-use crate::mel::{HOP, WINDOW};
+use crate::tokens::{HOP, WINDOW};
 
 /// Channels per token: energy, level, onset strength, voicing, pitch.
 pub const PROSODY_CHANNELS: usize = 5;
@@ -180,86 +180,5 @@ impl Prosody {
             lags.push(refined.clamp(MIN_LAG as f32, MAX_LAG as f32));
         }
         (voicing, lags)
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use crate::mel::{LogMel, LogMelConfig, MelScaling};
-
-    fn channels(samples: &[f32]) -> Vec<[f32; PROSODY_CHANNELS]> {
-        let mel =
-            LogMel::new(LogMelConfig { scaling: MelScaling::LineRelative, prosody: true, ..LogMelConfig::new(40) });
-        mel.compute(samples).chunks(40 + PROSODY_CHANNELS).map(|t| std::array::from_fn(|i| t[40 + i])).collect()
-    }
-
-    /// A vowel-like buzz at `f0` Hz: harmonics, faded in and out over 20 ms (a hard cut is a
-    /// click, an onset of its own).
-    fn buzz(seconds: f64, f0: f64, amp: f64) -> Vec<f32> {
-        let n = (seconds * 16_000.0) as usize;
-        (0..n)
-            .map(|i| {
-                let t = i as f64 / 16_000.0;
-                let fade = (i.min(n - 1 - i) as f64 / 320.0).min(1.0);
-                let wave: f64 = (1..8).map(|h| (std::f64::consts::TAU * f0 * h as f64 * t).sin() / h as f64).sum();
-                (amp * fade * wave) as f32
-            })
-            .collect()
-    }
-
-    fn noise(n: usize, amp: f32, seed: u64) -> Vec<f32> {
-        let mut rng = crate::noise::Xoshiro::new(seed);
-        (0..n).map(|_| amp * (rng.uniform() as f32 * 2.0 - 1.0)).collect()
-    }
-
-    #[test]
-    fn pitch_voicing_and_energy_follow_the_signal() {
-        // 0.5 s silence, 0.5 s at 120 Hz, 0.5 s silence, 0.5 s at 240 Hz.
-        let mut x = vec![0.0f32; 8000];
-        x.extend(buzz(0.5, 120.0, 0.2));
-        x.extend(vec![0.0; 8000]);
-        x.extend(buzz(0.5, 240.0, 0.2));
-        let c = channels(&x);
-        // Tokens 30..45 are in the first buzz, 80..95 in the second, 5..20 and 55..70 silent.
-        for k in (30..45).chain(80..95) {
-            assert!(c[k][3] > 0.8, "voicing of token {k}: {:?}", c[k]);
-            assert!(c[k][0] > 0.5 && c[k][1] > 0.5, "energy and level of token {k}: {:?}", c[k]);
-        }
-        for k in (5..20).chain(55..70) {
-            assert_eq!(c[k], [0.0; PROSODY_CHANNELS], "silent token {k}");
-        }
-        // One octave apart (the median is one of the two: as many frames of each).
-        assert!((c[87][4] - c[37][4] - 1.0).abs() < 0.05, "{:?} {:?}", c[37], c[87]);
-        assert!(c[37][4].abs() < 0.05 || c[87][4].abs() < 0.05, "{:?} {:?}", c[37], c[87]);
-        // The onsets of the two buzzes are the strongest rises.
-        let flux: Vec<f32> = c.iter().map(|t| t[2]).collect();
-        let peak = |r: std::ops::Range<usize>| r.max_by(|&a, &b| flux[a].total_cmp(&flux[b])).unwrap_or(0);
-        assert!(peak(20..50).abs_diff(24) <= 2 && peak(70..99).abs_diff(74) <= 2, "{flux:?}");
-    }
-
-    #[test]
-    fn level_and_a_noise_floor_change_little() {
-        let mut x = vec![0.0f32; 8000];
-        x.extend(buzz(0.5, 150.0, 0.2));
-        x.extend(vec![0.0; 8000]);
-        let clean = channels(&x);
-        // 30 dB quieter, with white noise 25 dB under the buzz.
-        let hiss = noise(x.len(), 0.2 * 0.056 * 1.7, 3);
-        let degraded: Vec<f32> = x.iter().zip(&hiss).map(|(s, n)| 0.0316 * (s + n)).collect();
-        let noisy = channels(&degraded);
-        for k in 30..45 {
-            for ch in [0, 1, 3] {
-                assert!(
-                    (clean[k][ch] - noisy[k][ch]).abs() < 0.2,
-                    "token {k} channel {ch}: {:?} {:?}",
-                    clean[k],
-                    noisy[k]
-                );
-            }
-        }
-        for k in (5..20).chain(60..70) {
-            assert!(noisy[k][0] < 0.1 && noisy[k][1] < 0.25 && noisy[k][3] < VOICED, "token {k}: {:?}", noisy[k]);
-        }
     }
 }

@@ -18,16 +18,18 @@ use crate::error::{ModelError, Result};
 use crate::noise::{FrameNoise, NoiseSource, SeededNoise};
 use crate::schedule::{NoiseSchedule, TimestepGrid};
 
-/// Something that predicts the noise in a whole x_t. Implementors hold their audio condition,
-/// which is computed once per clip before sampling starts.
+/// Something that predicts the noise in a whole x_t (or v: what its output stands for is the
+/// network's [`Prediction`], which the sampler is given separately). Implementors hold their
+/// audio condition, which is computed once per clip before sampling starts.
 pub trait Denoiser {
-    /// ε̂ for `x`: [B, T, D] at step `t` (0-based), same shape as `x`.
-    fn predict_eps(&self, x: Tensor<3>, t: usize) -> Result<Tensor<3>>;
+    /// The network's output for `x`: [B, T, D] at step `t` (0-based), same shape as `x`: ε̂,
+    /// or v̂ for a v-network.
+    fn predict(&self, x: Tensor<3>, t: usize) -> Result<Tensor<3>>;
 }
 
 impl<T: Denoiser + ?Sized> Denoiser for &T {
-    fn predict_eps(&self, x: Tensor<3>, t: usize) -> Result<Tensor<3>> {
-        (**self).predict_eps(x, t)
+    fn predict(&self, x: Tensor<3>, t: usize) -> Result<Tensor<3>> {
+        (**self).predict(x, t)
     }
 }
 
@@ -640,7 +642,7 @@ impl<D: Denoiser> ChunkDenoiser for WholeSequence<D> {
         if window != (0..self.frames) || frames != window {
             return Err(ModelError::InvalidInput(format!("a whole-sequence denoiser got frames {frames:?}")));
         }
-        self.inner.predict_eps(x.clone(), t)
+        self.inner.predict(x.clone(), t)
     }
 }
 

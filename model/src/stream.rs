@@ -7,7 +7,7 @@ use std::ops::ControlFlow;
 use persona_gestor_motion::filter::SavgolStream;
 
 use crate::error::Result;
-use crate::pipeline::GestureFeatures;
+use crate::output::GestureFeatures;
 use crate::sampler::StepEvent;
 
 /// A line being generated chunk by chunk. Chunks come in order and together hold exactly what

@@ -18,7 +18,7 @@ const STATE_TOL: f64 = 2e-5;
 struct FakeEps;
 
 impl Denoiser for FakeEps {
-    fn predict_eps(&self, x: Tensor<3>, t: usize) -> Result<Tensor<3>> {
+    fn predict(&self, x: Tensor<3>, t: usize) -> Result<Tensor<3>> {
         Ok((x * 0.5).tanh() * ((t as f64 + 1.0) / 1000.0))
     }
 }
@@ -170,7 +170,7 @@ fn clipping_bounds_the_denoised_estimate() {
     // x_T/√ᾱ₉₉₉ ≈ 1e6; clipped at ±6 the sample stays within ±6.
     struct Zero;
     impl Denoiser for Zero {
-        fn predict_eps(&self, x: Tensor<3>, _t: usize) -> Result<Tensor<3>> {
+        fn predict(&self, x: Tensor<3>, _t: usize) -> Result<Tensor<3>> {
             Ok(x.zeros_like())
         }
     }

@@ -95,8 +95,8 @@ fn the_unconditional_pass_is_the_network_with_its_condition_zeroed() {
         .expect("tokens");
     let cond = m.net().condition(vec![(tokens, frames)]).expect("cond");
     let dropped = Condition { features: cond.features.clone() * 0.0, lengths: cond.lengths.clone() };
-    let want = common::values(&m.net().predict_eps(x.clone(), &dropped, &[420]).expect("dropped"));
-    let with_audio = common::values(&m.net().predict_eps(x.clone(), &cond, &[420]).expect("conditional"));
+    let want = common::values(&m.net().predict(x.clone(), &dropped, &[420]).expect("dropped"));
+    let with_audio = common::values(&m.net().predict(x.clone(), &cond, &[420]).expect("conditional"));
     let scale = want.iter().fold(0.0f32, |s, v| s.max(v.abs()));
     assert!(
         common::max_abs_diff(&want, &with_audio) > 1e-2 * scale,
@@ -107,7 +107,7 @@ fn the_unconditional_pass_is_the_network_with_its_condition_zeroed() {
         .tokens(&wave, &device)
         .expect("tokens");
     let styled = m.net().condition_keeping_audio(vec![(tokens, frames)], &[false]).expect("style only");
-    let style_only = common::values(&m.net().predict_eps(x.clone(), &styled, &[420]).expect("style only"));
+    let style_only = common::values(&m.net().predict(x.clone(), &styled, &[420]).expect("style only"));
     assert!(common::max_abs_diff(&style_only, &want) > 1e-2 * scale, "the style token must matter");
     assert!(common::max_abs_diff(&style_only, &with_audio) > 1e-2 * scale, "the audio must matter beside the style");
     for cpu in [None, m.cpu_net().cloned()] {

@@ -61,9 +61,7 @@ fn attention_is_causal_up_to_the_encoder_reach() {
     perturbed[j * D..].iter_mut().for_each(|v| *v += 1.5);
     let eps = |x: Vec<f32>| {
         common::values(
-            &m.net()
-                .predict_eps(Tensor::from_data(TensorData::new(x, [1, 40, D]), &device), &cond, &[500])
-                .expect("eps"),
+            &m.net().predict(Tensor::from_data(TensorData::new(x, [1, 40, D]), &device), &cond, &[500]).expect("eps"),
         )
     };
     let (a, b) = (eps(base), eps(perturbed));

@@ -2,6 +2,9 @@
 //! `PERSONA_GESTOR_RELEASED_FIXTURES`): every intermediate and ε̂ within 2e-5 relative to the
 //! tensor's max; step-table rows within 1e-6; a DDPM trace replayed when the folder has one.
 
+// The DDPM replay says on stderr when it is skipped.
+#![allow(clippy::print_stderr)]
+
 mod common;
 
 use std::collections::BTreeMap;
@@ -134,8 +137,21 @@ fn ddpm_traces_replay_when_present() {
                 .collect()
         })
         .unwrap_or_default();
+    // A fixture set that lists a trace in its summary must have it; one that lists none (the
+    // shared set today: its README documents the format) skips this replay, and says so.
+    let listed: Vec<String> = std::fs::read_to_string(d.join("summary.json"))
+        .ok()
+        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+        .and_then(|v| v.get("sha256").and_then(|h| h.as_object().map(|o| o.keys().cloned().collect())))
+        .unwrap_or_default();
+    let expected: Vec<&String> = listed.iter().filter(|k| k.starts_with("ddpm_trace")).collect();
+    assert!(
+        expected.is_empty() || !traces.is_empty(),
+        "{}/summary.json lists {expected:?} but the folder has no ddpm_trace*.safetensors",
+        d.display()
+    );
     if traces.is_empty() {
-        // The shared set ships none today (its README documents the format).
+        eprintln!("skipped: {} has no ddpm_trace*.safetensors and its summary lists none", d.display());
         return;
     }
     let device = common::device();

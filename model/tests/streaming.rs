@@ -146,7 +146,7 @@ fn the_chunked_network_equals_the_whole_sequence_network() {
         (0..frames * D).map(|_| r.normal() as f32).collect()
     };
     let xt = Tensor::<3>::from_data(TensorData::new(x, [1, frames, D]), &device);
-    let want = common::values(&m.net().predict_eps(xt.clone(), &whole_cond, &[300]).expect("eps"));
+    let want = common::values(&m.net().predict(xt.clone(), &whole_cond, &[300]).expect("eps"));
     let mut stream = m.net().stream(vec![m.net().audio_condition(tokens, frames).expect("cond")]).expect("stream");
     let mut got = Vec::new();
     for (a, e) in [(0usize, 7usize), (7, 8), (8, 33), (33, 40)] {
@@ -220,7 +220,7 @@ fn a_frame_beyond_the_look_ahead_changes_nothing_before_it() {
         }
         common::values(
             &m.net()
-                .predict_eps(Tensor::from_data(TensorData::new(x, [1, frames, D]), &device), &cond, &[700])
+                .predict(Tensor::from_data(TensorData::new(x, [1, frames, D]), &device), &cond, &[700])
                 .expect("eps"),
         )
     };
@@ -259,7 +259,7 @@ fn attention_sees_only_its_context() {
         }
         common::values(
             &m.net()
-                .predict_eps(Tensor::from_data(TensorData::new(x, [1, frames, D]), &device), &cond, &[400])
+                .predict(Tensor::from_data(TensorData::new(x, [1, frames, D]), &device), &cond, &[400])
                 .expect("eps"),
         )
     };
@@ -292,7 +292,7 @@ fn the_condition_built_in_pieces_is_the_whole_condition() {
         features: Tensor::from_data(TensorData::new(whole, [1, frames, 32]), &device),
         lengths: vec![frames],
     };
-    let via_whole = common::values(&m.net().predict_eps(x, &whole_cond, &[10]).expect("eps"));
+    let via_whole = common::values(&m.net().predict(x, &whole_cond, &[10]).expect("eps"));
     assert!(common::max_abs_diff(&via_pieces, &via_whole) <= 1e-5);
 }
 

@@ -43,7 +43,7 @@ fn loss_is_the_mse_of_predicted_noise() {
     let loss = net.loss(x0.clone(), &cond, &[t], noise.clone(), &schedule).expect("loss").into_scalar::<f32>();
     let (a, b) = schedule.q_sample_coefs(t);
     let x_t = x0 * (a as f32) + noise.clone() * (b as f32);
-    let eps = common::values(&net.predict_eps(x_t.clone(), &cond, &[t]).expect("eps"));
+    let eps = common::values(&net.predict(x_t.clone(), &cond, &[t]).expect("eps"));
     // x̂₀ = (x − √(1−ᾱ)·ε̂) / √ᾱ.
     let x0_hat = common::values(&net.predict_x0(x_t.clone(), &cond, &[t]).expect("x̂₀"));
     let want_x0: Vec<f32> = common::values(&x_t).iter().zip(&eps).map(|(x, e)| (x - b as f32 * e) / a as f32).collect();
@@ -69,7 +69,7 @@ fn a_v_networks_loss_is_the_mse_of_predicted_velocity() {
         let loss = net.loss(x0.clone(), &cond, &[t], noise.clone(), &schedule).expect("loss").into_scalar::<f32>();
         let (a, b) = schedule.q_sample_coefs(t);
         let x_t = x0.clone() * (a as f32) + noise.clone() * (b as f32);
-        let out = common::values(&net.predict_eps(x_t.clone(), &cond, &[t]).expect("v"));
+        let out = common::values(&net.predict(x_t.clone(), &cond, &[t]).expect("v"));
         // x̂₀ = √ᾱ·x − √(1−ᾱ)·v̂.
         let x0_hat = common::values(&net.predict_x0(x_t.clone(), &cond, &[t]).expect("x̂₀"));
         let want_x0: Vec<f32> =
@@ -138,7 +138,7 @@ fn velocity_term_is_the_mse_of_residual_differences() {
     };
     let (a, b) = schedule.q_sample_coefs(t);
     let x_t = x0.clone() * (a as f32) + noise.clone() * (b as f32);
-    let r: Vec<f32> = common::values(&net.predict_eps(x_t, &cond, &[t]).expect("eps"))
+    let r: Vec<f32> = common::values(&net.predict(x_t, &cond, &[t]).expect("eps"))
         .iter()
         .zip(common::values(&noise))
         .map(|(e, n)| e - n)

@@ -20,7 +20,7 @@ struct Oracle {
 }
 
 impl Denoiser for Oracle {
-    fn predict_eps(&self, x: Tensor<3>, t: usize) -> Result<Tensor<3>> {
+    fn predict(&self, x: Tensor<3>, t: usize) -> Result<Tensor<3>> {
         let (sa, sb) = self.schedule.q_sample_coefs(t);
         Ok(match self.prediction {
             // v = (√ᾱ·x − x₀)/√(1−ᾱ), and ε = (x − √ᾱ·x₀)/√(1−ᾱ).

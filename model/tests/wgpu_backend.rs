@@ -23,7 +23,7 @@ fn tiny_network_matches_flex_on_wgpu() {
         let tok = Tensor::<3>::from_data(TensorData::new(tokens.clone(), [1, 60, 16]), device);
         let cond = net.condition(vec![(tok, 30)]).expect("cond");
         let x = Tensor::<3>::from_data(TensorData::new(x.clone(), [1, 30, 5]), device);
-        common::values(&net.predict_eps(x, &cond, &[250]).expect("eps"))
+        common::values(&net.predict(x, &cond, &[250]).expect("eps"))
     };
     let want = run(&net, &cpu);
     let on_gpu = net.to_device(&gpu);

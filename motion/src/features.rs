@@ -3,8 +3,6 @@
 //! heading-frame velocity and yaw rate → exponential maps (unrolled) → constant-channel removal
 //! → standard scaler. Fitted once, saved as JSON.
 
-use std::path::Path;
-
 use serde::{Deserialize, Serialize};
 
 use crate::bvh::Bvh;
@@ -336,46 +334,6 @@ impl MotionPipeline {
     /// Poses as a BVH at the pipeline's rate on the source hierarchy.
     pub fn to_bvh(&self, poses: &[Pose]) -> Bvh {
         Bvh::from_poses(self.skeleton.clone(), poses, 1.0 / self.config.fps)
-    }
-
-    /// Saves as JSON.
-    pub fn save(&self, path: &Path) -> Result<(), MotionError> {
-        let io = |reason: String| MotionError::Io { path: path.display().to_string(), reason };
-        let json = serde_json::to_string(self).map_err(|e| io(e.to_string()))?;
-        std::fs::write(path, json).map_err(|e| io(e.to_string()))
-    }
-
-    /// Loads what [`save`](Self::save) wrote, or an export of the authors' PyMO pipeline
-    /// ([`PymoExport`](crate::pymo::PymoExport), told apart by its `feature_columns`).
-    pub fn load(path: &Path) -> Result<Self, MotionError> {
-        let io = |reason: String| MotionError::Io { path: path.display().to_string(), reason };
-        let size = std::fs::metadata(path).map_err(|e| io(e.to_string()))?.len();
-        if size > crate::error::MAX_JSON_BYTES as u64 {
-            return Err(MotionError::TooLarge {
-                what: "pipeline file",
-                limit: crate::error::MAX_JSON_BYTES,
-                found: size as usize,
-            });
-        }
-        let text = std::fs::read_to_string(path).map_err(|e| io(e.to_string()))?;
-        Self::from_json(&text).map_err(|e| io(e.to_string()))
-    }
-
-    /// [`load`](Self::load) from the JSON text itself (e.g. bytes embedded in a binary).
-    /// Every index and size is checked, so a damaged file is an error, never a panic later.
-    pub fn from_json(text: &str) -> Result<Self, MotionError> {
-        let bad = |reason: String| MotionError::Shape(format!("pipeline file: {reason}"));
-        crate::error::check_json_size("pipeline file", text)?;
-        let value: serde_json::Value = serde_json::from_str(text).map_err(|e| bad(e.to_string()))?;
-        if value.get("feature_columns").is_some() {
-            let export: crate::pymo::PymoExport = serde_json::from_value(value).map_err(|e| bad(e.to_string()))?;
-            let pipe = Self::from_pymo(&export)?;
-            pipe.validate().map_err(bad)?;
-            return Ok(pipe);
-        }
-        let pipe: Self = serde_json::from_value(value).map_err(|e| bad(e.to_string()))?;
-        pipe.validate().map_err(bad)?;
-        Ok(pipe)
     }
 
     /// Checks that every index points inside its array and every size agrees.

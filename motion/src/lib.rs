@@ -12,6 +12,7 @@ pub mod features;
 pub mod filter;
 pub mod metrics;
 pub mod onset;
+mod pipeline_file;
 pub mod pymo;
 pub mod resample;
 pub mod root;

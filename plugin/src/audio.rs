@@ -12,10 +12,10 @@ use kira::listener::ListenerHandle;
 use kira::sound::PlaybackState;
 use kira::sound::static_sound::{StaticSoundData, StaticSoundHandle, StaticSoundSettings};
 use kira::track::{SpatialTrackBuilder, SpatialTrackHandle};
-use kira::{AudioManager, AudioManagerSettings, Decibels, Frame, Tween};
-use persona_gestor_model::audio::Pcm;
+use kira::{AudioManager, AudioManagerSettings, Decibels, Tween};
 
 use crate::dialogue::DialogueClip;
+pub use crate::dialogue::kira_frames;
 
 /// Identifies a playing line.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -75,26 +75,6 @@ fn mint3(v: Vec3) -> mint::Vector3<f32> {
 
 fn mint_quat(q: Quat) -> mint::Quaternion<f32> {
     mint::Quaternion { v: mint::Vector3 { x: q.x, y: q.y, z: q.z }, s: q.w }
-}
-
-/// kira frames from interleaved samples: mono as it is, stereo as it is, more channels mixed
-/// down to stereo (even channels left, odd right).
-pub fn kira_frames(pcm: &Pcm) -> Arc<[Frame]> {
-    let c = pcm.channels.max(1);
-    pcm.interleaved
-        .chunks_exact(c)
-        .map(|f| match c {
-            1 => Frame::from_mono(f[0]),
-            2 => Frame { left: f[0], right: f[1] },
-            _ => {
-                let (l, r) = f
-                    .iter()
-                    .enumerate()
-                    .fold((0.0, 0.0), |(l, r), (i, &v)| if i % 2 == 0 { (l + v, r) } else { (l, r + v) });
-                Frame { left: l / c.div_ceil(2) as f32, right: r / (c / 2) as f32 }
-            }
-        })
-        .collect()
 }
 
 struct Playing {

@@ -7,6 +7,7 @@ use std::sync::{Arc, OnceLock};
 use bevy::asset::io::Reader;
 use bevy::asset::{AssetLoader, LoadContext};
 use bevy::prelude::*;
+use kira::Frame;
 use persona_gestor_model::audio::{AudioLimits, Pcm, Waveform, decode_wav_pcm_limited};
 
 use crate::error::GestureError;
@@ -57,8 +58,28 @@ impl DialogueClip {
     /// The samples as kira frames (converted on first use; the workers do it before a line
     /// starts, so starting its sound on the frame costs nothing).
     pub fn playable(&self) -> Arc<[kira::Frame]> {
-        self.playable.get_or_init(|| crate::audio::kira_frames(&self.pcm)).clone()
+        self.playable.get_or_init(|| kira_frames(&self.pcm)).clone()
     }
+}
+
+/// kira frames from interleaved samples: mono as it is, stereo as it is, more channels mixed
+/// down to stereo (even channels left, odd right).
+pub fn kira_frames(pcm: &Pcm) -> Arc<[Frame]> {
+    let c = pcm.channels.max(1);
+    pcm.interleaved
+        .chunks_exact(c)
+        .map(|f| match c {
+            1 => Frame::from_mono(f[0]),
+            2 => Frame { left: f[0], right: f[1] },
+            _ => {
+                let (l, r) = f
+                    .iter()
+                    .enumerate()
+                    .fold((0.0, 0.0), |(l, r), (i, &v)| if i % 2 == 0 { (l + v, r) } else { (l, r + v) });
+                Frame { left: l / c.div_ceil(2) as f32, right: r / (c / 2) as f32 }
+            }
+        })
+        .collect()
 }
 
 /// Per-asset settings of [`DialogueClipLoader`] (in a `.wav.meta` file, or

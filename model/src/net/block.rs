@@ -16,9 +16,13 @@ pub fn modulate(x: Tensor<3>, shift: Tensor<3>, scale: Tensor<3>) -> Tensor<3> {
     x.clone() * scale + x + shift
 }
 
+/// LayerNorm epsilon of the blocks and the final layer ([`plain_layer_norm`]; the CPU path's
+/// LayerNorm uses it too).
+pub(crate) const LN_EPS: f32 = 1e-6;
+
 /// LayerNorm without affine parameters (eps 1e-6), as in DiT.
 pub fn plain_layer_norm(dim: usize, device: &Device) -> LayerNorm {
-    LayerNormConfig::new(dim).with_epsilon(f64::from(super::cpu::LN_EPS)).with_bias(false).init(device).no_grad_gamma()
+    LayerNormConfig::new(dim).with_epsilon(f64::from(LN_EPS)).with_bias(false).init(device).no_grad_gamma()
 }
 
 trait NoGradGamma {
@@ -47,9 +51,6 @@ fn split_last<const N: usize>(x: &Tensor<3>) -> [Tensor<3>; N] {
     let w = x.dims()[2] / N;
     std::array::from_fn(|i| x.clone().narrow(2, i * w, w))
 }
-
-/// Additive mask value for a key a query may not see (exp underflows to exactly 0).
-pub const MASKED: f32 = -1e9;
 
 /// Query frames per attention tile. Tiles sit on a fixed grid of absolute frames and each
 /// tile attends to the same key span whatever range of frames is being computed (keys not

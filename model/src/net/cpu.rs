@@ -22,6 +22,7 @@ use pulp::{Simd, WithSimd};
 use rayon::prelude::*;
 
 use super::PersonaGestorNet;
+use super::block::LN_EPS;
 use super::cpu_downsample::CpuDownsampler;
 use crate::gemm::{Epilogue, PackedLinear, WeightPrecision};
 use crate::kernels::{exp_fast, silu_scalar};
@@ -33,9 +34,6 @@ const QUERY_TILE: usize = 16;
 /// rayon's threads: 40 frames of the demo network and up. Below, the hand-off costs about
 /// what the work does; above, attention was a quarter of a 200-frame step on one of two cores.
 const PARALLEL_ATTENTION_MACS: usize = 1 << 21;
-
-/// LayerNorm epsilon of the blocks and the final layer ([`super::block::plain_layer_norm`]).
-pub(crate) const LN_EPS: f32 = 1e-6;
 
 /// One block's weights for the CPU path.
 struct CpuBlock {

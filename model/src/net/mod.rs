@@ -15,14 +15,14 @@ mod stream;
 mod style;
 mod tisa;
 
-pub use block::{ATTENTION_TILE, AdaLnBlock, FinalLayer, KvCache, MASKED, modulate};
+pub use block::{ATTENTION_TILE, AdaLnBlock, FinalLayer, KvCache, modulate};
 pub use config::{DEFAULT_CONTEXT_FRAMES, DEFAULT_SMOOTHING, LocalExtractorConfig, PersonaGestorConfig};
 pub use cpu::CpuNet;
 pub use downsample::{Downsampler, TOKEN_CENTRE_OFFSET, TOKEN_HOP, resample_tokens, resample_tokens_at};
 pub use step::StepEmbedding;
 pub use stream::{AudioCondition, NetStream};
 pub use style::GlobalStyleExtractor;
-pub use tisa::Tisa;
+pub use tisa::{MASKED, Tisa};
 
 use std::ops::Range;
 use std::path::Path;
@@ -192,8 +192,10 @@ impl PersonaGestorNet {
         Ok(Condition { features, lengths })
     }
 
-    /// ε̂(x_t, condition, t): `x` [B, T, D] with per-item steps `t` → [B, T, D].
-    pub fn predict_eps(&self, x: Tensor<3>, cond: &Condition, t: &[usize]) -> Result<Tensor<3>> {
+    /// The network's output at (x_t, condition, t), ε̂ or v̂ as its config's
+    /// [`prediction`](PersonaGestorConfig::prediction) says: `x` [B, T, D] with per-item steps
+    /// `t` → [B, T, D].
+    pub fn predict(&self, x: Tensor<3>, cond: &Condition, t: &[usize]) -> Result<Tensor<3>> {
         let [b, frames, d] = x.dims();
         if d != self.config.motion_channels || b != cond.lengths.len() || frames != cond.frames() || t.len() != b {
             return Err(ModelError::InvalidInput(format!(
@@ -223,7 +225,7 @@ impl PersonaGestorNet {
     /// The network's x̂₀ at per-item steps `t`, unclamped: (x − √(1−ᾱ)·ε̂) / √ᾱ for an
     /// ε-network, √ᾱ·x − √(1−ᾱ)·v̂ for a v-network. `x` [B, T, D] → [B, T, D].
     pub fn predict_x0(&self, x: Tensor<3>, cond: &Condition, t: &[usize]) -> Result<Tensor<3>> {
-        let out = self.predict_eps(x.clone(), cond, t)?;
+        let out = self.predict(x.clone(), cond, t)?;
         let schedule = self.schedule();
         let device = x.device();
         let col = |f: &dyn Fn(f64, f64) -> f64| {
@@ -362,7 +364,7 @@ impl PersonaGestorNet {
             .unzip();
         let col = |v: Vec<f32>| Tensor::<1>::from_data(TensorData::new(v, [b]), &device).reshape([b, 1, 1]);
         let x_t = x0.clone() * col(sa.clone()) + noise.clone() * col(sb.clone());
-        let out = self.predict_eps(x_t, cond, t)?;
+        let out = self.predict(x_t, cond, t)?;
         let target = match self.config.prediction {
             Prediction::Eps => noise,
             Prediction::V => noise * col(sa) - x0 * col(sb),

@@ -6,6 +6,9 @@
 use burn::module::{Module, Param};
 use burn::tensor::{Device, Int, Tensor, TensorData};
 
+/// Additive mask value for a key a query may not see (exp underflows to exactly 0).
+pub const MASKED: f32 = -1e9;
+
 /// Learned radial-basis position scorer, [S kernels × heads].
 #[derive(Module, Debug)]
 pub struct Tisa {
@@ -65,8 +68,8 @@ impl Tisa {
 
     /// Additive scores of an attention tile of `nq` queries against `nk` keys, the first key
     /// `offset` frames before the first query: f(j − i) where the key lies within the last
-    /// `context` frames up to the query (itself included), [`MASKED`](super::block::MASKED)
-    /// elsewhere. [h, nq, nk]; differentiable in the TISA parameters.
+    /// `context` frames up to the query (itself included), [`MASKED`] elsewhere. [h, nq, nk];
+    /// differentiable in the TISA parameters.
     pub fn band_bias(&self, nq: usize, nk: usize, offset: usize, context: usize) -> Tensor<3> {
         let context = context.max(1);
         let past = self.past(context);
@@ -79,7 +82,7 @@ impl Tisa {
                 let d = (offset + i) as i64 - j as i64;
                 let seen = d >= 0 && d < context as i64;
                 idx.push(if seen { d } else { 0 });
-                mask.push(if seen { 0.0 } else { super::block::MASKED });
+                mask.push(if seen { 0.0 } else { MASKED });
             }
         }
         let idx = Tensor::<1, Int>::from_data(TensorData::new(idx, [nq * nk]), &device);

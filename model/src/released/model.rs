@@ -11,9 +11,9 @@ use burn::tensor::{Device, Tensor, TensorData};
 use super::{ReleasedCheckpoint, ReleasedCondition, ReleasedNet, WINDOW_FRAMES, WINDOW_SAMPLES};
 use crate::audio::Waveform;
 use crate::error::{ModelError, Result};
-use crate::generator::GestureGenerator;
-use crate::pipeline::{GestureFeatures, SamplerOptions};
-use crate::sampler::{Denoiser, Prediction, StepEvent, WholeSequence, seeded_staircase};
+use crate::gesture_generator::GestureGenerator;
+use crate::output::GestureFeatures;
+use crate::sampler::{Denoiser, Prediction, SamplerOptions, StepEvent, WholeSequence, seeded_staircase};
 use crate::schedule::NoiseSchedule;
 use crate::stream::FeatureStream;
 use crate::wavlm::{FeatExtractNorm, WavLm};
@@ -78,7 +78,7 @@ struct Conditioned<'a> {
 }
 
 impl Denoiser for Conditioned<'_> {
-    fn predict_eps(&self, x: Tensor<3>, t: usize) -> Result<Tensor<3>> {
+    fn predict(&self, x: Tensor<3>, t: usize) -> Result<Tensor<3>> {
         self.net.predict_eps(x, self.cond, &vec![t; self.windows])
     }
 }

@@ -3,7 +3,6 @@
 use std::ops::ControlFlow;
 use std::path::Path;
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
 
 use burn::tensor::Device;
 
@@ -11,61 +10,15 @@ use crate::audio::Waveform;
 use crate::error::{ModelError, Result};
 use crate::extractor::LocalExtractor;
 use crate::gemm::WeightPrecision;
-use crate::generator::OFFLINE_CHUNK;
+use crate::gesture_generator::OFFLINE_CHUNK;
 use crate::net::{AudioCondition, CpuNet, NetStream, PersonaGestorNet};
 use crate::noise::FrameNoise;
+use crate::output::{CancelToken, GestureFeatures};
 use crate::sampler::{Guidance, Guided, Staircase, StepEvent, seeded_staircase};
 use crate::schedule::NoiseSchedule;
 use crate::stream::BatchStream;
 
 pub use crate::sampler::{DEFAULT_CLIP, SamplerOptions};
-
-/// Normalised gesture features of one utterance, row-major [frames, channels].
-#[derive(Debug, Clone, PartialEq)]
-pub struct GestureFeatures {
-    /// Frames at `fps`.
-    pub frames: usize,
-    /// Channels per frame.
-    pub channels: usize,
-    /// Frame rate.
-    pub fps: f64,
-    /// Values, frame after frame.
-    pub data: Vec<f32>,
-}
-
-impl GestureFeatures {
-    /// Errors with the first frame holding NaN or infinity, if any.
-    pub fn check_finite(&self) -> crate::Result<()> {
-        match self.data.iter().position(|v| !v.is_finite()) {
-            Some(i) => Err(crate::ModelError::NonFiniteOutput { frame: i / self.channels.max(1) }),
-            None => Ok(()),
-        }
-    }
-
-    /// One frame.
-    pub fn frame(&self, i: usize) -> &[f32] {
-        &self.data[i * self.channels..(i + 1) * self.channels]
-    }
-}
-
-/// Cooperative cancellation flag shared with whoever may cancel (a game system, a UI).
-#[derive(Debug, Clone, Default)]
-pub struct CancelToken(Arc<AtomicBool>);
-
-impl CancelToken {
-    /// A fresh, uncancelled token.
-    pub fn new() -> Self {
-        Self::default()
-    }
-    /// Asks the generation to stop at the next step boundary.
-    pub fn cancel(&self) {
-        self.0.store(true, Ordering::Relaxed);
-    }
-    /// Whether cancellation was asked for.
-    pub fn is_cancelled(&self) -> bool {
-        self.0.load(Ordering::Relaxed)
-    }
-}
 
 /// A network with its local extractor on one device.
 #[derive(Debug)]
