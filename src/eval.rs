@@ -23,6 +23,7 @@ use persona_gestor_motion::onset::{OnsetConfig, detect_onsets};
 use persona_gestor_motion::rotation::Vec3;
 use persona_gestor_motion::{Bvh, MotionClip, MotionPipeline};
 
+pub use crate::cli_parse::{Clamp, parse_clip, parse_eta, parse_grid, parse_guidance, parse_guided_steps, parse_steps};
 use crate::plot::{Series, line_chart};
 use crate::sheet::{SheetRow, contact_sheet};
 
@@ -306,6 +307,101 @@ impl std::str::FromStr for PostFilter {
                 persona_gestor_motion::filter::savgol_problem(window, order)
                     .map_or(Ok(Self::SavGol(window, order)), Err)
             }
+        }
+    }
+}
+
+/// The flags of `persona-gestor eval` (clap fills it; the help texts are its fields' docs):
+/// what to score against what, and the samplers, which [`plan`](Self::plan) turns into an
+/// [`EvalPlan`].
+#[derive(Debug, Clone, clap::Args)]
+pub struct EvalArgs {
+    /// The checkpoint.
+    #[arg(long)]
+    pub checkpoint: PathBuf,
+    /// Corpus the persona classifier and FGD autoencoder learn from (teacher motion).
+    #[arg(long)]
+    pub reference: PathBuf,
+    /// Folder of held-out lines with `metadata.csv` (`file,persona`) and the teacher's BVH
+    /// beside each WAV.
+    #[arg(long)]
+    pub data: PathBuf,
+    /// DDIM step counts to compare.
+    #[arg(long, value_delimiter = ',', default_value = "5,10,20,50", value_parser = crate::cli_parse::parse_steps)]
+    pub steps: Vec<usize>,
+    /// DDIM timestep grids to compare: `strided` (the default, diffusers' trailing: from
+    /// t = 999 in strides of 1000/S), `truncated` (from t = 799 in strides of 800/S, the
+    /// ε-networks' few-step grid), `linspace` (round(linspace(0, 999, S)), the spec's, whose last step
+    /// is at t = 0) and `uniform`; rows of other grids than `strided` say so.
+    #[arg(long, value_delimiter = ',', default_value = "strided", value_parser = crate::cli_parse::parse_grid)]
+    pub grid: Vec<TimestepGrid>,
+    /// Also run 1000-step DDPM.
+    #[arg(long)]
+    pub ddpm: bool,
+    /// DDIM's η for the checkpoint's DDIM rows (0: deterministic; 1: DDPM-like variance).
+    #[arg(long, default_value_t = 0.0, value_parser = crate::cli_parse::parse_eta)]
+    pub eta: f64,
+    /// Clamp of x̂₀ at every step, in standard deviations, or `none` (the plugin's is 6);
+    /// rows with another clamp say so.
+    #[arg(long, default_value = "6", value_parser = crate::cli_parse::parse_clip)]
+    pub clip: Clamp,
+    /// Classifier-free guidance weight w (u + w·(c − u), a second pass per step) for the
+    /// teacher's rows (default: the checkpoint's own, `guidance` in its config; 1: none);
+    /// needs a checkpoint trained with `--drop-condition` (or `--drop-audio`, with
+    /// `--guidance-keep-style`). `distilled-N` rows run as the student's config says.
+    #[arg(long, value_parser = crate::cli_parse::parse_guidance)]
+    pub guidance: Option<f64>,
+    /// Diffusion steps `LO,HI` (inclusive) that `--guidance` applies at (default: all);
+    /// the others take the conditional pass alone.
+    #[arg(long, value_parser = crate::cli_parse::parse_guided_steps, requires = "guidance")]
+    pub guidance_steps: Option<(usize, usize)>,
+    /// Guide against the network without its audio but with its persona's style token (a
+    /// checkpoint trained with `--drop-audio`) instead of without its whole condition.
+    #[arg(long, requires = "guidance")]
+    pub guidance_keep_style: bool,
+    /// Student step counts to add as `distilled-N` rows (e.g. 1,2,4).
+    #[arg(long, value_delimiter = ',')]
+    pub distilled: Vec<usize>,
+    /// The student (default: `<stem>.distilled.safetensors` beside the checkpoint).
+    #[arg(long)]
+    pub student: Option<PathBuf>,
+    /// Where to write the report (`.md`; the plot goes beside it as `.svg`).
+    #[arg(long)]
+    pub report: Option<PathBuf>,
+    /// Post-filter of the generated features before scoring: `checkpoint` (its own, as the
+    /// plugin applies it), `none`, or Savitzky–Golay `WINDOW,ORDER` (e.g. 11,4).
+    #[arg(long, default_value = "checkpoint")]
+    pub smooth: PostFilter,
+    /// Noise seed.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Clips per held-out line, each from its own noise: FGD is scored per sample and given
+    /// as mean ± sd (from one clip per line it moves by a quarter or more with the seed),
+    /// the other metrics pool all clips.
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..=64))]
+    pub samples: u64,
+}
+
+impl EvalArgs {
+    /// The plan these flags ask for: DDIM at every step count on every grid (grid by grid), then
+    /// DDPM with `--ddpm`; the students, clamp, guidance and samples as named.
+    pub fn plan(&self) -> EvalPlan {
+        let mut samplers: Vec<SamplerKind> =
+            self.grid.iter().flat_map(|&g| self.steps.iter().map(move |&s| ddim_eta(s, g, self.eta))).collect();
+        if self.ddpm {
+            samplers.push(SamplerKind::Ddpm);
+        }
+        EvalPlan {
+            samplers,
+            distilled: self.distilled.clone(),
+            student: self.student.clone(),
+            clip_denoised: self.clip.0,
+            guidance: self.guidance.map(|weight| Guidance {
+                weight,
+                steps: self.guidance_steps.unwrap_or((0, usize::MAX)),
+                keep_style: self.guidance_keep_style,
+            }),
+            samples: self.samples as usize,
         }
     }
 }
@@ -690,74 +786,6 @@ pub fn ddim_eta(steps: usize, grid: TimestepGrid, eta: f64) -> SamplerKind {
     SamplerKind::Ddim { steps, eta, grid }
 }
 
-/// An x̂₀ clamp in standard deviations; `None` samples unclipped.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Clamp(pub Option<f64>);
-
-/// Parses an x̂₀ clamp: a positive number of standard deviations, or `none` for unclipped.
-pub fn parse_clip(v: &str) -> Result<Clamp, String> {
-    if v == "none" {
-        return Ok(Clamp(None));
-    }
-    match v.parse::<f64>() {
-        Ok(c) if c.is_finite() && c > 0.0 => Ok(Clamp(Some(c))),
-        Ok(c) => Err(format!("clip {c}: the clamp must be a positive number of standard deviations (or `none`)")),
-        Err(e) => Err(format!("{v:?} is not a clamp: {e}")),
-    }
-}
-
-/// Parses a classifier-free guidance weight: a finite number of at least 0 (1 is none), by
-/// the sampler's own rule ([`Guidance::check`]).
-pub fn parse_guidance(v: &str) -> Result<f64, String> {
-    let w = v.parse::<f64>().map_err(|e| format!("{v:?} is not a guidance weight: {e}"))?;
-    Guidance::new(w).check().map_err(|e| e.to_string())?;
-    Ok(w)
-}
-
-/// Parses the diffusion steps guidance applies at: `LO,HI` (inclusive, LO ≤ HI).
-pub fn parse_guided_steps(v: &str) -> Result<(usize, usize), String> {
-    let parts: Vec<&str> = v.split(',').collect();
-    let [lo, hi] = parts.as_slice() else {
-        return Err(format!("{v:?}: give the guided steps as LO,HI"));
-    };
-    let step = |s: &str| s.trim().parse::<usize>().map_err(|e| format!("{s:?} is not a diffusion step: {e}"));
-    let (lo, hi) = (step(lo)?, step(hi)?);
-    if lo > hi {
-        return Err(format!("guided steps {lo},{hi}: the first must not exceed the second"));
-    }
-    Ok((lo, hi))
-}
-
-/// Parses DDIM's η: a number in [0, 1].
-pub fn parse_eta(v: &str) -> Result<f64, String> {
-    match v.parse::<f64>() {
-        Ok(e) if (0.0..=1.0).contains(&e) => Ok(e),
-        Ok(e) => Err(format!("η {e}: DDIM's stochasticity lies in [0, 1]")),
-        Err(e) => Err(format!("{v:?} is not an η: {e}")),
-    }
-}
-
-/// Parses a DDIM step count: a whole number of at least 1.
-pub fn parse_steps(v: &str) -> Result<usize, String> {
-    match v.parse::<usize>() {
-        Ok(0) => Err("0 DDIM steps: a sampler needs at least 1".into()),
-        Ok(n) => Ok(n),
-        Err(e) => Err(format!("{v:?} is not a step count: {e}")),
-    }
-}
-
-/// Parses a grid name: `strided` (the default), `linspace` (alias `trailing`), `uniform`,
-/// `truncated`.
-pub fn parse_grid(name: &str) -> Result<TimestepGrid, String> {
-    match name {
-        "strided" => Ok(TimestepGrid::Strided),
-        "linspace" | "trailing" => Ok(TimestepGrid::Trailing),
-        "uniform" => Ok(TimestepGrid::Uniform),
-        "truncated" => Ok(TimestepGrid::Truncated),
-        other => Err(format!("unknown grid {other:?} (strided, linspace, uniform, truncated)")),
-    }
-}
-
 /// How a report names a post-filter.
 fn filter_label(smooth: Option<(usize, usize)>) -> String {
     smooth.map_or_else(|| "none (raw network output)".into(), |(w, o)| format!("Savitzky–Golay, window {w}, order {o}"))
@@ -929,7 +957,7 @@ mod tests {
 
     #[test]
     fn labels_name_what_differs_from_the_plugin() {
-        use super::{DEFAULT_CLIP, Guidance, TimestepGrid, ddim_eta, parse_clip, parse_eta, run_label, sampler_label};
+        use super::{DEFAULT_CLIP, Guidance, TimestepGrid, ddim_eta, run_label, sampler_label};
         assert_eq!(sampler_label(&ddim_eta(20, TimestepGrid::Strided, 0.0)), "DDIM-20");
         assert_eq!(sampler_label(&ddim_eta(4, TimestepGrid::Truncated, 0.0)), "DDIM-4 (truncated)");
         assert_eq!(sampler_label(&ddim_eta(20, TimestepGrid::Strided, 0.5)), "DDIM-20 (η 0.5)");
@@ -953,23 +981,6 @@ mod tests {
             run_label("distilled-4".into(), None, Some(Guidance::new(2.5))),
             "distilled-4 [unclipped, guidance 2.5]"
         );
-        assert_eq!(parse_clip("none"), Ok(super::Clamp(None)));
-        assert_eq!(parse_clip("1.5"), Ok(super::Clamp(Some(1.5))));
-        for bad in ["0", "-1", "NaN", "inf", "x"] {
-            assert!(parse_clip(bad).is_err(), "{bad}");
-        }
-        assert_eq!(super::parse_guidance("2"), Ok(2.0));
-        assert_eq!(super::parse_guided_steps("0,600"), Ok((0, 600)));
-        for bad in ["600,0", "5", "a,b", "1,2,3", "-1,4"] {
-            assert!(super::parse_guided_steps(bad).is_err(), "{bad}");
-        }
-        for bad in ["-1", "NaN", "inf", "x"] {
-            assert!(super::parse_guidance(bad).is_err(), "{bad}");
-        }
-        assert_eq!(parse_eta("0.3"), Ok(0.3));
-        for bad in ["-0.1", "1.5", "NaN", "x"] {
-            assert!(parse_eta(bad).is_err(), "{bad}");
-        }
     }
 
     #[test]

@@ -5,6 +5,7 @@ pub use persona_gestor_motion as motion;
 
 pub mod augment;
 pub mod bake;
+pub mod cli_parse;
 pub mod corpus;
 pub mod denoise;
 pub mod distill;

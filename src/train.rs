@@ -22,108 +22,196 @@ use serde::{Deserialize, Serialize};
 
 use crate::plot::{Series, line_chart};
 
-/// Training options.
-#[derive(Debug, Clone)]
+/// Training options. `persona-gestor train` has clap fill them: the `help` of each field is
+/// its flag's text (`--velocity-loss` sets [`velocity`](Self::velocity); `--save-every 0`
+/// reads as 1 and `--focus` is clamped to [0, 1]).
+#[derive(Debug, Clone, clap::Args)]
 pub struct TrainOptions {
     /// Dataset root.
+    #[arg(long, help = "Dataset root")]
     pub data: PathBuf,
     /// Checkpoint path (`<name>.safetensors`; `.json`, `.pipeline.json`, `.optim`, `.state.json`
     /// and `.loss.svg` are written beside it).
+    #[arg(
+        long,
+        help = "Checkpoint to write (`<name>.safetensors`; config, pipeline, optimiser state, training \
+                state and loss plot go beside it)"
+    )]
     pub out: PathBuf,
     /// Network preset (`small`, `tiny`, `paper`).
+    #[arg(long, default_value = "small", help = "Network preset")]
     pub preset: String,
     /// HF WavLM folder, for presets that use WavLM.
+    #[arg(long, help = "HF WavLM folder (for WavLM presets)")]
     pub wavlm: Option<PathBuf>,
     /// Window length, seconds (at most 20).
+    #[arg(long, default_value_t = 6.0, help = "Window length in seconds (≤ 20)")]
     pub window: f64,
     /// Windows per step.
+    #[arg(long, default_value_t = 8, help = "Windows per step")]
     pub batch: usize,
     /// Peak learning rate.
+    #[arg(long, default_value_t = 2e-4, help = "Peak learning rate (AdamW)")]
     pub lr: f64,
     /// Warm-up steps (from 8e-5 × lr).
+    #[arg(long, default_value_t = 200, help = "Linear warm-up steps")]
     pub warmup: usize,
     /// Gradient-norm clip.
+    #[arg(long, default_value_t = 0.5, help = "Gradient-norm clip")]
     pub clip: f32,
     /// Stop after this many optimiser steps in total.
+    #[arg(long, default_value_t = 10_000, help = "Total optimiser steps")]
     pub steps: usize,
     /// Or after this many minutes of this run.
+    #[arg(long, help = "Stop this run after so many minutes (checkpoint saved; `--resume` continues)")]
     pub minutes: Option<f64>,
     /// Save every this many steps.
+    #[arg(long, default_value_t = 200, value_parser = crate::cli_parse::parse_save_every, help = "Save every N steps")]
     pub save_every: usize,
     /// Append mirrored takes.
+    #[arg(long, help = "Append mirrored takes")]
     pub mirror: bool,
     /// Continue from the checkpoint at `out`.
+    #[arg(long, help = "Continue from `--out`")]
     pub resume: bool,
     /// Cosine decay of the learning rate after warm-up, down to this at `steps` (`None`:
     /// constant, as in the paper).
+    #[arg(long, help = "Cosine-decay the learning rate to this by `--steps` (constant when absent)")]
     pub final_lr: Option<f64>,
     /// Weight each item's loss by min(SNR, γ) / SNR for an ε-network, min(SNR, γ) / (SNR + 1)
     /// for a v-network: the same weight on x̂₀'s error (`None`: unweighted, as in the paper).
+    #[arg(long, help = "Min-SNR-γ loss weighting (unweighted MSE when absent)")]
     pub min_snr_gamma: Option<f64>,
     /// With a v-network, the least weight on x̂₀'s error (a loss weight of min(max(SNR,
     /// floor), γ) / (SNR + 1), see [`v_weight`](persona_gestor_model::schedule::NoiseSchedule::v_weight)); 1 keeps the noisy steps, where
     /// min-SNR-γ alone weighs them by SNR ≪ 1. Refused for an ε-network, whose x̂₀ at those
     /// steps is its error × 1/√SNR.
+    #[arg(
+        long,
+        help = "With `--prediction v`: the least weight on x̂₀'s error (1: Salimans & Ho's truncated SNR, \
+                which keeps the noisy steps that `--min-snr-gamma` alone weighs by SNR)"
+    )]
     pub snr_floor: Option<f64>,
     /// What a new network predicts (`None`: ε, as in the paper). A resumed network keeps its
     /// own; naming another is refused.
+    #[arg(
+        long,
+        value_parser = crate::cli_parse::parse_prediction,
+        help = "What a new network predicts: `eps` (the paper's) or `v` (√ᾱ·ε − √(1−ᾱ)·x₀, whose unweighted \
+                MSE weighs x̂₀'s error by SNR + 1, so the noisy steps count). A resume keeps the checkpoint's"
+    )]
     pub prediction: Option<Prediction>,
     /// Share of steps drawn from the informative range (SNR ≥ [`INFORMATIVE_SNR`]) instead of
     /// uniformly; 0 is the paper's uniform draw. On the LDM schedule almost half the steps
     /// have SNR < 10⁻³, where ε ≈ x_t and the loss teaches next to nothing.
+    #[arg(
+        long,
+        default_value_t = 0.0,
+        value_parser = crate::cli_parse::parse_focus,
+        help = "Share of steps drawn from the informative range (SNR ≥ 1e-3) rather than uniformly"
+    )]
     pub focus: f64,
     /// Weight of the velocity term (see [`PersonaGestorNet::loss_with_velocity`]); 0 is the
     /// paper's plain ε-MSE.
+    #[arg(
+        long = "velocity-loss",
+        value_name = "VELOCITY_LOSS",
+        default_value_t = 0.0,
+        help = "Weight of a loss on the residual's frame-to-frame differences (0: the paper's MSE)"
+    )]
     pub velocity: f32,
+    /// Keep an exponential moving average of the weights with this decay (e.g. 0.999) and save
+    /// it as a second, complete checkpoint beside `out` ([`ema_path`]); `None`: no average.
+    #[arg(
+        long,
+        help = "Also keep an exponential moving average of the weights with this decay (e.g. 0.999), saved \
+                as a complete checkpoint `<out stem>.ema.safetensors`"
+    )]
+    pub ema: Option<f64>,
     /// Share of items trained without their audio (the whole condition z_l zeroed), so the
     /// network cannot lean on the audio alone and must read x_t; 0 (the paper's) never drops it.
+    #[arg(
+        long,
+        default_value_t = 0.0,
+        help = "Share of items trained with their whole audio condition zeroed (0: never)"
+    )]
     pub drop_condition: f64,
     /// Share of items trained without their audio but with their persona (z_l = DS(z_s), the
     /// style token alone), for guidance that keeps the style
     /// ([`Guidance::keep_style`](persona_gestor_model::sampler::Guidance)); drawn with the same
     /// coin as `drop_condition`, so the two shares add up.
+    #[arg(
+        long,
+        default_value_t = 0.0,
+        help = "Share of items trained without their audio but with their persona's style token (for \
+                `eval --guidance … --guidance-keep-style`; 0: never)"
+    )]
     pub drop_audio: f64,
-    /// Keep an exponential moving average of the weights with this decay (e.g. 0.999) and save
-    /// it as a second, complete checkpoint beside `out` ([`ema_path`]); `None`: no average.
-    pub ema: Option<f64>,
-    /// Seed of windows, steps and noise.
-    pub seed: u64,
+    /// The post-filter a new network's config names (`Some(None)`: none; `None`: the preset's,
+    /// the spec's Savitzky–Golay 21/4). It does not change training; it is what `generate`, `bake`,
+    /// `eval` and the plugin apply to the network's output. A resumed network keeps its own.
+    // The inner `Option` is spelled out in full so that clap takes the flag for an optional one
+    // whose value (`W,O` or `none`) is parsed into that `Option`, not for a flag whose value may
+    // be left out.
+    #[arg(
+        long,
+        value_parser = crate::cli_parse::parse_train_smoothing,
+        help = "Post-filter a new network's config names: Savitzky–Golay `W,O` (e.g. 17,4) or `none` \
+                (default: the spec's 21,4). It is what generate, bake, eval and the plugin apply"
+    )]
+    pub smoothing: Option<std::option::Option<(usize, usize)>>,
     /// Share of windows whose audio is degraded before the network hears it (a room, a band
     /// limit, noise, a level: [`crate::augment::degrade`]); 0 trains on the audio as it is.
     /// Drawn from its own random stream, so runs without it are unchanged.
+    #[arg(
+        long,
+        default_value_t = 0.0,
+        help = "Share of windows whose audio is degraded first (a room, a band limit, noise, a level), so \
+                the network learns to hear speech through a recording (0: never)"
+    )]
     pub augment: f64,
     /// Start a new run (step 0, fresh optimiser) from this checkpoint's weights, config and
     /// motion pipeline instead of a fresh network (`--preset` is then ignored); with
     /// `front_end`, its token projection is widened to the new extractor's channels
     /// ([`PersonaGestorNet::widen_tokens`]).
+    #[arg(
+        long,
+        conflicts_with = "resume",
+        help = "Start a new run from this checkpoint's weights, config and motion pipeline (step 0, a fresh \
+                optimiser) instead of a fresh `--preset` network"
+    )]
     pub init: Option<PathBuf>,
     /// The local extractor of a new network (`None`: the preset's, or the `init` checkpoint's).
-    pub front_end: Option<LocalExtractorConfig>,
+    // Spelled out in full so that clap takes it for a plain value with a default (`preset`,
+    // which parses to `None`), not for an optional flag.
+    #[arg(
+        long,
+        default_value = "preset",
+        value_parser = crate::cli_parse::front_end_parser(),
+        help = "The audio front end of the new network: `preset` (the preset's or the `--init` checkpoint's), \
+                `prosody` (its 80 log-mel bands as they are, and five prosody channels after them) or `robust` \
+                (the bands relative to the line, and the prosody channels); the last two widen an `--init` \
+                network's token projection"
+    )]
+    pub front_end: std::option::Option<LocalExtractorConfig>,
     /// Seconds of the take's audio either side of a window that its condition is computed
     /// from (the window's frames are then cut out of it), so a window's edges hear what a
     /// line's frames hear at inference, where the condition covers the whole line; 0 gives
     /// each window only its own audio, and its kernel-201 down-sampler zeros for up to 2.5 s
     /// at both ends.
+    #[arg(
+        long,
+        default_value_t = 0.0,
+        help = "Seconds of the take's audio either side of each window that its condition hears (as a line's \
+                frames hear their neighbours' audio at inference); 0: the window's own"
+    )]
     pub audio_context: f64,
-    /// The post-filter a new network's config names (`Some(None)`: none; `None`: the preset's,
-    /// the spec's Savitzky–Golay 21/4). It does not change training; it is what `generate`, `bake`,
-    /// `eval` and the plugin apply to the network's output. A resumed network keeps its own.
-    pub smoothing: Option<Option<(usize, usize)>>,
+    /// Seed of windows, steps and noise.
+    #[arg(long, default_value_t = 0, help = "Seed")]
+    pub seed: u64,
 }
 
-/// A post-filter named on the command line: Savitzky–Golay (window, order), or `None` for none.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct Smoothing(pub Option<(usize, usize)>);
-
-/// Parses `train --smoothing`: `W,O` (Savitzky–Golay window and order) or `none`.
-pub fn parse_smoothing(v: &str) -> Result<Smoothing, String> {
-    let parsed = v.parse::<crate::eval::PostFilter>().map_err(|e| format!("{e} (train takes WINDOW,ORDER or none)"))?;
-    match parsed {
-        crate::eval::PostFilter::SavGol(w, o) => Ok(Smoothing(Some((w, o)))),
-        crate::eval::PostFilter::Raw => Ok(Smoothing(None)),
-        crate::eval::PostFilter::Checkpoint => Err(format!("{v:?}: name a filter (`W,O`) or `none`")),
-    }
-}
+pub use crate::cli_parse::{Smoothing, parse_smoothing};
 
 /// What survives between runs besides weights and optimiser.
 #[derive(Debug, Clone, Default, Serialize, Deserialize)]

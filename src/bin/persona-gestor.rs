@@ -1,4 +1,25 @@
-//! `persona-gestor`: command-line access to the model (generate, info).
+//! `persona-gestor`: command-line access to the model, its data and its training.
+//!
+//! - `generate`: gesture features for one speech file, as CSV or (through the motion pipeline) BVH.
+//! - `bake`: a folder of WAVs, or a CSV / JSON list of lines, baked into animation clips (.glb,
+//!   .bvh, optionally .csv) with one manifest, cached and shardable across machines.
+//! - `inspect`: asset files checked with the loaders the game uses.
+//! - `corpus`: the synthetic persona corpus (espeak-ng speech and procedural gestures).
+//! - `teach`: the procedural teacher's BVH for any speech file.
+//! - `voices build`: a real-voice evaluation set (recordings, seen voices, degraded versions).
+//! - `voices eval`: a checkpoint scored on a built real-voice set.
+//! - `train`: the paper variant trained on a paired WAV + BVH folder.
+//! - `distill`: a few-step student distilled from a checkpoint (pairs or progressive).
+//! - `eval`: a checkpoint evaluated on held-out lines against the teacher (table, plot, sheets).
+//! - `denoise`: the network's one-step x̂₀ scored at chosen noise levels.
+//! - `mannequin`: the procedural mannequin written as a skinned `.glb`.
+//! - `info`: a preset's or checkpoint's configuration, size and cost per step.
+//!
+//! The option structs of `train`, `distill` and `eval` are the library's
+//! ([`TrainOptions`](persona_gestor::train::TrainOptions),
+//! [`DistillOptions`](persona_gestor::distill::DistillOptions),
+//! [`EvalArgs`](persona_gestor::eval::EvalArgs)), filled by clap; the value parsers are in
+//! [`persona_gestor::cli_parse`].
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -57,7 +78,7 @@ enum VoicesCommand {
         #[arg(long)]
         set: PathBuf,
         /// DDIM step counts, a run each (the plugin runs 4; a student's count runs on it).
-        #[arg(long, value_delimiter = ',', default_value = "4", value_parser = persona_gestor::eval::parse_steps)]
+        #[arg(long, value_delimiter = ',', default_value = "4", value_parser = persona_gestor::cli_parse::parse_steps)]
         steps: Vec<usize>,
         /// Noise seed.
         #[arg(long, default_value_t = 0)]
@@ -92,13 +113,13 @@ enum Command {
         /// DDIM steps (with η = 0, the count a distilled student beside the checkpoint was
         /// trained for runs on it; `PERSONA_GESTOR_STUDENT=off` turns that off). The bundled
         /// checkpoint's student takes 2 (guided, 4 passes), its own 4 steps take 8.
-        #[arg(long, default_value_t = 20, value_parser = persona_gestor::eval::parse_steps)]
+        #[arg(long, default_value_t = 20, value_parser = persona_gestor::cli_parse::parse_steps)]
         steps: usize,
         /// DDIM timestep grid: when absent, the checkpoint's few-step grid below 10 steps
         /// (`few_step_grid` in its config; `truncated`, from t = 799, for configs without it) and
         /// `strided` from 10; also `linspace`, `uniform`. A distilled student always runs on its
         /// own grid.
-        #[arg(long, value_parser = persona_gestor::eval::parse_grid)]
+        #[arg(long, value_parser = persona_gestor::cli_parse::parse_grid)]
         grid: Option<TimestepGrid>,
         /// DDIM eta.
         #[arg(long, default_value_t = 0.0)]
@@ -144,7 +165,7 @@ enum Command {
         #[arg(long)]
         asset_root: Option<PathBuf>,
         /// DDIM steps of lines that name none.
-        #[arg(long, default_value_t = 20, value_parser = persona_gestor::eval::parse_steps)]
+        #[arg(long, default_value_t = 20, value_parser = persona_gestor::cli_parse::parse_steps)]
         steps: usize,
         /// DDIM eta.
         #[arg(long, default_value_t = 0.0)]
@@ -235,106 +256,8 @@ enum Command {
     },
     /// Train the paper variant on a paired WAV + BVH folder (the corpus, BEAT, ZEGGS, Trinity).
     Train {
-        /// Dataset root.
-        #[arg(long)]
-        data: PathBuf,
-        /// Checkpoint to write (`<name>.safetensors`; config, pipeline, optimiser state, training
-        /// state and loss plot go beside it).
-        #[arg(long)]
-        out: PathBuf,
-        /// Network preset.
-        #[arg(long, default_value = "small")]
-        preset: String,
-        /// HF WavLM folder (for WavLM presets).
-        #[arg(long)]
-        wavlm: Option<PathBuf>,
-        /// Window length in seconds (≤ 20).
-        #[arg(long, default_value_t = 6.0)]
-        window: f64,
-        /// Windows per step.
-        #[arg(long, default_value_t = 8)]
-        batch: usize,
-        /// Peak learning rate (AdamW).
-        #[arg(long, default_value_t = 2e-4)]
-        lr: f64,
-        /// Linear warm-up steps.
-        #[arg(long, default_value_t = 200)]
-        warmup: usize,
-        /// Gradient-norm clip.
-        #[arg(long, default_value_t = 0.5)]
-        clip: f32,
-        /// Total optimiser steps.
-        #[arg(long, default_value_t = 10_000)]
-        steps: usize,
-        /// Stop this run after so many minutes (checkpoint saved; `--resume` continues).
-        #[arg(long)]
-        minutes: Option<f64>,
-        /// Save every N steps.
-        #[arg(long, default_value_t = 200)]
-        save_every: usize,
-        /// Append mirrored takes.
-        #[arg(long)]
-        mirror: bool,
-        /// Continue from `--out`.
-        #[arg(long)]
-        resume: bool,
-        /// Cosine-decay the learning rate to this by `--steps` (constant when absent).
-        #[arg(long)]
-        final_lr: Option<f64>,
-        /// Min-SNR-γ loss weighting (unweighted MSE when absent).
-        #[arg(long)]
-        min_snr_gamma: Option<f64>,
-        /// With `--prediction v`: the least weight on x̂₀'s error (1: Salimans & Ho's truncated
-        /// SNR, which keeps the noisy steps that `--min-snr-gamma` alone weighs by SNR).
-        #[arg(long)]
-        snr_floor: Option<f64>,
-        /// What a new network predicts: `eps` (the paper's) or `v` (√ᾱ·ε − √(1−ᾱ)·x₀, whose
-        /// unweighted MSE weighs x̂₀'s error by SNR + 1, so the noisy steps count). A resume keeps
-        /// the checkpoint's.
-        #[arg(long, value_parser = persona_gestor::distill::parse_prediction)]
-        prediction: Option<persona_gestor_model::sampler::Prediction>,
-        /// Share of steps drawn from the informative range (SNR ≥ 1e-3) rather than uniformly.
-        #[arg(long, default_value_t = 0.0)]
-        focus: f64,
-        /// Weight of a loss on the residual's frame-to-frame differences (0: the paper's MSE).
-        #[arg(long, default_value_t = 0.0)]
-        velocity_loss: f32,
-        /// Also keep an exponential moving average of the weights with this decay (e.g. 0.999),
-        /// saved as a complete checkpoint `<out stem>.ema.safetensors`.
-        #[arg(long)]
-        ema: Option<f64>,
-        /// Share of items trained with their whole audio condition zeroed (0: never).
-        #[arg(long, default_value_t = 0.0)]
-        drop_condition: f64,
-        /// Share of items trained without their audio but with their persona's style token
-        /// (for `eval --guidance … --guidance-keep-style`; 0: never).
-        #[arg(long, default_value_t = 0.0)]
-        drop_audio: f64,
-        /// Post-filter a new network's config names: Savitzky–Golay `W,O` (e.g. 17,4) or `none`
-        /// (default: the spec's 21,4). It is what generate, bake, eval and the plugin apply.
-        #[arg(long, value_parser = persona_gestor::train::parse_smoothing)]
-        smoothing: Option<persona_gestor::train::Smoothing>,
-        /// Share of windows whose audio is degraded first (a room, a band limit, noise, a
-        /// level), so the network learns to hear speech through a recording (0: never).
-        #[arg(long, default_value_t = 0.0)]
-        augment: f64,
-        /// Start a new run from this checkpoint's weights, config and motion pipeline (step 0,
-        /// a fresh optimiser) instead of a fresh `--preset` network.
-        #[arg(long, conflicts_with = "resume")]
-        init: Option<PathBuf>,
-        /// The audio front end of the new network: `preset` (the preset's or the `--init`
-        /// checkpoint's), `prosody` (its 80 log-mel bands as they are, and five prosody
-        /// channels after them) or `robust` (the bands relative to the line, and the prosody
-        /// channels); the last two widen an `--init` network's token projection.
-        #[arg(long, default_value = "preset", value_parser = ["preset", "prosody", "robust"])]
-        front_end: String,
-        /// Seconds of the take's audio either side of each window that its condition hears
-        /// (as a line's frames hear their neighbours' audio at inference); 0: the window's own.
-        #[arg(long, default_value_t = 0.0)]
-        audio_context: f64,
-        /// Seed.
-        #[arg(long, default_value_t = 0)]
-        seed: u64,
+        #[command(flatten)]
+        opts: Box<persona_gestor::train::TrainOptions>,
         /// Backend (`flex`, or `wgpu` with that feature).
         #[arg(long, default_value = "flex")]
         device: String,
@@ -344,168 +267,18 @@ enum Command {
     /// one from teacher samples, or with `--progressive` one that halves the steps stage by
     /// stage, starting as the teacher itself.
     Distill {
-        /// The teacher checkpoint.
-        #[arg(long)]
-        teacher: PathBuf,
-        /// The dataset the teacher was trained on.
-        #[arg(long)]
-        data: PathBuf,
+        #[command(flatten)]
+        opts: Box<persona_gestor::distill::DistillOptions>,
         /// Student checkpoint to write.
-        #[arg(long)]
+        // Listed after `--data`, as before: the flattened flags are numbered in order (teacher 0,
+        // data 1, teacher-steps 2, …) and flags of one number sort by name.
+        #[arg(long, display_order = 2)]
         out: Option<PathBuf>,
-        /// Teacher DDIM steps.
-        #[arg(long, default_value_t = 25)]
-        teacher_steps: usize,
-        /// Teacher samples (windows) to distil from.
-        #[arg(long, default_value_t = 1600)]
-        pairs: usize,
-        /// Window length in seconds (progressive stages: the longest; each batch is as long
-        /// as its first take allows, from 2 s up to this).
-        #[arg(long, default_value_t = 6.0)]
-        window: f64,
-        /// Windows per step.
-        #[arg(long, default_value_t = 8)]
-        batch: usize,
-        /// Peak learning rate (AdamW; cosine decay to a twentieth by `--steps`).
-        #[arg(long, default_value_t = 2e-4)]
-        lr: f64,
-        /// Linear warm-up steps.
-        #[arg(long, default_value_t = 100)]
-        warmup: usize,
-        /// Gradient-norm clip.
-        #[arg(long, default_value_t = 1.0)]
-        clip: f32,
-        /// Total optimiser steps.
-        #[arg(long, default_value_t = 5000)]
-        steps: usize,
-        /// Stop this run after so many minutes (`--resume` continues).
-        #[arg(long)]
-        minutes: Option<f64>,
-        /// Save every N steps.
-        #[arg(long, default_value_t = 200)]
-        save_every: usize,
-        /// Continue from `--out`.
-        #[arg(long)]
-        resume: bool,
-        /// Seed.
-        #[arg(long, default_value_t = 0)]
-        seed: u64,
-        /// Progressive distillation: student step counts per stage, each half the last (e.g.
-        /// 8,4 from `--teacher-steps 16`, on `--grid`); each stage's student is written as `<stem>.sN.safetensors`, the
-        /// last at `--out`); `--steps` is per stage, `--minutes` in all. It does not `--resume`.
-        #[arg(long, value_delimiter = ',')]
-        progressive: Vec<usize>,
-        /// Initial weights of a progressive run's first student, in their own parametrisation
-        /// (ε or v; default the teacher's). Pair distillation always starts from the teacher.
-        #[arg(long)]
-        init: Option<PathBuf>,
-        /// What the first progressive student predicts: `eps` or `v` (default: its init's). A
-        /// v-student of an ε teacher starts with a stage at the teacher's own count, e.g.
-        /// `--teacher-steps 16 --progressive 16,8,4 --prediction v`.
-        #[arg(long, value_parser = persona_gestor::distill::parse_prediction)]
-        prediction: Option<persona_gestor_model::sampler::Prediction>,
-        /// Progressive stages: weight of the landing error's frame-to-frame differences (0:
-        /// none), against jitter.
-        #[arg(long, default_value_t = 0.0)]
-        velocity_loss: f32,
-        /// Progressive stages: EMA decay of each stage's student (e.g. 0.995); the average is
-        /// written and teaches the next stage, the live weights go beside it as
-        /// `<stem>.live.safetensors`.
-        #[arg(long)]
-        ema: Option<f64>,
-        /// The teacher's classifier-free guidance weight (default: the teacher checkpoint's
-        /// own; 1: none). The student learns the guided steps and runs one pass per step.
-        #[arg(long, value_parser = persona_gestor::eval::parse_guidance)]
-        guidance: Option<f64>,
-        /// The grid of the teacher's and the student's steps, `strided` or `truncated` (both
-        /// nest when halved; default: the teacher's few-step grid). The student runs on it.
-        #[arg(long, value_parser = persona_gestor::eval::parse_grid)]
-        grid: Option<TimestepGrid>,
-        /// Progressive stages: train each jump after the first on where the student's own
-        /// earlier jumps take the noised window (as when it samples), not on the data noised
-        /// to that step.
-        #[arg(long)]
-        own_path: bool,
-        /// Progressive stages: train only the parameters whose module path contains one of
-        /// these, comma-separated (e.g. `modulation`); the rest keep the teacher's weights.
-        #[arg(long, value_delimiter = ',')]
-        train_only: Vec<String>,
-        /// Progressive stages: draw the jumps uniformly and scale each one's loss by its own
-        /// running mean, so that the low-noise jump trains as hard as the others.
-        #[arg(long)]
-        balance_jumps: bool,
-        /// Progressive stages: the student keeps the teacher's guidance (two passes per step)
-        /// and learns to halve its guided steps; without it the student folds the guidance
-        /// into one pass.
-        #[arg(long)]
-        guided_student: bool,
     },
     /// Evaluate a checkpoint on held-out lines against the teacher (table and SVG plot).
     Eval {
-        /// The checkpoint.
-        #[arg(long)]
-        checkpoint: PathBuf,
-        /// Corpus the persona classifier and FGD autoencoder learn from (teacher motion).
-        #[arg(long)]
-        reference: PathBuf,
-        /// Folder of held-out lines with `metadata.csv` (`file,persona`) and the teacher's BVH
-        /// beside each WAV.
-        #[arg(long)]
-        data: PathBuf,
-        /// DDIM step counts to compare.
-        #[arg(long, value_delimiter = ',', default_value = "5,10,20,50", value_parser = persona_gestor::eval::parse_steps)]
-        steps: Vec<usize>,
-        /// DDIM timestep grids to compare: `strided` (the default, diffusers' trailing: from
-        /// t = 999 in strides of 1000/S), `truncated` (from t = 799 in strides of 800/S, the
-        /// ε-networks' few-step grid), `linspace` (round(linspace(0, 999, S)), the spec's, whose last step
-        /// is at t = 0) and `uniform`; rows of other grids than `strided` say so.
-        #[arg(long, value_delimiter = ',', default_value = "strided", value_parser = persona_gestor::eval::parse_grid)]
-        grid: Vec<TimestepGrid>,
-        /// Also run 1000-step DDPM.
-        #[arg(long)]
-        ddpm: bool,
-        /// DDIM's η for the checkpoint's DDIM rows (0: deterministic; 1: DDPM-like variance).
-        #[arg(long, default_value_t = 0.0, value_parser = persona_gestor::eval::parse_eta)]
-        eta: f64,
-        /// Clamp of x̂₀ at every step, in standard deviations, or `none` (the plugin's is 6);
-        /// rows with another clamp say so.
-        #[arg(long, default_value = "6", value_parser = persona_gestor::eval::parse_clip)]
-        clip: persona_gestor::eval::Clamp,
-        /// Classifier-free guidance weight w (u + w·(c − u), a second pass per step) for the
-        /// teacher's rows (default: the checkpoint's own, `guidance` in its config; 1: none);
-        /// needs a checkpoint trained with `--drop-condition` (or `--drop-audio`, with
-        /// `--guidance-keep-style`). `distilled-N` rows run as the student's config says.
-        #[arg(long, value_parser = persona_gestor::eval::parse_guidance)]
-        guidance: Option<f64>,
-        /// Diffusion steps `LO,HI` (inclusive) that `--guidance` applies at (default: all);
-        /// the others take the conditional pass alone.
-        #[arg(long, value_parser = persona_gestor::eval::parse_guided_steps, requires = "guidance")]
-        guidance_steps: Option<(usize, usize)>,
-        /// Guide against the network without its audio but with its persona's style token (a
-        /// checkpoint trained with `--drop-audio`) instead of without its whole condition.
-        #[arg(long, requires = "guidance")]
-        guidance_keep_style: bool,
-        /// Student step counts to add as `distilled-N` rows (e.g. 1,2,4).
-        #[arg(long, value_delimiter = ',')]
-        distilled: Vec<usize>,
-        /// The student (default: `<stem>.distilled.safetensors` beside the checkpoint).
-        #[arg(long)]
-        student: Option<PathBuf>,
-        /// Where to write the report (`.md`; the plot goes beside it as `.svg`).
-        #[arg(long)]
-        report: Option<PathBuf>,
-        /// Post-filter of the generated features before scoring: `checkpoint` (its own, as the
-        /// plugin applies it), `none`, or Savitzky–Golay `WINDOW,ORDER` (e.g. 11,4).
-        #[arg(long, default_value = "checkpoint")]
-        smooth: persona_gestor::eval::PostFilter,
-        /// Noise seed.
-        #[arg(long, default_value_t = 0)]
-        seed: u64,
-        /// Clips per held-out line, each from its own noise: FGD is scored per sample and given
-        /// as mean ± sd (from one clip per line it moves by a quarter or more with the seed),
-        /// the other metrics pool all clips.
-        #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..=64))]
-        samples: u64,
+        #[command(flatten)]
+        args: persona_gestor::eval::EvalArgs,
     },
     /// Noise held-out teacher motion to chosen steps and score the network's one-step x̂₀
     /// against it (error, slope and spread about each clip's mean): which noise levels a
@@ -828,145 +601,20 @@ fn run(cli: Cli) -> Result<(), ModelError> {
             }
             Ok(())
         }
-        Command::Train {
-            data,
-            out,
-            preset,
-            wavlm,
-            window,
-            batch,
-            lr,
-            warmup,
-            clip,
-            steps,
-            minutes,
-            save_every,
-            mirror,
-            resume,
-            final_lr,
-            min_snr_gamma,
-            snr_floor,
-            prediction,
-            focus,
-            velocity_loss,
-            ema,
-            drop_condition,
-            drop_audio,
-            smoothing,
-            augment,
-            init,
-            front_end,
-            audio_context,
-            seed,
-            device: dev,
-        } => {
+        Command::Train { opts, device: dev } => {
             let device = persona_gestor::model::backend::device_by_name(&dev)?;
-            let opts = persona_gestor::train::TrainOptions {
-                data,
-                out: out.clone(),
-                preset,
-                wavlm,
-                window,
-                batch,
-                lr,
-                warmup,
-                clip,
-                steps,
-                minutes,
-                save_every: save_every.max(1),
-                mirror,
-                resume,
-                final_lr,
-                min_snr_gamma,
-                snr_floor,
-                prediction,
-                focus: focus.clamp(0.0, 1.0),
-                velocity: velocity_loss,
-                ema,
-                drop_condition,
-                drop_audio,
-                seed,
-                smoothing: smoothing.map(|s| s.0),
-                augment,
-                init,
-                audio_context,
-                front_end: match front_end.as_str() {
-                    "robust" => Some(persona_gestor::model::mel::LogMelConfig::voice_robust(80)),
-                    "prosody" => Some(persona_gestor::model::mel::LogMelConfig {
-                        prosody: true,
-                        ..persona_gestor::model::mel::LogMelConfig::new(80)
-                    }),
-                    _ => None,
-                }
-                .map(persona_gestor::model::net::LocalExtractorConfig::LogMel),
-            };
             let state = persona_gestor::train::train(&opts, &device)?;
             log::info!(
                 "{}: {} steps, {:.1} min in all, last loss {:.4}",
-                out.display(),
+                opts.out.display(),
                 state.step,
                 state.seconds / 60.0,
                 state.losses.last().map_or(f32::NAN, |l| l.1)
             );
             Ok(())
         }
-        Command::Distill {
-            teacher,
-            data,
-            out,
-            teacher_steps,
-            pairs,
-            window,
-            batch,
-            lr,
-            warmup,
-            clip,
-            steps,
-            minutes,
-            save_every,
-            resume,
-            seed,
-            progressive,
-            init,
-            prediction,
-            velocity_loss,
-            ema,
-            guidance,
-            grid,
-            own_path,
-            train_only,
-            balance_jumps,
-            guided_student,
-        } => {
-            let out = out.unwrap_or_else(|| persona_gestor::distill::student_path(&teacher));
-            let opts = persona_gestor::distill::DistillOptions {
-                teacher,
-                data,
-                out: out.clone(),
-                teacher_steps,
-                pairs,
-                window,
-                batch,
-                lr,
-                warmup,
-                clip,
-                steps,
-                minutes,
-                save_every,
-                resume,
-                seed,
-                progressive,
-                init,
-                prediction,
-                velocity: velocity_loss,
-                ema,
-                guidance,
-                grid,
-                own_path,
-                train_only,
-                balance_jumps,
-                guided_student,
-            };
+        Command::Distill { mut opts, out } => {
+            opts.out = out.unwrap_or_else(|| persona_gestor::distill::student_path(&opts.teacher));
             let state = if opts.progressive.is_empty() {
                 persona_gestor::distill::distill(&opts, &device)?
             } else {
@@ -974,59 +622,30 @@ fn run(cli: Cli) -> Result<(), ModelError> {
             };
             log::info!(
                 "{}: {} steps, {:.1} min in all, last loss {:.4}",
-                out.display(),
+                opts.out.display(),
                 state.step,
                 state.seconds / 60.0,
                 state.losses.last().map_or(f32::NAN, |l| l.1)
             );
             Ok(())
         }
-        Command::Eval {
-            checkpoint,
-            reference,
-            data,
-            steps,
-            grid,
-            ddpm,
-            eta,
-            clip,
-            guidance,
-            guidance_steps,
-            guidance_keep_style,
-            distilled,
-            student,
-            report,
-            smooth,
-            seed,
-            samples,
-        } => {
-            let mut kinds: Vec<SamplerKind> = grid
-                .iter()
-                .flat_map(|&g| steps.iter().map(move |&s| persona_gestor::eval::ddim_eta(s, g, eta)))
-                .collect();
-            if ddpm {
-                kinds.push(SamplerKind::Ddpm);
-            }
-            let plan = persona_gestor::eval::EvalPlan {
-                samplers: kinds,
-                distilled,
-                student,
-                clip_denoised: clip.0,
-                guidance: guidance.map(|weight| persona_gestor_model::sampler::Guidance {
-                    weight,
-                    steps: guidance_steps.unwrap_or((0, usize::MAX)),
-                    keep_style: guidance_keep_style,
-                }),
-                samples: samples as usize,
-            };
-            let (rows, sheets) =
-                persona_gestor::eval::evaluate(&checkpoint, &reference, &data, &plan, smooth, seed, &device)?;
+        Command::Eval { args } => {
+            let plan = args.plan();
+            let (rows, sheets) = persona_gestor::eval::evaluate(
+                &args.checkpoint,
+                &args.reference,
+                &args.data,
+                &plan,
+                args.smooth,
+                args.seed,
+                &device,
+            )?;
             let mut table = persona_gestor::eval::table(&rows);
             std::io::stdout()
                 .lock()
                 .write_all(table.as_bytes())
                 .map_err(|source| ModelError::Io { path: "stdout".into(), source })?;
-            if let Some(p) = report {
+            if let Some(p) = args.report {
                 // Contact sheets beside the report, linked from it.
                 let stem = p.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
                 if !sheets.is_empty() {
