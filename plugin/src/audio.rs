@@ -16,6 +16,31 @@ use kira::{AudioManager, AudioManagerSettings, Decibels, Tween};
 
 use crate::dialogue::DialogueClip;
 pub use crate::dialogue::kira_frames;
+use crate::sets::{GestureSystems, PlaybackSteps};
+
+/// Plays each line's audio through kira, at the speaker's position, heard from the
+/// [`DialogueListener`]: inserts the [`DialogueAudio`] resource for [`backend`](Self::backend)
+/// (the sound card, falling back to kira's silent mock backend) and, first in
+/// [`GestureSystems::Playback`], renders the mock backend and moves the listener. While a line's
+/// audio plays, its clock follows the audio, so lips and hands stay in sync.
+///
+/// Disabled, it is as [`AudioBackendChoice::None`]: no `DialogueAudio`, lines are silent and
+/// their motion runs on the frame clock. A game with its own audio can disable it and play
+/// the line's `DialogueClip` itself when [`GestureReady`](crate::GestureReady) arrives.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct GestureAudioPlugin {
+    /// Audio output.
+    pub backend: AudioBackendChoice,
+}
+
+impl Plugin for GestureAudioPlugin {
+    fn build(&self, app: &mut App) {
+        if let Some(audio) = make_audio(self.backend) {
+            app.insert_resource(audio);
+        }
+        app.add_systems(PostUpdate, advance_audio.in_set(PlaybackSteps::Audio).in_set(GestureSystems::Playback));
+    }
+}
 
 /// Identifies a playing line.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -338,7 +363,7 @@ pub enum AudioBackendChoice {
     None,
 }
 
-pub(crate) fn make_audio(choice: AudioBackendChoice) -> Option<DialogueAudio> {
+fn make_audio(choice: AudioBackendChoice) -> Option<DialogueAudio> {
     match choice {
         AudioBackendChoice::None => None,
         AudioBackendChoice::Mock => DialogueAudio::mock().map_err(|e| log::warn!("mock audio unavailable: {e}")).ok(),
@@ -362,7 +387,7 @@ pub(crate) fn make_audio(choice: AudioBackendChoice) -> Option<DialogueAudio> {
 pub struct DialogueListener;
 
 /// Renders the mock backend and moves the listener (first in `PostUpdate`'s playback set).
-pub(crate) fn advance_audio(
+fn advance_audio(
     time: Res<Time>,
     audio: Option<Res<DialogueAudio>>,
     listener: Query<&GlobalTransform, With<DialogueListener>>,

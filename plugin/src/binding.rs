@@ -3,7 +3,7 @@
 
 use bevy::prelude::*;
 
-use crate::engine::ModelSkeleton;
+use crate::engine::source::ModelSkeleton;
 use crate::rig::{RigBinding, RigMap, bind};
 use crate::speaker::Speaker;
 

@@ -14,19 +14,61 @@ use persona_gestor_motion::MotionClip;
 
 use crate::audio::{DialogueAudio, SoundId};
 use crate::dialogue::{DialogueClip, DialogueLine};
-use crate::engine::{EngineStatus, JobProgress, ModelSkeleton, analyse_feet};
+use crate::engine::source::{EngineHandle, EngineStatus, ModelSkeleton};
+use crate::engine::traits::{JobProgress, LineChunk};
 use crate::error::GestureError;
 use crate::layer::{GestureLayer, JointMask};
 use crate::library::{GestureLibraries, GestureLibrary};
-use crate::settings::{GestureOverrides, GestureSettings};
-use crate::speaker::{
-    DialogueRequest, FadingLine, FootSkate, GestureCancelled, GestureFailed, GestureReady, GestureStarted, Playback,
-    PlaybackFinished, Speaker, SpeakerState, StopSpeaking,
-};
+use crate::messages::{GestureCancelled, GestureFailed, GestureReady, GestureStarted, PlaybackFinished};
+use crate::sets::{GestureSystems, JobSteps};
+use crate::settings::{GestureOverrides, GestureSettings, check_base};
+use crate::speaker::{DialogueRequest, FadingLine, JobId, Playback, Speaker, SpeakerState, StopSpeaking};
 use crate::workers::{LineAudio, LineEvent, LineJob, Mailbox, Workers};
 
+/// Turns requests into lines: takes [`DialogueRequest`]s and [`StopSpeaking`], queues each
+/// line until the engine, its audio asset (and any gesture library) are loaded and a slot
+/// under [`GestureSettings::max_concurrent_jobs`] is free, hands it to the worker threads
+/// that stream its motion chunk by chunk, and starts its playback the frame its first chunk
+/// arrives. It keeps the [`GestureJobs`] resource, sends [`GestureStarted`], [`GestureReady`],
+/// [`GestureFailed`] and [`GestureCancelled`], and cancels a speaker's line when its `Speaker`
+/// is removed. Its systems run in [`GestureSystems::Jobs`] (`Update`), after the engine's.
+///
+/// The workers start once an [`EngineHandle`] resource exists: the engine plugin inserts it
+/// when the engine has loaded (a game that loads its engine itself can insert one, with the
+/// [`ModelSkeleton`], instead).
+///
+/// Disabled, requests are never read: nothing is generated or played (baked lines included),
+/// and speakers stay idle. The engine still loads if its plugin is added.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct GestureJobsPlugin;
+
+impl Plugin for GestureJobsPlugin {
+    fn build(&self, app: &mut App) {
+        // Removing `Speaker` (or despawning it) cancels its line and stops its audio.
+        app.world_mut().register_component_hooks::<Speaker>().on_remove(speaker_removed);
+        app.init_resource::<GestureJobs>().init_resource::<GestureLibraries>().add_systems(
+            Update,
+            (start_workers, accept_requests, start_jobs, poll_jobs)
+                .chain()
+                .in_set(JobSteps::Requests)
+                .in_set(GestureSystems::Jobs),
+        );
+    }
+
+    fn finish(&self, app: &mut App) {
+        check_base(app, "GestureJobsPlugin");
+    }
+}
+
+/// Starts the workers on the loaded engine, on its thread pool.
+fn start_workers(mut commands: Commands, handle: Option<Res<EngineHandle>>, workers: Option<Res<Workers>>) {
+    let (Some(handle), None) = (handle, workers) else { return };
+    let count = handle.threads.as_ref().map_or(1, |t| t.current_num_threads());
+    commands.insert_resource(Workers::start(handle.engine.clone(), handle.threads.as_deref(), count));
+}
+
 struct Pending {
-    id: u64,
+    id: JobId,
     entity: Entity,
     line: DialogueLine,
     /// Everything but the audio, which is resolved when the job starts.
@@ -41,7 +83,7 @@ struct Pending {
 }
 
 struct Running {
-    id: u64,
+    id: JobId,
     entity: Entity,
     mailbox: Arc<Mailbox>,
     progress: Arc<JobProgress>,
@@ -62,8 +104,8 @@ struct Running {
 /// One finished job, for the debug panel and the benchmark.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct JobRecord {
-    /// Job id.
-    pub id: u64,
+    /// The line's job.
+    pub id: JobId,
     /// Request to first motion, seconds.
     pub latency: f32,
     /// Seconds of motion produced.
@@ -77,7 +119,8 @@ pub struct JobRecord {
 pub struct GestureJobs {
     queue: VecDeque<Pending>,
     running: Vec<Running>,
-    next_id: u64,
+    /// Job ids given out so far.
+    issued: u64,
     /// The last finished jobs, newest last (at most 32).
     pub history: VecDeque<JobRecord>,
 }
@@ -98,7 +141,7 @@ impl GestureJobs {
         self.running.len()
     }
     /// Progress of each live running job: (id, entity, frames done, frames total).
-    pub fn progress(&self) -> Vec<(u64, Entity, usize, usize)> {
+    pub fn progress(&self) -> Vec<(JobId, Entity, usize, usize)> {
         use std::sync::atomic::Ordering::Relaxed;
         self.running
             .iter()
@@ -109,8 +152,8 @@ impl GestureJobs {
 
     /// Cancels whatever `entity` has queued or generating; returns the jobs that had not yet
     /// reached playback.
-    pub(crate) fn cancel_for(&mut self, entity: Entity) -> Vec<u64> {
-        let mut unplayed: Vec<u64> = self.queue.iter().filter(|p| p.entity == entity).map(|p| p.id).collect();
+    pub(crate) fn cancel_for(&mut self, entity: Entity) -> Vec<JobId> {
+        let mut unplayed: Vec<JobId> = self.queue.iter().filter(|p| p.entity == entity).map(|p| p.id).collect();
         self.queue.retain(|p| p.entity != entity);
         for r in self.running.iter_mut().filter(|r| r.entity == entity && !r.cancelled) {
             r.cancelled = true;
@@ -132,10 +175,13 @@ fn fail(
     commands: &mut Commands,
     failed: &mut MessageWriter<GestureFailed>,
     entity: Entity,
-    job: u64,
+    job: Option<JobId>,
     error: GestureError,
 ) {
-    log::warn!("gesture job {job} for {entity} failed: {error}");
+    match job {
+        Some(job) => log::warn!("gesture job {job} for {entity} failed: {error}"),
+        None => log::warn!("gesture request for {entity} failed: {error}"),
+    }
     let ev = GestureFailed { entity, job, error };
     failed.write(ev.clone());
     if commands.get_entity(entity).is_ok() {
@@ -143,7 +189,7 @@ fn fail(
     }
 }
 
-fn cancelled(commands: &mut Commands, out: &mut MessageWriter<GestureCancelled>, entity: Entity, job: u64) {
+fn cancelled(commands: &mut Commands, out: &mut MessageWriter<GestureCancelled>, entity: Entity, job: JobId) {
     let ev = GestureCancelled { entity, job };
     out.write(ev.clone());
     if commands.get_entity(entity).is_ok() {
@@ -171,7 +217,7 @@ fn interrupt(
 }
 
 /// Cancels the speaker's job and stops its audio when `Speaker` goes away.
-pub(crate) fn speaker_removed(mut world: DeferredWorld, ctx: HookContext) {
+fn speaker_removed(mut world: DeferredWorld, ctx: HookContext) {
     let entity = ctx.entity;
     let mut sounds: Vec<SoundId> = Vec::new();
     if let Some(SpeakerState::Playing(p)) = world.get::<SpeakerState>(entity) {
@@ -192,7 +238,7 @@ pub(crate) fn speaker_removed(mut world: DeferredWorld, ctx: HookContext) {
 /// Turns requests into queued jobs and stops into blend-outs, cancelling what each speaker
 /// was doing.
 #[allow(clippy::too_many_arguments)]
-pub(crate) fn accept_requests(
+fn accept_requests(
     mut commands: Commands,
     mut requests: MessageReader<DialogueRequest>,
     mut stops: MessageReader<StopSpeaking>,
@@ -223,7 +269,7 @@ pub(crate) fn accept_requests(
     }
     for req in requests.read() {
         let Ok((mut speaker, mut state, overrides, layer)) = speakers.get_mut(req.speaker) else {
-            fail(&mut commands, &mut failed, req.speaker, 0, GestureError::NotASpeaker);
+            fail(&mut commands, &mut failed, req.speaker, None, GestureError::NotASpeaker);
             continue;
         };
         for job in jobs.cancel_for(req.speaker) {
@@ -235,8 +281,8 @@ pub(crate) fn accept_requests(
         let eff = settings.effective(overrides);
         let line_no = speaker.next_line();
         let seed = eff.seed.unwrap_or_else(|| per_line_seed(req.speaker, line_no));
-        jobs.next_id += 1;
-        let id = jobs.next_id;
+        let id = JobId::after(jobs.issued);
+        jobs.issued += 1;
         // Root motion moves the whole character: only for lines that drive the whole body.
         let full_body = layer.is_none_or(|l| l.mask == JointMask::FullBody);
         jobs.queue.push_back(Pending {
@@ -291,10 +337,10 @@ type LibraryParams<'w> =
 /// `max_concurrent_jobs` are generating; fails every waiting line when the engine could not
 /// load.
 #[allow(clippy::too_many_arguments)]
-pub(crate) fn start_jobs(
+fn start_jobs(
     mut commands: Commands,
     workers: Option<Res<Workers>>,
-    status: Res<EngineStatus>,
+    status: Option<Res<EngineStatus>>,
     settings: Res<GestureSettings>,
     clips: Option<Res<Assets<DialogueClip>>>,
     server: Option<Res<AssetServer>>,
@@ -304,8 +350,9 @@ pub(crate) fn start_jobs(
     mut started: MessageWriter<GestureStarted>,
     mut failed: MessageWriter<GestureFailed>,
 ) {
-    let engine_failed = match &*status {
-        EngineStatus::Failed(reason) => Some(reason.clone()),
+    // No status (no engine plugin): the engine is still to come.
+    let engine_failed = match status.as_deref() {
+        Some(EngineStatus::Failed(reason)) => Some(reason.clone()),
         _ => None,
     };
     if let (Some(reason), true) = (&engine_failed, libraries.0.is_empty()) {
@@ -313,7 +360,7 @@ pub(crate) fn start_jobs(
             if let Ok(mut s) = states.get_mut(p.entity) {
                 *s = SpeakerState::Idle;
             }
-            fail(&mut commands, &mut failed, p.entity, p.id, GestureError::EngineUnavailable(reason.clone()));
+            fail(&mut commands, &mut failed, p.entity, Some(p.id), GestureError::EngineUnavailable(reason.clone()));
         }
         return;
     }
@@ -336,7 +383,7 @@ pub(crate) fn start_jobs(
                 if let Ok(mut s) = states.get_mut(p.entity) {
                     *s = SpeakerState::Idle;
                 }
-                fail(&mut commands, &mut failed, p.entity, p.id, e);
+                fail(&mut commands, &mut failed, p.entity, Some(p.id), e);
                 continue;
             }
             Resolved::Ready(a) => a,
@@ -348,7 +395,7 @@ pub(crate) fn start_jobs(
                 if let Ok(mut s) = states.get_mut(p.entity) {
                     *s = SpeakerState::Idle;
                 }
-                fail(&mut commands, &mut failed, p.entity, p.id, GestureError::EngineUnavailable(reason.clone()));
+                fail(&mut commands, &mut failed, p.entity, Some(p.id), GestureError::EngineUnavailable(reason.clone()));
                 continue;
             }
             if workers.is_none() {
@@ -370,11 +417,7 @@ pub(crate) fn start_jobs(
             }
             log::debug!("job {}: a baked clip of {} frames, no generation", p.id, c.len());
             mailbox.post(LineEvent::Audio(clip));
-            mailbox.post(LineEvent::Chunk(crate::engine::LineChunk {
-                total_frames: c.len(),
-                fps: c.fps,
-                frames: c.frames.clone(),
-            }));
+            mailbox.post(LineEvent::Chunk(LineChunk { total_frames: c.len(), fps: c.fps, frames: c.frames.clone() }));
             mailbox.post(LineEvent::Done(Ok(())));
         } else {
             batch.push(LineJob {
@@ -440,12 +483,12 @@ fn baked_clip(
 /// Takes what the workers handed back (never blocks): a line's first chunk starts its
 /// playback and audio, later chunks extend it, its last event completes or fails it.
 #[allow(clippy::too_many_arguments)]
-pub(crate) fn poll_jobs(
+fn poll_jobs(
     mut commands: Commands,
     mut jobs: ResMut<GestureJobs>,
     settings: Res<GestureSettings>,
     skeleton: Option<Res<ModelSkeleton>>,
-    mut speakers: Query<(&mut SpeakerState, &mut FootSkate, &GlobalTransform)>,
+    mut speakers: Query<(&mut SpeakerState, &GlobalTransform)>,
     audio: Option<Res<DialogueAudio>>,
     mut ready: MessageWriter<GestureReady>,
     mut failed: MessageWriter<GestureFailed>,
@@ -465,7 +508,7 @@ pub(crate) fn poll_jobs(
                 _ if job.cancelled => {}
                 LineEvent::Audio(a) => job.audio = Some(a),
                 LineEvent::Chunk(chunk) => {
-                    let Ok((mut state, mut skate, at)) = speakers.get_mut(job.entity) else { continue };
+                    let Ok((mut state, at)) = speakers.get_mut(job.entity) else { continue };
                     job.frames += chunk.frames.len();
                     job.fps = chunk.fps;
                     match &mut *state {
@@ -481,21 +524,20 @@ pub(crate) fn poll_jobs(
                                 || persona_gestor_motion::Skeleton::canonical_humanoid(false),
                                 |s| s.0.clone(),
                             );
-                            let feet = analyse_feet(&skel, chunk.fps, &chunk.frames);
+                            let first_chunk = chunk.frames.len();
                             let clip = MotionClip { skeleton: skel, fps: chunk.fps, frames: chunk.frames };
                             let latency = job.requested.elapsed().as_secs_f32();
                             job.first_motion = Some(latency);
                             let duration = (chunk.total_frames as f64 / chunk.fps) as f32;
-                            *skate = FootSkate::default();
                             *state = SpeakerState::Playing(Playback {
                                 job: job.id,
                                 clip,
+                                first_chunk,
                                 total_frames: chunk.total_frames,
                                 complete: false,
                                 time: 0.0,
                                 audio: sound,
                                 root_motion: job.root_motion,
-                                feet,
                                 pose: None,
                                 stop_at: None,
                                 holding: false,
@@ -518,7 +560,7 @@ pub(crate) fn poll_jobs(
         if job.cancelled {
             continue;
         }
-        let Ok((mut state, _, _)) = speakers.get_mut(job.entity) else { continue };
+        let Ok((mut state, _)) = speakers.get_mut(job.entity) else { continue };
         let playing = matches!(&*state, SpeakerState::Playing(p) if p.job == job.id);
         match result {
             Ok(()) if playing => {
@@ -543,7 +585,7 @@ pub(crate) fn poll_jobs(
                     &mut commands,
                     &mut failed,
                     job.entity,
-                    job.id,
+                    Some(job.id),
                     GestureError::Model("the engine produced no frame".into()),
                 );
             }
@@ -563,7 +605,7 @@ pub(crate) fn poll_jobs(
                 } else {
                     *state = SpeakerState::Idle;
                 }
-                fail(&mut commands, &mut failed, job.entity, job.id, error);
+                fail(&mut commands, &mut failed, job.entity, Some(job.id), error);
             }
         }
     }

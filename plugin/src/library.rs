@@ -90,16 +90,3 @@ impl GestureLibraries {
         self.0.iter().filter_map(|h| libraries.get(h)).find_map(|l| l.get(source).cloned())
     }
 }
-
-/// Paths of libraries to load at start-up (from the plugin's options).
-#[derive(Resource, Debug, Clone, Default)]
-pub(crate) struct LibraryPaths(pub Vec<String>);
-
-pub(crate) fn load_libraries(
-    paths: Option<Res<LibraryPaths>>,
-    server: Option<Res<AssetServer>>,
-    mut libraries: ResMut<GestureLibraries>,
-) {
-    let (Some(paths), Some(server)) = (paths, server) else { return };
-    libraries.0.extend(paths.0.iter().map(|p| server.load::<GestureLibrary>(p.clone())));
-}

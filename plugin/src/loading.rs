@@ -1,5 +1,5 @@
 //! Loading the engine without blocking a frame: a task on `AsyncComputeTaskPool`, polled
-//! every frame; when it ends the engine and its worker threads are installed, or
+//! every frame; when it ends the engine and its thread pool are installed, or
 //! [`EngineStatus`] records why not.
 
 use std::sync::Arc;
@@ -7,27 +7,96 @@ use std::time::Instant;
 
 use bevy::prelude::*;
 use bevy::tasks::{AsyncComputeTaskPool, Task, block_on, poll_once};
+use persona_gestor_model::WeightPrecision;
 
 use crate::checkpoint::GestureCheckpoint;
-use crate::engine::{
-    ComputeDevice, EngineHandle, EngineSource, EngineStatus, EngineStatusChanged, GestureEngine, ModelEngine,
-    ModelSkeleton,
-};
+use crate::engine::model::ModelEngine;
+use crate::engine::source::{ComputeDevice, EngineHandle, EngineSource, EngineStatus, ModelSkeleton};
+use crate::engine::traits::GestureEngine;
 use crate::error::GestureError;
-use crate::workers::Workers;
+use crate::messages::EngineStatusChanged;
+use crate::sets::{GestureSystems, JobSteps};
+use crate::settings::check_base;
+
+/// Loads the engine at start-up, on a task that never blocks a frame, on the plugin's own
+/// thread pool (which the workers then run on). Keeps the [`EngineStatus`] resource, sends
+/// [`EngineStatusChanged`] when loading ends, and then inserts the [`EngineHandle`] (the engine
+/// and the pool) and the [`ModelSkeleton`] rigs are bound to. A checkpoint asset
+/// ([`EngineSource::Asset`]) is first loaded through the `AssetServer`. Its systems run first in
+/// [`GestureSystems::Jobs`] (`Update`).
+///
+/// Disabled, no engine loads and no thread pool is made: baked lines still play (on the
+/// skeleton of their bake), generated lines wait, unless the game inserts an [`EngineHandle`]
+/// and a [`ModelSkeleton`] itself.
+#[derive(Debug, Clone, Default)]
+pub struct GestureEnginePlugin {
+    /// The engine (default: the bundled demo checkpoint).
+    pub source: EngineSource,
+    /// Where checkpoints run.
+    pub device: ComputeDevice,
+    /// The model's CPU step weights: `Some(WeightPrecision::Bf16)` halves the bytes each
+    /// denoising step streams (an opt-in; see docs/performance.md). `None`: f32, or
+    /// what `PERSONA_GESTOR_WEIGHTS` says.
+    pub weights: Option<WeightPrecision>,
+    /// Threads of the dedicated pool the model's CPU maths and the workers run on; `None`:
+    /// [`default_worker_threads`], so generation never takes the game's core.
+    pub worker_threads: Option<usize>,
+}
+
+/// Default size of the worker pool: the cores less one for the game, at least one.
+pub fn default_worker_threads() -> usize {
+    std::thread::available_parallelism().map_or(1, |n| n.get().saturating_sub(1)).max(1)
+}
+
+impl Plugin for GestureEnginePlugin {
+    fn build(&self, app: &mut App) {
+        let n = self.worker_threads.unwrap_or_else(default_worker_threads).max(1);
+        let threads =
+            match rayon::ThreadPoolBuilder::new().num_threads(n).thread_name(|i| format!("persona-gestor-{i}")).build()
+            {
+                Ok(p) => Some(Arc::new(p)),
+                Err(e) => {
+                    log::warn!("could not start {n} gesture worker threads ({e}); using the global pool");
+                    None
+                }
+            };
+        app.insert_resource(EngineConfig {
+            source: self.source.clone(),
+            device: self.device,
+            weights: self.weights,
+            threads,
+        })
+        .init_resource::<EngineStatus>()
+        .add_systems(PreStartup, start_engine_load)
+        .add_systems(
+            Update,
+            (await_engine_asset, poll_engine_load).chain().in_set(JobSteps::Engine).in_set(GestureSystems::Jobs),
+        );
+    }
+
+    fn finish(&self, app: &mut App) {
+        // Say what is missing instead of adding it behind the user's back.
+        if !app.is_plugin_added::<TaskPoolPlugin>() {
+            log::error!(
+                "GestureEnginePlugin needs TaskPoolPlugin (in DefaultPlugins and MinimalPlugins): without it no line is generated"
+            );
+        }
+        check_base(app, "GestureEnginePlugin");
+    }
+}
 
 /// What the plugin needs to build its engine (kept until the load task starts).
 #[derive(Resource)]
-pub(crate) struct EngineConfig {
-    pub source: EngineSource,
-    pub device: ComputeDevice,
-    pub weights: Option<persona_gestor_model::WeightPrecision>,
-    pub threads: Option<Arc<rayon::ThreadPool>>,
+struct EngineConfig {
+    source: EngineSource,
+    device: ComputeDevice,
+    weights: Option<WeightPrecision>,
+    threads: Option<Arc<rayon::ThreadPool>>,
 }
 
 /// The load task in flight.
 #[derive(Resource)]
-pub(crate) struct EngineLoad {
+struct EngineLoad {
     task: Task<Result<Arc<dyn GestureEngine>, GestureError>>,
     started: Instant,
     threads: Option<Arc<rayon::ThreadPool>>,
@@ -35,10 +104,10 @@ pub(crate) struct EngineLoad {
 
 /// A checkpoint asset the engine waits for before its load task starts.
 #[derive(Resource)]
-pub(crate) struct EngineAsset {
+struct EngineAsset {
     handle: Handle<GestureCheckpoint>,
     device: ComputeDevice,
-    weights: Option<persona_gestor_model::WeightPrecision>,
+    weights: Option<WeightPrecision>,
     threads: Option<Arc<rayon::ThreadPool>>,
     started: Instant,
 }
@@ -66,16 +135,19 @@ fn spawn_load(
 
 /// Starts loading the engine on `AsyncComputeTaskPool` (a custom engine is ready at once; a
 /// checkpoint asset is asked of the `AssetServer` first).
-pub(crate) fn start_engine_load(
+fn start_engine_load(
     mut commands: Commands,
     config: Option<Res<EngineConfig>>,
     server: Option<Res<AssetServer>>,
+    checkpoints: Option<Res<Assets<GestureCheckpoint>>>,
 ) {
     let Some(config) = config else { return };
     let (source, device, weights, threads) =
         (config.source.clone(), config.device, config.weights, config.threads.clone());
     commands.remove_resource::<EngineConfig>();
-    if let (EngineSource::Asset(path), Some(server)) = (&source, &server) {
+    // Without the asset type (no AssetPlugin, or the assets plugin disabled) the load below
+    // fails with the reason.
+    if let (EngineSource::Asset(path), Some(server), true) = (&source, &server, checkpoints.is_some()) {
         commands.insert_resource(EngineAsset {
             handle: server.load(path.clone()),
             device,
@@ -89,7 +161,7 @@ pub(crate) fn start_engine_load(
 }
 
 /// Starts the load task once the checkpoint asset is in, or fails the engine if it cannot load.
-pub(crate) fn await_engine_asset(
+fn await_engine_asset(
     mut commands: Commands,
     wait: Option<Res<EngineAsset>>,
     checkpoints: Option<Res<Assets<GestureCheckpoint>>>,
@@ -118,7 +190,7 @@ pub(crate) fn await_engine_asset(
 }
 
 /// Polls the load task (never blocks); when it ends, installs the engine or records why not.
-pub(crate) fn poll_engine_load(
+fn poll_engine_load(
     mut commands: Commands,
     load: Option<ResMut<EngineLoad>>,
     mut status: ResMut<EngineStatus>,
@@ -131,10 +203,8 @@ pub(crate) fn poll_engine_load(
         Ok(engine) => {
             log::info!("gesture engine ready after {:.2} s", load.started.elapsed().as_secs_f32());
             commands.insert_resource(ModelSkeleton(engine.skeleton().clone()));
-            let threads = load.threads.take();
-            let count = threads.as_ref().map_or(1, |t| t.current_num_threads());
-            commands.insert_resource(Workers::start(engine.clone(), threads.as_deref(), count));
-            commands.insert_resource(EngineHandle { engine, threads });
+            // The jobs plugin starts its workers on it.
+            commands.insert_resource(EngineHandle { engine, threads: load.threads.take() });
             *status = EngineStatus::Ready;
         }
         Err(e) => {

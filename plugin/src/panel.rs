@@ -4,10 +4,11 @@
 use bevy::prelude::*;
 use bevy_egui::{EguiContexts, EguiPlugin, EguiPrimaryContextPass, egui};
 
-use crate::engine::EngineStatus;
+use crate::engine::source::EngineStatus;
+use crate::foot::FootSkate;
 use crate::jobs::GestureJobs;
-use crate::settings::{GestureSettings, SeedPolicy, StepGrid};
-use crate::speaker::{FootSkate, Speaker, SpeakerState};
+use crate::settings::{GestureSettings, SeedPolicy, StepGrid, check_base};
+use crate::speaker::{Speaker, SpeakerState};
 
 /// Panel visibility and its toggle key.
 #[derive(Resource, Debug, Clone)]
@@ -24,7 +25,12 @@ impl Default for GesturePanel {
     }
 }
 
-/// Adds the panel (requires `EguiPlugin`, which the game adds).
+/// Adds the panel (requires `EguiPlugin`, which the game adds), drawn in
+/// `EguiPrimaryContextPass` while [`GesturePanel::open`]; its key toggles it in `Update`.
+/// A part whose plugin is disabled (the engine's state, the jobs, the skate meters) is left
+/// out.
+///
+/// Disabled (or without the `debug-panel` feature), there is no panel; nothing else changes.
 #[derive(Debug, Clone, Copy, Default)]
 pub struct GesturePanelPlugin;
 
@@ -36,6 +42,7 @@ impl Plugin for GesturePanelPlugin {
     }
 
     fn finish(&self, app: &mut App) {
+        check_base(app, "GesturePanelPlugin");
         if !app.is_plugin_added::<EguiPlugin>() {
             log::warn!(
                 "GesturePanelPlugin: EguiPlugin is not added, so the debug panel will not show; add bevy_egui::EguiPlugin::default()"
@@ -50,12 +57,16 @@ fn toggle_panel(keys: Option<Res<ButtonInput<KeyCode>>>, mut panel: ResMut<Gestu
     }
 }
 
+/// Speakers as the panel lists them (the skate readout only with the foot check).
+type PanelSpeakers<'w, 's> =
+    Query<'w, 's, (Entity, Option<&'static Name>, &'static SpeakerState, Option<&'static FootSkate>), With<Speaker>>;
+
 fn draw_panel(
     mut contexts: EguiContexts,
-    status: Res<EngineStatus>,
-    jobs: Res<GestureJobs>,
+    status: Option<Res<EngineStatus>>,
+    jobs: Option<Res<GestureJobs>>,
     mut settings: ResMut<GestureSettings>,
-    speakers: Query<(Entity, Option<&Name>, &SpeakerState, &FootSkate), With<Speaker>>,
+    speakers: PanelSpeakers,
 ) -> Result {
     let ctx = contexts.ctx_mut()?;
     // Docked to the top-left corner, out of the way of the scene.
@@ -64,24 +75,28 @@ fn draw_panel(
         .default_width(260.0)
         .resizable(false)
         .show(ctx, |ui| {
-            let engine = match &*status {
-                EngineStatus::Loading => "loading".to_owned(),
-                EngineStatus::Ready => "ready".to_owned(),
-                EngineStatus::Failed(e) => format!("failed: {e}"),
-            };
-            ui.label(format!("engine: {engine}"));
-            ui.label(format!("jobs: {} queued, {} running", jobs.queued(), jobs.running()));
-            for (id, entity, done, total) in jobs.progress() {
-                ui.label(format!("  job {id} ({entity}): {done}/{total} frames"));
+            if let Some(status) = &status {
+                let engine = match &**status {
+                    EngineStatus::Loading => "loading".to_owned(),
+                    EngineStatus::Ready => "ready".to_owned(),
+                    EngineStatus::Failed(e) => format!("failed: {e}"),
+                };
+                ui.label(format!("engine: {engine}"));
             }
-            if let Some(last) = jobs.history.back() {
-                let mean = jobs.history.iter().map(|r| r.latency).sum::<f32>() / jobs.history.len() as f32;
-                ui.label(format!(
-                    "first motion: last {:.0} ms, mean {:.0} ms over {}",
-                    1e3 * last.latency,
-                    1e3 * mean,
-                    jobs.history.len()
-                ));
+            if let Some(jobs) = &jobs {
+                ui.label(format!("jobs: {} queued, {} running", jobs.queued(), jobs.running()));
+                for (id, entity, done, total) in jobs.progress() {
+                    ui.label(format!("  job {id} ({entity}): {done}/{total} frames"));
+                }
+                if let Some(last) = jobs.history.back() {
+                    let mean = jobs.history.iter().map(|r| r.latency).sum::<f32>() / jobs.history.len() as f32;
+                    ui.label(format!(
+                        "first motion: last {:.0} ms, mean {:.0} ms over {}",
+                        1e3 * last.latency,
+                        1e3 * mean,
+                        jobs.history.len()
+                    ));
+                }
             }
             ui.add(egui::Slider::new(&mut settings.ddim_steps, 1..=100).text("DDIM steps"));
             egui::ComboBox::from_label("grid").selected_text(format!("{:?}", settings.grid)).show_ui(ui, |ui| {
@@ -110,6 +125,7 @@ fn draw_panel(
                     _ => "idle".to_owned(),
                 };
                 ui.label(format!("{label}: {what}"));
+                let Some(skate) = skate else { continue };
                 let frac = (skate.mean_skate_speed / settings.skate_speed.max(1e-3)).clamp(0.0, 1.0);
                 ui.add(egui::ProgressBar::new(frac).text(format!(
                     "skate {:.2} m/s, {:.0}% frames",

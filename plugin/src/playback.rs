@@ -1,22 +1,64 @@
 //! Playback: each line's clock (the audio leads while it plays; a late chunk holds both),
-//! blend weights, root motion, bone poses layered over the game's own animation, and the
-//! foot-skate check.
+//! blend weights, root motion, and bone poses layered over the game's own animation.
 
 use std::sync::Arc;
 
-use bevy::diagnostic::{DiagnosticPath, Diagnostics};
 use bevy::prelude::*;
 use persona_gestor_motion::{Quat as MQuat, Skeleton};
 
 use crate::audio::DialogueAudio;
-use crate::engine::ModelSkeleton;
+use crate::binding::bind_rigs;
+use crate::engine::source::ModelSkeleton;
 use crate::layer::GestureLayer;
+use crate::messages::PlaybackFinished;
 use crate::rig::{RigBinding, RigMap};
-use crate::settings::GestureSettings;
-use crate::speaker::{FadingLine, FootSkate, Playback, PlaybackFinished, Speaker, SpeakerState};
+use crate::sets::{GestureSystems, JobSteps, PlaybackSteps};
+use crate::settings::{GestureSettings, check_base};
+use crate::speaker::{FadingLine, Playback, Speaker, SpeakerState};
 
-/// Diagnostic: the fastest planted-foot speed over all speakers this frame, m/s.
-pub const SKATE_SPEED: DiagnosticPath = DiagnosticPath::const_new("persona_gestor/skate_speed");
+/// Plays the lines the jobs hand over: binds each speaker's rig (its named bones) to the
+/// engine's skeleton once its scene has spawned (in [`GestureSystems::Jobs`]); advances each
+/// line's clock, following its audio and holding when the next chunk is late; moves the
+/// speaker's `Transform` by the line's root motion; ends lines, sending [`PlaybackFinished`]
+/// (in [`GestureSystems::Playback`]); and writes bone `Transform`s, layered over the game's own
+/// animation by [`GestureLayer`] and blended in and out, with an idle pose between lines (in
+/// [`GestureSystems::Pose`]).
+///
+/// Disabled, lines are still generated and reach [`SpeakerState::Playing`] with their clip
+/// ([`Playback::clip`]), for a game that plays them itself, but nothing moves: no rig is bound,
+/// no bone or root is written, the clock stays at 0, and a line never ends by itself (no
+/// `PlaybackFinished`; a new request or a despawn still replaces or cancels it).
+#[derive(Debug, Clone, Copy, Default)]
+pub struct GesturePlaybackPlugin;
+
+impl Plugin for GesturePlaybackPlugin {
+    fn build(&self, app: &mut App) {
+        app.register_type::<GestureLayer>()
+            .add_systems(Update, bind_rigs.in_set(JobSteps::Bind).in_set(GestureSystems::Jobs))
+            .add_systems(
+                PostUpdate,
+                (
+                    advance_playback.in_set(PlaybackSteps::Clock).in_set(GestureSystems::Playback),
+                    write_poses.in_set(GestureSystems::Pose),
+                ),
+            );
+    }
+
+    fn finish(&self, app: &mut App) {
+        // Say what is missing instead of adding it behind the user's back.
+        if !app.is_plugin_added::<bevy::time::TimePlugin>() {
+            log::error!(
+                "GesturePlaybackPlugin needs TimePlugin (in DefaultPlugins and MinimalPlugins): lines cannot advance"
+            );
+        }
+        if !app.is_plugin_added::<TransformPlugin>() {
+            log::warn!(
+                "GesturePlaybackPlugin: TransformPlugin is missing, so bone poses are written but never propagated to GlobalTransform"
+            );
+        }
+        check_base(app, "GesturePlaybackPlugin");
+    }
+}
 
 /// Blend weight at `t` seconds into a line of `duration` seconds that blends in over
 /// `blend_in` and out over `blend_out`, from its end or from `stop_at` if it was stopped.
@@ -55,7 +97,7 @@ impl Playback {
 /// Advances each line's clock, holds it when the next chunk is late, integrates root motion and
 /// ends finished lines.
 #[allow(clippy::type_complexity)]
-pub(crate) fn advance_playback(
+fn advance_playback(
     mut commands: Commands,
     time: Res<Time>,
     settings: Res<GestureSettings>,
@@ -69,14 +111,13 @@ pub(crate) fn advance_playback(
             &GlobalTransform,
             &RigMap,
             Option<&RigBinding>,
-            &mut FootSkate,
         ),
         With<Speaker>,
     >,
     mut finished: MessageWriter<PlaybackFinished>,
 ) {
     let dt = time.delta_secs();
-    for (entity, mut state, fading, mut tf, at, map, binding, mut skate) in &mut speakers {
+    for (entity, mut state, fading, mut tf, at, map, binding) in &mut speakers {
         if let Some(mut f) = fading {
             f.0.time += dt;
             let duration = f.0.duration();
@@ -144,7 +185,6 @@ pub(crate) fn advance_playback(
             }
             let ev = PlaybackFinished { entity, job: p.job, interrupted: p.stop_at.is_some() };
             *state = SpeakerState::Idle;
-            skate.last_feet = None;
             finished.write(ev.clone());
             commands.trigger(ev);
         }
@@ -224,7 +264,7 @@ fn line_target(
 /// layer's intensity about the neutral pose, is blended over that base by the layer's weight
 /// and the line's blend envelope; joints outside the layer's mask are left to the game.
 #[allow(clippy::type_complexity)]
-pub(crate) fn write_poses(
+fn write_poses(
     time: Res<Time>,
     settings: Res<GestureSettings>,
     skeleton: Option<Res<ModelSkeleton>>,
@@ -302,61 +342,4 @@ pub(crate) fn write_poses(
             b.last_written = Some(out);
         }
     }
-}
-
-/// Speakers with what the foot check reads and the skate readout it writes.
-type FootSpeakers<'w, 's> = Query<
-    'w,
-    's,
-    (&'static SpeakerState, &'static Transform, &'static RigMap, Option<&'static RigBinding>, &'static mut FootSkate),
-    With<Speaker>,
->;
-
-/// Foot contact and skate speed of each playing speaker, in metres and m/s.
-pub(crate) fn check_feet(
-    settings: Res<GestureSettings>,
-    time: Res<Time>,
-    mut speakers: FootSpeakers,
-    mut diagnostics: Diagnostics,
-) {
-    let dt = time.delta_secs();
-    let mut fastest = 0.0f32;
-    for (state, tf, map, binding, mut skate) in &mut speakers {
-        let SpeakerState::Playing(p) = state else { continue };
-        let (Some(feet), Some(s)) = (&p.feet, &p.pose) else { continue };
-        let mut pose = p.clip.skeleton.rest_pose();
-        pose.rotations.clone_from(&s.rotations);
-        if let Some(root) = pose.translations.first_mut() {
-            *root = [0.0, s.root_height, 0.0];
-        }
-        let world = p.clip.skeleton.forward_kinematics(&pose).positions;
-        let upm = map.model_units_per_metre.max(1e-6);
-        let to_world_scale = binding.map_or(1.0 / upm, |b| b.scale);
-        let mut now = [Vec3::ZERO; 2];
-        let mut contact = [false; 2];
-        for (k, leg) in feet.legs.iter().enumerate() {
-            let lowest = leg.contacts.iter().filter_map(|&j| world.get(j)).map(|p| p[1]).fold(f64::MAX, f64::min);
-            contact[k] = ((lowest - feet.floor) as f32 / upm) < settings.contact_height;
-            let Some(a) = world.get(leg.ankle) else { continue };
-            let local = map.model_to_character * Vec3::new(a[0] as f32, a[1] as f32, a[2] as f32) * to_world_scale;
-            now[k] = tf.transform_point(local);
-        }
-        let mut speed = 0.0f32;
-        if let (Some(last), true) = (skate.last_feet, dt > 0.0) {
-            for k in 0..2 {
-                if contact[k] && skate.contact[k] {
-                    let d = now[k] - last[k];
-                    speed = speed.max(Vec2::new(d.x, d.z).length() / dt);
-                }
-            }
-        }
-        skate.contact = contact;
-        skate.skate_speed = speed;
-        skate.mean_skate_speed += (speed - skate.mean_skate_speed) * (dt / 1.0).min(1.0);
-        skate.frames += 1;
-        skate.skating_frames += u32::from(speed > settings.skate_speed);
-        skate.last_feet = Some(now);
-        fastest = fastest.max(speed);
-    }
-    diagnostics.add_measurement(&SKATE_SPEED, || f64::from(fastest));
 }

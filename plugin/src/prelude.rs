@@ -1,14 +1,17 @@
 //! Everything a game needs: `use bevy_persona_gestor::prelude::*;`.
 
-pub use crate::audio::{AudioBackendChoice, DialogueListener};
+pub use crate::audio::{AudioBackendChoice, DialogueListener, GestureAudioPlugin};
 pub use crate::dialogue::{DialogueClip, DialogueLine};
-pub use crate::engine::{ComputeDevice, EngineSource, EngineStatus, EngineStatusChanged, GestureEngine};
+pub use crate::engine::{ComputeDevice, EngineSource, EngineStatus, GestureEngine};
 pub use crate::error::GestureError;
+pub use crate::foot::{FootSkate, GestureFootCheckPlugin};
+pub use crate::jobs::GestureJobsPlugin;
 pub use crate::layer::{GestureLayer, JointMask};
+pub use crate::messages::{
+    EngineStatusChanged, GestureCancelled, GestureFailed, GestureReady, GestureStarted, PlaybackFinished,
+};
+pub use crate::playback::GesturePlaybackPlugin;
 pub use crate::rig::{BonePreset, RigMap};
 pub use crate::settings::{GestureOverrides, GestureSettings, SeedPolicy, StepGrid};
-pub use crate::speaker::{
-    DialogueRequest, FootSkate, GestureCancelled, GestureFailed, GestureReady, GestureStarted, PlaybackFinished,
-    Speaker, SpeakerCommands, SpeakerState, StopSpeaking,
-};
-pub use crate::{GestureSystems, PersonaGestorPlugin, PersonaGestorPlugins};
+pub use crate::speaker::{DialogueRequest, JobId, Speaker, SpeakerCommands, SpeakerState, StopSpeaking};
+pub use crate::{GestureAssetsPlugin, GestureEnginePlugin, GestureSystems, PersonaGestorPlugin, PersonaGestorPlugins};

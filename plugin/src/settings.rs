@@ -177,3 +177,13 @@ impl GestureSettings {
         }
     }
 }
+
+/// Logs an error at start-up when `plugin` was added without the base plugin of the group
+/// (`PersonaGestorPlugin`), which inserts these settings and registers the messages.
+pub(crate) fn check_base(app: &App, plugin: &str) {
+    if !app.world().contains_resource::<GestureSettings>() {
+        log::error!(
+            "{plugin} needs PersonaGestorPlugin (the base of PersonaGestorPlugins, with the settings and messages): its systems will fail"
+        );
+    }
+}

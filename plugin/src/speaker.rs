@@ -1,6 +1,8 @@
-//! The speaker component, its line state, and the messages and events of a line's life:
-//! request → started → ready (first motion playing) → finished, or failed, or cancelled.
+//! The speaker component, its line state, the [`JobId`] of each line, and what a game sends
+//! a speaker: [`DialogueRequest`] and [`StopSpeaking`] (or [`SpeakerCommands`]). What comes
+//! back is in [`messages`](crate::messages).
 
+use std::num::NonZeroU64;
 use std::sync::Arc;
 
 use bevy::prelude::*;
@@ -8,16 +10,37 @@ use persona_gestor_motion::{MotionClip, SampledPose};
 
 use crate::audio::SoundId;
 use crate::dialogue::DialogueLine;
-use crate::engine::FeetInfo;
-use crate::error::GestureError;
 use crate::rig::RigMap;
 
-/// Marks a character root that speaks with gestures. Brings its line state, rig map and
-/// foot-skate readout. Removing it (or despawning the entity) cancels its line and stops its
-/// audio.
+/// Identifies one requested line, a job, in every message and state about it. Ids count up
+/// from 1 in request order, and an app never gives one out twice.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub struct JobId(NonZeroU64);
+
+impl JobId {
+    /// The id after the `issued` ids already given out.
+    pub(crate) fn after(issued: u64) -> Self {
+        Self(NonZeroU64::MIN.saturating_add(issued))
+    }
+
+    /// The id as a number (1 for an app's first request).
+    pub fn get(self) -> u64 {
+        self.0.get()
+    }
+}
+
+impl std::fmt::Display for JobId {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}", self.0)
+    }
+}
+
+/// Marks a character root that speaks with gestures. Brings its line state and rig map (and,
+/// with the foot check, its [`FootSkate`](crate::FootSkate) readout). Removing it (or
+/// despawning the entity) cancels its line and stops its audio.
 #[derive(Component, Debug, Clone, Default, Reflect)]
 #[reflect(Component)]
-#[require(SpeakerState, RigMap, FootSkate, Transform)]
+#[require(SpeakerState, RigMap, Transform)]
 pub struct Speaker {
     lines_requested: u64,
 }
@@ -46,13 +69,13 @@ pub enum SpeakerState {
     Idle,
     /// Waiting for the engine, the line's asset or a worker.
     Queued {
-        /// Job id.
-        job: u64,
+        /// The line's job.
+        job: JobId,
     },
     /// A worker is generating; nothing plays yet.
     Generating {
-        /// Job id.
-        job: u64,
+        /// The line's job.
+        job: JobId,
     },
     /// Speaking: the first chunk plays (later chunks may still be generating).
     Playing(Playback),
@@ -65,7 +88,7 @@ impl SpeakerState {
     }
 
     /// The job of the current line, if any.
-    pub fn job(&self) -> Option<u64> {
+    pub fn job(&self) -> Option<JobId> {
         match self {
             Self::Idle => None,
             Self::Queued { job } | Self::Generating { job } => Some(*job),
@@ -77,16 +100,17 @@ impl SpeakerState {
 /// A line being played (and perhaps still being generated).
 #[derive(Debug, Clone)]
 pub struct Playback {
-    pub(crate) job: u64,
+    pub(crate) job: JobId,
     /// The frames received so far.
     pub(crate) clip: MotionClip,
+    /// Frames of the first chunk (what the foot check finds the floor from).
+    pub(crate) first_chunk: usize,
     pub(crate) total_frames: usize,
     pub(crate) complete: bool,
     /// Seconds since the line started.
     pub(crate) time: f32,
     pub(crate) audio: Option<SoundId>,
     pub(crate) root_motion: bool,
-    pub(crate) feet: Option<FeetInfo>,
     /// The clip sampled at `time` (set once per frame by the playback systems, read by the pose
     /// writer and the foot check).
     pub(crate) pose: Option<SampledPose>,
@@ -100,8 +124,8 @@ pub struct Playback {
 }
 
 impl Playback {
-    /// Job id of the line.
-    pub fn job(&self) -> u64 {
+    /// The line's job.
+    pub fn job(&self) -> JobId {
         self.job
     }
     /// Seconds since the line started playing.
@@ -142,31 +166,6 @@ impl Playback {
 /// A line that was interrupted or stopped before a new one started, fading out.
 #[derive(Component, Debug, Clone)]
 pub(crate) struct FadingLine(pub Playback);
-
-/// Per-frame foot contact and skating of a speaker (metres, m/s).
-#[derive(Component, Debug, Clone, Default, Reflect)]
-#[reflect(Component)]
-pub struct FootSkate {
-    /// Left, right foot planted.
-    pub contact: [bool; 2],
-    /// Horizontal speed of the fastest planted foot this frame, m/s.
-    pub skate_speed: f32,
-    /// Exponential moving average of `skate_speed` over about a second.
-    pub mean_skate_speed: f32,
-    /// Frames of the current line in which a planted foot skated.
-    pub skating_frames: u32,
-    /// Frames of the current line.
-    pub frames: u32,
-    #[reflect(ignore)]
-    pub(crate) last_feet: Option<[Vec3; 2]>,
-}
-
-impl FootSkate {
-    /// Share of frames with a skating planted foot in the current line.
-    pub fn ratio(&self) -> f32 {
-        if self.frames == 0 { 0.0 } else { self.skating_frames as f32 / self.frames as f32 }
-    }
-}
 
 /// Ask a speaker to say a line. A new request replaces the speaker's current line: a line
 /// still being generated is cancelled, one playing cross-fades into the new one.
@@ -217,57 +216,4 @@ impl SpeakerCommands for EntityCommands<'_> {
         });
         self
     }
-}
-
-/// A worker started generating a line.
-#[derive(Message, EntityEvent, Debug, Clone)]
-pub struct GestureStarted {
-    /// The speaker.
-    pub entity: Entity,
-    /// Job id.
-    pub job: u64,
-}
-
-/// A line's first motion is ready and starts playing this frame, together with its audio.
-#[derive(Message, EntityEvent, Debug, Clone)]
-pub struct GestureReady {
-    /// The speaker.
-    pub entity: Entity,
-    /// Job id.
-    pub job: u64,
-    /// Seconds from request to first motion.
-    pub latency: f32,
-    /// Seconds of motion in the whole line.
-    pub duration: f32,
-}
-
-/// A line failed; the speaker goes back to idle (blending out if it was playing).
-#[derive(Message, EntityEvent, Debug, Clone)]
-pub struct GestureFailed {
-    /// The speaker.
-    pub entity: Entity,
-    /// Job id (0 if none was made).
-    pub job: u64,
-    /// Why.
-    pub error: GestureError,
-}
-
-/// A line was cancelled before it played (a newer request, a stop, a despawn).
-#[derive(Message, EntityEvent, Debug, Clone)]
-pub struct GestureCancelled {
-    /// The speaker.
-    pub entity: Entity,
-    /// Job id.
-    pub job: u64,
-}
-
-/// A line that played has ended: it finished, was stopped, or was interrupted by a new line.
-#[derive(Message, EntityEvent, Debug, Clone)]
-pub struct PlaybackFinished {
-    /// The speaker.
-    pub entity: Entity,
-    /// Job id.
-    pub job: u64,
-    /// Whether a new line or a stop cut it short.
-    pub interrupted: bool,
 }

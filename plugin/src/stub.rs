@@ -7,7 +7,7 @@ use std::time::Duration;
 
 use persona_gestor_motion::{ClipFrame, Quat, Skeleton};
 
-use crate::engine::{EngineRequest, GestureEngine, JobProgress, LineChunk, LineStream};
+use crate::engine::traits::{EngineRequest, GestureEngine, JobProgress, LineChunk, LineStream};
 use crate::error::GestureError;
 
 /// Arm and head beats at 2 Hz on the canonical skeleton, the length of the audio, streamed in

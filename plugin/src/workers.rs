@@ -16,7 +16,7 @@ use persona_gestor_model::audio::Pcm;
 use persona_gestor_model::schedule::TimestepGrid;
 
 use crate::dialogue::DialogueClip;
-use crate::engine::{BatchLines, EngineRequest, GestureEngine, JobProgress, LineChunk, LineStream};
+use crate::engine::traits::{BatchLines, EngineRequest, GestureEngine, JobProgress, LineChunk, LineStream};
 use crate::error::{GestureError, panic_message};
 
 /// What a worker hands back about one line.

@@ -46,7 +46,10 @@ fn watch(
     mut done: MessageReader<PlaybackFinished>,
 ) {
     seen.0.extend(ready.read().map(|e| format!("ready {}", e.job)));
-    seen.0.extend(failed.read().map(|e| format!("failed {}: {}", e.job, e.error)));
+    seen.0.extend(failed.read().map(|e| match e.job {
+        Some(job) => format!("failed {job}: {}", e.error),
+        None => format!("failed (no job): {}", e.error),
+    }));
     seen.0.extend(done.read().map(|e| format!("finished {}", e.job)));
 }
 

@@ -40,7 +40,10 @@ fn record(
         log.0.push(format!("ready {}", e.job));
     }
     for e in f.read() {
-        log.0.push(format!("failed {} {}", e.job, e.error));
+        match e.job {
+            Some(job) => log.0.push(format!("failed {job} {}", e.error)),
+            None => log.0.push(format!("failed (no job) {}", e.error)),
+        }
     }
     for e in c.read() {
         log.0.push(format!("cancelled {}", e.job));
@@ -379,7 +382,7 @@ fn bad_audio_fails_and_leaves_the_speaker_idle() {
     let stranger = app.world_mut().spawn(Transform::default()).id();
     request(&mut app, stranger, silence(0.5));
     app.update();
-    assert!(app.world().resource::<Log>().0.iter().any(|e| e == "failed 0 entity is not a speaker"));
+    assert!(app.world().resource::<Log>().0.iter().any(|e| e == "failed (no job) entity is not a speaker"));
 }
 
 #[test]

@@ -27,9 +27,9 @@ pub struct SoakReport {
     /// Lines cancelled before they played (interrupted while generating, stopped, despawned).
     pub cancelled: usize,
     /// Jobs with more than one outcome (must be empty).
-    pub doubled: Vec<u64>,
+    pub doubled: Vec<JobId>,
     /// Jobs started that never got an outcome (must be empty).
-    pub unanswered: Vec<u64>,
+    pub unanswered: Vec<JobId>,
     /// Jobs still queued or running at the end.
     pub jobs_left: usize,
     /// Sounds still held by the audio output at the end.
@@ -42,8 +42,8 @@ pub struct SoakReport {
 
 #[derive(Resource, Default)]
 struct Outcomes {
-    started: BTreeMap<u64, Entity>,
-    ends: BTreeMap<u64, Vec<&'static str>>,
+    started: BTreeMap<JobId, Entity>,
+    ends: BTreeMap<JobId, Vec<&'static str>>,
     failed_requests: usize,
 }
 
@@ -61,11 +61,10 @@ fn collect(
         o.ends.entry(e.job).or_default().push("ready");
     }
     for e in f.read() {
-        // A request can fail before it is a job (its speaker is gone): job 0 then.
-        if e.job == 0 {
-            o.failed_requests += 1;
-        } else {
-            o.ends.entry(e.job).or_default().push("failed");
+        // A request can fail before it is a job (its speaker is gone): no job then.
+        match e.job {
+            Some(job) => o.ends.entry(job).or_default().push("failed"),
+            None => o.failed_requests += 1,
         }
     }
     for e in c.read() {
