@@ -101,6 +101,7 @@ fn run(npcs: usize, steps: usize, threads: usize) -> Row {
         .insert_resource(TimeUpdateStrategy::ManualDuration(FRAME))
         .add_plugins(
             PersonaGestorPlugins::default()
+                .with_model_options(ModelOptions::from_env())
                 .with_audio(AudioBackendChoice::Mock)
                 .with_worker_threads(threads)
                 .with_settings(GestureSettings {

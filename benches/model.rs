@@ -87,7 +87,8 @@ fn main() {
     let net = PersonaGestorNet::new(cfg.clone(), &device).expect("net");
     rows.push(("small preset parameters".into(), f64::NAN, format!("{}", net.parameter_count())));
     let LocalExtractorConfig::LogMel(mel_cfg) = cfg.local.clone() else { panic!("the small preset uses log-mel") };
-    let model = GestureModel::new(net, LocalExtractor::log_mel(mel_cfg.clone()), device.clone());
+    let model = GestureModel::new(net, LocalExtractor::log_mel(mel_cfg.clone()), device.clone())
+        .with_options(&persona_gestor::model::ModelOptions::from_env());
 
     for seconds in [10.0, 20.0] {
         let frames = cfg.frames_for_seconds(seconds);

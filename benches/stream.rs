@@ -15,6 +15,7 @@ use std::path::Path;
 use std::time::Instant;
 
 use burn::tensor::{Device, Tensor, TensorData};
+use persona_gestor::model::ModelOptions;
 use persona_gestor::model::audio::{Waveform, load_wav};
 use persona_gestor::model::extractor::LocalExtractor;
 use persona_gestor::model::noise::Xoshiro;
@@ -28,6 +29,7 @@ fn root() -> &'static Path {
 fn demo() -> GestureModel {
     GestureModel::load(&root().join("assets/demo/persona_gestor_demo.safetensors"), None, Device::flex())
         .expect("demo checkpoint")
+        .with_options(&ModelOptions::from_env())
 }
 
 fn median(mut xs: Vec<f64>) -> f64 {

@@ -1,9 +1,15 @@
 # Bake a dialogue script on Kubernetes: an Indexed Job runs one pod per shard; every pod bakes
 # its own balanced share of the lines into the shared volume and writes its shard manifest.
-# When the Job is complete, join the shards:
-#   kubectl run bake-merge --rm -it --image=$IMAGE -- persona-gestor bake --merge --out /bake/out
+# When the Job is complete, join the shards in a pod that mounts the same volume:
+#   kubectl run bake-merge --rm -i --restart=Never --image=$IMAGE --overrides='{"spec": {
+#     "containers": [{"name": "bake-merge", "image": "'"$IMAGE"'",
+#       "command": ["persona-gestor", "bake", "--merge", "--out", "/bake/out"],
+#       "volumeMounts": [{"name": "bake", "mountPath": "/bake"}]}],
+#     "volumes": [{"name": "bake", "persistentVolumeClaim": {"claimName": "dialogue-bake"}}]}}'
 # The image holds the persona-gestor binary (cargo build --release) and the checkpoint; the
-# volume holds the input lines and receives the output. Not run by CI.
+# volume holds the input lines and receives the output (pods on several nodes write to it:
+# the claim needs ReadWriteMany). CI validates this file against the Kubernetes 1.25-1.37 API
+# schemas (tools/k8s_manifest_check.sh); it has not run on a cluster.
 apiVersion: batch/v1
 kind: Job
 metadata:

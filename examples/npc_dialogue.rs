@@ -79,7 +79,9 @@ fn main() -> AppExit {
     // assets/bake --asset-root assets`) play without generating; without a bake they are
     // generated live.
     let bake = concat!(env!("CARGO_MANIFEST_DIR"), "/assets/bake/manifest.json");
-    let mut gestures = PersonaGestorPlugins::default().with_engine(engine);
+    // PERSONA_GESTOR_CPU_KERNELS, _WEIGHTS and _STUDENT (see docs/testing.md) are read here, at
+    // the game's edge: the plugin itself reads no environment.
+    let mut gestures = PersonaGestorPlugins::default().with_engine(engine).with_model_options(ModelOptions::from_env());
     if !options.live && std::path::Path::new(bake).exists() {
         println!("playing baked lines from {bake}");
         gestures = gestures.with_library("bake/manifest.json");

@@ -6,11 +6,11 @@
 use std::path::Path;
 
 use burn::tensor::Device;
-use persona_gestor_model::ModelError;
 use persona_gestor_model::audio::{MODEL_SAMPLE_RATE, decode_wav_pcm};
 use persona_gestor_model::net::PersonaGestorConfig;
 use persona_gestor_model::open_generator;
 use persona_gestor_model::weights::read_weights;
+use persona_gestor_model::{ModelError, ModelOptions};
 use persona_gestor_motion::bake::BakeManifest;
 use persona_gestor_motion::{Bvh, MotionError, MotionPipeline};
 
@@ -84,7 +84,7 @@ pub fn inspect(path: &Path) -> Result<Vec<(String, String)>, InspectError> {
                 kv("parameters", params.to_string()),
             ];
             drop(tensors);
-            let model = open_generator(path, None, Device::flex())?;
+            let model = open_generator(path, None, Device::flex(), &ModelOptions::default())?;
             out.push(kv("loads", format!("yes: {} features at {} fps", model.motion_channels(), model.fps())));
             let pipe = path.with_extension("pipeline.json");
             if pipe.exists() {

@@ -6,6 +6,7 @@ use std::path::{Path, PathBuf};
 
 use persona_gestor::bake::shard::Shard;
 use persona_gestor::bake::{BakeOptions, BakeSummary, merge, run};
+use persona_gestor::model::ModelOptions;
 use persona_gestor::motion::Bvh;
 use persona_gestor::motion::bake::BakeManifest;
 
@@ -45,6 +46,7 @@ fn options(input: &Path, out: &Path) -> BakeOptions {
         batch: 2,
         jobs: Some(2),
         progress: false,
+        model: ModelOptions::default(),
     }
 }
 

@@ -33,6 +33,7 @@ fn a_baked_glb_loads_in_bevys_gltf_loader() {
         batch: 1,
         jobs: Some(1),
         progress: false,
+        model: persona_gestor::model::ModelOptions::default(),
     };
     let summary = run(&opts).expect("bake");
     assert_eq!(summary.done, 1, "{:?}", summary.failed);

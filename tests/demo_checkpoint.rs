@@ -134,8 +134,13 @@ fn the_bundled_student_takes_two_step_requests() {
     let cfg = student.net().config();
     assert_eq!((cfg.student_steps, cfg.few_step_grid), (Some(2), TimestepGrid::Strided));
     assert_eq!(cfg.guidance, teacher.net().config().guidance, "the teacher's guidance");
-    let both = persona_gestor::model::open_generator_with_student(&weights, None, burn::tensor::Device::flex())
-        .expect("checkpoint and student");
+    let both = persona_gestor::model::open_generator_with_student(
+        &weights,
+        None,
+        burn::tensor::Device::flex(),
+        &persona_gestor::model::ModelOptions::default(),
+    )
+    .expect("checkpoint and student");
     let wave = load_wav(root.join("assets/lines/bram_1.wav")).expect("line");
     let run = |model: &dyn GestureGenerator, steps: usize| {
         let options = SamplerOptions::new(SamplerKind::Ddim { steps, eta: 0.0, grid: TimestepGrid::Strided });

@@ -10,7 +10,7 @@ use persona_gestor::model::audio::load_wav;
 use persona_gestor::model::sampler::{Guidance, Prediction, SamplerKind};
 use persona_gestor::model::schedule::TimestepGrid;
 use persona_gestor::model::{
-    CancelToken, GestureFeatures, GestureGenerator, GestureModel, SamplerOptions, WithStudent,
+    CancelToken, GestureFeatures, GestureGenerator, GestureModel, ModelOptions, SamplerOptions, WithStudent,
     open_generator_with_student,
 };
 use persona_gestor::motion::{Bvh, MotionClip, MotionPipeline};
@@ -396,7 +396,8 @@ fn tiny_training_learns_resumes_and_generates() {
     }
     // The checkpoint with its student beside it hands ≤ 4 steps to the student (on the grid
     // students are distilled on, whichever a request names), more to itself.
-    let both = open_generator_with_student(&out, None, device.clone()).expect("open with student");
+    let both =
+        open_generator_with_student(&out, None, device.clone(), &ModelOptions::default()).expect("open with student");
     assert_eq!(
         counted(both.as_ref(), &wave, 4, 3).0.data,
         counted_on(&s, &wave, 4, TimestepGrid::Truncated, 3).0.data,

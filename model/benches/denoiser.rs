@@ -165,7 +165,8 @@ fn main() {
     let reps = if quick { 3 } else { 9 };
     let device = Device::flex();
     let model = GestureModel::load(&root().join("assets/demo/persona_gestor_demo.safetensors"), None, device.clone())
-        .expect("demo checkpoint");
+        .expect("demo checkpoint")
+        .with_options(&persona_gestor_model::ModelOptions::from_env());
     let net = model.net();
     let cfg = net.config().clone();
     let channels = cfg.motion_channels;

@@ -11,6 +11,7 @@ use crate::audio::Waveform;
 use crate::error::{ModelError, Result};
 use crate::gemm::WeightPrecision;
 use crate::gesture_model::{GestureModel, ModelStream, SamplerOptions};
+use crate::options::ModelOptions;
 use crate::output::GestureFeatures;
 use crate::released::{ReleasedModel, is_released};
 use crate::sampler::{SamplerKind, StepEvent};
@@ -27,6 +28,10 @@ impl GestureGenerator for GestureModel {
 
     fn set_weights(&mut self, precision: WeightPrecision) {
         self.hold_weights(precision);
+    }
+
+    fn set_options(&mut self, options: &ModelOptions) {
+        self.hold_options(options);
     }
 
     fn fps(&self) -> f64 {
@@ -89,9 +94,15 @@ impl FeatureStream for SingleLine<'_> {
 }
 
 /// Opens whichever family a weight file holds: the authors' released network (a `.ckpt`, or
-/// safetensors with their key names) or one of ours (safetensors + `.json` config).
-/// `wavlm_dir` is the HF WavLM folder for models that need one and do not carry it.
-pub fn open_generator(weights: &Path, wavlm_dir: Option<&Path>, device: Device) -> Result<Box<dyn GestureGenerator>> {
+/// safetensors with their key names) or one of ours (safetensors + `.json` config), run as
+/// `options` say. `wavlm_dir` is the HF WavLM folder for models that need one and do not carry
+/// it.
+pub fn open_generator(
+    weights: &Path,
+    wavlm_dir: Option<&Path>,
+    device: Device,
+    options: &ModelOptions,
+) -> Result<Box<dyn GestureGenerator>> {
     if !weights.exists() {
         return Err(ModelError::Io {
             path: weights.to_owned(),
@@ -101,7 +112,7 @@ pub fn open_generator(weights: &Path, wavlm_dir: Option<&Path>, device: Device) 
     if is_released(weights) {
         Ok(Box::new(ReleasedModel::open(weights, wavlm_dir, device)?))
     } else {
-        Ok(Box::new(GestureModel::load(weights, wavlm_dir, device)?))
+        Ok(Box::new(GestureModel::load(weights, wavlm_dir, device)?.with_options(options)))
     }
 }
 
@@ -183,6 +194,10 @@ impl GestureGenerator for WithStudent {
         self.teacher.set_weights(precision);
         self.student.set_weights(precision);
     }
+    fn set_options(&mut self, options: &ModelOptions) {
+        self.teacher.set_options(options);
+        self.student.hold_options(options);
+    }
     fn fps(&self) -> f64 {
         self.teacher.fps()
     }
@@ -217,24 +232,19 @@ impl GestureGenerator for WithStudent {
     }
 }
 
-/// False when `PERSONA_GESTOR_STUDENT=off` (or `0`): checkpoints then run without their
-/// students, for comparisons.
-pub fn students_enabled() -> bool {
-    !std::env::var("PERSONA_GESTOR_STUDENT").is_ok_and(|v| v.eq_ignore_ascii_case("off") || v == "0")
-}
-
 /// [`open_generator`], paired with the distilled student beside the checkpoint
-/// ([`student_path`]) when there is one, unless `PERSONA_GESTOR_STUDENT=off`.
+/// ([`student_path`]) when there is one and `options.student` is set.
 pub fn open_generator_with_student(
     weights: &Path,
     wavlm_dir: Option<&Path>,
     device: Device,
+    options: &ModelOptions,
 ) -> Result<Box<dyn GestureGenerator>> {
-    let teacher = open_generator(weights, wavlm_dir, device.clone())?;
+    let teacher = open_generator(weights, wavlm_dir, device.clone(), options)?;
     let path = student_path(weights);
-    if !students_enabled() || !path.exists() {
+    if !options.student || !path.exists() {
         return Ok(teacher);
     }
-    let student = GestureModel::load(&path, wavlm_dir, device)?;
+    let student = GestureModel::load(&path, wavlm_dir, device)?.with_options(options);
     Ok(Box::new(WithStudent::new(teacher, student, STUDENT_MAX_STEPS)?))
 }

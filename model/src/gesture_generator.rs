@@ -7,6 +7,7 @@ use std::ops::ControlFlow;
 use crate::audio::Waveform;
 use crate::error::Result;
 use crate::gemm::WeightPrecision;
+use crate::options::ModelOptions;
 use crate::output::{CancelToken, GestureFeatures};
 use crate::sampler::{SamplerOptions, StepEvent};
 use crate::schedule::TimestepGrid;
@@ -18,6 +19,35 @@ use crate::stream::{BatchStream, FeatureStream};
 pub const OFFLINE_CHUNK: usize = 400;
 
 /// Speech in, standardised gesture features out.
+///
+/// Both families implement it ([`GestureModel`](crate::GestureModel), the released network),
+/// and so does a checkpoint paired with its student ([`WithStudent`](crate::WithStudent)); code
+/// that takes a `&dyn GestureGenerator` runs any of them. Here an untrained network of the
+/// `small` preset (noise-shaped motion, as for a smoke test):
+///
+/// ```
+/// use burn::tensor::Device;
+/// use persona_gestor_model::audio::Waveform;
+/// use persona_gestor_model::extractor::LocalExtractor;
+/// use persona_gestor_model::net::{PersonaGestorConfig, PersonaGestorNet};
+/// use persona_gestor_model::sampler::SamplerKind;
+/// use persona_gestor_model::{CancelToken, GestureGenerator, GestureModel, SamplerOptions};
+///
+/// fn frames_for_a_second(model: &dyn GestureGenerator) -> persona_gestor_model::Result<usize> {
+///     let wave = Waveform::from_samples_16k(vec![0.0; 16_000])?;
+///     let options = SamplerOptions::new(SamplerKind::Ddim { steps: 2, eta: 0.0, grid: model.grid_for_steps(2) });
+///     let clip = model.generate_cancellable(&wave, options, 0, &CancelToken::new())?;
+///     assert_eq!(clip.channels, model.motion_channels());
+///     Ok(clip.frames)
+/// }
+///
+/// let device = Device::flex();
+/// let config = PersonaGestorConfig::preset("small", 71)?;
+/// let extractor = LocalExtractor::from_config(&config.local, None, &device)?;
+/// let model = GestureModel::new(PersonaGestorNet::new(config, &device)?, extractor, device);
+/// assert_eq!(frames_for_a_second(&model)?, 20);
+/// # Ok::<(), persona_gestor_model::ModelError>(())
+/// ```
 pub trait GestureGenerator: Send + Sync + std::fmt::Debug {
     /// Feature channels per frame.
     fn motion_channels(&self) -> usize;
@@ -84,4 +114,9 @@ pub trait GestureGenerator: Send + Sync + std::fmt::Debug {
     /// Holds the CPU path's step weights in `precision` ([`GestureModel::with_weights`](crate::GestureModel::with_weights)); a
     /// generator without that path (the released family, wgpu) keeps its own.
     fn set_weights(&mut self, _precision: WeightPrecision) {}
+
+    /// Runs as `options` say: the CPU kernels on or off and their step weights
+    /// ([`GestureModel::with_options`](crate::GestureModel::with_options)); a generator without
+    /// that path (the released family, wgpu) keeps its own.
+    fn set_options(&mut self, _options: &ModelOptions) {}
 }

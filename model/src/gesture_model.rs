@@ -13,6 +13,7 @@ use crate::gemm::WeightPrecision;
 use crate::gesture_generator::OFFLINE_CHUNK;
 use crate::net::{AudioCondition, CpuNet, NetStream, PersonaGestorNet};
 use crate::noise::FrameNoise;
+use crate::options::ModelOptions;
 use crate::output::{CancelToken, GestureFeatures};
 use crate::sampler::{Guidance, Guided, Staircase, StepEvent, seeded_staircase};
 use crate::schedule::NoiseSchedule;
@@ -33,35 +34,32 @@ pub struct GestureModel {
     cpu: Option<Arc<CpuNet>>,
 }
 
-/// The step weights' precision `PERSONA_GESTOR_WEIGHTS` asks for: `bf16`, or f32 (unset,
-/// `f32`, or anything else, which is logged once).
-fn weights_from_env() -> WeightPrecision {
-    match std::env::var("PERSONA_GESTOR_WEIGHTS") {
-        Ok(v) if v.eq_ignore_ascii_case("bf16") => WeightPrecision::Bf16,
-        Ok(v) if v.is_empty() || v.eq_ignore_ascii_case("f32") => WeightPrecision::F32,
-        Ok(v) => {
-            // Once per process, not once per model (a checkpoint and its student are two).
-            static WARNED: std::sync::Once = std::sync::Once::new();
-            WARNED
-                .call_once(|| log::warn!("PERSONA_GESTOR_WEIGHTS={v:?} is neither bf16 nor f32: the weights stay f32"));
-            WeightPrecision::F32
-        }
-        Err(_) => WeightPrecision::F32,
-    }
-}
-
 impl GestureModel {
-    /// Pairs a network with an extractor whose token width it accepts.
+    /// Pairs a network with an extractor whose token width it accepts. On the CPU backend it
+    /// runs on the CPU kernels with f32 step weights ([`with_options`](Self::with_options) says
+    /// otherwise).
     pub fn new(net: PersonaGestorNet, extractor: LocalExtractor, device: Device) -> Self {
         let schedule = net.schedule();
         let downsample_weight = net.downsample_weight();
-        // PERSONA_GESTOR_CPU_KERNELS=off keeps burn's operations (for comparisons, or to rule
-        // the CPU path out when chasing a problem).
-        let off = std::env::var("PERSONA_GESTOR_CPU_KERNELS").is_ok_and(|v| v.eq_ignore_ascii_case("off") || v == "0");
-        // PERSONA_GESTOR_WEIGHTS=bf16 opts into bf16 step weights ([`Self::with_weights`]).
-        let precision = weights_from_env();
-        let cpu = if off { None } else { CpuNet::new(&net).map(|c| Arc::new(c.with_precision(precision))) };
+        let cpu = CpuNet::new(&net).map(Arc::new);
         Self { net, extractor, schedule, device, downsample_weight, cpu }
+    }
+
+    /// The CPU kernels on or off and the step weights as `options` say (its `student` is for
+    /// [`open_generator_with_student`](crate::open_generator_with_student)).
+    pub fn with_options(mut self, options: &ModelOptions) -> Self {
+        self.hold_options(options);
+        self
+    }
+
+    /// [`with_options`](Self::with_options) in place.
+    pub(crate) fn hold_options(&mut self, options: &ModelOptions) {
+        if !options.cpu_kernels {
+            self.cpu = None;
+        } else if self.cpu.is_none() {
+            self.cpu = CpuNet::new(&self.net).map(Arc::new);
+        }
+        self.hold_weights(options.weights);
     }
 
     /// Loads a network saved with [`PersonaGestorNet::save`]; `wavlm_dir` is needed only when

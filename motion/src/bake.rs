@@ -45,10 +45,30 @@ impl Shard {
             return Self::new(index, count).map(Some).ok_or_else(|| format!("Indexed Job shard {index} of {count}"));
         }
         if let (Some(id), Some(count)) = (num("SLURM_ARRAY_TASK_ID")?, num("SLURM_ARRAY_TASK_COUNT")?) {
+            // A stepped array (`--array=0-6:2`) numbers its tasks min, min + step, …: the shard is
+            // the task's place in that sequence, not its distance from min. A list of ids
+            // (`--array=1,4,5`: Slurm gives step 1 and max 5) forms no such sequence; every task
+            // refuses it (its max is off the grid), so no shard is baked twice or lost silently.
+            const FIX: &str = "give the array as a range (e.g. --array=0-7 or 0-14:2), or pass --shard INDEX/COUNT";
             let min = num("SLURM_ARRAY_TASK_MIN")?.unwrap_or(0);
-            let index =
+            let step = num("SLURM_ARRAY_TASK_STEP")?.unwrap_or(1).max(1);
+            if let Some(max) = num("SLURM_ARRAY_TASK_MAX")? {
+                let last = count.checked_sub(1).and_then(|n| n.checked_mul(step)).and_then(|n| n.checked_add(min));
+                if last != Some(max) {
+                    return Err(format!(
+                        "Slurm array of {count} tasks from {min} to {max} is not a range of step {step}: {FIX}"
+                    ));
+                }
+            }
+            let offset =
                 id.checked_sub(min).ok_or_else(|| format!("Slurm task {id} below its array's minimum {min}"))?;
-            return Self::new(index, count).map(Some).ok_or_else(|| format!("Slurm array task {index} of {count}"));
+            if offset % step != 0 {
+                return Err(format!("Slurm task {id} is not on its array's grid (min {min}, step {step}): {FIX}"));
+            }
+            let index = offset / step;
+            return Self::new(index, count).map(Some).ok_or_else(|| {
+                format!("Slurm task {id} would be shard {index} of {count} (min {min}, step {step}): {FIX}")
+            });
         }
         Ok(None)
     }
@@ -176,5 +196,69 @@ mod tests {
             Some(Shard { index: 1, count: 4 })
         );
         assert_eq!(Shard::from_env(env(&[])).expect("none"), None);
+    }
+
+    /// What each task of an array gets, from the variables Slurm sets (its max: the last id).
+    fn slurm_shards(ids: &[usize], min: usize, step: Option<usize>) -> Vec<Result<Option<Shard>, String>> {
+        let count = ids.len().to_string();
+        let max = ids.iter().max().map(|m| m.to_string());
+        ids.iter()
+            .map(|id| {
+                let id = id.to_string();
+                let (min, step) = (min.to_string(), step.map(|s| s.to_string()));
+                Shard::from_env(|k: &str| match k {
+                    "SLURM_ARRAY_TASK_ID" => Some(id.clone()),
+                    "SLURM_ARRAY_TASK_COUNT" => Some(count.clone()),
+                    "SLURM_ARRAY_TASK_MIN" => Some(min.clone()),
+                    "SLURM_ARRAY_TASK_MAX" => max.clone(),
+                    "SLURM_ARRAY_TASK_STEP" => step.clone(),
+                    _ => None,
+                })
+            })
+            .collect()
+    }
+
+    #[test]
+    fn a_stepped_slurm_array_covers_every_shard_once() {
+        // --array=0-2:2 (tasks 0 and 2), 0-6:2, 3-15:4, and a plain 0-1.
+        for (ids, min, step) in [
+            (vec![0, 2], 0, Some(2)),
+            (vec![0, 2, 4, 6], 0, Some(2)),
+            (vec![3, 7, 11, 15], 3, Some(4)),
+            (vec![0, 1], 0, Some(1)),
+            (vec![5, 6, 7], 5, None),
+        ] {
+            let shards: Vec<Shard> =
+                slurm_shards(&ids, min, step).into_iter().map(|s| s.expect("valid").expect("in an array")).collect();
+            let indices: Vec<usize> = shards.iter().map(|s| s.index).collect();
+            assert_eq!(indices, (0..ids.len()).collect::<Vec<_>>(), "{ids:?} min {min} step {step:?}");
+            assert!(shards.iter().all(|s| s.count == ids.len()));
+        }
+    }
+
+    #[test]
+    fn an_irregular_slurm_array_is_refused_by_every_task() {
+        // What Slurm 22.05 sets for --array=1,4,5 and 1,3,5 (min 1, step 1, max 5, count 3) and
+        // for 0-4:2,7 (step 2, count 4, max 7): no task bakes, so nothing is half done.
+        for (ids, min, step) in
+            [(vec![1, 4, 5], 1, Some(1)), (vec![1, 3, 5], 1, Some(1)), (vec![0, 2, 4, 7], 0, Some(2))]
+        {
+            for out in slurm_shards(&ids, min, step) {
+                let err = out.expect_err("refused");
+                assert!(err.contains("--shard") && !err.contains("  "), "{err}");
+            }
+        }
+        // Without a max (older Slurm), ids past the count or off the grid are still refused.
+        let no_max = |id: &str, step: &str| {
+            Shard::from_env(|k: &str| match k {
+                "SLURM_ARRAY_TASK_ID" => Some(id.to_owned()),
+                "SLURM_ARRAY_TASK_COUNT" => Some("3".to_owned()),
+                "SLURM_ARRAY_TASK_MIN" => Some("0".to_owned()),
+                "SLURM_ARRAY_TASK_STEP" => Some(step.to_owned()),
+                _ => None,
+            })
+        };
+        assert_eq!(no_max("4", "2"), Ok(Some(Shard { index: 2, count: 3 })));
+        assert!(no_max("9", "1").is_err() && no_max("3", "2").is_err());
     }
 }

@@ -8,8 +8,9 @@ use crate::dialogue::{DialogueClip, DialogueClipLoader};
 use crate::library::{GestureLibraries, GestureLibrary, GestureLibraryLoader};
 
 /// Registers the asset types and loaders of dialogue WAVs ([`DialogueClip`], `.wav`),
-/// checkpoints ([`GestureCheckpoint`], `.safetensors`) and bake manifests ([`GestureLibrary`],
-/// `.json`), and loads the bake manifests listed in [`libraries`](Self::libraries) into the
+/// checkpoints ([`GestureCheckpoint`], `.safetensors`) and bake manifests ([`GestureLibrary`]:
+/// loaded by type from any path, and untyped as `.gestures.json`, so a game's own `.json` loader
+/// keeps its files), and loads the bake manifests listed in [`libraries`](Self::libraries) into the
 /// [`GestureLibraries`] resource at `Startup`. Needs `AssetPlugin` (in `DefaultPlugins`),
 /// added before it; without one it registers nothing.
 ///

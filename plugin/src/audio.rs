@@ -15,7 +15,6 @@ use kira::track::{SpatialTrackBuilder, SpatialTrackHandle};
 use kira::{AudioManager, AudioManagerSettings, Decibels, Tween};
 
 use crate::dialogue::DialogueClip;
-pub use crate::dialogue::kira_frames;
 use crate::sets::{GestureSystems, PlaybackSteps};
 
 /// Plays each line's audio through kira, at the speaker's position, heard from the
@@ -238,7 +237,17 @@ struct MockOut {
     rendered: f64,
     clock: f64,
     block: f64,
+    /// Blocks rendered in all.
+    blocks: u64,
 }
+
+/// Most mock blocks one frame renders (0.17 s of audio at 48 kHz, a fraction of a millisecond
+/// of mixing): the mock mixes on the main thread, so after a hitch it catches up over a few
+/// frames instead of stalling the next one.
+const MOCK_BLOCKS_PER_FRAME: usize = 64;
+/// The most audio the mock owes the clock: after a longer stall (a suspended window, a
+/// debugger) the rest is dropped, and its sounds resume where they were.
+const MOCK_MAX_DEBT: f64 = 1.0;
 
 impl AudioOut for MockOut {
     fn play(&mut self, clip: &DialogueClip, emitter: Option<Vec3>, volume: f32) -> Result<SoundId, String> {
@@ -266,15 +275,22 @@ impl AudioOut for MockOut {
         self.inner.active()
     }
     fn advance(&mut self, dt: f64) {
-        self.clock += dt.max(0.0);
-        // Bounded so a huge frame time cannot spin for long.
-        let mut budget = 10_000;
-        while self.rendered + self.block <= self.clock && budget > 0 {
+        if dt.is_finite() {
+            self.clock += dt.max(0.0);
+        }
+        if self.clock - self.rendered > MOCK_MAX_DEBT {
+            log::debug!("mock audio {:.1} s behind the frame clock: dropped", self.clock - self.rendered);
+            self.rendered = self.clock - MOCK_MAX_DEBT;
+        }
+        for _ in 0..MOCK_BLOCKS_PER_FRAME {
+            if self.rendered + self.block > self.clock {
+                break;
+            }
             let backend = self.inner.manager.backend_mut();
             backend.on_start_processing();
             backend.process();
             self.rendered += self.block;
-            budget -= 1;
+            self.blocks += 1;
         }
         self.inner.prune();
     }
@@ -322,7 +338,8 @@ impl DialogueAudio {
         let manager = AudioManager::<MockBackend>::new(settings).map_err(|e| format!("{e:?}"))?;
         let inner = KiraOut::new(manager, true);
         let events = inner.events.clone();
-        let out = MockOut { inner, rendered: 0.0, clock: 0.0, block: MOCK_BLOCK as f64 / f64::from(MOCK_RATE) };
+        let out =
+            MockOut { inner, rendered: 0.0, clock: 0.0, block: MOCK_BLOCK as f64 / f64::from(MOCK_RATE), blocks: 0 };
         Ok(Self { out: Arc::new(Mutex::new(out)), events, backend: AudioBackendKind::Mock })
     }
 
@@ -400,4 +417,42 @@ fn advance_audio(
         }
         out.advance(time.delta_secs_f64());
     });
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn mock() -> MockOut {
+        let settings = AudioManagerSettings {
+            backend_settings: MockBackendSettings { sample_rate: MOCK_RATE },
+            internal_buffer_size: MOCK_BLOCK,
+            ..Default::default()
+        };
+        let manager = AudioManager::<MockBackend>::new(settings).expect("mock manager");
+        MockOut { inner: KiraOut::new(manager, false), rendered: 0.0, clock: 0.0, block: 128.0 / 48_000.0, blocks: 0 }
+    }
+
+    #[test]
+    fn the_mock_renders_a_bounded_number_of_blocks_after_a_hitch_and_catches_up() {
+        let mut out = mock();
+        // A 60 fps frame renders its 16.7 ms: 6 blocks of 2.67 ms.
+        out.advance(1.0 / 60.0);
+        assert_eq!(out.blocks, 6);
+        // A 0.5 s hitch: one frame renders at most 64 blocks, the next frames the rest.
+        out.advance(0.5);
+        assert_eq!(out.blocks, 6 + MOCK_BLOCKS_PER_FRAME as u64);
+        for _ in 0..4 {
+            out.advance(1.0 / 60.0);
+        }
+        let owed = ((out.clock - out.rendered) / out.block).floor();
+        assert!(owed < 1.0, "{owed} blocks still owed after the catch-up");
+        // A 100 s stall (or an infinite dt) never costs a frame more than 64 blocks, and what
+        // is owed past a second is dropped.
+        let before = out.blocks;
+        out.advance(100.0);
+        out.advance(f64::INFINITY);
+        assert_eq!(out.blocks - before, 2 * MOCK_BLOCKS_PER_FRAME as u64);
+        assert!(out.clock - out.rendered <= MOCK_MAX_DEBT, "{} s owed", out.clock - out.rendered);
+    }
 }

@@ -13,7 +13,7 @@ use crate::speaker::{DialogueRequest, StopSpeaking};
 
 /// The base every other plugin of [`PersonaGestorPlugins`](crate::PersonaGestorPlugins)
 /// builds on: the [`GestureSettings`] resource (with these initial settings), every message
-/// the plugins read or write (requests, and the results in [`messages`](crate::messages)), and
+/// the plugins read or write (requests, and the results: [`GestureStarted`](crate::GestureStarted), [`GestureReady`](crate::GestureReady), [`GestureFailed`](crate::GestureFailed), …), and
 /// the order of the [`GestureSystems`] sets (after Bevy's `AnimationSystems`, before transform
 /// propagation). It runs no system of its own.
 ///

@@ -64,7 +64,7 @@ impl DialogueClip {
 
 /// kira frames from interleaved samples: mono as it is, stereo as it is, more channels mixed
 /// down to stereo (even channels left, odd right).
-pub fn kira_frames(pcm: &Pcm) -> Arc<[Frame]> {
+pub(crate) fn kira_frames(pcm: &Pcm) -> Arc<[Frame]> {
     let c = pcm.channels.max(1);
     pcm.interleaved
         .chunks_exact(c)

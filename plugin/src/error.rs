@@ -66,6 +66,17 @@ impl From<persona_gestor_motion::MotionError> for GestureError {
     }
 }
 
+/// An error's text as one line for a player's log: Bevy's asset errors display their cause
+/// followed by its backtrace, which goes to the log's debug level instead.
+pub(crate) fn one_line(error: &impl std::fmt::Display) -> String {
+    let text = error.to_string();
+    let line = text.lines().map(str::trim).find(|l| !l.is_empty()).unwrap_or_default().to_owned();
+    if text.trim() != line {
+        log::debug!("{text}");
+    }
+    line
+}
+
 /// A panic payload as text.
 pub(crate) fn panic_message(payload: &(dyn std::any::Any + Send)) -> String {
     payload
@@ -73,4 +84,21 @@ pub(crate) fn panic_message(payload: &(dyn std::any::Any + Send)) -> String {
         .map(|s| (*s).to_owned())
         .or_else(|| payload.downcast_ref::<String>().cloned())
         .unwrap_or_else(|| "unknown panic".into())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::one_line;
+
+    #[test]
+    fn an_error_with_a_backtrace_reads_as_its_first_line() {
+        let bevy_like = "Failed to load asset 'lines/bad.wav' with asset loader 'DialogueClipLoader': audio: not a WAV\n\
+                         \n   0: std::backtrace::Backtrace::create\n   1: bevy_ecs::error::BevyError::new\n";
+        assert_eq!(
+            one_line(&bevy_like),
+            "Failed to load asset 'lines/bad.wav' with asset loader 'DialogueClipLoader': audio: not a WAV"
+        );
+        assert_eq!(one_line(&"\n  plain message \n"), "plain message");
+        assert_eq!(one_line(&""), "");
+    }
 }

@@ -71,7 +71,7 @@ impl FootSkate {
 }
 
 /// Runs the motion crate's foot lock over a whole clip (only leg rotations change).
-pub fn bake_foot_lock(skeleton: &Skeleton, fps: f64, frames: Vec<ClipFrame>) -> Vec<ClipFrame> {
+pub(crate) fn bake_foot_lock(skeleton: &Skeleton, fps: f64, frames: Vec<ClipFrame>) -> Vec<ClipFrame> {
     let mut clip = MotionClip { skeleton: skeleton.clone(), fps, frames };
     let Some(legs) = find_legs(&clip.skeleton) else { return clip.frames };
     let poses = clip.to_poses(Default::default());
@@ -88,7 +88,7 @@ pub fn bake_foot_lock(skeleton: &Skeleton, fps: f64, frames: Vec<ClipFrame>) -> 
 
 /// The legs of a clip's skeleton and the floor its feet stand on (for the skate check).
 #[derive(Debug, Clone, PartialEq)]
-pub struct FeetInfo {
+pub(crate) struct FeetInfo {
     /// Left and right leg chains.
     pub legs: [Leg; 2],
     /// Floor height in skeleton units.
@@ -96,7 +96,7 @@ pub struct FeetInfo {
 }
 
 /// Finds the legs and estimates the floor from the frames of a line's first chunk.
-pub fn analyse_feet(skeleton: &Skeleton, fps: f64, frames: &[ClipFrame]) -> Option<FeetInfo> {
+pub(crate) fn analyse_feet(skeleton: &Skeleton, fps: f64, frames: &[ClipFrame]) -> Option<FeetInfo> {
     let legs = find_legs(skeleton)?;
     let clip = MotionClip { skeleton: skeleton.clone(), fps, frames: frames.to_vec() };
     let pos = world_positions(skeleton, &clip.to_poses(Default::default()));

@@ -318,7 +318,9 @@ fn resolve(line: &DialogueLine, clips: Option<&Assets<DialogueClip>>, server: Op
         DialogueLine::Clip(h) => match clips.and_then(|c| c.get(h)) {
             Some(c) => Resolved::Ready(LineAudio::Clip(Arc::new(c.clone()))),
             None => match server.map(|s| s.load_state(h)) {
-                Some(bevy::asset::LoadState::Failed(e)) => Resolved::Failed(GestureError::AssetFailed(e.to_string())),
+                Some(bevy::asset::LoadState::Failed(e)) => {
+                    Resolved::Failed(GestureError::AssetFailed(crate::error::one_line(&e)))
+                }
                 // No asset server: nothing will ever load it.
                 None => Resolved::Failed(GestureError::AssetFailed(
                     "no AssetServer: add AssetPlugin to load dialogue clips".into(),

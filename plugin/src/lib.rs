@@ -1,35 +1,38 @@
 #![doc = include_str!("../README.md")]
 
-pub mod assets;
-pub mod audio;
+mod assets;
+mod audio;
 mod base;
 mod binding;
-pub mod checkpoint;
-pub mod dialogue;
-pub mod engine;
-pub mod error;
-pub mod foot;
-pub mod jobs;
-pub mod layer;
-pub mod library;
+mod checkpoint;
+mod dialogue;
+mod engine;
+mod error;
+mod foot;
+mod jobs;
+mod layer;
+mod library;
 mod loading;
-pub mod messages;
+mod messages;
 #[cfg(feature = "debug-panel")]
-pub mod panel;
-pub mod playback;
+mod panel;
+mod playback;
 pub mod prelude;
-pub mod rig;
+mod rig;
 mod sets;
-pub mod settings;
-pub mod speaker;
-pub mod stub;
+mod settings;
+mod speaker;
+mod stub;
 mod workers;
 
 use bevy::app::PluginGroupBuilder;
 use bevy::prelude::*;
 
 pub use assets::GestureAssetsPlugin;
-pub use audio::{AudioBackendChoice, AudioEvent, DialogueAudio, DialogueListener, GestureAudioPlugin};
+pub use audio::{
+    AudioBackendChoice, AudioBackendKind, AudioEvent, AudioOut, DialogueAudio, DialogueListener, GestureAudioPlugin,
+    SoundId,
+};
 pub use base::PersonaGestorPlugin;
 pub use checkpoint::{GestureCheckpoint, GestureCheckpointLoader};
 pub use dialogue::{DialogueClip, DialogueClipLoader, DialogueClipSettings, DialogueLine};
@@ -38,7 +41,7 @@ pub use engine::{
     LineChunk, LineStream, ModelEngine, ModelSkeleton,
 };
 pub use error::GestureError;
-pub use foot::{FootSkate, GestureFootCheckPlugin};
+pub use foot::{FootSkate, GestureFootCheckPlugin, SKATE_SPEED};
 pub use jobs::{GestureJobs, GestureJobsPlugin, JobRecord};
 pub use layer::{GestureLayer, JointMask};
 pub use library::{GestureLibraries, GestureLibrary, GestureLibraryLoader};
@@ -48,12 +51,14 @@ pub use messages::{
 };
 #[cfg(feature = "debug-panel")]
 pub use panel::{GesturePanel, GesturePanelPlugin};
+/// How the model runs ([`PersonaGestorPlugins::with_model_options`]).
+pub use persona_gestor_model::ModelOptions;
 /// How the model's CPU step weights are held ([`PersonaGestorPlugins::with_weights`]).
 pub use persona_gestor_model::WeightPrecision;
 pub use playback::GesturePlaybackPlugin;
-pub use rig::{BonePreset, RigBinding, RigMap};
+pub use rig::{BoneMapping, BonePreset, BoundBone, RigBinding, RigMap, bind, map_bones};
 pub use sets::GestureSystems;
-pub use settings::{GestureOverrides, GestureSettings, SeedPolicy, StepGrid};
+pub use settings::{EffectiveSettings, GestureOverrides, GestureSettings, SeedPolicy, StepGrid};
 pub use speaker::{DialogueRequest, JobId, Playback, Speaker, SpeakerCommands, SpeakerState, StopSpeaking};
 pub use stub::StubEngine;
 
@@ -74,7 +79,7 @@ pub use stub::StubEngine;
 /// the plugins before the group is added; to leave one out, or to replace one, go through
 /// Bevy's `PluginGroupBuilder`:
 ///
-/// ```rust,ignore
+/// ```no_run
 /// use bevy::prelude::*;
 /// use bevy_persona_gestor::prelude::*;
 ///
@@ -122,7 +127,13 @@ impl PersonaGestorPlugins {
     /// With the model's CPU step weights in `precision` (bf16: an opt-in for large networks
     /// and streamed steps; the default is f32).
     pub fn with_weights(mut self, precision: WeightPrecision) -> Self {
-        self.engine.weights = Some(precision);
+        self.engine.model.weights = precision;
+        self
+    }
+    /// With the model run as `options` say (CPU kernels, step weights, the student; e.g.
+    /// [`ModelOptions::from_env`] in a game's `main`).
+    pub fn with_model_options(mut self, options: ModelOptions) -> Self {
+        self.engine.model = options;
         self
     }
     /// With a dedicated pool of `n` threads for the model's CPU maths.

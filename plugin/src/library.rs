@@ -37,7 +37,12 @@ impl GestureLibrary {
     }
 }
 
-/// Loads a bake manifest (`*.json`) as a [`GestureLibrary`], reading each line's BVH beside it.
+/// Loads a bake manifest as a [`GestureLibrary`], reading each line's BVH beside it.
+///
+/// Any path loaded as a `GestureLibrary` (`server.load::<GestureLibrary>("bake/manifest.json")`,
+/// what [`with_library`](crate::PersonaGestorPlugins::with_library) does) comes here: Bevy picks
+/// the loader by the asset type. Its extension is the specific `gestures.json`, not `json`, so
+/// an untyped load of a game's own `.json` files never reaches it.
 #[derive(Debug, Default, TypePath)]
 pub struct GestureLibraryLoader;
 
@@ -75,7 +80,7 @@ impl AssetLoader for GestureLibraryLoader {
     }
 
     fn extensions(&self) -> &[&str] {
-        &["json"]
+        &["gestures.json"]
     }
 }
 

@@ -7,7 +7,7 @@ use std::time::Instant;
 
 use bevy::prelude::*;
 use bevy::tasks::{AsyncComputeTaskPool, Task, block_on, poll_once};
-use persona_gestor_model::WeightPrecision;
+use persona_gestor_model::ModelOptions;
 
 use crate::checkpoint::GestureCheckpoint;
 use crate::engine::model::ModelEngine;
@@ -34,10 +34,12 @@ pub struct GestureEnginePlugin {
     pub source: EngineSource,
     /// Where checkpoints run.
     pub device: ComputeDevice,
-    /// The model's CPU step weights: `Some(WeightPrecision::Bf16)` halves the bytes each
-    /// denoising step streams (an opt-in; see docs/performance.md). `None`: f32, or
-    /// what `PERSONA_GESTOR_WEIGHTS` says.
-    pub weights: Option<WeightPrecision>,
+    /// How the model runs: its CPU kernels (on by default), their step weights
+    /// (`WeightPrecision::Bf16` halves the bytes each denoising step streams: an opt-in, see
+    /// docs/performance.md) and the distilled student (on). The example reads
+    /// `PERSONA_GESTOR_*` into it with [`ModelOptions::from_env`]; the plugin reads no
+    /// environment itself.
+    pub model: ModelOptions,
     /// Threads of the dedicated pool the model's CPU maths and the workers run on; `None`:
     /// [`default_worker_threads`], so generation never takes the game's core.
     pub worker_threads: Option<usize>,
@@ -63,7 +65,7 @@ impl Plugin for GestureEnginePlugin {
         app.insert_resource(EngineConfig {
             source: self.source.clone(),
             device: self.device,
-            weights: self.weights,
+            model: self.model,
             threads,
         })
         .init_resource::<EngineStatus>()
@@ -90,7 +92,7 @@ impl Plugin for GestureEnginePlugin {
 struct EngineConfig {
     source: EngineSource,
     device: ComputeDevice,
-    weights: Option<WeightPrecision>,
+    model: ModelOptions,
     threads: Option<Arc<rayon::ThreadPool>>,
 }
 
@@ -107,7 +109,7 @@ struct EngineLoad {
 struct EngineAsset {
     handle: Handle<GestureCheckpoint>,
     device: ComputeDevice,
-    weights: Option<WeightPrecision>,
+    model: ModelOptions,
     threads: Option<Arc<rayon::ThreadPool>>,
     started: Instant,
 }
@@ -142,8 +144,7 @@ fn start_engine_load(
     checkpoints: Option<Res<Assets<GestureCheckpoint>>>,
 ) {
     let Some(config) = config else { return };
-    let (source, device, weights, threads) =
-        (config.source.clone(), config.device, config.weights, config.threads.clone());
+    let (source, device, model, threads) = (config.source.clone(), config.device, config.model, config.threads.clone());
     commands.remove_resource::<EngineConfig>();
     // Without the asset type (no AssetPlugin, or the assets plugin disabled) the load below
     // fails with the reason.
@@ -151,13 +152,13 @@ fn start_engine_load(
         commands.insert_resource(EngineAsset {
             handle: server.load(path.clone()),
             device,
-            weights,
+            model,
             threads,
             started: Instant::now(),
         });
         return;
     }
-    commands.insert_resource(spawn_load(move || source.open_with_weights(device, weights), threads, Instant::now()));
+    commands.insert_resource(spawn_load(move || source.open(device, &model), threads, Instant::now()));
 }
 
 /// Starts the load task once the checkpoint asset is in, or fails the engine if it cannot load.
@@ -171,10 +172,10 @@ fn await_engine_asset(
 ) {
     let (Some(wait), Some(server)) = (wait, server) else { return };
     if let Some(checkpoint) = checkpoints.as_ref().and_then(|c| c.get(&wait.handle)) {
-        let (checkpoint, device, weights) = (checkpoint.clone(), wait.device, wait.weights);
+        let (checkpoint, device, model) = (checkpoint.clone(), wait.device, wait.model);
         commands.insert_resource(spawn_load(
             move || {
-                Ok(Arc::new(ModelEngine::from_checkpoint(&checkpoint, device.device())?.holding(weights))
+                Ok(Arc::new(ModelEngine::from_checkpoint(&checkpoint, device.device())?.with_options(&model))
                     as Arc<dyn GestureEngine>)
             },
             wait.threads.clone(),
@@ -183,8 +184,9 @@ fn await_engine_asset(
         commands.remove_resource::<EngineAsset>();
     } else if let bevy::asset::LoadState::Failed(e) = server.load_state(&wait.handle) {
         commands.remove_resource::<EngineAsset>();
+        let e = crate::error::one_line(&e);
         log::error!("gesture checkpoint asset failed to load: {e}; every generated line will fail");
-        *status = EngineStatus::Failed(e.to_string());
+        *status = EngineStatus::Failed(e);
         changed.write(EngineStatusChanged(status.clone()));
     }
 }

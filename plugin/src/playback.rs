@@ -62,10 +62,6 @@ impl Plugin for GesturePlaybackPlugin {
 
 /// Blend weight at `t` seconds into a line of `duration` seconds that blends in over
 /// `blend_in` and out over `blend_out`, from its end or from `stop_at` if it was stopped.
-pub fn blend_weight(t: f32, duration: f32, blend_in: f32, blend_out: f32) -> f32 {
-    envelope(t, duration, None, blend_in, blend_out)
-}
-
 fn envelope(t: f32, duration: f32, stop_at: Option<f32>, blend_in: f32, blend_out: f32) -> f32 {
     let w_in = if blend_in > 0.0 { (t / blend_in).clamp(0.0, 1.0) } else { 1.0 };
     let end = stop_at.map_or(duration, |s| s.min(duration));
@@ -192,7 +188,7 @@ fn advance_playback(
 }
 
 /// A relaxed standing pose on the model skeleton: arms down, elbows soft, a slow breathing sway.
-pub fn idle_rotations(skeleton: &Skeleton, time: f32) -> Vec<MQuat> {
+pub(crate) fn idle_rotations(skeleton: &Skeleton, time: f32) -> Vec<MQuat> {
     let sway = f64::from(time * 0.8).sin();
     skeleton
         .joints
@@ -211,7 +207,7 @@ pub fn idle_rotations(skeleton: &Skeleton, time: f32) -> Vec<MQuat> {
 }
 
 /// `neutral · (neutral⁻¹ · target)^k`: k = 0 gives `neutral`, 1 `target`, > 1 exaggerates.
-pub fn scale_about(neutral: Quat, target: Quat, k: f32) -> Quat {
+pub(crate) fn scale_about(neutral: Quat, target: Quat, k: f32) -> Quat {
     let mut delta = neutral.inverse() * target;
     if delta.w < 0.0 {
         delta = -delta;
@@ -341,5 +337,23 @@ fn write_poses(
             }
             b.last_written = Some(out);
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::envelope;
+
+    #[test]
+    fn the_envelope_blends_in_holds_and_blends_out_from_the_end_or_the_stop() {
+        let w = |t, stop| envelope(t, 4.0, stop, 0.5, 1.0);
+        assert_eq!((w(0.0, None), w(0.25, None), w(0.5, None), w(3.0, None)), (0.0, 0.5, 1.0, 1.0));
+        assert_eq!((w(4.5, None), w(5.0, None), w(6.0, None)), (0.5, 0.0, 0.0));
+        // Stopped at 2 s: out from there, not from the line's end.
+        assert_eq!((w(2.0, Some(2.0)), w(2.5, Some(2.0)), w(3.5, Some(2.0))), (1.0, 0.5, 0.0));
+        // Stopped during its blend-in at 0.25 s: it fades from the half weight it reached.
+        assert_eq!((w(0.25, Some(0.25)), w(0.75, Some(0.25))), (0.5, 0.5));
+        // No blend times: a step in and out.
+        assert_eq!((envelope(0.0, 4.0, None, 0.0, 0.0), envelope(4.01, 4.0, None, 0.0, 0.0)), (1.0, 0.0));
     }
 }

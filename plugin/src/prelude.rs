@@ -14,4 +14,6 @@ pub use crate::playback::GesturePlaybackPlugin;
 pub use crate::rig::{BonePreset, RigMap};
 pub use crate::settings::{GestureOverrides, GestureSettings, SeedPolicy, StepGrid};
 pub use crate::speaker::{DialogueRequest, JobId, Speaker, SpeakerCommands, SpeakerState, StopSpeaking};
-pub use crate::{GestureAssetsPlugin, GestureEnginePlugin, GestureSystems, PersonaGestorPlugin, PersonaGestorPlugins};
+pub use crate::{
+    GestureAssetsPlugin, GestureEnginePlugin, GestureSystems, ModelOptions, PersonaGestorPlugin, PersonaGestorPlugins,
+};

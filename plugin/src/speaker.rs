@@ -193,6 +193,36 @@ pub struct StopSpeaking {
 }
 
 /// `commands.entity(npc).say(line)` and `.stop_speaking()`.
+///
+/// A line is a WAV asset ([`DialogueClip`](crate::DialogueClip)) or samples made in code
+/// ([`DialogueLine::mono`](crate::DialogueLine::mono)); saying a new line cancels the one in
+/// progress.
+///
+/// ```
+/// use bevy::prelude::*;
+/// use bevy_persona_gestor::prelude::*;
+///
+/// #[derive(Component)]
+/// struct Greeter;
+///
+/// /// A speaker made a greeter says hello; one that stops being a greeter falls silent.
+/// fn greet(
+///     mut commands: Commands,
+///     assets: Res<AssetServer>,
+///     new: Query<Entity, (Added<Greeter>, With<Speaker>)>,
+///     mut gone: RemovedComponents<Greeter>,
+/// ) {
+///     for npc in &new {
+///         commands.entity(npc).say(assets.load::<DialogueClip>("lines/greeting.wav"));
+///     }
+///     for npc in gone.read() {
+///         if let Ok(mut e) = commands.get_entity(npc) {
+///             e.stop_speaking();
+///         }
+///     }
+/// }
+/// # App::new().add_systems(Update, greet);
+/// ```
 pub trait SpeakerCommands {
     /// Sends a [`DialogueRequest`] for this entity.
     fn say(&mut self, line: impl Into<DialogueLine>) -> &mut Self;

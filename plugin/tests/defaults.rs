@@ -8,9 +8,9 @@ use std::time::Duration;
 
 use bevy::prelude::*;
 use bevy::time::TimeUpdateStrategy;
-use bevy_persona_gestor::audio::AudioEvent;
+use bevy_persona_gestor::AudioEvent;
 use bevy_persona_gestor::prelude::*;
-use bevy_persona_gestor::{DialogueAudio, StubEngine, WeightPrecision};
+use bevy_persona_gestor::{DialogueAudio, GestureLibraries, GestureLibrary, StubEngine, WeightPrecision};
 use persona_gestor_motion::Skeleton;
 
 /// `max` that keeps a NaN (for folds: a NaN anywhere makes the result NaN, which fails every
@@ -472,5 +472,76 @@ fn a_wav_over_its_length_cap_fails_its_line_with_the_cap_named() {
     assert!(update_until(&mut app, 500, |a| !a.world().resource::<Seen>().0.is_empty()));
     let seen = &app.world().resource::<Seen>().0;
     assert!(seen.len() == 1 && seen[0].starts_with("failed 1") && seen[0].contains("over 1 s"), "{seen:?}");
+    // One line for a player's log: Bevy's asset error ends its cause with a newline and, where
+    // it captured one, a backtrace.
+    assert!(!seen[0].contains('\n') && seen[0].contains("lines/long.wav"), "{seen:?}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// A game's own JSON asset, with its own loader for every `.json`.
+#[derive(Asset, TypePath, Debug)]
+struct GameJson(#[allow(dead_code, reason = "read by the game, not the test")] String);
+
+#[derive(Default, TypePath)]
+struct GameJsonLoader;
+
+impl bevy::asset::AssetLoader for GameJsonLoader {
+    type Asset = GameJson;
+    type Settings = ();
+    type Error = std::io::Error;
+    async fn load(
+        &self,
+        reader: &mut dyn bevy::asset::io::Reader,
+        _settings: &(),
+        _context: &mut bevy::asset::LoadContext<'_>,
+    ) -> Result<GameJson, std::io::Error> {
+        let mut bytes = Vec::new();
+        reader.read_to_end(&mut bytes).await?;
+        Ok(GameJson(String::from_utf8_lossy(&bytes).into_owned()))
+    }
+    fn extensions(&self) -> &[&str] {
+        &["json"]
+    }
+}
+
+#[test]
+fn a_games_own_json_loader_keeps_its_files_beside_a_bake() {
+    let (dir, _) = baked_assets("own-json");
+    std::fs::write(dir.join("level.json"), r#"{"level": 1}"#).expect("level");
+    // Either order of registration: Bevy's last loader for an extension wins untyped loads.
+    for game_first in [true, false] {
+        let mut app = App::new();
+        app.add_plugins((MinimalPlugins, AssetPlugin { file_path: dir.to_string_lossy().into_owned(), ..default() }));
+        let game = |app: &mut App| {
+            app.init_asset::<GameJson>().register_asset_loader(GameJsonLoader);
+        };
+        if game_first {
+            game(&mut app);
+        }
+        app.add_plugins(
+            PersonaGestorPlugins::default()
+                .with_engine(EngineSource::Custom(Arc::new(StubEngine::default())))
+                .with_library("bake/manifest.json")
+                .with_audio(AudioBackendChoice::Mock),
+        );
+        if !game_first {
+            game(&mut app);
+        }
+        let level = app.world().resource::<AssetServer>().load_builder().load_untyped("level.json");
+        let loaded = |a: &App| {
+            let untyped = a.world().resource::<Assets<bevy::asset::LoadedUntypedAsset>>().get(&level);
+            let library = a.world().resource::<GestureLibraries>().0.first().cloned();
+            let lines = library.and_then(|h| a.world().resource::<Assets<GestureLibrary>>().get(&h).map(|l| l.len()));
+            (untyped.map(|u| u.handle.type_id()), lines)
+        };
+        assert!(
+            update_until(&mut app, 500, |a| { matches!(loaded(a), (Some(_), Some(_))) }),
+            "game first: {game_first}; {:?}",
+            app.world().resource::<AssetServer>().load_state(&level)
+        );
+        let (kind, lines) = loaded(&app);
+        assert_eq!(kind, Some(std::any::TypeId::of::<GameJson>()), "game first: {game_first}");
+        assert_eq!(lines, Some(1), "the bake's manifest.json still loads as a library");
+    }
     std::fs::remove_dir_all(&dir).ok();
 }

@@ -8,7 +8,7 @@ use std::time::Duration;
 use bevy::app::AnimationSystems;
 use bevy::prelude::*;
 use bevy::time::TimeUpdateStrategy;
-use bevy_persona_gestor::audio::AudioEvent;
+use bevy_persona_gestor::AudioEvent;
 use bevy_persona_gestor::prelude::*;
 use bevy_persona_gestor::{
     DialogueAudio, EngineRequest, GestureJobs, JobProgress, LineChunk, LineStream, Playback, StubEngine,
@@ -271,9 +271,7 @@ fn a_new_line_interrupts_a_playing_one_and_cross_fades() {
     app.update();
     let log = &app.world().resource::<Log>().0;
     assert!(log.iter().any(|e| e == "finished 1 interrupted"), "{log:?}");
-    assert!(
-        audio_events(&app).iter().any(|e| matches!(e, AudioEvent::Stopped(bevy_persona_gestor::audio::SoundId(1))))
-    );
+    assert!(audio_events(&app).iter().any(|e| matches!(e, AudioEvent::Stopped(bevy_persona_gestor::SoundId(1)))));
     // No snap: the arm moves only a little per frame across the switch.
     let mut last = before;
     let mut worst = app.world().get::<Transform>(arm).expect("arm").rotation.angle_between(before);

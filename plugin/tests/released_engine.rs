@@ -8,7 +8,7 @@ use std::sync::atomic::Ordering;
 use std::sync::Arc;
 
 use bevy_persona_gestor::DialogueClip;
-use bevy_persona_gestor::engine::{EngineRequest, GestureEngine, JobProgress, LineChunk, ModelEngine};
+use bevy_persona_gestor::{EngineRequest, GestureEngine, JobProgress, LineChunk, ModelEngine};
 use persona_gestor_model::ChunkPlan;
 use persona_gestor_model::audio::Pcm;
 use persona_gestor_model::released::{ReleasedCheckpoint, ReleasedModel};

@@ -2,7 +2,7 @@
 //! others are listed, and at the model's rest pose each mapped bone points the model's way.
 
 use bevy::prelude::*;
-use bevy_persona_gestor::rig::{RigMap, bind};
+use bevy_persona_gestor::{RigMap, bind};
 use persona_gestor_motion::Skeleton;
 
 /// (name, parent index, local transform) of every node of the glb's default scene, parents
@@ -111,7 +111,7 @@ fn check_preset(preset: bevy_persona_gestor::BonePreset, name_of: impl Fn(&str) 
     names.push("Root".into());
     names.push("Twist_helper".into());
     let refs: Vec<&str> = names.iter().map(String::as_str).collect();
-    let mapping = bevy_persona_gestor::rig::map_bones(&skeleton, &refs, &RigMap::preset(preset));
+    let mapping = bevy_persona_gestor::map_bones(&skeleton, &refs, &RigMap::preset(preset));
     for (j, joint) in skeleton.joints.iter().enumerate() {
         let want = name_of(&joint.name);
         let got = mapping.bone_of_joint[j].map(|b| names[b].clone());
@@ -214,7 +214,7 @@ fn vrm_humanoid_bones_map_for_both_thumb_conventions() {
 fn a_table_is_a_custom_preset() {
     let skeleton = Skeleton::canonical_humanoid(false);
     let map = RigMap::from_table(&[("Hips", "pelvis_custom"), ("Head", "skull")]);
-    let mapping = bevy_persona_gestor::rig::map_bones(&skeleton, &["skull", "pelvis_custom", "Spine"], &map);
+    let mapping = bevy_persona_gestor::map_bones(&skeleton, &["skull", "pelvis_custom", "Spine"], &map);
     assert_eq!(mapping.bone_of_joint[0], Some(1));
     assert_eq!(mapping.bone_of_joint[skeleton.index("Head").expect("head")], Some(0));
     // The table is tried first, the preset's names after it.

@@ -18,8 +18,8 @@ use persona_gestor_model::audio::{Pcm, decode_wav_pcm};
 use persona_gestor_model::sampler::{SamplerKind, SamplerOptions};
 use persona_gestor_model::schedule::TimestepGrid;
 use persona_gestor_model::{
-    ChunkPlan, GestureFeatures, GestureGenerator, ModelError, OFFLINE_CHUNK, SmoothedBatch,
-    open_generator_with_student, student_path, students_enabled,
+    ChunkPlan, GestureFeatures, GestureGenerator, ModelError, ModelOptions, OFFLINE_CHUNK, SmoothedBatch,
+    open_generator_with_student, student_path,
 };
 use persona_gestor_motion::{MotionClip, MotionPipeline};
 
@@ -71,6 +71,8 @@ pub struct BakeOptions {
     pub jobs: Option<usize>,
     /// Show a progress bar.
     pub progress: bool,
+    /// How the model runs (CPU kernels, step weights, the student).
+    pub model: ModelOptions,
 }
 
 /// What a bake did.
@@ -292,7 +294,7 @@ pub fn run(opts: &BakeOptions) -> Result<BakeSummary, BakeError> {
     let root =
         opts.asset_root.clone().unwrap_or_else(|| if opts.input.is_dir() { opts.input.clone() } else { base.clone() });
     let device = Device::flex();
-    let model = open_generator_with_student(&opts.checkpoint, opts.wavlm.as_deref(), device)?;
+    let model = open_generator_with_student(&opts.checkpoint, opts.wavlm.as_deref(), device, &opts.model)?;
     let pipe_path = opts.checkpoint.with_extension("pipeline.json");
     let pipeline = MotionPipeline::load(&pipe_path).map_err(|e| BakeError::Input(e.to_string()))?;
     if pipeline.dim() != model.motion_channels() {
@@ -310,7 +312,7 @@ pub fn run(opts: &BakeOptions) -> Result<BakeSummary, BakeError> {
     }
     // A distilled student beside the checkpoint makes the ≤ 4-step lines: it is part of the model.
     let student = student_path(&opts.checkpoint);
-    if student.exists() && students_enabled() {
+    if student.exists() && opts.model.student {
         ckpt.update(hash_file(&student)?.as_bytes());
         ckpt.update(hash_file(&student.with_extension("json"))?.as_bytes());
     }

@@ -2,7 +2,8 @@
 //! balanced assignment of lines to shards and bakes only its own. The shard comes from
 //! `--shard INDEX/COUNT`, or from a Kubernetes Indexed Job (`JOB_COMPLETION_INDEX`, with the
 //! count in `PERSONA_GESTOR_SHARDS`), or from a Slurm array (`SLURM_ARRAY_TASK_ID`,
-//! `SLURM_ARRAY_TASK_COUNT`, `SLURM_ARRAY_TASK_MIN`).
+//! `SLURM_ARRAY_TASK_COUNT`, `SLURM_ARRAY_TASK_MIN`, `SLURM_ARRAY_TASK_STEP`: a range, stepped or
+//! not; a list of ids is refused where it would misassign).
 
 use std::collections::BTreeMap;
 

@@ -33,7 +33,7 @@ use persona_gestor::model::net::{PersonaGestorConfig, PersonaGestorNet};
 use persona_gestor::model::sampler::SamplerKind;
 use persona_gestor::model::schedule::TimestepGrid;
 use persona_gestor::model::{
-    CancelToken, ChunkPlan, GestureFeatures, GestureGenerator, GestureModel, ModelError, SamplerOptions,
+    CancelToken, ChunkPlan, GestureFeatures, GestureGenerator, GestureModel, ModelError, ModelOptions, SamplerOptions,
     SmoothedStream, open_generator_with_student,
 };
 use persona_gestor::motion::MotionPipeline;
@@ -177,7 +177,7 @@ enum Command {
         #[arg(long)]
         csv: bool,
         /// Bake only shard INDEX of COUNT (default: from JOB_COMPLETION_INDEX +
-        /// PERSONA_GESTOR_SHARDS, or SLURM_ARRAY_TASK_ID + SLURM_ARRAY_TASK_COUNT, else all).
+        /// PERSONA_GESTOR_SHARDS, or a Slurm range array's task id, count, min and step, else all).
         #[arg(long)]
         shard: Option<String>,
         /// Lines generated together in one batch.
@@ -337,6 +337,8 @@ fn main() -> ExitCode {
 
 fn run(cli: Cli) -> Result<(), ModelError> {
     let device = Device::flex();
+    // The one place the PERSONA_GESTOR_* switches are read: they become typed options here.
+    let model_options = ModelOptions::from_env();
     match cli.command {
         Command::Generate {
             wav,
@@ -359,14 +361,17 @@ fn run(cli: Cli) -> Result<(), ModelError> {
             let pipeline = pipeline
                 .or_else(|| checkpoint.as_ref().or(default_ckpt.as_ref()).map(|c| c.with_extension("pipeline.json")));
             let model: Box<dyn GestureGenerator> = match (checkpoint, untrained) {
-                (Some(ckpt), _) => open_generator_with_student(&ckpt, wavlm.as_deref(), device)?,
+                (Some(ckpt), _) => open_generator_with_student(&ckpt, wavlm.as_deref(), device, &model_options)?,
                 (None, Some(preset)) => {
                     log::warn!(
                         "untrained `{preset}` network: the output is noise-shaped, for smoke tests and timing only"
                     );
                     let cfg = PersonaGestorConfig::preset(&preset, channels)?;
                     let extractor = LocalExtractor::from_config(&cfg.local, wavlm.as_deref(), &device)?;
-                    Box::new(GestureModel::new(PersonaGestorNet::new(cfg, &device)?, extractor, device))
+                    Box::new(
+                        GestureModel::new(PersonaGestorNet::new(cfg, &device)?, extractor, device)
+                            .with_options(&model_options),
+                    )
                 }
                 (None, None) => {
                     let demo = Path::new(env!("CARGO_MANIFEST_DIR")).join(DEMO_CHECKPOINT);
@@ -376,7 +381,7 @@ fn run(cli: Cli) -> Result<(), ModelError> {
                             demo.display()
                         )));
                     }
-                    open_generator_with_student(&demo, None, device)?
+                    open_generator_with_student(&demo, None, device, &model_options)?
                 }
             };
             let kind = if ddpm {
@@ -470,6 +475,7 @@ fn run(cli: Cli) -> Result<(), ModelError> {
                 batch,
                 jobs,
                 progress: true,
+                model: model_options,
             };
             let summary = persona_gestor::bake::run(&opts).map_err(|e| ModelError::InvalidInput(e.to_string()))?;
             let rate = if summary.seconds > 0.0 { 60.0 * summary.done as f64 / summary.seconds } else { 0.0 };
@@ -567,7 +573,7 @@ fn run(cli: Cli) -> Result<(), ModelError> {
         }
         Command::Voices { action: VoicesCommand::Eval { checkpoint, reference, set, steps, seed, report } } => {
             let device = Device::flex();
-            let plan = persona_gestor::voices::report::VoiceEvalPlan { steps, seed };
+            let plan = persona_gestor::voices::report::VoiceEvalPlan { steps, seed, model: model_options };
             let runs = persona_gestor::voices::report::evaluate(&checkpoint, &reference, &set, &plan, &device)?;
             let stem = report
                 .as_ref()
@@ -630,7 +636,7 @@ fn run(cli: Cli) -> Result<(), ModelError> {
             Ok(())
         }
         Command::Eval { args } => {
-            let plan = args.plan();
+            let plan = args.plan(model_options);
             let (rows, sheets) = persona_gestor::eval::evaluate(
                 &args.checkpoint,
                 &args.reference,

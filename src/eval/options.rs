@@ -3,6 +3,7 @@
 
 use std::path::PathBuf;
 
+use persona_gestor_model::ModelOptions;
 use persona_gestor_model::sampler::{DEFAULT_CLIP, Guidance, SamplerKind};
 use persona_gestor_model::schedule::TimestepGrid;
 
@@ -35,6 +36,9 @@ pub struct EvalPlan {
     /// 0.215, a bias of the unequal sample counts) and averaged; every other metric pools the
     /// clips of all samples.
     pub samples: usize,
+    /// How the checkpoint and its student run (CPU kernels, step weights; `student` is for
+    /// the `distilled` rows, which name it).
+    pub model: ModelOptions,
 }
 
 impl Default for EvalPlan {
@@ -46,6 +50,7 @@ impl Default for EvalPlan {
             clip_denoised: Some(DEFAULT_CLIP),
             guidance: None,
             samples: 1,
+            model: ModelOptions::default(),
         }
     }
 }
@@ -157,8 +162,9 @@ pub struct EvalArgs {
 
 impl EvalArgs {
     /// The plan these flags ask for: DDIM at every step count on every grid (grid by grid), then
-    /// DDPM with `--ddpm`; the students, clamp, guidance and samples as named.
-    pub fn plan(&self) -> EvalPlan {
+    /// DDPM with `--ddpm`; the students, clamp, guidance and samples as named; the model run as
+    /// `model` says.
+    pub fn plan(&self, model: ModelOptions) -> EvalPlan {
         let mut samplers: Vec<SamplerKind> =
             self.grid.iter().flat_map(|&g| self.steps.iter().map(move |&s| ddim_eta(s, g, self.eta))).collect();
         if self.ddpm {
@@ -175,6 +181,7 @@ impl EvalArgs {
                 keep_style: self.guidance_keep_style,
             }),
             samples: self.samples as usize,
+            model,
         }
     }
 }

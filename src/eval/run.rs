@@ -133,7 +133,7 @@ pub fn evaluate(
     seed: u64,
     device: &Device,
 ) -> Result<(Vec<EvalRow>, Vec<Sheet>), ModelError> {
-    let model = open_generator(checkpoint, None, device.clone())?;
+    let model = open_generator(checkpoint, None, device.clone(), &plan.model)?;
     let student = if plan.distilled.is_empty() {
         None
     } else {
@@ -144,7 +144,7 @@ pub fn evaluate(
                 path.display()
             )));
         }
-        let student = GestureModel::load(&path, None, device.clone())?;
+        let student = GestureModel::load(&path, None, device.clone())?.with_options(&plan.model);
         if student.net().config().motion_channels != model.motion_channels() {
             return Err(ModelError::InvalidInput(format!(
                 "{} is not a distilled student of {}",

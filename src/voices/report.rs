@@ -11,7 +11,7 @@ use burn::tensor::Device;
 use persona_gestor_model::audio::{MODEL_SAMPLE_RATE, Waveform, load_wav};
 use persona_gestor_model::fgd::{FgdConfig, FgdEvaluator};
 use persona_gestor_model::sampler::{DEFAULT_CLIP, SamplerKind};
-use persona_gestor_model::{CancelToken, ModelError, SamplerOptions, open_generator_with_student};
+use persona_gestor_model::{CancelToken, ModelError, ModelOptions, SamplerOptions, open_generator_with_student};
 use persona_gestor_motion::activity::{
     ActivityConfig, Responsiveness, onset_alignment, relative_hand_speeds, responsiveness, speech_activity,
 };
@@ -115,6 +115,8 @@ pub struct VoiceEvalPlan {
     pub steps: Vec<usize>,
     /// Noise seed of every clip.
     pub seed: u64,
+    /// How the model runs (CPU kernels, step weights, the student).
+    pub model: ModelOptions,
 }
 
 fn mean(v: impl IntoIterator<Item = f64>) -> f64 {
@@ -147,7 +149,7 @@ pub fn evaluate(
     device: &Device,
 ) -> Result<Vec<VoiceRun>, ModelError> {
     let clips = read_set(set)?;
-    let model = open_generator_with_student(checkpoint, None, device.clone())?;
+    let model = open_generator_with_student(checkpoint, None, device.clone(), &plan.model)?;
     let pipe = MotionPipeline::load(&checkpoint.with_extension("pipeline.json"))
         .map_err(|e| ModelError::InvalidInput(e.to_string()))?;
     let dim = pipe.dim();

@@ -4,7 +4,7 @@
 
 use persona_gestor_model::sampler::{SamplerKind, SamplerOptions};
 use persona_gestor_model::{
-    ChunkPlan, GestureGenerator, GestureModel, SmoothedBatch, SmoothedStream, WeightPrecision,
+    ChunkPlan, GestureGenerator, GestureModel, ModelOptions, SmoothedBatch, SmoothedStream, WeightPrecision,
     open_generator_with_student,
 };
 use persona_gestor_motion::MotionPipeline;
@@ -71,14 +71,15 @@ impl ModelEngine {
     /// Loads a checkpoint of either family (ours: `<weights>` + `.json`; the authors': a
     /// `.ckpt` or its safetensors export) and the motion pipeline `<weights>.pipeline.json`
     /// beside it, with the distilled student beside it if there is one (see
-    /// [`open_generator_with_student`]). `wavlm` is the HF WavLM folder for models that need
-    /// one and lack it.
+    /// [`open_generator_with_student`]), run as `options` say. `wavlm` is the HF WavLM folder
+    /// for models that need one and lack it.
     pub fn load(
         weights: &std::path::Path,
         wavlm: Option<&std::path::Path>,
         device: burn::tensor::Device,
+        options: &ModelOptions,
     ) -> Result<Self, GestureError> {
-        let model = open_generator_with_student(weights, wavlm, device)?;
+        let model = open_generator_with_student(weights, wavlm, device, options)?;
         let pipeline = MotionPipeline::load(&weights.with_extension("pipeline.json"))?;
         Self::from_boxed(model, pipeline)
     }
@@ -86,17 +87,18 @@ impl ModelEngine {
     /// The bundled demo checkpoint (embedded with the `bundled-model` feature), with its
     /// distilled student for the step count it was trained for (as
     /// [`open_generator_with_student`] pairs a checkpoint file with the student beside it;
-    /// `PERSONA_GESTOR_STUDENT=off` leaves it out).
+    /// `options.student` off leaves it out), run as `options` say.
     #[cfg(feature = "bundled-model")]
-    pub fn bundled(device: burn::tensor::Device) -> Result<Self, GestureError> {
+    pub fn bundled(device: burn::tensor::Device, options: &ModelOptions) -> Result<Self, GestureError> {
         let teacher = GestureModel::from_bytes(
             bundled::WEIGHTS.to_vec(),
             bundled::CONFIG,
             "bundled demo checkpoint",
             device.clone(),
-        )?;
+        )?
+        .with_options(options);
         let pipeline = MotionPipeline::from_json(bundled::PIPELINE)?;
-        if !persona_gestor_model::students_enabled() {
+        if !options.student {
             return Self::new(teacher, pipeline);
         }
         let student = GestureModel::from_bytes(
@@ -104,7 +106,8 @@ impl ModelEngine {
             bundled::STUDENT_CONFIG,
             "bundled demo student",
             device,
-        )?;
+        )?
+        .with_options(options);
         Self::new(
             persona_gestor_model::WithStudent::new(
                 Box::new(teacher),
@@ -152,12 +155,11 @@ impl ModelEngine {
         self
     }
 
-    /// [`with_weights`](Self::with_weights) where `weights` says so, else as loaded.
-    pub(crate) fn holding(self, weights: Option<WeightPrecision>) -> Self {
-        match weights {
-            Some(p) => self.with_weights(p),
-            None => self,
-        }
+    /// The model's CPU kernels and step weights as `options` say (see
+    /// [`GestureModel::with_options`]; the released family and wgpu keep theirs).
+    pub fn with_options(mut self, options: &ModelOptions) -> Self {
+        self.model.set_options(options);
+        self
     }
 }
 

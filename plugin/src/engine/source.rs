@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use std::sync::Arc;
 
 use bevy::prelude::*;
-use persona_gestor_model::WeightPrecision;
+use persona_gestor_model::ModelOptions;
 use persona_gestor_motion::Skeleton;
 
 use crate::engine::model::ModelEngine;
@@ -83,23 +83,14 @@ impl std::fmt::Debug for EngineSource {
 }
 
 impl EngineSource {
-    /// Builds the engine (slow for checkpoints: run it off the frame).
-    pub fn open(&self, device: ComputeDevice) -> Result<Arc<dyn GestureEngine>, GestureError> {
-        self.open_with_weights(device, None)
-    }
-
-    /// [`open`](Self::open) with the model's CPU step weights in `weights` (`None`: f32, or
-    /// what `PERSONA_GESTOR_WEIGHTS` says); a custom engine is as it was made.
-    pub fn open_with_weights(
-        &self,
-        device: ComputeDevice,
-        weights: Option<WeightPrecision>,
-    ) -> Result<Arc<dyn GestureEngine>, GestureError> {
+    /// Builds the engine, its model run as `options` say (slow for checkpoints: run it off
+    /// the frame); a custom engine is as it was made.
+    pub fn open(&self, device: ComputeDevice, options: &ModelOptions) -> Result<Arc<dyn GestureEngine>, GestureError> {
         match self {
             #[cfg(feature = "bundled-model")]
-            Self::Bundled => Ok(Arc::new(ModelEngine::bundled(device.device())?.holding(weights))),
+            Self::Bundled => Ok(Arc::new(ModelEngine::bundled(device.device(), options)?)),
             Self::Checkpoint { weights: path, wavlm } => {
-                Ok(Arc::new(ModelEngine::load(path, wavlm.as_deref(), device.device())?.holding(weights)))
+                Ok(Arc::new(ModelEngine::load(path, wavlm.as_deref(), device.device(), options)?))
             }
             Self::Asset(path) => Err(GestureError::EngineUnavailable(format!(
                 "{path}: a checkpoint asset loads through the AssetServer (add AssetPlugin and GestureAssetsPlugin)"

@@ -74,6 +74,78 @@ pub struct LineChunk {
 /// Turns dialogue lines into motion, chunk by chunk. The plugin's worker threads call it: one
 /// [`LineStream`] per line, and they interleave the lines' chunks so that every line's next
 /// chunk is ready before its playback needs it.
+///
+/// A custom engine (a motion-capture library, another model, a stand-in while a checkpoint
+/// downloads) goes in with [`EngineSource::Custom`](crate::EngineSource::Custom). This one holds
+/// the skeleton's rest pose for as long as each line lasts:
+///
+/// ```
+/// use std::sync::Arc;
+/// use bevy_persona_gestor::prelude::*;
+/// use bevy_persona_gestor::{EngineRequest, JobProgress, LineChunk, LineStream};
+/// use persona_gestor_motion::{ClipFrame, Quat, Skeleton};
+///
+/// struct RestPose(Skeleton);
+///
+/// struct RestLine { frame: ClipFrame, total: usize, done: usize, first: usize, max: usize }
+///
+/// impl GestureEngine for RestPose {
+///     fn start<'a>(&'a self, request: &EngineRequest) -> Result<Box<dyn LineStream + 'a>, GestureError> {
+///         let frame = ClipFrame {
+///             rotations: vec![Quat::IDENTITY; self.0.len()],
+///             root_height: self.0.rest_height(),
+///             velocity: [0.0, 0.0],
+///             yaw_rate: 0.0,
+///         };
+///         let total = (request.audio.seconds() * 20.0).ceil() as usize;
+///         let (first, max) = (request.chunks.first, request.chunks.max);
+///         Ok(Box::new(RestLine { frame, total, done: 0, first, max }))
+///     }
+///     fn skeleton(&self) -> &Skeleton {
+///         &self.0
+///     }
+/// }
+///
+/// impl LineStream for RestLine {
+///     fn total_frames(&self) -> usize {
+///         self.total
+///     }
+///     fn fps(&self) -> f64 {
+///         20.0
+///     }
+///     fn next_chunk(&mut self, progress: &JobProgress) -> Result<Option<LineChunk>, GestureError> {
+///         if progress.is_cancelled() {
+///             return Err(GestureError::Cancelled);
+///         }
+///         // The first chunk short, so the line starts playing at once; the rest larger.
+///         let n = if self.done == 0 { self.first } else { self.max }.min(self.total - self.done);
+///         if n == 0 {
+///             return Ok(None);
+///         }
+///         self.done += n;
+///         Ok(Some(LineChunk { total_frames: self.total, fps: 20.0, frames: vec![self.frame.clone(); n] }))
+///     }
+/// }
+///
+/// let engine = Arc::new(RestPose(Skeleton::canonical_humanoid(false)));
+/// let plugins = PersonaGestorPlugins::default().with_engine(EngineSource::Custom(engine.clone()));
+/// # let pcm = persona_gestor_model::audio::Pcm { interleaved: vec![0.0; 24_000], channels: 1, sample_rate: 16_000 };
+/// # let request = EngineRequest {
+/// #     audio: Arc::new(DialogueClip::from_pcm(pcm).unwrap()),
+/// #     seed: 0,
+/// #     steps: 4,
+/// #     grid: None,
+/// #     eta: 0.0,
+/// #     foot_lock: false,
+/// #     chunks: persona_gestor_model::ChunkPlan { first: 10, max: 40 },
+/// # };
+/// # let mut line = engine.start(&request).unwrap();
+/// # let progress = JobProgress::default();
+/// # let mut sizes = Vec::new();
+/// # while let Some(chunk) = line.next_chunk(&progress).unwrap() { sizes.push(chunk.frames.len()); }
+/// # assert_eq!(sizes, [10, 20], "1.5 s at 20 fps: a short first chunk, then the rest");
+/// # drop(plugins);
+/// ```
 pub trait GestureEngine: Send + Sync + 'static {
     /// Starts a line (cheap work only: the chunks do the generating).
     fn start<'a>(&'a self, request: &EngineRequest) -> Result<Box<dyn LineStream + 'a>, GestureError>;
