@@ -399,7 +399,7 @@ pub fn train(opts: &TrainOptions, device: &Device) -> Result<TrainState, ModelEr
                 preset.local = local;
             }
             let smoothing = opts.smoothing.unwrap_or(preset.smoothing);
-            PersonaGestorNet::new(
+            PersonaGestorNet::new_seeded(
                 PersonaGestorConfig {
                     context_frames: window,
                     prediction: opts.prediction.unwrap_or_default(),
@@ -407,6 +407,7 @@ pub fn train(opts: &TrainOptions, device: &Device) -> Result<TrainState, ModelEr
                     ..preset
                 },
                 &ad,
+                opts.seed,
             )?
         }
     };

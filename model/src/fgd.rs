@@ -134,8 +134,7 @@ impl FgdEvaluator {
         let (mean, std) = channel_stats(windows, cfg.dim);
         let train_device = device.clone().autodiff();
         // Seeded so that one config and data set always give the same evaluator.
-        train_device.seed(cfg.seed);
-        let mut net = MotionAutoencoder::new(&cfg, &train_device)?;
+        let mut net = crate::backend::seeded(&train_device, cfg.seed, || MotionAutoencoder::new(&cfg, &train_device))?;
         let mut optim = AdamConfig::new().with_beta_1(0.5).init();
         let mut order: Vec<usize> = (0..windows.len()).collect();
         let mut rng = Xoshiro::new(cfg.seed);

@@ -22,7 +22,11 @@ fn model() -> GestureModel {
     let device = common::device();
     let config = PersonaGestorConfig { zero_init: false, context_frames: 12, ..PersonaGestorConfig::tiny(D) };
     let LocalExtractorConfig::LogMel(mel) = config.local.clone() else { panic!("tiny uses log-mel") };
-    GestureModel::new(PersonaGestorNet::new(config, &device).expect("net"), LocalExtractor::log_mel(mel), device)
+    GestureModel::new(
+        PersonaGestorNet::new_seeded(config, &device, 1).expect("net"),
+        LocalExtractor::log_mel(mel),
+        device,
+    )
 }
 
 fn speech_like(seconds: f64, pitch: f32) -> Waveform {

@@ -22,7 +22,7 @@ fn untrained() -> PersonaGestorConfig {
 fn model(config: PersonaGestorConfig) -> GestureModel {
     let device = common::device();
     let LocalExtractorConfig::LogMel(mel) = config.local.clone() else { panic!("tiny uses log-mel") };
-    let net = PersonaGestorNet::new(config, &device).expect("net");
+    let net = PersonaGestorNet::new_seeded(config, &device, 1).expect("net");
     GestureModel::new(net, LocalExtractor::log_mel(mel), device)
 }
 
@@ -74,7 +74,7 @@ fn attention_is_causal_up_to_the_encoder_reach() {
 
 #[test]
 fn tisa_scores_depend_only_on_offset() {
-    let net = PersonaGestorNet::new(untrained(), &common::device()).expect("net");
+    let net = PersonaGestorNet::new_seeded(untrained(), &common::device(), 2).expect("net");
     let tisa = net.blocks()[0].tisa();
     let t = 12;
     let scores = common::values(&tisa.scores(t));
@@ -182,7 +182,8 @@ fn checkpoint_round_trip_and_mismatch_errors() {
         loaded.generate(&wave, fast(), 5, &none).expect("b").data
     );
     // A checkpoint of another width must be refused, naming tensors.
-    let other = PersonaGestorNet::new(PersonaGestorConfig { hidden: 16, ..untrained() }, &device).expect("net");
+    let other =
+        PersonaGestorNet::new_seeded(PersonaGestorConfig { hidden: 16, ..untrained() }, &device, 3).expect("net");
     let other_path = dir.join("other.safetensors");
     other.save(&other_path).expect("save");
     std::fs::copy(path.with_extension("json"), other_path.with_extension("json")).expect("swap config");
@@ -197,7 +198,7 @@ fn presets_have_the_documented_sizes() {
     assert_eq!((paper.hidden, paper.blocks, paper.heads, paper.audio_dim), (1280, 12, 16, 1024));
     let LocalExtractorConfig::Wavlm { layer, wavlm, .. } = &paper.local else { panic!("paper uses WavLM") };
     assert_eq!((*layer, wavlm.hidden_size, wavlm.num_hidden_layers), (12, 1024, 24));
-    let small = PersonaGestorNet::new(PersonaGestorConfig::small(75), &common::device()).expect("small");
+    let small = PersonaGestorNet::new_seeded(PersonaGestorConfig::small(75), &common::device(), 4).expect("small");
     let n = small.parameter_count();
     assert!((5_000_000..15_000_000).contains(&n), "small preset has {n} parameters");
 }
@@ -286,4 +287,45 @@ fn the_post_filter_comes_from_the_checkpoint() {
     assert_eq!(at(&grid(Some("strided")).expect("loads")), [TimestepGrid::Strided; 3]);
     assert!(grid(Some("sideways")).is_err(), "an unknown grid is refused");
     std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn a_seeded_network_is_the_same_whatever_draws_beside_it() {
+    use std::sync::Arc;
+    use std::sync::atomic::{AtomicBool, Ordering};
+    let device = common::device();
+    // Another thread draws unseeded networks from burn's shared generator all along (as a
+    // parallel test or a second run would).
+    let stop = Arc::new(AtomicBool::new(false));
+    let noisy = std::thread::spawn({
+        let (device, stop) = (device.clone(), stop.clone());
+        move || {
+            let mut made = 0usize;
+            while !stop.load(Ordering::Relaxed) {
+                PersonaGestorNet::new(untrained(), &device).expect("net");
+                made += 1;
+            }
+            made
+        }
+    });
+    // Every weight, in the module's order.
+    struct Weights(Vec<f32>);
+    impl burn::module::ModuleVisitor for Weights {
+        fn visit_float<const D: usize>(&mut self, param: &burn::module::Param<Tensor<D>>) {
+            self.0.extend(param.val().into_data().to_vec::<f32>().expect("f32"));
+        }
+    }
+    let weights: Vec<Vec<f32>> = [7, 7, 8]
+        .iter()
+        .map(|&seed| {
+            let net = PersonaGestorNet::new_seeded(untrained(), &device, seed).expect("net");
+            let mut w = Weights(Vec::new());
+            burn::module::Module::visit(&net, &mut w);
+            w.0
+        })
+        .collect();
+    stop.store(true, Ordering::Relaxed);
+    let made = noisy.join().expect("the other thread");
+    assert!(weights[0] == weights[1], "seed 7 twice gave two networks ({made} drawn beside)");
+    assert!(weights[0] != weights[2], "seeds 7 and 8 gave the same network");
 }

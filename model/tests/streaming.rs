@@ -28,7 +28,7 @@ fn config(context: usize) -> PersonaGestorConfig {
 fn model(config: PersonaGestorConfig) -> GestureModel {
     let device = common::device();
     let LocalExtractorConfig::LogMel(mel) = config.local.clone() else { panic!("tiny uses log-mel") };
-    let net = PersonaGestorNet::new(config, &device).expect("net");
+    let net = PersonaGestorNet::new_seeded(config, &device, 1).expect("net");
     GestureModel::new(net, LocalExtractor::log_mel(mel), device)
 }
 
@@ -468,24 +468,31 @@ fn the_cpu_path_streams_bit_exactly_and_follows_the_backend_through_sampling() {
     let device = common::device();
     let cfg = config(12);
     let LocalExtractorConfig::LogMel(mel) = cfg.local.clone() else { panic!("tiny uses log-mel") };
-    let net = PersonaGestorNet::new(cfg, &device).expect("net");
-    let slow =
-        GestureModel::new(net.clone(), LocalExtractor::log_mel(mel.clone()), device.clone()).without_cpu_kernels();
-    let fast = GestureModel::new(net, LocalExtractor::log_mel(mel), device);
-    let wave = speech_like(3.0, 170.0, 9);
-    let options = SamplerOptions::new(SamplerKind::Ddim { steps: 6, eta: 0.5, grid: TimestepGrid::Trailing });
-    let whole = fast.generate_with(&wave, options, 5, &mut go).expect("whole");
-    let (data, _) = chunked(&fast, &wave, options, 5, &[1, 7, 3, 30]);
-    assert_eq!(data, whole.data, "chunks give the whole line's bits");
-    assert!(slow.cpu_net().is_none());
-    let reference = slow.generate_with(&wave, options, 5, &mut go).expect("backend");
-    // Rounding differences in ε̂ (≈ 1e-6, and z_l's 201-tap sums in another order) grow
-    // through the steps by √(1 − ᾱ)/√ᾱ at the noisy end: up to 1.1e-4 of the clip's scale over
-    // 22 random networks (0.2e-4 before z_l left the backend), so 1e-3; a wrong block would be
-    // off by the scale itself.
-    let scale = reference.data.iter().fold(0.0f32, |s, v| s.max(v.abs()));
-    let diff = common::max_abs_diff(&whole.data, &reference.data);
-    assert!(diff <= 1e-3 * scale, "six DDIM steps on the CPU path end {diff} from the backend's (scale {scale})");
+    // The bound below is statistical (rounding that grows through the steps differently for
+    // each network), so it is checked on fixed networks: seeds 0-5, the same on every run.
+    for seed in 0..6 {
+        let net = PersonaGestorNet::new_seeded(cfg.clone(), &device, seed).expect("net");
+        let slow =
+            GestureModel::new(net.clone(), LocalExtractor::log_mel(mel.clone()), device.clone()).without_cpu_kernels();
+        let fast = GestureModel::new(net, LocalExtractor::log_mel(mel.clone()), device.clone());
+        let wave = speech_like(3.0, 170.0, 9);
+        let options = SamplerOptions::new(SamplerKind::Ddim { steps: 6, eta: 0.5, grid: TimestepGrid::Trailing });
+        let whole = fast.generate_with(&wave, options, 5, &mut go).expect("whole");
+        let (data, _) = chunked(&fast, &wave, options, 5, &[1, 7, 3, 30]);
+        assert_eq!(data, whole.data, "seed {seed}: chunks give the whole line's bits");
+        assert!(slow.cpu_net().is_none());
+        let reference = slow.generate_with(&wave, options, 5, &mut go).expect("backend");
+        // Rounding differences in ε̂ (≈ 1e-6, and z_l's 201-tap sums in another order) grow
+        // through the steps by √(1 − ᾱ)/√ᾱ at the noisy end: up to 1.1e-4 of the clip's scale
+        // over 22 random networks (0.2e-4 before z_l left the backend), so 1e-3; a wrong block
+        // would be off by the scale itself.
+        let scale = reference.data.iter().fold(0.0f32, |s, v| s.max(v.abs()));
+        let diff = common::max_abs_diff(&whole.data, &reference.data);
+        assert!(
+            diff <= 1e-3 * scale,
+            "seed {seed}: six DDIM steps on the CPU path end {diff} from the backend's (scale {scale})"
+        );
+    }
 }
 
 #[test]

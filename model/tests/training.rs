@@ -23,7 +23,7 @@ fn setup(
     device: &burn::tensor::Device,
 ) -> (PersonaGestorNet, persona_gestor_model::net::Condition, Tensor<3>, Tensor<3>) {
     let cfg = PersonaGestorConfig { zero_init: false, cond_dropout: 0.0, ..PersonaGestorConfig::tiny(D) };
-    let net = PersonaGestorNet::new(cfg, device).expect("net");
+    let net = PersonaGestorNet::new_seeded(cfg, device, 1).expect("net");
     let wave = Waveform::from_samples_16k(randn(16_000, 3).into_iter().map(|v| 0.1 * v).collect()).expect("wave");
     let tokens = LocalExtractor::log_mel(LogMelConfig::new(16)).tokens(&wave, device).expect("tokens");
     let cond = net.condition(vec![(tokens, 20)]).expect("cond");
@@ -61,7 +61,7 @@ fn a_v_networks_loss_is_the_mse_of_predicted_velocity() {
         prediction: Prediction::V,
         ..PersonaGestorConfig::tiny(D)
     };
-    let net = PersonaGestorNet::new(cfg, &device).expect("net");
+    let net = PersonaGestorNet::new_seeded(cfg, &device, 2).expect("net");
     let (_, _, x0, noise) = setup(&device);
     let cond = net.condition(vec![(cond_tokens(&device), 20)]).expect("cond");
     let schedule = net.schedule();

@@ -15,7 +15,7 @@ fn tiny_network_matches_flex_on_wgpu() {
     let cpu = common::device();
     let gpu = device_by_name("wgpu").expect("wgpu device");
     let cfg = PersonaGestorConfig { zero_init: false, ..PersonaGestorConfig::tiny(5) };
-    let net = PersonaGestorNet::new(cfg, &cpu).expect("net");
+    let net = PersonaGestorNet::new_seeded(cfg, &cpu, 1).expect("net");
     let mut r = Xoshiro::new(11);
     let tokens: Vec<f32> = (0..60 * 16).map(|_| r.normal() as f32 * 0.3).collect();
     let x: Vec<f32> = (0..30 * 5).map(|_| r.normal() as f32).collect();
@@ -40,7 +40,7 @@ fn training_steps_follow_flex_on_wgpu() {
     let cfg = PersonaGestorConfig { zero_init: false, cond_dropout: 0.0, ..PersonaGestorConfig::tiny(5) };
     // Both runs start from the same weights, loaded the way `--resume` loads them.
     let init = std::env::temp_dir().join(format!("pg-wgpu-train-{}.safetensors", std::process::id()));
-    PersonaGestorNet::new(cfg, &common::device()).expect("net").save(&init).expect("save");
+    PersonaGestorNet::new_seeded(cfg, &common::device(), 2).expect("net").save(&init).expect("save");
     let mut r = Xoshiro::new(12);
     let tokens: Vec<f32> = (0..60 * 16).map(|_| r.normal() as f32 * 0.3).collect();
     let x0: Vec<f32> = (0..30 * 5).map(|i| (i as f32 * 0.1).sin()).collect();

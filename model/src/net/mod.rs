@@ -69,8 +69,19 @@ pub struct PersonaGestorNet {
 }
 
 impl PersonaGestorNet {
-    /// A freshly initialised network.
+    /// A network initialised from `seed`: the same weights on every run of every build, whatever
+    /// runs beside it ([`seeded`](crate::backend::seeded)).
+    pub fn new_seeded(config: PersonaGestorConfig, device: &Device, seed: u64) -> Result<Self> {
+        crate::backend::seeded(device, seed, || Self::init(config, device))
+    }
+
+    /// A freshly initialised network (from burn's generator as it stands: see
+    /// [`new_seeded`](Self::new_seeded)).
     pub fn new(config: PersonaGestorConfig, device: &Device) -> Result<Self> {
+        crate::backend::unseeded(|| Self::init(config, device))
+    }
+
+    fn init(config: PersonaGestorConfig, device: &Device) -> Result<Self> {
         config.validate()?;
         let c = &config;
         let token_dim = c.local.token_dim();
