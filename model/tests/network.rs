@@ -312,7 +312,7 @@ fn a_seeded_network_is_the_same_whatever_draws_beside_it() {
     struct Weights(Vec<f32>);
     impl burn::module::ModuleVisitor for Weights {
         fn visit_float<const D: usize>(&mut self, param: &burn::module::Param<Tensor<D>>) {
-            self.0.extend(param.val().into_data().to_vec::<f32>().expect("f32"));
+            self.0.extend(param.val().into_data().try_to_vec::<f32>().expect("f32"));
         }
     }
     let weights: Vec<Vec<f32>> = [7, 7, 8]
