@@ -59,12 +59,18 @@ fn a_line_is_the_same_clip_across_threads_streaming_and_the_bake() {
 }
 
 /// The plugin's clip of a line at a fixed seed, with `threads` worker threads.
-fn plugin_clip(wav: &Path, threads: usize) -> persona_gestor::motion::MotionClip {
+/// The clips the plugin plays for `wavs`, all asked at once, on `threads` worker threads.
+fn plugin_clips(wavs: &[PathBuf], threads: usize) -> Vec<persona_gestor::motion::MotionClip> {
     use bevy::prelude::*;
     use bevy::time::TimeUpdateStrategy;
     use bevy_persona_gestor::prelude::*;
-    let settings =
-        GestureSettings { ddim_steps: 6, eta: 0.5, seed_policy: SeedPolicy::Fixed(11), ..GestureSettings::default() };
+    let settings = GestureSettings {
+        ddim_steps: 6,
+        eta: 0.5,
+        seed_policy: SeedPolicy::Fixed(11),
+        max_concurrent_jobs: wavs.len(),
+        ..GestureSettings::default()
+    };
     let mut app = App::new();
     app.add_plugins((MinimalPlugins, TransformPlugin))
         .insert_resource(TimeUpdateStrategy::ManualDuration(std::time::Duration::from_millis(1)))
@@ -75,39 +81,105 @@ fn plugin_clip(wav: &Path, threads: usize) -> persona_gestor::motion::MotionClip
                 .with_worker_threads(threads),
         );
     let skeleton = persona_gestor::motion::Skeleton::canonical_humanoid(true);
-    let speaker = app.world_mut().spawn((Speaker::default(), Transform::default())).id();
-    let mut bones: Vec<Entity> = Vec::new();
-    for j in &skeleton.joints {
-        let parent = j.parent.map_or(speaker, |p| bones[p]);
-        bones.push(app.world_mut().spawn((Name::new(j.name.clone()), Transform::default(), ChildOf(parent))).id());
-    }
-    let clip = DialogueClip::from_wav_bytes(&std::fs::read(wav).expect("wav")).expect("clip");
-    app.world_mut().write_message(DialogueRequest::new(speaker, DialogueLine::Ready(std::sync::Arc::new(clip))));
-    for _ in 0..20_000 {
+    let speakers: Vec<Entity> = wavs
+        .iter()
+        .map(|wav| {
+            let speaker = app.world_mut().spawn((Speaker::default(), Transform::default())).id();
+            let mut bones: Vec<Entity> = Vec::new();
+            for j in &skeleton.joints {
+                let parent = j.parent.map_or(speaker, |p| bones[p]);
+                bones.push(
+                    app.world_mut().spawn((Name::new(j.name.clone()), Transform::default(), ChildOf(parent))).id(),
+                );
+            }
+            let clip = DialogueClip::from_wav_bytes(&std::fs::read(wav).expect("wav")).expect("clip");
+            app.world_mut()
+                .write_message(DialogueRequest::new(speaker, DialogueLine::Ready(std::sync::Arc::new(clip))));
+            speaker
+        })
+        .collect();
+    for _ in 0..40_000 {
         app.update();
-        if let Some(SpeakerState::Playing(p)) = app.world().get::<SpeakerState>(speaker)
-            && p.is_complete()
-        {
-            return p.clip().clone();
+        let done: Vec<_> = speakers
+            .iter()
+            .filter_map(|&s| match app.world().get::<SpeakerState>(s) {
+                Some(SpeakerState::Playing(p)) if p.is_complete() => Some(p.clip().clone()),
+                _ => None,
+            })
+            .collect();
+        if done.len() == speakers.len() {
+            return done;
         }
         std::thread::sleep(std::time::Duration::from_millis(1));
     }
-    panic!("the line never finished generating with {threads} threads");
+    panic!("the lines never finished generating with {threads} threads");
+}
+
+/// Four lines of different lengths (the greeting's 149 frames past the attention context).
+fn four_lines(root: &Path) -> Vec<PathBuf> {
+    ["mira_2", "bram_1", "odo_1", "greeting"].iter().map(|n| root.join(format!("assets/lines/{n}.wav"))).collect()
+}
+
+#[test]
+fn offline_lines_are_the_same_bits_however_many_threads_split_their_products() {
+    use persona_gestor::model::sampler::SamplerKind;
+    use persona_gestor::model::{GestureGenerator, GestureModel, SamplerOptions};
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let model = GestureModel::load(
+        &root.join("assets/demo/persona_gestor_demo.safetensors"),
+        None,
+        burn::tensor::Device::flex(),
+    )
+    .expect("demo");
+    let options = SamplerOptions::new(SamplerKind::Ddim { steps: 4, eta: 0.5, grid: model.grid_for_steps(4) });
+    // Offline, a line is one product per weight over all its frames: the greeting's MLP
+    // products (149 × 160 × 640 multiply-adds) are past the 4M at which the CPU kernels split a
+    // product across rayon's threads, so 2 and 4 threads take the parallel path.
+    let run = |threads: usize| -> Vec<Vec<f32>> {
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().expect("pool");
+        pool.install(|| {
+            assert_eq!(rayon::current_num_threads(), threads);
+            four_lines(root)
+                .iter()
+                .map(|wav| {
+                    let wave = persona_gestor::model::audio::load_wav(wav).expect("line");
+                    model
+                        .generate_with(&wave, options, 11, &mut |_| std::ops::ControlFlow::Continue(()))
+                        .expect("line")
+                        .data
+                })
+                .collect()
+        })
+    };
+    let one = run(1);
+    for n in [2, 4] {
+        assert!(run(n) == one, "{n} threads give other bits than 1");
+    }
 }
 
 #[test]
 fn the_plugin_plays_the_same_clip_with_any_worker_threads_and_as_the_cli_writes_it() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
-    let wav = root.join("assets/lines/mira_2.wav");
-    let one = plugin_clip(&wav, 1);
+    // Four lines at once: on 1 worker they share it, on 2 and 4 they run side by side on
+    // different threads.
+    let lines = four_lines(root);
+    let all = plugin_clips(&lines, 1);
     for n in [2, 4] {
-        let other = plugin_clip(&wav, n);
-        assert_eq!(other.frames.len(), one.frames.len());
-        assert!(
-            other.frames.iter().zip(&one.frames).all(|(a, b)| a.rotations == b.rotations && a.velocity == b.velocity),
-            "{n} worker threads play another clip than 1"
-        );
+        for (i, (other, one)) in plugin_clips(&lines, n).iter().zip(&all).enumerate() {
+            assert_eq!(other.frames.len(), one.frames.len());
+            assert!(
+                other
+                    .frames
+                    .iter()
+                    .zip(&one.frames)
+                    .all(|(a, b)| a.rotations == b.rotations && a.velocity == b.velocity),
+                "{n} worker threads play another clip of {} than 1",
+                lines[i].display()
+            );
+        }
     }
+    let wav = lines[0].clone();
+    let one = &all[0];
     // The CLI's BVH of the same line and settings: the same rotations, to the BVH's 6 decimals.
     let dir = std::env::temp_dir().join(format!("pg-determinism-plugin-{}", std::process::id()));
     std::fs::create_dir_all(&dir).expect("tmp");

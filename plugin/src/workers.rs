@@ -4,6 +4,16 @@
 //! frames (a new line's is its request time, so first chunks go first). Chunks and the end of
 //! each line go back to the ECS through a mailbox that `poll_jobs` drains every frame; no
 //! frame ever waits on a worker. Panics in an engine are caught here and fail only their line.
+//!
+//! Threads, by design: the workers are the pool's threads, each parked on a condvar between
+//! lines, so a line's products run on its own worker's thread (rayon finds no idle thread to
+//! split them across) and lines run side by side on different workers. That keeps a line's
+//! chunk latency independent of the others' and leaves the game's cores alone; splitting one
+//! line's small streamed products (8-40 rows) across threads costs more in dispatch than it
+//! saves. The CPU kernels give a row the same bits whatever thread or batch computes it, so a
+//! clip does not depend on the worker count: `tests/determinism.rs` plays four lines at once on
+//! 1, 2 and 4 workers, and the same lines offline in rayon pools of 1, 2 and 4 threads, where the
+//! products are split.
 
 use std::collections::VecDeque;
 use std::panic::{AssertUnwindSafe, catch_unwind};
