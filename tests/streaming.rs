@@ -115,7 +115,6 @@ fn the_shipped_configurations_stream_bit_exactly_past_the_attention_context() {
         .zip(&burn)
         .map(|(a, b)| (a - b).abs())
         .fold(0.0f32, |m, d| if d.is_nan() || m.is_nan() { f32::NAN } else { m.max(d) });
-    eprintln!("DDIM-4 on the CPU kernels against burn's operations: max |Δ| {diff:e} (scale {scale})");
     assert!(diff <= BURN_BOUND * scale, "the CPU path is {diff} from burn's (scale {scale})");
 }
 
