@@ -11,6 +11,10 @@
 //! for N worker threads instead of the default: cores less one; `-- --steps 20,4` for other
 //! step counts). Frames are paced at 60 Hz
 //! like a game with vsync; the line is the bundled 7.45 s `greeting.wav`.
+//!
+//! Last, a baked line of nearly 10 minutes (a 44.1 kHz WAV and its clip in a library) starts
+//! on one NPC: the worst frame from its request until it has played a second, against the
+//! frames before it (`-- --baked` runs this row alone).
 // A benchmark reports its tables on stdout and its progress on stderr.
 #![allow(clippy::print_stdout, clippy::print_stderr)]
 
@@ -230,7 +234,92 @@ fn svg(rows: &[Row]) -> String {
     s
 }
 
+/// Frame times (ms) around the start of a baked line of `seconds`: the idle median and worst
+/// of the 120 frames before the request, the worst frame from the request until the line has
+/// played a second, and the frames it took to start playing.
+fn baked_start(seconds: f64) -> ((f64, f64), f64, usize) {
+    use bevy_persona_gestor::{GestureLibraries, GestureLibrary, StubEngine};
+    let dir = std::env::temp_dir().join(format!("pg-bench-baked-{}", std::process::id()));
+    std::fs::create_dir_all(dir.join("lines")).expect("tmp");
+    let rate = 44_100u32;
+    let spec =
+        hound::WavSpec { channels: 1, sample_rate: rate, bits_per_sample: 16, sample_format: hound::SampleFormat::Int };
+    let mut w = hound::WavWriter::create(dir.join("lines/long.wav"), spec).expect("wav");
+    for i in 0..(seconds * f64::from(rate)) as usize {
+        w.write_sample((3000.0 * (i as f32 * 0.03).sin()) as i16).expect("sample");
+    }
+    w.finalize().expect("wav");
+    // The clip a bake would hold: 20 fps for the whole line, the arms swinging.
+    let skeleton = Skeleton::canonical_humanoid(false);
+    let arm = skeleton.index("RightArm").expect("arm");
+    let frames = (seconds * 20.0) as usize;
+    let clip = persona_gestor::motion::MotionClip {
+        fps: 20.0,
+        frames: (0..frames)
+            .map(|f| {
+                let mut rotations = vec![persona_gestor::motion::Quat::IDENTITY; skeleton.len()];
+                rotations[arm] =
+                    persona_gestor::motion::Quat::from_axis_angle([0.0, 0.0, 1.0], 0.5 * (f as f64 * 0.2).sin());
+                persona_gestor::motion::ClipFrame {
+                    rotations,
+                    root_height: skeleton.rest_height(),
+                    velocity: [0.0; 2],
+                    yaw_rate: 0.0,
+                }
+            })
+            .collect(),
+        skeleton,
+    };
+    let mut app = App::new();
+    app.add_plugins((
+        MinimalPlugins,
+        TransformPlugin,
+        AssetPlugin { file_path: dir.to_string_lossy().into_owned(), ..default() },
+    ))
+    .insert_resource(TimeUpdateStrategy::ManualDuration(FRAME))
+    .add_plugins(
+        PersonaGestorPlugins::default()
+            .with_engine(EngineSource::Custom(Arc::new(StubEngine::default())))
+            .with_audio(AudioBackendChoice::Mock),
+    );
+    let library = app
+        .world_mut()
+        .resource_mut::<Assets<GestureLibrary>>()
+        .add(GestureLibrary::from_clips([("lines/long.wav".to_owned(), clip)]));
+    app.world_mut().resource_mut::<GestureLibraries>().0.push(library);
+    let npc = spawn_npc(&mut app, 0.0);
+    let wav: Handle<DialogueClip> = app.world().resource::<AssetServer>().load("lines/long.wav");
+    // The WAV loads on Bevy's IO tasks: wait for it, then time idle frames.
+    let started = Instant::now();
+    while app.world().resource::<Assets<DialogueClip>>().get(&wav).is_none()
+        && started.elapsed() < Duration::from_secs(120)
+    {
+        frame(&mut app);
+    }
+    let idle: Vec<f64> = (0..120).map(|_| frame(&mut app)).collect();
+    app.world_mut().commands().entity(npc).say(wav);
+    let (mut worst, mut to_start, mut played) = (0.0f64, 0usize, 0usize);
+    for n in 1..=2_000 {
+        worst = worst.max(frame(&mut app));
+        if matches!(app.world().get::<SpeakerState>(npc), Some(SpeakerState::Playing(_))) {
+            if to_start == 0 {
+                to_start = n;
+            }
+            played += 1;
+            if played >= 60 {
+                break;
+            }
+        }
+    }
+    std::fs::remove_dir_all(&dir).ok();
+    ((percentile(&idle, 0.5), percentile(&idle, 1.0)), worst, to_start)
+}
+
 fn main() {
+    if std::env::args().any(|a| a == "--baked") {
+        print_baked();
+        return;
+    }
     let quick = std::env::args().any(|a| a == "--quick");
     let threads = std::env::args()
         .skip_while(|a| a != "--threads")
@@ -278,4 +367,15 @@ fn main() {
     if let Err(e) = std::fs::write(&out, svg(&rows)) {
         eprintln!("could not write {}: {e}", out.display());
     }
+    print_baked();
+}
+
+fn print_baked() {
+    let seconds = 599.0;
+    let ((idle, idle_max), worst, frames) = baked_start(seconds);
+    println!(
+        "\n| baked line starts | idle frame p50 / max (ms) | worst frame, request to 1 s played (ms) | frames to start |"
+    );
+    println!("| --- | ---: | ---: | ---: |");
+    println!("| {:.0} min, 44.1 kHz | {idle:.2} / {idle_max:.2} | {worst:.2} | {frames} |", seconds / 60.0);
 }

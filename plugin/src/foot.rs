@@ -112,6 +112,10 @@ type FootSpeakers<'w, 's> = Query<
     With<Speaker>,
 >;
 
+/// Most frames the floor is estimated from when a line starts (10 s at 20 fps): the work of a
+/// line's first frame must not grow with the line.
+const FLOOR_FRAMES: usize = 200;
+
 /// Foot contact and skate speed of each playing speaker, in metres and m/s.
 fn check_feet(
     settings: Res<GestureSettings>,
@@ -124,8 +128,9 @@ fn check_feet(
     for (state, tf, map, binding, mut skate) in &mut speakers {
         let SpeakerState::Playing(p) = state else { continue };
         if skate.job != Some(p.job) {
-            // A new line: the readout starts over, with the legs and floor of its first chunk.
-            let first = &p.clip.frames[..p.first_chunk.min(p.clip.len())];
+            // A new line: the readout starts over, with the legs and floor of its first chunk
+            // (a baked line's first chunk is the whole line: its first seconds are enough).
+            let first = &p.clip.frames[..p.first_chunk.min(p.clip.len()).min(FLOOR_FRAMES)];
             let feet = analyse_feet(&p.clip.skeleton, p.clip.fps, first);
             *skate = FootSkate { job: Some(p.job), feet, ..FootSkate::default() };
         }

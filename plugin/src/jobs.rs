@@ -411,16 +411,14 @@ fn start_jobs(
         let progress = Arc::new(JobProgress::default());
         let mailbox = Arc::new(Mailbox::default());
         // A baked line skips the workers: its whole clip goes through the same mailbox, so it
-        // plays this frame through the same path as a generated one.
+        // plays through the same path as a generated one, from the frame its task posts it.
         if let Some((c, clip)) = baked_clip {
             // Before the engine has loaded, the bake's skeleton (the model's) drives the rigs.
             if skeleton.is_none() {
                 commands.insert_resource(ModelSkeleton(c.skeleton.clone()));
             }
             log::debug!("job {}: a baked clip of {} frames, no generation", p.id, c.len());
-            mailbox.post(LineEvent::Audio(clip));
-            mailbox.post(LineEvent::Chunk(LineChunk { total_frames: c.len(), fps: c.fps, frames: c.frames.clone() }));
-            mailbox.post(LineEvent::Done(Ok(())));
+            post_baked(mailbox.clone(), c, clip);
         } else {
             batch.push(LineJob {
                 audio,
@@ -457,6 +455,23 @@ fn start_jobs(
     // All lines of a frame go at once: the workers run those that came together as a batch.
     if let Some(workers) = workers {
         workers.submit(batch);
+    }
+}
+
+/// Hands a baked line to its mailbox off the frame: copying a long clip's frames and making its
+/// sound's frames take time in proportion to the line (a 10-minute line's, tens of
+/// milliseconds), so they run on `AsyncComputeTaskPool` (inline without one).
+fn post_baked(mailbox: Arc<Mailbox>, c: Arc<MotionClip>, audio: Arc<DialogueClip>) {
+    let post = move || {
+        // The sound's frames are made here, not on the frame that starts it.
+        audio.playable();
+        mailbox.post(LineEvent::Audio(audio));
+        mailbox.post(LineEvent::Chunk(LineChunk { total_frames: c.len(), fps: c.fps, frames: c.frames.clone() }));
+        mailbox.post(LineEvent::Done(Ok(())));
+    };
+    match bevy::tasks::AsyncComputeTaskPool::try_get() {
+        Some(pool) => pool.spawn(async move { post() }).detach(),
+        None => post(),
     }
 }
 

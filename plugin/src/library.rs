@@ -21,6 +21,13 @@ pub struct GestureLibrary {
 }
 
 impl GestureLibrary {
+    /// A library made in code: each clip under the asset path its line's audio is loaded from
+    /// (`"lines/greeting.wav"`), as a bake's manifest lists them. Add it to
+    /// `Assets<GestureLibrary>` and its handle to [`GestureLibraries`].
+    pub fn from_clips(clips: impl IntoIterator<Item = (String, MotionClip)>) -> Self {
+        Self { clips: clips.into_iter().map(|(source, clip)| (source, Arc::new(clip))).collect() }
+    }
+
     /// The baked clip of a line, by the asset path its audio is loaded from.
     pub fn get(&self, source: &str) -> Option<&Arc<MotionClip>> {
         self.clips.get(source)
