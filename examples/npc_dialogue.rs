@@ -49,6 +49,14 @@ struct Options {
     /// Generate every line live even when `assets/bake/manifest.json` has it baked.
     #[arg(long)]
     live: bool,
+    /// Another humanoid glTF for the NPCs, as an asset path (e.g. `characters/local/Xbot.glb`:
+    /// `assets/characters/local/` is ignored by git, for characters you may not ship).
+    #[arg(long)]
+    character: Option<String>,
+    /// The bone naming of `--character`: canonical, quaternius, mixamo, unreal or vrm (the
+    /// humanoid table is read from the file; Bevy's loader takes a `.vrm` copied as `.glb`).
+    #[arg(long, default_value = "canonical")]
+    rig: String,
 }
 
 #[derive(Component, Debug)]
@@ -146,13 +154,16 @@ fn setup(
         MeshMaterial3d(materials.add(Color::srgb(0.25, 0.35, 0.75))),
         Transform::from_xyz(2.4, 0.8, 2.3),
     ));
-    let mannequin = assets.load(GltfAssetLabel::Scene(0).from_asset("characters/mannequin.glb"));
+    let character = options.character.clone().unwrap_or_else(|| "characters/mannequin.glb".to_owned());
+    let rig = rig_map(&options.rig, &character);
+    let mannequin = assets.load(GltfAssetLabel::Scene(0).from_asset(character));
     for (i, name) in ["mira", "bram", "odo"].into_iter().enumerate() {
         let x = (i as f32 - 1.0) * 2.0;
         let lines: Vec<Handle<DialogueClip>> = (1..=2).map(|k| assets.load(format!("lines/{name}_{k}.wav"))).collect();
         let mut npc = commands.spawn((
             Name::new(name),
             Speaker::default(),
+            rig.clone(),
             WorldAssetRoot(mannequin.clone()),
             // Facing the camera a little, turned toward the middle.
             Transform::from_xyz(x, 0.0, 0.0).with_rotation(Quat::from_rotation_y(-0.25 * (i as f32 - 1.0))),
@@ -167,6 +178,30 @@ fn setup(
             npc.say(lines[0].clone());
         }
     }
+}
+
+/// The bone map `--rig` names for the character at `asset` (under `assets/`).
+fn rig_map(rig: &str, asset: &str) -> RigMap {
+    let preset = match rig {
+        "quaternius" => BonePreset::Quaternius,
+        "mixamo" => BonePreset::Mixamo,
+        "unreal" => BonePreset::Unreal,
+        "vrm" => {
+            let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("assets").join(asset);
+            match std::fs::read(&path)
+                .map_err(|e| e.to_string())
+                .and_then(|b| RigMap::from_vrm(&b).map_err(|e| e.to_string()))
+            {
+                Ok(map) => return map,
+                Err(e) => {
+                    warn!("{}: {e}; falling back to the VRM names", path.display());
+                    BonePreset::Vrm
+                }
+            }
+        }
+        _ => BonePreset::Canonical,
+    };
+    RigMap::preset(preset)
 }
 
 fn move_player(keys: Res<ButtonInput<KeyCode>>, time: Res<Time>, mut player: Query<&mut Transform, With<Player>>) {

@@ -20,7 +20,7 @@ use std::f64::consts::FRAC_PI_2;
 use std::path::{Path, PathBuf};
 
 use bevy::prelude::*;
-use bevy_persona_gestor::{BonePreset, RigBinding, RigMap, bind, map_bones};
+use bevy_persona_gestor::{BonePreset, RigBinding, RigMap, bind, facing_fix, map_bones};
 use persona_gestor_motion::{Quat as MQuat, Skeleton};
 
 /// A bone as [`bind`] takes it: entity, name, parent index, rest local transform.
@@ -237,12 +237,6 @@ fn preset_of(rig: &Rig) -> Option<BonePreset> {
     }
 }
 
-/// Bones with VRM nodes renamed to their humanoid bone names (what the `Vrm` preset matches).
-fn vrm_renamed(rig: &Rig) -> Bones {
-    let names = rig.vrm.as_ref().expect("a VRM rig");
-    rig.bones.iter().zip(names).map(|(b, h)| (b.0, h.clone().unwrap_or_else(|| b.1.clone()), b.2, b.3)).collect()
-}
-
 /// Rest transforms relative to the speaker.
 fn rest_character(bones: &[Bone]) -> Vec<Transform> {
     let mut out: Vec<Transform> = Vec::with_capacity(bones.len());
@@ -400,8 +394,10 @@ fn every_preset_binds_real_rigs_and_a_raised_arm_raises_that_arm() {
         if let Some(k) = known {
             assert_eq!(preset, k.preset, "{file}");
         }
-        let bones = if preset == BonePreset::Vrm {
-            // The preset matches VRM humanoid bone names, not the nodes' own names.
+        let bones = rig.bones.clone();
+        let base = if preset == BonePreset::Vrm {
+            // The preset alone matches VRM humanoid bone names, not the nodes' own names: the
+            // file's humanoid table says which node is which bone.
             let names: Vec<&str> = rig.bones.iter().map(|b| b.1.as_str()).collect();
             let raw = map_bones(&skeleton, &names, &RigMap::preset(preset));
             let raw_mapped = raw.bone_of_joint.iter().flatten().count();
@@ -409,18 +405,28 @@ fn every_preset_binds_real_rigs_and_a_raised_arm_raises_that_arm() {
             if let Some(want) = known.and_then(|k| k.raw_vrm_mapped) {
                 assert_eq!(raw_mapped, want, "{file}: Vrm preset on raw node names");
             }
-            vrm_renamed(&rig)
+            RigMap::from_vrm(&std::fs::read(path).expect("file")).unwrap_or_else(|e| panic!("{file}: {e}"))
         } else {
-            rig.bones.clone()
+            RigMap::preset(preset)
         };
 
-        let m = facing(&skeleton, &bones, &RigMap::preset(preset));
+        // The binder's facing (what bind_rigs applies) against this test's own reading of the
+        // rig's arms.
+        let m = facing(&skeleton, &bones, &base);
         let faces_minus_z = (m * Vec3::X).x < 0.0;
         assert!((m * Vec3::X).x.abs() > 0.98, "{file}: the rig faces neither +Z nor -Z (its left is {})", m * Vec3::X);
         if let Some(k) = known {
             assert_eq!(faces_minus_z, k.faces_minus_z, "{file}: facing");
         }
-        let map = RigMap { model_to_character: m, ..RigMap::preset(preset) };
+        let fixed = facing_fix(&skeleton, &bones, &base);
+        assert_eq!(fixed.is_some(), faces_minus_z, "{file}: the binder turns a rig facing -Z, and only such a rig");
+        let plugin_m = fixed.unwrap_or(base.model_to_character);
+        assert!(
+            plugin_m.angle_between(m) < 0.05,
+            "{file}: the binder's facing is {} rad off",
+            plugin_m.angle_between(m)
+        );
+        let map = RigMap { model_to_character: plugin_m, ..base };
         let binding = bind(&skeleton, &bones, &map);
 
         let mapped = binding.bones.iter().filter(|b| b.joint.is_some()).count();

@@ -4,7 +4,7 @@
 use bevy::prelude::*;
 
 use crate::engine::source::ModelSkeleton;
-use crate::rig::{RigBinding, RigMap, bind};
+use crate::rig::{RigBinding, RigMap, bind, facing_fix};
 use crate::speaker::Speaker;
 
 /// Speakers whose rig is not bound yet, with their bone map and children.
@@ -32,6 +32,10 @@ pub(crate) fn bind_rigs(
                 queue.extend(kids.iter().map(|k| (k, Some(idx))));
             }
         }
+        // A rig facing the other way than its map says would bind with each arm swung across:
+        // turn the map (root motion and the foot check read it too).
+        let fixed = facing_fix(&skeleton.0, &bones, map).map(|m| RigMap { model_to_character: m, ..map.clone() });
+        let map = fixed.as_ref().unwrap_or(map);
         let binding = bind(&skeleton.0, &bones, map);
         if binding.root_bone.is_none() && binding.bones.iter().all(|b| b.joint.is_none()) {
             // The rig's scene has not spawned yet; try again next frame.
@@ -43,6 +47,12 @@ pub(crate) fn bind_rigs(
                 binding.missing.len(),
                 binding.missing.join(", ")
             );
+        }
+        if let Some(fixed) = fixed {
+            log::info!(
+                "speaker {speaker}: its rig faces the other way than its RigMap says; model_to_character turned 180°"
+            );
+            commands.entity(speaker).insert(fixed);
         }
         commands.entity(speaker).insert(binding);
     }

@@ -56,7 +56,7 @@ pub use persona_gestor_model::ModelOptions;
 /// How the model's CPU step weights are held ([`PersonaGestorPlugins::with_weights`]).
 pub use persona_gestor_model::WeightPrecision;
 pub use playback::GesturePlaybackPlugin;
-pub use rig::{BoneMapping, BonePreset, BoundBone, RigBinding, RigMap, bind, map_bones};
+pub use rig::{BoneMapping, BonePreset, BoundBone, RigBinding, RigBone, RigMap, bind, facing_fix, map_bones};
 pub use sets::GestureSystems;
 pub use settings::{EffectiveSettings, GestureOverrides, GestureSettings, SeedPolicy, StepGrid};
 pub use speaker::{DialogueRequest, JobId, Playback, Speaker, SpeakerCommands, SpeakerState, StopSpeaking};

@@ -5,6 +5,8 @@
 use bevy::prelude::*;
 use persona_gestor_motion::{Quat as MQuat, Skeleton};
 
+use crate::error::GestureError;
+
 /// Naming schemes the bone map knows. To add one of your own, give [`RigMap::overrides`]
 /// a `(model joint, rig bone)` pair per joint ([`RigMap::from_table`]): overrides are tried
 /// before the preset, so a table over [`BonePreset::Canonical`] is a complete custom preset.
@@ -35,6 +37,9 @@ pub struct RigMap {
     pub preset: BonePreset,
     /// Extra `(model joint, rig bone)` pairs, tried before the preset.
     pub overrides: Vec<(String, String)>,
+    /// `(rig bone, name)` pairs: the rig's bone is matched as if it were called `name` (a VRM
+    /// file's nodes by their humanoid bone names: [`RigMap::from_vrm`]).
+    pub aliases: Vec<(String, String)>,
     /// Rotation from the model's space (Y up, facing +Z) to the character's.
     pub model_to_character: Quat,
     /// Model skeleton units per metre (1 for the canonical skeleton, 100 for centimetres).
@@ -46,6 +51,7 @@ impl Default for RigMap {
         Self {
             preset: BonePreset::Canonical,
             overrides: Vec::new(),
+            aliases: Vec::new(),
             model_to_character: Quat::IDENTITY,
             model_units_per_metre: 1.0,
         }
@@ -67,6 +73,50 @@ impl RigMap {
     pub fn from_table(table: &[(&str, &str)]) -> Self {
         Self { overrides: table.iter().map(|(m, r)| ((*m).to_owned(), (*r).to_owned())).collect(), ..Self::default() }
     }
+
+    /// The [`Vrm`](BonePreset::Vrm) preset for one VRM file (`.vrm`, a binary glTF), its nodes
+    /// matched by the humanoid bone each stands for: a VRM names its nodes freely
+    /// (`J_Bip_C_Hips`, `UpperArm.L`, …) and says in its `VRM` (0.x) or `VRMC_vrm` (1.0)
+    /// extension which node is which bone. A VRM 0.x model faces −Z; the binder turns
+    /// `model_to_character` for it when the rig's arms say so.
+    pub fn from_vrm(glb: &[u8]) -> Result<Self, GestureError> {
+        let bad = |why: String| GestureError::Rig(format!("VRM: {why}"));
+        let json = glb_json(glb).map_err(bad)?;
+        let doc: serde_json::Value = serde_json::from_slice(json).map_err(|e| bad(format!("glTF JSON: {e}")))?;
+        let node_name = |i: &serde_json::Value| -> Option<String> {
+            let i = usize::try_from(i.as_u64()?).ok()?;
+            Some(doc["nodes"].get(i)?["name"].as_str()?.to_owned())
+        };
+        let ext = &doc["extensions"];
+        let mut aliases = Vec::new();
+        if let Some(bones) = ext["VRMC_vrm"]["humanoid"]["humanBones"].as_object() {
+            // 1.0: {"hips": {"node": 3}, …}
+            aliases.extend(bones.iter().filter_map(|(bone, b)| Some((node_name(&b["node"])?, bone.clone()))));
+        } else if let Some(bones) = ext["VRM"]["humanoid"]["humanBones"].as_array() {
+            // 0.x: [{"bone": "hips", "node": 3}, …]
+            aliases.extend(bones.iter().filter_map(|b| Some((node_name(&b["node"])?, b["bone"].as_str()?.to_owned()))));
+        } else {
+            return Err(bad("no VRMC_vrm or VRM humanoid extension".into()));
+        }
+        if aliases.is_empty() {
+            return Err(bad("the humanoid table names no node".into()));
+        }
+        Ok(Self { aliases, ..Self::preset(BonePreset::Vrm) })
+    }
+}
+
+/// The JSON chunk of a binary glTF (a 12-byte header, then chunks of length, type and data;
+/// the first is the JSON).
+fn glb_json(glb: &[u8]) -> Result<&[u8], String> {
+    let word = |at: usize| glb.get(at..at + 4).map(|b| u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as usize);
+    if glb.get(..4) != Some(b"glTF") {
+        return Err("not a binary glTF (no glTF magic)".into());
+    }
+    let (len, kind) = (word(12).ok_or("truncated header")?, word(16).ok_or("truncated header")?);
+    if kind != 0x4E4F_534A {
+        return Err("the first chunk is not JSON".into());
+    }
+    glb.get(20..20usize.saturating_add(len)).ok_or_else(|| format!("the JSON chunk of {len} bytes is cut short"))
 }
 
 /// Splits a canonical joint name into its side and base: `LeftForeArm` → ("Left", "ForeArm").
@@ -221,11 +271,19 @@ pub struct BoneMapping {
 
 /// Maps model joints onto rig bone names (pure: used by the binder and by tests).
 pub fn map_bones(skeleton: &Skeleton, bone_names: &[&str], map: &RigMap) -> BoneMapping {
+    // Overrides name the rig's own bones; the preset matches the names the aliases give them.
+    let own = bone_names;
+    let aliased: Vec<&str> = bone_names
+        .iter()
+        .map(|b| map.aliases.iter().find(|(bone, _)| bone == b).map_or(*b, |(_, name)| name.as_str()))
+        .collect();
+    let bone_names = aliased.as_slice();
+    let find_own = |n: &str| own.iter().position(|b| *b == n);
     let find = |n: &str| bone_names.iter().position(|b| *b == n);
     let mut bone_of_joint = Vec::with_capacity(skeleton.len());
     let mut missing = Vec::new();
     for j in &skeleton.joints {
-        let mut found = map.overrides.iter().find(|(m, _)| *m == j.name).and_then(|(_, b)| find(b));
+        let mut found = map.overrides.iter().find(|(m, _)| *m == j.name).and_then(|(_, b)| find_own(b));
         if found.is_none() {
             found = preset_names(map.preset, &j.name).iter().find_map(|n| find(n));
         }
@@ -289,16 +347,12 @@ fn model_rest_positions(s: &Skeleton) -> Vec<Vec3> {
         .collect()
 }
 
-/// Binds a rig given its bones in parent-first order: `(entity, name, parent index, rest local)`.
-pub fn bind(skeleton: &Skeleton, bones: &[(Entity, String, Option<usize>, Transform)], map: &RigMap) -> RigBinding {
-    let names: Vec<&str> = bones.iter().map(|b| b.1.as_str()).collect();
-    let mapping = map_bones(skeleton, &names, map);
-    let mut joint_of_bone = vec![None; bones.len()];
-    for (j, b) in mapping.bone_of_joint.iter().enumerate() {
-        if let Some(b) = b {
-            joint_of_bone[*b] = Some(j);
-        }
-    }
+/// One bone of a rig as the binder sees it: its entity, its name, its parent's index among
+/// the bones (parents first; `None` for a child of the speaker) and its rest local transform.
+pub type RigBone = (Entity, String, Option<usize>, Transform);
+
+/// Each bone's rest transform relative to the speaker, from rest locals in parent-first order.
+fn rest_in_character(bones: &[RigBone]) -> Vec<Transform> {
     let mut rest_char: Vec<Transform> = Vec::with_capacity(bones.len());
     for (_, _, parent, local) in bones {
         let c = match parent {
@@ -307,6 +361,40 @@ pub fn bind(skeleton: &Skeleton, bones: &[(Entity, String, Option<usize>, Transf
         };
         rest_char.push(c);
     }
+    rest_char
+}
+
+/// The map's `model_to_character` turned half a turn about Y, where the rig faces the other way
+/// than it says (VRM 0.x models and some Mixamo exports face −Z): the model's left upper arm
+/// must lie on the rig's left upper arm's side. `None` when it does, or the rig lacks either
+/// upper arm.
+pub fn facing_fix(skeleton: &Skeleton, bones: &[RigBone], map: &RigMap) -> Option<Quat> {
+    let names: Vec<&str> = bones.iter().map(|b| b.1.as_str()).collect();
+    let mapping = map_bones(skeleton, &names, map);
+    let joint = |n: &str| skeleton.index(n);
+    let (l, r) = (joint("LeftArm")?, joint("RightArm")?);
+    let (bl, br) = (mapping.bone_of_joint[l]?, mapping.bone_of_joint[r]?);
+    let rest = rest_in_character(bones);
+    let model = model_rest_positions(skeleton);
+    let m = map.model_to_character;
+    let across_model = m * (model[r] - model[l]);
+    let across_rig = rest[br].translation - rest[bl].translation;
+    let flat = |v: Vec3| Vec3::new(v.x, 0.0, v.z);
+    (flat(across_model).dot(flat(across_rig)) < 0.0)
+        .then(|| (Quat::from_rotation_y(std::f32::consts::PI) * m).normalize())
+}
+
+/// Binds a rig given its bones in parent-first order: `(entity, name, parent index, rest local)`.
+pub fn bind(skeleton: &Skeleton, bones: &[RigBone], map: &RigMap) -> RigBinding {
+    let names: Vec<&str> = bones.iter().map(|b| b.1.as_str()).collect();
+    let mapping = map_bones(skeleton, &names, map);
+    let mut joint_of_bone = vec![None; bones.len()];
+    for (j, b) in mapping.bone_of_joint.iter().enumerate() {
+        if let Some(b) = b {
+            joint_of_bone[*b] = Some(j);
+        }
+    }
+    let rest_char = rest_in_character(bones);
     let model_pos = model_rest_positions(skeleton);
     let m = map.model_to_character;
     // Children lists to find each bone's first mapped descendant.
@@ -430,5 +518,101 @@ mod tests {
         assert_eq!(m.bone_of_joint[i1], Some(1));
         assert_eq!(m.bone_of_joint[t3], None);
         assert!(m.missing.contains(&"LeftHandThumb3".to_owned()));
+    }
+
+    /// The canonical skeleton as a rig: bones named by `name`, offsets turned by `turn`.
+    fn canonical_rig(name: impl Fn(&str) -> String, turn: Quat) -> (Skeleton, Vec<RigBone>) {
+        let s = Skeleton::canonical_humanoid(false);
+        let bones = s
+            .joints
+            .iter()
+            .enumerate()
+            .map(|(i, j)| {
+                let o = Vec3::new(j.offset[0] as f32, j.offset[1] as f32, j.offset[2] as f32);
+                let o = if j.parent.is_none() { turn * o } else { o };
+                let rotation = if j.parent.is_none() { turn } else { Quat::IDENTITY };
+                (
+                    Entity::from_raw_u32(i as u32 + 1).expect("entity"),
+                    name(&j.name),
+                    j.parent,
+                    Transform { translation: o, rotation, ..default() },
+                )
+            })
+            .collect();
+        (s, bones)
+    }
+
+    /// A binary glTF holding `json` alone.
+    fn glb(json: &serde_json::Value) -> Vec<u8> {
+        let mut text = serde_json::to_vec(json).expect("json");
+        while !text.len().is_multiple_of(4) {
+            text.push(b' ');
+        }
+        let mut out = b"glTF".to_vec();
+        out.extend(2u32.to_le_bytes());
+        out.extend(((20 + text.len()) as u32).to_le_bytes());
+        out.extend((text.len() as u32).to_le_bytes());
+        out.extend(0x4E4F_534Au32.to_le_bytes());
+        out.extend(text);
+        out
+    }
+
+    #[test]
+    fn a_vrm_binds_by_its_humanoid_table_not_its_node_names() {
+        let (s, bones) = canonical_rig(|n| format!("J_Bip_{n}"), Quat::IDENTITY);
+        let nodes: Vec<serde_json::Value> = bones.iter().map(|b| serde_json::json!({ "name": b.1 })).collect();
+        // Each canonical joint's VRM bone, where VRM has one.
+        let table: Vec<(String, usize)> = s
+            .joints
+            .iter()
+            .enumerate()
+            .filter_map(|(i, j)| preset_names(BonePreset::Vrm, &j.name).into_iter().next().map(|b| (b, i)))
+            .collect();
+        assert!(table.len() >= 20, "{table:?}");
+        let names: Vec<&str> = bones.iter().map(|b| b.1.as_str()).collect();
+        let vrm0 = serde_json::json!({
+            "nodes": nodes,
+            "extensions": { "VRM": { "humanoid": { "humanBones":
+                table.iter().map(|(b, n)| serde_json::json!({ "bone": b, "node": n })).collect::<Vec<_>>() } } }
+        });
+        let vrm1 = serde_json::json!({
+            "nodes": nodes,
+            "extensions": { "VRMC_vrm": { "humanoid": { "humanBones":
+                table.iter().map(|(b, n)| (b.clone(), serde_json::json!({ "node": n }))).collect::<serde_json::Map<_, _>>() } } }
+        });
+        // The preset alone finds nothing on such names; with the file's table, every bone.
+        assert_eq!(map_bones(&s, &names, &RigMap::preset(BonePreset::Vrm)).bone_of_joint.iter().flatten().count(), 0);
+        for doc in [vrm0, vrm1] {
+            let map = RigMap::from_vrm(&glb(&doc)).expect("a VRM");
+            let mapping = map_bones(&s, &names, &map);
+            assert_eq!(mapping.bone_of_joint.iter().flatten().count(), table.len(), "{:?}", mapping.missing);
+            for (_, joint) in &table {
+                assert_eq!(mapping.bone_of_joint[*joint], Some(*joint), "{}", s.joints[*joint].name);
+            }
+        }
+        // Bad input is a typed error, never a panic.
+        let no_ext = glb(&serde_json::json!({ "nodes": nodes }));
+        for bytes in [&b"not a glb"[..], &b"glTF"[..], &glb(&serde_json::json!({}))[..20], &no_ext[..]] {
+            assert!(matches!(RigMap::from_vrm(bytes), Err(GestureError::Rig(_))), "{bytes:?}");
+        }
+    }
+
+    #[test]
+    fn a_rig_facing_the_other_way_is_turned_half_a_turn() {
+        let (s, facing_z) = canonical_rig(str::to_owned, Quat::IDENTITY);
+        assert_eq!(facing_fix(&s, &facing_z, &RigMap::default()), None, "the mannequin faces +Z as the model");
+        let (_, facing_minus_z) = canonical_rig(str::to_owned, Quat::from_rotation_y(std::f32::consts::PI));
+        let m = facing_fix(&s, &facing_minus_z, &RigMap::default()).expect("turned");
+        assert!(m.angle_between(Quat::from_rotation_y(std::f32::consts::PI)) < 1e-4, "{m}");
+        // With the turn in its map, the rig is fixed: nothing more to do, and its arms are level.
+        let map = RigMap { model_to_character: m, ..RigMap::default() };
+        assert_eq!(facing_fix(&s, &facing_minus_z, &map), None);
+        let binding = bind(&s, &facing_minus_z, &map);
+        let arm = s.index("LeftArm").expect("arm");
+        let bone = binding.bones.iter().find(|b| b.joint == Some(arm)).expect("bound");
+        assert!(bone.align.angle_between(Quat::IDENTITY) < 1e-3, "the left arm needs no correction: {}", bone.align);
+        // A rig without upper arms is left as its map says.
+        let armless: Vec<_> = facing_minus_z.iter().filter(|b| !b.1.ends_with("Arm")).cloned().collect();
+        assert_eq!(facing_fix(&s, &armless, &RigMap::default()), None);
     }
 }
