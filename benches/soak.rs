@@ -8,6 +8,7 @@
 #![allow(clippy::print_stdout, clippy::print_stderr)]
 
 #[path = "../plugin/tests/common/soak.rs"]
+#[allow(dead_code, reason = "the bench runs the driver in wall time, without the test's clocked engine")]
 mod soak;
 
 use std::time::{Duration, Instant};
@@ -40,6 +41,8 @@ fn main() {
         16,
         7,
         Duration::from_millis(8),
+        None,
+        None,
         |n| marks.push((n, rss_mb())),
     );
     let warm = marks.first().map_or(f64::NAN, |m| m.1);
@@ -76,4 +79,9 @@ fn main() {
         report.doubled.is_empty() && report.unanswered.is_empty() && report.jobs_left == 0 && report.sounds_left == 0,
         "{report:?}"
     );
+    assert!(report.finished_twice.is_empty() && report.never_finished.is_empty(), "{report:?}");
+    assert_eq!((report.entities_gained, report.clip_assets_gained), (0, 0), "{report:?}");
+    // The memory target: what the process holds at the end within 10 % of what it held once
+    // the first 20 requests had ended (a leak grows with the requests).
+    assert!(end <= 1.10 * warm, "RSS grew from {warm:.1} MB to {end:.1} MB over the soak");
 }

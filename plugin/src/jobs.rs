@@ -140,6 +140,16 @@ impl GestureJobs {
     pub fn running(&self) -> usize {
         self.running.len()
     }
+    /// Running jobs whose worker has not yet handed back their end (it may have handed back
+    /// every chunk). Zero: nothing is being computed for the app, so a test or tool that waits
+    /// for it after each update runs the app in lockstep with the workers.
+    pub fn in_flight(&self) -> usize {
+        self.running.iter().filter(|r| !r.mailbox.ended()).count()
+    }
+    /// Of those, the cancelled ones (their worker has yet to notice and wind them down).
+    pub fn winding_down(&self) -> usize {
+        self.running.iter().filter(|r| r.cancelled && !r.mailbox.ended()).count()
+    }
     /// Progress of each live running job: (id, entity, frames done, frames total).
     pub fn progress(&self) -> Vec<(JobId, Entity, usize, usize)> {
         use std::sync::atomic::Ordering::Relaxed;
@@ -220,8 +230,10 @@ fn interrupt(
 fn speaker_removed(mut world: DeferredWorld, ctx: HookContext) {
     let entity = ctx.entity;
     let mut sounds: Vec<SoundId> = Vec::new();
+    let mut ended = None;
     if let Some(SpeakerState::Playing(p)) = world.get::<SpeakerState>(entity) {
         sounds.extend(p.audio);
+        ended = Some(p.job);
     }
     if let Some(f) = world.get::<FadingLine>(entity) {
         sounds.extend(f.0.audio);
@@ -232,6 +244,11 @@ fn speaker_removed(mut world: DeferredWorld, ctx: HookContext) {
     let cancelled = world.get_resource_mut::<GestureJobs>().map(|mut jobs| jobs.cancel_for(entity)).unwrap_or_default();
     for job in cancelled {
         world.write_message(GestureCancelled { entity, job });
+    }
+    // A line that was playing ends here too: every line that played gets its one
+    // PlaybackFinished (as a message only: the entity's observers go with it).
+    if let Some(job) = ended {
+        world.write_message(PlaybackFinished { entity, job, interrupted: true });
     }
 }
 

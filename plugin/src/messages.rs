@@ -58,7 +58,8 @@ pub struct GestureCancelled {
     pub job: JobId,
 }
 
-/// A line that played has ended: it finished, was stopped, or was interrupted by a new line.
+/// A line that played has ended: it finished, was stopped, was interrupted by a new line, or
+/// its speaker was despawned (then as a message only, `interrupted`).
 #[derive(Message, EntityEvent, Debug, Clone)]
 pub struct PlaybackFinished {
     /// The speaker.

@@ -40,15 +40,24 @@ pub(crate) enum LineEvent {
     Done(Result<(), GestureError>),
 }
 
-/// Where a worker leaves a line's events for the ECS.
+/// Where a worker leaves a line's events for the ECS, and whether it has left the last.
 #[derive(Debug, Default)]
-pub(crate) struct Mailbox(Mutex<VecDeque<LineEvent>>);
+pub(crate) struct Mailbox(Mutex<VecDeque<LineEvent>>, std::sync::atomic::AtomicBool);
 
 impl Mailbox {
     pub(crate) fn post(&self, e: LineEvent) {
+        let end = matches!(e, LineEvent::Done(_));
         if let Ok(mut q) = self.0.lock() {
             q.push_back(e);
         }
+        if end {
+            self.1.store(true, std::sync::atomic::Ordering::Release);
+        }
+    }
+
+    /// Whether the line's end has been posted.
+    pub(crate) fn ended(&self) -> bool {
+        self.1.load(std::sync::atomic::Ordering::Acquire)
     }
 
     /// Everything posted so far.
