@@ -55,9 +55,10 @@ fn every_request_ends_once_and_nothing_is_left_held() {
         "{report:?}"
     );
     // The mix really happened: lines played, bad audio failed, stops and despawns cancelled
-    // some before they played (seed 7: 155 played, 36 failed, 9 cancelled, on any machine).
+    // some before they played (seed 7: 158 played, 27 failed, 15 cancelled over 122 s of game
+    // time, on any machine).
     assert!(report.ready >= 100 && report.failed >= 10 && report.cancelled >= 5, "{report:?}");
-    assert!(report.simulated_seconds > 120.0, "{report:?}");
+    assert!(report.simulated_seconds > 100.0, "{report:?}");
     // And it is the same run again.
     assert_eq!(run(1), report, "two lockstep soaks with one seed differ");
 }

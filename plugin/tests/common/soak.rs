@@ -436,6 +436,18 @@ pub fn soak(
                 app.world_mut().entity_mut(speaker).despawn();
                 slots[slot] = spawn_speaker(app.world_mut(), skeleton, slot);
             }
+            93..=96 => {
+                // A scene starts: four speakers asked in one frame. (In lockstep each goes to
+                // a worker of its own; batches have their own tests, in defaults.rs and
+                // lifecycle.rs.)
+                for k in 0..4 {
+                    if report.requests < requests {
+                        let who = slots[(slot + 3 * k) % speakers];
+                        app.world_mut().write_message(DialogueRequest::new(who, voice(&mut rng)));
+                        report.requests += 1;
+                    }
+                }
+            }
             _ => {}
         }
         if ended(&app) >= next_mark {
