@@ -475,6 +475,15 @@ fn start_jobs(
     }
 }
 
+/// Drops `value` on `AsyncComputeTaskPool` (inline without one): freeing a long line's buffers
+/// takes time in proportion to them.
+fn drop_off_frame<T: Send + 'static>(value: T) {
+    match bevy::tasks::AsyncComputeTaskPool::try_get() {
+        Some(pool) => pool.spawn(async move { drop(value) }).detach(),
+        None => drop(value),
+    }
+}
+
 /// Hands a baked line to its mailbox off the frame: copying a long clip's frames and making its
 /// sound's frames take time in proportion to the line (a 10-minute line's, tens of
 /// milliseconds), so they run on `AsyncComputeTaskPool` (inline without one).
@@ -590,7 +599,12 @@ fn poll_jobs(
             i += 1;
             continue;
         };
-        let job = jobs.running.swap_remove(i);
+        let mut job = jobs.running.swap_remove(i);
+        // The job may hold the last reference to its line's samples (a long line's are hundreds
+        // of megabytes, whose freeing took 12 ms of a frame): they go on a task.
+        if let Some(audio) = job.audio.take() {
+            drop_off_frame(audio);
+        }
         if job.cancelled {
             continue;
         }
