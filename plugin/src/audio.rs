@@ -15,12 +15,12 @@ use kira::track::{SpatialTrackBuilder, SpatialTrackHandle};
 use kira::{AudioManager, AudioManagerSettings, Decibels, Tween};
 
 use crate::dialogue::DialogueClip;
-use crate::sets::{GestureSystems, PlaybackSteps};
+use crate::sets::PlaybackSteps;
 
 /// Plays each line's audio through kira, at the speaker's position, heard from the
 /// [`DialogueListener`]: inserts the [`DialogueAudio`] resource for [`backend`](Self::backend)
 /// (the sound card, falling back to kira's silent mock backend) and, first in
-/// [`GestureSystems::Playback`], renders the mock backend and moves the listener. While a line's
+/// [`GestureSystems::Playback`](crate::GestureSystems::Playback), renders the mock backend and moves the listener. While a line's
 /// audio plays, its clock follows the audio, so lips and hands stay in sync.
 ///
 /// Disabled, it is as [`AudioBackendChoice::None`]: no `DialogueAudio`, lines are silent and
@@ -37,7 +37,7 @@ impl Plugin for GestureAudioPlugin {
         if let Some(audio) = make_audio(self.backend) {
             app.insert_resource(audio);
         }
-        app.add_systems(PostUpdate, advance_audio.in_set(PlaybackSteps::Audio).in_set(GestureSystems::Playback));
+        app.add_systems(PostUpdate, advance_audio.in_set(PlaybackSteps::Audio));
     }
 }
 

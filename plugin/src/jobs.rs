@@ -20,7 +20,7 @@ use crate::error::GestureError;
 use crate::layer::{GestureLayer, JointMask};
 use crate::library::{GestureLibraries, GestureLibrary};
 use crate::messages::{GestureCancelled, GestureFailed, GestureReady, GestureStarted, PlaybackFinished};
-use crate::sets::{GestureSystems, JobSteps};
+use crate::sets::JobSteps;
 use crate::settings::{GestureOverrides, GestureSettings, check_base};
 use crate::speaker::{DialogueRequest, FadingLine, JobId, Playback, Speaker, SpeakerState, StopSpeaking};
 use crate::workers::{LineAudio, LineEvent, LineJob, Mailbox, Workers};
@@ -31,7 +31,7 @@ use crate::workers::{LineAudio, LineEvent, LineJob, Mailbox, Workers};
 /// that stream its motion chunk by chunk, and starts its playback the frame its first chunk
 /// arrives. It keeps the [`GestureJobs`] resource, sends [`GestureStarted`], [`GestureReady`],
 /// [`GestureFailed`] and [`GestureCancelled`], and cancels a speaker's line when its `Speaker`
-/// is removed. Its systems run in [`GestureSystems::Jobs`] (`Update`), after the engine's.
+/// is removed. Its systems run in [`GestureSystems::Jobs`](crate::GestureSystems::Jobs) (`Update`), after the engine's.
 ///
 /// The workers start once an [`EngineHandle`] resource exists: the engine plugin inserts it
 /// when the engine has loaded (a game that loads its engine itself can insert one, with the
@@ -48,10 +48,7 @@ impl Plugin for GestureJobsPlugin {
         app.world_mut().register_component_hooks::<Speaker>().on_remove(speaker_removed);
         app.init_resource::<GestureJobs>().init_resource::<GestureLibraries>().add_systems(
             Update,
-            (start_workers, accept_requests, start_jobs, poll_jobs)
-                .chain()
-                .in_set(JobSteps::Requests)
-                .in_set(GestureSystems::Jobs),
+            (start_workers, accept_requests, start_jobs, poll_jobs).chain().in_set(JobSteps::Requests),
         );
     }
 

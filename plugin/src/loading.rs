@@ -15,7 +15,7 @@ use crate::engine::source::{ComputeDevice, EngineHandle, EngineSource, EngineSta
 use crate::engine::traits::GestureEngine;
 use crate::error::GestureError;
 use crate::messages::EngineStatusChanged;
-use crate::sets::{GestureSystems, JobSteps};
+use crate::sets::JobSteps;
 use crate::settings::check_base;
 
 /// Loads the engine at start-up, on a task that never blocks a frame, on the plugin's own
@@ -23,7 +23,7 @@ use crate::settings::check_base;
 /// [`EngineStatusChanged`] when loading ends, and then inserts the [`EngineHandle`] (the engine
 /// and the pool) and the [`ModelSkeleton`] rigs are bound to. A checkpoint asset
 /// ([`EngineSource::Asset`]) is first loaded through the `AssetServer`. Its systems run first in
-/// [`GestureSystems::Jobs`] (`Update`).
+/// [`GestureSystems::Jobs`](crate::GestureSystems::Jobs) (`Update`).
 ///
 /// Disabled, no engine loads and no thread pool is made: baked lines still play (on the
 /// skeleton of their bake), generated lines wait, unless the game inserts an [`EngineHandle`]
@@ -70,10 +70,7 @@ impl Plugin for GestureEnginePlugin {
         })
         .init_resource::<EngineStatus>()
         .add_systems(PreStartup, start_engine_load)
-        .add_systems(
-            Update,
-            (await_engine_asset, poll_engine_load).chain().in_set(JobSteps::Engine).in_set(GestureSystems::Jobs),
-        );
+        .add_systems(Update, (await_engine_asset, poll_engine_load).chain().in_set(JobSteps::Engine));
     }
 
     fn finish(&self, app: &mut App) {

@@ -33,15 +33,10 @@ pub struct GesturePlaybackPlugin;
 
 impl Plugin for GesturePlaybackPlugin {
     fn build(&self, app: &mut App) {
-        app.register_type::<GestureLayer>()
-            .add_systems(Update, bind_rigs.in_set(JobSteps::Bind).in_set(GestureSystems::Jobs))
-            .add_systems(
-                PostUpdate,
-                (
-                    advance_playback.in_set(PlaybackSteps::Clock).in_set(GestureSystems::Playback),
-                    write_poses.in_set(GestureSystems::Pose),
-                ),
-            );
+        app.register_type::<GestureLayer>().add_systems(Update, bind_rigs.in_set(JobSteps::Bind)).add_systems(
+            PostUpdate,
+            (advance_playback.in_set(PlaybackSteps::Clock), write_poses.in_set(GestureSystems::Pose)),
+        );
     }
 
     fn finish(&self, app: &mut App) {

@@ -834,3 +834,23 @@ fn lines_leave_the_grid_to_the_model_unless_told_otherwise() {
     let want: Vec<_> = cases.iter().enumerate().map(|(i, (_, s, g))| (i as u64, *s, *g)).collect();
     assert_eq!(got, want);
 }
+
+#[test]
+fn the_plugins_schedules_have_no_redundant_set_edges() {
+    use bevy::ecs::schedule::{LogLevel, ScheduleBuildSettings, ScheduleLabel};
+    // A system placed in a step set and again in the step's parent set makes Bevy warn at start
+    // (what a game's log would show); as errors here, the schedules refuse to build.
+    let mut app = App::new();
+    app.add_plugins((MinimalPlugins, TransformPlugin)).add_plugins(
+        PersonaGestorPlugins::default()
+            .with_engine(EngineSource::Custom(Arc::new(StubEngine::default())))
+            .with_audio(AudioBackendChoice::Mock),
+    );
+    for label in [Update.intern(), PostUpdate.intern()] {
+        app.edit_schedule(label, |s| {
+            s.set_build_settings(ScheduleBuildSettings { hierarchy_detection: LogLevel::Error, ..Default::default() });
+        });
+    }
+    // Building the schedules (the first update) panics on an error.
+    app.update();
+}
