@@ -110,7 +110,9 @@ pub fn open_generator(
         });
     }
     if is_released(weights) {
-        Ok(Box::new(ReleasedModel::open(weights, wavlm_dir, device)?))
+        let mut model = ReleasedModel::open(weights, wavlm_dir, device)?;
+        model.set_options(options);
+        Ok(Box::new(model))
     } else {
         Ok(Box::new(GestureModel::load(weights, wavlm_dir, device)?.with_options(options)))
     }

@@ -170,6 +170,23 @@ impl GestureGenerator for ReleasedModel {
         self.net.dims().motion
     }
 
+    /// The released network runs on burn's operations only: bf16 step weights do not apply to
+    /// it, and asking for them says so (once) rather than doing nothing in silence.
+    fn set_weights(&mut self, precision: crate::gemm::WeightPrecision) {
+        if precision != crate::gemm::WeightPrecision::F32 {
+            static SAID: std::sync::Once = std::sync::Once::new();
+            SAID.call_once(|| {
+                log::warn!(
+                    "the authors' released network has no CPU-kernel path: its weights stay f32 ({precision:?} asked)"
+                )
+            });
+        }
+    }
+
+    fn set_options(&mut self, options: &crate::options::ModelOptions) {
+        self.set_weights(options.weights);
+    }
+
     fn fps(&self) -> f64 {
         FPS
     }
