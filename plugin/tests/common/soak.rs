@@ -312,14 +312,12 @@ fn on_disk(
             matches!(app.world().resource::<AssetServer>().load_state(h), LoadState::Loaded | LoadState::Failed(_))
         })
     };
-    for _ in 0..3000 {
-        if settled(app) {
-            break;
-        }
+    let since = std::time::Instant::now();
+    while !settled(app) {
+        assert!(since.elapsed() < Duration::from_secs(60), "the soak's WAVs never loaded");
         tick(app);
         std::thread::sleep(Duration::from_millis(1));
     }
-    assert!(settled(app), "the soak's WAVs never loaded");
     // Replaced on disk after it loaded: the loaded clip stays what it was (no hot reload).
     std::fs::write(lines.join("replaced.wav"), b"not a wav any more").expect("replace");
     handles
@@ -392,11 +390,11 @@ pub fn soak(
         }
         std::thread::sleep(pace);
     };
-    for _ in 0..600 {
+    // Waits are bounded in wall time, not frames: a slow machine takes more frames to load.
+    let since = std::time::Instant::now();
+    while *app.world().resource::<EngineStatus>() == EngineStatus::Loading {
+        assert!(since.elapsed() < Duration::from_secs(120), "the engine never loaded");
         tick(&mut app);
-        if *app.world().resource::<EngineStatus>() != EngineStatus::Loading {
-            break;
-        }
     }
     let files = assets.map(|dir| on_disk(&mut app, dir, skeleton, &tick)).unwrap_or_default();
     let entities_at_start = app.world_mut().query::<Entity>().iter(app.world()).count();
