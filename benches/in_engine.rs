@@ -128,7 +128,7 @@ fn run(npcs: usize, steps: usize, threads: usize) -> Row {
     let clip = line();
     let t0 = Instant::now();
     for &s in &speakers {
-        app.world_mut().write_message(DialogueRequest::new(s, DialogueLine::Ready(clip.clone())));
+        app.world_mut().write_message(DialogueRequest::new(s, DialogueLine::ready(clip.clone())));
     }
     let mut busy = Vec::new();
     let mut ready_at: Vec<Option<f64>> = vec![None; npcs];

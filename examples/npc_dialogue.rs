@@ -174,8 +174,9 @@ fn setup(
             npc.insert((StepInPlace::default(), GestureLayer::upper_body()));
         }
         if options.frames.is_some() {
-            // Smoke run: everyone talks at once so the screenshot shows gestures.
-            npc.say(lines[0].clone());
+            // Smoke run: everyone talks at once so the screenshot shows gestures (and cues).
+            let at = GlobalTransform::from(Transform::from_xyz(x, 0.0, 0.0));
+            npc.say(with_cues(name, lines[0].clone(), &at, Vec3::new(2.4, 0.8, 2.3)));
         }
     }
 }
@@ -228,17 +229,34 @@ fn move_player(keys: Res<ButtonInput<KeyCode>>, time: Res<Time>, mut player: Que
 fn talk_on_approach(
     mut commands: Commands,
     player: Query<&Transform, With<Player>>,
-    mut npcs: Query<(Entity, &GlobalTransform, &SpeakerState, &mut Npc)>,
+    mut npcs: Query<(Entity, &GlobalTransform, &SpeakerState, &Name, &mut Npc)>,
 ) {
     let Ok(p) = player.single() else { return };
-    for (e, at, state, mut npc) in &mut npcs {
+    for (e, at, state, name, mut npc) in &mut npcs {
         let near = at.translation().with_y(0.0).distance(p.translation.with_y(0.0)) < TALK_DISTANCE;
         if near && !state.is_busy() && npc.cooldown <= 0.0 && !npc.lines.is_empty() {
             let line = npc.lines[npc.next % npc.lines.len()].clone();
             npc.next += 1;
             npc.cooldown = 2.0;
-            commands.entity(e).say(line);
+            commands.entity(e).say(with_cues(name, line, at, p.translation));
         }
+    }
+}
+
+/// Mira's script: she points at the player a second into her line, the direction taken from
+/// where the player stands when she is asked. Bram's nod and Odo's shrug come with their WAVs
+/// (`assets/lines/*.cues.json`), so a bake picks them up and their lines still play baked.
+fn with_cues(name: &str, line: Handle<DialogueClip>, at: &GlobalTransform, player: Vec3) -> DialogueLine {
+    let line = DialogueLine::clip(line);
+    match name {
+        "mira" => {
+            // The player in her frame (the mannequin faces +Z, its left is +X), from her shoulder.
+            let (_, rotation, position) = at.to_scale_rotation_translation();
+            let to = rotation.inverse() * (player - (position + Vec3::Y * 1.4));
+            let to = to.normalize_or(Vec3::Z).as_dvec3().to_array();
+            line.with_cue(Cue::new(CueKind::Point, 1.0).with_hand(Hand::Right).with_target(to))
+        }
+        _ => line,
     }
 }
 

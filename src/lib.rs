@@ -12,6 +12,7 @@ pub mod distill;
 pub mod eval;
 pub mod gltf;
 pub mod inspect;
+pub mod line_cues;
 pub mod mannequin;
 pub mod plot;
 pub mod sheet;

@@ -47,6 +47,7 @@ fn options(input: &Path, out: &Path) -> BakeOptions {
         jobs: Some(2),
         progress: false,
         model: ModelOptions::default(),
+        settle_pauses: true,
     }
 }
 

@@ -34,6 +34,7 @@ fn a_baked_glb_loads_in_bevys_gltf_loader() {
         jobs: Some(1),
         progress: false,
         model: persona_gestor::model::ModelOptions::default(),
+        settle_pauses: true,
     };
     let summary = run(&opts).expect("bake");
     assert_eq!(summary.done, 1, "{:?}", summary.failed);

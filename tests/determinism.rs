@@ -94,7 +94,7 @@ fn plugin_clips(wavs: &[PathBuf], threads: usize) -> Vec<persona_gestor::motion:
             }
             let clip = DialogueClip::from_wav_bytes(&std::fs::read(wav).expect("wav")).expect("clip");
             app.world_mut()
-                .write_message(DialogueRequest::new(speaker, DialogueLine::Ready(std::sync::Arc::new(clip))));
+                .write_message(DialogueRequest::new(speaker, DialogueLine::ready(std::sync::Arc::new(clip))));
             speaker
         })
         .collect();

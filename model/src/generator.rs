@@ -16,6 +16,7 @@ use crate::output::GestureFeatures;
 use crate::released::{ReleasedModel, is_released};
 use crate::sampler::{SamplerKind, StepEvent};
 use crate::schedule::TimestepGrid;
+use crate::steering::Steer;
 use crate::stream::{BatchStream, FeatureStream};
 
 pub use crate::gesture_generator::{GestureGenerator, OFFLINE_CHUNK};
@@ -68,6 +69,29 @@ impl GestureGenerator for GestureModel {
         options: SamplerOptions,
     ) -> Option<Result<Box<dyn BatchStream + 'a>>> {
         Some(GestureModel::stream_batch(self, items, options).map(|s| Box::new(s) as Box<dyn BatchStream + 'a>))
+    }
+
+    fn stream_steered<'a>(
+        &'a self,
+        wave: &Waveform,
+        options: SamplerOptions,
+        seed: u64,
+        steer: &Steer,
+    ) -> Result<Box<dyn FeatureStream + 'a>> {
+        let stream = GestureModel::stream_batch_steered(self, &[(wave, seed)], options, vec![steer.clone()])?;
+        Ok(Box::new(SingleLine(stream)))
+    }
+
+    fn stream_batch_steered<'a>(
+        &'a self,
+        items: &[(&Waveform, u64)],
+        options: SamplerOptions,
+        steer: &[Steer],
+    ) -> Option<Result<Box<dyn BatchStream + 'a>>> {
+        Some(
+            GestureModel::stream_batch_steered(self, items, options, steer.to_vec())
+                .map(|s| Box::new(s) as Box<dyn BatchStream + 'a>),
+        )
     }
 }
 
@@ -206,6 +230,9 @@ impl GestureGenerator for WithStudent {
     fn min_seconds(&self) -> f64 {
         self.teacher.min_seconds().max(self.student.min_seconds())
     }
+    fn frames_for_wave(&self, wave: &Waveform) -> usize {
+        self.teacher.frames_for_wave(wave)
+    }
     fn default_smoothing(&self) -> Option<(usize, usize)> {
         self.teacher.default_smoothing()
     }
@@ -231,6 +258,25 @@ impl GestureGenerator for WithStudent {
     ) -> Option<Result<Box<dyn BatchStream + 'a>>> {
         let (model, options) = self.pick(options);
         model.stream_batch(items, options)
+    }
+    fn stream_steered<'a>(
+        &'a self,
+        wave: &Waveform,
+        options: SamplerOptions,
+        seed: u64,
+        steer: &Steer,
+    ) -> Result<Box<dyn FeatureStream + 'a>> {
+        let (model, options) = self.pick(options);
+        model.stream_steered(wave, options, seed, steer)
+    }
+    fn stream_batch_steered<'a>(
+        &'a self,
+        items: &[(&Waveform, u64)],
+        options: SamplerOptions,
+        steer: &[Steer],
+    ) -> Option<Result<Box<dyn BatchStream + 'a>>> {
+        let (model, options) = self.pick(options);
+        model.stream_batch_steered(items, options, steer)
     }
 }
 

@@ -5,12 +5,13 @@
 use std::ops::ControlFlow;
 
 use crate::audio::Waveform;
-use crate::error::Result;
+use crate::error::{ModelError, Result};
 use crate::gemm::WeightPrecision;
 use crate::options::ModelOptions;
 use crate::output::{CancelToken, GestureFeatures};
 use crate::sampler::{SamplerOptions, StepEvent};
 use crate::schedule::TimestepGrid;
+use crate::steering::Steer;
 use crate::stream::{BatchStream, FeatureStream};
 
 /// Frames an offline generation computes at once (20 s at 20 fps): large enough that per-step
@@ -55,6 +56,11 @@ pub trait GestureGenerator: Send + Sync + std::fmt::Debug {
     fn fps(&self) -> f64;
     /// Shortest audio accepted, seconds.
     fn min_seconds(&self) -> f64;
+    /// Frames it makes for `wave` (what a stream's `total_frames` will say, without starting
+    /// one).
+    fn frames_for_wave(&self, wave: &Waveform) -> usize {
+        (wave.seconds() * self.fps()).round() as usize
+    }
     /// Savitzky–Golay post-filter (window, order) its output is meant to get, if any.
     fn default_smoothing(&self) -> Option<(usize, usize)> {
         None
@@ -78,6 +84,34 @@ pub trait GestureGenerator: Send + Sync + std::fmt::Debug {
         None
     }
 
+    /// [`stream`](Self::stream) with the sampler steered towards `steer`'s targets (script
+    /// cues, rest in pauses: [`crate::steering`]). A generator that cannot steer refuses
+    /// anything but an empty steering.
+    fn stream_steered<'a>(
+        &'a self,
+        wave: &Waveform,
+        options: SamplerOptions,
+        seed: u64,
+        steer: &Steer,
+    ) -> Result<Box<dyn FeatureStream + 'a>> {
+        if steer.is_empty() {
+            self.stream(wave, options, seed)
+        } else {
+            Err(ModelError::InvalidInput(format!("{self:?} cannot be steered (script cues)")))
+        }
+    }
+
+    /// [`stream_batch`](Self::stream_batch) with line `b` steered towards `steer[b]`; `None`:
+    /// stream them one by one ([`stream_steered`](Self::stream_steered)).
+    fn stream_batch_steered<'a>(
+        &'a self,
+        items: &[(&Waveform, u64)],
+        options: SamplerOptions,
+        steer: &[Steer],
+    ) -> Option<Result<Box<dyn BatchStream + 'a>>> {
+        if steer.iter().all(Steer::is_empty) { self.stream_batch(items, options) } else { None }
+    }
+
     /// Generates one utterance; `on_step` sees every denoising step and cancels by returning
     /// `Break`. Deterministic for a given seed and backend. The stream, read in chunks of
     /// [`OFFLINE_CHUNK`] frames: the same clip as one chunk (streaming is exact), with memory
@@ -89,7 +123,20 @@ pub trait GestureGenerator: Send + Sync + std::fmt::Debug {
         seed: u64,
         on_step: &mut dyn FnMut(&StepEvent<'_>) -> ControlFlow<()>,
     ) -> Result<GestureFeatures> {
-        let mut stream = self.stream(wave, options, seed)?;
+        self.generate_steered(wave, options, seed, &Steer::default(), on_step)
+    }
+
+    /// [`generate_with`](Self::generate_with) steered towards `steer`'s targets
+    /// ([`stream_steered`](Self::stream_steered)).
+    fn generate_steered(
+        &self,
+        wave: &Waveform,
+        options: SamplerOptions,
+        seed: u64,
+        steer: &Steer,
+        on_step: &mut dyn FnMut(&StepEvent<'_>) -> ControlFlow<()>,
+    ) -> Result<GestureFeatures> {
+        let mut stream = self.stream_steered(wave, options, seed, steer)?;
         let mut out = stream.next_chunk(OFFLINE_CHUNK, on_step)?;
         while !stream.is_done() {
             out.data.extend(stream.next_chunk(OFFLINE_CHUNK, on_step)?.data);

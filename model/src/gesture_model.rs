@@ -17,6 +17,7 @@ use crate::options::ModelOptions;
 use crate::output::{CancelToken, GestureFeatures};
 use crate::sampler::{Guidance, Guided, Staircase, StepEvent, seeded_staircase};
 use crate::schedule::NoiseSchedule;
+use crate::steering::Steer;
 use crate::stream::BatchStream;
 
 pub use crate::sampler::{DEFAULT_CLIP, SamplerOptions};
@@ -153,6 +154,17 @@ impl GestureModel {
     /// [`ModelStream::next_chunk`] hands out frames in order, each chunk exactly what the
     /// whole generation holds at those frames.
     pub fn stream_batch(&self, items: &[(&Waveform, u64)], options: SamplerOptions) -> Result<ModelStream<'_>> {
+        self.stream_batch_steered(items, options, vec![Steer::default(); items.len()])
+    }
+
+    /// [`stream_batch`](Self::stream_batch) with line `b` steered towards `steer[b]`
+    /// ([`crate::steering`]).
+    pub fn stream_batch_steered(
+        &self,
+        items: &[(&Waveform, u64)],
+        options: SamplerOptions,
+        steer: Vec<Steer>,
+    ) -> Result<ModelStream<'_>> {
         if items.is_empty() {
             return Err(ModelError::InvalidInput("no utterance to generate".into()));
         }
@@ -184,7 +196,8 @@ impl GestureModel {
             &lengths,
             cfg.motion_channels,
             &self.device,
-        )?;
+        )?
+        .steered(steer, &lengths)?;
         Ok(ModelStream { stairs, lengths, channels: cfg.motion_channels, fps: cfg.fps })
     }
 

@@ -52,6 +52,7 @@ pub mod prosody;
 pub mod released;
 pub mod sampler;
 pub mod schedule;
+pub mod steering;
 pub mod stream;
 pub mod tokens;
 pub mod wavlm;

@@ -17,6 +17,7 @@ use serde::{Deserialize, Serialize};
 use crate::error::{ModelError, Result};
 use crate::noise::{FrameNoise, NoiseSource, SeededNoise};
 use crate::schedule::{NoiseSchedule, TimestepGrid};
+use crate::steering::{BatchSteer, Steer, SteerMode};
 
 /// Something that predicts the noise in a whole x_t (or v: what its output stands for is the
 /// network's [`Prediction`], which the sampler is given separately). Implementors hold their
@@ -219,6 +220,18 @@ struct StepCoefs {
     /// DDIM only: √ᾱ of the step it lands on, and the coefficient of ε̂ there, for the update
     /// written through x̂₀ (x_{k+1} = √ᾱ′·x̂₀ + dir·ε̂ + σ·z) that a v-network takes.
     ddim: Option<(f64, f64)>,
+    /// How x_{k+1} moves with x̂₀, at a fixed x_k: with the ε̂ consistent with x̂₀ (steering's
+    /// [`SteerMode::Estimate`]) and with the network's own ε̂ kept ([`SteerMode::Replace`]).
+    x0_gain: (f64, f64),
+}
+
+impl StepCoefs {
+    fn steer_gain(&self, mode: SteerMode) -> f64 {
+        match mode {
+            SteerMode::Estimate => self.x0_gain.0,
+            SteerMode::Replace => self.x0_gain.1,
+        }
+    }
 }
 
 fn step_coefs(schedule: &NoiseSchedule, kind: SamplerKind, timesteps: &[usize]) -> Vec<StepCoefs> {
@@ -251,7 +264,16 @@ fn step_coefs(schedule: &NoiseSchedule, kind: SamplerKind, timesteps: &[usize]) 
                     Some((abar_prev.sqrt(), (1.0 - abar_prev - sigma * sigma).max(0.0).sqrt()))
                 }
             };
-            StepCoefs { t, abar, c_x, c_e, sigma, ddim }
+            let consistent = -c_e * abar.sqrt() / (1.0 - abar).sqrt();
+            let replace = match ddim {
+                Some((sa_prev, _)) => sa_prev,
+                // DDPM's posterior mean weighs x̂₀ by β·√ᾱ_{t−1} / (1 − ᾱ_t).
+                None => {
+                    let abar_prev = if t > 0 { schedule.alphas_cumprod[t - 1] } else { 1.0 };
+                    schedule.betas[t] * abar_prev.sqrt() / (1.0 - abar)
+                }
+            };
+            StepCoefs { t, abar, c_x, c_e, sigma, ddim, x0_gain: (consistent, replace) }
         })
         .collect()
 }
@@ -259,7 +281,7 @@ fn step_coefs(schedule: &NoiseSchedule, kind: SamplerKind, timesteps: &[usize]) 
 /// One update from a v-network's output `v` at `x`: x̂₀ = √ᾱ·x − √(1−ᾱ)·v (clamped to ±clip),
 /// ε̂ = (x − √ᾱ·x̂₀)/√(1−ᾱ), then DDIM through x̂₀, or DDPM's ε-form (whose coefficients are
 /// tame).
-fn v_update(c: &StepCoefs, x: Tensor<3>, v: Tensor<3>, clip: Option<f64>) -> Tensor<3> {
+fn v_update(c: &StepCoefs, x: Tensor<3>, v: Tensor<3>, clip: Option<f64>) -> (Tensor<3>, Tensor<3>) {
     let (sa, sb) = (c.abar.sqrt(), (1.0 - c.abar).sqrt());
     let x0 = x.clone() * (sa as f32) - v * (sb as f32);
     let x0 = match clip {
@@ -267,10 +289,11 @@ fn v_update(c: &StepCoefs, x: Tensor<3>, v: Tensor<3>, clip: Option<f64>) -> Ten
         None => x0,
     };
     let eps = (x.clone() - x0.clone() * (sa as f32)) * ((1.0 / sb) as f32);
-    match c.ddim {
-        Some((sa_prev, dir)) => x0 * (sa_prev as f32) + eps * (dir as f32),
+    let next = match c.ddim {
+        Some((sa_prev, dir)) => x0.clone() * (sa_prev as f32) + eps * (dir as f32),
         None => x * (c.c_x as f32) + eps * (c.c_e as f32),
-    }
+    };
+    (next, x0)
 }
 
 /// Where the starting noise x_T comes from.
@@ -336,6 +359,8 @@ pub struct Staircase<D, N> {
     noise: N,
     emitted: usize,
     device: Device,
+    /// Targets the clean-sample estimate is steered towards, if any.
+    steer: Option<BatchSteer>,
 }
 
 impl<D, N> std::fmt::Debug for Staircase<D, N> {
@@ -387,7 +412,15 @@ impl<D: ChunkDenoiser, N: NoiseSource> Staircase<D, N> {
             noise,
             emitted: 0,
             device,
+            steer: None,
         })
+    }
+
+    /// The same sampler steered item by item (`steer[b]` for batch item `b`, whose line has
+    /// `lengths[b]` frames): see [`crate::steering`]. Spans that do not fit are an error.
+    pub fn steered(mut self, steer: Vec<Steer>, lengths: &[usize]) -> Result<Self> {
+        self.steer = BatchSteer::new(steer, lengths, self.shape[2])?;
+        Ok(self)
     }
 
     /// The same sampler for a denoiser whose output is `prediction` (ε unless told).
@@ -483,24 +516,34 @@ impl<D: ChunkDenoiser, N: NoiseSource> Staircase<D, N> {
                 )));
             }
             let x = x_win.narrow(1, frames.start - window.start, frames.len());
-            let mut next = match self.prediction {
+            let steer = self.steer.as_ref().filter(|s| s.touches(&frames));
+            let (sa, sb) = (c.abar.sqrt(), (1.0 - c.abar).sqrt());
+            let (mut next, x0) = match self.prediction {
                 Prediction::Eps => {
-                    let eps = match self.clip {
+                    let (eps, x0) = match self.clip {
                         // Clamp x̂₀ and re-derive ε̂ from it, then take the step with the same formulas.
                         Some(clip) => {
-                            let (sa, sb) = (c.abar.sqrt(), (1.0 - c.abar).sqrt());
                             let x0 = ((x.clone() - eps * (sb as f32)) * ((1.0 / sa) as f32))
                                 .clamp(-clip as f32, clip as f32);
-                            (x.clone() - x0 * (sa as f32)) * ((1.0 / sb) as f32)
+                            ((x.clone() - x0.clone() * (sa as f32)) * ((1.0 / sb) as f32), steer.map(|_| x0))
                         }
-                        None => eps,
+                        None => {
+                            let x0 = steer.map(|_| (x.clone() - eps.clone() * (sb as f32)) * ((1.0 / sa) as f32));
+                            (eps, x0)
+                        }
                     };
-                    x * (c.c_x as f32) + eps * (c.c_e as f32)
+                    (x * (c.c_x as f32) + eps * (c.c_e as f32), x0)
                 }
-                Prediction::V => v_update(&c, x, eps, self.clip),
+                Prediction::V => {
+                    let (next, x0) = v_update(&c, x, eps, self.clip);
+                    (next, Some(x0))
+                }
             };
             if c.sigma > 0.0 {
                 next = next + self.noise.step_noise(k, frames.clone(), b, d, &self.device) * (c.sigma as f32);
+            }
+            if let (Some(steer), Some(x0)) = (steer, x0) {
+                next = steer.apply(next, x0, &frames, |mode| c.steer_gain(mode))?;
             }
             let event = StepEvent { index: k, total, t: c.t, frames: frames.clone(), state: &next };
             let go = on_step(&event);

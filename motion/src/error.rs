@@ -38,6 +38,10 @@ pub enum MotionError {
     /// Arrays of the wrong size.
     #[error("shape mismatch: {0}")]
     Shape(String),
+    /// A script cue that cannot be played: an unknown name, a parameter out of range, a
+    /// time outside the line.
+    #[error("script cue: {0}")]
+    Cue(String),
     /// A joint name that the skeleton lacks.
     #[error("unknown joint `{0}`")]
     UnknownJoint(String),

@@ -100,7 +100,7 @@ pub fn mirror_pose(pose: &Pose, map: &[usize]) -> Pose {
     out
 }
 
-const ROOT_COLUMNS: usize = 4;
+pub(crate) const ROOT_COLUMNS: usize = 4;
 
 impl MotionPipeline {
     /// Fits the pipeline on takes that share one hierarchy.

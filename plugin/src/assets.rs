@@ -14,7 +14,7 @@ use crate::library::{GestureLibraries, GestureLibrary, GestureLibraryLoader};
 /// [`GestureLibraries`] resource at `Startup`. Needs `AssetPlugin` (in `DefaultPlugins`),
 /// added before it; without one it registers nothing.
 ///
-/// Disabled (or without `AssetPlugin`), lines come as `DialogueLine::Ready` or `Samples`
+/// Disabled (or without `AssetPlugin`), lines come as `DialogueLine::ready` or `samples`
 /// only, `EngineSource::Asset` fails to load, and no library is loaded, so every line is
 /// generated; a game that registers its own loaders for these types can disable it.
 #[derive(Debug, Clone, Default)]
@@ -26,7 +26,7 @@ pub struct GestureAssetsPlugin {
 impl Plugin for GestureAssetsPlugin {
     fn build(&self, app: &mut App) {
         app.init_resource::<GestureLibraries>();
-        // Without AssetPlugin (tests, servers) lines come as DialogueLine::Ready or Samples.
+        // Without AssetPlugin (tests, servers) lines come as DialogueLine::ready or samples.
         if app.world().contains_resource::<AssetServer>() {
             app.init_asset::<DialogueClip>()
                 .register_asset_loader(DialogueClipLoader)
@@ -42,7 +42,7 @@ impl Plugin for GestureAssetsPlugin {
     fn finish(&self, app: &mut App) {
         if !app.is_plugin_added::<AssetPlugin>() {
             log::info!(
-                "GestureAssetsPlugin: no AssetPlugin, so dialogue clips and glTF characters cannot load; send DialogueLine::Ready or Samples"
+                "GestureAssetsPlugin: no AssetPlugin, so dialogue clips and glTF characters cannot load; send DialogueLine::ready or samples"
             );
         }
     }

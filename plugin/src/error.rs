@@ -37,6 +37,10 @@ pub enum GestureError {
     /// Cancelled by a newer request, a stop or a despawn.
     #[error("cancelled")]
     Cancelled,
+    /// A script cue cannot be played: an unknown name, a parameter out of range, a time
+    /// outside the line, a word the line has no timing for, a bad `.cues.json`.
+    #[error("script cue: {0}")]
+    Cue(String),
     /// The request named an entity without a `Speaker`.
     #[error("entity is not a speaker")]
     NotASpeaker,
@@ -62,7 +66,10 @@ impl From<ModelError> for GestureError {
 
 impl From<persona_gestor_motion::MotionError> for GestureError {
     fn from(e: persona_gestor_motion::MotionError) -> Self {
-        Self::Motion(e.to_string())
+        match e {
+            persona_gestor_motion::MotionError::Cue(m) => Self::Cue(m),
+            other => Self::Motion(other.to_string()),
+        }
     }
 }
 

@@ -13,7 +13,7 @@ use persona_gestor_model::schedule::TimestepGrid;
 use persona_gestor_motion::MotionClip;
 
 use crate::audio::{DialogueAudio, SoundId};
-use crate::dialogue::{DialogueClip, DialogueLine};
+use crate::dialogue::{DialogueClip, DialogueLine, LineSource};
 use crate::engine::source::{EngineHandle, EngineStatus, ModelSkeleton};
 use crate::engine::traits::{JobProgress, LineChunk};
 use crate::error::GestureError;
@@ -75,6 +75,7 @@ struct Pending {
     eta: f64,
     foot_lock: bool,
     chunks: persona_gestor_model::ChunkPlan,
+    settle_pauses: bool,
     requested: Instant,
     root_motion: bool,
 }
@@ -309,6 +310,7 @@ fn accept_requests(
             eta: eff.eta,
             foot_lock: eff.foot_lock,
             chunks: settings.chunk_plan(),
+            settle_pauses: settings.settle_pauses,
             requested: Instant::now(),
             root_motion: eff.root_motion && full_body,
         });
@@ -324,12 +326,12 @@ enum Resolved {
 }
 
 fn resolve(line: &DialogueLine, clips: Option<&Assets<DialogueClip>>, server: Option<&AssetServer>) -> Resolved {
-    match line {
-        DialogueLine::Ready(c) => Resolved::Ready(LineAudio::Clip(c.clone())),
-        DialogueLine::Samples { samples, channels, sample_rate } => {
+    match &line.source {
+        LineSource::Ready(c) => Resolved::Ready(LineAudio::Clip(c.clone())),
+        LineSource::Samples { samples, channels, sample_rate } => {
             Resolved::Ready(LineAudio::Raw { samples: samples.clone(), channels: *channels, sample_rate: *sample_rate })
         }
-        DialogueLine::Clip(h) => match clips.and_then(|c| c.get(h)) {
+        LineSource::Clip(h) => match clips.and_then(|c| c.get(h)) {
             Some(c) => Resolved::Ready(LineAudio::Clip(Arc::new(c.clone()))),
             None => match server.map(|s| s.load_state(h)) {
                 Some(bevy::asset::LoadState::Failed(e)) => {
@@ -385,7 +387,7 @@ fn start_jobs(
     let mut batch = Vec::new();
     let mut i = 0;
     while i < jobs.queue.len() && jobs.running.len() < settings.max_concurrent_jobs.max(1) {
-        if libraries_loading && matches!(jobs.queue[i].line, DialogueLine::Clip(_)) {
+        if libraries_loading && jobs.queue[i].line.handle().is_some() {
             i += 1;
             continue;
         }
@@ -434,8 +436,12 @@ fn start_jobs(
             log::debug!("job {}: a baked clip of {} frames, no generation", p.id, c.len());
             post_baked(mailbox.clone(), c, clip);
         } else {
+            let (cues, word_times) = script_of(&p.line, &audio);
             batch.push(LineJob {
                 audio,
+                cues,
+                word_times,
+                settle_pauses: p.settle_pauses,
                 seed: p.seed,
                 steps: p.steps,
                 grid: p.grid,
@@ -498,6 +504,18 @@ fn post_baked(mailbox: Arc<Mailbox>, c: Arc<MotionClip>, audio: Arc<DialogueClip
     }
 }
 
+/// A line's cues (its clip's sidecar's, then its own) and word timings (its own, else the
+/// sidecar's).
+fn script_of(line: &DialogueLine, audio: &LineAudio) -> (Arc<[persona_gestor_motion::cue::Cue]>, Option<Arc<[f64]>>) {
+    let sidecar = match audio {
+        LineAudio::Clip(c) => Some(c.script.clone()),
+        LineAudio::Raw { .. } => None,
+    };
+    let cues: Vec<_> = sidecar.iter().flat_map(|s| s.cues.iter().cloned()).chain(line.cues.iter().cloned()).collect();
+    let words = line.word_times.clone().or_else(|| sidecar.and_then(|s| s.words.as_ref().map(|w| Arc::from(&w[..]))));
+    (cues.into(), words)
+}
+
 /// The baked clip of a clip's line, with its audio, if a loaded library has one on the rig's
 /// skeleton.
 fn baked_clip(
@@ -507,7 +525,11 @@ fn baked_clip(
     baked: Option<&Assets<GestureLibrary>>,
     skeleton: Option<&ModelSkeleton>,
 ) -> Option<(Arc<persona_gestor_motion::MotionClip>, Arc<DialogueClip>)> {
-    let (DialogueLine::Clip(h), Some(baked), LineAudio::Clip(clip)) = (line, baked, audio) else { return None };
+    // Cues of the request's own were not baked (a bake reads the clip's sidecar only).
+    if !line.cues.is_empty() || line.word_times.is_some() {
+        return None;
+    }
+    let (Some(h), Some(baked), LineAudio::Clip(clip)) = (line.handle(), baked, audio) else { return None };
     let path = h.path()?.path().to_string_lossy().replace('\\', "/");
     let c = libraries.find(baked, &path)?;
     let fits = skeleton.is_none_or(|s| s.0.len() == c.skeleton.len());

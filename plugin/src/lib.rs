@@ -35,7 +35,7 @@ pub use audio::{
 };
 pub use base::PersonaGestorPlugin;
 pub use checkpoint::{GestureCheckpoint, GestureCheckpointLoader};
-pub use dialogue::{DialogueClip, DialogueClipLoader, DialogueClipSettings, DialogueLine};
+pub use dialogue::{DialogueClip, DialogueClipLoader, DialogueClipSettings, DialogueLine, LineSource};
 pub use engine::{
     BatchLines, ComputeDevice, EngineHandle, EngineRequest, EngineSource, EngineStatus, GestureEngine, JobProgress,
     LineChunk, LineStream, ModelEngine, ModelSkeleton,
@@ -55,6 +55,7 @@ pub use panel::{GesturePanel, GesturePanelPlugin};
 pub use persona_gestor_model::ModelOptions;
 /// How the model's CPU step weights are held ([`PersonaGestorPlugins::with_weights`]).
 pub use persona_gestor_model::WeightPrecision;
+pub use persona_gestor_motion::cue::{Cue, CueKind, CueTime, Hand, LineScript};
 pub use playback::GesturePlaybackPlugin;
 pub use rig::{BoneMapping, BonePreset, BoundBone, RigBinding, RigBone, RigMap, bind, facing_fix, map_bones};
 pub use sets::GestureSystems;

@@ -1,7 +1,7 @@
 //! Everything a game needs: `use bevy_persona_gestor::prelude::*;`.
 
 pub use crate::audio::{AudioBackendChoice, DialogueListener, GestureAudioPlugin};
-pub use crate::dialogue::{DialogueClip, DialogueLine};
+pub use crate::dialogue::{DialogueClip, DialogueLine, LineSource};
 pub use crate::engine::{ComputeDevice, EngineSource, EngineStatus, GestureEngine};
 pub use crate::error::GestureError;
 pub use crate::foot::{FootSkate, GestureFootCheckPlugin};
@@ -17,3 +17,4 @@ pub use crate::speaker::{DialogueRequest, JobId, Speaker, SpeakerCommands, Speak
 pub use crate::{
     GestureAssetsPlugin, GestureEnginePlugin, GestureSystems, ModelOptions, PersonaGestorPlugin, PersonaGestorPlugins,
 };
+pub use persona_gestor_motion::cue::{Cue, CueKind, Hand};

@@ -92,6 +92,12 @@ pub struct GestureSettings {
     pub first_chunk_frames: usize,
     /// Largest chunk of a streamed line, frames (chunks double up to it).
     pub max_chunk_frames: usize,
+    /// Steer the arms to rest through every pause of a second or more in a line's audio
+    /// ([`SettlePauses`](persona_gestor_model::steering::SettlePauses): found from the audio's
+    /// level against its own noise floor), so a character stops gesturing when nobody speaks,
+    /// whatever the voice or the room. On by default: without it the bundled model keeps
+    /// its hands moving in silence (see docs/real-voices.md).
+    pub settle_pauses: bool,
 }
 
 impl Default for GestureSettings {
@@ -112,6 +118,7 @@ impl Default for GestureSettings {
             volume: 1.0,
             first_chunk_frames: 10,
             max_chunk_frames: 80,
+            settle_pauses: true,
         }
     }
 }

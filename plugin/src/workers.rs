@@ -83,6 +83,9 @@ pub(crate) struct LineJob {
     pub eta: f64,
     pub foot_lock: bool,
     pub chunks: ChunkPlan,
+    pub cues: Arc<[persona_gestor_motion::cue::Cue]>,
+    pub word_times: Option<Arc<[f64]>>,
+    pub settle_pauses: bool,
     pub progress: Arc<JobProgress>,
     pub mailbox: Arc<Mailbox>,
     pub requested: Instant,
@@ -270,6 +273,9 @@ fn request_of(job: &LineJob, audio: Arc<DialogueClip>) -> EngineRequest {
         eta: job.eta,
         foot_lock: job.foot_lock,
         chunks: job.chunks,
+        cues: job.cues.clone(),
+        word_times: job.word_times.clone(),
+        settle_pauses: job.settle_pauses,
     }
 }
 

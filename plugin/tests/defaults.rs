@@ -80,7 +80,7 @@ fn the_default_plugin_generates_real_motion_with_the_bundled_model() {
     let clip = DialogueClip::from_wav_bytes(&std::fs::read(repo().join("assets/lines/greeting.wav")).expect("line"))
         .expect("decodes");
     let native_rate = clip.pcm.sample_rate;
-    app.world_mut().write_message(DialogueRequest::new(speaker, DialogueLine::Ready(Arc::new(clip))));
+    app.world_mut().write_message(DialogueRequest::new(speaker, DialogueLine::ready(Arc::new(clip))));
     assert!(update_until(&mut app, 3000, |a| !a.world().resource::<Seen>().0.is_empty()), "no line became ready");
     assert_eq!(app.world().resource::<Seen>().0, ["ready 1"]);
     assert_eq!(*app.world().resource::<EngineStatus>(), EngineStatus::Ready);
@@ -180,7 +180,7 @@ fn clips_with(lines: &[&str], plugins: PersonaGestorPlugins) -> Vec<Vec<persona_
     for (&s, name) in speakers.iter().zip(lines) {
         let clip = DialogueClip::from_wav_bytes(&std::fs::read(repo().join("assets/lines").join(name)).expect("line"))
             .expect("decodes");
-        app.world_mut().write_message(DialogueRequest::new(s, DialogueLine::Ready(Arc::new(clip))));
+        app.world_mut().write_message(DialogueRequest::new(s, DialogueLine::ready(Arc::new(clip))));
     }
     let complete = |a: &App| {
         speakers
@@ -398,7 +398,7 @@ fn a_checkpoint_asset_loads_through_the_asset_server_and_generates() {
 
     let mut app = app_with("models/demo.safetensors");
     let (speaker, _) = spawn_rig(&mut app, &skeleton);
-    app.world_mut().write_message(DialogueRequest::new(speaker, DialogueLine::Ready(Arc::new(clip()))));
+    app.world_mut().write_message(DialogueRequest::new(speaker, DialogueLine::ready(Arc::new(clip()))));
     assert!(update_until(&mut app, 3000, |a| !a.world().resource::<Seen>().0.is_empty()), "no line became ready");
     assert_eq!(app.world().resource::<Seen>().0, ["ready 1"]);
     assert_eq!(*app.world().resource::<EngineStatus>(), EngineStatus::Ready);
@@ -407,7 +407,7 @@ fn a_checkpoint_asset_loads_through_the_asset_server_and_generates() {
     for (path, why) in [("models/broken.safetensors", "broken"), ("models/none.safetensors", "none")] {
         let mut app = app_with(path);
         let (speaker, _) = spawn_rig(&mut app, &skeleton);
-        app.world_mut().write_message(DialogueRequest::new(speaker, DialogueLine::Ready(Arc::new(clip()))));
+        app.world_mut().write_message(DialogueRequest::new(speaker, DialogueLine::ready(Arc::new(clip()))));
         assert!(
             update_until(&mut app, 1000, |a| !a.world().resource::<Seen>().0.is_empty()),
             "{path}: the line never ended"

@@ -83,6 +83,9 @@ fn model_engine_runs_a_released_checkpoint() {
         eta: 0.0,
         foot_lock: false,
         chunks: ChunkPlan::default(),
+        cues: std::sync::Arc::new([]),
+        word_times: None,
+        settle_pauses: true,
     };
     let progress = JobProgress::default();
     let mut chunks: Vec<LineChunk> = Vec::new();

@@ -5,6 +5,8 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
+use persona_gestor_motion::cue::Cue;
+
 use super::BakeError;
 
 pub use persona_gestor_motion::bake::{BakeInfo, BakeManifest, BakedLine, LineFiles, SCHEMA_VERSION};
@@ -26,6 +28,11 @@ pub struct LineSpec {
     /// Persona label (free text, kept in the manifest).
     #[serde(default)]
     pub persona: Option<String>,
+    /// Script cues, after those of the `LINE.cues.json` beside the WAV (in a CSV: a `cues`
+    /// column of the command line's forms separated by `;`, e.g. `point@1.2:right;nod@w3`,
+    /// quoted when a target holds commas).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub cues: Vec<Cue>,
 }
 
 /// The lines of a folder (every `.wav` below it, sorted) or of a manifest (`.csv` with a header
@@ -51,7 +58,7 @@ pub fn read_input(input: &Path) -> Result<(PathBuf, Vec<LineSpec>), BakeError> {
             input.to_path_buf(),
             found
                 .into_iter()
-                .map(|path| LineSpec { path, speaker: None, seed: None, steps: None, persona: None })
+                .map(|path| LineSpec { path, speaker: None, seed: None, steps: None, persona: None, cues: Vec::new() })
                 .collect(),
         ));
     }
@@ -82,7 +89,8 @@ fn parse_csv(text: &str) -> Result<Vec<LineSpec>, String> {
         split_csv(rows.next().ok_or("empty file")?).into_iter().map(|h| h.to_ascii_lowercase()).collect();
     let col = |name: &str| header.iter().position(|h| h == name);
     let path = col("path").ok_or("the header has no `path` column")?;
-    let (speaker, seed, steps, persona) = (col("speaker"), col("seed"), col("steps"), col("persona"));
+    let (speaker, seed, steps, persona, cues) =
+        (col("speaker"), col("seed"), col("steps"), col("persona"), col("cues"));
     rows.enumerate()
         .map(|(i, row)| {
             let f = split_csv(row);
@@ -97,6 +105,16 @@ fn parse_csv(text: &str) -> Result<Vec<LineSpec>, String> {
                 seed: num(seed, "seed")?,
                 steps: num(steps, "steps")?.map(|s| s as usize),
                 persona: get(persona),
+                cues: get(cues)
+                    .map(|c| {
+                        c.split(';')
+                            .map(str::trim)
+                            .filter(|s| !s.is_empty())
+                            .map(|s| Cue::parse(s).map_err(|e| format!("row {}: {e}", i + 2)))
+                            .collect::<Result<Vec<_>, _>>()
+                    })
+                    .transpose()?
+                    .unwrap_or_default(),
             })
         })
         .collect()

@@ -17,10 +17,12 @@ use burn::tensor::Device;
 use persona_gestor_model::audio::{Pcm, decode_wav_pcm};
 use persona_gestor_model::sampler::{SamplerKind, SamplerOptions};
 use persona_gestor_model::schedule::TimestepGrid;
+use persona_gestor_model::steering::Steer;
 use persona_gestor_model::{
     ChunkPlan, GestureFeatures, GestureGenerator, ModelError, ModelOptions, OFFLINE_CHUNK, SmoothedBatch,
     open_generator_with_student, student_path,
 };
+use persona_gestor_motion::cue::LineScript;
 use persona_gestor_motion::{MotionClip, MotionPipeline};
 
 use manifest::{BakeInfo, BakeManifest, BakedLine, LineFiles, LineSpec, SCHEMA_VERSION, read_input};
@@ -73,6 +75,8 @@ pub struct BakeOptions {
     pub progress: bool,
     /// How the model runs (CPU kernels, step weights, the student).
     pub model: ModelOptions,
+    /// Steer the arms to rest in every pause of a line (as the plugin does by default).
+    pub settle_pauses: bool,
 }
 
 /// What a bake did.
@@ -104,7 +108,7 @@ fn hash_file(path: &Path) -> Result<blake3::Hash, BakeError> {
 }
 
 /// The cache key of a line: everything that decides its clip.
-pub fn cache_key(info: &BakeInfo, pcm: &Pcm, seed: u64, steps: usize) -> String {
+pub fn cache_key(info: &BakeInfo, pcm: &Pcm, seed: u64, steps: usize, script: &LineScript, settle: bool) -> String {
     let mut h = blake3::Hasher::new();
     h.update(&SCHEMA_VERSION.to_le_bytes());
     h.update(info.checkpoint_hash.as_bytes());
@@ -118,6 +122,9 @@ pub fn cache_key(info: &BakeInfo, pcm: &Pcm, seed: u64, steps: usize) -> String 
     // The grid follows the step count, but which grid a count gets has changed before (the
     // rule for configs without a few-step grid; a config's own is in the checkpoint's hash).
     h.update(format!("{:?}", TimestepGrid::for_steps(steps, TimestepGrid::Truncated)).as_bytes());
+    // Pause settling and the cues (sidecar and list) steer the sampler.
+    h.update(&[u8::from(settle)]);
+    h.update(serde_json::to_string(script).unwrap_or_default().as_bytes());
     h.update(&pcm.sample_rate.to_le_bytes());
     h.update(&(pcm.channels as u64).to_le_bytes());
     for v in &pcm.interleaved {
@@ -136,6 +143,8 @@ struct Prepared {
     source: String,
     seed: u64,
     steps: usize,
+    /// Its cues and word timings (the sidecar's, then the list's).
+    script: LineScript,
     /// (seconds, cache key).
     audio: Result<(f64, String), String>,
 }
@@ -170,13 +179,17 @@ fn prepare(base: &Path, root: &Path, spec: LineSpec, opts: &BakeOptions, info: &
     let id = slash(&rel.with_extension(""));
     let seed = spec.seed.unwrap_or_else(|| derived_seed(opts.seed, &id));
     let steps = spec.steps.unwrap_or(opts.steps);
-    let audio = if steps == 0 {
-        Err(format!("{source}: 0 DDIM steps (a line needs at least 1)"))
-    } else {
-        read_pcm(&path).map(|pcm| (pcm.seconds(), cache_key(info, &pcm, seed, steps)))
+    let script = crate::line_cues::line_script(&path, &spec.cues);
+    let audio = match (&script, steps) {
+        (Err(e), _) => Err(format!("{source}: {e}")),
+        (_, 0) => Err(format!("{source}: 0 DDIM steps (a line needs at least 1)")),
+        (Ok(script), _) => {
+            read_pcm(&path).map(|pcm| (pcm.seconds(), cache_key(info, &pcm, seed, steps, script, opts.settle_pauses)))
+        }
     };
+    let script = script.unwrap_or_default();
     let steps = steps.max(1);
-    Prepared { spec, path, id, source, seed, steps, audio }
+    Prepared { spec, path, id, source, seed, steps, script, audio }
 }
 
 /// Writes one line's files; returns its manifest entry.
@@ -229,7 +242,13 @@ fn write_line(
 /// Generates lines with the same steps together (one batch when the model can, on the model's
 /// grid for that count, [`GestureGenerator::grid_for_steps`]), smoothed like the offline path; returns each line's
 /// features or why not.
-fn generate(model: &dyn GestureGenerator, lines: &[&Prepared], eta: f64) -> Vec<Result<GestureFeatures, String>> {
+fn generate(
+    model: &dyn GestureGenerator,
+    pipeline: &MotionPipeline,
+    lines: &[&Prepared],
+    eta: f64,
+    settle: bool,
+) -> Vec<Result<GestureFeatures, String>> {
     let Some(steps) = lines.first().map(|l| l.steps) else { return Vec::new() };
     let options = SamplerOptions::new(SamplerKind::Ddim { steps, eta, grid: model.grid_for_steps(steps) });
     let waves: Vec<Result<persona_gestor_model::audio::Waveform, String>> = lines
@@ -241,12 +260,25 @@ fn generate(model: &dyn GestureGenerator, lines: &[&Prepared], eta: f64) -> Vec<
                 .and_then(|_| read_pcm(&l.path)?.to_waveform().map_err(|e| e.to_string()))
         })
         .collect();
+    // Each line's steering (rest in its pauses, its cues): a line whose cues cannot be played
+    // fails alone.
+    let waves: Vec<Result<(persona_gestor_model::audio::Waveform, Steer), String>> = waves
+        .into_iter()
+        .zip(lines)
+        .map(|(w, l)| {
+            let w = w?;
+            let steer = crate::line_cues::line_steer(model, Some(pipeline), &w, &l.script, settle)
+                .map_err(|e| format!("{}: {e}", l.source))?;
+            Ok((w, steer))
+        })
+        .collect();
     let mut go = |_: &persona_gestor_model::sampler::StepEvent<'_>| ControlFlow::Continue(());
     let smoothing = model.default_smoothing();
     if lines.len() > 1 && waves.iter().all(Result::is_ok) {
         let items: Vec<(&persona_gestor_model::audio::Waveform, u64)> =
-            waves.iter().zip(lines).filter_map(|(w, l)| w.as_ref().ok().map(|w| (w, l.seed))).collect();
-        if let Some(Ok(stream)) = model.stream_batch(&items, options) {
+            waves.iter().zip(lines).filter_map(|(w, l)| w.as_ref().ok().map(|(w, _)| (w, l.seed))).collect();
+        let steers: Vec<Steer> = waves.iter().filter_map(|w| w.as_ref().ok().map(|(_, s)| s.clone())).collect();
+        if let Some(Ok(stream)) = model.stream_batch_steered(&items, options, &steers) {
             let plan = ChunkPlan { first: OFFLINE_CHUNK, max: OFFLINE_CHUNK };
             let mut batch = SmoothedBatch::new(stream, model.motion_channels(), smoothing, plan);
             let mut out: Vec<GestureFeatures> = lines
@@ -276,7 +308,8 @@ fn generate(model: &dyn GestureGenerator, lines: &[&Prepared], eta: f64) -> Vec<
         .into_iter()
         .zip(lines)
         .map(|(w, l)| {
-            let mut f = model.generate_with(&w?, options, l.seed, &mut go).map_err(|e| e.to_string())?;
+            let (w, steer) = w?;
+            let mut f = model.generate_steered(&w, options, l.seed, &steer, &mut go).map_err(|e| e.to_string())?;
             if let Some((win, order)) = smoothing {
                 persona_gestor_motion::filter::savgol_smooth(&mut f.data, f.channels, win, order);
             }
@@ -396,7 +429,7 @@ pub fn run(opts: &BakeOptions) -> Result<BakeSummary, BakeError> {
                     let Some(group) = groups.get(g) else { break };
                     let made: Vec<(String, Result<BakedLine, String>)> = group
                         .iter()
-                        .zip(generate(model.as_ref(), group, opts.eta))
+                        .zip(generate(model.as_ref(), &pipeline, group, opts.eta, opts.settle_pauses))
                         .map(|(l, f)| {
                             let key = l.audio.as_ref().map(|(_, k)| k.as_str()).unwrap_or_default();
                             (l.id.clone(), f.and_then(|f| write_line(&opts.out, l, key, &f, &pipeline, opts.csv)))

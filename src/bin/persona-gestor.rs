@@ -33,7 +33,7 @@ use persona_gestor::model::net::{PersonaGestorConfig, PersonaGestorNet};
 use persona_gestor::model::sampler::SamplerKind;
 use persona_gestor::model::schedule::TimestepGrid;
 use persona_gestor::model::{
-    CancelToken, ChunkPlan, GestureFeatures, GestureGenerator, GestureModel, ModelError, ModelOptions, SamplerOptions,
+    ChunkPlan, GestureFeatures, GestureGenerator, GestureModel, ModelError, ModelOptions, SamplerOptions,
     SmoothedStream, open_generator_with_student,
 };
 use persona_gestor::motion::MotionPipeline;
@@ -86,6 +86,9 @@ enum VoicesCommand {
         /// Write the report here (Markdown; figures beside it).
         #[arg(long)]
         report: Option<PathBuf>,
+        /// Steer the arms to rest in every pause of a clip's own audio (pause settling).
+        #[arg(long)]
+        settle_pauses: bool,
     },
 }
 
@@ -144,6 +147,17 @@ enum Command {
         /// each chunk as it becomes final; the output is exactly the same as without it.
         #[arg(long)]
         stream: bool,
+        /// A script cue, `NAME@SECONDS[:OPTION]...` (repeat for more): point, shrug, nod,
+        /// head_shake, open_palms, wave, count, beat, rest; options left / right / both,
+        /// hold=S, ease=S, intensity=X, count=N, target=X,Y,Z; `@wN` for word N of the
+        /// sidecar's timings. E.g. `--cue point@1.2:right --cue nod@w3`. Added to the cues of
+        /// `LINE.cues.json` beside the WAV, if there is one.
+        #[arg(long = "cue", value_parser = parse_cue)]
+        cues: Vec<persona_gestor::motion::cue::Cue>,
+        /// Leave the arms to the model in pauses (by default they are steered to rest through
+        /// every pause of a second or more, as the plugin does).
+        #[arg(long)]
+        no_settle: bool,
     },
     /// Bake a folder of WAVs (or a CSV / JSON list of lines) into animation clips (.glb, .bvh,
     /// optionally .csv) with one manifest.json; cached, and split across machines with --shard.
@@ -190,6 +204,10 @@ enum Command {
         /// duplicate lines.
         #[arg(long)]
         merge: bool,
+        /// Leave the arms to the model in pauses (by default they are steered to rest, as the
+        /// plugin does).
+        #[arg(long)]
+        no_settle: bool,
     },
     /// Check asset files with the loaders the game uses: WAV, BVH, checkpoint (.safetensors,
     /// .ckpt), motion pipeline, network config or bake manifest. Prints what each is, or the
@@ -355,6 +373,8 @@ fn run(cli: Cli) -> Result<(), ModelError> {
             pipeline,
             no_smooth,
             stream,
+            cues,
+            no_settle,
         } => {
             let default_ckpt = (checkpoint.is_none() && untrained.is_none())
                 .then(|| Path::new(env!("CARGO_MANIFEST_DIR")).join(DEMO_CHECKPOINT));
@@ -390,13 +410,23 @@ fn run(cli: Cli) -> Result<(), ModelError> {
                 SamplerKind::Ddim { steps, eta, grid: grid.unwrap_or_else(|| model.grid_for_steps(steps)) }
             };
             let wave = load_wav(&wav)?;
+            let script = persona_gestor::line_cues::line_script(&wav, &cues)?;
+            let pipe = match &pipeline {
+                Some(p) if p.exists() => {
+                    Some(MotionPipeline::load(p).map_err(|e| ModelError::InvalidConfig(e.to_string()))?)
+                }
+                _ => None,
+            };
+            let steer =
+                persona_gestor::line_cues::line_steer(model.as_ref(), pipe.as_ref(), &wave, &script, !no_settle)?;
             let start = std::time::Instant::now();
             let smoothing = model.default_smoothing().filter(|_| !no_smooth);
             let clip = if stream {
-                generate_streamed(model.as_ref(), &wave, SamplerOptions::new(kind), seed, smoothing, start)?
+                generate_streamed(model.as_ref(), &wave, SamplerOptions::new(kind), seed, &steer, smoothing, start)?
             } else {
-                let mut clip =
-                    model.generate_cancellable(&wave, SamplerOptions::new(kind), seed, &CancelToken::new())?;
+                let mut clip = model.generate_steered(&wave, SamplerOptions::new(kind), seed, &steer, &mut |_| {
+                    std::ops::ControlFlow::Continue(())
+                })?;
                 if let Some((w, o)) = smoothing {
                     persona_gestor::motion::filter::savgol_smooth(&mut clip.data, clip.channels, w, o);
                 }
@@ -432,6 +462,7 @@ fn run(cli: Cli) -> Result<(), ModelError> {
             batch,
             jobs,
             merge,
+            no_settle,
         } => {
             if merge {
                 let report = persona_gestor::bake::merge(&out).map_err(|e| ModelError::InvalidInput(e.to_string()))?;
@@ -476,6 +507,7 @@ fn run(cli: Cli) -> Result<(), ModelError> {
                 jobs,
                 progress: true,
                 model: model_options,
+                settle_pauses: !no_settle,
             };
             let summary = persona_gestor::bake::run(&opts).map_err(|e| ModelError::InvalidInput(e.to_string()))?;
             let rate = if summary.seconds > 0.0 { 60.0 * summary.done as f64 / summary.seconds } else { 0.0 };
@@ -571,9 +603,12 @@ fn run(cli: Cli) -> Result<(), ModelError> {
             log::info!("{} clips from {} sources in {}", clips.len(), sources.len(), out.display());
             Ok(())
         }
-        Command::Voices { action: VoicesCommand::Eval { checkpoint, reference, set, steps, seed, report } } => {
+        Command::Voices {
+            action: VoicesCommand::Eval { checkpoint, reference, set, steps, seed, report, settle_pauses },
+        } => {
             let device = Device::flex();
-            let plan = persona_gestor::voices::report::VoiceEvalPlan { steps, seed, model: model_options };
+            let settle = settle_pauses.then(persona_gestor::model::steering::SettlePauses::default);
+            let plan = persona_gestor::voices::report::VoiceEvalPlan { steps, seed, model: model_options, settle };
             let runs = persona_gestor::voices::report::evaluate(&checkpoint, &reference, &set, &plan, &device)?;
             let stem = report
                 .as_ref()
@@ -715,11 +750,17 @@ fn generate_streamed(
     wave: &persona_gestor::model::audio::Waveform,
     options: SamplerOptions,
     seed: u64,
+    steer: &persona_gestor::model::steering::Steer,
     smoothing: Option<(usize, usize)>,
     start: std::time::Instant,
 ) -> Result<GestureFeatures, ModelError> {
     let channels = model.motion_channels();
-    let mut stream = SmoothedStream::new(model.stream(wave, options, seed)?, channels, smoothing, ChunkPlan::default());
+    let mut stream = SmoothedStream::new(
+        model.stream_steered(wave, options, seed, steer)?,
+        channels,
+        smoothing,
+        ChunkPlan::default(),
+    );
     let mut out = GestureFeatures { frames: 0, channels, fps: model.fps(), data: Vec::new() };
     let mut index = 0;
     while let Some(chunk) = stream.next_chunk(&mut |_| std::ops::ControlFlow::Continue(()))? {
@@ -767,4 +808,8 @@ fn write_csv(clip: &GestureFeatures, out: Option<&Path>) -> Result<(), ModelErro
             .write_all(text.as_bytes())
             .map_err(|source| ModelError::Io { path: "stdout".into(), source }),
     }
+}
+
+fn parse_cue(text: &str) -> Result<persona_gestor::motion::cue::Cue, String> {
+    persona_gestor::motion::cue::Cue::parse(text).map_err(|e| e.to_string())
 }

@@ -1,6 +1,7 @@
 //! What to evaluate: the plan of sampler runs, the post-filter, and the `persona-gestor eval`
 //! flags that make them.
 
+use persona_gestor_model::steering::SettlePauses;
 use std::path::PathBuf;
 
 use persona_gestor_model::ModelOptions;
@@ -39,6 +40,9 @@ pub struct EvalPlan {
     /// How the checkpoint and its student run (CPU kernels, step weights; `student` is for
     /// the `distilled` rows, which name it).
     pub model: ModelOptions,
+    /// Arms steered to rest in the pauses of each line's audio, if set (as the plugin does
+    /// by default).
+    pub settle: Option<SettlePauses>,
 }
 
 impl Default for EvalPlan {
@@ -51,6 +55,7 @@ impl Default for EvalPlan {
             guidance: None,
             samples: 1,
             model: ModelOptions::default(),
+            settle: None,
         }
     }
 }
@@ -158,6 +163,9 @@ pub struct EvalArgs {
     /// the other metrics pool all clips.
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..=64))]
     pub samples: u64,
+    /// Steer the arms to rest in every pause of a line's audio (pause settling).
+    #[arg(long)]
+    pub settle_pauses: bool,
 }
 
 impl EvalArgs {
@@ -182,6 +190,7 @@ impl EvalArgs {
             }),
             samples: self.samples as usize,
             model,
+            settle: self.settle_pauses.then(SettlePauses::default),
         }
     }
 }

@@ -1,14 +1,13 @@
 //! The evaluation itself: every run generates the held-out lines and is scored against the
 //! teacher's motion.
 
+use persona_gestor_model::steering::Steer;
 use std::path::Path;
 
 use burn::tensor::Device;
 use persona_gestor_model::fgd::{FgdConfig, FgdEvaluator};
 use persona_gestor_model::sampler::{Guidance, SamplerKind};
-use persona_gestor_model::{
-    CancelToken, GestureGenerator, GestureModel, ModelError, SamplerOptions, open_generator, student_path,
-};
+use persona_gestor_model::{GestureGenerator, GestureModel, ModelError, SamplerOptions, open_generator, student_path};
 use persona_gestor_motion::contact::{ContactConfig, SkateReport, find_legs, skate_report};
 use persona_gestor_motion::energy::{Energy, JointGroup, energy, static_fraction, wasserstein1, wrist_speeds};
 use persona_gestor_motion::metrics::{average_jerk, beat_align, frechet_distance, motion_beats, windows};
@@ -281,11 +280,16 @@ pub fn evaluate(
         let (mut gen_energy, mut raw_energy, mut speeds, mut jk_raw) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
         for (k, i, line_seed) in sample_seeds(seed, plan.samples, lines.len()) {
             let l = &lines[i];
-            let mut g = model.generate_cancellable(
+            let steer = match &plan.settle {
+                Some(settle) => settle.steer(&pipe, l.audio.samples(), model.frames_for_wave(&l.audio))?,
+                None => Steer::default(),
+            };
+            let mut g = model.generate_steered(
                 &l.audio,
                 SamplerOptions { kind: *kind, clip_denoised: clip, guidance: *guidance },
                 line_seed,
-                &CancelToken::new(),
+                &steer,
+                &mut |_| std::ops::ControlFlow::Continue(()),
             )?;
             let raw_pos = positions(&pipe, &g.data)?;
             raw_energy.push(group_energy(&raw_pos, &groups));

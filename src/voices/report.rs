@@ -11,7 +11,8 @@ use burn::tensor::Device;
 use persona_gestor_model::audio::{MODEL_SAMPLE_RATE, Waveform, load_wav};
 use persona_gestor_model::fgd::{FgdConfig, FgdEvaluator};
 use persona_gestor_model::sampler::{DEFAULT_CLIP, SamplerKind};
-use persona_gestor_model::{CancelToken, ModelError, ModelOptions, SamplerOptions, open_generator_with_student};
+use persona_gestor_model::steering::{SettlePauses, Steer};
+use persona_gestor_model::{ModelError, ModelOptions, SamplerOptions, open_generator_with_student};
 use persona_gestor_motion::activity::{
     ActivityConfig, Responsiveness, onset_alignment, relative_hand_speeds, responsiveness, speech_activity,
 };
@@ -117,6 +118,8 @@ pub struct VoiceEvalPlan {
     pub seed: u64,
     /// How the model runs (CPU kernels, step weights, the student).
     pub model: ModelOptions,
+    /// Arms steered to rest in the pauses of each clip's own audio, if set.
+    pub settle: Option<SettlePauses>,
 }
 
 fn mean(v: impl IntoIterator<Item = f64>) -> f64 {
@@ -179,7 +182,15 @@ pub fn evaluate(
                 Some(c) => load_wav(set.join(c))?,
                 None => wave.clone(),
             };
-            let mut g = model.generate_cancellable(&wave, options, plan.seed, &CancelToken::new())?;
+            let steer = match &plan.settle {
+                Some(settle) => {
+                    let frames = model.frames_for_wave(&wave);
+                    settle.steer(&pipe, wave.samples(), frames)?
+                }
+                None => Steer::default(),
+            };
+            let mut g = model
+                .generate_steered(&wave, options, plan.seed, &steer, &mut |_| std::ops::ControlFlow::Continue(()))?;
             if let Some((w, o)) = smoothing {
                 persona_gestor_motion::filter::savgol_smooth(&mut g.data, dim, w, o);
             }

@@ -15,6 +15,7 @@ use crate::gesture_generator::GestureGenerator;
 use crate::output::GestureFeatures;
 use crate::sampler::{Denoiser, Prediction, SamplerOptions, StepEvent, WholeSequence, seeded_staircase};
 use crate::schedule::NoiseSchedule;
+use crate::steering::Steer;
 use crate::stream::FeatureStream;
 use crate::wavlm::{FeatExtractNorm, WavLm};
 use crate::weights::read_safetensors;
@@ -191,6 +192,10 @@ impl GestureGenerator for ReleasedModel {
         FPS
     }
 
+    fn frames_for_wave(&self, wave: &Waveform) -> usize {
+        wave.samples().len().div_ceil(SAMPLES_PER_FRAME).max(1)
+    }
+
     fn min_seconds(&self) -> f64 {
         // WavLM's receptive field; shorter lines are padded to a full window anyway.
         0.025
@@ -202,12 +207,32 @@ impl GestureGenerator for ReleasedModel {
         options: SamplerOptions,
         seed: u64,
     ) -> Result<Box<dyn FeatureStream + 'a>> {
+        self.stream_steered(wave, options, seed, &Steer::default())
+    }
+
+    fn stream_steered<'a>(
+        &'a self,
+        wave: &Waveform,
+        options: SamplerOptions,
+        seed: u64,
+        steer: &Steer,
+    ) -> Result<Box<dyn FeatureStream + 'a>> {
         wave.require_at_least(self.min_seconds())?;
         if options.guidance.is_some_and(|g| g.is_active()) {
             return Err(ModelError::InvalidInput("the released networks were trained with their audio always present: they have no unconditional output to guide against".into()));
         }
         let frames = wave.samples().len().div_ceil(SAMPLES_PER_FRAME).max(1);
-        Ok(Box::new(ReleasedStream { model: self, wave: wave.clone(), options, seed, frames, whole: None, emitted: 0 }))
+        steer.check(frames, self.net.dims().motion)?;
+        Ok(Box::new(ReleasedStream {
+            model: self,
+            wave: wave.clone(),
+            options,
+            seed,
+            steer: steer.clone(),
+            frames,
+            whole: None,
+            emitted: 0,
+        }))
     }
 }
 
@@ -221,6 +246,7 @@ impl ReleasedModel {
         wave: &Waveform,
         options: SamplerOptions,
         seed: u64,
+        steer: &Steer,
         on_step: &mut dyn FnMut(&StepEvent<'_>) -> ControlFlow<()>,
     ) -> Result<GestureFeatures> {
         let (n, batch) = self.windows(wave);
@@ -231,7 +257,8 @@ impl ReleasedModel {
         let lengths = vec![WINDOW_FRAMES; n];
         let denoiser = WholeSequence::new(Conditioned { net: &self.net, cond: &cond, windows: n }, WINDOW_FRAMES);
         let mut stairs =
-            seeded_staircase(denoiser, &self.schedule, Prediction::Eps, options, &seeds, &lengths, d, &self.device)?;
+            seeded_staircase(denoiser, &self.schedule, Prediction::Eps, options, &seeds, &lengths, d, &self.device)?
+                .steered(steer.split_windows(WINDOW_FRAMES, n), &lengths)?;
         let x0 = stairs.advance(WINDOW_FRAMES, on_step)?;
         let mut data = x0
             .into_data()
@@ -250,6 +277,7 @@ struct ReleasedStream<'a> {
     wave: Waveform,
     options: SamplerOptions,
     seed: u64,
+    steer: Steer,
     frames: usize,
     whole: Option<GestureFeatures>,
     emitted: usize,
@@ -273,7 +301,7 @@ impl FeatureStream for ReleasedStream<'_> {
             return Err(ModelError::InvalidInput("the line is complete".into()));
         }
         if self.whole.is_none() {
-            self.whole = Some(self.model.generate_whole(&self.wave, self.options, self.seed, on_step)?);
+            self.whole = Some(self.model.generate_whole(&self.wave, self.options, self.seed, &self.steer, on_step)?);
         }
         let whole = self.whole.as_ref().ok_or_else(|| ModelError::InvalidInput("no result".into()))?;
         let (a, b) = (self.emitted, (self.emitted + frames.max(1)).min(whole.frames));

@@ -3,6 +3,7 @@
 //! binary.
 
 use persona_gestor_model::sampler::{SamplerKind, SamplerOptions};
+use persona_gestor_model::steering::{SettlePauses, Steer};
 use persona_gestor_model::{
     ChunkPlan, GestureGenerator, GestureModel, ModelOptions, SmoothedBatch, SmoothedStream, WeightPrecision,
     open_generator_with_student,
@@ -10,6 +11,7 @@ use persona_gestor_model::{
 use persona_gestor_motion::MotionPipeline;
 use persona_gestor_motion::Skeleton;
 use persona_gestor_motion::clip::ClipDecoder;
+use persona_gestor_motion::cue::cue_spans;
 
 use crate::engine::traits::{BatchLines, EngineRequest, GestureEngine, JobProgress, LineChunk, LineStream};
 use crate::error::GestureError;
@@ -164,6 +166,22 @@ impl ModelEngine {
 }
 
 impl ModelEngine {
+    /// The steering of a request: rest in its pauses (if asked), then its cues, which win
+    /// where they overlap a pause.
+    fn steer(&self, request: &EngineRequest) -> Result<Steer, GestureError> {
+        let wave = &request.audio.model_input;
+        let frames = self.model.frames_for_wave(wave);
+        let mut spans = if request.settle_pauses {
+            SettlePauses::default().spans(&self.pipeline, wave.samples(), frames)?
+        } else {
+            Vec::new()
+        };
+        if !request.cues.is_empty() {
+            spans.extend(cue_spans(&self.pipeline, &request.cues, frames, request.word_times.as_deref())?);
+        }
+        Ok(Steer::new(spans))
+    }
+
     /// A request's DDIM run: at least one step, on the grid it names or the model's own.
     fn sampler(&self, request: &EngineRequest) -> SamplerKind {
         let steps = request.steps.max(1);
@@ -178,7 +196,9 @@ impl ModelEngine {
 impl GestureEngine for ModelEngine {
     fn start<'a>(&'a self, request: &EngineRequest) -> Result<Box<dyn LineStream + 'a>, GestureError> {
         let kind = self.sampler(request);
-        let stream = self.model.stream(&request.audio.model_input, SamplerOptions::new(kind), request.seed)?;
+        let steer = self.steer(request)?;
+        let stream =
+            self.model.stream_steered(&request.audio.model_input, SamplerOptions::new(kind), request.seed, &steer)?;
         // A foot-locked line needs all its frames before the lock: one chunk.
         let plan = if request.foot_lock { ChunkPlan::whole() } else { request.chunks };
         let smoothed = SmoothedStream::new(stream, self.model.motion_channels(), self.smoothing, plan);
@@ -205,7 +225,9 @@ impl GestureEngine for ModelEngine {
         let kind = self.sampler(first);
         let items: Vec<(&persona_gestor_model::audio::Waveform, u64)> =
             requests.iter().map(|r| (&*r.audio.model_input, r.seed)).collect();
-        let stream = match self.model.stream_batch(&items, SamplerOptions::new(kind))? {
+        // A line whose cues cannot be played fails alone: the lines start one by one.
+        let steer = requests.iter().map(|r| self.steer(r)).collect::<Result<Vec<_>, _>>().ok()?;
+        let stream = match self.model.stream_batch_steered(&items, SamplerOptions::new(kind), &steer)? {
             Ok(s) => s,
             Err(e) => return Some(Err(e.into())),
         };

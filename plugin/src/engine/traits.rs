@@ -7,6 +7,7 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 
 use persona_gestor_model::schedule::TimestepGrid;
 use persona_gestor_model::{CancelToken, ChunkPlan};
+use persona_gestor_motion::cue::Cue;
 use persona_gestor_motion::{ClipFrame, Skeleton};
 
 use crate::dialogue::DialogueClip;
@@ -31,6 +32,13 @@ pub struct EngineRequest {
     pub foot_lock: bool,
     /// How the line is cut into chunks.
     pub chunks: ChunkPlan,
+    /// Script cues to blend into the motion (the clip's sidecar's, then the request's).
+    pub cues: Arc<[Cue]>,
+    /// Start times of the transcript's words, seconds, for cues on a word.
+    pub word_times: Option<Arc<[f64]>>,
+    /// Steer the arms to rest in the line's pauses
+    /// ([`GestureSettings::settle_pauses`](crate::GestureSettings::settle_pauses)).
+    pub settle_pauses: bool,
 }
 
 /// Progress shared between a task and the ECS (read by the debug panel).
@@ -138,6 +146,9 @@ pub struct LineChunk {
 /// #     eta: 0.0,
 /// #     foot_lock: false,
 /// #     chunks: persona_gestor_model::ChunkPlan { first: 10, max: 40 },
+/// #     cues: Arc::new([]),
+/// #     word_times: None,
+/// #     settle_pauses: true,
 /// # };
 /// # let mut line = engine.start(&request).unwrap();
 /// # let progress = JobProgress::default();

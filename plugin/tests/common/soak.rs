@@ -246,7 +246,7 @@ fn bad(rng: &mut Lcg) -> DialogueLine {
     match rng.below(4) {
         0 => DialogueLine::mono(vec![0.1, f32::NAN, 0.2], 16_000),
         1 => DialogueLine::mono(Vec::<f32>::new(), 16_000),
-        2 => DialogueLine::Samples { samples: vec![0.0; 64].into(), channels: 0, sample_rate: 16_000 },
+        2 => DialogueLine::samples(vec![0.0; 64], 0, 16_000),
         _ => DialogueLine::mono(vec![0.1; 16], 1),
     }
 }
@@ -420,7 +420,7 @@ pub fn soak(
                 let line = match rng.below(10) {
                     0 => bad(&mut rng),
                     1..=3 if !files.is_empty() => {
-                        DialogueLine::Clip(files[rng.below(files.len() as u64) as usize].clone())
+                        DialogueLine::clip(files[rng.below(files.len() as u64) as usize].clone())
                     }
                     _ => voice(&mut rng),
                 };
