@@ -200,3 +200,93 @@ fn zero_steps_refuse_the_bake_or_fail_only_their_own_line() {
     assert!(summary.failed[0].1.contains("0 DDIM steps"), "{:?}", summary.failed);
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// The features a line's CSV holds.
+fn csv_features(out: &Path, name: &str) -> Vec<f32> {
+    String::from_utf8(read(out, name))
+        .expect("utf8")
+        .lines()
+        .flat_map(|l| l.split(',').map(|v| v.parse::<f32>().expect("a number")).collect::<Vec<_>>())
+        .collect()
+}
+
+#[test]
+fn cues_are_baked_into_the_clip_and_part_of_its_cache_key() {
+    use persona_gestor::model::{SamplerOptions, open_generator_with_student};
+    use persona_gestor::motion::cue::{Cue, CueKind, Hand, LineScript};
+    let dir = scratch("cues");
+    let input = dir.join("lines");
+    std::fs::create_dir_all(&input).expect("dirs");
+    std::fs::copy(root().join("assets/lines/greeting.wav"), input.join("greeting.wav")).expect("copy");
+    std::fs::copy(root().join("assets/lines/mira_1.wav"), input.join("mira_1.wav")).expect("copy");
+    // greeting: a cue from its sidecar; mira_1: one from the list, with a target holding commas.
+    std::fs::write(input.join("greeting.cues.json"), r#"{ "cues": [ { "kind": "wave", "at": { "seconds": 2.0 } } ] }"#)
+        .expect("sidecar");
+    let list = dir.join("lines.csv");
+    std::fs::write(
+        &list,
+        "path,seed,cues\nlines/greeting.wav,3,\nlines/mira_1.wav,4,\"point@1.5:left:target=0.5,0,1;nod@3\"\n",
+    )
+    .expect("list");
+    let out = dir.join("out");
+    let opts = BakeOptions { input: list.clone(), asset_root: Some(dir.clone()), ..options(&input, &out) };
+    let first = bake(&opts);
+    assert_eq!((first.done, first.failed.len()), (2, 0), "{:?}", first.failed);
+
+    // Each line's clip is what generating it with its cues gives (the CSV holds the features).
+    let checkpoint = root().join("assets/demo/persona_gestor_demo.safetensors");
+    let model =
+        open_generator_with_student(&checkpoint, None, burn::tensor::Device::flex(), &opts.model).expect("model");
+    let pipeline =
+        persona_gestor::motion::MotionPipeline::load(&checkpoint.with_extension("pipeline.json")).expect("pipe");
+    let options = SamplerOptions::new(persona_gestor::eval::ddim(4, model.grid_for_steps(4)));
+    let expected = |wav: &str, seed: u64, script: &LineScript, settle: bool| {
+        let wave = persona_gestor::model::audio::load_wav(input.join(wav)).expect("wav");
+        let steer = persona_gestor::line_cues::line_steer(model.as_ref(), Some(&pipeline), &wave, script, settle)
+            .expect("steer");
+        let mut f = model
+            .generate_steered(&wave, options, seed, &steer, &mut |_| std::ops::ControlFlow::Continue(()))
+            .expect("generate");
+        let (w, o) = model.default_smoothing().expect("post-filter");
+        persona_gestor::motion::filter::savgol_smooth(&mut f.data, f.channels, w, o);
+        f.data
+    };
+    let close = |a: &[f32], b: &[f32]| a.len() == b.len() && a.iter().zip(b).all(|(x, y)| (x - y).abs() <= 1e-5);
+    let wave = LineScript { words: None, cues: vec![Cue::new(CueKind::Wave, 2.0)] };
+    let point = LineScript {
+        words: None,
+        cues: vec![
+            Cue::new(CueKind::Point, 1.5).with_hand(Hand::Left).with_target([0.5, 0.0, 1.0]),
+            Cue::new(CueKind::Nod, 3.0),
+        ],
+    };
+    let greeting = csv_features(&out, "lines/greeting.csv");
+    assert!(close(&greeting, &expected("greeting.wav", 3, &wave, true)), "the sidecar's wave is in the clip");
+    assert!(!close(&greeting, &expected("greeting.wav", 3, &LineScript::default(), true)), "and it changes the clip");
+    assert!(
+        close(&csv_features(&out, "lines/mira_1.csv"), &expected("mira_1.wav", 4, &point, true)),
+        "the list's cues"
+    );
+
+    // Editing a sidecar re-bakes its line alone; turning settling off re-bakes both.
+    std::fs::write(
+        input.join("greeting.cues.json"),
+        r#"{ "cues": [ { "kind": "shrug", "at": { "seconds": 2.0 } } ] }"#,
+    )
+    .expect("sidecar");
+    let again = bake(&opts);
+    assert_eq!((again.done, again.cached), (1, 1), "{:?}", again.failed);
+    let unsettled = bake(&BakeOptions { settle_pauses: false, ..opts.clone() });
+    assert_eq!((unsettled.done, unsettled.cached), (2, 0));
+
+    // A bad cue fails its own line only.
+    std::fs::write(
+        input.join("greeting.cues.json"),
+        r#"{ "cues": [ { "kind": "salute", "at": { "seconds": 2.0 } } ] }"#,
+    )
+    .expect("sidecar");
+    let bad = bake(&opts);
+    assert_eq!(bad.failed.len(), 1, "{:?}", bad.failed);
+    assert!(bad.failed[0].1.contains("salute"), "{:?}", bad.failed);
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -23,7 +23,7 @@ pub const MAX_EASE: f64 = 1.0;
 /// Longest hold accepted, seconds (a rest through a long pause holds that long).
 pub const MAX_HOLD: f64 = 600.0;
 /// Ease-in and ease-out of a cue that names none, seconds.
-pub const DEFAULT_EASE: f64 = 0.5;
+pub const DEFAULT_EASE: f64 = 0.8;
 
 /// A gesture a script can ask for.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
@@ -512,7 +512,9 @@ fn slerp_id(q: Quat, t: f64) -> Quat {
 }
 
 /// The weight of a cue at `t` seconds: 0 before `apex − ease_in`, rising smoothly to 1 at
-/// the apex, 1 through the hold, falling to 0 over `ease_out` after it.
+/// the apex, 1 through the hold, falling to 0 over `ease_out` after it. The ramps are cubic
+/// (smoothstep): quintic ones, whose second derivative vanishes at the ends too, measured a
+/// 10–20 % higher jerk through the ease windows (`cues eval`: they are steeper in the middle).
 pub fn cue_weight(t: f64, apex: f64, hold: f64, (ease_in, ease_out): (f64, f64)) -> f64 {
     if t < apex {
         smoothstep(1.0 - (apex - t) / ease_in)
@@ -758,7 +760,7 @@ mod tests {
         assert!(matches!(cue_spans(&p, std::slice::from_ref(&word), 100, None), Err(MotionError::Cue(_))));
         assert!(matches!(cue_spans(&p, std::slice::from_ref(&word), 100, Some(&[0.1, 0.5])), Err(MotionError::Cue(_))));
         let spans = cue_spans(&p, &[word], 100, Some(&[0.1, 0.5, 1.5])).unwrap();
-        assert_eq!(spans[0].start, 20, "word 2 at 1.5 s, eased in from 1.0 s");
+        assert_eq!(spans[0].start, 14, "word 2 at 1.5 s, eased in from 0.7 s");
         // Cut at the line's ends: a cue at 0.2 s eases in from frame 0, one near the end stops there.
         let spans = cue_spans(&p, &[Cue::new(CueKind::Wave, 0.2), Cue::new(CueKind::Wave, 4.9)], 100, None).unwrap();
         assert_eq!((spans[0].start, spans[1].end()), (0, 100));

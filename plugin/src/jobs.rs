@@ -97,6 +97,8 @@ struct Running {
     /// Superseded, stopped or orphaned: its output is dropped, but it holds a slot until the
     /// worker notices the cancellation.
     cancelled: bool,
+    /// Its script cues, for the playback (and the debug panel).
+    cues: Arc<[persona_gestor_motion::cue::Cue]>,
 }
 
 /// One finished job, for the debug panel and the benchmark.
@@ -424,6 +426,7 @@ fn start_jobs(
         }
         let Some(p) = jobs.queue.remove(i) else { break };
         let Ok(mut state) = states.get_mut(p.entity) else { continue };
+        let (cues, word_times) = script_of(&p.line, &audio);
         let progress = Arc::new(JobProgress::default());
         let mailbox = Arc::new(Mailbox::default());
         // A baked line skips the workers: its whole clip goes through the same mailbox, so it
@@ -436,10 +439,9 @@ fn start_jobs(
             log::debug!("job {}: a baked clip of {} frames, no generation", p.id, c.len());
             post_baked(mailbox.clone(), c, clip);
         } else {
-            let (cues, word_times) = script_of(&p.line, &audio);
             batch.push(LineJob {
                 audio,
-                cues,
+                cues: cues.clone(),
                 word_times,
                 settle_pauses: p.settle_pauses,
                 seed: p.seed,
@@ -470,6 +472,7 @@ fn start_jobs(
             fps: 20.0,
             first_motion: None,
             cancelled: false,
+            cues,
         });
     }
     // All lines of a frame go at once: the workers run those that came together as a batch.
@@ -605,6 +608,7 @@ fn poll_jobs(
                                 holding: false,
                                 late_chunks: 0,
                                 from_pose: None,
+                                cues: job.cues.clone(),
                             });
                             let ev = GestureReady { entity: job.entity, job: job.id, latency, duration };
                             ready.write(ev.clone());

@@ -120,7 +120,16 @@ fn draw_panel(
                     SpeakerState::Generating { .. } => "generating".to_owned(),
                     SpeakerState::Playing(p) => {
                         let (have, total) = p.frames();
-                        format!("speaking ({have}/{total} frames, {} late)", p.late_chunks())
+                        let mut what = format!("speaking ({have}/{total} frames, {} late)", p.late_chunks());
+                        // The line's cues; the one pulling now is marked.
+                        for cue in p.cues() {
+                            let Ok(at) = cue.seconds(None) else { continue };
+                            let t = f64::from(p.time());
+                            let on =
+                                t >= at - cue.ease_seconds() && t <= at + cue.hold_seconds() + cue.ease_out_seconds();
+                            what += &format!("{} {}@{at:.1}", if on { " ▶" } else { "" }, cue.kind.name());
+                        }
+                        what
                     }
                     _ => "idle".to_owned(),
                 };

@@ -6,6 +6,7 @@ use std::num::NonZeroU64;
 use std::sync::Arc;
 
 use bevy::prelude::*;
+use persona_gestor_motion::cue::Cue;
 use persona_gestor_motion::{MotionClip, SampledPose};
 
 use crate::audio::SoundId;
@@ -121,12 +122,18 @@ pub struct Playback {
     pub(crate) late_chunks: u32,
     /// Bone transforms when the line began, blended from (taken by the pose writer).
     pub(crate) from_pose: Option<Arc<Vec<Transform>>>,
+    /// The line's script cues (its clip's sidecar's, then the request's).
+    pub(crate) cues: Arc<[Cue]>,
 }
 
 impl Playback {
     /// The line's job.
     pub fn job(&self) -> JobId {
         self.job
+    }
+    /// The line's script cues.
+    pub fn cues(&self) -> &[Cue] {
+        &self.cues
     }
     /// Seconds since the line started playing.
     pub fn time(&self) -> f32 {

@@ -49,6 +49,34 @@ struct Cli {
 }
 
 #[derive(Subcommand)]
+enum CuesCommand {
+    /// Score a checkpoint's cues; prints the report, or writes it with a contact sheet.
+    Eval {
+        /// Network weights (default: the bundled demo checkpoint).
+        #[arg(long, default_value = DEMO_CHECKPOINT)]
+        checkpoint: PathBuf,
+        /// A corpus of teacher motion for the FGD autoencoder.
+        #[arg(long)]
+        reference: PathBuf,
+        /// Held-out lines (a corpus folder: WAV + BVH + metadata.csv).
+        #[arg(long)]
+        data: PathBuf,
+        /// DDIM steps (the plugin's 4).
+        #[arg(long, default_value_t = 4, value_parser = persona_gestor::cli_parse::parse_steps)]
+        steps: usize,
+        /// Noise seed.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// At most this many lines.
+        #[arg(long, default_value_t = 1000)]
+        lines: usize,
+        /// Write the report here (Markdown; the contact sheet beside it).
+        #[arg(long)]
+        report: Option<PathBuf>,
+    },
+}
+
+#[derive(Subcommand)]
 enum VoicesCommand {
     /// Build a set: every source padded with its room tone, the seen espeak-ng lines padded
     /// with silence, and the degraded versions (made with sox) of the sources marked `degrade`.
@@ -271,6 +299,13 @@ enum Command {
     Voices {
         #[command(subcommand)]
         action: VoicesCommand,
+    },
+    /// Script cues scored on held-out lines: every cue of the vocabulary on every line, in both
+    /// steering modes, against the line without it (pose error at the apex, timing, jerk in
+    /// the ease windows, FGD and BeatAlign of the frames outside the cue's window).
+    Cues {
+        #[command(subcommand)]
+        action: CuesCommand,
     },
     /// Train the paper variant on a paired WAV + BVH folder (the corpus, BEAT, ZEGGS, Trinity).
     Train {
@@ -595,6 +630,35 @@ fn run(cli: Cli) -> Result<(), ModelError> {
             let bvh = persona_gestor::corpus::teach_wave(&wave, persona, seed);
             bvh.save(&out).map_err(|source| ModelError::Io { path: out.clone(), source })?;
             log::info!("{}: {:.2} s taught as {} into {}", wav.display(), wave.seconds(), persona.name, out.display());
+            Ok(())
+        }
+        Command::Cues { action: CuesCommand::Eval { checkpoint, reference, data, steps, seed, lines, report } } => {
+            let plan = persona_gestor::eval::CueEvalPlan { steps, seed, lines, model: model_options };
+            let (rows, sheet) =
+                persona_gestor::eval::evaluate_cues(&checkpoint, &reference, &data, &plan, &Device::flex())?;
+            let mut md = format!(
+                "# Script cues: {}\n\n`persona-gestor cues eval --checkpoint {} --reference {} --data {} --steps {steps}`\n\n",
+                checkpoint.display(),
+                checkpoint.display(),
+                reference.display(),
+                data.display()
+            );
+            md += &persona_gestor::eval::cue_table(&rows);
+            match report {
+                Some(path) => {
+                    let svg = path.with_extension("sheet.svg");
+                    if !sheet.is_empty() {
+                        std::fs::write(&svg, sheet).map_err(|source| ModelError::Io { path: svg.clone(), source })?;
+                        let name = svg.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+                        md +=
+                            &format!("\nA point on a held-out line (teacher, without the cue, with it): ![]({name})\n");
+                    }
+                    std::fs::write(&path, md).map_err(|source| ModelError::Io { path: path.clone(), source })?;
+                }
+                None => std::io::stdout()
+                    .write_all(md.as_bytes())
+                    .map_err(|source| ModelError::Io { path: "stdout".into(), source })?,
+            }
             Ok(())
         }
         Command::Voices { action: VoicesCommand::Build { sources, root, seen, out } } => {

@@ -5,6 +5,7 @@
 //! against the teacher (per joint group, wrist speeds, static frames; smoothed and raw) — for
 //! several sampler settings.
 
+mod cues;
 mod data;
 mod options;
 mod persona;
@@ -14,6 +15,7 @@ mod run;
 mod tests;
 
 pub use crate::cli_parse::{Clamp, parse_clip, parse_eta, parse_grid, parse_guidance, parse_guided_steps, parse_steps};
+pub use cues::{CueEvalPlan, CueRow, REACHED_DEGREES, cue_table, evaluate_cues};
 pub use data::FGD_WINDOW;
 pub(crate) use data::{load_lines, mean_sd, moving_channels, positions, select_channels, to_windows};
 pub use options::{EvalArgs, EvalPlan, PostFilter, ddim, ddim_eta};
