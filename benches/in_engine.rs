@@ -9,7 +9,7 @@
 //!
 //! `cargo bench --bench in_engine` (add `-- --quick` for 1 and 4 NPCs only, `-- --threads N`
 //! for N worker threads instead of the default: cores less one; `-- --steps 20,4` for other
-//! step counts). Frames are paced at 60 Hz
+//! step counts; `-- --no-settle` without pause settling). Frames are paced at 60 Hz
 //! like a game with vsync; the line is the bundled 7.45 s `greeting.wav`.
 //!
 //! Last, a baked line of nearly 10 minutes (a 44.1 kHz WAV and its clip in a library) starts
@@ -111,6 +111,8 @@ fn run(npcs: usize, steps: usize, threads: usize) -> Row {
                 .with_settings(GestureSettings {
                     ddim_steps: steps,
                     max_concurrent_jobs: npcs,
+                    // `-- --no-settle`: without pause settling (its audio analysis per line).
+                    settle_pauses: !std::env::args().any(|a| a == "--no-settle"),
                     ..GestureSettings::default()
                 }),
         );

@@ -48,6 +48,7 @@ pub mod net;
 pub mod noise;
 pub mod options;
 pub mod output;
+pub mod pauses;
 pub mod prosody;
 pub mod released;
 pub mod sampler;

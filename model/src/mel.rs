@@ -202,7 +202,7 @@ impl LogMel {
     }
 
     /// log10 band powers, row-major [T', n_mels], floored at 1e-10.
-    fn log_bands(&self, samples: &[f32]) -> Vec<f32> {
+    pub(crate) fn log_bands(&self, samples: &[f32]) -> Vec<f32> {
         let t = Self::num_tokens(samples.len());
         let n_fft = self.config.n_fft;
         let mut input = self.fft.make_input_vec();

@@ -18,6 +18,7 @@ use persona_gestor_motion::{ChannelSpan, MotionPipeline};
 use serde::{Deserialize, Serialize};
 
 use crate::error::{ModelError, Result};
+use crate::pauses::{BandActivity, speech_frames};
 
 /// How a step follows the steered estimate.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
@@ -112,8 +113,10 @@ impl Steer {
 
 /// Pause settling: the arms steered to rest through every pause in the speech, so a
 /// character stops gesturing when nobody speaks whatever the voice or the room. Pauses come
-/// from the line's own audio ([`speech_activity`]: its level against its own noise floor).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+/// from the line's own audio: its level against its own noise floor
+/// ([`speech_activity`]), or, where that finds almost no speech (a soft voice under
+/// stationary noise), its mel bands against theirs ([`crate::pauses`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SettlePauses {
     /// Shortest pause settled, seconds.
     pub min_pause: f64,
@@ -129,11 +132,26 @@ pub struct SettlePauses {
     /// activity's own default is 0.3; 0.45 ends a reverberant or telephone-band pause's tail
     /// sooner (on the real-voice set the worst pause fell from 0.101 to 0.060 m/s).
     pub threshold: f64,
+    /// The band-by-band detector, used when the level finds speech in under
+    /// [`SettlePauses::FALLBACK_BELOW`] of the line and the bands find at least twice as much.
+    pub bands: BandActivity,
+}
+
+impl SettlePauses {
+    /// Share of a line's frames under which the level's speech activity is doubted.
+    pub const FALLBACK_BELOW: f64 = 0.15;
 }
 
 impl Default for SettlePauses {
     fn default() -> Self {
-        Self { min_pause: 1.0, ease_in: 0.8, ease_out: 0.45, release: 0.15, threshold: 0.45 }
+        Self {
+            min_pause: 1.0,
+            ease_in: 0.6,
+            ease_out: 0.45,
+            release: 0.15,
+            threshold: 0.45,
+            bands: BandActivity::default(),
+        }
     }
 }
 
@@ -141,7 +159,16 @@ impl SettlePauses {
     /// Rest cues for the pauses of `samples` (16 kHz) on a line of `frames` frames at `fps`.
     pub fn cues(&self, samples: &[f32], fps: f64, frames: usize) -> Vec<Cue> {
         let config = ActivityConfig { threshold: self.threshold, ..ActivityConfig::default() };
-        let activity = speech_activity(samples, 16_000, fps, frames, &config);
+        let mut activity = speech_activity(samples, 16_000, fps, frames, &config);
+        let share = |a: &[bool]| a.iter().filter(|&&s| s).count() as f64 / a.len().max(1) as f64;
+        if share(&activity) < Self::FALLBACK_BELOW {
+            // A soft voice under stationary noise leaves a few dB between the quietest and the
+            // loudest frames: the level calls it silence, the bands still find it.
+            let bands = speech_frames(samples, fps, frames, &self.bands);
+            if share(&bands) >= 2.0 * share(&activity) {
+                activity = bands;
+            }
+        }
         let min = (self.min_pause * fps).ceil() as usize;
         let seconds = frames as f64 / fps;
         pauses(&activity, min.max(1))

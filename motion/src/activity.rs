@@ -71,11 +71,20 @@ pub fn speech_activity(
     let peak = percentile(&level, config.peak_percentile);
     let cut = floor + (config.threshold * (peak - floor)).max(config.min_margin_db);
     let mut speech: Vec<bool> = level.iter().map(|&l| l > cut).collect();
-    let bridge = (config.bridge_seconds * fps).round() as usize;
-    fill_runs(&mut speech, false, bridge);
-    let burst = (config.min_speech_seconds * fps).round() as usize;
-    fill_runs(&mut speech, true, burst);
+    close_runs(
+        &mut speech,
+        (config.bridge_seconds * fps).round() as usize,
+        (config.min_speech_seconds * fps).round() as usize,
+    );
     speech
+}
+
+/// Bridges the gaps of silence shorter than `bridge` frames between speech, then drops the
+/// bursts of speech shorter than `burst` frames (what [`speech_activity`] does to its raw
+/// decisions, for other detectors).
+pub fn close_runs(speech: &mut [bool], bridge: usize, burst: usize) {
+    fill_runs(speech, false, bridge);
+    fill_runs(speech, true, burst);
 }
 
 /// Flips every run of `value` shorter than `len` frames that has the other value on both sides
