@@ -243,18 +243,24 @@ fn talk_on_approach(
     }
 }
 
-/// Mira's script: she points at the player a second into her line, the direction taken from
-/// where the player stands when she is asked. Bram's nod and Odo's shrug come with their WAVs
+/// Mira's script: she points at the player two seconds into her line (and holds it a second).
+/// A talking NPC turns to face the player (`face_the_player`), so the direction is taken, from
+/// where the player stands when she is asked, in the frame she turns to: ahead of her, up or
+/// down to the player from her shoulder. Bram's nod and Odo's shrug come with their WAVs
 /// (`assets/lines/*.cues.json`), so a bake picks them up and their lines still play baked.
 fn with_cues(name: &str, line: Handle<DialogueClip>, at: &GlobalTransform, player: Vec3) -> DialogueLine {
     let line = DialogueLine::clip(line);
     match name {
         "mira" => {
-            // The player in her frame (the mannequin faces +Z, its left is +X), from her shoulder.
-            let (_, rotation, position) = at.to_scale_rotation_translation();
-            let to = rotation.inverse() * (player - (position + Vec3::Y * 1.4));
-            let to = to.normalize_or(Vec3::Z).as_dvec3().to_array();
-            line.with_cue(Cue::new(CueKind::Point, 1.0).with_hand(Hand::Right).with_target(to))
+            let to = player - (at.translation() + Vec3::Y * 1.4);
+            // The mannequin faces +Z: once she faces the player, the player is at +Z.
+            let ahead = Vec3::new(0.0, to.y, to.with_y(0.0).length()).normalize_or(Vec3::Z);
+            line.with_cue(
+                Cue::new(CueKind::Point, 2.0)
+                    .with_hand(Hand::Right)
+                    .with_target(ahead.as_dvec3().to_array())
+                    .with_hold(1.0),
+            )
         }
         _ => line,
     }
