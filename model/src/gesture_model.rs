@@ -272,9 +272,24 @@ impl ModelStream<'_> {
         frames: usize,
         on_step: &mut dyn FnMut(&StepEvent<'_>) -> ControlFlow<()>,
     ) -> Result<Vec<GestureFeatures>> {
+        match self.next_chunk_sliced(frames, on_step, &mut || true)? {
+            Some(out) => Ok(out),
+            None => Err(ModelError::InvalidInput("an unbudgeted chunk paused".into())),
+        }
+    }
+
+    /// [`next_chunk`](Self::next_chunk) a denoising step at a time while `go_on` says there is
+    /// time ([`Staircase::advance_sliced`]): `None` when it ran out before the chunk was final;
+    /// call again with the same `frames` to go on. The chunk is bit for bit the unsliced one.
+    pub fn next_chunk_sliced(
+        &mut self,
+        frames: usize,
+        on_step: &mut dyn FnMut(&StepEvent<'_>) -> ControlFlow<()>,
+        go_on: &mut dyn FnMut() -> bool,
+    ) -> Result<Option<Vec<GestureFeatures>>> {
         let start = self.stairs.emitted();
         let until = (start + frames.max(1)).min(self.stairs.frames());
-        let x = self.stairs.advance(until, on_step)?;
+        let Some(x) = self.stairs.advance_sliced(until, on_step, go_on)? else { return Ok(None) };
         let n = until - start;
         let data = x
             .into_data()
@@ -282,19 +297,20 @@ impl ModelStream<'_> {
             .try_into_vec::<f32>()
             .map_err(|e| ModelError::InvalidInput(format!("reading the result: {e:?}")))?;
         let per_item = n * self.channels;
-        Ok(self
-            .lengths
-            .iter()
-            .enumerate()
-            .map(|(b, &len)| {
-                let valid = len.min(until).saturating_sub(start);
-                GestureFeatures {
-                    frames: valid,
-                    channels: self.channels,
-                    fps: self.fps,
-                    data: data[b * per_item..b * per_item + valid * self.channels].to_vec(),
-                }
-            })
-            .collect())
+        Ok(Some(
+            self.lengths
+                .iter()
+                .enumerate()
+                .map(|(b, &len)| {
+                    let valid = len.min(until).saturating_sub(start);
+                    GestureFeatures {
+                        frames: valid,
+                        channels: self.channels,
+                        fps: self.fps,
+                        data: data[b * per_item..b * per_item + valid * self.channels].to_vec(),
+                    }
+                })
+                .collect(),
+        ))
     }
 }

@@ -487,6 +487,22 @@ impl<D: ChunkDenoiser, N: NoiseSource> Staircase<D, N> {
         until: usize,
         on_step: &mut dyn FnMut(&StepEvent<'_>) -> ControlFlow<()>,
     ) -> Result<Tensor<3>> {
+        self.advance_sliced(until, on_step, &mut || true)?
+            .ok_or_else(|| ModelError::InvalidInput("an unbudgeted advance paused".into()))
+    }
+
+    /// [`advance`](Self::advance) in slices: after every update, `go_on` says whether there
+    /// is time for another. When it says no before the chunk is final the staircase keeps
+    /// what it did and returns `None`; the next call with the same `until`
+    /// continues from there. Each update is the same computation whatever the slicing, so the
+    /// chunk comes out bit for bit as from one call (a main thread that must never block a
+    /// frame runs a line a step at a time between frames).
+    pub fn advance_sliced(
+        &mut self,
+        until: usize,
+        on_step: &mut dyn FnMut(&StepEvent<'_>) -> ControlFlow<()>,
+        go_on: &mut dyn FnMut() -> bool,
+    ) -> Result<Option<Tensor<3>>> {
         let t_total = self.frames();
         if until <= self.emitted || until > t_total {
             return Err(ModelError::InvalidInput(format!("chunk end {until} outside ({}, {t_total}]", self.emitted)));
@@ -553,13 +569,16 @@ impl<D: ChunkDenoiser, N: NoiseSource> Staircase<D, N> {
             if go.is_break() {
                 return Err(ModelError::Cancelled);
             }
+            if k + 1 < total && !go_on() {
+                return Ok(None);
+            }
         }
         let out = self.levels[total]
             .slice(self.emitted..until)
             .ok_or_else(|| ModelError::InvalidInput("the clean sample fell behind its chunk".into()))?;
         self.levels[total].trim(until);
         self.emitted = until;
-        Ok(out)
+        Ok(Some(out))
     }
 }
 
