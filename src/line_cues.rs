@@ -30,6 +30,9 @@ pub fn line_steer(
     settle: bool,
 ) -> Result<Steer, ModelError> {
     let Some(pipeline) = pipeline else {
+        if settle {
+            log::warn!("no motion pipeline for the model: its arms are not settled in pauses");
+        }
         if !script.cues.is_empty() {
             return Err(ModelError::InvalidInput("script cues need the model's motion pipeline (--pipeline)".into()));
         }

@@ -53,7 +53,7 @@ fn raw(d: &Demo, options: SamplerOptions, steer: &Steer, chunk: usize) -> Vec<f3
 }
 
 fn frames(d: &Demo) -> usize {
-    d.model.stream(&d.wave, options(d.model.as_ref(), 4), 0).expect("stream").total_frames()
+    d.model.frames_for_wave(&d.wave)
 }
 
 #[test]

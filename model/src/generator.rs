@@ -54,23 +54,6 @@ impl GestureGenerator for GestureModel {
         TimestepGrid::for_steps(steps, self.net().config().few_step_grid)
     }
 
-    fn stream<'a>(
-        &'a self,
-        wave: &Waveform,
-        options: SamplerOptions,
-        seed: u64,
-    ) -> Result<Box<dyn FeatureStream + 'a>> {
-        Ok(Box::new(SingleLine(GestureModel::stream_batch(self, &[(wave, seed)], options)?)))
-    }
-
-    fn stream_batch<'a>(
-        &'a self,
-        items: &[(&Waveform, u64)],
-        options: SamplerOptions,
-    ) -> Option<Result<Box<dyn BatchStream + 'a>>> {
-        Some(GestureModel::stream_batch(self, items, options).map(|s| Box::new(s) as Box<dyn BatchStream + 'a>))
-    }
-
     fn stream_steered<'a>(
         &'a self,
         wave: &Waveform,
@@ -241,23 +224,6 @@ impl GestureGenerator for WithStudent {
     /// teacher's, so this must be its grid even at the student's step count.
     fn grid_for_steps(&self, steps: usize) -> TimestepGrid {
         self.teacher.grid_for_steps(steps)
-    }
-    fn stream<'a>(
-        &'a self,
-        wave: &Waveform,
-        options: SamplerOptions,
-        seed: u64,
-    ) -> Result<Box<dyn FeatureStream + 'a>> {
-        let (model, options) = self.pick(options);
-        model.stream(wave, options, seed)
-    }
-    fn stream_batch<'a>(
-        &'a self,
-        items: &[(&Waveform, u64)],
-        options: SamplerOptions,
-    ) -> Option<Result<Box<dyn BatchStream + 'a>>> {
-        let (model, options) = self.pick(options);
-        model.stream_batch(items, options)
     }
     fn stream_steered<'a>(
         &'a self,

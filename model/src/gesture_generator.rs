@@ -5,7 +5,7 @@
 use std::ops::ControlFlow;
 
 use crate::audio::Waveform;
-use crate::error::{ModelError, Result};
+use crate::error::Result;
 use crate::gemm::WeightPrecision;
 use crate::options::ModelOptions;
 use crate::output::{CancelToken, GestureFeatures};
@@ -70,46 +70,46 @@ pub trait GestureGenerator: Send + Sync + std::fmt::Debug {
     fn grid_for_steps(&self, steps: usize) -> TimestepGrid {
         TimestepGrid::for_steps(steps, TimestepGrid::Truncated)
     }
-    /// Starts generating one utterance as a stream of chunks (see [`FeatureStream`]).
-    fn stream<'a>(&'a self, wave: &Waveform, options: SamplerOptions, seed: u64)
-    -> Result<Box<dyn FeatureStream + 'a>>;
-
-    /// Starts several utterances as one batch stream ([`BatchStream`]), if this model can run
-    /// them through the network together; `None`: stream them one by one.
-    fn stream_batch<'a>(
-        &'a self,
-        _items: &[(&Waveform, u64)],
-        _options: SamplerOptions,
-    ) -> Option<Result<Box<dyn BatchStream + 'a>>> {
-        None
-    }
-
-    /// [`stream`](Self::stream) with the sampler steered towards `steer`'s targets (script
-    /// cues, rest in pauses: [`crate::steering`]). A generator that cannot steer refuses
-    /// anything but an empty steering.
+    /// Starts generating one utterance as a stream of chunks (see [`FeatureStream`]), the
+    /// sampler steered towards `steer`'s targets (script cues, rest in pauses:
+    /// [`crate::steering`]; an empty one steers nothing).
     fn stream_steered<'a>(
         &'a self,
         wave: &Waveform,
         options: SamplerOptions,
         seed: u64,
         steer: &Steer,
+    ) -> Result<Box<dyn FeatureStream + 'a>>;
+
+    /// [`stream_steered`](Self::stream_steered) without steering.
+    fn stream<'a>(
+        &'a self,
+        wave: &Waveform,
+        options: SamplerOptions,
+        seed: u64,
     ) -> Result<Box<dyn FeatureStream + 'a>> {
-        if steer.is_empty() {
-            self.stream(wave, options, seed)
-        } else {
-            Err(ModelError::InvalidInput(format!("{self:?} cannot be steered (script cues)")))
-        }
+        self.stream_steered(wave, options, seed, &Steer::default())
     }
 
-    /// [`stream_batch`](Self::stream_batch) with line `b` steered towards `steer[b]`; `None`:
-    /// stream them one by one ([`stream_steered`](Self::stream_steered)).
+    /// Starts several utterances as one batch stream ([`BatchStream`]), line `b` steered
+    /// towards `steer[b]`, if this model can run them through the network together; `None`:
+    /// stream them one by one.
     fn stream_batch_steered<'a>(
+        &'a self,
+        _items: &[(&Waveform, u64)],
+        _options: SamplerOptions,
+        _steer: &[Steer],
+    ) -> Option<Result<Box<dyn BatchStream + 'a>>> {
+        None
+    }
+
+    /// [`stream_batch_steered`](Self::stream_batch_steered) without steering.
+    fn stream_batch<'a>(
         &'a self,
         items: &[(&Waveform, u64)],
         options: SamplerOptions,
-        steer: &[Steer],
     ) -> Option<Result<Box<dyn BatchStream + 'a>>> {
-        if steer.iter().all(Steer::is_empty) { self.stream_batch(items, options) } else { None }
+        self.stream_batch_steered(items, options, &vec![Steer::default(); items.len()])
     }
 
     /// Generates one utterance; `on_step` sees every denoising step and cancels by returning

@@ -2,10 +2,10 @@
 //! audio, band by band. A frame is speech when its mel bands stand, on average, far enough
 //! above each band's own noise floor (its quietest tenth of the line). Broadband level against
 //! a broadband floor ([`persona_gestor_motion::activity::speech_activity`], what the evaluation
-//! measures with on clean audio) loses a soft speaker under stationary noise: pink noise 10 dB
-//! under the speech leaves 6.5 dB between the quietest and loudest frames of a spontaneous
-//! speaker, and it read 97 % of her speech as silence. Per band, the noise is taken out where
-//! it is and the speech's formants stand out where they are.
+//! measures with on clean audio) loses a soft speaker under stationary noise: on the real-voice
+//! set's noisy copy of a spontaneous speaker (pink noise 10 dB under the speech) it found speech
+//! in 3.6 % of the frames, where the clean copy has 59 %; this detector finds 44 %. Per band, the
+//! noise is taken out where it is and the speech's formants stand out where they are.
 
 use crate::mel::{HOP, LogMel, LogMelConfig, WINDOW};
 

@@ -11,6 +11,10 @@ use bevy_persona_gestor::prelude::*;
 use bevy_persona_gestor::{Playback, StubEngine};
 use persona_gestor_motion::ClipFrame;
 use persona_gestor_motion::Skeleton;
+use wait::update_until;
+
+#[path = "common/wait.rs"]
+mod wait;
 
 fn repo() -> std::path::PathBuf {
     std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
@@ -44,17 +48,6 @@ fn app_with(plugins: PersonaGestorPlugins, assets: Option<&std::path::Path>) -> 
     app
 }
 
-fn update_until(app: &mut App, frames: usize, mut pred: impl FnMut(&App) -> bool) -> bool {
-    for _ in 0..frames {
-        app.update();
-        if pred(app) {
-            return true;
-        }
-        std::thread::sleep(Duration::from_millis(5));
-    }
-    false
-}
-
 fn playing(app: &App, speaker: Entity) -> Option<&Playback> {
     match app.world().get::<SpeakerState>(speaker) {
         Some(SpeakerState::Playing(p)) => Some(p),
@@ -70,7 +63,7 @@ fn greeting_clip(cues: &[Cue]) -> Vec<ClipFrame> {
         .expect("decodes");
     let line = DialogueLine::ready(clip).with_cues(cues.iter().cloned());
     app.world_mut().write_message(DialogueRequest::new(speaker, line));
-    assert!(update_until(&mut app, 4000, |a| playing(a, speaker).is_some_and(|p| p.is_complete())), "not complete");
+    assert!(update_until(&mut app, |a| playing(a, speaker).is_some_and(|p| p.is_complete())), "not complete");
     let p = playing(&app, speaker).expect("playing");
     assert_eq!(p.cues(), cues, "the playback knows its cues");
     p.clip().frames.clone()
@@ -113,13 +106,16 @@ fn a_sidecar_beside_a_wav_asset_cues_its_line_and_a_bad_one_fails_it() {
     let extra = Cue::new(CueKind::Wave, 3.0);
     app.world_mut().commands().entity(a).say(DialogueLine::clip(server.load("lines/nod.wav")).with_cue(extra.clone()));
     app.world_mut().commands().entity(b).say(server.load::<DialogueClip>("lines/bad.wav"));
-    assert!(update_until(&mut app, 1000, |app| playing(app, a).is_some()
-        && !app.world().resource::<Failures>().0.is_empty()));
-    assert_eq!(
-        playing(&app, a).expect("playing").cues(),
-        [Cue::new(CueKind::Nod, 1.5), extra],
-        "sidecar, then request"
-    );
+    // The good line may have played out before the bad sidecar's load fails: its cues are
+    // taken the first frame it plays.
+    let mut cues: Option<Vec<Cue>> = None;
+    assert!(update_until(&mut app, |app| {
+        if let Some(p) = playing(app, a) {
+            cues.get_or_insert_with(|| p.cues().to_vec());
+        }
+        cues.is_some() && !app.world().resource::<Failures>().0.is_empty()
+    }));
+    assert_eq!(cues.expect("played"), [Cue::new(CueKind::Nod, 1.5), extra], "sidecar, then request");
     let failures = &app.world().resource::<Failures>().0;
     assert!(
         matches!(&failures[..], [GestureError::AssetFailed(m)] if m.contains("salute")),
@@ -145,7 +141,7 @@ fn a_cue_that_cannot_be_played_fails_its_line_with_a_cue_error() {
         word,
         DialogueLine::ready(clip).with_cue(Cue::parse("nod@w2").expect("cue")),
     ));
-    assert!(update_until(&mut app, 1000, |a| a.world().resource::<Failures>().0.len() == 2));
+    assert!(update_until(&mut app, |a| a.world().resource::<Failures>().0.len() == 2));
     for e in &app.world().resource::<Failures>().0 {
         assert!(matches!(e, GestureError::Cue(_)), "{e}");
     }

@@ -12,6 +12,10 @@ use bevy_persona_gestor::AudioEvent;
 use bevy_persona_gestor::prelude::*;
 use bevy_persona_gestor::{DialogueAudio, GestureLibraries, GestureLibrary, StubEngine, WeightPrecision};
 use persona_gestor_motion::Skeleton;
+use wait::update_until;
+
+#[path = "common/wait.rs"]
+mod wait;
 
 /// `max` that keeps a NaN (for folds: a NaN anywhere makes the result NaN, which fails every
 /// bound; `f64::max` would drop it).
@@ -53,17 +57,6 @@ fn watch(
     seen.0.extend(done.read().map(|e| format!("finished {}", e.job)));
 }
 
-fn update_until(app: &mut App, frames: usize, mut pred: impl FnMut(&App) -> bool) -> bool {
-    for _ in 0..frames {
-        app.update();
-        if pred(app) {
-            return true;
-        }
-        std::thread::sleep(Duration::from_millis(5));
-    }
-    false
-}
-
 #[test]
 fn the_default_plugin_generates_real_motion_with_the_bundled_model() {
     assert!(matches!(EngineSource::default(), EngineSource::Bundled), "the default engine is the bundled checkpoint");
@@ -81,7 +74,7 @@ fn the_default_plugin_generates_real_motion_with_the_bundled_model() {
         .expect("decodes");
     let native_rate = clip.pcm.sample_rate;
     app.world_mut().write_message(DialogueRequest::new(speaker, DialogueLine::ready(Arc::new(clip))));
-    assert!(update_until(&mut app, 3000, |a| !a.world().resource::<Seen>().0.is_empty()), "no line became ready");
+    assert!(update_until(&mut app, |a| !a.world().resource::<Seen>().0.is_empty()), "no line became ready");
     assert_eq!(app.world().resource::<Seen>().0, ["ready 1"]);
     assert_eq!(*app.world().resource::<EngineStatus>(), EngineStatus::Ready);
     // Real motion: over two seconds the arms and head move by more than the idle sway.
@@ -135,10 +128,7 @@ fn wav_lines_load_through_the_asset_server_and_play_at_their_own_rate() {
     let (speaker, _) = spawn_rig(&mut app, &Skeleton::canonical_humanoid(false));
     let handle: Handle<DialogueClip> = app.world().resource::<AssetServer>().load("stereo.wav");
     app.world_mut().commands().entity(speaker).say(handle.clone());
-    assert!(
-        update_until(&mut app, 2000, |a| !a.world().resource::<Seen>().0.is_empty()),
-        "the asset line never played"
-    );
+    assert!(update_until(&mut app, |a| !a.world().resource::<Seen>().0.is_empty()), "the asset line never played");
     assert_eq!(app.world().resource::<Seen>().0, ["ready 1"]);
     let clip = app.world().resource::<Assets<DialogueClip>>().get(&handle).expect("loaded");
     assert_eq!((clip.pcm.sample_rate, clip.pcm.channels), (44_100, 2));
@@ -152,7 +142,7 @@ fn wav_lines_load_through_the_asset_server_and_play_at_their_own_rate() {
     let missing: Handle<DialogueClip> = app.world().resource::<AssetServer>().load("missing.wav");
     app.world_mut().commands().entity(speaker).say(missing);
     assert!(
-        update_until(&mut app, 2000, |a| a.world().resource::<Seen>().0.iter().any(|e| e.starts_with("failed 2"))),
+        update_until(&mut app, |a| a.world().resource::<Seen>().0.iter().any(|e| e.starts_with("failed 2"))),
         "{:?}",
         app.world().resource::<Seen>().0
     );
@@ -187,7 +177,7 @@ fn clips_with(lines: &[&str], plugins: PersonaGestorPlugins) -> Vec<Vec<persona_
             .iter()
             .all(|&s| matches!(a.world().get::<SpeakerState>(s), Some(SpeakerState::Playing(p)) if p.is_complete()))
     };
-    assert!(update_until(&mut app, 4000, complete), "lines did not complete");
+    assert!(update_until(&mut app, complete), "lines did not complete");
     speakers
         .iter()
         .map(|&s| match app.world().get::<SpeakerState>(s) {
@@ -316,7 +306,7 @@ fn a_baked_line_plays_at_once_without_calling_the_engine() {
     // Asked on the first frame, while the library is still loading: the line waits for it.
     let hello: Handle<DialogueClip> = app.world().resource::<AssetServer>().load("lines/hello.wav");
     app.world_mut().commands().entity(speaker).say(hello);
-    assert!(update_until(&mut app, 500, |a| !a.world().resource::<Seen>().0.is_empty()));
+    assert!(update_until(&mut app, |a| !a.world().resource::<Seen>().0.is_empty()));
     assert_eq!(app.world().resource::<Seen>().0, ["ready 1"]);
     assert_eq!(calls.load(std::sync::atomic::Ordering::Relaxed), 0, "a baked line does not call the engine");
     let SpeakerState::Playing(p) = app.world().get::<SpeakerState>(speaker).expect("state") else {
@@ -340,7 +330,7 @@ fn a_baked_line_plays_at_once_without_calling_the_engine() {
     // A line the bake does not have is generated live.
     let live: Handle<DialogueClip> = app.world().resource::<AssetServer>().load("lines/live.wav");
     app.world_mut().commands().entity(speaker).say(live);
-    assert!(update_until(&mut app, 500, |a| a.world().resource::<Seen>().0.iter().any(|e| e == "ready 2")));
+    assert!(update_until(&mut app, |a| a.world().resource::<Seen>().0.iter().any(|e| e == "ready 2")));
     assert_eq!(calls.load(std::sync::atomic::Ordering::Relaxed), 1);
     std::fs::remove_dir_all(&dir).ok();
 }
@@ -353,16 +343,16 @@ fn baked_lines_play_when_the_engine_cannot_load_and_live_lines_fail() {
     let (speaker, _) = spawn_rig(&mut app, &skeleton);
     let server = app.world().resource::<AssetServer>().clone();
     app.world_mut().commands().entity(speaker).say(server.load::<DialogueClip>("lines/hello.wav"));
-    assert!(update_until(&mut app, 500, |a| !a.world().resource::<Seen>().0.is_empty()));
+    assert!(update_until(&mut app, |a| !a.world().resource::<Seen>().0.is_empty()));
     assert_eq!(app.world().resource::<Seen>().0, ["ready 1"]);
     // The engine's load runs as a task of its own: the baked line can be ready before it has
     // failed (seen once under a loaded test run), so wait for the failure instead of racing it.
     assert!(
-        update_until(&mut app, 500, |a| matches!(a.world().resource::<EngineStatus>(), EngineStatus::Failed(_))),
+        update_until(&mut app, |a| matches!(a.world().resource::<EngineStatus>(), EngineStatus::Failed(_))),
         "the missing engine is reported as failed"
     );
     app.world_mut().commands().entity(speaker).say(server.load::<DialogueClip>("lines/live.wav"));
-    assert!(update_until(&mut app, 500, |a| a.world().resource::<Seen>().0.iter().any(|e| e.starts_with("failed"))));
+    assert!(update_until(&mut app, |a| a.world().resource::<Seen>().0.iter().any(|e| e.starts_with("failed"))));
     let seen = &app.world().resource::<Seen>().0;
     assert!(seen.iter().any(|e| e.starts_with("failed 2") && e.contains("engine")), "{seen:?}");
     assert!(!seen.iter().any(|e| e == "ready 2"), "{seen:?}");
@@ -399,7 +389,7 @@ fn a_checkpoint_asset_loads_through_the_asset_server_and_generates() {
     let mut app = app_with("models/demo.safetensors");
     let (speaker, _) = spawn_rig(&mut app, &skeleton);
     app.world_mut().write_message(DialogueRequest::new(speaker, DialogueLine::ready(Arc::new(clip()))));
-    assert!(update_until(&mut app, 3000, |a| !a.world().resource::<Seen>().0.is_empty()), "no line became ready");
+    assert!(update_until(&mut app, |a| !a.world().resource::<Seen>().0.is_empty()), "no line became ready");
     assert_eq!(app.world().resource::<Seen>().0, ["ready 1"]);
     assert_eq!(*app.world().resource::<EngineStatus>(), EngineStatus::Ready);
 
@@ -408,10 +398,7 @@ fn a_checkpoint_asset_loads_through_the_asset_server_and_generates() {
         let mut app = app_with(path);
         let (speaker, _) = spawn_rig(&mut app, &skeleton);
         app.world_mut().write_message(DialogueRequest::new(speaker, DialogueLine::ready(Arc::new(clip()))));
-        assert!(
-            update_until(&mut app, 1000, |a| !a.world().resource::<Seen>().0.is_empty()),
-            "{path}: the line never ended"
-        );
+        assert!(update_until(&mut app, |a| !a.world().resource::<Seen>().0.is_empty()), "{path}: the line never ended");
         let EngineStatus::Failed(reason) = app.world().resource::<EngineStatus>().clone() else {
             panic!("{path}: the engine did not fail")
         };
@@ -432,18 +419,18 @@ fn a_reloaded_wav_is_what_the_next_request_says() {
     let (speaker, _) = spawn_rig(&mut app, &Skeleton::canonical_humanoid(false));
     let handle: Handle<DialogueClip> = app.world().resource::<AssetServer>().load("lines/line.wav");
     app.world_mut().commands().entity(speaker).say(handle.clone());
-    assert!(update_until(&mut app, 500, |a| !a.world().resource::<Seen>().0.is_empty()));
+    assert!(update_until(&mut app, |a| !a.world().resource::<Seen>().0.is_empty()));
     let frames = |app: &App| match app.world().get::<SpeakerState>(speaker) {
         Some(SpeakerState::Playing(p)) => p.frames().1,
         _ => 0,
     };
-    assert!(update_until(&mut app, 100, |a| frames(a) == 20), "1 s at 20 fps: {}", frames(&app));
+    assert!(update_until(&mut app, |a| frames(a) == 20), "1 s at 20 fps: {}", frames(&app));
     // What a hot reload does: the asset behind the handle is replaced.
     let longer = DialogueClip::from_wav_bytes(&std::fs::read(dir.join("longer.wav")).expect("wav")).expect("decodes");
     app.world_mut().resource_mut::<Assets<DialogueClip>>().insert(&handle, longer).expect("replace");
     app.world_mut().commands().entity(speaker).say(handle);
-    assert!(update_until(&mut app, 500, |a| a.world().resource::<Seen>().0.iter().any(|e| e == "ready 2")));
-    assert!(update_until(&mut app, 100, |a| frames(a) == 60), "the new 3 s audio: {} frames", frames(&app));
+    assert!(update_until(&mut app, |a| a.world().resource::<Seen>().0.iter().any(|e| e == "ready 2")));
+    assert!(update_until(&mut app, |a| frames(a) == 60), "the new 3 s audio: {} frames", frames(&app));
     let played: Vec<u32> = app
         .world()
         .resource::<DialogueAudio>()
@@ -469,7 +456,7 @@ fn a_wav_over_its_length_cap_fails_its_line_with_the_cap_named() {
         .with_settings(|s: &mut bevy_persona_gestor::DialogueClipSettings| s.max_seconds = 1.0)
         .load("lines/long.wav");
     app.world_mut().commands().entity(speaker).say(capped);
-    assert!(update_until(&mut app, 500, |a| !a.world().resource::<Seen>().0.is_empty()));
+    assert!(update_until(&mut app, |a| !a.world().resource::<Seen>().0.is_empty()));
     let seen = &app.world().resource::<Seen>().0;
     assert!(seen.len() == 1 && seen[0].starts_with("failed 1") && seen[0].contains("over 1 s"), "{seen:?}");
     // One line for a player's log: Bevy's asset error ends its cause with a newline and, where
@@ -535,7 +522,7 @@ fn a_games_own_json_loader_keeps_its_files_beside_a_bake() {
             (untyped.map(|u| u.handle.type_id()), lines)
         };
         assert!(
-            update_until(&mut app, 500, |a| { matches!(loaded(a), (Some(_), Some(_))) }),
+            update_until(&mut app, |a| { matches!(loaded(a), (Some(_), Some(_))) }),
             "game first: {game_first}; {:?}",
             app.world().resource::<AssetServer>().load_state(&level)
         );

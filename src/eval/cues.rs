@@ -18,6 +18,7 @@ use persona_gestor_motion::{ChannelSpan, MotionPipeline, Quat};
 
 use super::data::{FGD_WINDOW, load_lines, moving_channels, positions, select_channels, to_windows};
 use super::options::ddim;
+use super::report::num;
 use crate::sheet::{SheetRow, contact_sheet};
 
 /// A joint counts as at the key pose within this angle (degrees), for the timing column.
@@ -273,7 +274,6 @@ pub fn evaluate_cues(
 
 /// The report's table.
 pub fn cue_table(rows: &[CueRow]) -> String {
-    let f = |v: f64, d: usize| if v.is_finite() { format!("{v:.d$}") } else { "–".into() };
     let mut md = String::from(
         "| cue | mode | lines | apex error ° (no cue) | reached ≤ 5° / timing s | jerk in the ease windows ÷ teacher (no cue) | FGD outside the window ÷ no cue (another seed ÷ no cue) | BeatAlign outside ÷ no cue |\n| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |\n",
     );
@@ -286,15 +286,15 @@ pub fn cue_table(rows: &[CueRow]) -> String {
                 SteerMode::Replace => "replace",
             },
             r.lines,
-            f(r.apex_degrees, 1),
-            f(r.uncued_degrees, 1),
+            num(r.apex_degrees, 1),
+            num(r.uncued_degrees, 1),
             r.reached,
-            f(r.timing_seconds, 2),
-            f(r.jerk_ratio, 2),
-            f(r.uncued_jerk_ratio, 2),
-            f(r.fgd_ratio, 3),
-            f(r.seed_fgd_ratio, 3),
-            f(r.beat_align_ratio, 3),
+            num(r.timing_seconds, 2),
+            num(r.jerk_ratio, 2),
+            num(r.uncued_jerk_ratio, 2),
+            num(r.fgd_ratio, 3),
+            num(r.seed_fgd_ratio, 3),
+            num(r.beat_align_ratio, 3),
         );
     }
     md

@@ -20,5 +20,6 @@ pub use data::FGD_WINDOW;
 pub(crate) use data::{load_lines, mean_sd, moving_channels, positions, select_channels, to_windows};
 pub use options::{EvalArgs, EvalPlan, PostFilter, ddim, ddim_eta};
 pub use persona::{CLASSIFIER_FEATURES, PersonaClassifier, style_vector};
+pub(crate) use report::num;
 pub use report::{plot, sampler_label, table};
 pub use run::{EvalRow, SHEET_LINES, STILL_SPREAD, Sheet, evaluate};

@@ -172,3 +172,8 @@ pub fn plot(rows: &[EvalRow]) -> String {
     }
     line_chart("Quality against sampler steps", "denoising steps (log10)", "value", &series, false)
 }
+
+/// A table cell: `v` with `digits` decimals, or a dash for a value that could not be measured.
+pub(crate) fn num(v: f64, digits: usize) -> String {
+    if v.is_finite() { format!("{v:.digits$}") } else { "–".into() }
+}

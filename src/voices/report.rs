@@ -23,7 +23,8 @@ use persona_gestor_motion::{MotionPipeline, Skeleton};
 
 use super::{DEGRADED_GROUPS, REAL_GROUPS, SEEN_GROUP, SetClip, read_set};
 use crate::eval::{
-    FGD_WINDOW, PersonaClassifier, load_lines, moving_channels, positions, select_channels, style_vector, to_windows,
+    FGD_WINDOW, PersonaClassifier, load_lines, moving_channels, num, positions, select_channels, style_vector,
+    to_windows,
 };
 use crate::plot::{Series, line_chart};
 use crate::sheet::{SheetRow, contact_sheet};
@@ -332,10 +333,6 @@ fn summarise(label: String, clips: Vec<ClipScore>, net: &FgdEvaluator) -> VoiceR
         persona_kept: share(kept, degraded.len()),
         clips,
     }
-}
-
-fn num(v: f64, digits: usize) -> String {
-    if v.is_finite() { format!("{v:.digits$}") } else { "–".into() }
 }
 
 /// One goal of the issue, measured.

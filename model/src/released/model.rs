@@ -201,15 +201,6 @@ impl GestureGenerator for ReleasedModel {
         0.025
     }
 
-    fn stream<'a>(
-        &'a self,
-        wave: &Waveform,
-        options: SamplerOptions,
-        seed: u64,
-    ) -> Result<Box<dyn FeatureStream + 'a>> {
-        self.stream_steered(wave, options, seed, &Steer::default())
-    }
-
     fn stream_steered<'a>(
         &'a self,
         wave: &Waveform,
