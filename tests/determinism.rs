@@ -58,9 +58,13 @@ fn a_line_is_the_same_clip_across_threads_streaming_and_the_bake() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
-/// The plugin's clip of a line at a fixed seed, with `threads` worker threads.
-/// The clips the plugin plays for `wavs`, all asked at once, on `threads` worker threads.
-fn plugin_clips(wavs: &[PathBuf], threads: usize) -> Vec<persona_gestor::motion::MotionClip> {
+/// The clips the plugin plays for `wavs`, all asked at once, on `threads` worker threads (or
+/// sliced on the main thread), and the fewest frames a line spent generating before it played.
+fn plugin_run(
+    wavs: &[PathBuf],
+    threads: usize,
+    generation: bevy_persona_gestor::Generation,
+) -> (Vec<persona_gestor::motion::MotionClip>, usize) {
     use bevy::prelude::*;
     use bevy::time::TimeUpdateStrategy;
     use bevy_persona_gestor::prelude::*;
@@ -78,7 +82,8 @@ fn plugin_clips(wavs: &[PathBuf], threads: usize) -> Vec<persona_gestor::motion:
             PersonaGestorPlugins::default()
                 .with_audio(AudioBackendChoice::Mock)
                 .with_settings(settings)
-                .with_worker_threads(threads),
+                .with_worker_threads(threads)
+                .with_generation(generation),
         );
     let skeleton = persona_gestor::motion::Skeleton::canonical_humanoid(true);
     let speakers: Vec<Entity> = wavs
@@ -98,8 +103,14 @@ fn plugin_clips(wavs: &[PathBuf], threads: usize) -> Vec<persona_gestor::motion:
             speaker
         })
         .collect();
+    let mut generating = vec![0usize; speakers.len()];
     for _ in 0..40_000 {
         app.update();
+        for (n, &s) in generating.iter_mut().zip(&speakers) {
+            if let Some(SpeakerState::Generating { .. }) = app.world().get::<SpeakerState>(s) {
+                *n += 1;
+            }
+        }
         let done: Vec<_> = speakers
             .iter()
             .filter_map(|&s| match app.world().get::<SpeakerState>(s) {
@@ -108,11 +119,43 @@ fn plugin_clips(wavs: &[PathBuf], threads: usize) -> Vec<persona_gestor::motion:
             })
             .collect();
         if done.len() == speakers.len() {
-            return done;
+            return (done, generating.into_iter().min().unwrap_or(0));
         }
         std::thread::sleep(std::time::Duration::from_millis(1));
     }
-    panic!("the lines never finished generating with {threads} threads");
+    panic!("the lines never finished generating with {threads} threads ({generation:?})");
+}
+
+fn plugin_clips(wavs: &[PathBuf], threads: usize) -> Vec<persona_gestor::motion::MotionClip> {
+    plugin_run(wavs, threads, bevy_persona_gestor::Generation::Workers).0
+}
+
+/// Whether two clips have the same rotations and root velocities, bit for bit.
+fn same_clip(a: &persona_gestor::motion::MotionClip, b: &persona_gestor::motion::MotionClip) -> bool {
+    a.frames.len() == b.frames.len()
+        && a.frames.iter().zip(&b.frames).all(|(a, b)| a.rotations == b.rotations && a.velocity == b.velocity)
+}
+
+#[test]
+fn lines_sliced_on_the_main_thread_are_the_lines_its_workers_make() {
+    use bevy_persona_gestor::Generation;
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let lines = four_lines(root);
+    let workers = plugin_clips(&lines, 1);
+    // No time at all: one denoising update a frame, so the first chunk (6 steps, the four
+    // lines in one batch) takes at least 6 frames of generating; with a budget, it is the same
+    // work in fewer frames.
+    for (budget, fewest) in [(std::time::Duration::ZERO, 6), (std::time::Duration::from_millis(8), 1)] {
+        let (sliced, frames) = plugin_run(&lines, 1, Generation::Sliced { budget });
+        assert!(frames >= fewest, "with {budget:?} a line played after {frames} frames of generating");
+        for (i, (s, w)) in sliced.iter().zip(&workers).enumerate() {
+            assert!(same_clip(s, w), "sliced with {budget:?}, {} is another clip", lines[i].display());
+        }
+    }
+    // One line alone runs unbatched.
+    let one = plugin_run(&lines[3..], 1, Generation::Sliced { budget: std::time::Duration::ZERO });
+    assert!(one.1 >= 6, "alone, the line played after {} frames", one.1);
+    assert!(same_clip(&one.0[0], &workers[3]), "the greeting alone, sliced, is another clip");
 }
 
 /// Four lines of different lengths (the greeting's 149 frames past the attention context).
@@ -166,16 +209,7 @@ fn the_plugin_plays_the_same_clip_with_any_worker_threads_and_as_the_cli_writes_
     let all = plugin_clips(&lines, 1);
     for n in [2, 4] {
         for (i, (other, one)) in plugin_clips(&lines, n).iter().zip(&all).enumerate() {
-            assert_eq!(other.frames.len(), one.frames.len());
-            assert!(
-                other
-                    .frames
-                    .iter()
-                    .zip(&one.frames)
-                    .all(|(a, b)| a.rotations == b.rotations && a.velocity == b.velocity),
-                "{n} worker threads play another clip of {} than 1",
-                lines[i].display()
-            );
+            assert!(same_clip(other, one), "{n} worker threads play another clip of {} than 1", lines[i].display());
         }
     }
     let wav = lines[0].clone();

@@ -4,6 +4,7 @@
 
 use std::ops::ControlFlow;
 use std::path::{Path, PathBuf};
+use std::task::Poll;
 
 use burn::tensor::Device;
 
@@ -97,6 +98,20 @@ impl FeatureStream for SingleLine<'_> {
             return Err(ModelError::InvalidInput("the line is complete".into()));
         }
         self.0.next_chunk(frames, on_step)?.pop().ok_or_else(|| ModelError::InvalidInput("empty result".into()))
+    }
+    fn poll_chunk(
+        &mut self,
+        frames: usize,
+        on_step: &mut dyn FnMut(&StepEvent<'_>) -> ControlFlow<()>,
+        go_on: &mut dyn FnMut() -> bool,
+    ) -> Result<Poll<GestureFeatures>> {
+        if self.is_done() {
+            return Err(ModelError::InvalidInput("the line is complete".into()));
+        }
+        match self.0.next_chunk_sliced(frames, on_step, go_on)? {
+            Some(mut out) => out.pop().map(Poll::Ready).ok_or_else(|| ModelError::InvalidInput("empty result".into())),
+            None => Ok(Poll::Pending),
+        }
     }
 }
 

@@ -238,6 +238,14 @@ impl BatchStream for ModelStream<'_> {
     ) -> Result<Vec<GestureFeatures>> {
         ModelStream::next_chunk(self, frames, on_step)
     }
+    fn poll_chunk(
+        &mut self,
+        frames: usize,
+        on_step: &mut dyn FnMut(&StepEvent<'_>) -> ControlFlow<()>,
+        go_on: &mut dyn FnMut() -> bool,
+    ) -> Result<std::task::Poll<Vec<GestureFeatures>>> {
+        Ok(self.next_chunk_sliced(frames, on_step, go_on)?.map_or(std::task::Poll::Pending, std::task::Poll::Ready))
+    }
 }
 
 /// A batch of lines being generated chunk by chunk through the one sampling core.

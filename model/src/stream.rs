@@ -3,6 +3,7 @@
 //! ([`SmoothedStream`]), so that a streamed line is exactly the offline one.
 
 use std::ops::ControlFlow;
+use std::task::Poll;
 
 use persona_gestor_motion::filter::SavgolStream;
 
@@ -24,6 +25,19 @@ pub trait FeatureStream {
         frames: usize,
         on_step: &mut dyn FnMut(&StepEvent<'_>) -> ControlFlow<()>,
     ) -> Result<GestureFeatures>;
+    /// [`next_chunk`](Self::next_chunk) in slices: after each denoising update `go_on` says
+    /// whether there is time for another; `Pending` when it said no before the chunk was final
+    /// (call again with the same `frames` to go on). Sliced or not, the chunk is the same. A
+    /// stream that cannot stop between updates runs its whole chunk (the default).
+    fn poll_chunk(
+        &mut self,
+        frames: usize,
+        on_step: &mut dyn FnMut(&StepEvent<'_>) -> ControlFlow<()>,
+        go_on: &mut dyn FnMut() -> bool,
+    ) -> Result<Poll<GestureFeatures>> {
+        let _ = go_on;
+        self.next_chunk(frames, on_step).map(Poll::Ready)
+    }
     /// Whether every frame has been handed out.
     fn is_done(&self) -> bool {
         self.emitted() >= self.total_frames()
@@ -70,6 +84,39 @@ pub struct SmoothedStream<'a> {
     chunks: usize,
     planned: usize,
     emitted: usize,
+    /// The chunk being made when a slice ran out of time.
+    partial: Option<Partial>,
+}
+
+/// A smoothed chunk part-way: the frames of the inner stream it waits for, and the rows it has.
+#[derive(Debug, Default)]
+struct Partial {
+    need: usize,
+    rows: Vec<Vec<f32>>,
+    channels: usize,
+    fps: f64,
+}
+
+impl Partial {
+    fn new(need: usize, lines: usize) -> Self {
+        Self { need, rows: vec![Vec::new(); lines], channels: 0, fps: 0.0 }
+    }
+
+    /// Adds line `b`'s chunk of the inner stream, through its filter.
+    fn push(&mut self, b: usize, filter: Option<&mut SavgolStream>, chunk: GestureFeatures) {
+        (self.channels, self.fps) = (chunk.channels, chunk.fps);
+        match filter {
+            Some(f) => self.rows[b].extend(f.push(&chunk.data)),
+            None => self.rows[b].extend(chunk.data),
+        }
+    }
+
+    /// Line `b`'s rows as features.
+    fn take(&mut self, b: usize) -> GestureFeatures {
+        let data = std::mem::take(&mut self.rows[b]);
+        let frames = data.len().checked_div(self.channels).unwrap_or(0);
+        GestureFeatures { frames, channels: self.channels, fps: self.fps, data }
+    }
 }
 
 impl std::fmt::Debug for SmoothedStream<'_> {
@@ -91,7 +138,7 @@ impl<'a> SmoothedStream<'a> {
     ) -> Self {
         let frames = inner.total_frames();
         let filter = smoothing.map(|(w, o)| SavgolStream::new(channels, frames, w, o));
-        Self { inner, filter, plan, chunks: 0, planned: 0, emitted: 0 }
+        Self { inner, filter, plan, chunks: 0, planned: 0, emitted: 0, partial: None }
     }
 
     /// Frames of the whole line.
@@ -115,27 +162,43 @@ impl<'a> SmoothedStream<'a> {
         &mut self,
         on_step: &mut dyn FnMut(&StepEvent<'_>) -> ControlFlow<()>,
     ) -> Result<Option<GestureFeatures>> {
+        match self.poll_chunk(on_step, &mut || true)? {
+            Poll::Ready(chunk) => Ok(chunk),
+            Poll::Pending => Err(crate::error::ModelError::InvalidInput("an unbudgeted chunk paused".into())),
+        }
+    }
+
+    /// [`next_chunk`](Self::next_chunk) in slices of a denoising update while `go_on` says
+    /// there is time ([`FeatureStream::poll_chunk`]): `Pending` when it ran out first; the next
+    /// call goes on with the same chunk. `Ready(None)` once the line is done.
+    pub fn poll_chunk(
+        &mut self,
+        on_step: &mut dyn FnMut(&StepEvent<'_>) -> ControlFlow<()>,
+        go_on: &mut dyn FnMut() -> bool,
+    ) -> Result<Poll<Option<GestureFeatures>>> {
         let total = self.inner.total_frames();
         if self.is_done() {
-            return Ok(None);
+            return Ok(Poll::Ready(None));
         }
-        self.planned = self.planned.saturating_add(self.plan.chunk(self.chunks)).min(total);
-        self.chunks += 1;
-        let delay = self.filter.as_ref().map_or(0, SavgolStream::delay);
-        let need = self.planned.saturating_add(delay).min(total);
-        let mut rows = Vec::new();
-        let (mut channels, mut fps) = (0, 0.0);
-        while self.inner.emitted() < need {
-            let chunk = self.inner.next_chunk(need - self.inner.emitted(), on_step)?;
-            (channels, fps) = (chunk.channels, chunk.fps);
-            match &mut self.filter {
-                Some(f) => rows.extend(f.push(&chunk.data)),
-                None => rows.extend(chunk.data),
+        let partial = match &mut self.partial {
+            Some(p) => p,
+            None => {
+                self.planned = self.planned.saturating_add(self.plan.chunk(self.chunks)).min(total);
+                self.chunks += 1;
+                let delay = self.filter.as_ref().map_or(0, SavgolStream::delay);
+                self.partial.insert(Partial::new(self.planned.saturating_add(delay).min(total), 1))
+            }
+        };
+        while self.inner.emitted() < partial.need {
+            match self.inner.poll_chunk(partial.need - self.inner.emitted(), on_step, go_on)? {
+                Poll::Ready(chunk) => partial.push(0, self.filter.as_mut(), chunk),
+                Poll::Pending => return Ok(Poll::Pending),
             }
         }
-        let frames = rows.len().checked_div(channels).unwrap_or(0);
-        self.emitted += frames;
-        Ok(Some(GestureFeatures { frames, channels, fps, data: rows }))
+        let out = partial.take(0);
+        self.partial = None;
+        self.emitted += out.frames;
+        Ok(Poll::Ready(Some(out)))
     }
 }
 
@@ -153,6 +216,16 @@ pub trait BatchStream {
         frames: usize,
         on_step: &mut dyn FnMut(&StepEvent<'_>) -> ControlFlow<()>,
     ) -> Result<Vec<GestureFeatures>>;
+    /// [`next_chunk`](Self::next_chunk) in slices, as [`FeatureStream::poll_chunk`].
+    fn poll_chunk(
+        &mut self,
+        frames: usize,
+        on_step: &mut dyn FnMut(&StepEvent<'_>) -> ControlFlow<()>,
+        go_on: &mut dyn FnMut() -> bool,
+    ) -> Result<Poll<Vec<GestureFeatures>>> {
+        let _ = go_on;
+        self.next_chunk(frames, on_step).map(Poll::Ready)
+    }
 }
 
 /// A [`BatchStream`] through each line's post-filter, cut by a [`ChunkPlan`]: every call hands
@@ -165,6 +238,8 @@ pub struct SmoothedBatch<'a> {
     planned: usize,
     emitted: Vec<usize>,
     delay: usize,
+    /// The chunk being made when a slice ran out of time.
+    partial: Option<Partial>,
 }
 
 impl std::fmt::Debug for SmoothedBatch<'_> {
@@ -188,7 +263,7 @@ impl<'a> SmoothedBatch<'a> {
             inner.lengths().iter().map(|&n| smoothing.map(|(w, o)| SavgolStream::new(channels, n, w, o))).collect();
         let delay = filters.iter().flatten().map(SavgolStream::delay).max().unwrap_or(0);
         let emitted = vec![0; filters.len()];
-        Self { inner, filters, plan, chunks: 0, planned: 0, emitted, delay }
+        Self { inner, filters, plan, chunks: 0, planned: 0, emitted, delay, partial: None }
     }
 
     /// Frames of each line.
@@ -211,31 +286,43 @@ impl<'a> SmoothedBatch<'a> {
         &mut self,
         on_step: &mut dyn FnMut(&StepEvent<'_>) -> ControlFlow<()>,
     ) -> Result<Vec<GestureFeatures>> {
-        let longest = self.inner.lengths().iter().copied().max().unwrap_or(0);
-        self.planned = self.planned.saturating_add(self.plan.chunk(self.chunks)).min(longest);
-        self.chunks += 1;
-        let need = self.planned.saturating_add(self.delay).min(longest);
+        match self.poll_chunk(on_step, &mut || true)? {
+            Poll::Ready(chunks) => Ok(chunks),
+            Poll::Pending => Err(crate::error::ModelError::InvalidInput("an unbudgeted chunk paused".into())),
+        }
+    }
+
+    /// [`next_chunk`](Self::next_chunk) in slices, as [`SmoothedStream::poll_chunk`].
+    pub fn poll_chunk(
+        &mut self,
+        on_step: &mut dyn FnMut(&StepEvent<'_>) -> ControlFlow<()>,
+        go_on: &mut dyn FnMut() -> bool,
+    ) -> Result<Poll<Vec<GestureFeatures>>> {
         let lines = self.emitted.len();
-        let mut rows: Vec<Vec<f32>> = vec![Vec::new(); lines];
-        let (mut channels, mut fps) = (0, 0.0);
-        while self.inner.emitted() < need {
-            let chunk = self.inner.next_chunk(need - self.inner.emitted(), on_step)?;
-            for (b, c) in chunk.into_iter().enumerate() {
-                (channels, fps) = (c.channels, c.fps);
-                match self.filters.get_mut(b).and_then(Option::as_mut) {
-                    Some(f) => rows[b].extend(f.push(&c.data)),
-                    None => rows[b].extend(c.data),
+        let partial = match &mut self.partial {
+            Some(p) => p,
+            None => {
+                let longest = self.inner.lengths().iter().copied().max().unwrap_or(0);
+                self.planned = self.planned.saturating_add(self.plan.chunk(self.chunks)).min(longest);
+                self.chunks += 1;
+                self.partial.insert(Partial::new(self.planned.saturating_add(self.delay).min(longest), lines))
+            }
+        };
+        while self.inner.emitted() < partial.need {
+            match self.inner.poll_chunk(partial.need - self.inner.emitted(), on_step, go_on)? {
+                Poll::Ready(chunk) => {
+                    for (b, c) in chunk.into_iter().enumerate().take(lines) {
+                        partial.push(b, self.filters.get_mut(b).and_then(Option::as_mut), c);
+                    }
                 }
+                Poll::Pending => return Ok(Poll::Pending),
             }
         }
-        Ok(rows
-            .into_iter()
-            .enumerate()
-            .map(|(b, data)| {
-                let frames = data.len().checked_div(channels).unwrap_or(0);
-                self.emitted[b] += frames;
-                GestureFeatures { frames, channels, fps, data }
-            })
-            .collect())
+        let out: Vec<GestureFeatures> = (0..lines).map(|b| partial.take(b)).collect();
+        self.partial = None;
+        for (e, o) in self.emitted.iter_mut().zip(&out) {
+            *e += o.frames;
+        }
+        Ok(Poll::Ready(out))
     }
 }

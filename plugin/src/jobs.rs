@@ -2,9 +2,9 @@
 //! the concurrency cap), handed to the worker threads, whose chunks are taken every frame
 //! without blocking; cancelled between denoising steps by newer requests, stops or despawns.
 
+use bevy::platform::time::Instant;
 use std::collections::VecDeque;
 use std::sync::Arc;
-use std::time::Instant;
 
 use bevy::ecs::lifecycle::HookContext;
 use bevy::ecs::world::DeferredWorld;
@@ -14,7 +14,7 @@ use persona_gestor_motion::MotionClip;
 
 use crate::audio::{DialogueAudio, SoundId};
 use crate::dialogue::{DialogueClip, DialogueLine, LineSource};
-use crate::engine::source::{EngineHandle, EngineStatus, ModelSkeleton};
+use crate::engine::source::{EngineHandle, EngineStatus, Generation, ModelSkeleton};
 use crate::engine::traits::{JobProgress, LineChunk};
 use crate::error::GestureError;
 use crate::layer::{GestureLayer, JointMask};
@@ -23,7 +23,7 @@ use crate::messages::{GestureCancelled, GestureFailed, GestureReady, GestureStar
 use crate::sets::JobSteps;
 use crate::settings::{GestureOverrides, GestureSettings, check_base};
 use crate::speaker::{DialogueRequest, FadingLine, JobId, Playback, Speaker, SpeakerState, StopSpeaking};
-use crate::workers::{LineAudio, LineEvent, LineJob, Mailbox, Workers};
+use crate::workers::{LineAudio, LineEvent, LineJob, Mailbox, SlicedRunner, Workers};
 
 /// Turns requests into lines: takes [`DialogueRequest`]s and [`StopSpeaking`], queues each
 /// line until the engine, its audio asset (and any gesture library) are loaded and a slot
@@ -48,7 +48,7 @@ impl Plugin for GestureJobsPlugin {
         app.world_mut().register_component_hooks::<Speaker>().on_remove(speaker_removed);
         app.init_resource::<GestureJobs>().init_resource::<GestureLibraries>().add_systems(
             Update,
-            (start_workers, accept_requests, start_jobs, poll_jobs).chain().in_set(JobSteps::Requests),
+            (start_workers, accept_requests, start_jobs, run_slices, poll_jobs).chain().in_set(JobSteps::Requests),
         );
     }
 
@@ -57,11 +57,38 @@ impl Plugin for GestureJobsPlugin {
     }
 }
 
-/// Starts the workers on the loaded engine, on its thread pool.
-fn start_workers(mut commands: Commands, handle: Option<Res<EngineHandle>>, workers: Option<Res<Workers>>) {
+/// Starts the workers on the loaded engine, on its thread pool (or, with
+/// [`Generation::Sliced`], the main thread's runner).
+fn start_workers(
+    mut commands: Commands,
+    handle: Option<Res<EngineHandle>>,
+    workers: Option<Res<Workers>>,
+    generation: Option<Res<Generation>>,
+) {
     let (Some(handle), None) = (handle, workers) else { return };
-    let count = handle.threads.as_ref().map_or(1, |t| t.current_num_threads());
-    commands.insert_resource(Workers::start(handle.engine.clone(), handle.threads.as_deref(), count));
+    match generation.map(|g| *g).unwrap_or_default() {
+        Generation::Workers => {
+            let count = handle.threads.as_ref().map_or(1, |t| t.current_num_threads());
+            commands.insert_resource(Workers::start(handle.engine.clone(), handle.threads.as_deref(), count));
+        }
+        Generation::Sliced { budget } => {
+            // Made where it is inserted: its streams are not `Send`.
+            let engine = handle.engine.clone();
+            commands.queue(move |world: &mut World| {
+                let (workers, runner) = Workers::sliced(engine, budget);
+                world.insert_resource(workers);
+                world.insert_non_send(runner);
+            });
+        }
+    }
+}
+
+/// [`Generation::Sliced`]: this frame's share of generation, on the main thread, before the
+/// chunks it makes are polled.
+fn run_slices(runner: Option<NonSendMut<SlicedRunner>>) {
+    if let Some(mut runner) = runner {
+        runner.run_frame(Instant::now());
+    }
 }
 
 struct Pending {

@@ -37,8 +37,8 @@ pub use base::PersonaGestorPlugin;
 pub use checkpoint::{GestureCheckpoint, GestureCheckpointLoader};
 pub use dialogue::{DialogueClip, DialogueClipLoader, DialogueClipSettings, DialogueLine, LineSource};
 pub use engine::{
-    BatchLines, ComputeDevice, EngineHandle, EngineRequest, EngineSource, EngineStatus, GestureEngine, JobProgress,
-    LineChunk, LineStream, ModelEngine, ModelSkeleton,
+    BatchLines, ComputeDevice, EngineHandle, EngineRequest, EngineSource, EngineStatus, Generation, GestureEngine,
+    JobProgress, LineChunk, LineStream, ModelEngine, ModelSkeleton,
 };
 pub use error::GestureError;
 pub use foot::{FootSkate, GestureFootCheckPlugin, SKATE_SPEED};
@@ -140,6 +140,11 @@ impl PersonaGestorPlugins {
     /// With a dedicated pool of `n` threads for the model's CPU maths.
     pub fn with_worker_threads(mut self, n: usize) -> Self {
         self.engine.worker_threads = Some(n);
+        self
+    }
+    /// Where lines are generated (worker threads, or slices of the main thread's frames).
+    pub fn with_generation(mut self, generation: Generation) -> Self {
+        self.engine.generation = generation;
         self
     }
     /// With a compute device.

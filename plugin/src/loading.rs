@@ -2,8 +2,8 @@
 //! every frame; when it ends the engine and its thread pool are installed, or
 //! [`EngineStatus`] records why not.
 
+use bevy::platform::time::Instant;
 use std::sync::Arc;
-use std::time::Instant;
 
 use bevy::prelude::*;
 use bevy::tasks::{AsyncComputeTaskPool, Task, block_on, poll_once};
@@ -11,7 +11,7 @@ use persona_gestor_model::ModelOptions;
 
 use crate::checkpoint::GestureCheckpoint;
 use crate::engine::model::ModelEngine;
-use crate::engine::source::{ComputeDevice, EngineHandle, EngineSource, EngineStatus, ModelSkeleton};
+use crate::engine::source::{ComputeDevice, EngineHandle, EngineSource, EngineStatus, Generation, ModelSkeleton};
 use crate::engine::traits::GestureEngine;
 use crate::error::GestureError;
 use crate::messages::EngineStatusChanged;
@@ -41,8 +41,12 @@ pub struct GestureEnginePlugin {
     /// environment itself.
     pub model: ModelOptions,
     /// Threads of the dedicated pool the model's CPU maths and the workers run on; `None`:
-    /// [`default_worker_threads`], so generation never takes the game's core.
+    /// [`default_worker_threads`], so generation never takes the game's core. Unused with
+    /// [`Generation::Sliced`].
     pub worker_threads: Option<usize>,
+    /// Where lines are generated: worker threads (the default natively) or slices of the
+    /// main thread's frames (the default on the web).
+    pub generation: Generation,
 }
 
 /// Default size of the worker pool: the cores less one for the game, at least one.
@@ -53,15 +57,22 @@ pub fn default_worker_threads() -> usize {
 impl Plugin for GestureEnginePlugin {
     fn build(&self, app: &mut App) {
         let n = self.worker_threads.unwrap_or_else(default_worker_threads).max(1);
-        let threads =
-            match rayon::ThreadPoolBuilder::new().num_threads(n).thread_name(|i| format!("persona-gestor-{i}")).build()
+        let threads = match self.generation {
+            // No pool to make: the main thread generates.
+            Generation::Sliced { .. } => None,
+            Generation::Workers => match rayon::ThreadPoolBuilder::new()
+                .num_threads(n)
+                .thread_name(|i| format!("persona-gestor-{i}"))
+                .build()
             {
                 Ok(p) => Some(Arc::new(p)),
                 Err(e) => {
                     log::warn!("could not start {n} gesture worker threads ({e}); using the global pool");
                     None
                 }
-            };
+            },
+        };
+        app.insert_resource(self.generation);
         app.insert_resource(EngineConfig {
             source: self.source.clone(),
             device: self.device,

@@ -2,7 +2,7 @@
 
 pub use crate::audio::{AudioBackendChoice, DialogueListener, GestureAudioPlugin};
 pub use crate::dialogue::{DialogueClip, DialogueLine, LineSource};
-pub use crate::engine::{ComputeDevice, EngineSource, EngineStatus, GestureEngine};
+pub use crate::engine::{ComputeDevice, EngineSource, EngineStatus, Generation, GestureEngine};
 pub use crate::error::GestureError;
 pub use crate::foot::{FootSkate, GestureFootCheckPlugin};
 pub use crate::jobs::GestureJobsPlugin;

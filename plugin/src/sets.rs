@@ -7,8 +7,10 @@ use bevy::prelude::*;
 ///
 /// - [`Jobs`](Self::Jobs), in `Update`: the engine's load is polled, dialogue requests and
 ///   stops are taken, jobs start on the worker threads up to the concurrency cap once their
-///   audio asset is loaded, running jobs are polled (never awaited) and a line starts playing
-///   the frame its first chunk arrives; rigs that appeared are bound. Send
+///   audio asset is loaded (with [`Generation::Sliced`](crate::Generation::Sliced), this
+///   frame's slices of generation run here, on the main thread), running jobs are polled
+///   (never awaited) and a line starts playing the frame its first chunk arrives; rigs that
+///   appeared are bound. Send
 ///   [`DialogueRequest`](crate::DialogueRequest)s before this set to have them picked up the
 ///   same frame.
 /// - [`Playback`](Self::Playback), in `PostUpdate` after Bevy's `AnimationSystems`: line

@@ -3,11 +3,12 @@
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicUsize, Ordering};
+use std::task::Poll;
 use std::time::Duration;
 
 use persona_gestor_motion::{ClipFrame, Quat, Skeleton};
 
-use crate::engine::traits::{EngineRequest, GestureEngine, JobProgress, LineChunk, LineStream};
+use crate::engine::traits::{EngineRequest, GestureEngine, JobProgress, LineChunk, LineStream, unsliced};
 use crate::error::GestureError;
 
 /// Arm and head beats at 2 Hz on the canonical skeleton, the length of the audio, streamed in
@@ -71,7 +72,15 @@ impl GestureEngine for StubEngine {
     fn start<'a>(&'a self, request: &EngineRequest) -> Result<Box<dyn LineStream + 'a>, GestureError> {
         self.calls.fetch_add(1, Ordering::Relaxed);
         let total = ((request.audio.model_input.seconds() * STUB_FPS).round() as usize).max(1);
-        Ok(Box::new(StubLine { stub: self, seed: request.seed, plan: request.chunks, total, done: 0, index: 0 }))
+        Ok(Box::new(StubLine {
+            stub: self,
+            seed: request.seed,
+            plan: request.chunks,
+            total,
+            done: 0,
+            index: 0,
+            stepped: 0,
+        }))
     }
 
     fn skeleton(&self) -> &Skeleton {
@@ -88,6 +97,8 @@ struct StubLine<'a> {
     total: usize,
     done: usize,
     index: usize,
+    /// Simulated steps of the chunk being made.
+    stepped: usize,
 }
 
 impl LineStream for StubLine<'_> {
@@ -100,19 +111,33 @@ impl LineStream for StubLine<'_> {
     }
 
     fn next_chunk(&mut self, progress: &JobProgress) -> Result<Option<LineChunk>, GestureError> {
+        unsliced(self.poll_chunk(progress, &mut || true)?)
+    }
+
+    /// A simulated step at a time while `go_on` says there is time.
+    fn poll_chunk(
+        &mut self,
+        progress: &JobProgress,
+        go_on: &mut dyn FnMut() -> bool,
+    ) -> Result<Poll<Option<LineChunk>>, GestureError> {
         if self.done >= self.total {
-            return Ok(None);
+            return Ok(Poll::Ready(None));
         }
-        for _ in 0..self.stub.steps {
+        while self.stepped < self.stub.steps {
             std::thread::sleep(self.stub.step_time);
             if !progress.step() {
                 return Err(GestureError::Cancelled);
             }
+            self.stepped += 1;
+            if self.stepped < self.stub.steps && !go_on() {
+                return Ok(Poll::Pending);
+            }
         }
+        self.stepped = 0;
         let n = self.plan.chunk(self.index).min(self.total - self.done);
         let frames = (self.done..self.done + n).map(|t| self.stub.frame(t, self.seed, STUB_FPS)).collect();
         self.done += n;
         self.index += 1;
-        Ok(Some(LineChunk { total_frames: self.total, fps: STUB_FPS, frames }))
+        Ok(Poll::Ready(Some(LineChunk { total_frames: self.total, fps: STUB_FPS, frames })))
     }
 }

@@ -14,11 +14,18 @@
 //! clip does not depend on the worker count: `tests/determinism.rs` plays four lines at once on
 //! 1, 2 and 4 workers, and the same lines offline in rayon pools of 1, 2 and 4 threads, where the
 //! products are split.
+//!
+//! Without threads ([`Generation::Sliced`](crate::Generation::Sliced): a web page, or one core)
+//! the same scheduler runs on the main thread instead, a denoising update at a time within a
+//! budget per frame ([`SlicedRunner`]), most urgent chunk first as on a worker.
 
 use std::collections::VecDeque;
 use std::panic::{AssertUnwindSafe, catch_unwind};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
-use std::time::{Duration, Instant};
+use std::task::Poll;
+use std::time::Duration;
+
+use bevy::platform::time::Instant;
 
 use bevy::prelude::Resource;
 use persona_gestor_model::ChunkPlan;
@@ -140,6 +147,14 @@ impl Workers {
             }
         }
         Self { shared }
+    }
+
+    /// No threads: the lines submitted are run on the main thread by the [`SlicedRunner`]
+    /// returned beside, within `budget` a frame.
+    pub(crate) fn sliced(engine: Arc<dyn GestureEngine>, budget: Duration) -> (Self, SlicedRunner) {
+        let shared = Arc::new(Shared { inbox: Mutex::new(Inbox::default()), wake: Condvar::new(), workers: 1 });
+        let lines = SlicedLines::new(engine, |e| Scheduler::new(&**e));
+        (Self { shared: shared.clone() }, SlicedRunner { lines, shared, budget })
     }
 
     /// Hands lines to whichever worker is free first; lines handed over together (with the
@@ -369,29 +384,32 @@ fn deliver(job: &LineJob, clock: &mut Clock, skeleton_len: usize, chunk: LineChu
     Ok(())
 }
 
-/// One chunk of a unit; whether the unit has ended.
-fn step(unit: &mut Unit<'_>, skeleton_len: usize) -> bool {
+/// Works on one chunk of a unit while `go_on` says there is time: `Ready(ended)` once the
+/// chunk is out (or the unit ended), `Pending` when time ran out first.
+fn step(unit: &mut Unit<'_>, skeleton_len: usize, go_on: &mut dyn FnMut() -> bool) -> Poll<bool> {
     match unit {
         Unit::One(a) => {
             let (stream, progress) = (&mut a.stream, &a.job.progress);
-            let end = match guarded(|| stream.next_chunk(progress)) {
-                Ok(Some(chunk)) => deliver(&a.job, &mut a.clock, skeleton_len, chunk).err().map(Err),
-                Ok(None) => Some(Ok(())),
+            let end = match guarded(|| stream.poll_chunk(progress, go_on)) {
+                Ok(Poll::Ready(Some(chunk))) => deliver(&a.job, &mut a.clock, skeleton_len, chunk).err().map(Err),
+                Ok(Poll::Ready(None)) => Some(Ok(())),
+                Ok(Poll::Pending) => return Poll::Pending,
                 Err(e) => Some(Err(e)),
             };
-            match end {
+            Poll::Ready(match end {
                 Some(result) => {
                     a.job.mailbox.post(LineEvent::Done(result));
                     true
                 }
                 None => false,
-            }
+            })
         }
         Unit::Batch(b) => {
             let progress: Vec<&JobProgress> = b.jobs.iter().map(|j| &*j.progress).collect();
             let lines = &mut b.lines;
-            match guarded(|| lines.next_chunks(&progress)) {
-                Ok(chunks) => {
+            match guarded(|| lines.poll_chunks(&progress, go_on)) {
+                Ok(Poll::Pending) => return Poll::Pending,
+                Ok(Poll::Ready(chunks)) => {
                     for (k, chunk) in chunks.into_iter().enumerate() {
                         if b.done.get(k).copied().unwrap_or(true) {
                             continue;
@@ -420,7 +438,54 @@ fn step(unit: &mut Unit<'_>, skeleton_len: usize) -> bool {
                     }
                 }
             }
-            b.done.iter().all(|d| *d)
+            Poll::Ready(b.done.iter().all(|d| *d))
+        }
+    }
+}
+
+/// The lines one worker (or the main thread) holds, and what it does with them.
+pub(crate) struct Scheduler<'e> {
+    engine: &'e dyn GestureEngine,
+    skeleton_len: usize,
+    units: Vec<Unit<'e>>,
+}
+
+impl<'e> Scheduler<'e> {
+    fn new(engine: &'e dyn GestureEngine) -> Self {
+        Self { engine, skeleton_len: engine.skeleton().len(), units: Vec::new() }
+    }
+
+    fn is_idle(&self) -> bool {
+        self.units.is_empty()
+    }
+
+    /// Starts lines that arrived together (as one batch where the engine can).
+    fn take(&mut self, jobs: Vec<LineJob>) {
+        if !jobs.is_empty() {
+            let engine = self.engine;
+            self.units.extend(begin_all(engine, jobs));
+        }
+    }
+
+    /// Works on the most urgent chunk until it is out or `go_on` says stop; whether there was
+    /// a line to work on.
+    fn turn(&mut self, go_on: &mut dyn FnMut() -> bool) -> bool {
+        self.units.retain_mut(Unit::prune);
+        let Some(i) = (0..self.units.len()).min_by_key(|&i| self.units[i].deadline()) else { return false };
+        if step(&mut self.units[i], self.skeleton_len, go_on) == Poll::Ready(true) {
+            self.units.swap_remove(i);
+        }
+        true
+    }
+
+    /// Ends every line it holds as cancelled.
+    fn cancel_all(&mut self) {
+        for u in self.units.drain(..) {
+            let jobs = match u {
+                Unit::One(a) => vec![a.job],
+                Unit::Batch(b) => b.jobs.into_iter().zip(b.done).filter(|(_, d)| !d).map(|(j, _)| j).collect(),
+            };
+            jobs.iter().for_each(|j| j.mailbox.post(LineEvent::Done(Err(GestureError::Cancelled))));
         }
     }
 }
@@ -428,15 +493,41 @@ fn step(unit: &mut Unit<'_>, skeleton_len: usize) -> bool {
 /// Lines a worker batches at most.
 const MAX_BATCH: usize = 8;
 
+/// The next lines to start from the inbox: the first waiting, with those waiting with the same
+/// settings (a burst split evenly between `workers`), at most [`MAX_BATCH`].
+fn next_batch(inbox: &mut Inbox, workers: usize) -> Vec<LineJob> {
+    let mut take = Vec::new();
+    let share = inbox.lines.len().div_ceil(workers.max(1)).clamp(1, MAX_BATCH);
+    if let Some(first) = inbox.lines.pop_front() {
+        let same = |j: &LineJob| {
+            j.steps == first.steps
+                && j.grid == first.grid
+                && j.eta == first.eta
+                && j.chunks == first.chunks
+                && !j.foot_lock
+                && !first.foot_lock
+        };
+        let mut i = 0;
+        while i < inbox.lines.len() && take.len() + 1 < share {
+            if same(&inbox.lines[i]) {
+                take.extend(inbox.lines.remove(i));
+            } else {
+                i += 1;
+            }
+        }
+        take.insert(0, first);
+    }
+    take
+}
+
 /// A worker: takes new lines as they come (those that arrived together as one batch), always
 /// works on the most urgent chunk.
 fn run(shared: &Shared, engine: &dyn GestureEngine) {
-    let skeleton_len = engine.skeleton().len();
-    let mut units: Vec<Unit<'_>> = Vec::new();
+    let mut lines = Scheduler::new(engine);
     loop {
-        let jobs: Vec<LineJob> = {
+        let jobs = {
             let mut inbox = lock(&shared.inbox);
-            while units.is_empty() && inbox.lines.is_empty() && !inbox.stop {
+            while lines.is_idle() && inbox.lines.is_empty() && !inbox.stop {
                 inbox = shared
                     .wake
                     .wait_timeout(inbox, Duration::from_millis(200))
@@ -444,47 +535,60 @@ fn run(shared: &Shared, engine: &dyn GestureEngine) {
             }
             if inbox.stop {
                 drop(inbox);
-                for u in units.drain(..) {
-                    let jobs = match u {
-                        Unit::One(a) => vec![a.job],
-                        Unit::Batch(b) => b.jobs.into_iter().zip(b.done).filter(|(_, d)| !d).map(|(j, _)| j).collect(),
-                    };
-                    jobs.iter().for_each(|j| j.mailbox.post(LineEvent::Done(Err(GestureError::Cancelled))));
-                }
+                lines.cancel_all();
                 return;
             }
-            // Lines waiting with the same settings start together, a burst split evenly
-            // between the workers.
-            let mut take = Vec::new();
-            let share = inbox.lines.len().div_ceil(shared.workers).clamp(1, MAX_BATCH);
-            if let Some(first) = inbox.lines.pop_front() {
-                let same = |j: &LineJob| {
-                    j.steps == first.steps
-                        && j.grid == first.grid
-                        && j.eta == first.eta
-                        && j.chunks == first.chunks
-                        && !j.foot_lock
-                        && !first.foot_lock
-                };
-                let mut i = 0;
-                while i < inbox.lines.len() && take.len() + 1 < share {
-                    if same(&inbox.lines[i]) {
-                        take.extend(inbox.lines.remove(i));
-                    } else {
-                        i += 1;
-                    }
-                }
-                take.insert(0, first);
-            }
-            take
+            next_batch(&mut inbox, shared.workers)
         };
-        if !jobs.is_empty() {
-            units.extend(begin_all(engine, jobs));
-        }
-        units.retain_mut(Unit::prune);
-        let Some(i) = (0..units.len()).min_by_key(|&i| units[i].deadline()) else { continue };
-        if step(&mut units[i], skeleton_len) {
-            units.swap_remove(i);
-        }
+        lines.take(jobs);
+        lines.turn(&mut || true);
+    }
+}
+
+self_cell::self_cell!(
+    /// The main thread's scheduler, borrowing the engine it owns.
+    struct SlicedLines {
+        owner: Arc<dyn GestureEngine>,
+        #[not_covariant]
+        dependent: Scheduler,
+    }
+);
+
+/// Generation on the main thread ([`Generation::Sliced`](crate::Generation::Sliced)): every
+/// frame, [`run_frame`](Self::run_frame) starts the lines handed to [`Workers::submit`] and
+/// works on the most urgent chunks until the frame's budget is spent. Not `Send`: its streams
+/// stay on the thread that made them.
+pub(crate) struct SlicedRunner {
+    lines: SlicedLines,
+    shared: Arc<Shared>,
+    budget: Duration,
+}
+
+impl SlicedRunner {
+    /// Runs one frame's share of generation: new lines start (one batch at least, more while
+    /// there is time), then chunks a denoising update at a time until `budget` has passed
+    /// since `start` (the last update may end past it).
+    pub(crate) fn run_frame(&mut self, start: Instant) {
+        let (budget, shared) = (self.budget, &self.shared);
+        let mut go_on = move || start.elapsed() < budget;
+        self.lines.with_dependent_mut(|_, lines| {
+            loop {
+                let jobs = next_batch(&mut lock(&shared.inbox), 1);
+                if jobs.is_empty() {
+                    break;
+                }
+                lines.take(jobs);
+                if !go_on() {
+                    return;
+                }
+            }
+            while lines.turn(&mut go_on) && go_on() {}
+        });
+    }
+}
+
+impl Drop for SlicedRunner {
+    fn drop(&mut self) {
+        self.lines.with_dependent_mut(|_, lines| lines.cancel_all());
     }
 }

@@ -9,5 +9,5 @@ pub(crate) mod source;
 pub(crate) mod traits;
 
 pub use model::ModelEngine;
-pub use source::{ComputeDevice, EngineHandle, EngineSource, EngineStatus, ModelSkeleton};
+pub use source::{ComputeDevice, EngineHandle, EngineSource, EngineStatus, Generation, ModelSkeleton};
 pub use traits::{BatchLines, EngineRequest, GestureEngine, JobProgress, LineChunk, LineStream};

@@ -2,6 +2,8 @@
 //! pipeline its features were fitted with, and the bundled demo checkpoint embedded in the
 //! binary.
 
+use std::task::Poll;
+
 use persona_gestor_model::sampler::{SamplerKind, SamplerOptions};
 use persona_gestor_model::steering::{SettlePauses, Steer};
 use persona_gestor_model::{
@@ -13,7 +15,7 @@ use persona_gestor_motion::Skeleton;
 use persona_gestor_motion::clip::ClipDecoder;
 use persona_gestor_motion::cue::cue_spans;
 
-use crate::engine::traits::{BatchLines, EngineRequest, GestureEngine, JobProgress, LineChunk, LineStream};
+use crate::engine::traits::{BatchLines, EngineRequest, GestureEngine, JobProgress, LineChunk, LineStream, unsliced};
 use crate::error::GestureError;
 use crate::foot::bake_foot_lock;
 
@@ -41,7 +43,9 @@ mod bundled {
     pub const PIPELINE: &str = include_str!("../../../assets/demo/persona_gestor_demo.pipeline.json");
     /// Its distilled student (2 guided steps where the checkpoint takes 4; see
     /// docs/model-card.md).
+    #[cfg(feature = "bundled-student")]
     pub const STUDENT_WEIGHTS: &[u8] = include_bytes!("../../../assets/demo/persona_gestor_demo.distilled.safetensors");
+    #[cfg(feature = "bundled-student")]
     pub const STUDENT_CONFIG: &str = include_str!("../../../assets/demo/persona_gestor_demo.distilled.json");
 }
 
@@ -89,7 +93,8 @@ impl ModelEngine {
     /// The bundled demo checkpoint (embedded with the `bundled-model` feature), with its
     /// distilled student for the step count it was trained for (as
     /// [`open_generator_with_student`] pairs a checkpoint file with the student beside it;
-    /// `options.student` off leaves it out), run as `options` say.
+    /// `options.student` off, or a build without the `bundled-student` feature, leaves it
+    /// out), run as `options` say.
     #[cfg(feature = "bundled-model")]
     pub fn bundled(device: burn::tensor::Device, options: &ModelOptions) -> Result<Self, GestureError> {
         let teacher = GestureModel::from_bytes(
@@ -103,6 +108,17 @@ impl ModelEngine {
         if !options.student {
             return Self::new(teacher, pipeline);
         }
+        Self::with_bundled_student(teacher, pipeline, device, options)
+    }
+
+    /// The checkpoint with the embedded student for the steps it was trained for.
+    #[cfg(feature = "bundled-student")]
+    fn with_bundled_student(
+        teacher: GestureModel,
+        pipeline: MotionPipeline,
+        device: burn::tensor::Device,
+        options: &ModelOptions,
+    ) -> Result<Self, GestureError> {
         let student = GestureModel::from_bytes(
             bundled::STUDENT_WEIGHTS.to_vec(),
             bundled::STUDENT_CONFIG,
@@ -118,6 +134,17 @@ impl ModelEngine {
             )?,
             pipeline,
         )
+    }
+
+    /// Built without the student: the checkpoint alone.
+    #[cfg(all(feature = "bundled-model", not(feature = "bundled-student")))]
+    fn with_bundled_student(
+        teacher: GestureModel,
+        pipeline: MotionPipeline,
+        _device: burn::tensor::Device,
+        _options: &ModelOptions,
+    ) -> Result<Self, GestureError> {
+        Self::new(teacher, pipeline)
     }
 
     /// A checkpoint of ours loaded as an asset.
@@ -258,6 +285,14 @@ impl BatchLines for ModelBatch<'_> {
     }
 
     fn next_chunks(&mut self, progress: &[&JobProgress]) -> Result<Vec<Option<LineChunk>>, GestureError> {
+        unsliced(self.poll_chunks(progress, &mut || true)?)
+    }
+
+    fn poll_chunks(
+        &mut self,
+        progress: &[&JobProgress],
+        go_on: &mut dyn FnMut() -> bool,
+    ) -> Result<Poll<Vec<Option<LineChunk>>>, GestureError> {
         let mut on_step = |_: &persona_gestor_model::sampler::StepEvent<'_>| {
             let live = progress.iter().map(|p| p.step()).fold(false, |a, b| a | b);
             if live { std::ops::ControlFlow::Continue(()) } else { std::ops::ControlFlow::Break(()) }
@@ -265,7 +300,7 @@ impl BatchLines for ModelBatch<'_> {
         let totals = self.smoothed.lengths().to_vec();
         let before = self.smoothed.emitted().to_vec();
         let fps = self.fps();
-        let chunks = self.smoothed.next_chunk(&mut on_step)?;
+        let Poll::Ready(chunks) = self.smoothed.poll_chunk(&mut on_step, go_on)? else { return Ok(Poll::Pending) };
         chunks
             .into_iter()
             .enumerate()
@@ -280,7 +315,8 @@ impl BatchLines for ModelBatch<'_> {
                 }
                 Ok((!frames.is_empty()).then(|| LineChunk { total_frames: totals[b], fps, frames }))
             })
-            .collect()
+            .collect::<Result<_, _>>()
+            .map(Poll::Ready)
     }
 
     fn is_done(&self) -> bool {
@@ -307,13 +343,25 @@ impl LineStream for ModelLine<'_> {
     }
 
     fn next_chunk(&mut self, progress: &JobProgress) -> Result<Option<LineChunk>, GestureError> {
+        unsliced(self.poll_chunk(progress, &mut || true)?)
+    }
+
+    fn poll_chunk(
+        &mut self,
+        progress: &JobProgress,
+        go_on: &mut dyn FnMut() -> bool,
+    ) -> Result<Poll<Option<LineChunk>>, GestureError> {
         let mut on_step = |_: &persona_gestor_model::sampler::StepEvent<'_>| {
             if progress.step() { std::ops::ControlFlow::Continue(()) } else { std::ops::ControlFlow::Break(()) }
         };
         let total = self.smoothed.total_frames();
         let fps = self.fps();
         loop {
-            let Some(chunk) = self.smoothed.next_chunk(&mut on_step)? else { return Ok(None) };
+            let chunk = match self.smoothed.poll_chunk(&mut on_step, go_on)? {
+                Poll::Ready(Some(chunk)) => chunk,
+                Poll::Ready(None) => return Ok(Poll::Ready(None)),
+                Poll::Pending => return Ok(Poll::Pending),
+            };
             if let Some(i) = chunk.data.iter().position(|v| !v.is_finite()) {
                 return Err(GestureError::NonFinite { frame: self.done + i / chunk.channels.max(1) });
             }
@@ -327,7 +375,7 @@ impl LineStream for ModelLine<'_> {
             }
             // The decoder holds frame 0 back for one row; a chunk can come out empty.
             if !frames.is_empty() {
-                return Ok(Some(LineChunk { total_frames: total, fps, frames }));
+                return Ok(Poll::Ready(Some(LineChunk { total_frames: total, fps, frames })));
             }
         }
     }

@@ -117,6 +117,39 @@ pub enum EngineStatus {
 #[derive(Resource, Debug, Clone)]
 pub struct ModelSkeleton(pub Skeleton);
 
+/// Where lines are generated: on worker threads, or on the main thread in slices between
+/// frames. Set on [`GestureEnginePlugin::generation`](crate::GestureEnginePlugin::generation);
+/// a game that inserts its own [`EngineHandle`] can insert this resource beside it.
+#[derive(Resource, Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Generation {
+    /// On the plugin's own worker threads
+    /// ([`GestureEnginePlugin::worker_threads`](crate::GestureEnginePlugin::worker_threads)),
+    /// never on a frame's time. The default where threads exist.
+    Workers,
+    /// On the main thread, a denoising update at a time, until `budget` of each frame is
+    /// spent (the update that crosses it finishes, so a frame can run over by one update:
+    /// about 4 ms for the bundled model's first chunk here, natively). Lines keep the same
+    /// order of work as on a worker (the chunk whose playback runs out first goes first) and
+    /// the same frames, bit for bit. For a web page, where Bevy's tasks share the main
+    /// thread (the default on `wasm32`), and for one core. Without a worker pool the model's
+    /// parallel maths runs on rayon's global pool.
+    Sliced {
+        /// Time spent generating per frame.
+        budget: std::time::Duration,
+    },
+}
+
+impl Generation {
+    /// 8 ms a frame: half a 60 Hz frame.
+    pub const DEFAULT_BUDGET: std::time::Duration = std::time::Duration::from_millis(8);
+}
+
+impl Default for Generation {
+    fn default() -> Self {
+        if cfg!(target_arch = "wasm32") { Self::Sliced { budget: Self::DEFAULT_BUDGET } } else { Self::Workers }
+    }
+}
+
 /// The engine every job runs, and the thread pool its tensor maths runs on (the global rayon
 /// pool when `None`).
 #[derive(Resource, Clone)]

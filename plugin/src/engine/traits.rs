@@ -4,6 +4,7 @@
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicUsize, Ordering};
+use std::task::Poll;
 
 use persona_gestor_model::schedule::TimestepGrid;
 use persona_gestor_model::{CancelToken, ChunkPlan};
@@ -182,6 +183,15 @@ pub trait BatchLines {
     /// Generates the next chunk of every line (`None` for a line with no new frame). Stops
     /// early with [`GestureError::Cancelled`] when every line's progress is cancelled.
     fn next_chunks(&mut self, progress: &[&JobProgress]) -> Result<Vec<Option<LineChunk>>, GestureError>;
+    /// [`next_chunks`](Self::next_chunks) in slices, as [`LineStream::poll_chunk`].
+    fn poll_chunks(
+        &mut self,
+        progress: &[&JobProgress],
+        go_on: &mut dyn FnMut() -> bool,
+    ) -> Result<Poll<Vec<Option<LineChunk>>>, GestureError> {
+        let _ = go_on;
+        self.next_chunks(progress).map(Poll::Ready)
+    }
     /// Whether every line is complete.
     fn is_done(&self) -> bool;
 }
@@ -195,4 +205,27 @@ pub trait LineStream {
     /// Generates the next chunk, `None` once the line is complete. Must check `progress`
     /// between expensive steps and return [`GestureError::Cancelled`] when asked.
     fn next_chunk(&mut self, progress: &JobProgress) -> Result<Option<LineChunk>, GestureError>;
+    /// [`next_chunk`](Self::next_chunk) in slices, for generation on a thread that must not
+    /// block ([`Generation::Sliced`](crate::Generation::Sliced)): after each piece of work
+    /// (a denoising update) `go_on` says whether there is time for another; `Pending` when it
+    /// said no before the chunk was ready, and the next call goes on where this one stopped.
+    /// The chunk must be the one `next_chunk` would make. By default the whole chunk is made
+    /// in one call.
+    fn poll_chunk(
+        &mut self,
+        progress: &JobProgress,
+        go_on: &mut dyn FnMut() -> bool,
+    ) -> Result<Poll<Option<LineChunk>>, GestureError> {
+        let _ = go_on;
+        self.next_chunk(progress).map(Poll::Ready)
+    }
+}
+
+/// The chunk of a `poll` that was given all the time it wanted (what an engine's `next_chunk`
+/// returns when it slices through its own `poll_chunk`).
+pub(crate) fn unsliced<T>(poll: Poll<T>) -> Result<T, GestureError> {
+    match poll {
+        Poll::Ready(chunk) => Ok(chunk),
+        Poll::Pending => Err(GestureError::Model("an unbudgeted chunk paused".into())),
+    }
 }

@@ -1,73 +1,59 @@
-//! The NPC dialogue scene: three mannequin NPCs with their own voices and a player you walk
-//! around with WASD / the arrow keys. Walk up to an NPC and it turns to you and says its next
-//! line, gesturing with Persona-Gestor as soon as the first chunk is ready. Odo walks on the
-//! spot (standing in for the game's own locomotion clip) and gestures with his upper body
-//! only. F9 toggles the debug panel.
-//!
-//! ```sh
-//! cargo run --release --example npc_dialogue
-//! # headless smoke run (CI): every NPC speaks at once, a screenshot after N frames, then exit
-//! xvfb-run -a cargo run --example npc_dialogue -- --frames 120 --screenshot shot.png
-//! ```
-//!
-//! The engine is the bundled demo checkpoint unless `--checkpoint PATH` names another. Lines
-//! baked into `assets/bake/` (`persona-gestor bake assets/lines --out assets/bake --asset-root
-//! assets`) play from the bake; the rest, or all with `--live`, are generated as they are said.
-// The example reports to the terminal that runs it.
-#![allow(clippy::print_stdout, clippy::print_stderr)]
-
-use std::path::PathBuf;
+//! The NPC dialogue scene itself, shared by the native example (`main.rs`) and the web page
+//! (`web/`, which includes this file): three mannequin NPCs with their own voices, a player
+//! capsule, NPCs that talk when the player comes near and turn to face them, Mira's scripted
+//! point and Odo's walk on the spot under an upper-body gesture layer.
 
 use bevy::app::AnimationSystems;
 use bevy::prelude::*;
-use bevy::render::view::screenshot::{Screenshot, save_to_disk};
 use bevy::world_serialization::WorldAssetRoot;
-use bevy_egui::EguiPlugin;
 use bevy_persona_gestor::prelude::*;
-use clap::Parser;
+
+/// The scene: its systems, and what `setup` spawns.
+#[derive(Resource, Debug, Clone)]
+pub struct NpcScene {
+    /// The NPCs' humanoid glTF, as an asset path.
+    pub character: String,
+    /// Its bone map.
+    pub rig: RigMap,
+    /// Every NPC says its first line as the scene starts (smoke runs).
+    pub everyone_speaks: bool,
+}
+
+impl Default for NpcScene {
+    fn default() -> Self {
+        Self {
+            character: "characters/mannequin.glb".into(),
+            rig: RigMap::preset(BonePreset::Canonical),
+            everyone_speaks: false,
+        }
+    }
+}
+
+impl Plugin for NpcScene {
+    fn build(&self, app: &mut App) {
+        app.insert_resource(self.clone())
+            .add_systems(Startup, setup)
+            .add_systems(Update, (move_player, talk_on_approach, face_the_player, cool_down))
+            .add_systems(PostUpdate, step_in_place.in_set(AnimationSystems));
+    }
+}
 
 const TALK_DISTANCE: f32 = 1.9;
 
-/// Command-line options.
-#[derive(Parser, Resource, Debug, Clone)]
-#[command(about = "Persona-Gestor NPC dialogue scene")]
-struct Options {
-    /// Headless smoke run: every NPC speaks at once, exit after this many frames (at a fixed
-    /// 30 fps clock).
-    #[arg(long)]
-    frames: Option<u32>,
-    /// Save a screenshot at the last frame of a smoke run.
-    #[arg(long)]
-    screenshot: Option<PathBuf>,
-    /// Also save a screenshot every this many frames of a smoke run (`<screenshot>_<frame>.png`),
-    /// for a frame strip.
-    #[arg(long)]
-    strip_every: Option<u32>,
-    /// A gesture checkpoint instead of the bundled demo model (with `<name>.pipeline.json`).
-    #[arg(long)]
-    checkpoint: Option<PathBuf>,
-    /// Generate every line live even when `assets/bake/manifest.json` has it baked.
-    #[arg(long)]
-    live: bool,
-    /// Another humanoid glTF for the NPCs, as an asset path (e.g. `characters/local/Xbot.glb`:
-    /// `assets/characters/local/` is ignored by git, for characters you may not ship).
-    #[arg(long)]
-    character: Option<String>,
-    /// The bone naming of `--character`: canonical, quaternius, mixamo, unreal or vrm (the
-    /// humanoid table is read from the file; Bevy's loader takes a `.vrm` copied as `.glb`).
-    #[arg(long, default_value = "canonical")]
-    rig: String,
+/// A talking NPC and its lines.
+#[derive(Component, Debug)]
+pub struct Npc {
+    /// The lines it says in turn.
+    pub lines: Vec<Handle<DialogueClip>>,
+    /// Its next line.
+    pub next: usize,
+    /// Seconds before it talks again.
+    pub cooldown: f32,
 }
 
+/// The player's capsule (WASD / arrow keys).
 #[derive(Component, Debug)]
-struct Npc {
-    lines: Vec<Handle<DialogueClip>>,
-    next: usize,
-    cooldown: f32,
-}
-
-#[derive(Component, Debug)]
-struct Player;
+pub struct Player;
 
 /// Stands in for a game's walk cycle on one NPC: hips and legs step on the spot, written where
 /// an `AnimationPlayer` would write them (in `AnimationSystems`).
@@ -76,61 +62,12 @@ struct StepInPlace {
     legs: Option<[Entity; 4]>,
 }
 
-fn main() -> AppExit {
-    let options = Options::parse();
-    let engine = match &options.checkpoint {
-        Some(weights) => EngineSource::Checkpoint { weights: weights.clone(), wavlm: None },
-        None => EngineSource::default(),
-    };
-    let smoke = options.frames.is_some();
-    // Lines baked ahead of time (see the README: `persona-gestor bake assets/lines --out
-    // assets/bake --asset-root assets`) play without generating; without a bake they are
-    // generated live.
-    let bake = concat!(env!("CARGO_MANIFEST_DIR"), "/assets/bake/manifest.json");
-    // PERSONA_GESTOR_CPU_KERNELS, _WEIGHTS and _STUDENT (see docs/testing.md) are read here, at
-    // the game's edge: the plugin itself reads no environment.
-    let mut gestures = PersonaGestorPlugins::default().with_engine(engine).with_model_options(ModelOptions::from_env());
-    if !options.live && std::path::Path::new(bake).exists() {
-        println!("playing baked lines from {bake}");
-        gestures = gestures.with_library("bake/manifest.json");
-    }
-    // Headless runs have no sound card; a game run opens the real device.
-    let audio = if smoke { AudioBackendChoice::Mock } else { AudioBackendChoice::Auto };
-    let mut app = App::new();
-    if smoke {
-        // A fixed 30 fps clock: the screenshot shows the same moment however slow the renderer.
-        app.insert_resource(bevy::time::TimeUpdateStrategy::ManualDuration(std::time::Duration::from_secs_f32(
-            1.0 / 30.0,
-        )));
-    }
-    app.add_plugins(
-        DefaultPlugins
-            .set(WindowPlugin {
-                primary_window: Some(Window {
-                    title: "Persona-Gestor: NPC dialogue".into(),
-                    resolution: (1280, 720).into(),
-                    ..default()
-                }),
-                ..default()
-            })
-            // The repository's assets, wherever the binary is started from.
-            .set(AssetPlugin { file_path: concat!(env!("CARGO_MANIFEST_DIR"), "/assets").into(), ..default() }),
-    )
-    .add_plugins(EguiPlugin::default())
-    .add_plugins(gestures.with_audio(audio))
-    .insert_resource(options)
-    .add_systems(Startup, setup)
-    .add_systems(Update, (move_player, talk_on_approach, face_the_player, cool_down, smoke_run))
-    .add_systems(PostUpdate, step_in_place.in_set(AnimationSystems))
-    .run()
-}
-
 fn setup(
     mut commands: Commands,
     assets: Res<AssetServer>,
     mut meshes: ResMut<Assets<Mesh>>,
     mut materials: ResMut<Assets<StandardMaterial>>,
-    options: Res<Options>,
+    scene: Res<NpcScene>,
 ) {
     // Framed so that all three NPCs and the player are in view, the panel docked top left.
     commands.spawn((
@@ -154,9 +91,8 @@ fn setup(
         MeshMaterial3d(materials.add(Color::srgb(0.25, 0.35, 0.75))),
         Transform::from_xyz(2.4, 0.8, 2.3),
     ));
-    let character = options.character.clone().unwrap_or_else(|| "characters/mannequin.glb".to_owned());
-    let rig = rig_map(&options.rig, &character);
-    let mannequin = assets.load(GltfAssetLabel::Scene(0).from_asset(character));
+    let rig = scene.rig.clone();
+    let mannequin = assets.load(GltfAssetLabel::Scene(0).from_asset(scene.character.clone()));
     for (i, name) in ["mira", "bram", "odo"].into_iter().enumerate() {
         let x = (i as f32 - 1.0) * 2.0;
         let lines: Vec<Handle<DialogueClip>> = (1..=2).map(|k| assets.load(format!("lines/{name}_{k}.wav"))).collect();
@@ -173,36 +109,12 @@ fn setup(
             // The game's own walk cycle drives his legs; the line drives his upper body.
             npc.insert((StepInPlace::default(), GestureLayer::upper_body()));
         }
-        if options.frames.is_some() {
+        if scene.everyone_speaks {
             // Smoke run: everyone talks at once so the screenshot shows gestures (and cues).
             let at = GlobalTransform::from(Transform::from_xyz(x, 0.0, 0.0));
             npc.say(with_cues(name, lines[0].clone(), &at, Vec3::new(2.4, 0.8, 2.3)));
         }
     }
-}
-
-/// The bone map `--rig` names for the character at `asset` (under `assets/`).
-fn rig_map(rig: &str, asset: &str) -> RigMap {
-    let preset = match rig {
-        "quaternius" => BonePreset::Quaternius,
-        "mixamo" => BonePreset::Mixamo,
-        "unreal" => BonePreset::Unreal,
-        "vrm" => {
-            let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("assets").join(asset);
-            match std::fs::read(&path)
-                .map_err(|e| e.to_string())
-                .and_then(|b| RigMap::from_vrm(&b).map_err(|e| e.to_string()))
-            {
-                Ok(map) => return map,
-                Err(e) => {
-                    warn!("{}: {e}; falling back to the VRM names", path.display());
-                    BonePreset::Vrm
-                }
-            }
-        }
-        _ => BonePreset::Canonical,
-    };
-    RigMap::preset(preset)
 }
 
 fn move_player(keys: Res<ButtonInput<KeyCode>>, time: Res<Time>, mut player: Query<&mut Transform, With<Player>>) {
@@ -248,7 +160,7 @@ fn talk_on_approach(
 /// where the player stands when she is asked, in the frame she turns to: ahead of her, up or
 /// down to the player from her shoulder. Bram's nod and Odo's shrug come with their WAVs
 /// (`assets/lines/*.cues.json`), so a bake picks them up and their lines still play baked.
-fn with_cues(name: &str, line: Handle<DialogueClip>, at: &GlobalTransform, player: Vec3) -> DialogueLine {
+pub fn with_cues(name: &str, line: Handle<DialogueClip>, at: &GlobalTransform, player: Vec3) -> DialogueLine {
     let line = DialogueLine::clip(line);
     match name {
         "mira" => {
@@ -324,28 +236,5 @@ fn step_in_place(
                 l.rotation = Quat::from_rotation_x(1.0 * lift);
             }
         }
-    }
-}
-
-fn smoke_run(mut commands: Commands, options: Res<Options>, mut frame: Local<u32>, mut exit: MessageWriter<AppExit>) {
-    let Some(frames) = options.frames else { return };
-    *frame += 1;
-    if let Some(path) = &options.screenshot {
-        let strip = options.strip_every.is_some_and(|k| k > 0 && (*frame).is_multiple_of(k) && *frame < frames);
-        if strip {
-            let stem = path.with_extension("");
-            commands.spawn(Screenshot::primary_window()).observe(save_to_disk(PathBuf::from(format!(
-                "{}_{:04}.png",
-                stem.display(),
-                *frame
-            ))));
-        }
-        if *frame == frames {
-            commands.spawn(Screenshot::primary_window()).observe(save_to_disk(path.clone()));
-        }
-    }
-    // A few frames for the screenshot to be written.
-    if *frame >= frames + 10 {
-        exit.write(AppExit::Success);
     }
 }

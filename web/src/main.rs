@@ -1,0 +1,258 @@
+//! The NPC dialogue scene as a web page: the bundled model runs in the page itself, on the
+//! main thread, a denoising update at a time between frames (`Generation::Sliced`, the
+//! plugin's default on `wasm32`). Buttons make an NPC say one of its lines; a WAV file picked
+//! or dropped on the page is spoken by the NPC chosen in the panel. `web/build.sh` builds it
+//! into `web/dist/`; natively, `cargo run -p persona_gestor_web` opens the same app in a
+//! window.
+//!
+//! What the page reports to the console, for people and for the browser test: `engine ready
+//! <N> ms` (from the page's start), `first motion <N> ms` (from a request to its first
+//! chunk playing), `bones moved` (once a speaking NPC's bone has left its pose), and the
+//! frame times while lines generate.
+
+use std::sync::Arc;
+
+use bevy::asset::AssetMetaCheck;
+use bevy::prelude::*;
+use bevy_egui::{EguiContexts, EguiPlugin, EguiPrimaryContextPass, egui};
+use bevy_persona_gestor::prelude::*;
+
+mod page;
+#[path = "../../examples/npc_dialogue/scene.rs"]
+mod scene;
+
+use scene::{Npc, Player};
+
+fn main() -> AppExit {
+    let mut app = App::new();
+    app.add_plugins(
+        DefaultPlugins
+            .set(WindowPlugin {
+                primary_window: Some(Window {
+                    title: "Persona-Gestor: NPC dialogue".into(),
+                    // The page's canvas, sized by the page.
+                    canvas: Some("#scene".into()),
+                    fit_canvas_to_parent: true,
+                    resolution: (1280, 720).into(),
+                    ..default()
+                }),
+                ..default()
+            })
+            // The server has no `.meta` files: do not ask for one per asset.
+            .set(AssetPlugin { meta_check: AssetMetaCheck::Never, file_path: asset_root(), ..default() }),
+    )
+    .add_plugins(EguiPlugin::default())
+    .add_plugins(PersonaGestorPlugins::default())
+    .add_plugins(scene::NpcScene::default())
+    .insert_resource(Page { smoke: page::smoke(), ..default() })
+    .add_systems(Update, (report_engine, smoke_line, spoken_files, report_first_motion, watch_bones, frame_times))
+    .add_systems(Update, jobs_began.before(GestureSystems::Jobs))
+    .add_systems(Update, jobs_ended.after(GestureSystems::Jobs))
+    .add_systems(EguiPrimaryContextPass, lines_panel);
+    app.run()
+}
+
+/// Where the scene's assets are: beside the page on the web, the repository's natively.
+fn asset_root() -> String {
+    if cfg!(target_arch = "wasm32") {
+        "assets".into()
+    } else {
+        concat!(env!("CARGO_MANIFEST_DIR"), "/../assets").into()
+    }
+}
+
+/// The page's own state.
+#[derive(Resource, Debug, Default)]
+struct Page {
+    smoke: bool,
+    smoke_sent: bool,
+    engine_reported: bool,
+    /// The NPC that speaks dropped files.
+    chosen: Option<Entity>,
+    /// The last thing that went wrong with a dropped file.
+    error: Option<String>,
+    /// Bone rotations of each speaking NPC when its line was asked, and whether one moved.
+    watched: Vec<(Entity, Vec<(Entity, Quat)>)>,
+    moved: bool,
+    /// Frame times (ms) while a line generates, since the last report.
+    busy_frames: Vec<f32>,
+    /// Time (ms) the plugin's jobs systems took in those frames (the slices of generation).
+    busy_jobs: Vec<f32>,
+    /// Recent frame times (ms) with nothing generating, for comparison.
+    idle_frames: std::collections::VecDeque<f32>,
+    jobs_began: Option<bevy::platform::time::Instant>,
+}
+
+fn jobs_began(mut page: ResMut<Page>) {
+    page.jobs_began = Some(bevy::platform::time::Instant::now());
+}
+
+fn jobs_ended(mut page: ResMut<Page>, jobs: Res<bevy_persona_gestor::GestureJobs>) {
+    if let Some(t) = page.jobs_began.take()
+        && jobs.running() > 0
+    {
+        page.busy_jobs.push(t.elapsed().as_secs_f32() * 1e3);
+    }
+}
+
+/// Mean, p99 and largest of some milliseconds.
+fn summary(mut ms: Vec<f32>) -> String {
+    if ms.is_empty() {
+        return "none".into();
+    }
+    ms.sort_by(f32::total_cmp);
+    let at = |q: f64| ms[((ms.len() - 1) as f64 * q).round() as usize];
+    let mean = ms.iter().sum::<f32>() / ms.len() as f32;
+    format!("{} frames, mean {mean:.1} ms, p99 {:.1} ms, max {:.1} ms", ms.len(), at(0.99), at(1.0))
+}
+
+fn report_engine(status: Res<EngineStatus>, mut page: ResMut<Page>) {
+    if !page.engine_reported && matches!(*status, EngineStatus::Ready | EngineStatus::Failed(_)) {
+        page.engine_reported = true;
+        match &*status {
+            EngineStatus::Failed(e) => error!("engine failed: {e}"),
+            _ => info!("engine ready {:.0} ms", page::now_ms()),
+        }
+    }
+}
+
+/// `?smoke=1`: Mira says her first line once the engine and her line are loaded.
+fn smoke_line(
+    mut commands: Commands,
+    mut page: ResMut<Page>,
+    status: Res<EngineStatus>,
+    clips: Res<Assets<DialogueClip>>,
+    npcs: Query<(Entity, &Name, &Npc, &GlobalTransform), With<bevy_persona_gestor::RigBinding>>,
+    player: Query<&Transform, With<Player>>,
+) {
+    if !page.smoke || page.smoke_sent || !matches!(*status, EngineStatus::Ready) {
+        return;
+    }
+    let Ok(p) = player.single() else { return };
+    // Asked once her rig is bound (her glTF scene has spawned), so that the first motion
+    // measures generation, not loading.
+    let Some((e, name, npc, at)) = npcs.iter().find(|(_, n, _, _)| n.as_str() == "mira") else { return };
+    let Some(line) = npc.lines.first().filter(|l| clips.contains(*l)) else { return };
+    page.smoke_sent = true;
+    info!("smoke: {name} speaks");
+    commands.entity(e).say(scene::with_cues(name, line.clone(), at, p.translation));
+}
+
+/// Speaks the WAV files the page handed over, on the chosen NPC (Mira until one is chosen).
+fn spoken_files(
+    mut commands: Commands,
+    mut page: ResMut<Page>,
+    mut dropped: MessageReader<FileDragAndDrop>,
+    npcs: Query<(Entity, &Name), With<Npc>>,
+) {
+    // Natively, files dropped on the window take the page's path.
+    for d in dropped.read() {
+        if let FileDragAndDrop::DroppedFile { path_buf, .. } = d {
+            match std::fs::read(path_buf) {
+                Ok(bytes) => page::speak_wav(path_buf.display().to_string(), bytes),
+                Err(e) => page.error = Some(format!("{}: {e}", path_buf.display())),
+            }
+        }
+    }
+    for (name, bytes) in page::take_spoken() {
+        let who = page.chosen.or_else(|| npcs.iter().find(|(_, n)| n.as_str() == "mira").map(|(e, _)| e));
+        let Some(who) = who else { continue };
+        match DialogueClip::from_wav_bytes(&bytes) {
+            Ok(clip) => {
+                info!("speaking {name} ({:.1} s)", clip.seconds());
+                page.error = None;
+                commands.entity(who).say(DialogueLine::ready(Arc::new(clip)));
+            }
+            Err(e) => {
+                warn!("{name}: {e}");
+                page.error = Some(format!("{name}: {e}"));
+            }
+        }
+    }
+}
+
+fn report_first_motion(mut ready: MessageReader<GestureReady>) {
+    for r in ready.read() {
+        info!("first motion {:.0} ms", r.latency * 1e3);
+    }
+}
+
+/// Logs `bones moved` the first time a speaking NPC's bone turns away from where it was when
+/// the line was asked.
+fn watch_bones(
+    mut page: ResMut<Page>,
+    mut started: MessageReader<GestureStarted>,
+    children: Query<&Children>,
+    bones: Query<&Transform, Without<Npc>>,
+) {
+    for s in started.read() {
+        page.watched.push((s.entity, Vec::new()));
+    }
+    if page.moved {
+        return;
+    }
+    // The pose is taken the first frame the speaker has bones (its scene may spawn later).
+    for (speaker, pose) in &mut page.watched {
+        if pose.is_empty() {
+            let now = children.iter_descendants(*speaker).filter_map(|b| bones.get(b).ok().map(|t| (b, t.rotation)));
+            *pose = now.collect();
+        }
+    }
+    let moved = page
+        .watched
+        .iter()
+        .any(|(_, pose)| pose.iter().any(|(b, q)| bones.get(*b).is_ok_and(|t| t.rotation.angle_between(*q) > 0.02)));
+    if moved {
+        page.moved = true;
+        page.watched.clear();
+        info!("bones moved");
+    }
+}
+
+/// Frame times while any line is generating, reported when generation goes idle, beside the
+/// time the plugin's jobs systems took in them and the frames before with nothing generating.
+fn frame_times(time: Res<Time<Real>>, jobs: Res<bevy_persona_gestor::GestureJobs>, mut page: ResMut<Page>) {
+    let ms = time.delta_secs() * 1e3;
+    if jobs.running() > 0 {
+        page.busy_frames.push(ms);
+    } else if !page.busy_frames.is_empty() {
+        let frames = summary(std::mem::take(&mut page.busy_frames));
+        let slices = summary(std::mem::take(&mut page.busy_jobs));
+        let idle = summary(page.idle_frames.iter().copied().collect());
+        info!("frame time while generating: {frames}; generating in them: {slices}; idle before: {idle}");
+    } else {
+        if page.idle_frames.len() >= 120 {
+            page.idle_frames.pop_front();
+        }
+        page.idle_frames.push_back(ms);
+    }
+}
+
+/// Buttons to make an NPC say one of its lines, and the NPC that speaks dropped files.
+fn lines_panel(
+    mut contexts: EguiContexts,
+    mut commands: Commands,
+    mut page: ResMut<Page>,
+    npcs: Query<(Entity, &Name, &Npc, &GlobalTransform, &SpeakerState)>,
+    player: Query<&Transform, With<Player>>,
+) -> Result {
+    let ctx = contexts.ctx_mut()?;
+    let player = player.single().map_or(Vec3::ZERO, |t| t.translation);
+    egui::Window::new("Say a line").anchor(egui::Align2::RIGHT_TOP, [-8.0, 8.0]).resizable(false).show(ctx, |ui| {
+        for (e, name, npc, at, state) in &npcs {
+            ui.horizontal(|ui| {
+                ui.radio_value(&mut page.chosen, Some(e), name.as_str());
+                for (k, line) in npc.lines.iter().enumerate() {
+                    if ui.add_enabled(!state.is_busy(), egui::Button::new(format!("line {}", k + 1))).clicked() {
+                        commands.entity(e).say(scene::with_cues(name, line.clone(), at, player));
+                    }
+                }
+            });
+        }
+        ui.label("Drop a WAV on the page (or pick one) to have the chosen NPC say it.");
+        if let Some(e) = &page.error {
+            ui.colored_label(egui::Color32::LIGHT_RED, e);
+        }
+    });
+    Ok(())
+}
