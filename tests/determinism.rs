@@ -143,11 +143,13 @@ fn lines_sliced_on_the_main_thread_are_the_lines_its_workers_make() {
     let lines = four_lines(root);
     let workers = plugin_clips(&lines, 1);
     // No time at all: one denoising update a frame, so the first chunk (6 steps, the four
-    // lines in one batch) takes at least 6 frames of generating; with a budget, it is the same
-    // work in fewer frames.
-    for (budget, fewest) in [(std::time::Duration::ZERO, 6), (std::time::Duration::from_millis(8), 1)] {
+    // lines in one batch) takes at least 6 frames of generating. With a budget it is the same
+    // work in however many frames the machine's speed gives.
+    for budget in [std::time::Duration::ZERO, std::time::Duration::from_millis(8)] {
         let (sliced, frames) = plugin_run(&lines, 1, Generation::Sliced { budget });
-        assert!(frames >= fewest, "with {budget:?} a line played after {frames} frames of generating");
+        if budget.is_zero() {
+            assert!(frames >= 6, "with no budget a line played after {frames} frames of generating");
+        }
         for (i, (s, w)) in sliced.iter().zip(&workers).enumerate() {
             assert!(same_clip(s, w), "sliced with {budget:?}, {} is another clip", lines[i].display());
         }

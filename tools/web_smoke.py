@@ -136,6 +136,29 @@ class Page:
         return msg
 
 
+def print_profile(profile, top=30):
+    """The functions with the most samples of their own, and with their callees."""
+    nodes = {n["id"]: n for n in profile["nodes"]}
+    parent = {c: n["id"] for n in profile["nodes"] for c in n.get("children", [])}
+    own, total = {}, {}
+    for s in profile["samples"]:
+        name = nodes[s]["callFrame"]["functionName"] or "(anonymous)"
+        own[name] = own.get(name, 0) + 1
+        seen, node = set(), s
+        while node is not None:
+            fn = nodes[node]["callFrame"]["functionName"] or "(anonymous)"
+            if fn not in seen:
+                seen.add(fn)
+                total[fn] = total.get(fn, 0) + 1
+            node = parent.get(node)
+    n = max(len(profile["samples"]), 1)
+    print(f"profile: {n} samples")
+    for title, table in [("self", own), ("with callees", total)]:
+        print(f"-- {title}")
+        for name, k in sorted(table.items(), key=lambda kv: -kv[1])[:top]:
+            print(f"{100 * k / n:5.1f}%  {name[:150]}")
+
+
 def serve(directory):
     """A static server for `directory` on a free port (wasm as application/wasm)."""
 
@@ -161,6 +184,7 @@ def main():
     ap.add_argument("--screenshot", default="target/web_smoke.png")
     ap.add_argument("--timeout", type=float, default=300, help="seconds to wait for the page")
     ap.add_argument("--browser", default=shutil.which("chromium") or "chromium")
+    ap.add_argument("--profile", help="write a CPU profile of the page until its first line is generated (.cpuprofile)")
     opts = ap.parse_args()
     if not os.path.exists(os.path.join(opts.dist, "index.html")):
         sys.exit(f"{opts.dist}/index.html is missing: run web/build.sh first")
@@ -208,6 +232,10 @@ def main():
         page = Page(WebSocket(tab["webSocketDebuggerUrl"]))
         page.call("Runtime.enable")
         page.call("Page.enable")
+        if opts.profile:
+            page.call("Profiler.enable")
+            page.call("Profiler.setSamplingInterval", interval=500)
+            page.call("Profiler.start")
         started = time.time()
         page.call("Page.navigate", url=url)
 
@@ -223,6 +251,11 @@ def main():
         # The frame-time report comes when the line has finished generating.
         while time.time() < end and first and not seen(r"frame time while generating"):
             page.pump(1.0)
+        if opts.profile:
+            profile_out = page.call("Profiler.stop")["profile"]
+            with open(opts.profile, "w") as f:
+                json.dump(profile_out, f)
+            print_profile(profile_out)
         os.makedirs(os.path.dirname(opts.screenshot) or ".", exist_ok=True)
         shot = page.call("Page.captureScreenshot", format="png")
         with open(opts.screenshot, "wb") as f:

@@ -3,8 +3,8 @@
 # (wasm-bindgen), and the scene's assets. Serve it with any static server, e.g.
 #   bash web/build.sh && python3 -m http.server -d web/dist 8080   # then open http://localhost:8080
 # Needs the wasm32 target and the wasm-bindgen CLI of the version in Cargo.lock; both are
-# installed here when missing (rustup, cargo install). wasm-opt (Debian's binaryen) shrinks the
-# wasm when it is on the PATH.
+# installed here when missing (rustup, cargo install). No wasm-opt pass: Debian 12's binaryen
+# (108) cannot read the SIMD encoding rustc emits.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 out=web/dist
@@ -26,16 +26,6 @@ rm -rf "$out"
 mkdir -p "$out/assets/characters" "$out/assets/lines"
 wasm-bindgen --target web --no-typescript --remove-name-section --remove-producers-section --out-dir "$out" --out-name persona_gestor_web \
   "target/$target/release/persona-gestor-web.wasm"
-if command -v wasm-opt >/dev/null; then
-  # An older binaryen (Debian 12's 108) cannot read every instruction rustc emits: the wasm is
-  # then kept as wasm-bindgen wrote it.
-  if wasm-opt -O2 --all-features "$out/persona_gestor_web_bg.wasm" -o "$out/opt.wasm" 2>"$out/opt.log"; then
-    mv "$out/opt.wasm" "$out/persona_gestor_web_bg.wasm"
-  else
-    echo "wasm-opt could not read the wasm ($(head -c 200 "$out/opt.log")); keeping it unoptimised" >&2
-  fi
-  rm -f "$out/opt.wasm" "$out/opt.log"
-fi
 cp web/index.html "$out/"
 cp assets/characters/mannequin.glb "$out/assets/characters/"
 cp assets/lines/*.wav assets/lines/*.cues.json "$out/assets/lines/"

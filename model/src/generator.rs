@@ -94,10 +94,7 @@ impl FeatureStream for SingleLine<'_> {
         frames: usize,
         on_step: &mut dyn FnMut(&StepEvent<'_>) -> ControlFlow<()>,
     ) -> Result<GestureFeatures> {
-        if self.is_done() {
-            return Err(ModelError::InvalidInput("the line is complete".into()));
-        }
-        self.0.next_chunk(frames, on_step)?.pop().ok_or_else(|| ModelError::InvalidInput("empty result".into()))
+        crate::stream::unsliced(self.poll_chunk(frames, on_step, &mut || true)?)
     }
     fn poll_chunk(
         &mut self,

@@ -44,6 +44,15 @@ pub trait FeatureStream {
     }
 }
 
+/// What a `poll_chunk` given all the time it wants made (how a stream's `next_chunk` runs
+/// through its own `poll_chunk`).
+pub(crate) fn unsliced<T>(poll: Poll<T>) -> Result<T> {
+    match poll {
+        Poll::Ready(chunk) => Ok(chunk),
+        Poll::Pending => Err(crate::error::ModelError::InvalidInput("an unbudgeted chunk paused".into())),
+    }
+}
+
 /// How a streamed line is cut: a short first chunk for latency, then chunks that grow (each
 /// costs about the same per frame, and fewer, larger ones waste less per-step overhead).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -162,10 +171,7 @@ impl<'a> SmoothedStream<'a> {
         &mut self,
         on_step: &mut dyn FnMut(&StepEvent<'_>) -> ControlFlow<()>,
     ) -> Result<Option<GestureFeatures>> {
-        match self.poll_chunk(on_step, &mut || true)? {
-            Poll::Ready(chunk) => Ok(chunk),
-            Poll::Pending => Err(crate::error::ModelError::InvalidInput("an unbudgeted chunk paused".into())),
-        }
+        unsliced(self.poll_chunk(on_step, &mut || true)?)
     }
 
     /// [`next_chunk`](Self::next_chunk) in slices of a denoising update while `go_on` says
@@ -286,10 +292,7 @@ impl<'a> SmoothedBatch<'a> {
         &mut self,
         on_step: &mut dyn FnMut(&StepEvent<'_>) -> ControlFlow<()>,
     ) -> Result<Vec<GestureFeatures>> {
-        match self.poll_chunk(on_step, &mut || true)? {
-            Poll::Ready(chunks) => Ok(chunks),
-            Poll::Pending => Err(crate::error::ModelError::InvalidInput("an unbudgeted chunk paused".into())),
-        }
+        unsliced(self.poll_chunk(on_step, &mut || true)?)
     }
 
     /// [`next_chunk`](Self::next_chunk) in slices, as [`SmoothedStream::poll_chunk`].

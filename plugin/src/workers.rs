@@ -462,8 +462,7 @@ impl<'e> Scheduler<'e> {
     /// Starts lines that arrived together (as one batch where the engine can).
     fn take(&mut self, jobs: Vec<LineJob>) {
         if !jobs.is_empty() {
-            let engine = self.engine;
-            self.units.extend(begin_all(engine, jobs));
+            self.units.extend(begin_all(self.engine, jobs));
         }
     }
 

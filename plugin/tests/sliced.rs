@@ -116,10 +116,14 @@ fn a_stopped_line_is_cancelled_between_slices_and_the_next_one_runs() {
 }
 
 #[test]
-fn an_app_dropped_while_lines_generate_ends_them() {
+fn an_app_dropped_while_lines_generate_drops_cleanly() {
     let mut app = app(StubEngine { steps: 50, step_time: Duration::ZERO, ..StubEngine::default() }, Duration::ZERO);
     let speakers: Vec<Entity> = (0..3).map(|_| speak(&mut app, 3.0)).collect();
     until_started(&mut app, speakers[0]);
     app.update();
+    for &s in &speakers {
+        assert!(matches!(state(&app, s), SpeakerState::Generating { .. }), "{:?}", state(&app, s));
+    }
+    // The main thread's runner (not `Send`) is dropped with the world, on this thread.
     drop(app);
 }

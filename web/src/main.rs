@@ -185,11 +185,11 @@ fn watch_bones(
     children: Query<&Children>,
     bones: Query<&Transform, Without<Npc>>,
 ) {
-    for s in started.read() {
-        page.watched.push((s.entity, Vec::new()));
-    }
     if page.moved {
         return;
+    }
+    for s in started.read() {
+        page.watched.push((s.entity, Vec::new()));
     }
     // The pose is taken the first frame the speaker has bones (its scene may spawn later).
     for (speaker, pose) in &mut page.watched {

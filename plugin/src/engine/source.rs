@@ -127,8 +127,8 @@ pub enum Generation {
     /// never on a frame's time. The default where threads exist.
     Workers,
     /// On the main thread, a denoising update at a time, until `budget` of each frame is
-    /// spent (the update that crosses it finishes, so a frame can run over by one update:
-    /// about 4 ms for the bundled model's first chunk here, natively). Lines keep the same
+    /// spent (the update that crosses it finishes, so a frame can run over by one update, and
+    /// a line's start, its features and pauses, runs in one piece). Lines keep the same
     /// order of work as on a worker (the chunk whose playback runs out first goes first) and
     /// the same frames, bit for bit. For a web page, where Bevy's tasks share the main
     /// thread (the default on `wasm32`), and for one core. Without a worker pool the model's
