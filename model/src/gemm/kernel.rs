@@ -324,7 +324,7 @@ fn tile<S: Simd, D: Panel<S>, const V: usize, const SECOND: bool, const R: usize
             for (acc_r, &x) in acc.iter_mut().zip(&x) {
                 let x = simd.splat_f32s(x);
                 for v in 0..V {
-                    acc_r[v] = simd.mul_add_f32s(x, wv[v], acc_r[v]);
+                    acc_r[v] = madd(simd, x, wv[v], acc_r[v]);
                 }
             }
         } else {
@@ -333,7 +333,7 @@ fn tile<S: Simd, D: Panel<S>, const V: usize, const SECOND: bool, const R: usize
             for (acc_r, &x) in acc.iter_mut().zip(&x) {
                 let x = simd.splat_f32s(x);
                 for v in 0..V {
-                    acc_r[v] = simd.mul_add_f32s(x, D::vector(simd, wk, o + v), acc_r[v]);
+                    acc_r[v] = madd(simd, x, D::vector(simd, wk, o + v), acc_r[v]);
                 }
             }
         }
@@ -341,6 +341,21 @@ fn tile<S: Simd, D: Panel<S>, const V: usize, const SECOND: bool, const R: usize
     for (acc_r, row) in acc.iter().zip(out.iter_mut()) {
         store::<S, V>(simd, acc_r, bias, &mut row[cols.clone()]);
     }
+}
+
+/// a·b + c, fused where the machine has a fused multiply-add. WebAssembly has none: pulp's
+/// fused multiply-add there, and `f32::mul_add`, call the software `fmaf` once per lane (half
+/// the page's generation time in a profile), so on wasm32 it is a multiply and an add. Every
+/// path of a build uses the same one, so a row keeps the same bits whatever computes it.
+#[inline(always)]
+fn madd<S: Simd>(simd: S, a: S::f32s, b: S::f32s, c: S::f32s) -> S::f32s {
+    if cfg!(target_arch = "wasm32") { simd.add_f32s(simd.mul_f32s(a, b), c) } else { simd.mul_add_f32s(a, b, c) }
+}
+
+/// [`madd`] for one lane.
+#[inline(always)]
+fn madd_one(a: f32, b: f32, c: f32) -> f32 {
+    if cfg!(target_arch = "wasm32") { a * b + c } else { a.mul_add(b, c) }
 }
 
 /// The partial sums an earlier k block stored in `out`.
@@ -378,7 +393,7 @@ fn read<S: Simd>(simd: S, xs: &[f32]) -> S::f32s {
     }
 }
 
-/// Without SIMD lanes that divide a panel: the same sums with `f32::mul_add`.
+/// Without SIMD lanes that divide a panel: the same sums one lane at a time ([`madd_one`]).
 fn rows_scalar(job: Rows<'_, '_>) {
     let Rows { w: lin, a, out, panels, n, .. } = job;
     let k = lin.k;
@@ -387,7 +402,7 @@ fn rows_scalar(job: Rows<'_, '_>) {
             let mut acc = [0.0f32; NR];
             for (kk, &x) in row.iter().enumerate() {
                 for (c, acc_c) in acc.iter_mut().enumerate() {
-                    *acc_c = x.mul_add(lin.value(p, kk, c), *acc_c);
+                    *acc_c = madd_one(x, lin.value(p, kk, c), *acc_c);
                 }
             }
             let c0 = (p - panels.start) * NR;
