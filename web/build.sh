@@ -20,12 +20,12 @@ fi
 
 # simd128: the kernels' loops vectorise for wasm's 128-bit SIMD (every current browser has it).
 RUSTFLAGS="${RUSTFLAGS:-} -C target-feature=+simd128 --cfg getrandom_backend=\"wasm_js\"" \
-  cargo build --locked --release -p persona_gestor_web --target "$target"
+  cargo build --locked --profile web -p persona_gestor_web --target "$target"
 
 rm -rf "$out"
 mkdir -p "$out/assets/characters" "$out/assets/lines"
 wasm-bindgen --target web --no-typescript --remove-name-section --remove-producers-section --out-dir "$out" --out-name persona_gestor_web \
-  "target/$target/release/persona-gestor-web.wasm"
+  "target/$target/web/persona-gestor-web.wasm"
 cp web/index.html "$out/"
 cp assets/characters/mannequin.glb "$out/assets/characters/"
 cp assets/lines/*.wav assets/lines/*.cues.json "$out/assets/lines/"
