@@ -184,6 +184,7 @@ def main():
     ap.add_argument("--screenshot", default="target/web_smoke.png")
     ap.add_argument("--timeout", type=float, default=300, help="seconds to wait for the page")
     ap.add_argument("--browser", default=shutil.which("chromium") or "chromium")
+    ap.add_argument("--window", default="1280,720", help="the browser window's size, WIDTH,HEIGHT (software WebGL's frame time grows with it)")
     ap.add_argument("--profile", help="write a CPU profile of the page until its first line is generated (.cpuprofile)")
     opts = ap.parse_args()
     if not os.path.exists(os.path.join(opts.dist, "index.html")):
@@ -203,7 +204,7 @@ def main():
             "--use-angle=swiftshader",
             "--enable-unsafe-swiftshader",
             "--ignore-gpu-blocklist",
-            "--window-size=1280,720",
+            f"--window-size={opts.window}",
             # A background tab's timers and frames are throttled; this one is watched.
             "--disable-background-timer-throttling",
             "--disable-renderer-backgrounding",

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Builds the NPC scene as a web page into web/dist/: index.html, the wasm and its JS glue
+# Builds the NPC scene as a web page into web/dist/: index.html, the model's worker script, the wasm and its JS glue
 # (wasm-bindgen), and the scene's assets. Serve it with any static server, e.g.
 #   bash web/build.sh && python3 -m http.server -d web/dist 8080   # then open http://localhost:8080
 # Needs the wasm32 target and the wasm-bindgen CLI of the version in Cargo.lock; both are
@@ -26,7 +26,7 @@ rm -rf "$out"
 mkdir -p "$out/assets/characters" "$out/assets/lines"
 wasm-bindgen --target web --no-typescript --remove-name-section --remove-producers-section --out-dir "$out" --out-name persona_gestor_web \
   "target/$target/web/persona-gestor-web.wasm"
-cp web/index.html "$out/"
+cp web/index.html web/worker.js "$out/"
 cp assets/characters/mannequin.glb "$out/assets/characters/"
 cp assets/lines/*.wav assets/lines/*.cues.json "$out/assets/lines/"
 

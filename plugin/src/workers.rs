@@ -466,15 +466,32 @@ impl<'e> Scheduler<'e> {
         }
     }
 
-    /// Works on the most urgent chunk until it is out or `go_on` says stop; whether there was
-    /// a line to work on.
+    /// Works on the most urgent chunk until it is out or `go_on` says stop; whether a line
+    /// moved on. A line whose work runs elsewhere (a Web Worker, a server) and has nothing
+    /// ready yet answers `Pending` without asking `go_on`: the next most urgent goes instead.
     fn turn(&mut self, go_on: &mut dyn FnMut() -> bool) -> bool {
         self.units.retain_mut(Unit::prune);
-        let Some(i) = (0..self.units.len()).min_by_key(|&i| self.units[i].deadline()) else { return false };
-        if step(&mut self.units[i], self.skeleton_len, go_on) == Poll::Ready(true) {
-            self.units.swap_remove(i);
+        let mut order: Vec<usize> = (0..self.units.len()).collect();
+        // Stable: of equal deadlines the earlier line goes first.
+        order.sort_by_key(|&i| self.units[i].deadline());
+        for i in order {
+            let mut asked = false;
+            let mut timed = || {
+                asked = true;
+                go_on()
+            };
+            match step(&mut self.units[i], self.skeleton_len, &mut timed) {
+                Poll::Ready(ended) => {
+                    if ended {
+                        self.units.swap_remove(i);
+                    }
+                    return true;
+                }
+                Poll::Pending if asked => return true,
+                Poll::Pending => {}
+            }
         }
-        true
+        false
     }
 
     /// Ends every line it holds as cancelled.
@@ -540,7 +557,10 @@ fn run(shared: &Shared, engine: &dyn GestureEngine) {
             next_batch(&mut inbox, shared.workers)
         };
         lines.take(jobs);
-        lines.turn(&mut || true);
+        if !lines.turn(&mut || true) && !lines.is_idle() {
+            // Every line waits on work done elsewhere: look again shortly.
+            std::thread::sleep(Duration::from_millis(1));
+        }
     }
 }
 

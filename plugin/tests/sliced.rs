@@ -3,43 +3,18 @@
 //! frames as from a worker, and cancelling works between slices. Everything happens inside
 //! `app.update()`, so these tests count frames, not time.
 
-use std::sync::Arc;
 use std::time::Duration;
 
 use bevy::prelude::*;
-use bevy::time::TimeUpdateStrategy;
+use bevy_persona_gestor::StubEngine;
 use bevy_persona_gestor::prelude::*;
-use bevy_persona_gestor::{Playback, StubEngine};
+use headless::{playback, speak, state};
+
+#[path = "common/headless.rs"]
+mod headless;
 
 fn app(stub: StubEngine, budget: Duration) -> App {
-    let mut app = App::new();
-    app.add_plugins((MinimalPlugins, TransformPlugin))
-        .insert_resource(TimeUpdateStrategy::ManualDuration(Duration::from_millis(50)))
-        .add_plugins(
-            PersonaGestorPlugins::default()
-                .with_engine(EngineSource::Custom(Arc::new(stub)))
-                .with_audio(AudioBackendChoice::Mock)
-                .with_generation(Generation::Sliced { budget }),
-        );
-    app
-}
-
-fn speak(app: &mut App, seconds: f32) -> Entity {
-    let speaker = app.world_mut().spawn((Speaker::default(), Transform::default())).id();
-    let line = DialogueLine::mono(vec![0.0; (seconds * 16_000.0) as usize], 16_000);
-    app.world_mut().write_message(DialogueRequest { speaker, line });
-    speaker
-}
-
-fn state(app: &App, speaker: Entity) -> SpeakerState {
-    app.world().get::<SpeakerState>(speaker).cloned().unwrap_or_default()
-}
-
-fn playback(app: &App, speaker: Entity) -> Option<Playback> {
-    match state(app, speaker) {
-        SpeakerState::Playing(p) => Some(p),
-        _ => None,
-    }
+    headless::app(stub, Generation::Sliced { budget })
 }
 
 /// Updates until the speaker leaves `Queued`/`Idle`; how many frames that took.

@@ -1,9 +1,11 @@
-//! The NPC dialogue scene as a web page: the bundled model runs in the page itself, on the
-//! main thread, a denoising update at a time between frames (`Generation::Sliced`, the
-//! plugin's default on `wasm32`). Buttons make an NPC say one of its lines; a WAV file picked
-//! or dropped on the page is spoken by the NPC chosen in the panel. `web/build.sh` builds it
-//! into `web/dist/`; natively, `cargo run -p persona_gestor_web` opens the same app in a
-//! window.
+//! The NPC dialogue scene as a web page: the bundled model runs in the page itself, in a Web
+//! Worker beside the game (`remote`, `host`: this wasm started a second time there), so no
+//! frame waits on generation. Where the worker cannot start, it runs on the page's thread a
+//! denoising update at a time between frames (`Generation::Sliced`, the plugin's default on
+//! `wasm32`). Buttons make an NPC say one of its lines; a WAV file picked or dropped on the
+//! page is spoken by the NPC chosen in the panel. `web/build.sh` builds it into `web/dist/`;
+//! natively, `cargo run -p persona_gestor_web` opens the same app in a window (the model on
+//! the plugin's worker threads).
 //!
 //! What the page reports to the console, for people and for the browser test: `engine ready
 //! <N> ms` (from the page's start), `first motion <N> ms` (from a request to its first
@@ -17,13 +19,26 @@ use bevy::prelude::*;
 use bevy_egui::{EguiContexts, EguiPlugin, EguiPrimaryContextPass, egui};
 use bevy_persona_gestor::prelude::*;
 
+#[cfg(target_arch = "wasm32")]
+mod host;
 mod page;
+#[cfg(target_arch = "wasm32")]
+mod remote;
 #[path = "../../examples/npc_dialogue/scene.rs"]
 mod scene;
+// Natively only its tests use it (the worker is the page's).
+#[cfg_attr(not(target_arch = "wasm32"), allow(dead_code))]
+mod wire;
 
 use scene::{Npc, Player};
 
 fn main() -> AppExit {
+    // Started again in the model's worker, where only `host`'s functions are wanted.
+    #[cfg(target_arch = "wasm32")]
+    if web_sys::window().is_none() {
+        return AppExit::Success;
+    }
+    let (engine, worker) = engine();
     let mut app = App::new();
     app.add_plugins(
         DefaultPlugins
@@ -42,14 +57,62 @@ fn main() -> AppExit {
             .set(AssetPlugin { meta_check: AssetMetaCheck::Never, file_path: asset_root(), ..default() }),
     )
     .add_plugins(EguiPlugin::default())
-    .add_plugins(PersonaGestorPlugins::default())
+    .add_plugins(PersonaGestorPlugins::default().with_engine(engine))
     .add_plugins(scene::NpcScene::default())
     .insert_resource(Page { smoke: page::smoke(), ..default() })
-    .add_systems(Update, (report_engine, smoke_line, spoken_files, report_first_motion, watch_bones, frame_times))
+    .insert_resource(worker)
+    .add_systems(Update, (report_engine, smoke_line).chain().before(GestureSystems::Jobs))
+    .add_systems(Update, (spoken_files, report_first_motion, watch_bones, frame_times))
     .add_systems(Update, jobs_began.before(GestureSystems::Jobs))
     .add_systems(Update, jobs_ended.after(GestureSystems::Jobs))
     .add_systems(EguiPrimaryContextPass, lines_panel);
     app.run()
+}
+
+/// The model's worker, where there is one.
+#[derive(Resource, Clone, Default)]
+struct ModelWorker(#[cfg(target_arch = "wasm32")] Option<Arc<remote::RemoteEngine>>);
+
+impl ModelWorker {
+    /// Whether lines can be asked: the worker's model is loaded (or failed: its lines fail
+    /// and say why), or the page generates itself once the plugin's engine is ready.
+    fn status(&self, plugin: &EngineStatus) -> EngineStatus {
+        #[cfg(target_arch = "wasm32")]
+        if let Some(w) = &self.0 {
+            return match w.state() {
+                remote::WorkerState::Loading => EngineStatus::Loading,
+                remote::WorkerState::Ready { .. } => EngineStatus::Ready,
+                remote::WorkerState::Unavailable(e) => EngineStatus::Failed(e),
+            };
+        }
+        plugin.clone()
+    }
+
+    /// What the engine is, for the console.
+    fn describe(&self) -> String {
+        #[cfg(target_arch = "wasm32")]
+        if let Some(w) = &self.0 {
+            return match w.state() {
+                remote::WorkerState::Ready { load_ms } => format!("in a Web Worker, loaded in {load_ms:.0} ms"),
+                _ => "in a Web Worker".into(),
+            };
+        }
+        if cfg!(target_arch = "wasm32") { "on the page's thread" } else { "on the plugin's worker threads" }.into()
+    }
+}
+
+/// The page's engine: the bundled model in a Web Worker, or on the page's own thread if the
+/// worker cannot start; natively, the bundled model on the plugin's threads.
+fn engine() -> (EngineSource, ModelWorker) {
+    #[cfg(target_arch = "wasm32")]
+    match remote::RemoteEngine::spawn("./worker.js") {
+        Ok(w) => {
+            let w = Arc::new(w);
+            return (EngineSource::Custom(w.clone()), ModelWorker(Some(w)));
+        }
+        Err(e) => warn!("{e}: the model runs on the page's thread"),
+    }
+    (EngineSource::default(), ModelWorker::default())
 }
 
 /// Where the scene's assets are: beside the page on the web, the repository's natively.
@@ -66,6 +129,7 @@ fn asset_root() -> String {
 struct Page {
     smoke: bool,
     smoke_sent: bool,
+    smoke_wait: u32,
     engine_reported: bool,
     /// The NPC that speaks dropped files.
     chosen: Option<Entity>,
@@ -106,26 +170,36 @@ fn summary(mut ms: Vec<f32>) -> String {
     format!("{} frames, mean {mean:.1} ms, p99 {:.1} ms, max {:.1} ms", ms.len(), at(0.99), at(1.0))
 }
 
-fn report_engine(status: Res<EngineStatus>, mut page: ResMut<Page>) {
-    if !page.engine_reported && matches!(*status, EngineStatus::Ready | EngineStatus::Failed(_)) {
+fn report_engine(status: Res<EngineStatus>, worker: Res<ModelWorker>, mut page: ResMut<Page>) {
+    if page.engine_reported {
+        return;
+    }
+    let status = worker.status(&status);
+    if matches!(status, EngineStatus::Ready | EngineStatus::Failed(_)) {
         page.engine_reported = true;
-        match &*status {
+        match &status {
             EngineStatus::Failed(e) => error!("engine failed: {e}"),
-            _ => info!("engine ready {:.0} ms", page::now_ms()),
+            _ => info!("engine ready {:.0} ms ({})", page::now_ms(), worker.describe()),
         }
     }
 }
 
-/// `?smoke=1`: Mira says her first line once the engine and her line are loaded.
+/// Frames the smoke line waits once everything it needs is loaded.
+const SMOKE_SETTLE_FRAMES: u32 = 8;
+
+/// `?smoke=1`: Mira says her first line once the engine and her line are loaded and the
+/// scene has run a few frames. Ordered before the plugin's jobs, so it starts this frame.
 fn smoke_line(
     mut commands: Commands,
     mut page: ResMut<Page>,
     status: Res<EngineStatus>,
+    worker: Res<ModelWorker>,
     clips: Res<Assets<DialogueClip>>,
     npcs: Query<(Entity, &Name, &Npc, &GlobalTransform), With<bevy_persona_gestor::RigBinding>>,
     player: Query<&Transform, With<Player>>,
 ) {
-    if !page.smoke || page.smoke_sent || !matches!(*status, EngineStatus::Ready) {
+    if !page.smoke || page.smoke_sent || !page.engine_reported || !matches!(worker.status(&status), EngineStatus::Ready)
+    {
         return;
     }
     let Ok(p) = player.single() else { return };
@@ -133,6 +207,12 @@ fn smoke_line(
     // measures generation, not loading.
     let Some((e, name, npc, at)) = npcs.iter().find(|(_, n, _, _)| n.as_str() == "mira") else { return };
     let Some(line) = npc.lines.first().filter(|l| clips.contains(*l)) else { return };
+    // A few frames later, once the renderer's first pipelines have compiled (those frames
+    // take seconds in software WebGL): a player asks a settled scene.
+    page.smoke_wait += 1;
+    if page.smoke_wait < SMOKE_SETTLE_FRAMES {
+        return;
+    }
     page.smoke_sent = true;
     info!("smoke: {name} speaks");
     commands.entity(e).say(scene::with_cues(name, line.clone(), at, p.translation));

@@ -183,7 +183,8 @@ pub trait BatchLines {
     /// Generates the next chunk of every line (`None` for a line with no new frame). Stops
     /// early with [`GestureError::Cancelled`] when every line's progress is cancelled.
     fn next_chunks(&mut self, progress: &[&JobProgress]) -> Result<Vec<Option<LineChunk>>, GestureError>;
-    /// [`next_chunks`](Self::next_chunks) in slices, as [`LineStream::poll_chunk`].
+    /// [`next_chunks`](Self::next_chunks) in slices, as [`LineStream::poll_chunk`] (an engine
+    /// working elsewhere answers `Pending` without asking `go_on` while nothing has arrived).
     fn poll_chunks(
         &mut self,
         progress: &[&JobProgress],
@@ -211,6 +212,10 @@ pub trait LineStream {
     /// said no before the chunk was ready, and the next call goes on where this one stopped.
     /// The chunk must be the one `next_chunk` would make. By default the whole chunk is made
     /// in one call.
+    ///
+    /// An engine whose work runs elsewhere (a Web Worker, a server) returns `Pending` without
+    /// asking `go_on` while nothing has arrived: the plugin then works on other lines and
+    /// polls it again (the next frame when sliced, a millisecond later on a worker thread).
     fn poll_chunk(
         &mut self,
         progress: &JobProgress,
