@@ -57,6 +57,37 @@ pub fn parse_safetensors(bytes: &[u8]) -> Result<SafetensorsContents, String> {
     Ok((out, metadata))
 }
 
+/// The safetensors `bytes` with every f16, bf16 and f64 tensor as f32 (the same bytes when
+/// there is none): burn's store keeps a tensor's own dtype and the networks compute in f32, so
+/// a checkpoint saved in half precision (half the bytes to ship) is widened before it is
+/// loaded. f16 and bf16 widen exactly.
+pub fn widen_to_f32(bytes: Vec<u8>) -> Result<Vec<u8>, String> {
+    let (_, meta) = SafeTensors::read_metadata(&bytes).map_err(|e| e.to_string())?;
+    let st = SafeTensors::deserialize(&bytes).map_err(|e| e.to_string())?;
+    let narrow = |d: Dtype| matches!(d, Dtype::F16 | Dtype::BF16 | Dtype::F64);
+    if !st.tensors().iter().any(|(_, v)| narrow(v.dtype())) {
+        return Ok(bytes);
+    }
+    let (widened, _) = parse_safetensors(&bytes)?;
+    let mut views = Vec::new();
+    for (name, view) in st.tensors() {
+        let data: std::borrow::Cow<'_, [u8]> = match widened.get(&name) {
+            Some(t) if narrow(view.dtype()) => t.data.iter().flat_map(|v| v.to_le_bytes()).collect(),
+            _ => view.data().into(),
+        };
+        let dtype = if narrow(view.dtype()) { Dtype::F32 } else { view.dtype() };
+        views.push((name, dtype, view.shape().to_vec(), data));
+    }
+    let tensors = views
+        .iter()
+        .map(|(name, dtype, shape, data)| {
+            safetensors::tensor::TensorView::new(*dtype, shape.clone(), data).map(|v| (name.clone(), v))
+        })
+        .collect::<Result<Vec<_>, _>>()
+        .map_err(|e| e.to_string())?;
+    safetensors::serialize(tensors, meta.metadata().clone()).map_err(|e| e.to_string())
+}
+
 /// How many bytes of f32 tensor data a torch file may declare per byte of file.
 ///
 /// `torch.save` stores storages uncompressed, so a real checkpoint declares about its own size

@@ -192,6 +192,71 @@ fn checkpoint_round_trip_and_mismatch_errors() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
+/// `bytes` (an f32 safetensors file) with every tensor rounded to bf16 (to nearest, ties to
+/// even), stored as BF16 (`stored_as_bf16`) or widened back to F32.
+fn rounded_to_bf16(bytes: &[u8], stored_as_bf16: bool) -> Vec<u8> {
+    use safetensors::{Dtype, SafeTensors};
+    let st = SafeTensors::deserialize(bytes).expect("safetensors");
+    let mut out = Vec::new();
+    for (name, view) in st.tensors() {
+        assert_eq!(view.dtype(), Dtype::F32, "{name}");
+        let halves: Vec<u16> = view
+            .data()
+            .chunks_exact(4)
+            .map(|b| {
+                let u = u32::from_le_bytes([b[0], b[1], b[2], b[3]]);
+                ((u + 0x7fff + ((u >> 16) & 1)) >> 16) as u16
+            })
+            .collect();
+        let data: Vec<u8> = if stored_as_bf16 {
+            halves.iter().flat_map(|h| h.to_le_bytes()).collect()
+        } else {
+            halves.iter().flat_map(|h| (u32::from(*h) << 16).to_le_bytes()).collect()
+        };
+        out.push((name, view.shape().to_vec(), data));
+    }
+    let dtype = if stored_as_bf16 { Dtype::BF16 } else { Dtype::F32 };
+    let views: Vec<_> = out
+        .iter()
+        .map(|(n, shape, data)| {
+            (n.clone(), safetensors::tensor::TensorView::new(dtype, shape.clone(), data).expect("view"))
+        })
+        .collect();
+    safetensors::serialize(views, None).expect("serialize")
+}
+
+#[test]
+fn a_bf16_checkpoint_loads_as_its_values_in_f32() {
+    let dir = std::env::temp_dir().join(format!("pg-bf16-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("tmp");
+    let path = dir.join("net.safetensors");
+    let device = common::device();
+    model(untrained()).net().save(&path).expect("save");
+    let config = std::fs::read_to_string(path.with_extension("json")).expect("config");
+    let bytes = std::fs::read(&path).expect("weights");
+    let half = rounded_to_bf16(&bytes, true);
+    assert!(half.len() < bytes.len() * 6 / 10, "{} of {} bytes", half.len(), bytes.len());
+    // Loaded, then run, as the same values held in f32 (it used to fail inside burn on the
+    // first product, mixing bf16 weights with f32 activations).
+    let a = PersonaGestorNet::from_bytes(half, &config, "bf16", &device).expect("bf16 loads");
+    let b = PersonaGestorNet::from_bytes(rounded_to_bf16(&bytes, false), &config, "f32", &device).expect("f32 loads");
+    let mel = |net: &PersonaGestorNet| {
+        let LocalExtractorConfig::LogMel(mel) = net.config().local.clone() else { panic!("tiny uses log-mel") };
+        LocalExtractor::log_mel(mel)
+    };
+    let (ea, eb) = (mel(&a), mel(&b));
+    let (a, b) = (GestureModel::new(a, ea, device.clone()), GestureModel::new(b, eb, device));
+    let wave = speech_like(0.5, 150.0);
+    let none = CancelToken::new();
+    let (ga, gb) = (a.generate(&wave, fast(), 5, &none).expect("a"), b.generate(&wave, fast(), 5, &none).expect("b"));
+    assert!(ga.data.iter().all(|v| v.is_finite()));
+    assert_eq!(ga.data, gb.data, "bf16 widens exactly");
+    // And it is the rounded network, not the original.
+    let original = model(untrained()).generate(&wave, fast(), 5, &none).expect("original");
+    assert_ne!(ga.data, original.data);
+    std::fs::remove_dir_all(&dir).ok();
+}
+
 #[test]
 fn presets_have_the_documented_sizes() {
     let paper = PersonaGestorConfig::paper(75);

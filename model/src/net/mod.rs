@@ -466,10 +466,10 @@ impl PersonaGestorNet {
         let config: PersonaGestorConfig = serde_json::from_str(config_json).map_err(|e| bad_config(e.to_string()))?;
         config.validate()?;
         // Before the network is allocated: a config that describes more parameters than the
-        // file could hold (4 bytes each) is not this file's. The per-frame weights alone are a
-        // lower bound on the parameter count.
+        // file could hold (2 bytes each, in half precision) is not this file's. The per-frame
+        // weights alone are a lower bound on the parameter count.
         let at_least = config.flops_per_step(1) / 2.0;
-        if at_least * 4.0 > weights.len() as f64 {
+        if at_least * 2.0 > weights.len() as f64 {
             return Err(ModelError::WeightMismatch {
                 source_name: name.to_owned(),
                 problems: vec![format!(
@@ -494,6 +494,8 @@ impl PersonaGestorNet {
             return Err(ModelError::WeightMismatch { source_name: name.to_owned(), problems });
         }
         drop(tensors);
+        let weights = crate::weights::widen_to_f32(weights)
+            .map_err(|reason| ModelError::BadFile { path: name.into(), reason })?;
         Self::load_store(config, SafetensorsStore::from_bytes(Some(weights)), name, device)
     }
 

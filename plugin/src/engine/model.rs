@@ -38,7 +38,11 @@ impl std::fmt::Debug for ModelEngine {
 /// The bundled demo checkpoint: weights, config and motion pipeline, embedded in the binary.
 #[cfg(feature = "bundled-model")]
 mod bundled {
+    #[cfg(not(feature = "bundled-bf16"))]
     pub const WEIGHTS: &[u8] = include_bytes!("../../../assets/demo/persona_gestor_demo.safetensors");
+    /// Rounded to bf16 by build.rs.
+    #[cfg(feature = "bundled-bf16")]
+    pub const WEIGHTS: &[u8] = include_bytes!(concat!(env!("OUT_DIR"), "/persona_gestor_demo.bf16.safetensors"));
     pub const CONFIG: &str = include_str!("../../../assets/demo/persona_gestor_demo.json");
     pub const PIPELINE: &str = include_str!("../../../assets/demo/persona_gestor_demo.pipeline.json");
     /// Its distilled student (2 guided steps where the checkpoint takes 4; see
