@@ -35,7 +35,10 @@ use crate::workers::{LineAudio, LineEvent, LineJob, Mailbox, SlicedRunner, Worke
 ///
 /// The workers start once an [`EngineHandle`] resource exists: the engine plugin inserts it
 /// when the engine has loaded (a game that loads its engine itself can insert one, with the
-/// [`ModelSkeleton`], instead).
+/// [`ModelSkeleton`], instead). A game that inserts another `EngineHandle` later (a real
+/// checkpoint after a stand-in, or a fallback when a remote engine fails) swaps the engine:
+/// lines still generating on the old one end as cancelled, and the next lines run on the new
+/// one, whose skeleton must be the old one's.
 ///
 /// Disabled, requests are never read: nothing is generated or played (baked lines included),
 /// and speakers stay idle. The engine still loads if its plugin is added.
@@ -65,7 +68,12 @@ fn start_workers(
     workers: Option<Res<Workers>>,
     generation: Option<Res<Generation>>,
 ) {
-    let (Some(handle), None) = (handle, workers) else { return };
+    let Some(handle) = handle else { return };
+    // A new handle over running workers is a new engine: the old workers go (their lines end
+    // cancelled) and new ones start.
+    if workers.is_some() && !handle.is_changed() {
+        return;
+    }
     match generation.map(|g| *g).unwrap_or_default() {
         Generation::Workers => {
             let count = handle.threads.as_ref().map_or(1, |t| t.current_num_threads());

@@ -169,9 +169,18 @@ impl Workers {
 }
 
 impl Drop for Workers {
+    /// Stops the workers; lines no worker has taken yet end as cancelled (the lines a worker
+    /// holds end so when it stops).
     fn drop(&mut self) {
-        lock(&self.shared.inbox).stop = true;
+        let waiting: Vec<LineJob> = {
+            let mut inbox = lock(&self.shared.inbox);
+            inbox.stop = true;
+            inbox.lines.drain(..).collect()
+        };
         self.shared.wake.notify_all();
+        for job in waiting {
+            job.mailbox.post(LineEvent::Done(Err(GestureError::Cancelled)));
+        }
     }
 }
 

@@ -11,7 +11,7 @@ use std::time::Duration;
 
 use bevy::prelude::*;
 use bevy_persona_gestor::prelude::*;
-use bevy_persona_gestor::{EngineRequest, JobProgress, LineChunk, LineStream, StubEngine};
+use bevy_persona_gestor::{EngineHandle, EngineRequest, JobProgress, LineChunk, LineStream, StubEngine};
 use headless::{playback, speak, state};
 use persona_gestor_motion::Skeleton;
 use wait::update_until;
@@ -180,4 +180,30 @@ fn on_a_worker_thread_a_waiting_line_plays_once_its_chunks_come() {
     assert!(generating(&app, first), "{:?}", state(&app, first));
     relay.release(40, 10);
     assert!(update_until(&mut app, |a| playback(a, first).is_some_and(|p| p.frames() == (40, 40))));
+}
+
+/// The web page's fallback: its remote engine failed, so it inserts an engine of its own. A
+/// line waiting on the old engine ends, and the next line runs on the new one.
+fn swap_after_a_remote(generation: Generation) {
+    let relay = Relay::default();
+    let mut app = app(&relay, generation);
+    let waiting = speak(&mut app, 2.0);
+    assert!(update_until(&mut app, |a| generating(a, waiting)));
+    let local = StubEngine { step_time: Duration::ZERO, ..StubEngine::default() };
+    app.world_mut().insert_resource(EngineHandle { engine: Arc::new(local.clone()), threads: None });
+    assert!(update_until(&mut app, |a| matches!(state(a, waiting), SpeakerState::Idle)), "{:?}", state(&app, waiting));
+    let next = speak(&mut app, 1.0);
+    assert!(update_until(&mut app, |a| playback(a, next).is_some_and(|p| p.frames() == (20, 20))));
+    assert_eq!(local.calls.load(Ordering::SeqCst), 1, "the new engine made the new line");
+    assert_eq!(relay.started.load(Ordering::SeqCst), 1, "the old engine saw only the first");
+}
+
+#[test]
+fn sliced_a_new_engine_handle_takes_over_from_a_waiting_remote() {
+    swap_after_a_remote(Generation::Sliced { budget: Duration::from_millis(300) });
+}
+
+#[test]
+fn on_worker_threads_a_new_engine_handle_takes_over_from_a_waiting_remote() {
+    swap_after_a_remote(Generation::Workers);
 }

@@ -61,7 +61,7 @@ fn main() -> AppExit {
     .add_plugins(scene::NpcScene::default())
     .insert_resource(Page { smoke: page::smoke(), ..default() })
     .insert_resource(worker)
-    .add_systems(Update, (report_engine, smoke_line).chain().before(GestureSystems::Jobs))
+    .add_systems(Update, (fall_back_to_page, report_engine, smoke_line).chain().before(GestureSystems::Jobs))
     .add_systems(Update, (spoken_files, report_first_motion, watch_bones, frame_times))
     .add_systems(Update, jobs_began.before(GestureSystems::Jobs))
     .add_systems(Update, jobs_ended.after(GestureSystems::Jobs))
@@ -99,6 +99,32 @@ impl ModelWorker {
         }
         if cfg!(target_arch = "wasm32") { "on the page's thread" } else { "on the plugin's worker threads" }.into()
     }
+}
+
+/// The worker failed (its script did not load, the model did not load in it, or it stopped):
+/// the bundled model takes over on the page's thread, generating in slices between frames.
+/// Lines asked of the worker have failed; the next ones run here. Loading the model takes
+/// one long frame, once.
+fn fall_back_to_page(mut commands: Commands, mut worker: ResMut<ModelWorker>, mut tried: Local<bool>) {
+    #[cfg(target_arch = "wasm32")]
+    if !*tried
+        && let Some(w) = &worker.0
+        && let remote::WorkerState::Unavailable(e) = w.state()
+    {
+        *tried = true;
+        let options = bevy_persona_gestor::ModelOptions::default();
+        match bevy_persona_gestor::ModelEngine::bundled(ComputeDevice::Cpu.device(), &options) {
+            Ok(engine) => {
+                warn!("the model's worker failed ({e}): the model runs on the page's thread");
+                commands.insert_resource(bevy_persona_gestor::EngineHandle { engine: Arc::new(engine), threads: None });
+                worker.0 = None;
+            }
+            // The worker's failure stands: lines fail, saying why.
+            Err(load) => error!("the model's worker failed ({e}), and the model does not load here either: {load}"),
+        }
+    }
+    #[cfg(not(target_arch = "wasm32"))]
+    let _ = (&mut commands, &mut worker, &mut tried);
 }
 
 /// The page's engine: the bundled model in a Web Worker, or on the page's own thread if the
