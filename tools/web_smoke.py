@@ -4,7 +4,7 @@ web/dist/index.html?smoke=1 from a local server, where an NPC speaks as soon as 
 loaded. Passes when the page's console says `first motion <N> ms` and `bones moved`; saves a
 screenshot and prints what the page reported (engine load, first motion, frame times).
 
-    python3 tools/web_smoke.py [--dist web/dist] [--screenshot target/web_smoke.png]
+    python3 tools/web_smoke.py [--dist web/dist] [--gl webgl2|webgpu] [--screenshot target/web_smoke.png]
 
 Chromium is driven over its DevTools protocol with the standard library only (a WebSocket
 client of a few lines), so the check needs nothing but python3 and Debian's chromium.
@@ -184,6 +184,9 @@ def main():
     ap.add_argument("--screenshot", default="target/web_smoke.png")
     ap.add_argument("--timeout", type=float, default=300, help="seconds to wait for the page")
     ap.add_argument("--browser", default=shutil.which("chromium") or "chromium")
+    ap.add_argument("--gl", choices=["webgl2", "webgpu"], default="webgl2",
+                    help="the renderer the page in --dist was built with (web/build.sh [webgl2|webgpu])")
+    ap.add_argument("--browser-flag", action="append", default=[], help="one more Chromium switch (repeatable)")
     ap.add_argument("--window", default="1280,720", help="the browser window's size, WIDTH,HEIGHT (software WebGL's frame time grows with it)")
     ap.add_argument("--profile", help="write a CPU profile of the page until its first line is generated (.cpuprofile)")
     opts = ap.parse_args()
@@ -191,6 +194,8 @@ def main():
         sys.exit(f"{opts.dist}/index.html is missing: run web/build.sh first")
     server = serve(opts.dist)
     url = f"http://127.0.0.1:{server.server_address[1]}/index.html?smoke=1"
+    webgpu = ["--enable-unsafe-webgpu", "--use-webgpu-adapter=swiftshader"] if opts.gl == "webgpu" else []
+    webgpu += opts.browser_flag
     profile = tempfile.mkdtemp(prefix="pg-chromium-")
     browser = subprocess.Popen(
         [
@@ -204,6 +209,7 @@ def main():
             "--use-angle=swiftshader",
             "--enable-unsafe-swiftshader",
             "--ignore-gpu-blocklist",
+            *webgpu,
             f"--window-size={opts.window}",
             # A background tab's timers and frames are throttled; this one is watched.
             "--disable-background-timer-throttling",
@@ -245,7 +251,7 @@ def main():
 
         end = started + opts.timeout
         while time.time() < end and not (seen(r"first motion (\d+) ms") and seen(r"bones moved")):
-            if seen(r"^exception: |panicked at|engine failed"):
+            if seen(r"^exception: |panicked at|engine failed|Quitting the application"):
                 break
             page.pump(1.0)
         first, moved = seen(r"first motion (\d+) ms"), seen(r"bones moved")
@@ -263,6 +269,7 @@ def main():
             f.write(base64.b64decode(shot["data"]))
         print(f"screenshot: {opts.screenshot}")
         for label, pattern in [
+            ("build", r"page: the (\w+) build"),
             ("wasm started", r"wasm started (\d+) ms"),
             ("engine ready", r"engine ready (\d+) ms"),
             ("first motion", r"first motion (\d+) ms"),
@@ -274,6 +281,9 @@ def main():
         if not (first and moved):
             sys.exit("the page did not report " + " and ".join(
                 w for w, ok in [("first motion", first), ("bones moved", moved)] if not ok))
+        build = seen(r"page: the (\w+) build")
+        if not build or build.group(1).lower() != opts.gl:
+            sys.exit(f"the page loaded {build.group(1) if build else 'no'} build, not {opts.gl}")
     finally:
         browser.kill()
         server.shutdown()

@@ -9,6 +9,10 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 out=web/dist
 target=wasm32-unknown-unknown
+# The graphics API: webgl2 (the default), or webgpu (`bash web/build.sh webgpu`: Bevy's WebGPU
+# renderer instead; untested beyond start-up, see docs/web.md).
+gl=${1:-webgl2}
+case "$gl" in webgl2 | webgpu) ;; *) echo "usage: web/build.sh [webgl2|webgpu]" >&2; exit 2 ;; esac
 
 rustup target list --installed | grep -qx "$target" || rustup target add "$target"
 want=$(awk '/^name = "wasm-bindgen"$/ { getline; gsub(/version = |"/, ""); print; exit }' Cargo.lock)
@@ -18,14 +22,13 @@ if [ "$have" != "$want" ]; then
   cargo install wasm-bindgen-cli --version "$want"
 fi
 
-# simd128: the kernels' loops vectorise for wasm's 128-bit SIMD (every current browser has it).
-RUSTFLAGS="${RUSTFLAGS:-} -C target-feature=+simd128 --cfg getrandom_backend=\"wasm_js\"" \
-  cargo build --locked --profile web -p persona_gestor_web --target "$target"
-
 rm -rf "$out"
 mkdir -p "$out/assets/characters" "$out/assets/lines"
+# simd128: the kernels' loops vectorise for wasm's 128-bit SIMD (every current browser has it).
+RUSTFLAGS="${RUSTFLAGS:-} -C target-feature=+simd128 --cfg getrandom_backend=\"wasm_js\"" \
+  cargo build --locked --profile web -p persona_gestor_web --target "$target" --features "$gl"
 wasm-bindgen --target web --no-typescript --remove-name-section --remove-producers-section --out-dir "$out" --out-name persona_gestor_web \
-  "target/$target/web/persona-gestor-web.wasm"
+  "${CARGO_TARGET_DIR:-target}/$target/web/persona-gestor-web.wasm"
 cp web/index.html web/worker.js "$out/"
 cp assets/characters/mannequin.glb "$out/assets/characters/"
 cp assets/lines/*.wav assets/lines/*.cues.json "$out/assets/lines/"
@@ -40,4 +43,4 @@ done
 wasm=$(stat -c %s "$out/persona_gestor_web_bg.wasm")
 wasm_gz=$(gzip -9 -c "$out/persona_gestor_web_bg.wasm" | wc -c)
 mb() { awk -v b="$1" 'BEGIN { printf "%.1f MB", b / 1e6 }'; }
-echo "web/dist: wasm $(mb "$wasm") ($(mb "$wasm_gz") gzip -9), everything $(mb "$total") ($(mb "$gz") gzip -9)"
+echo "web/dist ($gl): wasm $(mb "$wasm") ($(mb "$wasm_gz") gzip -9), everything $(mb "$total") ($(mb "$gz") gzip -9)"

@@ -2,7 +2,6 @@
 // page (its `main` returns at once outside a window), loads the bundled model, and generates
 // the lines the page sends, a slice at a time (src/host.rs), going back to its event loop
 // between slices so that new lines and cancels come in.
-import init, { host_init, host_message, host_pump } from "./persona_gestor_web.js";
 
 // Milliseconds of generation per slice: a new line or a cancel waits at most about this long.
 const SLICE_MS = 15;
@@ -42,9 +41,15 @@ function take([header, samples]) {
   }
 }
 
+// Set before anything is awaited, so that no message is missed.
 onmessage = (e) => (loaded ? take(e.data) : early.push(e.data));
 
+let host_init, host_message, host_pump;
+
 try {
+  // Imported here, after the handler is set (a static import would run first).
+  let init;
+  ({ default: init, host_init, host_message, host_pump } = await import("./persona_gestor_web.js"));
   await init();
   host_init();
   loaded = true;

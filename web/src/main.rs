@@ -32,6 +32,11 @@ mod wire;
 
 use scene::{Npc, Player};
 
+#[cfg(all(target_arch = "wasm32", not(any(feature = "webgl2", feature = "webgpu"))))]
+compile_error!("build the page with `--features webgl2` or `--features webgpu` (web/build.sh)");
+#[cfg(all(feature = "webgl2", feature = "webgpu"))]
+compile_error!("the page is built for WebGL2 or for WebGPU, not both");
+
 fn main() -> AppExit {
     // Started again in the model's worker, where only `host`'s functions are wanted.
     #[cfg(target_arch = "wasm32")]
@@ -61,6 +66,7 @@ fn main() -> AppExit {
     .add_plugins(scene::NpcScene::default())
     .insert_resource(Page { smoke: page::smoke(), ..default() })
     .insert_resource(worker)
+    .add_systems(Startup, announce_build)
     .add_systems(Update, (fall_back_to_page, report_engine, smoke_line).chain().before(GestureSystems::Jobs))
     .add_systems(Update, (spoken_files, report_first_motion, watch_bones, frame_times))
     .add_systems(Update, jobs_began.before(GestureSystems::Jobs))
@@ -99,6 +105,11 @@ impl ModelWorker {
         }
         if cfg!(target_arch = "wasm32") { "on the page's thread" } else { "on the plugin's worker threads" }.into()
     }
+}
+
+/// Which renderer this build has (for people, and the browser test).
+fn announce_build() {
+    info!("page: the {} build", if cfg!(feature = "webgpu") { "WebGPU" } else { "WebGL2" });
 }
 
 /// The worker failed (its script did not load, the model did not load in it, or it stopped):
