@@ -104,7 +104,10 @@ fn plugin_run(
         })
         .collect();
     let mut generating = vec![0usize; speakers.len()];
-    for _ in 0..40_000 {
+    // Bounded in wall time, not frames: the workers run on their own threads, so a bound in
+    // frames would be a bet on the machine's speed (the lines take seconds; five minutes is a hang).
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(300);
+    while std::time::Instant::now() < deadline {
         app.update();
         for (n, &s) in generating.iter_mut().zip(&speakers) {
             if let Some(SpeakerState::Generating { .. }) = app.world().get::<SpeakerState>(s) {

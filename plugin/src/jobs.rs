@@ -76,8 +76,8 @@ fn start_workers(
     }
     match generation.map(|g| *g).unwrap_or_default() {
         Generation::Workers => {
-            let count = handle.threads.as_ref().map_or(1, |t| t.current_num_threads());
-            commands.insert_resource(Workers::start(handle.engine.clone(), handle.threads.as_deref(), count));
+            // A worker on each of the pool's threads; without a pool, one of its own.
+            commands.insert_resource(Workers::start(handle.engine.clone(), handle.threads.as_deref(), 1));
         }
         Generation::Sliced { budget } => {
             // Made where it is inserted: its streams are not `Send`.
