@@ -15,6 +15,7 @@
 use std::sync::Arc;
 
 use bevy::asset::AssetMetaCheck;
+use bevy::core_pipeline::tonemapping::Tonemapping;
 use bevy::prelude::*;
 use bevy_egui::{EguiContexts, EguiPlugin, EguiPrimaryContextPass, egui};
 use bevy_persona_gestor::prelude::*;
@@ -67,12 +68,22 @@ fn main() -> AppExit {
     .insert_resource(Page { smoke: page::smoke(), ..default() })
     .insert_resource(worker)
     .add_systems(Startup, announce_build)
+    .add_systems(PostStartup, tonemap_without_luts)
     .add_systems(Update, (fall_back_to_page, report_engine, smoke_line).chain().before(GestureSystems::Jobs))
     .add_systems(Update, (spoken_files, report_first_motion, watch_bones, frame_times))
     .add_systems(Update, jobs_began.before(GestureSystems::Jobs))
     .add_systems(Update, jobs_ended.after(GestureSystems::Jobs))
     .add_systems(EguiPrimaryContextPass, lines_panel);
     app.run()
+}
+
+/// The page's cameras tonemap with a curve that needs no lookup table: Bevy's default one
+/// (TonyMcMapface) needs its LUT, and the LUTs with their KTX2 and zstd decoders are a part of
+/// the download the page does without (web/Cargo.toml).
+fn tonemap_without_luts(mut commands: Commands, cameras: Query<Entity, With<Camera3d>>) {
+    for camera in &cameras {
+        commands.entity(camera).insert(Tonemapping::SomewhatBoringDisplayTransform);
+    }
 }
 
 /// The model's worker, where there is one.
