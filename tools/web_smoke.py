@@ -99,12 +99,15 @@ class Page:
     """One tab over the DevTools protocol: commands, and the console lines it logged."""
 
     def __init__(self, ws):
-        self.ws, self.next_id, self.console = ws, 0, []
+        self.ws, self.next_id, self.console, self.workers = ws, 0, [], []
 
-    def call(self, method, **params):
+    def call(self, method, session=None, **params):
         self.next_id += 1
         want = self.next_id
-        self.ws.send(json.dumps({"id": want, "method": method, "params": params}))
+        msg = {"id": want, "method": method, "params": params}
+        if session:
+            msg["sessionId"] = session
+        self.ws.send(json.dumps(msg))
         while True:
             msg = self.pump(60)
             if msg is None:
@@ -121,6 +124,8 @@ class Page:
             return None
         msg = json.loads(raw)
         method = msg.get("method")
+        if method == "Target.attachedToTarget" and msg["params"]["targetInfo"]["type"] == "worker":
+            self.workers.append(msg["params"]["sessionId"])
         if method == "Runtime.consoleAPICalled":
             args = msg["params"].get("args", [])
             text = " ".join(str(a.get("value", a.get("description", ""))) for a in args)
@@ -189,6 +194,7 @@ def main():
     ap.add_argument("--browser-flag", action="append", default=[], help="one more Chromium switch (repeatable)")
     ap.add_argument("--window", default="1280,720", help="the browser window's size, WIDTH,HEIGHT (software WebGL's frame time grows with it)")
     ap.add_argument("--profile", help="write a CPU profile of the page until its first line is generated (.cpuprofile)")
+    ap.add_argument("--profile-worker", help="the same for the model's Web Worker (.cpuprofile)")
     opts = ap.parse_args()
     if not os.path.exists(os.path.join(opts.dist, "index.html")):
         sys.exit(f"{opts.dist}/index.html is missing: run web/build.sh first")
@@ -243,8 +249,19 @@ def main():
             page.call("Profiler.enable")
             page.call("Profiler.setSamplingInterval", interval=500)
             page.call("Profiler.start")
+        if opts.profile_worker:
+            # The worker starts paused until its profiler runs (flattened sessions on this socket).
+            page.call("Target.setAutoAttach", autoAttach=True, waitForDebuggerOnStart=True, flatten=True)
         started = time.time()
         page.call("Page.navigate", url=url)
+        if opts.profile_worker:
+            while not page.workers and time.time() < started + 60:
+                page.pump(1.0)
+            worker = page.workers[0]
+            page.call("Profiler.enable", session=worker)
+            page.call("Profiler.setSamplingInterval", session=worker, interval=200)
+            page.call("Profiler.start", session=worker)
+            page.call("Runtime.runIfWaitingForDebugger", session=worker)
 
         def seen(pattern):
             return next((m for m in (re.search(pattern, c) for c in page.console) if m), None)
@@ -261,6 +278,11 @@ def main():
         if opts.profile:
             profile_out = page.call("Profiler.stop")["profile"]
             with open(opts.profile, "w") as f:
+                json.dump(profile_out, f)
+            print_profile(profile_out)
+        if opts.profile_worker:
+            profile_out = page.call("Profiler.stop", session=page.workers[0])["profile"]
+            with open(opts.profile_worker, "w") as f:
                 json.dump(profile_out, f)
             print_profile(profile_out)
         os.makedirs(os.path.dirname(opts.screenshot) or ".", exist_ok=True)
