@@ -5,8 +5,6 @@
 
 use bevy::app::AnimationSystems;
 use bevy::prelude::*;
-use bevy::render::renderer::RenderAdapterInfo;
-use bevy::render::view::Msaa;
 use bevy::world_serialization::WorldAssetRoot;
 use bevy_persona_gestor::prelude::*;
 
@@ -35,46 +33,12 @@ impl Plugin for NpcScene {
     fn build(&self, app: &mut App) {
         app.insert_resource(self.clone())
             .add_systems(Startup, setup)
-            .add_systems(Update, (move_player, talk_on_approach, face_the_player, cool_down, lighter_on_a_cpu_renderer))
+            .add_systems(Update, (move_player, talk_on_approach, face_the_player, cool_down))
             .add_systems(PostUpdate, step_in_place.in_set(AnimationSystems));
     }
 }
 
 const TALK_DISTANCE: f32 = 1.9;
-
-/// Whether the renderer draws on the CPU (wgpu's adapter type; its `DeviceType` itself is not
-/// re-exported by Bevy).
-pub fn software_renderer(adapter: &RenderAdapterInfo) -> bool {
-    format!("{:?}", adapter.device_type) == "Cpu"
-}
-
-/// On a software renderer (SwiftShader in a browser without a GPU, lavapipe) every pixel is
-/// the CPU's: the scene draws without MSAA and shadow maps there, which took most of a frame.
-/// Decided once, when the renderer and the camera are both there (on the web the renderer
-/// starts a few frames late).
-fn lighter_on_a_cpu_renderer(
-    mut commands: Commands,
-    adapter: Option<Res<RenderAdapterInfo>>,
-    cameras: Query<Entity, With<Camera3d>>,
-    mut lights: Query<&mut DirectionalLight>,
-    mut decided: Local<bool>,
-) {
-    let Some(adapter) = adapter else { return };
-    if *decided || cameras.is_empty() {
-        return;
-    }
-    *decided = true;
-    if !software_renderer(&adapter) {
-        return;
-    }
-    info!("software renderer ({}): the scene draws without MSAA and shadow maps", adapter.name);
-    for camera in &cameras {
-        commands.entity(camera).insert(Msaa::Off);
-    }
-    for mut light in &mut lights {
-        light.shadow_maps_enabled = false;
-    }
-}
 
 /// A talking NPC and its lines.
 #[derive(Component, Debug)]

@@ -76,8 +76,7 @@ fn start_workers(
     }
     match generation.map(|g| *g).unwrap_or_default() {
         Generation::Workers => {
-            // A worker on each of the pool's threads; without a pool, one of its own.
-            commands.insert_resource(Workers::start(handle.engine.clone(), handle.threads.as_deref(), 1));
+            commands.insert_resource(Workers::start(handle.engine.clone(), handle.threads.as_deref()));
         }
         Generation::Sliced { budget } => {
             // Made where it is inserted: its streams are not `Send`.

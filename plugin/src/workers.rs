@@ -6,8 +6,8 @@
 //! frame ever waits on a worker. Panics in an engine are caught here and fail only their line.
 //!
 //! Threads, by design: the workers are the pool's threads (one each), each parked on a condvar
-//! between lines, so a line's products run on its own worker's thread (rayon finds no idle thread to
-//! split them across) and lines run side by side on different workers. That keeps a line's
+//! between lines, so a line's products run on its own worker's thread (rayon finds no idle
+//! thread to split them across) and lines run side by side on different workers. That keeps a line's
 //! chunk latency independent of the others' and leaves the game's cores alone; splitting one
 //! line's small streamed products (8-40 rows) across threads costs more in dispatch than it
 //! saves. The CPU kernels give a row the same bits whatever thread or batch computes it, so a
@@ -129,28 +129,23 @@ impl std::fmt::Debug for Workers {
 
 impl Workers {
     /// Starts one worker on each thread of `pool` (the model's own parallel maths runs on the
-    /// same pool) or, without a pool, `count` workers on threads of their own.
-    pub(crate) fn start(engine: Arc<dyn GestureEngine>, pool: Option<&rayon::ThreadPool>, count: usize) -> Self {
-        let workers = pool.map_or(count, rayon::ThreadPool::current_num_threads).max(1);
+    /// same pool) or, without a pool, one worker on a thread of its own.
+    pub(crate) fn start(engine: Arc<dyn GestureEngine>, pool: Option<&rayon::ThreadPool>) -> Self {
+        let workers = pool.map_or(1, rayon::ThreadPool::current_num_threads).max(1);
         let shared = Arc::new(Shared { inbox: Mutex::new(Inbox::default()), wake: Condvar::new(), workers });
+        let s = shared.clone();
         match pool {
             // A broadcast, not `spawn`: a spawned job waits in the pool's shared queue, and a
             // thread waiting in a parallel product takes jobs from there. A worker's loop never
             // returns, so one taken that way would stall the line under it for ever (it did,
             // on a busy machine where a thread started late). A broadcast job is its own
             // thread's: no other thread can take it.
-            Some(p) => {
-                let (s, e) = (shared.clone(), engine);
-                p.spawn_broadcast(move |_| run(&s, &*e));
-            }
+            Some(p) => p.spawn_broadcast(move |_| run(&s, &*engine)),
             None => {
-                for i in 0..workers {
-                    let (s, e) = (shared.clone(), engine.clone());
-                    if let Err(err) =
-                        std::thread::Builder::new().name(format!("persona-gestor-{i}")).spawn(move || run(&s, &*e))
-                    {
-                        log::error!("could not start gesture worker {i}: {err}");
-                    }
+                if let Err(err) =
+                    std::thread::Builder::new().name("persona-gestor-0".into()).spawn(move || run(&s, &*engine))
+                {
+                    log::error!("could not start the gesture worker: {err}");
                 }
             }
         }

@@ -17,6 +17,8 @@ use std::sync::Arc;
 use bevy::asset::AssetMetaCheck;
 use bevy::core_pipeline::tonemapping::Tonemapping;
 use bevy::prelude::*;
+use bevy::render::renderer::RenderAdapterInfo;
+use bevy::render::view::Msaa;
 use bevy_egui::{EguiContexts, EguiPlugin, EguiPrimaryContextPass, egui};
 use bevy_persona_gestor::prelude::*;
 
@@ -69,6 +71,7 @@ fn main() -> AppExit {
     .insert_resource(worker)
     .add_systems(Startup, announce_build)
     .add_systems(PostStartup, tonemap_without_luts)
+    .add_systems(Update, lighter_on_a_cpu_renderer)
     .add_systems(Update, (fall_back_to_page, report_engine, smoke_line).chain().before(GestureSystems::Jobs))
     .add_systems(Update, (spoken_files, report_first_motion, watch_bones, frame_times))
     .add_systems(Update, jobs_began.before(GestureSystems::Jobs))
@@ -83,6 +86,34 @@ fn main() -> AppExit {
 fn tonemap_without_luts(mut commands: Commands, cameras: Query<Entity, With<Camera3d>>) {
     for camera in &cameras {
         commands.entity(camera).insert(Tonemapping::SomewhatBoringDisplayTransform);
+    }
+}
+
+/// In a browser without a GPU (WebGL on SwiftShader) every pixel is the CPU's: the page draws
+/// without MSAA and shadow maps there (a third of its frame here). Decided once, when the
+/// renderer (which starts a few frames late on the web) and the camera are both there.
+fn lighter_on_a_cpu_renderer(
+    mut commands: Commands,
+    adapter: Option<Res<RenderAdapterInfo>>,
+    cameras: Query<Entity, With<Camera3d>>,
+    mut lights: Query<&mut DirectionalLight>,
+    mut decided: Local<bool>,
+) {
+    let Some(adapter) = adapter else { return };
+    if *decided || cameras.is_empty() {
+        return;
+    }
+    *decided = true;
+    // wgpu's `DeviceType` itself is not re-exported by Bevy.
+    if format!("{:?}", adapter.device_type) != "Cpu" {
+        return;
+    }
+    info!("software renderer ({}): the page draws without MSAA and shadow maps", adapter.name);
+    for camera in &cameras {
+        commands.entity(camera).insert(Msaa::Off);
+    }
+    for mut light in &mut lights {
+        light.shadow_maps_enabled = false;
     }
 }
 
