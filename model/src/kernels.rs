@@ -6,6 +6,7 @@
 
 use burn::tensor::activation::gelu_approximate;
 use burn::tensor::{Device, Tensor, TensorData};
+use pulp::{Simd, WithSimd};
 
 /// √(2/π).
 const SQRT_2_OVER_PI: f32 = 0.797_884_6;
@@ -48,6 +49,71 @@ pub fn gelu_tanh_scalar(x: f32) -> f32 {
 #[inline(always)]
 pub fn silu_scalar(x: f32) -> f32 {
     x / (1.0 + exp_fast(-x))
+}
+
+/// An element-wise pass, run by [`wide`].
+pub(crate) trait Pass {
+    type Output;
+    /// The pass's loops; implementations are `#[inline(always)]`, so that they land inside the
+    /// SIMD context.
+    fn run(self) -> Self::Output;
+}
+
+/// A [`Pass`] as pulp's SIMD operation.
+struct Wide<P>(P);
+
+impl<P: Pass> WithSimd for Wide<P> {
+    type Output = P::Output;
+
+    #[inline(always)]
+    fn with_simd<S: Simd>(self, _: S) -> P::Output {
+        self.0.run()
+    }
+}
+
+/// Runs `pass` inside pulp's dispatch, so that its loops are compiled for the widest SIMD the
+/// CPU has (16 lanes on AVX-512, 8 on AVX2, not SSE2's 4). A closure handed to `dispatch`
+/// was not inlined there: profiled on the AVX-512 machine, the softmax and LayerNorm passes ran
+/// as 4-lane SSE code. Rust never fuses a multiply and an add on its own, so the results are
+/// the plain loop's.
+#[inline(always)]
+pub(crate) fn wide<P: Pass>(pass: P) -> P::Output {
+    pulp::Arch::new().dispatch(Wide(pass))
+}
+
+/// Lanes of [`lane_max`] and [`lane_sum`]: one AVX-512 register, two AVX2 ones.
+pub(crate) const LANES: usize = 16;
+
+/// The largest value (−∞ for none; NaN ignored, as `f32::max`), in [`LANES`] lanes: a maximum
+/// is exact in any order, so it is the sequential fold's value, without its serial chain.
+#[inline(always)]
+pub(crate) fn lane_max(v: &[f32]) -> f32 {
+    let mut lanes = [f32::NEG_INFINITY; LANES];
+    let chunks = v.chunks_exact(LANES);
+    let tail = chunks.remainder();
+    for c in chunks {
+        for (m, &x) in lanes.iter_mut().zip(c) {
+            *m = m.max(x);
+        }
+    }
+    tail.iter().chain(&lanes).fold(f32::NEG_INFINITY, |m, &x| m.max(x))
+}
+
+/// Σ f(v) in [`LANES`] lanes (element j goes to lane j mod 16, the lanes are then added in
+/// order, then the tail): a fixed order for a given length, so a row's sum depends on that row
+/// alone, without the serial chain of a sequential sum (one add per 4 cycles: 6 % of a
+/// 200-frame step in the softmax and LayerNorm rows).
+#[inline(always)]
+pub(crate) fn lane_sum(v: &[f32], f: impl Fn(f32) -> f32) -> f32 {
+    let mut lanes = [0.0f32; LANES];
+    let chunks = v.chunks_exact(LANES);
+    let tail = chunks.remainder();
+    for c in chunks {
+        for (a, &x) in lanes.iter_mut().zip(c) {
+            *a += f(x);
+        }
+    }
+    lanes.iter().copied().chain(tail.iter().map(|&x| f(x))).fold(0.0, |a, x| a + x)
 }
 
 /// Applies `f` to every element in one pass on the CPU device; elsewhere (and under autodiff,

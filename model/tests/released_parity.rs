@@ -101,6 +101,18 @@ fn every_intermediate_and_eps_match_the_authors_code() {
 }
 
 #[test]
+fn the_cpu_step_matches_the_authors_eps() {
+    let device = common::device();
+    let (ckpt, inputs, outputs) = load(&device);
+    assert!(ckpt.net.has_cpu_kernels(), "on the CPU device the step takes the CPU kernels");
+    let steps: Vec<usize> = inputs["n"].data.iter().map(|&v| v as usize).collect();
+    let cond = ckpt.net.condition(t3(&inputs["z_a"], &device)).expect("condition");
+    let eps = ckpt.net.predict_eps(t3(&inputs["x_t"], &device), &cond, &steps).expect("step");
+    let e = rel(&common::values(&eps), &outputs["eps_hat"].data);
+    assert!(e <= REL_TOL, "CPU-kernel eps_hat off by {e:e} relative");
+}
+
+#[test]
 fn the_stored_schedule_is_the_ldm_one() {
     let device = common::device();
     let (ckpt, _, _) = load(&device);

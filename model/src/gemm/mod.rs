@@ -15,6 +15,7 @@
 //! elements one instruction computes, never the order of an element's terms.
 
 mod kernel;
+mod layers;
 mod pack;
 mod plan;
 #[cfg(test)]
@@ -22,6 +23,7 @@ mod tests;
 
 use std::ops::Range;
 
+pub(crate) use layers::host_values;
 use pack::{Aligned, Lanes};
 use plan::{Isa, Widest};
 

@@ -18,14 +18,13 @@
 use std::ops::Range;
 
 use burn::tensor::{Device, Tensor, TensorData};
-use pulp::{Simd, WithSimd};
 use rayon::prelude::*;
 
 use super::PersonaGestorNet;
 use super::block::LN_EPS;
 use super::cpu_downsample::CpuDownsampler;
-use crate::gemm::{Epilogue, PackedLinear, WeightPrecision};
-use crate::kernels::{exp_fast, silu_scalar};
+use crate::gemm::{Epilogue, PackedLinear, WeightPrecision, host_values as values};
+use crate::kernels::{Pass, exp_fast, lane_max, lane_sum, silu_scalar, wide};
 
 /// Queries per attention tile (a tile's scores and outputs are one product each).
 const QUERY_TILE: usize = 16;
@@ -76,19 +75,6 @@ impl std::fmt::Debug for CpuNet {
     }
 }
 
-fn values<const D: usize>(t: Tensor<D>) -> Option<Vec<f32>> {
-    t.into_data().convert::<f32>().try_into_vec::<f32>().ok()
-}
-
-fn packed(linear: &burn::nn::Linear) -> Option<PackedLinear> {
-    let [k, n] = linear.weight.dims();
-    let bias = match &linear.bias {
-        Some(b) => Some(values(b.val())?),
-        None => None,
-    };
-    PackedLinear::new(&values(linear.weight.val())?, k, n, bias.as_deref())
-}
-
 impl CpuNet {
     /// Packs `net` for the CPU path; `None` off the CPU backend, under autodiff (training
     /// needs the graph), or if a weight cannot be read back.
@@ -115,11 +101,11 @@ impl CpuNet {
             take_modulation(&blk.modulation)?;
             blocks.push(CpuBlock {
                 gamma: values(blk.norm.gamma.val())?,
-                qkv: packed(&blk.qkv)?,
-                out: packed(&blk.out)?,
+                qkv: PackedLinear::from_linear(&blk.qkv)?,
+                out: PackedLinear::from_linear(&blk.out)?,
                 // The MLP's GELU as fc1 stores its outputs, not as a pass over them.
-                fc1: packed(&blk.fc1)?.with_epilogue(Epilogue::GeluTanh),
-                fc2: packed(&blk.fc2)?,
+                fc1: PackedLinear::from_linear(&blk.fc1)?.with_epilogue(Epilogue::GeluTanh),
+                fc2: PackedLinear::from_linear(&blk.fc2)?,
                 past: values(blk.tisa.past(context))?
                     .chunks(context)
                     .flat_map(|head| head.iter().rev().copied())
@@ -136,22 +122,12 @@ impl CpuNet {
                 joint.extend_from_slice(&w[kk * n..(kk + 1) * n]);
             }
         }
-        // Conv1d weight [H, D, k] → [k·D, H], tap-major like the unfolded input.
         let (d, k) = (cfg.motion_channels, net.encoder.kernel_size);
-        let w = values(net.encoder.weight.val())?;
-        if w.len() != hidden * d * k {
+        if net.encoder.weight.dims() != [hidden, d, k] {
             return None;
         }
-        let unfolded: Vec<f32> = (0..k * d)
-            .flat_map(|jd| (0..hidden).map(move |o| (jd / d, jd % d, o)))
-            .map(|(j, dd, o)| w[(o * d + dd) * k + j])
-            .collect();
-        let bias = match &net.encoder.bias {
-            Some(b) => Some(values(b.val())?),
-            None => None,
-        };
         Some(Self {
-            encoder: PackedLinear::new(&unfolded, k * d, hidden, bias.as_deref())?,
+            encoder: PackedLinear::from_conv1d(&net.encoder)?,
             kernel: k,
             hidden,
             heads: cfg.heads,
@@ -160,7 +136,7 @@ impl CpuNet {
             blocks,
             modulation: PackedLinear::new(&joint, hidden, total, Some(&mod_biases))?,
             final_gamma: values(net.final_layer.norm.gamma.val())?,
-            decoder: packed(&net.final_layer.decoder)?,
+            decoder: PackedLinear::from_linear(&net.final_layer.decoder)?,
             downsampler: CpuDownsampler::new(&net.downsampler),
         })
     }
@@ -374,36 +350,6 @@ impl CpuNet {
     }
 }
 
-/// An element-wise pass, run by [`wide`].
-trait Pass {
-    type Output;
-    /// The pass's loops; implementations are `#[inline(always)]`, so that they land inside the
-    /// SIMD context.
-    fn run(self) -> Self::Output;
-}
-
-/// A [`Pass`] as pulp's SIMD operation.
-struct Wide<P>(P);
-
-impl<P: Pass> WithSimd for Wide<P> {
-    type Output = P::Output;
-
-    #[inline(always)]
-    fn with_simd<S: Simd>(self, _: S) -> P::Output {
-        self.0.run()
-    }
-}
-
-/// Runs `pass` inside pulp's dispatch, so that its loops are compiled for the widest SIMD the
-/// CPU has (16 lanes on AVX-512, 8 on AVX2, not SSE2's 4). A closure handed to `dispatch`
-/// was not inlined there: profiled on the AVX-512 machine, the softmax and LayerNorm passes ran
-/// as 4-lane SSE code. Rust never fuses a multiply and an add on its own, so the results are
-/// the plain loop's.
-#[inline(always)]
-fn wide<P: Pass>(pass: P) -> P::Output {
-    pulp::Arch::new().dispatch(Wide(pass))
-}
-
 /// SiLU of every value.
 struct Silu<'a>(&'a [f32]);
 
@@ -510,41 +456,6 @@ impl Pass for SoftmaxRows<'_> {
             s[seen.end..].fill(0.0);
         }
     }
-}
-
-/// Lanes of [`lane_max`] and [`lane_sum`]: one AVX-512 register, two AVX2 ones.
-const LANES: usize = 16;
-
-/// The largest value (−∞ for none; NaN ignored, as `f32::max`), in [`LANES`] lanes: a maximum
-/// is exact in any order, so it is the sequential fold's value, without its serial chain.
-#[inline(always)]
-fn lane_max(v: &[f32]) -> f32 {
-    let mut lanes = [f32::NEG_INFINITY; LANES];
-    let chunks = v.chunks_exact(LANES);
-    let tail = chunks.remainder();
-    for c in chunks {
-        for (m, &x) in lanes.iter_mut().zip(c) {
-            *m = m.max(x);
-        }
-    }
-    tail.iter().chain(&lanes).fold(f32::NEG_INFINITY, |m, &x| m.max(x))
-}
-
-/// Σ f(v) in [`LANES`] lanes (element j goes to lane j mod 16, the lanes are then added in
-/// order, then the tail): a fixed order for a given length, so a row's sum depends on that row
-/// alone, without the serial chain of a sequential sum (one add per 4 cycles: 6 % of a
-/// 200-frame step in the softmax and LayerNorm rows).
-#[inline(always)]
-fn lane_sum(v: &[f32], f: impl Fn(f32) -> f32) -> f32 {
-    let mut lanes = [0.0f32; LANES];
-    let chunks = v.chunks_exact(LANES);
-    let tail = chunks.remainder();
-    for c in chunks {
-        for (a, &x) in lanes.iter_mut().zip(c) {
-            *a += f(x);
-        }
-    }
-    lanes.iter().copied().chain(tail.iter().map(|&x| f(x))).fold(0.0, |a, x| a + x)
 }
 
 /// The buffers a step's products and passes write, kept by the stream between steps so that a

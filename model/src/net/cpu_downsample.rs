@@ -12,7 +12,7 @@
 use std::ops::Range;
 
 use super::downsample::{Downsampler, NORM_EPS, TOKEN_CENTRE_OFFSET, TOKEN_HOP};
-use crate::gemm::PackedLinear;
+use crate::gemm::{PackedLinear, host_values as values};
 
 /// LeakyReLU's slope below 0 (the paper's 0.2).
 pub(crate) const LEAKY_SLOPE: f32 = 0.2;
@@ -25,10 +25,6 @@ pub(crate) struct CpuDownsampler {
     channels: usize,
     gamma: Vec<f32>,
     beta: Vec<f32>,
-}
-
-fn values<const D: usize>(t: burn::tensor::Tensor<D>) -> Option<Vec<f32>> {
-    t.into_data().convert::<f32>().try_into_vec::<f32>().ok()
 }
 
 impl CpuDownsampler {

@@ -161,7 +161,8 @@ impl ReleasedCheckpoint {
             let _ = w.take_raw("model.final_layer.output.net.1.bias", &[d]);
         }
         w.finish()?;
-        Ok(Self { net, schedule: schedule_from_betas(&betas), wavlm })
+        // Packed only once every weight is known to be there.
+        Ok(Self { net: net.with_cpu_kernels(), schedule: schedule_from_betas(&betas), wavlm })
     }
 }
 
@@ -192,9 +193,9 @@ impl ReleasedNet {
             c
         };
         let style_conv = conv(w, "model.style_encoder.1", a, a, 500, 1, 2, 1, true);
-        let style_norm = norm(w, "model.style_encoder.3", a, 1e-5);
+        let style_norm = norm(w, "model.style_encoder.3", a, super::NORM_EPS);
         let down_conv = conv(w, "model.down_sampler.1", a, h, 201, 2, 1, 1, true);
-        let down_norm = norm(w, "model.down_sampler.3", h, 1e-5);
+        let down_norm = norm(w, "model.down_sampler.3", h, super::NORM_EPS);
         let step1 = w.linear("model.diffusion_embedding.projection1", 2 * h, h, true);
         let step2 = w.linear("model.diffusion_embedding.projection2", h, h, true);
         let encoder = conv(w, "model.motion_encoder.net.0.sequential.1", d, h, 3, 1, 1, 1, true);
@@ -207,7 +208,7 @@ impl ReleasedNet {
                     .tensor::<3>(&format!("{m}.positional_encoding.pe"), [1, super::WINDOW_FRAMES, h])
                     .reshape([super::WINDOW_FRAMES, h]);
                 let attention = RelativeAttention {
-                    norm: norm(w, &format!("{m}.layer_norm"), h, 1e-5),
+                    norm: norm(w, &format!("{m}.layer_norm"), h, super::NORM_EPS),
                     query: w.linear(&format!("{m}.attention.query_proj.linear"), h, h, true),
                     key: w.linear(&format!("{m}.attention.key_proj.linear"), h, h, true),
                     value: w.linear(&format!("{m}.attention.value_proj.linear"), h, h, true),
@@ -226,7 +227,7 @@ impl ReleasedNet {
                 let shift: Vec<f32> = beta.iter().zip(&mean).zip(&scale).map(|((b, m), s)| b - m * s).collect();
                 let vec1 = |v: Vec<f32>| Tensor::<1>::from_data(TensorData::new(v, [h]), device);
                 let conv_module = ConvModule {
-                    norm: norm(w, &format!("{s}.0"), h, 1e-5),
+                    norm: norm(w, &format!("{s}.0"), h, super::NORM_EPS),
                     pw1: conv(w, &format!("{s}.2.conv"), h, 2 * h, 1, 1, 1, 1, true),
                     dw: conv(w, &format!("{s}.4.conv"), h, h, 3, 1, 1, h, false),
                     bn_scale: vec1(scale),
@@ -234,7 +235,7 @@ impl ReleasedNet {
                     pw2: conv(w, &format!("{s}.7.conv"), h, h, 1, 1, 1, 1, true),
                 };
                 ReleasedBlock {
-                    ada_norm: norm(w, &format!("{p}.adaLN_modulation.1"), h, 1e-5),
+                    ada_norm: norm(w, &format!("{p}.adaLN_modulation.1"), h, super::NORM_EPS),
                     ada_linear: w.linear(&format!("{p}.adaLN_modulation.2"), h, 6 * h, true),
                     norm0: plain_norm(h, device),
                     attention,
@@ -260,13 +261,14 @@ impl ReleasedNet {
             final_linear,
             decoder,
             dims,
+            cpu: None,
         }
     }
 }
 
-/// LayerNorm(eps 1e-6) without affine: unit scale, no bias.
+/// LayerNorm (eps 1e-6) without affine: unit scale, no bias.
 fn plain_norm(h: usize, device: &Device) -> LayerNorm {
-    let mut n = ln(h, 1e-6, device);
+    let mut n = ln(h, super::PLAIN_EPS, device);
     n.beta = None;
     n
 }

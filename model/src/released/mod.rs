@@ -9,10 +9,13 @@
 //! masked logits set to −1e9) followed by the Conformer convolution module, with the gate over
 //! the whole branch; and fixed 20 s windows (999 tokens → 400 frames).
 
+mod cpu;
 mod load;
 mod model;
+mod random;
 
 use std::collections::BTreeMap;
+use std::sync::Arc;
 
 use burn::module::Module;
 use burn::nn::conv::Conv1d;
@@ -21,10 +24,12 @@ use burn::tensor::activation::{gelu_approximate, glu, leaky_relu, sigmoid, silu,
 use burn::tensor::{Bool, Device, Int, Tensor, TensorData};
 
 use crate::error::{ModelError, Result};
+use crate::gemm::WeightPrecision;
 use crate::schedule::NoiseSchedule;
 
 pub use load::{FREQS_KEY, ReleasedCheckpoint, WAVLM_PREFIX, is_released};
 pub use model::{AudioScaler, ReleasedModel, WAVLM_LAYER};
+pub use random::random_state_dict;
 
 /// Samples of one released window (20 s at 16 kHz).
 pub const WINDOW_SAMPLES: usize = 320_000;
@@ -32,6 +37,11 @@ pub const WINDOW_SAMPLES: usize = 320_000;
 pub const WINDOW_TOKENS: usize = 999;
 /// Gesture frames of one window.
 pub const WINDOW_FRAMES: usize = 400;
+
+/// ε of the LayerNorms with an affine (adaLN, attention, convolution module, style, down-sampler).
+const NORM_EPS: f64 = 1e-5;
+/// ε of the blocks' and final layer's LayerNorm without an affine.
+const PLAIN_EPS: f64 = 1e-6;
 
 /// Sizes read off a checkpoint's tensors.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -109,6 +119,10 @@ pub struct ReleasedNet {
     decoder: Conv1d,
     #[module(skip)]
     dims: ReleasedDims,
+    /// The step packed for the CPU kernels (built at load on the CPU device, not under
+    /// autodiff): [`predict_eps`](ReleasedNet::predict_eps) takes it for inputs on that device.
+    #[module(skip)]
+    cpu: Option<Arc<cpu::CpuReleasedNet>>,
 }
 
 /// The audio condition of a batch of windows (computed once per window), with the attention
@@ -122,11 +136,17 @@ pub struct ReleasedCondition {
     shift_index: Tensor<2, Int>,
     /// Strict causal mask (true = masked, the diagonal included), [T, T].
     causal_mask: Tensor<2, Bool>,
+    /// z_l on the host, [B·T·H], for the CPU path (read back once per line, not per step).
+    host: Option<Arc<Vec<f32>>>,
 }
 
 impl ReleasedCondition {
-    fn new(z_l: Tensor<3>) -> Self {
+    fn new(z_l: Tensor<3>, on_host: bool) -> Self {
         let t = z_l.dims()[1];
+        let host = on_host
+            .then(|| z_l.clone().into_data().convert::<f32>().try_into_vec::<f32>().ok())
+            .flatten()
+            .map(Arc::new);
         let device = z_l.device();
         // Relative shift: S_ij = Q_{i, T−1−(i−j)} for j ≤ i (j > i is masked anyway).
         let idx: Vec<i64> =
@@ -136,6 +156,7 @@ impl ReleasedCondition {
             z_l,
             shift_index: Tensor::from_data(TensorData::new(idx, [t, t]), &device),
             causal_mask: Tensor::from_data(TensorData::new(mask, [t, t]), &device),
+            host,
         }
     }
 }
@@ -281,21 +302,65 @@ impl ReleasedNet {
         let down = self.down_conv.forward((z_a + z_s).swap_dims(1, 2)).swap_dims(1, 2);
         let z_l = leaky_relu(self.down_norm.forward(down), 0.2);
         record(trace, "z_l", &z_l);
-        Ok(ReleasedCondition::new(z_l))
+        Ok(ReleasedCondition::new(z_l, self.cpu.is_some()))
     }
 
-    /// ε̂(x_t, z_l, n): `x` [B, 400, D], one step per item → [B, 400, D].
+    /// ε̂(x_t, z_l, n): `x` [B, 400, D], one step per item → [B, 400, D]. On the CPU device
+    /// (not under autodiff) this runs on the CPU kernels; elsewhere on burn's operations
+    /// ([`predict_eps_backend`](Self::predict_eps_backend)).
     pub fn predict_eps(&self, x: Tensor<3>, cond: &ReleasedCondition, steps: &[usize]) -> Result<Tensor<3>> {
+        self.check_step(&x, cond, steps)?;
+        let device = x.device();
+        if let Some(cpu) = self.cpu.as_ref().filter(|_| !device.is_autodiff() && device == Device::flex()) {
+            let shape = x.dims();
+            let eps = x
+                .into_data()
+                .convert::<f32>()
+                .try_into_vec::<f32>()
+                .ok()
+                .and_then(|v| cpu.predict_eps(&v, cond, steps));
+            return match eps {
+                Some(eps) => Ok(Tensor::from_data(TensorData::new(eps, shape), &device)),
+                None => Err(ModelError::InvalidInput("the CPU step could not read its inputs".into())),
+            };
+        }
         self.predict_eps_traced(x, cond, steps, &mut None)
     }
 
-    fn predict_eps_traced(
-        &self,
-        x: Tensor<3>,
-        cond: &ReleasedCondition,
-        steps: &[usize],
-        trace: &mut Trace<'_>,
-    ) -> Result<Tensor<3>> {
+    /// ε̂ on burn's operations on any device: the path training and wgpu take, and the
+    /// reference the CPU kernels are tested against.
+    pub fn predict_eps_backend(&self, x: Tensor<3>, cond: &ReleasedCondition, steps: &[usize]) -> Result<Tensor<3>> {
+        self.predict_eps_traced(x, cond, steps, &mut None)
+    }
+
+    /// Whether [`predict_eps`](Self::predict_eps) runs on the CPU kernels for inputs on the CPU device.
+    pub fn has_cpu_kernels(&self) -> bool {
+        self.cpu.is_some()
+    }
+
+    /// How the CPU step holds its weights (f32 without a CPU path).
+    pub fn precision(&self) -> WeightPrecision {
+        self.cpu.as_ref().map_or(WeightPrecision::F32, |c| c.precision())
+    }
+
+    /// Holds the CPU step's weights in `precision`, repacked from the module's f32 weights (so
+    /// going back to f32 is exact). The backend path always computes in f32.
+    pub fn set_precision(&mut self, precision: WeightPrecision) {
+        if self.cpu.is_some() && self.precision() != precision {
+            self.cpu = cpu::CpuReleasedNet::new(self).map(|c| Arc::new(c.with_precision(precision)));
+        }
+    }
+
+    /// Packs the CPU step when the weights live on the CPU device outside autodiff.
+    fn with_cpu_kernels(mut self) -> Self {
+        let device = self.encoder.weight.val().device();
+        self.cpu = (!device.is_autodiff() && device == Device::flex())
+            .then(|| cpu::CpuReleasedNet::new(&self).map(Arc::new))
+            .flatten();
+        self
+    }
+
+    fn check_step(&self, x: &Tensor<3>, cond: &ReleasedCondition, steps: &[usize]) -> Result<()> {
         let [b, t, d] = x.dims();
         if d != self.dims.motion || t != cond.z_l.dims()[1] || b != cond.z_l.dims()[0] || steps.len() != b {
             return Err(ModelError::InvalidInput(format!(
@@ -305,6 +370,17 @@ impl ReleasedNet {
                 steps.len()
             )));
         }
+        Ok(())
+    }
+
+    fn predict_eps_traced(
+        &self,
+        x: Tensor<3>,
+        cond: &ReleasedCondition,
+        steps: &[usize],
+        trace: &mut Trace<'_>,
+    ) -> Result<Tensor<3>> {
+        self.check_step(&x, cond, steps)?;
         let device = x.device();
         let n_emb = self.step_embedding(steps, &device);
         record(trace, "n_emb", &n_emb);

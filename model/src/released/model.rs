@@ -171,15 +171,15 @@ impl GestureGenerator for ReleasedModel {
         self.net.dims().motion
     }
 
-    /// The released network runs on burn's operations only: bf16 step weights do not apply to
-    /// it, and asking for them says so (once) rather than doing nothing in silence.
+    /// bf16 step weights apply to the CPU kernels; off the CPU device (burn's operations)
+    /// the network stays f32, and asking for bf16 there says so (once).
     fn set_weights(&mut self, precision: crate::gemm::WeightPrecision) {
-        if precision != crate::gemm::WeightPrecision::F32 {
+        if self.net.has_cpu_kernels() {
+            self.net.set_precision(precision);
+        } else if precision != crate::gemm::WeightPrecision::F32 {
             static SAID: std::sync::Once = std::sync::Once::new();
             SAID.call_once(|| {
-                log::warn!(
-                    "the authors' released network has no CPU-kernel path: its weights stay f32 ({precision:?} asked)"
-                )
+                log::warn!("the released network is not on the CPU device: its weights stay f32 ({precision:?} asked)")
             });
         }
     }

@@ -1,0 +1,82 @@
+//! One denoising step of the authors' released ε-network, `net.predict_eps(x_t, &condition,
+//! &[t])` on one 20 s window (400 frames) of random released-format weights
+//! ([`random_state_dict`]), on the CPU kernels (f32 and bf16) and on burn's operations. The
+//! audio condition is made once, before anything is timed, as a line makes it.
+//!
+//! `cargo bench -p persona_gestor_model --bench released` (`-- --preset mid|full` for one
+//! size, `-- --reps N` for N timed steps per path, `-- --cpu-only` to skip burn's path).
+//! `RAYON_NUM_THREADS` sets the threads. The authors' PyTorch modules on the same shapes:
+//! `benches/peer/released_torch.py` (the README there has the interleaved comparison).
+// A benchmark reports its table on stdout and its progress on stderr.
+#![allow(clippy::print_stdout, clippy::print_stderr)]
+
+use std::hint::black_box;
+use std::time::Instant;
+
+use burn::tensor::{Device, Tensor, TensorData};
+use persona_gestor_model::WeightPrecision;
+use persona_gestor_model::noise::Xoshiro;
+use persona_gestor_model::released::{
+    ReleasedCheckpoint, ReleasedDims, WINDOW_FRAMES, WINDOW_TOKENS, random_state_dict,
+};
+
+fn median(mut xs: Vec<f64>) -> f64 {
+    xs.sort_by(f64::total_cmp);
+    xs[xs.len() / 2]
+}
+
+fn randn(shape: [usize; 3], seed: u64, device: &Device) -> Tensor<3> {
+    let mut r = Xoshiro::new(seed);
+    let data: Vec<f32> = (0..shape.iter().product()).map(|_| r.normal() as f32).collect();
+    Tensor::from_data(TensorData::new(data, shape), device)
+}
+
+fn main() {
+    let args: Vec<String> = std::env::args().collect();
+    let value = |flag: &str| args.iter().position(|a| a == flag).and_then(|i| args.get(i + 1)).cloned();
+    let only = value("--preset");
+    let reps: usize = value("--reps").and_then(|v| v.parse().ok()).unwrap_or(5);
+    let cpu_only = args.iter().any(|a| a == "--cpu-only");
+    let threads = std::env::var("RAYON_NUM_THREADS").unwrap_or_else(|_| "all".into());
+    let device = Device::flex();
+    println!("released ε-network, one step on 400 frames (median of {reps}), threads: {threads}\n");
+    println!("| network | path | ms per step | s of motion per s at DDIM-10 |");
+    println!("| --- | --- | ---: | ---: |");
+    // The released WavLM-Large width and Trinity's 75 channels; mid is the 512 × 6.
+    let presets = [
+        ("mid", ReleasedDims { audio: 1024, hidden: 512, motion: 75, heads: 8, blocks: 6 }),
+        ("full", ReleasedDims { audio: 1024, hidden: 1280, motion: 75, heads: 16, blocks: 12 }),
+    ];
+    for (name, dims) in presets {
+        if only.as_deref().is_some_and(|o| o != name) {
+            continue;
+        }
+        eprintln!("{name}: building random weights");
+        let mut net = ReleasedCheckpoint::from_tensors(name.into(), random_state_dict(dims, 1), None, &device)
+            .expect("random released weights load")
+            .net;
+        let cond = net.condition(randn([1, WINDOW_TOKENS, dims.audio], 2, &device)).expect("condition");
+        let x = randn([1, WINDOW_FRAMES, dims.motion], 3, &device);
+        let time = |label: &str, step: &dyn Fn() -> Tensor<3>| {
+            black_box(step().into_data());
+            let ms = median(
+                (0..reps)
+                    .map(|_| {
+                        let t = Instant::now();
+                        black_box(step().into_data());
+                        t.elapsed().as_secs_f64() * 1e3
+                    })
+                    .collect(),
+            );
+            // 20 s of motion per window, ten steps a window.
+            let rate = 20.0 / (10.0 * ms / 1e3);
+            println!("| {name} {}×{} | {label} | {ms:.0} | {rate:.1} |", dims.hidden, dims.blocks);
+        };
+        time("CPU kernels, f32", &|| net.predict_eps(x.clone(), &cond, &[500]).expect("step"));
+        if !cpu_only {
+            time("burn's operations", &|| net.predict_eps_backend(x.clone(), &cond, &[500]).expect("step"));
+        }
+        net.set_precision(WeightPrecision::Bf16);
+        time("CPU kernels, bf16", &|| net.predict_eps(x.clone(), &cond, &[500]).expect("step"));
+    }
+}
