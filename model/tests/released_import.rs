@@ -300,7 +300,7 @@ fn released_model_generates_whole_lines_in_windows() {
     let model = ReleasedModel::new(open(), tiny_wavlm(&device), None, device.clone()).expect("model");
     assert_eq!(model.motion_channels(), 9);
     let opts = SamplerOptions::new(SamplerKind::Ddim { steps: 3, eta: 0.0, grid: TimestepGrid::Trailing });
-    // 25 s → two windows in one batch, cut to 500 frames.
+    // 25 s → two windows, cut to 500 frames.
     let samples: Vec<f32> = (0..400_000).map(|i| (i as f32 * 0.01).sin() * 0.1).collect();
     let wave = Waveform::from_samples_16k(samples).expect("wave");
     let mut steps_seen = 0;
@@ -312,7 +312,8 @@ fn released_model_generates_whole_lines_in_windows() {
         .expect("generate");
     assert_eq!((a.frames, a.channels, a.fps), (500, 9, 20.0));
     assert_eq!(a.data.len(), 500 * 9);
-    assert_eq!(steps_seen, 3);
+    // Window by window: three steps each.
+    assert_eq!(steps_seen, 6);
     assert!(a.data.iter().all(|v| v.is_finite()));
     let b = model.generate_cancellable(&wave, opts, 3, &CancelToken::new()).expect("again");
     assert_eq!(a.data, b.data, "same seed, same clip");
@@ -342,6 +343,43 @@ fn released_model_generates_whole_lines_in_windows() {
     )
     .expect("wavlm");
     assert!(ReleasedModel::new(open(), wide, None, device.clone()).is_err());
+}
+
+#[test]
+fn a_released_line_streams_window_by_window_with_the_bits_of_the_whole_line() {
+    let device = common::device();
+    let released = common::fixture_dir("PERSONA_GESTOR_RELEASED_FIXTURES", "released");
+    let ckpt = ReleasedCheckpoint::open(&released.join("weights.safetensors"), &device).expect("checkpoint");
+    let model = ReleasedModel::new(ckpt, tiny_wavlm(&device), None, device.clone()).expect("model");
+    let opts = SamplerOptions::new(SamplerKind::Ddim { steps: 3, eta: 0.5, grid: TimestepGrid::Trailing });
+    // 45 s: three windows, the last one padded, 900 frames.
+    let samples: Vec<f32> = (0..720_000).map(|i| (i as f32 * 0.013).sin() * 0.2).collect();
+    let wave = Waveform::from_samples_16k(samples).expect("wave");
+    let whole = model.generate_cancellable(&wave, opts, 9, &CancelToken::new()).expect("whole");
+    assert_eq!(whole.frames, 900);
+    for chunks in [vec![900], vec![10, 390, 1, 499], vec![64; 15], vec![401, 399, 100]] {
+        let mut stream = model.stream(&wave, opts, 9).expect("stream");
+        let (mut data, mut steps) = (Vec::new(), Vec::new());
+        for &n in &chunks {
+            let mut seen = 0;
+            let part = stream
+                .next_chunk(n, &mut |_| {
+                    seen += 1;
+                    std::ops::ControlFlow::Continue(())
+                })
+                .expect("chunk");
+            data.extend(part.data);
+            steps.push(seen);
+        }
+        assert_eq!(stream.emitted(), 900);
+        assert!(data.iter().zip(&whole.data).all(|(a, b)| a.to_bits() == b.to_bits()), "{chunks:?} differs");
+        assert_eq!(data.len(), whole.data.len());
+        // A chunk generates only the windows it reaches: the first of 10 frames runs window
+        // 0's three steps alone.
+        if chunks[0] == 10 {
+            assert_eq!(steps, [3, 0, 3, 3], "steps per chunk");
+        }
+    }
 }
 
 #[test]

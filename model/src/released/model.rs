@@ -145,9 +145,11 @@ impl ReleasedModel {
         &self.net
     }
 
-    /// The 20 s windows of a waveform as a [W, 320 000] batch: zero-padded at the end, scaled
-    /// per position, then normalised over the whole batch when the WavLM asks for it.
-    fn windows(&self, wave: &Waveform) -> (usize, Tensor<2>) {
+    /// The 20 s windows of a waveform, [W · 320 000] samples: zero-padded at the end, scaled
+    /// per position, then normalised over all of them when the WavLM asks for it (the
+    /// authors' statistics are over the whole batch of a line's windows, so a window's
+    /// values depend on the line, not on when the window is generated).
+    fn windows(&self, wave: &Waveform) -> (usize, Vec<f32>) {
         let samples = wave.samples();
         let n = samples.len().div_ceil(WINDOW_SAMPLES).max(1);
         let mut data = vec![0.0f32; n * WINDOW_SAMPLES];
@@ -162,7 +164,7 @@ impl ReleasedModel {
             let inv = 1.0 / (var + 1e-5).sqrt();
             data.iter_mut().for_each(|v| *v = ((f64::from(*v) - mean) * inv) as f32);
         }
-        (n, Tensor::from_data(TensorData::new(data, [n, WINDOW_SAMPLES]), &self.device))
+        (n, data)
     }
 }
 
@@ -214,63 +216,73 @@ impl GestureGenerator for ReleasedModel {
         }
         let frames = wave.samples().len().div_ceil(SAMPLES_PER_FRAME).max(1);
         steer.check(frames, self.net.dims().motion)?;
+        let (n, samples) = self.windows(wave);
         Ok(Box::new(ReleasedStream {
             model: self,
-            wave: wave.clone(),
             options,
             seed,
-            steer: steer.clone(),
+            samples,
+            steers: steer.split_windows(WINDOW_FRAMES, n),
             frames,
-            whole: None,
+            generated: Vec::with_capacity(n * WINDOW_FRAMES * self.net.dims().motion),
+            windows_done: 0,
             emitted: 0,
         }))
     }
 }
 
 impl ReleasedModel {
-    /// All windows of the line form one batch, as in the authors' script; window w draws its
-    /// noise from the seed's stream w. The Conformer convolution in every block gives each
-    /// step a look-ahead of one frame per block, and the windows are independent, so the
-    /// line is sampled whole (the shared core with one chunk per window batch).
-    fn generate_whole(
+    /// One window of a line: its WavLM tokens, condition and sampling (window w draws its
+    /// noise from the seed's stream w), → [400 · D] in the scaler's units. The windows are
+    /// independent (the network sees one window; the normalisation statistics are the
+    /// line's), and on the CPU kernels a window gets the same bits alone as in a batch, so a
+    /// line generated window by window is the authors' batched run. Within a window there is
+    /// no earlier exact result: the masked first row of every block's attention averages all
+    /// 400 frames, and every later frame attends to it.
+    fn generate_window(
         &self,
-        wave: &Waveform,
-        options: SamplerOptions,
+        samples: &[f32],
         seed: u64,
-        steer: &Steer,
+        options: SamplerOptions,
+        steer: Steer,
         on_step: &mut dyn FnMut(&StepEvent<'_>) -> ControlFlow<()>,
-    ) -> Result<GestureFeatures> {
-        let (n, batch) = self.windows(wave);
+    ) -> Result<Vec<f32>> {
+        let batch = Tensor::from_data(TensorData::new(samples.to_vec(), [1, WINDOW_SAMPLES]), &self.device);
         let tokens = self.wavlm.hidden_state(batch, WAVLM_LAYER)?;
         let cond = self.net.condition(tokens)?;
         let d = self.net.dims().motion;
-        let seeds: Vec<u64> = (0..n as u64).map(|w| seed.wrapping_add(w.wrapping_mul(0x9E37_79B9_7F4A_7C15))).collect();
-        let lengths = vec![WINDOW_FRAMES; n];
-        let denoiser = WholeSequence::new(Conditioned { net: &self.net, cond: &cond, windows: n }, WINDOW_FRAMES);
+        let lengths = [WINDOW_FRAMES];
+        let denoiser = WholeSequence::new(Conditioned { net: &self.net, cond: &cond, windows: 1 }, WINDOW_FRAMES);
         let mut stairs =
-            seeded_staircase(denoiser, &self.schedule, Prediction::Eps, options, &seeds, &lengths, d, &self.device)?
-                .steered(steer.split_windows(WINDOW_FRAMES, n), &lengths)?;
+            seeded_staircase(denoiser, &self.schedule, Prediction::Eps, options, &[seed], &lengths, d, &self.device)?
+                .steered(vec![steer], &lengths)?;
         let x0 = stairs.advance(WINDOW_FRAMES, on_step)?;
-        let mut data = x0
-            .into_data()
+        x0.into_data()
             .convert::<f32>()
             .try_into_vec::<f32>()
-            .map_err(|e| ModelError::InvalidInput(format!("reading the result: {e:?}")))?;
-        let frames = wave.samples().len().div_ceil(SAMPLES_PER_FRAME).clamp(1, n * WINDOW_FRAMES);
-        data.truncate(frames * d);
-        Ok(GestureFeatures { frames, channels: d, fps: FPS, data })
+            .map_err(|e| ModelError::InvalidInput(format!("reading the result: {e:?}")))
     }
 }
 
-/// A released-model line: generated whole on the first chunk, then handed out in pieces.
+/// Window w's noise seed: the line's seed moved along its stream by w.
+fn window_seed(seed: u64, w: usize) -> u64 {
+    seed.wrapping_add((w as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15))
+}
+
+/// A released-model line, generated one 20 s window at a time as its chunks are asked for:
+/// a line's first motion waits for its first window, not for all of them.
 struct ReleasedStream<'a> {
     model: &'a ReleasedModel,
-    wave: Waveform,
     options: SamplerOptions,
     seed: u64,
-    steer: Steer,
+    /// The line's windows, prepared ([`ReleasedModel::windows`]).
+    samples: Vec<f32>,
+    /// Each window's share of the steering.
+    steers: Vec<Steer>,
     frames: usize,
-    whole: Option<GestureFeatures>,
+    /// The generated windows' frames, [generated · 400 · D].
+    generated: Vec<f32>,
+    windows_done: usize,
     emitted: usize,
 }
 
@@ -291,17 +303,18 @@ impl FeatureStream for ReleasedStream<'_> {
         if self.emitted >= self.frames {
             return Err(ModelError::InvalidInput("the line is complete".into()));
         }
-        if self.whole.is_none() {
-            self.whole = Some(self.model.generate_whole(&self.wave, self.options, self.seed, &self.steer, on_step)?);
+        let d = self.model.net.dims().motion;
+        let end = (self.emitted + frames.max(1)).min(self.frames);
+        while self.windows_done * WINDOW_FRAMES < end {
+            let w = self.windows_done;
+            let window = &self.samples[w * WINDOW_SAMPLES..(w + 1) * WINDOW_SAMPLES];
+            let steer = self.steers[w].clone();
+            let x0 = self.model.generate_window(window, window_seed(self.seed, w), self.options, steer, on_step)?;
+            self.generated.extend_from_slice(&x0);
+            self.windows_done += 1;
         }
-        let whole = self.whole.as_ref().ok_or_else(|| ModelError::InvalidInput("no result".into()))?;
-        let (a, b) = (self.emitted, (self.emitted + frames.max(1)).min(whole.frames));
-        self.emitted = b;
-        Ok(GestureFeatures {
-            frames: b - a,
-            channels: whole.channels,
-            fps: whole.fps,
-            data: whole.data[a * whole.channels..b * whole.channels].to_vec(),
-        })
+        let a = self.emitted;
+        self.emitted = end;
+        Ok(GestureFeatures { frames: end - a, channels: d, fps: FPS, data: self.generated[a * d..end * d].to_vec() })
     }
 }
