@@ -3,8 +3,13 @@
 //! ([`random_state_dict`]), on the CPU kernels (f32 and bf16) and on burn's operations. The
 //! audio condition is made once, before anything is timed, as a line makes it.
 //!
+//! With `-- --line`, a whole 40 s line (two windows) at full size through `ReleasedModel` with
+//! a WavLM-Large of zero weights (its cost, not its output, is what is timed): first chunk
+//! (streamed, one window) and the whole line, at DDIM-10 and DDIM-20.
+//!
 //! `cargo bench -p persona_gestor_model --bench released` (`-- --preset mid|full` for one
-//! size, `-- --reps N` for N timed steps per path, `-- --cpu-only` to skip burn's path).
+//! size, `-- --reps N` for N timed steps per path, `-- --cpu-only` to skip burn's path,
+//! `-- --line` for the line table only).
 //! `RAYON_NUM_THREADS` sets the threads. The authors' PyTorch modules on the same shapes:
 //! `benches/peer/released_torch.py` (the README there has the interleaved comparison).
 // A benchmark reports its table on stdout and its progress on stderr.
@@ -14,11 +19,15 @@ use std::hint::black_box;
 use std::time::Instant;
 
 use burn::tensor::{Device, Tensor, TensorData};
-use persona_gestor_model::WeightPrecision;
+use persona_gestor_model::audio::Waveform;
 use persona_gestor_model::noise::Xoshiro;
 use persona_gestor_model::released::{
-    ReleasedCheckpoint, ReleasedDims, WINDOW_FRAMES, WINDOW_TOKENS, random_state_dict,
+    ReleasedCheckpoint, ReleasedDims, ReleasedModel, WINDOW_FRAMES, WINDOW_TOKENS, random_state_dict,
 };
+use persona_gestor_model::sampler::{SamplerKind, StepEvent};
+use persona_gestor_model::schedule::TimestepGrid;
+use persona_gestor_model::wavlm::{WavLm, WavLmConfig};
+use persona_gestor_model::{GestureGenerator, SamplerOptions, WeightPrecision};
 
 fn median(mut xs: Vec<f64>) -> f64 {
     xs.sort_by(f64::total_cmp);
@@ -39,6 +48,10 @@ fn main() {
     let cpu_only = args.iter().any(|a| a == "--cpu-only");
     let threads = std::env::var("RAYON_NUM_THREADS").unwrap_or_else(|_| "all".into());
     let device = Device::flex();
+    if args.iter().any(|a| a == "--line") {
+        line_table(&device);
+        return;
+    }
     println!("released ε-network, one step on 400 frames (median of {reps}), threads: {threads}\n");
     println!("| network | path | ms per step | s of motion per s at DDIM-10 |");
     println!("| --- | --- | ---: | ---: |");
@@ -78,5 +91,32 @@ fn main() {
         }
         net.set_precision(WeightPrecision::Bf16);
         time("CPU kernels, bf16", &|| net.predict_eps(x.clone(), &cond, &[500]).expect("step"));
+    }
+}
+
+/// First chunk and whole line of a 40 s line at full size, DDIM-10 and DDIM-20.
+fn line_table(device: &Device) {
+    const FULL: ReleasedDims = ReleasedDims { audio: 1024, hidden: 1280, motion: 75, heads: 16, blocks: 12 };
+    eprintln!("full: building random weights and a zero WavLM-Large");
+    let ckpt = ReleasedCheckpoint::from_tensors("full".into(), random_state_dict(FULL, 1), None, device)
+        .expect("random released weights load");
+    let wavlm = WavLm::zeros(WavLmConfig::large(), device).expect("WavLM-Large");
+    let model = ReleasedModel::new(ckpt, wavlm, None, device.clone()).expect("model");
+    let mut rng = Xoshiro::new(4);
+    let wave = Waveform::from_samples_16k((0..640_000).map(|_| (rng.normal() * 0.1) as f32).collect()).expect("wave");
+    let mut go = |_: &StepEvent<'_>| std::ops::ControlFlow::Continue(());
+    println!("a 40 s line (two windows), full size, zero-weight WavLM-Large, one run each\n");
+    println!("| sampler | first chunk (streamed) | whole line | s of motion per s |");
+    println!("| --- | ---: | ---: | ---: |");
+    for steps in [10, 20] {
+        let opts = SamplerOptions::new(SamplerKind::Ddim { steps, eta: 0.0, grid: TimestepGrid::Trailing });
+        let t = Instant::now();
+        let mut stream = model.stream(&wave, opts, 1).expect("stream");
+        black_box(stream.next_chunk(10, &mut go).expect("first chunk"));
+        let first = t.elapsed().as_secs_f64();
+        let t = Instant::now();
+        black_box(model.generate_with(&wave, opts, 1, &mut go).expect("line"));
+        let whole = t.elapsed().as_secs_f64();
+        println!("| DDIM-{steps} | {first:.1} s | {whole:.1} s | {:.2} |", 40.0 / whole);
     }
 }
