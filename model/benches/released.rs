@@ -11,7 +11,7 @@
 //! size, `-- --reps N` for N timed steps per path, `-- --cpu-only` to skip burn's path,
 //! `-- --line` for the line table only).
 //! `RAYON_NUM_THREADS` sets the threads. The authors' PyTorch modules on the same shapes:
-//! `benches/peer/released_torch.py` (the README there has the interleaved comparison).
+//! `benches/peer/released_torch.py` (docs/performance.md has the interleaved comparison).
 // A benchmark reports its table on stdout and its progress on stderr.
 #![allow(clippy::print_stdout, clippy::print_stderr)]
 

@@ -159,11 +159,11 @@ pub trait GestureGenerator: Send + Sync + std::fmt::Debug {
     }
 
     /// Holds the CPU path's step weights in `precision` ([`GestureModel::with_weights`](crate::GestureModel::with_weights)); a
-    /// generator without that path (the released family, wgpu) keeps its own.
+    /// generator without that path (on wgpu, say) keeps its own.
     fn set_weights(&mut self, _precision: WeightPrecision) {}
 
     /// Runs as `options` say: the CPU kernels on or off and their step weights
     /// ([`GestureModel::with_options`](crate::GestureModel::with_options)); a generator without
-    /// that path (the released family, wgpu) keeps its own.
+    /// that path (on wgpu, say) keeps its own.
     fn set_options(&mut self, _options: &ModelOptions) {}
 }

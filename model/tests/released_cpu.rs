@@ -99,6 +99,18 @@ fn a_step_that_does_not_fit_the_condition_is_refused() {
         let err = net.predict_eps(x, &cond, &steps).expect_err("must be refused").to_string();
         assert!(err.contains("does not fit"), "{err}");
     }
+    // A condition from a network of another width.
+    let other = ReleasedCheckpoint::from_tensors(
+        "wider".into(),
+        random_state_dict(ReleasedDims { hidden: 192, ..DIMS }, 3),
+        None,
+        &common::device(),
+    )
+    .expect("loads")
+    .net;
+    let foreign = other.condition(normal(10, [2, WINDOW_TOKENS, DIMS.audio])).expect("condition");
+    let err = net.predict_eps(x, &foreign, &[1, 2]).expect_err("must be refused").to_string();
+    assert!(err.contains("does not fit"), "{err}");
 }
 
 #[test]
@@ -129,4 +141,24 @@ fn the_masked_first_row_lets_every_frame_see_the_whole_window() {
             assert!(d > 2e-6 * scale, "frame {f} did not see frame 399 (backend: {backend}): {d:e}");
         }
     }
+}
+
+#[test]
+fn the_cpu_kernels_can_be_set_off_and_on() {
+    let mut net = net(14);
+    let cond = net.condition(normal(15, [1, WINDOW_TOKENS, DIMS.audio])).expect("condition");
+    let x = normal(16, [1, WINDOW_FRAMES, DIMS.motion]);
+    let step = |net: &ReleasedNet, cond| common::values(&net.predict_eps(x.clone(), cond, &[77]).expect("step"));
+    let fast = step(&net, &cond);
+    let slow = common::values(&net.predict_eps_backend(x.clone(), &cond, &[77]).expect("backend"));
+    net.set_cpu_kernels(false);
+    assert!(!net.has_cpu_kernels());
+    let off = step(&net, &cond);
+    assert!(off.iter().zip(&slow).all(|(a, b)| a.to_bits() == b.to_bits()), "off is not burn's path");
+    // A condition made while the kernels were off has no host copy: burn's path, still right.
+    let cond_off = net.condition(normal(15, [1, WINDOW_TOKENS, DIMS.audio])).expect("condition");
+    net.set_cpu_kernels(true);
+    assert!(net.has_cpu_kernels());
+    assert!(step(&net, &cond).iter().zip(&fast).all(|(a, b)| a.to_bits() == b.to_bits()), "on again differs");
+    assert!(step(&net, &cond_off).iter().zip(&slow).all(|(a, b)| a.to_bits() == b.to_bits()));
 }

@@ -15,8 +15,9 @@
 //!
 //! Attention keeps the authors' semantics exactly: strictly causal (the diagonal masked), the
 //! relative shift S_ij = P_{T−1−(i−j)}, the √H divisor, and row 0, whose every logit is masked
-//! to −1e9, averaging all T values uniformly. Results differ from the backend path by
-//! summation order only (tests: within 1e-5 of each tensor's scale).
+//! to −1e9, averaging all T values uniformly. Results differ from the backend path by rounding:
+//! summation order, the folded affines, and the polynomial e^x of the softmax, SiLU, GLU and
+//! GELU (tests: within 1e-5 of each tensor's scale).
 
 use std::sync::Mutex;
 
@@ -30,7 +31,7 @@ use crate::kernels::{Pass, exp_fast, lane_max, lane_sum, silu_scalar, wide};
 const QUERY_TILE: usize = 16;
 
 /// Multiply-adds of a step's attention above which its (item, head) tasks run on rayon's
-/// threads (every full window is above it; the tiny fixture network is not).
+/// threads: every 400-frame window with more than one head task is above it.
 const PARALLEL_ATTENTION_MACS: usize = 1 << 21;
 
 /// LayerNorm's affine, when it has one.
@@ -169,17 +170,14 @@ impl CpuReleasedNet {
                     .flat_map(|kk| [&q, &k, &v].into_iter().flat_map(move |w| w[kk * h..(kk + 1) * h].iter().copied()))
                     .collect();
                 let qkv_bias: Vec<f32> = [qb, kb, vb].concat();
-                // P = pe[..T] · W_pos (no bias), [T, H].
+                // P = pe[..T] · W_pos (no bias), [T, H], as one packed product.
                 let pe = values(att.pe.clone().narrow(0, 0, WINDOW_FRAMES))?;
-                let wp = values(att.pos.weight.val())?;
                 let mut p = vec![0.0f32; WINDOW_FRAMES * h];
-                for (r, row) in p.chunks_exact_mut(h).enumerate() {
-                    for (kk, &e) in pe[r * h..(r + 1) * h].iter().enumerate() {
-                        for (o, &wv) in row.iter_mut().zip(&wp[kk * h..(kk + 1) * h]) {
-                            *o = e.mul_add(wv, *o);
-                        }
-                    }
+                let wp = PackedLinear::from_linear(&att.pos)?;
+                if wp.k() != h || wp.n() != h || pe.len() != p.len() {
+                    return None;
                 }
+                wp.forward(&pe, &mut p);
                 let pos = (0..heads)
                     .map(|head| PackedLinear::from_columns(dh, WINDOW_FRAMES, |r| &p[r * h + head * dh..]))
                     .collect::<Option<Vec<_>>>()?;
@@ -348,7 +346,7 @@ impl CpuReleasedNet {
             });
             wide(NormRows { hd, src: y, affine: Some(&blk.attn_norm), eps: NORM_EPS as f32, modulate: None, out: a });
             blk.qkv.forward(a, qkv);
-            self.attention(blk, qkv, b, t, att);
+            self.attention(blk, qkv, b, t, att)?;
             blk.out.forward(att, o);
             // y1 = y + MHSA, in y.
             y.iter_mut().zip(o.iter()).for_each(|(yv, &ov)| *yv += ov);
@@ -394,28 +392,27 @@ impl CpuReleasedNet {
     }
 
     /// Relative-position attention of every (item, head): `qkv` [B·T, 3H] → `out` [B·T, H].
-    fn attention(&self, blk: &CpuBlock, qkv: &[f32], b: usize, t: usize, out: &mut [f32]) {
+    fn attention(&self, blk: &CpuBlock, qkv: &[f32], b: usize, t: usize, out: &mut [f32]) -> Option<()> {
         let (hd, heads) = (self.hidden, self.heads);
         let dh = hd / heads;
         let tasks: Vec<(usize, usize)> = (0..b).flat_map(|item| (0..heads).map(move |head| (item, head))).collect();
         let run = |&(item, head): &(usize, usize)| self.attention_head(blk, qkv, t, item, head);
-        let outs: Vec<Vec<f32>> = if tasks.len() > 1 && 3 * tasks.len() * t * t * dh / 2 >= PARALLEL_ATTENTION_MACS {
-            tasks.par_iter().map(run).collect()
-        } else {
-            tasks.iter().map(run).collect()
-        };
+        let parallel = tasks.len() > 1 && 3 * tasks.len() * t * t * dh / 2 >= PARALLEL_ATTENTION_MACS;
+        let outs: Vec<Vec<f32>> =
+            if parallel { tasks.par_iter().map(run).collect::<Option<_>>() } else { tasks.iter().map(run).collect() }?;
         for (&(item, head), y) in tasks.iter().zip(&outs) {
             for (r, yr) in y.chunks_exact(dh).enumerate() {
                 let at = (item * t + r) * hd + head * dh;
                 out[at..at + dh].copy_from_slice(yr);
             }
         }
+        Some(())
     }
 
     /// One item's and head's output, [T][d_h]. Query i ≥ 1 sees keys 0..i with logits
     /// ((q_i + u)·k_j + (q_i + v)·P_{T−1−(i−j)}) / √H; query 0 sees none, so (as the −1e9
     /// fill makes it in the authors' code) it averages every value.
-    fn attention_head(&self, blk: &CpuBlock, qkv: &[f32], t: usize, item: usize, head: usize) -> Vec<f32> {
+    fn attention_head(&self, blk: &CpuBlock, qkv: &[f32], t: usize, item: usize, head: usize) -> Option<Vec<f32>> {
         let hd = self.hidden;
         let dh = hd / self.heads;
         let scale = (1.0 / (hd as f64).sqrt()) as f32;
@@ -427,13 +424,10 @@ impl CpuReleasedNet {
             y[..dh].iter_mut().zip(v).for_each(|(o, &vv)| *o += uniform * vv);
         }
         if t == 1 {
-            return y;
+            return Some(y);
         }
-        let (Some(keys), Some(pos)) =
-            (PackedLinear::from_columns(dh, t, |j| &row(j)[hd + head * dh..]), blk.pos.get(head))
-        else {
-            return y;
-        };
+        let keys = PackedLinear::from_columns(dh, t, |j| &row(j)[hd + head * dh..])?;
+        let pos = blk.pos.get(head)?;
         let (u, vb) = (&blk.u_bias[head * dh..(head + 1) * dh], &blk.v_bias[head * dh..(head + 1) * dh]);
         let (mut qu, mut qv, mut content, mut position) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
         let mut values = PackedLinear::empty();
@@ -459,12 +453,12 @@ impl CpuReleasedNet {
                 || !pos.forward_columns(&qv, p0..p_end, &mut position)
                 || !values.refill_rows(keys_end, dh, |j| &row(j)[2 * hd + head * dh..])
             {
-                continue;
+                return None;
             }
             wide(RelativeSoftmax { content: &mut content, position: &position, keys: keys_end, p0, t, i0, scale });
             values.forward(&content, &mut y[i0 * dh..i1 * dh]);
         }
-        y
+        Some(y)
     }
 }
 

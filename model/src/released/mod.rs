@@ -131,16 +131,21 @@ pub struct ReleasedNet {
 #[derive(Debug, Clone)]
 pub struct ReleasedCondition {
     /// z_l, [B, 400, H].
-    pub z_l: Tensor<3>,
+    z_l: Tensor<3>,
     /// Relative-shift gather index, [T, T].
     shift_index: Tensor<2, Int>,
     /// Strict causal mask (true = masked, the diagonal included), [T, T].
     causal_mask: Tensor<2, Bool>,
-    /// z_l on the host, [B·T·H], for the CPU path (read back once per line, not per step).
+    /// z_l on the host, [B·T·H], for the CPU path (read back once per condition, not per step).
     host: Option<Arc<Vec<f32>>>,
 }
 
 impl ReleasedCondition {
+    /// z_l, [B, 400, H] (read-only: the CPU path holds a host copy of it).
+    pub fn z_l(&self) -> &Tensor<3> {
+        &self.z_l
+    }
+
     fn new(z_l: Tensor<3>, on_host: bool) -> Self {
         let t = z_l.dims()[1];
         let host = on_host
@@ -313,16 +318,15 @@ impl ReleasedNet {
         let device = x.device();
         if let Some(cpu) = self.cpu.as_ref().filter(|_| !device.is_autodiff() && device == Device::flex()) {
             let shape = x.dims();
-            let eps = x
-                .into_data()
-                .convert::<f32>()
-                .try_into_vec::<f32>()
-                .ok()
-                .and_then(|v| cpu.predict_eps(&v, cond, steps));
-            return match eps {
-                Some(eps) => Ok(Tensor::from_data(TensorData::new(eps, shape), &device)),
-                None => Err(ModelError::InvalidInput("the CPU step could not read its inputs".into())),
-            };
+            // A condition made by a network without the CPU path (set off, or another device)
+            // has no host copy: burn's path then.
+            if cond.host.is_some() {
+                let values = x.clone().into_data().convert::<f32>().try_into_vec::<f32>().ok();
+                if let Some(eps) = values.and_then(|v| cpu.predict_eps(&v, cond, steps)) {
+                    return Ok(Tensor::from_data(TensorData::new(eps, shape), &device));
+                }
+                log::warn!("the released CPU step could not run; burn's operations take this one");
+            }
         }
         self.predict_eps_traced(x, cond, steps, &mut None)
     }
@@ -347,22 +351,40 @@ impl ReleasedNet {
     /// going back to f32 is exact). The backend path always computes in f32.
     pub fn set_precision(&mut self, precision: WeightPrecision) {
         if self.cpu.is_some() && self.precision() != precision {
+            // The old packing goes first: two full-size packings at once are gigabytes.
+            self.cpu = None;
             self.cpu = cpu::CpuReleasedNet::new(self).map(|c| Arc::new(c.with_precision(precision)));
+        }
+    }
+
+    /// Turns the CPU step on (where the weights are on the CPU device, outside autodiff) or
+    /// off (burn's operations everywhere; `ModelOptions::cpu_kernels`). Conditions made while
+    /// it was off run on burn's path.
+    pub fn set_cpu_kernels(&mut self, on: bool) {
+        match (on, self.cpu.is_some()) {
+            (false, true) => self.cpu = None,
+            (true, false) => self.cpu = self.packed_cpu(),
+            _ => {}
         }
     }
 
     /// Packs the CPU step when the weights live on the CPU device outside autodiff.
     fn with_cpu_kernels(mut self) -> Self {
-        let device = self.encoder.weight.val().device();
-        self.cpu = (!device.is_autodiff() && device == Device::flex())
-            .then(|| cpu::CpuReleasedNet::new(&self).map(Arc::new))
-            .flatten();
+        self.cpu = self.packed_cpu();
         self
+    }
+
+    fn packed_cpu(&self) -> Option<Arc<cpu::CpuReleasedNet>> {
+        let device = self.encoder.weight.val().device();
+        (!device.is_autodiff() && device == Device::flex())
+            .then(|| cpu::CpuReleasedNet::new(self).map(Arc::new))
+            .flatten()
     }
 
     fn check_step(&self, x: &Tensor<3>, cond: &ReleasedCondition, steps: &[usize]) -> Result<()> {
         let [b, t, d] = x.dims();
-        if d != self.dims.motion || t != cond.z_l.dims()[1] || b != cond.z_l.dims()[0] || steps.len() != b {
+        let [cb, ct, ch] = cond.z_l.dims();
+        if b == 0 || d != self.dims.motion || t != ct || b != cb || ch != self.dims.hidden || steps.len() != b {
             return Err(ModelError::InvalidInput(format!(
                 "x {:?} does not fit a condition {:?} and {} steps",
                 x.dims(),

@@ -173,20 +173,21 @@ impl GestureGenerator for ReleasedModel {
         self.net.dims().motion
     }
 
-    /// bf16 step weights apply to the CPU kernels; off the CPU device (burn's operations)
-    /// the network stays f32, and asking for bf16 there says so (once).
+    /// bf16 step weights apply to the CPU kernels; without them (another device, or the
+    /// kernels set off) the network stays f32, and asking for bf16 there says so (once).
     fn set_weights(&mut self, precision: crate::gemm::WeightPrecision) {
         if self.net.has_cpu_kernels() {
             self.net.set_precision(precision);
         } else if precision != crate::gemm::WeightPrecision::F32 {
             static SAID: std::sync::Once = std::sync::Once::new();
             SAID.call_once(|| {
-                log::warn!("the released network is not on the CPU device: its weights stay f32 ({precision:?} asked)")
+                log::warn!("the released network is not on the CPU kernels: its weights stay f32 ({precision:?} asked)")
             });
         }
     }
 
     fn set_options(&mut self, options: &crate::options::ModelOptions) {
+        self.net.set_cpu_kernels(options.cpu_kernels);
         self.set_weights(options.weights);
     }
 
@@ -235,8 +236,9 @@ impl ReleasedModel {
     /// One window of a line: its WavLM tokens, condition and sampling (window w draws its
     /// noise from the seed's stream w), → [400 · D] in the scaler's units. The windows are
     /// independent (the network sees one window; the normalisation statistics are the
-    /// line's), and on the CPU kernels a window gets the same bits alone as in a batch, so a
-    /// line generated window by window is the authors' batched run. Within a window there is
+    /// line's), so a line generated window by window computes what the authors' batch of all
+    /// windows does (on the CPU kernels the ε-network's step gets the same bits alone as in a
+    /// batch; WavLM and the condition on burn's path may round differently). Within a window there is
     /// no earlier exact result: the masked first row of every block's attention averages all
     /// 400 frames, and every later frame attends to it.
     fn generate_window(

@@ -182,14 +182,14 @@ impl ModelEngine {
     }
 
     /// The model's CPU step weights in `precision` (see
-    /// [`GestureModel::with_weights`]; the released family and wgpu keep theirs).
+    /// [`GestureModel::with_weights`]; on wgpu the weights stay as they are).
     pub fn with_weights(mut self, precision: WeightPrecision) -> Self {
         self.model.set_weights(precision);
         self
     }
 
     /// The model's CPU kernels and step weights as `options` say (see
-    /// [`GestureModel::with_options`]; the released family and wgpu keep theirs).
+    /// [`GestureModel::with_options`]; on wgpu the weights stay as they are).
     pub fn with_options(mut self, options: &ModelOptions) -> Self {
         self.model.set_options(options);
         self
