@@ -23,7 +23,7 @@ use std::sync::Mutex;
 
 use rayon::prelude::*;
 
-use super::{NORM_EPS, PLAIN_EPS, ReleasedCondition, ReleasedNet, WINDOW_FRAMES};
+use super::{NORM_EPS, PLAIN_EPS, ReleasedCondition, ReleasedNet, WINDOW_FRAMES, step_rows};
 use crate::gemm::{Epilogue, PackedLinear, WeightPrecision, host_values as values};
 use crate::kernels::{Pass, exp_fast, lane_max, lane_sum, silu_scalar, wide};
 
@@ -259,12 +259,7 @@ impl CpuReleasedNet {
     /// n′ for each item: [B, H].
     fn step_embedding(&self, steps: &[usize]) -> Vec<f32> {
         let h = self.hidden;
-        let mut table = Vec::with_capacity(steps.len() * 2 * h);
-        for &n in steps {
-            let args: Vec<f32> = self.step_freqs.iter().map(|f| n as f32 * f).collect();
-            table.extend(args.iter().map(|a| a.sin()));
-            table.extend(args.iter().map(|a| a.cos()));
-        }
+        let table = step_rows(&self.step_freqs, steps);
         let mut mid = vec![0.0; steps.len() * h];
         self.step1.forward(&table, &mut mid);
         mid.iter_mut().for_each(|v| *v = silu_scalar(*v));

@@ -273,14 +273,8 @@ impl ReleasedNet {
 
     /// Rows `E[n]` of the DiffWave step table, as torch builds them in f32: [B, 2H].
     pub fn step_table(&self, steps: &[usize], device: &Device) -> Tensor<2> {
-        let h = self.step_freqs.len();
-        let mut data = Vec::with_capacity(steps.len() * 2 * h);
-        for &n in steps {
-            let args: Vec<f32> = self.step_freqs.iter().map(|f| n as f32 * f).collect();
-            data.extend(args.iter().map(|a| a.sin()));
-            data.extend(args.iter().map(|a| a.cos()));
-        }
-        Tensor::from_data(TensorData::new(data, [steps.len(), 2 * h]), device)
+        let data = step_rows(&self.step_freqs, steps);
+        Tensor::from_data(TensorData::new(data, [steps.len(), 2 * self.step_freqs.len()]), device)
     }
 
     /// n′ = SiLU(W₂ SiLU(W₁ `E[n]` + b₁) + b₂): [B, 1, H].
@@ -434,6 +428,18 @@ impl ReleasedNet {
         let eps = self.predict_eps_traced(x, &cond, steps, &mut trace)?;
         Ok((eps, map))
     }
+}
+
+/// The step table's rows on the host, [B · 2H]: sin then cos of n·f for each frequency f (the
+/// backend and the CPU path read the same rows).
+fn step_rows(freqs: &[f32], steps: &[usize]) -> Vec<f32> {
+    let mut data = Vec::with_capacity(steps.len() * 2 * freqs.len());
+    for &n in steps {
+        let args: Vec<f32> = freqs.iter().map(|f| n as f32 * f).collect();
+        data.extend(args.iter().map(|a| a.sin()));
+        data.extend(args.iter().map(|a| a.cos()));
+    }
+    data
 }
 
 /// The schedule stored in a checkpoint, as an f64 schedule (from the f32 buffers).
