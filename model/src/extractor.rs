@@ -27,6 +27,13 @@ pub enum LocalExtractor {
 }
 
 impl LocalExtractor {
+    /// Turns WavLM's CPU kernels on or off (`ModelOptions::cpu_kernels`); log-mel has none.
+    pub fn set_cpu_kernels(&mut self, on: bool) {
+        if let Self::Wavlm { model, .. } = self {
+            model.set_cpu_kernels(on);
+        }
+    }
+
     /// Builds the extractor a config names; WavLM weights come from the HF folder `wavlm_dir`.
     pub fn from_config(config: &LocalExtractorConfig, wavlm_dir: Option<&Path>, device: &Device) -> Result<Self> {
         match config {

@@ -55,6 +55,7 @@ impl GestureModel {
 
     /// [`with_options`](Self::with_options) in place.
     pub(crate) fn hold_options(&mut self, options: &ModelOptions) {
+        self.extractor.set_cpu_kernels(options.cpu_kernels);
         if !options.cpu_kernels {
             self.cpu = None;
         } else if self.cpu.is_none() {
@@ -109,6 +110,7 @@ impl GestureModel {
     /// the CPU path is faster and differs by rounding only).
     pub fn without_cpu_kernels(mut self) -> Self {
         self.cpu = None;
+        self.extractor.set_cpu_kernels(false);
         self
     }
 

@@ -45,6 +45,19 @@ pub fn gelu_tanh_scalar(x: f32) -> f32 {
     0.5 * x * (1.0 + t)
 }
 
+/// The exact (erf) GELU of one value, 0.5·x·(1 + erf(x/√2)), as WavLM and HF's `"gelu"` use
+/// it. erf is Abramowitz & Stegun's 7.1.26 (absolute error ≤ 1.5e-7, so the GELU's is
+/// ≤ 1.5e-7·|x|/2), whose e^{−u²} is a polynomial e^x (`exp_fast`): one the loops vectorise, where
+/// libm's erf is a call per element.
+#[inline(always)]
+pub fn gelu_erf_scalar(x: f32) -> f32 {
+    let u = (x * std::f32::consts::FRAC_1_SQRT_2).abs();
+    let t = 1.0 / (1.0 + 0.327_591_1 * u);
+    let poly = ((((1.061_405_4 * t - 1.453_152) * t + 1.421_413_8) * t - 0.284_496_74) * t + 0.254_829_6) * t;
+    let erf = 1.0 - poly * exp_fast(-u * u);
+    0.5 * x * (1.0 + erf.copysign(x))
+}
+
 /// SiLU of one value: x / (1 + e^{−x}).
 #[inline(always)]
 pub fn silu_scalar(x: f32) -> f32 {
@@ -194,5 +207,37 @@ mod tests {
         let worst =
             crate::testing::worst(a.iter().zip(&b).zip(&xs).map(|((x, y), v)| (x - y).abs() / v.abs().max(1.0)));
         assert!(worst < 2e-6, "SiLU differs from burn's op by {worst}");
+    }
+
+    #[test]
+    fn erf_gelu_matches_the_exact_gelu_and_burns() {
+        // erf by its Taylor series in f64 (exact to ~1e-11 for |x| ≤ 5; beyond, the GELU is x or
+        // 0 to within 1.5e-6·|x|).
+        let erf = |x: f64| {
+            let (mut term, mut sum) = (x, 0.0);
+            for n in 0..200 {
+                sum += term / f64::from(2 * n + 1);
+                term *= -x * x / f64::from(n + 1);
+            }
+            sum * 2.0 / std::f64::consts::PI.sqrt()
+        };
+        let xs: Vec<f32> =
+            (-1500..=1500).map(|i| i as f32 * 0.004).chain([-60.0, -8.0, 1e-7, -1e-7, 30.0, 88.5]).collect();
+        for &x in &xs {
+            let v = f64::from(x);
+            let got = f64::from(gelu_erf_scalar(x));
+            let (want, tol) = if v.abs() > 5.0 {
+                (v.max(0.0), 1.5e-6 * v.abs())
+            } else {
+                (0.5 * v * (1.0 + erf(v / std::f64::consts::SQRT_2)), 2e-7 * v.abs().max(1.0))
+            };
+            assert!((got - want).abs() <= tol, "x = {x}: {got} vs {want}");
+        }
+        let device = Device::flex();
+        let t = Tensor::<2>::from_data(TensorData::new(xs[..3000].to_vec(), [30, 100]), &device);
+        let b = burn::tensor::activation::gelu(t).into_data().convert::<f32>().try_into_vec::<f32>().expect("f32");
+        let worst =
+            crate::testing::max_abs_diff(&xs[..3000].iter().map(|&x| gelu_erf_scalar(x)).collect::<Vec<_>>(), &b);
+        assert!(worst < 1e-6, "differs from burn's GELU by {worst}");
     }
 }

@@ -7,7 +7,7 @@ use pulp::{Simd, WithSimd};
 
 use super::plan::{Isa, KC, tiles};
 use super::{Epilogue, NR, PackedLinear};
-use crate::kernels::gelu_tanh_scalar;
+use crate::kernels::{gelu_erf_scalar, gelu_tanh_scalar};
 
 /// Columns a micro-tile covers below AVX-512 (and on a panel's narrow last half): one AVX-512
 /// vector, two AVX2 ones, four SSE / NEON ones.
@@ -233,10 +233,16 @@ fn rows<S: Simd, D: Panel<S>, const V: usize>(simd: S, job: Rows<'_, '_>) {
                     Some(packed) => halves!(Packed(&packed[i0 * k + k0 * r_n..i0 * k + (k0 + kc) * r_n])),
                     None => halves!(InPlace { a: &a[i0 * k + k0..], k, kc }),
                 }
-                if last && lin.epilogue == Epilogue::GeluTanh {
-                    out[..r_n]
-                        .iter_mut()
-                        .for_each(|row| row[cols(0)].iter_mut().for_each(|v| *v = gelu_tanh_scalar(*v)));
+                if last {
+                    match lin.epilogue {
+                        Epilogue::None => {}
+                        Epilogue::GeluTanh => out[..r_n]
+                            .iter_mut()
+                            .for_each(|row| row[cols(0)].iter_mut().for_each(|v| *v = gelu_tanh_scalar(*v))),
+                        Epilogue::GeluErf => out[..r_n]
+                            .iter_mut()
+                            .for_each(|row| row[cols(0)].iter_mut().for_each(|v| *v = gelu_erf_scalar(*v))),
+                    }
                 }
             }
         }
@@ -408,7 +414,11 @@ fn rows_scalar(job: Rows<'_, '_>) {
             let c0 = (p - panels.start) * NR;
             for (c, s) in acc.iter().enumerate().take(NR.min(n - p * NR)) {
                 let v = lin.bias.as_ref().map_or(*s, |b| s + b[p * NR + c]);
-                o[c0 + c] = if lin.epilogue == Epilogue::GeluTanh { gelu_tanh_scalar(v) } else { v };
+                o[c0 + c] = match lin.epilogue {
+                    Epilogue::None => v,
+                    Epilogue::GeluTanh => gelu_tanh_scalar(v),
+                    Epilogue::GeluErf => gelu_erf_scalar(v),
+                };
             }
         }
     }

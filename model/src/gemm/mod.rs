@@ -65,6 +65,8 @@ pub(crate) enum Epilogue {
     None,
     /// [`gelu_tanh_scalar`](crate::kernels::gelu_tanh_scalar) of each: the MLP's first layer.
     GeluTanh,
+    /// [`gelu_erf_scalar`](crate::kernels::gelu_erf_scalar) of each: WavLM's exact GELU.
+    GeluErf,
 }
 
 impl PackedLinear {

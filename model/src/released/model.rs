@@ -188,6 +188,7 @@ impl GestureGenerator for ReleasedModel {
 
     fn set_options(&mut self, options: &crate::options::ModelOptions) {
         self.net.set_cpu_kernels(options.cpu_kernels);
+        self.wavlm.set_cpu_kernels(options.cpu_kernels);
         self.set_weights(options.weights);
     }
 
@@ -237,8 +238,8 @@ impl ReleasedModel {
     /// noise from the seed's stream w), → [400 · D] in the scaler's units. The windows are
     /// independent (the network sees one window; the normalisation statistics are the
     /// line's), so a line generated window by window computes what the authors' batch of all
-    /// windows does (on the CPU kernels the ε-network's step gets the same bits alone as in a
-    /// batch; WavLM and the condition on burn's path may round differently). Within a window there is
+    /// windows does (on the CPU kernels the ε-network's step and WavLM get the same bits alone
+    /// as in a batch; the condition on burn's path may round differently). Within a window there is
     /// no earlier exact result: the masked first row of every block's attention averages all
     /// 400 frames, and every later frame attends to it.
     fn generate_window(

@@ -92,7 +92,7 @@ impl WavLm {
                 }
             })
             .collect();
-        Ok(Self {
+        let mut model = Self {
             conv_layers,
             conv_group_norm,
             conv_layer_norms,
@@ -103,7 +103,10 @@ impl WavLm {
             rel_attn_embed,
             layers,
             config,
-        })
+            cpu: None,
+        };
+        model.set_cpu_kernels(true);
+        Ok(model)
     }
 }
 

@@ -4,19 +4,23 @@
 //! stable pre-LN encoder) share one module; the config picks the path.
 
 mod config;
+mod cpu;
 mod load;
 mod unilm;
 
 pub use config::{FeatExtractNorm, WavLmConfig, relative_bucket};
 pub use unilm::{config_from_unilm, hf_name};
 
+use std::sync::Arc;
+
 use burn::module::{Module, Param};
 use burn::nn::conv::Conv1d;
 use burn::nn::{GroupNorm, LayerNorm, Linear};
 use burn::tensor::activation::{gelu, sigmoid, softmax};
-use burn::tensor::{Int, Tensor, TensorData};
+use burn::tensor::{Device, Int, Tensor, TensorData};
 
 use crate::error::{ModelError, Result};
+use crate::gemm::host_values;
 
 /// One encoder layer with gated relative position bias.
 #[derive(Module, Debug)]
@@ -53,6 +57,11 @@ pub struct WavLm {
     layers: Vec<WavLmLayer>,
     #[module(skip)]
     config: WavLmConfig,
+    /// The pass packed for the CPU kernels (built at load on the CPU device, not under
+    /// autodiff): [`forward`](WavLm::forward) and [`hidden_state`](WavLm::hidden_state) take it
+    /// for waveforms on that device.
+    #[module(skip)]
+    cpu: Option<Arc<cpu::CpuWavLm>>,
 }
 
 /// Every intermediate of one forward pass (what the parity fixtures hold).
@@ -105,13 +114,34 @@ impl WavLm {
 
     /// Full forward pass up to and including layer `max_layer` (1-based; 0 runs no layer).
     ///
-    /// `wave`: [B, L] at 16 kHz, L ≥ the conv stack's receptive field (400 samples).
+    /// `wave`: [B, L] at 16 kHz, L ≥ the conv stack's receptive field (400 samples). On the
+    /// CPU device (not under autodiff) this runs on the CPU kernels, else on burn's operations
+    /// ([`forward_backend`](Self::forward_backend)); they differ by rounding.
     pub fn forward(&self, wave: Tensor<2>, max_layer: usize) -> Result<WavLmOutput> {
-        let [_, len] = wave.dims();
-        let tokens = self.config.num_tokens(len);
-        if tokens == 0 {
-            return Err(ModelError::InvalidInput(format!("{len} samples are fewer than WavLM's receptive field")));
+        let [b, len] = wave.dims();
+        let tokens = self.tokens(len)?;
+        let max_layer = max_layer.min(self.layers.len());
+        if let Some(pass) = self.cpu_pass(&wave, max_layer, true) {
+            let device = wave.device();
+            let (c, d) = (self.config.conv_dim.last().copied().unwrap_or(0), self.config.hidden_size);
+            let tensor = |v: Vec<f32>, w: usize| Tensor::<3>::from_data(TensorData::new(v, [b, tokens, w]), &device);
+            return Ok(WavLmOutput {
+                conv_features: tensor(pass.conv_features, c),
+                extract_features: tensor(pass.extract_features, c),
+                projected_features: tensor(pass.projected_features, d),
+                pos_conv_embedding: tensor(pass.pos_conv_embedding, d),
+                hidden_states: pass.hidden_states.into_iter().map(|h| tensor(h, d)).collect(),
+                last_hidden_state: pass.last_hidden_state.map(|h| tensor(h, d)),
+                position_bias: self.position_bias(tokens),
+            });
         }
+        self.forward_backend(wave, max_layer)
+    }
+
+    /// [`forward`](Self::forward) on burn's operations (any device, autodiff included).
+    pub fn forward_backend(&self, wave: Tensor<2>, max_layer: usize) -> Result<WavLmOutput> {
+        let [_, len] = wave.dims();
+        let tokens = self.tokens(len)?;
         let max_layer = max_layer.min(self.layers.len());
         let conv_features = self.conv_features(wave);
         let extract_features = self.feature_layer_norm.forward(conv_features.clone());
@@ -149,8 +179,52 @@ impl WavLm {
                 self.layers.len()
             )));
         }
-        let mut out = self.forward(wave, index)?;
+        let [b, len] = wave.dims();
+        let tokens = self.tokens(len)?;
+        if let Some(mut pass) = self.cpu_pass(&wave, index, false) {
+            let data = TensorData::new(pass.hidden_states.swap_remove(0), [b, tokens, self.config.hidden_size]);
+            return Ok(Tensor::from_data(data, &wave.device()));
+        }
+        let mut out = self.forward_backend(wave, index)?;
         out.hidden_states.pop().ok_or_else(|| ModelError::InvalidInput("no hidden state".into()))
+    }
+
+    /// Whether this model holds its CPU-kernel packing (on the CPU device, not under autodiff,
+    /// unless set off).
+    pub fn has_cpu_kernels(&self) -> bool {
+        self.cpu.is_some()
+    }
+
+    /// Turns the CPU kernels on (packing the weights again, where the device allows) or off
+    /// (burn's operations everywhere, for comparison; `PERSONA_GESTOR_CPU_KERNELS=off`).
+    pub fn set_cpu_kernels(&mut self, on: bool) {
+        if !on {
+            self.cpu = None;
+        } else if self.cpu.is_none() {
+            let device = self.rel_attn_embed.device();
+            self.cpu = (!device.is_autodiff() && device == Device::flex())
+                .then(|| cpu::CpuWavLm::new(self).map(Arc::new))
+                .flatten();
+        }
+    }
+
+    /// Tokens for `len` samples, refusing a waveform shorter than the receptive field.
+    fn tokens(&self, len: usize) -> Result<usize> {
+        match self.config.num_tokens(len) {
+            0 => Err(ModelError::InvalidInput(format!("{len} samples are fewer than WavLM's receptive field"))),
+            t => Ok(t),
+        }
+    }
+
+    /// The CPU kernels' pass over `wave`, where it is on their device and they are on.
+    fn cpu_pass(&self, wave: &Tensor<2>, max_layer: usize, keep: bool) -> Option<cpu::CpuPass> {
+        let cpu = self.cpu.as_ref()?;
+        let device = wave.device();
+        if device.is_autodiff() || device != Device::flex() {
+            return None;
+        }
+        let [b, _] = wave.dims();
+        cpu.run(&host_values(wave.clone())?, b, max_layer, keep)
     }
 
     fn pos_conv_embedding(&self, x: Tensor<3>) -> Tensor<3> {
