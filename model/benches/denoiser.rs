@@ -296,18 +296,28 @@ fn main() {
 
     // First chunk of a batch of lines that start together (NPCs answering at once).
     if run("batchfirst") {
+        // `--steps N`: the first chunk at DDIM-N (the plugin's default is 4).
+        let steps: usize = args
+            .iter()
+            .position(|a| a == "--steps")
+            .and_then(|i| args.get(i + 1))
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(20);
         println!(
-            "\n| lines started together (7.45 s each, DDIM-20) | path | first 10 frames of all, ms |\n| ---: | --- | ---: |"
+            "\n| lines started together (7.45 s each, DDIM-{steps}) | path | first 10 frames of all, ms |\n| ---: | --- | ---: |"
         );
-        for (b, m, path) in
-            [1usize, 4, 8, 16].into_iter().flat_map(|b| [(b, &backend, "burn ops"), (b, &model, "CPU kernels")])
-        {
+        let paths: Vec<(&GestureModel, &str)> = if cpu_only {
+            vec![(&model, "CPU kernels")]
+        } else {
+            vec![(&backend, "burn ops"), (&model, "CPU kernels")]
+        };
+        for (b, m, path) in [1usize, 4, 8, 16].into_iter().flat_map(|b| paths.iter().map(move |&(m, p)| (b, m, p))) {
             let items: Vec<(&Waveform, u64)> = (0..b).map(|i| (&wave, i as u64)).collect();
             let ms = median(
                 (0..reps.min(3))
                     .map(|_| {
                         let t = Instant::now();
-                        let mut s = m.stream_batch(&items, ddim(20)).expect("batch");
+                        let mut s = m.stream_batch(&items, ddim(steps)).expect("batch");
                         black_box(s.next_chunk(10, &mut no_stop).expect("chunk"));
                         t.elapsed().as_secs_f64() * 1e3
                     })

@@ -46,16 +46,17 @@ pub fn gelu_tanh_scalar(x: f32) -> f32 {
 }
 
 /// The exact (erf) GELU of one value, 0.5·x·(1 + erf(x/√2)), as WavLM and HF's `"gelu"` use
-/// it. erf is Abramowitz & Stegun's 7.1.26 (absolute error ≤ 1.5e-7, so the GELU's is
-/// ≤ 1.5e-7·|x|/2), whose e^{−u²} is a polynomial e^x (`exp_fast`): one the loops vectorise, where
-/// libm's erf is a call per element.
+/// it. With u = |x|/√2, h = erfc(u)/2 is Abramowitz & Stegun's 7.1.26 (erf's absolute error
+/// ≤ 1.5e-7, so the GELU's is ≤ 7.5e-8·|x|) and the GELU is x·(1 − h) for x ≥ 0 and x·h below:
+/// no 1 − erf cancellation for negative x. Its e^{−u²} is the polynomial e^x (`exp_fast`), so
+/// the loops vectorise where libm's erf is a call per element.
 #[inline(always)]
 pub fn gelu_erf_scalar(x: f32) -> f32 {
     let u = (x * std::f32::consts::FRAC_1_SQRT_2).abs();
     let t = 1.0 / (1.0 + 0.327_591_1 * u);
     let poly = ((((1.061_405_4 * t - 1.453_152) * t + 1.421_413_8) * t - 0.284_496_74) * t + 0.254_829_6) * t;
-    let erf = 1.0 - poly * exp_fast(-u * u);
-    0.5 * x * (1.0 + erf.copysign(x))
+    let h = 0.5 * poly * exp_fast(-u * u);
+    if x >= 0.0 { x * (1.0 - h) } else { x * h }
 }
 
 /// SiLU of one value: x / (1 + e^{−x}).

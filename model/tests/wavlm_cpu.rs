@@ -1,13 +1,15 @@
-//! WavLM on the CPU kernels against burn's path (the one `wavlm_parity.rs` checks against HF
-//! on the same weights), on both fixture models (Base-style post-LN with GroupNorm, Large-style
-//! pre-LN with LayerNorms): every intermediate, a batch, lines long enough for several
-//! attention tiles and conv blocks, and the switch back to burn's path.
+//! WavLM on the CPU kernels against burn's path (`wavlm_parity.rs` checks both against HF),
+//! on both fixture models (Base-style post-LN with GroupNorm, Large-style pre-LN with
+//! LayerNorms) and on random weights at the real Base and Large widths (d_h = 64 over several
+//! panels, 512-channel convs in many blocks, conv biases): every intermediate, a batch, lines
+//! long enough for several attention tiles, and the switch back to burn's path.
 
 mod common;
 
+use burn::module::{Module, ModuleMapper, Param};
 use burn::tensor::{Tensor, TensorData};
 use persona_gestor_model::noise::Xoshiro;
-use persona_gestor_model::wavlm::WavLm;
+use persona_gestor_model::wavlm::{WavLm, WavLmConfig};
 
 fn model(name: &str) -> WavLm {
     let dir = common::fixture_dir("PERSONA_GESTOR_WAVLM_FIXTURES", "wavlm").join(name);
@@ -32,10 +34,67 @@ fn wave(data: Vec<f32>, batch: usize) -> Tensor<2> {
     Tensor::from_data(TensorData::new(data, [batch, len]), &common::device())
 }
 
-/// Max |got − want| over the largest |want| (≥ 1).
+/// Max |got − want| over the largest |want|.
 fn rel(got: &[f32], want: &[f32]) -> f32 {
-    let scale = want.iter().fold(1.0f32, |m, v| m.max(v.abs()));
+    let scale = want.iter().fold(1e-30f32, |m, v| m.max(v.abs()));
     common::max_abs_diff(got, want) / scale
+}
+
+/// Every parameter drawn afresh: vectors (norm affines, biases, gate constants) 1 + 0.2·N,
+/// matrices and kernels N / √fan-in, so activations stay of order one.
+struct Randomise(Xoshiro);
+
+impl ModuleMapper for Randomise {
+    fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+        let t = param.val();
+        let (shape, device) = (t.shape(), t.device());
+        let dims = t.dims();
+        // burn's Linear is [in, out]; a conv [out, in / groups, k].
+        let fan_in: usize = match D {
+            1 => 1,
+            2 => dims[0],
+            _ => dims[1..].iter().product(),
+        };
+        let n = dims.iter().product();
+        let data: Vec<f32> = (0..n)
+            .map(|_| {
+                let z = self.0.normal() as f32;
+                if D == 1 { 1.0 + 0.2 * z } else { z / (fan_in as f32).sqrt() }
+            })
+            .collect();
+        Param::from_tensor(Tensor::from_data(TensorData::new(data, shape), &device))
+    }
+}
+
+#[test]
+fn random_weights_at_the_real_widths_match_burns_path() {
+    for (config, seed) in [(WavLmConfig::base(), 11), (WavLmConfig::large(), 12)] {
+        let config = WavLmConfig { num_hidden_layers: 2, conv_bias: true, ..config };
+        let name = format!("{} wide", config.hidden_size);
+        let mut m = WavLm::zeros(config, &common::device()).expect("model").map(&mut Randomise(Xoshiro::new(seed)));
+        m.set_cpu_kernels(true);
+        assert!(m.has_cpu_kernels());
+        // 1.5 s: 74 tokens (two query tiles), 2399 second-conv frames (10 blocks of 256).
+        let data = signal(24_000, seed);
+        let cpu = m.forward(wave(data.clone(), 1), 2).expect("cpu");
+        let back = m.forward_backend(wave(data, 1), 2).expect("backend");
+        for (what, a, b) in [
+            ("conv_features", &cpu.conv_features, &back.conv_features),
+            ("pos_conv_embedding", &cpu.pos_conv_embedding, &back.pos_conv_embedding),
+            ("hidden state 1", &cpu.hidden_states[1], &back.hidden_states[1]),
+            (
+                "last_hidden_state",
+                cpu.last_hidden_state.as_ref().expect("ran"),
+                back.last_hidden_state.as_ref().expect("ran"),
+            ),
+        ] {
+            let (a, b) = (common::values(a), common::values(b));
+            let spread = b.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+            assert!(spread > 0.1, "{name}: {what} is degenerate (max |v| {spread})");
+            let d = rel(&a, &b);
+            assert!(d <= 1e-5, "{name}: {what} differs from burn's path by {d:e} of its scale");
+        }
+    }
 }
 
 #[test]
@@ -44,7 +103,7 @@ fn every_intermediate_matches_burns_path_on_both_styles() {
         let m = model(name);
         assert!(m.has_cpu_kernels(), "{name}: a CPU-device model takes the CPU kernels");
         let layers = m.config().num_hidden_layers;
-        // Two items of 2.6 s: 129 tokens (three 64-query tiles), 8319 first-conv frames (33 blocks).
+        // Two items of 2.6 s: 129 tokens (three 64-query tiles), 8319 first-conv frames.
         let data = [signal(41_600, 1), signal(41_600, 2)].concat();
         let cpu = m.forward(wave(data.clone(), 2), layers).expect("cpu");
         let back = m.forward_backend(wave(data, 2), layers).expect("backend");
@@ -69,7 +128,6 @@ fn every_intermediate_matches_burns_path_on_both_styles() {
             let d = rel(&common::values(a), &common::values(b));
             assert!(d <= 1e-5, "{name}: hidden state {i} differs from burn's path by {d:e} of its scale");
         }
-        assert_eq!(common::values(&cpu.position_bias), common::values(&back.position_bias));
     }
 }
 

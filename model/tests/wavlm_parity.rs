@@ -55,7 +55,30 @@ fn check_model(
     let wave = &expected["input_waveform"];
     let input = Tensor::<2>::from_data(TensorData::new(wave.data.clone(), [wave.shape[0], wave.shape[1]]), &device);
     let layers = model.config().num_hidden_layers;
-    let out = model.forward(input, layers).expect("forward");
+    assert!(model.has_cpu_kernels(), "the CPU device takes the CPU kernels");
+    // The CPU kernels' pass and burn's, both against HF.
+    let mut n = 0;
+    for (path, out) in [
+        ("cpu kernels", model.forward(input.clone(), layers).expect("forward")),
+        ("burn ops", model.forward_backend(input, layers).expect("forward")),
+    ] {
+        n += check_output(&out, expected, mdir, file, path);
+    }
+    // hidden_state(k) must equal the k-th state of the full pass.
+    let k = layers / 2 + 1;
+    let wave_t = Tensor::<2>::from_data(TensorData::new(wave.data.clone(), [wave.shape[0], wave.shape[1]]), &device);
+    let hk = model.hidden_state(wave_t, k).expect("hidden state");
+    assert!(common::max_abs_diff(&common::values(&hk), &expected[&format!("hidden_state_{k}")].data) <= TOL);
+    n
+}
+
+fn check_output(
+    out: &persona_gestor_model::wavlm::WavLmOutput,
+    expected: &std::collections::BTreeMap<String, persona_gestor_model::weights::HostTensor>,
+    mdir: &Path,
+    file: &Path,
+    path: &str,
+) -> usize {
     let mut got: Vec<(String, Vec<f32>)> = vec![
         ("conv_features".into(), common::values(&out.conv_features)),
         ("extract_features".into(), common::values(&out.extract_features)),
@@ -71,14 +94,9 @@ fn check_model(
     for (name, values) in &got {
         let want = expected.get(name).unwrap_or_else(|| panic!("{} lacks {name}", file.display()));
         let diff = common::max_abs_diff(values, &want.data);
-        assert!(diff <= TOL, "{} / {}: {name} differs by {diff:e}", mdir.display(), file.display());
+        assert!(diff <= TOL, "{} / {} ({path}): {name} differs by {diff:e}", mdir.display(), file.display());
         n += 1;
     }
-    // hidden_state(k) must equal the k-th state of the full pass.
-    let k = layers / 2 + 1;
-    let wave_t = Tensor::<2>::from_data(TensorData::new(wave.data.clone(), [wave.shape[0], wave.shape[1]]), &device);
-    let hk = model.hidden_state(wave_t, k).expect("hidden state");
-    assert!(common::max_abs_diff(&common::values(&hk), &expected[&format!("hidden_state_{k}")].data) <= TOL);
     n
 }
 

@@ -3,7 +3,7 @@ use pulp::{Simd, WithSimd};
 use super::pack::{bf16_bits, with_pack_buffer};
 use super::plan::{Isa, KC, tiles};
 use super::*;
-use crate::kernels::gelu_tanh_scalar;
+use crate::kernels::{gelu_erf_scalar, gelu_tanh_scalar};
 
 fn data(n: usize, seed: u32) -> Vec<f32> {
     let mut s = seed.wrapping_mul(2_654_435_761).max(1);
@@ -171,12 +171,16 @@ fn the_gelu_epilogue_is_the_gelu_of_each_output_once() {
     for (m, k, n) in [(13, KC + 88, 300), (13, 160, 40), (600, 300, 300), (3, 5, 7)] {
         let (a, w, b) = (data(m * k, 16), data(k * n, 17), data(n, 18));
         let plain = PackedLinear::new(&w, k, n, Some(&b)).expect("fits");
-        let fused = plain.clone().with_epilogue(Epilogue::GeluTanh);
-        let want: Vec<f32> = on_every_width(&plain, &a, m * n)[0].iter().map(|&v| gelu_tanh_scalar(v)).collect();
-        for (width, out) in
-            ["widest", "4 lanes", "8 lanes", "16 lanes", "scalar"].iter().zip(on_every_width(&fused, &a, m * n))
+        for (epilogue, gelu) in
+            [(Epilogue::GeluTanh, gelu_tanh_scalar as fn(f32) -> f32), (Epilogue::GeluErf, gelu_erf_scalar)]
         {
-            assert_eq!(out, want, "{width}, [{m}, {k}] × [{k}, {n}]");
+            let fused = plain.clone().with_epilogue(epilogue);
+            let want: Vec<f32> = on_every_width(&plain, &a, m * n)[0].iter().map(|&v| gelu(v)).collect();
+            for (width, out) in
+                ["widest", "4 lanes", "8 lanes", "16 lanes", "scalar"].iter().zip(on_every_width(&fused, &a, m * n))
+            {
+                assert_eq!(out, want, "{epilogue:?}, {width}, [{m}, {k}] × [{k}, {n}]");
+            }
         }
     }
 }

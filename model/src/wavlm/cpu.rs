@@ -7,7 +7,8 @@
 //!
 //! - each feature-encoder conv is one product over its unfolded taps. Frame-major, the taps of
 //!   output frame t are the input rows s·t .. s·t + k side by side, so a conv whose kernel is
-//!   its stride reads its input in place and the others copy overlapping rows in blocks;
+//!   its stride (the last two) reads its input in place and the others (and the positional
+//!   conv) copy overlapping rows in blocks of at least 1 MiB;
 //! - the grouped positional conv (k = 128) is one such product per group, over a zero-padded
 //!   group-major copy of the features;
 //! - q, k and v are one product; each head's attention runs in query tiles against keys and
@@ -18,6 +19,9 @@
 //! Results differ from the backend path by rounding (summation order, the polynomial e^x and
 //! erf): within 1e-5 of each tensor's scale (tests), and within the HF fixtures' 1e-4.
 
+use std::sync::OnceLock;
+
+use burn::nn::PaddingConfig1d;
 use rayon::prelude::*;
 
 use super::{FeatExtractNorm, WavLm, WavLmLayer, relative_bucket};
@@ -26,9 +30,9 @@ use crate::kernels::{Pass, exp_fast, gelu_erf_scalar, lane_max, lane_sum, wide};
 
 /// Queries per attention tile.
 const QUERY_TILE: usize = 64;
-/// Values a conv unfolds at a time (its overlapping taps copied into one block of at least
-/// 256 frames): about 1.5 MB, so that each block's product is large enough to be split across
-/// threads (the first conv's 10-tap rows in blocks of 256 frames ran on one thread).
+/// Values a conv unfolds at a time (its overlapping taps copied into one block of 1 MiB, at
+/// least 256 frames), so that each block's product is large enough to be split across threads
+/// (the first conv's 10-tap rows in blocks of 256 frames ran on one thread).
 const CONV_BLOCK_VALUES: usize = 1 << 18;
 /// Row chunks of the GroupNorm's statistics: a fixed count, so that its sums (and so its
 /// bits) do not depend on the number of threads.
@@ -51,7 +55,12 @@ impl Norm {
         Some(Self { gamma, beta, eps: eps as f32 })
     }
 
-    fn group(norm: &burn::nn::GroupNorm, channels: usize, eps: f64) -> Option<Self> {
+    /// One group a channel only (Base's), else `None`.
+    fn group(norm: &burn::nn::GroupNorm, channels: usize) -> Option<Self> {
+        if norm.num_groups != channels || norm.num_channels != channels {
+            return None;
+        }
+        let eps = norm.epsilon;
         let gamma = match &norm.gamma {
             Some(g) => values(g.val())?,
             None => vec![1.0; channels],
@@ -114,7 +123,10 @@ pub(super) struct CpuWavLm {
     encoder_norm: Norm,
     /// `rel_attn_embed`, [bucket][head].
     rel_embed: Vec<f32>,
-    layers: Vec<CpuLayer>,
+    /// Each layer packed on first use: a released checkpoint reads WavLM-Large's layer 12 of
+    /// 24, so half of its layers are never packed (0.6 GB not held).
+    layers: Vec<OnceLock<Option<CpuLayer>>>,
+    eps: f64,
     hidden: usize,
     heads: usize,
     stable: bool,
@@ -149,11 +161,12 @@ impl CpuWavLm {
         let mut convs = Vec::new();
         for (i, conv) in m.conv_layers.iter().enumerate() {
             let [c_out, _, k] = conv.weight.dims();
+            if conv.dilation != 1 || !matches!(conv.padding, PaddingConfig1d::Valid | PaddingConfig1d::Explicit(0, 0)) {
+                return None;
+            }
             let norm = match cfg.feat_extract_norm {
                 FeatExtractNorm::Layer => ConvNorm::Layer(Norm::layer(m.conv_layer_norms.get(i)?, eps)?),
-                FeatExtractNorm::Group if i == 0 => {
-                    ConvNorm::Group(Norm::group(m.conv_group_norm.as_ref()?, c_out, eps)?)
-                }
+                FeatExtractNorm::Group if i == 0 => ConvNorm::Group(Norm::group(m.conv_group_norm.as_ref()?, c_out)?),
                 FeatExtractNorm::Group => ConvNorm::None,
             };
             let weight = PackedLinear::from_conv1d(conv)?;
@@ -161,9 +174,11 @@ impl CpuWavLm {
             convs.push(CpuConv { weight, kernel: k, stride: *cfg.conv_stride.get(i)?, norm });
         }
         let d = cfg.hidden_size;
-        let groups = cfg.num_conv_pos_embedding_groups;
-        let cg = d / groups;
-        let [_, _, pk] = m.pos_conv.weight.dims();
+        let groups = m.pos_conv.groups;
+        let [_, cg, pk] = m.pos_conv.weight.dims();
+        if groups * cg != d || m.pos_conv.dilation != 1 || m.pos_conv.stride != 1 {
+            return None;
+        }
         let pw = values(m.pos_conv.weight.val())?;
         let pb = match &m.pos_conv.bias {
             Some(b) => values(b.val())?,
@@ -181,7 +196,6 @@ impl CpuWavLm {
             })
             .collect::<Option<Vec<_>>>()?;
         let heads = cfg.num_attention_heads;
-        let layers = m.layers.iter().map(|l| CpuLayer::new(l, d, heads, eps)).collect::<Option<Vec<_>>>()?;
         Some(Self {
             convs,
             feature_norm: Norm::layer(&m.feature_layer_norm, eps)?,
@@ -190,7 +204,8 @@ impl CpuWavLm {
             pos_kernel: pk,
             encoder_norm: Norm::layer(&m.encoder_layer_norm, eps)?,
             rel_embed: values(m.rel_attn_embed.val())?,
-            layers,
+            layers: m.layers.iter().map(|_| OnceLock::new()).collect(),
+            eps,
             hidden: d,
             heads,
             stable: cfg.do_stable_layer_norm,
@@ -202,7 +217,8 @@ impl CpuWavLm {
     /// layer count). With `keep`, every intermediate is returned; without, only the last
     /// hidden state. `None` when the input does not fit (fewer samples than the receptive
     /// field, or a length that is not B whole items).
-    pub(super) fn run(&self, wave: &[f32], batch: usize, max_layer: usize, keep: bool) -> Option<CpuPass> {
+    /// `m` is the model this was packed from (its layers are packed from it on first use).
+    pub(super) fn run(&self, m: &WavLm, wave: &[f32], batch: usize, max_layer: usize, keep: bool) -> Option<CpuPass> {
         if batch == 0 || !wave.len().is_multiple_of(batch) || max_layer > self.layers.len() {
             return None;
         }
@@ -217,12 +233,12 @@ impl CpuWavLm {
             last_hidden_state: None,
         };
         for item in wave.chunks_exact(len) {
-            self.run_item(item, max_layer, keep, &mut pass)?;
+            self.run_item(m, item, max_layer, keep, &mut pass)?;
         }
         Some(pass)
     }
 
-    fn run_item(&self, wave: &[f32], max_layer: usize, keep: bool, pass: &mut CpuPass) -> Option<()> {
+    fn run_item(&self, m: &WavLm, wave: &[f32], max_layer: usize, keep: bool, pass: &mut CpuPass) -> Option<()> {
         let (mut x, mut c, mut t) = (wave.to_vec(), 1, wave.len());
         for conv in &self.convs {
             let (k, s, n) = (conv.kernel, conv.stride, conv.weight.n());
@@ -258,7 +274,8 @@ impl CpuWavLm {
             pass.pos_conv_embedding.extend_from_slice(&pos);
             append(&mut pass.hidden_states, 0, &h);
         }
-        for (l, layer) in self.layers[..max_layer].iter().enumerate() {
+        for (l, (packed, layer)) in self.layers[..max_layer].iter().zip(&m.layers).enumerate() {
+            let layer = packed.get_or_init(|| CpuLayer::new(layer, self.hidden, self.heads, self.eps)).as_ref()?;
             h = self.layer(layer, h, t, &bias)?;
             if keep {
                 append(&mut pass.hidden_states, l + 1, &h);
@@ -306,7 +323,7 @@ impl CpuWavLm {
     }
 
     /// Layer 0's bias as a function of j − i: [head][2T − 1], entry j − i + T − 1.
-    fn relative_bias(&self, t: usize) -> Vec<f32> {
+    pub(super) fn relative_bias(&self, t: usize) -> Vec<f32> {
         let (nb, md) = self.buckets;
         let heads = self.heads;
         let span = 2 * t - 1;
@@ -603,6 +620,48 @@ impl Pass for BiasedSoftmax<'_> {
             s.iter_mut().for_each(|v| *v = exp_fast(*v - max));
             let inv = 1.0 / lane_sum(s, |v| v);
             s.iter_mut().for_each(|v| *v *= inv);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use burn::module::Param;
+    use burn::tensor::{Device, Tensor, TensorData};
+
+    use super::super::WavLmConfig;
+    use super::*;
+
+    #[test]
+    fn the_relative_bias_row_is_layer_zeros_position_bias() {
+        let device = Device::flex();
+        let config = WavLmConfig {
+            hidden_size: 64,
+            num_attention_heads: 4,
+            intermediate_size: 32,
+            num_hidden_layers: 1,
+            conv_dim: vec![16; 7],
+            ..WavLmConfig::base()
+        };
+        let mut m = WavLm::zeros(config, &device).expect("model");
+        let mut r = crate::noise::Xoshiro::new(3);
+        let embed: Vec<f32> = (0..320 * 4).map(|_| r.normal() as f32).collect();
+        m.rel_attn_embed = Param::from_tensor(Tensor::from_data(TensorData::new(embed, [320, 4]), &device));
+        m.set_cpu_kernels(true);
+        let cpu = m.cpu.as_ref().expect("packed");
+        // Beyond 800 tokens the buckets saturate at both ends.
+        for t in [1, 2, 65, 1000] {
+            let want = values(m.position_bias(t)).expect("f32");
+            let row = cpu.relative_bias(t);
+            let span = 2 * t - 1;
+            for h in 0..4 {
+                for i in 0..t {
+                    for j in 0..t {
+                        let (w, g) = (want[(h * t + i) * t + j], row[h * span + j + t - 1 - i]);
+                        assert!(w == g, "t {t}, head {h}, query {i}, key {j}: {g} vs {w}");
+                    }
+                }
+            }
         }
     }
 }

@@ -195,12 +195,14 @@ impl WavLm {
         self.cpu.is_some()
     }
 
-    /// Turns the CPU kernels on (packing the weights again, where the device allows) or off
-    /// (burn's operations everywhere, for comparison; `PERSONA_GESTOR_CPU_KERNELS=off`).
+    /// Turns the CPU kernels on or off (burn's operations everywhere, for comparison; what
+    /// `ModelOptions::cpu_kernels`, `PERSONA_GESTOR_CPU_KERNELS=off`, sets in the CLI and the
+    /// plugin). On packs the weights again from the module, where the device allows: the
+    /// packing is of the weights at load, so call it after changing them (`load_record`,
+    /// `map`). The encoder layers are packed on their first use.
     pub fn set_cpu_kernels(&mut self, on: bool) {
-        if !on {
-            self.cpu = None;
-        } else if self.cpu.is_none() {
+        self.cpu = None;
+        if on {
             let device = self.rel_attn_embed.device();
             self.cpu = (!device.is_autodiff() && device == Device::flex())
                 .then(|| cpu::CpuWavLm::new(self).map(Arc::new))
@@ -224,7 +226,7 @@ impl WavLm {
             return None;
         }
         let [b, _] = wave.dims();
-        cpu.run(&host_values(wave.clone())?, b, max_layer, keep)
+        cpu.run(self, &host_values(wave.clone())?, b, max_layer, keep)
     }
 
     fn pos_conv_embedding(&self, x: Tensor<3>) -> Tensor<3> {
