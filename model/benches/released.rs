@@ -9,7 +9,8 @@
 //!
 //! `cargo bench -p persona_gestor_model --bench released` (`-- --preset mid|full` for one
 //! size, `-- --reps N` for N timed steps per path, `-- --cpu-only` to skip burn's path,
-//! `-- --line` for the line table only).
+//! `-- --line` for the line table only, `-- --condition` to time a window's audio condition
+//! too, with the long convs as products and as burn's convs).
 //! `RAYON_NUM_THREADS` sets the threads. The authors' PyTorch modules on the same shapes:
 //! `benches/peer/released_torch.py` (docs/performance.md has the interleaved comparison).
 // A benchmark reports its table on stdout and its progress on stderr.
@@ -46,6 +47,7 @@ fn main() {
     let only = value("--preset");
     let reps: usize = value("--reps").and_then(|v| v.parse().ok()).unwrap_or(5);
     let cpu_only = args.iter().any(|a| a == "--cpu-only");
+    let condition = args.iter().any(|a| a == "--condition");
     let threads = std::env::var("RAYON_NUM_THREADS").unwrap_or_else(|_| "all".into());
     let device = Device::flex();
     if args.iter().any(|a| a == "--line") {
@@ -91,6 +93,21 @@ fn main() {
         }
         net.set_precision(WeightPrecision::Bf16);
         time("CPU kernels, bf16", &|| net.predict_eps(x.clone(), &cond, &[500]).expect("step"));
+        if condition {
+            // The window's audio condition (style conv + down-sampler), once per window.
+            let z = randn([1, WINDOW_TOKENS, dims.audio], 2, &device);
+            for (label, on) in [("condition, convs as products", true), ("condition, burn's convs", false)] {
+                net.set_cpu_kernels(on);
+                let t = Instant::now();
+                black_box(net.condition(z.clone()).expect("condition"));
+                println!(
+                    "| {name} {}×{} | {label} | {:.0} | |",
+                    dims.hidden,
+                    dims.blocks,
+                    t.elapsed().as_secs_f64() * 1e3
+                );
+            }
+        }
     }
 }
 

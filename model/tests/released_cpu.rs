@@ -155,10 +155,14 @@ fn the_cpu_kernels_can_be_set_off_and_on() {
     assert!(!net.has_cpu_kernels());
     let off = step(&net, &cond);
     assert!(off.iter().zip(&slow).all(|(a, b)| a.to_bits() == b.to_bits()), "off is not burn's path");
-    // A condition made while the kernels were off has no host copy: burn's path, still right.
+    // A condition made while the kernels were off (burn's convs, no host copy) runs on burn's
+    // path, still right: within rounding of the one made with them on (the convs as products).
     let cond_off = net.condition(normal(15, [1, WINDOW_TOKENS, DIMS.audio])).expect("condition");
+    let slow_off = common::values(&net.predict_eps_backend(x.clone(), &cond_off, &[77]).expect("backend"));
     net.set_cpu_kernels(true);
     assert!(net.has_cpu_kernels());
     assert!(step(&net, &cond).iter().zip(&fast).all(|(a, b)| a.to_bits() == b.to_bits()), "on again differs");
-    assert!(step(&net, &cond_off).iter().zip(&slow).all(|(a, b)| a.to_bits() == b.to_bits()));
+    assert!(step(&net, &cond_off).iter().zip(&slow_off).all(|(a, b)| a.to_bits() == b.to_bits()));
+    assert!(rel(&slow_off, &slow) < 1e-5, "the condition's two paths differ by {:e}", rel(&slow_off, &slow));
+    assert_ne!(slow_off, slow, "the condition's two paths round differently, so both ran");
 }

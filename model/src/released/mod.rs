@@ -19,7 +19,7 @@ use std::sync::Arc;
 
 use burn::module::Module;
 use burn::nn::conv::Conv1d;
-use burn::nn::{LayerNorm, LayerNormConfig, Linear};
+use burn::nn::{LayerNorm, LayerNormConfig, Linear, PaddingConfig1d};
 use burn::tensor::activation::{gelu_approximate, glu, leaky_relu, sigmoid, silu, softmax};
 use burn::tensor::{Bool, Device, Int, Tensor, TensorData};
 
@@ -123,6 +123,57 @@ pub struct ReleasedNet {
     /// autodiff): [`predict_eps`](ReleasedNet::predict_eps) takes it for inputs on that device.
     #[module(skip)]
     cpu: Option<Arc<cpu::CpuReleasedNet>>,
+}
+
+/// A valid (unpadded), ungrouped Conv1d as one product: `x` [B, T, C] → [B, T_out, O]. The
+/// input is unfolded on the host into rows [C][k] (channel-major, as the weight [O][C][k] is
+/// laid out, so the weight is only reshaped to [O, C·k], not copied) and multiplied by burn's
+/// matmul. For the released condition's style conv (k = 500, dilation 2, one output frame) and
+/// down-sampler (k = 201, stride 2): as burn's convs they took seconds a window in direct loops
+/// (`conv3d_f32`, profiled on a full-size line). `None` for a conv this does not cover or an
+/// input it cannot read back.
+fn unfolded_conv(conv: &Conv1d, x: Tensor<3>) -> Option<Tensor<3>> {
+    let [o, c, k] = conv.weight.dims();
+    let valid = matches!(conv.padding, PaddingConfig1d::Valid | PaddingConfig1d::Explicit(0, 0));
+    let device = x.device();
+    if conv.groups != 1 || !valid || device.is_autodiff() || device != Device::flex() {
+        return None;
+    }
+    let (s, d) = (conv.stride.max(1), conv.dilation.max(1));
+    let [b, t, cx] = x.dims();
+    let span = d * (k - 1) + 1;
+    if cx != c || t < span || k == 0 {
+        return None;
+    }
+    let t_out = (t - span) / s + 1;
+    let host = crate::gemm::host_values(x)?;
+    let mut a = vec![0.0f32; b * t_out * c * k];
+    let mut xt = vec![0.0f32; c * t];
+    for (item, xi) in host.chunks_exact(t * c).enumerate() {
+        // [T][C] → [C][T], so that a channel's taps are one run (every d-th value).
+        for (f, row) in xi.chunks_exact(c).enumerate() {
+            for (ch, &v) in row.iter().enumerate() {
+                xt[ch * t + f] = v;
+            }
+        }
+        for u in 0..t_out {
+            let row = &mut a[(item * t_out + u) * c * k..(item * t_out + u + 1) * c * k];
+            for (ch, taps) in row.chunks_exact_mut(k).enumerate() {
+                let src = &xt[ch * t + u * s..];
+                if d == 1 {
+                    taps.copy_from_slice(&src[..k]);
+                } else {
+                    taps.iter_mut().enumerate().for_each(|(j, v)| *v = src[j * d]);
+                }
+            }
+        }
+    }
+    let a = Tensor::<2>::from_data(TensorData::new(a, [b * t_out, c * k]), &device);
+    let mut y = a.matmul(conv.weight.val().reshape([o, c * k]).transpose());
+    if let Some(bias) = &conv.bias {
+        y = y + bias.val().unsqueeze_dim::<2>(0);
+    }
+    Some(y.reshape([b, t_out, o]))
 }
 
 /// The audio condition of a batch of windows (computed once per window), with the attention
@@ -296,9 +347,15 @@ impl ReleasedNet {
                 z_a.dims()
             )));
         }
-        let z_s = self.style_norm.forward(self.style_conv.forward(z_a.clone().swap_dims(1, 2)).swap_dims(1, 2)); // [B, 1, D′]
+        // With the CPU kernels on, the two long convs run as one product each (see
+        // `unfolded_conv`); elsewhere, and where that does not apply, as burn's convs.
+        let conv = |c: &Conv1d, x: Tensor<3>| {
+            let product = if self.cpu.is_some() { unfolded_conv(c, x.clone()) } else { None };
+            product.unwrap_or_else(|| c.forward(x.swap_dims(1, 2)).swap_dims(1, 2))
+        };
+        let z_s = self.style_norm.forward(conv(&self.style_conv, z_a.clone())); // [B, 1, D′]
         record(trace, "z_s", &z_s);
-        let down = self.down_conv.forward((z_a + z_s).swap_dims(1, 2)).swap_dims(1, 2);
+        let down = conv(&self.down_conv, z_a + z_s);
         let z_l = leaky_relu(self.down_norm.forward(down), 0.2);
         record(trace, "z_l", &z_l);
         Ok(ReleasedCondition::new(z_l, self.cpu.is_some()))
