@@ -141,8 +141,8 @@ fn unfolded_conv(conv: &Conv1d, x: Tensor<3>) -> Option<Tensor<3>> {
     }
     let (s, d) = (conv.stride.max(1), conv.dilation.max(1));
     let [b, t, cx] = x.dims();
-    let span = d * (k - 1) + 1;
-    if cx != c || t < span || k == 0 {
+    let span = d * k.checked_sub(1)? + 1;
+    if cx != c || t < span {
         return None;
     }
     let t_out = (t - span) / s + 1;
