@@ -30,6 +30,9 @@ use crate::kernels::{Pass, exp_fast, gelu_erf_scalar, lane_max, lane_sum, wide};
 
 /// Queries per attention tile.
 const QUERY_TILE: usize = 64;
+/// Multiply-adds of a head's attention (scores and values) above which the heads run on
+/// rayon's threads: 46 tokens (about 1 s) and more at d_h = 64.
+const PARALLEL_ATTENTION_MACS: usize = 1 << 18;
 /// Values a conv unfolds at a time (its overlapping taps copied into one block of 1 MiB, at
 /// least 256 frames), so that each block's product is large enough to be split across threads
 /// (the first conv's 10-tap rows in blocks of 256 frames ran on one thread).
@@ -100,10 +103,11 @@ struct CpuLayer {
     /// q, k and v side by side: [D, 3D].
     qkv: PackedLinear,
     out: PackedLinear,
-    /// Per head, the two gate rows of `gru_rel_pos_linear` summed over their 4 outputs:
-    /// [head][2][d_h] (the sum of four linear maps is one), with their biases [head][2].
+    /// The two gate rows of `gru_rel_pos_linear` (one map every head's slice goes through)
+    /// summed over their 4 outputs: [2][d_h] (the sum of four linear maps is one), with their
+    /// biases [2].
     gate_weight: Vec<f32>,
-    gate_bias: Vec<f32>,
+    gate_bias: [f32; 2],
     /// `gru_rel_pos_const`, [head].
     gate_const: Vec<f32>,
     norm: Norm,
@@ -266,7 +270,6 @@ impl CpuWavLm {
             self.encoder_norm.rows(&mut h, false);
         }
         let bias = self.relative_bias(t);
-        let at = pass.hidden_states.len();
         if keep {
             pass.conv_features.extend_from_slice(&x);
             pass.extract_features.extend_from_slice(&extract);
@@ -282,11 +285,8 @@ impl CpuWavLm {
             }
         }
         if !keep {
-            // One state, appended item after item.
-            if at == 0 {
-                pass.hidden_states.push(Vec::new());
-            }
-            pass.hidden_states[0].extend_from_slice(&h);
+            // The one state kept, item after item.
+            append(&mut pass.hidden_states, 0, &h);
         }
         if max_layer == self.layers.len() {
             if self.stable {
@@ -375,7 +375,7 @@ impl CpuWavLm {
         layer.qkv.forward(x, &mut qkv);
         let run = |&head: &usize| self.attention_head(layer, x, &qkv, t, head, &bias[head * (2 * t - 1)..]);
         let all: Vec<usize> = (0..heads).collect();
-        let outs: Vec<Vec<f32>> = if heads > 1 && t * t * dh >= 1 << 18 {
+        let outs: Vec<Vec<f32>> = if heads > 1 && 2 * t * t * dh >= PARALLEL_ATTENTION_MACS {
             all.par_iter().map(run).collect::<Option<_>>()
         } else {
             all.iter().map(run).collect()
@@ -409,9 +409,8 @@ impl CpuWavLm {
         let row = |j: usize| &qkv[j * 3 * d..(j + 1) * 3 * d];
         let keys = PackedLinear::from_columns(dh, t, |j| &row(j)[d + head * dh..])?;
         let vals = PackedLinear::from_rows(t, dh, |j| &row(j)[2 * d + head * dh..])?;
-        let wa = &layer.gate_weight[head * 2 * dh..(head * 2 + 1) * dh];
-        let wb = &layer.gate_weight[(head * 2 + 1) * dh..(head + 1) * 2 * dh];
-        let (ba, bb, cst) = (layer.gate_bias[2 * head], layer.gate_bias[2 * head + 1], layer.gate_const[head]);
+        let (wa, wb) = layer.gate_weight.split_at(dh);
+        let ([ba, bb], cst) = (layer.gate_bias, layer.gate_const[head]);
         let sigmoid = |z: f32| 1.0 / (1.0 + exp_fast(-z));
         let gates: Vec<f32> = x
             .chunks_exact(d)
@@ -463,14 +462,12 @@ impl CpuLayer {
             return None;
         }
         let summed = |r: usize, half: usize| (0..4).map(|o| gw[r * 8 + half * 4 + o]).sum::<f32>();
-        let one_head: Vec<f32> =
-            (0..2).flat_map(|half| (0..dh).map(move |r| (r, half))).map(|(r, h)| summed(r, h)).collect();
-        let gate_bias_one = [gb[..4].iter().sum::<f32>(), gb[4..].iter().sum::<f32>()];
+        let gate_weight = (0..2).flat_map(|half| (0..dh).map(move |r| (r, half))).map(|(r, h)| summed(r, h)).collect();
         Some(Self {
             qkv,
             out: PackedLinear::from_linear(&l.out_proj)?,
-            gate_weight: (0..heads).flat_map(|_| one_head.iter().copied()).collect(),
-            gate_bias: (0..heads).flat_map(|_| gate_bias_one).collect(),
+            gate_weight,
+            gate_bias: [gb[..4].iter().sum::<f32>(), gb[4..].iter().sum::<f32>()],
             gate_const: values(l.gru_rel_pos_const.val())?,
             norm: Norm::layer(&l.layer_norm, eps)?,
             ffn_in: PackedLinear::from_linear(&l.ffn_in)?.with_epilogue(Epilogue::GeluErf),
