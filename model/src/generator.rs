@@ -11,14 +11,14 @@ use burn::tensor::Device;
 use crate::audio::Waveform;
 use crate::error::{ModelError, Result};
 use crate::gemm::WeightPrecision;
-use crate::gesture_model::{GestureModel, ModelStream, SamplerOptions};
+use crate::gesture_model::{GestureModel, SamplerOptions};
 use crate::options::ModelOptions;
 use crate::output::GestureFeatures;
 use crate::released::{ReleasedModel, is_released};
 use crate::sampler::{SamplerKind, StepEvent};
 use crate::schedule::TimestepGrid;
 use crate::steering::Steer;
-use crate::stream::{BatchStream, FeatureStream};
+use crate::stream::{BatchStream, FeatureStream, SingleLine};
 
 pub use crate::gesture_generator::{GestureGenerator, OFFLINE_CHUNK};
 pub use crate::net::DEFAULT_SMOOTHING;
@@ -76,39 +76,6 @@ impl GestureGenerator for GestureModel {
             GestureModel::stream_batch_steered(self, items, options, steer.to_vec())
                 .map(|s| Box::new(s) as Box<dyn BatchStream + 'a>),
         )
-    }
-}
-
-/// One line of a [`ModelStream`].
-struct SingleLine<'a>(ModelStream<'a>);
-
-impl FeatureStream for SingleLine<'_> {
-    fn total_frames(&self) -> usize {
-        self.0.frames()
-    }
-    fn emitted(&self) -> usize {
-        self.0.emitted()
-    }
-    fn next_chunk(
-        &mut self,
-        frames: usize,
-        on_step: &mut dyn FnMut(&StepEvent<'_>) -> ControlFlow<()>,
-    ) -> Result<GestureFeatures> {
-        crate::stream::unsliced(self.poll_chunk(frames, on_step, &mut || true)?)
-    }
-    fn poll_chunk(
-        &mut self,
-        frames: usize,
-        on_step: &mut dyn FnMut(&StepEvent<'_>) -> ControlFlow<()>,
-        go_on: &mut dyn FnMut() -> bool,
-    ) -> Result<Poll<GestureFeatures>> {
-        if self.is_done() {
-            return Err(ModelError::InvalidInput("the line is complete".into()));
-        }
-        match self.0.next_chunk_sliced(frames, on_step, go_on)? {
-            Some(mut out) => out.pop().map(Poll::Ready).ok_or_else(|| ModelError::InvalidInput("empty result".into())),
-            None => Ok(Poll::Pending),
-        }
     }
 }
 

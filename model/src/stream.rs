@@ -329,3 +329,39 @@ impl<'a> SmoothedBatch<'a> {
         Ok(Poll::Ready(out))
     }
 }
+
+/// A batch stream of one line, read as that line's [`FeatureStream`] (how a family that
+/// batches serves single lines through the same core).
+pub(crate) struct SingleLine<B>(pub(crate) B);
+
+impl<B: BatchStream> FeatureStream for SingleLine<B> {
+    fn total_frames(&self) -> usize {
+        self.0.lengths().first().copied().unwrap_or(0)
+    }
+    fn emitted(&self) -> usize {
+        self.0.emitted()
+    }
+    fn next_chunk(
+        &mut self,
+        frames: usize,
+        on_step: &mut dyn FnMut(&StepEvent<'_>) -> ControlFlow<()>,
+    ) -> Result<GestureFeatures> {
+        unsliced(self.poll_chunk(frames, on_step, &mut || true)?)
+    }
+    fn poll_chunk(
+        &mut self,
+        frames: usize,
+        on_step: &mut dyn FnMut(&StepEvent<'_>) -> ControlFlow<()>,
+        go_on: &mut dyn FnMut() -> bool,
+    ) -> Result<Poll<GestureFeatures>> {
+        if self.is_done() {
+            return Err(crate::error::ModelError::InvalidInput("the line is complete".into()));
+        }
+        match self.0.poll_chunk(frames, on_step, go_on)? {
+            Poll::Ready(mut out) => {
+                out.pop().map(Poll::Ready).ok_or_else(|| crate::error::ModelError::InvalidInput("empty result".into()))
+            }
+            Poll::Pending => Ok(Poll::Pending),
+        }
+    }
+}

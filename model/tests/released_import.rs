@@ -383,6 +383,91 @@ fn a_released_line_streams_window_by_window_with_the_bits_of_the_whole_line() {
 }
 
 #[test]
+fn released_lines_started_together_get_the_bits_each_gets_alone() {
+    use persona_gestor_model::steering::Steer;
+    let device = common::device();
+    let released = common::fixture_dir("PERSONA_GESTOR_RELEASED_FIXTURES", "released");
+    let ckpt = ReleasedCheckpoint::open(&released.join("weights.safetensors"), &device).expect("checkpoint");
+    let model = ReleasedModel::new(ckpt, tiny_wavlm(&device), None, device.clone()).expect("model");
+    let opts = SamplerOptions::new(SamplerKind::Ddim { steps: 3, eta: 0.5, grid: TimestepGrid::Trailing });
+    let wave = |seconds: usize, f: f32| {
+        Waveform::from_samples_16k((0..seconds * 16_000).map(|i| (i as f32 * f).sin() * 0.2).collect()).expect("wave")
+    };
+    // Three windows, one, and two: lines of different lengths stop taking part in the batch
+    // as their windows run out.
+    let waves = [wave(45, 0.013), wave(3, 0.02), wave(25, 0.007)];
+    let seeds = [9u64, 4, 7];
+    // One line steered across its window boundary, to check each window gets its share.
+    let span = persona_gestor_motion::ChannelSpan {
+        start: 390,
+        channels: vec![0, 4],
+        values: vec![1.5; 40],
+        weights: vec![0.8; 20],
+    };
+    let steers = [Steer::new(vec![span]), Steer::default(), Steer::default()];
+    let alone: Vec<_> = waves
+        .iter()
+        .zip(seeds)
+        .zip(&steers)
+        .map(|((w, s), st)| {
+            model.generate_steered(w, opts, s, st, &mut |_| std::ops::ControlFlow::Continue(())).expect("alone")
+        })
+        .collect();
+    assert_eq!(alone.iter().map(|a| a.frames).collect::<Vec<_>>(), [900, 60, 500]);
+    let items: Vec<(&Waveform, u64)> = waves.iter().zip(seeds).collect();
+    for chunks in [vec![900], vec![10, 390, 1, 499], vec![401, 499]] {
+        let mut batch = model.stream_batch_steered(&items, opts, &steers).expect("batches").expect("batch");
+        assert_eq!(batch.lengths(), [900, 60, 500]);
+        let mut got = vec![Vec::new(); 3];
+        let mut steps = Vec::new();
+        for &n in &chunks {
+            let mut seen = 0;
+            let part = batch
+                .next_chunk(n, &mut |_| {
+                    seen += 1;
+                    std::ops::ControlFlow::Continue(())
+                })
+                .expect("chunk");
+            for (g, p) in got.iter_mut().zip(part) {
+                assert_eq!(p.channels, 9);
+                g.extend(p.data);
+            }
+            steps.push(seen);
+        }
+        assert_eq!(batch.emitted(), 900);
+        for (b, (g, a)) in got.iter().zip(&alone).enumerate() {
+            assert_eq!(g.len(), a.data.len(), "line {b}, chunks {chunks:?}");
+            assert!(
+                g.iter().zip(&a.data).all(|(x, y)| x.to_bits() == y.to_bits()),
+                "line {b} differs, chunks {chunks:?}"
+            );
+        }
+        // A batch steps its windows together: three steps per window index, not per line.
+        if chunks[0] == 10 {
+            assert_eq!(steps, [3, 0, 3, 3], "steps per chunk");
+        }
+        assert!(batch.next_chunk(1, &mut |_| std::ops::ControlFlow::Continue(())).is_err(), "complete");
+    }
+    // The steering did something: the same line unsteered differs in the steered frames.
+    let plain = model.generate_cancellable(&waves[0], opts, 9, &CancelToken::new()).expect("plain");
+    assert_ne!(plain.data[390 * 9..410 * 9], alone[0].data[390 * 9..410 * 9]);
+    // Mismatched or empty batches are refused, not panicked on.
+    assert!(matches!(model.stream_batch_steered(&items, opts, &steers[..2]), Some(Err(ModelError::InvalidInput(_)))));
+    assert!(matches!(model.stream_batch_steered(&[], opts, &[]), Some(Err(ModelError::InvalidInput(_)))));
+    let guided = SamplerOptions { guidance: Some(persona_gestor_model::sampler::Guidance::new(2.0)), ..opts };
+    assert!(matches!(model.stream_batch_steered(&items, guided, &steers), Some(Err(ModelError::InvalidInput(_)))));
+    // Cancelled between steps.
+    let mut batch = model.stream_batch_steered(&items, opts, &steers).expect("batches").expect("batch");
+    let mut n = 0;
+    let cancelled = batch.next_chunk(10, &mut |_| {
+        n += 1;
+        if n == 2 { std::ops::ControlFlow::Break(()) } else { std::ops::ControlFlow::Continue(()) }
+    });
+    assert!(matches!(cancelled, Err(ModelError::Cancelled)), "{cancelled:?}");
+    assert_eq!(n, 2);
+}
+
+#[test]
 fn exported_audio_scaler_loads_and_is_checked() {
     use persona_gestor_model::released::AudioScaler;
     use safetensors::tensor::{Dtype, TensorView};

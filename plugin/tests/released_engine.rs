@@ -106,3 +106,55 @@ fn model_engine_runs_a_released_checkpoint() {
     wrong.std.pop();
     assert!(ModelEngine::new(model, wrong).is_err());
 }
+
+#[test]
+fn released_lines_that_arrive_together_run_as_one_batch_with_the_clips_they_get_alone() {
+    let device = burn::tensor::Device::flex();
+    let engine = ModelEngine::new(released_model(&device), nine_channel_pipeline()).expect("engine");
+    let request = |seconds: usize, f: f32, seed: u64| {
+        let samples: Vec<f32> = (0..seconds * 16_000).map(|i| (i as f32 * f).sin() * 0.2).collect();
+        let audio = Arc::new(
+            DialogueClip::from_pcm(Pcm { interleaved: samples, channels: 1, sample_rate: 16_000 }).expect("clip"),
+        );
+        EngineRequest {
+            audio,
+            seed,
+            steps: 3,
+            grid: Some(persona_gestor_model::schedule::TimestepGrid::Strided),
+            eta: 0.3,
+            foot_lock: false,
+            chunks: ChunkPlan::default(),
+            cues: std::sync::Arc::new([]),
+            word_times: None,
+            settle_pauses: true,
+        }
+    };
+    // A line of two windows beside one of a single window.
+    let requests = [request(23, 0.02, 1), request(3, 0.011, 2)];
+    let alone: Vec<Vec<persona_gestor_motion::ClipFrame>> = requests
+        .iter()
+        .map(|r| {
+            let progress = JobProgress::default();
+            let mut line = engine.start(r).expect("starts");
+            let mut frames = Vec::new();
+            while let Some(c) = line.next_chunk(&progress).expect("generates") {
+                frames.extend(c.frames);
+            }
+            frames
+        })
+        .collect();
+    assert_eq!(alone.iter().map(Vec::len).collect::<Vec<_>>(), [460, 60]);
+    let mut batch = engine.start_batch(&requests).expect("the released family batches").expect("starts");
+    assert_eq!(batch.total_frames(), [460, 60]);
+    let progress = [JobProgress::default(), JobProgress::default()];
+    let refs: Vec<&JobProgress> = progress.iter().collect();
+    let mut got = vec![Vec::new(); 2];
+    while !batch.is_done() {
+        for (g, c) in got.iter_mut().zip(batch.next_chunks(&refs).expect("generates")) {
+            g.extend(c.into_iter().flat_map(|c| c.frames));
+        }
+    }
+    assert_eq!(got, alone, "each line's clip is the one it gets alone");
+    // Both lines saw the batch's steps: three for window 0, three more for window 1.
+    assert_eq!(progress[0].steps_done.load(Ordering::Relaxed), 6);
+}

@@ -217,6 +217,33 @@ impl ReleasedCondition {
     }
 }
 
+impl ReleasedCondition {
+    /// The conditions of several windows as one batch, in order: what a batch of windows
+    /// made together holds, with each window's rows made alone (so a window's condition does
+    /// not depend on the batch it is stepped in). `None` for no condition, or for conditions
+    /// of different geometry or with and without a host copy.
+    pub fn stack(conditions: &[ReleasedCondition]) -> Option<ReleasedCondition> {
+        let first = conditions.first()?;
+        let [_, t, h] = first.z_l.dims();
+        if conditions.iter().any(|c| c.z_l.dims()[1..] != [t, h] || c.host.is_some() != first.host.is_some()) {
+            return None;
+        }
+        if conditions.len() == 1 {
+            return Some(first.clone());
+        }
+        let host = first
+            .host
+            .as_ref()
+            .map(|_| Arc::new(conditions.iter().flat_map(|c| c.host.iter().flat_map(|v| v.iter().copied())).collect()));
+        Some(Self {
+            z_l: Tensor::cat(conditions.iter().map(|c| c.z_l.clone()).collect(), 0),
+            shift_index: first.shift_index.clone(),
+            causal_mask: first.causal_mask.clone(),
+            host,
+        })
+    }
+}
+
 fn replicate_pad_time(x: Tensor<3>) -> Tensor<3> {
     // x: [B, C, T] → [B, C, T + 2] with the edge frames repeated.
     let t = x.dims()[2];

@@ -16,7 +16,7 @@ use crate::output::GestureFeatures;
 use crate::sampler::{Denoiser, Prediction, SamplerOptions, StepEvent, WholeSequence, seeded_staircase};
 use crate::schedule::NoiseSchedule;
 use crate::steering::Steer;
-use crate::stream::FeatureStream;
+use crate::stream::{BatchStream, FeatureStream, SingleLine};
 use crate::wavlm::{FeatExtractNorm, WavLm};
 use crate::weights::read_safetensors;
 
@@ -212,58 +212,102 @@ impl GestureGenerator for ReleasedModel {
         seed: u64,
         steer: &Steer,
     ) -> Result<Box<dyn FeatureStream + 'a>> {
-        wave.require_at_least(self.min_seconds())?;
-        if options.guidance.is_some_and(|g| g.is_active()) {
-            return Err(ModelError::InvalidInput("the released networks were trained with their audio always present: they have no unconditional output to guide against".into()));
+        let batch = self.batch(&[(wave, seed)], options, std::slice::from_ref(steer))?;
+        Ok(Box::new(SingleLine(batch)))
+    }
+
+    /// Lines started together step their windows as one batch: window w of every line that
+    /// has one, together. Only on the CPU kernels, which give a window the same bits alone as
+    /// in a batch; burn's products may round a batch differently, so there the lines go one
+    /// by one (`None`).
+    fn stream_batch_steered<'a>(
+        &'a self,
+        items: &[(&Waveform, u64)],
+        options: SamplerOptions,
+        steer: &[Steer],
+    ) -> Option<Result<Box<dyn BatchStream + 'a>>> {
+        if items.len() > 1 && !(self.net.has_cpu_kernels() && self.device == Device::flex()) {
+            return None;
         }
-        let frames = wave.samples().len().div_ceil(SAMPLES_PER_FRAME).max(1);
-        steer.check(frames, self.net.dims().motion)?;
-        let (n, samples) = self.windows(wave);
-        Ok(Box::new(ReleasedStream {
-            model: self,
-            options,
-            seed,
-            samples,
-            steers: steer.split_windows(WINDOW_FRAMES, n),
-            frames,
-            generated: Vec::with_capacity(n * WINDOW_FRAMES * self.net.dims().motion),
-            windows_done: 0,
-            emitted: 0,
-        }))
+        Some(self.batch(items, options, steer).map(|b| Box::new(b) as Box<dyn BatchStream + 'a>))
     }
 }
 
 impl ReleasedModel {
-    /// One window of a line: its WavLM tokens, condition and sampling (window w draws its
-    /// noise from the seed's stream w), → [400 · D] in the scaler's units. The windows are
-    /// independent (the network sees one window; the normalisation statistics are the
-    /// line's), so a line generated window by window computes what the authors' batch of all
-    /// windows does (on the CPU kernels the ε-network's step and WavLM get the same bits alone
-    /// as in a batch; the condition on burn's path may round differently). Within a window there is
-    /// no earlier exact result: the masked first row of every block's attention averages all
-    /// 400 frames, and every later frame attends to it.
-    fn generate_window(
+    /// The lines' windows prepared, nothing generated yet.
+    fn batch(&self, items: &[(&Waveform, u64)], options: SamplerOptions, steer: &[Steer]) -> Result<ReleasedBatch<'_>> {
+        if items.is_empty() || steer.len() != items.len() {
+            return Err(ModelError::InvalidInput(format!(
+                "{} lines with {} steerings: needs one each, and at least one line",
+                items.len(),
+                steer.len()
+            )));
+        }
+        if options.guidance.is_some_and(|g| g.is_active()) {
+            return Err(ModelError::InvalidInput("the released networks were trained with their audio always present: they have no unconditional output to guide against".into()));
+        }
+        let lines = items
+            .iter()
+            .zip(steer)
+            .map(|(&(wave, seed), steer)| {
+                wave.require_at_least(self.min_seconds())?;
+                let frames = self.frames_for_wave(wave);
+                steer.check(frames, self.net.dims().motion)?;
+                let (windows, samples) = self.windows(wave);
+                Ok(BatchLine {
+                    seed,
+                    samples,
+                    steers: steer.split_windows(WINDOW_FRAMES, windows),
+                    windows,
+                    generated: Vec::with_capacity(windows * WINDOW_FRAMES * self.net.dims().motion),
+                })
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let lengths = items.iter().map(|(w, _)| self.frames_for_wave(w)).collect();
+        Ok(ReleasedBatch { model: self, options, lines, lengths, windows_done: 0, emitted: 0 })
+    }
+
+    /// Window w of several lines, sampled as one batch: each window's WavLM tokens and
+    /// condition made alone, then every step of the sampler for all of them together (window
+    /// w of a line draws its noise from the line's seed's stream w), → per window [400 · D]
+    /// in the scaler's units. The windows are independent (the network sees one window; the
+    /// normalisation statistics are the line's), so a line generated window by window
+    /// computes what the authors' batch of all windows does (on the CPU kernels the
+    /// ε-network's step and WavLM get the same bits alone as in a batch; the condition on
+    /// burn's path may round differently). Within a window there is no earlier exact result:
+    /// the masked first row of every block's attention averages all 400 frames, and every
+    /// later frame attends to it.
+    fn generate_windows(
         &self,
-        samples: &[f32],
-        seed: u64,
+        windows: &[(&[f32], u64, Steer)],
         options: SamplerOptions,
-        steer: Steer,
         on_step: &mut dyn FnMut(&StepEvent<'_>) -> ControlFlow<()>,
-    ) -> Result<Vec<f32>> {
-        let batch = Tensor::from_data(TensorData::new(samples.to_vec(), [1, WINDOW_SAMPLES]), &self.device);
-        let tokens = self.wavlm.hidden_state(batch, WAVLM_LAYER)?;
-        let cond = self.net.condition(tokens)?;
+    ) -> Result<Vec<Vec<f32>>> {
+        let conditions = windows
+            .iter()
+            .map(|(samples, _, _)| {
+                let batch = Tensor::from_data(TensorData::new(samples.to_vec(), [1, WINDOW_SAMPLES]), &self.device);
+                self.net.condition(self.wavlm.hidden_state(batch, WAVLM_LAYER)?)
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let cond = ReleasedCondition::stack(&conditions)
+            .ok_or_else(|| ModelError::InvalidInput("the windows' conditions do not stack".into()))?;
         let d = self.net.dims().motion;
-        let lengths = [WINDOW_FRAMES];
-        let denoiser = WholeSequence::new(Conditioned { net: &self.net, cond: &cond, windows: 1 }, WINDOW_FRAMES);
+        let lengths = vec![WINDOW_FRAMES; windows.len()];
+        let seeds: Vec<u64> = windows.iter().map(|w| w.1).collect();
+        let steers = windows.iter().map(|w| w.2.clone()).collect();
+        let denoiser =
+            WholeSequence::new(Conditioned { net: &self.net, cond: &cond, windows: windows.len() }, WINDOW_FRAMES);
         let mut stairs =
-            seeded_staircase(denoiser, &self.schedule, Prediction::Eps, options, &[seed], &lengths, d, &self.device)?
-                .steered(vec![steer], &lengths)?;
-        let x0 = stairs.advance(WINDOW_FRAMES, on_step)?;
-        x0.into_data()
+            seeded_staircase(denoiser, &self.schedule, Prediction::Eps, options, &seeds, &lengths, d, &self.device)?
+                .steered(steers, &lengths)?;
+        let x0 = stairs
+            .advance(WINDOW_FRAMES, on_step)?
+            .into_data()
             .convert::<f32>()
             .try_into_vec::<f32>()
-            .map_err(|e| ModelError::InvalidInput(format!("reading the result: {e:?}")))
+            .map_err(|e| ModelError::InvalidInput(format!("reading the result: {e:?}")))?;
+        Ok(x0.chunks_exact(WINDOW_FRAMES * d).map(<[f32]>::to_vec).collect())
     }
 }
 
@@ -272,26 +316,33 @@ fn window_seed(seed: u64, w: usize) -> u64 {
     seed.wrapping_add((w as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15))
 }
 
-/// A released-model line, generated one 20 s window at a time as its chunks are asked for:
-/// a line's first motion waits for its first window, not for all of them.
-struct ReleasedStream<'a> {
-    model: &'a ReleasedModel,
-    options: SamplerOptions,
+/// One line of a [`ReleasedBatch`].
+struct BatchLine {
     seed: u64,
-    /// The line's windows, prepared ([`ReleasedModel::windows`]).
+    /// The line's windows, prepared ([`ReleasedModel::windows`]), [windows · 320 000].
     samples: Vec<f32>,
     /// Each window's share of the steering.
     steers: Vec<Steer>,
-    frames: usize,
+    windows: usize,
     /// The generated windows' frames, [generated · 400 · D].
     generated: Vec<f32>,
+}
+
+/// Released-model lines, generated one 20 s window at a time as their chunks are asked for
+/// (a line's first motion waits for its first window, not for all of them), window w of
+/// every line in one batch.
+struct ReleasedBatch<'a> {
+    model: &'a ReleasedModel,
+    options: SamplerOptions,
+    lines: Vec<BatchLine>,
+    lengths: Vec<usize>,
     windows_done: usize,
     emitted: usize,
 }
 
-impl FeatureStream for ReleasedStream<'_> {
-    fn total_frames(&self) -> usize {
-        self.frames
+impl BatchStream for ReleasedBatch<'_> {
+    fn lengths(&self) -> &[usize] {
+        &self.lengths
     }
 
     fn emitted(&self) -> usize {
@@ -302,22 +353,45 @@ impl FeatureStream for ReleasedStream<'_> {
         &mut self,
         frames: usize,
         on_step: &mut dyn FnMut(&StepEvent<'_>) -> ControlFlow<()>,
-    ) -> Result<GestureFeatures> {
-        if self.emitted >= self.frames {
-            return Err(ModelError::InvalidInput("the line is complete".into()));
+    ) -> Result<Vec<GestureFeatures>> {
+        let longest = self.lengths.iter().copied().max().unwrap_or(0);
+        if self.emitted >= longest {
+            return Err(ModelError::InvalidInput("the lines are complete".into()));
         }
         let d = self.model.net.dims().motion;
-        let end = (self.emitted + frames.max(1)).min(self.frames);
+        let end = (self.emitted + frames.max(1)).min(longest);
         while self.windows_done * WINDOW_FRAMES < end {
             let w = self.windows_done;
-            let window = &self.samples[w * WINDOW_SAMPLES..(w + 1) * WINDOW_SAMPLES];
-            let steer = self.steers[w].clone();
-            let x0 = self.model.generate_window(window, window_seed(self.seed, w), self.options, steer, on_step)?;
-            self.generated.extend_from_slice(&x0);
+            let members: Vec<usize> = (0..self.lines.len()).filter(|&b| self.lines[b].windows > w).collect();
+            let windows: Vec<(&[f32], u64, Steer)> = members
+                .iter()
+                .map(|&b| {
+                    let line = &self.lines[b];
+                    let samples = &line.samples[w * WINDOW_SAMPLES..(w + 1) * WINDOW_SAMPLES];
+                    (samples, window_seed(line.seed, w), line.steers[w].clone())
+                })
+                .collect();
+            let x0 = self.model.generate_windows(&windows, self.options, on_step)?;
+            for (&b, x) in members.iter().zip(x0) {
+                self.lines[b].generated.extend_from_slice(&x);
+            }
             self.windows_done += 1;
         }
-        let a = self.emitted;
+        let start = self.emitted;
         self.emitted = end;
-        Ok(GestureFeatures { frames: end - a, channels: d, fps: FPS, data: self.generated[a * d..end * d].to_vec() })
+        Ok(self
+            .lines
+            .iter()
+            .zip(&self.lengths)
+            .map(|(line, &len)| {
+                let valid = len.min(end).saturating_sub(start);
+                GestureFeatures {
+                    frames: valid,
+                    channels: d,
+                    fps: FPS,
+                    data: if valid == 0 { Vec::new() } else { line.generated[start * d..(start + valid) * d].to_vec() },
+                }
+            })
+            .collect())
     }
 }
