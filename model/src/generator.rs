@@ -2,9 +2,7 @@
 //! ([`open_generator`]), paired with its distilled student ([`WithStudent`]), and
 //! [`GestureModel`]'s side of that interface.
 
-use std::ops::ControlFlow;
 use std::path::{Path, PathBuf};
-use std::task::Poll;
 
 use burn::tensor::Device;
 
@@ -13,9 +11,8 @@ use crate::error::{ModelError, Result};
 use crate::gemm::WeightPrecision;
 use crate::gesture_model::{GestureModel, SamplerOptions};
 use crate::options::ModelOptions;
-use crate::output::GestureFeatures;
 use crate::released::{ReleasedModel, is_released};
-use crate::sampler::{SamplerKind, StepEvent};
+use crate::sampler::SamplerKind;
 use crate::schedule::TimestepGrid;
 use crate::steering::Steer;
 use crate::stream::{BatchStream, FeatureStream, SingleLine};
