@@ -9,8 +9,9 @@
 //!
 //! `cargo bench --bench in_engine` (add `-- --quick` for 1 and 4 NPCs only, `-- --threads N`
 //! for N worker threads instead of the default: cores less one; `-- --steps 20,4` for other
-//! step counts; `-- --no-settle` without pause settling). Frames are paced at 60 Hz
-//! like a game with vsync; the line is the bundled 7.45 s `greeting.wav`.
+//! step counts; `-- --npcs 8,16` for those crowd sizes alone, without the SVG and the baked
+//! row; `-- --no-settle` without pause settling). Frames are paced at 60 Hz like a game with
+//! vsync; the line is the bundled 7.45 s `greeting.wav`.
 //!
 //! Last, a baked line of nearly 10 minutes (a 44.1 kHz WAV and its clip in a library) starts
 //! on one NPC: the worst frame from its request until it has played a second, against the
@@ -328,7 +329,16 @@ fn main() {
         .nth(1)
         .and_then(|v| v.parse().ok())
         .unwrap_or_else(default_worker_threads);
-    let counts: &[usize] = if quick { &[1, 4] } else { &[1, 4, 8, 16] };
+    // `--npcs 8` or `--npcs 4,8`: those crowd sizes only (no SVG, no baked row: a profile).
+    let only: Option<Vec<usize>> = std::env::args()
+        .skip_while(|a| a != "--npcs")
+        .nth(1)
+        .map(|v| v.split(',').filter_map(|s| s.parse().ok()).collect());
+    let counts: &[usize] = match &only {
+        Some(c) => c,
+        None if quick => &[1, 4],
+        None => &[1, 4, 8, 16],
+    };
     // 2 steps run on the bundled checkpoint's distilled student (`PERSONA_GESTOR_STUDENT=off`:
     // on the checkpoint itself).
     let steps_list: Vec<usize> = std::env::args()
@@ -364,6 +374,9 @@ fn main() {
             r.busy.1 - r.idle.1,
             r.rss
         );
+    }
+    if only.is_some() {
+        return;
     }
     let out = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("target/bench-in-engine.svg");
     if let Err(e) = std::fs::write(&out, svg(&rows)) {

@@ -36,6 +36,12 @@ fn root() -> &'static Path {
     Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/.."))
 }
 
+/// The run whose first figure is the median of `runs`.
+fn middle(mut runs: Vec<(f64, f64, f64)>) -> (f64, f64, f64) {
+    runs.sort_by(|a, b| a.0.total_cmp(&b.0));
+    runs[runs.len() / 2]
+}
+
 fn median(mut xs: Vec<f64>) -> f64 {
     xs.sort_by(f64::total_cmp);
     xs[xs.len() / 2]
@@ -324,6 +330,51 @@ fn main() {
                     .collect(),
             );
             println!("| {b} | {path} | {ms:.0} |");
+        }
+        // What the plugin's first chunk computes: the checkpoint's post-filter (its look-ahead
+        // frames too), the default chunk plan and pause settling, from a batch's start.
+        let pipeline =
+            persona_gestor_motion::MotionPipeline::load(&root().join("assets/demo/persona_gestor_demo.pipeline.json"))
+                .expect("demo pipeline");
+        let smoothing = persona_gestor_model::GestureGenerator::default_smoothing(&model);
+        // `--first N`: a first chunk of N frames (the plugin's `first_chunk_frames`, 10 by default).
+        let plan = args
+            .iter()
+            .position(|a| a == "--first")
+            .and_then(|i| args.get(i + 1))
+            .and_then(|v| v.parse().ok())
+            .map_or_else(ChunkPlan::default, |first| ChunkPlan { first, ..ChunkPlan::default() });
+        println!(
+            "\n| lines started together (7.45 s each, DDIM-{steps}) | first chunk as the plugin asks for it (post-filter, settle pauses), ms | of which pause analysis, ms | conditions (log-mel, style), ms |\n| ---: | ---: | ---: | ---: |"
+        );
+        for b in [1usize, 4, 8, 16] {
+            let items: Vec<(&Waveform, u64)> = (0..b).map(|i| (&wave, i as u64)).collect();
+            let ms = middle(
+                (0..reps.min(3))
+                    .map(|_| {
+                        let t = Instant::now();
+                        let frames = model.frames_for(&wave);
+                        let steers = (0..b)
+                            .map(|_| {
+                                persona_gestor_model::steering::SettlePauses::default().steer(
+                                    &pipeline,
+                                    wave.samples(),
+                                    frames,
+                                )
+                            })
+                            .collect::<Result<Vec<_>, _>>()
+                            .expect("settle");
+                        let settled = t.elapsed().as_secs_f64() * 1e3;
+                        let stream = model.stream_batch_steered(&items, ddim(steps), steers).expect("batch");
+                        let started = t.elapsed().as_secs_f64() * 1e3;
+                        let mut s =
+                            persona_gestor_model::SmoothedBatch::new(Box::new(stream), channels, smoothing, plan);
+                        black_box(s.next_chunk(&mut no_stop).expect("chunk"));
+                        (t.elapsed().as_secs_f64() * 1e3, settled, started - settled)
+                    })
+                    .collect::<Vec<_>>(),
+            );
+            println!("| {b} | {:.0} | {:.1} | {:.1} |", ms.0, ms.1, ms.2);
         }
     }
 

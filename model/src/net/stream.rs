@@ -14,9 +14,11 @@ use super::{CpuNet, KvCache, PersonaGestorNet};
 use crate::error::{ModelError, Result};
 use crate::sampler::ChunkDenoiser;
 
-/// z_l is computed in aligned pieces of this many frames, so that a staircase does not run the
-/// kernel-201 down-sampler on one frame at a time and every frame comes out of the same
-/// product shape however the line is streamed.
+/// z_l is computed at least this many frames at a time, so that a staircase does not run the
+/// kernel-201 down-sampler on one frame at a time. On burn's path the pieces are aligned, so
+/// every frame comes out of the same product shape however the line is streamed; the CPU
+/// down-sampler gives each frame its own product row, so it computes exactly the frames asked
+/// for (the first chunk's ~21 rather than 32).
 const CONDITION_PIECE: usize = 16;
 
 /// Rows below which a product changes its rounding (a one-row matrix product takes another
@@ -255,13 +257,13 @@ impl NetStream<'_> {
                 }
                 let have = host.len() / hidden;
                 if let Some(ds) = downsampler.filter(|_| until > have) {
-                    // Whole pieces, so that a streamed line's products are not one frame tall.
+                    // At least a piece, so that a streamed line's products are not one frame tall.
                     let fused = &mut self.fused_host[item];
                     if fused.is_empty() {
                         *fused = cond.fused.clone().into_data().convert::<f32>().try_into_vec::<f32>().ok()?;
                         self.interior_host[item] = is_constant(fused, cond.fused.dims()[2]).then(Vec::new);
                     }
-                    let range = have..until.next_multiple_of(CONDITION_PIECE).min(cond.frames);
+                    let range = have..until.max(have + CONDITION_PIECE).min(cond.frames);
                     match self.interior_host[item].as_mut() {
                         Some(row) => ds.constant_frames(fused, cond.frames, fps, range, host, row)?,
                         None => ds.frames(fused, cond.frames, fps, range, host)?,
