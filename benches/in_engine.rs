@@ -10,8 +10,9 @@
 //! `cargo bench --bench in_engine` (add `-- --quick` for 1 and 4 NPCs only, `-- --threads N`
 //! for N worker threads instead of the default: cores less one; `-- --steps 20,4` for other
 //! step counts; `-- --npcs 8,16` for those crowd sizes alone, without the SVG and the baked
-//! row; `-- --no-settle` without pause settling). Frames are paced at 60 Hz like a game with
-//! vsync; the line is the bundled 7.45 s `greeting.wav`.
+//! row; `-- --no-settle` without pause settling; `-- --first N` a first chunk of N frames;
+//! `-- --bevy-threads N` Bevy's task pools on N threads). Frames are paced at 60 Hz like a
+//! game with vsync; the line is the bundled 7.45 s `greeting.wav`.
 //!
 //! Last, a baked line of nearly 10 minutes (a 44.1 kHz WAV and its clip in a library) starts
 //! on one NPC: the worst frame from its request until it has played a second, against the
@@ -99,24 +100,36 @@ fn collect(mut ready: MessageReader<GestureReady>, mut out: ResMut<Latencies>) {
     out.0.extend(ready.read().map(|r| (r.entity, r.latency)));
 }
 
+/// The number after `flag` on the command line, if any.
+fn arg_usize(flag: &str) -> Option<usize> {
+    std::env::args().skip_while(|a| a != flag).nth(1).and_then(|v| v.parse().ok())
+}
+
 fn run(npcs: usize, steps: usize, threads: usize) -> Row {
     let mut app = App::new();
     app.init_resource::<Latencies>().add_systems(Last, collect);
-    app.add_plugins((MinimalPlugins, TransformPlugin))
-        .insert_resource(TimeUpdateStrategy::ManualDuration(FRAME))
-        .add_plugins(
-            PersonaGestorPlugins::default()
-                .with_model_options(ModelOptions::from_env())
-                .with_audio(AudioBackendChoice::Mock)
-                .with_worker_threads(threads)
-                .with_settings(GestureSettings {
-                    ddim_steps: steps,
-                    max_concurrent_jobs: npcs,
-                    // `-- --no-settle`: without pause settling (its audio analysis per line).
-                    settle_pauses: !std::env::args().any(|a| a == "--no-settle"),
-                    ..GestureSettings::default()
-                }),
-        );
+    // `-- --bevy-threads N`: Bevy's own task pools on N threads in all (a game that leaves the
+    // worker its core); by default they size themselves from the cores.
+    let minimal = match arg_usize("--bevy-threads") {
+        Some(n) => MinimalPlugins
+            .set(bevy::app::TaskPoolPlugin { task_pool_options: bevy::app::TaskPoolOptions::with_num_threads(n) }),
+        None => MinimalPlugins.build(),
+    };
+    app.add_plugins((minimal, TransformPlugin)).insert_resource(TimeUpdateStrategy::ManualDuration(FRAME)).add_plugins(
+        PersonaGestorPlugins::default()
+            .with_model_options(ModelOptions::from_env())
+            .with_audio(AudioBackendChoice::Mock)
+            .with_worker_threads(threads)
+            .with_settings(GestureSettings {
+                ddim_steps: steps,
+                max_concurrent_jobs: npcs,
+                // `-- --no-settle`: without pause settling (its audio analysis per line).
+                settle_pauses: !std::env::args().any(|a| a == "--no-settle"),
+                // `-- --first N`: a first chunk of N frames.
+                first_chunk_frames: arg_usize("--first").unwrap_or(GestureSettings::default().first_chunk_frames),
+                ..GestureSettings::default()
+            }),
+    );
     let speakers: Vec<Entity> = (0..npcs).map(|i| spawn_npc(&mut app, i as f32)).collect();
     let started = Instant::now();
     while *app.world().resource::<EngineStatus>() == EngineStatus::Loading
