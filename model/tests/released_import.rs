@@ -454,6 +454,11 @@ fn released_lines_started_together_get_the_bits_each_gets_alone() {
     // Mismatched or empty batches are refused, not panicked on.
     assert!(matches!(model.stream_batch_steered(&items, opts, &steers[..2]), Some(Err(ModelError::InvalidInput(_)))));
     assert!(matches!(model.stream_batch_steered(&[], opts, &[]), Some(Err(ModelError::InvalidInput(_)))));
+    // A line that cannot start fails alone: the batch declines, and the lines start one by one.
+    let tiny = Waveform::from_samples_16k(vec![0.1; 100]).expect("wave");
+    let with_tiny = [items[0], (&tiny, 1)];
+    assert!(model.stream_batch_steered(&with_tiny, opts, &steers[..2]).is_none());
+    assert!(model.stream(&tiny, opts, 1).is_err() && model.stream(&waves[0], opts, 9).is_ok());
     let guided = SamplerOptions { guidance: Some(persona_gestor_model::sampler::Guidance::new(2.0)), ..opts };
     assert!(matches!(model.stream_batch_steered(&items, guided, &steers), Some(Err(ModelError::InvalidInput(_)))));
     // Cancelled between steps.

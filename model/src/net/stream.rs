@@ -17,8 +17,8 @@ use crate::sampler::ChunkDenoiser;
 /// z_l is computed at least this many frames at a time, so that a staircase does not run the
 /// kernel-201 down-sampler on one frame at a time. On burn's path the pieces are aligned, so
 /// every frame comes out of the same product shape however the line is streamed; the CPU
-/// down-sampler gives each frame its own product row, so it computes exactly the frames asked
-/// for (the first chunk's ~21 rather than 32).
+/// down-sampler gives each frame its own product row, so it computes the frames asked for, at
+/// least this many (the first chunk's ~21 rather than 32).
 const CONDITION_PIECE: usize = 16;
 
 /// Rows below which a product changes its rounding (a one-row matrix product takes another

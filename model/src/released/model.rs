@@ -229,23 +229,37 @@ impl GestureGenerator for ReleasedModel {
         if items.len() > 1 && !(self.net.has_cpu_kernels() && self.device == Device::flex()) {
             return None;
         }
-        Some(self.batch(items, options, steer).map(|b| Box::new(b) as Box<dyn BatchStream + 'a>))
+        if let Err(e) = self.check_batch(items.len(), options, steer) {
+            return Some(Err(e));
+        }
+        match self.batch(items, options, steer) {
+            Ok(b) => Some(Ok(Box::new(b))),
+            // A line that cannot start (too short, steering past its end) fails alone: the
+            // lines then start one by one.
+            Err(_) if items.len() > 1 => None,
+            Err(e) => Some(Err(e)),
+        }
     }
 }
 
 impl ReleasedModel {
     /// The lines' windows prepared, nothing generated yet.
-    fn batch(&self, items: &[(&Waveform, u64)], options: SamplerOptions, steer: &[Steer]) -> Result<ReleasedBatch<'_>> {
-        if items.is_empty() || steer.len() != items.len() {
+    /// What is wrong with a batch as a whole, before its lines are looked at.
+    fn check_batch(&self, lines: usize, options: SamplerOptions, steer: &[Steer]) -> Result<()> {
+        if lines == 0 || steer.len() != lines {
             return Err(ModelError::InvalidInput(format!(
-                "{} lines with {} steerings: needs one each, and at least one line",
-                items.len(),
+                "{lines} lines with {} steerings: needs one each, and at least one line",
                 steer.len()
             )));
         }
         if options.guidance.is_some_and(|g| g.is_active()) {
             return Err(ModelError::InvalidInput("the released networks were trained with their audio always present: they have no unconditional output to guide against".into()));
         }
+        Ok(())
+    }
+
+    fn batch(&self, items: &[(&Waveform, u64)], options: SamplerOptions, steer: &[Steer]) -> Result<ReleasedBatch<'_>> {
+        self.check_batch(items.len(), options, steer)?;
         let lines = items
             .iter()
             .zip(steer)
@@ -307,6 +321,13 @@ impl ReleasedModel {
             .convert::<f32>()
             .try_into_vec::<f32>()
             .map_err(|e| ModelError::InvalidInput(format!("reading the result: {e:?}")))?;
+        if d == 0 || x0.len() != windows.len() * WINDOW_FRAMES * d {
+            return Err(ModelError::InvalidInput(format!(
+                "the sampler gave {} values for {} windows of {WINDOW_FRAMES} × {d}",
+                x0.len(),
+                windows.len()
+            )));
+        }
         Ok(x0.chunks_exact(WINDOW_FRAMES * d).map(<[f32]>::to_vec).collect())
     }
 }
