@@ -212,8 +212,9 @@ impl GestureGenerator for ReleasedModel {
         seed: u64,
         steer: &Steer,
     ) -> Result<Box<dyn FeatureStream + 'a>> {
-        let batch = self.batch(&[(wave, seed)], options, std::slice::from_ref(steer))?;
-        Ok(Box::new(SingleLine(batch)))
+        let steer = std::slice::from_ref(steer);
+        self.check_batch(1, options, steer)?;
+        Ok(Box::new(SingleLine(self.batch(&[(wave, seed)], options, steer)?)))
     }
 
     /// Lines started together step their windows as one batch: window w of every line that
@@ -243,7 +244,6 @@ impl GestureGenerator for ReleasedModel {
 }
 
 impl ReleasedModel {
-    /// The lines' windows prepared, nothing generated yet.
     /// What is wrong with a batch as a whole, before its lines are looked at.
     fn check_batch(&self, lines: usize, options: SamplerOptions, steer: &[Steer]) -> Result<()> {
         if lines == 0 || steer.len() != lines {
@@ -258,9 +258,10 @@ impl ReleasedModel {
         Ok(())
     }
 
+    /// The lines' windows prepared, nothing generated yet (the batch passed
+    /// [`check_batch`](Self::check_batch)); a line that cannot start is an error.
     fn batch(&self, items: &[(&Waveform, u64)], options: SamplerOptions, steer: &[Steer]) -> Result<ReleasedBatch<'_>> {
-        self.check_batch(items.len(), options, steer)?;
-        let lines = items
+        let (lines, lengths) = items
             .iter()
             .zip(steer)
             .map(|(&(wave, seed), steer)| {
@@ -268,16 +269,18 @@ impl ReleasedModel {
                 let frames = self.frames_for_wave(wave);
                 steer.check(frames, self.net.dims().motion)?;
                 let (windows, samples) = self.windows(wave);
-                Ok(BatchLine {
+                let line = BatchLine {
                     seed,
                     samples,
                     steers: steer.split_windows(WINDOW_FRAMES, windows),
                     windows,
                     generated: Vec::with_capacity(windows * WINDOW_FRAMES * self.net.dims().motion),
-                })
+                };
+                Ok((line, frames))
             })
-            .collect::<Result<Vec<_>>>()?;
-        let lengths = items.iter().map(|(w, _)| self.frames_for_wave(w)).collect();
+            .collect::<Result<Vec<_>>>()?
+            .into_iter()
+            .unzip();
         Ok(ReleasedBatch { model: self, options, lines, lengths, windows_done: 0, emitted: 0 })
     }
 
